@@ -341,13 +341,41 @@ class OccupancyGrid:
                 and self.origin[1] <= p[1] < self.origin[1] + self.shape[1] * self.cell_size)
 
     def segment_free(self, a: Sequence[float], b: Sequence[float]) -> bool:
-        """No occupied cell along the segment a-b (sampled at a quarter cell)."""
-        n = max(1, int(math.ceil(math.hypot(b[0] - a[0], b[1] - a[1]) / (0.25 * self.cell_size))))
-        for k in range(n + 1):
-            t = k / n
-            if not self.is_free((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))):
-                return False
-        return True
+        """No occupied cell, and no cell outside the grid, is touched by the segment a-b."""
+        if not (self.contains(a) and self.contains(b)):
+            return False
+        return not any(self.occupied[c] for c in self.cells_on_segment(a, b))
+
+    def cells_on_segment(self, a: Sequence[float], b: Sequence[float]) -> list[tuple[int, int]]:
+        """Every cell the segment passes through (grid traversal, Amanatides & Woo); where it
+        crosses a cell corner exactly, both side cells count too, so the test is conservative."""
+        c = self.cell_size
+        x0, y0 = (a[0] - self.origin[0]) / c, (a[1] - self.origin[1]) / c
+        x1, y1 = (b[0] - self.origin[0]) / c, (b[1] - self.origin[1]) / c
+        i, j = self.cell_of(a)
+        i_end, j_end = self.cell_of(b)
+        dx, dy = x1 - x0, y1 - y0
+        si, sj = (1 if dx > 0 else -1), (1 if dy > 0 else -1)
+        t_dx = abs(1.0 / dx) if dx else math.inf
+        t_dy = abs(1.0 / dy) if dy else math.inf
+        t_x = ((i + (si > 0)) - x0) / dx if dx else math.inf  # t at the next vertical cell line
+        t_y = ((j + (sj > 0)) - y0) / dy if dy else math.inf
+        cells = [(i, j)]
+        for _ in range(abs(i_end - i) + abs(j_end - j)):
+            if abs(t_x - t_y) < 1e-12:  # through a corner: touch both neighbours
+                cells += [self._clamp(i + si, j), self._clamp(i, j + sj)]
+                i, j, t_x, t_y = i + si, j + sj, t_x + t_dx, t_y + t_dy
+            elif t_x < t_y:
+                i, t_x = i + si, t_x + t_dx
+            else:
+                j, t_y = j + sj, t_y + t_dy
+            cells.append(self._clamp(i, j))
+            if (i, j) == (i_end, j_end):
+                break
+        return cells
+
+    def _clamp(self, i: int, j: int) -> tuple[int, int]:
+        return min(max(i, 0), self.shape[0] - 1), min(max(j, 0), self.shape[1] - 1)
 
 
 def path_length(points: Sequence[Sequence[float]]) -> float:

@@ -48,6 +48,9 @@ _TS = struct.Struct(">Q")
 _SIGNATURE_LEN = 13
 # pymavlink's scan_timestamp accepts a timestamp within 3 days of the last good one; so do we.
 _MAX_JUMP_US = 3 * 24 * 3600 * 1_000_000
+# With no good record yet, a timestamp is plausible if it is before 2100: wall-clock logs and logs timed
+# from zero (simulations) both are, and it rejects most byte runs before the costly decode.
+_LATEST_US = 4_102_444_800 * 1_000_000
 
 
 class TlogError(Exception):
@@ -60,7 +63,7 @@ class TlogError(Exception):
 
 
 def _frame_size(buf: bytes | bytearray | memoryview, m: int) -> int:
-    """Length of the frame whose magic byte is at m: 0 if no magic there, -1 if the header is cut off."""
+    """Length of the frame whose magic byte is at m: 0 if no frame starts there, -1 if header cut off."""
     n = len(buf)
     if m >= n:
         return -1
@@ -68,7 +71,10 @@ def _frame_size(buf: bytes | bytearray | memoryview, m: int) -> int:
     if magic == _V2:
         if m + 2 >= n:
             return -1
-        return buf[m + 1] + 12 + (_SIGNATURE_LEN if buf[m + 2] & 1 else 0)
+        flags = buf[m + 2]
+        if flags & ~1:  # signing is the only incompat flag defined; pymavlink's parser rejects others too
+            return 0
+        return buf[m + 1] + 12 + (_SIGNATURE_LEN if flags else 0)
     if magic == _V1:
         if m + 1 >= n:
             return -1
@@ -269,7 +275,7 @@ class TlogReader:
             return None
         t_us = _TS.unpack_from(data, i)[0]
         near = last_t is None or abs(t_us - last_t) <= _MAX_JUMP_US
-        if strict and not near:
+        if strict and not (near and (last_t is not None or t_us < _LATEST_US)):
             return None
         frame = data[i + 8 : end]
         try:
@@ -295,15 +301,23 @@ class TlogReader:
         followed by the end of the file or by another plausible record: the second condition makes a
         false match in random bytes (1 in ~2^16 per magic byte from the CRC alone) vanishingly rare.
         """
-        for m in _MAGIC.finditer(self._data, start + 8):
+        data, n = self._data, self.size
+        for m in _MAGIC.finditer(data, start + 8):
             i = m.start() - 8
-            rec = self._record_at(i, last_t, strict=True)
-            if rec is None:
+            size = _frame_size(data, m.start())
+            end = m.start() + size
+            if size <= 0 or end > n:
                 continue
-            end = i + 8 + len(rec.frame)
-            if end == self.size or self._plausible_head(end, rec.t_us):
+            # The cheap tests first: decoding is what costs, in long runs of bytes that look like headers.
+            t_us = _TS.unpack_from(data, i)[0]
+            if (abs(t_us - last_t) > _MAX_JUMP_US) if last_t is not None else t_us >= _LATEST_US:
+                continue
+            if end < n and not self._plausible_head(end, t_us):
+                continue
+            rec = self._record_at(i, last_t, strict=True)
+            if rec is not None:
                 return i, rec
-        return self.size, None
+        return n, None
 
     def _why(self, i: int, j: int, last_t: int | None) -> Literal["truncated", "garbage"]:
         """A gap running to the end of the file that begins like a record is a record cut short."""

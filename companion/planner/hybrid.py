@@ -1,0 +1,343 @@
+"""The paper's hybrid planner (section 3): APF as the global planner, A* as a local one.
+
+1. Fly by APF, one fixed step along the resultant force.
+2. When an obstacle is sensed within one step ahead (or APF is trapped: stall, oscillation),
+   stop there, one step before it.
+3. Run A* from that point to a local goal just past the obstacle: the first free point beyond
+   it on the line toward the goal (fig. 7's fix: A* never runs on to a far goal).
+4. Follow the A* path; once at the local goal, APF takes over again.
+5. A waypoint is reached when it is less than one step away.
+
+The same `Planner` also runs the two baselines: `apf` (APF alone, which stays in its trap) and
+`astar` (A* over the whole known map). It is pure and deterministic: it is handed time, the
+vehicle's position and the range readings, and hands back the next position target. It keeps a
+reference point that walks the planned path; in flight the target may lead the vehicle by up to
+`lookahead` metres, offline (an ideal vehicle that reaches each target) it advances one step a call.
+
+Hysteresis, so it neither flips modes nor sides in front of an obstacle: an A* path is kept as
+long as it stays free in the memory (it is not replanned on every new reading), a replan starts
+from where the vehicle already is (so it keeps the side it has taken), and after an A* leg the
+trap detector starts afresh, so APF gets a full window of steps before a stall can be declared.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.geometry import RangeScan, Vec
+from companion.mission import Mission
+from companion.planner.apf import TrapDetector, apf_step, attraction, repulsion
+from companion.planner.astar import Cell, astar
+from companion.planner.memory import ObstacleMemory
+
+
+class Mode(enum.Enum):
+    APF = "APF"
+    ASTAR = "A*"
+    DONE = "DONE"
+    FAILED = "FAILED"
+
+
+@dataclass(frozen=True)
+class PlannerOutput:
+    target: Vec  # the position target, x north / y east, m
+    mode: Mode
+    waypoint_index: int  # the waypoint being flown to; len(waypoints) once all are reached
+    events: tuple[str, ...] = ()
+
+
+@dataclass
+class PlannerStats:
+    astar_runs: int = 0
+    cells_expanded: int = 0
+    mode_switches: int = 0
+    scanned: list[Cell] = field(default_factory=list)  # every cell A* expanded (the grey area)
+    trace: list[tuple[float, float, str]] = field(default_factory=list)  # reference points and their mode
+    failure: str | None = None
+
+
+class Planner:
+    """Drives one algorithm ('hybrid', 'apf' or 'astar') for a mission; see the module docstring."""
+
+    def __init__(self, mission: Mission, known_map: bool = False, lookahead_m: float | None = None,
+                 max_advances: int = 8, give_up_steps: int = 600):
+        cfg = mission.planner
+        self.mission, self.cfg = mission, cfg
+        self.algorithm = cfg.algorithm
+        self.waypoints: list[Vec] = [tuple(map(float, w)) for w in mission.waypoints]
+        # the full-map A* baseline plans on the whole known map: that is what it is compared as
+        known = mission.shapes(known_only=not (known_map or self.algorithm == "astar"))
+        self.memory = ObstacleMemory(mission.world.bounds, cfg.cell_size, mission.inflation_m, known)
+        self.lookahead = cfg.step if lookahead_m is None else max(lookahead_m, cfg.step)
+        self.replan_horizon = self.lookahead + 3 * cfg.step
+        self.max_advances = max_advances
+        self.give_up_steps = give_up_steps
+        self.stats = PlannerStats()
+        self.traps = TrapDetector(cfg.step)
+        self.mode = Mode.ASTAR if self.algorithm == "astar" else Mode.APF
+        self.wp = 0
+        self.ref: Vec | None = None
+        self._path: list[Vec] = []
+        self._path_i = 0
+        self._local_goal: Vec | None = None
+        self._best_dist = math.inf
+        self._since_progress = 0
+        self._events: list[str] = []
+
+    # -- the one entry point -------------------------------------------------------------------
+
+    def step(self, t_s: float, position: Sequence[float], yaw_rad: float = 0.0,
+             scan: RangeScan | None = None) -> PlannerOutput:
+        """Take the vehicle's position (x north, y east, m) and a scan taken there; return the target."""
+        self._events = []
+        pos = (float(position[0]), float(position[1]))
+        if scan is not None:
+            self.memory.add_scan(pos, yaw_rad, scan)
+        if self.ref is None:
+            self.ref = pos
+            self._trace()
+        advances = 0
+        while (self.mode not in (Mode.DONE, Mode.FAILED) and advances < self.max_advances
+               and math.dist(self.ref, pos) < self.lookahead - 1e-9
+               and (advances == 0 or self.memory.segment_free(pos, self.ref))):
+            if not self._advance(t_s):
+                break
+            advances += 1
+            self._trace()
+        return PlannerOutput(self.ref, self.mode, self.wp, tuple(self._events))
+
+    @property
+    def done(self) -> bool:
+        return self.mode in (Mode.DONE, Mode.FAILED)
+
+    @property
+    def goal(self) -> Vec:
+        return self.waypoints[min(self.wp, len(self.waypoints) - 1)]
+
+    # -- one step of the reference point -------------------------------------------------------
+
+    def _advance(self, t_s: float) -> bool:
+        """Move the reference point one step; False when it cannot move this call."""
+        assert self.ref is not None
+        if math.dist(self.ref, self.goal) < self.cfg.step and self.mode is Mode.APF:
+            self._reach_waypoint()
+            return True
+        if not self._watch_progress():
+            return False
+        if self.mode is Mode.ASTAR:
+            return self._advance_astar(t_s)
+        return self._advance_apf(t_s)
+
+    def _advance_apf(self, t_s: float) -> bool:
+        ref, goal, cfg = self.ref, self.goal, self.cfg
+        f_att = attraction(ref, goal, cfg.attraction_gain)
+        f_rep = repulsion(ref, self.memory.obstacle_points(ref, cfg.danger_distance), cfg.repulsion_gain,
+                          cfg.danger_distance)
+        f = f_att + f_rep
+        nxt = apf_step(ref, f, cfg.step)
+        ahead_free = self.memory.segment_free(ref, nxt)
+        trap = self.traps.observe(ref, goal, f_att, f, ahead_free)
+        if trap is None:
+            self.ref = nxt
+            return True
+        if self.algorithm == "apf":
+            if ahead_free:  # APF alone has no way out: it keeps stepping, stalled or oscillating
+                self.ref = nxt
+                return True
+            return False
+        why = "obstacle within one step ahead" if not ahead_free else f"APF trapped ({trap.value})"
+        return self._switch_to_astar(t_s, why)
+
+    def _advance_astar(self, t_s: float) -> bool:
+        if not self._path and not self._plan(t_s, "full-map A* to the waypoint"):
+            return False
+        if not self._path_still_free():
+            if not self._plan(t_s, "path blocked by a new reading"):
+                return False
+        self._path_i += 1
+        self.ref = self._path[self._path_i]
+        if self._path_i == len(self._path) - 1:  # at the local goal (or the waypoint)
+            if self._local_goal is not None and math.dist(self._local_goal, self.goal) < 1e-9:
+                self._reach_waypoint()
+            elif self.algorithm == "hybrid":
+                self._set_mode(Mode.APF, t_s, f"past the obstacle at {_fmt(self.ref)}: APF again")
+                self.traps.reset()
+        return True
+
+    # -- A* as the local planner ---------------------------------------------------------------
+
+    def _switch_to_astar(self, t_s: float, why: str) -> bool:
+        self._events.append(f"t={t_s:.2f}s {why} at {_fmt(self.ref)}")
+        if not self._plan(t_s, why):
+            return False
+        self._set_mode(Mode.ASTAR, t_s, f"A* to local goal {_fmt(self._local_goal)}")
+        return self._advance_astar(t_s)
+
+    def _plan(self, t_s: float, why: str) -> bool:
+        """Plan from the reference point to a local goal (hybrid) or to the waypoint (full A*)."""
+        grid = self.memory.inflated
+        full = self.algorithm == "astar"
+        target = self.goal if full else self._pick_local_goal(self.ref, self.goal)
+        if not full and self.mode is Mode.ASTAR and target == self.goal:
+            # replanning, and nothing sensed blocks the line to the goal any more: we are past it
+            self._set_mode(Mode.APF, t_s, f"past the obstacle at {_fmt(self.ref)}: APF again")
+            self.traps.reset()
+            self._path = [self.ref, self.ref]
+            self._path_i = 0
+            return True
+        start_cell = _nearest_free(grid.occupied, grid.cell_of(self.ref))
+        goal_cell = _nearest_free(grid.occupied, grid.cell_of(target))
+        self.stats.astar_runs += 1
+        self._events.append(f"A* run {self.stats.astar_runs}: {why}, from {_fmt(self.ref)} to {_fmt(target)}")
+        result = None
+        if start_cell is not None and goal_cell is not None:
+            margin = int(math.ceil(self.cfg.astar_margin / grid.cell_size))
+            while True:
+                window = None if full else _window(start_cell, goal_cell, margin, grid.shape)
+                result = astar(grid.occupied, start_cell, goal_cell, window)
+                self.stats.cells_expanded += len(result.expanded)
+                self.stats.scanned.extend(result.expanded)
+                if result.found or window is None or window == (0, 0, *grid.shape):
+                    break
+                margin *= 2  # the obstacle is bigger than the window: widen it
+        if result is None or not result.found:
+            self._fail(f"no path from {_fmt(self.ref)} to {_fmt(target)} ({why})")
+            return False
+        points = [grid.center_of(c) for c in result.path]
+        points[0], points[-1] = self.ref, target if grid.is_free(target) else points[-1]
+        self._path = _resample(_shortcut(points, self.memory.segment_free), self.cfg.step)
+        self._path_i = 0
+        self._local_goal = self._path[-1] if not full else self.goal
+        if full:
+            self._path[-1] = self.goal
+        return True
+
+    def _pick_local_goal(self, origin: Vec, goal: Vec) -> Vec:
+        """The first free point beyond the obstacle on the line to the goal, plus one step of room."""
+        d = math.dist(origin, goal)
+        if d < 1e-9:
+            return goal
+        ux, uy = (goal[0] - origin[0]) / d, (goal[1] - origin[1]) / d
+        ds = self.memory.cell_size / 2.0
+        blocked_seen = False
+        s = 0.0
+        while s < d:
+            p = (origin[0] + ux * s, origin[1] + uy * s)
+            if not self.memory.is_free(p):
+                blocked_seen = True
+            elif blocked_seen:
+                s2 = min(s + self.cfg.step, d)
+                q = (origin[0] + ux * s2, origin[1] + uy * s2)
+                return q if self.memory.is_free(q) else p
+            s += ds
+        return goal  # nothing blocks the line (APF was trapped by repulsion alone), or goal is right behind
+
+    def _path_still_free(self) -> bool:
+        """Is the A* path free where the vehicle is about to fly (the next `replan_horizon` metres)?
+
+        Only the near part is checked: the far end of a path round a half-seen obstacle is blocked
+        again with every new reading, and replanning for each would scan the same patch over and
+        over. The far part is checked when the vehicle gets there.
+        """
+        rest = self._path[self._path_i:]
+        near = rest[: int(math.ceil(self.replan_horizon / self.cfg.step)) + 1]
+        return all(self.memory.segment_free(a, b) for a, b in zip(near, near[1:], strict=False))
+
+    # -- bookkeeping ---------------------------------------------------------------------------
+
+    def _reach_waypoint(self) -> None:
+        self.ref = self.goal
+        self._events.append(f"waypoint {self.wp + 1}/{len(self.waypoints)} reached at {_fmt(self.ref)}")
+        self.wp += 1
+        self._best_dist, self._since_progress = math.inf, 0
+        self.traps.reset()
+        self._path = []
+        if self.wp >= len(self.waypoints):
+            self.mode = Mode.DONE
+        elif self.mode is Mode.ASTAR and self.algorithm == "hybrid":
+            self._set_mode(Mode.APF, 0.0, "waypoint reached: APF again")
+
+    def _watch_progress(self) -> bool:
+        """Give up after give_up_steps steps that brought the reference no nearer the goal."""
+        d = math.dist(self.ref, self.goal)
+        if d < self._best_dist - self.cfg.step * 0.5:
+            self._best_dist, self._since_progress = d, 0
+            return True
+        self._since_progress += 1
+        if self._since_progress > self.give_up_steps:
+            self._fail(f"no progress toward waypoint {self.wp + 1} for {self.give_up_steps} steps; "
+                       f"stuck near {_fmt(self.ref)}")
+            return False
+        return True
+
+    def _set_mode(self, mode: Mode, t_s: float, why: str) -> None:
+        if mode is not self.mode:
+            self.stats.mode_switches += 1
+            self.mode = mode
+            self._events.append(f"t={t_s:.2f}s {why}")
+
+    def _fail(self, why: str) -> None:
+        self.mode = Mode.FAILED
+        self.stats.failure = why
+        self._events.append(f"planner failed: {why}")
+
+    def _trace(self) -> None:
+        self.stats.trace.append((self.ref[0], self.ref[1], self.mode.value))
+
+
+def _fmt(p: Sequence[float] | None) -> str:
+    return "?" if p is None else f"({p[0]:.1f}, {p[1]:.1f})"
+
+
+def _window(a: Cell, b: Cell, margin: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    return (max(min(a[0], b[0]) - margin, 0), max(min(a[1], b[1]) - margin, 0),
+            min(max(a[0], b[0]) + margin + 1, shape[0]), min(max(a[1], b[1]) + margin + 1, shape[1]))
+
+
+def _nearest_free(occupied: np.ndarray, cell: Cell, max_ring: int = 12) -> Cell | None:
+    """The cell itself if free, else the nearest free cell on growing square rings (row-major ties)."""
+    if not occupied[cell]:
+        return cell
+    nx, ny = occupied.shape
+    for r in range(1, max_ring + 1):
+        best = None
+        for i in range(cell[0] - r, cell[0] + r + 1):
+            for j in range(cell[1] - r, cell[1] + r + 1):
+                if max(abs(i - cell[0]), abs(j - cell[1])) != r or not (0 <= i < nx and 0 <= j < ny):
+                    continue
+                if not occupied[i, j]:
+                    d = math.hypot(i - cell[0], j - cell[1])
+                    if best is None or d < best[0]:
+                        best = (d, (i, j))
+        if best is not None:
+            return best[1]
+    return None
+
+
+def _shortcut(points: list[Vec], segment_free) -> list[Vec]:
+    """Line-of-sight smoothing: from each anchor, skip ahead while the straight segment stays free."""
+    out = [points[0]]
+    anchor = 0
+    k = 1
+    while k < len(points):
+        if k + 1 < len(points) and segment_free(points[anchor], points[k + 1]):
+            k += 1
+            continue
+        out.append(points[k])
+        anchor = k
+        k += 1
+    return out
+
+
+def _resample(points: list[Vec], step: float) -> list[Vec]:
+    """The polyline's vertices plus even subdivisions of each segment, no two points over `step` apart."""
+    out = [points[0]]
+    for a, b in zip(points, points[1:], strict=False):
+        n = math.ceil(math.dist(a, b) / step - 1e-9)
+        out.extend((a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1))
+    return out

@@ -1,0 +1,67 @@
+"""ObstacleMemory: what the vehicle knows of the world, built from range readings and known obstacles.
+
+Two grids over the mission bounds:
+- `hits`: cells where an obstacle was sensed (or a known obstacle lies); the APF repels from
+  their centres.
+- `inflated`: the cells the vehicle's centre must not enter: every hit grown by the vehicle
+  radius + safety margin + half a cell diagonal. The half diagonal makes the grid conservative:
+  every point of a free cell is at least radius + margin from what was sensed, not just its centre.
+
+A* plans on `inflated`, so it plans on what has been sensed, never on the truth. Free space is
+never cleared: the world of a mission is static, and a sensed obstacle stays sensed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from companion.geometry import OccupancyGrid, RangeScan, Shape
+
+
+class ObstacleMemory:
+    def __init__(self, bounds: tuple[Sequence[float], Sequence[float]], cell_size: float, inflation_m: float,
+                 known: Sequence[Shape] = ()):
+        self.hits = OccupancyGrid.empty(bounds, cell_size)
+        self.inflated = OccupancyGrid.empty(bounds, cell_size)
+        self.grow_m = inflation_m + cell_size * math.sqrt(2.0) / 2.0
+        self.version = 0  # bumped whenever a cell becomes occupied: a cue to re-check a plan
+        self.hits.rasterise(known, cell_size / 2.0)
+        self.inflated.rasterise(known, self.grow_m)
+        if known:
+            self.version += 1
+
+    @property
+    def cell_size(self) -> float:
+        return self.hits.cell_size
+
+    def add_scan(self, position: Sequence[float], yaw_rad: float, scan: RangeScan) -> int:
+        """Mark what a scan taken at `position` saw; returns how many hit cells are new."""
+        points = scan.hit_points(position, yaw_rad)
+        if len(points) == 0:
+            return 0
+        new_points = [p for p in points if self.hits.contains(p) and not self.hits.occupied[self.hits.cell_of(p)]]
+        for p in new_points:
+            self.hits.occupied[self.hits.cell_of(p)] = True
+        if new_points:
+            self.inflated.stamp_discs(np.asarray(new_points), self.grow_m)
+            self.version += 1
+        return len(new_points)
+
+    def obstacle_points(self, p: Sequence[float], radius_m: float) -> np.ndarray:
+        """Centres of the hit cells within radius_m of p, shape (n, 2): the APF's obstacle points."""
+        w = self.hits.window_around((p[0] - radius_m, p[1] - radius_m), (p[0] + radius_m, p[1] + radius_m))
+        block = self.hits.occupied[w[0]:w[2], w[1]:w[3]]
+        if not block.any():
+            return np.zeros((0, 2))
+        xs, ys = self.hits.centers(w)
+        pts = np.column_stack([xs[block], ys[block]])
+        return pts[np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1]) < radius_m]
+
+    def is_free(self, p: Sequence[float]) -> bool:
+        return self.inflated.is_free(p)
+
+    def segment_free(self, a: Sequence[float], b: Sequence[float]) -> bool:
+        return self.inflated.segment_free(a, b)

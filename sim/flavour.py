@@ -1,0 +1,86 @@
+"""What a flavour (PX4, ArduPilot) supplies to the one autopilot state machine in autopilot.py.
+
+A flavour is data and small policies: mode numbers, the parameter table, which messages stream
+unasked, home, arming delays and failsafe choices. It has no state machine of its own; where
+it differs in a transition it overrides one row of the table (`transitions`).
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+from companion.mission import Mission
+from sim.params import ParamDef, ParamTable
+from sim.vehicle import Limits
+
+
+class Phase(StrEnum):
+    DISARMED = "disarmed"
+    ARMED = "armed"  # on the ground, motors spinning, waiting for a take-off
+    TAKEOFF = "takeoff"
+    HOLD = "hold"
+    OFFBOARD = "offboard"  # PX4 OFFBOARD, ArduPilot GUIDED: external position/velocity targets
+    LAND = "land"
+    RTL = "rtl"
+    LANDED = "landed"  # touched down, armed, until the auto-disarm
+
+
+class Flavour:
+    name = "base"
+    autopilot_type = 0  # MAV_AUTOPILOT_*
+    bytewise_params = False
+    home = (0.0, 0.0, 0.0)  # lat deg, lon deg, alt m AMSL of the spawn point
+    arm_delay_s = 0.0  # sim time after boot before arming is allowed (the EKF settling)
+    boot_mode = "hold"
+    ground_modes: frozenset[str] = frozenset()  # modes that can be selected on the ground
+    mode_event: dict[str, str] = {}  # mode name -> state machine event when airborne
+    transitions: dict[tuple[Phase, str], Phase] = {}  # rows that override the shared table
+    offboard_needs_setpoints = False  # PX4: OFFBOARD refused unless setpoints are streaming
+    takeoff_modes: frozenset[str] | None = None  # modes that accept NAV_TAKEOFF (None: any)
+    position_before_ready = True  # ArduPilot: no position until the EKF has its origin
+    land_disarm_s = 2.0
+    capabilities = 0  # AUTOPILOT_VERSION.capabilities
+
+    def params(self, mission: Mission) -> list[ParamDef]:
+        raise NotImplementedError
+
+    def custom_mode(self, mode: str) -> int:
+        raise NotImplementedError
+
+    def decode_mode(self, base_mode: float, custom: float, sub: float) -> str | None:
+        raise NotImplementedError
+
+    def mode_names(self) -> list[str]:
+        raise NotImplementedError
+
+    def auto_mode(self, phase: Phase, mode: str) -> str:
+        """The mode a phase shows when the autopilot enters it by itself (take-off done, landed)."""
+        raise NotImplementedError
+
+    def limits(self, p: ParamTable) -> Limits:
+        raise NotImplementedError
+
+    def land_speed_m_s(self, p: ParamTable) -> float:
+        raise NotImplementedError
+
+    def takeoff_altitude_m(self, p: ParamTable, param7: float, home_alt_m: float) -> float:
+        raise NotImplementedError
+
+    def preflight_disarm_s(self, p: ParamTable) -> float:
+        raise NotImplementedError
+
+    def offboard_loss(self, p: ParamTable) -> tuple[float, str] | None:
+        """(timeout s, event) when setpoints stop in OFFBOARD; None: no such failsafe."""
+        return None
+
+    def velocity_timeout_s(self, p: ParamTable) -> float | None:
+        """Velocity targets older than this are dropped (ArduPilot GUID_TIMEOUT); None: never."""
+        return None
+
+    def default_streams(self, mission: Mission) -> dict[int, float]:
+        """Message id -> rate in Hz (simulated time) streamed without being asked."""
+        raise NotImplementedError
+
+    def stream_group(self, stream_id: int) -> list[int]:
+        """REQUEST_DATA_STREAM: the message ids of one legacy stream group."""
+        return []

@@ -1,0 +1,62 @@
+"""The sim's world: true obstacles, a 360-degree range sensor and the collision check.
+
+Both use companion.geometry (the planner's module), so the sensor model and the obstacle
+shapes exist once. Frames: the world is the mission frame (x north, y east, metres); the
+vehicle flies in local NED relative to its spawn point, so world = spawn + (north, east).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from companion import geometry
+from companion.mission import Mission
+
+
+@dataclass(frozen=True)
+class Contact:
+    obstacle: str
+    point: tuple[float, float]  # mission frame (x north, y east), the vehicle's centre
+    distance_m: float  # signed distance from the centre to the obstacle's boundary
+
+
+class World:
+    def __init__(self, mission: Mission) -> None:
+        self.mission = mission
+        self.shapes = mission.all_shapes()
+        self.spawn = (float(mission.start[0]), float(mission.start[1]))
+        self.radius_m = mission.vehicle.radius
+        s = mission.sensor
+        self.sectors, self.range_m, self.min_range_m, self.rate_hz = s.sectors, s.range, s.min_range, s.rate_hz
+        # Bounding boxes grown by the vehicle radius: a cheap test before the exact distance, so
+        # the 400 Hz collision check costs almost nothing away from obstacles.
+        self._boxes = [((b[0][0] - self.radius_m, b[0][1] - self.radius_m),
+                        (b[1][0] + self.radius_m, b[1][1] + self.radius_m)) for b in (sh.bbox for sh in self.shapes)]
+
+    def to_world(self, north_m: float, east_m: float) -> tuple[float, float]:
+        return self.spawn[0] + north_m, self.spawn[1] + east_m
+
+    def collision(self, north_m: float, east_m: float, altitude_m: float) -> Contact | None:
+        """The obstacle the vehicle's disc touches at this position and altitude, if any."""
+        p = self.to_world(north_m, east_m)
+        for shape, ((x0, y0), (x1, y1)) in zip(self.shapes, self._boxes, strict=True):
+            if not (x0 <= p[0] <= x1 and y0 <= p[1] <= y1):
+                continue
+            if not geometry.standing_at([shape], altitude_m):
+                continue  # flying over it
+            d = shape.distance(p)
+            if d <= self.radius_m:
+                return Contact(shape.name, p, d)
+        return None
+
+    def scan(self, north_m: float, east_m: float, altitude_m: float, yaw_rad: float) -> geometry.RangeScan:
+        """What the range sensor sees: obstacles lower than the vehicle are not seen."""
+        standing = geometry.standing_at(self.shapes, altitude_m)
+        return geometry.cast_scan(standing, self.to_world(north_m, east_m), yaw_rad, self.sectors,
+                                  self.range_m, self.min_range_m)
+
+    def clearance_m(self, north_m: float, east_m: float, altitude_m: float) -> float:
+        """Distance from the vehicle's disc to the nearest standing obstacle (inf without any)."""
+        d, _ = geometry.nearest(geometry.standing_at(self.shapes, altitude_m), self.to_world(north_m, east_m))
+        return d - self.radius_m if math.isfinite(d) else math.inf

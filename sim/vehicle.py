@@ -1,0 +1,137 @@
+"""A kinematic multicopter: a point mass in local NED with a cascaded position controller.
+
+Frame: local NED relative to the spawn point (north_m, east_m, down_m; down is minus altitude,
+the ground is down_m = 0). The controller is ArduPilot's shape: a square-root position
+controller (linear near the target, sqrt(2 a d) further out, so it brakes within the
+acceleration limit) gives a desired velocity, clipped to the speed limits; a velocity P loop
+gives an acceleration, clipped to max_acceleration. The vehicle therefore never teleports,
+and overshoots a little, as real copters do. Pure: step(dt_s, command) only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+Vec3 = tuple[float, float, float]
+GRAVITY = 9.80665
+
+
+@dataclass
+class Command:
+    """What the autopilot asks of the vehicle for one step (NED, metres, m/s, radians)."""
+
+    position_ned: Vec3 | None = None  # None: velocity control only
+    velocity_ned: Vec3 = (0.0, 0.0, 0.0)  # feed-forward (or the whole command without position)
+    yaw_rad: float | None = None  # None: keep the heading
+    motors: bool = True  # False: disarmed, the vehicle falls and rests on the ground
+    max_speed_m_s: float | None = None  # None: the vehicle's own limit
+
+
+@dataclass
+class Limits:
+    max_speed_m_s: float = 5.0  # horizontal
+    max_accel_m_s2: float = 3.0
+    max_climb_m_s: float = 2.0  # vertical, up and down
+    max_yaw_rate_rad_s: float = math.radians(90.0)
+
+
+def sqrt_controller(error: float, p: float, accel: float) -> float:
+    """Desired speed toward a target `error` metres away (ArduPilot's sqrt_controller)."""
+    linear = accel / p  # below this distance the P term alone is gentler than the braking curve
+    if abs(error) <= linear:
+        return p * error
+    return math.copysign(math.sqrt(2.0 * accel * (abs(error) - linear / 2.0)), error)
+
+
+@dataclass
+class Vehicle:
+    limits: Limits
+    north_m: float = 0.0
+    east_m: float = 0.0
+    down_m: float = 0.0
+    vn: float = 0.0
+    ve: float = 0.0
+    vd: float = 0.0
+    yaw_rad: float = 0.0
+    an: float = 0.0  # last acceleration, for the attitude the autopilot reports
+    ae: float = 0.0
+    # Gains: position P (1/s) and velocity P (1/s). With these the closed loop is slightly
+    # underdamped: a 20 m leg overshoots by a few centimetres and settles within a second or two.
+    kp_pos: float = 1.0
+    kp_vel: float = 3.5
+
+    @property
+    def position(self) -> Vec3:
+        return (self.north_m, self.east_m, self.down_m)
+
+    @property
+    def velocity(self) -> Vec3:
+        return (self.vn, self.ve, self.vd)
+
+    @property
+    def altitude_m(self) -> float:
+        return -self.down_m
+
+    @property
+    def on_ground(self) -> bool:
+        return self.down_m >= -1e-3 and self.vd >= -1e-3
+
+    def stop(self) -> None:
+        """Zero the velocity at once (a collision is physical: the vehicle stops where it hit)."""
+        self.vn = self.ve = self.vd = self.an = self.ae = 0.0
+
+    def step(self, dt_s: float, cmd: Command) -> None:
+        lim = self.limits
+        if cmd.motors:
+            an, ae, ad = self._controller(cmd)
+        else:
+            # Motors off: a little air drag horizontally, free fall vertically.
+            an, ae, ad = -0.5 * self.vn, -0.5 * self.ve, GRAVITY
+        self.vn += an * dt_s
+        self.ve += ae * dt_s
+        self.vd += ad * dt_s
+        self.an, self.ae = an, ae
+        self.north_m += self.vn * dt_s
+        self.east_m += self.ve * dt_s
+        self.down_m += self.vd * dt_s
+        if self.down_m >= 0.0:  # the ground: no going below it, and friction holds a landed vehicle
+            self.down_m = 0.0
+            self.vd = min(self.vd, 0.0)
+            if self.vd == 0.0:
+                self.vn = self.ve = 0.0
+        if cmd.motors and cmd.yaw_rad is not None:
+            err = math.remainder(cmd.yaw_rad - self.yaw_rad, math.tau)
+            self.yaw_rad += max(-lim.max_yaw_rate_rad_s * dt_s, min(lim.max_yaw_rate_rad_s * dt_s, err))
+            self.yaw_rad = math.remainder(self.yaw_rad, math.tau)
+
+    def _controller(self, cmd: Command) -> Vec3:
+        lim = self.limits
+        vmax = lim.max_speed_m_s if cmd.max_speed_m_s is None else min(cmd.max_speed_m_s, lim.max_speed_m_s)
+        fn, fe, fd = cmd.velocity_ned
+        if cmd.position_ned is not None:
+            en, ee, ed = (cmd.position_ned[0] - self.north_m, cmd.position_ned[1] - self.east_m,
+                          cmd.position_ned[2] - self.down_m)
+            dist = math.hypot(en, ee)
+            speed = sqrt_controller(dist, self.kp_pos, lim.max_accel_m_s2)
+            vn = fn + (speed * en / dist if dist > 1e-9 else 0.0)
+            ve = fe + (speed * ee / dist if dist > 1e-9 else 0.0)
+            vd = fd + sqrt_controller(ed, self.kp_pos, lim.max_accel_m_s2)
+        else:
+            vn, ve, vd = fn, fe, fd
+        h = math.hypot(vn, ve)
+        if h > vmax:
+            vn, ve = vn * vmax / h, ve * vmax / h
+        vd = max(-lim.max_climb_m_s, min(lim.max_climb_m_s, vd))
+        an, ae, ad = self.kp_vel * (vn - self.vn), self.kp_vel * (ve - self.ve), self.kp_vel * (vd - self.vd)
+        a = math.sqrt(an * an + ae * ae + ad * ad)
+        if a > lim.max_accel_m_s2:
+            k = lim.max_accel_m_s2 / a
+            an, ae, ad = an * k, ae * k, ad * k
+        return an, ae, ad
+
+    def attitude(self) -> tuple[float, float]:
+        """(roll, pitch) in radians a real copter would need for the current acceleration."""
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        forward, right = c * self.an + s * self.ae, -s * self.an + c * self.ae
+        return math.atan2(right, GRAVITY), -math.atan2(forward, GRAVITY)
