@@ -248,7 +248,7 @@ class TlogReader:
         self.skipped, self.records = [], 0
         i, last_t = 0, None
         while i < self.size:
-            rec = self._record_at(i, last_t, strict=False)
+            rec = self._record_at(i, last_t, known_only=False)
             if rec is None:
                 j, rec = self._resync(i + 1, last_t)
                 self.skipped.append(Skip(i, j - i, self._why(i, j, last_t)))
@@ -260,13 +260,12 @@ class TlogReader:
             i += 8 + len(rec.frame)
             yield rec
 
-    def _record_at(self, i: int, last_t: int | None, *, strict: bool) -> TlogRecord | None:
+    def _record_at(self, i: int, last_t: int | None, *, known_only: bool) -> TlogRecord | None:
         """The record starting at byte i, or None.
 
-        In sync (`strict=False`) any frame whose CRC checks is accepted, whatever its timestamp (a
-        companion computer's clock may jump at boot, and pymavlink accepts that too); a frame of an
-        unknown message id, which has no CRC we can check, must also have a timestamp near the last one.
-        When resynchronising (`strict=True`) only a known, CRC-checked message near the last time counts.
+        Any frame whose CRC checks is accepted, whatever its timestamp: a companion computer's clock may
+        jump at boot, and pymavlink accepts that too. A frame of an unknown message id has no CRC we can
+        check, so it must have a timestamp near the last one, and when resynchronising it is not enough.
         """
         data = self._data
         size = _frame_size(data, i + 8)
@@ -274,16 +273,14 @@ class TlogReader:
         if size <= 0 or end > self.size:
             return None
         t_us = _TS.unpack_from(data, i)[0]
-        near = last_t is None or abs(t_us - last_t) <= _MAX_JUMP_US
-        if strict and not (near and (last_t is not None or t_us < _LATEST_US)):
-            return None
         frame = data[i + 8 : end]
         try:
             msg = self._mav.decode(bytearray(frame))
         except Exception:  # MAVError mostly, but damaged bytes must never escape as an exception
             return None
-        if isinstance(msg, _dialect.MAVLink_unknown) and (strict or not near):
-            return None
+        if isinstance(msg, _dialect.MAVLink_unknown):
+            if known_only or (last_t is not None and abs(t_us - last_t) > _MAX_JUMP_US):
+                return None
         msg._timestamp = t_us * 1.0e-6
         msg._link = t_us & 3
         return TlogRecord(t_us, frame, msg)
@@ -314,7 +311,7 @@ class TlogReader:
                 continue
             if end < n and not self._plausible_head(end, t_us):
                 continue
-            rec = self._record_at(i, last_t, strict=True)
+            rec = self._record_at(i, last_t, known_only=True)
             if rec is not None:
                 return i, rec
         return n, None

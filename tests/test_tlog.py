@@ -112,6 +112,24 @@ def test_link_id_rides_in_the_low_two_bits_of_the_timestamp(tmp_path):
     assert [r.msg._link for r in records] == [3, 0, 3]
 
 
+def test_a_clock_jump_in_an_intact_log_is_kept_not_treated_as_damage(tmp_path):
+    frames = make_frames(6)
+    times = [1_000, 2_000, 3_000, T0_US, T0_US + 1_000, T0_US + 2_000]  # clock set at boot, mid-log
+    path = tmp_path / "jump.tlog"
+    with TlogWriter(path) as w:
+        for frame, t in zip(frames, times, strict=True):
+            w.write(frame, t)
+    reader = read_tlog(path)
+    assert [r.t_us for r in reader] == times and reader.clean
+
+
+def unknown_frame(seq: int) -> bytes:
+    """A v2 frame of a message id no dialect knows: it has no CRC that can be checked."""
+    payload = b"\x01\x02\x03"
+    header = bytes([0xFD, len(payload), 0, 0, seq, 1, 1, 0xEF, 0xCD, 0xAB])
+    return header + payload + b"\x00\x00"
+
+
 # ------------------------------------------------------------------------------- pymavlink compatibility
 
 
@@ -136,6 +154,19 @@ def test_mavutil_reads_our_log_with_the_same_messages_and_timestamps(log, restor
     assert [m._timestamp for m in theirs] == [r.msg._timestamp for r in ours]
     assert [m._link for m in theirs] == [r.msg._link for r in ours]
     assert [m.to_dict() for m in theirs] == [r.msg.to_dict() for r in ours]
+
+
+def test_unknown_message_ids_come_through_as_mavutil_gives_them(tmp_path, restore_mavutil_globals):
+    frames = make_frames(3)
+    frames.insert(1, unknown_frame(9))
+    path = tmp_path / "unknown.tlog"
+    write_log(path, frames)
+    ours = list(read_tlog(path))
+    conn = mavutil.mavlink_connection(str(path))
+    theirs = [conn.recv_match() for _ in frames]
+    assert [r.frame for r in ours] == frames
+    assert [r.msg.get_type() for r in ours] == [m.get_type() for m in theirs]
+    assert ours[1].msg.get_type() == "UNKNOWN_11259375"
 
 
 def test_mavlogdump_dumps_our_log(log):
