@@ -61,12 +61,13 @@ def astar(occupied: np.ndarray, start: Cell, goal: Cell, window: Window | None =
     s = (start[0] - i0) * h + (start[1] - j0)
     goal_flat = gi * h + gj
     g[s] = 0.0
-    counter = 0  # FIFO tie-break: deterministic, and no comparison of cells
-    open_heap = [(octile((start[0] - i0, start[1] - j0), (gi, gj)) if use_heuristic else 0.0, 0, s)]
+    counter = 0  # last tie-break, first in first out: deterministic
+    h0 = octile((start[0] - i0, start[1] - j0), (gi, gj)) if use_heuristic else 0.0
+    open_heap = [(h0, h0, 0, s)]  # (F, H, order, cell): ties on F go to the cell nearer the target
     expanded: list[Cell] = []
 
     while open_heap:
-        _, _, cur = heapq.heappop(open_heap)
+        *_, cur = heapq.heappop(open_heap)
         if closed[cur]:
             continue  # a stale entry: this cell was already closed with a smaller G
         closed[cur] = 1
@@ -91,7 +92,7 @@ def astar(occupied: np.ndarray, start: Cell, goal: Cell, window: Window | None =
                 counter += 1
                 hn = ((abs(ni - gi) + abs(nj - gj)) + (SQRT2 - 2.0) * min(abs(ni - gi), abs(nj - gj))
                       if use_heuristic else 0.0)
-                heapq.heappush(open_heap, (ng + hn, counter, n))
+                heapq.heappush(open_heap, (ng + hn, hn, counter, n))
     return AStarResult(None, math.inf, expanded)
 
 

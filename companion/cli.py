@@ -1,0 +1,98 @@
+"""`companion`: the command line. Exit codes: 0 success, 1 mission failed, 2 bad input, 130 Ctrl-C.
+
+Each subcommand's module is imported only when it runs, so `companion plan` never loads MAVSDK.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+
+from companion.mission import MissionError, json_schema, load_mission
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+# subcommands that live in modules of their own: name -> module with add_parser(sub) and run(args)
+EXTERNAL = {"sim": "companion.simcmd", "fly": "companion.flycmd", "replay": "companion.replay",
+            "bench": "companion.bench"}
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from companion.offline import run_offline
+
+    mission = load_mission(args.mission)
+    if args.algorithm:
+        mission = mission.with_algorithm(args.algorithm)
+    result = run_offline(mission, known_map=args.known_map, clock=time.perf_counter)
+    if args.plot:
+        from companion.plot import plot_plan
+
+        plot_plan(mission, result, args.plot)
+    if args.json:
+        print(json.dumps(result.to_json(), allow_nan=False))
+    else:
+        verdict = "reached" if result.reached else f"NOT reached: {result.failure}"
+        print(f"{mission.name} [{result.algorithm}{', known map' if args.known_map else ''}]: {verdict}")
+        print(f"  waypoints {result.waypoints_reached}/{result.waypoints}, path {result.path_length_m:.1f} m, "
+              f"min clearance {result.min_clearance_m:.2f} m, collided: {'yes' if result.collided else 'no'}")
+        print(f"  A* runs {result.astar_runs}, cells expanded {result.cells_expanded}, "
+              f"mode switches {result.mode_switches}, planning time {result.planning_time_s * 1e3:.1f} ms")
+        if args.plot:
+            print(f"  plot: {args.plot}")
+    return EXIT_OK if result.reached else EXIT_FAILED
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    text = json.dumps(json_schema(), indent=2) + "\n"
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as f:
+            f.write(text)
+    else:
+        sys.stdout.write(text)
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="companion", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("plan", help="run the planner offline on an ideal vehicle")
+    p.add_argument("mission", help="mission file (JSON)")
+    p.add_argument("--algorithm", choices=["hybrid", "astar", "apf"], help="override the mission's planner")
+    p.add_argument("--known-map", action="store_true", help="every obstacle is known before take-off")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="FILE", help="draw the map, path and scanned cells (.png or .svg)")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("schema", help="print the JSON Schema of mission files")
+    p.add_argument("--out", metavar="FILE", help="write it to FILE (missions/schema.json)")
+    p.set_defaults(func=cmd_schema)
+
+    for name, module in EXTERNAL.items():
+        try:
+            importlib.import_module(module).add_parser(sub)
+        except ModuleNotFoundError as err:
+            if err.name != module:
+                raise
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except MissionError as err:
+        print(f"companion: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("companion: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""Figures: the map from above, as the paper's figures 4-7 show it.
+
+North (x) points up and east (y) to the right, as on a map. Obstacles are drawn true (solid) and
+inflated by the vehicle radius + safety margin (dashed); known obstacles are hatched; the cells
+A* scanned are grey; the path is blue where APF flew it and orange where A* did.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never needs a display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Circle as CirclePatch  # noqa: E402
+from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
+
+from companion import geometry  # noqa: E402
+from companion.mission import Mission  # noqa: E402
+
+MODE_COLOURS = {"APF": "tab:blue", "A*": "tab:orange"}
+
+
+def draw_map(ax: plt.Axes, mission: Mission) -> None:
+    """Bounds, obstacles (true and inflated), start and waypoints, north up."""
+    (x0, y0), (x1, y1) = mission.world.bounds
+    ax.add_patch(PolygonPatch([(y0, x0), (y1, x0), (y1, x1), (y0, x1)], fill=False, ec="0.4", lw=1))
+    standing = set(map(id, geometry.standing_at(mission.all_shapes(), mission.altitude)))
+    for obstacle, shape in zip(mission.world.obstacles, mission.all_shapes(), strict=True):
+        low = id(shape) not in standing
+        style = {"fc": "0.85" if low else "0.3", "ec": "k", "alpha": 0.5 if low else 0.9,
+                 "hatch": "//" if obstacle.known else None}
+        if isinstance(shape, geometry.Circle):
+            cx, cy = shape.center
+            ax.add_patch(CirclePatch((cy, cx), shape.radius, **style))
+            if not low:
+                ax.add_patch(CirclePatch((cy, cx), shape.radius + mission.inflation_m, fill=False,
+                                         ls="--", ec="0.5", lw=0.8))
+        else:
+            ax.add_patch(PolygonPatch([(y, x) for x, y in shape.points], **style))
+            if not low:
+                _inflated_outline(ax, shape, mission.inflation_m)
+    sx, sy = mission.start
+    ax.plot(sy, sx, "g^", ms=10, label="start")
+    wx = [w[0] for w in mission.waypoints]
+    wy = [w[1] for w in mission.waypoints]
+    ax.plot(wy, wx, "r*", ms=13, label="waypoints")
+    for k, (x, y) in enumerate(mission.waypoints):
+        ax.annotate(str(k + 1), (y, x), textcoords="offset points", xytext=(6, 6), fontsize=9, color="r")
+    ax.set_xlim(y0 - 1, y1 + 1)
+    ax.set_ylim(x0 - 1, x1 + 1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east y (m)")
+    ax.set_ylabel("north x (m)")
+
+
+def _inflated_outline(ax: plt.Axes, shape: geometry.Polygon, inflation: float) -> None:
+    (bx0, by0), (bx1, by1) = shape.bbox
+    pad = inflation + 1.0
+    xs, ys = np.meshgrid(np.linspace(bx0 - pad, bx1 + pad, 120), np.linspace(by0 - pad, by1 + pad, 120),
+                         indexing="ij")
+    ax.contour(ys, xs, shape.distances(xs, ys), levels=[inflation], colors="0.5", linestyles="--",
+               linewidths=0.8)
+
+
+def draw_scanned(ax: plt.Axes, mission: Mission, cells: Sequence[tuple[int, int]]) -> None:
+    """The cells A* expanded, grey, as in the paper's figures."""
+    if not cells:
+        return
+    grid = geometry.OccupancyGrid.empty(mission.world.bounds, mission.planner.cell_size)
+    mask = np.zeros(grid.shape, dtype=bool)
+    idx = np.asarray(cells)
+    mask[idx[:, 0], idx[:, 1]] = True
+    (x0, y0) = grid.origin
+    c = grid.cell_size
+    extent = (y0, y0 + grid.shape[1] * c, x0, x0 + grid.shape[0] * c)
+    ax.imshow(np.where(mask, 1.0, np.nan), origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=2.5,
+              alpha=0.6, interpolation="nearest")
+    ax.plot([], [], "s", color="0.7", label=f"A* scanned ({len(cells)} cells)")
+
+
+def draw_path(ax: plt.Axes, path: Sequence[Sequence[float]], modes: Sequence[str], label: str = "path",
+              lw: float = 2.0) -> None:
+    """The path, coloured by the planner mode that produced each part."""
+    pts = np.asarray(path, dtype=float).reshape(-1, 2)
+    seen = set()
+    start = 0
+    for k in range(1, len(pts) + 1):
+        if k == len(pts) or modes[k] != modes[start]:
+            mode = modes[start]
+            colour = MODE_COLOURS.get(mode, "tab:purple")
+            tag = f"{label} ({mode})" if mode not in seen else None
+            seen.add(mode)
+            seg = pts[max(start - 1, 0):k]
+            ax.plot(seg[:, 1], seg[:, 0], "-", color=colour, lw=lw, label=tag)
+            start = k
+
+
+def plot_plan(mission: Mission, result, out: str | Path) -> Path:
+    """One figure of an offline plan (`companion plan --plot`)."""
+    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    draw_scanned(ax, mission, result.scanned)
+    draw_map(ax, mission)
+    draw_path(ax, result.path, result.modes)
+    verdict = "reached" if result.reached else f"FAILED: {result.failure}"
+    ax.set_title(f"{mission.name} - {result.algorithm}: {verdict}\n"
+                 f"path {result.path_length_m:.1f} m, {result.cells_expanded} cells scanned, "
+                 f"{result.astar_runs} A* runs, min clearance {result.min_clearance_m:.2f} m", fontsize=10)
+    ax.legend(loc="best", fontsize=8, framealpha=0.85)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

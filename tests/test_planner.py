@@ -1,0 +1,257 @@
+"""The planner: the paper's formulas, A* against hand-computed paths and Dijkstra, the hybrid's claims."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from companion import geometry
+from companion.mission import load_mission, parse_mission
+from companion.offline import run_offline
+from companion.planner import Mode, Planner
+from companion.planner.apf import Trap, TrapDetector, apf_step, attraction, repulsion
+from companion.planner.astar import SQRT2, astar, dijkstra
+from tests.conftest import MISSIONS
+
+
+def mission(name):
+    return load_mission(MISSIONS / f"{name}.json")
+
+
+# -- formulas ----------------------------------------------------------------------------------
+
+def test_attraction_is_gain_times_distance_toward_goal():
+    # p = (0, 99), g = (99, 10): |g - p| = sqrt(99^2 + 89^2); F = 2 |g - p|, angle toward the goal
+    f = attraction((0, 99), (99, 10), 2.0)
+    assert math.hypot(*f) == pytest.approx(2.0 * math.hypot(99, 89))
+    assert f[0] == pytest.approx(198.0) and f[1] == pytest.approx(-178.0)  # cos A > 0, sin A < 0
+
+
+def test_repulsion_by_hand():
+    # one point at r = 1 straight south of p, d0 = 2, k = 4: 4 * (1/1 - 1/2) / 1^2 = 2, pointing north
+    f = repulsion((5.0, 5.0), np.array([[4.0, 5.0]]), 4.0, 2.0)
+    assert f == pytest.approx([2.0, 0.0])
+    # r = 0.5: 4 * (2 - 0.5) / 0.25 = 24; two such points east and west cancel
+    f2 = repulsion((0.0, 0.0), np.array([[0.0, 0.5], [0.0, -0.5]]), 4.0, 2.0)
+    assert f2 == pytest.approx([0.0, 0.0])
+    assert repulsion((0.0, 0.0), np.array([[0.0, 0.5]]), 4.0, 2.0) == pytest.approx([0.0, -24.0])
+
+
+def test_points_beyond_the_danger_distance_do_not_repel():
+    assert repulsion((0, 0), np.array([[3.0, 0.0], [0.0, -2.0]]), 10.0, 2.0) == pytest.approx([0, 0])
+
+
+def test_step_is_fixed_length_along_the_resultant():
+    assert apf_step((1.0, 1.0), np.array([3.0, 4.0]), 0.5) == pytest.approx((1.3, 1.4))
+
+
+def test_trap_detector_names_the_three_outcomes():
+    d = TrapDetector(step=0.5, window=10)
+    assert d.observe((0, 0), (10, 0), np.array([20.0, 0]), np.array([0.1, 0]), True) is Trap.STALL
+    assert d.observe((0, 0), (10, 0), np.array([20.0, 0]), np.array([20.0, 0]), False) is Trap.PUSHED_INTO_OBSTACLE
+    d.reset()
+    outcome = None
+    for k in range(12):  # back and forth between two points: no progress
+        outcome = d.observe((0.0, 0.5 * (k % 2)), (10, 0), np.array([20.0, 0]), np.array([1.0, 5]), True) or outcome
+    assert outcome is Trap.OSCILLATION
+
+
+# -- A* ----------------------------------------------------------------------------------------
+
+def test_astar_hand_computed_path_around_a_wall():
+    # 5 x 5 grid, a wall at i = 2 for j = 0..3; from (0, 0) to (4, 0) the path must round (2, 4)
+    occ = np.zeros((5, 5), dtype=bool)
+    occ[2, 0:4] = True
+    r = astar(occ, (0, 0), (4, 0))
+    assert r.path[0] == (0, 0) and r.path[-1] == (4, 0)
+    # by hand: up the west side, over the wall's free end at j = 4 and down the east side; the
+    # diagonal (1,3)->(2,4) would cut the occupied (2,3), so it goes straight through (1,4)
+    # (down the east side several orders of the same moves tie; only the cost is unique there)
+    assert r.path[:7] == [(0, 0), (1, 1), (1, 2), (1, 3), (1, 4), (2, 4), (3, 4)]
+    assert r.cost == pytest.approx(8 + 2 * SQRT2)
+    for a, b in zip(r.path, r.path[1:]):
+        assert max(abs(a[0] - b[0]), abs(a[1] - b[1])) == 1
+        if a[0] != b[0] and a[1] != b[1]:  # a diagonal never cuts an occupied corner
+            assert not occ[a[0], b[1]] and not occ[b[0], a[1]]
+
+
+def test_astar_open_grid_cost_is_octile_and_expands_few_cells():
+    occ = np.zeros((20, 20), dtype=bool)
+    r = astar(occ, (0, 0), (10, 4))
+    assert r.cost == pytest.approx(6 + 4 * SQRT2)
+    assert len(r.expanded) <= 2 * len(r.path)  # ties broken toward the target: it walks nearly straight
+    assert len(dijkstra(occ, (0, 0), (10, 4)).expanded) > 5 * len(r.expanded)
+
+
+def test_astar_window_bounds_the_search():
+    occ = np.zeros((50, 50), dtype=bool)
+    occ[25, 0:49] = True  # a wall with a gap only at j = 49
+    inside = astar(occ, (20, 10), (30, 10), window=(15, 0, 35, 30))
+    assert not inside.found
+    assert all(15 <= i < 35 and 0 <= j < 30 for i, j in inside.expanded)
+    assert astar(occ, (20, 10), (30, 10)).found
+
+
+def test_astar_unreachable_and_blocked_endpoints():
+    occ = np.zeros((6, 6), dtype=bool)
+    occ[3, :] = True
+    assert not astar(occ, (0, 0), (5, 5)).found
+    assert astar(occ, (3, 0), (0, 0)).path is None
+
+
+grids = st.integers(min_value=4, max_value=18).flatmap(
+    lambda n: st.tuples(st.just(n), st.lists(st.booleans(), min_size=n * n, max_size=n * n),
+                        st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)),
+                        st.tuples(st.integers(0, n - 1), st.integers(0, n - 1))))
+
+
+@settings(max_examples=150, deadline=None)
+@given(grids)
+def test_astar_cost_equals_dijkstra_on_random_grids(case):
+    n, cells, start, goal = case
+    occ = np.array(cells, dtype=bool).reshape(n, n) & (np.arange(n * n).reshape(n, n) % 3 == 0)
+    occ[start] = occ[goal] = False
+    a, d = astar(occ, start, goal), dijkstra(occ, start, goal)
+    assert a.found == d.found
+    if a.found:
+        assert a.cost == pytest.approx(d.cost)
+        assert len(a.expanded) <= len(d.expanded)
+
+
+# -- the hybrid on the paper's scenarios -----------------------------------------------------
+
+@pytest.mark.parametrize("name", ["paper-fig6", "paper-fig7", "concave-trap"])
+def test_hybrid_reaches_the_goal_where_apf_alone_is_trapped(name):
+    m = mission(name)
+    hybrid = run_offline(m)
+    apf = run_offline(m.with_algorithm("apf"))
+    assert hybrid.reached and not hybrid.collided
+    assert math.dist(hybrid.path[-1], m.waypoints[-1]) < m.planner.step
+    assert hybrid.min_clearance_m >= m.vehicle.radius
+    assert not apf.reached and not apf.collided
+    assert "no progress" in apf.failure
+    assert math.dist(apf.path[-1], m.waypoints[-1]) > 20.0  # stuck in front of the obstacle
+
+
+def test_fig6_apf_stops_one_step_before_the_box_near_the_papers_point():
+    r = run_offline(mission("paper-fig6"))
+    switch = next(k for k, mode in enumerate(r.modes) if mode == "A*")
+    x, y = r.path[switch - 1]
+    # the paper's APF stops at (69, 35); ours stops one step before the box inflated by 1 m
+    assert math.dist((x, y), (69, 35)) < 3.0
+    assert 70.0 - 1.0 - 0.5 - 0.4 < x < 70.0 - 1.0
+
+
+@pytest.mark.parametrize("name", ["paper-fig6", "paper-fig7", "concave-trap", "wall-gap", "forest"])
+def test_hybrid_scans_far_fewer_cells_than_full_map_astar(name):
+    m = mission(name)
+    hybrid, full = run_offline(m), run_offline(m.with_algorithm("astar"))
+    assert hybrid.reached and full.reached
+    assert hybrid.cells_expanded < 0.6 * full.cells_expanded, (hybrid.cells_expanded, full.cells_expanded)
+
+
+def test_fig7_ending_astar_past_the_obstacle_keeps_the_scan_small():
+    # the obstacle is far from the goal: A* run on to the goal from the trigger point scans much more
+    m = mission("paper-fig7")
+    hybrid = run_offline(m)
+    switch = next(k for k, mode in enumerate(hybrid.modes) if mode == "A*")
+    trigger = hybrid.path[switch - 1]
+    memory_planner = Planner(m.with_known_map())
+    g = memory_planner.memory.inflated
+    to_goal = astar(g.occupied, g.cell_of(trigger), g.cell_of(m.waypoints[0]))
+    assert to_goal.found
+    assert hybrid.cells_expanded < 0.5 * len(to_goal.expanded)
+    assert hybrid.modes[-1] == "APF"  # APF took over again after the obstacle
+
+
+def test_all_shipped_missions_are_reached_by_the_hybrid_and_full_astar():
+    for path in sorted(MISSIONS.glob("*.json")):
+        if path.name == "schema.json":
+            continue
+        m = load_mission(path)
+        for algorithm in ("hybrid", "astar"):
+            r = run_offline(m.with_algorithm(algorithm))
+            assert r.reached and not r.collided, (path.stem, algorithm, r.failure)
+            assert r.waypoints_reached == len(m.waypoints)
+
+
+def test_the_planner_is_deterministic():
+    m = mission("concave-trap")
+    a, b = run_offline(m), run_offline(m)
+    assert a.path == b.path and a.cells_expanded == b.cells_expanded and a.modes == b.modes
+
+
+def test_the_local_goal_is_the_first_free_point_past_the_obstacle_on_the_line():
+    m = mission("paper-fig6").with_known_map()
+    p = Planner(m)
+    origin, goal = (60.0, 45.0), (99.0, 10.0)
+    lg = p._pick_local_goal(origin, goal)
+    # on the line to the goal ...
+    u = np.subtract(goal, origin) / math.dist(origin, goal)
+    v = np.subtract(lg, origin)
+    assert abs(u[0] * v[1] - u[1] * v[0]) < 1e-6
+    # ... free, beyond the box's far face (x = 78 + inflation), and within one step and a cell of it
+    assert p.memory.is_free(lg)
+    s = float(np.dot(v, u))
+    back = origin + u * (s - m.planner.step - m.planner.cell_size)
+    assert not p.memory.is_free(back) or not p.memory.is_free(origin + u * (s - m.planner.step - 1.0))
+    assert lg[0] > 78.0 + m.inflation_m
+
+
+def test_the_local_goal_is_the_goal_when_nothing_blocks_the_line():
+    p = Planner(mission("paper-fig6"))
+    assert p._pick_local_goal((0.0, 99.0), (99.0, 10.0)) == (99.0, 10.0)
+
+
+def test_astar_plans_on_what_was_sensed_not_on_the_truth():
+    # nothing sensed yet: the memory is empty even though the mission has a box
+    p = Planner(mission("paper-fig6"))
+    assert not p.memory.inflated.occupied.any()
+    out = p.step(0.0, (60.0, 36.0), 0.0, None)
+    assert out.mode is Mode.APF
+    scan = geometry.cast_scan(mission("paper-fig6").shapes(), (60.0, 36.0), 0.0, 72, 15.0)
+    p.step(0.1, out.target, 0.0, scan)
+    assert p.memory.inflated.occupied.any()
+    assert not p.memory.is_free((70.5, 36.0))
+
+
+def test_in_flight_the_target_leads_by_at_most_the_lookahead():
+    m = mission("paper-fig6")
+    p = Planner(m, lookahead_m=2.0)
+    out = p.step(0.0, (0.0, 99.0))
+    assert 1.5 <= math.dist(out.target, (0.0, 99.0)) <= 2.0 + 1e-9
+    again = p.step(0.05, (0.0, 99.0))  # the vehicle has not moved: the target stays
+    assert again.target == out.target
+
+
+def test_no_flip_flop_in_front_of_a_wide_obstacle():
+    r = run_offline(mission("paper-fig6"))
+    assert r.mode_switches <= 4
+    assert r.astar_runs <= 4
+
+
+# -- property: random maps ---------------------------------------------------------------------
+
+boxes = st.lists(st.tuples(st.floats(10, 80), st.floats(10, 80), st.floats(2, 15), st.floats(2, 15)),
+                 min_size=1, max_size=5)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(boxes, st.sampled_from(["hybrid", "astar"]))
+def test_no_path_point_lies_inside_an_inflated_obstacle(spec, algorithm):
+    obstacles = [{"type": "box", "min": [x, y], "max": [x + w, y + h], "known": True} for x, y, w, h in spec]
+    doc = {"name": "random", "start": [2, 2], "waypoints": [[95, 95]],
+           "world": {"bounds": [[0, 0], [100, 100]], "obstacles": obstacles},
+           "planner": {"algorithm": algorithm}}
+    try:
+        m = parse_mission(doc)
+    except Exception:
+        return  # start or goal inside an inflated box: that map is refused, as it should be
+    r = run_offline(m, max_steps=3000)
+    shapes = m.shapes()
+    for point in r.path:
+        d, _ = geometry.nearest(shapes, point)
+        assert d >= m.inflation_m - 1e-6, (point, d)
+    assert not r.collided
