@@ -11,7 +11,7 @@ import json
 import sys
 import time
 
-from companion.mission import MissionError, json_schema, load_mission
+from companion.mission import MissionError, json_schema, load_mission, tunables_table
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -46,7 +46,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
-    text = json.dumps(json_schema(), indent=2) + "\n"
+    text = tunables_table() if args.table else json.dumps(json_schema(), indent=2) + "\n"
     if args.out:
         with open(args.out, "w", encoding="utf-8") as f:
             f.write(text)
@@ -69,9 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("schema", help="print the JSON Schema of mission files")
     p.add_argument("--out", metavar="FILE", help="write it to FILE (missions/schema.json)")
+    p.add_argument("--table", action="store_true", help="a Markdown table of the defaults instead")
     p.set_defaults(func=cmd_schema)
 
-    for name, module in EXTERNAL.items():
+    for module in EXTERNAL.values():
         try:
             importlib.import_module(module).add_parser(sub)
         except ModuleNotFoundError as err:

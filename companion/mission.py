@@ -140,7 +140,7 @@ class VehicleConfig(_Strict):
 
 class Mission(_Strict):
     name: str = Field(min_length=1)
-    description: str = ""
+    description: str = Field("", description="free text, shown by plots and reports")
     start: Point = Field(description="take-off point [x north, y east], m")
     waypoints: list[Point] = Field(min_length=1, description="visited in order, [x north, y east], m")
     altitude: Finite = Field(10.0, gt=0, le=500, description="flight altitude above take-off, m")
@@ -264,6 +264,19 @@ def json_schema() -> dict[str, Any]:
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     schema["$id"] = "https://github.com/companion/companion/missions/schema.json"
     return schema
+
+
+def tunables_table() -> str:
+    """A Markdown table of every optional mission field, its default and meaning (for README.md)."""
+    rows = ["| field | default | meaning |", "|---|---|---|"]
+    sections = [("", Mission), ("planner.", PlannerConfig), ("sensor.", SensorConfig), ("vehicle.", VehicleConfig)]
+    for prefix, model in sections:
+        for name, f in model.model_fields.items():
+            if f.is_required() or name in ("planner", "sensor", "vehicle") or prefix == "" and name == "name":
+                continue
+            default = f.get_default(call_default_factory=True)
+            rows.append(f"| `{prefix}{name}` | `{json.dumps(default)}` | {f.description or ''} |")
+    return "\n".join(rows) + "\n"
 
 
 def mission_dict(mission: Mission) -> dict[str, Any]:

@@ -133,3 +133,9 @@ def test_bad_input_from_the_installed_command_has_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "$.planner.step" in proc.stderr
     assert proc.stdout == ""
+
+
+def test_readme_documents_every_tunable_from_the_model():
+    from companion.mission import tunables_table
+
+    assert tunables_table() in (ROOT / "README.md").read_text()

@@ -71,7 +71,7 @@ def test_astar_hand_computed_path_around_a_wall():
     # (down the east side several orders of the same moves tie; only the cost is unique there)
     assert r.path[:7] == [(0, 0), (1, 1), (1, 2), (1, 3), (1, 4), (2, 4), (3, 4)]
     assert r.cost == pytest.approx(8 + 2 * SQRT2)
-    for a, b in zip(r.path, r.path[1:]):
+    for a, b in zip(r.path, r.path[1:], strict=False):
         assert max(abs(a[0] - b[0]), abs(a[1] - b[1])) == 1
         if a[0] != b[0] and a[1] != b[1]:  # a diagonal never cuts an occupied corner
             assert not occ[a[0], b[1]] and not occ[b[0], a[1]]
