@@ -38,8 +38,9 @@ class Flavour:
     offboard_needs_setpoints = False  # PX4: OFFBOARD refused unless setpoints are streaming
     takeoff_modes: frozenset[str] | None = None  # modes that accept NAV_TAKEOFF (None: any)
     position_before_ready = True  # ArduPilot: no position until the EKF has its origin
-    land_disarm_s = 2.0
+    base_mode = 1  # HEARTBEAT.base_mode bits besides SAFETY_ARMED
     capabilities = 0  # AUTOPILOT_VERSION.capabilities
+    flight_sw_version = 0  # AUTOPILOT_VERSION: major << 24 | minor << 16 | patch << 8 | type
 
     def params(self, mission: Mission) -> list[ParamDef]:
         raise NotImplementedError
@@ -67,6 +68,11 @@ class Flavour:
         raise NotImplementedError
 
     def preflight_disarm_s(self, p: ParamTable) -> float:
+        """Armed on the ground without a take-off for this long: disarm (inf: never)."""
+        raise NotImplementedError
+
+    def land_disarm_s(self, p: ParamTable) -> float:
+        """Touched down for this long: disarm."""
         raise NotImplementedError
 
     def offboard_loss(self, p: ParamTable) -> tuple[float, str] | None:

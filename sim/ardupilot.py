@@ -1,0 +1,120 @@
+"""The ArduPilot (Copter) flavour: ArduPilot mode numbers, parameters and stream policy.
+
+Streams only HEARTBEAT until asked (REQUEST_DATA_STREAM or SET_MESSAGE_INTERVAL); refuses to
+arm ("PreArm: ...") until its start-up delay has passed; takes off only in GUIDED and stays in
+GUIDED afterwards; disarms when armed without a take-off for DISARM_DELAY seconds. Position
+targets are offsets from the EKF origin (the spawn point). No setpoint-loss failsafe
+(FS_GCS_ENABLE is 0 by default on ArduPilot), but velocity targets time out (GUID_TIMEOUT).
+"""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.mission import Mission
+from sim.flavour import Flavour, Phase
+from sim.params import INT16, ParamDef, ParamTable
+from sim.vehicle import Limits
+
+MODES = {"stabilize": 0, "acro": 1, "alt_hold": 2, "auto": 3, "guided": 4, "loiter": 5, "rtl": 6,
+         "circle": 7, "land": 9, "poshold": 16, "brake": 17, "smart_rtl": 21}
+HOLD_MODES = ("loiter", "brake", "poshold", "alt_hold", "stabilize")
+
+M = mavlink
+# REQUEST_DATA_STREAM groups, as ArduPilot's SRn_* groups (only the messages the sim has).
+# OBSTACLE_DISTANCE is the sim's range sensor; it rides in EXTRA3 with ArduPilot's
+# DISTANCE_SENSOR, or can be asked for alone with SET_MESSAGE_INTERVAL 330.
+GROUPS = {
+    M.MAV_DATA_STREAM_EXTENDED_STATUS: [M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE],
+    M.MAV_DATA_STREAM_POSITION: [M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED],
+    M.MAV_DATA_STREAM_EXTRA1: [M.MAVLINK_MSG_ID_ATTITUDE],
+    M.MAV_DATA_STREAM_EXTRA2: [M.MAVLINK_MSG_ID_VFR_HUD],
+    M.MAV_DATA_STREAM_EXTRA3: [M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE],
+}
+
+
+class ArduPilot(Flavour):
+    name = "ardupilot"
+    autopilot_type = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    bytewise_params = False
+    home = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC)
+    arm_delay_s = 5.0  # SITL needs ~40 s; a few seconds keep the same refusal without the wait
+    boot_mode = "stabilize"
+    ground_modes = frozenset(MODES)  # any mode can be selected on the ground
+    mode_event = {"guided": "offboard", "land": "land", "rtl": "rtl", "smart_rtl": "rtl",
+                  **{m: "hold" for m in HOLD_MODES}}
+    transitions = {(Phase.TAKEOFF, "reached"): Phase.OFFBOARD}  # the take-off ends in GUIDED
+    takeoff_modes = frozenset({"guided"})
+    position_before_ready = False
+    base_mode = 0x59  # CUSTOM_MODE_ENABLED | GUIDED | STABILIZE | MANUAL_INPUT, as ArduCopter sends
+    capabilities = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                    | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+    flight_sw_version = 0x040500FF  # 4.5.0 official
+    unarmable_modes = frozenset({"land", "rtl", "smart_rtl", "auto", "circle"})
+
+    def params(self, mission: Mission) -> list[ParamDef]:
+        v = mission.vehicle
+        return [
+            ParamDef("WPNAV_SPEED", v.max_speed * 100, min=10, max=3000, unit="cm/s",
+                     description="horizontal speed limit (default: the mission's vehicle.max_speed)"),
+            ParamDef("WPNAV_ACCEL", v.max_acceleration * 100, min=10, max=3000, unit="cm/s/s",
+                     description="acceleration limit (default: the mission's vehicle.max_acceleration)"),
+            ParamDef("WPNAV_SPEED_UP", v.max_climb_rate * 100, min=10, max=1000, unit="cm/s",
+                     description="climb rate limit (default: the mission's vehicle.max_climb_rate)"),
+            ParamDef("LAND_SPEED", 50, INT16, 30, 200, "cm/s", "final descent rate"),
+            ParamDef("DISARM_DELAY", 10, INT16, 0, 127, "s", "disarm when armed on the ground this long (0: never)"),
+            ParamDef("GUID_TIMEOUT", 3.0, min=0.1, max=5.0, unit="s", description="GUIDED velocity targets time out"),
+        ]
+
+    def custom_mode(self, mode: str) -> int:
+        return MODES[mode]
+
+    def decode_mode(self, base_mode: float, custom: float, sub: float) -> str | None:
+        for name, number in MODES.items():
+            if number == int(custom):
+                return name
+        return None
+
+    def mode_names(self) -> list[str]:
+        return list(MODES)
+
+    def auto_mode(self, phase: Phase, mode: str) -> str:
+        if phase in (Phase.TAKEOFF, Phase.OFFBOARD):
+            return "guided"
+        if phase in (Phase.LAND, Phase.LANDED):
+            return "land"
+        if phase == Phase.RTL:
+            return "rtl"
+        if phase == Phase.HOLD:
+            return mode if mode in HOLD_MODES else "loiter"
+        return mode  # on the ground ArduPilot keeps the selected mode
+
+    def limits(self, p: ParamTable) -> Limits:
+        return Limits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100)
+
+    def land_speed_m_s(self, p: ParamTable) -> float:
+        return p["LAND_SPEED"] / 100
+
+    def takeoff_altitude_m(self, p: ParamTable, param7: float, home_alt_m: float) -> float:
+        return param7 if math.isfinite(param7) else math.nan  # relative to home
+
+    def preflight_disarm_s(self, p: ParamTable) -> float:
+        return p["DISARM_DELAY"] if p["DISARM_DELAY"] > 0 else math.inf
+
+    def land_disarm_s(self, p: ParamTable) -> float:
+        return 1.0  # LAND disarms as soon as the land detector is sure
+
+    def velocity_timeout_s(self, p: ParamTable) -> float | None:
+        return p["GUID_TIMEOUT"]
+
+    def default_streams(self, mission: Mission) -> dict[int, float]:
+        return {M.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
+
+    def stream_group(self, stream_id: int) -> list[int]:
+        if stream_id == M.MAV_DATA_STREAM_ALL:
+            return [i for ids in GROUPS.values() for i in ids]
+        return GROUPS.get(stream_id, [])

@@ -1,0 +1,549 @@
+"""The autopilot: one state machine for both flavours, MAVLink messages in and out, no I/O.
+
+    ap = Autopilot(mission, "px4")          # or "ardupilot"
+    out = ap.handle(msg)                    # a decoded pymavlink message -> messages to send
+    out = ap.step(t_s)                      # advance simulated time to t_s -> messages to send
+
+Everything that changes the phase is in TRANSITIONS below: (phase, event) -> next phase. Events
+come from commands (arm, takeoff, land, a mode change), from the vehicle (reached, touchdown,
+collision) and from timers (idle_timeout, the offboard-loss failsafe). A pair that is not in the
+table is refused: the command gets DENIED and a STATUSTEXT saying why. A flavour supplies mode
+numbers, parameters, streams and guards (sim/px4.py, sim/ardupilot.py), never a second machine.
+
+Time: simulated seconds since boot, advanced in fixed steps (400 Hz by default), so a run is
+deterministic given the messages handed in and the simulated times they arrive at. Frames: local
+NED relative to the spawn point (the mission's start), as PX4 and ArduPilot report it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.mission import Mission
+from sim.ardupilot import ArduPilot
+from sim.flavour import Flavour, Phase
+from sim.params import ParamDef, ParamError, ParamTable
+from sim.px4 import PX4
+from sim.sensor import Contact, World
+from sim.truth import Collision, ModeChange, Sample, Truth
+from sim.vehicle import Command, Vehicle
+
+M = mavlink
+Msg = mavlink.MAVLink_message
+FLAVOURS: dict[str, type[Flavour]] = {"px4": PX4, "ardupilot": ArduPilot}
+EARTH_RADIUS_M = 6378137.0
+FORCE_DISARM = 21196  # COMPONENT_ARM_DISARM param 2: disarm even in the air
+FORCE_ARM = 2989  # ... and arm skipping the pre-arm checks (ArduPilot's magic)
+PREARM_BIT = M.MAV_SYS_STATUS_PREARM_CHECK  # MAVSDK's "armable" follows this health bit
+SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+           | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_AHRS)
+
+P = Phase
+AIRBORNE = (P.TAKEOFF, P.HOLD, P.OFFBOARD, P.LAND, P.RTL)
+ON_GROUND = (P.DISARMED, P.ARMED, P.LANDED)
+TRANSITIONS: dict[tuple[Phase, str], Phase] = {
+    (P.DISARMED, "arm"): P.ARMED,
+    (P.ARMED, "arm"): P.ARMED,
+    (P.ARMED, "disarm"): P.DISARMED,
+    (P.LANDED, "disarm"): P.DISARMED,
+    (P.ARMED, "idle_timeout"): P.DISARMED,  # COM_DISARM_PRFLT / DISARM_DELAY
+    (P.LANDED, "idle_timeout"): P.DISARMED,  # COM_DISARM_LAND / land detector
+    (P.ARMED, "takeoff"): P.TAKEOFF,
+    (P.LANDED, "takeoff"): P.TAKEOFF,
+    (P.ARMED, "offboard"): P.OFFBOARD,  # PX4 takes off toward an offboard setpoint
+    (P.TAKEOFF, "reached"): P.HOLD,  # PX4 holds by itself at altitude (ArduPilot overrides)
+    (P.RTL, "home"): P.LAND,
+    (P.LAND, "touchdown"): P.LANDED,
+    **{(p, "hold"): P.HOLD for p in AIRBORNE},
+    **{(p, "offboard"): P.OFFBOARD for p in AIRBORNE},
+    **{(p, "land"): P.LAND for p in (P.TAKEOFF, P.HOLD, P.OFFBOARD, P.RTL, P.LAND)},
+    **{(p, "rtl"): P.RTL for p in AIRBORNE},
+    **{(p, "kill"): P.DISARMED for p in AIRBORNE},  # forced disarm or a terminate failsafe
+    **{(p, "collision"): P.DISARMED for p in (*AIRBORNE, P.ARMED, P.LANDED)},
+}
+
+# Parameters of the sim itself, in both flavours.
+SIM_PARAMS = [
+    ParamDef("SIM_ARM_DELAY", 0.0, min=0.0, max=600.0, unit="s",
+             description="simulated time after boot before arming is allowed (pre-arm checks)"),
+]
+
+
+@dataclass
+class Setpoint:
+    """One SET_POSITION_TARGET_LOCAL_NED, decoded (local NED, m, m/s, rad)."""
+
+    position_ned: tuple[float, float, float] | None
+    velocity_ned: tuple[float, float, float] | None
+    yaw_rad: float | None
+    t_s: float
+
+
+def as_int(x: float, default: int = 0) -> int:
+    """A command parameter as an int; MAVSDK sends NaN for "unused" (PX4 style)."""
+    return int(x) if math.isfinite(x) else default
+
+
+def statustext(severity: int, text: str) -> list[Msg]:
+    """STATUSTEXT, split into 50-character chunks (MAVLink 2 chunking) when longer."""
+    data = text.encode("utf-8", "replace")
+    if len(data) <= 50:
+        return [M.MAVLink_statustext_message(severity, data)]
+    chunk_id = (hash(text) & 0x7FFF) or 1
+    return [M.MAVLink_statustext_message(severity, data[i:i + 50], chunk_id, k)
+            for k, i in enumerate(range(0, len(data), 50))]
+
+
+class Autopilot:
+    def __init__(self, mission: Mission, flavour: str | Flavour = "px4", sysid: int = 1, compid: int = 1,
+                 step_hz: float = 400.0, arm_delay_s: float | None = None,
+                 params: dict[str, float] | None = None,
+                 home: tuple[float, float, float] | None = None) -> None:
+        self.flavour = FLAVOURS[flavour]() if isinstance(flavour, str) else flavour
+        self.mission, self.sysid, self.compid = mission, sysid, compid
+        self.world = World(mission)
+        self.params = ParamTable(self.flavour.params(mission) + SIM_PARAMS, self.flavour.bytewise_params)
+        self.params.set("SIM_ARM_DELAY", self.flavour.arm_delay_s if arm_delay_s is None else arm_delay_s)
+        for name, value in (params or {}).items():
+            self.params.set(name, value)
+        self.table = TRANSITIONS | self.flavour.transitions
+        self.home = home or self.flavour.home
+        self.vehicle = Vehicle(self.flavour.limits(self.params))
+        self.dt_s = 1.0 / step_hz
+        self.steps = 0  # time is steps * dt_s: no drift from summing floats
+        self.phase, self.mode, self.phase_t_s = P.DISARMED, self.flavour.boot_mode, 0.0
+        self.setpoint: Setpoint | None = None
+        self.last_setpoint_t_s = -math.inf
+        self.hold_ned = self.vehicle.position
+        self.takeoff_alt_m = 0.0
+        self.speed_limit_m_s: float | None = None  # DO_CHANGE_SPEED
+        self.crashed = False
+        self.intervals = dict.fromkeys(self.flavour.default_streams(mission), 0.0)
+        for mid, hz in self.flavour.default_streams(mission).items():
+            self.intervals[mid] = 1.0 / hz
+        self.due = dict.fromkeys(self.intervals, 0.0)
+        self.truth = Truth(self.flavour.name, mission.name, self.world.spawn)
+        self._next_sample_t_s = 0.0
+        self._last_heartbeat: tuple[int, int, int] | None = None
+        self._out: list[Msg] = []
+
+    # ---- time -----------------------------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        return self.steps * self.dt_s
+
+    @property
+    def ready(self) -> bool:
+        """Pre-arm checks pass (the EKF would have settled): arming allowed, PREARM bit set."""
+        return self.t_s >= self.params["SIM_ARM_DELAY"]
+
+    def step(self, t_s: float) -> list[Msg]:
+        """Advance simulated time to t_s in fixed steps; the messages those steps produced."""
+        while self.t_s + self.dt_s * 0.5 <= t_s:
+            self._physics_step()
+        return self._flush()
+
+    def _flush(self) -> list[Msg]:
+        state = self._heartbeat_state()
+        if state != self._last_heartbeat:  # a state change: a fresh HEARTBEAT at once
+            self._emit(self.build(M.MAVLINK_MSG_ID_HEARTBEAT))
+        out, self._out = self._out, []
+        return out
+
+    def _emit(self, msgs: Msg | list[Msg] | None) -> None:
+        if msgs is None:
+            return
+        for m in msgs if isinstance(msgs, list) else [msgs]:
+            if m.get_type() == "HEARTBEAT":
+                self._last_heartbeat = (m.base_mode, m.custom_mode, m.system_status)
+            elif m.get_type() == "STATUSTEXT" and m.chunk_seq == 0:
+                self.truth.statustexts.append((round(self.t_s, 4), m.severity, m.text.decode()
+                                               if isinstance(m.text, bytes) else m.text))
+            self._out.append(m)
+
+    def _say(self, severity: int, text: str) -> None:
+        self._emit(statustext(severity, text))
+
+    def _physics_step(self) -> None:
+        v = self.vehicle
+        v.limits = self.flavour.limits(self.params)  # a PARAM_SET takes effect at once
+        v.step(self.dt_s, self._command())
+        self.steps += 1
+        t = self.t_s
+        if self.phase != P.DISARMED and not self.crashed:
+            contact = self.world.collision(v.north_m, v.east_m, v.altitude_m)
+            if contact is not None:
+                self._collide(contact)
+        self._timers(t)
+        if t >= self._next_sample_t_s:
+            self._sample(t)
+        for mid, interval in self.intervals.items():
+            if interval > 0.0 and t >= self.due[mid]:
+                self.due[mid] = max(self.due[mid] + interval, t)  # no burst after a pause
+                self._emit(self.build(mid))
+
+    def _sample(self, t: float) -> None:
+        v = self.vehicle
+        x, y = self.world.to_world(v.north_m, v.east_m)
+        self.truth.samples.append(Sample(round(t, 4), v.north_m, v.east_m, v.down_m, x, y, v.yaw_rad,
+                                         math.hypot(v.vn, v.ve), str(self.phase), self.mode))
+        if self.phase in AIRBORNE:
+            c = self.world.clearance_m(v.north_m, v.east_m, v.altitude_m)
+            self.truth.min_clearance_m = min(self.truth.min_clearance_m, c)
+        self._next_sample_t_s += 1.0 / self.truth.sample_hz
+
+    # ---- the state machine -----------------------------------------------------------------
+
+    def fire(self, event: str, reason: str, mode: str | None = None) -> str | None:
+        """Apply an event; returns None when done, or why it was refused."""
+        nxt = self.table.get((self.phase, event))
+        if nxt is None:
+            return f"{event} refused: vehicle is {self.phase}"
+        why = self._guard(event)
+        if why:
+            return why
+        new_mode = mode or self.flavour.auto_mode(nxt, self.mode)
+        if nxt == self.phase:  # e.g. GUIDED again while in GUIDED: keep targets, maybe rename
+            self.mode = new_mode
+            return None
+        self.truth.mode_changes.append(ModeChange(round(self.t_s, 4), str(self.phase), str(nxt), new_mode, reason))
+        prev, self.phase, self.mode, self.phase_t_s = self.phase, nxt, new_mode, self.t_s
+        self._enter(prev)
+        return None
+
+    def _guard(self, event: str) -> str | None:
+        f = self.flavour
+        if event == "arm" and self.phase == P.DISARMED:
+            if not self.ready and not self._force:
+                return ("PreArm: Need Position Estimate" if f.name == "ardupilot"
+                        else "Arming denied: system not ready (estimator settling)")
+            if getattr(f, "unarmable_modes", ()) and self.mode in f.unarmable_modes:
+                return f"Arm: Mode {self.mode.upper()} not armable"
+        if event == "takeoff":
+            if f.takeoff_modes is not None and self.mode not in f.takeoff_modes:
+                return f"Takeoff refused: mode {self.mode.upper()}, needs {'/'.join(sorted(f.takeoff_modes)).upper()}"
+            if not (math.isfinite(self.takeoff_alt_m) and self.takeoff_alt_m > 0.0):
+                return "Takeoff refused: altitude must be above home"
+        if event == "offboard" and f.offboard_needs_setpoints:
+            loss = f.offboard_loss(self.params)
+            if loss is None or self.t_s - self.last_setpoint_t_s > loss[0]:
+                return "Offboard refused: no setpoints streaming (send SET_POSITION_TARGET first)"
+        return None
+
+    def _enter(self, prev: Phase) -> None:
+        v = self.vehicle
+        if self.phase == P.ARMED:
+            self.crashed = False
+        elif self.phase == P.TAKEOFF:
+            self.hold_ned = (v.north_m, v.east_m, -self.takeoff_alt_m)
+        elif self.phase in (P.HOLD, P.OFFBOARD, P.LAND, P.RTL):
+            # Hold where the take-off was heading, or where the vehicle is now.
+            self.hold_ned = self.hold_ned if prev == P.TAKEOFF else v.position
+            if self.phase == P.RTL:
+                self.hold_ned = (0.0, 0.0, min(v.down_m, -2.0))
+            if self.phase == P.OFFBOARD and not self.flavour.offboard_needs_setpoints:
+                self.setpoint = None  # ArduPilot: entering GUIDED holds until the first target
+
+    def _timers(self, t: float) -> None:
+        v, f = self.vehicle, self.flavour
+        age = t - self.phase_t_s
+        if self.phase == P.ARMED and age >= f.preflight_disarm_s(self.params):
+            self._say(M.MAV_SEVERITY_INFO, "Disarming: no takeoff after arming")
+            self.fire("idle_timeout", "no takeoff after arming")
+        elif self.phase == P.LANDED and age >= f.land_disarm_s(self.params):
+            self.fire("idle_timeout", "landed")
+        elif self.phase == P.TAKEOFF and v.altitude_m >= self.takeoff_alt_m - 0.1:
+            self.fire("reached", "take-off altitude reached")
+        elif self.phase == P.LAND and v.on_ground:
+            self.fire("touchdown", "touchdown")
+        elif self.phase == P.RTL and math.hypot(v.north_m, v.east_m) < 0.5:
+            self.fire("home", "home reached")
+        elif self.phase == P.OFFBOARD:
+            loss = f.offboard_loss(self.params)
+            if loss is not None and t - self.last_setpoint_t_s > loss[0]:
+                self._say(M.MAV_SEVERITY_CRITICAL, f"Failsafe: offboard signal lost, action {loss[1]}")
+                self.fire(loss[1], "offboard loss failsafe", None)
+            sp, timeout = self.setpoint, f.velocity_timeout_s(self.params)
+            if sp and sp.position_ned is None and timeout is not None and t - sp.t_s > timeout:
+                self.setpoint = None  # a stale velocity target: stop and hold here
+                self.hold_ned = v.position
+
+    def _collide(self, contact: Contact) -> None:
+        v = self.vehicle
+        speed = math.sqrt(v.vn ** 2 + v.ve ** 2 + v.vd ** 2)
+        self.truth.collisions.append(Collision(round(self.t_s, 4), contact.obstacle, contact.point[0],
+                                               contact.point[1], v.north_m, v.east_m, v.altitude_m, speed))
+        v.stop()
+        self.crashed = True
+        self._say(M.MAV_SEVERITY_CRITICAL, f"Collision with {contact.obstacle} at x={contact.point[0]:.1f} "
+                  f"y={contact.point[1]:.1f} alt={v.altitude_m:.1f} m: disarmed")
+        self.fire("collision", f"collision with {contact.obstacle}")
+
+    def _command(self) -> Command:
+        v = self.vehicle
+        if self.phase == P.DISARMED:
+            return Command(motors=False)
+        if self.phase in (P.ARMED, P.LANDED):
+            return Command(velocity_ned=(0.0, 0.0, 0.5))  # idle on the ground
+        if self.phase == P.LAND:
+            return Command((self.hold_ned[0], self.hold_ned[1], v.down_m),
+                           (0.0, 0.0, self.flavour.land_speed_m_s(self.params)))
+        if self.phase == P.OFFBOARD and self.setpoint is not None:
+            sp = self.setpoint
+            return Command(sp.position_ned, sp.velocity_ned or (0.0, 0.0, 0.0), sp.yaw_rad,
+                           max_speed_m_s=self.speed_limit_m_s)
+        return Command(self.hold_ned, max_speed_m_s=self.speed_limit_m_s)
+
+    # ---- messages in ---------------------------------------------------------------------
+
+    def handle(self, msg: Msg, t_s: float | None = None) -> list[Msg]:
+        """One decoded message in (at the current simulated time, or first advanced to t_s)."""
+        if t_s is not None:
+            self.step(t_s)
+        target = getattr(msg, "target_system", 0)
+        if target not in (0, self.sysid):
+            return []  # addressed to another system
+        if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid:
+            return []  # our own echo (MAVSDK shares sysid 1, but never compid 1)
+        kind = msg.get_type()
+        handler = getattr(self, "_on_" + kind.lower(), None)
+        if handler is not None:
+            handler(msg)
+        return self._flush()
+
+    def _reply_to(self, msg: Msg) -> tuple[int, int]:
+        return msg.get_srcSystem(), msg.get_srcComponent()
+
+    def _on_command_long(self, msg: Msg) -> None:
+        if getattr(msg, "target_component", 0) not in (0, self.compid):
+            return
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+        self._command_in(msg, msg.command, p)
+
+    def _on_command_int(self, msg: Msg) -> None:
+        if getattr(msg, "target_component", 0) not in (0, self.compid):
+            return
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+        self._command_in(msg, msg.command, p)
+
+    def _command_in(self, msg: Msg, command: int, p: list[float]) -> None:
+        after: list[Msg] = []
+        try:
+            result, why, after = self._run_command(command, p)
+        except (ValueError, OverflowError) as err:  # NaN where a number was needed, and the like
+            result, why = M.MAV_RESULT_DENIED, f"command {command}: {err}"
+        sysid, compid = self._reply_to(msg)
+        self._emit(M.MAVLink_command_ack_message(command, result, 0, 0, sysid, compid))
+        if why:
+            self._say(M.MAV_SEVERITY_WARNING if result == M.MAV_RESULT_DENIED else M.MAV_SEVERITY_INFO, why)
+        self._emit(after)
+
+    def _run_command(self, command: int, p: list[float]) -> tuple[int, str | None, list[Msg]]:
+        """(MAV_RESULT, a reason to print, messages to send after the ACK)."""
+        ok, denied = M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED
+        if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._force = as_int(p[1]) in (FORCE_ARM, FORCE_DISARM)
+            if p[0] >= 0.5:  # NaN compares False: a disarm
+                why = self.fire("arm", "arm command")
+            elif self.phase in AIRBORNE:
+                why = self.fire("kill", "forced disarm") if as_int(p[1]) == FORCE_DISARM else (
+                    "Disarm refused: vehicle is flying (force with param2 21196)")
+            elif self.phase == P.DISARMED:
+                why = None
+            else:
+                why = self.fire("disarm", "disarm command")
+            self._force = False
+            return (denied, why, []) if why else (ok, None, [])
+        if command == M.MAV_CMD_NAV_TAKEOFF:
+            self.takeoff_alt_m = self.flavour.takeoff_altitude_m(self.params, p[6], self.home[2])
+            return self._result(self.fire("takeoff", "takeoff command", "takeoff" if self.flavour.name == "px4"
+                                          else None))
+        if command == M.MAV_CMD_NAV_LAND:
+            return self._result(self.fire("land", "land command", "land"))
+        if command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self._result(self.fire("rtl", "rtl command", "rtl"))
+        if command == M.MAV_CMD_DO_SET_MODE:
+            return self._result(self._set_mode(p[0], p[1], p[2] if math.isfinite(p[2]) else 0.0))
+        if command == M.MAV_CMD_DO_CHANGE_SPEED:
+            self.speed_limit_m_s = p[1] if math.isfinite(p[1]) and p[1] > 0 else None
+            return ok, None, []
+        if command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._set_interval(as_int(p[0], -1), p[1])
+        if command == M.MAV_CMD_REQUEST_MESSAGE:
+            reply = self.build(as_int(p[0], -1))
+            return (ok, None, [reply]) if reply else (M.MAV_RESULT_UNSUPPORTED, None, [])
+        if command == M.MAV_CMD_GET_HOME_POSITION:
+            return ok, None, [self.build(M.MAVLINK_MSG_ID_HOME_POSITION)]
+        if command == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return ok, None, [self.build(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)]
+        return M.MAV_RESULT_UNSUPPORTED, None, []
+
+    _force = False
+
+    def _result(self, why: str | None) -> tuple[int, str | None, list[Msg]]:
+        return (M.MAV_RESULT_DENIED, why, []) if why else (M.MAV_RESULT_ACCEPTED, None, [])
+
+    def _set_mode(self, base: float, custom: float, sub: float) -> str | None:
+        mode = self.flavour.decode_mode(base, custom, sub)
+        if mode is None:
+            return f"Mode change refused: unknown mode {int(custom)}/{int(sub)}"
+        if self.phase in ON_GROUND and mode in self.flavour.ground_modes:
+            if mode != self.mode:
+                self.truth.mode_changes.append(ModeChange(round(self.t_s, 4), str(self.phase), str(self.phase),
+                                                          mode, "mode command"))
+            self.mode = mode
+            return None
+        event = self.flavour.mode_event.get(mode)
+        if event is None:
+            return f"Mode change refused: {mode.upper()} is not simulated"
+        return self.fire(event, "mode command", mode)
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> tuple[int, str | None, list[Msg]]:
+        if self.build(msg_id) is None and msg_id not in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                                                          M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
+            return M.MAV_RESULT_UNSUPPORTED, None, []
+        if interval_us < 0:
+            self.intervals[msg_id] = 0.0  # -1: stop it
+        elif interval_us == 0:  # 0: the default rate (what this flavour streams, else 4 Hz)
+            hz = self.flavour.default_streams(self.mission).get(msg_id, 4.0)
+            self.intervals[msg_id] = 1.0 / hz
+        else:
+            self.intervals[msg_id] = interval_us * 1e-6
+        self.due[msg_id] = self.t_s
+        return M.MAV_RESULT_ACCEPTED, None, []
+
+    def _on_request_data_stream(self, msg: Msg) -> None:
+        for mid in self.flavour.stream_group(msg.req_stream_id):
+            on = msg.start_stop and msg.req_message_rate > 0
+            self.intervals[mid] = 1.0 / msg.req_message_rate if on else 0.0
+            self.due[mid] = self.t_s
+
+    def _on_set_position_target_local_ned(self, msg: Msg) -> None:
+        if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED:
+            self._say(M.MAV_SEVERITY_WARNING, f"Setpoint ignored: frame {msg.coordinate_frame}, only LOCAL_NED (1)")
+            return
+        mask = msg.type_mask
+        pos = None if mask & 0b111 else (msg.x, msg.y, msg.z)
+        vel = None if mask & 0b111000 else (msg.vx, msg.vy, msg.vz)
+        yaw = None if mask & 0x400 else msg.yaw
+        if pos is None and vel is None:
+            return  # acceleration-only or attitude targets are not simulated
+        if self.flavour.name == "ardupilot" and self.phase != P.OFFBOARD:
+            return  # ArduPilot takes targets in GUIDED only
+        self.setpoint = Setpoint(pos, vel, yaw, self.t_s)
+        self.last_setpoint_t_s = self.t_s
+
+    def _on_param_request_list(self, msg: Msg) -> None:
+        for name in self.params.names:
+            self._emit(self._param_value(name))
+
+    def _on_param_request_read(self, msg: Msg) -> None:
+        name = msg.param_id if msg.param_index < 0 else None
+        if name is None and 0 <= msg.param_index < len(self.params.names):
+            name = self.params.names[msg.param_index]
+        if name in self.params:
+            self._emit(self._param_value(name))
+
+    def _on_param_set(self, msg: Msg) -> None:
+        name = msg.param_id
+        if name not in self.params:
+            self._say(M.MAV_SEVERITY_WARNING, f"Param set refused: unknown parameter {name}")
+            return
+        try:
+            self.params.set(name, self.params.from_wire(name, msg.param_value, msg.param_type))
+        except ParamError as err:
+            self._say(M.MAV_SEVERITY_WARNING, f"Param set refused: {err}")
+        self._emit(self._param_value(name))  # echo the value now held, changed or not
+
+    def _param_value(self, name: str) -> Msg:
+        return M.MAVLink_param_value_message(name.encode(), self.params.wire_value(name),
+                                             self.params.defs[name].type, len(self.params.names),
+                                             self.params.index(name))
+
+    def _on_mission_request_list(self, msg: Msg) -> None:
+        sysid, compid = self._reply_to(msg)
+        self._emit(M.MAVLink_mission_count_message(sysid, compid, 0, getattr(msg, "mission_type", 0)))
+
+    def _on_timesync(self, msg: Msg) -> None:
+        if msg.tc1 == 0:  # a request: answer with our time, echoing theirs
+            self._emit(M.MAVLink_timesync_message(int(self.t_s * 1e9), msg.ts1))
+
+    def _on_ping(self, msg: Msg) -> None:
+        if msg.target_system == 0 and msg.target_component == 0:
+            sysid, compid = self._reply_to(msg)
+            self._emit(M.MAVLink_ping_message(msg.time_usec, msg.seq, sysid, compid))
+
+    # ---- messages out --------------------------------------------------------------------
+
+    def _heartbeat_state(self) -> tuple[int, int, int]:
+        armed = self.phase != P.DISARMED
+        base = self.flavour.base_mode | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        status = M.MAV_STATE_ACTIVE if armed else M.MAV_STATE_STANDBY
+        return base, self.flavour.custom_mode(self.mode), status
+
+    def landed_state(self) -> int:
+        return {P.TAKEOFF: M.MAV_LANDED_STATE_TAKEOFF, P.LAND: M.MAV_LANDED_STATE_LANDING,
+                P.HOLD: M.MAV_LANDED_STATE_IN_AIR, P.OFFBOARD: M.MAV_LANDED_STATE_IN_AIR,
+                P.RTL: M.MAV_LANDED_STATE_IN_AIR}.get(self.phase, M.MAV_LANDED_STATE_ON_GROUND)
+
+    def lat_lon(self) -> tuple[float, float]:
+        """Degrees: the home position moved by the local offset (flat earth, fine for a few km)."""
+        lat0, lon0, _ = self.home
+        lat = lat0 + math.degrees(self.vehicle.north_m / EARTH_RADIUS_M)
+        lon = lon0 + math.degrees(self.vehicle.east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+        return lat, lon
+
+    def build(self, msg_id: int) -> Msg | None:
+        """A message of this id describing the current state, or None if the sim has no such message."""
+        v, t = self.vehicle, self.t_s
+        ms, us = int(t * 1e3), int(t * 1e6)
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            base, custom, status = self._heartbeat_state()
+            return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, self.flavour.autopilot_type, base, custom,
+                                               status, 3)
+        if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
+            health = SENSORS | (PREARM_BIT if self.ready else 0)
+            return M.MAVLink_sys_status_message(SENSORS | PREARM_BIT, SENSORS | PREARM_BIT, health, 200, 16000, -1,
+                                                100, 0, 0, 0, 0, 0, 0)
+        if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, self.landed_state())
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
+            roll, pitch = v.attitude()
+            return M.MAVLink_attitude_message(ms, roll, pitch, v.yaw_rad, 0.0, 0.0, 0.0)
+        if msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
+            if not self.ready and not self.flavour.position_before_ready:
+                return None  # ArduPilot: no position before the EKF origin is set
+            if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                return M.MAVLink_local_position_ned_message(ms, v.north_m, v.east_m, v.down_m, v.vn, v.ve, v.vd)
+            lat, lon = self.lat_lon()
+            hdg = int(round(math.degrees(v.yaw_rad) * 100)) % 36000
+            return M.MAVLink_global_position_int_message(
+                ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((self.home[2] + v.altitude_m) * 1e3)),
+                int(round(v.altitude_m * 1e3)), int(round(v.vn * 100)), int(round(v.ve * 100)),
+                int(round(v.vd * 100)), hdg)
+        if msg_id == M.MAVLINK_MSG_ID_ALTITUDE:
+            amsl = self.home[2] + v.altitude_m
+            return M.MAVLink_altitude_message(us, amsl, amsl, v.altitude_m, v.altitude_m, math.nan, v.altitude_m)
+        if msg_id == M.MAVLINK_MSG_ID_VFR_HUD:
+            speed = math.hypot(v.vn, v.ve)
+            heading = int(round(math.degrees(v.yaw_rad))) % 360
+            return M.MAVLink_vfr_hud_message(speed, speed, heading, 50 if self.phase in AIRBORNE else 0,
+                                             self.home[2] + v.altitude_m, -v.vd)
+        if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
+            lat, lon, alt = self.home
+            return M.MAVLink_home_position_message(int(round(lat * 1e7)), int(round(lon * 1e7)), int(alt * 1e3),
+                                                   0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, us)
+        if msg_id == M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE:
+            f = self.world.scan(v.north_m, v.east_m, v.altitude_m, v.yaw_rad).to_obstacle_distance()
+            return M.MAVLink_obstacle_distance_message(us, M.MAV_DISTANCE_SENSOR_LASER, f["distances"], f["increment"],
+                                                       f["min_distance"], f["max_distance"], f["increment_f"],
+                                                       f["angle_offset"], M.MAV_FRAME_BODY_FRD)
+        if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return M.MAVLink_autopilot_version_message(
+                self.flavour.capabilities, self.flavour.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                0, 0, 0x53494D0000 + self.sysid)
+        return None

@@ -1,0 +1,122 @@
+"""The PX4 flavour: PX4 custom modes, PX4 parameter names, PX4's unprompted streams.
+
+Modes: custom_mode = main << 16 | sub << 24 (main: POSCTL 3, AUTO 4, OFFBOARD 6; AUTO sub:
+TAKEOFF 2, LOITER 3 = Hold, RTL 5, LAND 6). OFFBOARD needs a setpoint younger than
+COM_OF_LOSS_T; losing them for that long runs COM_OBL_RC_ACT.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.mission import Mission
+from sim.flavour import Flavour, Phase
+from sim.params import INT32, ParamDef, ParamTable
+from sim.vehicle import Limits
+
+MODES = {  # name -> (main, sub)
+    "manual": (1, 0), "altctl": (2, 0), "posctl": (3, 0), "ready": (4, 1), "takeoff": (4, 2),
+    "hold": (4, 3), "mission": (4, 4), "rtl": (4, 5), "land": (4, 6), "offboard": (6, 0),
+    "stabilized": (7, 0),
+}
+# COM_OBL_RC_ACT values: 0 Position, 1 Altitude, 2 Manual (all "hold" without RC), 3 RTL,
+# 4 Land, 5 Hold, 6 Terminate, 7 Disarm.
+OBL_ACTION = {0: "hold", 1: "hold", 2: "hold", 3: "rtl", 4: "land", 5: "hold", 6: "kill", 7: "kill"}
+
+
+class PX4(Flavour):
+    name = "px4"
+    autopilot_type = mavlink.MAV_AUTOPILOT_PX4
+    bytewise_params = True
+    home = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
+    arm_delay_s = 2.0  # PX4 SITL is armable ~5 s after boot; shorter here, the sim has no EKF
+    boot_mode = "hold"
+    ground_modes = frozenset({"hold"})
+    mode_event = {"hold": "hold", "takeoff": "takeoff", "land": "land", "rtl": "rtl", "offboard": "offboard"}
+    offboard_needs_setpoints = True
+    base_mode = 0x1D  # CUSTOM_MODE_ENABLED | AUTO | GUIDED | STABILIZE, as PX4 sends
+    capabilities = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+    flight_sw_version = 0x010F00FF  # 1.15.0 official
+
+    def params(self, mission: Mission) -> list[ParamDef]:
+        v = mission.vehicle
+        return [
+            ParamDef("COM_OF_LOSS_T", 1.0, min=0.0, max=60.0, unit="s",
+                     description="offboard setpoints older than this: offboard lost"),
+            ParamDef("COM_OBL_RC_ACT", 0, INT32, 0, 7, description="offboard loss action: 0-2,5 hold, 3 RTL, "
+                     "4 land, 6-7 disarm"),
+            ParamDef("COM_DISARM_LAND", 2.0, min=-1.0, max=20.0, unit="s", description="disarm after landing"),
+            ParamDef("COM_DISARM_PRFLT", 10.0, min=-1.0, max=20.0, unit="s",
+                     description="disarm when armed without take-off (<=0: never)"),
+            ParamDef("MIS_TAKEOFF_ALT", 2.5, min=0.0, max=500.0, unit="m", description="take-off altitude"),
+            ParamDef("MPC_XY_VEL_MAX", v.max_speed, min=0.0, max=30.0, unit="m/s",
+                     description="horizontal speed limit (default: the mission's vehicle.max_speed)"),
+            ParamDef("MPC_ACC_HOR_MAX", v.max_acceleration, min=0.1, max=30.0, unit="m/s^2",
+                     description="acceleration limit (default: the mission's vehicle.max_acceleration)"),
+            ParamDef("MPC_Z_VEL_MAX_UP", v.max_climb_rate, min=0.1, max=10.0, unit="m/s",
+                     description="vertical speed limit (default: the mission's vehicle.max_climb_rate)"),
+            ParamDef("MPC_LAND_SPEED", 0.7, min=0.1, max=5.0, unit="m/s", description="landing descent rate"),
+        ]
+
+    def custom_mode(self, mode: str) -> int:
+        main, sub = MODES[mode]
+        return main << 16 | sub << 24
+
+    def decode_mode(self, base_mode: float, custom: float, sub: float) -> str | None:
+        if not int(base_mode) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        main = int(custom)
+        for name, (m, s) in MODES.items():
+            if m == main and (m != 4 or s == int(sub)):
+                return name
+        return None
+
+    def mode_names(self) -> list[str]:
+        return list(MODES)
+
+    def auto_mode(self, phase: Phase, mode: str) -> str:
+        if phase in (Phase.ARMED,):
+            return mode
+        return {Phase.DISARMED: "hold", Phase.LANDED: "land"}.get(phase, str(phase))
+
+    def limits(self, p: ParamTable) -> Limits:
+        return Limits(p["MPC_XY_VEL_MAX"], p["MPC_ACC_HOR_MAX"], p["MPC_Z_VEL_MAX_UP"])
+
+    def land_speed_m_s(self, p: ParamTable) -> float:
+        return p["MPC_LAND_SPEED"]
+
+    def takeoff_altitude_m(self, p: ParamTable, param7: float, home_alt_m: float) -> float:
+        # PX4: NAV_TAKEOFF param 7 is AMSL; NaN (what MAVSDK sends) means MIS_TAKEOFF_ALT.
+        return p["MIS_TAKEOFF_ALT"] if not math.isfinite(param7) else param7 - home_alt_m
+
+    def preflight_disarm_s(self, p: ParamTable) -> float:
+        return p["COM_DISARM_PRFLT"] if p["COM_DISARM_PRFLT"] > 0 else math.inf
+
+    def land_disarm_s(self, p: ParamTable) -> float:
+        return p["COM_DISARM_LAND"] if p["COM_DISARM_LAND"] >= 0 else math.inf
+
+    def offboard_loss(self, p: ParamTable) -> tuple[float, str] | None:
+        return p["COM_OF_LOSS_T"], OBL_ACTION[int(p["COM_OBL_RC_ACT"])]
+
+    def default_streams(self, mission: Mission) -> dict[int, float]:
+        # PX4 streams all of these unasked. The rates are PX4's onboard-link rates, with
+        # ATTITUDE and GLOBAL_POSITION_INT lowered from ~95/50 Hz to 30 Hz: at speedup 20 every
+        # Hz here costs 20 messages a second of wall time, and no client of ours needs more.
+        return {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: 30.0,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 30.0,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+            mavlink.MAVLINK_MSG_ID_ALTITUDE: 10.0,
+            mavlink.MAVLINK_MSG_ID_VFR_HUD: 10.0,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+            mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE: mission.sensor.rate_hz,
+        }

@@ -1,0 +1,251 @@
+"""The asyncio shell around the sans-I/O sim: sockets and the clock live here and only here.
+
+In-process use (tests, `companion fly`), on the caller's event loop:
+
+    sim = await SimShell.start(mission, autopilot="px4", out=["udpout:127.0.0.1:14540"], speedup=10)
+    ...                                  # MAVSDK: "udpin://127.0.0.1:14540"
+    sim.truth                            # sim.truth.samples / .collisions / .mode_changes
+    sim.t_s, sim.autopilot               # simulated time now; the core (phase, vehicle, params)
+    await sim.sleep(2.0)                 # wait 2 s of *simulated* time
+    await sim.stop()
+
+Links are URLs in the pymavlink/MAVProxy style: `udpout:HOST:PORT` (send there, answer whoever
+replies), `udpin:HOST:PORT` (listen, answer every sender), `tcpin:HOST:PORT` (serve TCP clients),
+`tcpout:HOST:PORT`. Every frame goes to every peer of every link, as PX4 and ArduPilot do.
+
+Clock: simulated time = wall time x speedup, stepped every few milliseconds of wall time in the
+core's fixed 400 Hz steps. If the machine cannot keep up, simulated time slips (it never bursts
+to catch up), and `stats()` reports the speedup reached.
+
+The MAVSDK pitfall: MAVSDK resends an offboard setpoint every 50 ms of *wall* time. At speedup N
+that is every 50 N ms of simulated time, against PX4's COM_OF_LOSS_T of 1 s: at N = 20 the
+offboard-loss failsafe fires between two setpoints. `start()` warns when the gap exceeds half
+the timeout; a client flying at high speedup must send its own setpoints at a simulated-time
+rate (`mavsdk_setpoint_gap_s` tells it the gap it would get from MAVSDK).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from companion.mission import Mission
+from sim.autopilot import Autopilot
+from sim.protocol import Protocol
+from sim.truth import Truth
+
+log = logging.getLogger("sim")
+MAVSDK_RESEND_S = 0.05  # MAVSDK's offboard resend period, wall clock
+MAX_STEP_S = 0.25  # simulated seconds per tick at most; beyond that the clock slips
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """'udpout:127.0.0.1:14540' (or 'udpout://...') -> ('udpout', '127.0.0.1', 14540)."""
+    kind, _, rest = url.partition(":")
+    host, _, port = rest.removeprefix("//").rpartition(":")
+    kind = {"udp": "udpin", "tcp": "tcpout"}.get(kind, kind)
+    if kind not in ("udpin", "udpout", "tcpin", "tcpout") or not port.isdigit():
+        raise ValueError(f"bad link URL {url!r}: use udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT "
+                         "or tcpout:HOST:PORT")
+    return kind, host or "0.0.0.0", int(port)
+
+
+def connect_hint(url: str) -> str:
+    """How a user's tools reach a link: the MAVSDK URL and a pymavlink line."""
+    kind, host, port = parse_url(url)
+    near = "127.0.0.1" if host in ("0.0.0.0", "") else host
+    if kind == "udpout":
+        return (f"sending UDP to {host}:{port}: MAVSDK 'udpin://0.0.0.0:{port}', "
+                f"pymavlink mavutil.mavlink_connection('udpin:0.0.0.0:{port}')")
+    if kind == "udpin":
+        return (f"listening on UDP {host}:{port}: MAVSDK 'udpout://{near}:{port}', "
+                f"pymavlink mavutil.mavlink_connection('udpout:{near}:{port}')")
+    if kind == "tcpin":
+        return (f"serving TCP on {host}:{port}: MAVSDK 'tcpout://{near}:{port}', "
+                f"pymavlink mavutil.mavlink_connection('tcp:{near}:{port}')")
+    return f"connecting TCP to {host}:{port}: MAVSDK 'tcpin://0.0.0.0:{port}'"
+
+
+@dataclass
+class _Link:
+    url: str
+    kind: str
+    host: str
+    port: int
+    transport: Any = None
+    server: Any = None
+    peers: dict[Any, Any] = field(default_factory=dict)  # key -> UDP address or TCP writer
+
+
+class _Datagrams(asyncio.DatagramProtocol):
+    def __init__(self, shell: SimShell, link: _Link) -> None:
+        self.shell, self.link = shell, link
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        key = (self.link.url, addr)
+        self.link.peers.setdefault(key, addr)  # learn whoever talks to us
+        self.shell._send(self.shell.protocol.receive(key, data))
+
+    def error_received(self, exc: Exception) -> None:
+        pass  # ICMP port unreachable while nobody listens yet: keep sending
+
+
+class SimShell:
+    def __init__(self, autopilot: Autopilot, speedup: float = 1.0, tick_s: float = 0.004) -> None:
+        if not speedup > 0:
+            raise ValueError("speedup must be positive")
+        self.autopilot = autopilot
+        self.protocol = Protocol(autopilot)
+        self.speedup, self.tick_s = float(speedup), tick_s
+        self.links: list[_Link] = []
+        self.slipped_s = 0.0  # simulated time lost because the machine could not keep up
+        self._task: asyncio.Task[None] | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._wall0 = self._cpu0 = 0.0
+        self._sim0 = 0.0
+
+    @classmethod
+    async def start(cls, mission: Mission, autopilot: str = "px4",
+                    out: Iterable[str] = ("udpout:127.0.0.1:14540",), speedup: float = 1.0, sysid: int = 1,
+                    **core: Any) -> SimShell:
+        """Build the core (extra keywords go to Autopilot: arm_delay_s, params, home), open the links, run."""
+        shell = cls(Autopilot(mission, autopilot, sysid=sysid, **core), speedup)
+        for url in out:
+            await shell.add_link(url)
+        gap = shell.mavsdk_setpoint_gap_s
+        loss = shell.autopilot.flavour.offboard_loss(shell.autopilot.params)
+        if loss is not None and gap > loss[0] / 2:
+            log.warning("speedup %g: MAVSDK's 20 Hz wall-clock setpoints arrive every %.2f s of simulated time, "
+                        "against an offboard-loss timeout of %.2f s; send setpoints at a simulated-time rate "
+                        "or lower the speedup", speedup, gap, loss[0])
+        shell._wall0, shell._cpu0, shell._sim0 = time.monotonic(), time.process_time(), shell.autopilot.t_s
+        shell._task = asyncio.create_task(shell._run(), name="sim-clock")
+        return shell
+
+    @property
+    def truth(self) -> Truth:
+        return self.autopilot.truth
+
+    @property
+    def t_s(self) -> float:
+        return self.autopilot.t_s
+
+    @property
+    def mavsdk_setpoint_gap_s(self) -> float:
+        """Simulated seconds between MAVSDK's wall-clock setpoint resends at this speedup."""
+        return MAVSDK_RESEND_S * self.speedup
+
+    def describe(self) -> str:
+        ap = self.autopilot
+        lines = [f"sim: {ap.flavour.name} autopilot, sysid {ap.sysid}, mission {ap.mission.name!r}, "
+                 f"speedup {self.speedup:g}x, spawn at {ap.world.spawn} (local NED 0,0)"]
+        lines += ["  " + connect_hint(link.url) for link in self.links]
+        return "\n".join(lines)
+
+    async def add_link(self, url: str) -> None:
+        kind, host, port = parse_url(url)
+        link = _Link(url, kind, host, port)
+        loop = asyncio.get_running_loop()
+        if kind == "udpout":
+            link.transport, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(self, link),
+                                                                    local_addr=("0.0.0.0", 0))
+            link.peers[(url, (host, port))] = (host, port)
+        elif kind == "udpin":
+            link.transport, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(self, link),
+                                                                    local_addr=(host, port))
+        elif kind == "tcpin":
+            link.server = await asyncio.start_server(lambda r, w: self._serve_tcp(link, r, w), host, port)
+        else:
+            self._tasks.append(asyncio.create_task(self._tcp_out(link)))
+        self.links.append(link)
+
+    async def _serve_tcp(self, link: _Link, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        key = (link.url, writer.get_extra_info("peername"))
+        link.peers[key] = writer
+        try:
+            while data := await reader.read(4096):
+                self._send(self.protocol.receive(key, data))
+        except (ConnectionError, asyncio.CancelledError):
+            pass
+        finally:
+            link.peers.pop(key, None)
+            self.protocol.forget(key)
+            writer.close()
+
+    async def _tcp_out(self, link: _Link) -> None:
+        while True:  # connect, serve, and reconnect every second when the other side goes away
+            try:
+                reader, writer = await asyncio.open_connection(link.host, link.port)
+            except OSError:
+                await asyncio.sleep(1.0)
+                continue
+            await self._serve_tcp(link, reader, writer)
+
+    def _send(self, frames: list[bytes]) -> None:
+        if not frames:
+            return
+        for link in self.links:
+            for addr_or_writer in list(link.peers.values()):
+                if link.transport is not None:
+                    for f in frames:
+                        link.transport.sendto(f, addr_or_writer)
+                else:
+                    addr_or_writer.write(b"".join(frames))
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        wall0, sim0 = loop.time(), self.autopilot.t_s
+        while True:
+            now = loop.time()
+            target = sim0 + (now - wall0) * self.speedup
+            if target - self.autopilot.t_s > MAX_STEP_S:  # behind: slip the clock instead of bursting
+                self.slipped_s += target - self.autopilot.t_s - MAX_STEP_S
+                target = self.autopilot.t_s + MAX_STEP_S
+                wall0, sim0 = now, target
+            self._send(self.protocol.step(target))
+            await asyncio.sleep(self.tick_s)
+
+    async def sleep(self, sim_s: float) -> None:
+        """Wait for sim_s seconds of simulated time."""
+        await self.wait_until(lambda ap, end=self.t_s + sim_s: ap.t_s >= end, timeout_sim_s=math.inf)
+
+    async def wait_until(self, condition: Callable[[Autopilot], bool], timeout_sim_s: float = 60.0) -> bool:
+        """Poll a condition on the core every tick; False if timeout_sim_s of simulated time passed first."""
+        end = self.t_s + timeout_sim_s
+        while not condition(self.autopilot):
+            if self.t_s >= end or (self._task is not None and self._task.done()):
+                return False
+            await asyncio.sleep(self.tick_s)
+        return True
+
+    def stats(self) -> dict[str, float]:
+        """Measured since start: speedup reached, CPU used by this process, frames per wall second."""
+        wall = max(time.monotonic() - self._wall0, 1e-9)
+        s = self.protocol.stats
+        return {"sim_s": self.t_s - self._sim0, "wall_s": wall, "speedup": (self.t_s - self._sim0) / wall,
+                "cpu_s": time.process_time() - self._cpu0, "frames_in_per_s": s.frames_in / wall,
+                "frames_out_per_s": s.frames_out / wall, "frames_in": s.frames_in, "frames_out": s.frames_out,
+                "slipped_s": self.slipped_s}
+
+    async def stop(self) -> None:
+        for task in [self._task, *self._tasks]:
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+        for link in self.links:
+            if link.transport is not None:
+                link.transport.close()
+            if link.server is not None:
+                link.server.close()
+            for peer in link.peers.values():
+                if isinstance(peer, asyncio.StreamWriter):
+                    peer.close()
+            link.peers.clear()
+        self._task, self._tasks = None, []

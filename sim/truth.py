@@ -1,0 +1,70 @@
+"""Ground truth: what really happened in the sim (trajectory, collisions, mode changes).
+
+Kept in-process for whoever started the sim (`SimShell.truth`) and written as JSON by
+`companion sim --truth FILE`. Positions are given both in local NED (relative to the spawn
+point) and in the mission frame (x north, y east), so a checker needs no conversion.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Sample:
+    t_s: float
+    north_m: float
+    east_m: float
+    down_m: float
+    x_m: float  # mission frame
+    y_m: float
+    yaw_rad: float
+    speed_m_s: float
+    phase: str
+    mode: str
+
+
+@dataclass(frozen=True)
+class Collision:
+    t_s: float
+    obstacle: str
+    x_m: float  # mission frame: the vehicle's centre at contact
+    y_m: float
+    north_m: float  # local NED
+    east_m: float
+    altitude_m: float
+    speed_m_s: float
+
+
+@dataclass(frozen=True)
+class ModeChange:
+    t_s: float
+    from_phase: str
+    to_phase: str
+    mode: str  # the flavour's mode name after the change
+    reason: str
+
+
+@dataclass
+class Truth:
+    autopilot: str
+    mission: str
+    spawn: tuple[float, float]
+    sample_hz: float = 10.0
+    samples: list[Sample] = field(default_factory=list)
+    collisions: list[Collision] = field(default_factory=list)
+    mode_changes: list[ModeChange] = field(default_factory=list)
+    statustexts: list[tuple[float, int, str]] = field(default_factory=list)  # (t_s, severity, text)
+    min_clearance_m: float = math.inf  # vehicle disc to the nearest standing obstacle, airborne
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["min_clearance_m"] = None if math.isinf(self.min_clearance_m) else self.min_clearance_m
+        return d
+
+    def write_json(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n", encoding="utf-8")
