@@ -1,0 +1,294 @@
+"""The sim's sans-I/O core: no sockets, no clocks. Messages are pymavlink objects handed in at
+simulated times; what comes back is checked."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from companion.mission import parse_mission
+from sim.autopilot import Autopilot
+from sim.protocol import Protocol, codec, decode, encode
+from sim.vehicle import Command, Limits, Vehicle
+
+NAN = math.nan
+GCS = (255, 190)
+MAVSDK = (1, 195)  # MAVSDK's companion identity shares the autopilot's sysid
+
+
+def mission(obstacles: list | None = None, altitude: float = 10.0):
+    return parse_mission({"name": "t", "start": [50, 50], "waypoints": [[90, 50]], "altitude": altitude,
+                          "world": {"bounds": [[0, 0], [100, 100]], "obstacles": obstacles or []}})
+
+
+def src(msg, ids=GCS):
+    msg._header = M.MAVLink_header(msg.id, srcSystem=ids[0], srcComponent=ids[1])
+    return msg
+
+
+def cmd(ap: Autopilot, command: int, *p: float, ids=GCS, target: int = 1) -> list:
+    p = list(p) + [0.0] * (7 - len(p))
+    return ap.handle(src(M.MAVLink_command_long_message(target, 1, command, 0, *p), ids))
+
+
+def ack(out: list):
+    acks = [m for m in out if m.get_type() == "COMMAND_ACK"]
+    assert len(acks) == 1, out
+    return acks[0].result
+
+
+def texts(out: list) -> list[str]:
+    return [m.text for m in out if m.get_type() == "STATUSTEXT"]
+
+
+def setpoint(ap: Autopilot, n: float, e: float, d: float, mask: int = 2552, vel=(0.0, 0.0, 0.0)) -> list:
+    return ap.handle(src(M.MAVLink_set_position_target_local_ned_message(
+        int(ap.t_s * 1000), 1, 1, M.MAV_FRAME_LOCAL_NED, mask, n, e, d, *vel, 0, 0, 0, 0.0, 0.0), MAVSDK))
+
+
+def flying(flavour: str = "px4", alt: float = 10.0, **kw) -> Autopilot:
+    """An autopilot armed, taken off to alt and holding (GUIDED for ArduPilot)."""
+    ap = Autopilot(mission(kw.pop("obstacles", None), alt), flavour, arm_delay_s=0.0, **kw)
+    ap.step(0.1)
+    if flavour == "ardupilot":
+        assert ack(cmd(ap, M.MAV_CMD_DO_SET_MODE, 1, 4)) == M.MAV_RESULT_ACCEPTED
+    assert ack(cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == M.MAV_RESULT_ACCEPTED
+    if flavour == "px4":
+        ap.params.set("MIS_TAKEOFF_ALT", alt)
+        assert ack(cmd(ap, M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7)) == M.MAV_RESULT_ACCEPTED
+    else:
+        assert ack(cmd(ap, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt)) == M.MAV_RESULT_ACCEPTED
+    ap.step(ap.t_s + alt / 2.0 + 3.0)
+    assert ap.phase == ("hold" if flavour == "px4" else "offboard")
+    return ap
+
+
+def offboard(ap: Autopilot, n: float, e: float, d: float) -> None:
+    setpoint(ap, n, e, d)
+    if ap.flavour.name == "px4":
+        assert ack(cmd(ap, M.MAV_CMD_DO_SET_MODE, 129, 6, NAN, ids=MAVSDK)) == M.MAV_RESULT_ACCEPTED
+    assert ap.phase == "offboard"
+
+
+# ---- vehicle -----------------------------------------------------------------------------------
+
+def test_vehicle_respects_limits_and_settles_with_a_small_overshoot() -> None:
+    v = Vehicle(Limits(max_speed_m_s=5.0, max_accel_m_s2=3.0, max_climb_m_s=2.0))
+    v.down_m = -10.0
+    top_speed, peak, dt = 0.0, 0.0, 1 / 400
+    prev = v.velocity
+    for _ in range(400 * 15):
+        v.step(dt, Command((20.0, 0.0, -10.0)))
+        top_speed = max(top_speed, math.hypot(v.vn, v.ve))
+        accel = math.dist(v.velocity, prev) / dt
+        assert accel <= 3.0 + 1e-6
+        prev, peak = v.velocity, max(peak, v.north_m)
+    assert top_speed <= 5.0 + 1e-9 and top_speed > 4.9
+    assert 20.0 <= peak < 20.3  # it overshoots, a little
+    assert abs(v.north_m - 20.0) < 0.01
+
+
+# ---- heartbeat, commands, the state table ------------------------------------------------------
+
+def test_px4_heartbeat_modes_and_a_fresh_heartbeat_after_a_change() -> None:
+    ap = Autopilot(mission(), "px4", arm_delay_s=0.0)
+    hb = [m for m in ap.step(1.0) if m.get_type() == "HEARTBEAT"][0]
+    assert hb.autopilot == M.MAV_AUTOPILOT_PX4 and hb.custom_mode == 0x03040000 and hb.base_mode == 0x1D
+    out = cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, *[NAN] * 6, ids=MAVSDK)
+    assert [m.get_type() for m in out] == ["COMMAND_ACK", "HEARTBEAT"]
+    assert out[1].base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_every_command_gets_an_ack_with_a_reason_when_denied() -> None:
+    ap = Autopilot(mission(), "px4", arm_delay_s=0.0)
+    ap.step(0.5)
+    assert ack(cmd(ap, 31999)) == M.MAV_RESULT_UNSUPPORTED
+    out = cmd(ap, M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7)
+    assert ack(out) == M.MAV_RESULT_DENIED and "disarmed" in texts(out)[0]
+    out = cmd(ap, M.MAV_CMD_DO_SET_MODE, 1, 6)  # OFFBOARD without setpoints, disarmed
+    assert ack(out) == M.MAV_RESULT_DENIED and texts(out)
+    ci = src(M.MAVLink_command_int_message(1, 1, 0, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 1, 0, 0, 0, 0, 0, 0))
+    assert ack(ap.handle(ci)) == M.MAV_RESULT_ACCEPTED and ap.phase == "armed"
+
+
+def test_messages_for_another_system_are_ignored_but_a_shared_sysid_is_not() -> None:
+    ap = Autopilot(mission(), "px4", arm_delay_s=0.0)
+    ap.step(0.5)
+    assert cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=7) == []
+    assert ack(cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, ids=MAVSDK)) == M.MAV_RESULT_ACCEPTED
+
+
+def test_px4_offboard_needs_a_streaming_setpoint_and_mavsdks_sequence_works() -> None:
+    ap = flying("px4")
+    assert ack(cmd(ap, M.MAV_CMD_DO_SET_MODE, 129, 6, NAN)) == M.MAV_RESULT_DENIED
+    setpoint(ap, 0.0, 0.0, -10.0)  # one setpoint, then start(): accepted, as on PX4
+    assert ack(cmd(ap, M.MAV_CMD_DO_SET_MODE, 129, 6, NAN)) == M.MAV_RESULT_ACCEPTED
+    assert ap.flavour.custom_mode(ap.mode) == 6 << 16
+    for _ in range(15):  # streaming at 10 Hz keeps it in OFFBOARD
+        setpoint(ap, 5.0, 0.0, -10.0)
+        ap.step(ap.t_s + 0.1)
+    assert ap.phase == "offboard" and ap.vehicle.north_m > 1.0
+
+
+@pytest.mark.parametrize(("action", "phase"), [(0, "hold"), (4, "land")])
+def test_px4_offboard_loss_runs_com_obl_rc_act_after_com_of_loss_t(action: int, phase: str) -> None:
+    ap = flying("px4", params={"COM_OBL_RC_ACT": action, "COM_OF_LOSS_T": 1.5})
+    offboard(ap, 3.0, 0.0, -10.0)
+    last = ap.t_s
+    ap.step(last + 1.45)
+    assert ap.phase == "offboard"  # not before COM_OF_LOSS_T
+    out = ap.step(last + 1.6)
+    assert ap.phase == phase
+    assert any("offboard" in t.lower() for t in texts(out))
+
+
+def test_ardupilot_refuses_to_arm_before_its_start_up_delay() -> None:
+    ap = Autopilot(mission(), "ardupilot", arm_delay_s=4.0)
+    ap.step(1.0)
+    out = cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack(out) == M.MAV_RESULT_DENIED and texts(out)[0].startswith("PreArm:")
+    ap.step(4.0)
+    assert ack(cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == M.MAV_RESULT_ACCEPTED
+
+
+def test_ardupilot_disarms_when_no_takeoff_follows_arming() -> None:
+    ap = Autopilot(mission(), "ardupilot", arm_delay_s=0.0)
+    ap.step(0.1)
+    cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    ap.step(9.9)
+    assert ap.phase == "armed"
+    ap.step(10.2)
+    assert ap.phase == "disarmed"
+
+
+def test_ardupilot_streams_nothing_but_heartbeat_until_asked() -> None:
+    ap = Autopilot(mission(), "ardupilot", arm_delay_s=0.0)
+    assert {m.get_type() for m in ap.step(5.0)} == {"HEARTBEAT"}
+    ap.handle(src(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_POSITION, 10, 1)))
+    kinds = [m.get_type() for m in ap.step(6.0)]
+    assert 9 <= kinds.count("LOCAL_POSITION_NED") <= 11 and "GLOBAL_POSITION_INT" in kinds
+    assert ack(cmd(ap, M.MAV_CMD_SET_MESSAGE_INTERVAL, 330, 200_000)) == M.MAV_RESULT_ACCEPTED
+    assert [m.get_type() for m in ap.step(7.0)].count("OBSTACLE_DISTANCE") == 5
+
+
+def test_ardupilot_takes_off_in_guided_only_and_holds_position_targets() -> None:
+    ap = Autopilot(mission(), "ardupilot", arm_delay_s=0.0)
+    ap.step(0.1)
+    cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    out = cmd(ap, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5)
+    assert ack(out) == M.MAV_RESULT_DENIED and "GUIDED" in texts(out)[0]
+    ap = flying("ardupilot", alt=5.0)
+    assert ap.mode == "guided" and ap.flavour.custom_mode(ap.mode) == 4
+    setpoint(ap, 6.0, -4.0, -5.0, mask=3576)
+    ap.step(ap.t_s + 10.0)
+    assert math.dist(ap.vehicle.position, (6.0, -4.0, -5.0)) < 0.05
+
+
+def test_ardupilot_velocity_targets_time_out() -> None:
+    ap = flying("ardupilot", alt=5.0)
+    setpoint(ap, 0, 0, 0, mask=0b110111000111, vel=(1.0, 0.0, 0.0))  # velocity only
+    ap.step(ap.t_s + 2.0)
+    assert ap.vehicle.vn > 0.9
+    ap.step(ap.t_s + 5.0)
+    assert abs(ap.vehicle.vn) < 0.05
+
+
+def test_land_then_auto_disarm_and_px4_mode_sequence() -> None:
+    ap = flying("px4", alt=3.0)
+    assert ack(cmd(ap, M.MAV_CMD_NAV_LAND, *[NAN] * 7)) == M.MAV_RESULT_ACCEPTED
+    ap.step(ap.t_s + 3.0 / 0.7 + 1.0)
+    assert ap.phase == "landed"
+    ap.step(ap.t_s + 2.1)
+    assert ap.phase == "disarmed" and ap.mode == "hold" and ap.vehicle.on_ground
+    assert [c.mode for c in ap.truth.mode_changes] == ["hold", "takeoff", "hold", "land", "land", "hold"]
+
+
+# ---- parameters ----------------------------------------------------------------------------------
+
+def test_parameters_list_read_set_with_types_kept() -> None:
+    ap = Autopilot(mission(), "px4")
+    out = [m for m in ap.handle(src(M.MAVLink_param_request_list_message(1, 1))) if m.get_type() == "PARAM_VALUE"]
+    assert len(out) == len(ap.params.names) and {m.param_count for m in out} == {len(out)}
+    out = ap.handle(src(M.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 2.5, M.MAV_PARAM_TYPE_REAL32)))
+    assert out[0].param_id == "COM_OF_LOSS_T" and out[0].param_value == 2.5 and ap.params["COM_OF_LOSS_T"] == 2.5
+    wire = struct.unpack("<f", struct.pack("<i", 4))[0]  # PX4 sends INT32 bytewise
+    out = ap.handle(src(M.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", wire, M.MAV_PARAM_TYPE_INT32)))
+    assert ap.params["COM_OBL_RC_ACT"] == 4 and out[0].param_type == M.MAV_PARAM_TYPE_INT32
+    out = ap.handle(src(M.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 99.0, M.MAV_PARAM_TYPE_REAL32)))
+    assert ap.params["COM_OF_LOSS_T"] == 2.5 and any(m.get_type() == "PARAM_VALUE" for m in out)
+    out = ap.handle(src(M.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1)))
+    assert out[0].param_value == 2.5
+
+
+# ---- small protocol duties -------------------------------------------------------------------------
+
+def test_timesync_ping_mission_list_and_autopilot_version() -> None:
+    ap = Autopilot(mission(), "px4")
+    ap.step(1.0)
+    out = ap.handle(src(M.MAVLink_timesync_message(0, 12345)))
+    assert out[0].tc1 == int(1e9) and out[0].ts1 == 12345
+    out = ap.handle(src(M.MAVLink_ping_message(777, 3, 0, 0)))
+    assert (out[0].time_usec, out[0].seq, out[0].target_system) == (777, 3, 255)
+    out = ap.handle(src(M.MAVLink_mission_request_list_message(1, 1, 0)))
+    assert out[0].get_type() == "MISSION_COUNT" and out[0].count == 0
+    out = cmd(ap, M.MAV_CMD_REQUEST_MESSAGE, 148)
+    assert ack(out) == M.MAV_RESULT_ACCEPTED
+    version = [m for m in out if m.get_type() == "AUTOPILOT_VERSION"][0]
+    assert version.capabilities & M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+
+
+def test_protocol_bytes_in_frames_out() -> None:
+    ap = Autopilot(mission(), "px4", arm_delay_s=0.0)
+    proto, gcs, rx = Protocol(ap), codec(*GCS), codec()
+    proto.step(0.5)
+    frames = proto.receive("gcs", encode(gcs, M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)))
+    msgs = [m for f in frames for m in decode(rx, f)]
+    assert [m.get_type() for m in msgs] == ["COMMAND_ACK", "HEARTBEAT"] and msgs[0].get_srcComponent() == 1
+    assert proto.receive("gcs", b"\x00garbage\xfd\x01") == []
+
+
+# ---- world: sensor and collisions ----------------------------------------------------------------
+
+def test_obstacle_shows_at_the_right_sector_and_range() -> None:
+    obstacles = [{"type": "circle", "center": [60, 50], "radius": 1.0, "name": "north post"},
+                 {"type": "circle", "center": [50, 57], "radius": 1.0, "name": "east post"},
+                 {"type": "circle", "center": [40, 50], "radius": 1.0, "height": 5.0, "name": "low wall"}]
+    ap = Autopilot(mission(obstacles), "px4")
+    ap.vehicle.down_m = -10.0
+    od = ap.build(M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE)
+    assert od.frame == M.MAV_FRAME_BODY_FRD and od.increment == 5 and od.max_distance == 1500
+    assert od.distances[0] == 900 and od.distances[18] == 600  # north 9 m, east 6 m
+    assert od.distances[36] == 1501  # the low wall south is below the vehicle: not seen
+    ap.vehicle.yaw_rad = math.radians(90)  # facing east: north is now on the left (270 deg)
+    od = ap.build(M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE)
+    assert od.distances[0] == 600 and od.distances[54] == 900
+
+
+def test_a_target_inside_an_obstacle_ends_in_a_collision_record() -> None:
+    ap = flying("px4", obstacles=[{"type": "box", "min": [58, 45], "max": [62, 55], "name": "shed"}])
+    offboard(ap, 10.0, 0.0, -10.0)  # the shed spans 8..12 m north of the spawn point
+    out = []
+    for _ in range(100):
+        setpoint(ap, 10.0, 0.0, -10.0)
+        out += ap.step(ap.t_s + 0.1)
+    (hit,) = ap.truth.collisions
+    assert hit.obstacle == "shed" and 57.4 <= hit.x_m <= 57.6 and abs(hit.y_m - 50) < 0.01
+    assert ap.phase == "disarmed"
+    crit = [m.text for m in out if m.get_type() == "STATUSTEXT" and m.severity == M.MAV_SEVERITY_CRITICAL]
+    assert crit and "shed" in crit[0] and "x=57.5" in crit[0]
+    ap.step(ap.t_s + 5.0)
+    assert ap.vehicle.on_ground and len(ap.truth.collisions) == 1
+
+
+def test_runs_are_deterministic() -> None:
+    def run():
+        ap = flying("px4")
+        offboard(ap, 7.0, 3.0, -8.0)
+        for _ in range(30):
+            setpoint(ap, 7.0, 3.0, -8.0)
+            ap.step(ap.t_s + 0.1)
+        return ap.truth.samples
+    assert run() == run()
