@@ -402,6 +402,20 @@ class Autopilot:
             return f"Mode change refused: {mode.upper()} is not simulated"
         return self.fire(event, "mode command", mode)
 
+    def _on_set_mode(self, msg: Msg) -> None:
+        """The SET_MODE message (pymavlink's set_mode for ArduPilot); answered like the real ones,
+        with a COMMAND_ACK whose command is the message id 11."""
+        custom = msg.custom_mode
+        if self.flavour.name == "px4":  # main << 16 | sub << 24, as in the heartbeat
+            why = self._set_mode(msg.base_mode, (custom >> 16) & 0xFF, (custom >> 24) & 0xFF)
+        else:
+            why = self._set_mode(msg.base_mode, custom, 0)
+        sysid, compid = self._reply_to(msg)
+        result = M.MAV_RESULT_DENIED if why else M.MAV_RESULT_ACCEPTED
+        self._emit(M.MAVLink_command_ack_message(M.MAVLINK_MSG_ID_SET_MODE, result, 0, 0, sysid, compid))
+        if why:
+            self._say(M.MAV_SEVERITY_WARNING, why)
+
     def _set_interval(self, msg_id: int, interval_us: float) -> tuple[int, str | None, list[Msg]]:
         if self.build(msg_id) is None and msg_id not in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                                                           M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):

@@ -1,0 +1,95 @@
+"""`companion sim`: run the built-in simulated autopilot as a process your own tools can fly.
+
+    companion sim --mission missions/paper-fig6.json --autopilot px4 --speedup 1
+    companion sim --autopilot ardupilot --listen udpin:0.0.0.0:14550 --truth truth.json
+
+By default it sends to UDP 127.0.0.1:14540 (where PX4 SITL sends its offboard link) and answers
+whoever talks to it. It prints one line per link saying how to connect. Ctrl-C stops it and
+writes the ground truth (--truth). Also runnable alone: `python -m companion.simcmd ...`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import math
+import sys
+
+from companion.mission import Mission, MissionError, load_mission, parse_mission
+
+DEFAULT_OUT = "udpout:127.0.0.1:14540"
+
+
+def open_field() -> Mission:
+    """The world without --mission: 200 m x 200 m, no obstacles, start at the origin."""
+    return parse_mission({"name": "open field", "start": [0, 0], "waypoints": [[50, 0]],
+                          "world": {"bounds": [[-100, -100], [100, 100]]}}, "<open field>")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("sim", help="run the built-in simulated autopilot (PX4 or ArduPilot flavour)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mission", help="mission file: spawn point and true obstacles (default: an open field)")
+    p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    p.add_argument("--out", action="append", metavar="URL",
+                   help=f"send to this link (udpout:HOST:PORT, tcpout:...); repeatable; default {DEFAULT_OUT}")
+    p.add_argument("--listen", action="append", metavar="URL", default=[],
+                   help="also listen here (udpin:0.0.0.0:14550 for a ground station, tcpin:0.0.0.0:5760)")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated time / wall time (default 1)")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    p.add_argument("--arm-delay", type=float, default=None, metavar="S",
+                   help="simulated seconds before arming is allowed (default: px4 2, ardupilot 5)")
+    p.add_argument("--duration", type=float, default=math.inf, metavar="S",
+                   help="stop after this many simulated seconds (default: run until Ctrl-C)")
+    p.add_argument("--truth", metavar="FILE", help="write the ground truth (trajectory, collisions, modes) as JSON")
+    p.set_defaults(func=run)
+    return p
+
+
+async def _serve(args: argparse.Namespace, mission: Mission) -> None:
+    from sim.shell import SimShell  # the sim is only the CLI's business, never the flight loop's
+
+    links = (args.out or [DEFAULT_OUT]) + args.listen
+    sim = await SimShell.start(mission, args.autopilot, out=links, speedup=args.speedup, sysid=args.sysid,
+                               arm_delay_s=args.arm_delay)
+    print(sim.describe(), flush=True)
+    try:
+        await sim.sleep(args.duration)
+    finally:
+        await sim.stop()
+        s = sim.stats()
+        print(f"sim: stopped at t={sim.t_s:.1f} s simulated ({s['speedup']:.1f}x reached), "
+              f"{len(sim.truth.collisions)} collision(s)", flush=True)
+        if args.truth:
+            sim.truth.write_json(args.truth)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        mission = load_mission(args.mission) if args.mission else open_field()
+    except MissionError as err:
+        print(f"companion sim: {err}", file=sys.stderr)
+        return 2
+    if not args.speedup > 0:
+        print("companion sim: --speedup must be positive", file=sys.stderr)
+        return 2
+    try:
+        asyncio.run(_serve(args, mission))
+    except KeyboardInterrupt:
+        return 130
+    except ValueError as err:  # a bad link URL
+        print(f"companion sim: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a port already taken, an address not ours
+        print(f"companion sim: cannot open a link: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m companion.simcmd")
+    sub = parser.add_subparsers(dest="command")
+    add_parser(sub)
+    with contextlib.suppress(BrokenPipeError):
+        sys.exit(run(parser.parse_args(["sim", *sys.argv[1:]])))
