@@ -42,7 +42,7 @@ from sim.truth import Truth
 
 log = logging.getLogger("sim")
 MAVSDK_RESEND_S = 0.05  # MAVSDK's offboard resend period, wall clock
-MAX_STEP_S = 0.25  # simulated seconds per tick at most; beyond that the clock slips
+MAX_STEP_S = 0.25  # simulated seconds per tick at most (or 5 ticks' worth); beyond that the clock slips
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
@@ -201,12 +201,13 @@ class SimShell:
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
         wall0, sim0 = loop.time(), self.autopilot.t_s
+        max_step = max(MAX_STEP_S, 5 * self.tick_s * self.speedup)
         while True:
             now = loop.time()
             target = sim0 + (now - wall0) * self.speedup
-            if target - self.autopilot.t_s > MAX_STEP_S:  # behind: slip the clock instead of bursting
-                self.slipped_s += target - self.autopilot.t_s - MAX_STEP_S
-                target = self.autopilot.t_s + MAX_STEP_S
+            if target - self.autopilot.t_s > max_step:  # behind: slip the clock instead of bursting
+                self.slipped_s += target - self.autopilot.t_s - max_step
+                target = self.autopilot.t_s + max_step
                 wall0, sim0 = now, target
             self._send(self.protocol.step(target))
             await asyncio.sleep(self.tick_s)

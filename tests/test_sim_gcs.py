@@ -148,3 +148,19 @@ async def test_px4_offboard_loss_failsafe_over_the_wire() -> None:
         assert 1.0 < change.t_s - sim.autopilot.last_setpoint_t_s <= 1.0 + 2 * sim.autopilot.dt_s
 
     await with_sim("px4", side, arm_delay_s=0.5)
+
+
+async def test_tcp_listen_link_serves_a_client() -> None:
+    port = free_port()
+    sim = await SimShell.start(world(), "ardupilot", out=[f"tcpin:127.0.0.1:{port}"], speedup=SPEEDUP)
+
+    def side() -> None:
+        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=255, dialect="ardupilotmega")
+        assert m.wait_heartbeat(timeout=10) is not None
+        assert m.mode_mapping()["GUIDED"] == 4
+        m.close()
+
+    try:
+        await asyncio.to_thread(side)
+    finally:
+        await sim.stop()
