@@ -117,7 +117,11 @@ class PlannerConfig(_Strict):
     cell_size: Finite = Field(0.5, gt=0, le=10, description="occupancy grid cell, m")
     safety_margin: Finite = Field(0.5, ge=0, description="clearance kept beyond the vehicle radius, m")
     lookahead: Finite = Field(
-        2.0, gt=0, description="in flight, how far the target may lead the vehicle, m (offline: one step)"
+        5.0, gt=0, description="in flight, how far the target may lead the vehicle in the open, m (offline: one step)"
+    )
+    lookahead_near: Finite = Field(
+        2.0, gt=0, description="in flight, the lead near sensed obstacles (it grows with their distance up to "
+        "lookahead), m: the vehicle slows where its momentum could carry it into one"
     )
     astar_margin: Finite = Field(
         10.0, gt=0, description="local A* window: bounding box of start and local goal grown by this, m"

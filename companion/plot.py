@@ -116,3 +116,22 @@ def plot_plan(mission: Mission, result, out: str | Path) -> Path:
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_flight(mission: Mission, controller, out: str | Path) -> Path:
+    """The flown track over the map (`companion fly --plot`), coloured by planner mode."""
+    rec = controller.record
+    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    draw_scanned(ax, mission, controller.planner.stats.scanned)
+    draw_map(ax, mission)
+    draw_path(ax, [(x, y) for _, x, y, _ in rec.track], [m for *_, m in rec.track], label="flown")
+    for _, x, y in rec.holds:
+        ax.plot(y, x, "kx", ms=9)
+    ax.set_title(f"{mission.name}: flown track ({controller.phase.value})", fontsize=10)
+    ax.legend(loc="best", fontsize=8, framealpha=0.85)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

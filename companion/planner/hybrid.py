@@ -65,7 +65,7 @@ class Planner:
     """Drives one algorithm ('hybrid', 'apf' or 'astar') for a mission; see the module docstring."""
 
     def __init__(self, mission: Mission, known_map: bool = False, lookahead_m: float | None = None,
-                 max_advances: int = 8, give_up_steps: int = 600):
+                 max_advances: int = 8, give_up_steps: int = 600, acceptance_m: float | None = None):
         cfg = mission.planner
         self.mission, self.cfg = mission, cfg
         self.algorithm = cfg.algorithm
@@ -74,8 +74,12 @@ class Planner:
         known = mission.shapes(known_only=not (known_map or self.algorithm == "astar"))
         self.memory = ObstacleMemory(mission.world.bounds, cfg.cell_size, mission.inflation_m, known)
         self.lookahead = cfg.step if lookahead_m is None else max(lookahead_m, cfg.step)
+        self.lookahead_near = min(self.lookahead, max(cfg.lookahead_near, cfg.step))
         self.replan_horizon = self.lookahead + 3 * cfg.step
         self.max_advances = max_advances
+        # an intermediate waypoint counts only once the vehicle itself is this near it
+        self.acceptance_m = cfg.step if acceptance_m is None else acceptance_m
+        self._await_vehicle = False
         self.give_up_steps = give_up_steps
         self.stats = PlannerStats()
         self.traps = TrapDetector(cfg.step)
@@ -101,15 +105,28 @@ class Planner:
         if self.ref is None:
             self.ref = pos
             self._trace()
+        if self._await_vehicle and math.dist(pos, self.ref) <= self.acceptance_m:
+            self._await_vehicle = False
+        lead = self._lead(pos)
         advances = 0
-        while (self.mode not in (Mode.DONE, Mode.FAILED) and advances < self.max_advances
-               and math.dist(self.ref, pos) < self.lookahead - 1e-9
+        while (not self._await_vehicle and self.mode not in (Mode.DONE, Mode.FAILED) and advances < self.max_advances
+               and math.dist(self.ref, pos) < lead - 1e-9
                and (advances == 0 or self.memory.segment_free(pos, self.ref))):
             if not self._advance(t_s):
                 break
             advances += 1
             self._trace()
         return PlannerOutput(self.ref, self.mode, self.wp, tuple(self._events))
+
+    def _lead(self, pos: Vec) -> float:
+        """How far the target may lead the vehicle: the full lookahead in the open, less near obstacles."""
+        if self.lookahead <= self.lookahead_near:
+            return self.lookahead
+        near = self.memory.obstacle_points(pos, self.lookahead)
+        if len(near) == 0:
+            return self.lookahead
+        nearest = float(np.min(np.hypot(near[:, 0] - pos[0], near[:, 1] - pos[1])))
+        return min(self.lookahead, max(self.lookahead_near, nearest - self.mission.inflation_m))
 
     @property
     def done(self) -> bool:
@@ -257,6 +274,7 @@ class Planner:
         self._best_dist, self._since_progress = math.inf, 0
         self.traps.reset()
         self._path = []
+        self._await_vehicle = True
         if self.wp >= len(self.waypoints):
             self.mode = Mode.DONE
         elif self.mode is Mode.ASTAR and self.algorithm == "hybrid":
