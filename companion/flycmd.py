@@ -309,23 +309,24 @@ class Flight:
 
     # -- tasks ---------------------------------------------------------------------------------
 
-    _autopilot_type: int | None = None
-    _sysid: int | None = None
+    @property
+    def _sysid(self) -> int | None:
+        return self.controller.sysid if self.controller else None
+
+    @property
+    def _autopilot_type(self) -> int | None:
+        return self.controller.autopilot_type if self.controller else None
+
     _have_position = False
     _have_readings = False
 
     async def _consume(self) -> None:
         """Feed the vehicle's frames to the controller in arrival order; send what it computes."""
-        from companion.offboard import is_autopilot_heartbeat
-
         loop = asyncio.get_running_loop()
         c = self.controller
         while True:
             t_us, msg = await self.relay.queue.get()
             kind = msg.get_type()
-            if kind == "HEARTBEAT" and self._sysid is None and is_autopilot_heartbeat(msg):
-                self._sysid, self._autopilot_type = msg.get_srcSystem(), msg.autopilot
-                c.sysid = self._sysid
             t_s = (t_us - self.t0_us) * 1e-6 * self.speedup  # vehicle time since the link opened
             if kind == "LOCAL_POSITION_NED":
                 self._have_position = True

@@ -31,6 +31,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.tlog import TlogWriter
 
 MAV_COMP_ID_OBSTACLE_AVOIDANCE = 196  # the component id PX4-Avoidance used for its setpoints
+# The low 2 bits of a .tlog timestamp carry a link id (pymavlink's reader exposes it as _link);
+# MAVProxy marks what it sent itself with 3. We do the same, so a log tells the two directions apart.
+LINK_RECEIVED, LINK_SENT = 0, 3
+
+
+def stamp(t_s: float, link: int) -> int:
+    """Microseconds since the epoch with the link id in the low 2 bits (the value logged AND used)."""
+    return (int(t_s * 1e6) & ~3) | link
 
 
 class LinkError(Exception):
@@ -195,7 +203,7 @@ class Relay:
         self._on_vehicle_bytes(data)
 
     def _on_vehicle_bytes(self, data: bytes) -> None:
-        t_us = int(self.clock() * 1e6)
+        t_us = stamp(self.clock(), LINK_RECEIVED)
         self.last_vehicle_frame_t = t_us / 1e6
         for msg in self._from_vehicle.frames(data):
             self._log(msg.get_msgbuf(), t_us)
@@ -204,7 +212,7 @@ class Relay:
         self._mavsdk_transport.sendto(data, ("127.0.0.1", self._mavsdk_port))
 
     def _on_mavsdk(self, data: bytes, addr: tuple) -> None:
-        t_us = int(self.clock() * 1e6)
+        t_us = stamp(self.clock(), LINK_SENT)
         for msg in self._from_mavsdk.frames(data):
             self._log(msg.get_msgbuf(), t_us)
         if self._vehicle_tx:
@@ -214,7 +222,7 @@ class Relay:
         """Encode and send one of the companion's own messages to the vehicle; returns its send time (us)."""
         frame = msg.pack(self._ours)
         self._ours.seq = (self._ours.seq + 1) % 256
-        t_us = int(self.clock() * 1e6)
+        t_us = stamp(self.clock(), LINK_SENT)
         self._log(frame, t_us)
         self.frames_out += 1
         if self._vehicle_tx:

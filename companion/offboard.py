@@ -120,6 +120,7 @@ class OffboardController:
         self.virtual_sensor = virtual_sensor
         self.stale_after_s = stale_after_s
         self.sysid = sysid
+        self.autopilot_type: int | None = None
         self.acceptance_m = acceptance_m if acceptance_m is not None else max(mission.planner.step, 0.5)
         self.planner = Planner(mission, known_map=known_map,
                                lookahead_m=mission.planner.lookahead if lookahead_m is None else lookahead_m,
@@ -145,6 +146,8 @@ class OffboardController:
     def handle(self, msg, t_s: float) -> Setpoint | None:
         """Take one message from the vehicle; returns a new setpoint when one was computed."""
         kind = msg.get_type()
+        if self.sysid is None and is_autopilot_heartbeat(msg):
+            self.sysid, self.autopilot_type = msg.get_srcSystem(), int(msg.autopilot)  # the first autopilot heard
         if self.sysid is not None and msg.get_srcSystem() != self.sysid:
             return None
         if kind == "HEARTBEAT":
