@@ -135,3 +135,68 @@ def plot_flight(mission: Mission, controller, out: str | Path) -> Path:
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> Path:
+    """A replayed flight (`companion replay --plot`): the map from above, and north/east against time.
+
+    `replay` is a `companion.replay.Replay` (duck-typed here so plot.py does not import the replay):
+    `track` [(t, x, y, mode)] while the companion flew, `positions` [(t, x, y)] from arming on,
+    `setpoints` [(t, x, y)] as sent, `planned` [(x, y, mode)] the planner's reference path,
+    `scanned` cells A* expanded, `holds` [(t, x, y)], `phases` [(t, label)]; all in the mission frame.
+    """
+    fig = plt.figure(figsize=(8.0, 12.0))
+    grid = fig.add_gridspec(3, 1, height_ratios=[3.2, 1, 1], hspace=0.32)
+    ax = fig.add_subplot(grid[0])
+    draw_scanned(ax, mission, replay.scanned)
+    draw_map(ax, mission)
+    if replay.positions:  # climb and landing too, thin: the vehicle was not under the planner then
+        p = np.asarray([(x, y) for _, x, y in replay.positions])
+        ax.plot(p[:, 1], p[:, 0], "-", color="0.55", lw=0.8, label="flown outside offboard")
+    if replay.planned:
+        q = np.asarray([(x, y) for x, y, _ in replay.planned])
+        ax.plot(q[:, 1], q[:, 0], ":", color="k", lw=1.0, label="planned (planner reference)")
+    if replay.track:
+        draw_path(ax, [(x, y) for _, x, y, _ in replay.track], [m for *_, m in replay.track], label="flown")
+    for k, (_, x, y) in enumerate(replay.holds):
+        ax.plot(y, x, "kX", ms=10, label="held (stale readings)" if k == 0 else None)
+    ax.set_title(title or f"{mission.name}: replay", fontsize=10)
+    ax.legend(loc="best", fontsize=8, framealpha=0.85)
+
+    # below: where it was and where it was told to go, against time, with the planner's modes shaded
+    shade = {"A*": ("tab:orange", "A* leg"), "HOLD": ("0.6", "holding")}
+    for row, (axis, name) in enumerate(((0, "north x (m)"), (1, "east y (m)"))):
+        tax = fig.add_subplot(grid[row + 1])
+        if replay.positions:
+            t = [s[0] for s in replay.positions]
+            tax.plot(t, [s[1 + axis] for s in replay.positions], "-", color="tab:blue", lw=1.4, label="position")
+        if replay.setpoints:
+            t = [s[0] for s in replay.setpoints]
+            tax.plot(t, [s[1 + axis] for s in replay.setpoints], "--", color="tab:red", lw=1.0, label="setpoint sent")
+        labelled = set()
+        start = 0
+        track = replay.track
+        for k in range(1, len(track) + 1):
+            if k == len(track) or track[k][3] != track[start][3]:
+                mode = track[start][3]
+                if mode in shade:
+                    colour, text = shade[mode]
+                    tax.axvspan(track[start][0], track[k - 1][0], color=colour, alpha=0.25,
+                                label=text if mode not in labelled else None)
+                    labelled.add(mode)
+                start = k
+        for t_s, label in replay.phases:
+            tax.axvline(t_s, color="0.3", ls=":", lw=0.8)
+            if row == 0:
+                tax.annotate(label, (t_s, 1.0), xycoords=("data", "axes fraction"), xytext=(2, -10),
+                             textcoords="offset points", fontsize=7, rotation=90, va="top", color="0.25")
+        tax.set_ylabel(name)
+        tax.grid(alpha=0.3)
+        tax.legend(loc="lower right", fontsize=7, framealpha=0.85)
+        if row == 1:
+            tax.set_xlabel("vehicle time since the log started (s)")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return out
