@@ -14,6 +14,7 @@ import argparse
 import asyncio
 import contextlib
 import math
+import signal
 import sys
 
 from companion.mission import Mission, MissionError, load_mission, parse_mission
@@ -54,6 +55,8 @@ async def _serve(args: argparse.Namespace, mission: Mission) -> None:
     sim = await SimShell.start(mission, args.autopilot, out=links, speedup=args.speedup, sysid=args.sysid,
                                arm_delay_s=args.arm_delay)
     print(sim.describe(), flush=True)
+    with contextlib.suppress(NotImplementedError):  # SIGTERM stops it as cleanly as Ctrl-C
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, asyncio.current_task().cancel)
     try:
         await sim.sleep(args.duration)
     finally:
@@ -76,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         asyncio.run(_serve(args, mission))
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, asyncio.CancelledError):
         return 130
     except ValueError as err:  # a bad link URL
         print(f"companion sim: {err}", file=sys.stderr)
