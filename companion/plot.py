@@ -145,7 +145,7 @@ def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> P
     `setpoints` [(t, x, y)] as sent, `planned` [(x, y, mode)] the planner's reference path,
     `scanned` cells A* expanded, `holds` [(t, x, y)], `phases` [(t, label)]; all in the mission frame.
     """
-    fig = plt.figure(figsize=(8.0, 12.0))
+    fig = plt.figure(figsize=(10.0, 12.0))
     grid = fig.add_gridspec(3, 1, height_ratios=[3.2, 1, 1], hspace=0.32)
     ax = fig.add_subplot(grid[0])
     draw_scanned(ax, mission, replay.scanned)
@@ -153,15 +153,17 @@ def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> P
     if replay.positions:  # climb and landing too, thin: the vehicle was not under the planner then
         p = np.asarray([(x, y) for _, x, y in replay.positions])
         ax.plot(p[:, 1], p[:, 0], "-", color="0.55", lw=0.8, label="flown outside offboard")
-    if replay.planned:
+    if replay.track:  # DONE: the planner has reached the waypoint and the vehicle is closing in on it
+        modes = ["last waypoint" if m == "DONE" else m for *_, m in replay.track]
+        draw_path(ax, [(x, y) for _, x, y, _ in replay.track], modes, label="flown", lw=2.4)
+    if replay.planned:  # on top, thin: where the flown path left the plan shows
         q = np.asarray([(x, y) for x, y, _ in replay.planned])
-        ax.plot(q[:, 1], q[:, 0], ":", color="k", lw=1.0, label="planned (planner reference)")
-    if replay.track:
-        draw_path(ax, [(x, y) for _, x, y, _ in replay.track], [m for *_, m in replay.track], label="flown")
+        ax.plot(q[:, 1], q[:, 0], ":", color="k", lw=1.1, label="planned (planner reference)")
     for k, (_, x, y) in enumerate(replay.holds):
         ax.plot(y, x, "kX", ms=10, label="held (stale readings)" if k == 0 else None)
     ax.set_title(title or f"{mission.name}: replay", fontsize=10)
-    ax.legend(loc="best", fontsize=8, framealpha=0.85)
+    # outside the map, so it never hides a waypoint or an obstacle
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, framealpha=0.85)
 
     # below: where it was and where it was told to go, against time, with the planner's modes shaded
     shade = {"A*": ("tab:orange", "A* leg"), "HOLD": ("0.6", "holding")}
@@ -185,18 +187,33 @@ def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> P
                                 label=text if mode not in labelled else None)
                     labelled.add(mode)
                 start = k
-        for t_s, label in replay.phases:
+        for t_s, label in _merge_marks(replay.phases):
             tax.axvline(t_s, color="0.3", ls=":", lw=0.8)
             if row == 0:
-                tax.annotate(label, (t_s, 1.0), xycoords=("data", "axes fraction"), xytext=(2, -10),
+                tax.annotate(label, (t_s, 1.0), xycoords=("data", "axes fraction"), xytext=(2, -4),
                              textcoords="offset points", fontsize=7, rotation=90, va="top", color="0.25")
         tax.set_ylabel(name)
         tax.grid(alpha=0.3)
-        tax.legend(loc="lower right", fontsize=7, framealpha=0.85)
+        tax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, framealpha=0.85)
         if row == 1:
-            tax.set_xlabel("vehicle time since the log started (s)")
+            tax.set_xlabel("vehicle time since the flight started (s)")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100, bbox_inches="tight")
     plt.close(fig)
+    return out
+
+
+def _merge_marks(marks: Sequence[tuple[float, str]]) -> list[tuple[float, str]]:
+    """Phase marks closer than 2 % of the time span share one line, so their labels do not overprint."""
+    if not marks:
+        return []
+    ordered = sorted(marks)
+    near = 0.02 * max(ordered[-1][0] - ordered[0][0], 1e-9)
+    out = [ordered[0]]
+    for t_s, label in ordered[1:]:
+        if t_s - out[-1][0] < near:
+            out[-1] = (out[-1][0], f"{out[-1][1]}, {label}")
+        else:
+            out.append((t_s, label))
     return out
