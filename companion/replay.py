@@ -662,7 +662,8 @@ def _print_summary(s: dict[str, Any]) -> None:
             p(f"    {direction}: " + ", ".join(f"{k} {v['count']} ({v['rate_hz']:g} Hz)" for k, v in items.items()))
     if "report_differences" in s:
         if s["report_differences"]:
-            p("  the flight's report differs: " + ", ".join(
+            why = " (expected: the log is damaged)" if s["damage"] else ""
+            p(f"  the flight's report differs{why}: " + ", ".join(
                 f"{k} {d['report']} (report) vs {d['replay']} (replay)" for k, d in s["report_differences"].items()))
         else:
             p("  the flight's report: every figure reproduced")
@@ -823,10 +824,11 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         doc = results[0] if one else {"logs": results}
         print(json.dumps(doc, allow_nan=False, default=str))
-    # a divergence is what a user looks for in a folder of flights; then unusable logs; else success
+    # a divergence is what a user looks for in a folder of flights; 2 only when no log was usable (the
+    # unusable ones have been named on stderr)
     if EXIT_FAILED in codes:
         return EXIT_FAILED
-    return EXIT_BAD_INPUT if EXIT_BAD_INPUT in codes or not codes else EXIT_OK
+    return EXIT_OK if EXIT_OK in codes else EXIT_BAD_INPUT
 
 
 def _plot_title(s: dict[str, Any]) -> str:
