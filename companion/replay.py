@@ -413,7 +413,8 @@ def _compare(r: Replay, c: OffboardController, computed: dict[int, list[Setpoint
     inp = inputs.get(tag)
     if r.shell_hold is not None and c.setpoint is not None and _close(c.setpoint, msg):
         return  # the shell's hold, resent
-    if inp is not None and got and r.shell_hold is None and _is_hold_here(c, inp[2], msg):
+    shell_ended = r.setup.report is None or r.setup.report.get("failure") is not None
+    if inp is not None and got and r.shell_hold is None and shell_ended and _is_hold_here(c, inp[2], msg):
         # The shell held the vehicle where it stood (a timeout or Ctrl-C in `companion fly`): a decision
         # taken on the wall clock, not from the log. It is the flight's, not a divergence of the planner.
         r.shell_hold = (t_s, tag)
@@ -823,12 +824,23 @@ def run(args: argparse.Namespace) -> int:
         codes.append(code)
     if args.json:
         doc = results[0] if one else {"logs": results}
-        print(json.dumps(doc, allow_nan=False, default=str))
+        print(json.dumps(_finite(doc), allow_nan=False, default=str))
     # a divergence is what a user looks for in a folder of flights; 2 only when no log was usable (the
     # unusable ones have been named on stderr)
     if EXIT_FAILED in codes:
         return EXIT_FAILED
     return EXIT_OK if EXIT_OK in codes else EXIT_BAD_INPUT
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no NaN or infinity: a vehicle may still report them (NaN positions before a fix)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
 
 
 def _plot_title(s: dict[str, Any]) -> str:

@@ -412,3 +412,38 @@ def test_replay_of_a_fresh_flight_reproduces_its_report(tmp_path: Path, capsys) 
     assert code == 0 and s["check"]["ok"] and s["check"]["checked"] == s["setpoints"]["sent"]
     assert_reproduces(s, report)
     assert s["mission"] == load_mission(mission).name
+
+
+def test_the_fly_commands_own_hold_is_not_a_divergence(tmp_path: Path, capsys) -> None:
+    """On a timeout or Ctrl-C `companion fly` holds where the vehicle is (a wall-clock decision the log
+    cannot replay); the check recognises that hold and carries on, and a planner change still fails."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from companion.offboard import OffboardController
+
+    if not hasattr(OffboardController, "hold_here"):
+        pytest.skip("this offboard.py has no hold_here")
+    records = list(read_tlog(PAPER))
+    positions = {r.msg.time_boot_ms: r.msg for r in records if r.msg.get_type() == "LOCAL_POSITION_NED"}
+    ours = [i for i, r in enumerate(records) if r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+            and r.msg.get_srcComponent() == rp.COMPANION_COMPID]
+    k = ours[len(ours) // 2]  # mid-flight, in offboard
+    tag = records[k].msg.time_boot_ms
+    here = positions[tag]
+    codec = mavlink.MAVLink(None, srcSystem=1, srcComponent=rp.COMPANION_COMPID)
+    hold = codec.set_position_target_local_ned_encode(tag, 1, 1, 1, 3576, here.x, here.y, records[k].msg.z,
+                                                      0, 0, 0, 0, 0, 0, 0, 0)
+    log = copy_log(PAPER, tmp_path)
+    later = {i for i in ours if i > k}  # every setpoint after k becomes the shell's hold, as in the fly command
+    with TlogWriter(log.with_suffix(".new")) as w:
+        for i, rec in enumerate(records):
+            w.write(bytes(hold.pack(codec)) if i in later else rec.frame, rec.t_us)
+    log.with_suffix(".new").replace(log)
+    meta = json.loads(log.with_suffix(".json").read_text())
+    meta["report"]["failure"] = "the mission did not finish within 40 s of flight"
+    log.with_suffix(".json").write_text(json.dumps(meta))
+    code, doc = replay_json(capsys, log, "--check")
+    assert code == 0 and doc["check"]["shell_hold_t_s"] is not None
+    assert doc["flight"]["phase"] == "aborted" and doc["flight"]["waypoints_reached"] == 0
+    assert main(["replay", str(log), "--check"]) == 0
+    assert "the fly command's own hold" in capsys.readouterr().out
