@@ -40,6 +40,10 @@ PX4_OFFBOARD = (129, 6)  # DO_SET_MODE p1 = custom mode enabled | armed, p2 = PX
 ARDUPILOT_GUIDED = (1, 4)
 
 
+class Interrupted(Exception):
+    """Ctrl-C: the vehicle is brought down safely before the command exits with 130."""
+
+
 class FlightError(Exception):
     """A step of the sequence failed; `code` is the exit code, the message says what and why."""
 
@@ -70,6 +74,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="give up the mission after S seconds of vehicle time in offboard (default from the path)")
     p.add_argument("--on-finish", choices=["land", "hold", "rtl"], default="land")
+    p.add_argument("--connect-timeout", type=float, default=15.0, metavar="S",
+                   help="how long to wait for the autopilot's first heartbeat, wall seconds (default 15)")
     p.add_argument("--arm-delay", type=float, default=None, metavar="S", help=argparse.SUPPRESS)
     p.set_defaults(func=run)
 
@@ -141,7 +147,7 @@ class Flight:
             self.failure = str(err)
             self.say(f"FAILED: {err}")
             code = err.code
-        except asyncio.CancelledError:
+        except (asyncio.CancelledError, Interrupted):
             code = EXIT_INTERRUPTED
         finally:
             await self._shutdown()
@@ -159,6 +165,8 @@ class Flight:
         if not self.args.no_log:
             self.log_path = Path(self.args.log) if self.args.log else default_log_path("logs", self.mission.name,
                                                                                        time.time())
+            if self.args.log and self.log_path.exists():
+                self.log_path.unlink()  # a new flight, a new log: never two flights in one file
             writer = TlogWriter(self.log_path)
         url = self.args.connect
         if url is None:
@@ -187,6 +195,21 @@ class Flight:
             return await self._sequence(mav)
 
     async def _sequence(self, mav) -> int:
+        try:
+            return await self._steps(mav)
+        except Interrupted:
+            self.failure = "interrupted (Ctrl-C)"
+            if self.controller.armed and self._action is not None:
+                self.say("interrupted: holding, then landing")
+                self.interrupted.clear()  # the landing below must be waited for
+                await self._safe_land(self._action, self._tel)
+            else:
+                self.say("interrupted")
+            return EXIT_INTERRUPTED
+
+    _action = _tel = None
+
+    async def _steps(self, mav) -> int:
         from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
         from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
@@ -195,11 +218,12 @@ class Flight:
         c = self.controller
         where = self.args.connect or "the built-in sim"
         self.say(f"connecting to {where} ...")
-        system = await mav.first_autopilot(self._wall(10.0) + 5.0)
+        system = await mav.first_autopilot(self.args.connect_timeout)
         if system is None:
             raise FlightError(f"no autopilot answered on {where} (no HEARTBEAT from component 1): is it "
                               "running, and is the URL right?", EXIT_BAD_INPUT)
         tel, action = TelemetryAsync(system), ActionAsync(system)
+        self._tel, self._action = tel, action
         hb = await self._wait(lambda: self._autopilot_type is not None, 10.0, "the autopilot's heartbeat")
         del hb
         self.flavour = "ardupilot" if self._autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
@@ -211,7 +235,7 @@ class Flight:
         await self._wait(lambda: self._have_position, 30.0, "a position estimate (LOCAL_POSITION_NED)")
         await self._wait_async(lambda: _finite_home(tel), 30.0, "a home position")
         if not (self.args.known_map or self.args.virtual_sensor):
-            ok = await self._wait(lambda: self._have_readings, 5.0, None)
+            ok = await self._wait(self._readings_fresh, 5.0, None)
             if not ok:
                 raise FlightError("no obstacle readings (OBSTACLE_DISTANCE or DISTANCE_SENSOR) arrive, so the "
                                   "companion will not take off; fly with --known-map (every obstacle of the "
@@ -227,7 +251,9 @@ class Flight:
                 break
             except ActionError as err:
                 last_err = err
-                if time.monotonic() > deadline or self.interrupted.is_set():
+                if self.interrupted.is_set():
+                    raise Interrupted from None
+                if time.monotonic() > deadline:
                     why = self._last_statustext() or err.result.name
                     raise FlightError(f"arming refused: {why}") from None
                 await asyncio.sleep(max(self._wall(0.5), 0.05))
@@ -257,10 +283,6 @@ class Flight:
 
         limit = self.args.timeout or self._default_timeout()
         done = await self._wait(lambda: c.phase in (Phase.FINISHED, Phase.ABORTED), limit, None)
-        if self.interrupted.is_set():
-            self.say("interrupted: holding, then landing")
-            await self._safe_land(action, tel)
-            return EXIT_INTERRUPTED
         if not done:
             self.failure = f"the mission did not finish within {limit:.0f} s of flight"
             self.say(f"FAILED: {self.failure}; holding, then landing")
@@ -299,11 +321,13 @@ class Flight:
         """Hold where it is (offboard setpoints at the current position), then land."""
         from mavsdk.asyncio.plugins.action import ActionError
 
-        self.controller.setpoint = self.controller.setpoint  # the stream goes on: the hold target
+        # the stream goes on, with a target where the vehicle is; on the planner's thread, never beside it
+        await asyncio.get_running_loop().run_in_executor(self._executor, self.controller.hold_here)
         try:
             await action.land()
             self.streaming = False
-            await self._wait_async(lambda: _disarmed(tel), self._land_timeout(), None)
+            landed = await self._wait_async(lambda: _disarmed(tel), self._land_timeout(), None)
+            self.say("landed and disarmed" if landed else "WARNING: the vehicle did not disarm in time")
         except ActionError as err:
             self.say(f"land refused ({err.result.name}): still holding on offboard setpoints")
 
@@ -318,33 +342,38 @@ class Flight:
         return self.controller.autopilot_type if self.controller else None
 
     _have_position = False
-    _have_readings = False
+    sim_params: dict[str, float] | None = None  # parameters for the built-in sim (tests, fault injection)
 
     async def _consume(self) -> None:
-        """Feed the vehicle's frames to the controller in arrival order; send what it computes."""
-        loop = asyncio.get_running_loop()
-        c = self.controller
-        while True:
-            t_us, msg = await self.relay.queue.get()
-            kind = msg.get_type()
-            t_s = (t_us - self.t0_us) * 1e-6 * self.speedup  # vehicle time since the link opened
-            if kind == "LOCAL_POSITION_NED":
-                self._have_position = True
-                # the planner may run A*: off the event loop, so the setpoint stream never waits on it
-                setpoint = await loop.run_in_executor(self._executor, self._timed_handle, msg, t_s)
-                if setpoint is not None and self.streaming and c.streaming:
-                    self._send_setpoint(setpoint, t_us)
-                continue
-            if kind in ("OBSTACLE_DISTANCE", "DISTANCE_SENSOR"):
-                self._have_readings = True
-            c.handle(msg, t_s)
+        """Feed the vehicle's frames to the controller in arrival order; send what it computes.
 
-    def _timed_handle(self, msg, t_s: float):
+        The controller runs on one worker thread (A* must never hold up the event loop, which
+        streams the setpoints), and takes every frame that queued up meanwhile in one go: a
+        thread round trip per frame would let a backlog grow at high speedup.
+        """
+        loop = asyncio.get_running_loop()
+        queue = self.relay.queue
+        while True:
+            batch = [await queue.get()]
+            while not queue.empty():
+                batch.append(queue.get_nowait())
+            setpoint, cause_t_us = await loop.run_in_executor(self._executor, self._handle_batch, batch)
+            if setpoint is not None and self.streaming and self.controller.streaming:
+                self._send_setpoint(setpoint, cause_t_us)
+
+    def _handle_batch(self, batch: list) -> tuple:
+        """On the planner thread: every frame in order; returns the last setpoint and its cause's time."""
         t0 = time.perf_counter()
-        try:
-            return self.controller.handle(msg, t_s)
-        finally:
-            self.planning_s += time.perf_counter() - t0
+        last, cause = None, None
+        for t_us, msg in batch:
+            t_s = (t_us - self.t0_us) * 1e-6 * self.speedup  # vehicle time since the link opened
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                self._have_position = True
+            setpoint = self.controller.handle(msg, t_s)
+            if setpoint is not None:
+                last, cause = setpoint, t_us
+        self.planning_s += time.perf_counter() - t0
+        return last, cause
 
     planning_s = 0.0
     _sent = 0
@@ -402,11 +431,20 @@ class Flight:
         from sim.shell import SimShell
 
         port = free_udp_port()
-        extra = {} if self.args.arm_delay is None else {"arm_delay_s": self.args.arm_delay}
+        extra: dict[str, Any] = {} if self.args.arm_delay is None else {"arm_delay_s": self.args.arm_delay}
+        if self.sim_params:
+            extra["params"] = dict(self.sim_params)
         self.sim = await SimShell.start(self.mission, self.args.autopilot, out=[f"udpout:127.0.0.1:{port}"],
                                         speedup=self.speedup, **extra)
         self.say(f"built-in sim: {self.args.autopilot} at {self.speedup:g}x speed on 127.0.0.1:{port}")
         return f"udpin://127.0.0.1:{port}"
+
+    def _vehicle_now(self) -> float:
+        return (time.time() * 1e6 - self.t0_us) * 1e-6 * self.speedup
+
+    def _readings_fresh(self) -> bool:
+        t = self.controller.scan_t
+        return t is not None and self._vehicle_now() - t < 1.0
 
     def _wall(self, vehicle_s: float) -> float:
         return vehicle_s / self.speedup
@@ -416,7 +454,7 @@ class Flight:
         deadline = time.monotonic() + self._wall(vehicle_s)
         while not predicate():
             if self.interrupted.is_set():
-                raise asyncio.CancelledError
+                raise Interrupted
             if time.monotonic() > deadline:
                 if what is None:
                     return False
@@ -428,7 +466,7 @@ class Flight:
         deadline = time.monotonic() + self._wall(vehicle_s)
         while not await probe():
             if self.interrupted.is_set():
-                raise asyncio.CancelledError
+                raise Interrupted
             if time.monotonic() > deadline:
                 if what is None:
                     return False

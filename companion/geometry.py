@@ -78,12 +78,24 @@ class Polygon:
     top_m: float | None = None
     _edges: np.ndarray = field(init=False, repr=False, compare=False)
 
+    _edge_list: tuple[tuple[float, float, float, float], ...] = field(init=False, repr=False, compare=False)
+
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=float)
         object.__setattr__(self, "_edges", np.stack([pts, np.roll(pts, -1, axis=0)], axis=1))
+        # plain floats for the scalar queries: the sim asks one point 400 times a second, numpy's
+        # per-call overhead would cost more than the arithmetic
+        object.__setattr__(self, "_edge_list", tuple((float(a[0]), float(a[1]), float(b[0]), float(b[1]))
+                                                     for a, b in self._edges))
 
     def contains(self, p: Sequence[float]) -> bool:
-        return bool(self._inside(np.array([p[0]]), np.array([p[1]]))[0])
+        """Even-odd rule (crossing number) for one point."""
+        x, y = float(p[0]), float(p[1])
+        inside = False
+        for x0, y0, x1, y1 in self._edge_list:
+            if (y0 > y) != (y1 > y) and x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
+                inside = not inside
+        return inside
 
     def _inside(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
         """Even-odd rule (crossing number), vectorised over points."""
@@ -105,7 +117,14 @@ class Polygon:
         return np.where(self._inside(xs, ys), -best, best)
 
     def distance(self, p: Sequence[float]) -> float:
-        return float(self.distances(np.array([p[0]]), np.array([p[1]]))[0])
+        """Signed distance from one point to the boundary: negative inside."""
+        x, y = float(p[0]), float(p[1])
+        best = math.inf
+        for x0, y0, x1, y1 in self._edge_list:
+            dx, dy = x1 - x0, y1 - y0
+            t = min(max(((x - x0) * dx + (y - y0) * dy) / (dx * dx + dy * dy), 0.0), 1.0)
+            best = min(best, math.hypot(x - (x0 + t * dx), y - (y0 + t * dy)))
+        return -best if self.contains(p) else best
 
     def ray(self, origin: Sequence[float], direction: Vec) -> float:
         if self.contains(origin):

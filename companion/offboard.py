@@ -258,6 +258,16 @@ class OffboardController:
         self.setpoint = Setpoint(x - sx + ax, y - sy + ay, az - self.mission.altitude, tag, mode)
         return self.setpoint
 
+    def hold_here(self) -> None:
+        """The shell's safe fallback (Ctrl-C, timeout): from now on the target is the current position."""
+        if self.position is not None and self.anchor is not None:
+            tag = self.setpoint.tag_ms if self.setpoint else 0
+            self._hold_at = self.position
+            self._emit(self.position, tag, "HOLD")
+            if self.phase in (Phase.FLY, Phase.HOLD, Phase.READY):
+                self.phase = Phase.ABORTED
+                self.record.abort_reason = "held by the companion (interrupted or timed out)"
+
     def _abort(self, t_s: float, why: str) -> None:
         if self.phase is not Phase.ABORTED:
             self.phase = Phase.ABORTED
@@ -273,6 +283,9 @@ class OffboardController:
     @property
     def streaming(self) -> bool:
         """Whether targets should go out: not after an abort by a mode change (hand back control)."""
-        return self.setpoint is not None and self.phase in (Phase.READY, Phase.FLY, Phase.HOLD, Phase.FINISHED) or (
-            self.phase is Phase.ABORTED and self.record.abort_reason is not None
-            and self.record.abort_reason.startswith("the planner failed"))
+        if self.setpoint is None:
+            return False
+        if self.phase is Phase.ABORTED:  # holding on our own account, not after someone took over
+            why = self.record.abort_reason or ""
+            return why.startswith(("the planner failed", "held by the companion"))
+        return self.phase in (Phase.READY, Phase.FLY, Phase.HOLD, Phase.FINISHED)

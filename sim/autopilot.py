@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.mission import Mission
 from sim.ardupilot import ArduPilot
 from sim.flavour import Flavour, Phase
-from sim.params import ParamDef, ParamError, ParamTable
+from sim.params import INT32, ParamDef, ParamError, ParamTable
 from sim.px4 import PX4
 from sim.sensor import Contact, World
 from sim.truth import Collision, ModeChange, Sample, Truth
@@ -69,6 +69,8 @@ TRANSITIONS: dict[tuple[Phase, str], Phase] = {
 SIM_PARAMS = [
     ParamDef("SIM_ARM_DELAY", 0.0, min=0.0, max=600.0, unit="s",
              description="simulated time after boot before arming is allowed (pre-arm checks)"),
+    ParamDef("SIM_PRX_ENABLE", 1, INT32, 0, 1,
+             description="the 360-degree range sensor: 1 fitted (OBSTACLE_DISTANCE), 0 none (a vehicle without one)"),
 ]
 
 
@@ -552,6 +554,8 @@ class Autopilot:
             return M.MAVLink_home_position_message(int(round(lat * 1e7)), int(round(lon * 1e7)), int(alt * 1e3),
                                                    0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, us)
         if msg_id == M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE:
+            if not self.params["SIM_PRX_ENABLE"]:
+                return None
             f = self.world.scan(v.north_m, v.east_m, v.altitude_m, v.yaw_rad).to_obstacle_distance()
             return M.MAVLink_obstacle_distance_message(us, M.MAV_DISTANCE_SENSOR_LASER, f["distances"], f["increment"],
                                                        f["min_distance"], f["max_distance"], f["increment_f"],
