@@ -255,3 +255,13 @@ def test_no_path_point_lies_inside_an_inflated_obstacle(spec, algorithm):
         d, _ = geometry.nearest(shapes, point)
         assert d >= m.inflation_m - 1e-6, (point, d)
     assert not r.collided
+
+
+def test_bench_reports_the_hybrid_against_full_astar_side_by_side():
+    from companion.bench import bench_mission
+
+    rows = {r["algorithm"]: r for r in bench_mission(MISSIONS / "paper-fig6.json", runs=1)}
+    assert rows["hybrid"]["reached"] and rows["astar"]["reached"] and not rows["apf"]["reached"]
+    assert rows["astar"]["cells_vs_astar"] == 1.0
+    assert rows["hybrid"]["cells_vs_astar"] == pytest.approx(rows["hybrid"]["cells_expanded"] /
+                                                             rows["astar"]["cells_expanded"], abs=1e-3)
