@@ -99,6 +99,17 @@ def draw_path(ax: plt.Axes, path: Sequence[Sequence[float]], modes: Sequence[str
             start = k
 
 
+def save(fig: plt.Figure, out: str | Path, tight_layout: bool = True, **savefig) -> Path:
+    """Write a figure (PNG or SVG by the file's suffix), making its folder; frees the figure."""
+    if tight_layout:
+        fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=savefig.pop("dpi", 110), **savefig)
+    plt.close(fig)
+    return out
+
+
 def plot_plan(mission: Mission, result, out: str | Path) -> Path:
     """One figure of an offline plan (`companion plan --plot`)."""
     fig, ax = plt.subplots(figsize=(7.5, 7.5))
@@ -110,12 +121,7 @@ def plot_plan(mission: Mission, result, out: str | Path) -> Path:
                  f"path {result.path_length_m:.1f} m, {result.cells_expanded} cells scanned, "
                  f"{result.astar_runs} A* runs, min clearance {result.min_clearance_m:.2f} m", fontsize=10)
     ax.legend(loc="best", fontsize=8, framealpha=0.85)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save(fig, out)
 
 
 def plot_flight(mission: Mission, controller, out: str | Path) -> Path:
@@ -129,12 +135,7 @@ def plot_flight(mission: Mission, controller, out: str | Path) -> Path:
         ax.plot(y, x, "kx", ms=9)
     ax.set_title(f"{mission.name}: flown track ({controller.phase.value})", fontsize=10)
     ax.legend(loc="best", fontsize=8, framealpha=0.85)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save(fig, out)
 
 
 def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> Path:
@@ -197,11 +198,7 @@ def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> P
         tax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, framealpha=0.85)
         if row == 1:
             tax.set_xlabel("vehicle time since the flight started (s)")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    return out
+    return save(fig, out, tight_layout=False, dpi=100, bbox_inches="tight")
 
 
 def _merge_marks(marks: Sequence[tuple[float, str]]) -> list[tuple[float, str]]:

@@ -1,7 +1,16 @@
 import json
+import socket
 from pathlib import Path
 
 import pytest
+
+
+def free_port() -> int:
+    """A UDP port on loopback that nothing holds now (each test gets its own: MAVSDK binds with reuse)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
 
 ROOT = Path(__file__).resolve().parent.parent
 MISSIONS = ROOT / "missions"

@@ -8,7 +8,6 @@ import asyncio
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
 
@@ -20,15 +19,9 @@ from companion.cli import build_parser, main
 from companion.flycmd import Flight
 from companion.mission import load_mission
 from companion.offboard import Phase
-from tests.conftest import MISSIONS
+from tests.conftest import MISSIONS, free_port
 
 SPEEDUP = "10"
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def flight_for(name, *extra, tmp_path=None):

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import socket
 import time
 
 import pytest
@@ -17,14 +16,9 @@ from pymavlink import mavutil  # noqa: E402
 
 from companion.mission import parse_mission  # noqa: E402
 from sim.shell import SimShell  # noqa: E402
+from tests.conftest import free_port
 
 SPEEDUP = 5.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def world():

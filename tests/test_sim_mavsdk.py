@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
 
 import mavsdk.logging
 import pytest
@@ -16,16 +15,11 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from companion.mission import parse_mission
 from sim.shell import SimShell
+from tests.conftest import free_port
 
 mavsdk.logging.log_subscribe(lambda *a: True)  # MAVSDK prints its own log to stdout otherwise
 SPEEDUP = 8.0  # MAVSDK's 20 Hz wall-clock resend = a setpoint every 0.4 s simulated, under COM_OF_LOSS_T
 ALT = 5.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def open_field():
