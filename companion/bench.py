@@ -23,7 +23,60 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", type=int, default=5, help="runs per mission and algorithm (median reported)")
     p.add_argument("--known-map", action="store_true", help="every obstacle known before take-off")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
+    p.add_argument("--flights", action="store_true",
+                   help="instead: fly each mission against the built-in sim (loopback UDP) and report the flight")
+    p.add_argument("--autopilot", nargs="+", default=["px4", "ardupilot"], choices=["px4", "ardupilot"])
+    p.add_argument("--speedup", nargs="+", type=float, default=[5.0, 10.0])
     p.set_defaults(func=run)
+
+
+FLIGHT_FIELDS = ("reached", "min_clearance_m", "path_length_m", "flight_time_s", "setpoint_rate_hz",
+                 "max_setpoint_gap_s", "latency_p50_ms", "latency_p99_ms", "astar_runs", "cells_expanded")
+
+
+def bench_flight(path: str | Path, autopilot: str, speedup: float) -> dict:
+    """One `companion fly` against the built-in sim, in-process, no log; returns its report.
+
+    Latency is measured by the flight itself: from the wall-clock moment the relay received a
+    LOCAL_POSITION_NED to the moment the setpoint computed from it was sent.
+    """
+    import asyncio
+    import contextlib
+    import io
+
+    from companion.cli import build_parser
+    from companion.flycmd import Flight
+    from companion.mission import load_mission
+
+    args = build_parser().parse_args(["fly", str(path), "--autopilot", autopilot, "--speedup", str(speedup),
+                                      "--no-log", "--arm-delay", "1"])
+    flight = Flight(load_mission(path), args)
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = asyncio.run(flight.run())
+    report = flight.report(code)
+    return {"mission": report["mission"], "autopilot": autopilot, "speedup": speedup,
+            **{k: report[k] for k in FLIGHT_FIELDS}, "failure": report["failure"]}
+
+
+def run_flights(paths: list[Path], args: argparse.Namespace) -> int:
+    if not args.json:
+        print(f"{'mission':14} {'autopilot':9} {'x':>3} {'reached':7} {'clear m':>7} {'path m':>7} {'time s':>6} "
+              f"{'sp Hz':>6} {'gap s':>6} {'p50 ms':>6} {'p99 ms':>6}")
+    failed = 0
+    for path in paths:
+        for autopilot in args.autopilot:
+            for speedup in args.speedup:
+                row = bench_flight(path, autopilot, speedup)
+                failed += not row["reached"]
+                if args.json:
+                    print(json.dumps(row), flush=True)
+                    continue
+                print(f"{row['mission']:14} {autopilot:9} {speedup:3g} {str(row['reached']):7} "
+                      f"{row['min_clearance_m'] or 0:7.2f} {row['path_length_m']:7.1f} {row['flight_time_s']:6.1f} "
+                      f"{row['setpoint_rate_hz']:6.1f} {row['max_setpoint_gap_s']:6.3f} "
+                      f"{row['latency_p50_ms'] or 0:6.2f} {row['latency_p99_ms'] or 0:6.2f}"
+                      + (f"  {row['failure']}" if row["failure"] else ""), flush=True)
+    return 0 if failed == 0 else 1
 
 
 def bench_mission(path: str | Path, runs: int, known_map: bool = False) -> list[dict]:
@@ -60,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
     if not paths:
         print("companion: error: no missions given and none in ./missions")
         return 2
+    if args.flights:
+        return run_flights([Path(p) for p in paths], args)
     if not args.json:
         print(f"{'mission':14} {'algorithm':9} {'reached':7} {'cells':>7} {'vs A*':>6} {'A* runs':>7} "
               f"{'path m':>7} {'time ms':>8} {'vs A*':>6}")
