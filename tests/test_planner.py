@@ -265,3 +265,13 @@ def test_bench_reports_the_hybrid_against_full_astar_side_by_side():
     assert rows["astar"]["cells_vs_astar"] == 1.0
     assert rows["hybrid"]["cells_vs_astar"] == pytest.approx(rows["hybrid"]["cells_expanded"] /
                                                              rows["astar"]["cells_expanded"], abs=1e-3)
+
+
+def test_a_local_goal_in_the_start_cell_gives_a_path_not_an_error():
+    p = Planner(mission("paper-fig6").with_known_map())
+    p.ref = (60.1, 45.1)
+    p.mode = Mode.ASTAR
+    p._pick_local_goal = lambda origin, goal: (60.2, 45.2)  # the same 0.5 m cell
+    assert p._plan(0.0, "test")
+    assert len(p._path) >= 2 and p._path[0] == (60.1, 45.1) and p._path[-1] == (60.2, 45.2)
+    assert p._advance_astar(0.0)

@@ -226,7 +226,8 @@ class Planner:
             self._fail(f"no path from {_fmt(self.ref)} to {_fmt(target)} ({why})")
             return False
         points = [grid.center_of(c) for c in result.path]
-        points[0], points[-1] = self.ref, target if grid.is_free(target) else points[-1]
+        end = target if grid.is_free(target) else points[-1]
+        points = [self.ref, *points[1:-1], end]  # from where we are to exactly where we are going
         self._path = _resample(_shortcut(points, self.memory.segment_free), self.cfg.step)
         self._path_i = 0
         self._local_goal = self._path[-1] if not full else self.goal
@@ -358,4 +359,4 @@ def _resample(points: list[Vec], step: float) -> list[Vec]:
     for a, b in zip(points, points[1:], strict=False):
         n = math.ceil(math.dist(a, b) / step - 1e-9)
         out.extend((a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1))
-    return out
+    return out if len(out) > 1 else [out[0], out[0]]  # a path is at least "from here to here"
