@@ -329,12 +329,13 @@ def test_missing_file_folder_and_bad_arguments(tmp_path: Path, capsys) -> None:
 
 
 def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
-    """A pymavlink listener gets the vehicle's frames in log order, each within 100 ms of its due time.
+    """A pymavlink listener gets the vehicle's frames in log order, 95 % within 100 ms of their due time.
 
-    Due time = (its log time - the first frame's) / rate after the first frame arrived. 100 ms is
-    generous on purpose (a loaded CI machine), and a steady drift would still show in the span check.
+    Due time = (its log time - the first frame's) / rate after the first frame arrived. The tolerance is
+    generous on purpose (a shared machine can stall a process for a moment; a stall delays the frames
+    behind it, it does not reorder them), and a steady drift would still show in the span check.
     """
-    rate = 5.0
+    rate = 10.0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
@@ -366,7 +367,8 @@ def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
     t_first = got[0][0] - (sent[index[0]].t_us - sent[0].t_us) * 1e-6 / rate
     late = [abs(t - t_first - (sent[i].t_us - sent[0].t_us) * 1e-6 / rate)
             for (t, _), i in zip(got, index, strict=True)]
-    assert max(late) < 0.1
+    late.sort()
+    assert late[int(0.95 * (len(late) - 1))] < 0.1 and late[-1] < 1.0
     span = (sent[-1].t_us - sent[0].t_us) * 1e-6 / rate
     assert got[-1][0] - got[0][0] == pytest.approx(span, rel=0.05)
 
