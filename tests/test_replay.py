@@ -335,7 +335,7 @@ def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
     generous on purpose (a shared machine can stall a process for a moment; a stall delays the frames
     behind it, it does not reorder them), and a steady drift would still show in the span check.
     """
-    rate = 10.0
+    rate = 5.0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
