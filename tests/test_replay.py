@@ -329,7 +329,8 @@ def test_missing_file_folder_and_bad_arguments(tmp_path: Path, capsys) -> None:
 
 
 def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
-    """A pymavlink listener gets the vehicle's frames in log order, 95 % within 100 ms of their due time.
+    """A pymavlink listener gets the vehicle's frames in log order, at their due times: median lateness
+    under 50 ms, 95 % under 250 ms.
 
     Due time = (its log time - the first frame's) / rate after the first frame arrived. The tolerance is
     generous on purpose (a shared machine can stall a process for a moment; a stall delays the frames
@@ -339,15 +340,22 @@ def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
-    got: list[tuple[float, bytes]] = []
+    # the listener only stamps datagrams as they arrive (a plain socket: decoding every frame in the
+    # receiving thread would measure the listener's speed, not the sender's pace); pymavlink decodes after
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    listener.bind(("127.0.0.1", port))
+    listener.settimeout(0.2)
+    arrivals: list[tuple[float, bytes]] = []
     stop = threading.Event()
 
     def listen() -> None:
         while not stop.is_set():
-            m = listener.recv_match(blocking=True, timeout=0.2)
-            if m is not None and m.get_type() != "BAD_DATA":
-                got.append((time.perf_counter(), bytes(m.get_msgbuf())))
+            try:
+                data = listener.recv(65536)
+            except TimeoutError:
+                continue
+            arrivals.append((time.perf_counter(), data))
 
     thread = threading.Thread(target=listen, daemon=True)
     thread.start()
@@ -359,6 +367,12 @@ def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
         thread.join(2)
         listener.close()
     assert "streamed" in capsys.readouterr().out
+    codec = mavutil.mavlink.MAVLink(None)
+    got = []
+    for t, data in arrivals:
+        for m in codec.parse_buffer(data) or []:
+            if m.get_type() != "BAD_DATA":
+                got.append((t, bytes(m.get_msgbuf())))
     sent = [r for r in read_tlog(PAPER) if r.link != 3]  # only the vehicle's frames go out
     frames = [r.frame for r in sent]
     assert len(got) >= 0.99 * len(frames)  # loopback UDP: nothing should be lost, allow a stray drop
@@ -368,7 +382,7 @@ def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
     late = [abs(t - t_first - (sent[i].t_us - sent[0].t_us) * 1e-6 / rate)
             for (t, _), i in zip(got, index, strict=True)]
     late.sort()
-    assert late[int(0.95 * (len(late) - 1))] < 0.1 and late[-1] < 1.0
+    assert late[len(late) // 2] < 0.05 and late[int(0.95 * (len(late) - 1))] < 0.25
     span = (sent[-1].t_us - sent[0].t_us) * 1e-6 / rate
     assert got[-1][0] - got[0][0] == pytest.approx(span, rel=0.05)
 
