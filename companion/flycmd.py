@@ -37,6 +37,7 @@ SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well abov
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 PX4_OFFBOARD = (129, 6)  # DO_SET_MODE p1 = custom mode enabled | armed, p2 = PX4 main mode OFFBOARD
+PX4_HOLD = (1, 4, 3)  # p2 = PX4 main mode AUTO, p3 = sub mode LOITER (Hold)
 ARDUPILOT_GUIDED = (1, 4)
 
 
@@ -242,6 +243,7 @@ class Flight:
                                   "mission is known) or --virtual-sensor (readings computed from the mission's "
                                   "world)", EXIT_BAD_INPUT)
 
+        await self._arming_mode()
         self.say("arming ...")
         last_err = None
         deadline = time.monotonic() + self._wall(60.0)
@@ -297,6 +299,20 @@ class Flight:
                 self.say(f"offboard control handed back; the vehicle is in {c.mode}")
             return EXIT_FAILED
         return await self._finish(action, tel)
+
+    async def _arming_mode(self) -> None:
+        """Leave a mode the vehicle cannot be armed in for the take-off before asking to arm.
+
+        PX4 goes back to the mode last selected (OFFBOARD, after a companion flight) when it disarms
+        after landing, and refuses to arm in OFFBOARD without a setpoint stream: select Hold.
+        """
+        from companion.offboard import is_offboard_mode
+
+        hb = self.controller.heartbeat
+        if self.flavour == "px4" and hb is not None and is_offboard_mode(hb):
+            self.say(f"the vehicle is in {self.controller.mode}: selecting Hold before arming")
+            self._command(MAV_CMD_DO_SET_MODE, *PX4_HOLD)
+            await self._wait(lambda: not is_offboard_mode(self.controller.heartbeat), 5.0, None)
 
     async def _finish(self, action, tel) -> int:
         from mavsdk.asyncio.plugins.action import ActionError
@@ -554,13 +570,19 @@ class Flight:
         meta_path.write_text(json.dumps({"flight": meta}, indent=1, allow_nan=True))
 
     def _write_outputs(self, report: dict[str, Any]) -> None:
+        report_path = Path(self.args.report) if self.args.report else None
         if self.log_path is not None and self.controller is not None:
             meta_path = self.log_path.with_suffix(".json")
             with contextlib.suppress(OSError, ValueError):
                 doc = json.loads(meta_path.read_text())
                 doc["report"] = report
+                if report_path is not None and report_path.resolve() == meta_path.resolve():
+                    # `--log F.tlog --report F.json`: one file is both the report (its keys at the top)
+                    # and the sidecar replay needs ("flight", "report"); neither overwrites the other
+                    doc = {**report, "flight": doc["flight"], "report": report}
+                    report_path = None
                 meta_path.write_text(json.dumps(doc, indent=1))
-        if self.args.report:
+        if report_path is not None:
             Path(self.args.report).parent.mkdir(parents=True, exist_ok=True)
             Path(self.args.report).write_text(json.dumps(report, indent=1) + "\n")
         if self.args.plot and self.controller is not None and self.controller.record.track:

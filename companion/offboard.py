@@ -132,6 +132,7 @@ class OffboardController:
         self.anchor: tuple[float, float, float] | None = None  # local NED where the vehicle armed
         self.armed = False
         self.mode = "?"
+        self.heartbeat = None  # the autopilot's latest HEARTBEAT (the shell reads the mode from it)
         self.yaw_rad = 0.0
         self.position: tuple[float, float] | None = None  # mission frame
         self.scan: RangeScan | None = None
@@ -185,7 +186,7 @@ class OffboardController:
         mode, was_armed = mode_name(hb), self.armed
         if mode != self.mode:
             self._event(t_s, f"vehicle mode {mode}")
-        self.armed, self.mode = armed, mode
+        self.armed, self.mode, self.heartbeat = armed, mode, hb
         if self.phase is Phase.WAIT_ARM and armed:
             self.phase = Phase.CLIMB
         elif self.phase is Phase.READY and is_offboard_mode(hb):
