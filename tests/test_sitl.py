@@ -1,0 +1,126 @@
+"""`companion fly --connect` against the real autopilots' SITL (opt-in: skipped unless a binary is named).
+
+    COMPANION_PX4_BIN=/work/sitl/px4/PX4-Autopilot/build/px4_sitl_default/bin/px4 \\
+        pytest -m sitl tests/test_sitl.py -k px4
+    COMPANION_ARDUPILOT_BIN=/work/sitl/ardupilot/ardupilot/build/sitl/bin/arducopter \\
+        pytest -m sitl tests/test_sitl.py -k ardupilot
+
+Optional: COMPANION_PX4_ETC (PX4's etc folder; default BIN/../etc) and COMPANION_ARDUPILOT_DEFAULTS (the
+parameter defaults; default Tools/autotest/default_params/copter.parm of the source tree the binary was
+built in, BIN/../../..). The binaries come from /work/shared/sitl/build-*-sitl.sh. Each test starts its own
+autopilot in a fresh folder (PX4 SIH, no Gazebo; ArduPilot Copter at 1x), flies a short mission with a box
+on the line with --virtual-sensor (SITL has no world), checks the exit code and the report, and kills
+exactly the process it started. PX4 sends its offboard link to UDP 14540, so only one PX4 test at a time.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import ROOT, free_port
+
+pytestmark = pytest.mark.sitl
+
+SHORT = {
+    "name": "sitl-short",
+    "description": "SITL check: 30 m north with a box on the line.",
+    "start": [0, 0],
+    "waypoints": [[30, 0]],
+    "altitude": 5.0,
+    "world": {"bounds": [[-10, -20], [45, 20]],
+              "obstacles": [{"type": "box", "min": [13, -3], "max": [17, 3], "name": "box"}]},
+}
+
+
+def _binary(var: str) -> Path:
+    value = os.environ.get(var)
+    if not value:
+        pytest.skip(f"{var} is not set (path to the SITL binary)")
+    path = Path(value)
+    if not (path.is_file() and os.access(path, os.X_OK)):
+        pytest.skip(f"{var}={value} is not an executable file")
+    return path
+
+
+def _start(cmd: list[str], cwd: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+    out = open(cwd / "autopilot.out", "wb")  # noqa: SIM115 (closed with the process)
+    proc = subprocess.Popen(cmd, cwd=cwd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                            env={**os.environ, **(env or {})})
+    proc._out = out  # type: ignore[attr-defined]
+    return proc
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """End exactly the process this test started (by its pid), and reap it."""
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+    proc._out.close()  # type: ignore[attr-defined]
+
+
+def _fly(tmp_path: Path, url: str, timeout_s: float, *extra: str) -> tuple[dict, Path]:
+    mission = tmp_path / "short.json"
+    mission.write_text(json.dumps(SHORT))
+    report, log = tmp_path / "report.json", tmp_path / "flight.tlog"
+    done = subprocess.run([sys.executable, "-m", "companion.cli", "fly", str(mission), "--connect", url,
+                           "--virtual-sensor", "--report", str(report), "--log", str(log), "--timeout", "120",
+                           "--connect-timeout", "30", *extra],
+                          cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
+    print(done.stdout, done.stderr)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return json.loads(report.read_text()), log
+
+
+def _check(report: dict, log: Path) -> None:
+    assert report["reached"], report
+    assert report["waypoints_reached"] == 1
+    assert not report["collided"], report
+    assert report["min_clearance_m"] is not None and report["min_clearance_m"] >= 0.5
+    assert report["setpoint_rate_hz"] > 10.0
+    done = subprocess.run([sys.executable, "-m", "companion.cli", "replay", str(log), "--check"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_px4_sih_flies_the_short_mission(tmp_path):
+    px4 = _binary("COMPANION_PX4_BIN")
+    etc = Path(os.environ.get("COMPANION_PX4_ETC") or px4.parent.parent / "etc")
+    if not etc.is_dir():
+        pytest.skip(f"PX4 etc folder {etc} not found (set COMPANION_PX4_ETC)")
+    run = tmp_path / "px4"
+    run.mkdir()
+    proc = _start([str(px4), "-d", str(etc)], run, {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"})
+    try:
+        report, log = _fly(tmp_path, "udpin://0.0.0.0:14540", 400)
+        assert report["autopilot"] == "px4"
+        _check(report, log)
+    finally:
+        _stop(proc)
+
+
+def test_ardupilot_copter_flies_the_short_mission(tmp_path):
+    copter = _binary("COMPANION_ARDUPILOT_BIN")
+    defaults = Path(os.environ.get("COMPANION_ARDUPILOT_DEFAULTS")
+                    or copter.parents[3] / "Tools/autotest/default_params/copter.parm")
+    if not defaults.is_file():
+        pytest.skip(f"ArduPilot defaults {defaults} not found (set COMPANION_ARDUPILOT_DEFAULTS)")
+    port = free_port()
+    run = tmp_path / "ardupilot"
+    run.mkdir()
+    proc = _start([str(copter), "--model", "+", "--speedup", "1", "--defaults", str(defaults), "-I0",
+                   "--serial0", f"udpclient:127.0.0.1:{port}", "--serial1", "none", "--serial2", "none"], run)
+    try:
+        report, log = _fly(tmp_path, f"udpin://127.0.0.1:{port}", 500)
+        assert report["autopilot"] == "ardupilot"
+        _check(report, log)
+    finally:
+        _stop(proc)
