@@ -39,6 +39,7 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 PX4_OFFBOARD = (129, 6)  # DO_SET_MODE p1 = custom mode enabled | armed, p2 = PX4 main mode OFFBOARD
 PX4_HOLD = (1, 4, 3)  # p2 = PX4 main mode AUTO, p3 = sub mode LOITER (Hold)
 ARDUPILOT_GUIDED = (1, 4)
+POSITION_WAIT_S = 120.0  # vehicle seconds from discovery to the first LOCAL_POSITION_NED
 
 
 class Interrupted(Exception):
@@ -233,7 +234,11 @@ class Flight:
             for msg_id, hz in ((32, 30.0), (30, 20.0), (330, 10.0), (242, 1.0)):
                 self._command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
 
-        await self._wait(lambda: self._have_position, 30.0, "a position estimate (LOCAL_POSITION_NED)")
+        # ArduPilot sends LOCAL_POSITION_NED only once its EKF has a position (SITL: ~30-40 s after boot;
+        # a real vehicle: a GPS fix), so a fresh start takes a while; PX4 SIH has one within seconds
+        if not self._have_position:
+            self.say("waiting for a position estimate ...")
+        await self._wait(lambda: self._have_position, POSITION_WAIT_S, "a position estimate (LOCAL_POSITION_NED)")
         await self._wait_async(lambda: _finite_home(tel), 30.0, "a home position")
         if not (self.args.known_map or self.args.virtual_sensor):
             ok = await self._wait(self._readings_fresh, 5.0, None)
@@ -269,7 +274,9 @@ class Flight:
         except ActionError as err:
             raise FlightError(f"take-off refused: {self._last_statustext() or err.result.name}") from None
         climb = self.mission.altitude / self.mission.vehicle.max_climb_rate
-        await self._wait(lambda: c.phase is Phase.READY or c.phase is Phase.ABORTED, 3 * climb + 20.0,
+        # past CLIMB, not just READY: ArduPilot is in GUIDED already, so the controller can go from READY
+        # to FLY in one batch of frames (a position, then a heartbeat) without the shell ever seeing READY
+        await self._wait(lambda: c.phase not in (Phase.WAIT_ARM, Phase.CLIMB), 3 * climb + 20.0,
                          f"the mission altitude ({self.mission.altitude:g} m)")
 
         # offboard: setpoints first, then the mode switch (PX4 refuses OFFBOARD without a stream)
@@ -301,18 +308,27 @@ class Flight:
         return await self._finish(action, tel)
 
     async def _arming_mode(self) -> None:
-        """Leave a mode the vehicle cannot be armed in for the take-off before asking to arm.
+        """Select a mode the vehicle can be armed in for the take-off before asking to arm.
 
         PX4 goes back to the mode last selected (OFFBOARD, after a companion flight) when it disarms
         after landing, and refuses to arm in OFFBOARD without a setpoint stream: select Hold.
+        ArduPilot stays in LAND after landing; MAVSDK's arm() then selects BRAKE, which is not
+        armable either ("Arm: BRAKE mode not armable"): select GUIDED, which ArduPilot accepts on
+        the ground and arms in once its EKF has a position (which we waited for).
         """
         from companion.offboard import is_offboard_mode
 
         hb = self.controller.heartbeat
-        if self.flavour == "px4" and hb is not None and is_offboard_mode(hb):
+        if hb is None:
+            return
+        if self.flavour == "px4" and is_offboard_mode(hb):
             self.say(f"the vehicle is in {self.controller.mode}: selecting Hold before arming")
             self._command(MAV_CMD_DO_SET_MODE, *PX4_HOLD)
             await self._wait(lambda: not is_offboard_mode(self.controller.heartbeat), 5.0, None)
+        elif self.flavour == "ardupilot" and not is_offboard_mode(hb):
+            self.say(f"the vehicle is in {self.controller.mode}: selecting GUIDED before arming")
+            self._command(MAV_CMD_DO_SET_MODE, *ARDUPILOT_GUIDED)
+            await self._wait(lambda: is_offboard_mode(self.controller.heartbeat), 5.0, None)
 
     async def _finish(self, action, tel) -> int:
         from mavsdk.asyncio.plugins.action import ActionError

@@ -164,7 +164,9 @@ class OffboardController:
                 return None
             # LOCAL_NED readings are angles from north: a body yaw of 0 reads them as they are
             self._set_scan(scan, t_s, body=msg.frame != MAV_FRAME_LOCAL_NED)
-        elif kind == "DISTANCE_SENSOR" and not self.virtual_sensor:
+        elif kind == "DISTANCE_SENSOR" and not self.virtual_sensor and int(msg.orientation) <= 7:
+            # only a horizontal rangefinder is an obstacle reading: a downward one (PX4 SIH streams
+            # one, orientation 25) must not count as fresh readings that let it take off blind
             self._set_scan(scan_from_distance_sensor(msg), t_s, body=True)
         elif kind == "STATUSTEXT":
             self.record.statustexts.append((t_s, int(msg.severity), str(msg.text)))
@@ -221,7 +223,10 @@ class OffboardController:
         self.record.track.append((t_s, pos[0], pos[1], "HOLD" if self.phase is Phase.HOLD else self.planner.mode.value))
         if self.virtual_sensor:
             s = self.mission.sensor
-            self._set_scan(geometry.cast_scan(self.truth, pos, 0.0, s.sectors, s.range, s.min_range), t_s, True)
+            # cast with bearings from north (yaw 0): a scan in the mission frame, never turned by the
+            # vehicle's yaw (ArduPilot turns its nose along the path in GUIDED; PX4 keeps its heading)
+            self._set_scan(geometry.cast_scan(self.truth, pos, 0.0, s.sectors, s.range, s.min_range), t_s,
+                           body=False)
         if self.readings_age_s > self.stale_after_s:
             if self.phase is Phase.FLY:
                 self.phase = Phase.HOLD
