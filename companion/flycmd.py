@@ -548,14 +548,16 @@ class Flight:
         collisions = list(self.sim.truth.collisions) if self.sim else []
         stats = c.planner.stats if c else None
         lat = sorted(self.sends.latency_s)
+        # a real vehicle (SITL has no world) collides in the report only by the flown track's clearance
+        collided = bool(collisions) or (bool(track) and clearance < self.mission.vehicle.radius)
         out = {
             "mission": self.mission.name, "mission_file": str(self.args.mission),
             "autopilot": getattr(self, "flavour", self.args.autopilot), "speedup": self.speedup,
             "connect": self.args.connect or "built-in sim",
             "exit_code": code,
-            "reached": code == EXIT_OK and bool(c) and c.phase.value == "finished" and not collisions,
+            "reached": code == EXIT_OK and bool(c) and c.phase.value == "finished" and not collided,
             "waypoints_reached": rec.waypoints_reached if rec else 0, "waypoints": len(self.mission.waypoints),
-            "collided": bool(collisions) or (bool(track) and clearance < self.mission.vehicle.radius),
+            "collided": collided,
             "collisions": [f"{k.obstacle} at ({k.x_m:.2f}, {k.y_m:.2f})" for k in collisions],
             "min_clearance_m": None if math.isinf(clearance) else round(clearance, 3),
             "path_length_m": round(geometry.path_length(track), 3),
