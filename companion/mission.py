@@ -115,13 +115,14 @@ class PlannerConfig(_Strict):
         3.0, gt=0, description="d_0: obstacle cells nearer than this repel, m (not given by the paper; ours)"
     )
     cell_size: Finite = Field(0.5, gt=0, le=10, description="occupancy grid cell, m")
-    safety_margin: Finite = Field(0.5, ge=0, description="clearance kept beyond the vehicle radius, m")
+    safety_margin: Finite = Field(1.0, ge=0, description="clearance kept beyond the vehicle radius, m (room for "
+                                  "a real position controller's overshoot)")
     lookahead: Finite = Field(
         5.0, gt=0, description="in flight, how far the target may lead the vehicle in the open, m (offline: one step)"
     )
     lookahead_near: Finite = Field(
-        2.0, gt=0, description="in flight, the lead near sensed obstacles (it grows with their distance up to "
-        "lookahead), m: the vehicle slows where its momentum could carry it into one"
+        1.0, gt=0, description="in flight, the least lead near sensed obstacles, m; the lead is half the free "
+        "distance, up to lookahead: the vehicle slows where its momentum could carry it into one"
     )
     astar_margin: Finite = Field(
         10.0, gt=0, description="local A* window: bounding box of start and local goal grown by this, m"

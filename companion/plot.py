@@ -28,8 +28,9 @@ def draw_map(ax: plt.Axes, mission: Mission) -> None:
     """Bounds, obstacles (true and inflated), start and waypoints, north up."""
     (x0, y0), (x1, y1) = mission.world.bounds
     ax.add_patch(PolygonPatch([(y0, x0), (y1, x0), (y1, x1), (y0, x1)], fill=False, ec="0.4", lw=1))
-    standing = set(map(id, geometry.standing_at(mission.all_shapes(), mission.altitude)))
-    for obstacle, shape in zip(mission.world.obstacles, mission.all_shapes(), strict=True):
+    shapes = mission.all_shapes()
+    standing = set(map(id, geometry.standing_at(shapes, mission.altitude)))
+    for obstacle, shape in zip(mission.world.obstacles, shapes, strict=True):
         low = id(shape) not in standing
         style = {"fc": "0.85" if low else "0.3", "ec": "k", "alpha": 0.5 if low else 0.9,
                  "hatch": "//" if obstacle.known else None}

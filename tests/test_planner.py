@@ -136,12 +136,15 @@ def test_hybrid_reaches_the_goal_where_apf_alone_is_trapped(name):
 
 
 def test_fig6_apf_stops_one_step_before_the_box_near_the_papers_point():
-    r = run_offline(mission("paper-fig6"))
+    m = mission("paper-fig6")
+    r = run_offline(m)
     switch = next(k for k, mode in enumerate(r.modes) if mode == "A*")
     x, y = r.path[switch - 1]
-    # the paper's APF stops at (69, 35); ours stops one step before the box inflated by 1 m
-    assert math.dist((x, y), (69, 35)) < 3.0
-    assert 70.0 - 1.0 - 0.5 - 0.4 < x < 70.0 - 1.0
+    # the paper's APF stops at (69, 35); ours stops one step before the box's face (x = 70) inflated by
+    # radius + margin and the grid's half-cell diagonal
+    assert math.dist((x, y), (69, 35)) < 4.0  # 1.5 m of inflation puts it ~1.3 m short of the paper in x
+    grow = m.inflation_m + m.planner.cell_size * math.sqrt(2) / 2
+    assert 70.0 - grow - m.planner.step - m.planner.cell_size < x < 70.0 - m.inflation_m
 
 
 @pytest.mark.parametrize("name", ["paper-fig6", "paper-fig7", "concave-trap", "wall-gap", "forest"])

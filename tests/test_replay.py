@@ -239,7 +239,9 @@ def test_without_a_mission(tmp_path: Path, capsys) -> None:
     code, s = replay_json(capsys, log)
     assert code == 0 and s["mission"] is None and any("no mission" in n for n in s["notes"])
     assert s["speedup"] == 10 and "estimated" in s["speedup_from"]
-    assert s["vehicle"]["autopilot"] == "PX4" and s["setpoints"]["sent"] == 1327
+    ours = sum(1 for r in read_tlog(log) if r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+               and r.msg.get_srcComponent() == 196)
+    assert s["vehicle"]["autopilot"] == "PX4" and s["setpoints"]["sent"] == ours > 1000
     assert s["flight"]["path_length_m"] > 100  # in local NED: map-free figures stay
     assert main(["replay", str(log), "--check"]) == 2
     assert "--check needs the mission" in capsys.readouterr().err

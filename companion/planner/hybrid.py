@@ -126,7 +126,10 @@ class Planner:
         if len(near) == 0:
             return self.lookahead
         nearest = float(np.min(np.hypot(near[:, 0] - pos[0], near[:, 1] - pos[1])))
-        return min(self.lookahead, max(self.lookahead_near, nearest - self.mission.inflation_m))
+        # half the free distance: a position controller chasing a target d ahead flies at about k*d, so the
+        # vehicle slows down well before it could overshoot into the inflated obstacle (real PX4 overshoots
+        # a sharp turn at 5 m/s by ~1.5 m)
+        return min(self.lookahead, max(self.lookahead_near, 0.5 * (nearest - self.mission.inflation_m)))
 
     @property
     def done(self) -> bool:
@@ -189,11 +192,18 @@ class Planner:
     # -- A* as the local planner ---------------------------------------------------------------
 
     def _switch_to_astar(self, t_s: float, why: str) -> bool:
+        """Stop here, one step before the obstacle, and plan round it (the paper's step 2-3).
+
+        The reference waits at this point until the vehicle has caught up with it: an A* path usually
+        turns sharply here, and a vehicle still carrying APF's speed toward the obstacle would cut the
+        turn (a real PX4 overshoots a 90-degree turn at 5 m/s by about 1.5 m).
+        """
         self._events.append(f"t={t_s:.2f}s {why} at {_fmt(self.ref)}")
         if not self._plan(t_s, why):
             return False
         self._set_mode(Mode.ASTAR, t_s, f"A* to local goal {_fmt(self._local_goal)}")
-        return self._advance_astar(t_s)
+        self._await_vehicle = True
+        return False
 
     def _plan(self, t_s: float, why: str) -> bool:
         """Plan from the reference point to a local goal (hybrid) or to the waypoint (full A*)."""
@@ -236,24 +246,31 @@ class Planner:
         return True
 
     def _pick_local_goal(self, origin: Vec, goal: Vec) -> Vec:
-        """The first free point beyond the obstacle on the line to the goal, plus one step of room."""
+        """The first free point beyond the obstacle on the line to the goal, plus one step of room.
+
+        "Free" means a free stretch of the line at least as long as the vehicle is wide with its margins
+        (two inflation radii): a sliver between the two sensed faces of a thin wall, whose inside was never
+        seen, is not past the obstacle; it is usually sealed off, and A* would flood the map to learn that.
+        """
         d = math.dist(origin, goal)
         if d < 1e-9:
             return goal
         ux, uy = (goal[0] - origin[0]) / d, (goal[1] - origin[1]) / d
         ds = self.memory.cell_size / 2.0
+        room = 2.0 * self.memory.grow_m
         blocked_seen = False
+        free_from = None  # where the current free stretch past a blocked one began
         s = 0.0
         while s < d:
-            p = (origin[0] + ux * s, origin[1] + uy * s)
-            if not self.memory.is_free(p):
-                blocked_seen = True
+            if not self.memory.is_free((origin[0] + ux * s, origin[1] + uy * s)):
+                blocked_seen, free_from = True, None
             elif blocked_seen:
-                s2 = min(s + self.cfg.step, d)
-                q = (origin[0] + ux * s2, origin[1] + uy * s2)
-                return q if self.memory.is_free(q) else p
+                free_from = s if free_from is None else free_from
+                if s - free_from >= room:
+                    s_goal = min(free_from + self.cfg.step, d)
+                    return origin[0] + ux * s_goal, origin[1] + uy * s_goal
             s += ds
-        return goal  # nothing blocks the line (APF was trapped by repulsion alone), or goal is right behind
+        return goal  # nothing blocks the line (APF was trapped by repulsion alone), or the goal is right behind
 
     def _path_still_free(self) -> bool:
         """Is the A* path free where the vehicle is about to fly (the next `replan_horizon` metres)?
