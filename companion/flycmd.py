@@ -17,8 +17,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import inspect
 import json
 import math
+import os
 import signal
 import socket
 import statistics
@@ -91,7 +93,25 @@ def run(args: argparse.Namespace) -> int:
         print("companion: error: --speedup applies to the built-in sim only; a real vehicle runs in real time",
               file=sys.stderr)
         return EXIT_BAD_INPUT
+    problem = _unwritable_outputs(args)
+    if problem:
+        print(f"companion: error: {problem}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     return asyncio.run(Flight(mission, args).run())
+
+
+def _unwritable_outputs(args: argparse.Namespace) -> str | None:
+    """Refuse before take-off what could not be written after landing: nothing of a flight is lost."""
+    if args.plot and Path(args.plot).suffix.lower() not in (".png", ".svg", ".pdf"):
+        return f"--plot {args.plot}: the file must end in .png, .svg or .pdf"
+    for flag, path in (("--report", args.report), ("--plot", args.plot), ("--log", args.log)):
+        if not path:
+            continue
+        folder = Path(path).resolve().parent
+        existing = next((p for p in (folder, *folder.parents) if p.exists()), None)
+        if existing is None or not existing.is_dir() or not os.access(existing, os.W_OK):
+            return f"{flag} {path}: cannot write there (check the folder)"
+    return None
 
 
 @dataclass
@@ -161,7 +181,7 @@ class Flight:
     async def _fly(self) -> int:
         from companion.link import LinkError, Relay
         from companion.offboard import OffboardController
-        from companion.tlog import TlogWriter, default_log_path
+        from companion.tlog import TlogError, TlogWriter, default_log_path
 
         writer = None
         if not self.args.no_log:
@@ -169,7 +189,10 @@ class Flight:
                                                                                        time.time())
             if self.args.log and self.log_path.exists():
                 self.log_path.unlink()  # a new flight, a new log: never two flights in one file
-            writer = TlogWriter(self.log_path)
+            try:
+                writer = TlogWriter(self.log_path)
+            except (TlogError, OSError) as err:
+                raise FlightError(f"cannot write the flight log {self.log_path}: {err}", EXIT_BAD_INPUT) from None
         url = self.args.connect
         if url is None:
             url = await self._start_sim()
@@ -239,7 +262,7 @@ class Flight:
         if not self._have_position:
             self.say("waiting for a position estimate ...")
         await self._wait(lambda: self._have_position, POSITION_WAIT_S, "a position estimate (LOCAL_POSITION_NED)")
-        await self._wait_async(lambda: _finite_home(tel), 30.0, "a home position")
+        await self._wait(lambda: _finite_home(tel), 30.0, "a home position")
         if not (self.args.known_map or self.args.virtual_sensor):
             ok = await self._wait(self._readings_fresh, 5.0, None)
             if not ok:
@@ -345,7 +368,7 @@ class Flight:
             self.say(f"{how} refused ({err.result.name}): holding with offboard setpoints")
             return EXIT_FAILED
         self.streaming = False
-        landed = await self._wait_async(lambda: _disarmed(tel), self._land_timeout(), None)
+        landed = await self._wait(lambda: _disarmed(tel), self._land_timeout(), None)
         self.say("landed and disarmed" if landed else "WARNING: the vehicle did not disarm in time")
         return EXIT_OK if landed else EXIT_FAILED
 
@@ -358,7 +381,7 @@ class Flight:
         try:
             await action.land()
             self.streaming = False
-            landed = await self._wait_async(lambda: _disarmed(tel), self._land_timeout(), None)
+            landed = await self._wait(lambda: _disarmed(tel), self._land_timeout(), None)
             self.say("landed and disarmed" if landed else "WARNING: the vehicle did not disarm in time")
         except ActionError as err:
             self.say(f"land refused ({err.result.name}): still holding on offboard setpoints")
@@ -482,9 +505,10 @@ class Flight:
         return vehicle_s / self.speedup
 
     async def _wait(self, predicate, vehicle_s: float, what: str | None) -> bool:
-        """Wait until predicate() holds, for vehicle_s of vehicle time; raise naming `what` if given."""
+        """Wait until predicate() holds (it may be a coroutine function, e.g. a MAVSDK getter), for vehicle_s
+        of vehicle time; on time-out raise naming `what`, or return False without one."""
         deadline = time.monotonic() + self._wall(vehicle_s)
-        while not predicate():
+        while not await _holds(predicate):
             if self.interrupted.is_set():
                 raise Interrupted
             if time.monotonic() > deadline:
@@ -492,18 +516,6 @@ class Flight:
                     return False
                 raise FlightError(f"timed out after {vehicle_s:g} s waiting for {what}")
             await asyncio.sleep(min(0.02, self._wall(0.1)))
-        return True
-
-    async def _wait_async(self, probe, vehicle_s: float, what: str | None) -> bool:
-        deadline = time.monotonic() + self._wall(vehicle_s)
-        while not await probe():
-            if self.interrupted.is_set():
-                raise Interrupted
-            if time.monotonic() > deadline:
-                if what is None:
-                    return False
-                raise FlightError(f"timed out after {vehicle_s:g} s waiting for {what}")
-            await asyncio.sleep(min(0.05, self._wall(0.2)))
         return True
 
     def _default_timeout(self) -> float:
@@ -588,6 +600,12 @@ class Flight:
         meta_path.write_text(json.dumps({"flight": meta}, indent=1, allow_nan=True))
 
     def _write_outputs(self, report: dict[str, Any]) -> None:
+        try:
+            self._write_files(report)
+        except OSError as err:  # the log is written already; say what could not be, keep the exit code
+            print(f"companion: error: could not write an output: {err}", file=sys.stderr)
+
+    def _write_files(self, report: dict[str, Any]) -> None:
         report_path = Path(self.args.report) if self.args.report else None
         if self.log_path is not None and self.controller is not None:
             meta_path = self.log_path.with_suffix(".json")
@@ -622,6 +640,11 @@ class Flight:
             print(f"  log: {r['log']}")
         if self.args.report:
             print(f"  report: {self.args.report}")
+
+
+async def _holds(predicate) -> bool:
+    result = predicate()
+    return bool(await result) if inspect.isawaitable(result) else bool(result)
 
 
 async def _finite_home(tel) -> bool:

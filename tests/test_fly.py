@@ -234,3 +234,15 @@ def test_ctrl_c_holds_lands_and_exits_130(tmp_path):
     assert proc.returncode == 130, out
     assert "interrupted: holding, then landing" in out and "landed and disarmed" in out
     assert "Traceback" not in out
+
+
+@pytest.mark.parametrize("flag, value, fragment", [
+    ("--report", "{file}/r.json", "cannot write there"),  # a "folder" that is a file
+    ("--plot", "flight.gif", "must end in .png"),
+])
+def test_unwritable_outputs_are_refused_before_anything_flies(flag, value, fragment, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    value = value.format(file=tmp_path / "file")
+    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", flag, value]) == 2
+    captured = capsys.readouterr()
+    assert fragment in captured.err and "built-in sim" not in captured.out
