@@ -155,6 +155,11 @@ class Flight:
         self._progress_shown = False
         self.failure: str | None = None
         self.t0_us = int(time.time() * 1e6)
+        self.sim_params: dict[str, float] | None = None  # parameters for the built-in sim (tests, faults)
+        self.planning_s = 0.0  # wall time spent in the controller (planner steps included)
+        self._sent = 0
+        self._have_position = False
+        self._action = self._tel = None  # MAVSDK plugins, once the autopilot is found
 
     # -- the sequence --------------------------------------------------------------------------
 
@@ -232,8 +237,6 @@ class Flight:
                 self.say("interrupted")
             return EXIT_INTERRUPTED
 
-    _action = _tel = None
-
     async def _steps(self, mav) -> int:
         from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
         from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
@@ -249,8 +252,7 @@ class Flight:
                               "running, and is the URL right?", EXIT_BAD_INPUT)
         tel, action = TelemetryAsync(system), ActionAsync(system)
         self._tel, self._action = tel, action
-        hb = await self._wait(lambda: self._autopilot_type is not None, 10.0, "the autopilot's heartbeat")
-        del hb
+        await self._wait(lambda: self._autopilot_type is not None, 10.0, "the autopilot's heartbeat")
         self.flavour = "ardupilot" if self._autopilot_type == MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
         self.say(f"found a {self.flavour} autopilot (system {self._sysid})")
         if self.flavour == "ardupilot":  # ArduPilot streams nothing it was not asked for
@@ -273,21 +275,18 @@ class Flight:
 
         await self._arming_mode()
         self.say("arming ...")
-        last_err = None
         deadline = time.monotonic() + self._wall(60.0)
         while True:
             try:
                 await action.arm()
                 break
             except ActionError as err:
-                last_err = err
                 if self.interrupted.is_set():
                     raise Interrupted from None
                 if time.monotonic() > deadline:
                     why = self._last_statustext() or err.result.name
                     raise FlightError(f"arming refused: {why}") from None
                 await asyncio.sleep(max(self._wall(0.5), 0.05))
-        del last_err
         await self._wait(lambda: c.phase is not Phase.WAIT_ARM, 10.0, "the armed state")
         self.say(f"taking off to {self.mission.altitude:g} m ...")
         with contextlib.suppress(ActionError):  # PX4 keeps it in MIS_TAKEOFF_ALT; ArduPilot in MAVSDK
@@ -396,8 +395,6 @@ class Flight:
     def _autopilot_type(self) -> int | None:
         return self.controller.autopilot_type if self.controller else None
 
-    _have_position = False
-    sim_params: dict[str, float] | None = None  # parameters for the built-in sim (tests, fault injection)
 
     async def _consume(self) -> None:
         """Feed the vehicle's frames to the controller in arrival order; send what it computes.
@@ -430,8 +427,6 @@ class Flight:
         self.planning_s += time.perf_counter() - t0
         return last, cause
 
-    planning_s = 0.0
-    _sent = 0
 
     async def _keepalive(self) -> None:
         """Resend the current target whenever nothing went out for 1/SETPOINT_HZ of vehicle time."""
