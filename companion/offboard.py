@@ -102,11 +102,17 @@ def is_autopilot_heartbeat(msg, sysid: int | None = None) -> bool:
             and msg.autopilot != MAV_AUTOPILOT_INVALID and (sysid is None or msg.get_srcSystem() == sysid))
 
 
+def is_horizontal_rangefinder(msg) -> bool:
+    """MAV_SENSOR_ROTATION_NONE .. YAW_315: 45-degree steps in the horizontal plane. A downward one (PX4 SIH
+    streams one, orientation 25) is no obstacle reading and must not let the vehicle take off blind."""
+    return int(msg.orientation) <= 7
+
+
 def scan_from_distance_sensor(msg) -> RangeScan:
     """One rangefinder (DISTANCE_SENSOR) as a 72-sector scan with only its own sector known."""
     sectors = [math.nan] * 72
     orientation = int(msg.orientation)
-    if orientation <= 7:  # MAV_SENSOR_ROTATION_NONE .. YAW_315: 45-degree steps in the horizontal plane
+    if is_horizontal_rangefinder(msg):
         d = msg.current_distance
         sectors[orientation * 9] = math.inf if d >= msg.max_distance else d / 100.0
     return RangeScan(tuple(sectors), math.radians(5.0), msg.max_distance / 100.0, msg.min_distance / 100.0)
@@ -164,9 +170,7 @@ class OffboardController:
                 return None
             # LOCAL_NED readings are angles from north: a body yaw of 0 reads them as they are
             self._set_scan(scan, t_s, body=msg.frame != MAV_FRAME_LOCAL_NED)
-        elif kind == "DISTANCE_SENSOR" and not self.virtual_sensor and int(msg.orientation) <= 7:
-            # only a horizontal rangefinder is an obstacle reading: a downward one (PX4 SIH streams
-            # one, orientation 25) must not count as fresh readings that let it take off blind
+        elif kind == "DISTANCE_SENSOR" and not self.virtual_sensor and is_horizontal_rangefinder(msg):
             self._set_scan(scan_from_distance_sensor(msg), t_s, body=True)
         elif kind == "STATUSTEXT":
             self.record.statustexts.append((t_s, int(msg.severity), str(msg.text)))
