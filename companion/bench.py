@@ -11,16 +11,28 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
 ALGORITHMS = ("hybrid", "astar", "apf")
 
 
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1 (`--runs 0` would leave nothing to take a median of)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not a positive number of runs (use 1 or more)")
+    return value
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="hybrid vs A* vs APF on the same maps: cells, time, path, success")
     p.add_argument("missions", nargs="*", help="mission files (default: every mission in ./missions)")
-    p.add_argument("--runs", type=int, default=5, help="runs per mission and algorithm (median reported)")
+    p.add_argument("--runs", type=positive_int, default=5, help="runs per mission and algorithm (median reported)")
     p.add_argument("--known-map", action="store_true", help="every obstacle known before take-off")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
     p.add_argument("--flights", action="store_true",
@@ -111,7 +123,7 @@ def bench_mission(path: str | Path, runs: int, known_map: bool = False) -> list[
 def run(args: argparse.Namespace) -> int:
     paths = args.missions or sorted(p for p in Path("missions").glob("*.json") if p.name != "schema.json")
     if not paths:
-        print("companion: error: no missions given and none in ./missions")
+        print("companion: error: no missions given and none in ./missions", file=sys.stderr)
         return 2
     if args.flights:
         return run_flights([Path(p) for p in paths], args)

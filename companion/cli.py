@@ -10,8 +10,10 @@ import importlib
 import json
 import sys
 import time
+from pathlib import Path
 
 from companion.mission import MissionError, json_schema, load_mission, tunables_table
+from companion.outputs import PLOT_SUFFIXES, check_writable
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -20,9 +22,17 @@ EXTERNAL = {"sim": "companion.simcmd", "fly": "companion.flycmd", "replay": "com
             "bench": "companion.bench"}
 
 
+def bad_input(problem: str) -> int:
+    """Say what is wrong with the command line in one line on stderr; the exit code for it."""
+    print(f"companion: error: {problem}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from companion.offline import run_offline
 
+    if args.plot and (problem := check_writable("--plot", args.plot, PLOT_SUFFIXES)):
+        return bad_input(problem)
     mission = load_mission(args.mission)
     if args.algorithm:
         mission = mission.with_algorithm(args.algorithm)
@@ -46,10 +56,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
+    if args.out and (problem := check_writable("--out", args.out)):
+        return bad_input(problem)
     text = tunables_table() if args.table else json.dumps(json_schema(), indent=2) + "\n"
     if args.out:
-        with open(args.out, "w", encoding="utf-8") as f:
-            f.write(text)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text, encoding="utf-8")
     else:
         sys.stdout.write(text)
     return EXIT_OK
@@ -64,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--algorithm", choices=["hybrid", "astar", "apf"], help="override the mission's planner")
     p.add_argument("--known-map", action="store_true", help="every obstacle is known before take-off")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--plot", metavar="FILE", help="draw the map, path and scanned cells (.png or .svg)")
+    p.add_argument("--plot", metavar="FILE", help="draw the map, path and scanned cells (.png, .svg or .pdf)")
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("schema", help="print the JSON Schema of mission files")

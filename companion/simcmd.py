@@ -16,8 +16,10 @@ import contextlib
 import math
 import signal
 import sys
+from pathlib import Path
 
 from companion.mission import Mission, MissionError, load_mission, parse_mission
+from companion.outputs import check_writable
 
 DEFAULT_OUT = "udpout:127.0.0.1:14540"
 
@@ -65,6 +67,7 @@ async def _serve(args: argparse.Namespace, mission: Mission) -> None:
         print(f"sim: stopped at t={sim.t_s:.1f} s simulated ({s['speedup']:.1f}x reached), "
               f"{len(sim.truth.collisions)} collision(s)", flush=True)
         if args.truth:
+            Path(args.truth).parent.mkdir(parents=True, exist_ok=True)
             sim.truth.write_json(args.truth)
 
 
@@ -76,6 +79,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if not args.speedup > 0:
         print("companion sim: --speedup must be positive", file=sys.stderr)
+        return 2
+    if args.truth and (problem := check_writable("--truth", args.truth)):
+        print(f"companion: error: {problem}", file=sys.stderr)
         return 2
     try:
         asyncio.run(_serve(args, mission))

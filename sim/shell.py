@@ -11,7 +11,8 @@ In-process use (tests, `companion fly`), on the caller's event loop:
 
 Links are URLs in the pymavlink/MAVProxy style: `udpout:HOST:PORT` (send there, answer whoever
 replies), `udpin:HOST:PORT` (listen, answer every sender), `tcpin:HOST:PORT` (serve TCP clients),
-`tcpout:HOST:PORT`. Every frame goes to every peer of every link, as PX4 and ArduPilot do.
+`tcpout:HOST:PORT`; MAVSDK's `udpin://...` spelling and pymavlink's `udp:` (udpin) and `tcp:` (tcpout)
+work too (`companion.mavurl`). Every frame goes to every peer of every link, as PX4 and ArduPilot do.
 
 Clock: simulated time = wall time x speedup, stepped every few milliseconds of wall time in the
 core's fixed 400 Hz steps. If the machine cannot keep up, simulated time slips (it never bursts
@@ -35,6 +36,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from companion.mavurl import MavlinkUrl
 from companion.mission import Mission
 from sim.autopilot import Autopilot
 from sim.protocol import Protocol
@@ -45,39 +47,24 @@ MAVSDK_RESEND_S = 0.05  # MAVSDK's offboard resend period, wall clock
 MAX_STEP_S = 0.25  # simulated seconds per tick at most (or 5 ticks' worth); beyond that the clock slips
 
 
-def parse_url(url: str) -> tuple[str, str, int]:
-    """'udpout:127.0.0.1:14540' (or 'udpout://...') -> ('udpout', '127.0.0.1', 14540)."""
-    kind, _, rest = url.partition(":")
-    host, _, port = rest.removeprefix("//").rpartition(":")
-    kind = {"udp": "udpin", "tcp": "tcpout"}.get(kind, kind)
-    if kind not in ("udpin", "udpout", "tcpin", "tcpout") or not port.isdigit():
-        raise ValueError(f"bad link URL {url!r}: use udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT "
-                         "or tcpout:HOST:PORT")
-    return kind, host or "0.0.0.0", int(port)
+LINK_KINDS = ("udpin", "udpout", "tcpin", "tcpout")  # no serial: the sim is a network peer only
+_PEER = {"udpout": ("udpin", "sending UDP to"), "udpin": ("udpout", "listening on UDP"),
+         "tcpin": ("tcpout", "serving TCP on"), "tcpout": ("tcpin", "connecting TCP to")}
 
 
-def connect_hint(url: str) -> str:
+def connect_hint(url: MavlinkUrl) -> str:
     """How a user's tools reach a link: the MAVSDK URL and a pymavlink line."""
-    kind, host, port = parse_url(url)
-    near = "127.0.0.1" if host in ("0.0.0.0", "") else host
-    if kind == "udpout":
-        return (f"sending UDP to {host}:{port}: MAVSDK 'udpin://0.0.0.0:{port}', "
-                f"pymavlink mavutil.mavlink_connection('udpin:0.0.0.0:{port}')")
-    if kind == "udpin":
-        return (f"listening on UDP {host}:{port}: MAVSDK 'udpout://{near}:{port}', "
-                f"pymavlink mavutil.mavlink_connection('udpout:{near}:{port}')")
-    if kind == "tcpin":
-        return (f"serving TCP on {host}:{port}: MAVSDK 'tcpout://{near}:{port}', "
-                f"pymavlink mavutil.mavlink_connection('tcp:{near}:{port}')")
-    return f"connecting TCP to {host}:{port}: MAVSDK 'tcpin://0.0.0.0:{port}'"
+    kind, doing = _PEER[url.kind]
+    listens = kind in ("udpin", "tcpin")  # the user's side listens where the sim sends, on every interface
+    near = "127.0.0.1" if url.host == "0.0.0.0" else url.host
+    peer = MavlinkUrl(kind, "0.0.0.0" if listens else near, url.port)
+    return (f"{doing} {url.host}:{url.port}: MAVSDK '{peer.mavsdk}', "
+            f"pymavlink mavutil.mavlink_connection('{peer}')")
 
 
 @dataclass
 class _Link:
-    url: str
-    kind: str
-    host: str
-    port: int
+    url: MavlinkUrl
     transport: Any = None
     server: Any = None
     peers: dict[Any, Any] = field(default_factory=dict)  # key -> UDP address or TCP writer
@@ -115,8 +102,9 @@ class SimShell:
                     out: Iterable[str] = ("udpout:127.0.0.1:14540",), speedup: float = 1.0, sysid: int = 1,
                     **core: Any) -> SimShell:
         """Build the core (extra keywords go to Autopilot: arm_delay_s, params, home), open the links, run."""
+        urls = [MavlinkUrl.parse(url, allowed=LINK_KINDS) for url in out]  # all checked before one opens
         shell = cls(Autopilot(mission, autopilot, sysid=sysid, **core), speedup)
-        for url in out:
+        for url in urls:
             await shell.add_link(url)
         gap = shell.mavsdk_setpoint_gap_s
         loss = shell.autopilot.flavour.offboard_loss(shell.autopilot.params)
@@ -148,9 +136,12 @@ class SimShell:
         lines += ["  " + connect_hint(link.url) for link in self.links]
         return "\n".join(lines)
 
-    async def add_link(self, url: str) -> None:
-        kind, host, port = parse_url(url)
-        link = _Link(url, kind, host, port)
+    async def add_link(self, url: str | MavlinkUrl) -> None:
+        """Open one more link (a URL as in start()); ValueError if it is not a network URL."""
+        if isinstance(url, str):
+            url = MavlinkUrl.parse(url, allowed=LINK_KINDS)
+        link = _Link(url)
+        kind, host, port = url.kind, url.host, url.port
         loop = asyncio.get_running_loop()
         if kind == "udpout":
             link.transport, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(self, link),
@@ -181,7 +172,7 @@ class SimShell:
     async def _tcp_out(self, link: _Link) -> None:
         while True:  # connect, serve, and reconnect every second when the other side goes away
             try:
-                reader, writer = await asyncio.open_connection(link.host, link.port)
+                reader, writer = await asyncio.open_connection(link.url.host, link.url.port)
             except OSError:
                 await asyncio.sleep(1.0)
                 continue

@@ -4,11 +4,11 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from companion import geometry
-from companion.mission import load_mission, parse_mission
+from companion.mission import MissionError, load_mission, parse_mission
 from companion.offline import run_offline
 from companion.planner import Mode, Planner
 from companion.planner.apf import Trap, TrapDetector, apf_step, attraction, repulsion
@@ -250,8 +250,8 @@ def test_no_path_point_lies_inside_an_inflated_obstacle(spec, algorithm):
            "planner": {"algorithm": algorithm}}
     try:
         m = parse_mission(doc)
-    except Exception:
-        return  # start or goal inside an inflated box: that map is refused, as it should be
+    except MissionError:
+        assume(False)  # start or goal inside an inflated box: that map is refused, as it should be
     r = run_offline(m, max_steps=3000)
     shapes = m.shapes()
     for point in r.path:

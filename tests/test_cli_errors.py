@@ -1,0 +1,128 @@
+"""Bad output paths and bad numbers on the command line: one line naming the flag, exit 2, before any work.
+
+No sockets: every command here must refuse before it would open one (the work itself is replaced by a
+function that fails the test if it is ever reached).
+"""
+
+import os
+
+import pytest
+
+from companion import bench, cli, offline, simcmd
+from companion.outputs import PLOT_SUFFIXES, check_writable
+from tests.conftest import MISSIONS
+
+FIG6 = str(MISSIONS / "paper-fig6.json")
+
+
+def never(*args, **kwargs):
+    raise AssertionError("the work ran although the command line was bad")
+
+
+@pytest.fixture
+def not_a_folder(tmp_path):
+    """A regular file, so FILE/x.png cannot be written whoever we are (root writes into chmod 555 folders)."""
+    path = tmp_path / "a-file"
+    path.write_text("keep me\n")
+    return path
+
+
+def refused(capsys, code, flag, path):
+    """Exit 2, one line on stderr naming the flag and the path, no traceback."""
+    out, err = capsys.readouterr()
+    assert code == cli.EXIT_BAD_INPUT
+    assert err.startswith(f"companion: error: {flag} {path}: ")
+    assert err.count("\n") == 1 and "Traceback" not in err
+    return err
+
+
+# -- check_writable ----------------------------------------------------------------------------
+
+def test_a_file_in_an_existing_or_creatable_folder_is_writable(tmp_path):
+    assert check_writable("--out", str(tmp_path / "x.json")) is None
+    assert check_writable("--out", str(tmp_path / "new" / "deeper" / "x.json")) is None
+    assert not (tmp_path / "new").exists()  # the check creates nothing
+    assert os.listdir(tmp_path) == []  # and leaves no temporary file behind
+
+
+def test_an_existing_file_is_writable_and_left_untouched(not_a_folder):
+    assert check_writable("--out", str(not_a_folder)) is None
+    assert not_a_folder.read_text() == "keep me\n"
+
+
+def test_a_parent_that_is_a_file_is_refused_with_flag_path_and_why(not_a_folder):
+    target = not_a_folder / "sub" / "x.png"
+    assert check_writable("--plot", str(target)) == \
+        f"--plot {target}: cannot write there: {not_a_folder} is not a directory"
+
+
+def test_an_existing_folder_is_refused(tmp_path):
+    assert check_writable("--out", str(tmp_path)) == f"--out {tmp_path}: cannot write there: {tmp_path} is a directory"
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root writes into read-only folders")
+def test_a_read_only_folder_is_refused(tmp_path):
+    folder = tmp_path / "ro"
+    folder.mkdir(mode=0o555)
+    try:
+        problem = check_writable("--out", str(folder / "x.json"))
+    finally:
+        folder.chmod(0o755)
+    assert problem is not None and problem.startswith(f"--out {folder / 'x.json'}: cannot write there: {folder}")
+
+
+def test_only_the_given_suffixes_in_any_case(tmp_path):
+    assert check_writable("--plot", str(tmp_path / "x.PNG"), PLOT_SUFFIXES) is None
+    assert check_writable("--plot", str(tmp_path / "x.pdf"), PLOT_SUFFIXES) is None
+    assert check_writable("--plot", "x.txt", PLOT_SUFFIXES) == \
+        "--plot x.txt: cannot write file type '.txt': name it *.png, *.svg or *.pdf"
+    assert "without a type" in check_writable("--plot", str(tmp_path), PLOT_SUFFIXES)
+
+
+# -- the commands ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["sub/x.png", "x.txt", "x"])
+def test_plan_refuses_a_bad_plot_before_planning(monkeypatch, capsys, tmp_path, not_a_folder, name):
+    monkeypatch.setattr(offline, "run_offline", never)
+    target = not_a_folder / name if name.endswith(".png") else tmp_path / name
+    code = cli.main(["plan", FIG6, "--plot", str(target)])
+    refused(capsys, code, "--plot", target)
+    assert not target.exists()
+
+
+def test_plan_plot_names_the_folder_that_is_a_file(monkeypatch, capsys, not_a_folder):
+    monkeypatch.setattr(offline, "run_offline", never)
+    target = not_a_folder / "x.png"
+    err = refused(capsys, cli.main(["plan", FIG6, "--plot", str(target)]), "--plot", target)
+    assert f"{not_a_folder} is not a directory" in err
+
+
+@pytest.mark.parametrize("where", ["file-as-folder", "directory"])
+def test_schema_refuses_an_unwritable_out(capsys, tmp_path, not_a_folder, where):
+    target = not_a_folder / "schema.json" if where == "file-as-folder" else tmp_path
+    refused(capsys, cli.main(["schema", "--out", str(target)]), "--out", target)
+    assert not_a_folder.read_text() == "keep me\n"
+
+
+def test_schema_creates_a_missing_folder(capsys, tmp_path):
+    target = tmp_path / "missions" / "schema.json"
+    assert cli.main(["schema", "--out", str(target)]) == cli.EXIT_OK
+    assert target.read_text().startswith("{")
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("runs", ["0", "-1", "two"])
+def test_bench_refuses_runs_below_one(monkeypatch, capsys, runs):
+    monkeypatch.setattr(bench, "bench_mission", never)
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["bench", FIG6, "--runs", runs])
+    assert exit_.value.code == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "argument --runs:" in err.splitlines()[-1] and "Traceback" not in err
+
+
+def test_sim_refuses_an_unwritable_truth_before_it_starts(monkeypatch, capsys, not_a_folder):
+    monkeypatch.setattr(simcmd, "_serve", never)  # no sim, no sockets
+    target = not_a_folder / "truth.json"
+    err = refused(capsys, cli.main(["sim", "--duration", "1", "--truth", str(target)]), "--truth", target)
+    assert "link" not in err
