@@ -53,21 +53,17 @@ def bench_flight(path: str | Path, autopilot: str, speedup: float) -> dict:
     LOCAL_POSITION_NED to the moment the setpoint computed from it was sent.
     """
     import asyncio
-    import contextlib
-    import io
 
-    from companion.cli import build_parser
-    from companion.flycmd import Flight
+    from companion.flycmd import fly_builtin
+    from companion.flyshell import FlyOptions
     from companion.mission import load_mission
 
-    args = build_parser().parse_args(["fly", str(path), "--autopilot", autopilot, "--speedup", str(speedup),
-                                      "--no-log", "--arm-delay", "1"])
-    flight = Flight(load_mission(path), args)
-    with contextlib.redirect_stdout(io.StringIO()):
-        code = asyncio.run(flight.run())
-    report = flight.report(code)
+    mission = load_mission(path)
+    options = FlyOptions(url="", mission_file=str(path), echo=False)
+    flight = asyncio.run(fly_builtin(mission, options, autopilot, speedup, quiet=True, arm_delay_s=1.0))
+    report = flight.report.model_dump()
     return {"mission": report["mission"], "autopilot": autopilot, "speedup": speedup,
-            **{k: report[k] for k in FLIGHT_FIELDS}, "failure": report["failure"]}
+            **{k: report[k] for k in FLIGHT_FIELDS}, "failure": report["reason"]}
 
 
 def run_flights(paths: list[Path], args: argparse.Namespace) -> int:

@@ -257,7 +257,9 @@ class RangeScan:
         n = min(len(distances), int(round(360.0 / inc_deg)))
         ranges = []
         for d in distances[:n]:
-            if d == UINT16_UNKNOWN or d < min_distance:
+            if d == 0:  # MAVLink: 0 is valid, the obstacle practically touches the sensor
+                ranges.append(min_distance / 100.0)
+            elif d == UINT16_UNKNOWN or d < min_distance:
                 ranges.append(math.nan)
             elif d > max_distance:
                 ranges.append(math.inf)

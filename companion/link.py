@@ -2,7 +2,7 @@
 
     vehicle (UDP / TCP / serial) <--> Relay <--> 127.0.0.1:P <--> MAVSDK (actions, health)
                                         |--> .tlog (every frame, both ways, raw, as it passed)
-                                        |--> messages(): the vehicle's frames, decoded, in arrival order
+                                        |--> queue: the vehicle's frames in arrival order, with their vehicle time
                                         <--  send(): the companion's own frames (setpoints, mode commands)
 
 Why a relay: MAVSDK 4.x hands out decoded fields, never the raw frames a .tlog holds, and its
@@ -14,6 +14,11 @@ own setpoints at the rate it needs. MAVSDK still does discovery, arming, take-of
 
 Vehicle URLs use MAVSDK's syntax: udpin://HOST:PORT, udpout://HOST:PORT, tcpout://HOST:PORT,
 tcpin://HOST:PORT, serial:///dev/ttyACM0:57600.
+
+A udpin link answers one vehicle: it locks to the address and system id of the first sender of a
+valid autopilot HEARTBEAT, and every datagram from anywhere else is dropped and counted
+(`foreign_datagrams`), so a stray or hostile sender on the same port can neither steer the flight
+logic nor divert the setpoints.
 """
 
 from __future__ import annotations
@@ -24,11 +29,12 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.mavurl import MavlinkUrl
 from companion.tlog import TlogWriter
+from companion.vehicle_clock import VehicleClock
 
 MAV_COMP_ID_OBSTACLE_AVOIDANCE = 196  # the component id PX4-Avoidance used for its setpoints
 # The low 2 bits of a .tlog timestamp carry a link id (pymavlink's reader exposes it as _link);
@@ -45,25 +51,6 @@ class LinkError(Exception):
     """A vehicle URL that cannot be parsed or opened."""
 
 
-@dataclass(frozen=True)
-class VehicleUrl:
-    kind: str  # udpin, udpout, tcpin, tcpout, serial
-    host: str  # or the device path for serial
-    port: int  # or the baud rate for serial
-
-    @classmethod
-    def parse(cls, url: str) -> VehicleUrl:
-        scheme, sep, rest = url.partition("://")
-        if not sep:
-            raise LinkError(f"bad connection URL {url!r}: expected udpin://HOST:PORT, udpout://HOST:PORT, "
-                            "tcpout://HOST:PORT, tcpin://HOST:PORT or serial:///dev/DEVICE:BAUD")
-        where, _, number = rest.rpartition(":")
-        if scheme not in ("udpin", "udpout", "tcpin", "tcpout", "serial") or not number.isdigit() or not where:
-            raise LinkError(f"bad connection URL {url!r}: expected udpin://HOST:PORT, udpout://HOST:PORT, "
-                            "tcpout://HOST:PORT, tcpin://HOST:PORT or serial:///dev/DEVICE:BAUD")
-        return cls(scheme, where, int(number))
-
-
 class _Codec:
     """One pymavlink parser per byte stream: it keeps partial frames between reads."""
 
@@ -77,6 +64,15 @@ class _Codec:
             if msg.get_type() != "BAD_DATA":
                 out.append(msg)
         return out
+
+
+def _autopilot_in(data: bytes) -> int | None:
+    """The system id of an autopilot HEARTBEAT in one datagram, if it holds one."""
+    for msg in _Codec().frames(data):
+        if (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+                and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID):
+            return msg.get_srcSystem()
+    return None
 
 
 class _Datagram(asyncio.DatagramProtocol):
@@ -97,8 +93,10 @@ class _Datagram(asyncio.DatagramProtocol):
 class Relay:
     """See the module docstring. `await Relay.open(url, log)`; MAVSDK connects to `mavsdk_url`."""
 
-    def __init__(self, url: VehicleUrl, log: TlogWriter | None, clock: Callable[[], float] = time.time):
+    def __init__(self, url: MavlinkUrl, log: TlogWriter | None, clock: Callable[[], float] = time.time,
+                 vehicle_clock: VehicleClock | None = None):
         self.url, self.log, self.clock = url, log, clock
+        self.vehicle_clock = vehicle_clock or VehicleClock()
         self.queue: asyncio.Queue = asyncio.Queue()
         self._from_vehicle, self._from_mavsdk = _Codec(), _Codec()
         self._ours = mavlink.MAVLink(None, srcSystem=1, srcComponent=MAV_COMP_ID_OBSTACLE_AVOIDANCE)
@@ -107,11 +105,17 @@ class Relay:
         self._vehicle_tx: Callable[[bytes], None] | None = None
         self._closers: list[Callable[[], None]] = []
         self.frames_in = self.frames_out = 0
+        self.foreign_datagrams = 0
+        self.locked: tuple[tuple, int] | None = None  # udpin: (address, system id) of the vehicle
         self.last_vehicle_frame_t: float | None = None
 
     @classmethod
-    async def open(cls, url: str, log: TlogWriter | None) -> Relay:
-        relay = cls(VehicleUrl.parse(url), log)
+    async def open(cls, url: str, log: TlogWriter | None, vehicle_clock: VehicleClock | None = None) -> Relay:
+        try:
+            parsed = MavlinkUrl.parse(url)
+        except ValueError as err:
+            raise LinkError(str(err)) from None
+        relay = cls(parsed, log, vehicle_clock=vehicle_clock)
         await relay._open_mavsdk_side()
         await relay._open_vehicle_side()
         return relay
@@ -199,16 +203,28 @@ class Relay:
 
     def _on_vehicle_datagram(self, data: bytes, addr: tuple) -> None:
         if self.url.kind == "udpin":
-            self._vehicle_addr = addr  # answer whoever talks to us, as MAVSDK's udpin does
+            if self.locked is None:
+                sysid = _autopilot_in(data)
+                if sysid is None:
+                    self.foreign_datagrams += 1
+                    return
+                self.locked = (addr, sysid)
+                self._vehicle_addr = addr
+            elif addr != self.locked[0]:
+                self.foreign_datagrams += 1
+                return
         self._on_vehicle_bytes(data)
 
     def _on_vehicle_bytes(self, data: bytes) -> None:
         t_us = stamp(self.clock(), LINK_RECEIVED)
         self.last_vehicle_frame_t = t_us / 1e6
+        wall = t_us * 1e-6
         for msg in self._from_vehicle.frames(data):
             self._log(msg.get_msgbuf(), t_us)
             self.frames_in += 1
-            self.queue.put_nowait((t_us, msg))
+            # the vehicle's time as each frame arrives, in arrival order: what replay computes from the log
+            self.vehicle_clock.observe(wall, msg)
+            self.queue.put_nowait((t_us, msg, self.vehicle_clock.now(wall)))
         self._mavsdk_transport.sendto(data, ("127.0.0.1", self._mavsdk_port))
 
     def _on_mavsdk(self, data: bytes, addr: tuple) -> None:
@@ -217,6 +233,16 @@ class Relay:
             self._log(msg.get_msgbuf(), t_us)
         if self._vehicle_tx:
             self._vehicle_tx(data)
+
+    def note(self, item, t_us: int, record) -> None:
+        """A shell input for the flight machine: logged (link 2, never sent) and queued after every frame
+        that arrived before it, so the log keeps the order the machine sees."""
+        self._log(record.pack(self._ours), t_us)
+        self.queue.put_nowait((t_us, item, item.t_s))
+
+    def journal(self, record, t_us: int) -> None:
+        """A journal record that is no input (a MAVSDK action the machine asked for): logged only."""
+        self._log(record.pack(self._ours), t_us)
 
     def send(self, msg) -> int:
         """Encode and send one of the companion's own messages to the vehicle; returns its send time (us)."""

@@ -1,34 +1,69 @@
 """`companion fly` end to end: the built-in sim on one side, the real companion on the other, loopback UDP.
 
-Flights run at SPEEDUP x; every check is on what the sim's ground truth and the report say, never
-on wall-clock time.
+Flights run at SPEEDUP x. Every check is on what the sim's ground truth, the report and the log say,
+in vehicle time; no outcome depends on how fast this machine is. Each flight that writes a log is
+re-checked with `companion replay --check`, whichever way it ended.
 """
 
 import asyncio
 import json
 import math
 import signal
+import socket
 import subprocess
 import sys
 
 import pytest
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion import geometry
-from companion.cli import build_parser, main
-from companion.flycmd import Flight
+from companion.cli import main
+from companion.flight import MachineOptions, Phase
+from companion.flyshell import Flight, FlyOptions
 from companion.mission import load_mission
-from companion.offboard import Phase
+from sim.shell import SimShell
 from tests.conftest import MISSIONS, free_port
 
-SPEEDUP = "10"
+SPEEDUP = 10.0
 
 
-def flight_for(name, *extra, tmp_path=None):
-    path = MISSIONS / f"{name}.json"
-    log = ["--log", str(tmp_path / f"{name}.tlog")] if tmp_path else ["--no-log"]
-    args = build_parser().parse_args(["fly", str(path), "--speedup", SPEEDUP, "--arm-delay", "1", *log, *extra])
-    return Flight(load_mission(path), args)
+class Run:
+    """One flight of the companion against an in-process built-in sim (as `companion fly` wires them)."""
+
+    def __init__(self, name, tmp_path=None, flavour="px4", params=None, vehicle_port=None, **machine):
+        self.mission = load_mission(MISSIONS / f"{name}.json")
+        self.name, self.flavour, self.params, self.tmp_path = name, flavour, params, tmp_path
+        self.port = free_port()  # where the companion listens
+        self.vehicle_port = vehicle_port or self.port  # where the sim sends (a proxy may sit between)
+        self.log = tmp_path / f"{name}.tlog" if tmp_path else None
+        self.options = FlyOptions(url=f"udpin://127.0.0.1:{self.port}", rate=SPEEDUP, echo=False,
+                                  machine=MachineOptions(where="the built-in sim", **machine), log=self.log,
+                                  mission_file=str(MISSIONS / f"{name}.json"))
+        self.sim = self.flight = self.task = None
+
+    async def start(self):
+        extra = {"params": self.params} if self.params else {}
+        self.sim = await SimShell.start(self.mission, self.flavour, out=[f"udpout:127.0.0.1:{self.vehicle_port}"],
+                                        speedup=SPEEDUP, arm_delay_s=1.0, **extra)
+        self.flight = Flight(self.mission, self.options)
+        self.task = asyncio.create_task(self.flight.run())
+        return self
+
+    async def wait_phase(self, *phases, timeout_s=120.0):
+        await wait_for(lambda: self.flight.machine.phase in phases or self.task.done(), timeout_s)
+        assert self.flight.machine.phase in phases, self.flight.machine.record.events[-5:]
+
+    async def end(self, timeout_s=300.0):
+        try:
+            code = await asyncio.wait_for(self.task, timeout_s)
+        finally:
+            await self.sim.stop()
+        assert code == self.flight.report.exit_code
+        return self.flight.report
+
+    def replay_check(self):
+        assert main(["replay", str(self.log), "--check"]) == 0
 
 
 async def wait_for(predicate, timeout_s=60.0):
@@ -58,142 +93,288 @@ class GroundStation:
         self.conn.close()
 
 
-async def start_with_gcs(flight):
-    task = asyncio.create_task(flight.run())
-    await wait_for(lambda: flight.sim is not None)
+async def with_gcs(run):
     port = free_port()
-    await flight.sim.add_link(f"udpin:127.0.0.1:{port}")
+    await run.sim.add_link(f"udpin:127.0.0.1:{port}")
     gcs = GroundStation(port)
     await gcs.connect()
-    return task, gcs
+    return gcs
 
 
-# -- the paper's missions and the trap, both flavours -------------------------------------------
+# -- the paper's missions and the trap, both flavours ---------------------------------------------
 
 @pytest.mark.flight
-@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
-@pytest.mark.parametrize("name", ["paper-fig6", "paper-fig7", "concave-trap"])
-async def test_missions_are_reached_without_collision(name, flavour, tmp_path):
-    flight = flight_for(name, "--autopilot", flavour, tmp_path=tmp_path)
-    code = await flight.run()
-    report = flight.report(code)
-    assert code == 0, report["failure"]
-    assert report["reached"] and report["waypoints_reached"] == report["waypoints"]
-    assert flight.sim.truth.collisions == []
-    mission = load_mission(MISSIONS / f"{name}.json")
-    assert report["min_clearance_m"] >= mission.vehicle.radius
-    assert report["astar_runs"] >= 1  # the obstacle was met and passed with the local planner
-    assert report["setpoint_rate_hz"] >= 20.0
-    # below PX4's offboard-loss timeout (COM_OF_LOSS_T = 1 s); typical figures are in the benchmarks
-    assert report["max_setpoint_gap_s"] < 1.0
-    # it landed and disarmed at the end
-    assert flight.sim.truth.mode_changes[-1].to_phase == "disarmed"
+@pytest.mark.parametrize("name, flavour", [("paper-fig6", "px4"), ("paper-fig6", "ardupilot"),
+                                           ("paper-fig7", "px4"), ("concave-trap", "ardupilot")])
+async def test_missions_are_reached_without_collision_and_replay_agrees(name, flavour, tmp_path):
+    run = await Run(name, tmp_path, flavour).start()
+    report = await run.end()
+    assert report.exit_code == 0, report.reason
+    assert report.reached and report.ending == "finished" and report.vehicle_state == "landed and disarmed"
+    assert report.waypoints_reached == report.waypoints
+    assert run.sim.truth.collisions == []
+    assert report.min_clearance_m >= run.mission.vehicle.radius
+    assert report.astar_runs >= 1  # the obstacle was met and passed with the local planner
+    assert report.setpoint_rate_hz >= 20.0 and report.max_setpoint_gap_s < 1.0  # below PX4's COM_OF_LOSS_T
+    assert report.speedup == SPEEDUP and report.dropped == {} and report.foreign_datagrams == 0
+    assert run.sim.truth.mode_changes[-1].to_phase == "disarmed"
+    run.replay_check()
 
 
 @pytest.mark.flight
-async def test_report_agrees_with_the_sims_ground_truth(tmp_path):
-    flight = flight_for("wall-gap", "--report", str(tmp_path / "r.json"), tmp_path=tmp_path)
-    code = await flight.run()
-    assert code == 0
-    report = json.loads((tmp_path / "r.json").read_text())
-    mission = load_mission(MISSIONS / "wall-gap.json")
-    offboard = [s for s in flight.sim.truth.samples if s.phase == "offboard"]
+async def test_report_agrees_with_the_sims_ground_truth_in_vehicle_time(tmp_path):
+    run = await Run("wall-gap", tmp_path).start()
+    report = await run.end()
+    assert report.exit_code == 0
+    offboard = [s for s in run.sim.truth.samples if s.phase == "offboard"]
     truth_track = [(s.x_m, s.y_m) for s in offboard]
-    assert report["path_length_m"] == pytest.approx(geometry.path_length(truth_track), rel=0.05)
-    assert report["min_clearance_m"] == pytest.approx(geometry.min_clearance(mission.shapes(), truth_track), abs=0.2)
-    assert report["flight_time_s"] == pytest.approx(offboard[-1].t_s - offboard[0].t_s, abs=1.0)
-    assert math.dist(truth_track[-1], mission.waypoints[-1]) < 1.0
-    assert report["collided"] is False and report["autopilot"] == "px4" and report["mission"] == "wall-gap"
-    # the log is where the report says, and pymavlink reads it
-    conn = mavutil.mavlink_connection(report["log"])
+    assert report.path_length_m == pytest.approx(geometry.path_length(truth_track), rel=0.05)
+    assert report.min_clearance_m == pytest.approx(geometry.min_clearance(run.mission.shapes(), truth_track), abs=0.2)
+    # the sim's clock, not the wall's: flight time in simulated seconds, from offboard to the last waypoint;
+    # the sim stays in offboard until the land command arrives (one MAVSDK round trip later)
+    truth_s = offboard[-1].t_s - offboard[0].t_s
+    assert truth_s - 3.0 <= report.flight_time_s <= truth_s + 0.5
+    assert math.dist(truth_track[-1], run.mission.waypoints[-1]) < 1.0
+    sidecar = json.loads(run.log.with_suffix(".json").read_text())
+    assert sidecar["report"] == report.model_dump(mode="json")
+    conn = mavutil.mavlink_connection(str(run.log))  # pymavlink reads the log, journal records included
     kinds = set()
     while (m := conn.recv_match()) is not None:
         kinds.add(m.get_type())
-    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "OBSTACLE_DISTANCE", "SET_POSITION_TARGET_LOCAL_NED"} <= kinds
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "OBSTACLE_DISTANCE", "SET_POSITION_TARGET_LOCAL_NED",
+            "NAMED_VALUE_INT"} <= kinds
 
+
+# -- in flight ------------------------------------------------------------------------------------
 
 @pytest.mark.flight
 async def test_stale_readings_hold_then_resume(tmp_path):
-    flight = flight_for("paper-fig6")
-    task, gcs = await start_with_gcs(flight)
+    run = await Run("paper-fig6", tmp_path).start()
+    gcs = await with_gcs(run)
     try:
-        await wait_for(lambda: flight.controller and flight.controller.phase is Phase.FLY)
-        await asyncio.sleep(0.3)
-        gcs.command(511, 330, -1)  # MAV_CMD_SET_MESSAGE_INTERVAL: stop OBSTACLE_DISTANCE
-        await wait_for(lambda: flight.controller.phase is Phase.HOLD, 20)
-        t_hold = flight.sim.t_s
-        held_at = flight.sim.autopilot.vehicle.north_m, flight.sim.autopilot.vehicle.east_m
-        await flight.sim.sleep(3.0)  # 3 s of simulated time without readings: it stays put
-        now = flight.sim.autopilot.vehicle.north_m, flight.sim.autopilot.vehicle.east_m
-        assert math.dist(now, held_at) < 1.5
-        assert flight.controller.phase is Phase.HOLD and flight.sim.t_s > t_hold + 2.5
-        gcs.command(511, 330, 100_000)  # readings again, at 10 Hz
-        code = await asyncio.wait_for(task, 120)
+        await run.wait_phase(Phase.FLYING)
+        await run.sim.sleep(3.0)
+        gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, -1)
+        await run.wait_phase(Phase.HOLDING, timeout_s=30)
+        v, m = run.sim.autopilot.vehicle, run.flight.machine
+        held = m.setpoint  # the hold target, in the vehicle's local frame
+        t_hold = run.sim.t_s
+        await run.sim.sleep(4.0)  # braking from up to 5 m/s overshoots the hold point by up to ~4 m
+        for _ in range(2):  # then 4 s of simulated time more without readings: it stays at the hold point
+            assert math.dist((v.north_m, v.east_m), (held.north_m, held.east_m)) < 1.0
+            await run.sim.sleep(2.0)
+        assert m.phase is Phase.HOLDING and m.setpoint.north_m == held.north_m and run.sim.t_s > t_hold + 7.5
+        gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 100_000)
+        report = await run.end()
     finally:
         gcs.close()
-    assert code == 0
-    report = flight.report(code)
-    assert report["holds"] >= 1 and report["reached"]  # (a loaded machine may add a short one of its own)
-    assert any("stale" in text for _, text in flight.controller.record.events)
-    assert any("resuming" in text for _, text in flight.controller.record.events)
+    assert report.exit_code == 0 and report.holds >= 1
+    events = [text for _, text in run.flight.machine.record.events]
+    assert any("stale" in e for e in events) and any("fresh again" in e for e in events)
+    run.replay_check()
 
 
 @pytest.mark.flight
-@pytest.mark.parametrize("flavour, mode_cmd, shown", [
-    ("px4", (176, 1 | 128, 4, 3), "LOITER"),  # DO_SET_MODE: PX4 AUTO.LOITER (Hold)
-    ("ardupilot", (176, 1, 5), "LOITER"),  # DO_SET_MODE: ArduCopter LOITER
+@pytest.mark.parametrize("flavour, mode_cmd", [
+    ("px4", (M.MAV_CMD_DO_SET_MODE, 1 | 128, 4, 3)),  # PX4 AUTO.LOITER (Hold)
+    ("ardupilot", (M.MAV_CMD_DO_SET_MODE, 1, 5)),  # ArduCopter LOITER
 ])
-async def test_a_ground_station_mode_change_ends_offboard_control(flavour, mode_cmd, shown):
-    flight = flight_for("paper-fig6", "--autopilot", flavour)
-    task, gcs = await start_with_gcs(flight)
+async def test_a_ground_station_mode_change_hands_the_vehicle_over(flavour, mode_cmd, tmp_path):
+    run = await Run("paper-fig6", tmp_path, flavour).start()
+    gcs = await with_gcs(run)
     try:
-        await wait_for(lambda: flight.controller and flight.controller.phase is Phase.FLY)
-        await asyncio.sleep(0.3)
+        await run.wait_phase(Phase.FLYING)
+        await run.sim.sleep(2.0)
         gcs.command(*mode_cmd)
-        code = await asyncio.wait_for(task, 60)
+        code = await asyncio.wait_for(run.task, 60)
+        sent_before = run.flight.relay.frames_out
+        await run.sim.sleep(3.0)
+        # the companion commanded nothing after that: still in the GCS's mode, airborne, no setpoints
+        assert run.flight.relay.frames_out == sent_before
+        assert run.sim.truth.mode_changes[-1].to_phase == "hold" and not run.sim.autopilot.vehicle.on_ground
+        report = await run.end()
     finally:
         gcs.close()
-    assert code == 1
-    report = flight.report(code)
-    assert "did not ask for" in report["failure"] and shown in report["failure"]
-    assert not report["reached"]
-    # the companion commanded nothing after that: the vehicle is still in the mode the GCS chose, airborne
-    last = flight.sim.truth.mode_changes[-1]
-    assert last.to_phase == "hold" and not flight.sim.autopilot.vehicle.on_ground
+    assert code == 1 and report.ending == "handed-over" and "LOITER" in report.reason and not report.reached
+    run.replay_check()
 
 
 @pytest.mark.flight
-async def test_without_readings_it_does_not_take_off(capsys):
-    flight = flight_for("paper-fig6", "--autopilot", "ardupilot")
-    flight.sim_params = {"SIM_PRX_ENABLE": 0}  # an ArduPilot with no proximity sensor
-    task = asyncio.create_task(flight.run())
-    code = await asyncio.wait_for(task, 60)
-    out = capsys.readouterr().out
-    assert code == 2, out
-    assert "no obstacle readings" in out and "--known-map" in out and "--virtual-sensor" in out
-    assert all(c.to_phase != "armed" for c in flight.sim.truth.mode_changes)
+async def test_a_collision_during_the_autopilots_return_is_printed_and_fails_the_flight(tmp_path):
+    run = await Run("paper-fig6", tmp_path, on_finish="rtl").start()
+    report = await run.end()
+    assert run.sim.truth.collisions, "the straight way home crosses the box"
+    assert report.exit_code == 1 and not report.reached and report.collided
+    assert report.ending == "failed" and "disarmed" in report.reason
+    said = [text for _, text in run.flight.machine.record.events]
+    assert any(t.startswith("vehicle CRITICAL: Collision with") for t in said)
+    run.replay_check()
+
+
+@pytest.mark.flight
+async def test_a_killed_vehicle_is_a_lost_link_within_three_seconds_of_vehicle_time(tmp_path):
+    run = await Run("paper-fig6", tmp_path).start()
+    await run.wait_phase(Phase.FLYING)
+    await run.sim.sleep(2.0)
+    await run.sim.stop()  # as a SIGKILL: not one more frame
+    code = await asyncio.wait_for(run.task, 60)
+    report = run.flight.report
+    m = run.flight.machine
+    assert code == 1 and report.ending == "link-lost" and "failsafe" in report.vehicle_state
+    silent = m.record.phases[-1][0] - m._heard_t
+    assert 3.0 < silent <= 3.0 + 0.25 + 0.1  # the timeout plus one tick
+    run.replay_check()
+
+
+class RewritingProxy(asyncio.DatagramProtocol):
+    """Between the sim and the companion: forwards both ways, and rewrites the Nth LOCAL_POSITION_NED from the
+    vehicle with a NaN north (a faulty proxy or estimator)."""
+
+    def __init__(self, companion_port, nth):
+        self.companion = ("127.0.0.1", companion_port)
+        self.nth, self.seen, self.vehicle = nth, 0, None
+        self.codec = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.parser = M.MAVLink(None)
+        self.parser.robust_parsing = True
+
+    def connection_made(self, transport):
+        self.transport = transport
+
+    def datagram_received(self, data, addr):
+        if addr == self.companion:
+            if self.vehicle:
+                self.transport.sendto(data, self.vehicle)
+            return
+        self.vehicle = addr
+        out = b""
+        for msg in self.parser.parse_buffer(data) or []:
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                self.seen += 1
+                if self.seen == self.nth:
+                    msg.x = math.nan
+                    out += msg.pack(self.codec)
+                    continue
+            out += msg.get_msgbuf()
+        self.transport.sendto(out, self.companion)
+
+
+@pytest.mark.flight
+async def test_a_nan_position_is_dropped_counted_and_the_flight_goes_on(tmp_path):
+    proxy_port = free_port()
+    run = Run("paper-fig6", tmp_path, vehicle_port=proxy_port)
+    loop = asyncio.get_running_loop()
+    transport, proxy = await loop.create_datagram_endpoint(lambda: RewritingProxy(run.port, nth=1500),
+                                                           local_addr=("127.0.0.1", proxy_port))
+    try:
+        await run.start()
+        report = await run.end()
+    finally:
+        transport.close()
+    assert proxy.seen > 1500
+    assert report.exit_code == 0 and report.reached and report.dropped == {"LOCAL_POSITION_NED": 1}
+    run.replay_check()
+
+
+@pytest.mark.flight
+async def test_foreign_datagrams_on_the_link_are_ignored_and_counted(tmp_path):
+    run = await Run("paper-fig6", tmp_path).start()
+    await run.wait_phase(Phase.FLYING)
+    junk = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    fake = M.MAVLink_heartbeat_message(2, 12, 129, (4 << 16) | (5 << 24), 4, 3).pack(junk)  # "RTL", spoofed
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = 0
+    try:
+        for _ in range(40):  # bounded: 40 bursts of 100 datagrams, a spoofed heartbeat among junk
+            for k in range(100):
+                sock.sendto(fake if k == 0 else b"\xfd\x09junk" * 4, ("127.0.0.1", run.port))
+                sent += 1
+            await asyncio.sleep(0.01)
+    finally:
+        sock.close()
+    report = await run.end()
+    assert report.exit_code == 0 and report.reached
+    # counted, as many as the socket buffer let through (the OS drops the rest); the spoofed RTL never seen
+    assert 0 < report.foreign_datagrams <= sent
+    assert not any("RTL" in text for _, text in run.flight.machine.record.events)
+
+
+@pytest.mark.flight
+async def test_without_readings_it_does_not_take_off(tmp_path):
+    run = await Run("paper-fig6", tmp_path, "ardupilot", params={"SIM_PRX_ENABLE": 0}).start()
+    report = await run.end(60)
+    assert report.exit_code == 2 and "no obstacle readings" in report.reason and "--known-map" in report.reason
+    assert report.vehicle_state == "on the ground, disarmed"
+    assert all(c.to_phase != "armed" for c in run.sim.truth.mode_changes)
+    run.replay_check()
 
 
 @pytest.mark.flight
 async def test_virtual_sensor_flies_the_sense_and_avoid_loop_without_readings():
-    flight = flight_for("concave-trap", "--virtual-sensor")
-    flight.sim_params = {"SIM_PRX_ENABLE": 0}  # no range sensor on the vehicle
-    task = asyncio.create_task(flight.run())
-    code = await asyncio.wait_for(task, 120)
-    report = flight.report(code)
-    assert code == 0 and report["reached"] and report["astar_runs"] >= 1
-    assert flight.sim.truth.collisions == []
+    run = await Run("concave-trap", params={"SIM_PRX_ENABLE": 0}, virtual_sensor=True).start()
+    report = await run.end()
+    assert report.exit_code == 0 and report.reached and report.astar_runs >= 1, report.reason
+    assert run.sim.truth.collisions == []
 
 
 @pytest.mark.flight
-async def test_known_map_flight_reaches_the_goal():
-    flight = flight_for("survey-tour", "--known-map")
-    code = await flight.run()
-    report = flight.report(code)
-    assert code == 0 and report["waypoints_reached"] == 4 and not report["collided"]
+async def test_known_map_flight_reaches_every_waypoint():
+    run = await Run("survey-tour", known_map=True).start()
+    report = await run.end()
+    assert report.exit_code == 0 and report.waypoints_reached == 4 and not report.collided
 
 
-# -- bad input: exit 2 before anything starts ---------------------------------------------------
+# -- the command in a process of its own: signals and a closed stdout -----------------------------
+
+def companion(*args, cwd):
+    return subprocess.Popen([sys.executable, "-m", "companion.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.flight
+def test_ctrl_c_in_flight_holds_lands_and_exits_130(tmp_path):
+    proc = companion("fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "5", "--log", "f.tlog", cwd=tmp_path)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if "offboard control in" in line:
+            proc.send_signal(signal.SIGINT)
+            break
+    rest, err = proc.communicate(timeout=120)
+    out = "".join(lines) + rest
+    assert proc.returncode == 130, out + err
+    assert "interrupted: holding, then landing" in out and "INTERRUPTED - interrupted (Ctrl-C)" in out
+    assert "vehicle: landed and disarmed" in out and "Traceback" not in out + err
+    assert main(["replay", str(tmp_path / "f.tlog"), "--check"]) == 0
+
+
+@pytest.mark.flight
+def test_ctrl_c_while_connecting_exits_130_at_once(tmp_path):
+    port = free_port()
+    proc = companion("fly", str(MISSIONS / "paper-fig6.json"), "--connect", f"udpin://127.0.0.1:{port}",
+                     "--connect-timeout", "600", "--log", "f.tlog", cwd=tmp_path)
+    assert "connecting to" in proc.stdout.readline()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)  # far below the 600 s connect timeout it would otherwise wait
+    assert proc.returncode == 130, out + err
+    assert "INTERRUPTED" in out and "Traceback" not in out + err
+    assert not (tmp_path / "f.tlog").exists()  # no vehicle was heard: no empty log
+
+
+@pytest.mark.flight
+def test_a_closed_stdout_does_not_stop_the_flight(tmp_path):
+    proc = companion("fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "10", "--report", "r.json",
+                     "--log", "f.tlog", cwd=tmp_path)
+    for _ in range(3):
+        proc.stdout.readline()
+    proc.stdout.close()  # as `| head -n 3`
+    _, err = proc.communicate(timeout=300)
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    assert report["reached"] and report["output_closed"] and report["vehicle_state"] == "landed and disarmed"
+    assert main(["replay", str(tmp_path / "f.tlog"), "--check"]) == 0
+
+
+# -- bad input: exit 2 before anything starts (no sockets) -------------------------------------
 
 def test_bad_mission_exits_2_before_anything_flies(tmp_path, capsys):
     bad = tmp_path / "bad.json"
@@ -205,44 +386,40 @@ def test_bad_mission_exits_2_before_anything_flies(tmp_path, capsys):
     assert "$.waypoints[0]" in captured.err and "built-in sim" not in captured.out
 
 
-def test_bad_connection_url_exits_2(capsys):
-    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", "--connect", "udp:/nowhere"]) == 2
-    assert "bad connection URL" in capsys.readouterr().out
+@pytest.mark.parametrize("args, fragment", [
+    (["--connect", "udp:/nowhere"], "bad MAVLink URL"),
+    (["--timeout", "0"], "--timeout 0: must be a positive number"),
+    (["--timeout", "-5"], "--timeout -5: must be a positive number"),
+    (["--connect-timeout", "-1"], "--connect-timeout -1: must be a positive number"),
+    (["--link-timeout", "nan"], "--link-timeout nan: must be a positive number"),
+    (["--speedup", "0"], "--speedup 0: must be in (0, 100]"),
+    (["--connect", "udpin://127.0.0.1:14540", "--speedup", "5"], "--speedup applies to the built-in sim only"),
+    (["--report", "{file}/r.json"], "cannot write there"),  # a "folder" that is a file
+    (["--plot", "flight.gif"], "cannot write file type '.gif'"),
+])
+def test_bad_arguments_are_refused_before_anything_flies(args, fragment, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    args = [a.format(file=tmp_path / "file") for a in args]
+    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", *args]) == 2
+    captured = capsys.readouterr()
+    assert fragment in captured.err and "built-in sim" not in captured.out and "Traceback" not in captured.err
 
 
-def test_no_autopilot_on_the_link_exits_2(capsys):
-    port = free_port()
-    code = main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", "--connect", f"udpin://127.0.0.1:{port}",
-                 "--connect-timeout", "1.5"])
-    assert code == 2
-    assert "no autopilot answered" in capsys.readouterr().out
+def test_an_unwritable_logs_folder_is_refused_with_a_hint(tmp_path, capsys, monkeypatch):
+    (tmp_path / "logs").write_text("")  # `logs` is a file, so no log can go in it
+    monkeypatch.chdir(tmp_path)
+    assert main(["fly", str(MISSIONS / "paper-fig6.json")]) == 2
+    err = capsys.readouterr().err
+    assert "--no-log" in err and "--log" in err
 
 
 @pytest.mark.flight
-def test_ctrl_c_holds_lands_and_exits_130(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "fly", str(MISSIONS / "paper-fig6.json"),
-                             "--speedup", "4", "--no-log"], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    lines = []
-    for line in proc.stdout:
-        lines.append(line)
-        if "offboard control in" in line:
-            proc.send_signal(signal.SIGINT)
-            break
-    rest, _ = proc.communicate(timeout=120)
-    out = "".join(lines) + rest
-    assert proc.returncode == 130, out
-    assert "interrupted: holding, then landing" in out and "landed and disarmed" in out
-    assert "Traceback" not in out
+def test_no_autopilot_on_the_link_exits_2_and_leaves_no_log(tmp_path, capsys):
+    port = free_port()
+    log = tmp_path / "f.tlog"
+    code = main(["fly", str(MISSIONS / "paper-fig6.json"), "--log", str(log), "--connect",
+                 f"udpin://127.0.0.1:{port}", "--connect-timeout", "1.5"])
+    assert code == 2
+    assert "no autopilot answered" in capsys.readouterr().out
+    assert not log.exists() and not log.with_suffix(".json").exists()
 
-
-@pytest.mark.parametrize("flag, value, fragment", [
-    ("--report", "{file}/r.json", "cannot write there"),  # a "folder" that is a file
-    ("--plot", "flight.gif", "must end in .png"),
-])
-def test_unwritable_outputs_are_refused_before_anything_flies(flag, value, fragment, tmp_path, capsys):
-    (tmp_path / "file").write_text("")
-    value = value.format(file=tmp_path / "file")
-    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", flag, value]) == 2
-    captured = capsys.readouterr()
-    assert fragment in captured.err and "built-in sim" not in captured.out

@@ -1,0 +1,870 @@
+"""FlightMachine: the whole flight of `companion fly` as one sans-I/O state machine.
+
+Everything that decides what the companion does, from finding the autopilot to the vehicle's last
+disarm, lives in this file, as h11's `_state.py` keeps its rules in one place. The machine is handed
+events (each vehicle frame with its arrival time, the results of the MAVSDK actions it asked for,
+and the shell's own inputs: time passing, Ctrl-C, stdout closed) and hands back actions (setpoints
+to stream, commands to send, MAVSDK actions to run, lines for the user). It reads no clock and no
+socket: times are the vehicle's (`VehicleClock`), so the shell, the replay of a log and the tests
+drive the same machine the same way, and `replay --check` can re-fly a whole flight.
+
+The phases and what moves them (`TRANSITIONS`, below, is the complete list; any other pair is a bug
+and raises):
+
+    CONNECTING --autopilot found--> WAIT_POSITION --position and home--> WAIT_READINGS --readings-->
+    SELECT_MODE --armable mode--> ARMING --armed--> TAKING_OFF --take-off accepted--> CLIMBING
+    --at altitude--> STARTING_OFFBOARD --offboard mode--> FLYING <--stale / fresh readings--> HOLDING
+    FLYING --last waypoint--> FINISHING --land / rtl accepted--> LANDING --disarmed--> FINISHED
+                              FINISHING --hold accepted--> FINISHED
+
+and the endings, each with what the vehicle is doing then (`Ending`):
+
+    any phase, airborne: a fault (timeout, no progress, planner failed, refusal) --> LANDING, then FAILED
+    any phase: Ctrl-C --> INTERRUPTED (on the ground) or LANDING, then INTERRUPTED; a second Ctrl-C
+               while landing --> INTERRUPTED, the autopilot landing on its own
+    FLYING / HOLDING / STARTING_OFFBOARD: a mode the companion did not ask for --> HANDED_OVER
+    any phase: nothing from the vehicle for `link_timeout_s` --> LINK_LOST (streaming stops for good)
+    FLYING / HOLDING: disarmed in the air --> FAILED
+
+The mission frame is anchored where the vehicle stood when it armed: mission point = local NED
+position - take-off position + mission start. Every setpoint is tagged with the `time_boot_ms` of the
+LOCAL_POSITION_NED it answers, so a log says which input caused which setpoint.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from pymavlink.dialects.v20 import ardupilotmega as dialect
+
+from companion import geometry
+from companion.geometry import RangeScan
+from companion.mission import Mission
+from companion.offboard import (
+    ARDUPILOT_GUIDED,
+    AUTOPILOT_COMPONENT,
+    PX4_HOLD,
+    PX4_OFFBOARD,
+    Setpoint,
+    autopilot_name,
+    is_armed,
+    is_autopilot_heartbeat,
+    is_offboard_mode,
+    mode_name,
+    scan_from_distance_sensor,
+    scan_from_obstacle_distance,
+    scan_in_body_frame,
+    valid_position,
+    valid_yaw,
+)
+from companion.planner import Mode, Planner
+
+mavlink = dialect
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+Finish = Literal["land", "hold", "rtl"]
+
+
+class Phase(enum.Enum):
+    CONNECTING = "connecting"
+    WAIT_POSITION = "wait-position"
+    WAIT_READINGS = "wait-readings"
+    SELECT_MODE = "select-mode"
+    ARMING = "arming"
+    TAKING_OFF = "taking-off"
+    CLIMBING = "climbing"
+    STARTING_OFFBOARD = "starting-offboard"
+    FLYING = "flying"
+    HOLDING = "holding"  # obstacle readings stale: hold in offboard until they are fresh
+    FINISHING = "finishing"  # land, hold or return asked of the autopilot
+    LANDING = "landing"  # the autopilot lands (or returns); waiting for the disarm
+    # the endings
+    FINISHED = "finished"
+    FAILED = "failed"
+    HANDED_OVER = "handed-over"
+    LINK_LOST = "link-lost"
+    INTERRUPTED = "interrupted"
+
+
+ENDINGS = frozenset({Phase.FINISHED, Phase.FAILED, Phase.HANDED_OVER, Phase.LINK_LOST, Phase.INTERRUPTED})
+AIRBORNE = frozenset({Phase.CLIMBING, Phase.STARTING_OFFBOARD, Phase.FLYING, Phase.HOLDING, Phase.FINISHING})
+IN_OFFBOARD = frozenset({Phase.FLYING, Phase.HOLDING})
+
+
+class Trigger(enum.Enum):
+    FOUND = "the autopilot answered"
+    POSITIONED = "a position estimate and a home position"
+    READINGS = "obstacle readings arrive"
+    MODE_OK = "an armable mode"
+    ARMED = "armed"
+    TAKEOFF_OK = "take-off accepted"
+    AT_ALTITUDE = "at the mission altitude"
+    OFFBOARD = "in offboard mode"
+    STALE = "obstacle readings stale"
+    FRESH = "obstacle readings fresh again"
+    MISSION_DONE = "the last waypoint reached"
+    LANDING_OK = "land or return accepted"
+    HOLD_OK = "hold accepted"
+    DISARMED = "disarmed"
+    LANDED_AFTER_FAULT = "disarmed after the companion's own landing"
+    LANDED_AFTER_INTERRUPT = "disarmed after the landing Ctrl-C asked for"
+    FAULT = "a fault: the companion lands the vehicle"
+    FAULT_GROUND = "a fault on the ground"
+    FOREIGN_MODE = "a mode the companion did not ask for"
+    FELL = "disarmed in the air"
+    LINK_LOST = "nothing from the vehicle"
+    INTERRUPT = "Ctrl-C"
+
+
+P, T = Phase, Trigger
+_GROUND = (P.CONNECTING, P.WAIT_POSITION, P.WAIT_READINGS, P.SELECT_MODE)
+_ALIVE = tuple(p for p in Phase if p not in ENDINGS)
+TRANSITIONS: dict[tuple[Phase, Trigger], Phase] = {
+    (P.CONNECTING, T.FOUND): P.WAIT_POSITION,
+    (P.WAIT_POSITION, T.POSITIONED): P.WAIT_READINGS,
+    (P.WAIT_READINGS, T.READINGS): P.SELECT_MODE,
+    (P.SELECT_MODE, T.MODE_OK): P.ARMING,
+    (P.ARMING, T.ARMED): P.TAKING_OFF,
+    (P.TAKING_OFF, T.TAKEOFF_OK): P.CLIMBING,
+    (P.CLIMBING, T.AT_ALTITUDE): P.STARTING_OFFBOARD,
+    (P.STARTING_OFFBOARD, T.OFFBOARD): P.FLYING,
+    (P.FLYING, T.STALE): P.HOLDING,
+    (P.HOLDING, T.FRESH): P.FLYING,
+    (P.FLYING, T.MISSION_DONE): P.FINISHING,
+    (P.FINISHING, T.LANDING_OK): P.LANDING,
+    (P.FINISHING, T.HOLD_OK): P.FINISHED,
+    (P.LANDING, T.DISARMED): P.FINISHED,
+    (P.LANDING, T.LANDED_AFTER_FAULT): P.FAILED,
+    (P.LANDING, T.LANDED_AFTER_INTERRUPT): P.INTERRUPTED,
+    **{(p, T.FAULT_GROUND): P.FAILED for p in _GROUND},
+    **{(p, T.FAULT): P.LANDING for p in (P.ARMING, P.TAKING_OFF, *AIRBORNE)},
+    **{(p, T.FAULT): P.FAILED for p in (P.LANDING,)},
+    **{(p, T.INTERRUPT): P.INTERRUPTED for p in (*_GROUND, P.LANDING)},
+    **{(p, T.INTERRUPT): P.LANDING for p in (P.ARMING, P.TAKING_OFF, *AIRBORNE)},
+    **{(p, T.FOREIGN_MODE): P.HANDED_OVER for p in IN_OFFBOARD},
+    **{(p, T.FELL): P.FAILED for p in (P.TAKING_OFF, *AIRBORNE, P.LANDING)},
+    **{(p, T.LINK_LOST): P.LINK_LOST for p in _ALIVE},
+}
+
+
+class Action(enum.IntEnum):
+    """What the shell asks MAVSDK to do for the machine (the numbers are the log's record values)."""
+
+    CONNECT = 1
+    ARM = 2
+    TAKEOFF = 3
+    LAND = 4
+    HOLD = 5
+    RTL = 6
+
+
+class Outcome(enum.IntEnum):
+    OK = 0
+    DENIED = 1
+    TIMEOUT = 2
+    FAILED = 3
+
+
+# -- events in ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Frame:
+    """A frame from the vehicle, decoded, and its arrival time (vehicle seconds)."""
+
+    t_s: float
+    msg: Any
+
+
+@dataclass(frozen=True)
+class Tick:
+    """Time passes without a frame (the shell ticks a few times a vehicle second)."""
+
+    t_s: float
+
+
+@dataclass(frozen=True)
+class ActionDone:
+    t_s: float
+    action: Action
+    outcome: Outcome
+
+
+@dataclass(frozen=True)
+class Interrupt:
+    t_s: float
+
+
+@dataclass(frozen=True)
+class OutputClosed:
+    """The user's terminal is gone (a closed pipe): the flight goes on, silently, to its end."""
+
+    t_s: float
+
+
+Event = Frame | Tick | ActionDone | Interrupt | OutputClosed
+
+
+# -- actions out --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SendSetpoint:
+    setpoint: Setpoint
+
+
+@dataclass(frozen=True)
+class SendCommand:
+    """COMMAND_LONG to the autopilot, from the companion's own component."""
+
+    command: int
+    params: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Run:
+    """A MAVSDK action to run; its result comes back as ActionDone."""
+
+    action: Action
+    altitude_m: float | None = None
+
+
+@dataclass(frozen=True)
+class Say:
+    t_s: float
+    text: str
+
+
+Out = SendSetpoint | SendCommand | Run | Say
+
+
+@dataclass(frozen=True)
+class Ending:
+    """How the flight ended: the end phase, why, what the vehicle is doing now, the exit code."""
+
+    phase: Phase
+    reason: str | None
+    vehicle: str
+    exit_code: int
+
+
+@dataclass(frozen=True)
+class Collision:
+    t_s: float
+    obstacle: str
+    x_m: float
+    y_m: float
+    phase: str
+
+
+@dataclass
+class FlightRecord:
+    """What the report needs, gathered as the flight goes (mission frame, x north / y east)."""
+
+    track: list[tuple[float, float, float, str]] = field(default_factory=list)  # t_s, x, y, mode in offboard
+    airborne: list[tuple[float, float, float]] = field(default_factory=list)  # t_s, x, y while armed
+    events: list[tuple[float, str]] = field(default_factory=list)
+    phases: list[tuple[float, str]] = field(default_factory=list)  # t_s, phase entered
+    holds: list[tuple[float, float, float]] = field(default_factory=list)  # t_s, x, y where it held
+    collisions: list[Collision] = field(default_factory=list)
+    statustexts: list[tuple[float, int, str]] = field(default_factory=list)
+    dropped: Counter = field(default_factory=Counter)  # invalid frames by type
+    waypoints_reached: int = 0
+    fly_start_t: float | None = None
+    fly_end_t: float | None = None
+    output_closed_t: float | None = None
+
+
+@dataclass(frozen=True)
+class MachineOptions:
+    """Everything that shapes the machine's decisions (and so must be the same when a log is replayed)."""
+
+    known_map: bool = False
+    virtual_sensor: bool = False
+    on_finish: Finish = "land"
+    timeout_s: float | None = None  # the whole mission, vehicle seconds in offboard; None: from the path
+    stall_s: float = 90.0  # no progress toward the waypoint this long: the flight is stuck
+    link_timeout_s: float = 3.0
+    stale_after_s: float = 0.5
+    position_wait_s: float = 120.0  # real ArduPilot has no position until its EKF uses GPS (~40 s)
+    where: str = "the vehicle"  # for messages: the URL or "the built-in sim"
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0
+OFFBOARD_TRIES, OFFBOARD_RETRY_S = 3, 2.0
+PROGRESS_M = 2.0  # nearer the waypoint by this much, or a cell this wide not flown over, is progress
+GROUND_M = 1.0  # a disarm below this height above the take-off point is a landing
+
+
+def _default_timeout(mission: Mission) -> float:
+    straight = geometry.path_length([mission.start, *mission.waypoints])
+    return 10.0 * straight / mission.vehicle.max_speed + 120.0
+
+
+class FlightMachine:
+    def __init__(self, mission: Mission, options: MachineOptions | None = None):
+        o = options or MachineOptions()
+        self.mission = mission.with_known_map() if o.known_map else mission
+        self.options = o
+        self.stale_after_s = math.inf if o.known_map else o.stale_after_s
+        self.acceptance_m = max(self.mission.planner.step, 0.5)
+        self.planner = Planner(self.mission, known_map=o.known_map, lookahead_m=self.mission.planner.lookahead,
+                               acceptance_m=self.acceptance_m)
+        self.truth = self.mission.shapes()  # the true obstacles: --virtual-sensor readings and the collision check
+        self.timeout_s = o.timeout_s if o.timeout_s is not None else _default_timeout(self.mission)
+        self.phase = Phase.CONNECTING
+        self.record = FlightRecord()
+        self.ending: Ending | None = None
+        self.setpoint: Setpoint | None = None
+        self.streaming = False
+        # what the machine knows of the vehicle
+        self.sysid: int | None = None
+        self.autopilot: int | None = None
+        self.heartbeat = None
+        self.armed = False
+        self.mode = "?"
+        self.anchor: tuple[float, float, float] | None = None  # local NED where the vehicle armed
+        self.position: tuple[float, float] | None = None  # mission frame
+        self.altitude_m = 0.0  # above the take-off point
+        self.yaw_rad = 0.0
+        self.scan: RangeScan | None = None
+        self.scan_t: float | None = None
+        self._scan_in_body = True
+        self.home = False
+        self._t = 0.0
+        self._heard_t: float | None = None  # last HEARTBEAT or position from the autopilot
+        self._mavsdk_ready = False
+        self._deadline: tuple[float, str] | None = None  # (t_s, what it waited for)
+        self._retry_t: float | None = None
+        self._tries = 0
+        self._ready_setpoints = 0
+        self._hold_at: tuple[float, float] | None = None
+        self._pending: tuple[Phase, str, int] | None = None  # the ending a landing leads to: phase, why, code
+        self._best: tuple[int, float, float] | None = None  # (waypoint, distance, since t_s): progress
+        self._in_contact = False
+        self._visited: set[tuple[int, int]] = set()
+        self._flew = False  # ever above GROUND_M
+        self._last_refusal = "no answer"
+        self._chunks: dict[int, list[str]] = {}
+        self.position_local: tuple[float, float, float] | None = None
+        self._out: list[Out] = []
+
+    @property
+    def done(self) -> bool:
+        return self.phase in ENDINGS
+
+    @property
+    def flavour(self) -> str:
+        return "ardupilot" if self.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+
+    # -- the entry points ---------------------------------------------------------------------------
+
+    def start(self, t_s: float) -> list[Out]:
+        self._t = t_s
+        self._record_phase(t_s)
+        self._say(f"connecting to {self.options.where} ...")
+        self._out.append(Run(Action.CONNECT))
+        return self._flush()
+
+    def handle(self, event: Event) -> list[Out]:
+        """Take one event; returns what to do now, in order."""
+        if self.done:
+            return []
+        t = event.t_s
+        self._t = max(self._t, t)
+        if isinstance(event, Frame):
+            self._on_frame(event.msg, t)
+        elif isinstance(event, ActionDone):
+            self._on_action(event, t)
+        elif isinstance(event, Interrupt):
+            self._on_interrupt(t)
+        elif isinstance(event, OutputClosed):
+            self.record.output_closed_t = t
+        if not self.done:
+            self._check_time(t)
+        return self._flush()
+
+    # -- transitions --------------------------------------------------------------------------------
+
+    def _go(self, trigger: Trigger, t: float) -> None:
+        try:
+            new = TRANSITIONS[self.phase, trigger]
+        except KeyError:
+            raise RuntimeError(f"no transition from {self.phase.name} on {trigger.name}") from None
+        self.phase = new
+        self._deadline, self._retry_t, self._tries = None, None, 0
+        self._record_phase(t)
+        self._enter(new, t)
+
+    def _record_phase(self, t: float) -> None:
+        self.record.phases.append((t, self.phase.value))
+
+    def _enter(self, phase: Phase, t: float) -> None:
+        """What each phase does on entry."""
+        m = self.mission
+        if phase is P.WAIT_POSITION:
+            name = autopilot_name(self.autopilot)
+            self._say(f"found {'an' if name[0] in 'AEIOU' else 'a'} {name} autopilot (system {self.sysid})")
+            if self.flavour == "ardupilot":  # ArduPilot streams nothing it was not asked for
+                for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0),
+                                   (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0),
+                                   (mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0),
+                                   (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1.0)):
+                    self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+            if self.position is None:
+                self._say("waiting for a position estimate ...")
+            self._wait(t, self.options.position_wait_s + HOME_WAIT_S, "a position estimate and a home position")
+            self._retry_t = t + 2.0
+        elif phase is P.WAIT_READINGS:
+            if self.options.known_map or self.options.virtual_sensor:
+                self._go(T.READINGS, t)
+                return
+            self._wait(t, READINGS_WAIT_S, "obstacle readings")
+        elif phase is P.SELECT_MODE:
+            hb = self.heartbeat
+            if self.flavour == "px4" and is_offboard_mode(hb):
+                # PX4 returns to the mode last selected when it disarms, and refuses to arm in OFFBOARD
+                self._say(f"the vehicle is in {self.mode}: selecting Hold before arming")
+                self._command(mavlink.MAV_CMD_DO_SET_MODE, *PX4_HOLD)
+            elif self.flavour == "ardupilot" and not is_offboard_mode(hb):
+                # MAVSDK's arm() would pick BRAKE from LAND, which is not armable; GUIDED is
+                self._say(f"the vehicle is in {self.mode}: selecting GUIDED before arming")
+                self._command(mavlink.MAV_CMD_DO_SET_MODE, *ARDUPILOT_GUIDED)
+            else:
+                self._go(T.MODE_OK, t)
+                return
+            self._wait(t, MODE_WAIT_S, "an armable mode")
+        elif phase is P.ARMING:
+            self._say("arming ...")
+            self._out.append(Run(Action.ARM))
+            self._wait(t, ARM_WAIT_S, "the vehicle to arm")
+        elif phase is P.TAKING_OFF:
+            self._say(f"taking off to {m.altitude:g} m ...")
+            self._out.append(Run(Action.TAKEOFF, m.altitude))
+            self._wait(t, 30.0, "the take-off to be accepted")
+        elif phase is P.CLIMBING:
+            climb_s = 3.0 * m.altitude / m.vehicle.max_climb_rate + 20.0
+            self._wait(t, climb_s, f"the mission altitude ({m.altitude:g} m)")
+        elif phase is P.STARTING_OFFBOARD:
+            self._say(f"at altitude {self.altitude_m:.1f} m: ready for offboard control")
+            self.streaming = True  # setpoints first, then the mode switch: PX4 refuses OFFBOARD without them
+            self._ready_setpoints = 0
+            self._wait(t, OFFBOARD_TRIES * OFFBOARD_RETRY_S + 1.0, "offboard mode")
+        elif phase is P.FLYING:
+            if self.record.fly_start_t is None:
+                self.record.fly_start_t = t
+                self._best = (0, math.inf, t)
+                self._say(f"offboard control in {self.mode}: flying {len(m.waypoints)} waypoint(s)")
+        elif phase is P.FINISHING:
+            self.record.fly_end_t = t
+            self._say(f"last waypoint reached at ({self.position[0]:.1f}, {self.position[1]:.1f})")
+            self._hold_at = self.position
+            self._finish_action(t)
+        elif phase is P.LANDING:
+            # the hold setpoint goes on until the autopilot accepts the land (then it has the vehicle)
+            limit = 3.0 * max(self.altitude_m, m.altitude) / 0.7 + 30.0
+            if self.options.on_finish == "rtl" and self._pending is None:
+                limit += 2.0 * geometry.path_length([self.position or m.start, m.start]) / m.vehicle.max_speed
+            self._wait(t, limit, "the vehicle to land and disarm")
+            if not self.armed:
+                self._land_ended(t)
+
+    def _finish_action(self, t: float) -> None:
+        how = self.options.on_finish
+        self._say({"land": "landing ...", "hold": "holding", "rtl": "returning to launch ..."}[how])
+        self._out.append(Run({"land": Action.LAND, "hold": Action.HOLD, "rtl": Action.RTL}[how]))
+        self._wait(t, 10.0, f"the autopilot to accept {how}")
+
+    def _end(self, phase: Phase, reason: str | None, vehicle: str, code: int, t: float) -> None:
+        if phase is P.FINISHED and code == EXIT_OK:
+            missed = len(self.mission.waypoints) - self.record.waypoints_reached
+            if self.record.collisions:
+                c = self.record.collisions[0]
+                reason, code = f"collided with {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}", EXIT_FAILED
+            elif missed > 0:
+                reason, code = f"{missed} waypoint(s) not reached", EXIT_FAILED
+        self.ending = Ending(phase, reason, vehicle, code)
+        self.streaming = False
+        # the shell prints the verdict; the record keeps the ending beside the other events
+        self.record.events.append((t, f"{phase.value}: {reason + '; ' if reason else ''}vehicle: {vehicle}"))
+
+    def _fault(self, t: float, why: str, code: int = EXIT_FAILED, ending: Phase = P.FAILED) -> None:
+        """A fault. On the ground: end here. Armed: hold where it is, then land, then end."""
+        if self.phase in _GROUND:
+            self._go(T.FAULT_GROUND, t)
+            self._end(P.FAILED, why, "on the ground, disarmed", code, t)
+            return
+        if self.phase is P.LANDING:  # the land itself failed: nothing more the companion can do
+            self._go(T.FAULT, t)
+            first = self._pending[1] + "; then " if self._pending else ""
+            self._end(P.FAILED, first + why, "under the autopilot's control (its own failsafe once the setpoints "
+                      "stop)", EXIT_FAILED, t)
+            return
+        self._pending = (ending, why, code)
+        if self.armed:
+            self._say(f"{why}: holding, then landing")
+            self._hold_here()
+            self._out.append(Run(Action.LAND))
+        self._go(T.FAULT, t)
+
+    def _land_ended(self, t: float) -> None:
+        """Disarmed while landing: where the landing was heading (FINISHED, or the fault's ending)."""
+        low = self.anchor is None or self.altitude_m < GROUND_M
+        phase, why, code = self._pending or (P.FINISHED, None, EXIT_OK)
+        if not low:
+            self._go(T.FELL, t)
+            self._end(P.FAILED, why or f"the vehicle disarmed {self.altitude_m:.1f} m above the ground "
+                      "(a collision, a kill switch or a failsafe)", f"disarmed {self.altitude_m:.1f} m up",
+                      EXIT_FAILED, t)
+            return
+        self._go({P.FINISHED: T.DISARMED, P.FAILED: T.LANDED_AFTER_FAULT,
+                  P.INTERRUPTED: T.LANDED_AFTER_INTERRUPT}[phase], t)
+        self._end(phase, why, "landed and disarmed" if self._flew else "on the ground, disarmed", code, t)
+
+    # -- frames -------------------------------------------------------------------------------------
+
+    def _on_frame(self, msg, t: float) -> None:
+        kind = msg.get_type()
+        if self.sysid is None and is_autopilot_heartbeat(msg):
+            self.sysid, self.autopilot = msg.get_srcSystem(), int(msg.autopilot)  # the first autopilot heard
+        if msg.get_srcSystem() != self.sysid:
+            return
+        if kind == "HEARTBEAT":
+            if is_autopilot_heartbeat(msg, self.sysid):
+                self._heard_t = t
+                self._on_heartbeat(msg, t)
+            return
+        if msg.get_srcComponent() != AUTOPILOT_COMPONENT and kind != "OBSTACLE_DISTANCE":
+            return  # a camera or gimbal of the same system: not the vehicle's state
+        if kind == "LOCAL_POSITION_NED":
+            if not valid_position(msg):
+                self.record.dropped[kind] += 1
+                return
+            self._heard_t = t
+            self._on_position(msg, t)
+        elif kind == "ATTITUDE":
+            if valid_yaw(msg):
+                self.yaw_rad = float(msg.yaw)
+            else:
+                self.record.dropped[kind] += 1
+        elif kind == "HOME_POSITION":
+            self.home = True
+            self._check_positioned(t)
+        elif kind in ("OBSTACLE_DISTANCE", "DISTANCE_SENSOR") and not self.options.virtual_sensor:
+            scan = scan_from_obstacle_distance(msg) if kind == "OBSTACLE_DISTANCE" else scan_from_distance_sensor(msg)
+            if scan is None:
+                if kind == "OBSTACLE_DISTANCE":  # a downward DISTANCE_SENSOR is no reading, not a bad one
+                    self.record.dropped[kind] += 1
+                return
+            self.scan, self.scan_t, self._scan_in_body = scan, t, scan_in_body_frame(msg)
+            if self.phase is P.WAIT_READINGS:
+                self._go(T.READINGS, t)
+        elif kind == "STATUSTEXT":
+            self._on_statustext(msg, t)
+
+    def _on_statustext(self, msg, t: float) -> None:
+        text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+        text = text.rstrip("\x00")
+        if msg.id:  # MAVLink 2 chunks: a text longer than 50 characters comes in pieces with one id
+            self._chunks.setdefault(msg.id, []).append(text)
+            if len(text) == 50:
+                return  # more to come
+            text = "".join(self._chunks.pop(msg.id))
+        self.record.statustexts.append((t, int(msg.severity), text))
+        if msg.severity <= mavlink.MAV_SEVERITY_CRITICAL and self.armed:
+            self._say(f"vehicle {('EMERGENCY', 'ALERT', 'CRITICAL')[msg.severity]}: {text}")
+
+    def _on_heartbeat(self, hb, t: float) -> None:
+        armed, mode = is_armed(hb), mode_name(hb)
+        was_armed, old_mode = self.armed, self.mode
+        self.armed, self.mode, self.heartbeat = armed, mode, hb
+        if mode != old_mode:
+            self._event(t, f"vehicle mode {mode}")
+        p = self.phase
+        if p is P.CONNECTING:
+            self._check_found(t)
+        elif p is P.SELECT_MODE:
+            if (self.flavour == "px4") != is_offboard_mode(hb):
+                self._go(T.MODE_OK, t)
+        elif p is P.ARMING and armed:
+            self._go(T.ARMED, t)
+        elif p is P.STARTING_OFFBOARD and is_offboard_mode(hb) and self._ready_setpoints > 0:
+            self._go(T.OFFBOARD, t)
+        elif p in IN_OFFBOARD or p is P.STARTING_OFFBOARD:
+            if was_armed and not armed:
+                self._go(T.FELL, t)
+                self._end(P.FAILED, "the vehicle disarmed in flight (a collision, a kill switch or a failsafe)",
+                          f"disarmed {self.altitude_m:.1f} m up", EXIT_FAILED, t)
+            elif p in IN_OFFBOARD and not is_offboard_mode(hb):
+                self._go(T.FOREIGN_MODE, t)
+                self._end(P.HANDED_OVER, f"the vehicle switched to {mode}, which the companion did not ask for",
+                          f"in {mode} under the control of a pilot, a ground station or a failsafe; offboard "
+                          "setpoints stopped", EXIT_FAILED, t)
+        elif p in (P.TAKING_OFF, P.CLIMBING, P.FINISHING) and was_armed and not armed:
+            self._go(T.FELL, t)
+            self._end(P.FAILED, f"the vehicle disarmed while {p.value}", f"disarmed {self.altitude_m:.1f} m up",
+                      EXIT_FAILED, t)
+        elif p is P.LANDING and not armed:
+            self._land_ended(t)
+
+    def _check_found(self, t: float) -> None:
+        if self.phase is P.CONNECTING and self._mavsdk_ready and self.heartbeat is not None:
+            self._go(T.FOUND, t)
+            self._check_positioned(t)
+
+    def _check_positioned(self, t: float) -> None:
+        if self.phase is P.WAIT_POSITION and self.home and self.position_local is not None:
+            self._go(T.POSITIONED, t)
+
+    def _on_position(self, msg, t: float) -> None:
+        local = (float(msg.x), float(msg.y), float(msg.z))
+        self.position_local = local
+        if self.phase is P.WAIT_POSITION:
+            self._check_positioned(t)
+        if self.anchor is None:
+            if not self.armed:
+                return
+            self.anchor = local
+        sx, sy = self.mission.start
+        pos = (local[0] - self.anchor[0] + sx, local[1] - self.anchor[1] + sy)
+        self.position, self.altitude_m = pos, self.anchor[2] - local[2]
+        self._flew = self._flew or self.altitude_m >= GROUND_M
+        tag = int(msg.time_boot_ms)
+        if self.armed:
+            self.record.airborne.append((t, pos[0], pos[1]))
+            self._check_contact(t, pos)
+        p = self.phase
+        if p is P.CLIMBING and self.altitude_m >= 0.9 * self.mission.altitude:
+            self._go(T.AT_ALTITUDE, t)
+            p = self.phase
+        if p is P.STARTING_OFFBOARD:
+            self._emit(pos, tag, "READY")
+            self._ready_setpoints += 1
+            if self._ready_setpoints >= 3 and (self._retry_t is None or t >= self._retry_t) \
+                    and self._tries < OFFBOARD_TRIES and not is_offboard_mode(self.heartbeat):
+                p1, p2, p3 = ARDUPILOT_GUIDED if self.flavour == "ardupilot" else PX4_OFFBOARD
+                self._command(mavlink.MAV_CMD_DO_SET_MODE, p1, p2, p3)
+                self._tries += 1
+                self._retry_t = t + OFFBOARD_RETRY_S
+            elif is_offboard_mode(self.heartbeat):
+                self._go(T.OFFBOARD, t)
+        elif p in IN_OFFBOARD:
+            self._fly(pos, tag, t)
+        elif p in (P.FINISHING, P.LANDING) and self._hold_at is not None and self.streaming:
+            self._emit(self._hold_at, tag, "HOLD")
+
+    def _check_contact(self, t: float, pos: tuple[float, float]) -> None:
+        """The flown track against the mission's true obstacles, in every phase: a touch is a collision."""
+        d, shape = geometry.nearest(self.truth, pos)
+        touching = shape is not None and d < self.mission.vehicle.radius
+        if touching and not self._in_contact:
+            c = Collision(t, shape.name, pos[0], pos[1], self._activity())
+            self.record.collisions.append(c)
+            self._say(f"COLLISION: the vehicle touches {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}")
+        self._in_contact = touching
+
+    def _activity(self) -> str:
+        """What the vehicle is doing, in words, for messages."""
+        if self.phase is P.LANDING and self._pending is None and self.options.on_finish == "rtl":
+            return "returning to launch"
+        return {P.FLYING: "flying the mission", P.HOLDING: "holding"}.get(self.phase, self.phase.value)
+
+    # -- the FLY phase: the planner -----------------------------------------------------------------
+
+    def _fly(self, pos: tuple[float, float], tag: int, t: float) -> None:
+        mode = "HOLD" if self.phase is P.HOLDING else self.planner.mode.value
+        self.record.track.append((t, pos[0], pos[1], mode))
+        if self.options.virtual_sensor:
+            s = self.mission.sensor
+            # cast with bearings from north (yaw 0): a scan in the mission frame, never turned by the
+            # vehicle's yaw (ArduPilot turns its nose along the path in GUIDED; PX4 keeps its heading)
+            self.scan, self.scan_t, self._scan_in_body = (
+                geometry.cast_scan(self.truth, pos, 0.0, s.sectors, s.range, s.min_range), t, False)
+        age = math.inf if self.scan_t is None else t - self.scan_t
+        if age > self.stale_after_s:
+            if self.phase is P.FLYING:
+                self._hold_at = pos
+                self.record.holds.append((t, pos[0], pos[1]))
+                why = "none received yet" if self.scan_t is None else f"last {age:.2f} s ago"
+                self._event(t, f"obstacle readings stale ({why}): holding at ({pos[0]:.1f}, {pos[1]:.1f})")
+                self._go(T.STALE, t)
+            self._emit(self._hold_at, tag, "HOLD")
+            return
+        if self.phase is P.HOLDING:
+            self._event(t, "obstacle readings fresh again: resuming")
+            self._go(T.FRESH, t)
+        out = self.planner.step(t, pos, self.yaw_rad if self._scan_in_body else 0.0, self.scan)
+        self.scan = None  # each reading is fed once
+        for e in out.events:
+            self._event(t, e)
+        self.record.waypoints_reached = out.waypoint_index
+        if out.mode is Mode.FAILED:
+            self._fault(t, f"the planner failed: {self.planner.stats.failure}")
+            return
+        self._watch_progress(t, pos, out.waypoint_index)
+        if self.done or self.phase is P.LANDING:
+            return
+        self._emit(out.target, tag, out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else "HOLD")
+        if out.mode is Mode.DONE and math.dist(pos, self.mission.waypoints[-1]) <= self.acceptance_m:
+            self._go(T.MISSION_DONE, t)
+
+    def _watch_progress(self, t: float, pos: tuple[float, float], wp: int) -> None:
+        """Stuck is what ends a flight early: for stall_s of vehicle time neither nearer the waypoint by
+        PROGRESS_M nor over new ground (a PROGRESS_M cell not flown over on this leg). A detour round a trap
+        is progress; hovering or going round in circles is not."""
+        if wp >= len(self.mission.waypoints):
+            return
+        d = math.dist(pos, self.mission.waypoints[wp])
+        cell = (math.floor(pos[0] / PROGRESS_M), math.floor(pos[1] / PROGRESS_M))
+        k, best, since = self._best
+        if wp != k:
+            self._visited = set()
+        new_ground = cell not in self._visited
+        self._visited.add(cell)
+        if wp != k or d < best - PROGRESS_M or new_ground:
+            self._best = (wp, min(d, best) if wp == k else d, t)
+        elif t - since > self.options.stall_s:
+            self._fault(t, f"no progress toward waypoint {wp + 1} for {self.options.stall_s:g} s of flight")
+
+    # -- MAVSDK results, Ctrl-C, time ---------------------------------------------------------------
+
+    def _on_action(self, e: ActionDone, t: float) -> None:
+        ok = e.outcome is Outcome.OK
+        why = self._refusal(e)
+        if e.action is Action.CONNECT:
+            if ok:
+                self._mavsdk_ready = True
+                self._check_found(t)
+            elif self.phase is P.CONNECTING:
+                self._fault(t, f"no autopilot answered on {self.options.where} (no HEARTBEAT from component 1): "
+                               "is it running, and is the URL right?", EXIT_BAD_INPUT)
+        elif e.action is Action.ARM and self.phase is P.ARMING and not ok:
+            self._retry_t = t + RETRY_S  # ArduPilot refuses until its pre-arm checks pass: ask again
+            self._last_refusal = why
+        elif e.action is Action.TAKEOFF and self.phase is P.TAKING_OFF:
+            if ok:
+                self._go(T.TAKEOFF_OK, t)
+            else:
+                self._fault(t, f"take-off refused: {why}")
+        elif e.action in (Action.LAND, Action.RTL, Action.HOLD):
+            if self.phase is P.FINISHING:
+                if ok:
+                    if e.action is Action.HOLD:
+                        self._go(T.HOLD_OK, t)
+                        self._end(P.FINISHED, None, f"holding in {self.mode} (the autopilot's own hold)", EXIT_OK, t)
+                    else:
+                        self.streaming = False  # the autopilot has the vehicle now
+                        self._go(T.LANDING_OK, t)
+                else:
+                    self._fault(t, f"{self.options.on_finish} refused: {why}")
+            elif self.phase is P.LANDING:
+                if ok:
+                    self.streaming = False
+                else:
+                    self._fault(t, f"land refused: {why}")
+
+    def _refusal(self, e: ActionDone) -> str:
+        texts = [s for ts, _, s in self.record.statustexts if ts >= e.t_s - 5.0]
+        return texts[-1] if texts else e.outcome.name
+
+    def _on_interrupt(self, t: float) -> None:
+        if self.phase is P.LANDING:
+            self._go(T.INTERRUPT, t)
+            self._end(P.INTERRUPTED, "interrupted (Ctrl-C) again while landing",
+                      "still landing under the autopilot's control", EXIT_INTERRUPTED, t)
+        elif self.phase in _GROUND:
+            self._go(T.INTERRUPT, t)
+            self._end(P.INTERRUPTED, "interrupted (Ctrl-C) before take-off", "on the ground, disarmed",
+                      EXIT_INTERRUPTED, t)
+        else:
+            self._pending = (P.INTERRUPTED, "interrupted (Ctrl-C)", EXIT_INTERRUPTED)
+            if self.armed:
+                self._say("interrupted: holding, then landing (Ctrl-C again leaves the landing to the autopilot)")
+                self._hold_here()
+                self._out.append(Run(Action.LAND))
+            self._go(T.INTERRUPT, t)
+
+    def _check_time(self, t: float) -> None:
+        if self._heard_t is not None and t - self._heard_t > self.options.link_timeout_s:
+            airborne = self.armed and self.phase not in _GROUND
+            self._go(T.LINK_LOST, t)
+            self._end(P.LINK_LOST, f"no heartbeat or position from the vehicle for {t - self._heard_t:.1f} s",
+                      "in the autopilot's own failsafe (offboard or data-link loss); the companion stopped "
+                      "streaming and will not resume" if airborne else "on the ground (last seen disarmed)",
+                      EXIT_FAILED, t)
+            return
+        if self.phase in IN_OFFBOARD and t - self.record.fly_start_t > self.timeout_s:
+            self._fault(t, f"the mission did not finish within {self.timeout_s:.0f} s of flight")
+            return
+        if self._retry_t is not None and t >= self._retry_t:
+            if self.phase is P.ARMING:
+                self._retry_t = None
+                self._out.append(Run(Action.ARM))
+            elif self.phase is P.WAIT_POSITION:
+                self._retry_t = t + 2.0
+                self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+        if self._deadline is not None and t > self._deadline[0]:
+            self._deadline_passed(t)
+
+    def _deadline_passed(self, t: float) -> None:
+        what = self._deadline[1]
+        p = self.phase
+        if p is P.SELECT_MODE:  # the mode did not change: try to arm all the same, the autopilot will say
+            self._go(T.MODE_OK, t)
+        elif p is P.WAIT_POSITION:
+            missing = "a position estimate (LOCAL_POSITION_NED)" if self.position_local is None else \
+                "a home position (HOME_POSITION)"
+            self._fault(t, f"timed out waiting for {missing}")
+        elif p is P.WAIT_READINGS:
+            self._fault(t, "no obstacle readings (OBSTACLE_DISTANCE or DISTANCE_SENSOR) arrive, so the companion "
+                           "will not take off; fly with --known-map (every obstacle of the mission is known) or "
+                           "--virtual-sensor (readings computed from the mission's world)", EXIT_BAD_INPUT)
+        elif p is P.ARMING:
+            self._fault(t, f"arming refused: {getattr(self, '_last_refusal', 'no answer')}")
+        elif p is P.STARTING_OFFBOARD:
+            texts = [s for ts, _, s in self.record.statustexts if ts >= t - 10.0]
+            self._fault(t, f"offboard mode refused: {texts[-1] if texts else 'no answer'}")
+        elif p is P.LANDING:
+            self._deadline = None
+            self._fault(t, f"the vehicle did not disarm within {t - self.record.phases[-1][0]:.0f} s of landing")
+        else:
+            self._fault(t, f"timed out waiting for {what}")
+
+    # -- output -------------------------------------------------------------------------------------
+
+    def _emit(self, target: tuple[float, float], tag: int, mode: str) -> None:
+        (x0, y0), (x1, y1) = self.mission.world.bounds
+        x, y = min(max(target[0], x0), x1), min(max(target[1], y0), y1)  # never outside the bounds
+        sx, sy = self.mission.start
+        ax, ay, az = self.anchor
+        self.setpoint = Setpoint(x - sx + ax, y - sy + ay, az - self.mission.altitude, tag, mode)
+        if self.streaming:
+            self._out.append(SendSetpoint(self.setpoint))
+
+    def _hold_here(self) -> None:
+        """The companion's own safe fallback: the target is where the vehicle is, until the autopilot lands it."""
+        if self.position is not None and self.anchor is not None and self.streaming:
+            self._hold_at = self.position
+            self._emit(self.position, self.setpoint.tag_ms if self.setpoint else 0, "HOLD")
+
+    def _command(self, command: int, *params: float) -> None:
+        self._out.append(SendCommand(command, tuple(float(p) for p in params) + (0.0,) * (7 - len(params))))
+
+    def _wait(self, t: float, seconds: float, what: str) -> None:
+        self._deadline = (t + seconds, what)
+
+    def _event(self, t: float, text: str) -> None:
+        self.record.events.append((t, text))
+        self._out.append(Say(t, text))
+
+    def _say(self, text: str) -> None:
+        self._event(self._t, text)
+
+    def _flush(self) -> list[Out]:
+        out, self._out = self._out, []
+        return out

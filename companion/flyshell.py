@@ -1,0 +1,448 @@
+"""The asyncio shell of `companion fly`: it pumps frames, time and MAVSDK calls to the FlightMachine.
+
+    vehicle <--> Relay (link.py) <--> MAVSDK: discovery, arm, take-off, land, hold, return
+                   |  the vehicle's frames and the shell's own inputs (ticks, Ctrl-C, stdout closed,
+                   |  MAVSDK results), in one queue, in the order the log keeps
+                   v
+             FlightMachine (flight.py, pure) --> setpoints, commands, MAVSDK actions, lines to print
+
+The shell decides nothing: what to do on every frame, fault and ending is the machine's. It owns the
+sockets, the clock, the signals, stdout and the one worker thread the machine runs on (A* must never
+hold up the event loop, which streams the setpoints). Every input it gives the machine goes to the
+log first (`journal.py`), so `companion replay --check` re-runs the flight from the log alone.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from companion import journal
+from companion.flight import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    IN_OFFBOARD,
+    Action,
+    ActionDone,
+    Ending,
+    Event,
+    FlightMachine,
+    Frame,
+    Interrupt,
+    MachineOptions,
+    Out,
+    Outcome,
+    OutputClosed,
+    Phase,
+    Run,
+    Say,
+    SendCommand,
+    SendSetpoint,
+    Tick,
+)
+from companion.link import LinkError, Relay, stamp
+from companion.mission import Mission, mission_dict
+from companion.offboard import Setpoint
+from companion.report import FlightReport, FlightSetup, Sidecar, build_report
+from companion.vehicle_clock import VehicleClock
+
+SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well above
+TICK_S = 0.25  # vehicle seconds between ticks: the resolution of every timeout
+CONNECT_POLL_S = 0.5  # wall seconds per MAVSDK discovery call, so Ctrl-C is never kept waiting
+
+
+@dataclass(frozen=True)
+class FlyOptions:
+    """How to fly: where the vehicle is, what to write, and the machine's own options."""
+
+    url: str  # MAVSDK syntax: udpin://HOST:PORT, serial:///dev/ttyACM0:57600, ...
+    machine: MachineOptions = field(default_factory=MachineOptions)
+    rate: float | None = None  # vehicle seconds per wall second when known (the built-in sim's speedup)
+    mission_file: str | None = None
+    log: Path | None = None
+    report: Path | None = None
+    plot: Path | None = None
+    connect_timeout_s: float = 15.0  # wall seconds for the autopilot's first heartbeat
+    echo: bool = True  # print the flight's lines (bench and tests turn it off; the record keeps them)
+
+
+@dataclass
+class SendStats:
+    times_s: list[float] = field(default_factory=list)  # vehicle time of each setpoint sent in offboard
+    latency_s: list[float] = field(default_factory=list)  # wall: position arrived -> its setpoint first sent
+
+
+class Flight:
+    def __init__(self, mission: Mission, options: FlyOptions):
+        self.mission, self.options = mission, options
+        self.machine = FlightMachine(mission, options.machine)
+        self.clock = VehicleClock(options.rate)
+        self.relay: Relay | None = None
+        self.sends = SendStats()
+        self.report: FlightReport | None = None
+        self.exit_code: int | None = None
+        self.planning_s = 0.0  # wall time in the machine (planner steps included)
+        self.log_path = options.log
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flight-machine")
+        self._done = asyncio.Event()
+        self._dead: Ending | None = None  # the machine raised: the shell's own ending
+        self._mav = None
+        self._action = None  # MAVSDK's action plugin, once the autopilot is found
+        self._tasks: list[asyncio.Task] = []
+        self._last_send_wall = 0.0
+        self._arrivals: dict[int, int] = {}  # time_boot_ms of a position -> its arrival (us)
+        self._first_sent: set[int] = set()
+        self._stdout_closed = False
+        self._tty = options.echo and sys.stdout.isatty()
+        self._progress_shown = False
+
+    # -- the flight ---------------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        """Fly; returns the exit code (also in `exit_code`; the report, once there was a flight, in `report`)."""
+        self.exit_code = await self._run()
+        return self.exit_code
+
+    async def _run(self) -> int:
+        from companion.tlog import TlogError, TlogWriter
+
+        writer = None
+        if self.log_path is not None:
+            try:
+                if self.log_path.exists():
+                    self.log_path.unlink()  # a new flight, a new log: never two flights in one file
+                self.log_path.parent.mkdir(parents=True, exist_ok=True)
+                writer = TlogWriter(self.log_path)
+            except (TlogError, OSError) as err:
+                self._error(f"cannot write the flight log {self.log_path}: {err}; use --log FILE or --no-log")
+                return EXIT_BAD_INPUT
+        try:
+            self.relay = await Relay.open(self.options.url, writer, self.clock)
+        except LinkError as err:
+            self._error(str(err))
+            self._discard_log(writer)
+            return EXIT_BAD_INPUT
+        self._write_sidecar()
+        loop = asyncio.get_running_loop()
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(signal.SIGINT, lambda: self._input(Interrupt))
+        try:
+            await self._fly()
+        finally:
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.remove_signal_handler(signal.SIGINT)
+            await self._shutdown(writer)
+        return self._finish()
+
+    async def _fly(self) -> None:
+        import mavsdk.logging
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+        mavsdk.logging.log_subscribe(lambda *a: True)  # MAVSDK's own log would flood the terminal
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        async with Mavsdk(cfg) as mav:
+            self._mav = mav
+            await mav.add_any_connection(self.relay.mavsdk_url)
+            self._tasks = [asyncio.create_task(self._pump(), name="pump"),
+                           asyncio.create_task(self._keepalive(), name="keepalive"),
+                           asyncio.create_task(self._ticker(), name="ticker")]
+            if self._tty:
+                self._tasks.append(asyncio.create_task(self._progress(), name="progress"))
+            self._execute(self.machine.start(0.0))
+            await self._done.wait()
+            for task in self._tasks:
+                task.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    # -- inputs -------------------------------------------------------------------------------------
+
+    def _input(self, make: Callable[[float], Event]) -> None:
+        """A shell input for the machine, stamped with the vehicle's time now, logged and queued."""
+        if self.relay is None or self._done.is_set():
+            return
+        t_us = stamp(time.time(), journal.LINK_JOURNAL)
+        event = make(journal.quantize(self.clock.now(t_us * 1e-6)))
+        self.relay.note(event, t_us, journal.encode(event, event.t_s))
+
+    async def _pump(self) -> None:
+        """Hand the queue to the machine in batches (one thread hop each: no backlog at high speedup)."""
+        loop = asyncio.get_running_loop()
+        queue = self.relay.queue
+        while not self.machine.done:
+            batch = [await queue.get()]
+            while not queue.empty():
+                batch.append(queue.get_nowait())
+            try:
+                actions = await loop.run_in_executor(self._executor, self._feed, batch)
+            except Exception as err:  # a bug in the logic: never leave a zombie setpoint stream behind
+                await self._logic_died(err)
+                return
+            self._execute(actions)
+        self._done.set()
+
+    def _feed(self, batch: list) -> list[Out]:
+        """On the machine's thread: every frame and input in order (each frame's vehicle time was taken on
+        arrival, by the relay: `VehicleClock.observe` then `.now` at its wall time, as replay does)."""
+        t0 = time.perf_counter()
+        out: list[Out] = []
+        for t_us, item, t_s in batch:
+            if isinstance(item, Event):
+                event = item
+            else:
+                event = Frame(t_s, item)
+                if item.get_type() == "LOCAL_POSITION_NED":
+                    self._arrivals[int(item.time_boot_ms)] = t_us
+            out += self.machine.handle(event)
+            if self.machine.done:
+                break
+        self.planning_s += time.perf_counter() - t0
+        return out
+
+    # -- outputs ------------------------------------------------------------------------------------
+
+    def _execute(self, actions: list[Out]) -> None:
+        last: Setpoint | None = None
+        for a in actions:
+            if isinstance(a, SendSetpoint):
+                last = a.setpoint  # only the newest of a batch goes out: the others are superseded
+            elif isinstance(a, SendCommand):
+                self._send(self.relay.codec.command_long_encode(self.machine.sysid or 1, 1, a.command, 0, *a.params))
+            elif isinstance(a, Run):
+                t_us = stamp(time.time(), journal.LINK_JOURNAL)
+                self.relay.journal(journal.encode(a, self.clock.now(t_us * 1e-6)), t_us)
+                self._tasks.append(asyncio.create_task(self._run_action(a), name=f"mavsdk-{a.action.name}"))
+            elif isinstance(a, Say):
+                self.say(a.text)
+        if last is not None and self.machine.streaming and self._dead is None:
+            self._send_setpoint(last)
+        if self.machine.done:
+            self._done.set()
+
+    def _send_setpoint(self, sp: Setpoint) -> None:
+        msg = self.relay.codec.set_position_target_local_ned_encode(
+            target_system=self.machine.sysid or 1, target_component=1, **sp.fields())
+        t_us = self._send(msg)
+        self._last_send_wall = time.monotonic()
+        if self.machine.phase in IN_OFFBOARD:
+            self.sends.times_s.append(self.clock.now(t_us * 1e-6))
+            if sp.tag_ms not in self._first_sent and sp.tag_ms in self._arrivals:
+                self._first_sent.add(sp.tag_ms)
+                self.sends.latency_s.append((t_us - self._arrivals[sp.tag_ms]) * 1e-6)
+
+    def _send(self, msg) -> int:
+        return self.relay.send(msg)
+
+    async def _keepalive(self) -> None:
+        """Resend the current target whenever nothing went out for 1/SETPOINT_HZ of vehicle time."""
+        while True:
+            period = 1.0 / SETPOINT_HZ / self.clock.speed
+            await asyncio.sleep(period / 2)
+            m = self.machine
+            if (m.streaming and m.setpoint is not None and self._dead is None
+                    and time.monotonic() - self._last_send_wall >= period):
+                self._send_setpoint(m.setpoint)
+
+    async def _ticker(self) -> None:
+        while True:
+            await asyncio.sleep(TICK_S / self.clock.speed)
+            self._input(Tick)
+
+    async def _run_action(self, run: Run) -> None:
+        """One MAVSDK action; its outcome goes back to the machine as an input."""
+        from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+
+        outcome = Outcome.OK
+        try:
+            if run.action is Action.CONNECT:
+                outcome = await self._discover(ActionAsync)
+            elif self._action is None:
+                outcome = Outcome.FAILED
+            elif run.action is Action.ARM:
+                await self._action.arm()
+            elif run.action is Action.TAKEOFF:
+                with contextlib.suppress(ActionError):  # PX4 keeps it in MIS_TAKEOFF_ALT; ArduPilot in MAVSDK
+                    await self._action.set_takeoff_altitude(run.altitude_m)
+                await self._action.takeoff()
+            elif run.action is Action.LAND:
+                await self._action.land()
+            elif run.action is Action.HOLD:
+                await self._action.hold()
+            elif run.action is Action.RTL:
+                await self._action.return_to_launch()
+        except ActionError as err:
+            name = err.result.name
+            outcome = Outcome.DENIED if "DENIED" in name else Outcome.TIMEOUT if "TIMEOUT" in name else Outcome.FAILED
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            outcome = Outcome.FAILED
+        self._input(lambda t: ActionDone(t, run.action, outcome))
+
+    async def _discover(self, action_plugin) -> Outcome:
+        deadline = time.monotonic() + self.options.connect_timeout_s
+        while not self._done.is_set():
+            wait = min(CONNECT_POLL_S, deadline - time.monotonic())
+            if wait <= 0:
+                return Outcome.TIMEOUT
+            system = await self._mav.first_autopilot(wait)
+            if system is not None:
+                self._action = action_plugin(system)
+                return Outcome.OK
+        return Outcome.FAILED
+
+    async def _logic_died(self, err: Exception) -> None:
+        """The machine raised (a bug): stop streaming at once, ask the autopilot to land, say so."""
+        self._dead = Ending(Phase.FAILED, f"internal error in the flight logic: {type(err).__name__}: {err}",
+                            "landing under the autopilot's control", EXIT_FAILED)
+        self.say(f"INTERNAL ERROR in the flight logic ({type(err).__name__}: {err}): setpoints stopped, landing")
+        if self._action is not None and self.machine.armed:
+            try:
+                await asyncio.wait_for(self._action.land(), 10.0)
+            except Exception as land_err:  # noqa: BLE001 - whatever it was, say it
+                self._dead = Ending(Phase.FAILED, self._dead.reason, f"unknown: the land command failed ({land_err})",
+                                    EXIT_FAILED)
+        elif not self.machine.armed:
+            self._dead = Ending(Phase.FAILED, self._dead.reason, "on the ground, disarmed", EXIT_FAILED)
+        self._done.set()
+
+    # -- the user's terminal ------------------------------------------------------------------------
+
+    def say(self, text: str) -> None:
+        if self._stdout_closed or not self.options.echo:
+            return
+        try:
+            if self._progress_shown:
+                sys.stdout.write("\r\x1b[K")
+                self._progress_shown = False
+            print(text, flush=True)
+        except (BrokenPipeError, OSError, ValueError):
+            self._output_closed()
+
+    def _output_closed(self) -> None:
+        """stdout is gone (`| head`, a closed terminal): go on flying, silently; the log and report remain."""
+        self._stdout_closed = True
+        with contextlib.suppress(OSError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())  # Python's final flush must not fail either
+            os.close(devnull)
+        self._input(OutputClosed)
+
+    def _error(self, text: str) -> None:
+        print(f"companion: error: {text}", file=sys.stderr)
+
+    async def _progress(self) -> None:
+        while True:
+            await asyncio.sleep(0.25)
+            m = self.machine
+            if m.phase not in IN_OFFBOARD or m.position is None or self._stdout_closed:
+                continue
+            k = min(m.planner.wp + 1, len(self.mission.waypoints))
+            togo = ((m.position[0] - self.mission.waypoints[k - 1][0]) ** 2
+                    + (m.position[1] - self.mission.waypoints[k - 1][1]) ** 2) ** 0.5
+            try:
+                sys.stdout.write(f"\rwaypoint {k}/{len(self.mission.waypoints)}  to go {togo:6.1f} m  "
+                                 f"mode {m.record.track[-1][3] if m.record.track else '':4} ")
+                sys.stdout.flush()
+                self._progress_shown = True
+            except (BrokenPipeError, OSError, ValueError):
+                self._output_closed()
+
+    # -- the end ------------------------------------------------------------------------------------
+
+    async def _shutdown(self, writer) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self.relay is not None:
+            self.relay.close()
+        self._executor.shutdown(wait=True)
+        if writer is not None:
+            writer.close()
+            if self.relay is None or self.relay.frames_in == 0:
+                self._discard_log(writer)
+
+    def _discard_log(self, writer) -> None:
+        """A flight that never heard the vehicle leaves no empty log behind."""
+        if writer is not None and self.log_path is not None:
+            writer.close()
+            for path in (self.log_path, self.log_path.with_suffix(".json")):
+                with contextlib.suppress(OSError):
+                    path.unlink()
+            self.log_path = None
+
+    def _finish(self) -> int:
+        m = self.machine
+        if self._dead is not None:
+            m.ending = self._dead
+        elif m.ending is None:
+            m.ending = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", EXIT_FAILED)
+        self.report = build_report(
+            m, self.sends.times_s, connect=self.options.machine.where, speedup=self.clock.speed,
+            mission_file=self.options.mission_file, latency_s=self.sends.latency_s,
+            planning_time_s=self.planning_s, foreign_datagrams=self.relay.foreign_datagrams if self.relay else 0,
+            log=str(self.log_path) if self.log_path else None)
+        self._write_outputs()
+        self._summary()
+        return self.report.exit_code
+
+    def _setup(self) -> FlightSetup:
+        return FlightSetup(mission=mission_dict(self.mission), mission_file=self.options.mission_file,
+                           rate=self.options.rate, options=self.options.machine.to_json())
+
+    def _write_sidecar(self) -> None:
+        if self.log_path is not None:
+            doc = Sidecar(flight=self._setup(), report=self.report).model_dump(mode="json")
+            if self.report is not None and self._report_is_sidecar():
+                # `--log F.tlog --report F.json`: one file is both the report (its keys at the top) and the
+                # sidecar replay needs ("flight", "report"); neither overwrites the other
+                doc = {**doc["report"], **doc}
+            self.log_path.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")
+
+    def _report_is_sidecar(self) -> bool:
+        path = self.options.report
+        return (path is not None and self.log_path is not None
+                and path.resolve() == self.log_path.with_suffix(".json").resolve())
+
+    def _write_outputs(self) -> None:
+        try:
+            self._write_sidecar()
+            if self.options.report is not None:
+                path = self.options.report
+                path.parent.mkdir(parents=True, exist_ok=True)
+                if not self._report_is_sidecar():
+                    path.write_text(self.report.model_dump_json(indent=1) + "\n")
+            if self.options.plot is not None and self.machine.record.track:
+                from companion.plot import plot_flight
+
+                plot_flight(self.mission, self.machine, self.options.plot)
+        except OSError as err:  # the log is written already; say what could not be, keep the exit code
+            self._error(f"could not write an output: {err}")
+
+    def _summary(self) -> None:
+        r = self.report
+        verdict = "REACHED" if r.reached else r.ending.upper()
+        self.say(f"{r.mission} [{r.autopilot}, {r.speedup:g}x]: {verdict}"
+                 + (f" - {r.reason}" if r.reason else "") + f"; vehicle: {r.vehicle_state}")
+        clearance = "n/a" if r.min_clearance_m is None else f"{r.min_clearance_m:.2f} m"
+        collided = "yes" if r.collided else "no"
+        self.say(f"  waypoints {r.waypoints_reached}/{r.waypoints}, path {r.path_length_m:.1f} m, "
+                 f"flight {r.flight_time_s:.1f} s, min clearance {clearance}, collided: {collided}")
+        self.say(f"  setpoints {r.setpoint_rate_hz:.1f} Hz (max gap {r.max_setpoint_gap_s:.3f} s), "
+                 f"A* runs {r.astar_runs}, cells expanded {r.cells_expanded}, mode switches {r.mode_switches}")
+        dropped = sum(r.dropped.values())
+        if dropped or r.foreign_datagrams:
+            self.say(f"  dropped: {dropped} invalid frame(s) {dict(r.dropped)}, {r.foreign_datagrams} datagram(s) "
+                     "from other senders")
+        if r.log:
+            self.say(f"  log: {r.log}")
+        if self.options.report is not None:
+            self.say(f"  report: {self.options.report}")

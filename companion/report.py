@@ -1,0 +1,135 @@
+"""The flight report and the sidecar JSON beside each log: one model, one definition of each figure.
+
+`companion fly` builds the report from its flight machine and the setpoints its shell sent;
+`companion replay` builds it again from the log (the same machine re-run on the logged inputs, the
+sent setpoints read back), and `companion bench --flights` reads it. Times are vehicle seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from companion import geometry
+from companion.flight import EXIT_OK, FlightMachine, MachineOptions, Phase
+
+
+def rate_hz(times_s: Sequence[float]) -> float:
+    """Events per second over the span of their times (0 for fewer than two)."""
+    if len(times_s) < 2 or times_s[-1] <= times_s[0]:
+        return 0.0
+    return (len(times_s) - 1) / (times_s[-1] - times_s[0])
+
+
+def max_gap_s(times_s: Sequence[float]) -> float:
+    return float(np.max(np.diff(times_s))) if len(times_s) >= 2 else 0.0
+
+
+def percentile(values: Sequence[float], q: float) -> float | None:
+    """numpy's (linear) percentile, q in 0..100; None without values."""
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else None
+
+
+def _round(value: float | None, digits: int) -> float | None:
+    return None if value is None or not math.isfinite(value) else round(value, digits)
+
+
+class FlightReport(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    mission: str
+    mission_file: str | None = None
+    autopilot: str
+    connect: str
+    speedup: float  # vehicle seconds per wall second, as measured from the vehicle's clock
+    exit_code: int
+    ending: str  # finished, failed, handed-over, link-lost, interrupted
+    reason: str | None = None
+    vehicle_state: str
+    reached: bool
+    waypoints_reached: int
+    waypoints: int
+    collided: bool
+    collisions: list[str]
+    min_clearance_m: float | None
+    path_length_m: float
+    flight_time_s: float
+    setpoint_rate_hz: float
+    max_setpoint_gap_s: float
+    latency_p50_ms: float | None = None
+    latency_p99_ms: float | None = None
+    astar_runs: int
+    cells_expanded: int
+    planning_time_s: float | None = None
+    mode_switches: int
+    holds: int
+    dropped: dict[str, int]
+    foreign_datagrams: int = 0
+    output_closed: bool = False
+    on_finish: str
+    known_map: bool
+    virtual_sensor: bool
+    log: str | None = None
+
+
+def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: str, speedup: float,
+                 mission_file: str | None = None, latency_s: Sequence[float] = (),
+                 planning_time_s: float | None = None, foreign_datagrams: int = 0,
+                 log: str | None = None) -> FlightReport:
+    """The report of one flight: `sends_s` are the vehicle times of the setpoints sent while in offboard."""
+    rec, m, e = machine.record, machine.mission, machine.ending
+    track = [(x, y) for _, x, y, _ in rec.track]
+    clearance = geometry.min_clearance(machine.truth, [(x, y) for _, x, y in rec.airborne])
+    stats = machine.planner.stats
+    end_t = rec.fly_end_t if rec.fly_end_t is not None else (rec.track[-1][0] if rec.track else None)
+    ok = e is not None and e.exit_code == EXIT_OK
+    return FlightReport(
+        mission=m.name, mission_file=mission_file, autopilot=machine.flavour if machine.autopilot else "unknown",
+        connect=connect, speedup=round(speedup, 3),
+        exit_code=e.exit_code if e else 1, ending=e.phase.value if e else machine.phase.value,
+        reason=e.reason if e else "the flight did not end", vehicle_state=e.vehicle if e else "unknown",
+        reached=ok and e.phase is Phase.FINISHED, waypoints_reached=rec.waypoints_reached,
+        waypoints=len(m.waypoints), collided=bool(rec.collisions),
+        collisions=[f"{c.obstacle} at ({c.x_m:.2f}, {c.y_m:.2f}) while {c.phase}" for c in rec.collisions],
+        min_clearance_m=_round(clearance, 3), path_length_m=round(geometry.path_length(track), 3),
+        flight_time_s=round(end_t - rec.fly_start_t, 3) if rec.fly_start_t is not None and end_t else 0.0,
+        setpoint_rate_hz=round(rate_hz(sends_s), 2), max_setpoint_gap_s=round(max_gap_s(sends_s), 4),
+        latency_p50_ms=_round(_ms(percentile(latency_s, 50)), 3),
+        latency_p99_ms=_round(_ms(percentile(latency_s, 99)), 3),
+        astar_runs=stats.astar_runs, cells_expanded=stats.cells_expanded,
+        planning_time_s=_round(planning_time_s, 4), mode_switches=stats.mode_switches, holds=len(rec.holds),
+        dropped=dict(rec.dropped), foreign_datagrams=foreign_datagrams,
+        output_closed=rec.output_closed_t is not None, on_finish=machine.options.on_finish,
+        known_map=machine.options.known_map, virtual_sensor=machine.options.virtual_sensor, log=log)
+
+
+def _ms(seconds: float | None) -> float | None:
+    return None if seconds is None else seconds * 1e3
+
+
+class FlightSetup(BaseModel):
+    """What replay needs to rebuild the flight machine exactly."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    mission: dict[str, Any]
+    mission_file: str | None = None
+    rate: float | None = None  # the vehicle clock's rate when it was given (the built-in sim's speedup)
+    options: dict[str, Any]
+
+    def machine_options(self) -> MachineOptions:
+        known = set(MachineOptions.__dataclass_fields__)
+        return MachineOptions(**{k: v for k, v in self.options.items() if k in known})
+
+
+class Sidecar(BaseModel):
+    """`<log>.json`: the setup, and the report once the flight ended."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    flight: FlightSetup
+    report: FlightReport | None = None

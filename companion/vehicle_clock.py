@@ -1,0 +1,64 @@
+"""VehicleClock: the vehicle's time, read from its own messages, for every rate, timeout and report figure.
+
+A simulator at 5x, a SITL in lockstep or a real autopilot: the only clock that counts is the vehicle's
+(`time_boot_ms`). Frames that carry it set the clock; between them (and when the vehicle falls
+silent) the clock runs on at the vehicle's rate, which is given (the built-in sim's speedup) or
+measured from the frames (vehicle seconds per wall second since the first one).
+
+    t_s = last time_boot_ms + (wall now - wall at that frame) x rate
+
+Pure: it is handed wall times and frames, so replay rebuilds the same times from the log's stamps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# messages whose time_boot_ms is the autopilot's clock
+TIMED = frozenset({"LOCAL_POSITION_NED", "ATTITUDE", "GLOBAL_POSITION_INT", "SYSTEM_TIME"})
+MIN_SPAN_S = 1.0  # wall seconds of frames before a measured rate replaces the default of 1
+REBOOT_S = 5.0  # time_boot_ms going back this far means the vehicle restarted: start again
+
+
+@dataclass
+class VehicleClock:
+    """Times are vehicle seconds since the first frame: the vehicle's boot time less a fixed offset, so the
+    time line runs on without a jump when the first timed frame arrives (or after the vehicle reboots)."""
+
+    rate: float | None = None  # vehicle seconds per wall second; None: measure it
+    _first: tuple[float, float] | None = None  # (wall s, boot s) of the first timed frame since (re)boot
+    _last: tuple[float, float] | None = None  # (wall s, boot s) of the latest
+    _offset_s: float = 0.0  # boot s - time line s
+    _start_wall: float | None = None  # wall time of the first frame of any kind
+
+    def observe(self, wall_s: float, msg) -> None:
+        """Take one frame that arrived at wall_s (seconds)."""
+        if self._start_wall is None:
+            self._start_wall = wall_s
+        if msg.get_type() not in TIMED:
+            return
+        boot_s = msg.time_boot_ms * 1e-3
+        if self._last is not None and boot_s < self._last[1]:
+            if boot_s > self._last[1] - REBOOT_S:
+                return  # a frame that was overtaken: the clock is past it
+            self._first = None  # the vehicle restarted
+        if self._first is None:
+            self._offset_s = boot_s - self.now(wall_s)
+            self._first = (wall_s, boot_s)
+        self._last = (wall_s, boot_s)
+
+    @property
+    def speed(self) -> float:
+        """Vehicle seconds per wall second: given, measured, or 1 until measured."""
+        if self.rate is not None:
+            return self.rate
+        if self._first is None or self._last is None or self._last[0] - self._first[0] < MIN_SPAN_S:
+            return 1.0
+        return max((self._last[1] - self._first[1]) / (self._last[0] - self._first[0]), 1e-3)
+
+    def now(self, wall_s: float) -> float:
+        """The time line at wall_s: the last time_boot_ms run on at the vehicle's rate."""
+        if self._last is None:
+            return 0.0 if self._start_wall is None else max(wall_s - self._start_wall, 0.0) * self.speed
+        wall, boot = self._last
+        return boot - self._offset_s + max(wall_s - wall, 0.0) * self.speed
