@@ -142,7 +142,7 @@ def plot_flight(mission: Mission, controller, out: str | Path) -> Path:
 def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> Path:
     """A replayed flight (`companion replay --plot`): the map from above, and north/east against time.
 
-    `replay` is a `companion.replay.Replay` (duck-typed here so plot.py does not import the replay):
+    `replay` is a `companion.replay.summary.PlotView` (duck-typed here so plot.py does not import the replay):
     `track` [(t, x, y, mode)] while the companion flew, `positions` [(t, x, y)] from arming on,
     `setpoints` [(t, x, y)] as sent, `planned` [(x, y, mode)] the planner's reference path,
     `scanned` cells A* expanded, `holds` [(t, x, y)], `phases` [(t, label)]; all in the mission frame.

@@ -1,11 +1,16 @@
-"""`companion replay`: summary, --check as a regression test, --out pacing, damaged logs, mavlogdump.
+"""`companion replay`: the whole-flight --check, the summary, damaged logs, folders, --json, --out pacing.
 
-Everything but the one `flight` test runs on the recorded flights in tests/data (PX4 paper-fig6 and
-ArduPilot concave-trap, both flown by the real `companion fly` at 10x), so no flight is needed.
+Everything runs on the two flights in tests/data (PX4 paper-fig6 and ArduPilot concave-trap, flown by the
+real `companion fly` at 10x), or on logs cut and rewritten from them, so no flight is needed. A full
+re-run of a shipped flight costs seconds, so each is run once (`shipped`); the tests that change a log
+work on its first minute or so (`prefix`), with a sidecar that has no report, so no ending is expected.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import io
 import json
 import shutil
 import socket
@@ -17,141 +22,149 @@ from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion import replay as rp
+from companion import journal
 from companion.cli import main
-from companion.mission import load_mission
+from companion.flight import Action, Event, FlightMachine, Frame, SendSetpoint
+from companion.mission import parse_mission
+from companion.replay import stream as replay_stream
+from companion.replay.load import load_log
+from companion.replay.rerun import TOLERANCE_M
+from companion.replay.summary import compare_reports, print_summary
+from companion.report import FlightReport, Sidecar
 from companion.tlog import TlogWriter, read_tlog
+from companion.vehicle_clock import VehicleClock
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "tests" / "data"
 PAPER = DATA / "paper-fig6-px4.tlog"
 TRAP = DATA / "concave-trap-ardupilot.tlog"
 SHIPPED = [PAPER, TRAP]
-REPORT_EXACT = ("waypoints_reached", "path_length_m", "min_clearance_m", "flight_time_s", "astar_runs",
-                "cells_expanded", "mode_switches")
+COMPANION = 196
+REPORT_EXACT = ("waypoints_reached", "min_clearance_m", "path_length_m", "flight_time_s", "astar_runs",
+                "cells_expanded", "mode_switches", "holds", "ending", "exit_code")
 
 
-def replay_json(capsys, *args: str) -> tuple[int, dict]:
-    capsys.readouterr()
-    code = main(["replay", *map(str, args), "--json"])
-    return code, json.loads(capsys.readouterr().out)
+def run_json(*args) -> tuple[int, dict]:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main(["replay", *map(str, args), "--json"])
+    return code, json.loads(out.getvalue(), parse_constant=_no_constants)
 
 
-def copy_log(src: Path, dst_dir: Path, name: str | None = None, sidecar: bool = True) -> Path:
-    dst = dst_dir / (name or src.name)
-    shutil.copy(src, dst)
-    if sidecar:
-        shutil.copy(src.with_suffix(".json"), dst.with_suffix(".json"))
-    return dst
+def _no_constants(name: str):
+    raise AssertionError(f"{name} in the JSON")
 
 
-def record_offsets(path: Path) -> list[int]:
-    """Byte offset of every record (the file is clean: records follow each other)."""
-    offsets, at = [], 0
-    for rec in read_tlog(path):
-        offsets.append(at)
-        at += 8 + len(rec.frame)
-    return offsets
+@pytest.fixture(scope="module")
+def shipped(tmp_path_factory) -> dict[Path, dict]:
+    """`replay LOG --check --json --plot FIG` of each shipped flight, run once for the module."""
+    docs = {}
+    for log, suffix in zip(SHIPPED, (".png", ".svg"), strict=True):
+        plot = tmp_path_factory.mktemp("plots") / f"{log.stem}{suffix}"
+        code, doc = run_json(log, "--check", "--plot", plot)
+        assert code == 0, doc["check"]
+        docs[log] = doc
+    return docs
 
 
-def assert_reproduces(summary: dict, report: dict) -> None:
-    """The replay's figures are the flight report's: exactly, except the two that depend on send timing."""
-    flight, sp = summary["flight"], summary["setpoints"]
-    for key in REPORT_EXACT:
-        assert flight[key] == pytest.approx(report[key], abs=1e-3), key
-    assert len(flight["holds"]) == report["holds"]
-    # Which sends count as "in flight" depends on when the flight's thread changed phase: +-1 setpoint
-    assert sp["rate_hz"] == pytest.approx(report["setpoint_rate_hz"], rel=0.03)
-    assert sp["max_gap_s"] >= report["max_setpoint_gap_s"] - 1e-4
+def sidecar(log: Path) -> Sidecar:
+    return Sidecar.model_validate_json(log.with_suffix(".json").read_text())
 
 
-# ---------------------------------------------------------------------------------- the shipped logs
+def is_sent_setpoint(rec) -> bool:
+    return rec.link == 3 and rec.msg.get_srcComponent() == COMPANION and \
+        rec.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
 
 
-@pytest.mark.parametrize("log", SHIPPED, ids=lambda p: p.stem)
-def test_check_passes_on_the_shipped_flights(log: Path, capsys) -> None:
-    assert main(["replay", str(log), "--check"]) == 0
-    out = capsys.readouterr().out
-    assert out.startswith(f"PASS {log}") and "within 1 mm" in out
-    code, doc = replay_json(capsys, log, "--check")
-    assert code == 0 and doc["check"]["ok"] and doc["check"]["checked"] > 1000
-    assert doc["check"]["checked"] == doc["setpoints"]["sent"]  # every setpoint the companion sent
+def write_log(path: Path, records, src: Path | None = None, report: bool = False) -> Path:
+    """Records (TlogRecord or (t_us, frame)) to a log, with src's sidecar beside it (its report only if asked)."""
+    with TlogWriter(path) as w:
+        for rec in records:
+            t_us, frame = rec[0], rec[1]
+            w.write(frame, t_us)
+    if src is not None:
+        doc = json.loads(src.with_suffix(".json").read_text())
+        if not report:
+            doc.pop("report", None)
+        path.with_suffix(".json").write_text(json.dumps(doc))
+    return path
 
 
-@pytest.mark.parametrize("log", SHIPPED, ids=lambda p: p.stem)
-def test_summary_reproduces_the_flight_report(log: Path, capsys) -> None:
-    code, s = replay_json(capsys, log)
-    report = json.loads(log.with_suffix(".json").read_text())["report"]
-    assert code == 0 and s["damage"] == [] and s["report_differences"] == {}
-    assert_reproduces(s, report)
-    assert s["vehicle"]["autopilot"] == {"px4": "PX4", "ardupilot": "ArduPilot"}[report["autopilot"]]
-    assert s["mission"] == report["mission"] and s["speedup"] == report["speedup"]
-    phases = [p["phase"] for p in s["phases"]]
-    for a, b in [("armed", "take-off"), ("take-off", "at altitude"), ("at altitude", "offboard"),
-                 ("offboard", "mission end"), ("mission end", "land"), ("land", "disarmed")]:
-        assert phases.index(a) <= phases.index(b), (a, b, phases)
+@functools.cache
+def records_of(log: Path) -> tuple:
+    """Every record of a shipped log, read once."""
+    return tuple(read_tlog(log))
 
 
-def test_summary_counts_what_pymavlink_reads(capsys) -> None:
-    """Messages by type and direction agree with pymavlink's own reader of the same file."""
-    _, s = replay_json(capsys, PAPER)
-    seen: dict[tuple[str, str], int] = {}
-    log = mavutil.mavlink_connection(str(PAPER))
-    while (m := log.recv_match()) is not None:
-        key = ("sent" if m._link == 3 else "received", m.get_type())
-        seen[key] = seen.get(key, 0) + 1
-    mine = {(d, k): v["count"] for d, kinds in s["messages"].items() for k, v in kinds.items()}
-    assert mine == seen
-    assert s["messages"]["received"]["LOCAL_POSITION_NED"]["rate_hz"] == pytest.approx(30, rel=0.05)
+def prefix(log: Path, seconds: float) -> list:
+    """The records of the first `seconds` of wall time, cut just after a sent setpoint (nothing pending)."""
+    records = list(records_of(log))
+    end = records[0].t_us + int(seconds * 1e6)
+    k = max(i for i, r in enumerate(records) if r.t_us <= end and is_sent_setpoint(r))
+    return records[: k + 1]
 
 
-def test_modes_phases_and_statustexts(capsys) -> None:
-    _, px4 = replay_json(capsys, PAPER)
-    by = {m["to"]: m["by"] for m in px4["mode_changes"]}
-    assert by["OFFBOARD"] == "the companion (component 196, DO_SET_MODE)"
-    assert by["TAKEOFF"].startswith("MAVSDK for the companion (component 195, NAV_TAKEOFF")
-    assert by["LAND"].startswith("MAVSDK for the companion (component 195, NAV_LAND")
-    assert by["LOITER"] == "the vehicle itself, on disarming"
-    # PX4 splits long STATUSTEXTs into chunks; they come back whole
-    assert "Arming denied: system not ready (estimator settling)" in [t["text"] for t in px4["statustexts"]]
-    _, ardu = replay_json(capsys, TRAP)
-    assert ardu["vehicle"]["autopilot_id"] == 3
-    assert [m["to"] for m in ardu["mode_changes"]] == ["GUIDED", "LAND"]
+def repack(rec, msg) -> tuple[int, bytes]:
+    """A record with its message replaced, from the same sender."""
+    mav = mavlink.MAVLink(None, srcSystem=rec.msg.get_srcSystem(), srcComponent=rec.msg.get_srcComponent())
+    mav.seq = rec.msg.get_seq()
+    return rec.t_us, bytes(msg.pack(mav))
 
 
-def test_plain_summary_and_plot(tmp_path: Path, capsys) -> None:
-    assert main(["replay", str(PAPER), "--plot", str(tmp_path / "r.png")]) == 0
-    out = capsys.readouterr().out
-    for text in ("PX4 (autopilot 12)", "mission: paper-fig6", "mode changes:", "by the companion (component 196",
-                 "waypoints 1/1", "min clearance", "longest gap", "statustexts:", "every figure reproduced"):
-        assert text in out
-    assert (tmp_path / "r.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert main(["replay", str(TRAP), "--plot", str(tmp_path / "r.svg")]) == 0
-    assert b"<svg" in (tmp_path / "r.svg").read_bytes()[:500]
+def changed_mission(log: Path, tmp_path: Path, **changes) -> Path:
+    """The log's own mission with some values replaced ("planner.repulsion_gain": 80, "altitude": 8)."""
+    mission = json.loads(log.with_suffix(".json").read_text())["flight"]["mission"]
+    for key, value in changes.items():
+        *path, last = key.split("__")
+        node = mission
+        for part in path:
+            node = node[part]
+        node[last] = value
+    out = tmp_path / "changed.json"
+    out.write_text(json.dumps(mission))
+    return out
 
 
-def test_mavlogdump_reads_the_shipped_logs() -> None:
-    tool = Path(sys.executable).parent / "mavlogdump.py"
-    for log in SHIPPED:
-        done = subprocess.run([sys.executable, str(tool), str(log)], capture_output=True, text=True, timeout=60)
-        assert done.returncode == 0, done.stderr
-        assert len(done.stdout.splitlines()) == sum(1 for _ in read_tlog(log))
+def inputs(log: Path):
+    """The machine's inputs in a log, fed as the fly shell's `_feed` does: written here from the journal's
+    spec, independently of companion.replay, so the tests have a second route to every answer."""
+    clock = VehicleClock(sidecar(log).flight.rate)
+    for i, rec in enumerate(records_of(log)):
+        if rec.link == 0:
+            wall = rec.t_us * 1e-6
+            clock.observe(wall, rec.msg)
+            yield i, Frame(clock.now(wall), rec.msg)
+        elif rec.link == 2 and isinstance(event := journal.decode(rec.msg), Event):
+            yield i, event
 
 
-# -------------------------------------------------------------------------------- --check regression
+def first_difference_tag(log: Path, changed: Path) -> int:
+    """Where the flight's machine and one built from the changed mission, side by side on the log's inputs,
+    first emit setpoints more than the tolerance apart (the input's time_boot_ms)."""
+    options = sidecar(log).flight.machine_options()
+    a = FlightMachine(parse_mission(sidecar(log).flight.mission), options)
+    b = FlightMachine(parse_mission(json.loads(changed.read_text())), options)
+    a.start(0.0), b.start(0.0)
+    for _, event in inputs(log):
+        sa = [o.setpoint for o in a.handle(event) if isinstance(o, SendSetpoint)]
+        sb = [o.setpoint for o in b.handle(event) if isinstance(o, SendSetpoint)]
+        for p, q in zip(sa, sb, strict=False):
+            if max(abs(p.north_m - q.north_m), abs(p.east_m - q.east_m), abs(p.down_m - q.down_m)) > TOLERANCE_M:
+                return p.tag_ms
+        if len(sa) != len(sb):
+            return (sa or sb)[0].tag_ms
+    raise AssertionError("the two machines never differ")
 
 
 def first_repulsion_tag(log: Path, monkeypatch) -> int:
-    """The input at which APF's repulsion first pushes (the first moment a repulsion gain can matter).
-
-    Found independently of --check's comparison: by watching the unmodified planner's repulsion term.
-    """
+    """The input at which APF's repulsion first pushes (the first moment a gain can matter), found by watching
+    the unmodified planner's repulsion term."""
     import companion.planner.hybrid as hybrid
-    from companion.offboard import OffboardController
 
     current, found = {"tag": None}, []
-    on_position, repulsion = OffboardController._on_position, hybrid.repulsion
+    on_position, repulsion = FlightMachine._on_position, hybrid.repulsion
 
     def spy_position(self, msg, t_s):
         current["tag"] = int(msg.time_boot_ms)
@@ -163,142 +176,345 @@ def first_repulsion_tag(log: Path, monkeypatch) -> int:
             found.append(current["tag"])
         return f
 
-    monkeypatch.setattr(OffboardController, "_on_position", spy_position)
+    monkeypatch.setattr(FlightMachine, "_on_position", spy_position)
     monkeypatch.setattr(hybrid, "repulsion", spy_repulsion)
-    loaded = rp.load_log(log)
-    result = rp.analyse(loaded, rp.make_setup(loaded, None, None))
+    m = FlightMachine(parse_mission(sidecar(log).flight.mission), sidecar(log).flight.machine_options())
+    m.start(0.0)
+    for _, event in inputs(log):
+        m.handle(event)
+        if found:
+            break
     monkeypatch.undo()
-    assert result.divergence is None and found
+    assert found
     return found[0]
 
 
-def first_difference_tag(log: Path, changed: Path) -> int:
-    """Where the two planners, run side by side on the logged inputs, first differ by over the tolerance.
-
-    An independent route to the answer: controller against controller, not the log against one.
-    """
-    from companion.offboard import OffboardController
-
-    loaded = rp.load_log(log)
-    setup = rp.make_setup(loaded, None, None)
-    a = OffboardController(setup.mission, stale_after_s=setup.stale_after_s)
-    b = OffboardController(load_mission(changed), stale_after_s=setup.stale_after_s)
-    for rec in loaded.records:
-        if rec.link == 3:
-            continue
-        t_s = (rec.t_us - setup.t0_us) * 1e-6 * setup.speedup
-        sa, sb = a.handle(rec.msg, t_s), b.handle(rec.msg, t_s)
-        if sa is not None and max(abs(sa.north_m - sb.north_m), abs(sa.east_m - sb.east_m)) > rp.TOLERANCE_M:
-            return sa.tag_ms
-    raise AssertionError("the planners never differ")
+# ---------------------------------------------------------------------------------- the shipped logs
 
 
-@pytest.mark.parametrize("gain", [{"repulsion_gain": 80.0}, {"attraction_gain": 3.0}], ids=lambda g: next(iter(g)))
-def test_check_fails_where_a_changed_gain_first_matters(gain: dict, tmp_path: Path, capsys, monkeypatch) -> None:
-    mission = json.loads(PAPER.with_suffix(".json").read_text())["flight"]["mission"]
-    mission["planner"].update(gain)
-    changed = tmp_path / "changed.json"
-    changed.write_text(json.dumps(mission))
-    pushed_tag = first_repulsion_tag(PAPER, monkeypatch)
-    expected_tag = first_difference_tag(PAPER, changed)
-    code, doc = replay_json(capsys, PAPER, "--check", "--mission", changed)
-    assert code == 1 and not doc["check"]["ok"]
-    div = doc["check"]["first_divergence"]
-    assert div["tag_ms"] == expected_tag and div["input"]["time_boot_ms"] == expected_tag
-    # APF steps along the normalised resultant, so neither gain matters before repulsion first pushes; a
-    # push at the edge of d_0 is tiny, so the target moves by over 1 mm a few inputs (here < 0.5 s) later
-    assert pushed_tag <= div["tag_ms"] < pushed_tag + 500
-    assert div["got"]["mode"] == "APF" and not div["after_damage"]
-    moved = max(abs(div["got"][k] - div["expected"][k]) for k in ("north_m", "east_m", "down_m"))
-    assert moved > rp.TOLERANCE_M
-    # the plain text names the moment, the input, what was sent and what the planner computes now
-    assert main(["replay", str(PAPER), "--check", "--mission", str(changed)]) == 1
+@pytest.mark.parametrize("log", SHIPPED, ids=lambda p: p.stem)
+def test_the_check_re_runs_the_whole_shipped_flight_and_agrees(log: Path, shipped) -> None:
+    check = shipped[log]["check"]
+    assert check["ok"] and check["first_divergence"] is None and check["diverged"] == []
+    records = records_of(log)
+    sent = sum(1 for r in records if is_sent_setpoint(r))
+    commands = sum(1 for r in records if r.link == 3 and r.msg.get_srcComponent() == COMPANION
+                   and r.msg.get_type() == "COMMAND_LONG")
+    runs = [journal.decode(r.msg) for r in records if r.link == 2 and r.msg.name == "run"]
+    assert check["setpoints"] == {"checked": sent, "differing": 0} and sent > 1000
+    assert check["commands"] == {"sent": commands, "computed": commands} and commands >= 2
+    # the whole flight: connect, arm (as often as it was refused), take off, land
+    assert [r.action for r in runs][:1] == [Action.CONNECT] and Action.TAKEOFF in [r.action for r in runs]
+    assert runs[-1].action is Action.LAND
+    assert check["actions"] == {"run": len(runs), "computed": len(runs)}
+    report = sidecar(log).report
+    assert check["ending"]["rerun"] == check["ending"]["flight"] == {"ending": report.ending,
+                                                                    "exit_code": report.exit_code}
+
+
+@pytest.mark.parametrize("log", SHIPPED, ids=lambda p: p.stem)
+def test_the_summary_rebuilds_the_flights_report(log: Path, shipped) -> None:
+    s = shipped[log]
+    report = sidecar(log).report
+    assert s["damage"] == [] and s["report_differences"] == {}
+    for key in REPORT_EXACT:
+        assert s["report"][key] == getattr(report, key), key
+    assert s["report"]["setpoint_rate_hz"] == pytest.approx(report.setpoint_rate_hz, rel=0.03)
+    assert s["vehicle"]["autopilot"] == {"px4": "PX4", "ardupilot": "ArduPilot"}[report.autopilot]
+    assert s["mission"] == report.mission and s["speedup"] == 10
+    assert s["ending"] == {"phase": "finished", "reason": None, "vehicle": "landed and disarmed", "exit_code": 0}
+    assert s["flight"]["waypoints_reached"] == s["flight"]["waypoints"] == 1 and not s["flight"]["collided"]
+    assert len(s["flight"]["holds"]) == report.holds and s["dropped"] == report.dropped
+    # the machine's phases, in vehicle time, from connecting to the disarm
+    phases = [p["phase"] for p in s["phases"]]
+    order = ["connecting", "wait-position", "arming", "taking-off", "climbing", "starting-offboard", "flying",
+             "finishing", "landing", "finished"]
+    assert [p for k, p in enumerate(phases) if p in order and p not in phases[:k]] == order
+    assert phases[-1] == "finished"
+    times = [p["t_s"] for p in s["phases"]]
+    assert times == sorted(times) and times[-1] == pytest.approx(s["duration_s"] + s["t_first_s"], abs=1.0)
+    sp = s["setpoints"]
+    assert sp["rate_hz"] > 20 and 0 < sp["max_gap_s"] < 1.0 and sp["latency_ms"]["p50"] < sp["latency_ms"]["max"]
+
+
+def test_the_summary_counts_what_pymavlink_reads(shipped) -> None:
+    """Messages by direction (link 0 received, 2 journal, 3 sent) and type agree with pymavlink's reader."""
+    seen: dict[tuple[str, str], int] = {}
+    log = mavutil.mavlink_connection(str(TRAP))
+    while (m := log.recv_match()) is not None:
+        key = ({0: "received", 2: "journal", 3: "sent"}[m._link], m.get_type())
+        seen[key] = seen.get(key, 0) + 1
+    mine = {(d, k): v["count"] for d, kinds in shipped[TRAP]["messages"].items() for k, v in kinds.items()}
+    assert mine == seen
+    assert shipped[TRAP]["messages"]["received"]["LOCAL_POSITION_NED"]["rate_hz"] > 20
+
+
+def test_modes_who_set_them_and_statustexts(shipped) -> None:
+    px4 = {m["to"]: m for m in shipped[PAPER]["mode_changes"]}
+    assert px4["TAKEOFF"]["by"].startswith("the companion (MAVSDK take-off, journal")
+    assert px4["OFFBOARD"]["by"].startswith("the companion (DO_SET_MODE")
+    assert px4["LAND"]["by"].startswith("the companion (MAVSDK land, journal")
+    assert px4["LOITER"]["by"] == "the vehicle itself, on disarming" and not px4["LOITER"]["companion"]
+    assert all(px4[k]["companion"] for k in ("TAKEOFF", "OFFBOARD", "LAND"))
+    # PX4 refuses to arm until its estimator settles; the machine asked again (the journal shows each ARM)
+    assert "Arming denied: system not ready (estimator settling)" in [t["text"] for t in shipped[PAPER]["statustexts"]]
+    ardu = shipped[TRAP]
+    assert ardu["vehicle"]["autopilot_id"] == 3
+    assert [(m["to"], m["companion"]) for m in ardu["mode_changes"]] == [("GUIDED", True), ("LAND", True)]
+
+
+def test_the_plain_summary_and_the_plot(shipped, capsys) -> None:
+    print_summary(shipped[PAPER])
     out = capsys.readouterr().out
-    assert out.startswith("FAIL") and f"time_boot_ms {expected_tag}" in out and "expected (sent)" in out
+    for text in ("PX4 (autopilot 12)", "mission: paper-fig6", "phases: connecting 0.0", "mode changes:",
+                 "by the companion (DO_SET_MODE", "waypoints 1/1", "min clearance", "holds 0", "dropped: none",
+                 "ending: finished; vehicle: landed and disarmed; exit code 0", "longest gap", "statustexts:",
+                 "journal: NAMED_VALUE_INT", "the flight's report: every figure reproduced"):
+        assert text in out, text
+    assert Path(shipped[PAPER]["plot"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert b"<svg" in Path(shipped[TRAP]["plot"]).read_bytes()[:500]
 
 
-def test_check_a_folder_of_flights(tmp_path: Path, capsys) -> None:
+def test_a_report_that_differs_is_named() -> None:
+    report = sidecar(PAPER).report
+    assert compare_reports(report, report) == {}
+    other = report.model_copy(update={"astar_runs": report.astar_runs + 1, "ending": "failed",
+                                      "max_setpoint_gap_s": report.max_setpoint_gap_s * 2 + 0.1,
+                                      "setpoint_rate_hz": report.setpoint_rate_hz * 1.02})
+    assert set(compare_reports(report, other)) == {"astar_runs", "ending", "max_setpoint_gap_s"}
+
+
+def test_mavlogdump_reads_the_shipped_logs(tmp_path: Path) -> None:
+    """pymavlink's own tool dumps every record, the journal's NAMED_VALUE_INTs included."""
+    tool = Path(sys.executable).parent / "mavlogdump.py"
+    logs = [write_log(tmp_path / log.name, prefix(log, 3.0)) for log in SHIPPED]  # every kind of record, fewer
+    procs = {log: subprocess.Popen([sys.executable, str(tool), str(log)], stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True) for log in logs}
+    for log, proc in procs.items():
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        assert len(out.splitlines()) == sum(1 for _ in read_tlog(log))
+        assert "NAMED_VALUE_INT {time_boot_ms : " in out and "name : tick" in out
+
+
+# -------------------------------------------------------------------------------- --check regression
+
+
+@pytest.mark.parametrize("gain", [{"planner__repulsion_gain": 80.0}, {"planner__attraction_gain": 3.0}],
+                         ids=lambda g: next(iter(g)))
+def test_a_changed_gain_is_caught_at_the_first_input_it_matters(gain: dict, tmp_path: Path, monkeypatch,
+                                                                capsys) -> None:
+    changed = changed_mission(PAPER, tmp_path, **gain)
+    pushed = first_repulsion_tag(PAPER, monkeypatch)
+    differ = first_difference_tag(PAPER, changed)
+    sent_tags = [int(r.msg.time_boot_ms) for r in records_of(PAPER) if is_sent_setpoint(r)]
+    expected = next(tag for tag in sent_tags if tag >= differ)  # the first setpoint sent from there on
+    log = write_log(tmp_path / PAPER.name, prefix(PAPER, 4.0), src=PAPER)  # the flight up to past the box
+    assert main(["replay", str(log), "--check"]) == 0
+    code, doc = run_json(log, "--check", "--mission", changed)
+    assert code == 1 and not doc["check"]["ok"] and doc["check"]["diverged"] == ["setpoint"]
+    div = doc["check"]["first_divergence"]
+    assert div["kind"] == "setpoint" and div["sent"]["time_boot_ms"] == expected == div["input"]["time_boot_ms"]
+    # APF steps along the normalised resultant, so neither gain matters before repulsion first pushes; a
+    # push at the edge of d_0 is tiny, so the target moves by over 1 mm a few inputs (< 0.5 s) later
+    assert pushed <= div["sent"]["time_boot_ms"] < pushed + 500
+    assert div["computed"]["mode"] == "APF" and not div["after_damage"]
+    assert max(abs(div["computed"][k] - div["sent"][k]) for k in ("north_m", "east_m", "down_m")) > TOLERANCE_M
+    # nothing else the machine decided changed: the same commands, actions and ending
+    assert doc["check"]["commands"]["sent"] == doc["check"]["commands"]["computed"]
+    if "repulsion" in next(iter(gain)):
+        capsys.readouterr()
+        assert main(["replay", str(log), "--check", "--mission", str(changed)]) == 1
+        out = capsys.readouterr().out
+        assert out.startswith(f"FAIL {log}") and f"time_boot_ms {expected}" in out
+        assert "(setpoint sent)" in out and "; sent (" in out and ", computed (" in out
+
+
+def test_a_changed_altitude_changes_every_setpoints_down(tmp_path: Path) -> None:
+    """A decision of the machine outside the planner: the altitude it climbs to and holds in offboard."""
+    log = write_log(tmp_path / "p.tlog", prefix(PAPER, 4.0), src=PAPER)
+    changed = changed_mission(PAPER, tmp_path, altitude=8.0)
+    first_sent = next(r for r in read_tlog(log) if is_sent_setpoint(r))
+    code, doc = run_json(log, "--check", "--mission", changed)
+    check = doc["check"]
+    assert code == 1 and check["setpoints"]["differing"] == check["setpoints"]["checked"]
+    div = check["first_divergence"]
+    assert div["kind"] == "setpoint" and div["sent"]["time_boot_ms"] == first_sent.msg.time_boot_ms
+    assert div["computed"]["down_m"] - div["sent"]["down_m"] == pytest.approx(2.0, abs=TOLERANCE_M)
+    assert div["computed"]["mode"] == "READY"  # the setpoints before the switch to offboard
+    assert main(["replay", str(log), "--check"]) == 0  # the unchanged mission agrees on the same prefix
+
+
+def test_a_tampered_command_action_or_ending_is_caught(tmp_path: Path) -> None:
+    records = prefix(PAPER, 4.0)
+    # (b) the DO_SET_MODE the companion sent, with another mode in it
+    k = next(i for i, r in enumerate(records) if r.link == 3 and r.msg.get_srcComponent() == COMPANION
+             and r.msg.get_type() == "COMMAND_LONG" and r.msg.command == mavlink.MAV_CMD_DO_SET_MODE)
+    m = records[k].msg
+    cmd = mavlink.MAVLink_command_long_message(m.target_system, m.target_component, m.command, 0, m.param1, 4.0,
+                                               m.param3, m.param4, m.param5, m.param6, m.param7)
+    log = write_log(tmp_path / "cmd.tlog", [*records[:k], repack(records[k], cmd), *records[k + 1:]], src=PAPER)
+    code, doc = run_json(log, "--check")
+    div = doc["check"]["first_divergence"]
+    assert code == 1 and div["kind"] == "command" and div["record"] == k
+    assert div["sent"]["params"][1] == 4.0 and div["computed"]["params"][1] == 6.0  # PX4's OFFBOARD
+    assert div["computed"]["name"] == "DO_SET_MODE"
+    # (c) the journal says the shell ran a landing where the machine asked for the take-off
+    k = next(i for i, r in enumerate(records) if r.link == 2 and journal.decode(r.msg) == journal.Run(Action.TAKEOFF))
+    land = journal.encode(journal.Run(Action.LAND), records[k].msg.time_boot_ms / 1e3)
+    log = write_log(tmp_path / "run.tlog", [*records[:k], repack(records[k], land), *records[k + 1:]], src=PAPER)
+    code, doc = run_json(log, "--check")
+    div = doc["check"]["first_divergence"]
+    assert code == 1 and div["kind"] == "action" and div["record"] == k
+    assert (div["sent"], div["computed"]) == ({"action": "LAND"}, {"action": "TAKEOFF"})
+    # (d) a report whose ending the log does not lead to: the log stops mid-flight, the report says finished
+    log = write_log(tmp_path / "end.tlog", records, src=PAPER, report=True)
+    code, doc = run_json(log, "--check")
+    check = doc["check"]
+    assert code == 1 and check["diverged"] == ["ending"] and check["setpoints"]["differing"] == 0
+    assert check["ending"]["flight"] == {"ending": "finished", "exit_code": 0}
+    assert check["ending"]["rerun"] == {"ending": "failed", "exit_code": 1}
+
+
+def test_a_log_without_a_journal_cannot_be_checked_and_says_why(tmp_path: Path, capsys) -> None:
+    """A log from before the flight machine: no journal records, so no re-run (and no guessing)."""
+    log = write_log(tmp_path / "old.tlog", [r for r in prefix(PAPER, 4.0) if r.link != 2], src=PAPER)
+    assert main(["replay", str(log), "--check"]) == 1
+    out = capsys.readouterr().out
+    assert out.startswith(f"FAIL {log}: cannot be re-run: the log has no journal records")
+    code, doc = run_json(log, "--check")
+    assert code == 1 and not doc["check"]["ok"] and "no journal records" in doc["check"]["reason"]
+    code, doc = run_json(log)  # the summary still reads what the log holds
+    assert code == 0 and not doc["rerun"] and doc["phases"] == [] and doc["vehicle"]["autopilot"] == "PX4"
+    assert any("no journal records" in n for n in doc["notes"]) and doc["setpoints"]["sent"] > 0
+    assert [m["to"] for m in doc["mode_changes"]][:2] == ["TAKEOFF", "OFFBOARD"]
+    assert main(["replay", str(log), "--plot", str(tmp_path / "x.png")]) == 2
+    assert "--plot needs the flight re-run" in capsys.readouterr().err
+
+
+def test_a_foreign_mode_change_is_someone_elses(tmp_path: Path) -> None:
+    """A heartbeat in LOITER while the companion flies: the machine hands over; the summary says who."""
+    records = prefix(PAPER, 3.0)
+    flying = [i for i, r in enumerate(records) if is_sent_setpoint(r)][-20]
+    k = next(i for i in range(flying, len(records)) if records[i].link == 0
+             and records[i].msg.get_type() == "HEARTBEAT" and records[i].msg.get_srcComponent() == 1)
+    hb = records[k].msg
+    loiter = mavlink.MAVLink_heartbeat_message(hb.type, hb.autopilot, hb.base_mode, (4 << 16) | (3 << 24),
+                                               hb.system_status, hb.mavlink_version)
+    log = write_log(tmp_path / "gcs.tlog", [*records[:k], repack(records[k], loiter), *records[k + 1:]], src=PAPER)
+    code, doc = run_json(log)
+    change = doc["mode_changes"][-1]
+    assert code == 0 and change["to"] == "LOITER" and not change["companion"]
+    assert change["by"].startswith("someone else: a pilot, a ground station or a failsafe")
+    assert doc["ending"]["phase"] == "handed-over" and "LOITER" in doc["ending"]["reason"]
+
+
+def test_a_folder_of_flights(tmp_path: Path, capsys) -> None:
     for log in SHIPPED:
-        copy_log(log, tmp_path)
+        write_log(tmp_path / log.name, prefix(log, 3.0), src=log)
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "junk.tlog").write_bytes(b"not a flight log at all" * 10)
     assert main(["replay", str(tmp_path), "--check"]) == 0  # one unusable log among good ones: still usable
     captured = capsys.readouterr()
     assert captured.out.count("PASS") == 2 and "junk.tlog: not a .tlog" in captured.err
-    code, doc = replay_json(capsys, PAPER, TRAP, "--check")
-    assert code == 0 and [d["check"]["ok"] for d in doc["logs"]] == [True, True]
-    changed = tmp_path / "m.json"
-    mission = json.loads(PAPER.with_suffix(".json").read_text())["flight"]["mission"]
-    mission["planner"]["repulsion_gain"] = 80.0
-    changed.write_text(json.dumps(mission))
-    assert main(["replay", str(tmp_path / PAPER.name), "--check", "--mission", str(changed)]) == 1
+    code, doc = run_json(tmp_path, "--check")
+    by_name = {Path(d["log"]).name: d for d in doc["logs"]}
+    assert code == 0 and by_name[PAPER.name]["check"]["ok"] and by_name[TRAP.name]["check"]["ok"]
+    assert by_name["junk.tlog"]["usable"] is False and "not a .tlog" in by_name["junk.tlog"]["error"]
+    changed = changed_mission(PAPER, tmp_path, altitude=8.0)
+    assert main(["replay", str(tmp_path / PAPER.name), str(tmp_path / TRAP.name), "--check", "--mission",
+                 str(changed)]) == 1  # a divergence in any log of the lot is what --check reports
 
 
 def test_without_a_mission(tmp_path: Path, capsys) -> None:
-    log = copy_log(PAPER, tmp_path, sidecar=False)
-    code, s = replay_json(capsys, log)
+    log = write_log(tmp_path / "bare.tlog", prefix(PAPER, 3.0))
+    code, s = run_json(log)
     assert code == 0 and s["mission"] is None and any("no mission" in n for n in s["notes"])
-    assert s["speedup"] == 10 and "estimated" in s["speedup_from"]
-    ours = sum(1 for r in read_tlog(log) if r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
-               and r.msg.get_srcComponent() == 196)
-    assert s["vehicle"]["autopilot"] == "PX4" and s["setpoints"]["sent"] == ours > 1000
-    assert s["flight"]["path_length_m"] > 100  # in local NED: map-free figures stay
+    assert "estimated 10x" in s["clock"] and s["vehicle"]["autopilot"] == "PX4" and s["setpoints"]["sent"] > 0
     assert main(["replay", str(log), "--check"]) == 2
     assert "--check needs the mission" in capsys.readouterr().err
-    # the mission given by hand is enough, with the speedup read off the vehicle's clock
+    # a mission given by hand re-runs it, with the machine's default options and the rate read off the clock
     assert main(["replay", str(log), "--check", "--mission", str(ROOT / "missions" / "paper-fig6.json")]) == 0
 
 
-def test_an_earlier_flight_in_the_same_file_is_left_out(tmp_path: Path, capsys) -> None:
-    """`companion fly --log X` appends to an existing X: the sidecar's t0 tells this flight's records."""
-    log = tmp_path / PAPER.name
-    shutil.copy(PAPER.with_suffix(".json"), log.with_suffix(".json"))
-    records = list(read_tlog(PAPER))
-    with TlogWriter(log) as w:
-        for rec in records[:3000]:
-            w.write(rec.frame, rec.t_us - 3_600_000_000)  # the same frames an hour earlier
-        for rec in records:
-            w.write(rec.frame, rec.t_us)
-    assert main(["replay", str(log), "--check"]) == 0
-    code, s = replay_json(capsys, log)
-    assert any("3000 records from before this flight" in n for n in s["notes"])
-    assert s["report_differences"] == {}
+def with_nan_position(records, after: int) -> tuple[list, int]:
+    """The records with the first LOCAL_POSITION_NED after index `after` rewritten with x = NaN."""
+    k = next(i for i, r in enumerate(records) if i > after and r.link == 0 and r.msg.get_type() == "LOCAL_POSITION_NED")
+    p = records[k].msg
+    nan = mavlink.MAVLink_local_position_ned_message(p.time_boot_ms, float("nan"), p.y, p.z, p.vx, p.vy, p.vz)
+    return [*records[:k], repack(records[k], nan), *records[k + 1:]], k
+
+
+def test_json_never_carries_nan(tmp_path: Path) -> None:
+    """A NaN position (a vehicle before its fix) is dropped by the machine, counted, and never printed."""
+    records = prefix(PAPER, 3.0)
+    # on the ground, while PX4 refuses to arm: dropping it changes nothing the companion did
+    arming = next(i for i, r in enumerate(records) if r.link == 2 and journal.decode(r.msg) == journal.Run(Action.ARM))
+    log = write_log(tmp_path / "ground.tlog", with_nan_position(records, arming)[0], src=PAPER)
+    code, doc = run_json(log, "--check")  # parse_constant refuses NaN and Infinity
+    assert code == 0 and doc["dropped"] == {"LOCAL_POSITION_NED": 1}
+    # in flight: the setpoint sent for it has no computed counterpart, and the input is printed as null
+    flying = [i for i, r in enumerate(records) if is_sent_setpoint(r)][-50]
+    changed, k = with_nan_position(records, flying)
+    log = write_log(tmp_path / "air.tlog", changed, src=PAPER)
+    code, doc = run_json(log, "--check")
+    div = doc["check"]["first_divergence"]
+    assert code == 1 and div["input"]["x"] is None and div["input"]["record"] == k and div["computed"] is None
 
 
 # ------------------------------------------------------------------------------------------ damage
 
 
-def test_log_cut_mid_frame(tmp_path: Path, capsys) -> None:
-    log = copy_log(PAPER, tmp_path)
-    offsets = record_offsets(PAPER)
-    cut = offsets[5000] + 20  # inside record 5000: a killed writer
-    log.write_bytes(PAPER.read_bytes()[:cut])
-    assert main(["replay", str(log), "--check"]) == 0  # what is there still agrees
+def record_offsets(records) -> list[int]:
+    offsets, at = [], 0
+    for rec in records:
+        offsets.append(at)
+        at += 8 + len(rec.frame)
+    return offsets
+
+
+def test_a_log_cut_mid_frame(tmp_path: Path, capsys) -> None:
+    records = records_of(PAPER)
+    offsets = record_offsets(records)
+    log = tmp_path / PAPER.name
+    shutil.copy(PAPER.with_suffix(".json"), log.with_suffix(".json"))  # the report of the whole flight
+    log.write_bytes(PAPER.read_bytes()[: offsets[5000] + 20])  # inside record 5000: a killed writer
+    assert main(["replay", str(log), "--check"]) == 0  # what is there agrees; the ending is not in it
     out = capsys.readouterr().out
-    assert f"at offset {offsets[5000]} (truncated), after record 5000" in out
-    code, s = replay_json(capsys, log)
+    assert f"at offset {offsets[5000]} (truncated), after record 5000" in out and "the log is cut short" in out
+    code, s = run_json(log, "--check")
     assert code == 0 and s["records"] == 5000 and "truncated" in s["damage"][0]
+    assert s["check"]["ending"]["note"].startswith("the log is cut short")
 
 
 def test_garbage_between_records(tmp_path: Path, capsys) -> None:
-    log = copy_log(PAPER, tmp_path)
-    data, at = PAPER.read_bytes(), record_offsets(PAPER)[4000]
+    records = prefix(PAPER, 3.0)
+    log = write_log(tmp_path / "g.tlog", records, src=PAPER)
+    at = record_offsets(records)[1500]
+    data = log.read_bytes()
     junk = bytes(range(256)) * 3  # magic bytes and all: the reader must resync past it
     log.write_bytes(data[:at] + junk + data[at:])
     assert main(["replay", str(log), "--check"]) == 0  # no record was lost, so the check still passes
+    damage = f"skipped {len(junk)} bytes at offset {at} (garbage), after record 1500"
+    assert damage in capsys.readouterr().out
+    assert main(["replay", str(log)]) == 0
     out = capsys.readouterr().out
-    assert f"skipped {len(junk)} bytes at offset {at} (garbage), after record 4000" in out
+    assert out.startswith(f"{log}: {len(records)} records in {len(data) + len(junk)} bytes, {damage}")
+    assert "phases: connecting 0.0" in out and "mode changes:" in out
+    assert "ending: none in the log: it stops while flying" in out
 
 
 def test_a_lost_input_is_reported_as_damage(tmp_path: Path, capsys) -> None:
-    """Overwrite one position the planner answered in flight: the divergence says the log is damaged."""
-    records, offsets = list(read_tlog(PAPER)), record_offsets(PAPER)
-    k = next(i for i, r in enumerate(records) if r.msg.get_type() == "LOCAL_POSITION_NED" and i > 4000)
-    data = bytearray(PAPER.read_bytes())
-    data[offsets[k] + 8 : offsets[k] + 8 + len(records[k].frame)] = b"\x00" * len(records[k].frame)
-    log = copy_log(PAPER, tmp_path)
+    """Overwrite one position the companion answered in flight: the divergence says the log is damaged."""
+    records = prefix(PAPER, 3.0)
+    tags = {int(r.msg.time_boot_ms) for r in records if is_sent_setpoint(r)}
+    k = next(i for i, r in enumerate(records) if i > len(records) // 2 and r.link == 0
+             and r.msg.get_type() == "LOCAL_POSITION_NED" and r.msg.time_boot_ms in tags)
+    log = write_log(tmp_path / "lost.tlog", records, src=PAPER)
+    data, at = bytearray(log.read_bytes()), record_offsets(records)[k]
+    data[at + 8: at + 8 + len(records[k].frame)] = b"\x00" * len(records[k].frame)
     log.write_bytes(bytes(data))
-    code, doc = replay_json(capsys, log, "--check")
+    code, doc = run_json(log, "--check")
     assert code == 1 and doc["check"]["first_divergence"]["after_damage"]
     assert main(["replay", str(log), "--check"]) == 1
     assert "the log is damaged before this point" in capsys.readouterr().out
@@ -320,30 +536,41 @@ def test_missing_file_folder_and_bad_arguments(tmp_path: Path, capsys) -> None:
     assert "no such file" in capsys.readouterr().err
     assert main(["replay", str(tmp_path)]) == 2
     assert "no .tlog files" in capsys.readouterr().err
-    assert main(["replay", str(PAPER), "--out", "tcp:127.0.0.1:5760"]) == 2
-    assert main(["replay", str(PAPER), "--out", "udpout:127.0.0.1:14550", "--rate", "0"]) == 2
-    assert main(["replay", str(PAPER), str(TRAP), "--plot", str(tmp_path / "p.png")]) == 2
-    assert main(["replay", str(PAPER), "--mission", str(tmp_path / "none.json")]) == 2
-    assert "Traceback" not in capsys.readouterr().err
+    # refused before any log is read, in one line each
+    for args, text in [(["--out", "tcp:127.0.0.1:5760"], "--out: bad MAVLink URL"),
+                       (["--out", "udpout:127.0.0.1:14550", "--rate", "0"], "--rate 0"),
+                       (["--plot", str(tmp_path / "p.txt")], "--plot"),
+                       ([str(TRAP), "--plot", str(tmp_path / "f" / "p.png")], "exactly one log"),
+                       (["--mission", str(tmp_path / "none.json")], "none.json")]:
+        started = time.perf_counter()
+        assert main(["replay", str(PAPER), *args]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("companion: error: ") and text in err and err.count("\n") == 1, err
+        assert time.perf_counter() - started < 1.0  # before the work, not after it
+    (tmp_path / "ro").mkdir()
+    (tmp_path / "ro" / "p.png").mkdir()  # a folder where the file should go
+    assert main(["replay", str(PAPER), "--plot", str(tmp_path / "ro" / "p.png")]) == 2
+    assert "cannot write there" in capsys.readouterr().err
 
 
 # -------------------------------------------------------------------------------------------- --out
 
 
-def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
-    """A pymavlink listener gets the vehicle's frames in log order, at their due times: median lateness
-    under 50 ms, 95 % under 250 ms.
+def test_out_streams_the_vehicle_frames_in_order_and_at_pace(tmp_path: Path, capsys) -> None:
+    """A listener gets the vehicle's frames in log order, at their due times: median lateness under 50 ms,
+    95 % under 250 ms.
 
     Due time = (its log time - the first frame's) / rate after the first frame arrived. The tolerance is
     generous on purpose (a shared machine can stall a process for a moment; a stall delays the frames
     behind it, it does not reorder them), and a steady drift would still show in the span check.
     """
-    rate = 5.0
+    rate = 4.0
+    log = write_log(tmp_path / TRAP.name, prefix(TRAP, 4.0), src=TRAP)  # 1 s of streaming at 4x
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    # the listener only stamps datagrams as they arrive (a plain socket: decoding every frame in the
-    # receiving thread would measure the listener's speed, not the sender's pace); pymavlink decodes after
+    # the listener only stamps datagrams as they arrive (decoding every frame in the receiving thread
+    # would measure the listener's speed, not the sender's pace); pymavlink decodes after
     listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     listener.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
     listener.bind(("127.0.0.1", port))
@@ -362,7 +589,7 @@ def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
     thread = threading.Thread(target=listen, daemon=True)
     thread.start()
     try:
-        assert main(["replay", str(PAPER), "--out", f"udpout:127.0.0.1:{port}", "--rate", str(rate)]) == 0
+        assert main(["replay", str(log), "--out", f"udpout:127.0.0.1:{port}", "--rate", str(rate)]) == 0
         time.sleep(0.3)
     finally:
         stop.set()
@@ -375,23 +602,22 @@ def test_out_streams_the_vehicle_frames_in_order_and_at_pace(capsys) -> None:
         for m in codec.parse_buffer(data) or []:
             if m.get_type() != "BAD_DATA":
                 got.append((t, bytes(m.get_msgbuf())))
-    sent = [r for r in read_tlog(PAPER) if r.link != 3]  # only the vehicle's frames go out
+    sent = [r for r in read_tlog(log) if r.link == 0]  # only the vehicle's frames go out: no journal, no setpoint
     frames = [r.frame for r in sent]
     assert len(got) >= 0.99 * len(frames)  # loopback UDP: nothing should be lost, allow a stray drop
     it = iter(range(len(frames)))
     index = [next(i for i in it if frames[i] == frame) for _, frame in got]  # in order: a subsequence
     t_first = got[0][0] - (sent[index[0]].t_us - sent[0].t_us) * 1e-6 / rate
-    late = [abs(t - t_first - (sent[i].t_us - sent[0].t_us) * 1e-6 / rate)
-            for (t, _), i in zip(got, index, strict=True)]
-    late.sort()
+    late = sorted(abs(t - t_first - (sent[i].t_us - sent[0].t_us) * 1e-6 / rate)
+                  for (t, _), i in zip(got, index, strict=True))
     assert late[len(late) // 2] < 0.05 and late[int(0.95 * (len(late) - 1))] < 0.25
     span = (sent[-1].t_us - sent[0].t_us) * 1e-6 / rate
     assert got[-1][0] - got[0][0] == pytest.approx(span, rel=0.05)
 
 
-def test_stream_paces_by_the_log_clock() -> None:
-    """The pacing logic itself, on a fake clock: each frame is sent at (its time - first) / rate."""
-    loaded = rp.load_log(PAPER)
+def test_stream_paces_by_the_log_clock(monkeypatch) -> None:
+    """The pacing logic itself, on a fake clock: each vehicle frame is sent at (its time - first) / rate."""
+    records = load_log(PAPER).records[:400]
     now = [0.0]
     sends: list[float] = []
 
@@ -404,64 +630,13 @@ def test_stream_paces_by_the_log_clock() -> None:
     def sleep(s: float) -> None:
         now[0] += s
 
-    real = rp.socket.socket
-    rp.socket.socket = Sock  # type: ignore[misc]
-    try:
-        n, took = rp.stream(loaded.records[:400], "127.0.0.1", 9, 4.0, clock=lambda: now[0], sleep=sleep)
-    finally:
-        rp.socket.socket = real  # type: ignore[misc]
-    vehicle = [r for r in loaded.records[:400] if r.link != 3]
-    assert n == len(vehicle) == len(sends)
+    monkeypatch.setattr(replay_stream.socket, "socket", Sock)
+    n, took = replay_stream.stream(records, "127.0.0.1", 9, 4.0, clock=lambda: now[0], sleep=sleep)
+    vehicle = [r for r in records if r.link == 0]
+    assert n == len(vehicle) == len(sends) < len(records)  # the journal and the companion's frames stay home
     assert sends == pytest.approx([(r.t_us - vehicle[0].t_us) * 1e-6 / 4.0 for r in vehicle], abs=1e-9)
 
 
-# ------------------------------------------------------------------------------------ a fresh flight
-
-
-@pytest.mark.flight
-def test_replay_of_a_fresh_flight_reproduces_its_report(tmp_path: Path, capsys) -> None:
-    log = tmp_path / "fresh.tlog"
-    mission = ROOT / "missions" / "paper-fig6.json"
-    done = subprocess.run([sys.executable, "-m", "companion.cli", "fly", str(mission), "--log", str(log),
-                           "--speedup", "10"], capture_output=True, text=True, timeout=180, cwd=tmp_path)
-    assert done.returncode == 0, done.stdout + done.stderr
-    report = json.loads(log.with_suffix(".json").read_text())["report"]
-    code, s = replay_json(capsys, log, "--check")
-    assert code == 0 and s["check"]["ok"] and s["check"]["checked"] == s["setpoints"]["sent"]
-    assert_reproduces(s, report)
-    assert s["mission"] == load_mission(mission).name
-
-
-def test_the_fly_commands_own_hold_is_not_a_divergence(tmp_path: Path, capsys) -> None:
-    """On a timeout or Ctrl-C `companion fly` holds where the vehicle is (a wall-clock decision the log
-    cannot replay); the check recognises that hold and carries on, and a planner change still fails."""
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink
-
-    from companion.offboard import OffboardController
-
-    if not hasattr(OffboardController, "hold_here"):
-        pytest.skip("this offboard.py has no hold_here")
-    records = list(read_tlog(PAPER))
-    positions = {r.msg.time_boot_ms: r.msg for r in records if r.msg.get_type() == "LOCAL_POSITION_NED"}
-    ours = [i for i, r in enumerate(records) if r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
-            and r.msg.get_srcComponent() == rp.COMPANION_COMPID]
-    k = ours[len(ours) // 2]  # mid-flight, in offboard
-    tag = records[k].msg.time_boot_ms
-    here = positions[tag]
-    codec = mavlink.MAVLink(None, srcSystem=1, srcComponent=rp.COMPANION_COMPID)
-    hold = codec.set_position_target_local_ned_encode(tag, 1, 1, 1, 3576, here.x, here.y, records[k].msg.z,
-                                                      0, 0, 0, 0, 0, 0, 0, 0)
-    log = copy_log(PAPER, tmp_path)
-    later = {i for i in ours if i > k}  # every setpoint after k becomes the shell's hold, as in the fly command
-    with TlogWriter(log.with_suffix(".new")) as w:
-        for i, rec in enumerate(records):
-            w.write(bytes(hold.pack(codec)) if i in later else rec.frame, rec.t_us)
-    log.with_suffix(".new").replace(log)
-    meta = json.loads(log.with_suffix(".json").read_text())
-    meta["report"]["failure"] = "the mission did not finish within 40 s of flight"
-    log.with_suffix(".json").write_text(json.dumps(meta))
-    code, doc = replay_json(capsys, log, "--check")
-    assert code == 0 and doc["check"]["shell_hold_t_s"] is not None
-    assert doc["flight"]["phase"] == "aborted" and doc["flight"]["waypoints_reached"] == 0
-    assert main(["replay", str(log), "--check"]) == 0
-    assert "the fly command's own hold" in capsys.readouterr().out
+def test_the_flight_report_model_reads_the_shipped_sidecars() -> None:
+    for log in SHIPPED:
+        assert isinstance(sidecar(log).report, FlightReport)

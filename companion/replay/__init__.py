@@ -1,0 +1,154 @@
+"""`companion replay`: read, summarise, plot, re-stream and re-check recorded flights.
+
+    LOG.tlog + LOG.json --load.py-->   records, damage, the flight's setup and report
+                        --rerun.py-->  the flight machine re-run on the logged inputs; the check
+                        --summary.py--> vehicle, phases, modes and who set them, path, rates, report
+                        --stream.py-->  the vehicle's frames to a ground station (--out)
+
+Exit codes: 0 every log usable (and, with --check, every check agrees), 1 a --check divergence (or a
+log that cannot be re-run), 2 nothing usable (not a log, empty, no mission for --check or --plot, bad
+arguments).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any
+
+from companion.replay.rerun import TOLERANCE_M
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="summarise, plot, re-stream or re-check recorded flights (.tlog)",
+                       description="Read flight logs written by `companion fly` (or any .tlog). With --check, "
+                                   "re-run the whole flight (the flight machine on the logged inputs) and compare "
+                                   f"every setpoint (tolerance {TOLERANCE_M * 1e3:g} mm), command, MAVSDK action "
+                                   "and the ending with what the flight did.")
+    p.add_argument("logs", nargs="+", metavar="LOG", help=".tlog files, or folders searched for *.tlog")
+    p.add_argument("--mission", metavar="M", help="mission file (default: the one in the sidecar LOG.json)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="FILE", help="draw the map, planned and flown path, and position and "
+                                                   "setpoint against time (.png, .svg or .pdf); one log only")
+    p.add_argument("--check", action="store_true",
+                   help="re-run the flight on the logged inputs; exit 1 at the first thing that differs")
+    p.add_argument("--out", metavar="URL", help="stream the vehicle's frames to udpout:HOST:PORT (or udp:HOST:PORT) "
+                                                 "in their recorded timing; one log only")
+    p.add_argument("--rate", type=float, default=1.0, metavar="X", help="with --out: X times faster (default 1)")
+    p.set_defaults(func=run)
+
+
+def _bad(text: str) -> int:
+    print(f"companion: error: {text}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def _warn(text: str) -> None:
+    print(f"companion replay: {text}", file=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.mission import load_mission
+    from companion.outputs import PLOT_SUFFIXES, check_writable
+    from companion.replay.load import expand, load_log, make_setup
+    from companion.replay.rerun import check_result, rerun
+    from companion.replay.stream import parse_out, stream
+    from companion.replay.summary import PlotView, plot_title, print_check, print_summary, summary
+    from companion.tlog import TlogError
+
+    paths, problems = expand(args.logs)
+    one = len(paths) == 1 and not problems
+    if (args.plot or args.out) and not one:
+        return _bad("--plot and --out take exactly one log")
+    if args.plot and (problem := check_writable("--plot", args.plot, PLOT_SUFFIXES)):
+        return _bad(problem)
+    target = None
+    if args.out:
+        try:
+            target = parse_out(args.out)
+        except ValueError as err:
+            return _bad(f"--out: {err}")
+        if not (math.isfinite(args.rate) and args.rate > 0):
+            return _bad(f"--rate {args.rate:g}: must be a positive number")
+    mission_arg = load_mission(args.mission) if args.mission else None  # MissionError: the CLI exits 2
+    for problem in problems:
+        _warn(problem)
+    results: list[dict[str, Any]] = [{"log": problem.split(":")[0], "usable": False, "error": problem}
+                                     for problem in problems]
+    codes = [EXIT_BAD_INPUT] * len(problems)
+    for path in paths:
+        entry: dict[str, Any] = {"log": str(path)}
+        try:
+            log = load_log(path)
+        except TlogError as err:
+            _warn(str(err))
+            results.append({**entry, "usable": False, "error": err.message})
+            codes.append(EXIT_BAD_INPUT)
+            continue
+        if not log.records:
+            why = "empty file" if log.size == 0 else f"not a .tlog (no MAVLink record found in {log.size} bytes)"
+            _warn(f"{path}: {why}")
+            results.append({**entry, "usable": False, "error": why, "damage": log.damage()})
+            codes.append(EXIT_BAD_INPUT)
+            continue
+        setup = make_setup(log, mission_arg, f"--mission {args.mission}" if args.mission else None)
+        r = rerun(log, setup)
+        s = summary(log, r)
+        s["usable"] = True
+        code = EXIT_OK
+        if args.check:
+            if setup.mission is None:
+                _warn(f"{path}: --check needs the mission: none in a sidecar LOG.json; pass --mission")
+                s["check"] = None
+                code = EXIT_BAD_INPUT
+            else:
+                s["check"] = check_result(r)
+                code = EXIT_OK if s["check"]["ok"] else EXIT_FAILED
+                if not args.json:
+                    print_check(path, s["check"], log, r)
+        elif not args.json:
+            print_summary(s)
+        if args.plot:
+            if r.machine is None:
+                _warn(f"{path}: --plot needs the flight re-run: {r.why_not}")
+                code = EXIT_BAD_INPUT if code == EXIT_OK else code
+            else:
+                from companion.plot import plot_replay
+
+                plot_replay(setup.mission, PlotView(r), args.plot, title=plot_title(s))
+                s["plot"] = args.plot
+                if not args.json:
+                    print(f"  plot: {args.plot}")
+        if target is not None:
+            host, port = target
+            wall = (log.records[-1].t_us - log.records[0].t_us) * 1e-6 / args.rate
+            print(f"streaming {path} to {host}:{port} at {args.rate:g}x ({wall:.1f} s) ...", file=sys.stderr)
+            sent, took = stream(log.records, host, port, args.rate)
+            s["out"] = {"url": args.out, "rate": args.rate, "frames": sent, "wall_s": round(took, 3)}
+            if not args.json:
+                print(f"  streamed {sent} frames to {host}:{port} in {took:.1f} s")
+        results.append(s)
+        codes.append(code)
+    if args.json:
+        doc = results[0] if one else {"logs": results}
+        print(json.dumps(_finite(doc), allow_nan=False, default=str))
+    # a divergence is what a user looks for in a folder of flights; 2 only when no log was usable (the
+    # unusable ones have been named on stderr)
+    if EXIT_FAILED in codes:
+        return EXIT_FAILED
+    return EXIT_OK if EXIT_OK in codes else EXIT_BAD_INPUT
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no NaN or infinity: a vehicle may still report them (NaN positions before a fix)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value

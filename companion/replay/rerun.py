@@ -1,0 +1,358 @@
+"""Re-running the flight machine on a log, exactly as the flight ran it, and the check (`--check`).
+
+    link 0 (from the vehicle)     --> clock.observe(wall, msg); machine.handle(Frame(clock.now(wall), msg))
+    link 2 (the shell's journal)  --> an input (tick, MAVSDK result, Ctrl-C, stdout closed): machine.handle(it),
+                                      at the time it carries; or a MAVSDK action the shell ran (Run)
+    link 3 (sent), component 196  --> the setpoints and commands the companion sent
+
+This is what the fly shell's `_feed` does, record for record: `machine.start(0.0)` first, every input in
+log order (the relay logs each one before the machine sees it, so the log keeps the machine's order),
+the clock built with the flight's rate, and nothing more once the machine has ended. The same inputs
+rebuild the same machine, so what it computes is what the flight computed; the check compares:
+
+    (a) every setpoint sent with the setpoints the machine computed for the same input (time_boot_ms),
+        within TOLERANCE_M: the shell sends the newest setpoint of a batch and resends the current one,
+        so a sent setpoint is always one the machine emitted for that input, and only those;
+    (b) the COMMAND_LONGs sent with the machine's SendCommand outputs (command and params, in order);
+    (c) the journal's Run records with the machine's Run outputs (the action, in order);
+    (d) the ending (phase and exit code) with the one in the flight's report.
+
+A log without journal records (written before the flight machine) cannot be re-run: without the
+shell's inputs the machine never leaves CONNECTING, and guessing them would check nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from companion.replay.load import LoadedLog, Setup
+
+if TYPE_CHECKING:
+    from companion.flight import Ending, FlightMachine, Run, SendCommand
+    from companion.offboard import Setpoint
+
+# The logged setpoint is float32: it resolves 0.5 mm or better within 8 km of the local origin, so 1 mm
+# absorbs the rounding of any real flight and still catches any change a planner edit would make.
+TOLERANCE_M = 1e-3
+COMPANION_COMPID = 196  # the companion's own frames (link.MAV_COMP_ID_OBSTACLE_AVOIDANCE); MAVSDK's are 195
+LINK_RECEIVED, LINK_JOURNAL, LINK_SENT = 0, 2, 3  # link.LINK_RECEIVED, journal.LINK_JOURNAL, link.LINK_SENT
+
+
+@dataclass
+class Divergence:
+    """Where the log and the re-run first disagree, of one kind: setpoint, command, action or ending."""
+
+    kind: str
+    index: int  # the record where it shows (len(records): at the end of the log)
+    t_s: float | None
+    input: dict[str, Any] | None  # what the machine was handling (for a setpoint: the position it answers)
+    sent: dict[str, Any] | None  # what the flight did (None: nothing)
+    computed: dict[str, Any] | None  # what the machine computes now (None: nothing)
+    after_damage: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind, "record": self.index, "t_s": None if self.t_s is None else round(self.t_s, 4),
+                "input": self.input, "sent": self.sent, "computed": self.computed, "after_damage": self.after_damage}
+
+    def __str__(self) -> str:
+        if self.kind == "ending":
+            return (f"the ending differs: the flight's report says {_item_text(self.sent)}; the re-run ends "
+                    f"{_item_text(self.computed)}" + (f" (at t={self.t_s:.3f} s)" if self.t_s is not None else ""))
+        when = "at the end of the log" if self.t_s is None else f"at t={self.t_s:.3f} s"
+        what = {"setpoint": "setpoint sent", "command": "command sent", "action": "MAVSDK action run"}[self.kind]
+        text = (f"first divergence {when} ({what}): input {_input_text(self.input)}; sent {_item_text(self.sent)}, "
+                f"computed {_item_text(self.computed)}")
+        if self.after_damage:
+            text += "; the log is damaged before this point, so lost inputs may be the cause"
+        return text
+
+
+def _input_text(inp: dict[str, Any] | None) -> str:
+    if inp is None:
+        return "none (no logged input carries it)"
+    if inp.get("type") == "LOCAL_POSITION_NED":
+        return (f"LOCAL_POSITION_NED time_boot_ms {inp['time_boot_ms']} at t={inp['t_s']:.3f} s, local NED "
+                f"({inp['x']:.3f}, {inp['y']:.3f}, {inp['z']:.3f})")
+    where = f" at t={inp['t_s']:.3f} s" if inp.get("t_s") is not None else ""
+    rec = f" (record {inp['record']})" if inp.get("record") is not None else ""
+    return f"{inp['event']}{where}{rec}"
+
+
+def _item_text(item: dict[str, Any] | None) -> str:
+    if item is None:
+        return "nothing"
+    if "north_m" in item:
+        mode = f" [{item['mode']}]" if "mode" in item else ""
+        return f"({item['north_m']:.3f}, {item['east_m']:.3f}, {item['down_m']:.3f}){mode}"
+    if "command" in item:
+        return f"{item['name']} ({', '.join(f'{p:g}' for p in item['params'])})"
+    if "action" in item:
+        return item["action"]
+    if "ending" in item:
+        return f"{item['ending']} (exit {item['exit_code']})" + (f": {item['reason']}" if item.get("reason") else "")
+    return str(item)
+
+
+@dataclass
+class Rerun:
+    """One pass over a log: each record's vehicle time and, when it could be re-run, the machine and the check."""
+
+    setup: Setup
+    machine: FlightMachine | None = None
+    why_not: str | None = None  # why the flight was not re-run
+    journal_records: int = 0
+    times: list[float] = field(default_factory=list)  # vehicle time of each record (the flight's clock)
+    end_index: int | None = None  # the record on which the machine ended
+    speed: float = 1.0  # the clock's rate over the whole log (the report's speedup: the shell reads it at the end)
+    crashed: str | None = None  # the machine raised: the shell's own ending then
+    sends_s: list[float] = field(default_factory=list)  # setpoints sent while the machine was in offboard
+    latency_s: list[float] = field(default_factory=list)  # wall: a position logged -> its setpoint first sent
+    setpoints_sent: list[tuple[float, float, float]] = field(default_factory=list)  # t, x, y (mission frame)
+    # the check
+    setpoints_checked: int = 0
+    setpoints_differing: int = 0
+    commands: tuple[int, int] = (0, 0)  # (sent, computed)
+    actions: tuple[int, int] = (0, 0)  # (run, computed)
+    first: dict[str, Divergence] = field(default_factory=dict)  # the first divergence of each kind
+    ending_note: str | None = None  # why the ending was not compared
+
+    @property
+    def ended(self) -> bool:
+        """The machine ended (or raised, which ends a flight too): nothing more is fed to it."""
+        return self.machine is not None and (self.machine.done or self.crashed is not None)
+
+    @property
+    def ending(self) -> Ending | None:
+        return None if self.machine is None else self.machine.ending
+
+    @property
+    def divergence(self) -> Divergence | None:
+        """The first divergence in the log, of any kind."""
+        return min(self.first.values(), key=lambda d: d.index, default=None)
+
+
+def rerun(log: LoadedLog, setup: Setup) -> Rerun:
+    """Re-run the flight on the log's inputs (see the module docstring); the check is done on the way."""
+    from companion import journal
+    from companion.flight import (
+        EXIT_FAILED,
+        IN_OFFBOARD,
+        Ending,
+        Event,
+        FlightMachine,
+        Frame,
+        Phase,
+        Run,
+        SendCommand,
+        SendSetpoint,
+    )
+    from companion.vehicle_clock import VehicleClock
+
+    records = log.records
+    r = Rerun(setup, journal_records=sum(1 for rec in records if rec.link == LINK_JOURNAL))
+    clock = VehicleClock(setup.rate)
+    m: FlightMachine | None = None
+    if setup.mission is None:
+        r.why_not = "no mission: pass --mission (the log has no sidecar LOG.json with one)"
+    elif r.journal_records == 0:
+        r.why_not = ("the log has no journal records (the shell's inputs: ticks, MAVSDK results, Ctrl-C; link 2): "
+                     "it was written by a companion fly older than the flight machine, so its flight cannot be "
+                     "re-run exactly")
+    else:
+        m = FlightMachine(setup.mission, setup.options)
+        r.machine = m
+    gap = log.first_inner_gap
+    computed: dict[int, list[Setpoint]] = {}  # time_boot_ms -> every setpoint the machine emitted for it
+    commands: list[tuple[SendCommand, int, Any]] = []  # the output, its record, the event that caused it
+    runs: list[tuple[Run, int, Any]] = []
+    positions: dict[int, dict[str, Any]] = {}  # time_boot_ms -> the LOCAL_POSITION_NED fed, described
+    arrivals: dict[int, int] = {}  # time_boot_ms -> its record's t_us
+    first_sent: set[int] = set()
+    sent_commands = sent_runs = 0
+    last_input: Any = None  # (event, record) the machine handled last; None: its start
+
+    def diverge(kind: str, index: int, t_s: float | None, inp, sent, got) -> None:
+        if kind not in r.first:
+            if not isinstance(inp, dict):
+                inp = _describe(*inp) if inp else {"event": "start", "t_s": 0.0, "record": None}
+            r.first[kind] = Divergence(kind, index, t_s, inp, sent, got,
+                                       after_damage=gap is not None and index >= gap)
+
+    def feed(event, index: int) -> None:
+        nonlocal last_input
+        last_input = (event, index)
+        try:
+            outs = m.handle(event)
+        except Exception as err:  # the shell's _logic_died: the flight ends there, FAILED
+            r.crashed = f"internal error in the flight logic: {type(err).__name__}: {err}"
+            m.ending = Ending(Phase.FAILED, r.crashed, "landing under the autopilot's control", EXIT_FAILED)
+            outs = []
+        take(outs, index)
+        if r.ended and r.end_index is None:
+            r.end_index = index
+
+    def take(outs, index: int) -> None:
+        for out in outs:
+            if isinstance(out, SendSetpoint):
+                computed.setdefault(out.setpoint.tag_ms, []).append(out.setpoint)
+            elif isinstance(out, SendCommand):
+                commands.append((out, index, last_input))
+            elif isinstance(out, Run):
+                runs.append((out, index, last_input))
+
+    if m is not None:
+        take(m.start(0.0), -1)
+    for i, rec in enumerate(records):
+        wall, msg, link = rec.t_us * 1e-6, rec.msg, rec.link
+        kind = msg.get_type()
+        if link == LINK_RECEIVED:
+            clock.observe(wall, msg)
+            t = clock.now(wall)
+            r.times.append(t)
+            if m is not None and not r.ended:
+                if kind == "LOCAL_POSITION_NED":
+                    tag = int(msg.time_boot_ms)
+                    arrivals[tag] = rec.t_us
+                    positions[tag] = {"type": kind, "t_s": round(t, 4), "record": i, "time_boot_ms": tag,
+                                      "x": float(msg.x), "y": float(msg.y), "z": float(msg.z)}
+                feed(Frame(t, msg), i)
+            continue
+        if link == LINK_JOURNAL:
+            item = journal.decode(msg)
+            t = item.t_s if isinstance(item, Event) else clock.now(wall)
+            r.times.append(t)
+            if m is None or item is None:
+                continue
+            if isinstance(item, Run):
+                got = runs[sent_runs] if sent_runs < len(runs) else None
+                if got is None or got[0].action is not item.action:
+                    diverge("action", i, t, got[2] if got else last_input, {"action": item.action.name},
+                            {"action": got[0].action.name} if got else None)
+                sent_runs += 1
+            elif not r.ended:
+                feed(item, i)
+            continue
+        t = clock.now(wall)
+        r.times.append(t)
+        if link != LINK_SENT or m is None or msg.get_srcComponent() != COMPANION_COMPID:
+            continue
+        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+            tag = int(msg.time_boot_ms)
+            if m.phase in IN_OFFBOARD:  # what the shell counts for the report's rate and latency
+                r.sends_s.append(clock.heard_s)  # as the shell: the vehicle's clock as last heard
+                if tag not in first_sent and tag in arrivals:
+                    first_sent.add(tag)
+                    r.latency_s.append((rec.t_us - arrivals[tag]) * 1e-6)
+            if m.anchor is not None:
+                sx, sy = m.mission.start
+                r.setpoints_sent.append((t, float(msg.x) - m.anchor[0] + sx, float(msg.y) - m.anchor[1] + sy))
+            r.setpoints_checked += 1
+            got = computed.get(tag, [])
+            if not any(sp.close_to(msg, TOLERANCE_M) for sp in got):
+                r.setpoints_differing += 1
+                diverge("setpoint", i, t, positions.get(tag),
+                        {"north_m": float(msg.x), "east_m": float(msg.y), "down_m": float(msg.z),
+                         "time_boot_ms": tag}, _setpoint_json(got[-1]) if got else None)
+        elif kind == "COMMAND_LONG":
+            got = commands[sent_commands] if sent_commands < len(commands) else None
+            params = tuple(float(getattr(msg, f"param{k}")) for k in range(1, 8))
+            if got is None or not _same_command(got[0], int(msg.command), params):
+                diverge("command", i, t, got[2] if got else last_input, _command_json(int(msg.command), params),
+                        _command_json(got[0].command, got[0].params) if got else None)
+            sent_commands += 1
+    r.speed = clock.speed
+    if m is not None:
+        if r.end_index is None:
+            # the flight's shell ended without the machine (its report says so): as its _finish puts it; without a
+            # report the log just stops (a killed companion, a copy taken mid-flight), and so does the re-run
+            if m.ending is None and not log.cut_short and setup.report is not None:
+                m.ending = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", EXIT_FAILED)
+        _tail(r, log, commands, sent_commands, runs, sent_runs, diverge)
+    return r
+
+
+def _tail(r: Rerun, log: LoadedLog, commands, sent_commands: int, runs, sent_runs: int, diverge) -> None:
+    """What the machine computed that the log never shows, and the ending."""
+    n = len(log.records)
+    r.commands, r.actions = (sent_commands, len(commands)), (sent_runs, len(runs))
+    m, report = r.machine, r.setup.report
+    # a flight that ended (its report is there) in a whole log shows every command and action; a log that is cut,
+    # or stops without a report (a killed companion), may have lost the last ones
+    if report is not None and not log.cut_short:
+        if len(commands) > sent_commands:
+            out, index, inp = commands[sent_commands]
+            diverge("command", index + 1, inp[0].t_s if inp else 0.0, inp, None, _command_json(out.command, out.params))
+        if len(runs) > sent_runs:
+            out, index, inp = runs[sent_runs]
+            diverge("action", index + 1, inp[0].t_s if inp else 0.0, inp, None, {"action": out.action.name})
+    if report is None:
+        r.ending_note = "no report in the sidecar (a flight killed before it ended?): the ending is not compared"
+        return
+    e = r.ending
+    if e is None:
+        r.ending_note = f"the log is cut short: the re-run stops in phase {m.phase.value}, the ending is not in the log"
+        return
+    if (e.phase.value, e.exit_code) != (report.ending, report.exit_code):
+        t_end = m.record.phases[-1][0] if r.ended and m.record.phases else None
+        diverge("ending", n, t_end, {"event": "the end of the flight", "t_s": t_end, "record": r.end_index},
+                {"ending": report.ending, "exit_code": report.exit_code, "reason": report.reason},
+                {"ending": e.phase.value, "exit_code": e.exit_code, "reason": e.reason})
+
+
+def _same_command(out: SendCommand, command: int, params: tuple[float, ...]) -> bool:
+    """The logged params are float32: equal to the computed ones to float32's precision."""
+    return out.command == command and all(
+        (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-6)
+        for a, b in zip(out.params, params, strict=True))
+
+
+def _command_json(command: int, params: tuple[float, ...]) -> dict[str, Any]:
+    from companion.offboard import mavlink
+
+    entry = mavlink.enums["MAV_CMD"].get(command)
+    name = entry.name.removeprefix("MAV_CMD_") if entry is not None else f"command {command}"
+    return {"command": command, "name": name, "params": [p if math.isfinite(p) else None for p in params]}
+
+
+def _setpoint_json(sp: Setpoint) -> dict[str, Any]:
+    return {"north_m": sp.north_m, "east_m": sp.east_m, "down_m": sp.down_m, "mode": sp.mode}
+
+
+def _describe(event, index: int) -> dict[str, Any]:
+    """An input of the machine, for a divergence report."""
+    from companion.flight import ActionDone, Frame
+
+    out: dict[str, Any] = {"t_s": round(event.t_s, 4), "record": index}
+    if isinstance(event, Frame):
+        msg = event.msg
+        out["event"] = msg.get_type()
+        if msg.get_type() == "LOCAL_POSITION_NED":
+            out.update(type="LOCAL_POSITION_NED", time_boot_ms=int(msg.time_boot_ms), x=float(msg.x),
+                       y=float(msg.y), z=float(msg.z))
+    elif isinstance(event, ActionDone):
+        out["event"] = f"{event.action.name} {event.outcome.name} (journal)"
+    else:
+        out["event"] = f"{type(event).__name__.lower()} (journal)"
+    return out
+
+
+def check_result(r: Rerun) -> dict[str, Any]:
+    """The check as JSON: ok only if the flight was re-run and nothing diverged."""
+    d = r.divergence
+    ok = r.machine is not None and d is None
+    out: dict[str, Any] = {"ok": ok, "reason": r.why_not, "tolerance_m": TOLERANCE_M}
+    if r.machine is not None:
+        e, report = r.ending, r.setup.report
+        out.update({
+            "setpoints": {"checked": r.setpoints_checked, "differing": r.setpoints_differing},
+            "commands": {"sent": r.commands[0], "computed": r.commands[1]},
+            "actions": {"run": r.actions[0], "computed": r.actions[1]},
+            "ending": {"rerun": None if e is None else {"ending": e.phase.value, "exit_code": e.exit_code},
+                       "flight": None if report is None else {"ending": report.ending, "exit_code": report.exit_code},
+                       "note": r.ending_note},
+            "diverged": sorted(r.first),
+        })
+    out["first_divergence"] = None if d is None else d.to_json()
+    return out
