@@ -297,6 +297,7 @@ class MachineOptions:
 ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0
 OFFBOARD_TRIES, OFFBOARD_RETRY_S = 3, 2.0
 PROGRESS_M = 2.0  # nearer the waypoint by this much, or a cell this wide not flown over, is progress
+PLAN_PERIOD_S = 0.1  # the planner steps on every reading and at least this often (vehicle s)
 GROUND_M = 1.0  # a disarm below this height above the take-off point is a landing
 
 
@@ -347,6 +348,7 @@ class FlightMachine:
         self._best: tuple[int, float, float] | None = None  # (waypoint, distance, since t_s): progress
         self._in_contact = False
         self._visited: set[tuple[int, int]] = set()
+        self._planned: tuple[float, Any] | None = None  # (t_s, PlannerOutput) of the planner's last step
         self._flew = False  # ever above GROUND_M
         self._last_refusal = "no answer"
         self._chunks: dict[int, list[str]] = {}
@@ -679,7 +681,8 @@ class FlightMachine:
     def _fly(self, pos: tuple[float, float], tag: int, t: float) -> None:
         mode = "HOLD" if self.phase is P.HOLDING else self.planner.mode.value
         self.record.track.append((t, pos[0], pos[1], mode))
-        if self.options.virtual_sensor:
+        due = self._planned is None or t - self._planned[0] >= PLAN_PERIOD_S
+        if self.options.virtual_sensor and due:
             s = self.mission.sensor
             # cast with bearings from north (yaw 0): a scan in the mission frame, never turned by the
             # vehicle's yaw (ArduPilot turns its nose along the path in GUIDED; PX4 keeps its heading)
@@ -698,8 +701,23 @@ class FlightMachine:
         if self.phase is P.HOLDING:
             self._event(t, "obstacle readings fresh again: resuming")
             self._go(T.FRESH, t)
-        out = self.planner.step(t, pos, self.yaw_rad if self._scan_in_body else 0.0, self.scan)
-        self.scan = None  # each reading is fed once
+        if self.scan is None and not due:
+            # nothing new to plan on: the planner's last target, sent again for this position (the planner
+            # runs on every reading and at least every PLAN_PERIOD_S, not on every position)
+            out = self._planned[1]
+        else:
+            out = self.planner.step(t, pos, self.yaw_rad if self._scan_in_body else 0.0, self.scan)
+            self.scan = None  # each reading is fed once
+            self._planned = (t, out)
+            self._react(t, pos, out)
+            if self.done or self.phase is P.LANDING:
+                return
+        self._emit(out.target, tag, out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else "HOLD")
+        if out.mode is Mode.DONE and math.dist(pos, self.mission.waypoints[-1]) <= self.acceptance_m:
+            self._go(T.MISSION_DONE, t)
+
+    def _react(self, t: float, pos: tuple[float, float], out) -> None:
+        """What a fresh planner output means for the flight: its events, progress, a failure."""
         for e in out.events:
             self._event(t, e)
         self.record.waypoints_reached = out.waypoint_index
@@ -707,11 +725,6 @@ class FlightMachine:
             self._fault(t, f"the planner failed: {self.planner.stats.failure}")
             return
         self._watch_progress(t, pos, out.waypoint_index)
-        if self.done or self.phase is P.LANDING:
-            return
-        self._emit(out.target, tag, out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else "HOLD")
-        if out.mode is Mode.DONE and math.dist(pos, self.mission.waypoints[-1]) <= self.acceptance_m:
-            self._go(T.MISSION_DONE, t)
 
     def _watch_progress(self, t: float, pos: tuple[float, float], wp: int) -> None:
         """Stuck is what ends a flight early: for stall_s of vehicle time neither nearer the waypoint by

@@ -57,6 +57,7 @@ from companion.vehicle_clock import VehicleClock
 
 SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well above
 TICK_S = 0.25  # vehicle seconds between ticks: the resolution of every timeout
+MAX_LATE_TICKS = 4
 CONNECT_POLL_S = 0.5  # wall seconds per MAVSDK discovery call, so Ctrl-C is never kept waiting
 
 
@@ -135,9 +136,14 @@ class Flight:
         loop = asyncio.get_running_loop()
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(signal.SIGINT, lambda: self._input(Interrupt))
+        switch = sys.getswitchinterval()
+        # A* runs on the machine's thread in pure Python: hand the GIL back to the event loop (which reads the
+        # vehicle and streams the setpoints) every millisecond, not every 5 ms
+        sys.setswitchinterval(min(switch, 0.001))
         try:
             await self._fly()
         finally:
+            sys.setswitchinterval(switch)
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.remove_signal_handler(signal.SIGINT)
             await self._shutdown(writer)
@@ -233,7 +239,7 @@ class Flight:
         t_us = self._send(msg)
         self._last_send_wall = time.monotonic()
         if self.machine.phase in IN_OFFBOARD:
-            self.sends.times_s.append(self.clock.now(t_us * 1e-6))
+            self.sends.times_s.append(self.clock.heard_s)  # the vehicle's clock as last heard, not run on
             if sp.tag_ms not in self._first_sent and sp.tag_ms in self._arrivals:
                 self._first_sent.add(sp.tag_ms)
                 self.sends.latency_s.append((t_us - self._arrivals[sp.tag_ms]) * 1e-6)
@@ -252,8 +258,19 @@ class Flight:
                 self._send_setpoint(m.setpoint)
 
     async def _ticker(self) -> None:
+        """Time passing, for the machine's timeouts. A tick that comes late means this process was stalled
+        (a loaded machine): the vehicle's frames of that moment still wait in the socket, and a sim in this
+        process stalled too, so that tick is skipped rather than taken for the vehicle's silence."""
+        loop = asyncio.get_running_loop()
+        skipped = 0
         while True:
-            await asyncio.sleep(TICK_S / self.clock.speed)
+            period = TICK_S / self.clock.speed
+            due = loop.time() + period
+            await asyncio.sleep(period)
+            if loop.time() - due > max(2 * period, 0.02) and skipped < MAX_LATE_TICKS:
+                skipped += 1  # (never more than a few in a row: a machine that is always late still ticks)
+                continue
+            skipped = 0
             self._input(Tick)
 
     async def _run_action(self, run: Run) -> None:
@@ -430,7 +447,7 @@ class Flight:
     def _summary(self) -> None:
         r = self.report
         verdict = "REACHED" if r.reached else r.ending.upper()
-        self.say(f"{r.mission} [{r.autopilot}, {r.speedup:g}x]: {verdict}"
+        self.say(f"{r.mission} [{r.autopilot}, {r.speedup:.3g}x]: {verdict}"
                  + (f" - {r.reason}" if r.reason else "") + f"; vehicle: {r.vehicle_state}")
         clearance = "n/a" if r.min_clearance_m is None else f"{r.min_clearance_m:.2f} m"
         collided = "yes" if r.collided else "no"

@@ -34,6 +34,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.mavurl import MavlinkUrl
 from companion.tlog import TlogWriter
+from companion.udp import UdpEndpoint
 from companion.vehicle_clock import VehicleClock
 
 MAV_COMP_ID_OBSTACLE_AVOIDANCE = 196  # the component id PX4-Avoidance used for its setpoints
@@ -75,21 +76,6 @@ def _autopilot_in(data: bytes) -> int | None:
     return None
 
 
-class _Datagram(asyncio.DatagramProtocol):
-    def __init__(self, on_data: Callable[[bytes, tuple], None]):
-        self.on_data = on_data
-        self.transport: asyncio.DatagramTransport | None = None
-
-    def connection_made(self, transport) -> None:
-        self.transport = transport
-
-    def datagram_received(self, data: bytes, addr: tuple) -> None:
-        self.on_data(data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # ICMP refusals while a peer is not up yet
-        pass
-
-
 class Relay:
     """See the module docstring. `await Relay.open(url, log)`; MAVSDK connects to `mavsdk_url`."""
 
@@ -107,6 +93,7 @@ class Relay:
         self.frames_in = self.frames_out = 0
         self.foreign_datagrams = 0
         self.locked: tuple[tuple, int] | None = None  # udpin: (address, system id) of the vehicle
+        self._before_lock: dict[tuple, int] = {}  # datagrams by sender before the lock
         self.last_vehicle_frame_t: float | None = None
 
     @classmethod
@@ -127,13 +114,11 @@ class Relay:
     # -- the two sides -------------------------------------------------------------------------
 
     async def _open_mavsdk_side(self) -> None:
-        loop = asyncio.get_running_loop()
         # MAVSDK listens (udpin) on a port we pick; we send to it from our own socket, and it answers there
         with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as probe:
             probe.bind(("127.0.0.1", 0))
             self._mavsdk_port = probe.getsockname()[1]
-        transport, _ = await loop.create_datagram_endpoint(lambda: _Datagram(self._on_mavsdk),
-                                                           local_addr=("127.0.0.1", 0))
+        transport = await UdpEndpoint.open(("127.0.0.1", 0), self._on_mavsdk)
         self._mavsdk_transport = transport
         self._closers.append(transport.close)
 
@@ -143,8 +128,7 @@ class Relay:
         try:
             if u.kind in ("udpin", "udpout"):
                 local = (u.host, u.port) if u.kind == "udpin" else ("0.0.0.0", 0)
-                transport, _ = await loop.create_datagram_endpoint(lambda: _Datagram(self._on_vehicle_datagram),
-                                                                   local_addr=local)
+                transport = await UdpEndpoint.open(local, self._on_vehicle_datagram)
                 if u.kind == "udpout":
                     self._vehicle_addr = (u.host, u.port)
                 self._vehicle_tx = lambda data: self._vehicle_addr and transport.sendto(data, self._vehicle_addr)
@@ -205,11 +189,16 @@ class Relay:
         if self.url.kind == "udpin":
             if self.locked is None:
                 sysid = _autopilot_in(data)
-                if sysid is None:
+                if sysid is None:  # before the first heartbeat: the vehicle's own frames count as nobody's
                     self.foreign_datagrams += 1
+                    if addr not in self._before_lock and len(self._before_lock) < 1024:
+                        self._before_lock[addr] = 0
+                    if addr in self._before_lock:
+                        self._before_lock[addr] += 1
                     return
                 self.locked = (addr, sysid)
                 self._vehicle_addr = addr
+                self.foreign_datagrams -= self._before_lock.pop(addr, 0)
             elif addr != self.locked[0]:
                 self.foreign_datagrams += 1
                 return

@@ -62,3 +62,11 @@ class VehicleClock:
             return 0.0 if self._start_wall is None else max(wall_s - self._start_wall, 0.0) * self.speed
         wall, boot = self._last
         return boot - self._offset_s + max(wall_s - wall, 0.0) * self.speed
+
+    @property
+    def heard_s(self) -> float:
+        """The time line at the vehicle's latest timed frame: when the vehicle last said what time it is.
+
+        A setpoint's send time is measured in it: a sim in the same process stalls with the companion,
+        so running the clock on through a stall would count time the vehicle never lived."""
+        return 0.0 if self._last is None else self._last[1] - self._offset_s

@@ -38,6 +38,7 @@ from typing import Any
 
 from companion.mavurl import MavlinkUrl
 from companion.mission import Mission
+from companion.udp import UdpEndpoint
 from sim.autopilot import Autopilot
 from sim.protocol import Protocol
 from sim.truth import Truth
@@ -70,17 +71,12 @@ class _Link:
     peers: dict[Any, Any] = field(default_factory=dict)  # key -> UDP address or TCP writer
 
 
-class _Datagrams(asyncio.DatagramProtocol):
-    def __init__(self, shell: SimShell, link: _Link) -> None:
-        self.shell, self.link = shell, link
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        key = (self.link.url, addr)
-        self.link.peers.setdefault(key, addr)  # learn whoever talks to us
-        self.shell._send(self.shell.protocol.receive(key, data))
-
-    def error_received(self, exc: Exception) -> None:
-        pass  # ICMP port unreachable while nobody listens yet: keep sending
+def _on_datagram(shell: SimShell, link: _Link) -> Callable[[bytes, Any], None]:
+    def received(data: bytes, addr: Any) -> None:
+        key = (link.url, addr)
+        link.peers.setdefault(key, addr)  # learn whoever talks to us
+        shell._send(shell.protocol.receive(key, data))
+    return received
 
 
 class SimShell:
@@ -142,14 +138,13 @@ class SimShell:
             url = MavlinkUrl.parse(url, allowed=LINK_KINDS)
         link = _Link(url)
         kind, host, port = url.kind, url.host, url.port
-        loop = asyncio.get_running_loop()
         if kind == "udpout":
-            link.transport, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(self, link),
-                                                                    local_addr=("0.0.0.0", 0))
+            # every datagram waiting is read at each turn of the loop: a client's setpoints are never
+            # queued up behind each other (see companion/udp.py)
+            link.transport = await UdpEndpoint.open(("0.0.0.0", 0), _on_datagram(self, link))
             link.peers[(url, (host, port))] = (host, port)
         elif kind == "udpin":
-            link.transport, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(self, link),
-                                                                    local_addr=(host, port))
+            link.transport = await UdpEndpoint.open((host, port), _on_datagram(self, link))
         elif kind == "tcpin":
             link.server = await asyncio.start_server(lambda r, w: self._serve_tcp(link, r, w), host, port)
         else:
