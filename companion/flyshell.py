@@ -251,10 +251,11 @@ class Flight:
         """Resend the current target whenever nothing went out for 1/SETPOINT_HZ of vehicle time."""
         while True:
             period = 1.0 / SETPOINT_HZ / self.clock.speed
-            await asyncio.sleep(period / 2)
+            # wake when the next one is due (not on a fixed poll): at 10x that is every 5 ms of wall time
+            await asyncio.sleep(max(self._last_send_wall + period - time.monotonic(), 0.0005))
             m = self.machine
             if (m.streaming and m.setpoint is not None and self._dead is None
-                    and time.monotonic() - self._last_send_wall >= period):
+                    and time.monotonic() - self._last_send_wall >= 0.95 * period):
                 self._send_setpoint(m.setpoint)
 
     async def _ticker(self) -> None:

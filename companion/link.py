@@ -32,6 +32,7 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.codec import codec, decode
 from companion.mavurl import MavlinkUrl
 from companion.tlog import TlogWriter
 from companion.udp import UdpEndpoint
@@ -52,24 +53,9 @@ class LinkError(Exception):
     """A vehicle URL that cannot be parsed or opened."""
 
 
-class _Codec:
-    """One pymavlink parser per byte stream: it keeps partial frames between reads."""
-
-    def __init__(self) -> None:
-        self.mav = mavlink.MAVLink(None)
-        self.mav.robust_parsing = True
-
-    def frames(self, data: bytes) -> list:
-        out = []
-        for msg in self.mav.parse_buffer(data) or []:
-            if msg.get_type() != "BAD_DATA":
-                out.append(msg)
-        return out
-
-
 def _autopilot_in(data: bytes) -> int | None:
     """The system id of an autopilot HEARTBEAT in one datagram, if it holds one."""
-    for msg in _Codec().frames(data):
+    for msg in decode(codec(), data):
         if (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
                 and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID):
             return msg.get_srcSystem()
@@ -84,7 +70,7 @@ class Relay:
         self.url, self.log, self.clock = url, log, clock
         self.vehicle_clock = vehicle_clock or VehicleClock()
         self.queue: asyncio.Queue = asyncio.Queue()
-        self._from_vehicle, self._from_mavsdk = _Codec(), _Codec()
+        self._from_vehicle, self._from_mavsdk = codec(), codec()
         self._ours = mavlink.MAVLink(None, srcSystem=1, srcComponent=MAV_COMP_ID_OBSTACLE_AVOIDANCE)
         self._vehicle_addr: tuple | None = None
         self._mavsdk_addr: tuple | None = None
@@ -208,7 +194,7 @@ class Relay:
         t_us = stamp(self.clock(), LINK_RECEIVED)
         self.last_vehicle_frame_t = t_us / 1e6
         wall = t_us * 1e-6
-        for msg in self._from_vehicle.frames(data):
+        for msg in decode(self._from_vehicle, data):
             self._log(msg.get_msgbuf(), t_us)
             self.frames_in += 1
             # the vehicle's time as each frame arrives, in arrival order: what replay computes from the log
@@ -218,7 +204,7 @@ class Relay:
 
     def _on_mavsdk(self, data: bytes, addr: tuple) -> None:
         t_us = stamp(self.clock(), LINK_SENT)
-        for msg in self._from_mavsdk.frames(data):
+        for msg in decode(self._from_mavsdk, data):
             self._log(msg.get_msgbuf(), t_us)
         if self._vehicle_tx:
             self._vehicle_tx(data)

@@ -6,8 +6,8 @@
 
 Frames are MAVLink 2 (as PX4 and ArduPilot speak once they hear MAVLink 2, and OBSTACLE_DISTANCE
 needs it), encoded once with one sequence counter and sent to every peer. Each peer has its own
-parser, because a TCP stream can split a frame anywhere. pymavlink's generated dialect is used
-as a pure codec: its `file` is a sink that is never written to.
+parser, because a TCP stream can split a frame anywhere (the codec: companion/codec.py, shared
+with the companion's link).
 """
 
 from __future__ import annotations
@@ -17,29 +17,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.codec import codec, decode, encode
 from sim.autopilot import Autopilot, Msg
-
-
-class _Sink:
-    def write(self, data: bytes) -> None:  # pymavlink wants a file; we take frames from pack()
-        pass
-
-
-def codec(sysid: int = 255, compid: int = 0) -> mavlink.MAVLink:
-    mav = mavlink.MAVLink(_Sink(), sysid, compid)
-    mav.robust_parsing = True  # garbage becomes BAD_DATA, not an exception
-    return mav
-
-
-def decode(mav: mavlink.MAVLink, data: bytes) -> list[Msg]:
-    msgs = mav.parse_buffer(data) or []
-    return [m for m in msgs if m.get_type() != "BAD_DATA"]
-
-
-def encode(mav: mavlink.MAVLink, msg: Msg) -> bytes:
-    frame = msg.pack(mav)
-    mav.seq = (mav.seq + 1) % 256
-    return frame
 
 
 @dataclass

@@ -45,8 +45,8 @@ def test_the_sans_io_core_reads_no_clock_and_opens_no_socket():
         assert not found, f"{name} imports {found}"
 
 
-def test_the_sim_imports_only_the_shared_geometry_mission_url_and_udp_modules_of_the_companion():
-    allowed = {"companion.geometry", "companion.mission", "companion.mavurl", "companion.udp"}
+def test_the_sim_imports_only_the_shared_modules_of_the_companion():
+    allowed = {"companion.geometry", "companion.mission", "companion.mavurl", "companion.udp", "companion.codec"}
     for p in modules("sim"):
         used = {m for m in imports(p) if m == "companion" or m.startswith("companion.")}
         assert used <= allowed, f"{p.name} imports {used - allowed}"

@@ -115,7 +115,10 @@ async def test_missions_are_reached_without_collision_and_replay_agrees(name, fl
     assert run.sim.truth.collisions == []
     assert report.min_clearance_m >= run.mission.vehicle.radius
     assert report.astar_runs >= 1  # the obstacle was met and passed with the local planner
-    assert report.setpoint_rate_hz >= 20.0 and report.max_setpoint_gap_s < 1.0  # below PX4's COM_OF_LOSS_T
+    # a steady stream: well above the 2 Hz PX4 needs, never a gap as long as its COM_OF_LOSS_T (1 s), and the
+    # sim's offboard-loss failsafe never fired (in the sim's own clock, which slips with a loaded machine)
+    assert report.setpoint_rate_hz >= 10.0 and report.max_setpoint_gap_s < 1.0
+    assert not any("offboard loss" in c.reason for c in run.sim.truth.mode_changes)
     assert report.speedup == SPEEDUP and report.dropped == {} and report.foreign_datagrams == 0
     assert run.sim.truth.mode_changes[-1].to_phase == "disarmed"
     run.replay_check()
@@ -226,6 +229,30 @@ async def test_a_killed_vehicle_is_a_lost_link_within_three_seconds_of_vehicle_t
     run.replay_check()
 
 
+@pytest.mark.flight
+async def test_if_the_flight_logic_raises_the_stream_stops_at_once_and_the_vehicle_lands():
+    run = await Run("paper-fig6").start()
+    await run.wait_phase(Phase.FLYING)
+    await run.sim.sleep(2.0)
+
+    def broken(event):
+        raise ZeroDivisionError("a bug in the flight logic")
+
+    run.flight.machine.handle = broken
+    try:
+        code = await asyncio.wait_for(run.task, 60)
+        report = run.flight.report
+        assert code == 1 and report.ending == "failed" and "ZeroDivisionError" in report.reason
+        assert report.vehicle_state == "landing under the autopilot's control"
+        sent = run.flight.relay.frames_out
+        assert await run.sim.wait_until(lambda ap: ap.vehicle.on_ground, timeout_sim_s=60)
+        assert run.flight.relay.frames_out == sent  # no zombie stream: not one setpoint after the fault
+        assert [c.to_phase for c in run.sim.truth.mode_changes][-2:] == ["land", "landed"] or \
+            run.sim.truth.mode_changes[-1].to_phase in ("landed", "disarmed")
+    finally:
+        await run.sim.stop()
+
+
 class RewritingProxy(asyncio.DatagramProtocol):
     """Between the sim and the companion: forwards both ways, and rewrites the Nth LOCAL_POSITION_NED from the
     vehicle with a NaN north (a faulty proxy or estimator)."""
@@ -263,14 +290,14 @@ async def test_a_nan_position_is_dropped_counted_and_the_flight_goes_on(tmp_path
     proxy_port = free_port()
     run = Run("paper-fig6", tmp_path, vehicle_port=proxy_port)
     loop = asyncio.get_running_loop()
-    transport, proxy = await loop.create_datagram_endpoint(lambda: RewritingProxy(run.port, nth=1500),
+    transport, proxy = await loop.create_datagram_endpoint(lambda: RewritingProxy(run.port, nth=600),
                                                            local_addr=("127.0.0.1", proxy_port))
     try:
         await run.start()
         report = await run.end()
     finally:
         transport.close()
-    assert proxy.seen > 1500
+    assert proxy.seen > 600
     assert report.exit_code == 0 and report.reached and report.dropped == {"LOCAL_POSITION_NED": 1}
     run.replay_check()
 

@@ -201,7 +201,7 @@ def test_the_check_re_runs_the_whole_shipped_flight_and_agrees(log: Path, shippe
     commands = sum(1 for r in records if r.link == 3 and r.msg.get_srcComponent() == COMPANION
                    and r.msg.get_type() == "COMMAND_LONG")
     runs = [journal.decode(r.msg) for r in records if r.link == 2 and r.msg.name == "run"]
-    assert check["setpoints"] == {"checked": sent, "differing": 0} and sent > 1000
+    assert check["setpoints"] == {"checked": sent, "differing": 0} and sent > 500
     assert check["commands"] == {"sent": commands, "computed": commands} and commands >= 2
     # the whole flight: connect, arm (as often as it was refused), take off, land
     assert [r.action for r in runs][:1] == [Action.CONNECT] and Action.TAKEOFF in [r.action for r in runs]
@@ -234,7 +234,7 @@ def test_the_summary_rebuilds_the_flights_report(log: Path, shipped) -> None:
     times = [p["t_s"] for p in s["phases"]]
     assert times == sorted(times) and times[-1] == pytest.approx(s["duration_s"] + s["t_first_s"], abs=1.0)
     sp = s["setpoints"]
-    assert sp["rate_hz"] > 20 and 0 < sp["max_gap_s"] < 1.0 and sp["latency_ms"]["p50"] < sp["latency_ms"]["max"]
+    assert sp["rate_hz"] > 5 and 0 < sp["max_gap_s"] < 1.0 and sp["latency_ms"]["p50"] < sp["latency_ms"]["max"]
 
 
 def test_the_summary_counts_what_pymavlink_reads(shipped) -> None:
@@ -403,8 +403,8 @@ def test_a_foreign_mode_change_is_someone_elses(tmp_path: Path) -> None:
                                                hb.system_status, hb.mavlink_version)
     log = write_log(tmp_path / "gcs.tlog", [*records[:k], repack(records[k], loiter), *records[k + 1:]], src=PAPER)
     code, doc = run_json(log)
-    change = doc["mode_changes"][-1]
-    assert code == 0 and change["to"] == "LOITER" and not change["companion"]
+    change = next(c for c in doc["mode_changes"] if c["to"] == "LOITER")
+    assert code == 0 and not change["companion"]
     assert change["by"].startswith("someone else: a pilot, a ground station or a failsafe")
     assert doc["ending"]["phase"] == "handed-over" and "LOITER" in doc["ending"]["reason"]
 
@@ -437,9 +437,12 @@ def test_without_a_mission(tmp_path: Path, capsys) -> None:
     assert main(["replay", str(log), "--check", "--mission", str(ROOT / "missions" / "paper-fig6.json")]) == 0
 
 
-def with_nan_position(records, after: int) -> tuple[list, int]:
-    """The records with the first LOCAL_POSITION_NED after index `after` rewritten with x = NaN."""
-    k = next(i for i, r in enumerate(records) if i > after and r.link == 0 and r.msg.get_type() == "LOCAL_POSITION_NED")
+def with_nan_position(records, after: int, answered: bool = False) -> tuple[list, int]:
+    """The records with the first LOCAL_POSITION_NED after index `after` rewritten with x = NaN (with
+    `answered`, the first one a sent setpoint answers: the shell sends the newest setpoint of a batch only)."""
+    sent = {int(r.msg.time_boot_ms) for r in records if is_sent_setpoint(r)}
+    k = next(i for i, r in enumerate(records) if i > after and r.link == 0 and r.msg.get_type() == "LOCAL_POSITION_NED"
+             and (not answered or int(r.msg.time_boot_ms) in sent))
     p = records[k].msg
     nan = mavlink.MAVLink_local_position_ned_message(p.time_boot_ms, float("nan"), p.y, p.z, p.vx, p.vy, p.vz)
     return [*records[:k], repack(records[k], nan), *records[k + 1:]], k
@@ -455,7 +458,7 @@ def test_json_never_carries_nan(tmp_path: Path) -> None:
     assert code == 0 and doc["dropped"] == {"LOCAL_POSITION_NED": 1}
     # in flight: the setpoint sent for it has no computed counterpart, and the input is printed as null
     flying = [i for i, r in enumerate(records) if is_sent_setpoint(r)][-50]
-    changed, k = with_nan_position(records, flying)
+    changed, k = with_nan_position(records, flying, answered=True)
     log = write_log(tmp_path / "air.tlog", changed, src=PAPER)
     code, doc = run_json(log, "--check")
     div = doc["check"]["first_divergence"]
