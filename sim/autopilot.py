@@ -445,9 +445,13 @@ class Autopilot:
         mask = msg.type_mask
         pos = None if mask & 0b111 else (msg.x, msg.y, msg.z)
         vel = None if mask & 0b111000 else (msg.vx, msg.vy, msg.vz)
-        yaw = None if mask & 0x400 else msg.yaw
+        yaw = None if mask & 0x400 or not math.isfinite(msg.yaw) else msg.yaw
         if pos is None and vel is None:
             return  # acceleration-only or attitude targets are not simulated
+        if not all(math.isfinite(v) for v in (*(pos or ()), *(vel or ()))):
+            # a NaN or an infinity from a faulty client must never reach the vehicle (nor crash the sim)
+            self._say(M.MAV_SEVERITY_WARNING, "Setpoint ignored: not finite")
+            return
         if self.flavour.name == "ardupilot" and self.phase != P.OFFBOARD:
             return  # ArduPilot takes targets in GUIDED only
         self.setpoint = Setpoint(pos, vel, yaw, self.t_s)

@@ -133,6 +133,19 @@ def test_px4_offboard_needs_a_streaming_setpoint_and_mavsdks_sequence_works() ->
     assert ap.phase == "offboard" and ap.vehicle.north_m > 1.0
 
 
+@pytest.mark.parametrize("bad", [{"n": math.inf}, {"d": math.nan}, {"vel": (math.nan, 0.0, 0.0), "mask": 3527}])
+def test_a_non_finite_setpoint_is_ignored_with_a_warning_and_never_crashes_the_sim(bad) -> None:
+    ap = flying("px4")
+    offboard(ap, 3.0, 0.0, -10.0)
+    target = ap.setpoint
+    args = {"n": 3.0, "e": 0.0, "d": -10.0, **bad}
+    out = setpoint(ap, args["n"], args["e"], args["d"], mask=args.get("mask", 2552),
+                   vel=args.get("vel", (0.0, 0.0, 0.0)))
+    assert ap.setpoint == target and "Setpoint ignored: not finite" in texts(out)
+    ap.step(ap.t_s + 0.5)  # one physics step used to end the sim here ("cannot convert float NaN to integer")
+    assert math.isfinite(ap.vehicle.north_m) and ap.phase == "offboard"
+
+
 @pytest.mark.parametrize(("action", "phase"), [(0, "hold"), (4, "land")])
 def test_px4_offboard_loss_runs_com_obl_rc_act_after_com_of_loss_t(action: int, phase: str) -> None:
     ap = flying("px4", params={"COM_OBL_RC_ACT": action, "COM_OF_LOSS_T": 1.5})
