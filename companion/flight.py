@@ -352,6 +352,7 @@ class FlightMachine:
         self._flew = False  # ever above GROUND_M
         self._last_refusal = "no answer"
         self._chunks: dict[int, list[str]] = {}
+        self._hold_accepted = False
         self.position_local: tuple[float, float, float] | None = None
         self._out: list[Out] = []
 
@@ -607,6 +608,8 @@ class FlightMachine:
                 self._end(P.HANDED_OVER, f"the vehicle switched to {mode}, which the companion did not ask for",
                           f"in {mode} under the control of a pilot, a ground station or a failsafe; offboard "
                           "setpoints stopped", EXIT_FAILED, t)
+        elif p is P.FINISHING and armed:
+            self._holding(t)
         elif p in (P.TAKING_OFF, P.CLIMBING, P.FINISHING) and was_armed and not armed:
             self._go(T.FELL, t)
             self._end(P.FAILED, f"the vehicle disarmed while {p.value}", f"disarmed {self.altitude_m:.1f} m up",
@@ -768,8 +771,8 @@ class FlightMachine:
             if self.phase is P.FINISHING:
                 if ok:
                     if e.action is Action.HOLD:
-                        self._go(T.HOLD_OK, t)
-                        self._end(P.FINISHED, None, f"holding in {self.mode} (the autopilot's own hold)", EXIT_OK, t)
+                        self._hold_accepted = True  # holding once a heartbeat shows the new mode
+                        self._holding(t)
                     else:
                         self.streaming = False  # the autopilot has the vehicle now
                         self._go(T.LANDING_OK, t)
@@ -780,6 +783,12 @@ class FlightMachine:
                     self.streaming = False
                 else:
                     self._fault(t, f"land refused: {why}")
+
+    def _holding(self, t: float) -> None:
+        """`--on-finish hold`: finished when the autopilot shows a mode of its own (its hold), not before."""
+        if self.phase is P.FINISHING and self._hold_accepted and not is_offboard_mode(self.heartbeat):
+            self._go(T.HOLD_OK, t)
+            self._end(P.FINISHED, None, f"holding in {self.mode} (the autopilot's own hold)", EXIT_OK, t)
 
     def _refusal(self, e: ActionDone) -> str:
         texts = [s for ts, _, s in self.record.statustexts if ts >= e.t_s - 5.0]
@@ -807,9 +816,9 @@ class FlightMachine:
             airborne = self.armed and self.phase not in _GROUND
             self._go(T.LINK_LOST, t)
             self._end(P.LINK_LOST, f"no heartbeat or position from the vehicle for {t - self._heard_t:.1f} s",
-                      "in the autopilot's own failsafe (offboard or data-link loss); the companion stopped "
-                      "streaming and will not resume" if airborne else "on the ground (last seen disarmed)",
-                      EXIT_FAILED, t)
+                      "unknown (silent); last seen airborne, so if it is alive its own offboard or data-link "
+                      "failsafe has it; the companion stopped streaming and will not resume" if airborne else
+                      "unknown (silent); last seen on the ground, disarmed", EXIT_FAILED, t)
             return
         if self.phase in IN_OFFBOARD and t - self.record.fly_start_t > self.timeout_s:
             self._fault(t, f"the mission did not finish within {self.timeout_s:.0f} s of flight")

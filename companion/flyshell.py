@@ -238,8 +238,9 @@ class Flight:
             target_system=self.machine.sysid or 1, target_component=1, **sp.fields())
         t_us = self._send(msg)
         self._last_send_wall = time.monotonic()
-        if self.machine.phase in IN_OFFBOARD:
-            self.sends.times_s.append(self.clock.heard_s)  # the vehicle's clock as last heard, not run on
+        sent_at = self.clock.send_time(t_us * 1e-6)
+        if self.machine.phase in IN_OFFBOARD and sent_at is not None:
+            self.sends.times_s.append(sent_at)
             if sp.tag_ms not in self._first_sent and sp.tag_ms in self._arrivals:
                 self._first_sent.add(sp.tag_ms)
                 self.sends.latency_s.append((t_us - self._arrivals[sp.tag_ms]) * 1e-6)

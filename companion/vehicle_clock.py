@@ -18,6 +18,7 @@ from dataclasses import dataclass
 TIMED = frozenset({"LOCAL_POSITION_NED", "ATTITUDE", "GLOBAL_POSITION_INT", "SYSTEM_TIME"})
 MIN_SPAN_S = 1.0  # wall seconds of frames before a measured rate replaces the default of 1
 REBOOT_S = 5.0  # time_boot_ms going back this far means the vehicle restarted: start again
+SILENT_S = 0.5  # vehicle seconds without a timed frame after which a setpoint counts as unheard
 
 
 @dataclass
@@ -70,3 +71,11 @@ class VehicleClock:
         A setpoint's send time is measured in it: a sim in the same process stalls with the companion,
         so running the clock on through a stall would count time the vehicle never lived."""
         return 0.0 if self._last is None else self._last[1] - self._offset_s
+
+    def send_time(self, wall_s: float) -> float | None:
+        """The vehicle time a setpoint sent at wall_s counts at in the report's rate and gaps: the clock as
+        last heard, or None once the vehicle has been silent for more than SILENT_S (a setpoint then reaches
+        nobody we know of: a dead autopilot must not make the stream look dense)."""
+        if self._last is None or self.now(wall_s) - self.heard_s > SILENT_S:
+            return None
+        return self.heard_s

@@ -284,9 +284,10 @@ def test_on_finish_hold_ends_holding_in_the_autopilots_mode():
     v.offboard()
     v.fly_to_end()
     assert v.runs()[-1] is Action.HOLD
+    v.done(Action.HOLD)  # accepted, but no heartbeat shows it yet: not finished (real PX4 answers first)
+    assert v.phase is Phase.FINISHING and v.machine.streaming
     v.mode = PX4_HOLD
     v.heartbeat()
-    v.done(Action.HOLD)
     e = v.machine.ending
     assert e.phase is Phase.FINISHED and e.exit_code == EXIT_OK and e.vehicle.startswith("holding in")
 
@@ -473,7 +474,8 @@ def test_a_silent_vehicle_is_a_lost_link_within_the_timeout_and_streaming_never_
     e = v.machine.ending
     assert e.phase is Phase.LINK_LOST and e.exit_code == EXIT_FAILED
     assert 3.0 < v.t - silent_from <= 3.25 + 0.05  # said within the timeout (plus one tick)
-    assert "failsafe" in e.vehicle and not v.machine.streaming
+    assert e.vehicle.startswith("unknown (silent); last seen airborne") and "failsafe" in e.vehicle
+    assert not v.machine.streaming
     n = len(v.out)
     v.heartbeat()
     v.fly_step()
@@ -600,6 +602,13 @@ def test_the_vehicle_clock_runs_at_the_vehicles_rate_and_on_when_it_is_silent():
     assert c.now(104.0) == pytest.approx(16.0)  # silent: it runs on at the vehicle's rate
     c.observe(103.1, timed(40_000 + 9_500))  # a frame overtaken by a newer one: the clock is past it
     assert c.now(103.0) == pytest.approx(11.0)
+
+
+def test_setpoints_sent_to_a_silent_vehicle_do_not_count_in_the_rate():
+    c = VehicleClock(1.0)
+    c.observe(10.0, timed(5_000))
+    assert c.send_time(10.2) == pytest.approx(0.0)  # heard 0.2 s ago: counts at the time last heard
+    assert c.send_time(10.6) is None  # silent for 0.6 s: a dead autopilot must not make the stream look dense
 
 
 def test_every_journal_item_round_trips_through_a_log_record():

@@ -240,8 +240,9 @@ def rerun(log: LoadedLog, setup: Setup) -> Rerun:
             continue
         if kind == "SET_POSITION_TARGET_LOCAL_NED":
             tag = int(msg.time_boot_ms)
-            if m.phase in IN_OFFBOARD:  # what the shell counts for the report's rate and latency
-                r.sends_s.append(clock.heard_s)  # as the shell: the vehicle's clock as last heard
+            sent_at = clock.send_time(wall)  # as the shell counts it (flyshell._send_setpoint)
+            if m.phase in IN_OFFBOARD and sent_at is not None:  # what the shell counts for the report's rate
+                r.sends_s.append(sent_at)
                 if tag not in first_sent and tag in arrivals:
                     first_sent.add(tag)
                     r.latency_s.append((rec.t_us - arrivals[tag]) * 1e-6)
