@@ -58,6 +58,7 @@ from companion.vehicle_clock import VehicleClock
 SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well above
 TICK_S = 0.25  # vehicle seconds between ticks: the resolution of every timeout
 MAX_LATE_TICKS = 4
+MAVSDK_SETTLE_S = 10.0  # wall seconds a running MAVSDK action is given to end before the shell leaves
 CONNECT_POLL_S = 0.5  # wall seconds per MAVSDK discovery call, so Ctrl-C is never kept waiting
 
 
@@ -165,6 +166,12 @@ class Flight:
                 self._tasks.append(asyncio.create_task(self._progress(), name="progress"))
             self._execute(self.machine.start(0.0))
             await self._done.wait()
+            # A MAVSDK call still running (a take-off asked for just before a fault) runs on in a thread of its
+            # own, and blocks for good once its Mavsdk is gone, and with it the process's exit: let it end
+            # first (MAVSDK gives up on an unanswered command within ~2 s), then leave.
+            actions = [t for t in self._tasks if t.get_name().startswith("mavsdk-") and not t.done()]
+            if actions:
+                await asyncio.wait(actions, timeout=MAVSDK_SETTLE_S)
             for task in self._tasks:
                 task.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
