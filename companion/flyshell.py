@@ -20,9 +20,10 @@ import json
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -75,6 +76,30 @@ class FlyOptions:
     plot: Path | None = None
     connect_timeout_s: float = 15.0  # wall seconds for the autopilot's first heartbeat
     echo: bool = True  # print the flight's lines (bench and tests turn it off; the record keeps them)
+
+
+class DaemonExecutor(ThreadPoolExecutor):  # (asyncio takes a ThreadPoolExecutor only; none of its threads)
+    """Runs each call on a daemon thread of its own, and never waits for one on shutdown.
+
+    The mavsdk 4.x binding runs every blocking C call on the loop's default executor. A call that never
+    returns (seen once: a take-off under load) would otherwise hold the process's exit for good, since
+    asyncio joins the default executor's threads on close. MAVSDK calls are a handful per flight."""
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        future: Future = Future()
+
+        def call() -> None:
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(fn(*args, **kwargs))
+                except BaseException as err:  # noqa: BLE001 - handed to the awaiting coroutine
+                    future.set_exception(err)
+
+        threading.Thread(target=call, name="mavsdk-call", daemon=True).start()
+        return future
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        pass
 
 
 @dataclass
@@ -155,6 +180,7 @@ class Flight:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
         mavsdk.logging.log_subscribe(lambda *a: True)  # MAVSDK's own log would flood the terminal
+        asyncio.get_running_loop().set_default_executor(DaemonExecutor())
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         async with Mavsdk(cfg) as mav:
             self._mav = mav

@@ -451,3 +451,17 @@ def test_no_autopilot_on_the_link_exits_2_and_leaves_no_log(tmp_path, capsys):
     assert "no autopilot answered" in capsys.readouterr().out
     assert not log.exists() and not log.with_suffix(".json").exists()
 
+
+
+def test_a_mavsdk_call_that_never_returns_does_not_hold_the_exit():
+    import threading
+
+    from companion.flyshell import DaemonExecutor
+
+    executor, release = DaemonExecutor(), threading.Event()
+    future = executor.submit(release.wait)  # a C call blocked for good
+    executor.shutdown(wait=True)  # what asyncio does on close: it must not wait for that call
+    assert not future.done()
+    assert all(t.daemon for t in threading.enumerate() if t.name == "mavsdk-call")
+    release.set()
+    assert future.result(timeout=5) is True
