@@ -520,7 +520,7 @@ class FlightMachine:
         low = self.anchor is None or self.altitude_m < GROUND_M
         phase, why, code = self._pending or (P.FINISHED, None, EXIT_OK)
         if not low:
-            self._go(T.FELL, t)
+            self._fell(t)
             self._end(P.FAILED, why or f"the vehicle disarmed {self.altitude_m:.1f} m above the ground "
                       "(a collision, a kill switch or a failsafe)", f"disarmed {self.altitude_m:.1f} m up",
                       EXIT_FAILED, t)
@@ -600,7 +600,7 @@ class FlightMachine:
             self._go(T.OFFBOARD, t)
         elif p in IN_OFFBOARD or p is P.STARTING_OFFBOARD:
             if was_armed and not armed:
-                self._go(T.FELL, t)
+                self._fell(t)
                 self._end(P.FAILED, "the vehicle disarmed in flight (a collision, a kill switch or a failsafe)",
                           f"disarmed {self.altitude_m:.1f} m up", EXIT_FAILED, t)
             elif p in IN_OFFBOARD and not is_offboard_mode(hb):
@@ -611,7 +611,7 @@ class FlightMachine:
         elif p is P.FINISHING and armed:
             self._holding(t)
         elif p in (P.TAKING_OFF, P.CLIMBING, P.FINISHING) and was_armed and not armed:
-            self._go(T.FELL, t)
+            self._fell(t)
             self._end(P.FAILED, f"the vehicle disarmed while {p.value}", f"disarmed {self.altitude_m:.1f} m up",
                       EXIT_FAILED, t)
         elif p is P.LANDING and not armed:
@@ -663,15 +663,24 @@ class FlightMachine:
         elif p in (P.FINISHING, P.LANDING) and self._hold_at is not None and self.streaming:
             self._emit(self._hold_at, tag, "HOLD")
 
-    def _check_contact(self, t: float, pos: tuple[float, float]) -> None:
+    def _check_contact(self, t: float, pos: tuple[float, float], slack_m: float = 0.0) -> None:
         """The flown track against the mission's true obstacles, in every phase: a touch is a collision."""
         d, shape = geometry.nearest(self.truth, pos)
-        touching = shape is not None and d < self.mission.vehicle.radius
+        touching = shape is not None and d < self.mission.vehicle.radius + slack_m
         if touching and not self._in_contact:
             c = Collision(t, shape.name, pos[0], pos[1], self._activity())
             self.record.collisions.append(c)
             self._say(f"COLLISION: the vehicle touches {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}")
         self._in_contact = touching
+
+    def _fell(self, t: float) -> None:
+        """Disarmed in the air. Within one position step of a true obstacle that is a collision: the vehicle
+        stops where it touched, before it reports the position that would show the touch."""
+        track = self.record.airborne
+        if len(track) >= 2 and not self._in_contact:
+            (_, x0, y0), (_, x1, y1) = track[-2], track[-1]
+            self._check_contact(t, (x1, y1), slack_m=2.0 * math.dist((x0, y0), (x1, y1)))
+        self._go(T.FELL, t)
 
     def _activity(self) -> str:
         """What the vehicle is doing, in words, for messages."""
@@ -815,10 +824,16 @@ class FlightMachine:
         if self._heard_t is not None and t - self._heard_t > self.options.link_timeout_s:
             airborne = self.armed and self.phase not in _GROUND
             self._go(T.LINK_LOST, t)
-            self._end(P.LINK_LOST, f"no heartbeat or position from the vehicle for {t - self._heard_t:.1f} s",
-                      "unknown (silent); last seen airborne, so if it is alive its own offboard or data-link "
-                      "failsafe has it; the companion stopped streaming and will not resume" if airborne else
-                      "unknown (silent); last seen on the ground, disarmed", EXIT_FAILED, t)
+            if not airborne:
+                vehicle = "unknown (silent); last seen on the ground, disarmed"
+            elif self.flavour == "ardupilot":  # GUIDED targets persist; FS_GCS_ENABLE is 0 by default
+                vehicle = ("unknown (silent); last seen airborne in GUIDED: if it is alive it holds the last "
+                           "target unless its GCS failsafe (FS_GCS_ENABLE) is set")
+            else:
+                vehicle = ("unknown (silent); last seen airborne: if it is alive PX4's offboard-loss failsafe "
+                           "(COM_OBL_RC_ACT) has it")
+            self._end(P.LINK_LOST, f"no heartbeat or position from the vehicle for {t - self._heard_t:.1f} s; "
+                      "the companion stopped streaming and will not resume", vehicle, EXIT_FAILED, t)
             return
         if self.phase in IN_OFFBOARD and t - self.record.fly_start_t > self.timeout_s:
             self._fault(t, f"the mission did not finish within {self.timeout_s:.0f} s of flight")
@@ -847,7 +862,7 @@ class FlightMachine:
                            "will not take off; fly with --known-map (every obstacle of the mission is known) or "
                            "--virtual-sensor (readings computed from the mission's world)", EXIT_BAD_INPUT)
         elif p is P.ARMING:
-            self._fault(t, f"arming refused: {getattr(self, '_last_refusal', 'no answer')}")
+            self._fault(t, f"arming refused: {self._last_refusal}")
         elif p is P.STARTING_OFFBOARD:
             texts = [s for ts, _, s in self.record.statustexts if ts >= t - 10.0]
             self._fault(t, f"offboard mode refused: {texts[-1] if texts else 'no answer'}")
