@@ -254,7 +254,8 @@ class Flight:
             if isinstance(a, SendSetpoint):
                 last = a.setpoint  # only the newest of a batch goes out: the others are superseded
             elif isinstance(a, SendCommand):
-                self._send(self.relay.codec.command_long_encode(self.machine.sysid or 1, 1, a.command, 0, *a.params))
+                codec = self.relay.codec
+                self.relay.send(codec.command_long_encode(self.machine.sysid or 1, 1, a.command, 0, *a.params))
             elif isinstance(a, Run):
                 t_us = stamp(time.time(), journal.LINK_JOURNAL)
                 self.relay.journal(journal.encode(a, self.clock.now(t_us * 1e-6)), t_us)
@@ -269,7 +270,7 @@ class Flight:
     def _send_setpoint(self, sp: Setpoint) -> None:
         msg = self.relay.codec.set_position_target_local_ned_encode(
             target_system=self.machine.sysid or 1, target_component=1, **sp.fields())
-        t_us = self._send(msg)
+        t_us = self.relay.send(msg)
         self._last_send_wall = time.monotonic()
         sent_at = self.clock.send_time(t_us * 1e-6)
         if self.machine.phase in IN_OFFBOARD and sent_at is not None:
@@ -277,9 +278,6 @@ class Flight:
             if sp.tag_ms not in self._first_sent and sp.tag_ms in self._arrivals:
                 self._first_sent.add(sp.tag_ms)
                 self.sends.latency_s.append((t_us - self._arrivals[sp.tag_ms]) * 1e-6)
-
-    def _send(self, msg) -> int:
-        return self.relay.send(msg)
 
     async def _keepalive(self) -> None:
         """Resend the current target whenever nothing went out for 1/SETPOINT_HZ of vehicle time."""
