@@ -62,10 +62,11 @@ from companion.offboard import (
     valid_yaw,
 )
 from companion.planner import Mode, Planner
+from companion.planner.profile import Limits, SpeedProfile
 
 mavlink = dialect
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
-Finish = Literal["land", "hold", "rtl"]
+Finish = Literal["land", "hold", "rtl", "return"]
 
 
 class Phase(enum.Enum):
@@ -283,8 +284,10 @@ class MachineOptions:
     known_map: bool = False
     virtual_sensor: bool = False
     on_finish: Finish = "land"
-    timeout_s: float | None = None  # the whole mission, vehicle seconds in offboard; None: from the path
-    stall_s: float = 90.0  # no progress toward the waypoint this long: the flight is stuck
+    timeout_s: float | None = None  # the whole mission, vehicle seconds in offboard; None: no limit
+    stall_s: float = 60.0  # no progress toward the waypoint this long: the flight is stuck
+    feed_forward: bool = True  # position + velocity setpoints (False: position only)
+    yaw_along_path: bool = False  # turn the nose along the path (False: leave the heading alone)
     link_timeout_s: float = 3.0
     stale_after_s: float = 0.5
     position_wait_s: float = 120.0  # real ArduPilot has no position until its EKF uses GPS (~40 s)
@@ -301,11 +304,6 @@ PLAN_PERIOD_S = 0.1  # the planner steps on every reading and at least this ofte
 GROUND_M = 1.0  # a disarm below this height above the take-off point is a landing
 
 
-def _default_timeout(mission: Mission) -> float:
-    straight = geometry.path_length([mission.start, *mission.waypoints])
-    return 10.0 * straight / mission.vehicle.max_speed + 120.0
-
-
 class FlightMachine:
     def __init__(self, mission: Mission, options: MachineOptions | None = None):
         o = options or MachineOptions()
@@ -316,7 +314,9 @@ class FlightMachine:
         self.planner = Planner(self.mission, known_map=o.known_map, lookahead_m=self.mission.planner.lookahead,
                                acceptance_m=self.acceptance_m)
         self.truth = self.mission.shapes()  # the true obstacles: --virtual-sensor readings and the collision check
-        self.timeout_s = o.timeout_s if o.timeout_s is not None else _default_timeout(self.mission)
+        self.timeout_s = math.inf if o.timeout_s is None else o.timeout_s
+        v = self.mission.vehicle
+        self.limits = Limits(v.max_speed, v.max_acceleration)
         self.phase = Phase.CONNECTING
         self.record = FlightRecord()
         self.ending: Ending | None = None
@@ -332,6 +332,7 @@ class FlightMachine:
         self.position: tuple[float, float] | None = None  # mission frame
         self.altitude_m = 0.0  # above the take-off point
         self.yaw_rad = 0.0
+        self.velocity: tuple[float, float] = (0.0, 0.0)  # m/s, x north / y east
         self.scan: RangeScan | None = None
         self.scan_t: float | None = None
         self._scan_in_body = True
@@ -349,10 +350,12 @@ class FlightMachine:
         self._in_contact = False
         self._visited: set[tuple[int, int]] = set()
         self._planned: tuple[float, Any] | None = None  # (t_s, PlannerOutput) of the planner's last step
+        self._profile: SpeedProfile | None = None  # the speed profile along that output's path
         self._flew = False  # ever above GROUND_M
         self._last_refusal = "no answer"
         self._chunks: dict[int, list[str]] = {}
         self._hold_accepted = False
+        self._returning = False  # --on-finish return: the mission is done, the planner flies back to the start
         self.position_local: tuple[float, float, float] | None = None
         self._out: list[Out] = []
 
@@ -479,8 +482,16 @@ class FlightMachine:
 
     def _finish_action(self, t: float) -> None:
         how = self.options.on_finish
-        self._say({"land": "landing ...", "hold": "holding", "rtl": "returning to launch ..."}[how])
-        self._out.append(Run({"land": Action.LAND, "hold": Action.HOLD, "rtl": Action.RTL}[how]))
+        if how == "rtl" and self.position is not None and not self.planner.memory.segment_free(
+                self.position, self.mission.start):
+            sx, sy = self.mission.start
+            self._event(t, f"WARNING: the straight line home from ({self.position[0]:.1f}, {self.position[1]:.1f}) "
+                           f"to ({sx:.1f}, {sy:.1f}) crosses an obstacle the companion knows of; the autopilot's RTL "
+                           "flies that line (use --on-finish return to fly back round it)")
+        self._say({"land": "landing ...", "hold": "holding", "rtl": "returning to launch ...",
+                   "return": "back at the start: landing ..."}[how])
+        self._out.append(Run({"land": Action.LAND, "hold": Action.HOLD, "rtl": Action.RTL,
+                              "return": Action.LAND}[how]))
         self._wait(t, 10.0, f"the autopilot to accept {how}")
 
     def _end(self, phase: Phase, reason: str | None, vehicle: str, code: int, t: float) -> None:
@@ -629,6 +640,7 @@ class FlightMachine:
     def _on_position(self, msg, t: float) -> None:
         local = (float(msg.x), float(msg.y), float(msg.z))
         self.position_local = local
+        self.velocity = (float(msg.vx), float(msg.vy))
         if self.phase is P.WAIT_POSITION:
             self._check_positioned(t)
         if self.anchor is None:
@@ -686,6 +698,8 @@ class FlightMachine:
         """What the vehicle is doing, in words, for messages."""
         if self.phase is P.LANDING and self._pending is None and self.options.on_finish == "rtl":
             return "returning to launch"
+        if self._returning and self.phase is P.FLYING:
+            return "returning to the start"
         return {P.FLYING: "flying the mission", P.HOLDING: "holding"}.get(self.phase, self.phase.value)
 
     # -- the FLY phase: the planner -----------------------------------------------------------------
@@ -714,37 +728,50 @@ class FlightMachine:
             self._event(t, "obstacle readings fresh again: resuming")
             self._go(T.FRESH, t)
         if self.scan is None and not due:
-            # nothing new to plan on: the planner's last target, sent again for this position (the planner
-            # runs on every reading and at least every PLAN_PERIOD_S, not on every position)
+            # nothing new to plan on: the planner's last path, flown from this position (the planner runs
+            # on every reading and at least every PLAN_PERIOD_S, the speed profile on every position)
             out = self._planned[1]
         else:
             out = self.planner.step(t, pos, self.yaw_rad if self._scan_in_body else 0.0, self.scan)
             self.scan = None  # each reading is fed once
             self._planned = (t, out)
+            self._profile = SpeedProfile(out.path, self.limits)
             self._react(t, pos, out)
             if self.done or self.phase is P.LANDING:
                 return
-        self._emit(out.target, tag, out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else "HOLD")
-        if out.mode is Mode.DONE and math.dist(pos, self.mission.waypoints[-1]) <= self.acceptance_m:
-            self._go(T.MISSION_DONE, t)
+        ref = self._profile.reference(pos, self.velocity, self.options.feed_forward)
+        self._emit(ref.position, tag, out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else "HOLD",
+                   ref.velocity, ref.heading_rad if self.options.yaw_along_path and ref.speed_m_s > 0.5 else None)
+        if out.mode is Mode.DONE and math.dist(pos, self.planner.waypoints[-1]) <= self.acceptance_m:
+            if self.options.on_finish == "return" and not self._returning:
+                self._returning = True
+                self.record.waypoints_reached = len(self.mission.waypoints)
+                sx, sy = self.mission.start
+                self._event(t, f"last waypoint reached at ({pos[0]:.1f}, {pos[1]:.1f}): returning to the start "
+                               f"({sx:.1f}, {sy:.1f}) round what the planner knows")
+                self.planner.extend([self.mission.start])
+                self._best = (self.planner.wp, math.inf, t)
+            else:
+                self._go(T.MISSION_DONE, t)
 
     def _react(self, t: float, pos: tuple[float, float], out) -> None:
         """What a fresh planner output means for the flight: its events, progress, a failure."""
         for e in out.events:
             self._event(t, e)
-        self.record.waypoints_reached = out.waypoint_index
+        self.record.waypoints_reached = min(out.waypoint_index, len(self.mission.waypoints))
         if out.mode is Mode.FAILED:
             self._fault(t, f"the planner failed: {self.planner.stats.failure}")
             return
         self._watch_progress(t, pos, out.waypoint_index)
 
     def _watch_progress(self, t: float, pos: tuple[float, float], wp: int) -> None:
-        """Stuck is what ends a flight early: for stall_s of vehicle time neither nearer the waypoint by
-        PROGRESS_M nor over new ground (a PROGRESS_M cell not flown over on this leg). A detour round a trap
-        is progress; hovering or going round in circles is not."""
-        if wp >= len(self.mission.waypoints):
+        """Stuck is what ends a flight early: for stall_s of vehicle time no waypoint reached, the planned
+        distance left to the waypoint (the committed path, the A* path, then the straight line) not shortened
+        by PROGRESS_M below its best, and no new ground flown over (a PROGRESS_M cell not flown over on this
+        leg). A detour round a trap is progress; hovering or going round in circles is not."""
+        if wp >= len(self.planner.waypoints):
             return
-        d = math.dist(pos, self.mission.waypoints[wp])
+        d = self.planner.remaining_m(pos)
         cell = (math.floor(pos[0] / PROGRESS_M), math.floor(pos[1] / PROGRESS_M))
         k, best, since = self._best
         if wp != k:
@@ -754,7 +781,8 @@ class FlightMachine:
         if wp != k or d < best - PROGRESS_M or new_ground:
             self._best = (wp, min(d, best) if wp == k else d, t)
         elif t - since > self.options.stall_s:
-            self._fault(t, f"no progress toward waypoint {wp + 1} for {self.options.stall_s:g} s of flight")
+            self._fault(t, f"no progress toward waypoint {wp + 1} for {self.options.stall_s:g} s of flight "
+                           f"({d:.0f} m of planned path left)")
 
     # -- MAVSDK results, Ctrl-C, time ---------------------------------------------------------------
 
@@ -874,12 +902,16 @@ class FlightMachine:
 
     # -- output -------------------------------------------------------------------------------------
 
-    def _emit(self, target: tuple[float, float], tag: int, mode: str) -> None:
+    def _emit(self, target: tuple[float, float], tag: int, mode: str, velocity: tuple[float, float] = (0.0, 0.0),
+              yaw_rad: float | None = None) -> None:
         (x0, y0), (x1, y1) = self.mission.world.bounds
         x, y = min(max(target[0], x0), x1), min(max(target[1], y0), y1)  # never outside the bounds
         sx, sy = self.mission.start
         ax, ay, az = self.anchor
-        self.setpoint = Setpoint(x - sx + ax, y - sy + ay, az - self.mission.altitude, tag, mode)
+        if yaw_rad is None and self.options.yaw_along_path and self.setpoint is not None:
+            yaw_rad = self.setpoint.yaw_rad  # slow or holding: keep the last heading asked for
+        self.setpoint = Setpoint(x - sx + ax, y - sy + ay, az - self.mission.altitude, tag, mode,
+                                 velocity[0], velocity[1], self.options.feed_forward, yaw_rad)
         if self.streaming:
             self._out.append(SendSetpoint(self.setpoint))
 

@@ -49,9 +49,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report", metavar="FILE.json", help="write the flight report as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="draw the flown path over the map (.png, .svg or .pdf)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
-                   help="give up the mission after S seconds of vehicle time in offboard (default: 10 x the "
-                        "straight-line time + 120 s; a flight without progress for 90 s ends earlier)")
-    p.add_argument("--on-finish", choices=["land", "hold", "rtl"], default="land")
+                   help="give up the mission after S seconds of vehicle time in offboard (default: no limit; "
+                        "a flight that makes no progress for --stall seconds ends all the same)")
+    p.add_argument("--stall", type=float, default=60.0, metavar="S",
+                   help="a flight that reaches no waypoint, shortens its planned path and flies over no new "
+                        "ground for S seconds of vehicle time is stuck and lands (default 60)")
+    p.add_argument("--on-finish", choices=["land", "hold", "rtl", "return"], default="land",
+                   help="after the last waypoint: land there (default), hold there, rtl (the autopilot's own "
+                        "return, a straight line home), or return (fly back to the start round what the planner "
+                        "knows, then land)")
+    p.add_argument("--position-only", action="store_true",
+                   help="send position-only setpoints (type_mask 3576) instead of position + velocity "
+                        "feed-forward (3520), for autopilots that take no velocity")
+    p.add_argument("--yaw-along-path", action="store_true", help="turn the vehicle's nose along the path")
     p.add_argument("--connect-timeout", type=float, default=15.0, metavar="S",
                    help="how long to wait for the autopilot's first heartbeat, wall seconds (default 15)")
     p.add_argument("--link-timeout", type=float, default=3.0, metavar="S",
@@ -65,7 +75,7 @@ def problems(args: argparse.Namespace) -> list[str]:
     """Everything wrong with the command line, found before anything starts."""
     out = []
     for flag, value in (("--timeout", args.timeout), ("--connect-timeout", args.connect_timeout),
-                        ("--link-timeout", args.link_timeout)):
+                        ("--link-timeout", args.link_timeout), ("--stall", args.stall)):
         if value is not None and not (math.isfinite(value) and value > 0):
             out.append(f"{flag} {value:g}: must be a positive number of seconds")
     if args.speedup is not None:
@@ -102,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
     from companion.flyshell import FlyOptions
 
     machine = MachineOptions(known_map=args.known_map, virtual_sensor=args.virtual_sensor, on_finish=args.on_finish,
-                             timeout_s=args.timeout, link_timeout_s=args.link_timeout,
+                             timeout_s=args.timeout, link_timeout_s=args.link_timeout, stall_s=args.stall,
+                             feed_forward=not args.position_only, yaw_along_path=args.yaw_along_path,
                              where=args.connect or "the built-in sim")
     options = FlyOptions(url=MavlinkUrl.parse(args.connect).mavsdk if args.connect else "", machine=machine,
                          mission_file=str(args.mission), log=log, report=Path(args.report) if args.report else None,

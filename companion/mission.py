@@ -118,11 +118,8 @@ class PlannerConfig(_Strict):
     safety_margin: Finite = Field(1.0, ge=0, description="clearance kept beyond the vehicle radius, m (room for "
                                   "a real position controller's overshoot)")
     lookahead: Finite = Field(
-        5.0, gt=0, description="in flight, how far the target may lead the vehicle in the open, m (offline: one step)"
-    )
-    lookahead_near: Finite = Field(
-        1.0, gt=0, description="in flight, the least lead near sensed obstacles, m; the lead is half the free "
-        "distance, up to lookahead: the vehicle slows where its momentum could carry it into one"
+        8.0, gt=0, description="in flight, how far ahead of the vehicle the planner commits its path, m; at least "
+        "the braking distance at max_speed, after a reaction time, plus two steps (offline: one step)"
     )
     astar_margin: Finite = Field(
         10.0, gt=0, description="local A* window: bounding box of start and local goal grown by this, m"

@@ -21,13 +21,16 @@ from companion.geometry import RangeScan
 mavlink = dialect
 
 AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
-# SET_POSITION_TARGET_LOCAL_NED: position only (ignore velocity, acceleration, yaw and yaw rate): 3576,
-# the mask ArduPilot documents for position targets and PX4 accepts as a position setpoint
-TYPE_MASK_POSITION = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
-                      | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
-                      | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-                      | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_IGNORE_ACCEL = (mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                 | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+_IGNORE_VELOCITY = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                    | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+# SET_POSITION_TARGET_LOCAL_NED type_mask values, the ones ArduPilot's GUIDED documents and PX4's offboard
+# accepts: position only 3576 (0xDF8); position + velocity feed-forward 3520 (0xDC0); each with yaw: 2552, 2496
+TYPE_MASK_POSITION = (_IGNORE_VELOCITY | _IGNORE_ACCEL | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
                       | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+TYPE_MASK_POSITION_VELOCITY = TYPE_MASK_POSITION & ~_IGNORE_VELOCITY
+MAX_SPEED_M_S = 100.0  # a local velocity above this is no estimate
 # a local position farther than this from the origin is no estimate (EKF origins are near the vehicle)
 MAX_LOCAL_M = 1e5
 # mode commands (MAV_CMD_DO_SET_MODE param1, param2, param3)
@@ -39,24 +42,38 @@ ARDUPILOT_GUIDED = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavlink.COPTER_MO
 
 @dataclass(frozen=True)
 class Setpoint:
-    """A position target in the vehicle's local NED frame (metres), and why it was sent."""
+    """A target in the vehicle's local NED frame (metres, m/s, radians), and why it was sent.
+
+    With `feed_forward` it is a position and the velocity to fly through it (the speed profile's), else
+    a position only; `yaw_rad` None leaves the heading to the autopilot."""
 
     north_m: float
     east_m: float
     down_m: float
     tag_ms: int  # time_boot_ms of the LOCAL_POSITION_NED it answers
     mode: str  # APF, A*, HOLD, READY
+    vn_m_s: float = 0.0
+    ve_m_s: float = 0.0
+    feed_forward: bool = False
+    yaw_rad: float | None = None
+
+    @property
+    def type_mask(self) -> int:
+        mask = TYPE_MASK_POSITION_VELOCITY if self.feed_forward else TYPE_MASK_POSITION
+        return mask & ~mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE if self.yaw_rad is not None else mask
 
     def fields(self) -> dict[str, float | int]:
         """The fields of SET_POSITION_TARGET_LOCAL_NED (targets are filled in by the link)."""
         return {"time_boot_ms": self.tag_ms & 0xFFFFFFFF, "coordinate_frame": mavlink.MAV_FRAME_LOCAL_NED,
-                "type_mask": TYPE_MASK_POSITION, "x": self.north_m, "y": self.east_m, "z": self.down_m,
-                "vx": 0.0, "vy": 0.0, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0, "yaw": 0.0, "yaw_rate": 0.0}
+                "type_mask": self.type_mask, "x": self.north_m, "y": self.east_m, "z": self.down_m,
+                "vx": self.vn_m_s, "vy": self.ve_m_s, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0,
+                "yaw": 0.0 if self.yaw_rad is None else self.yaw_rad, "yaw_rate": 0.0}
 
     def close_to(self, msg, tolerance_m: float) -> bool:
         """Whether a logged SET_POSITION_TARGET_LOCAL_NED carries this target (float32 on the wire)."""
         return (abs(self.north_m - msg.x) <= tolerance_m and abs(self.east_m - msg.y) <= tolerance_m
-                and abs(self.down_m - msg.z) <= tolerance_m)
+                and abs(self.down_m - msg.z) <= tolerance_m and abs(self.vn_m_s - msg.vx) <= tolerance_m
+                and abs(self.ve_m_s - msg.vy) <= tolerance_m and self.type_mask == msg.type_mask)
 
 
 def is_autopilot_heartbeat(msg, sysid: int | None = None) -> bool:
@@ -91,8 +108,9 @@ def is_horizontal_rangefinder(msg) -> bool:
 
 
 def valid_position(msg) -> bool:
-    """LOCAL_POSITION_NED with finite coordinates within MAX_LOCAL_M of the origin."""
-    return all(math.isfinite(v) and abs(v) <= MAX_LOCAL_M for v in (msg.x, msg.y, msg.z))
+    """LOCAL_POSITION_NED with finite coordinates within MAX_LOCAL_M of the origin, and a finite velocity."""
+    return (all(math.isfinite(v) and abs(v) <= MAX_LOCAL_M for v in (msg.x, msg.y, msg.z))
+            and all(math.isfinite(v) and abs(v) <= MAX_SPEED_M_S for v in (msg.vx, msg.vy, msg.vz)))
 
 
 def valid_yaw(msg) -> bool:

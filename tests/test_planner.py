@@ -220,13 +220,33 @@ def test_astar_plans_on_what_was_sensed_not_on_the_truth():
     assert not p.memory.is_free((70.5, 36.0))
 
 
-def test_in_flight_the_target_leads_by_at_most_the_lookahead():
-    m = mission("paper-fig6")
+def test_in_flight_the_path_is_committed_a_braking_distance_ahead():
+    m = mission("paper-fig6")  # max_speed 5 m/s, max_acceleration 3 m/s^2: 4.2 m to stop from cruise
     p = Planner(m, lookahead_m=2.0)
+    assert p.horizon >= 5.0**2 / (2 * 3.0) + 1.0  # braking, plus reacting, plus steps
     out = p.step(0.0, (0.0, 99.0))
-    assert 1.5 <= math.dist(out.target, (0.0, 99.0)) <= 2.0 + 1e-9
-    again = p.step(0.05, (0.0, 99.0))  # the vehicle has not moved: the target stays
+    for _ in range(3):
+        out = p.step(0.1, (0.0, 99.0))
+    ahead = geometry.path_length(out.path)
+    assert p.horizon - 1e-9 <= ahead <= p.horizon + m.planner.step + 1e-9
+    assert out.path[0] == (0.0, 99.0) and out.path[-1] == out.target
+    again = p.step(0.15, (0.0, 99.0))  # the vehicle has not moved: nothing more is committed
     assert again.target == out.target
+
+
+def test_a_new_reading_that_blocks_the_committed_path_cuts_it_back():
+    m = parse_mission({"name": "wall", "start": [0, 0], "waypoints": [[40, 0]],
+                       "world": {"bounds": [[-10, -20], [50, 20]],
+                                 "obstacles": [{"type": "box", "min": [6, -1], "max": [7, 1]}]}})
+    p = Planner(m, lookahead_m=8.0)
+    out = p.step(0.0, (0.0, 0.0))
+    for k in range(4):
+        out = p.step(0.1 * k, (0.0, 0.0))
+    assert out.target[0] > 7.0  # blind: committed straight through where the box is
+    scan = geometry.cast_scan(m.shapes(), (0.0, 0.0), 0.0, 72, 15.0)
+    out = p.step(0.5, (0.0, 0.0), 0.0, scan)
+    assert any("blocks the path ahead" in e for e in out.events)
+    assert all(p.memory.segment_free(a, b) for a, b in zip(out.path, out.path[1:], strict=False))
 
 
 def test_no_flip_flop_in_front_of_a_wide_obstacle():

@@ -11,12 +11,19 @@
 The same `Planner` also runs the two baselines: `apf` (APF alone, which stays in its trap) and
 `astar` (A* over the whole known map). It is pure and deterministic: it is handed time, the
 vehicle's position and the range readings, and hands back the next position target. It keeps a
-reference point that walks the planned path; in flight the target may lead the vehicle by up to
-`lookahead` metres, offline (an ideal vehicle that reaches each target) it advances one step a call.
+reference point that walks the planned path, and the path it has walked that the vehicle has not
+yet flown (`PlannerOutput.path`). In flight that committed path reaches up to `horizon` metres
+ahead of the vehicle, the braking distance at cruise speed and some; `profile.py` turns it into a
+speed and a setpoint. Offline (an ideal vehicle that reaches each target) it advances one step a call.
+
+The committed path is only ever walked in free space of the obstacle memory; when a new reading
+blocks it, it is cut back to the last free point before the block (the vehicle brakes for that
+end) and planned again from there. A waypoint counts once the vehicle itself is within
+`acceptance_m` of it: the reference waits there until then.
 
 Hysteresis, so it neither flips modes nor sides in front of an obstacle: an A* path is kept as
 long as it stays free in the memory (it is not replanned on every new reading), a replan starts
-from where the vehicle already is (so it keeps the side it has taken), and after an A* leg the
+from where the reference already is (so it keeps the side it has taken), and after an A* leg the
 trap detector starts afresh, so APF gets a full window of steps before a stall can be declared.
 """
 
@@ -29,11 +36,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.geometry import RangeScan, Vec
+from companion.geometry import RangeScan, Vec, path_length
 from companion.mission import Mission
 from companion.planner.apf import TrapDetector, apf_step, attraction, repulsion
 from companion.planner.astar import Cell, astar
 from companion.planner.memory import ObstacleMemory
+from companion.planner.profile import REACTION_S, project
 
 
 class Mode(enum.Enum):
@@ -49,6 +57,7 @@ class PlannerOutput:
     mode: Mode
     waypoint_index: int  # the waypoint being flown to; len(waypoints) once all are reached
     events: tuple[str, ...] = ()
+    path: tuple[Vec, ...] = ()  # the committed path from the vehicle's nearest point on it to the target
 
 
 @dataclass
@@ -73,24 +82,30 @@ class Planner:
         # the full-map A* baseline plans on the whole known map: that is what it is compared as
         known = mission.shapes(known_only=not (known_map or self.algorithm == "astar"))
         self.memory = ObstacleMemory(mission.world.bounds, cfg.cell_size, mission.inflation_m, known)
-        self.lookahead = cfg.step if lookahead_m is None else max(lookahead_m, cfg.step)
-        self.lookahead_near = min(self.lookahead, max(cfg.lookahead_near, cfg.step))
-        self.replan_horizon = self.lookahead + 3 * cfg.step
+        if lookahead_m is None:  # offline: the ideal vehicle is always at the reference, one step a call
+            self.horizon = cfg.step
+        else:  # in flight: at least the braking distance at cruise speed, after reacting, and two steps
+            v, a = mission.vehicle.max_speed, mission.vehicle.max_acceleration
+            self.horizon = max(lookahead_m, v * v / (2.0 * a) + v * REACTION_S + 2.0 * cfg.step)
+        self.replan_horizon = self.horizon + 3 * cfg.step
         self.max_advances = max_advances
-        # an intermediate waypoint counts only once the vehicle itself is this near it
+        # a waypoint counts only once the vehicle itself is this near it
         self.acceptance_m = cfg.step if acceptance_m is None else acceptance_m
-        self._await_vehicle = False
+        self._await_vehicle = False  # the reference waits at a waypoint for the vehicle
         self.give_up_steps = give_up_steps
         self.stats = PlannerStats()
         self.traps = TrapDetector(cfg.step)
         self.mode = Mode.ASTAR if self.algorithm == "astar" else Mode.APF
         self.wp = 0
         self.ref: Vec | None = None
+        self._committed: list[Vec] = []  # walked by the reference, not yet flown: [behind the vehicle, ..., ref]
         self._path: list[Vec] = []
         self._path_i = 0
+        self._replan: str | None = None  # why the A* path must be planned again before it is followed
         self._local_goal: Vec | None = None
         self._best_dist = math.inf
         self._since_progress = 0
+        self._memory_version = self.memory.version
         self._events: list[str] = []
 
     # -- the one entry point -------------------------------------------------------------------
@@ -104,32 +119,80 @@ class Planner:
             self.memory.add_scan(pos, yaw_rad, scan)
         if self.ref is None:
             self.ref = pos
+            self._committed = [pos]
             self._trace()
+        self._trim(pos)
+        if self.memory.version != self._memory_version:
+            self._memory_version = self.memory.version
+            self._cut_back_if_blocked(t_s, pos)
         if self._await_vehicle and math.dist(pos, self.ref) <= self.acceptance_m:
             self._await_vehicle = False
-        lead = self._lead(pos)
+            if self.wp < len(self.waypoints) and math.dist(self.ref, self.goal) < 1e-9:
+                self._reach_waypoint()
         advances = 0
         while (not self._await_vehicle and self.mode not in (Mode.DONE, Mode.FAILED) and advances < self.max_advances
-               and math.dist(self.ref, pos) < lead - 1e-9
-               and (advances == 0 or self.memory.segment_free(pos, self.ref))):
+               and self._ahead_m(pos) < self.horizon - 1e-9):
             if not self._advance(t_s):
                 break
             advances += 1
+            if self.ref != self._committed[-1]:
+                self._committed.append(self.ref)
             self._trace()
-        return PlannerOutput(self.ref, self.mode, self.wp, tuple(self._events))
+        return PlannerOutput(self.ref, self.mode, self.wp, tuple(self._events), self.path_ahead(pos))
 
-    def _lead(self, pos: Vec) -> float:
-        """How far the target may lead the vehicle: the full lookahead in the open, less near obstacles."""
-        if self.lookahead <= self.lookahead_near:
-            return self.lookahead
-        near = self.memory.obstacle_points(pos, self.lookahead)
-        if len(near) == 0:
-            return self.lookahead
-        nearest = float(np.min(np.hypot(near[:, 0] - pos[0], near[:, 1] - pos[1])))
-        # half the free distance: a position controller chasing a target d ahead flies at about k*d, so the
-        # vehicle slows down well before it could overshoot into the inflated obstacle (real PX4 overshoots
-        # a sharp turn at 5 m/s by ~1.5 m)
-        return min(self.lookahead, max(self.lookahead_near, 0.5 * (nearest - self.mission.inflation_m)))
+    def path_ahead(self, pos: Sequence[float]) -> tuple[Vec, ...]:
+        """The committed path from the vehicle's nearest point on it to the reference."""
+        i, foot = project(self._committed, pos)
+        return (foot, *self._committed[i + 1:])
+
+    def remaining_m(self, pos: Sequence[float]) -> float:
+        """The planned distance left to the waypoint: the committed path, the rest of an A* path, then
+        the straight line from where the plan ends."""
+        if self.wp >= len(self.waypoints):
+            return 0.0
+        ahead = self.path_ahead(pos)
+        rest = self._path[self._path_i:] if self.mode is Mode.ASTAR and self._path else [ahead[-1]]
+        return (path_length(ahead) + path_length(rest) + math.dist(rest[-1], self.goal))
+
+    def _ahead_m(self, pos: Vec) -> float:
+        return path_length(self.path_ahead(pos)) if len(self._committed) > 1 else math.dist(pos, self.ref)
+
+    def _trim(self, pos: Vec) -> None:
+        """Forget the committed points the vehicle has flown past."""
+        i, _ = project(self._committed, pos)
+        if i > 0:
+            del self._committed[:i]
+
+    def _cut_back_if_blocked(self, t_s: float, pos: Vec) -> None:
+        """A new reading blocks the committed path: cut it back to the last free point before the block.
+
+        A segment that starts inside the inflated memory is a way out of it (a replan from a point a new
+        reading covered), not a block; the first segment from a free point into it is.
+        """
+        i, foot = project(self._committed, pos)
+        ahead = [foot, *self._committed[i + 1:]]
+        for k in range(len(ahead) - 1):
+            a, b = ahead[k], ahead[k + 1]
+            if self.memory.is_free(a) and not self.memory.segment_free(a, b):
+                self._committed = [*self._committed[:i + 1], *ahead[:k + 1]]
+                self.ref = a
+                self._await_vehicle = False
+                if self.mode is Mode.DONE:  # the vehicle has not reached the last waypoint after all
+                    self.mode = Mode.ASTAR if self.algorithm == "astar" else Mode.APF
+                if self.mode is Mode.ASTAR:
+                    self._replan = "the path ahead is blocked by a new reading"
+                self.traps.reset()
+                self._events.append(f"t={t_s:.2f}s a new reading blocks the path ahead: cut back to {_fmt(a)}")
+                self._trace()
+                return
+
+    def extend(self, waypoints: Sequence[Sequence[float]]) -> None:
+        """More waypoints after the last (a return to the start), flown with everything sensed so far."""
+        self.waypoints.extend((float(w[0]), float(w[1])) for w in waypoints)
+        if self.mode is Mode.DONE:
+            self.mode = Mode.ASTAR if self.algorithm == "astar" else Mode.APF
+        self._path, self._best_dist, self._since_progress = [], math.inf, 0
+        self.traps.reset()
 
     @property
     def done(self) -> bool:
@@ -145,7 +208,7 @@ class Planner:
         """Move the reference point one step; False when it cannot move this call."""
         assert self.ref is not None
         if math.dist(self.ref, self.goal) < self.cfg.step and self.mode is Mode.APF:
-            self._reach_waypoint()
+            self._arrive_at_waypoint()
             return True
         if not self._watch_progress():
             return False
@@ -176,6 +239,10 @@ class Planner:
     def _advance_astar(self, t_s: float) -> bool:
         if not self._path and not self._plan(t_s, "full-map A* to the waypoint"):
             return False
+        if self._replan is not None:
+            why, self._replan = self._replan, None
+            if not self._plan(t_s, why):
+                return False
         if not self._path_still_free():
             if not self._plan(t_s, "path blocked by a new reading"):
                 return False
@@ -183,7 +250,7 @@ class Planner:
         self.ref = self._path[self._path_i]
         if self._path_i == len(self._path) - 1:  # at the local goal (or the waypoint)
             if self._local_goal is not None and math.dist(self._local_goal, self.goal) < 1e-9:
-                self._reach_waypoint()
+                self._arrive_at_waypoint()
             elif self.algorithm == "hybrid":
                 self._set_mode(Mode.APF, t_s, f"past the obstacle at {_fmt(self.ref)}: APF again")
                 self.traps.reset()
@@ -194,15 +261,12 @@ class Planner:
     def _switch_to_astar(self, t_s: float, why: str) -> bool:
         """Stop here, one step before the obstacle, and plan round it (the paper's step 2-3).
 
-        The reference waits at this point until the vehicle has caught up with it: an A* path usually
-        turns sharply here, and a vehicle still carrying APF's speed toward the obstacle would cut the
-        turn (a real PX4 overshoots a 90-degree turn at 5 m/s by about 1.5 m).
+        The A* path usually turns sharply here: the speed profile slows the vehicle for that corner.
         """
         self._events.append(f"t={t_s:.2f}s {why} at {_fmt(self.ref)}")
         if not self._plan(t_s, why):
             return False
         self._set_mode(Mode.ASTAR, t_s, f"A* to local goal {_fmt(self._local_goal)}")
-        self._await_vehicle = True
         return False
 
     def _plan(self, t_s: float, why: str) -> bool:
@@ -248,29 +312,45 @@ class Planner:
     def _pick_local_goal(self, origin: Vec, goal: Vec) -> Vec:
         """The first free point beyond the obstacle on the line to the goal, plus one step of room.
 
-        "Free" means a free stretch of the line at least as long as the vehicle is wide with its margins
-        (two inflation radii): a sliver between the two sensed faces of a thin wall, whose inside was never
-        seen, is not past the obstacle; it is usually sealed off, and A* would flood the map to learn that.
+        "Beyond the obstacle" means beyond the last stretch of the line that the obstacle it meets first
+        covers (the sensed cells connected to that first blocked one): the line may cross the pocket of a
+        U and its far wall, and a local goal in the pocket would lead A* back into the trap. "Free" means
+        a free stretch of the line at least as long as the vehicle is wide with its margins (two inflation
+        radii): a sliver between the two sensed faces of a thin wall, whose inside was never seen, is not
+        past the obstacle; it is usually sealed off, and A* would flood the map to learn that.
         """
         d = math.dist(origin, goal)
         if d < 1e-9:
             return goal
         ux, uy = (goal[0] - origin[0]) / d, (goal[1] - origin[1]) / d
         ds = self.memory.cell_size / 2.0
+        samples = [(s, (origin[0] + ux * s, origin[1] + uy * s)) for s in np.arange(0.0, d, ds)]
+        blocked = [not self.memory.is_free(p) for _, p in samples]
+        if not any(blocked):
+            return goal  # nothing blocks the line (APF was trapped by repulsion alone)
+        first = blocked.index(True)
+        m = self.cfg.astar_margin
+        lo = (min(origin[0], goal[0]) - m, min(origin[1], goal[1]) - m)
+        hi = (max(origin[0], goal[0]) + m, max(origin[1], goal[1]) + m)
+        comp = self.memory.same_obstacle(samples[first][1], lo, hi)
+        w = self.memory.inflated.window_around(lo, hi)
+        last = first
+        for k in range(first, len(samples)):
+            if blocked[k]:
+                i, j = self.memory.inflated.cell_of(samples[k][1])
+                if comp[i - w[0], j - w[1]]:
+                    last = k
         room = 2.0 * self.memory.grow_m
-        blocked_seen = False
-        free_from = None  # where the current free stretch past a blocked one began
-        s = 0.0
-        while s < d:
-            if not self.memory.is_free((origin[0] + ux * s, origin[1] + uy * s)):
-                blocked_seen, free_from = True, None
-            elif blocked_seen:
-                free_from = s if free_from is None else free_from
-                if s - free_from >= room:
-                    s_goal = min(free_from + self.cfg.step, d)
-                    return origin[0] + ux * s_goal, origin[1] + uy * s_goal
-            s += ds
-        return goal  # nothing blocks the line (APF was trapped by repulsion alone), or the goal is right behind
+        free_from = None  # where the current free stretch past the obstacle began
+        for s, p in samples[last + 1:]:
+            if not self.memory.is_free(p):
+                free_from = None
+                continue
+            free_from = s if free_from is None else free_from
+            if s - free_from >= room:
+                s_goal = min(free_from + self.cfg.step, d)
+                return origin[0] + ux * s_goal, origin[1] + uy * s_goal
+        return goal  # the goal is right behind the obstacle
 
     def _path_still_free(self) -> bool:
         """Is the A* path free where the vehicle is about to fly (the next `replan_horizon` metres)?
@@ -285,14 +365,17 @@ class Planner:
 
     # -- bookkeeping ---------------------------------------------------------------------------
 
-    def _reach_waypoint(self) -> None:
+    def _arrive_at_waypoint(self) -> None:
+        """The reference is at the waypoint: it waits there until the vehicle is too."""
         self.ref = self.goal
+        self._await_vehicle = True
+        self._path = []
+
+    def _reach_waypoint(self) -> None:
         self._events.append(f"waypoint {self.wp + 1}/{len(self.waypoints)} reached at {_fmt(self.ref)}")
         self.wp += 1
         self._best_dist, self._since_progress = math.inf, 0
         self.traps.reset()
-        self._path = []
-        self._await_vehicle = True
         if self.wp >= len(self.waypoints):
             self.mode = Mode.DONE
         elif self.mode is Mode.ASTAR and self.algorithm == "hybrid":

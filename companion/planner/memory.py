@@ -65,3 +65,24 @@ class ObstacleMemory:
 
     def segment_free(self, a: Sequence[float], b: Sequence[float]) -> bool:
         return self.inflated.segment_free(a, b)
+
+    def same_obstacle(self, seed: Sequence[float], lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
+        """The inflated cells connected (8-way) to the one at `seed`, within the box lo..hi: a mask over
+        that window of `inflated` (see `window_around`). Grown one ring a pass, as a flood fill would."""
+        w = self.inflated.window_around(lo, hi)
+        occ = self.inflated.occupied[w[0]:w[2], w[1]:w[3]]
+        comp = np.zeros_like(occ)
+        i, j = self.inflated.cell_of(seed)
+        if not (w[0] <= i < w[2] and w[1] <= j < w[3]) or not occ[i - w[0], j - w[1]]:
+            return comp
+        comp[i - w[0], j - w[1]] = True
+        while True:
+            grown = comp.copy()
+            grown[1:, :] |= comp[:-1, :]
+            grown[:-1, :] |= comp[1:, :]
+            grown[:, 1:] |= grown[:, :-1].copy()
+            grown[:, :-1] |= grown[:, 1:].copy()
+            grown &= occ
+            if np.array_equal(grown, comp):
+                return comp
+            comp = grown

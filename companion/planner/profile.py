@@ -1,0 +1,174 @@
+"""SpeedProfile: the planned path ahead as a speed at every point, and the setpoint that flies it.
+
+The planner commits a path a few metres ahead of the vehicle (the APF steps, the A* path) and
+looks no further; the vehicle must be able to stop where that path ends. Along the path, at arc
+length s, the speed is the least of:
+
+- the cruise limit:       v <= v_max
+- the corner limit:       v <= sqrt(a * r) at each vertex, r the radius of the arc that rounds
+                          it: the smaller of w / theta (theta the heading change over a window
+                          w either side: a curve) and c / (sec(theta / 2) - 1) (an arc that cuts a
+                          sharp corner by at most c: the inside of a turn round an obstacle is
+                          where the obstacle is)
+- the braking limit:      v(s) <= sqrt(v(s + ds)^2 + 2 a ds), from v = 0 where the path ends
+- the acceleration limit: v(s + ds) <= sqrt(v(s)^2 + 2 a ds), from the vehicle's own speed
+
+So an obstacle beside the path does not slow the vehicle; one ahead does, because the path ends
+before it (the planner never commits a step into the inflated obstacle memory) or turns. The
+command is the profile read `REACTION_S` ahead of the vehicle: the autopilot's tracking lag and
+the time until the next setpoint are spent at about that speed before braking starts.
+
+The setpoint is a position on the path with the profile's velocity as feed-forward. With the
+feed-forward the position sits just ahead of the vehicle (the autopilot's position loop only
+corrects the cross-track error); without it (position-only targets) the position leads by
+v / k_p, so that a position controller with gain k_p flies at about v.
+
+`SpeedProfile` (the path-only part: corners and braking) is built once per planner output; the
+`reference` for each position report is a projection and a few square roots. Pure Python: the
+paths are a few dozen points, where numpy's per-call cost would dominate.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from companion.geometry import Vec
+
+CORNER_WINDOW_M = 1.5  # w: the heading change at a vertex is measured this far either side
+CORNER_CUT_M = 0.25  # c: how far an arc may cut a sharp corner (a quarter of the default safety margin)
+REACTION_S = 0.3  # tau: the autopilot's lag plus a setpoint interval, flown before braking starts
+POSITION_GAIN = 1.0  # k_p of a position-only autopilot loop (PX4 MPC_XY_P 0.95, ArduPilot ~1)
+SETPOINT_LEAD_S = 0.05  # with feed-forward: the position target is where the vehicle should be this soon
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_speed_m_s: float
+    max_accel_m_s2: float
+
+
+@dataclass(frozen=True)
+class Reference:
+    """What to fly now: a position on the path (x north, y east, m) and a velocity (m/s)."""
+
+    position: Vec
+    velocity: Vec
+    speed_m_s: float  # the commanded speed
+    heading_rad: float | None  # the path's direction there (None at the end of the path)
+
+
+def project(path: Sequence[Vec], p: Sequence[float]) -> tuple[int, Vec]:
+    """The nearest point of the polyline to p: (index of its segment, the point). Ties go to the first."""
+    px, py = float(p[0]), float(p[1])
+    best, best_i, best_foot = math.inf, 0, (float(path[0][0]), float(path[0][1]))
+    for i in range(len(path) - 1):
+        (ax, ay), (bx, by) = path[i], path[i + 1]
+        dx, dy = bx - ax, by - ay
+        len2 = dx * dx + dy * dy
+        u = 0.0 if len2 <= 0.0 else min(max(((px - ax) * dx + (py - ay) * dy) / len2, 0.0), 1.0)
+        fx, fy = ax + dx * u, ay + dy * u
+        d2 = (fx - px) ** 2 + (fy - py) ** 2
+        if d2 < best:
+            best, best_i, best_foot = d2, i, (fx, fy)
+    return best_i, best_foot
+
+
+class SpeedProfile:
+    """The corner and braking limits along one committed path (path[-1] is where it must be able to stop)."""
+
+    def __init__(self, path: Sequence[Vec], limits: Limits):
+        self.path = [(float(x), float(y)) for x, y in path] or [(0.0, 0.0)]
+        self.limits = limits
+        self.s = [0.0]
+        for a, b in zip(self.path, self.path[1:], strict=False):
+            self.s.append(self.s[-1] + math.dist(a, b))
+        n, a = len(self.path), limits.max_accel_m_s2
+        v = [limits.max_speed_m_s] * n
+        for k in range(1, n - 1):
+            v[k] = min(v[k], self._corner_speed(k))
+        v[-1] = 0.0  # beyond the end nothing is planned: be able to stop there
+        for k in range(n - 2, -1, -1):  # braking, backwards from the end
+            v[k] = min(v[k], math.sqrt(v[k + 1] ** 2 + 2.0 * a * (self.s[k + 1] - self.s[k])))
+        self.v = v
+
+    @property
+    def length_m(self) -> float:
+        return self.s[-1]
+
+    def point_at(self, s_m: float) -> tuple[Vec, float | None]:
+        """The point s_m along the path (clamped to its ends) and the path's heading there."""
+        s = min(max(s_m, 0.0), self.s[-1])
+        k = self._segment(s)
+        (x0, y0), (x1, y1) = self.path[k], self.path[k + 1]
+        seg = self.s[k + 1] - self.s[k]
+        u = (s - self.s[k]) / seg if seg > 0 else 0.0
+        return (x0 + (x1 - x0) * u, y0 + (y1 - y0) * u), self._heading(k)
+
+    def speed_at(self, s_m: float) -> float:
+        """The limit between vertices: accelerating out of the one behind, braking for the one ahead."""
+        s = min(max(s_m, 0.0), self.s[-1])
+        k = self._segment(s)
+        a = self.limits.max_accel_m_s2
+        return min(self.limits.max_speed_m_s, math.sqrt(self.v[k] ** 2 + 2.0 * a * (s - self.s[k])),
+                   math.sqrt(self.v[k + 1] ** 2 + 2.0 * a * (self.s[k + 1] - s)))
+
+    def _segment(self, s: float) -> int:
+        if len(self.path) < 2:
+            return 0
+        return min(max(bisect.bisect_right(self.s, s) - 1, 0), len(self.path) - 2)
+
+    def _heading(self, k: int) -> float | None:
+        """The direction of segment k, or of the next one with a length (None if none has)."""
+        for j in range(k, len(self.path) - 1):
+            (x0, y0), (x1, y1) = self.path[j], self.path[j + 1]
+            if self.s[j + 1] - self.s[j] > 1e-9:
+                return math.atan2(y1 - y0, x1 - x0)
+        return None
+
+    def _corner_speed(self, k: int) -> float:
+        """sqrt(a r) at vertex k, r from the heading change over CORNER_WINDOW_M either side."""
+        w, (px, py) = CORNER_WINDOW_M, self.path[k]
+        (bx, by), _ = self.point_at(self.s[k] - w)
+        (fx, fy), _ = self.point_at(self.s[k] + w)
+        if (px, py) in ((bx, by), (fx, fy)):
+            return math.inf
+        turn = math.atan2(fy - py, fx - px) - math.atan2(py - by, px - bx)
+        theta = abs(math.remainder(turn, math.tau))
+        if theta < 1e-9:
+            return math.inf
+        r_curve = w / theta
+        sec_1 = 1.0 / max(math.cos(theta / 2.0), 1e-9) - 1.0
+        r_cut = CORNER_CUT_M / sec_1 if sec_1 > 1e-12 else math.inf
+        return math.sqrt(self.limits.max_accel_m_s2 * min(r_curve, r_cut))
+
+    def reference(self, position: Sequence[float], velocity: Sequence[float],
+                  feed_forward: bool = True) -> Reference:
+        """The setpoint for a vehicle at `position` with `velocity` (m/s, x north / y east)."""
+        i, foot = project(self.path, position)
+        s0 = self.s[i] + math.dist(self.path[i], foot)
+        heading = self._heading(i) if len(self.path) > 1 else None
+        if heading is None or self.s[-1] - s0 < 1e-9:  # at the end of the path: stop there
+            return Reference(foot, (0.0, 0.0), 0.0, None)
+        a = self.limits.max_accel_m_s2
+        v0 = max(float(velocity[0]) * math.cos(heading) + float(velocity[1]) * math.sin(heading), 0.0)
+        v_here = min(v0, self.speed_at(s0))
+        at = s0 + max(v_here, 1.0) * REACTION_S
+        speed = min(self.speed_at(at), math.sqrt(v_here ** 2 + 2.0 * a * (at - s0)))
+        for k in range(i + 1, len(self.path)):  # no corner between here and there taken too fast
+            if self.s[k] >= at:
+                break
+            speed = min(speed, math.sqrt(self.v[k] ** 2 + 2.0 * a * (at - self.s[k])))
+        lead = speed * (SETPOINT_LEAD_S if feed_forward else 1.0 / POSITION_GAIN)
+        target, heading = self.point_at(s0 + lead)
+        if heading is None or not feed_forward:
+            return Reference(target, (0.0, 0.0), speed, heading)
+        return Reference(target, (speed * math.cos(heading), speed * math.sin(heading)), speed, heading)
+
+
+def reference(path: Sequence[Vec], position: Sequence[float], velocity: Sequence[float], limits: Limits,
+              feed_forward: bool = True) -> Reference:
+    """One-off: the setpoint for a vehicle at `position` on `path` (see SpeedProfile.reference)."""
+    return SpeedProfile(path, limits).reference(position, velocity, feed_forward)
