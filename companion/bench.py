@@ -42,7 +42,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-FLIGHT_FIELDS = ("reached", "min_clearance_m", "path_length_m", "flight_time_s", "setpoint_rate_hz",
+FLIGHT_FIELDS = ("reached", "min_clearance_m", "path_length_m", "flight_time_s", "min_time_s", "time_ratio",
+                 "mean_speed_m_s", "max_speed_m_s", "setpoint_rate_hz",
                  "max_setpoint_gap_s", "latency_p50_ms", "latency_p99_ms", "astar_runs", "cells_expanded")
 
 
@@ -69,7 +70,7 @@ def bench_flight(path: str | Path, autopilot: str, speedup: float) -> dict:
 def run_flights(paths: list[Path], args: argparse.Namespace) -> int:
     if not args.json:
         print(f"{'mission':14} {'autopilot':9} {'x':>3} {'reached':7} {'clear m':>7} {'path m':>7} {'time s':>6} "
-              f"{'sp Hz':>6} {'gap s':>6} {'p50 ms':>6} {'p99 ms':>6}")
+              f"{'ratio':>5} {'mean':>4} {'max':>4} {'sp Hz':>6} {'gap s':>6} {'p50 ms':>6} {'p99 ms':>6}")
     failed = 0
     for path in paths:
         for autopilot in args.autopilot:
@@ -81,6 +82,7 @@ def run_flights(paths: list[Path], args: argparse.Namespace) -> int:
                     continue
                 print(f"{row['mission']:14} {autopilot:9} {speedup:3g} {str(row['reached']):7} "
                       f"{row['min_clearance_m'] or 0:7.2f} {row['path_length_m']:7.1f} {row['flight_time_s']:6.1f} "
+                      f"{row['time_ratio'] or 0:5.2f} {row['mean_speed_m_s']:4.1f} {row['max_speed_m_s']:4.1f} "
                       f"{row['setpoint_rate_hz']:6.1f} {row['max_setpoint_gap_s']:6.3f} "
                       f"{row['latency_p50_ms'] or 0:6.2f} {row['latency_p99_ms'] or 0:6.2f}"
                       + (f"  {row['failure']}" if row["failure"] else ""), flush=True)

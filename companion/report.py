@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict
 
 from companion import geometry
 from companion.flight import EXIT_OK, FlightMachine, MachineOptions, Phase
+from companion.planner.profile import Limits, min_time_s
 
 
 def rate_hz(times_s: Sequence[float]) -> float:
@@ -58,6 +59,10 @@ class FlightReport(BaseModel):
     min_clearance_m: float | None
     path_length_m: float
     flight_time_s: float
+    mean_speed_m_s: float = 0.0  # path length / flight time
+    max_speed_m_s: float = 0.0  # over 0.5 s of the track
+    min_time_s: float | None = None  # the flown path from rest to rest at max_speed and max_acceleration
+    time_ratio: float | None = None  # flight time / min_time_s: 1 is as fast as the vehicle's limits allow
     setpoint_rate_hz: float
     max_setpoint_gap_s: float
     latency_p50_ms: float | None = None
@@ -87,6 +92,10 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
     stats = machine.planner.stats
     end_t = rec.fly_end_t if rec.fly_end_t is not None else (rec.track[-1][0] if rec.track else None)
     ok = e is not None and e.exit_code == EXIT_OK
+    flight_s = round(end_t - rec.fly_start_t, 3) if rec.fly_start_t is not None and end_t else 0.0
+    flown = [(x, y) for t, x, y, _ in rec.track if end_t is None or t <= end_t]
+    length = geometry.path_length(flown)
+    fastest = min_time_s(flown, Limits(m.vehicle.max_speed, m.vehicle.max_acceleration)) if len(flown) > 1 else None
     return FlightReport(
         mission=m.name, mission_file=mission_file, autopilot=machine.flavour if machine.autopilot else "unknown",
         connect=connect, speedup=round(speedup, 3),
@@ -96,7 +105,9 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
         waypoints=len(m.waypoints), collided=bool(rec.collisions),
         collisions=[f"{c.obstacle} at ({c.x_m:.2f}, {c.y_m:.2f}) while {c.phase}" for c in rec.collisions],
         min_clearance_m=_round(clearance, 3), path_length_m=round(geometry.path_length(track), 3),
-        flight_time_s=round(end_t - rec.fly_start_t, 3) if rec.fly_start_t is not None and end_t else 0.0,
+        flight_time_s=flight_s, mean_speed_m_s=round(length / flight_s, 3) if flight_s > 0 else 0.0,
+        max_speed_m_s=round(_max_speed(rec.track), 3), min_time_s=_round(fastest, 3),
+        time_ratio=_round(flight_s / fastest, 3) if fastest and flight_s > 0 else None,
         setpoint_rate_hz=round(rate_hz(sends_s), 2), max_setpoint_gap_s=round(max_gap_s(sends_s), 4),
         latency_p50_ms=_round(_ms(percentile(latency_s, 50)), 3),
         latency_p99_ms=_round(_ms(percentile(latency_s, 99)), 3),
@@ -105,6 +116,18 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
         dropped=dict(rec.dropped), foreign_datagrams=foreign_datagrams,
         output_closed=rec.output_closed_t is not None, on_finish=machine.options.on_finish,
         known_map=machine.options.known_map, virtual_sensor=machine.options.virtual_sensor, log=log)
+
+
+def _max_speed(track: Sequence[tuple[float, float, float, str]], window_s: float = 0.5) -> float:
+    """The highest speed over any window_s of the track (single position steps are too noisy)."""
+    best, j = 0.0, 0
+    for i in range(len(track)):
+        while j < i and track[i][0] - track[j][0] > window_s:
+            j += 1
+        if j < i and track[i][0] - track[j][0] >= 0.8 * window_s:
+            d = math.dist(track[i][1:3], track[j][1:3])
+            best = max(best, d / (track[i][0] - track[j][0]))
+    return best
 
 
 def _ms(seconds: float | None) -> float | None:

@@ -66,6 +66,7 @@ class Vehicle:
         self.mode = PX4_HOLD if autopilot == M.MAV_AUTOPILOT_PX4 else 0  # ArduPilot STABILIZE
         self.armed = False
         self.local = [-3.0, -4.0, 0.0]
+        self.velocity = (0.0, 0.0)  # what the next position reports, m/s north, east
 
     # what the machine is told
     def feed(self, msg, dt=0.05):
@@ -89,7 +90,9 @@ class Vehicle:
 
     def position(self, dt=0.05):
         x, y, z = self.local
-        return self.feed(M.MAVLink_local_position_ned_message(int(round((self.t + dt) * 1000)), x, y, z, 0, 0, 0), dt)
+        vx, vy = self.velocity
+        return self.feed(M.MAVLink_local_position_ned_message(int(round((self.t + dt) * 1000)), x, y, z, vx, vy, 0),
+                         dt)
 
     def home(self):
         return self.feed(M.MAVLink_home_position_message(0, 0, 0, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
@@ -174,7 +177,9 @@ class Vehicle:
         """One position at the newest setpoint (an ideal vehicle), with a fresh scan."""
         sps = self.setpoints()
         if sps:
+            old = tuple(self.local[:2])
             self.local[0], self.local[1] = sps[-1].north_m, sps[-1].east_m
+            self.velocity = ((self.local[0] - old[0]) / 0.05, (self.local[1] - old[1]) / 0.05)
         self.scan()
         self.position()
 
@@ -460,6 +465,74 @@ def test_no_progress_for_stall_s_ends_the_flight():
         v.position(0.1)
         v.scan()
     assert v.phase is Phase.LANDING and "no progress toward waypoint 1 for 5 s" in v.machine._pending[1]
+
+
+def test_a_flight_that_makes_progress_is_never_cut_short_by_default():
+    long_leg = mission(waypoints=[[150, 0]], world={"bounds": [[-10, -10], [160, 20]], "obstacles": []})
+    v = Vehicle(m=long_leg)
+    v.offboard()
+    for _ in range(20000):  # a slow vehicle: it covers half of what each setpoint asks, 0.5 m/s or less
+        if v.phase is not Phase.FLYING:
+            break
+        sps = v.setpoints()
+        x = v.local[0]
+        v.local[0] = x + max(min(0.5 * (sps[-1].north_m - x), 0.025), 0.0)
+        v.velocity = ((v.local[0] - x) / 0.05, 0.0)
+        v.scan()
+        v.position()
+    assert v.t > 300.0  # far longer than the old default cap of 4 x 150 m / 5 m/s + 60 s (180 s)
+    assert v.phase is Phase.FINISHING, v.machine.record.events[-3:]
+
+
+@pytest.mark.parametrize("autopilot", [M.MAV_AUTOPILOT_PX4, M.MAV_AUTOPILOT_ARDUPILOTMEGA])
+@pytest.mark.parametrize("feed_forward", [True, False])
+def test_setpoints_carry_the_profiles_velocity_unless_position_only(autopilot, feed_forward):
+    v = Vehicle(autopilot, options=MachineOptions(feed_forward=feed_forward))
+    v.offboard()
+    for _ in range(40):
+        v.fly_step()
+    flying = [sp for sp in v.setpoints() if sp.mode in ("APF", "A*")]
+    assert flying
+    masks = {sp.fields()["type_mask"] for sp in flying}
+    if feed_forward:
+        assert masks == {3520}  # position + velocity, accelerations and yaw ignored
+        assert max(sp.vn_m_s for sp in flying) > 2.0  # along the path: north toward the waypoint
+        assert all(math.hypot(sp.vn_m_s, sp.ve_m_s) <= v.m.vehicle.max_speed + 1e-9 for sp in flying)
+    else:
+        assert masks == {3576} and all(sp.vn_m_s == sp.ve_m_s == 0.0 for sp in flying)
+    holds = [sp for sp in v.setpoints() if sp.mode in ("READY", "HOLD")]
+    assert all(sp.vn_m_s == sp.ve_m_s == 0.0 for sp in holds)
+
+
+def test_yaw_along_the_path_is_sent_when_asked():
+    v = Vehicle(options=MachineOptions(yaw_along_path=True))
+    v.offboard()
+    for _ in range(40):
+        v.fly_step()
+    flying = [sp for sp in v.setpoints() if sp.mode == "APF" and sp.yaw_rad is not None]
+    assert flying and {sp.fields()["type_mask"] for sp in flying} == {2496}
+    assert abs(flying[-1].yaw_rad) < math.radians(60)  # the waypoint is to the north (yaw 0)
+
+
+def test_on_finish_return_flies_back_to_the_start_then_lands():
+    v = Vehicle(options=MachineOptions(on_finish="return"))
+    v.offboard()
+    v.fly_to_end(limit=4000)
+    assert v.phase is Phase.FINISHING and v.runs()[-1] is Action.LAND
+    assert "returning to the start" in v.said()
+    assert math.dist(v.mission_xy(), v.m.start) <= 0.5 + 1e-9
+    assert v.machine.record.waypoints_reached == 1
+    far = max(x for _, x, _, _ in v.machine.record.track)
+    assert far >= 19.5  # it got to the waypoint (20, 0) first
+
+
+def test_rtl_warns_when_the_straight_line_home_crosses_a_known_obstacle():
+    doc = {"bounds": [[-10, -10], [40, 20]],
+           "obstacles": [{"type": "box", "min": [8, -1], "max": [10, 1], "name": "post", "known": True}]}
+    v = Vehicle(options=MachineOptions(on_finish="rtl"), m=mission(world=doc))
+    v.offboard()
+    v.fly_to_end(limit=4000)
+    assert "WARNING: the straight line home" in v.said() and v.runs()[-1] is Action.RTL
 
 
 # -- the link -------------------------------------------------------------------------------------

@@ -189,6 +189,7 @@ class Planner:
     def extend(self, waypoints: Sequence[Sequence[float]]) -> None:
         """More waypoints after the last (a return to the start), flown with everything sensed so far."""
         self.waypoints.extend((float(w[0]), float(w[1])) for w in waypoints)
+        self._committed = [self.ref]  # the vehicle is at the reference: no turn back on the path behind it
         if self.mode is Mode.DONE:
             self.mode = Mode.ASTAR if self.algorithm == "astar" else Mode.APF
         self._path, self._best_dist, self._since_progress = [], math.inf, 0

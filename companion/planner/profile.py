@@ -42,6 +42,9 @@ CORNER_CUT_M = 0.25  # c: how far an arc may cut a sharp corner (a quarter of th
 REACTION_S = 0.3  # tau: the autopilot's lag plus a setpoint interval, flown before braking starts
 POSITION_GAIN = 1.0  # k_p of a position-only autopilot loop (PX4 MPC_XY_P 0.95, ArduPilot ~1)
 SETPOINT_LEAD_S = 0.05  # with feed-forward: the position target is where the vehicle should be this soon
+# nearly stopped (short of a sharp corner or the end): a plain position target this far on, so that the vehicle
+# closes the last centimetres under the autopilot's own position loop instead of ever slower feed-forward
+CREEP_M_S, CREEP_LEAD_M = 0.3, 0.5
 
 
 @dataclass(frozen=True)
@@ -61,7 +64,8 @@ class Reference:
 
 
 def project(path: Sequence[Vec], p: Sequence[float]) -> tuple[int, Vec]:
-    """The nearest point of the polyline to p: (index of its segment, the point). Ties go to the first."""
+    """The nearest point of the polyline to p: (index of its segment, the point). Ties go to the last: where a
+    path turns back on itself the vehicle at the turn is on the way back, not still on the way out."""
     px, py = float(p[0]), float(p[1])
     best, best_i, best_foot = math.inf, 0, (float(path[0][0]), float(path[0][1]))
     for i in range(len(path) - 1):
@@ -71,17 +75,18 @@ def project(path: Sequence[Vec], p: Sequence[float]) -> tuple[int, Vec]:
         u = 0.0 if len2 <= 0.0 else min(max(((px - ax) * dx + (py - ay) * dy) / len2, 0.0), 1.0)
         fx, fy = ax + dx * u, ay + dy * u
         d2 = (fx - px) ** 2 + (fy - py) ** 2
-        if d2 < best:
-            best, best_i, best_foot = d2, i, (fx, fy)
+        if d2 <= best + 1e-12:
+            best, best_i, best_foot = min(d2, best), i, (fx, fy)
     return best_i, best_foot
 
 
 class SpeedProfile:
     """The corner and braking limits along one committed path (path[-1] is where it must be able to stop)."""
 
-    def __init__(self, path: Sequence[Vec], limits: Limits):
+    def __init__(self, path: Sequence[Vec], limits: Limits, corner_cut_m: float | None = CORNER_CUT_M):
         self.path = [(float(x), float(y)) for x, y in path] or [(0.0, 0.0)]
         self.limits = limits
+        self.corner_cut_m = corner_cut_m  # None: the curvature limit alone (the physics, no safety choice)
         self.s = [0.0]
         for a, b in zip(self.path, self.path[1:], strict=False):
             self.s.append(self.s[-1] + math.dist(a, b))
@@ -141,7 +146,7 @@ class SpeedProfile:
             return math.inf
         r_curve = w / theta
         sec_1 = 1.0 / max(math.cos(theta / 2.0), 1e-9) - 1.0
-        r_cut = CORNER_CUT_M / sec_1 if sec_1 > 1e-12 else math.inf
+        r_cut = self.corner_cut_m / sec_1 if sec_1 > 1e-12 and self.corner_cut_m is not None else math.inf
         return math.sqrt(self.limits.max_accel_m_s2 * min(r_curve, r_cut))
 
     def reference(self, position: Sequence[float], velocity: Sequence[float],
@@ -161,6 +166,9 @@ class SpeedProfile:
             if self.s[k] >= at:
                 break
             speed = min(speed, math.sqrt(self.v[k] ** 2 + 2.0 * a * (at - self.s[k])))
+        if speed < CREEP_M_S:
+            target, heading = self.point_at(s0 + CREEP_LEAD_M)
+            return Reference(target, (0.0, 0.0), speed, heading)
         lead = speed * (SETPOINT_LEAD_S if feed_forward else 1.0 / POSITION_GAIN)
         target, heading = self.point_at(s0 + lead)
         if heading is None or not feed_forward:
@@ -172,3 +180,26 @@ def reference(path: Sequence[Vec], position: Sequence[float], velocity: Sequence
               feed_forward: bool = True) -> Reference:
     """One-off: the setpoint for a vehicle at `position` on `path` (see SpeedProfile.reference)."""
     return SpeedProfile(path, limits).reference(position, velocity, feed_forward)
+
+
+def min_time_s(path: Sequence[Vec], limits: Limits, spacing_m: float = 0.5) -> float:
+    """The least time a point vehicle needs for `path` from rest to rest at `limits`: the profile's
+    curvature and braking limits with the acceleration limit from the start (the bench's yardstick)."""
+    pts = [tuple(path[0])]
+    for p in path[1:]:  # points about spacing_m apart: fewer where the track is dense, more on long legs
+        d = math.dist(p, pts[-1])
+        if d >= spacing_m:
+            n = int(d // spacing_m)
+            x0, y0 = pts[-1]
+            pts.extend((x0 + (p[0] - x0) * k / n, y0 + (p[1] - y0) * k / n) for k in range(1, n + 1))
+    if math.dist(pts[-1], path[-1]) > 1e-9:
+        pts.append(tuple(path[-1]))
+    prof = SpeedProfile(pts, limits, corner_cut_m=None)
+    v, a, t = list(prof.v), limits.max_accel_m_s2, 0.0
+    v[0] = 0.0
+    for k in range(len(pts) - 1):
+        ds = prof.s[k + 1] - prof.s[k]
+        v[k + 1] = min(v[k + 1], math.sqrt(v[k] ** 2 + 2.0 * a * ds))
+        if ds > 0:
+            t += 2.0 * ds / max(v[k] + v[k + 1], 1e-9)
+    return t

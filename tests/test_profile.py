@@ -1,0 +1,112 @@
+"""The speed profile: braking for what is ahead, full speed beside a wall, corner speed; socket-free."""
+
+import math
+
+import pytest
+
+from companion import geometry
+from companion.mission import load_mission, parse_mission
+from companion.planner import Planner
+from companion.planner.profile import CORNER_CUT_M, Limits, SpeedProfile, min_time_s, reference
+from sim.vehicle import Command, Vehicle
+from sim.vehicle import Limits as VehicleLimits
+from tests.conftest import MISSIONS
+
+LIMITS = Limits(max_speed_m_s=5.0, max_accel_m_s2=3.0)
+
+
+def line(x0: float, x1: float, step: float = 0.5) -> list[tuple[float, float]]:
+    n = round((x1 - x0) / step)
+    return [(x0 + (x1 - x0) * k / n, 0.0) for k in range(n + 1)]
+
+
+def test_full_speed_when_the_path_ahead_is_long_enough_to_stop_in():
+    ref = reference(line(0, 12), (0.0, 0.0), (5.0, 0.0), LIMITS)
+    assert ref.speed_m_s == pytest.approx(5.0)
+    assert ref.velocity == pytest.approx((5.0, 0.0))
+
+
+@pytest.mark.parametrize("ahead_m", [1.0, 2.0, 4.0])
+def test_brakes_so_as_to_stop_where_the_path_ends(ahead_m):
+    ref = reference(line(0, ahead_m), (0.0, 0.0), (5.0, 0.0), LIMITS)
+    assert ref.speed_m_s <= math.sqrt(2 * 3.0 * ahead_m) + 1e-9
+    assert ref.speed_m_s < 5.0
+
+
+def test_starts_from_rest_within_the_acceleration_limit():
+    ref = reference(line(0, 20), (0.0, 0.0), (0.0, 0.0), LIMITS)
+    assert 0.5 < ref.speed_m_s <= math.sqrt(2 * 3.0 * 0.3) + 1e-9  # read 0.3 s (1 m/s min) ahead
+
+
+def test_a_sharp_corner_is_taken_at_the_speed_that_cuts_it_by_at_most_the_allowance():
+    corner = line(0, 10) + [(10.0, 0.5 * k) for k in range(1, 21)]
+    profile = SpeedProfile(corner, LIMITS)
+    r = CORNER_CUT_M / (1 / math.cos(math.radians(45)) - 1)  # the arc that rounds 90 degrees cutting c
+    at_corner = profile.v[20]
+    assert at_corner == pytest.approx(math.sqrt(3.0 * r), rel=0.02)
+    # approaching it, never faster than what still brakes to the corner speed
+    for k in range(20):
+        d = 10.0 - corner[k][0]
+        assert profile.v[k] <= math.sqrt(at_corner**2 + 2 * 3.0 * d) + 1e-9
+    assert max(profile.v) == pytest.approx(5.0)
+
+
+def test_position_only_targets_lead_by_speed_over_gain_and_carry_no_velocity():
+    ff = reference(line(0, 20), (0.0, 0.0), (5.0, 0.0), LIMITS, feed_forward=True)
+    pos = reference(line(0, 20), (0.0, 0.0), (5.0, 0.0), LIMITS, feed_forward=False)
+    assert pos.velocity == (0.0, 0.0)
+    assert pos.position[0] == pytest.approx(5.0)  # 5 m/s / k_p 1
+    assert ff.position[0] < 0.5  # with the feed-forward the target sits just ahead
+
+
+def test_min_time_of_a_straight_leg_is_accelerate_cruise_brake():
+    assert min_time_s([(0.0, 0.0), (100.0, 0.0)], LIMITS) == pytest.approx(100 / 5 + 5 / 3, rel=1e-3)
+
+
+WALL_BESIDE = {"name": "wall-beside", "start": [0, 0], "waypoints": [[80, 0]],
+               "world": {"bounds": [[-10, -20], [90, 20]],
+                         "obstacles": [{"type": "box", "min": [5, 2.6], "max": [75, 3.6], "known": True}]}}
+
+
+def test_a_wall_beside_the_path_does_not_slow_the_vehicle():
+    m = parse_mission(WALL_BESIDE)  # 2.6 m from the line: outside the 1.85 m the memory inflates it by
+    p = Planner(m, known_map=True, lookahead_m=m.planner.lookahead)
+    out = None
+    for k in range(5):
+        out = p.step(0.1 * k, (30.0, 0.0))
+    assert geometry.path_length(out.path) >= p.horizon - 1e-9
+    assert reference(out.path, (30.0, 0.0), (5.0, 0.0), LIMITS).speed_m_s == pytest.approx(5.0)
+
+
+def fly_closed_loop(m, seconds: float = 120.0, setpoint_hz: float = 20.0, physics_hz: float = 200.0):
+    """Planner + profile against the sim's vehicle model, no sockets: (track, speeds, reached)."""
+    v = Vehicle(VehicleLimits(m.vehicle.max_speed, m.vehicle.max_acceleration))
+    sx, sy = m.start
+    v.north_m, v.east_m, v.down_m = sx, sy, -m.altitude
+    planner = Planner(m, known_map=True, lookahead_m=m.planner.lookahead, acceptance_m=0.5)
+    limits = Limits(m.vehicle.max_speed, m.vehicle.max_acceleration)
+    track, speeds, cmd = [], [], None
+    n_per = int(physics_hz / setpoint_hz)
+    for k in range(int(seconds * setpoint_hz)):
+        pos = (v.north_m, v.east_m)
+        out = planner.step(k / setpoint_hz, pos)
+        if planner.done and math.dist(pos, m.waypoints[-1]) <= 0.5:
+            return track, speeds, True
+        ref = reference(out.path, pos, (v.vn, v.ve), limits)
+        cmd = Command((ref.position[0], ref.position[1], -m.altitude), (ref.velocity[0], ref.velocity[1], 0.0))
+        for _ in range(n_per):
+            v.step(1.0 / physics_hz, cmd)
+        track.append((v.north_m, v.east_m))
+        speeds.append(math.hypot(v.vn, v.ve))
+    return track, speeds, False
+
+
+def test_paper_fig6_flies_fast_and_keeps_its_clearance_against_the_vehicle_model():
+    m = load_mission(MISSIONS / "paper-fig6.json")
+    track, speeds, reached = fly_closed_loop(m)
+    assert reached
+    clearance = geometry.min_clearance(m.shapes(), track)
+    assert clearance >= m.vehicle.radius + m.planner.safety_margin / 2
+    assert max(speeds) == pytest.approx(m.vehicle.max_speed, abs=0.3)
+    mean = geometry.path_length(track) / (len(track) / 20.0)
+    assert mean >= 3.5  # was 2.6 m/s with the half-free-distance lead
