@@ -324,27 +324,36 @@ class Planner:
         if d < 1e-9:
             return goal
         ux, uy = (goal[0] - origin[0]) / d, (goal[1] - origin[1]) / d
-        ds = self.memory.cell_size / 2.0
-        samples = [(s, (origin[0] + ux * s, origin[1] + uy * s)) for s in np.arange(0.0, d, ds)]
-        blocked = [not self.memory.is_free(p) for _, p in samples]
-        if not any(blocked):
+        grid = self.memory.inflated
+        s_all = np.arange(0.0, d, self.memory.cell_size / 2.0)
+        xs, ys = origin[0] + ux * s_all, origin[1] + uy * s_all
+        inside = ((xs >= grid.origin[0]) & (xs < grid.origin[0] + grid.shape[0] * grid.cell_size)
+                  & (ys >= grid.origin[1]) & (ys < grid.origin[1] + grid.shape[1] * grid.cell_size))
+        ci = np.clip(((xs - grid.origin[0]) // grid.cell_size).astype(int), 0, grid.shape[0] - 1)
+        cj = np.clip(((ys - grid.origin[1]) // grid.cell_size).astype(int), 0, grid.shape[1] - 1)
+        blocked = ~inside | grid.occupied[ci, cj]  # outside the map is no way through either
+        if not blocked.any():
             return goal  # nothing blocks the line (APF was trapped by repulsion alone)
-        first = blocked.index(True)
-        m = self.cfg.astar_margin
-        lo = (min(origin[0], goal[0]) - m, min(origin[1], goal[1]) - m)
-        hi = (max(origin[0], goal[0]) + m, max(origin[1], goal[1]) + m)
-        comp = self.memory.same_obstacle(samples[first][1], lo, hi)
-        w = self.memory.inflated.window_around(lo, hi)
+        first = int(np.argmax(blocked))
         last = first
-        for k in range(first, len(samples)):
-            if blocked[k]:
-                i, j = self.memory.inflated.cell_of(samples[k][1])
-                if comp[i - w[0], j - w[1]]:
-                    last = k
+        while last + 1 < len(blocked) and blocked[last + 1]:
+            last += 1
+        if blocked[last + 1:].any():  # more blocked stretches beyond: which of them are the same obstacle?
+            m = self.cfg.astar_margin
+            lo = (min(origin[0], goal[0]) - m, min(origin[1], goal[1]) - m)
+            hi = (max(origin[0], goal[0]) + m, max(origin[1], goal[1]) + m)
+            comp = self.memory.same_obstacle((xs[first], ys[first]), lo, hi)
+            w = grid.window_around(lo, hi)
+            for k in np.flatnonzero(blocked[last + 1:]) + last + 1:
+                i, j = ci[k] - w[0], cj[k] - w[1]
+                if 0 <= i < comp.shape[0] and 0 <= j < comp.shape[1] and comp[i, j]:
+                    last = int(k)
+        samples = [(float(s_all[k]), (float(xs[k]), float(ys[k]))) for k in range(len(s_all))]
         room = 2.0 * self.memory.grow_m
         free_from = None  # where the current free stretch past the obstacle began
-        for s, p in samples[last + 1:]:
-            if not self.memory.is_free(p):
+        for k in range(last + 1, len(samples)):
+            s, _ = samples[k]
+            if blocked[k]:
                 free_from = None
                 continue
             free_from = s if free_from is None else free_from
