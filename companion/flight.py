@@ -351,6 +351,7 @@ class FlightMachine:
         self._visited: set[tuple[int, int]] = set()
         self._planned: tuple[float, Any] | None = None  # (t_s, PlannerOutput) of the planner's last step
         self._profile: SpeedProfile | None = None  # the speed profile along that output's path
+        self._last_speed: float | None = None  # what the last setpoint in flight asked for, m/s
         self._flew = False  # ever above GROUND_M
         self._last_refusal = "no answer"
         self._chunks: dict[int, list[str]] = {}
@@ -716,6 +717,7 @@ class FlightMachine:
                 geometry.cast_scan(self.truth, pos, 0.0, s.sectors, s.range, s.min_range), t, False)
         age = math.inf if self.scan_t is None else t - self.scan_t
         if age > self.stale_after_s:
+            self._last_speed = None
             if self.phase is P.FLYING:
                 self._hold_at = pos
                 self.record.holds.append((t, pos[0], pos[1]))
@@ -739,7 +741,8 @@ class FlightMachine:
             self._react(t, pos, out)
             if self.done or self.phase is P.LANDING:
                 return
-        ref = self._profile.reference(pos, self.velocity, self.options.feed_forward)
+        ref = self._profile.reference(pos, self.velocity, self.options.feed_forward, self._last_speed)
+        self._last_speed = ref.speed_m_s if out.mode in (Mode.APF, Mode.ASTAR) else None
         self._emit(ref.position, tag, out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else "HOLD",
                    ref.velocity, ref.heading_rad if self.options.yaw_along_path and ref.speed_m_s > 0.5 else None)
         if out.mode is Mode.DONE and math.dist(pos, self.planner.waypoints[-1]) <= self.acceptance_m:

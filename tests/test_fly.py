@@ -125,6 +125,23 @@ async def test_missions_are_reached_without_collision_and_replay_agrees(name, fl
 
 
 @pytest.mark.flight
+@pytest.mark.slow
+@pytest.mark.parametrize("name, flavour", [("long-wall", "px4"), ("u-trap", "ardupilot"), ("zigzag", "px4"),
+                                           ("narrow-passage", "ardupilot"), ("open-leg", "px4")])
+async def test_the_flight_quality_missions_are_reached_with_the_defaults(name, flavour, tmp_path):
+    run = await Run(name, tmp_path, flavour).start()
+    report = await run.end(timeout_s=600.0)
+    assert report.exit_code == 0 and report.reached, report.reason
+    assert run.sim.truth.collisions == [] and not report.collided
+    m = run.mission
+    assert report.min_clearance_m >= m.vehicle.radius + m.planner.safety_margin / 2
+    if name == "open-leg":  # 300 m in the open: at max_speed most of the way
+        assert report.max_speed_m_s >= 0.95 * m.vehicle.max_speed
+        assert report.mean_speed_m_s >= 0.85 * m.vehicle.max_speed
+    run.replay_check()
+
+
+@pytest.mark.flight
 async def test_report_agrees_with_the_sims_ground_truth_in_vehicle_time(tmp_path):
     run = await Run("wall-gap", tmp_path).start()
     report = await run.end()
@@ -210,7 +227,20 @@ async def test_a_collision_during_the_autopilots_return_is_printed_and_fails_the
     assert report.exit_code == 1 and not report.reached and report.collided
     assert report.ending == "failed" and "disarmed" in report.reason
     said = [text for _, text in run.flight.machine.record.events]
+    assert any(t.startswith("WARNING: the straight line home") for t in said)  # said before the hand-over
     assert any(t.startswith("vehicle CRITICAL: Collision with") for t in said)
+    run.replay_check()
+
+
+@pytest.mark.flight
+async def test_on_finish_return_flies_back_round_the_box_and_lands_at_the_start(tmp_path):
+    run = await Run("paper-fig6", tmp_path, on_finish="return").start()
+    report = await run.end()
+    assert report.exit_code == 0 and report.reached and report.vehicle_state == "landed and disarmed"
+    assert run.sim.truth.collisions == []  # where rtl flies straight through the box
+    last = run.sim.truth.samples[-1]
+    assert math.dist((last.x_m, last.y_m), run.mission.start) < 1.5
+    assert report.path_length_m > 2 * 138.0  # out round the box and back round it
     run.replay_check()
 
 

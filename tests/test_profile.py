@@ -110,3 +110,13 @@ def test_paper_fig6_flies_fast_and_keeps_its_clearance_against_the_vehicle_model
     assert max(speeds) == pytest.approx(m.vehicle.max_speed, abs=0.3)
     mean = geometry.path_length(track) / (len(track) / 20.0)
     assert mean >= 3.5  # was 2.6 m/s with the half-free-distance lead
+
+
+def test_a_vehicle_held_back_by_late_setpoints_is_not_asked_for_ever_less():
+    # the vehicle was slowed to 3 m/s (a late target behind it pulled it back); the last command was 5 m/s
+    held = reference(line(0, 20), (0.0, 0.0), (3.0, 0.0), LIMITS, last_speed_m_s=5.0)
+    fresh = reference(line(0, 20), (0.0, 0.0), (3.0, 0.0), LIMITS)
+    assert held.speed_m_s == pytest.approx(5.0) and fresh.speed_m_s < 4.5
+    # a vehicle that does not move at all (blocked) is asked for at most 2 m/s more than it flies
+    blocked = reference(line(0, 20), (0.0, 0.0), (0.0, 0.0), LIMITS, last_speed_m_s=5.0)
+    assert blocked.speed_m_s <= 2.0 + 1.0

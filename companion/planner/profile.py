@@ -45,6 +45,9 @@ SETPOINT_LEAD_S = 0.05  # with feed-forward: the position target is where the ve
 # nearly stopped (short of a sharp corner or the end): a plain position target this far on, so that the vehicle
 # closes the last centimetres under the autopilot's own position loop instead of ever slower feed-forward
 CREEP_M_S, CREEP_LEAD_M = 0.3, 0.5
+# the command accelerates from the last speed it asked for, but never more than this above the vehicle's own:
+# a vehicle held back (late setpoints pull it back, wind) is not asked for ever less, nor a blocked one for ever more
+COMMAND_AHEAD_M_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -149,9 +152,10 @@ class SpeedProfile:
         r_cut = self.corner_cut_m / sec_1 if sec_1 > 1e-12 and self.corner_cut_m is not None else math.inf
         return math.sqrt(self.limits.max_accel_m_s2 * min(r_curve, r_cut))
 
-    def reference(self, position: Sequence[float], velocity: Sequence[float],
-                  feed_forward: bool = True) -> Reference:
-        """The setpoint for a vehicle at `position` with `velocity` (m/s, x north / y east)."""
+    def reference(self, position: Sequence[float], velocity: Sequence[float], feed_forward: bool = True,
+                  last_speed_m_s: float | None = None) -> Reference:
+        """The setpoint for a vehicle at `position` with `velocity` (m/s, x north / y east); `last_speed_m_s` is
+        the speed the previous setpoint asked for, if it asked for one on this path."""
         i, foot = project(self.path, position)
         s0 = self.s[i] + math.dist(self.path[i], foot)
         heading = self._heading(i) if len(self.path) > 1 else None
@@ -159,6 +163,8 @@ class SpeedProfile:
             return Reference(foot, (0.0, 0.0), 0.0, None)
         a = self.limits.max_accel_m_s2
         v0 = max(float(velocity[0]) * math.cos(heading) + float(velocity[1]) * math.sin(heading), 0.0)
+        if last_speed_m_s is not None:
+            v0 = min(max(v0, last_speed_m_s), v0 + COMMAND_AHEAD_M_S)
         v_here = min(v0, self.speed_at(s0))
         at = s0 + max(v_here, 1.0) * REACTION_S
         speed = min(self.speed_at(at), math.sqrt(v_here ** 2 + 2.0 * a * (at - s0)))
