@@ -183,9 +183,9 @@ class SpeedProfile:
 
 
 def reference(path: Sequence[Vec], position: Sequence[float], velocity: Sequence[float], limits: Limits,
-              feed_forward: bool = True) -> Reference:
+              feed_forward: bool = True, last_speed_m_s: float | None = None) -> Reference:
     """One-off: the setpoint for a vehicle at `position` on `path` (see SpeedProfile.reference)."""
-    return SpeedProfile(path, limits).reference(position, velocity, feed_forward)
+    return SpeedProfile(path, limits).reference(position, velocity, feed_forward, last_speed_m_s)
 
 
 def min_time_s(path: Sequence[Vec], limits: Limits, spacing_m: float = 0.5) -> float:
