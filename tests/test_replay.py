@@ -151,7 +151,8 @@ def first_difference_tag(log: Path, changed: Path) -> int:
         sa = [o.setpoint for o in a.handle(event) if isinstance(o, SendSetpoint)]
         sb = [o.setpoint for o in b.handle(event) if isinstance(o, SendSetpoint)]
         for p, q in zip(sa, sb, strict=False):
-            if max(abs(p.north_m - q.north_m), abs(p.east_m - q.east_m), abs(p.down_m - q.down_m)) > TOLERANCE_M:
+            if max(abs(p.north_m - q.north_m), abs(p.east_m - q.east_m), abs(p.down_m - q.down_m),
+                   abs(p.vn_m_s - q.vn_m_s), abs(p.ve_m_s - q.ve_m_s)) > TOLERANCE_M:
                 return p.tag_ms
         if len(sa) != len(sb):
             return (sa or sb)[0].tag_ms
@@ -315,11 +316,13 @@ def test_a_changed_gain_is_caught_at_the_first_input_it_matters(gain: dict, tmp_
     assert code == 1 and not doc["check"]["ok"] and doc["check"]["diverged"] == ["setpoint"]
     div = doc["check"]["first_divergence"]
     assert div["kind"] == "setpoint" and div["sent"]["time_boot_ms"] == expected == div["input"]["time_boot_ms"]
-    # APF steps along the normalised resultant, so neither gain matters before repulsion first pushes; a
-    # push at the edge of d_0 is tiny, so the target moves by over 1 mm a few inputs (< 0.5 s) later
-    assert pushed <= div["sent"]["time_boot_ms"] < pushed + 500
+    # APF steps along the normalised resultant, so neither gain matters before repulsion first pushes; the push
+    # is at the planner's reference, a braking distance (~8 m) ahead of the vehicle, and a push at the edge of
+    # d_0 is tiny: the setpoint near the vehicle feels it when the vehicle gets there, within ~2 s
+    assert pushed <= div["sent"]["time_boot_ms"] < pushed + 2500
     assert div["computed"]["mode"] == "APF" and not div["after_damage"]
-    assert max(abs(div["computed"][k] - div["sent"][k]) for k in ("north_m", "east_m", "down_m")) > TOLERANCE_M
+    assert max(abs(div["computed"][k] - div["sent"][k])
+               for k in ("north_m", "east_m", "down_m", "vn_m_s", "ve_m_s")) > TOLERANCE_M
     # nothing else the machine decided changed: the same commands, actions and ending
     assert doc["check"]["commands"]["sent"] == doc["check"]["commands"]["computed"]
     if "repulsion" in next(iter(gain)):

@@ -85,7 +85,8 @@ def _item_text(item: dict[str, Any] | None) -> str:
         return "nothing"
     if "north_m" in item:
         mode = f" [{item['mode']}]" if "mode" in item else ""
-        return f"({item['north_m']:.3f}, {item['east_m']:.3f}, {item['down_m']:.3f}){mode}"
+        vel = f" v ({item['vn_m_s']:.3f}, {item['ve_m_s']:.3f})" if "vn_m_s" in item else ""
+        return f"({item['north_m']:.3f}, {item['east_m']:.3f}, {item['down_m']:.3f}){vel}{mode}"
     if "command" in item:
         return f"{item['name']} ({', '.join(f'{p:g}' for p in item['params'])})"
     if "action" in item:
@@ -255,6 +256,7 @@ def rerun(log: LoadedLog, setup: Setup) -> Rerun:
                 r.setpoints_differing += 1
                 diverge("setpoint", i, t, positions.get(tag),
                         {"north_m": float(msg.x), "east_m": float(msg.y), "down_m": float(msg.z),
+                         "vn_m_s": float(msg.vx), "ve_m_s": float(msg.vy), "type_mask": int(msg.type_mask),
                          "time_boot_ms": tag}, _setpoint_json(got[-1]) if got else None)
         elif kind == "COMMAND_LONG":
             got = commands[sent_commands] if sent_commands < len(commands) else None
@@ -318,7 +320,8 @@ def _command_json(command: int, params: tuple[float, ...]) -> dict[str, Any]:
 
 
 def _setpoint_json(sp: Setpoint) -> dict[str, Any]:
-    return {"north_m": sp.north_m, "east_m": sp.east_m, "down_m": sp.down_m, "mode": sp.mode}
+    return {"north_m": sp.north_m, "east_m": sp.east_m, "down_m": sp.down_m, "vn_m_s": sp.vn_m_s,
+            "ve_m_s": sp.ve_m_s, "type_mask": sp.type_mask, "mode": sp.mode}
 
 
 def _describe(event, index: int) -> dict[str, Any]:
