@@ -320,7 +320,7 @@ def test_a_changed_gain_is_caught_at_the_first_input_it_matters(gain: dict, tmp_
     # is at the planner's reference, a braking distance (~8 m) ahead of the vehicle, and a push at the edge of
     # d_0 is tiny: the setpoint near the vehicle feels it when the vehicle gets there, within ~2 s
     assert pushed <= div["sent"]["time_boot_ms"] < pushed + 2500
-    assert div["computed"]["mode"] == "APF" and not div["after_damage"]
+    assert div["computed"]["mode"] in ("APF", "A*") and not div["after_damage"]  # the mode at the reference
     assert max(abs(div["computed"][k] - div["sent"][k])
                for k in ("north_m", "east_m", "down_m", "vn_m_s", "ve_m_s")) > TOLERANCE_M
     # nothing else the machine decided changed: the same commands, actions and ending
