@@ -3,6 +3,12 @@
 Without --connect it starts the built-in sim (sim/) on loopback ports of its own and flies the
 shell (`flyshell.Flight`) against it: this module is the only place the fly command knows a
 simulator exists. The flight itself neither imports nor asks about the sim.
+
+The built-in sim runs in lockstep with the companion by default (sim/lockstep.py): in offboard it
+steps on only once the companion has answered its last position, so `--speedup` is a cap, `--speedup
+max` runs as fast as the slower side allows, and a flight's outcome does not depend on how busy the
+machine is. `--no-lockstep` runs it free on the wall clock, as before. A real vehicle (--connect) is
+never lockstepped.
 """
 
 from __future__ import annotations
@@ -27,6 +33,17 @@ if TYPE_CHECKING:
     from companion.flyshell import Flight, FlyOptions
 
 DEFAULT_SPEEDUP = 5.0
+MAX_SPEEDUP = 100.0  # a number beyond this is no pace anyone watches: --speedup max says "as fast as it goes"
+
+
+def speedup_arg(text: str) -> float:
+    """--speedup: a number, or "max" (math.inf: lockstep, as fast as the slower side allows)."""
+    if text.strip().lower() == "max":
+        return math.inf
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a number of times real time, or max") from None
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -37,8 +54,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "default: start the built-in sim")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
                    help="flavour of the built-in sim (a real vehicle tells its own)")
-    p.add_argument("--speedup", type=float, default=None,
-                   help=f"built-in sim only: simulated time / wall time (default {DEFAULT_SPEEDUP:g})")
+    p.add_argument("--speedup", type=speedup_arg, default=None, metavar="N|max",
+                   help=f"built-in sim only: simulated time / wall time at most (default {DEFAULT_SPEEDUP:g}); max: "
+                        "as fast as the sim and the companion go in lockstep")
+    p.add_argument("--no-lockstep", action="store_true",
+                   help="built-in sim only: run it free on the wall clock instead of in lockstep with the companion "
+                        "(at a high speedup the companion may then fall behind the vehicle)")
     sensing = p.add_mutually_exclusive_group()
     sensing.add_argument("--known-map", action="store_true", help="every obstacle of the mission is known")
     sensing.add_argument("--virtual-sensor", action="store_true",
@@ -71,8 +92,13 @@ def problems(args: argparse.Namespace) -> list[str]:
     if args.speedup is not None:
         if args.connect:
             out.append("--speedup applies to the built-in sim only; a real vehicle runs in real time")
-        elif not (math.isfinite(args.speedup) and 0 < args.speedup <= 100):
-            out.append(f"--speedup {args.speedup:g}: must be in (0, 100]")
+        elif math.isinf(args.speedup) and args.speedup > 0:
+            if args.no_lockstep:
+                out.append("--speedup max needs the lockstep: without it the sim would not know how fast to run")
+        elif not (math.isfinite(args.speedup) and 0 < args.speedup <= MAX_SPEEDUP):
+            out.append(f"--speedup {args.speedup:g}: must be in (0, {MAX_SPEEDUP:g}] or max")
+    if args.no_lockstep and args.connect:
+        out.append("--no-lockstep applies to the built-in sim only; a real vehicle is never lockstepped")
     if args.connect:
         try:
             MavlinkUrl.parse(args.connect)
@@ -112,23 +138,33 @@ def run(args: argparse.Namespace) -> int:
 
         return asyncio.run(Flight(mission, options).run())
     extra: dict[str, Any] = {} if args.arm_delay is None else {"arm_delay_s": args.arm_delay}
-    flight = asyncio.run(fly_builtin(mission, options, args.autopilot, args.speedup or DEFAULT_SPEEDUP, **extra))
+    speedup = args.speedup or DEFAULT_SPEEDUP
+    flight = asyncio.run(fly_builtin(mission, options, args.autopilot, speedup, lockstep=not args.no_lockstep,
+                                     **extra))
     return flight.exit_code
 
 
 async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, speedup: float,
-                      quiet: bool = False, **sim: Any) -> Flight:
-    """Start the built-in sim on a loopback port of its own, fly against it, stop it; returns the flight."""
+                      quiet: bool = False, lockstep: bool = True, **sim: Any) -> Flight:
+    """Start the built-in sim on a loopback port of its own, fly against it, stop it; returns the flight.
+
+    lockstep (the default): the sim waits for the companion's answer to each position in offboard, and
+    speedup (math.inf: none) is only a cap; without it the sim runs at speedup x wall time, come what may."""
     from companion.flyshell import Flight
     from sim.shell import SimShell
 
     port = free_udp_port()
-    shell = await SimShell.start(mission, autopilot, out=[f"udpout:127.0.0.1:{port}"], speedup=speedup, **sim)
+    shell = await SimShell.start(mission, autopilot, out=[f"udpout:127.0.0.1:{port}"], speedup=speedup,
+                                 lockstep=lockstep, **sim)
     if not quiet:
+        pace = f"{speedup:g}x speed" if math.isfinite(speedup) else "full speed"
         with contextlib.suppress(OSError):
-            print(f"built-in sim: {autopilot} at {speedup:g}x speed on 127.0.0.1:{port}", flush=True)
+            print(f"built-in sim: {autopilot} at {pace}{' in lockstep' if lockstep else ''} on 127.0.0.1:{port}",
+                  flush=True)
     try:
-        flight = Flight(mission, replace(options, url=f"udpin://127.0.0.1:{port}", rate=speedup))
+        fly = replace(options, url=f"udpin://127.0.0.1:{port}", rate=None if lockstep else speedup,
+                      lockstep=lockstep)
+        flight = Flight(mission, fly)
         await flight.run()
         return flight
     finally:

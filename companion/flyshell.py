@@ -70,6 +70,9 @@ class FlyOptions:
     url: str  # MAVSDK syntax: udpin://HOST:PORT, serial:///dev/ttyACM0:57600, ...
     machine: MachineOptions = field(default_factory=MachineOptions)
     rate: float | None = None  # vehicle seconds per wall second when known (the built-in sim's speedup)
+    # the vehicle steps on only once we answered its last position (the built-in sim in lockstep): its clock runs
+    # on at 1x between frames, the pace of its wall-clock guard, and the report gives the speed measured
+    lockstep: bool = False
     mission_file: str | None = None
     log: Path | None = None
     report: Path | None = None
@@ -112,7 +115,7 @@ class Flight:
     def __init__(self, mission: Mission, options: FlyOptions):
         self.mission, self.options = mission, options
         self.machine = FlightMachine(mission, options.machine)
-        self.clock = VehicleClock(options.rate)
+        self.clock = VehicleClock(1.0 if options.lockstep else options.rate)
         self.relay: Relay | None = None
         self.sends = SendStats()
         self.report: FlightReport | None = None
@@ -435,8 +438,11 @@ class Flight:
             m.ending = self._dead
         elif m.ending is None:
             m.ending = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", EXIT_FAILED)
+        speed = self.clock.speed
+        if self.options.lockstep:
+            speed = self.clock.measured_speed or speed
         self.report = build_report(
-            m, self.sends.times_s, connect=self.options.machine.where, speedup=self.clock.speed,
+            m, self.sends.times_s, connect=self.options.machine.where, speedup=speed,
             mission_file=self.options.mission_file, latency_s=self.sends.latency_s,
             planning_time_s=self.planning_s, foreign_datagrams=self.relay.foreign_datagrams if self.relay else 0,
             log=str(self.log_path) if self.log_path else None)
@@ -446,7 +452,8 @@ class Flight:
 
     def _setup(self) -> FlightSetup:
         return FlightSetup(mission=mission_dict(self.mission), mission_file=self.options.mission_file,
-                           rate=self.options.rate, options=self.options.machine.to_json())
+                           rate=self.clock.rate, lockstep=self.options.lockstep,
+                           options=self.options.machine.to_json())
 
     def _write_sidecar(self) -> None:
         if self.log_path is not None:

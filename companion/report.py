@@ -119,6 +119,7 @@ class FlightSetup(BaseModel):
     mission: dict[str, Any]
     mission_file: str | None = None
     rate: float | None = None  # the vehicle clock's rate when it was given (the built-in sim's speedup)
+    lockstep: bool = False  # the vehicle waited for our answer to each position (rate is then 1, its guard's pace)
     options: dict[str, Any]
 
     def machine_options(self) -> MachineOptions:

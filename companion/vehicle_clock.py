@@ -3,7 +3,10 @@
 A simulator at 5x, a SITL in lockstep or a real autopilot: the only clock that counts is the vehicle's
 (`time_boot_ms`). Frames that carry it set the clock; between them (and when the vehicle falls
 silent) the clock runs on at the vehicle's rate, which is given (the built-in sim's speedup) or
-measured from the frames (vehicle seconds per wall second since the first one).
+measured from the frames (vehicle seconds per wall second since the first one). A vehicle in
+lockstep with us (the built-in sim waits for our answer to each position) has no steady rate: its
+clock is given as 1, the pace at which such a sim runs on when it hears nothing from us, so silence
+is measured as a real vehicle's would be; `measured_speed` says what it reached.
 
     t_s = last time_boot_ms + (wall now - wall at that frame) x rate
 
@@ -47,6 +50,14 @@ class VehicleClock:
             self._offset_s = boot_s - self.now(wall_s)
             self._first = (wall_s, boot_s)
         self._last = (wall_s, boot_s)
+
+    @property
+    def measured_speed(self) -> float | None:
+        """Vehicle seconds per wall second from the frames alone, whatever rate the clock runs on with: what a
+        vehicle in lockstep with us reached (None before MIN_SPAN_S of frames)."""
+        if self._first is None or self._last is None or self._last[0] - self._first[0] < MIN_SPAN_S:
+            return None
+        return (self._last[1] - self._first[1]) / (self._last[0] - self._first[0])
 
     @property
     def speed(self) -> float:

@@ -12,7 +12,7 @@ with the companion's link).
 
 from __future__ import annotations
 
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -30,8 +30,9 @@ class Stats:
 
 
 class Protocol:
-    def __init__(self, autopilot: Autopilot) -> None:
+    def __init__(self, autopilot: Autopilot, on_message: Callable[[Msg], None] | None = None) -> None:
         self.autopilot = autopilot
+        self.on_message = on_message  # sees every decoded message before the autopilot (the lockstep gate)
         self._tx = codec(autopilot.sysid, autopilot.compid)
         self._rx: dict[Hashable, mavlink.MAVLink] = {}
         self.stats = Stats()
@@ -43,12 +44,18 @@ class Protocol:
         out: list[Msg] = []
         for msg in decode(rx, data):
             self.stats.frames_in += 1
+            if self.on_message is not None:
+                self.on_message(msg)
             out += self.autopilot.handle(msg)
         self.stats.bytes_in += len(data)
         return self._encode(out)
 
     def step(self, t_s: float) -> list[bytes]:
         return self._encode(self.autopilot.step(t_s))
+
+    def encode(self, msgs: list[Msg]) -> list[bytes]:
+        """Frames for messages the caller stepped the autopilot for itself (the lockstep shell)."""
+        return self._encode(msgs)
 
     def forget(self, peer: Hashable) -> None:
         self._rx.pop(peer, None)

@@ -18,6 +18,12 @@ Clock: simulated time = wall time x speedup, stepped every few milliseconds of w
 core's fixed 400 Hz steps. If the machine cannot keep up, simulated time slips (it never bursts
 to catch up), and `stats()` reports the speedup reached.
 
+Lockstep (`lockstep=True`, sim/lockstep.py): while a client flies the vehicle in OFFBOARD (GUIDED),
+the sim takes no step past a LOCAL_POSITION_NED until a SET_POSITION_TARGET_LOCAL_NED tagged with
+its time_boot_ms (or a later one) arrives, with a wall-clock guard for a client that died; speedup is
+then a cap, and math.inf means as fast as the slower side allows. `companion fly` uses it with the
+sim it starts; any client that tags its setpoints so can.
+
 The MAVSDK pitfall: MAVSDK resends an offboard setpoint every 50 ms of *wall* time. At speedup N
 that is every 50 N ms of simulated time, against PX4's COM_OF_LOSS_T of 1 s: at N = 20 the
 offboard-loss failsafe fires between two setpoints. `start()` warns when the gap exceeds half
@@ -39,7 +45,9 @@ from typing import Any
 from companion.mavurl import MavlinkUrl
 from companion.mission import Mission
 from companion.udp import UdpEndpoint
-from sim.autopilot import Autopilot
+from sim.autopilot import Autopilot, Msg
+from sim.flavour import Phase
+from sim.lockstep import Lockstep
 from sim.protocol import Protocol
 from sim.truth import Truth
 
@@ -79,13 +87,22 @@ def _on_datagram(shell: SimShell, link: _Link) -> Callable[[bytes, Any], None]:
     return received
 
 
+LOCAL_POSITION_NED = "LOCAL_POSITION_NED"
+
+
 class SimShell:
-    def __init__(self, autopilot: Autopilot, speedup: float = 1.0, tick_s: float = 0.004) -> None:
-        if not speedup > 0:
-            raise ValueError("speedup must be positive")
+    def __init__(self, autopilot: Autopilot, speedup: float = 1.0, tick_s: float = 0.004,
+                 lockstep: bool = False) -> None:
+        if not speedup > 0 or (math.isinf(speedup) and not lockstep):
+            raise ValueError("speedup must be positive (and finite unless in lockstep)")
         self.autopilot = autopilot
-        self.protocol = Protocol(autopilot)
         self.speedup, self.tick_s = float(speedup), tick_s
+        self.lockstep: Lockstep | None = None
+        if lockstep:
+            self.lockstep = Lockstep(speedup=self.speedup, max_step_s=self._max_step(self.speedup))
+        self.protocol = Protocol(autopilot, on_message=self._heard if lockstep else None)
+        self._wake = asyncio.Event()  # set when an answer lets a waiting sim step on
+        self.waited_wall_s = 0.0  # lockstep: wall time spent waiting for the companion's answers
         self.links: list[_Link] = []
         self.slipped_s = 0.0  # simulated time lost because the machine could not keep up
         self._task: asyncio.Task[None] | None = None
@@ -96,15 +113,16 @@ class SimShell:
     @classmethod
     async def start(cls, mission: Mission, autopilot: str = "px4",
                     out: Iterable[str] = ("udpout:127.0.0.1:14540",), speedup: float = 1.0, sysid: int = 1,
-                    **core: Any) -> SimShell:
-        """Build the core (extra keywords go to Autopilot: arm_delay_s, params, home), open the links, run."""
+                    lockstep: bool = False, **core: Any) -> SimShell:
+        """Build the core (extra keywords go to Autopilot: arm_delay_s, params, home), open the links, run.
+        lockstep: step in lockstep with a client in offboard (see the module docstring); speedup is a cap."""
         urls = [MavlinkUrl.parse(url, allowed=LINK_KINDS) for url in out]  # all checked before one opens
-        shell = cls(Autopilot(mission, autopilot, sysid=sysid, **core), speedup)
+        shell = cls(Autopilot(mission, autopilot, sysid=sysid, **core), speedup, lockstep=lockstep)
         for url in urls:
             await shell.add_link(url)
         gap = shell.mavsdk_setpoint_gap_s
         loss = shell.autopilot.flavour.offboard_loss(shell.autopilot.params)
-        if loss is not None and gap > loss[0] / 2:
+        if not lockstep and loss is not None and gap > loss[0] / 2:
             log.warning("speedup %g: MAVSDK's 20 Hz wall-clock setpoints arrive every %.2f s of simulated time, "
                         "against an offboard-loss timeout of %.2f s; send setpoints at a simulated-time rate "
                         "or lower the speedup", speedup, gap, loss[0])
@@ -127,8 +145,11 @@ class SimShell:
 
     def describe(self) -> str:
         ap = self.autopilot
+        pace = f"speedup {self.speedup:g}x" if math.isfinite(self.speedup) else "speedup max"
+        if self.lockstep is not None:
+            pace += " in lockstep"
         lines = [f"sim: {ap.flavour.name} autopilot, sysid {ap.sysid}, mission {ap.mission.name!r}, "
-                 f"speedup {self.speedup:g}x, spawn at {ap.world.spawn} (local NED 0,0)"]
+                 f"{pace}, spawn at {ap.world.spawn} (local NED 0,0)"]
         lines += ["  " + connect_hint(link.url) for link in self.links]
         return "\n".join(lines)
 
@@ -184,10 +205,16 @@ class SimShell:
                 else:
                     addr_or_writer.write(b"".join(frames))
 
+    def _max_step(self, speedup: float) -> float:
+        return MAX_STEP_S if math.isinf(speedup) else max(MAX_STEP_S, 5 * self.tick_s * speedup)
+
     async def _run(self) -> None:
+        if self.lockstep is not None:
+            await self._run_lockstep(self.lockstep)
+            return
         loop = asyncio.get_running_loop()
         wall0, sim0 = loop.time(), self.autopilot.t_s
-        max_step = max(MAX_STEP_S, 5 * self.tick_s * self.speedup)
+        max_step = self._max_step(self.speedup)
         while True:
             now = loop.time()
             target = sim0 + (now - wall0) * self.speedup
@@ -197,6 +224,51 @@ class SimShell:
                 wall0, sim0 = now, target
             self._send(self.protocol.step(target))
             await asyncio.sleep(self.tick_s)
+
+    def _heard(self, msg: Msg) -> None:
+        """Every message a client sends, before the autopilot takes it: the lockstep gate's answers."""
+        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and getattr(msg, "target_system", 0) in (
+                0, self.autopilot.sysid):
+            gate = self.lockstep
+            gate.setpoint_received(msg.time_boot_ms, self.autopilot.t_s)
+            if gate.answered:
+                self._wake.set()
+
+    async def _run_lockstep(self, gate: Lockstep) -> None:
+        """Step one physics step at a time up to where the gate allows; stop right after a position that the
+        companion must answer, send what the steps produced, and wait for the answer (or the guard)."""
+        loop = asyncio.get_running_loop()
+        ap = self.autopilot
+        steps_max = max(1, round(MAX_STEP_S / ap.dt_s))  # never hold the loop for long: yield to the sockets
+        while True:
+            offboard = ap.phase is Phase.OFFBOARD
+            target = gate.target(ap.t_s, loop.time(), offboard, armed_on_ground=ap.phase is Phase.ARMED)
+            msgs: list[Msg] = []
+            steps = 0
+            while ap.t_s + ap.dt_s * 0.5 <= target and steps < steps_max:
+                out = ap.step(ap.t_s + ap.dt_s)
+                steps += 1
+                msgs += out
+                for m in out:
+                    if m.get_type() == LOCAL_POSITION_NED:
+                        gate.position_sent(m.time_boot_ms)
+                offboard = ap.phase is Phase.OFFBOARD
+                if gate.waiting(ap.t_s, offboard):
+                    break
+            self._wake.clear()
+            self._send(self.protocol.encode(msgs))
+            if gate.waiting(ap.t_s, offboard):
+                due = gate.guard_due_s(loop.time())
+                # an answer wakes the sim at once; the guard's 1x pace is stepped every tick
+                timeout = self.tick_s if due is None or due <= 0 else due
+                began = loop.time()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._wake.wait(), timeout)
+                self.waited_wall_s += loop.time() - began
+            elif math.isinf(target) or steps >= steps_max:
+                await asyncio.sleep(0)  # in control and answered: on to the next position at once
+            else:
+                await asyncio.sleep(self.tick_s)
 
     async def sleep(self, sim_s: float) -> None:
         """Wait for sim_s seconds of simulated time."""
@@ -218,7 +290,9 @@ class SimShell:
         return {"sim_s": self.t_s - self._sim0, "wall_s": wall, "speedup": (self.t_s - self._sim0) / wall,
                 "cpu_s": time.process_time() - self._cpu0, "frames_in_per_s": s.frames_in / wall,
                 "frames_out_per_s": s.frames_out / wall, "frames_in": s.frames_in, "frames_out": s.frames_out,
-                "slipped_s": self.slipped_s}
+                "slipped_s": self.slipped_s + (self.lockstep.slipped_s if self.lockstep else 0.0),
+                **({"guard_trips": self.lockstep.guard_trips, "waited_wall_s": self.waited_wall_s}
+                   if self.lockstep else {})}
 
     async def stop(self) -> None:
         for task in [self._task, *self._tasks]:

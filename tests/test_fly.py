@@ -1,8 +1,9 @@
 """`companion fly` end to end: the built-in sim on one side, the real companion on the other, loopback UDP.
 
-Flights run at SPEEDUP x. Every check is on what the sim's ground truth, the report and the log say,
-in vehicle time; no outcome depends on how fast this machine is. Each flight that writes a log is
-re-checked with `companion replay --check`, whichever way it ended.
+Flights run in lockstep (as `companion fly` wires the built-in sim by default): in offboard the sim steps on
+only once the companion has answered its last position, at most SPEEDUP x real time. Every check is on what the
+sim's ground truth, the report and the log say, in vehicle time; no outcome depends on how fast this machine
+is. Each flight that writes a log is re-checked with `companion replay --check`, whichever way it ended.
 """
 
 import asyncio
@@ -25,19 +26,21 @@ from companion.mission import load_mission
 from sim.shell import SimShell
 from tests.conftest import MISSIONS, free_port
 
-SPEEDUP = 10.0
+SPEEDUP = 10.0  # a cap: in lockstep the sim runs no faster than this, and no faster than the companion answers
 
 
 class Run:
     """One flight of the companion against an in-process built-in sim (as `companion fly` wires them)."""
 
-    def __init__(self, name, tmp_path=None, flavour="px4", params=None, vehicle_port=None, **machine):
+    def __init__(self, name, tmp_path=None, flavour="px4", params=None, vehicle_port=None, lockstep=True, **machine):
         self.mission = load_mission(MISSIONS / f"{name}.json")
         self.name, self.flavour, self.params, self.tmp_path = name, flavour, params, tmp_path
         self.port = free_port()  # where the companion listens
         self.vehicle_port = vehicle_port or self.port  # where the sim sends (a proxy may sit between)
         self.log = tmp_path / f"{name}.tlog" if tmp_path else None
-        self.options = FlyOptions(url=f"udpin://127.0.0.1:{self.port}", rate=SPEEDUP, echo=False,
+        self.lockstep = lockstep
+        self.options = FlyOptions(url=f"udpin://127.0.0.1:{self.port}", rate=None if lockstep else SPEEDUP,
+                                  lockstep=lockstep, echo=False,
                                   machine=MachineOptions(where="the built-in sim", **machine), log=self.log,
                                   mission_file=str(MISSIONS / f"{name}.json"))
         self.sim = self.flight = self.task = None
@@ -45,7 +48,7 @@ class Run:
     async def start(self):
         extra = {"params": self.params} if self.params else {}
         self.sim = await SimShell.start(self.mission, self.flavour, out=[f"udpout:127.0.0.1:{self.vehicle_port}"],
-                                        speedup=SPEEDUP, arm_delay_s=1.0, **extra)
+                                        speedup=SPEEDUP, arm_delay_s=1.0, lockstep=self.lockstep, **extra)
         self.flight = Flight(self.mission, self.options)
         self.task = asyncio.create_task(self.flight.run())
         return self
@@ -119,7 +122,8 @@ async def test_missions_are_reached_without_collision_and_replay_agrees(name, fl
     # sim's offboard-loss failsafe never fired (in the sim's own clock, which slips with a loaded machine)
     assert report.setpoint_rate_hz >= 10.0 and report.max_setpoint_gap_s < 1.0
     assert not any("offboard loss" in c.reason for c in run.sim.truth.mode_changes)
-    assert report.speedup == SPEEDUP and report.dropped == {} and report.foreign_datagrams == 0
+    assert 0 < report.speedup <= SPEEDUP * 1.1  # measured: the cap, or what the slower side allowed
+    assert report.dropped == {} and report.foreign_datagrams == 0
     assert run.sim.truth.mode_changes[-1].to_phase == "disarmed"
     run.replay_check()
 

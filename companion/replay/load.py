@@ -146,7 +146,8 @@ def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: st
     if sidecar is not None:
         options = sidecar.flight.machine_options()
         rate = sidecar.flight.rate
-        rate_from = ("given in the sidecar: the built-in sim's speedup" if rate is not None
+        rate_from = ("the built-in sim in lockstep: 1x between frames, as in flight" if sidecar.flight.lockstep
+                     else "given in the sidecar: the built-in sim's speedup" if rate is not None
                      else "measured from the vehicle's clock, as in flight")
         report = sidecar.report
         mission_file = sidecar.flight.mission_file

@@ -1,0 +1,127 @@
+"""Lockstep: the built-in sim steps on only once the companion has answered its last position.
+
+PX4 SITL runs in lockstep with its simulator: each sensor frame carries the simulated time, PX4 runs
+every module for that step, and only then does the simulator step again, so a slow machine slows the
+simulation down instead of changing its outcome. This is the same idea between our sim and the
+companion: the sim sends LOCAL_POSITION_NED at time t and does not take another physics step until a
+SET_POSITION_TARGET_LOCAL_NED arrives whose time_boot_ms (the tag of the position it answers) is t or
+later. Sans-I/O: the shell tells the gate what it sent and received, with the vehicle and wall times,
+and asks it how far the sim may advance now.
+
+    gate = Lockstep(speedup=math.inf)             # or a cap: vehicle seconds per wall second
+    gate.position_sent(time_boot_ms)              # after each LOCAL_POSITION_NED the sim sends
+    gate.setpoint_received(time_boot_ms, t_s)     # each SET_POSITION_TARGET_LOCAL_NED received
+    t = gate.target(t_s, wall_s, offboard)        # the vehicle time the sim may step to now
+    gate.waiting                                  # a position waits for its answer: step no further
+
+Rules, in vehicle time unless said:
+- In control: the autopilot is in OFFBOARD (GUIDED) and setpoints came within STREAMING_S. Only then
+  does the gate wait on answers. Before that (discovery, arming and take-off are MAVSDK commands, which
+  answer no position) and after it (landing, RTL, a failsafe's hold) nothing paces the sim but the wall
+  clock, at `free_speedup` (a finite pace: MAVSDK's commands and retries run on the wall clock).
+- On the ground and armed the pace is 1x: PX4 disarms 10 s after an arming without a take-off, and the
+  take-off is a MAVSDK call on the wall clock (a parameter set, then a command, each with ~0.5 s
+  timeouts and retries); at 1x a stall of the companion's machine costs no flight. It lasts one
+  MAVSDK round trip, so it costs nothing worth measuring.
+- The wall-clock guard: an answer that does not come within `guard_s` wall seconds lets the sim advance
+  at 1x wall pace from then on (until an answer to the newest position comes), so a dead or stuck
+  companion still trips the offboard-loss failsafe in vehicle time, as it would at real speed.
+- While in control and answered, the sim runs up to `speedup` x wall (math.inf: as fast as the slower
+  side allows). A pace never bursts to catch up time it lost waiting: it restarts from now.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+GUARD_S = 0.5  # wall seconds the sim waits for an answer before it advances at 1x all the same
+STREAMING_S = 1.0  # vehicle seconds: setpoints this recent mean the companion is streaming (PX4's COM_OF_LOSS_T)
+FREE_SPEEDUP = 20.0  # the pace while the companion is not in control (paper-fig6 arms and takes off at 20x)
+MAX_STEP_S = 0.25  # vehicle seconds a pace may run ahead in one go; beyond that the clock slips
+
+
+@dataclass
+class Lockstep:
+    speedup: float = math.inf  # vehicle s per wall s at most, in control (math.inf: no cap)
+    free_speedup: float = FREE_SPEEDUP  # pace while the companion is not in control (capped by speedup)
+    guard_s: float = GUARD_S
+    streaming_s: float = STREAMING_S
+    max_step_s: float = MAX_STEP_S
+    pending_ms: int | None = None  # time_boot_ms of the newest position sent
+    answered_ms: int = -1  # the newest tag answered
+    last_setpoint_t_s: float = -math.inf  # vehicle time the last setpoint arrived
+    guard_trips: int = 0  # times the guard let the sim advance without an answer
+    slipped_s: float = 0.0  # vehicle seconds a pace could not keep up with
+    _waiting_since: float | None = field(default=None, repr=False)  # wall time the current wait began
+    _anchor: tuple[float, float, float] | None = field(default=None, repr=False)  # (wall, vehicle t, pace)
+
+    def __post_init__(self) -> None:
+        if not (self.speedup > 0 and self.free_speedup > 0 and self.guard_s > 0):
+            raise ValueError("lockstep: speedup, free_speedup and guard_s must be positive")
+
+    # -- what the sim sends and receives ----------------------------------------------------------
+
+    def position_sent(self, time_boot_ms: int) -> None:
+        self.pending_ms = int(time_boot_ms)
+
+    def setpoint_received(self, time_boot_ms: int, t_s: float) -> None:
+        """A setpoint answers every position up to its tag (the companion answers the newest it has)."""
+        self.answered_ms = max(self.answered_ms, int(time_boot_ms))
+        self.last_setpoint_t_s = t_s
+
+    # -- the answer ------------------------------------------------------------------------------
+
+    @property
+    def answered(self) -> bool:
+        return self.pending_ms is None or self.answered_ms >= self.pending_ms
+
+    def in_control(self, t_s: float, offboard: bool) -> bool:
+        return offboard and t_s - self.last_setpoint_t_s <= self.streaming_s
+
+    def waiting(self, t_s: float, offboard: bool) -> bool:
+        """Whether the sim owes the companion a pause: in control, and the newest position unanswered."""
+        return self.in_control(t_s, offboard) and not self.answered
+
+    def target(self, t_s: float, wall_s: float, offboard: bool, armed_on_ground: bool = False) -> float:
+        """The vehicle time the sim may advance to at wall_s (t_s: where it is now)."""
+        if not self.in_control(t_s, offboard):
+            self._end_wait(wall_s)
+            return self._paced(t_s, wall_s, 1.0 if armed_on_ground else min(self.speedup, self.free_speedup))
+        if self.answered:
+            self._end_wait(wall_s)
+            if math.isinf(self.speedup):
+                self._anchor = None
+                return math.inf
+            return self._paced(t_s, wall_s, self.speedup)
+        if self._waiting_since is None:
+            self._waiting_since = wall_s
+            self._anchor = None
+        if wall_s - self._waiting_since < self.guard_s:
+            return t_s  # hold: the companion has the turn
+        if self._anchor is None or self._anchor[2] != 1.0:  # the guard trips: 1x wall pace from now
+            self.guard_trips += 1
+            self._anchor = (wall_s, t_s, 1.0)
+        return self._paced(t_s, wall_s, 1.0)
+
+    def guard_due_s(self, wall_s: float) -> float | None:
+        """Wall seconds until the guard trips on the current wait (None: not waiting)."""
+        if self._waiting_since is None:
+            return None
+        return max(self._waiting_since + self.guard_s - wall_s, 0.0)
+
+    def _end_wait(self, wall_s: float) -> None:
+        if self._waiting_since is not None:
+            self._waiting_since = None
+            self._anchor = None  # a pace restarts from now: no burst to catch up the wait
+
+    def _paced(self, t_s: float, wall_s: float, pace: float) -> float:
+        if self._anchor is None or self._anchor[2] != pace:
+            self._anchor = (wall_s, t_s, pace)
+        wall0, t0, _ = self._anchor
+        target = t0 + (wall_s - wall0) * pace
+        if target - t_s > self.max_step_s:  # behind (a stalled loop): slip the clock instead of bursting
+            self.slipped_s += target - t_s - self.max_step_s
+            target = t_s + self.max_step_s
+            self._anchor = (wall_s, target, pace)
+        return target
