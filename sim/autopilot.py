@@ -149,6 +149,14 @@ class Autopilot:
             self._physics_step()
         return self._flush()
 
+    def next_due_s(self, msg_id: int) -> float | None:
+        """The simulated time of the step that sends the next msg_id of a stream (None: not streamed)."""
+        interval = self.intervals.get(msg_id, 0.0)
+        if not interval > 0.0:
+            return None
+        k = max(math.ceil(self.due[msg_id] / self.dt_s - 1e-6), self.steps + 1)  # sent at the first step at or past due
+        return k * self.dt_s
+
     def _flush(self) -> list[Msg]:
         state = self._heartbeat_state()
         if state != self._last_heartbeat:  # a state change: a fresh HEARTBEAT at once

@@ -53,7 +53,8 @@ class Lockstep:
     last_setpoint_t_s: float = -math.inf  # vehicle time the last setpoint arrived
     guard_trips: int = 0  # times the guard let the sim advance without an answer
     slipped_s: float = 0.0  # vehicle seconds a pace could not keep up with
-    _waiting_since: float | None = field(default=None, repr=False)  # wall time the current wait began
+    _sent_wall_s: float = field(default=0.0, repr=False)  # wall time the newest position was sent
+    _tripped: bool = field(default=False, repr=False)  # the guard's 1x pace runs until the newest is answered
     _anchor: tuple[float, float, float] | None = field(default=None, repr=False)  # (wall, vehicle t, pace)
 
     def __post_init__(self) -> None:
@@ -62,8 +63,11 @@ class Lockstep:
 
     # -- what the sim sends and receives ----------------------------------------------------------
 
-    def position_sent(self, time_boot_ms: int) -> None:
+    def position_sent(self, time_boot_ms: int, wall_s: float) -> None:
+        """A LOCAL_POSITION_NED went out at wall_s: the guard's wait for its answer starts then."""
         self.pending_ms = int(time_boot_ms)
+        if not self._tripped:
+            self._sent_wall_s = wall_s
 
     def setpoint_received(self, time_boot_ms: int, t_s: float) -> None:
         """A setpoint answers every position up to its tag (the companion answers the newest it has)."""
@@ -85,35 +89,28 @@ class Lockstep:
 
     def target(self, t_s: float, wall_s: float, offboard: bool, armed_on_ground: bool = False) -> float:
         """The vehicle time the sim may advance to at wall_s (t_s: where it is now)."""
-        if not self.in_control(t_s, offboard):
-            self._end_wait(wall_s)
-            return self._paced(t_s, wall_s, 1.0 if armed_on_ground else min(self.speedup, self.free_speedup))
-        if self.answered:
-            self._end_wait(wall_s)
+        if not self.waiting(t_s, offboard):
+            self._tripped = False
+            if not self.in_control(t_s, offboard):
+                return self._paced(t_s, wall_s, 1.0 if armed_on_ground else min(self.speedup, self.free_speedup))
             if math.isinf(self.speedup):
                 self._anchor = None
                 return math.inf
             return self._paced(t_s, wall_s, self.speedup)
-        if self._waiting_since is None:
-            self._waiting_since = wall_s
-            self._anchor = None
-        if wall_s - self._waiting_since < self.guard_s:
-            return t_s  # hold: the companion has the turn
-        if self._anchor is None or self._anchor[2] != 1.0:  # the guard trips: 1x wall pace from now
+        if not self._tripped:
+            if wall_s - self._sent_wall_s < self.guard_s:
+                self._anchor = None  # a pace restarts from the answer: no burst to catch up the wait
+                return t_s  # hold: the companion has the turn
+            self._tripped = True  # the guard trips: 1x wall pace from now until the newest position is answered
             self.guard_trips += 1
             self._anchor = (wall_s, t_s, 1.0)
         return self._paced(t_s, wall_s, 1.0)
 
     def guard_due_s(self, wall_s: float) -> float | None:
-        """Wall seconds until the guard trips on the current wait (None: not waiting)."""
-        if self._waiting_since is None:
+        """Wall seconds until the guard trips on the current wait (None: no wait, or tripped already)."""
+        if self.answered or self._tripped:
             return None
-        return max(self._waiting_since + self.guard_s - wall_s, 0.0)
-
-    def _end_wait(self, wall_s: float) -> None:
-        if self._waiting_since is not None:
-            self._waiting_since = None
-            self._anchor = None  # a pace restarts from now: no burst to catch up the wait
+        return max(self._sent_wall_s + self.guard_s - wall_s, 0.0)
 
     def _paced(self, t_s: float, wall_s: float, pace: float) -> float:
         if self._anchor is None or self._anchor[2] != pace:

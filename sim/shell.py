@@ -42,6 +42,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from companion.mavurl import MavlinkUrl
 from companion.mission import Mission
 from companion.udp import UdpEndpoint
@@ -54,6 +56,23 @@ from sim.truth import Truth
 log = logging.getLogger("sim")
 MAVSDK_RESEND_S = 0.05  # MAVSDK's offboard resend period, wall clock
 MAX_STEP_S = 0.25  # simulated seconds per tick at most (or 5 ticks' worth); beyond that the clock slips
+
+
+DATAGRAM_BYTES = 1200  # frames joined into one datagram up to this size (below any MTU: no IP fragments)
+
+
+def _pack(frames: list[bytes], limit: int) -> Iterable[bytes]:
+    """Whole frames joined into datagrams of at most `limit` bytes (a longer frame goes alone)."""
+    batch: list[bytes] = []
+    size = 0
+    for f in frames:
+        if batch and size + len(f) > limit:
+            yield b"".join(batch)
+            batch, size = [], 0
+        batch.append(f)
+        size += len(f)
+    if batch:
+        yield b"".join(batch)
 
 
 LINK_KINDS = ("udpin", "udpout", "tcpin", "tcpout")  # no serial: the sim is a network peer only
@@ -84,10 +103,12 @@ def _on_datagram(shell: SimShell, link: _Link) -> Callable[[bytes, Any], None]:
         key = (link.url, addr)
         link.peers.setdefault(key, addr)  # learn whoever talks to us
         shell._send(shell.protocol.receive(key, data))
+        shell._resume()  # the answer a waiting sim needed: step on here, without a turn of the loop
     return received
 
 
 LOCAL_POSITION_NED = "LOCAL_POSITION_NED"
+_POSITION_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 
 class SimShell:
@@ -103,6 +124,9 @@ class SimShell:
         self.protocol = Protocol(autopilot, on_message=self._heard if lockstep else None)
         self._wake = asyncio.Event()  # set when an answer lets a waiting sim step on
         self.waited_wall_s = 0.0  # lockstep: wall time spent waiting for the companion's answers
+        self._waiting = False  # lockstep: the newest position sent waits for its answer
+        self._wait_began = 0.0
+        self._stepped_to = 0.0
         self.links: list[_Link] = []
         self.slipped_s = 0.0  # simulated time lost because the machine could not keep up
         self._task: asyncio.Task[None] | None = None
@@ -178,6 +202,7 @@ class SimShell:
         try:
             while data := await reader.read(4096):
                 self._send(self.protocol.receive(key, data))
+                self._resume()
         except (ConnectionError, asyncio.CancelledError):
             pass
         finally:
@@ -197,11 +222,14 @@ class SimShell:
     def _send(self, frames: list[bytes]) -> None:
         if not frames:
             return
+        # several frames to a datagram, as PX4 and ArduPilot fill theirs: a datagram costs a system call on each
+        # side (and one more where the companion's relay hands it on to MAVSDK), a frame only its bytes
+        datagrams = list(_pack(frames, DATAGRAM_BYTES))
         for link in self.links:
             for addr_or_writer in list(link.peers.values()):
                 if link.transport is not None:
-                    for f in frames:
-                        link.transport.sendto(f, addr_or_writer)
+                    for d in datagrams:
+                        link.transport.sendto(d, addr_or_writer)
                 else:
                     addr_or_writer.write(b"".join(frames))
 
@@ -229,43 +257,57 @@ class SimShell:
         """Every message a client sends, before the autopilot takes it: the lockstep gate's answers."""
         if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and getattr(msg, "target_system", 0) in (
                 0, self.autopilot.sysid):
-            gate = self.lockstep
-            gate.setpoint_received(msg.time_boot_ms, self.autopilot.t_s)
-            if gate.answered:
-                self._wake.set()
+            self.lockstep.setpoint_received(msg.time_boot_ms, self.autopilot.t_s)
+
+    def _resume(self) -> None:
+        """After a client's bytes were handled: if the sim was waiting for them, take its next steps now (the
+        autopilot has applied the answer by then), and let the clock task know."""
+        if self._waiting and self.lockstep is not None and not self.lockstep.waiting(
+                self.autopilot.t_s, self.autopilot.phase is Phase.OFFBOARD):
+            wall = asyncio.get_running_loop().time()
+            self.waited_wall_s += wall - self._wait_began
+            self._waiting = False
+            self._advance(wall)
+            if not self._waiting:
+                self._wake.set()  # a pace to keep (a cap, the free pace): the clock task's turn
+
+    def _advance(self, wall_s: float) -> float:
+        """Step up to where the gate allows, but never past the next position while the companion is in control,
+        and send what the steps produced. Returns the gate's target."""
+        gate, ap = self.lockstep, self.autopilot
+        offboard = ap.phase is Phase.OFFBOARD
+        target = gate.target(ap.t_s, wall_s, offboard, armed_on_ground=ap.phase is Phase.ARMED)
+        # never hold the loop for long (the sockets wait), and stop at the step that sends the next position:
+        # in control, that position must be answered before the sim steps on
+        end = min(target, ap.t_s + MAX_STEP_S)
+        if gate.in_control(ap.t_s, offboard) and (due := ap.next_due_s(_POSITION_ID)) is not None:
+            end = min(end, due)
+        msgs = ap.step(end)
+        for m in msgs:
+            if m.get_type() == LOCAL_POSITION_NED:
+                gate.position_sent(m.time_boot_ms, wall_s)
+        self._send(self.protocol.encode(msgs))
+        waiting = gate.waiting(ap.t_s, ap.phase is Phase.OFFBOARD)
+        if waiting and not self._waiting:
+            self._wait_began = wall_s
+        self._waiting = waiting
+        self._stepped_to = end
+        return target
 
     async def _run_lockstep(self, gate: Lockstep) -> None:
-        """Step one physics step at a time up to where the gate allows; stop right after a position that the
-        companion must answer, send what the steps produced, and wait for the answer (or the guard)."""
+        """The clock task: steps the sim where no answer is awaited (the free and capped paces, the guard's 1x),
+        and otherwise sleeps until an answer (which steps the sim itself, in _resume) or the guard is due."""
         loop = asyncio.get_running_loop()
-        ap = self.autopilot
-        steps_max = max(1, round(MAX_STEP_S / ap.dt_s))  # never hold the loop for long: yield to the sockets
         while True:
-            offboard = ap.phase is Phase.OFFBOARD
-            target = gate.target(ap.t_s, loop.time(), offboard, armed_on_ground=ap.phase is Phase.ARMED)
-            msgs: list[Msg] = []
-            steps = 0
-            while ap.t_s + ap.dt_s * 0.5 <= target and steps < steps_max:
-                out = ap.step(ap.t_s + ap.dt_s)
-                steps += 1
-                msgs += out
-                for m in out:
-                    if m.get_type() == LOCAL_POSITION_NED:
-                        gate.position_sent(m.time_boot_ms)
-                offboard = ap.phase is Phase.OFFBOARD
-                if gate.waiting(ap.t_s, offboard):
-                    break
-            self._wake.clear()
-            self._send(self.protocol.encode(msgs))
-            if gate.waiting(ap.t_s, offboard):
+            target = self._advance(loop.time())
+            if self._waiting:
+                # answers step the sim themselves (_resume); this task wakes for the guard (its 1x pace is
+                # stepped every tick), or when an answer leaves a pace to keep
                 due = gate.guard_due_s(loop.time())
-                # an answer wakes the sim at once; the guard's 1x pace is stepped every tick
-                timeout = self.tick_s if due is None or due <= 0 else due
-                began = loop.time()
+                self._wake.clear()
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._wake.wait(), timeout)
-                self.waited_wall_s += loop.time() - began
-            elif math.isinf(target) or steps >= steps_max:
+                    await asyncio.wait_for(self._wake.wait(), self.tick_s if due is None else max(due, 1e-3))
+            elif math.isinf(target) or self._stepped_to < target:
                 await asyncio.sleep(0)  # in control and answered: on to the next position at once
             else:
                 await asyncio.sleep(self.tick_s)
