@@ -41,9 +41,12 @@ def speedup_arg(text: str) -> float:
     if text.strip().lower() == "max":
         return math.inf
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: a number of times real time, or max") from None
+        value = math.nan
+    if not math.isfinite(value):  # "inf" is no pace: max says what it means
+        raise argparse.ArgumentTypeError(f"{text!r}: a number of times real time, or max")
+    return value
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

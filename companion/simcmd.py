@@ -2,10 +2,16 @@
 
     companion sim --mission missions/paper-fig6.json --autopilot px4 --speedup 1
     companion sim --autopilot ardupilot --listen udpin:0.0.0.0:14550 --truth truth.json
+    companion sim --mission missions/paper-fig6.json --lockstep --speedup max
 
 By default it sends to UDP 127.0.0.1:14540 (where PX4 SITL sends its offboard link) and answers
 whoever talks to it. It prints one line per link saying how to connect. Ctrl-C stops it and
 writes the ground truth (--truth). Also runnable alone: `python -m companion.simcmd ...`.
+
+--lockstep: in OFFBOARD (GUIDED) the sim steps on only once a SET_POSITION_TARGET_LOCAL_NED tagged
+with the time_boot_ms of its last LOCAL_POSITION_NED (or a later one) has arrived, as PX4 SITL waits
+for its simulator; a client that stops answering for 0.5 s of wall time gets the sim at 1x. --speedup
+is then a cap, and `max` means as fast as the slower side allows.
 """
 
 from __future__ import annotations
@@ -30,6 +36,15 @@ def open_field() -> Mission:
                           "world": {"bounds": [[-100, -100], [100, 100]]}}, "<open field>")
 
 
+def _speedup(text: str) -> float:
+    if text.strip().lower() == "max":
+        return math.inf
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a number of times real time, or max") from None
+
+
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser("sim", help="run the built-in simulated autopilot (PX4 or ArduPilot flavour)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -39,7 +54,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help=f"send to this link (udpout:HOST:PORT, tcpout:...); repeatable; default {DEFAULT_OUT}")
     p.add_argument("--listen", action="append", metavar="URL", default=[],
                    help="also listen here (udpin:0.0.0.0:14550 for a ground station, tcpin:0.0.0.0:5760)")
-    p.add_argument("--speedup", type=float, default=1.0, help="simulated time / wall time (default 1)")
+    p.add_argument("--speedup", type=_speedup, default=1.0, metavar="N|max",
+                   help="simulated time / wall time (default 1); with --lockstep a cap, and max: no cap")
+    p.add_argument("--lockstep", action="store_true",
+                   help="in offboard, wait for the client's setpoint answering each position (tagged with its "
+                        "time_boot_ms) before stepping on")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     p.add_argument("--arm-delay", type=float, default=None, metavar="S",
                    help="simulated seconds before arming is allowed (default: px4 2, ardupilot 5)")
@@ -55,7 +74,7 @@ async def _serve(args: argparse.Namespace, mission: Mission) -> None:
 
     links = (args.out or [DEFAULT_OUT]) + args.listen
     sim = await SimShell.start(mission, args.autopilot, out=links, speedup=args.speedup, sysid=args.sysid,
-                               arm_delay_s=args.arm_delay)
+                               lockstep=args.lockstep, arm_delay_s=args.arm_delay)
     print(sim.describe(), flush=True)
     with contextlib.suppress(NotImplementedError):  # SIGTERM stops it as cleanly as Ctrl-C
         asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, asyncio.current_task().cancel)
@@ -79,6 +98,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if not args.speedup > 0:
         print("companion sim: --speedup must be positive", file=sys.stderr)
+        return 2
+    if math.isinf(args.speedup) and not args.lockstep:
+        print("companion sim: --speedup max needs --lockstep (without it the sim would not know how fast to run)",
+              file=sys.stderr)
         return 2
     if args.truth and (problem := check_writable("--truth", args.truth)):
         print(f"companion: error: {problem}", file=sys.stderr)

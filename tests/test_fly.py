@@ -107,10 +107,11 @@ async def with_gcs(run):
 # -- the paper's missions and the trap, both flavours ---------------------------------------------
 
 @pytest.mark.flight
-@pytest.mark.parametrize("name, flavour", [("paper-fig6", "px4"), ("paper-fig6", "ardupilot"),
-                                           ("paper-fig7", "px4"), ("concave-trap", "ardupilot")])
-async def test_missions_are_reached_without_collision_and_replay_agrees(name, flavour, tmp_path):
-    run = await Run(name, tmp_path, flavour).start()
+@pytest.mark.parametrize("name, flavour, lockstep", [("paper-fig6", "px4", True), ("paper-fig6", "ardupilot", True),
+                                                     ("paper-fig7", "px4", False),  # free on the wall clock
+                                                     ("concave-trap", "ardupilot", True)])
+async def test_missions_are_reached_without_collision_and_replay_agrees(name, flavour, lockstep, tmp_path):
+    run = await Run(name, tmp_path, flavour, lockstep=lockstep).start()
     report = await run.end()
     assert report.exit_code == 0, report.reason
     assert report.reached and report.ending == "finished" and report.vehicle_state == "landed and disarmed"
@@ -122,7 +123,10 @@ async def test_missions_are_reached_without_collision_and_replay_agrees(name, fl
     # sim's offboard-loss failsafe never fired (in the sim's own clock, which slips with a loaded machine)
     assert report.setpoint_rate_hz >= 10.0 and report.max_setpoint_gap_s < 1.0
     assert not any("offboard loss" in c.reason for c in run.sim.truth.mode_changes)
-    assert 0 < report.speedup <= SPEEDUP * 1.1  # measured: the cap, or what the slower side allowed
+    if lockstep:
+        assert 0 < report.speedup <= SPEEDUP * 1.1  # measured: the cap, or what the slower side allowed
+    else:
+        assert report.speedup == SPEEDUP  # given
     assert report.dropped == {} and report.foreign_datagrams == 0
     assert run.sim.truth.mode_changes[-1].to_phase == "disarmed"
     run.replay_check()
@@ -150,6 +154,40 @@ async def test_report_agrees_with_the_sims_ground_truth_in_vehicle_time(tmp_path
         kinds.add(m.get_type())
     assert {"HEARTBEAT", "LOCAL_POSITION_NED", "OBSTACLE_DISTANCE", "SET_POSITION_TARGET_LOCAL_NED",
             "NAMED_VALUE_INT"} <= kinds
+
+
+# -- lockstep -------------------------------------------------------------------------------------
+
+@pytest.mark.flight
+async def test_in_lockstep_at_full_speed_the_paper_mission_is_reached_with_a_setpoint_for_every_position(tmp_path):
+    run = Run("paper-fig6", tmp_path)
+    run.sim = await SimShell.start(run.mission, "px4", out=[f"udpout:127.0.0.1:{run.port}"], speedup=math.inf,
+                                   arm_delay_s=1.0, lockstep=True)
+    run.flight = Flight(run.mission, run.options)
+    run.task = asyncio.create_task(run.flight.run())
+    report = await run.end()
+    assert report.exit_code == 0 and report.reached and run.sim.truth.collisions == [], report.reason
+    # one setpoint for each 30 Hz position, in vehicle time, however fast this machine is
+    assert report.setpoint_rate_hz >= 29.0 and report.max_setpoint_gap_s < 0.1
+    assert not any("offboard loss" in c.reason for c in run.sim.truth.mode_changes)
+    run.replay_check()
+
+
+@pytest.mark.flight
+async def test_in_lockstep_a_companion_that_stops_answering_trips_the_offboard_loss_failsafe(tmp_path):
+    run = await Run("paper-fig6", tmp_path).start()
+    await run.wait_phase(Phase.FLYING)
+    await run.sim.sleep(2.0)
+    run.flight._send_setpoint = lambda sp: None  # the companion lives on, but no setpoint leaves it any more
+    report = await run.end()
+    ap = run.sim.autopilot
+    loss = [c for c in run.sim.truth.mode_changes if c.reason == "offboard loss failsafe"]
+    assert loss and loss[0].to_phase == "hold", run.sim.truth.mode_changes
+    # the sim waited for the answer, then its wall-clock guard let it run on, and PX4's failsafe fired after
+    # COM_OF_LOSS_T (1 s) of vehicle time without a setpoint, as it would at real speed
+    assert run.sim.lockstep.guard_trips >= 1
+    assert 1.0 < loss[0].t_s - ap.last_setpoint_t_s <= 1.0 + 2 * ap.dt_s
+    assert report.exit_code == 1 and report.ending == "handed-over" and not report.reached
 
 
 # -- in flight ------------------------------------------------------------------------------------
@@ -426,6 +464,9 @@ def test_bad_mission_exits_2_before_anything_flies(tmp_path, capsys):
     (["--link-timeout", "nan"], "--link-timeout nan: must be a positive number"),
     (["--speedup", "0"], "--speedup 0: must be in (0, 100]"),
     (["--connect", "udpin://127.0.0.1:14540", "--speedup", "5"], "--speedup applies to the built-in sim only"),
+    (["--speedup", "max", "--no-lockstep"], "--speedup max needs the lockstep"),
+    (["--speedup", "500"], "--speedup 500: must be in (0, 100] or max"),
+    (["--connect", "udpin://127.0.0.1:14540", "--no-lockstep"], "--no-lockstep applies to the built-in sim only"),
     (["--report", "{file}/r.json"], "cannot write there"),  # a "folder" that is a file
     (["--plot", "flight.gif"], "cannot write file type '.gif'"),
 ])
@@ -435,6 +476,15 @@ def test_bad_arguments_are_refused_before_anything_flies(args, fragment, tmp_pat
     assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", *args]) == 2
     captured = capsys.readouterr()
     assert fragment in captured.err and "built-in sim" not in captured.out and "Traceback" not in captured.err
+
+
+@pytest.mark.parametrize("speedup", ["fast", "inf", "nan"])
+def test_a_speedup_that_is_no_number_is_refused_by_the_parser(speedup, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", "--speedup", speedup])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "a number of times real time, or max" in err and "Traceback" not in err
 
 
 def test_an_unwritable_logs_folder_is_refused_with_a_hint(tmp_path, capsys, monkeypatch):
