@@ -127,6 +127,7 @@ class SimShell:
         self._waiting = False  # lockstep: the newest position sent waits for its answer
         self._wait_began = 0.0
         self._stepped_to = 0.0
+        self._stopped = False  # stop() began: an answer arriving now must not step the sim (a SIGKILL sends nothing)
         self.links: list[_Link] = []
         self.slipped_s = 0.0  # simulated time lost because the machine could not keep up
         self._task: asyncio.Task[None] | None = None
@@ -262,7 +263,7 @@ class SimShell:
     def _resume(self) -> None:
         """After a client's bytes were handled: if the sim was waiting for them, take its next steps now (the
         autopilot has applied the answer by then), and let the clock task know."""
-        if self._waiting and self.lockstep is not None and not self.lockstep.waiting(
+        if self._waiting and not self._stopped and self.lockstep is not None and not self.lockstep.waiting(
                 self.autopilot.t_s, self.autopilot.phase is Phase.OFFBOARD):
             wall = asyncio.get_running_loop().time()
             self.waited_wall_s += wall - self._wait_began
@@ -337,6 +338,7 @@ class SimShell:
                    if self.lockstep else {})}
 
     async def stop(self) -> None:
+        self._stopped = True
         for task in [self._task, *self._tasks]:
             if task is not None:
                 task.cancel()
