@@ -11,7 +11,11 @@ writes the ground truth (--truth). Also runnable alone: `python -m companion.sim
 --lockstep: in OFFBOARD (GUIDED) the sim steps on only once a SET_POSITION_TARGET_LOCAL_NED tagged
 with the time_boot_ms of its last LOCAL_POSITION_NED (or a later one) has arrived, as PX4 SITL waits
 for its simulator; a client that stops answering for 0.5 s of wall time gets the sim at 1x. --speedup
-is then a cap, and `max` means as fast as the slower side allows.
+is then a cap, and `max` means as fast as the slower side allows. (`companion fly` runs its own
+built-in sim in lockstep. With --connect it measures the vehicle's rate and runs its clock on at it
+between frames, so a lockstepped sim waiting for its answer looks silent to it: at a high measured
+rate a slow answer could end its flight LINK_LOST. Lockstep is for the built-in case and clients
+of your own.)
 """
 
 from __future__ import annotations
