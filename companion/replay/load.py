@@ -98,6 +98,7 @@ class Setup:
     mission_file: str | None = None
     report: FlightReport | None = None
     sidecar: bool = False  # a readable sidecar gave the options and the rate
+    lockstep: bool = False  # the built-in sim waited for each answer: the speed is measured, the rate is its guard's
     notes: list[str] = field(default_factory=list)
 
 
@@ -146,7 +147,8 @@ def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: st
     if sidecar is not None:
         options = sidecar.flight.machine_options()
         rate = sidecar.flight.rate
-        rate_from = ("the built-in sim in lockstep: 1x between frames, as in flight" if sidecar.flight.lockstep
+        lockstep = sidecar.flight.lockstep
+        rate_from = ("measured: the built-in sim in lockstep; 1x between frames, as in flight" if lockstep
                      else "given in the sidecar: the built-in sim's speedup" if rate is not None
                      else "measured from the vehicle's clock, as in flight")
         report = sidecar.report
@@ -163,7 +165,7 @@ def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: st
             except ValidationError:
                 notes.append(f"the report in {meta} is in an older format: it is not compared")
     return Setup(mission, mission_from, options, rate, rate_from, mission_file=mission_file, report=report,
-                 sidecar=sidecar is not None, notes=notes)
+                 sidecar=sidecar is not None, lockstep=sidecar is not None and sidecar.flight.lockstep, notes=notes)
 
 
 def _estimate_rate(records: list[TlogRecord]) -> tuple[float | None, str]:

@@ -264,6 +264,8 @@ def rerun(log: LoadedLog, setup: Setup) -> Rerun:
                         _command_json(got[0].command, got[0].params) if got else None)
             sent_commands += 1
     r.speed = clock.speed
+    if setup.lockstep:  # as the shell reports it: the speed reached, measured from the vehicle's frames
+        r.speed = clock.measured_speed or r.speed
     if m is not None:
         if r.end_index is None:
             # the flight's shell ended without the machine (its report says so): as its _finish puts it; without a
