@@ -18,6 +18,12 @@ Clock: simulated time = wall time x speedup, stepped every few milliseconds of w
 core's fixed 400 Hz steps. If the machine cannot keep up, simulated time slips (it never bursts
 to catch up), and `stats()` reports the speedup reached.
 
+Lockstep (`lockstep=True`, sim/lockstep.py): while a client flies the vehicle in OFFBOARD (GUIDED),
+the sim takes no step past a LOCAL_POSITION_NED until a SET_POSITION_TARGET_LOCAL_NED tagged with
+its time_boot_ms (or a later one) arrives, with a wall-clock guard for a client that died; speedup is
+then a cap, and math.inf means as fast as the slower side allows. `companion fly` uses it with the
+sim it starts; any client that tags its setpoints so can.
+
 The MAVSDK pitfall: MAVSDK resends an offboard setpoint every 50 ms of *wall* time. At speedup N
 that is every 50 N ms of simulated time, against PX4's COM_OF_LOSS_T of 1 s: at N = 20 the
 offboard-loss failsafe fires between two setpoints. `start()` warns when the gap exceeds half
@@ -36,16 +42,37 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from companion.mavurl import MavlinkUrl
 from companion.mission import Mission
 from companion.udp import UdpEndpoint
-from sim.autopilot import Autopilot
+from sim.autopilot import Autopilot, Msg
+from sim.flavour import Phase
+from sim.lockstep import Lockstep
 from sim.protocol import Protocol
 from sim.truth import Truth
 
 log = logging.getLogger("sim")
 MAVSDK_RESEND_S = 0.05  # MAVSDK's offboard resend period, wall clock
 MAX_STEP_S = 0.25  # simulated seconds per tick at most (or 5 ticks' worth); beyond that the clock slips
+
+
+DATAGRAM_BYTES = 1200  # frames joined into one datagram up to this size (below any MTU: no IP fragments)
+
+
+def _pack(frames: list[bytes], limit: int) -> Iterable[bytes]:
+    """Whole frames joined into datagrams of at most `limit` bytes (a longer frame goes alone)."""
+    batch: list[bytes] = []
+    size = 0
+    for f in frames:
+        if batch and size + len(f) > limit:
+            yield b"".join(batch)
+            batch, size = [], 0
+        batch.append(f)
+        size += len(f)
+    if batch:
+        yield b"".join(batch)
 
 
 LINK_KINDS = ("udpin", "udpout", "tcpin", "tcpout")  # no serial: the sim is a network peer only
@@ -76,16 +103,31 @@ def _on_datagram(shell: SimShell, link: _Link) -> Callable[[bytes, Any], None]:
         key = (link.url, addr)
         link.peers.setdefault(key, addr)  # learn whoever talks to us
         shell._send(shell.protocol.receive(key, data))
+        shell._resume()  # the answer a waiting sim needed: step on here, without a turn of the loop
     return received
 
 
+LOCAL_POSITION_NED = "LOCAL_POSITION_NED"
+_POSITION_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
+
 class SimShell:
-    def __init__(self, autopilot: Autopilot, speedup: float = 1.0, tick_s: float = 0.004) -> None:
-        if not speedup > 0:
-            raise ValueError("speedup must be positive")
+    def __init__(self, autopilot: Autopilot, speedup: float = 1.0, tick_s: float = 0.004,
+                 lockstep: bool = False) -> None:
+        if not speedup > 0 or (math.isinf(speedup) and not lockstep):
+            raise ValueError("speedup must be positive (and finite unless in lockstep)")
         self.autopilot = autopilot
-        self.protocol = Protocol(autopilot)
         self.speedup, self.tick_s = float(speedup), tick_s
+        self.lockstep: Lockstep | None = None
+        if lockstep:
+            self.lockstep = Lockstep(speedup=self.speedup, max_step_s=self._max_step(self.speedup))
+        self.protocol = Protocol(autopilot, on_message=self._heard if lockstep else None)
+        self._wake = asyncio.Event()  # set when an answer lets a waiting sim step on
+        self.waited_wall_s = 0.0  # lockstep: wall time spent waiting for the companion's answers
+        self._waiting = False  # lockstep: the newest position sent waits for its answer
+        self._wait_began = 0.0
+        self._stepped_to = 0.0
+        self._stopped = False  # stop() began: an answer arriving now must not step the sim (a SIGKILL sends nothing)
         self.links: list[_Link] = []
         self.slipped_s = 0.0  # simulated time lost because the machine could not keep up
         self._task: asyncio.Task[None] | None = None
@@ -96,15 +138,16 @@ class SimShell:
     @classmethod
     async def start(cls, mission: Mission, autopilot: str = "px4",
                     out: Iterable[str] = ("udpout:127.0.0.1:14540",), speedup: float = 1.0, sysid: int = 1,
-                    **core: Any) -> SimShell:
-        """Build the core (extra keywords go to Autopilot: arm_delay_s, params, home), open the links, run."""
+                    lockstep: bool = False, **core: Any) -> SimShell:
+        """Build the core (extra keywords go to Autopilot: arm_delay_s, params, home), open the links, run.
+        lockstep: step in lockstep with a client in offboard (see the module docstring); speedup is a cap."""
         urls = [MavlinkUrl.parse(url, allowed=LINK_KINDS) for url in out]  # all checked before one opens
-        shell = cls(Autopilot(mission, autopilot, sysid=sysid, **core), speedup)
+        shell = cls(Autopilot(mission, autopilot, sysid=sysid, **core), speedup, lockstep=lockstep)
         for url in urls:
             await shell.add_link(url)
         gap = shell.mavsdk_setpoint_gap_s
         loss = shell.autopilot.flavour.offboard_loss(shell.autopilot.params)
-        if loss is not None and gap > loss[0] / 2:
+        if not lockstep and loss is not None and gap > loss[0] / 2:
             log.warning("speedup %g: MAVSDK's 20 Hz wall-clock setpoints arrive every %.2f s of simulated time, "
                         "against an offboard-loss timeout of %.2f s; send setpoints at a simulated-time rate "
                         "or lower the speedup", speedup, gap, loss[0])
@@ -127,8 +170,11 @@ class SimShell:
 
     def describe(self) -> str:
         ap = self.autopilot
+        pace = f"speedup {self.speedup:g}x" if math.isfinite(self.speedup) else "speedup max"
+        if self.lockstep is not None:
+            pace += " in lockstep"
         lines = [f"sim: {ap.flavour.name} autopilot, sysid {ap.sysid}, mission {ap.mission.name!r}, "
-                 f"speedup {self.speedup:g}x, spawn at {ap.world.spawn} (local NED 0,0)"]
+                 f"{pace}, spawn at {ap.world.spawn} (local NED 0,0)"]
         lines += ["  " + connect_hint(link.url) for link in self.links]
         return "\n".join(lines)
 
@@ -157,6 +203,7 @@ class SimShell:
         try:
             while data := await reader.read(4096):
                 self._send(self.protocol.receive(key, data))
+                self._resume()
         except (ConnectionError, asyncio.CancelledError):
             pass
         finally:
@@ -176,18 +223,27 @@ class SimShell:
     def _send(self, frames: list[bytes]) -> None:
         if not frames:
             return
+        # several frames to a datagram, as PX4 and ArduPilot fill theirs: a datagram costs a system call on each
+        # side (and one more where the companion's relay hands it on to MAVSDK), a frame only its bytes
+        datagrams = list(_pack(frames, DATAGRAM_BYTES))
         for link in self.links:
             for addr_or_writer in list(link.peers.values()):
                 if link.transport is not None:
-                    for f in frames:
-                        link.transport.sendto(f, addr_or_writer)
+                    for d in datagrams:
+                        link.transport.sendto(d, addr_or_writer)
                 else:
                     addr_or_writer.write(b"".join(frames))
 
+    def _max_step(self, speedup: float) -> float:
+        return MAX_STEP_S if math.isinf(speedup) else max(MAX_STEP_S, 5 * self.tick_s * speedup)
+
     async def _run(self) -> None:
+        if self.lockstep is not None:
+            await self._run_lockstep(self.lockstep)
+            return
         loop = asyncio.get_running_loop()
         wall0, sim0 = loop.time(), self.autopilot.t_s
-        max_step = max(MAX_STEP_S, 5 * self.tick_s * self.speedup)
+        max_step = self._max_step(self.speedup)
         while True:
             now = loop.time()
             target = sim0 + (now - wall0) * self.speedup
@@ -197,6 +253,65 @@ class SimShell:
                 wall0, sim0 = now, target
             self._send(self.protocol.step(target))
             await asyncio.sleep(self.tick_s)
+
+    def _heard(self, msg: Msg) -> None:
+        """Every message a client sends, before the autopilot takes it: the lockstep gate's answers."""
+        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and getattr(msg, "target_system", 0) in (
+                0, self.autopilot.sysid):
+            self.lockstep.setpoint_received(msg.time_boot_ms, self.autopilot.t_s)
+
+    def _resume(self) -> None:
+        """After a client's bytes were handled: if the sim was waiting for them, take its next steps now (the
+        autopilot has applied the answer by then), and let the clock task know."""
+        if self._waiting and not self._stopped and self.lockstep is not None and not self.lockstep.waiting(
+                self.autopilot.t_s, self.autopilot.phase is Phase.OFFBOARD):
+            wall = asyncio.get_running_loop().time()
+            self.waited_wall_s += wall - self._wait_began
+            self._waiting = False
+            self._advance(wall)
+            if not self._waiting:
+                self._wake.set()  # a pace to keep (a cap, the free pace): the clock task's turn
+
+    def _advance(self, wall_s: float) -> float:
+        """Step up to where the gate allows, but never past the next position while the companion is in control,
+        and send what the steps produced. Returns the gate's target."""
+        gate, ap = self.lockstep, self.autopilot
+        offboard = ap.phase is Phase.OFFBOARD
+        target = gate.target(ap.t_s, wall_s, offboard, armed_on_ground=ap.phase is Phase.ARMED)
+        # never hold the loop for long (the sockets wait), and stop at the step that sends the next position:
+        # in control, that position must be answered before the sim steps on
+        end = min(target, ap.t_s + MAX_STEP_S)
+        if gate.in_control(ap.t_s, offboard) and (due := ap.next_due_s(_POSITION_ID)) is not None:
+            end = min(end, due)
+        msgs = ap.step(end)
+        for m in msgs:
+            if m.get_type() == LOCAL_POSITION_NED:
+                gate.position_sent(m.time_boot_ms, wall_s)
+        self._send(self.protocol.encode(msgs))
+        waiting = gate.waiting(ap.t_s, ap.phase is Phase.OFFBOARD)
+        if waiting and not self._waiting:
+            self._wait_began = wall_s
+        self._waiting = waiting
+        self._stepped_to = end
+        return target
+
+    async def _run_lockstep(self, gate: Lockstep) -> None:
+        """The clock task: steps the sim where no answer is awaited (the free and capped paces, the guard's 1x),
+        and otherwise sleeps until an answer (which steps the sim itself, in _resume) or the guard is due."""
+        loop = asyncio.get_running_loop()
+        while True:
+            target = self._advance(loop.time())
+            if self._waiting:
+                # answers step the sim themselves (_resume); this task wakes for the guard (its 1x pace is
+                # stepped every tick), or when an answer leaves a pace to keep
+                due = gate.guard_due_s(loop.time())
+                self._wake.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._wake.wait(), self.tick_s if due is None else max(due, 1e-3))
+            elif math.isinf(target) or self._stepped_to < target:
+                await asyncio.sleep(0)  # in control and answered: on to the next position at once
+            else:
+                await asyncio.sleep(self.tick_s)
 
     async def sleep(self, sim_s: float) -> None:
         """Wait for sim_s seconds of simulated time."""
@@ -218,9 +333,12 @@ class SimShell:
         return {"sim_s": self.t_s - self._sim0, "wall_s": wall, "speedup": (self.t_s - self._sim0) / wall,
                 "cpu_s": time.process_time() - self._cpu0, "frames_in_per_s": s.frames_in / wall,
                 "frames_out_per_s": s.frames_out / wall, "frames_in": s.frames_in, "frames_out": s.frames_out,
-                "slipped_s": self.slipped_s}
+                "slipped_s": self.slipped_s + (self.lockstep.slipped_s if self.lockstep else 0.0),
+                **({"guard_trips": self.lockstep.guard_trips, "waited_wall_s": self.waited_wall_s}
+                   if self.lockstep else {})}
 
     async def stop(self) -> None:
+        self._stopped = True
         for task in [self._task, *self._tasks]:
             if task is not None:
                 task.cancel()

@@ -1,8 +1,9 @@
 """`companion fly` end to end: the built-in sim on one side, the real companion on the other, loopback UDP.
 
-Flights run at SPEEDUP x. Every check is on what the sim's ground truth, the report and the log say,
-in vehicle time; no outcome depends on how fast this machine is. Each flight that writes a log is
-re-checked with `companion replay --check`, whichever way it ended.
+Flights run in lockstep (as `companion fly` wires the built-in sim by default): in offboard the sim steps on
+only once the companion has answered its last position, at most SPEEDUP x real time. Every check is on what the
+sim's ground truth, the report and the log say, in vehicle time; no outcome depends on how fast this machine
+is. Each flight that writes a log is re-checked with `companion replay --check`, whichever way it ended.
 """
 
 import asyncio
@@ -25,19 +26,21 @@ from companion.mission import load_mission
 from sim.shell import SimShell
 from tests.conftest import MISSIONS, free_port
 
-SPEEDUP = 10.0
+SPEEDUP = 10.0  # a cap: in lockstep the sim runs no faster than this, and no faster than the companion answers
 
 
 class Run:
     """One flight of the companion against an in-process built-in sim (as `companion fly` wires them)."""
 
-    def __init__(self, name, tmp_path=None, flavour="px4", params=None, vehicle_port=None, **machine):
+    def __init__(self, name, tmp_path=None, flavour="px4", params=None, vehicle_port=None, lockstep=True, **machine):
         self.mission = load_mission(MISSIONS / f"{name}.json")
         self.name, self.flavour, self.params, self.tmp_path = name, flavour, params, tmp_path
         self.port = free_port()  # where the companion listens
         self.vehicle_port = vehicle_port or self.port  # where the sim sends (a proxy may sit between)
         self.log = tmp_path / f"{name}.tlog" if tmp_path else None
-        self.options = FlyOptions(url=f"udpin://127.0.0.1:{self.port}", rate=SPEEDUP, echo=False,
+        self.lockstep = lockstep
+        self.options = FlyOptions(url=f"udpin://127.0.0.1:{self.port}", rate=None if lockstep else SPEEDUP,
+                                  lockstep=lockstep, echo=False,
                                   machine=MachineOptions(where="the built-in sim", **machine), log=self.log,
                                   mission_file=str(MISSIONS / f"{name}.json"))
         self.sim = self.flight = self.task = None
@@ -45,7 +48,7 @@ class Run:
     async def start(self):
         extra = {"params": self.params} if self.params else {}
         self.sim = await SimShell.start(self.mission, self.flavour, out=[f"udpout:127.0.0.1:{self.vehicle_port}"],
-                                        speedup=SPEEDUP, arm_delay_s=1.0, **extra)
+                                        speedup=SPEEDUP, arm_delay_s=1.0, lockstep=self.lockstep, **extra)
         self.flight = Flight(self.mission, self.options)
         self.task = asyncio.create_task(self.flight.run())
         return self
@@ -104,10 +107,11 @@ async def with_gcs(run):
 # -- the paper's missions and the trap, both flavours ---------------------------------------------
 
 @pytest.mark.flight
-@pytest.mark.parametrize("name, flavour", [("paper-fig6", "px4"), ("paper-fig6", "ardupilot"),
-                                           ("paper-fig7", "px4"), ("concave-trap", "ardupilot")])
-async def test_missions_are_reached_without_collision_and_replay_agrees(name, flavour, tmp_path):
-    run = await Run(name, tmp_path, flavour).start()
+@pytest.mark.parametrize("name, flavour, lockstep", [("paper-fig6", "px4", True), ("paper-fig6", "ardupilot", True),
+                                                     ("paper-fig7", "px4", False),  # free on the wall clock
+                                                     ("concave-trap", "ardupilot", True)])
+async def test_missions_are_reached_without_collision_and_replay_agrees(name, flavour, lockstep, tmp_path):
+    run = await Run(name, tmp_path, flavour, lockstep=lockstep).start()
     report = await run.end()
     assert report.exit_code == 0, report.reason
     assert report.reached and report.ending == "finished" and report.vehicle_state == "landed and disarmed"
@@ -119,7 +123,11 @@ async def test_missions_are_reached_without_collision_and_replay_agrees(name, fl
     # sim's offboard-loss failsafe never fired (in the sim's own clock, which slips with a loaded machine)
     assert report.setpoint_rate_hz >= 10.0 and report.max_setpoint_gap_s < 1.0
     assert not any("offboard loss" in c.reason for c in run.sim.truth.mode_changes)
-    assert report.speedup == SPEEDUP and report.dropped == {} and report.foreign_datagrams == 0
+    if lockstep:
+        assert 0 < report.speedup <= SPEEDUP * 1.1  # measured: the cap, or what the slower side allowed
+    else:
+        assert report.speedup == SPEEDUP  # given
+    assert report.dropped == {} and report.foreign_datagrams == 0
     assert run.sim.truth.mode_changes[-1].to_phase == "disarmed"
     run.replay_check()
 
@@ -163,6 +171,41 @@ async def test_report_agrees_with_the_sims_ground_truth_in_vehicle_time(tmp_path
         kinds.add(m.get_type())
     assert {"HEARTBEAT", "LOCAL_POSITION_NED", "OBSTACLE_DISTANCE", "SET_POSITION_TARGET_LOCAL_NED",
             "NAMED_VALUE_INT"} <= kinds
+
+
+# -- lockstep -------------------------------------------------------------------------------------
+
+@pytest.mark.flight
+async def test_in_lockstep_at_full_speed_the_paper_mission_is_reached_with_a_setpoint_for_every_position(tmp_path):
+    run = Run("paper-fig6", tmp_path)
+    run.sim = await SimShell.start(run.mission, "px4", out=[f"udpout:127.0.0.1:{run.port}"], speedup=math.inf,
+                                   arm_delay_s=1.0, lockstep=True)
+    run.flight = Flight(run.mission, run.options)
+    run.task = asyncio.create_task(run.flight.run())
+    report = await run.end()
+    assert report.exit_code == 0 and report.reached and run.sim.truth.collisions == [], report.reason
+    # a setpoint for each 30 Hz position, in vehicle time, however fast this machine is (the margin: a stall of
+    # this process longer than the sim's 0.5 s guard lets the vehicle's clock run on at 1x)
+    assert report.setpoint_rate_hz >= 28.0 and report.max_setpoint_gap_s < 0.25
+    assert not any("offboard loss" in c.reason for c in run.sim.truth.mode_changes)
+    run.replay_check()
+
+
+@pytest.mark.flight
+async def test_in_lockstep_a_companion_that_stops_answering_trips_the_offboard_loss_failsafe(tmp_path):
+    run = await Run("paper-fig6", tmp_path).start()
+    await run.wait_phase(Phase.FLYING)
+    await run.sim.sleep(2.0)
+    run.flight._send_setpoint = lambda sp: None  # the companion lives on, but no setpoint leaves it any more
+    report = await run.end()
+    ap = run.sim.autopilot
+    loss = [c for c in run.sim.truth.mode_changes if c.reason == "offboard loss failsafe"]
+    assert loss and loss[0].to_phase == "hold", run.sim.truth.mode_changes
+    # the sim waited for the answer, then its wall-clock guard let it run on, and PX4's failsafe fired after
+    # COM_OF_LOSS_T (1 s) of vehicle time without a setpoint, as it would at real speed
+    assert run.sim.lockstep.guard_trips >= 1
+    assert 1.0 < loss[0].t_s - ap.last_setpoint_t_s <= 1.0 + 2 * ap.dt_s
+    assert report.exit_code == 1 and report.ending == "handed-over" and not report.reached
 
 
 # -- in flight ------------------------------------------------------------------------------------
@@ -452,6 +495,9 @@ def test_bad_mission_exits_2_before_anything_flies(tmp_path, capsys):
     (["--link-timeout", "nan"], "--link-timeout nan: must be a positive number"),
     (["--speedup", "0"], "--speedup 0: must be in (0, 100]"),
     (["--connect", "udpin://127.0.0.1:14540", "--speedup", "5"], "--speedup applies to the built-in sim only"),
+    (["--speedup", "max", "--no-lockstep"], "--speedup max needs the lockstep"),
+    (["--speedup", "500"], "--speedup 500: must be in (0, 100] or max"),
+    (["--connect", "udpin://127.0.0.1:14540", "--no-lockstep"], "--no-lockstep applies to the built-in sim only"),
     (["--report", "{file}/r.json"], "cannot write there"),  # a "folder" that is a file
     (["--plot", "flight.gif"], "cannot write file type '.gif'"),
 ])
@@ -461,6 +507,15 @@ def test_bad_arguments_are_refused_before_anything_flies(args, fragment, tmp_pat
     assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", *args]) == 2
     captured = capsys.readouterr()
     assert fragment in captured.err and "built-in sim" not in captured.out and "Traceback" not in captured.err
+
+
+@pytest.mark.parametrize("speedup", ["fast", "inf", "nan"])
+def test_a_speedup_that_is_no_number_is_refused_by_the_parser(speedup, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", "--speedup", speedup])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "a number of times real time, or max" in err and "Traceback" not in err
 
 
 def test_an_unwritable_logs_folder_is_refused_with_a_hint(tmp_path, capsys, monkeypatch):
