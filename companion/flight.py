@@ -352,6 +352,7 @@ class FlightMachine:
         self._planned: tuple[float, Any] | None = None  # (t_s, PlannerOutput) of the planner's last step
         self._profile: SpeedProfile | None = None  # the speed profile along that output's path
         self._last_speed: float | None = None  # what the last setpoint in flight asked for, m/s
+        self._tag = 0  # time_boot_ms of the newest position
         self._flew = False  # ever above GROUND_M
         self._last_refusal = "no answer"
         self._chunks: dict[int, list[str]] = {}
@@ -652,7 +653,7 @@ class FlightMachine:
         pos = (local[0] - self.anchor[0] + sx, local[1] - self.anchor[1] + sy)
         self.position, self.altitude_m = pos, self.anchor[2] - local[2]
         self._flew = self._flew or self.altitude_m >= GROUND_M
-        tag = int(msg.time_boot_ms)
+        tag = self._tag = int(msg.time_boot_ms)
         if self.armed:
             self.record.airborne.append((t, pos[0], pos[1]))
             self._check_contact(t, pos)
@@ -922,7 +923,8 @@ class FlightMachine:
         """The companion's own safe fallback: the target is where the vehicle is, until the autopilot lands it."""
         if self.position is not None and self.anchor is not None and self.streaming:
             self._hold_at = self.position
-            self._emit(self.position, self.setpoint.tag_ms if self.setpoint else 0, "HOLD")
+            # tagged with the newest position: it answers that one (a lockstepped sim waits for the answer)
+            self._emit(self.position, self._tag, "HOLD")
 
     def _command(self, command: int, *params: float) -> None:
         self._out.append(SendCommand(command, tuple(float(p) for p in params) + (0.0,) * (7 - len(params))))
