@@ -393,6 +393,13 @@ class OccupancyGrid:
             cells.append(self._clamp(i, j))
             if (i, j) == (i_end, j_end):
                 break
+        # a segment along a cell line, its ends a rounding error either side of it: points along it fall in
+        # either row (or column), so both count
+        (i0, j0) = self.cell_of(a)
+        if abs(dy) < 1e-9 and j0 != j_end:
+            cells += [(ci, jj) for ci, _ in list(cells) for jj in (j0, j_end)]
+        if abs(dx) < 1e-9 and i0 != i_end:
+            cells += [(ii, cj) for _, cj in list(cells) for ii in (i0, i_end)]
         return cells
 
     def _clamp(self, i: int, j: int) -> tuple[int, int]:

@@ -87,3 +87,13 @@ def test_segment_traversal_visits_every_cell_a_dense_sampling_does(ax, ay, bx, b
     cells = set(grid.cells_on_segment((ax, ay), (bx, by)))
     for t in np.linspace(0.0, 1.0, 400):
         assert grid.cell_of((ax + t * (bx - ax), ay + t * (by - ay))) in cells
+
+
+@pytest.mark.parametrize("ay, by", [(0.0, -1.5e-15), (1e-15, -2.5e-16), (-1.5e-15, 0.0)])
+def test_a_segment_along_a_cell_line_counts_the_cells_on_both_sides(ay, by):
+    # its ends a rounding error either side of the line y = 0: points along it fall in either row
+    grid = OccupancyGrid.empty(((-5, -5), (10, 10)), 0.5)
+    for a, b in (((-3.0, ay), (8.0, by)), ((ay, -3.0), (by, 8.0))):
+        cells = set(grid.cells_on_segment(a, b))
+        for t in np.linspace(0.0, 1.0, 400):
+            assert grid.cell_of((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))) in cells
