@@ -7,7 +7,7 @@ import pytest
 from companion import geometry
 from companion.mission import load_mission, parse_mission
 from companion.planner import Planner
-from companion.planner.profile import CORNER_CUT_M, Limits, SpeedProfile, min_time_s, reference
+from companion.planner.profile import ACCEL_SHARE, CORNER_CUT_M, Limits, SpeedProfile, min_time_s, reference
 from sim.vehicle import Command, Vehicle
 from sim.vehicle import Limits as VehicleLimits
 from tests.conftest import MISSIONS
@@ -42,13 +42,21 @@ def test_a_sharp_corner_is_taken_at_the_speed_that_cuts_it_by_at_most_the_allowa
     corner = line(0, 10) + [(10.0, 0.5 * k) for k in range(1, 21)]
     profile = SpeedProfile(corner, LIMITS)
     r = CORNER_CUT_M / (1 / math.cos(math.radians(45)) - 1)  # the arc that rounds 90 degrees cutting c
+    a = 3.0 * ACCEL_SHARE  # the profile leaves the rest of max_acceleration to the autopilot's own tracking
     at_corner = profile.v[20]
-    assert at_corner == pytest.approx(math.sqrt(3.0 * r), rel=0.02)
+    assert at_corner == pytest.approx(math.sqrt(a * r), rel=0.02)
     # approaching it, never faster than what still brakes to the corner speed
     for k in range(20):
         d = 10.0 - corner[k][0]
-        assert profile.v[k] <= math.sqrt(at_corner**2 + 2 * 3.0 * d) + 1e-9
+        assert profile.v[k] <= math.sqrt(at_corner**2 + 2 * a * d) + 1e-9
     assert max(profile.v) == pytest.approx(5.0)
+
+
+def test_off_the_path_the_feed_forward_steers_back_to_it_and_slows():
+    on = reference(line(0, 20), (2.0, 0.0), (5.0, 0.0), LIMITS, last_speed_m_s=5.0)
+    off = reference(line(0, 20), (2.0, 1.0), (5.0, 0.0), LIMITS, last_speed_m_s=5.0)  # 1 m to the left (east)
+    assert on.velocity[1] == pytest.approx(0.0) and off.velocity[1] < -1.0  # back toward the path (west)
+    assert off.speed_m_s == pytest.approx(0.5 * on.speed_m_s)  # halfway to OFF_PATH_M: half the speed
 
 
 def test_position_only_targets_lead_by_speed_over_gain_and_carry_no_velocity():

@@ -48,6 +48,12 @@ CREEP_M_S, CREEP_LEAD_M = 0.3, 0.5
 # the command accelerates from the last speed it asked for, but never more than this above the vehicle's own:
 # a vehicle held back (late setpoints pull it back, wind) is not asked for ever less, nor a blocked one for ever more
 COMMAND_AHEAD_M_S = 2.0
+# the profile plans with this share of max_acceleration, leaving the rest to the autopilot for its own tracking
+# errors (PX4 and ArduPilot lag a commanded deceleration by ~0.3 s and overshoot a sharp turn by 1-2 m at 5 m/s)
+ACCEL_SHARE = 0.7
+# the feed-forward points at the path this far ahead (at least PURSUIT_MIN_M): off the path it steers back to
+# it rather than flying parallel to it; and it slows by up to 75 % as the vehicle strays up to OFF_PATH_M
+PURSUIT_S, PURSUIT_MIN_M, OFF_PATH_M = 0.5, 1.0, 2.0
 
 
 @dataclass(frozen=True)
@@ -86,14 +92,15 @@ def project(path: Sequence[Vec], p: Sequence[float]) -> tuple[int, Vec]:
 class SpeedProfile:
     """The corner and braking limits along one committed path (path[-1] is where it must be able to stop)."""
 
-    def __init__(self, path: Sequence[Vec], limits: Limits, corner_cut_m: float | None = CORNER_CUT_M):
+    def __init__(self, path: Sequence[Vec], limits: Limits, corner_cut_m: float | None = CORNER_CUT_M,
+                 accel_share: float = ACCEL_SHARE):
         self.path = [(float(x), float(y)) for x, y in path] or [(0.0, 0.0)]
-        self.limits = limits
+        self.limits = Limits(limits.max_speed_m_s, limits.max_accel_m_s2 * accel_share)
         self.corner_cut_m = corner_cut_m  # None: the curvature limit alone (the physics, no safety choice)
         self.s = [0.0]
         for a, b in zip(self.path, self.path[1:], strict=False):
             self.s.append(self.s[-1] + math.dist(a, b))
-        n, a = len(self.path), limits.max_accel_m_s2
+        n, a = len(self.path), self.limits.max_accel_m_s2
         v = [limits.max_speed_m_s] * n
         for k in range(1, n - 1):
             v[k] = min(v[k], self._corner_speed(k))
@@ -179,7 +186,14 @@ class SpeedProfile:
         target, heading = self.point_at(s0 + lead)
         if heading is None or not feed_forward:
             return Reference(target, (0.0, 0.0), speed, heading)
-        return Reference(target, (speed * math.cos(heading), speed * math.sin(heading)), speed, heading)
+        off = math.dist(foot, (float(position[0]), float(position[1])))
+        speed *= max(0.25, 1.0 - off / OFF_PATH_M)
+        (qx, qy), _ = self.point_at(s0 + max(PURSUIT_MIN_M, speed * PURSUIT_S))
+        dx, dy = qx - float(position[0]), qy - float(position[1])
+        d = math.hypot(dx, dy)
+        if d < 1e-9:
+            return Reference(target, (speed * math.cos(heading), speed * math.sin(heading)), speed, heading)
+        return Reference(target, (speed * dx / d, speed * dy / d), speed, heading)
 
 
 def reference(path: Sequence[Vec], position: Sequence[float], velocity: Sequence[float], limits: Limits,
@@ -200,7 +214,7 @@ def min_time_s(path: Sequence[Vec], limits: Limits, spacing_m: float = 0.5) -> f
             pts.extend((x0 + (p[0] - x0) * k / n, y0 + (p[1] - y0) * k / n) for k in range(1, n + 1))
     if math.dist(pts[-1], path[-1]) > 1e-9:
         pts.append(tuple(path[-1]))
-    prof = SpeedProfile(pts, limits, corner_cut_m=None)
+    prof = SpeedProfile(pts, limits, corner_cut_m=None, accel_share=1.0)
     v, a, t = list(prof.v), limits.max_accel_m_s2, 0.0
     v[0] = 0.0
     for k in range(len(pts) - 1):
