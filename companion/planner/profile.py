@@ -15,8 +15,8 @@ length s, the speed is the least of:
 
 So an obstacle beside the path does not slow the vehicle; one ahead does, because the path ends
 before it (the planner never commits a step into the inflated obstacle memory) or turns. The
-command is the profile read `REACTION_S` ahead of the vehicle: the autopilot's tracking lag and
-the time until the next setpoint are spent at about that speed before braking starts.
+command is the least of the profile over the next `REACTION_S` of flight: the autopilot follows a
+new velocity that much later, so what lies within it is reached at about the present speed.
 
 The setpoint is a position on the path with the profile's velocity as feed-forward. With the
 feed-forward the position sits just ahead of the vehicle (the autopilot's position loop only
@@ -39,7 +39,9 @@ from companion.geometry import Vec
 
 CORNER_WINDOW_M = 1.5  # w: the heading change at a vertex is measured this far either side
 CORNER_CUT_M = 0.25  # c: how far an arc may cut a sharp corner (a quarter of the default safety margin)
-REACTION_S = 0.3  # tau: the autopilot's lag plus a setpoint interval, flown before braking starts
+# tau: how long the autopilot takes to follow a change of the commanded velocity (PX4's velocity loop, 1/1.8 s,
+# plus its airframe's ~0.3 s; ArduPilot's shaper is as slow): the command is the least of the profile over it
+REACTION_S = 0.6
 POSITION_GAIN = 1.0  # k_p of a position-only autopilot loop (PX4 MPC_XY_P 0.95, ArduPilot ~1)
 SETPOINT_LEAD_S = 0.05  # with feed-forward: the position target is where the vehicle should be this soon
 # nearly stopped (short of a sharp corner or the end): a plain position target this far on, so that the vehicle
@@ -175,10 +177,10 @@ class SpeedProfile:
         v_here = min(v0, self.speed_at(s0))
         at = s0 + max(v_here, 1.0) * REACTION_S
         speed = min(self.speed_at(at), math.sqrt(v_here ** 2 + 2.0 * a * (at - s0)))
-        for k in range(i + 1, len(self.path)):  # no corner between here and there taken too fast
-            if self.s[k] >= at:
+        for k in range(i + 1, len(self.path)):  # the vehicle reaches what lies within the lag at this speed:
+            if self.s[k] >= at:                 # no corner in that stretch may be taken faster than its limit
                 break
-            speed = min(speed, math.sqrt(self.v[k] ** 2 + 2.0 * a * (at - self.s[k])))
+            speed = min(speed, self.v[k])
         if speed < CREEP_M_S:
             target, heading = self.point_at(s0 + CREEP_LEAD_M)
             return Reference(target, (0.0, 0.0), speed, heading)
