@@ -14,8 +14,10 @@ import math
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.mission import Mission
+from sim import position_control as pc
 from sim.flavour import Flavour, Phase
-from sim.params import INT16, ParamDef, ParamTable
+from sim.params import INT8, INT16, ParamDef, ParamTable
+from sim.position_control import ArduPilotControl
 from sim.vehicle import Limits
 
 MODES = {"stabilize": 0, "acro": 1, "alt_hold": 2, "auto": 3, "guided": 4, "loiter": 5, "rtl": 6,
@@ -65,6 +67,15 @@ class ArduPilot(Flavour):
                      description="acceleration limit (default: the mission's vehicle.max_acceleration)"),
             ParamDef("WPNAV_SPEED_UP", v.max_climb_rate * 100, min=10, max=1000, unit="cm/s",
                      description="climb rate limit (default: the mission's vehicle.max_climb_rate)"),
+            # GUIDED position control (AC_PosControl), ArduCopter's defaults; see sim/position_control.py.
+            ParamDef("PSC_POSXY_P", 1.0, min=0.5, max=2.0, unit="1/s", description="horizontal position gain"),
+            ParamDef("PSC_VELXY_P", 2.0, min=0.1, max=6.0, unit="1/s", description="horizontal velocity P gain"),
+            ParamDef("PSC_VELXY_I", 1.0, min=0.02, max=1.0, unit="1/s^2", description="horizontal velocity I gain"),
+            ParamDef("PSC_VELXY_D", 0.25, min=0.0, max=1.0, unit="s", description="horizontal velocity D gain"),
+            ParamDef("PSC_JERK_XY", 5.0, min=1.0, max=20.0, unit="m/s^3", description="horizontal jerk limit"),
+            ParamDef("ANGLE_MAX", 3000, INT16, 1000, 8000, "cdeg", "lean angle limit"),
+            ParamDef("WP_YAW_BEHAVIOR", 2, INT8, 0, 3, description="yaw when a target ignores it: 0 hold, "
+                     "1-3 face along the path (GUIDED: the desired velocity)"),
             ParamDef("LAND_SPEED", 50, INT16, 30, 200, "cm/s", "final descent rate"),
             ParamDef("DISARM_DELAY", 10, INT16, 0, 127, "s", "disarm when armed on the ground this long (0: never)"),
             ParamDef("GUID_TIMEOUT", 3.0, min=0.1, max=5.0, unit="s", description="GUIDED velocity targets time out"),
@@ -95,6 +106,15 @@ class ArduPilot(Flavour):
 
     def limits(self, p: ParamTable) -> Limits:
         return Limits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100)
+
+    def controller(self, p: ParamTable) -> ArduPilotControl:
+        yaw_free_rate = pc.AP_YAW_RATE_MAX_RAD_S if p["WP_YAW_BEHAVIOR"] else 0.0
+        return ArduPilotControl(speed_m_s=p["WPNAV_SPEED"] / 100, accel_m_s2=p["WPNAV_ACCEL"] / 100,
+                                jerk_m_s3=p["PSC_JERK_XY"], pos_p=p["PSC_POSXY_P"], vel_p=p["PSC_VELXY_P"],
+                                vel_i=p["PSC_VELXY_I"], vel_d=p["PSC_VELXY_D"],
+                                angle_max_rad=math.radians(p["ANGLE_MAX"] / 100), tau_s=pc.AP_TAU_S,
+                                drag_per_s=pc.AP_DRAG_PER_S, yaw_p=pc.AP_YAW_P,
+                                yaw_accel_rad_s2=pc.AP_YAW_ACCEL_RAD_S2, yaw_rate_max_rad_s=yaw_free_rate)
 
     def land_speed_m_s(self, p: ParamTable) -> float:
         return p["LAND_SPEED"] / 100

@@ -113,7 +113,7 @@ class Autopilot:
             self.params.set(name, value)
         self.table = TRANSITIONS | self.flavour.transitions
         self.home = home or self.flavour.home
-        self.vehicle = Vehicle(self.flavour.limits(self.params))
+        self.vehicle = Vehicle(self.flavour.limits(self.params), controller=self.flavour.controller(self.params))
         self.dt_s = 1.0 / step_hz
         self.steps = 0  # time is steps * dt_s: no drift from summing floats
         self.phase, self.mode, self.phase_t_s = P.DISARMED, self.flavour.boot_mode, 0.0
@@ -475,6 +475,8 @@ class Autopilot:
             return
         try:
             self.params.set(name, self.params.from_wire(name, msg.param_value, msg.param_type))
+            # a gain or limit of the position controller takes effect at once (its shaping state starts again)
+            self.vehicle.controller = self.flavour.controller(self.params)
         except ParamError as err:
             self._say(M.MAV_SEVERITY_WARNING, f"Param set refused: {err}")
         self._emit(self._param_value(name))  # echo the value now held, changed or not

@@ -11,6 +11,7 @@ from enum import StrEnum
 
 from companion.mission import Mission
 from sim.params import ParamDef, ParamTable
+from sim.position_control import ArduPilotControl, PX4Control
 from sim.vehicle import Limits
 
 
@@ -60,6 +61,10 @@ class Flavour:
 
     def limits(self, p: ParamTable) -> Limits:
         raise NotImplementedError
+
+    def controller(self, p: ParamTable) -> PX4Control | ArduPilotControl | None:
+        """The vehicle's horizontal position controller for this autopilot (None: the sim's simple one)."""
+        return None
 
     def land_speed_m_s(self, p: ParamTable) -> float:
         raise NotImplementedError

@@ -12,8 +12,10 @@ import math
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.mission import Mission
+from sim import position_control
 from sim.flavour import Flavour, Phase
 from sim.params import INT32, ParamDef, ParamTable
+from sim.position_control import PX4Control
 from sim.vehicle import Limits
 
 MODES = {  # name -> (main, sub)
@@ -59,6 +61,15 @@ class PX4(Flavour):
                      description="horizontal speed limit (default: the mission's vehicle.max_speed)"),
             ParamDef("MPC_ACC_HOR_MAX", v.max_acceleration, min=0.1, max=30.0, unit="m/s^2",
                      description="acceleration limit (default: the mission's vehicle.max_acceleration)"),
+            # Offboard position control (PositionControl.cpp), PX4's defaults; see sim/position_control.py.
+            ParamDef("MPC_XY_P", 0.95, min=0.0, max=2.0, unit="1/s", description="horizontal position gain"),
+            ParamDef("MPC_XY_VEL_P_ACC", 1.8, min=1.2, max=5.0, unit="m/s^2/(m/s)",
+                     description="horizontal velocity P gain"),
+            ParamDef("MPC_XY_VEL_I_ACC", 0.4, min=0.0, max=60.0, unit="1/s^2",
+                     description="horizontal velocity I gain"),
+            ParamDef("MPC_XY_VEL_D_ACC", 0.2, min=0.1, max=2.0, unit="s", description="horizontal velocity D gain"),
+            ParamDef("MPC_TILTMAX_AIR", 45.0, min=20.0, max=89.0, unit="deg",
+                     description="tilt limit in flight: offboard's only horizontal acceleration limit"),
             ParamDef("MPC_Z_VEL_MAX_UP", v.max_climb_rate, min=0.1, max=10.0, unit="m/s",
                      description="vertical speed limit (default: the mission's vehicle.max_climb_rate)"),
             ParamDef("MPC_LAND_SPEED", 0.7, min=0.1, max=5.0, unit="m/s", description="landing descent rate"),
@@ -87,6 +98,12 @@ class PX4(Flavour):
 
     def limits(self, p: ParamTable) -> Limits:
         return Limits(p["MPC_XY_VEL_MAX"], p["MPC_ACC_HOR_MAX"], p["MPC_Z_VEL_MAX_UP"])
+
+    def controller(self, p: ParamTable) -> PX4Control:
+        return PX4Control(xy_p=p["MPC_XY_P"], vel_p=p["MPC_XY_VEL_P_ACC"], vel_i=p["MPC_XY_VEL_I_ACC"],
+                          vel_d=p["MPC_XY_VEL_D_ACC"], vel_max_m_s=p["MPC_XY_VEL_MAX"],
+                          tilt_max_rad=math.radians(p["MPC_TILTMAX_AIR"]), tau_s=position_control.PX4_TAU_S,
+                          drag_per_s=position_control.PX4_DRAG_PER_S)
 
     def land_speed_m_s(self, p: ParamTable) -> float:
         return p["MPC_LAND_SPEED"]

@@ -6,12 +6,18 @@ controller (linear near the target, sqrt(2 a d) further out, so it brakes within
 acceleration limit) gives a desired velocity, clipped to the speed limits; a velocity P loop
 gives an acceleration, clipped to max_acceleration. The vehicle therefore never teleports,
 and overshoots a little, as real copters do. Pure: step(dt_s, command) only.
+
+That is the default. An autopilot flavour gives the vehicle its own horizontal controller instead
+(`controller`, sim/position_control.py: PX4's offboard loop, ArduPilot's GUIDED shaper, each
+calibrated on its SITL); the vertical axis and the ground stay as here.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+from sim.position_control import ArduPilotControl, PX4Control, Target
 
 Vec3 = tuple[float, float, float]
 GRAVITY = 9.80665
@@ -60,6 +66,8 @@ class Vehicle:
     # underdamped: a 20 m leg overshoots by a few centimetres and settles within a second or two.
     kp_pos: float = 1.0
     kp_vel: float = 3.5
+    # None: the cascade below in all three axes; else the flavour's horizontal controller.
+    controller: PX4Control | ArduPilotControl | None = None
 
     @property
     def position(self) -> Vec3:
@@ -83,11 +91,20 @@ class Vehicle:
 
     def step(self, dt_s: float, cmd: Command) -> None:
         lim = self.limits
+        yaw_rate = None
         if cmd.motors:
             an, ae, ad = self._controller(cmd)
+            if self.controller is not None:
+                fn, fe, _ = cmd.velocity_ned
+                out = self.controller.update(dt_s, self, Target(
+                    None if cmd.position_ned is None else (cmd.position_ned[0], cmd.position_ned[1]), (fn, fe),
+                    cmd.yaw_rad is None, cmd.max_speed_m_s))
+                (an, ae), yaw_rate = out.accel, out.yaw_rate_rad_s
         else:
             # Motors off: a little air drag horizontally, free fall vertically.
             an, ae, ad = -0.5 * self.vn, -0.5 * self.ve, GRAVITY
+            if self.controller is not None:
+                self.controller.reset(self)
         self.vn += an * dt_s
         self.ve += ae * dt_s
         self.vd += ad * dt_s
@@ -100,7 +117,9 @@ class Vehicle:
             self.vd = min(self.vd, 0.0)
             if self.vd == 0.0:
                 self.vn = self.ve = 0.0
-        if cmd.motors and cmd.yaw_rad is not None:
+        if cmd.motors and cmd.yaw_rad is None and yaw_rate is not None:  # the flavour's free-yaw policy
+            self.yaw_rad = math.remainder(self.yaw_rad + yaw_rate * dt_s, math.tau)
+        elif cmd.motors and cmd.yaw_rad is not None:
             err = math.remainder(cmd.yaw_rad - self.yaw_rad, math.tau)
             self.yaw_rad += max(-lim.max_yaw_rate_rad_s * dt_s, min(lim.max_yaw_rate_rad_s * dt_s, err))
             self.yaw_rad = math.remainder(self.yaw_rad, math.tau)
