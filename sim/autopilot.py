@@ -270,9 +270,11 @@ class Autopilot:
                 self._say(M.MAV_SEVERITY_CRITICAL, f"Failsafe: offboard signal lost, action {loss[1]}")
                 self.fire(loss[1], "offboard loss failsafe", None)
             sp, timeout = self.setpoint, f.velocity_timeout_s(self.params)
-            if sp and sp.position_ned is None and timeout is not None and t - sp.t_s > timeout:
-                self.setpoint = None  # a stale velocity target: stop and hold here
-                self.hold_ned = v.position
+            if (sp and sp.position_ned is None and sp.velocity_ned and any(sp.velocity_ned) and timeout is not None
+                    and t - sp.t_s > timeout):
+                # a stale velocity target becomes a zero one (mode_guided.cpp velaccel_control_run): the vehicle
+                # brakes where it is, with the flavour's shaping, and does not fly back to where it timed out
+                self.setpoint = Setpoint(None, (0.0, 0.0, 0.0), sp.yaw_rad, sp.t_s)
 
     def _collide(self, contact: Contact) -> None:
         v = self.vehicle
