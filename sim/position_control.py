@@ -1,6 +1,7 @@
 """Per-flavour horizontal position control: how PX4 and ArduPilot turn a target into an acceleration.
 
-Pure: `update(dt_s, state, cmd)` only, no I/O. Frame: local NED, metres, m/s, m/s^2, radians. The
+Pure: `update(dt_s, state, target)` (the controller, at CONTROL_HZ) and `airframe.update(dt_s, accel, velocity)`
+(the vehicle's response, every physics step) only, no I/O. Frame: local NED, metres, m/s, m/s^2, radians. The
 vertical axis stays the sim's simple one (vehicle.py); these controllers shape the horizontal plane,
 which is where the two autopilots differ in flight, and the yaw when the setpoint leaves it free.
 
@@ -52,6 +53,10 @@ from typing import Protocol
 Vec2 = tuple[float, float]
 GRAVITY = 9.80665
 
+# The controllers run at this rate, the airframe at the physics rate: PX4's mc_pos_control runs at the local
+# position rate (~100 Hz); ArduPilot's at 400 Hz, which costs the sim four times as much for no visible change.
+CONTROL_HZ = 100.0
+
 # Fitted to the SITL tracks by tools/calibrate_sitl.py (docs/calibration.md); everything else is a parameter.
 PX4_TAU_S = 0.3  # PX4 SIH quadrotor: acceleration lag, s
 PX4_DRAG_PER_S = 1.0  # PX4 SIH quadrotor: linear drag, 1/s (SIH_KDV / SIH_MASS)
@@ -84,7 +89,7 @@ class Target:
 
 @dataclass(frozen=True)
 class Output:
-    accel: Vec2  # the acceleration the airframe achieves this step, m/s^2 (after the lag)
+    accel: Vec2  # the commanded acceleration, m/s^2 (what the airframe is asked for)
     yaw_rate_rad_s: float | None  # None: the vehicle's own yaw handling (hold, or the commanded yaw)
 
 
@@ -178,9 +183,10 @@ class Airframe:
     def update(self, dt_s: float, cmd: Vec2, velocity: Vec2) -> Vec2:
         k = 1.0 if self.tau_s <= 0.0 else min(1.0, dt_s / self.tau_s)
         tn, te = self.tilt_accel
-        self.tilt_accel = (tn + (cmd[0] - tn) * k, te + (cmd[1] - te) * k)
-        self.accel = (self.tilt_accel[0] - self.drag_per_s * velocity[0],
-                      self.tilt_accel[1] - self.drag_per_s * velocity[1])
+        tn += (cmd[0] - tn) * k
+        te += (cmd[1] - te) * k
+        self.tilt_accel = (tn, te)
+        self.accel = (tn - self.drag_per_s * velocity[0], te - self.drag_per_s * velocity[1])
         return self.accel
 
     def reset(self) -> None:
@@ -199,16 +205,16 @@ class PX4Control:
     tilt_max_rad: float = math.radians(45.0)  # MPC_TILTMAX_AIR
     tau_s: float = 0.2  # fitted: the airframe's acceleration lag
     drag_per_s: float = 0.0  # fitted: the airframe's linear drag
-    lag: Airframe = field(init=False)
+    airframe: Airframe = field(init=False)
     integral: Vec2 = (0.0, 0.0)
 
     def __post_init__(self) -> None:
-        self.lag = Airframe(self.tau_s, self.drag_per_s)
+        self.airframe = Airframe(self.tau_s, self.drag_per_s)
 
     def reset(self, state: State) -> None:
         """Motors off: nothing carried over (PositionControl resets its integrals when not flying)."""
         self.integral = (0.0, 0.0)
-        self.lag.reset()
+        self.airframe.reset()
 
     def update(self, dt_s: float, s: State, t: Target) -> Output:
         vmax = self.vel_max_m_s if t.max_speed_m_s is None else min(self.vel_max_m_s, t.max_speed_m_s)
@@ -218,7 +224,7 @@ class PX4Control:
         else:
             v_sp = limit_length(t.velocity, vmax)
         err = (v_sp[0] - s.vn, v_sp[1] - s.ve)
-        a_prev = self.lag.accel  # dv/dt, for the D term on the measurement
+        a_prev = self.airframe.accel  # dv/dt, for the D term on the measurement
         a_sp = (self.vel_p * err[0] + self.integral[0] - self.vel_d * a_prev[0],
                 self.vel_p * err[1] + self.integral[1] - self.vel_d * a_prev[1])
         a_out = limit_length(a_sp, GRAVITY * math.tan(self.tilt_max_rad))
@@ -228,7 +234,7 @@ class PX4Control:
             arw = 2.0 / self.vel_p
             err = (err[0] - arw * (a_sp[0] - a_out[0]), err[1] - arw * (a_sp[1] - a_out[1]))
         self.integral = (self.integral[0] + self.vel_i * err[0] * dt_s, self.integral[1] + self.vel_i * err[1] * dt_s)
-        return Output(self.lag.update(dt_s, a_out, (s.vn, s.ve)), None)  # yaw free: PX4 holds the current heading
+        return Output(a_out, None)  # yaw free: PX4 holds the current heading
 
 
 @dataclass
@@ -248,7 +254,7 @@ class ArduPilotControl:
     yaw_p: float = 4.5  # fitted: the attitude controller's yaw shaping (1/s)
     yaw_accel_rad_s2: float = math.radians(120.0)  # fitted (ATC_ACCEL_Y_MAX, smoothed by the input shaping)
     yaw_rate_max_rad_s: float = math.radians(90.0)  # fitted
-    lag: Airframe = field(init=False)
+    airframe: Airframe = field(init=False)
     pd: Vec2 | None = None  # the shaped desired state (None: start from the vehicle's on the next update)
     vd: Vec2 = (0.0, 0.0)
     ad: Vec2 = (0.0, 0.0)
@@ -258,16 +264,16 @@ class ArduPilotControl:
     _yaw_target: float | None = None
 
     def __post_init__(self) -> None:
-        self.lag = Airframe(self.tau_s, self.drag_per_s)
+        self.airframe = Airframe(self.tau_s, self.drag_per_s)
 
     def reset(self, state: State) -> None:
         """Start the shaper again from the vehicle's state on the next update (init_xy_controller)."""
         self.pd, self._target_in, self._yaw_target = None, None, None
-        self.lag.reset()
+        self.airframe.reset()
 
     def update(self, dt_s: float, s: State, t: Target) -> Output:
         if self.pd is None:  # AC_PosControl::init_xy_controller: desired = current
-            self.pd, self.vd, self.ad = (s.north_m, s.east_m), (s.vn, s.ve), self.lag.accel
+            self.pd, self.vd, self.ad = (s.north_m, s.east_m), (s.vn, s.ve), self.airframe.accel
             self.integral = (0.0, 0.0)
         vmax = self.speed_m_s if t.max_speed_m_s is None else min(self.speed_m_s, t.max_speed_m_s)
         a_max, j_max = self.accel_m_s2, self.jerk_m_s3
@@ -294,13 +300,12 @@ class ArduPilotControl:
         # tracking the desired state: position P -> velocity PID -> acceleration, plus the feed-forwards
         v_cmd = (vd[0] + self.pos_p * (pd[0] - s.north_m), vd[1] + self.pos_p * (pd[1] - s.east_m))
         err = (v_cmd[0] - s.vn, v_cmd[1] - s.ve)
-        a_prev = self.lag.accel
+        a_prev = self.airframe.accel
         self.integral = (self.integral[0] + self.vel_i * err[0] * dt_s, self.integral[1] + self.vel_i * err[1] * dt_s)
         a_cmd = (ad[0] + self.vel_p * err[0] + self.integral[0] + self.vel_d * (ad[0] - a_prev[0]),
                  ad[1] + self.vel_p * err[1] + self.integral[1] + self.vel_d * (ad[1] - a_prev[1]))
         a_out = limit_length(a_cmd, GRAVITY * math.tan(self.angle_max_rad))
-        accel = self.lag.update(dt_s, a_out, (s.vn, s.ve))
-        return Output(accel, self._yaw_rate(s, vmax) if t.yaw_free else None)
+        return Output(a_out, self._yaw_rate(s, vmax) if t.yaw_free else None)
 
     def _yaw_rate(self, s: State, vmax: float) -> float | None:
         """LOOK_AT_NEXT_WP: face the desired velocity once it is above 5 % of the speed limit."""

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from sim.position_control import ArduPilotControl, PX4Control, Target
+from sim.position_control import CONTROL_HZ, ArduPilotControl, Output, PX4Control, Target
 
 Vec3 = tuple[float, float, float]
 GRAVITY = 9.80665
@@ -68,6 +68,8 @@ class Vehicle:
     kp_vel: float = 3.5
     # None: the cascade below in all three axes; else the flavour's horizontal controller.
     controller: PX4Control | ArduPilotControl | None = None
+    _control: Output | None = None  # the controller's last output, held between its updates
+    _since_control_s: float = 0.0
 
     @property
     def position(self) -> Vec3:
@@ -92,19 +94,26 @@ class Vehicle:
     def step(self, dt_s: float, cmd: Command) -> None:
         lim = self.limits
         yaw_rate = None
-        if cmd.motors:
+        if cmd.motors and self.controller is None:
             an, ae, ad = self._controller(cmd)
+        elif cmd.motors:
+            ad = self._vertical(cmd)
             if self.controller is not None:
-                fn, fe, _ = cmd.velocity_ned
-                out = self.controller.update(dt_s, self, Target(
-                    None if cmd.position_ned is None else (cmd.position_ned[0], cmd.position_ned[1]), (fn, fe),
-                    cmd.yaw_rad is None, cmd.max_speed_m_s))
-                (an, ae), yaw_rate = out.accel, out.yaw_rate_rad_s
+                self._since_control_s += dt_s
+                if self._control is None or self._since_control_s >= 1.0 / CONTROL_HZ - 1e-9:
+                    fn, fe, _ = cmd.velocity_ned
+                    self._control = self.controller.update(self._since_control_s, self, Target(
+                        None if cmd.position_ned is None else (cmd.position_ned[0], cmd.position_ned[1]), (fn, fe),
+                        cmd.yaw_rad is None, cmd.max_speed_m_s))
+                    self._since_control_s = 0.0
+                an, ae = self.controller.airframe.update(dt_s, self._control.accel, (self.vn, self.ve))
+                yaw_rate = self._control.yaw_rate_rad_s
         else:
             # Motors off: a little air drag horizontally, free fall vertically.
             an, ae, ad = -0.5 * self.vn, -0.5 * self.ve, GRAVITY
             if self.controller is not None:
                 self.controller.reset(self)
+                self._control = None
         self.vn += an * dt_s
         self.ve += ae * dt_s
         self.vd += ad * dt_s
@@ -148,6 +157,15 @@ class Vehicle:
             k = lim.max_accel_m_s2 / a
             an, ae, ad = an * k, ae * k, ad * k
         return an, ae, ad
+
+    def _vertical(self, cmd: Command) -> float:
+        """The vertical axis alone, as the cascade above (a flavour's controller does the horizontal)."""
+        lim = self.limits
+        vd = cmd.velocity_ned[2]
+        if cmd.position_ned is not None:
+            vd += sqrt_controller(cmd.position_ned[2] - self.down_m, self.kp_pos, lim.max_accel_m_s2)
+        vd = max(-lim.max_climb_m_s, min(lim.max_climb_m_s, vd))
+        return max(-lim.max_accel_m_s2, min(lim.max_accel_m_s2, self.kp_vel * (vd - self.vd)))
 
     def attitude(self) -> tuple[float, float]:
         """(roll, pitch) in radians a real copter would need for the current acceleration."""
