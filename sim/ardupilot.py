@@ -74,6 +74,9 @@ class ArduPilot(Flavour):
             ParamDef("PSC_VELXY_D", 0.25, min=0.0, max=1.0, unit="s", description="horizontal velocity D gain"),
             ParamDef("PSC_JERK_XY", 5.0, min=1.0, max=20.0, unit="m/s^3", description="horizontal jerk limit"),
             ParamDef("ANGLE_MAX", 3000, INT16, 1000, 8000, "cdeg", "lean angle limit"),
+            ParamDef("ATC_SLEW_YAW", 6000, min=500, max=18000, unit="cdeg/s",
+                     description="yaw slew limit of a heading command (the nose along the path)"),
+            ParamDef("ATC_ACCEL_Y_MAX", 27000, min=0, max=72000, unit="cdeg/s/s", description="yaw acceleration limit"),
             ParamDef("WP_YAW_BEHAVIOR", 2, INT8, 0, 3, description="yaw when a target ignores it: 0 hold, "
                      "1-3 face along the path (GUIDED: the desired velocity)"),
             ParamDef("LAND_SPEED", 50, INT16, 30, 200, "cm/s", "final descent rate"),
@@ -108,13 +111,15 @@ class ArduPilot(Flavour):
         return Limits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100)
 
     def controller(self, p: ParamTable) -> ArduPilotControl:
-        yaw_free_rate = pc.AP_YAW_RATE_MAX_RAD_S if p["WP_YAW_BEHAVIOR"] else 0.0
+        # AC_AttitudeControl::input_thrust_vector_heading_rad: the heading rate is held to ATC_SLEW_YAW
+        yaw_free_rate = math.radians(p["ATC_SLEW_YAW"] / 100) if p["WP_YAW_BEHAVIOR"] else 0.0
         return ArduPilotControl(speed_m_s=p["WPNAV_SPEED"] / 100, accel_m_s2=p["WPNAV_ACCEL"] / 100,
                                 jerk_m_s3=p["PSC_JERK_XY"], pos_p=p["PSC_POSXY_P"], vel_p=p["PSC_VELXY_P"],
                                 vel_i=p["PSC_VELXY_I"], vel_d=p["PSC_VELXY_D"],
                                 angle_max_rad=math.radians(p["ANGLE_MAX"] / 100), tau_s=pc.AP_TAU_S,
                                 drag_per_s=pc.AP_DRAG_PER_S, yaw_p=pc.AP_YAW_P,
-                                yaw_accel_rad_s2=pc.AP_YAW_ACCEL_RAD_S2, yaw_rate_max_rad_s=yaw_free_rate)
+                                yaw_accel_rad_s2=math.radians(p["ATC_ACCEL_Y_MAX"] / 100),
+                                yaw_rate_max_rad_s=yaw_free_rate)
 
     def land_speed_m_s(self, p: ParamTable) -> float:
         return p["LAND_SPEED"] / 100

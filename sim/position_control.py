@@ -41,7 +41,7 @@ target is moved on by its velocity between messages, as ArduPilot does. With the
 uses the default auto-yaw (WP_YAW_BEHAVIOR 2, LOOK_AT_NEXT_WP), which is AC_PosControl's yaw: the
 direction of the desired velocity once it exceeds 5 % of the speed limit (calculate_yaw_and_rate_yaw),
 reached through the attitude controller's yaw shaping, modelled here as a square-root controller
-limited to a yaw acceleration and rate.
+(fitted gain) limited to ATC_ACCEL_Y_MAX and to the heading slew limit ATC_SLEW_YAW.
 """
 
 from __future__ import annotations
@@ -62,9 +62,7 @@ PX4_TAU_S = 0.3  # PX4 SIH quadrotor: acceleration lag, s
 PX4_DRAG_PER_S = 1.0  # PX4 SIH quadrotor: linear drag, 1/s (SIH_KDV / SIH_MASS)
 AP_TAU_S = 0.1  # ArduCopter SITL "+" frame: acceleration lag, s
 AP_DRAG_PER_S = 0.3  # ArduCopter SITL: linear drag, 1/s
-AP_YAW_P = 4.5  # 1/s, yaw shaping gain with the yaw free
-AP_YAW_ACCEL_RAD_S2 = math.radians(120.0)
-AP_YAW_RATE_MAX_RAD_S = math.radians(90.0)
+AP_YAW_P = 4.5  # 1/s, the attitude controller's yaw shaping gain, nose along the path
 
 
 class State(Protocol):
@@ -252,8 +250,8 @@ class ArduPilotControl:
     tau_s: float = 0.2  # fitted: the airframe's acceleration lag
     drag_per_s: float = 0.0  # fitted: the airframe's linear drag
     yaw_p: float = 4.5  # fitted: the attitude controller's yaw shaping (1/s)
-    yaw_accel_rad_s2: float = math.radians(120.0)  # fitted (ATC_ACCEL_Y_MAX, smoothed by the input shaping)
-    yaw_rate_max_rad_s: float = math.radians(90.0)  # fitted
+    yaw_accel_rad_s2: float = math.radians(270.0)  # ATC_ACCEL_Y_MAX
+    yaw_rate_max_rad_s: float = math.radians(60.0)  # ATC_SLEW_YAW: a heading command's rate limit
     airframe: Airframe = field(init=False)
     pd: Vec2 | None = None  # the shaped desired state (None: start from the vehicle's on the next update)
     vd: Vec2 = (0.0, 0.0)
