@@ -60,8 +60,8 @@ CONTROL_HZ = 100.0
 # Fitted to the SITL tracks by tools/calibrate_sitl.py (docs/calibration.md); everything else is a parameter.
 PX4_TAU_S = 0.3  # PX4 SIH quadrotor: acceleration lag, s
 PX4_DRAG_PER_S = 1.0  # PX4 SIH quadrotor: linear drag, 1/s (SIH_KDV / SIH_MASS)
-AP_TAU_S = 0.1  # ArduCopter SITL "+" frame: acceleration lag, s
-AP_DRAG_PER_S = 0.3  # ArduCopter SITL: linear drag, 1/s
+AP_TAU_S = 0.15  # ArduCopter SITL "+" frame: acceleration lag, s
+AP_DRAG_PER_S = 0.5  # ArduCopter SITL: linear drag, 1/s
 AP_YAW_P = 4.5  # 1/s, the attitude controller's yaw shaping gain, nose along the path
 
 
