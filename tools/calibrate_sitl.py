@@ -382,10 +382,11 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.sim_only:
         if args.px4_bin:
-            (args.out / "real-px4.json").write_text(json.dumps(record_px4(args.px4_bin, args.px4_etc)))
+            (args.out / "real-px4.json").write_text(json.dumps(record_px4(args.px4_bin, args.px4_etc),
+                                                               separators=(",", ":")))
         if args.ardupilot_bin:
             data = record_ardupilot(args.ardupilot_bin, args.ardupilot_defaults)
-            (args.out / "real-ardupilot.json").write_text(json.dumps(data))
+            (args.out / "real-ardupilot.json").write_text(json.dumps(data, separators=(",", ":")))
     from tools import calibration_report  # noqa: PLC0415 (the sim side: only needs the recorded data)
     return calibration_report.run(args.out, args.fit)
 

@@ -256,8 +256,8 @@ def fit(flavour: str, real: dict) -> dict[str, float]:
         grid = [{"PX4_TAU_S": tau, "PX4_DRAG_PER_S": k} for tau in (0.2, 0.25, 0.3, 0.35, 0.4)
                 for k in (0.8, 1.0, 1.2)]
     else:
-        grid = [{"AP_TAU_S": tau, "AP_DRAG_PER_S": k} for tau in (0.05, 0.1, 0.15, 0.2)
-                for k in (0.2, 0.3, 0.4, 0.5)]
+        grid = [{"AP_TAU_S": tau, "AP_DRAG_PER_S": k} for tau in (0.1, 0.15, 0.2)
+                for k in (0.4, 0.5, 0.6, 0.7, 0.8)]
     best, best_cost = {}, math.inf
     for cand in grid:
         for k, val in cand.items():
@@ -275,7 +275,7 @@ def fit(flavour: str, real: dict) -> dict[str, float]:
 
 # ---- the report ----------------------------------------------------------------------------------
 
-def run(out: Path, do_fit: bool = False) -> int:
+def run(out: Path, do_fit: bool = False, plots: bool = True) -> int:
     result: dict = {"units": "local NED, m, m/s, rad; t in s from the manoeuvre's start",
                     "track_columns": ["t_s", "north_m", "east_m", "down_m", "vn", "ve", "vd", "yaw_rad"],
                     "flavours": {}}
@@ -298,7 +298,8 @@ def run(out: Path, do_fit: bool = False) -> int:
                                         "real": rm, "sim": sm,
                                         "track_rms_m": round(track_rms(man, man["track"], s["track"]), 2),
                                         "real_track": man["track"], "sim_track": s["track"]})
-            plot(flavour, man, man["track"], s["track"], out / f"{flavour}-{man['name']}.png")
+            if plots:
+                plot(flavour, man, man["track"], s["track"], out / f"{flavour}-{man['name']}.png")
             print(f"{flavour:9s} {man['name']:8s} track RMS {entry['manoeuvres'][-1]['track_rms_m']:5.2f} m")
             for k in rm:
                 print(f"    {k:20s} real {rm[k]!s:>7s}  sim {sm.get(k)!s:>7s}")
@@ -326,8 +327,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("out", type=Path, nargs="?", default=ROOT / "docs/calibration")
     ap.add_argument("--fit", action="store_true", help="grid-search the fitted constants first")
+    ap.add_argument("--no-plots", action="store_true", help="the JSON and the table only")
     args = ap.parse_args(argv)
-    return run(args.out, args.fit)
+    return run(args.out, args.fit, not args.no_plots)
 
 
 if __name__ == "__main__":
