@@ -1,7 +1,7 @@
 """Per-flavour position control (sim/position_control.py), against what the real SITL builds did.
 
 The reference numbers are the ones tools/calibrate_sitl.py measured on PX4 SIH and ArduCopter SITL
-(docs/calibration.md); the tolerances are about the scatter between runs of the real autopilots. Pure:
+(docs/calibration.md, two runs); the tolerances cover the scatter between those runs and the sim's residual. Pure:
 the vehicle is stepped in simulated time at 400 Hz with setpoints held for 50 ms (a 20 Hz stream).
 Frame: local NED, metres, m/s, radians.
 """
@@ -76,28 +76,28 @@ def leg_lag(rows) -> float:
 # ---- the shapes, as the real autopilots flew them -------------------------------------------------------
 
 def test_px4_overshoots_a_sharp_turn_with_feed_forward_by_what_its_sitl_does() -> None:
-    # PX4 SIH: 1.95 m past the corner (calibration); the sim: 2.1 m
+    # PX4 SIH: 1.95 and 2.05 m past the corner (two runs); the sim: 2.1 m
     assert 1.5 < turn_overshoot(fly(vehicle("px4"), l_path(True), 12.0)) < 2.6
 
 
 def test_px4_overshoots_a_position_only_turn_more_than_ardupilot() -> None:
     px4 = turn_overshoot(fly(vehicle("px4"), l_path(False), 14.0))
     ardupilot = turn_overshoot(fly(vehicle("ardupilot"), l_path(False), 14.0))
-    assert px4 > ardupilot + 0.4  # SITL: 0.86 m and 0.17 m
+    assert px4 > ardupilot + 0.4  # SITL: PX4 0.86-1.16 m, ArduPilot 0.17 m
     assert 0.5 < px4 < 1.4
     assert 0.0 <= ardupilot < 0.5
 
 
 def test_ardupilot_carries_a_feed_forward_turn_far_past_the_corner() -> None:
     # ArduPilot shapes a desired state that moves on with the target's velocity and can only brake at
-    # WPNAV_ACCEL: the SITL went 12.4 m past the corner and came back (PX4: 2 m).
+    # WPNAV_ACCEL: the SITL went 12.35-12.37 m past the corner and came back (PX4: 2 m).
     assert 10.5 < turn_overshoot(fly(vehicle("ardupilot"), l_path(True), 16.0)) < 14.0
 
 
 @pytest.mark.parametrize(("flavour", "low", "high"), [("px4", 1.6, 2.8), ("ardupilot", 7.3, 9.8)])
 def test_braking_past_a_target_that_stops_dead(flavour: str, low: float, high: float) -> None:
-    # SITL: PX4 2.2 m past the stop point (its offboard loop has no acceleration limit but the tilt),
-    # ArduPilot 8.7 m (jerk-limited to WPNAV_ACCEL = 2.5 m/s^2)
+    # SITL: PX4 2.0-2.2 m past the stop point (its offboard loop has no acceleration limit but the tilt),
+    # ArduPilot 8.65 m (jerk-limited to WPNAV_ACCEL = 2.5 m/s^2)
     rows = fly(vehicle(flavour), brake, 14.0)
     assert low < max(r[1] for r in rows) - 25.0 < high
     assert abs(rows[-1][1] - 25.0) < 0.3  # and it comes back to it
@@ -107,7 +107,7 @@ def test_braking_past_a_target_that_stops_dead(flavour: str, low: float, high: f
 def test_a_feed_forward_target_is_tracked_with_less_lag_than_position_only(flavour: str) -> None:
     pos_only, pos_vel = leg_lag(fly(vehicle(flavour), l_path(False), 4.0)), leg_lag(fly(vehicle(flavour),
                                                                                          l_path(True), 4.0))
-    assert pos_vel < pos_only - 1.5  # SITL PX4: 2.5 vs 7.3 m; ArduPilot: 5.7 vs 8.5 m
+    assert pos_vel < pos_only - 1.5  # SITL PX4: 2.2-2.5 vs 6.9-7.3 m; ArduPilot: 5.7 vs 8.5 m
     if flavour == "px4":
         assert pos_only > 5.0 / 0.95  # at least v / MPC_XY_P: the integrator still builds against the drag
 
@@ -116,9 +116,9 @@ def test_a_20_m_step_matches_the_sitl_rise_time() -> None:
     def step(t: float) -> Command:
         return Command((20.0, 0.0, -5.0))
 
-    for flavour, t90 in (("px4", 3.46), ("ardupilot", 5.2)):  # SITL: time to 18 m
+    for flavour, t90, tol in (("px4", 3.65, 0.4), ("ardupilot", 5.2, 0.2)):  # SITL: PX4 3.4 and 3.9 s, AP 5.2 s
         rows = fly(vehicle(flavour), step, 8.0)
-        assert next(r[0] for r in rows if r[1] >= 18.0) == pytest.approx(t90, abs=0.4), flavour
+        assert next(r[0] for r in rows if r[1] >= 18.0) == pytest.approx(t90, abs=tol), flavour
 
 
 # ---- yaw ----------------------------------------------------------------------------------------------
@@ -199,3 +199,22 @@ def test_sqrt_controller_is_linear_near_the_target_and_brakes_within_the_acceler
     linear = a / p ** 2  # continuous at the joint
     assert sqrt_controller(linear + 1e-9, p, a) == pytest.approx(sqrt_controller(linear, p, a))
     assert sqrt_controller(-20.0, p, a) == -sqrt_controller(20.0, p, a)
+
+
+def test_a_position_velocity_setpoint_3520_carries_its_feed_forward_through_mavlink() -> None:
+    """SET_POSITION_TARGET_LOCAL_NED with type_mask 3520 (position + velocity, yaw ignored) against 3576
+    (position only): the same target moving north at 5 m/s, flown through the Autopilot's message handling."""
+    from tests.test_sim_core import flying, offboard, setpoint  # noqa: PLC0415
+
+    lag = {}
+    for mask, vel in ((3576, 0.0), (3520, 5.0)):
+        ap = flying("px4", alt=5.0)
+        offboard(ap, 0.0, 0.0, -5.0)
+        t0 = ap.t_s
+        for k in range(60):  # 3 s at 20 Hz
+            ap.step(t0 + k * 0.05)
+            setpoint(ap, 5.0 * k * 0.05, 0.0, -5.0, mask=mask, vel=(vel, 0.0, 0.0))
+        ap.step(t0 + 3.0)
+        lag[mask] = 5.0 * 2.95 - ap.vehicle.north_m
+        assert ap.vehicle.yaw_rad == pytest.approx(0.0, abs=1e-9)  # yaw ignored: PX4 holds it
+    assert lag[3520] < lag[3576] - 2.0
