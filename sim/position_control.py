@@ -34,6 +34,7 @@ is shaped toward it, jerk-limited (shape_pos_vel_accel_xy):
 
     v_t = limit(sqrt_controller(p_t - p_d, 0.5 j / a, 0.5 a), WPNAV_SPEED) + v_ff
     a_t = limit(sqrt_controller(v_t - v_d, j / a, j), WPNAV_ACCEL);   a_d moves toward a_t at most j per s
+    (the limit with ArduPilot's corner rule: sideways at most WPNAV_ACCEL / sqrt(2) when mostly along v_t)
 
 (j = PSC_JERK_XY, a = WPNAV_ACCEL), and the vehicle tracks that desired state with
 PSC_POSXY_P and the PSC_VELXY PID plus the desired acceleration as feed-forward. A position + velocity
@@ -54,7 +55,8 @@ Vec2 = tuple[float, float]
 GRAVITY = 9.80665
 
 # The controllers run at this rate, the airframe at the physics rate: PX4's mc_pos_control runs at the local
-# position rate (~100 Hz); ArduPilot's at 400 Hz, which costs the sim four times as much for no visible change.
+# position rate (~100 Hz); ArduPilot's at 400 Hz, which would cost the sim four times as much: at 100 Hz the
+# calibration's tracks moved by at most 0.02 m RMS.
 CONTROL_HZ = 100.0
 
 # Fitted to the SITL tracks by tools/calibrate_sitl.py (docs/calibration.md); everything else is a parameter.

@@ -98,16 +98,15 @@ class Vehicle:
             an, ae, ad = self._controller(cmd)
         elif cmd.motors:
             ad = self._vertical(cmd)
-            if self.controller is not None:
-                self._since_control_s += dt_s
-                if self._control is None or self._since_control_s >= 1.0 / CONTROL_HZ - 1e-9:
-                    fn, fe, _ = cmd.velocity_ned
-                    self._control = self.controller.update(self._since_control_s, self, Target(
-                        None if cmd.position_ned is None else (cmd.position_ned[0], cmd.position_ned[1]), (fn, fe),
-                        cmd.yaw_rad is None, cmd.max_speed_m_s))
-                    self._since_control_s = 0.0
-                an, ae = self.controller.airframe.update(dt_s, self._control.accel, (self.vn, self.ve))
-                yaw_rate = self._control.yaw_rate_rad_s
+            self._since_control_s += dt_s
+            if self._control is None or self._since_control_s >= 1.0 / CONTROL_HZ - 1e-9:
+                fn, fe, _ = cmd.velocity_ned
+                self._control = self.controller.update(self._since_control_s, self, Target(
+                    None if cmd.position_ned is None else (cmd.position_ned[0], cmd.position_ned[1]), (fn, fe),
+                    cmd.yaw_rad is None, cmd.max_speed_m_s))
+                self._since_control_s = 0.0
+            an, ae = self.controller.airframe.update(dt_s, self._control.accel, (self.vn, self.ve))
+            yaw_rate = self._control.yaw_rate_rad_s
         else:
             # Motors off: a little air drag horizontally, free fall vertically.
             an, ae, ad = -0.5 * self.vn, -0.5 * self.ve, GRAVITY
@@ -117,7 +116,9 @@ class Vehicle:
         self.vn += an * dt_s
         self.ve += ae * dt_s
         self.vd += ad * dt_s
-        self.an, self.ae = an, ae
+        # the attitude follows the thrust's acceleration: with a drag model that is the tilt, not the net
+        flavoured = self.controller is not None and cmd.motors
+        self.an, self.ae = self.controller.airframe.tilt_accel if flavoured else (an, ae)
         self.north_m += self.vn * dt_s
         self.east_m += self.ve * dt_s
         self.down_m += self.vd * dt_s
