@@ -284,7 +284,18 @@ def _stop(proc: subprocess.Popen) -> None:
     proc._out.close()  # type: ignore[attr-defined]
 
 
-def record_px4(binary: Path, etc: Path | None) -> dict:
+def _set_params(link: Link, params: dict[str, float]) -> None:
+    """PARAM_SET each (REAL32: the parameters this script sets are floats) and wait for the echo."""
+    for name, value in params.items():
+        link.params.pop(name, None)
+        for _ in range(3):
+            link.mav.mav.param_set_send(1, 1, name.encode(), value, M.MAV_PARAM_TYPE_REAL32)
+            link.poll(0.5)
+            if name in link.params:
+                break
+
+
+def record_px4(binary: Path, etc: Path | None, params: dict[str, float] | None = None) -> dict:
     etc = etc or binary.parent.parent / "etc"
     run = Path(tempfile.mkdtemp(prefix="calib-px4-"))
     proc = _start([str(binary), "-d", str(etc)], run, {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"})
@@ -293,6 +304,7 @@ def record_px4(binary: Path, etc: Path | None) -> dict:
     try:
         link.wait(lambda: link.hb is not None and link.pos is not None and link.att is not None, 60, "PX4 heartbeat")
         link.wait(lambda: link.health & M.MAV_SYS_STATUS_PREARM_CHECK, 60, "PX4 pre-arm checks")
+        _set_params(link, params or {})
         params = link.read_params(PX4_PARAMS, bytewise=True)
         link.mav.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", ALT_M, M.MAV_PARAM_TYPE_REAL32)
         link.poll(0.5)
@@ -334,7 +346,7 @@ def record_px4(binary: Path, etc: Path | None) -> dict:
         link.mav.close()
 
 
-def record_ardupilot(binary: Path, defaults: Path | None) -> dict:
+def record_ardupilot(binary: Path, defaults: Path | None, params: dict[str, float] | None = None) -> dict:
     defaults = defaults or binary.parents[3] / "Tools/autotest/default_params/copter.parm"
     port = _free_port()
     run = Path(tempfile.mkdtemp(prefix="calib-ap-"))
@@ -347,6 +359,7 @@ def record_ardupilot(binary: Path, defaults: Path | None) -> dict:
         for mid in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE):
             link.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / RATE_HZ)
         link.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_SYS_STATUS, 1e6)
+        _set_params(link, params or {})
         params = link.read_params(AP_PARAMS, bytewise=False)
         link.command(M.MAV_CMD_DO_SET_MODE, 1, 4)  # GUIDED
         end = time.monotonic() + 120
@@ -376,16 +389,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ardupilot-bin", type=Path)
     ap.add_argument("--ardupilot-defaults", type=Path)
     ap.add_argument("--out", type=Path, default=ROOT / "docs/calibration")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="set a (float) parameter on the real autopilot before flying, e.g. MPC_XY_VEL_MAX=5")
     ap.add_argument("--sim-only", action="store_true", help="re-fly the sim on the recorded real-*.json only")
     ap.add_argument("--fit", action="store_true", help="grid-search the sim's fitted constants first (about a minute)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    params = {k: float(v) for k, v in (p.split("=", 1) for p in args.param)}
     if not args.sim_only:
         if args.px4_bin:
-            (args.out / "real-px4.json").write_text(json.dumps(record_px4(args.px4_bin, args.px4_etc),
-                                                               separators=(",", ":")))
+            data = record_px4(args.px4_bin, args.px4_etc, {k: v for k, v in params.items() if k[:3] in ("MPC", "SIH")})
+            (args.out / "real-px4.json").write_text(json.dumps(data, separators=(",", ":")))
         if args.ardupilot_bin:
-            data = record_ardupilot(args.ardupilot_bin, args.ardupilot_defaults)
+            data = record_ardupilot(args.ardupilot_bin, args.ardupilot_defaults,
+                                    {k: v for k, v in params.items() if k[:3] not in ("MPC", "SIH")})
             (args.out / "real-ardupilot.json").write_text(json.dumps(data, separators=(",", ":")))
     from tools import calibration_report  # noqa: PLC0415 (the sim side: only needs the recorded data)
     return calibration_report.run(args.out, args.fit)
