@@ -57,6 +57,9 @@ class ArduPilot(Flavour):
                     | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
     flight_sw_version = 0x040500FF  # 4.5.0 official
     unarmable_modes = frozenset({"land", "rtl", "smart_rtl", "auto", "circle"})
+    controller_params = frozenset({"WPNAV_SPEED", "WPNAV_ACCEL", "PSC_JERK_XY", "PSC_POSXY_P", "PSC_VELXY_P",
+                                   "PSC_VELXY_I", "PSC_VELXY_D", "ANGLE_MAX", "ATC_SLEW_YAW", "ATC_ACCEL_Y_MAX",
+                                   "WP_YAW_BEHAVIOR"})
 
     def params(self, mission: Mission) -> list[ParamDef]:
         v = mission.vehicle

@@ -477,8 +477,8 @@ class Autopilot:
             return
         try:
             self.params.set(name, self.params.from_wire(name, msg.param_value, msg.param_type))
-            # a gain or limit of the position controller takes effect at once (its shaping state starts again)
-            self.vehicle.controller = self.flavour.controller(self.params)
+            if name in self.flavour.controller_params:  # takes effect at once; its shaping state starts again
+                self.vehicle.controller = self.flavour.controller(self.params)
         except ParamError as err:
             self._say(M.MAV_SEVERITY_WARNING, f"Param set refused: {err}")
         self._emit(self._param_value(name))  # echo the value now held, changed or not

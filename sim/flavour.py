@@ -42,6 +42,7 @@ class Flavour:
     base_mode = 1  # HEARTBEAT.base_mode bits besides SAFETY_ARMED
     capabilities = 0  # AUTOPILOT_VERSION.capabilities
     flight_sw_version = 0  # AUTOPILOT_VERSION: major << 24 | minor << 16 | patch << 8 | type
+    controller_params: frozenset[str] = frozenset()  # a PARAM_SET of one of these rebuilds the controller
 
     def params(self, mission: Mission) -> list[ParamDef]:
         raise NotImplementedError

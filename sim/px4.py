@@ -45,6 +45,8 @@ class PX4(Flavour):
                     | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                     | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
     flight_sw_version = 0x010F00FF  # 1.15.0 official
+    controller_params = frozenset({"MPC_XY_P", "MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_D_ACC",
+                                   "MPC_XY_VEL_MAX", "MPC_TILTMAX_AIR"})
 
     def params(self, mission: Mission) -> list[ParamDef]:
         v = mission.vehicle

@@ -218,3 +218,17 @@ def test_a_position_velocity_setpoint_3520_carries_its_feed_forward_through_mavl
         lag[mask] = 5.0 * 2.95 - ap.vehicle.north_m
         assert ap.vehicle.yaw_rad == pytest.approx(0.0, abs=1e-9)  # yaw ignored: PX4 holds it
     assert lag[3520] < lag[3576] - 2.0
+
+
+def test_a_param_set_of_a_gain_or_limit_reaches_the_controller_and_others_leave_it_alone() -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: PLC0415
+
+    from tests.test_sim_core import GCS, src  # noqa: PLC0415
+
+    ap = Autopilot(parse_mission({"name": "t", "start": [0, 0], "waypoints": [[10, 0]],
+                                  "world": {"bounds": [[-100, -100], [100, 100]], "obstacles": []}}), "ardupilot")
+    before = ap.vehicle.controller
+    ap.handle(src(M.MAVLink_param_set_message(1, 1, b"LAND_SPEED", 60, M.MAV_PARAM_TYPE_INT16), GCS))
+    assert ap.vehicle.controller is before  # not a controller parameter: its state is kept
+    ap.handle(src(M.MAVLink_param_set_message(1, 1, b"WPNAV_ACCEL", 400, M.MAV_PARAM_TYPE_REAL32), GCS))
+    assert ap.vehicle.controller.accel_m_s2 == pytest.approx(4.0)
