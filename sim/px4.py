@@ -62,7 +62,8 @@ class PX4(Flavour):
             ParamDef("MPC_XY_VEL_MAX", v.max_speed, min=0.0, max=30.0, unit="m/s",
                      description="horizontal speed limit (default: the mission's vehicle.max_speed)"),
             ParamDef("MPC_ACC_HOR_MAX", v.max_acceleration, min=0.1, max=30.0, unit="m/s^2",
-                     description="acceleration limit (default: the mission's vehicle.max_acceleration)"),
+                     description="the sim's vertical acceleration limit (default: the mission's "
+                     "vehicle.max_acceleration); OFFBOARD's horizontal one is the tilt, MPC_TILTMAX_AIR"),
             # Offboard position control (PositionControl.cpp), PX4's defaults; see sim/position_control.py.
             ParamDef("MPC_XY_P", 0.95, min=0.0, max=2.0, unit="1/s", description="horizontal position gain"),
             ParamDef("MPC_XY_VEL_P_ACC", 1.8, min=1.2, max=5.0, unit="m/s^2/(m/s)",
