@@ -14,8 +14,10 @@ import math
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.mission import Mission
+from sim import position_control as pc
 from sim.flavour import Flavour, Phase
-from sim.params import INT16, ParamDef, ParamTable
+from sim.params import INT8, INT16, ParamDef, ParamTable
+from sim.position_control import ArduPilotControl
 from sim.vehicle import Limits
 
 MODES = {"stabilize": 0, "acro": 1, "alt_hold": 2, "auto": 3, "guided": 4, "loiter": 5, "rtl": 6,
@@ -55,6 +57,9 @@ class ArduPilot(Flavour):
                     | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
     flight_sw_version = 0x040500FF  # 4.5.0 official
     unarmable_modes = frozenset({"land", "rtl", "smart_rtl", "auto", "circle"})
+    controller_params = frozenset({"WPNAV_SPEED", "WPNAV_ACCEL", "PSC_JERK_XY", "PSC_POSXY_P", "PSC_VELXY_P",
+                                   "PSC_VELXY_I", "PSC_VELXY_D", "ANGLE_MAX", "ATC_SLEW_YAW", "ATC_ACCEL_Y_MAX",
+                                   "WP_YAW_BEHAVIOR"})
 
     def params(self, mission: Mission) -> list[ParamDef]:
         v = mission.vehicle
@@ -65,6 +70,18 @@ class ArduPilot(Flavour):
                      description="acceleration limit (default: the mission's vehicle.max_acceleration)"),
             ParamDef("WPNAV_SPEED_UP", v.max_climb_rate * 100, min=10, max=1000, unit="cm/s",
                      description="climb rate limit (default: the mission's vehicle.max_climb_rate)"),
+            # GUIDED position control (AC_PosControl), ArduCopter's defaults; see sim/position_control.py.
+            ParamDef("PSC_POSXY_P", 1.0, min=0.5, max=2.0, unit="1/s", description="horizontal position gain"),
+            ParamDef("PSC_VELXY_P", 2.0, min=0.1, max=6.0, unit="1/s", description="horizontal velocity P gain"),
+            ParamDef("PSC_VELXY_I", 1.0, min=0.02, max=1.0, unit="1/s^2", description="horizontal velocity I gain"),
+            ParamDef("PSC_VELXY_D", 0.25, min=0.0, max=1.0, unit="s", description="horizontal velocity D gain"),
+            ParamDef("PSC_JERK_XY", 5.0, min=1.0, max=20.0, unit="m/s^3", description="horizontal jerk limit"),
+            ParamDef("ANGLE_MAX", 3000, INT16, 1000, 8000, "cdeg", "lean angle limit"),
+            ParamDef("ATC_SLEW_YAW", 6000, min=500, max=18000, unit="cdeg/s",
+                     description="yaw slew limit of a heading command (the nose along the path)"),
+            ParamDef("ATC_ACCEL_Y_MAX", 27000, min=0, max=72000, unit="cdeg/s/s", description="yaw acceleration limit"),
+            ParamDef("WP_YAW_BEHAVIOR", 2, INT8, 0, 3, description="yaw when a target ignores it: 0 hold, "
+                     "1-3 face along the path (GUIDED: the desired velocity)"),
             ParamDef("LAND_SPEED", 50, INT16, 30, 200, "cm/s", "final descent rate"),
             ParamDef("DISARM_DELAY", 10, INT16, 0, 127, "s", "disarm when armed on the ground this long (0: never)"),
             ParamDef("GUID_TIMEOUT", 3.0, min=0.1, max=5.0, unit="s", description="GUIDED velocity targets time out"),
@@ -95,6 +112,17 @@ class ArduPilot(Flavour):
 
     def limits(self, p: ParamTable) -> Limits:
         return Limits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100)
+
+    def controller(self, p: ParamTable) -> ArduPilotControl:
+        # AC_AttitudeControl::input_thrust_vector_heading_rad: the heading rate is held to ATC_SLEW_YAW
+        yaw_free_rate = math.radians(p["ATC_SLEW_YAW"] / 100) if p["WP_YAW_BEHAVIOR"] else 0.0
+        return ArduPilotControl(speed_m_s=p["WPNAV_SPEED"] / 100, accel_m_s2=p["WPNAV_ACCEL"] / 100,
+                                jerk_m_s3=p["PSC_JERK_XY"], pos_p=p["PSC_POSXY_P"], vel_p=p["PSC_VELXY_P"],
+                                vel_i=p["PSC_VELXY_I"], vel_d=p["PSC_VELXY_D"],
+                                angle_max_rad=math.radians(p["ANGLE_MAX"] / 100), tau_s=pc.AP_TAU_S,
+                                drag_per_s=pc.AP_DRAG_PER_S, yaw_p=pc.AP_YAW_P,
+                                yaw_accel_rad_s2=math.radians(p["ATC_ACCEL_Y_MAX"] / 100),
+                                yaw_rate_max_rad_s=yaw_free_rate)
 
     def land_speed_m_s(self, p: ParamTable) -> float:
         return p["LAND_SPEED"] / 100

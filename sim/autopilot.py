@@ -113,7 +113,7 @@ class Autopilot:
             self.params.set(name, value)
         self.table = TRANSITIONS | self.flavour.transitions
         self.home = home or self.flavour.home
-        self.vehicle = Vehicle(self.flavour.limits(self.params))
+        self.vehicle = Vehicle(self.flavour.limits(self.params), controller=self.flavour.controller(self.params))
         self.dt_s = 1.0 / step_hz
         self.steps = 0  # time is steps * dt_s: no drift from summing floats
         self.phase, self.mode, self.phase_t_s = P.DISARMED, self.flavour.boot_mode, 0.0
@@ -278,9 +278,11 @@ class Autopilot:
                 self._say(M.MAV_SEVERITY_CRITICAL, f"Failsafe: offboard signal lost, action {loss[1]}")
                 self.fire(loss[1], "offboard loss failsafe", None)
             sp, timeout = self.setpoint, f.velocity_timeout_s(self.params)
-            if sp and sp.position_ned is None and timeout is not None and t - sp.t_s > timeout:
-                self.setpoint = None  # a stale velocity target: stop and hold here
-                self.hold_ned = v.position
+            if (sp and sp.position_ned is None and sp.velocity_ned and any(sp.velocity_ned) and timeout is not None
+                    and t - sp.t_s > timeout):
+                # a stale velocity target becomes a zero one (mode_guided.cpp velaccel_control_run): the vehicle
+                # brakes where it is, with the flavour's shaping, and does not fly back to where it timed out
+                self.setpoint = Setpoint(None, (0.0, 0.0, 0.0), sp.yaw_rad, sp.t_s)
 
     def _collide(self, contact: Contact) -> None:
         v = self.vehicle
@@ -483,6 +485,8 @@ class Autopilot:
             return
         try:
             self.params.set(name, self.params.from_wire(name, msg.param_value, msg.param_type))
+            if name in self.flavour.controller_params:  # takes effect at once; its shaping state starts again
+                self.vehicle.controller = self.flavour.controller(self.params)
         except ParamError as err:
             self._say(M.MAV_SEVERITY_WARNING, f"Param set refused: {err}")
         self._emit(self._param_value(name))  # echo the value now held, changed or not

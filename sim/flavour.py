@@ -11,6 +11,7 @@ from enum import StrEnum
 
 from companion.mission import Mission
 from sim.params import ParamDef, ParamTable
+from sim.position_control import ArduPilotControl, PX4Control
 from sim.vehicle import Limits
 
 
@@ -41,6 +42,7 @@ class Flavour:
     base_mode = 1  # HEARTBEAT.base_mode bits besides SAFETY_ARMED
     capabilities = 0  # AUTOPILOT_VERSION.capabilities
     flight_sw_version = 0  # AUTOPILOT_VERSION: major << 24 | minor << 16 | patch << 8 | type
+    controller_params: frozenset[str] = frozenset()  # a PARAM_SET of one of these rebuilds the controller
 
     def params(self, mission: Mission) -> list[ParamDef]:
         raise NotImplementedError
@@ -60,6 +62,10 @@ class Flavour:
 
     def limits(self, p: ParamTable) -> Limits:
         raise NotImplementedError
+
+    def controller(self, p: ParamTable) -> PX4Control | ArduPilotControl | None:
+        """The vehicle's horizontal position controller for this autopilot (None: the sim's simple one)."""
+        return None
 
     def land_speed_m_s(self, p: ParamTable) -> float:
         raise NotImplementedError

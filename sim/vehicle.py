@@ -6,12 +6,18 @@ controller (linear near the target, sqrt(2 a d) further out, so it brakes within
 acceleration limit) gives a desired velocity, clipped to the speed limits; a velocity P loop
 gives an acceleration, clipped to max_acceleration. The vehicle therefore never teleports,
 and overshoots a little, as real copters do. Pure: step(dt_s, command) only.
+
+That is the default. An autopilot flavour gives the vehicle its own horizontal controller instead
+(`controller`, sim/position_control.py: PX4's offboard loop, ArduPilot's GUIDED shaper, each
+calibrated on its SITL); the vertical axis and the ground stay as here.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+from sim.position_control import CONTROL_HZ, ArduPilotControl, Output, PX4Control, Target
 
 Vec3 = tuple[float, float, float]
 GRAVITY = 9.80665
@@ -60,6 +66,10 @@ class Vehicle:
     # underdamped: a 20 m leg overshoots by a few centimetres and settles within a second or two.
     kp_pos: float = 1.0
     kp_vel: float = 3.5
+    # None: the cascade below in all three axes; else the flavour's horizontal controller.
+    controller: PX4Control | ArduPilotControl | None = None
+    _control: Output | None = None  # the controller's last output, held between its updates
+    _since_control_s: float = 0.0
 
     @property
     def position(self) -> Vec3:
@@ -83,15 +93,32 @@ class Vehicle:
 
     def step(self, dt_s: float, cmd: Command) -> None:
         lim = self.limits
-        if cmd.motors:
+        yaw_rate = None
+        if cmd.motors and self.controller is None:
             an, ae, ad = self._controller(cmd)
+        elif cmd.motors:
+            ad = self._vertical(cmd)
+            self._since_control_s += dt_s
+            if self._control is None or self._since_control_s >= 1.0 / CONTROL_HZ - 1e-9:
+                fn, fe, _ = cmd.velocity_ned
+                self._control = self.controller.update(self._since_control_s, self, Target(
+                    None if cmd.position_ned is None else (cmd.position_ned[0], cmd.position_ned[1]), (fn, fe),
+                    cmd.yaw_rad is None, cmd.max_speed_m_s))
+                self._since_control_s = 0.0
+            an, ae = self.controller.airframe.update(dt_s, self._control.accel, (self.vn, self.ve))
+            yaw_rate = self._control.yaw_rate_rad_s
         else:
             # Motors off: a little air drag horizontally, free fall vertically.
             an, ae, ad = -0.5 * self.vn, -0.5 * self.ve, GRAVITY
+            if self.controller is not None:
+                self.controller.reset(self)
+                self._control = None
         self.vn += an * dt_s
         self.ve += ae * dt_s
         self.vd += ad * dt_s
-        self.an, self.ae = an, ae
+        # the attitude follows the thrust's acceleration: with a drag model that is the tilt, not the net
+        flavoured = self.controller is not None and cmd.motors
+        self.an, self.ae = self.controller.airframe.tilt_accel if flavoured else (an, ae)
         self.north_m += self.vn * dt_s
         self.east_m += self.ve * dt_s
         self.down_m += self.vd * dt_s
@@ -100,7 +127,9 @@ class Vehicle:
             self.vd = min(self.vd, 0.0)
             if self.vd == 0.0:
                 self.vn = self.ve = 0.0
-        if cmd.motors and cmd.yaw_rad is not None:
+        if cmd.motors and cmd.yaw_rad is None and yaw_rate is not None:  # the flavour's free-yaw policy
+            self.yaw_rad = math.remainder(self.yaw_rad + yaw_rate * dt_s, math.tau)
+        elif cmd.motors and cmd.yaw_rad is not None:
             err = math.remainder(cmd.yaw_rad - self.yaw_rad, math.tau)
             self.yaw_rad += max(-lim.max_yaw_rate_rad_s * dt_s, min(lim.max_yaw_rate_rad_s * dt_s, err))
             self.yaw_rad = math.remainder(self.yaw_rad, math.tau)
@@ -129,6 +158,15 @@ class Vehicle:
             k = lim.max_accel_m_s2 / a
             an, ae, ad = an * k, ae * k, ad * k
         return an, ae, ad
+
+    def _vertical(self, cmd: Command) -> float:
+        """The vertical axis alone, as the cascade above (a flavour's controller does the horizontal)."""
+        lim = self.limits
+        vd = cmd.velocity_ned[2]
+        if cmd.position_ned is not None:
+            vd += sqrt_controller(cmd.position_ned[2] - self.down_m, self.kp_pos, lim.max_accel_m_s2)
+        vd = max(-lim.max_climb_m_s, min(lim.max_climb_m_s, vd))
+        return max(-lim.max_accel_m_s2, min(lim.max_accel_m_s2, self.kp_vel * (vd - self.vd)))
 
     def attitude(self) -> tuple[float, float]:
         """(roll, pitch) in radians a real copter would need for the current acceleration."""
