@@ -7,9 +7,9 @@ import pytest
 from companion import geometry
 from companion.mission import load_mission, parse_mission
 from companion.planner import Planner
-from companion.planner.profile import ACCEL_SHARE, CORNER_CUT_M, Limits, SpeedProfile, min_time_s, reference
-from sim.vehicle import Command, Vehicle
-from sim.vehicle import Limits as VehicleLimits
+from companion.planner.profile import ACCEL_SHARE, CORNER_CUT_M, REACTION_S, Limits, SpeedProfile, min_time_s, reference
+from sim.autopilot import Autopilot
+from sim.vehicle import Command
 from tests.conftest import MISSIONS
 
 LIMITS = Limits(max_speed_m_s=5.0, max_accel_m_s2=3.0)
@@ -35,7 +35,8 @@ def test_brakes_so_as_to_stop_where_the_path_ends(ahead_m):
 
 def test_starts_from_rest_within_the_acceleration_limit():
     ref = reference(line(0, 20), (0.0, 0.0), (0.0, 0.0), LIMITS)
-    assert 0.5 < ref.speed_m_s <= math.sqrt(2 * 3.0 * 0.3) + 1e-9  # read 0.3 s (1 m/s min) ahead
+    # the least of the profile over the next REACTION_S (at 1 m/s at least), at the planned acceleration
+    assert 0.5 < ref.speed_m_s <= math.sqrt(2 * 3.0 * ACCEL_SHARE * REACTION_S) + 1e-9
 
 
 def test_a_sharp_corner_is_taken_at_the_speed_that_cuts_it_by_at_most_the_allowance():
@@ -86,38 +87,46 @@ def test_a_wall_beside_the_path_does_not_slow_the_vehicle():
     assert reference(out.path, (30.0, 0.0), (5.0, 0.0), LIMITS).speed_m_s == pytest.approx(5.0)
 
 
-def fly_closed_loop(m, seconds: float = 120.0, setpoint_hz: float = 20.0, physics_hz: float = 200.0):
-    """Planner + profile against the sim's vehicle model, no sockets: (track, speeds, reached)."""
-    v = Vehicle(VehicleLimits(m.vehicle.max_speed, m.vehicle.max_acceleration))
-    sx, sy = m.start
-    v.north_m, v.east_m, v.down_m = sx, sy, -m.altitude
-    planner = Planner(m, known_map=True, lookahead_m=m.planner.lookahead, acceptance_m=0.5)
+def fly_closed_loop(m, flavour: str, seconds: float = 150.0, setpoint_hz: float = 30.0, sensing: bool = True):
+    """Planner + profile against the sim's calibrated vehicle model of one autopilot, no sockets:
+    (track, speeds, reached). Readings at a third of the setpoint rate, as the sim's 10 Hz sensor."""
+    v = Autopilot(m, flavour).vehicle
+    v.north_m, v.east_m, v.down_m = m.start[0], m.start[1], -m.altitude
+    v.controller.reset(v)
+    planner = Planner(m, known_map=not sensing, lookahead_m=m.planner.lookahead, acceptance_m=0.5)
     limits = Limits(m.vehicle.max_speed, m.vehicle.max_acceleration)
-    track, speeds, cmd = [], [], None
-    n_per = int(physics_hz / setpoint_hz)
+    track, speeds, profile, last = [], [], None, None
     for k in range(int(seconds * setpoint_hz)):
         pos = (v.north_m, v.east_m)
-        out = planner.step(k / setpoint_hz, pos)
-        if planner.done and math.dist(pos, m.waypoints[-1]) <= 0.5:
-            return track, speeds, True
-        ref = reference(out.path, pos, (v.vn, v.ve), limits)
+        if k % 3 == 0:
+            scan = geometry.cast_scan(m.shapes(), pos, 0.0, m.sensor.sectors, m.sensor.range, m.sensor.min_range) \
+                if sensing else None
+            out = planner.step(k / setpoint_hz, pos, 0.0, scan)
+            profile = SpeedProfile(out.path, limits)
+            if planner.done and math.dist(pos, m.waypoints[-1]) <= 0.5:
+                return track, speeds, True
+        ref = profile.reference(pos, (v.vn, v.ve), True, last)
+        last = ref.speed_m_s
         cmd = Command((ref.position[0], ref.position[1], -m.altitude), (ref.velocity[0], ref.velocity[1], 0.0))
-        for _ in range(n_per):
-            v.step(1.0 / physics_hz, cmd)
+        for _ in range(int(400 / setpoint_hz)):
+            v.step(1.0 / 400, cmd)
         track.append((v.north_m, v.east_m))
         speeds.append(math.hypot(v.vn, v.ve))
     return track, speeds, False
 
 
-def test_paper_fig6_flies_fast_and_keeps_its_clearance_against_the_vehicle_model():
-    m = load_mission(MISSIONS / "paper-fig6.json")
-    track, speeds, reached = fly_closed_loop(m)
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+@pytest.mark.parametrize("name", ["paper-fig6", "concave-trap"])
+def test_missions_keep_half_the_margin_against_each_autopilots_calibrated_controller(name, flavour):
+    # PX4 overshoots a 90-degree feed-forward turn at 5 m/s by 2 m, ArduPilot by 12 m (docs/calibration.md):
+    # the profile's corner speeds, braking with lag and pursuit of the path keep the vehicle out of the margin
+    m = load_mission(MISSIONS / f"{name}.json")
+    track, speeds, reached = fly_closed_loop(m, flavour)
     assert reached
-    clearance = geometry.min_clearance(m.shapes(), track)
-    assert clearance >= m.vehicle.radius + m.planner.safety_margin / 2
-    assert max(speeds) == pytest.approx(m.vehicle.max_speed, abs=0.3)
-    mean = geometry.path_length(track) / (len(track) / 20.0)
-    assert mean >= 3.5  # was 2.6 m/s with the half-free-distance lead
+    assert geometry.min_clearance(m.shapes(), track) >= m.vehicle.radius + m.planner.safety_margin / 2
+    assert max(speeds) <= m.vehicle.max_speed * 1.1  # the command never asks for more than max_speed
+    mean = geometry.path_length(track) / (len(track) / 30.0)
+    assert mean >= 2.8  # was 2.6 m/s on paper-fig6 with the half-free-distance lead and the old controller
 
 
 def test_a_vehicle_held_back_by_late_setpoints_is_not_asked_for_ever_less():
@@ -127,4 +136,5 @@ def test_a_vehicle_held_back_by_late_setpoints_is_not_asked_for_ever_less():
     assert held.speed_m_s == pytest.approx(5.0) and fresh.speed_m_s < 4.5
     # a vehicle that does not move at all (blocked) is asked for at most 2 m/s more than it flies
     blocked = reference(line(0, 20), (0.0, 0.0), (0.0, 0.0), LIMITS, last_speed_m_s=5.0)
-    assert blocked.speed_m_s <= 2.0 + 1.0
+    a = 3.0 * ACCEL_SHARE
+    assert blocked.speed_m_s <= math.sqrt(2.0**2 + 2 * a * 2.0 * REACTION_S) + 1e-9

@@ -95,13 +95,16 @@ async def test_mavsdk_flies_offboard_leg(flavour: str) -> None:
             def err(p) -> float:
                 return math.dist((p.position.north_m, p.position.east_m, p.position.down_m), (20.0, 0.0, -ALT))
             await first(tel.subscribe_position_velocity_ned(), lambda p: err(p) < 0.3, 30.0)
-            t_end = sim.t_s + 3.0  # hold for 3 s of simulated time
+            t_end = sim.t_s + 3.0  # 3 s of simulated time: it overshoots as the real autopilots do, then settles
             worst = 0.0
             async for p in tel.subscribe_position_velocity_ned():
                 worst = max(worst, err(p))
                 if sim.t_s >= t_end:
                     break
-            assert worst < 0.3
+            # the real SITLs overshoot this step by 0.93 m (PX4 SIH, MPC_XY_VEL_MAX 5) and 0.55 m (ArduCopter),
+            # docs/calibration.md; the sim by 1.0 and 0.6
+            assert worst < 1.5
+            await first(tel.subscribe_position_velocity_ned(), lambda p: err(p) < 0.3, 15.0)
 
             await action.land()
             await first(tel.subscribe_armed(), lambda a: not a, 30.0)

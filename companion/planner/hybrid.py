@@ -41,7 +41,7 @@ from companion.mission import Mission
 from companion.planner.apf import TrapDetector, apf_step, attraction, repulsion
 from companion.planner.astar import Cell, astar
 from companion.planner.memory import ObstacleMemory
-from companion.planner.profile import REACTION_S, project
+from companion.planner.profile import ACCEL_SHARE, REACTION_S, project
 
 
 class Mode(enum.Enum):
@@ -85,7 +85,7 @@ class Planner:
         if lookahead_m is None:  # offline: the ideal vehicle is always at the reference, one step a call
             self.horizon = cfg.step
         else:  # in flight: at least the braking distance at cruise speed, after reacting, and two steps
-            v, a = mission.vehicle.max_speed, mission.vehicle.max_acceleration
+            v, a = mission.vehicle.max_speed, mission.vehicle.max_acceleration * ACCEL_SHARE  # as profile.py
             self.horizon = max(lookahead_m, v * v / (2.0 * a) + v * REACTION_S + 2.0 * cfg.step)
         self.replan_horizon = self.horizon + 3 * cfg.step
         self.max_advances = max_advances
