@@ -12,6 +12,7 @@ import contextlib
 import functools
 import io
 import json
+import re
 import shutil
 import socket
 import subprocess
@@ -222,7 +223,9 @@ def test_the_summary_rebuilds_the_flights_report(log: Path, shipped) -> None:
         assert s["report"][key] == getattr(report, key), key
     assert s["report"]["setpoint_rate_hz"] == pytest.approx(report.setpoint_rate_hz, rel=0.03)
     assert s["vehicle"]["autopilot"] == {"px4": "PX4", "ardupilot": "ArduPilot"}[report.autopilot]
-    assert s["mission"] == report.mission and s["speedup"] == 10
+    # flown in lockstep capped at 10x: the speed is what the vehicle's clock measured, as the report says
+    assert s["mission"] == report.mission and s["speedup"] == pytest.approx(report.speedup, rel=0.02)
+    assert 1.0 < s["speedup"] <= 10.5
     assert s["ending"] == {"phase": "finished", "reason": None, "vehicle": "landed and disarmed", "exit_code": 0}
     assert s["flight"]["waypoints_reached"] == s["flight"]["waypoints"] == 1 and not s["flight"]["collided"]
     assert len(s["flight"]["holds"]) == report.holds and s["dropped"] == report.dropped
@@ -433,7 +436,9 @@ def test_without_a_mission(tmp_path: Path, capsys) -> None:
     log = write_log(tmp_path / "bare.tlog", prefix(PAPER, 3.0))
     code, s = run_json(log)
     assert code == 0 and s["mission"] is None and any("no mission" in n for n in s["notes"])
-    assert "estimated 10x" in s["clock"] and s["vehicle"]["autopilot"] == "PX4" and s["setpoints"]["sent"] > 0
+    # the shipped flight ran in lockstep capped at 10x: the clock's own estimate, somewhat under 10x
+    assert re.search(r"estimated (\d+)x", s["clock"]) and 1 < int(re.search(r"estimated (\d+)x", s["clock"])[1]) <= 10
+    assert s["vehicle"]["autopilot"] == "PX4" and s["setpoints"]["sent"] > 0
     assert main(["replay", str(log), "--check"]) == 2
     assert "--check needs the mission" in capsys.readouterr().err
     # a mission given by hand re-runs it, with the machine's default options and the rate read off the clock
