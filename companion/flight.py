@@ -738,7 +738,7 @@ class FlightMachine:
             out = self.planner.step(t, pos, self.yaw_rad if self._scan_in_body else 0.0, self.scan)
             self.scan = None  # each reading is fed once
             self._planned = (t, out)
-            self._profile = SpeedProfile(out.path, self.limits)
+            self._profile = SpeedProfile(out.path, self.limits, stops=out.stops)
             self._react(t, pos, out)
             if self.done or self.phase is P.LANDING:
                 return

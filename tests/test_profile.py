@@ -102,7 +102,7 @@ def fly_closed_loop(m, flavour: str, seconds: float = 150.0, setpoint_hz: float 
             scan = geometry.cast_scan(m.shapes(), pos, 0.0, m.sensor.sectors, m.sensor.range, m.sensor.min_range) \
                 if sensing else None
             out = planner.step(k / setpoint_hz, pos, 0.0, scan)
-            profile = SpeedProfile(out.path, limits)
+            profile = SpeedProfile(out.path, limits, stops=out.stops)
             if planner.done and math.dist(pos, m.waypoints[-1]) <= 0.5:
                 return track, speeds, True
         ref = profile.reference(pos, (v.vn, v.ve), True, last)

@@ -58,6 +58,7 @@ class PlannerOutput:
     waypoint_index: int  # the waypoint being flown to; len(waypoints) once all are reached
     events: tuple[str, ...] = ()
     path: tuple[Vec, ...] = ()  # the committed path from the vehicle's nearest point on it to the target
+    stops: tuple[Vec, ...] = ()  # points of `path` where the vehicle stops: where APF met an obstacle ahead
 
 
 @dataclass
@@ -99,6 +100,7 @@ class Planner:
         self.wp = 0
         self.ref: Vec | None = None
         self._committed: list[Vec] = []  # walked by the reference, not yet flown: [behind the vehicle, ..., ref]
+        self._stops: list[Vec] = []  # committed points where APF met an obstacle ahead and A* took over
         self._path: list[Vec] = []
         self._path_i = 0
         self._replan: str | None = None  # why the A* path must be planned again before it is followed
@@ -138,7 +140,9 @@ class Planner:
             if self.ref != self._committed[-1]:
                 self._committed.append(self.ref)
             self._trace()
-        return PlannerOutput(self.ref, self.mode, self.wp, tuple(self._events), self.path_ahead(pos))
+        ahead = self.path_ahead(pos)
+        return PlannerOutput(self.ref, self.mode, self.wp, tuple(self._events), ahead,
+                             tuple(p for p in self._stops if p in ahead[1:]))
 
     def path_ahead(self, pos: Sequence[float]) -> tuple[Vec, ...]:
         """The committed path from the vehicle's nearest point on it to the reference."""
@@ -162,6 +166,7 @@ class Planner:
         i, _ = project(self._committed, pos)
         if i > 0:
             del self._committed[:i]
+            self._stops = [p for p in self._stops if p in self._committed[1:]]
 
     def _cut_back_if_blocked(self, t_s: float, pos: Vec) -> None:
         """A new reading blocks the committed path: cut it back to the last free point before the block.
@@ -262,11 +267,14 @@ class Planner:
     def _switch_to_astar(self, t_s: float, why: str) -> bool:
         """Stop here, one step before the obstacle, and plan round it (the paper's step 2-3).
 
-        The A* path usually turns sharply here: the speed profile slows the vehicle for that corner.
+        The vehicle stops here, as the paper has it (`PlannerOutput.stops`): the A* path turns sharply away
+        from the obstacle ahead, and an autopilot carries its speed past a turn (ArduPilot by ~1 m at 1 m/s),
+        toward the obstacle. From rest the turn costs about a second.
         """
         self._events.append(f"t={t_s:.2f}s {why} at {_fmt(self.ref)}")
         if not self._plan(t_s, why):
             return False
+        self._stops.append(self.ref)
         self._set_mode(Mode.ASTAR, t_s, f"A* to local goal {_fmt(self._local_goal)}")
         return False
 

@@ -95,7 +95,7 @@ class SpeedProfile:
     """The corner and braking limits along one committed path (path[-1] is where it must be able to stop)."""
 
     def __init__(self, path: Sequence[Vec], limits: Limits, corner_cut_m: float | None = CORNER_CUT_M,
-                 accel_share: float = ACCEL_SHARE):
+                 accel_share: float = ACCEL_SHARE, stops: Sequence[Vec] = ()):
         self.path = [(float(x), float(y)) for x, y in path] or [(0.0, 0.0)]
         self.limits = Limits(limits.max_speed_m_s, limits.max_accel_m_s2 * accel_share)
         self.corner_cut_m = corner_cut_m  # None: the curvature limit alone (the physics, no safety choice)
@@ -107,6 +107,9 @@ class SpeedProfile:
         for k in range(1, n - 1):
             v[k] = min(v[k], self._corner_speed(k))
         v[-1] = 0.0  # beyond the end nothing is planned: be able to stop there
+        for k, p in enumerate(self.path):
+            if p in stops:  # the planner asks for a stop here (see Planner._switch_to_astar)
+                v[k] = 0.0
         for k in range(n - 2, -1, -1):  # braking, backwards from the end
             v[k] = min(v[k], math.sqrt(v[k + 1] ** 2 + 2.0 * a * (self.s[k + 1] - self.s[k])))
         self.v = v
