@@ -129,6 +129,14 @@ async def test_missions_are_reached_without_collision_and_replay_agrees(name, fl
         assert report.speedup == SPEEDUP  # given
     assert report.dropped == {} and report.foreign_datagrams == 0
     assert run.sim.truth.mode_changes[-1].to_phase == "disarmed"
+    # on the wire: position + velocity feed-forward (type_mask 3520) in flight, the velocity along the path
+    conn = mavutil.mavlink_connection(str(run.log))
+    sent = []
+    while (m := conn.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
+        sent.append(m)
+    flying = [m for m in sent if math.hypot(m.vx, m.vy) > 0.0]
+    assert {m.type_mask for m in flying} == {3520} and len(flying) > 0.5 * len(sent)
+    assert max(math.hypot(m.vx, m.vy) for m in flying) > 0.8 * run.mission.vehicle.max_speed
     run.replay_check()
 
 
