@@ -353,6 +353,7 @@ class FlightMachine:
         self._profile: SpeedProfile | None = None  # the speed profile along that output's path
         self._last_speed: float | None = None  # what the last setpoint in flight asked for, m/s
         self._tag = 0  # time_boot_ms of the newest position
+        self._plan_due: tuple[float, tuple[float, float]] | None = None  # a planner step left for the next event
         self._flew = False  # ever above GROUND_M
         self._last_refusal = "no answer"
         self._chunks: dict[int, list[str]] = {}
@@ -384,6 +385,10 @@ class FlightMachine:
             return []
         t = event.t_s
         self._t = max(self._t, t)
+        if self._plan_due is not None:
+            self._plan_deferred()
+            if self.done:
+                return self._flush()
         if isinstance(event, Frame):
             self._on_frame(event.msg, t)
         elif isinstance(event, ActionDone):
@@ -734,18 +739,42 @@ class FlightMachine:
             # nothing new to plan on: the planner's last path, flown from this position (the planner runs
             # on every reading and at least every PLAN_PERIOD_S, the speed profile on every position)
             out = self._planned[1]
+        elif self._profile is not None and self.phase is P.FLYING:
+            # answer this position from the plan in hand and plan on the news before the next event: the
+            # setpoint never waits for the planner (an A* run takes from a millisecond to tens of them); the
+            # new plan flies from the next position on, 1/30 s later
+            self._plan_due = (t, pos)
+            out = self._planned[1]
         else:
-            out = self.planner.step(t, pos, self.yaw_rad if self._scan_in_body else 0.0, self.scan)
-            self.scan = None  # each reading is fed once
-            self._planned = (t, out)
-            self._profile = SpeedProfile(out.path, self.limits, stops=out.stops)
-            self._react(t, pos, out)
-            if self.done or self.phase is P.LANDING:
+            out = self._plan(t, pos)
+            if out is None:
                 return
         ref = self._profile.reference(pos, self.velocity, self.options.feed_forward, self._last_speed)
         self._last_speed = ref.speed_m_s if out.mode in (Mode.APF, Mode.ASTAR) else None
         self._emit(ref.position, tag, out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else "HOLD",
                    ref.velocity, ref.heading_rad if self.options.yaw_along_path and ref.speed_m_s > 0.5 else None)
+        self._check_done(out, pos, t)
+
+    def _plan(self, t: float, pos: tuple[float, float]):
+        """One planner step on the newest reading; None when the flight ended or lands because of it."""
+        out = self.planner.step(t, pos, self.yaw_rad if self._scan_in_body else 0.0, self.scan)
+        self.scan = None  # each reading is fed once
+        self._planned = (t, out)
+        self._profile = SpeedProfile(out.path, self.limits, stops=out.stops)
+        self._react(t, pos, out)
+        return None if self.done or self.phase is P.LANDING else out
+
+    def _plan_deferred(self) -> None:
+        """The planner step a position left for later (see _fly), before anything else happens."""
+        (t, pos), self._plan_due = self._plan_due, None
+        if self.phase is P.FLYING:
+            out = self._plan(t, pos)
+            if out is not None:
+                self._check_done(out, pos, t)
+
+    def _check_done(self, out, pos: tuple[float, float], t: float) -> None:
+        if self.phase is not P.FLYING:
+            return
         if out.mode is Mode.DONE and math.dist(pos, self.planner.waypoints[-1]) <= self.acceptance_m:
             if self.options.on_finish == "return" and not self._returning:
                 self._returning = True

@@ -217,7 +217,7 @@ class Flight:
 
     async def _pump(self) -> None:
         """Hand the queue to the machine in batches (one thread hop each: no backlog at high speedup)."""
-        loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
         queue = self.relay.queue
         while not self.machine.done:
             batch = [await queue.get()]
@@ -243,7 +243,13 @@ class Flight:
                 event = Frame(t_s, item)
                 if item.get_type() == "LOCAL_POSITION_NED":
                     self._arrivals[int(item.time_boot_ms)] = t_us
-            out += self.machine.handle(event)
+            got = self.machine.handle(event)
+            answers = [a.setpoint for a in got if isinstance(a, SendSetpoint)]
+            if answers and not isinstance(item, Event) and item.get_type() == "LOCAL_POSITION_NED":
+                # the answer to a position goes out now, not after the rest of the batch
+                self._loop.call_soon_threadsafe(self._send_answer, answers[-1])
+                got = [a for a in got if not isinstance(a, SendSetpoint)]
+            out += got
             if self.machine.done:
                 break
         self.planning_s += time.perf_counter() - t0
@@ -269,6 +275,11 @@ class Flight:
             self._send_setpoint(last)
         if self.machine.done:
             self._done.set()
+
+    def _send_answer(self, sp: Setpoint) -> None:
+        """On the event loop: a setpoint the machine just computed for a position (see _feed)."""
+        if self.machine.streaming and self._dead is None and not self._done.is_set():
+            self._send_setpoint(sp)
 
     def _send_setpoint(self, sp: Setpoint) -> None:
         msg = self.relay.codec.set_position_target_local_ned_encode(

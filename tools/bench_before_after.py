@@ -5,9 +5,10 @@
 Each flight is `companion fly MISSION --speedup X --autopilot A --log ...` run as a subprocess of that
 checkout (PYTHONPATH points at it), interleaved before/after so that machine noise hits both alike. The
 figures come from the flight logs, the same way for both versions (an old version's report may not have
-them): flight time from the first offboard (PX4 OFFBOARD / ArduPilot GUIDED) heartbeat to the first one in
-another mode; the track is LOCAL_POSITION_NED in between; time_ratio is the flight time over the least
-time of that track from rest to rest at the mission's max_speed and max_acceleration (`min_time_s`).
+them): the flight runs from the first setpoint sent while the vehicle is armed in offboard (PX4 OFFBOARD,
+ArduPilot GUIDED, which ArduPilot is in before it takes off) to the first heartbeat in another mode; the
+track is LOCAL_POSITION_NED in between, its times the vehicle's; time_ratio is the flight time over the
+least time of that track from rest to rest at the mission's max_speed and max_acceleration (`min_time_s`).
 """
 
 from __future__ import annotations
@@ -35,25 +36,24 @@ from companion.planner.profile import Limits, min_time_s  # noqa: E402
 def log_figures(log: Path, mission_path: Path) -> dict:
     m = load_mission(mission_path)
     conn = mavutil.mavlink_connection(str(log))
-    start = end = None
+    started = ended = in_offboard = False
     track, sends = [], []
     sx, sy = m.start
     anchor = None
     while (msg := conn.recv_match()) is not None:
         kind = msg.get_type()
         if kind == "HEARTBEAT" and is_autopilot_heartbeat(msg):
-            t = getattr(msg, "_timestamp", 0.0)
-            if is_offboard_mode(msg) and start is None and msg.base_mode & 128:
-                start = t
-            elif start is not None and end is None and not is_offboard_mode(msg):
-                end = t
+            in_offboard = is_offboard_mode(msg) and bool(msg.base_mode & 128)
+            ended = ended or (started and not is_offboard_mode(msg))
         elif kind == "LOCAL_POSITION_NED":
             if anchor is None:
                 anchor = (msg.x, msg.y)
-            if start is not None and end is None:
+            if started and not ended:
                 track.append((msg.time_boot_ms / 1000.0, msg.x - anchor[0] + sx, msg.y - anchor[1] + sy))
-        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and start is not None and end is None and track:
-            sends.append(track[-1][0])
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and not ended:
+            started = started or in_offboard
+            if started and track:
+                sends.append(track[-1][0])
     if len(track) < 2:
         return {"flight_time_s": None}
     pts = [(x, y) for _, x, y in track]
@@ -89,13 +89,15 @@ def main() -> int:
                    default=sorted(q for q in (ROOT / "missions").glob("*.json") if q.name != "schema.json"))
     p.add_argument("--autopilot", nargs="+", default=["px4", "ardupilot"])
     p.add_argument("--speedup", nargs="+", type=float, default=[5.0, 10.0])
+    p.add_argument("--keep", type=Path, help="keep the logs and reports in this folder")
     p.add_argument("--after-args", nargs=argparse.REMAINDER, default=[], help="extra fly arguments for the new one")
     args = p.parse_args()
     cols = ("exit", "reached", "flight_time_s", "time_ratio", "mean_m_s", "path_m", "min_clear_m", "sp_hz", "gap_s")
     print("| mission | autopilot | x | version | " + " | ".join(cols) + " |")
     print("|" + "---|" * (4 + len(cols)))
     ratios: dict[str, list[float]] = {"before": [], "after": []}
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = args.keep or scratch
         for mission in args.missions:
             for autopilot in args.autopilot:
                 for speedup in args.speedup:
