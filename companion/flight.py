@@ -62,7 +62,7 @@ from companion.offboard import (
     valid_yaw,
 )
 from companion.planner import Mode, Planner
-from companion.planner.profile import Limits, SpeedProfile
+from companion.planner.profile import TRACKING_LAG_S, Limits, SpeedProfile
 
 mavlink = dialect
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -749,7 +749,8 @@ class FlightMachine:
             out = self._plan(t, pos)
             if out is None:
                 return
-        ref = self._profile.reference(pos, self.velocity, self.options.feed_forward, self._last_speed)
+        ref = self._profile.reference(pos, self.velocity, self.options.feed_forward, self._last_speed,
+                                      TRACKING_LAG_S[self.flavour])
         self._last_speed = ref.speed_m_s if out.mode in (Mode.APF, Mode.ASTAR) else None
         self._emit(ref.position, tag, out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else "HOLD",
                    ref.velocity, ref.heading_rad if self.options.yaw_along_path and ref.speed_m_s > 0.5 else None)

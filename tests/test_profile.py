@@ -7,7 +7,16 @@ import pytest
 from companion import geometry
 from companion.mission import load_mission, parse_mission
 from companion.planner import Planner
-from companion.planner.profile import ACCEL_SHARE, CORNER_CUT_M, REACTION_S, Limits, SpeedProfile, min_time_s, reference
+from companion.planner.profile import (
+    ACCEL_SHARE,
+    CORNER_CUT_M,
+    REACTION_S,
+    TRACKING_LAG_S,
+    Limits,
+    SpeedProfile,
+    min_time_s,
+    reference,
+)
 from sim.autopilot import Autopilot
 from sim.vehicle import Command
 from tests.conftest import MISSIONS
@@ -105,7 +114,7 @@ def fly_closed_loop(m, flavour: str, seconds: float = 150.0, setpoint_hz: float 
             profile = SpeedProfile(out.path, limits, stops=out.stops)
             if planner.done and math.dist(pos, m.waypoints[-1]) <= 0.5:
                 return track, speeds, True
-        ref = profile.reference(pos, (v.vn, v.ve), True, last)
+        ref = profile.reference(pos, (v.vn, v.ve), True, last, TRACKING_LAG_S[flavour])
         last = ref.speed_m_s
         cmd = Command((ref.position[0], ref.position[1], -m.altitude), (ref.velocity[0], ref.velocity[1], 0.0))
         for _ in range(int(400 / setpoint_hz)):
@@ -126,14 +135,16 @@ def test_missions_keep_half_the_margin_against_each_autopilots_calibrated_contro
     assert geometry.min_clearance(m.shapes(), track) >= m.vehicle.radius + m.planner.safety_margin / 2
     assert max(speeds) <= m.vehicle.max_speed * 1.1  # the command never asks for more than max_speed
     mean = geometry.path_length(track) / (len(track) / 30.0)
-    assert mean >= 2.8  # was 2.6 m/s on paper-fig6 with the half-free-distance lead and the old controller
+    # the lead-distance target flew these at 2.5 (paper-fig6) and 1.7 (concave-trap) m/s on average
+    # (docs/bench-flights-before-after.md); the profile at 2.5-3.7 against these controllers
+    assert mean >= 2.4
 
 
 def test_a_vehicle_held_back_by_late_setpoints_is_not_asked_for_ever_less():
     # the vehicle was slowed to 3 m/s (a late target behind it pulled it back); the last command was 5 m/s
     held = reference(line(0, 20), (0.0, 0.0), (3.0, 0.0), LIMITS, last_speed_m_s=5.0)
     fresh = reference(line(0, 20), (0.0, 0.0), (3.0, 0.0), LIMITS)
-    assert held.speed_m_s == pytest.approx(5.0) and fresh.speed_m_s < 4.5
+    assert held.speed_m_s == pytest.approx(5.0) and fresh.speed_m_s < 4.8
     # a vehicle that does not move at all (blocked) is asked for at most 2 m/s more than it flies
     blocked = reference(line(0, 20), (0.0, 0.0), (0.0, 0.0), LIMITS, last_speed_m_s=5.0)
     a = 3.0 * ACCEL_SHARE

@@ -15,8 +15,9 @@ length s, the speed is the least of:
 
 So an obstacle beside the path does not slow the vehicle; one ahead does, because the path ends
 before it (the planner never commits a step into the inflated obstacle memory) or turns. The
-command is the least of the profile over the next `REACTION_S` of flight: the autopilot follows a
-new velocity that much later, so what lies within it is reached at about the present speed.
+command is the least of the profile over the next `TRACKING_LAG_S` of flight (per autopilot): the
+autopilot follows a new velocity that much later, so what lies within it is reached at about the
+present speed.
 
 The setpoint is a position on the path with the profile's velocity as feed-forward. With the
 feed-forward the position sits just ahead of the vehicle (the autopilot's position loop only
@@ -39,13 +40,18 @@ from companion.geometry import Vec
 
 CORNER_WINDOW_M = 1.5  # w: the heading change at a vertex is measured this far either side
 CORNER_CUT_M = 0.25  # c: how far an arc may cut a sharp corner (a quarter of the default safety margin)
-# tau: how long the autopilot takes to follow a change of the commanded velocity (PX4's velocity loop, 1/1.8 s,
-# plus its airframe's ~0.3 s; ArduPilot's shaper is as slow): the command is the least of the profile over it
-REACTION_S = 0.6
+# tau: how long the autopilot takes to follow a change of the commanded velocity: the command is the least of the
+# profile over it. Per autopilot, from flights against the sim calibrated on their SITL builds (docs/calibration.md):
+# PX4 took 1.4 s to slow from 4.8 to 3.4 m/s when asked for 1.5, and from 2.6 to 1.1 m/s in 1.2 s when asked for
+# 0 (its velocity integrator still holds the cruise tilt against SIH's drag); with 0.8 s it came within 0.7 m of a
+# wall it approached head-on (u-trap), with 1.0 s within 1.0 m. ArduPilot's GUIDED shaper follows a feed-forward
+# that slows gradually within about 0.6 s
+TRACKING_LAG_S = {"px4": 1.0, "ardupilot": 0.6}
+REACTION_S = max(TRACKING_LAG_S.values())  # when the autopilot is not known (the planner's horizon)
 POSITION_GAIN = 1.0  # k_p of a position-only autopilot loop (PX4 MPC_XY_P 0.95, ArduPilot ~1)
 SETPOINT_LEAD_S = 0.05  # with feed-forward: the position target is where the vehicle should be this soon
-# nearly stopped (short of a sharp corner or the end): a plain position target this far on, so that the vehicle
-# closes the last centimetres under the autopilot's own position loop instead of ever slower feed-forward
+# stopped (short of a sharp corner or the end): a plain position target this far on, so that the vehicle closes
+# the last centimetres under the autopilot's own position loop instead of ever slower feed-forward
 CREEP_M_S, CREEP_LEAD_M = 0.3, 0.5
 # the command accelerates from the last speed it asked for, but never more than this above the vehicle's own:
 # a vehicle held back (late setpoints pull it back, wind) is not asked for ever less, nor a blocked one for ever more
@@ -165,7 +171,7 @@ class SpeedProfile:
         return math.sqrt(self.limits.max_accel_m_s2 * min(r_curve, r_cut))
 
     def reference(self, position: Sequence[float], velocity: Sequence[float], feed_forward: bool = True,
-                  last_speed_m_s: float | None = None) -> Reference:
+                  last_speed_m_s: float | None = None, reaction_s: float = REACTION_S) -> Reference:
         """The setpoint for a vehicle at `position` with `velocity` (m/s, x north / y east); `last_speed_m_s` is
         the speed the previous setpoint asked for, if it asked for one on this path."""
         i, foot = project(self.path, position)
@@ -178,13 +184,16 @@ class SpeedProfile:
         if last_speed_m_s is not None:
             v0 = min(max(v0, last_speed_m_s), v0 + COMMAND_AHEAD_M_S)
         v_here = min(v0, self.speed_at(s0))
-        at = s0 + max(v_here, 1.0) * REACTION_S
+        at = s0 + max(v_here, 1.0) * reaction_s
         speed = min(self.speed_at(at), math.sqrt(v_here ** 2 + 2.0 * a * (at - s0)))
         for k in range(i + 1, len(self.path)):  # the vehicle reaches what lies within the lag at this speed:
             if self.s[k] >= at:                 # no corner in that stretch may be taken faster than its limit
                 break
             speed = min(speed, self.v[k])
-        if speed < CREEP_M_S:
+        if speed < CREEP_M_S and v0 < 2.0 * CREEP_M_S:
+            # stopped (or nearly) short of a stop or a sharp turn: a position target a little on, which the
+            # autopilot closes at its own pace. Not while the vehicle still moves: to a position target d away
+            # PX4 flies at 0.95 d, which brakes a coasting vehicle far less than a low velocity feed-forward does
             target, heading = self.point_at(s0 + CREEP_LEAD_M)
             return Reference(target, (0.0, 0.0), speed, heading)
         lead = speed * (SETPOINT_LEAD_S if feed_forward else 1.0 / POSITION_GAIN)
