@@ -320,9 +320,11 @@ def test_a_changed_gain_is_caught_at_the_first_input_it_matters(gain: dict, tmp_
     div = doc["check"]["first_divergence"]
     assert div["kind"] == "setpoint" and div["sent"]["time_boot_ms"] == expected == div["input"]["time_boot_ms"]
     # APF steps along the normalised resultant, so neither gain matters before repulsion first pushes; the push
-    # is at the planner's reference, a braking distance (~8 m) ahead of the vehicle, and a push at the edge of
-    # d_0 is tiny: the setpoint near the vehicle feels it when the vehicle gets there, within ~2 s
-    assert pushed <= div["sent"]["time_boot_ms"] < pushed + 2500
+    # is at the planner's reference, its horizon (a braking distance and a tracking lag, ~12 m) ahead of the
+    # vehicle, and a push at the edge of d_0 is tiny: the setpoint feels it when the vehicle gets there (it flies
+    # at 2 m/s or more on the way)
+    horizon = FlightMachine(parse_mission(sidecar(PAPER).flight.mission)).planner.horizon
+    assert pushed <= div["sent"]["time_boot_ms"] < pushed + 1000 * horizon / 2.0
     assert div["computed"]["mode"] in ("APF", "A*") and not div["after_damage"]  # the mode at the reference
     assert max(abs(div["computed"][k] - div["sent"][k])
                for k in ("north_m", "east_m", "down_m", "vn_m_s", "ve_m_s")) > TOLERANCE_M
