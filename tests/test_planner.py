@@ -298,3 +298,24 @@ def test_a_local_goal_in_the_start_cell_gives_a_path_not_an_error():
     assert p._plan(0.0, "test")
     assert len(p._path) >= 2 and p._path[0] == (60.1, 45.1) and p._path[-1] == (60.2, 45.2)
     assert p._advance_astar(0.0)
+
+
+def test_a_reference_closed_in_by_new_readings_is_planned_from_the_vehicle_instead():
+    m = parse_mission({"name": "pocket", "start": [0, 0], "waypoints": [[40, 0]],
+                       "world": {"bounds": [[-10, -20], [50, 20]], "obstacles": []}})
+    p = Planner(m, lookahead_m=8.0)
+    for k in range(4):
+        out = p.step(0.1 * k, (0.0, 0.0))
+    ref = out.target
+    assert ref[0] > 6.0
+    # a ring of sensed cells round the reference, the vehicle outside it
+    grid = p.memory.inflated
+    ci, cj = grid.cell_of(ref)
+    for di in range(-3, 4):
+        for dj in range(-3, 4):
+            if max(abs(di), abs(dj)) == 3:
+                grid.occupied[ci + di, cj + dj] = True
+    p.mode = Mode.ASTAR
+    assert p._plan(1.0, "test")
+    assert p.mode is not Mode.FAILED and p.ref == (0.0, 0.0)
+    assert any("planning from the vehicle" in e for e in p._events)

@@ -104,6 +104,7 @@ class Planner:
         self._path: list[Vec] = []
         self._path_i = 0
         self._replan: str | None = None  # why the A* path must be planned again before it is followed
+        self._vehicle: Vec | None = None  # the vehicle's position at this step
         self._local_goal: Vec | None = None
         self._best_dist = math.inf
         self._since_progress = 0
@@ -124,6 +125,7 @@ class Planner:
             self._committed = [pos]
             self._trace()
         self._trim(pos)
+        self._vehicle = pos  # where a replan can start if the reference's pocket closes (see _plan)
         if self.memory.version != self._memory_version:
             self._memory_version = self.memory.version
             self._cut_back_if_blocked(t_s, pos)
@@ -306,6 +308,14 @@ class Planner:
                     break
                 margin *= 2  # the obstacle is bigger than the window: widen it
         if result is None or not result.found:
+            if self._vehicle is not None and math.dist(self._vehicle, self.ref) > grid.cell_size:
+                # the reference is in a pocket that new readings closed in ahead of the vehicle: plan again
+                # from where the vehicle is, whose way there was free
+                self._events.append(f"no path from the reference {_fmt(self.ref)}: planning from the vehicle")
+                self.ref = self._vehicle
+                self._committed, self._stops = [self.ref], []
+                self._vehicle = None  # once
+                return self._plan(t_s, why)
             self._fail(f"no path from {_fmt(self.ref)} to {_fmt(target)} ({why})")
             return False
         points = [grid.center_of(c) for c in result.path]
