@@ -15,7 +15,6 @@ exactly the process it started. PX4 sends its offboard link to UDP 14540, so onl
 
 import json
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import ROOT, free_port
+from tools.sitl_process import start, stop
 
 pytestmark = pytest.mark.sitl
 
@@ -45,26 +45,6 @@ def _binary(var: str) -> Path:
     if not (path.is_file() and os.access(path, os.X_OK)):
         pytest.skip(f"{var}={value} is not an executable file")
     return path
-
-
-def _start(cmd: list[str], cwd: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
-    out = open(cwd / "autopilot.out", "wb")  # noqa: SIM115 (closed with the process)
-    proc = subprocess.Popen(cmd, cwd=cwd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                            env={**os.environ, **(env or {})})
-    proc._out = out  # type: ignore[attr-defined]
-    return proc
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    """End exactly the process this test started (by its pid), and reap it."""
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
-    proc._out.close()  # type: ignore[attr-defined]
 
 
 def _fly(tmp_path: Path, url: str, timeout_s: float, *extra: str) -> tuple[dict, Path]:
@@ -98,13 +78,13 @@ def test_px4_sih_flies_the_short_mission(tmp_path):
         pytest.skip(f"PX4 etc folder {etc} not found (set COMPANION_PX4_ETC)")
     run = tmp_path / "px4"
     run.mkdir()
-    proc = _start([str(px4), "-d", str(etc)], run, {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"})
+    proc = start([str(px4), "-d", str(etc)], run, {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"})
     try:
         report, log = _fly(tmp_path, "udpin://0.0.0.0:14540", 400)
         assert report["autopilot"] == "px4"
         _check(report, log)
     finally:
-        _stop(proc)
+        stop(proc)
 
 
 def test_ardupilot_copter_flies_the_short_mission(tmp_path):
@@ -116,11 +96,11 @@ def test_ardupilot_copter_flies_the_short_mission(tmp_path):
     port = free_port()
     run = tmp_path / "ardupilot"
     run.mkdir()
-    proc = _start([str(copter), "--model", "+", "--speedup", "1", "--defaults", str(defaults), "-I0",
+    proc = start([str(copter), "--model", "+", "--speedup", "1", "--defaults", str(defaults), "-I0",
                    "--serial0", f"udpclient:127.0.0.1:{port}", "--serial1", "none", "--serial2", "none"], run)
     try:
         report, log = _fly(tmp_path, f"udpin://127.0.0.1:{port}", 500)
         assert report["autopilot"] == "ardupilot"
         _check(report, log)
     finally:
-        _stop(proc)
+        stop(proc)

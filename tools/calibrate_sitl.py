@@ -24,11 +24,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import signal
 import socket
 import struct
-import subprocess
 import sys
 import tempfile
 import time
@@ -43,6 +40,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 
 from tools.calibration_report import decimate  # noqa: E402
+from tools.sitl_process import start, stop  # noqa: E402
 
 RATE_HZ = 20.0  # setpoint stream and recording rate
 ALT_M = 5.0
@@ -264,26 +262,6 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start(cmd: list[str], cwd: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
-    out = open(cwd / "autopilot.out", "wb")  # noqa: SIM115 (closed in _stop)
-    proc = subprocess.Popen(cmd, cwd=cwd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                            env={**os.environ, **(env or {})}, start_new_session=True)
-    proc._out = out  # type: ignore[attr-defined]
-    return proc
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    """End exactly the process this script started (by its pid), and reap it."""
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
-    proc._out.close()  # type: ignore[attr-defined]
-
-
 def _set_params(link: Link, params: dict[str, float]) -> None:
     """PARAM_SET each (REAL32: the parameters this script sets are floats) and wait for the echo."""
     for name, value in params.items():
@@ -298,7 +276,7 @@ def _set_params(link: Link, params: dict[str, float]) -> None:
 def record_px4(binary: Path, etc: Path | None, params: dict[str, float] | None = None) -> dict:
     etc = etc or binary.parent.parent / "etc"
     run = Path(tempfile.mkdtemp(prefix="calib-px4-"))
-    proc = _start([str(binary), "-d", str(etc)], run, {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"})
+    proc = start([str(binary), "-d", str(etc)], run, {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"})
     print(f"PX4 SIH pid {proc.pid} in {run}", flush=True)
     link = Link("udpin:127.0.0.1:14540")
     try:
@@ -342,7 +320,7 @@ def record_px4(binary: Path, etc: Path | None, params: dict[str, float] | None =
         return {"flavour": "px4", "binary": str(binary), "params": params, "manoeuvres": manoeuvres,
                 "texts": link.texts}
     finally:
-        _stop(proc)
+        stop(proc)
         link.mav.close()
 
 
@@ -350,7 +328,7 @@ def record_ardupilot(binary: Path, defaults: Path | None, params: dict[str, floa
     defaults = defaults or binary.parents[3] / "Tools/autotest/default_params/copter.parm"
     port = _free_port()
     run = Path(tempfile.mkdtemp(prefix="calib-ap-"))
-    proc = _start([str(binary), "--model", "+", "--speedup", "1", "--defaults", str(defaults), "-I0",
+    proc = start([str(binary), "--model", "+", "--speedup", "1", "--defaults", str(defaults), "-I0",
                    "--serial0", f"udpclient:127.0.0.1:{port}", "--serial1", "none", "--serial2", "none"], run)
     print(f"ArduCopter pid {proc.pid} in {run}, port {port}", flush=True)
     link = Link(f"udpin:127.0.0.1:{port}")
@@ -378,7 +356,7 @@ def record_ardupilot(binary: Path, defaults: Path | None, params: dict[str, floa
         return {"flavour": "ardupilot", "binary": str(binary), "params": params, "manoeuvres": manoeuvres,
                 "texts": link.texts}
     finally:
-        _stop(proc)
+        stop(proc)
         link.mav.close()
 
 
