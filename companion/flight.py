@@ -313,6 +313,8 @@ class MachineOptions:
 
 
 ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0
+FINISH_ACTION = {"land": Action.LAND, "hold": Action.HOLD, "rtl": Action.RTL, "return": Action.LAND}  # by --on-finish
+ANSWER_GRACE_S = 5.0  # vehicle seconds after a late answer for the vehicle to show it (armed, a new mode)
 OFFBOARD_TRIES, OFFBOARD_RETRY_S = 3, 2.0
 PROGRESS_M = 2.0  # nearer the waypoint by this much, or a cell this wide not flown over, is progress
 PLAN_PERIOD_S = 0.1  # the planner steps on every reading and at least this often (vehicle s)
@@ -372,6 +374,11 @@ class FlightMachine:
         self._last_fix: tuple[int, tuple[float, float], tuple[float, float]] | None = None  # boot ms, local xy, v
         self._mavsdk_ready = False
         self._deadline: tuple[float, str] | None = None  # (t_s, what it waited for)
+        # actions sent and not answered yet, by action. MAVSDK resends a command whose answer is lost on its
+        # own wall-clock timer and always answers (the shell bounds it in wall time too): at a speed-up its 2 s
+        # are many vehicle seconds, so a phase's vehicle-time wait for its action does not run out while that
+        # answer is due (`_check_retries`); the answer decides
+        self._unanswered: dict[Action, int] = {}
         self._retry_t: float | None = None
         self._tries = 0
         self._ready_setpoints = 0
@@ -531,8 +538,7 @@ class FlightMachine:
                            "flies that line (use --on-finish return to fly back round it)")
         self._say({"land": "landing ...", "hold": "holding", "rtl": "returning to launch ...",
                    "return": "back at the start: landing ..."}[how])
-        self._out.append(Run({"land": Action.LAND, "hold": Action.HOLD, "rtl": Action.RTL,
-                              "return": Action.LAND}[how]))
+        self._out.append(Run(FINISH_ACTION[how]))
         self._wait(t, 10.0, f"the autopilot to accept {how}")
 
     def _end(self, phase: Phase, reason: str | None, vehicle: str, code: int, t: float) -> None:
@@ -967,7 +973,18 @@ class FlightMachine:
 
     # -- MAVSDK results, Ctrl-C, time ---------------------------------------------------------------
 
+    def _awaited(self) -> Action | None:
+        """The action whose answer this phase waits for."""
+        return {P.ARMING: Action.ARM, P.TAKING_OFF: Action.TAKEOFF,
+                P.FINISHING: FINISH_ACTION[self.options.on_finish]}.get(self.phase)
+
     def _on_action(self, e: ActionDone, t: float) -> None:
+        if self._unanswered.get(e.action, 0) > 0:
+            self._unanswered[e.action] -= 1
+        if (e.outcome is Outcome.OK and e.action is self._awaited() and self._deadline is not None
+                and t > self._deadline[0] - ANSWER_GRACE_S):
+            # accepted late (MAVSDK resent it): give the vehicle's heartbeat time to show what it did
+            self._deadline = (t + ANSWER_GRACE_S, self._deadline[1])
         ok = e.outcome is Outcome.OK
         why = self._refusal(e)
         if e.action is Action.CONNECT:
@@ -1078,6 +1095,9 @@ class FlightMachine:
                 self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
                 if self.mission.home is not None and self.origin_geo is None:
                     self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+        awaited = self._awaited()
+        if awaited is not None and self._unanswered.get(awaited, 0) > 0:
+            return  # the phase's action is still to be answered by MAVSDK; its outcome decides (`_on_action`)
         if self._deadline is not None and t > self._deadline[0]:
             self._deadline_passed(t)
 
@@ -1145,4 +1165,7 @@ class FlightMachine:
 
     def _flush(self) -> list[Out]:
         out, self._out = self._out, []
+        for o in out:
+            if isinstance(o, Run):
+                self._unanswered[o.action] = self._unanswered.get(o.action, 0) + 1
         return out

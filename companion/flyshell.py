@@ -65,6 +65,9 @@ MAX_LATE_TICKS = 4
 _PLANNER_STAMP = re.compile(r"^t=\d+(\.\d+)?s ")  # the planner's own stamp: the piped stamp replaces it
 PIPED_PROGRESS_S = 5.0  # vehicle seconds between progress lines when stdout is not a terminal
 MAVSDK_SETTLE_S = 10.0  # wall seconds a running MAVSDK action is given to end before the shell leaves
+# wall seconds an action may take before the shell answers TIMEOUT for it: MAVSDK's own is 2 s (4 sends
+# 0.5 s apart), so this only bounds an answer that never comes; the machine waits for the answer
+ACTION_WALL_TIMEOUT_S = 10.0
 CONNECT_POLL_S = 0.5  # wall seconds per MAVSDK discovery call, so Ctrl-C is never kept waiting
 
 
@@ -362,18 +365,16 @@ class Flight:
                 outcome = await self._discover(ActionAsync)
             elif self._action is None:
                 outcome = Outcome.FAILED
-            elif run.action is Action.ARM:
-                await self._action.arm()
             elif run.action is Action.TAKEOFF:
                 with contextlib.suppress(ActionError):  # PX4 keeps it in MIS_TAKEOFF_ALT; ArduPilot in MAVSDK
-                    await self._action.set_takeoff_altitude(run.altitude_m)
-                await self._action.takeoff()
-            elif run.action is Action.LAND:
-                await self._action.land()
-            elif run.action is Action.HOLD:
-                await self._action.hold()
-            elif run.action is Action.RTL:
-                await self._action.return_to_launch()
+                    await asyncio.wait_for(self._action.set_takeoff_altitude(run.altitude_m), ACTION_WALL_TIMEOUT_S)
+                await asyncio.wait_for(self._action.takeoff(), ACTION_WALL_TIMEOUT_S)
+            elif run.action in (Action.ARM, Action.LAND, Action.HOLD, Action.RTL):
+                command = {Action.ARM: self._action.arm, Action.LAND: self._action.land, Action.HOLD: self._action.hold,
+                           Action.RTL: self._action.return_to_launch}[run.action]
+                await asyncio.wait_for(command(), ACTION_WALL_TIMEOUT_S)
+        except TimeoutError:
+            outcome = Outcome.TIMEOUT
         except ActionError as err:
             name = err.result.name
             outcome = Outcome.DENIED if "DENIED" in name else Outcome.TIMEOUT if "TIMEOUT" in name else Outcome.FAILED

@@ -240,6 +240,65 @@ def test_px4_flight_goes_through_every_phase_and_lands():
     assert v.machine.record.waypoints_reached == 1
 
 
+def test_the_wait_for_land_to_be_accepted_lasts_while_mavsdk_still_resends_it():
+    # MAVSDK resends a command whose answer was lost on a wall-clock timer (4 sends 0.5 s apart); at a high
+    # speed-up its 2 s are many vehicle seconds. The vehicle-time wait must not give up while the answer is due:
+    # it did under 5 % loss at max speed, and the flight "timed out waiting for the autopilot to accept land"
+    # as the vehicle landed.
+    v = Vehicle()
+    v.offboard()
+    v.fly_to_end()
+    assert v.phase is Phase.FINISHING and v.runs()[-1] is Action.LAND
+    sent = len(v.setpoints())
+    for _ in range(300):  # 30 s of vehicle time, three times the wait, and no answer yet
+        v.position(dt=0.05)
+        v.heartbeat(dt=0.05)
+    assert v.phase is Phase.FINISHING and v.machine.ending is None
+    assert len(v.setpoints()) > sent and v.setpoints()[-1].mode == "HOLD"  # held where it is meanwhile
+    v.done(Action.LAND)
+    assert v.phase is Phase.LANDING and not v.machine.streaming
+    v.mode = PX4_LAND
+    v.land()
+    assert (v.machine.ending.phase, v.machine.ending.exit_code) == (Phase.FINISHED, EXIT_OK)
+
+
+def test_arm_and_take_off_answered_late_in_vehicle_time_go_on():
+    v = Vehicle()
+    v.ready_to_arm()
+    for _ in range(700):  # 70 s of vehicle time before MAVSDK's answer: more than the 60 s arming wait
+        v.heartbeat(0.05)
+        v.position(0.05)
+    assert v.phase is Phase.ARMING and v.runs().count(Action.ARM) == 1
+    v.done(Action.ARM)
+    v.armed = True
+    v.heartbeat()
+    v.position()
+    assert v.phase is Phase.TAKING_OFF
+    for _ in range(400):  # 40 s: more than the 30 s wait for the take-off to be accepted
+        v.heartbeat(0.05)
+        v.position(0.05)
+    assert v.phase is Phase.TAKING_OFF and v.machine.ending is None
+    v.done(Action.TAKEOFF)
+    assert v.phase is Phase.CLIMBING
+
+
+def test_land_unanswered_after_mavsdks_resends_is_a_fault_that_lands_again():
+    v = Vehicle()
+    v.offboard()
+    v.fly_to_end()
+    for _ in range(200):  # the answer takes long (wall time at a speed-up): the wait does not run out meanwhile
+        v.position(dt=0.05)
+        v.heartbeat(dt=0.05)
+    assert v.phase is Phase.FINISHING
+    v.done(Action.LAND, Outcome.TIMEOUT)
+    assert v.phase is not Phase.FINISHING and v.runs()[-1] is Action.LAND  # asked again, holding meanwhile
+    v.done(Action.LAND)
+    v.mode = PX4_LAND
+    v.land()
+    e = v.machine.ending
+    assert e.exit_code != EXIT_OK and "land refused: TIMEOUT" in e.reason and e.vehicle == "landed and disarmed"
+
+
 def test_setpoints_are_in_the_vehicles_frame_at_the_mission_altitude_and_inside_the_bounds():
     v = Vehicle()
     v.offboard()
@@ -328,14 +387,17 @@ def test_arming_refused_is_asked_again_then_given_up_with_the_autopilots_reason(
     v.done(Action.ARM, Outcome.DENIED)
     v.event(Tick, 0.6)
     assert v.runs().count(Action.ARM) == 2  # ArduPilot refuses until its pre-arm checks pass
+    answered = 1
     for _ in range(130):
         v.heartbeat(0.25)
         v.position(0.25)
         v.event(Tick)
         if v.machine.done:
             break
-        if v.runs()[-1] is Action.ARM and len(v.runs()) % 2 == 0:
+        while answered < v.runs().count(Action.ARM):  # MAVSDK answers every request, here each one refused
             v.done(Action.ARM, Outcome.DENIED)
+            answered += 1
+    assert v.runs().count(Action.ARM) > 3
     e = v.machine.ending
     assert e.phase is Phase.FAILED and "arming refused" in e.reason and e.vehicle == "on the ground, disarmed"
 
