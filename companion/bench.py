@@ -7,7 +7,8 @@ A* runs, path length and success, which are the same on every run (the planner i
 Ratios are against full-map A* measured in the same run, interleaved, so machine noise hits all alike.
 
 Every row also has `path_ratio`: its path length over the exact shortest path among the inflated
-obstacles (`companion.exact_path`), and `peak_mem_kib`: the peak of Python allocations (tracemalloc)
+obstacles (`companion.exact_path`; None, with a `notes` saying why, for a mission with moving obstacles: the
+exact path is one among obstacles that stand still), and `peak_mem_kib`: the peak of Python allocations (tracemalloc)
 during one extra, untimed run (tracemalloc slows allocation, so the timed runs go without it).
 Peer rows (`kind: peer`, `companion.peers`) solve the same legs on the inflated known map with our A*
 kernel, a textbook heapq A*, pyastar2d and python-pathfinding (the last two from the `bench` extra).
@@ -205,7 +206,7 @@ def bench_rows(mission: Mission, runs: int, known_map: bool = False, peers: tupl
     from companion.offline import run_offline
     from companion.peers import grid_problem, run_peer
 
-    exact = reference(mission).length_m
+    exact = math.nan if mission.has_moving else reference(mission).length_m  # no static reference: NO_EXACT
     problem = grid_problem(mission) if peers else None
     peaks: dict[str, int] = {}
     if memory:  # one untimed run of each under tracemalloc (it slows every allocation); also a warm-up
@@ -234,7 +235,15 @@ def bench_rows(mission: Mission, runs: int, known_map: bool = False, peers: tupl
             peer_results[peer] = pr
     rows = [_planner_row(mission, a, results, times, exact, peaks.get(a), runs, known_map) for a in ALGORITHMS]
     rows += [_peer_row(mission, p, peer_results, peer_times, exact, peaks.get("peer:" + p), runs) for p in peers]
+    if mission.has_moving:
+        for row in rows:
+            row["notes"] = NO_EXACT + ("; " + PEERS_STATIC if peers else "")
     return rows
+
+
+NO_EXACT = ("path_ratio None: the mission has moving obstacles, and the exact shortest path is one among obstacles "
+            "that stand still")
+PEERS_STATIC = "the peers search the map of the standing obstacles only (a moving one is on no map)"
 
 
 def _ratio(a: float | None, b: float | None, digits: int = 3) -> float | None:
@@ -393,6 +402,9 @@ def tables(rows: list[dict[str, Any]], per_mission: bool = True) -> str:
         out += ["", "peers on the inflated known map (every leg, raw grid path):", PEER_HEAD, *map(peer_line, peers)]
     if summaries:
         out += ["" if out else "", SUMMARY_HEAD, *map(summary_line, summaries)]
+    if per_mission:
+        notes = dict.fromkeys((r["mission"], r["notes"]) for r in planners + peers if r.get("notes"))
+        out += ["", *(f"note, {m}: {n}" for m, n in notes)] if notes else []
     return "\n".join(out).lstrip("\n")
 
 

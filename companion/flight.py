@@ -340,7 +340,10 @@ class FlightMachine:
         self.acceptance_m = max(self.mission.planner.step, 0.5)
         self.planner = Planner(self.mission, known_map=o.known_map, lookahead_m=self.mission.planner.lookahead,
                                acceptance_m=self.acceptance_m)
-        self.truth = self.mission.shapes()  # the true obstacles: --virtual-sensor readings and the collision check
+        # the true obstacles: --virtual-sensor readings and the collision check; a moving one where it is at the
+        # vehicle's time (obstacle_time)
+        self.truth = self.mission.scene()
+        self._epoch_s: float | None = None  # the autopilot's boot time less our time line, at its first position
         self.timeout_s = math.inf if o.timeout_s is None else o.timeout_s
         v = self.mission.vehicle
         self.limits = Limits(v.max_speed, v.max_acceleration)
@@ -774,6 +777,8 @@ class FlightMachine:
 
     def _on_position(self, msg, t: float) -> None:
         local = (float(msg.x), float(msg.y), float(msg.z))
+        if self._epoch_s is None:
+            self._epoch_s = msg.time_boot_ms * 1e-3 - t
         jump = self._jumped(int(msg.time_boot_ms), (local[0], local[1]), (float(msg.vx), float(msg.vy)))
         self.position_local = local
         self.velocity = (float(msg.vx), float(msg.vy))
@@ -835,9 +840,15 @@ class FlightMachine:
         miss = math.hypot(xy[0] - x0 - vx * dt, xy[1] - y0 - vy * dt)
         return miss if miss > JUMP_M + self.mission.vehicle.max_acceleration * dt * dt else None
 
+    def obstacle_time(self, t: float) -> float:
+        """The time a moving obstacle's motion counts in (the mission's t = 0 is the sim's start) for a time t of
+        our time line: the autopilot's boot time, as its first position told it (our time line runs on from
+        there without a jump)."""
+        return t + (self._epoch_s or 0.0)
+
     def _check_contact(self, t: float, pos: tuple[float, float], slack_m: float = 0.0) -> None:
         """The flown track against the mission's true obstacles, in every phase: a touch is a collision."""
-        d, shape = geometry.nearest(self.truth, pos)
+        d, shape = self.truth.nearest(pos, self.obstacle_time(t))
         touching = shape is not None and d < self.mission.vehicle.radius + slack_m
         if touching and not self._in_contact:
             c = Collision(t, shape.name, pos[0], pos[1], self._activity())
@@ -873,7 +884,8 @@ class FlightMachine:
             # cast with bearings from north (yaw 0): a scan in the mission frame, never turned by the
             # vehicle's yaw (ArduPilot turns its nose along the path in GUIDED; PX4 keeps its heading)
             self.scan, self.scan_t, self._scan_in_body = (
-                geometry.cast_scan(self.truth, pos, 0.0, s.sectors, s.range, s.min_range), t, False)
+                geometry.cast_scan(self.truth.near(pos, s.range, self.obstacle_time(t)), pos, 0.0, s.sectors, s.range,
+                                   s.min_range), t, False)
         age = math.inf if self.scan_t is None else t - self.scan_t
         if age > self.stale_after_s:
             self._last_speed = None

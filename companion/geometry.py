@@ -9,11 +9,14 @@ Pure: no I/O, no clocks. Scalar queries for the sim's physics, vectorised ones (
 
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 Vec = tuple[float, float]
 
@@ -53,13 +56,16 @@ class Circle:
         t = -b - math.sqrt(disc)
         return t if t >= 0.0 else math.inf
 
-    def rays(self, origin: Sequence[float], bearings: np.ndarray) -> np.ndarray:
-        """ray() for many bearings at once (numpy): the range sensor casts hundreds a scan."""
+    def rays(self, origin: Sequence[float], bearings: np.ndarray,
+             directions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """ray() for many bearings at once (numpy): the range sensor casts hundreds a scan. `directions`:
+        their cosines and sines, if the caller has them (one scan asks several shapes)."""
         ox, oy = origin[0] - self.center[0], origin[1] - self.center[1]
         c = ox * ox + oy * oy - self.radius * self.radius
         if c <= 0.0:
             return np.zeros(np.shape(bearings))
-        b = ox * np.cos(bearings) + oy * np.sin(bearings)
+        cos, sin = directions if directions is not None else (np.cos(bearings), np.sin(bearings))
+        b = ox * cos + oy * sin
         disc = b * b - c
         with np.errstate(invalid="ignore"):
             t = -b - np.sqrt(disc)
@@ -70,6 +76,9 @@ class Circle:
         (x, y), r = self.center, self.radius
         return (x - r, y - r), (x + r, y + r)
 
+    def translated(self, dx: float, dy: float) -> Circle:
+        return Circle((self.center[0] + dx, self.center[1] + dy), self.radius, self.name, self.top_m)
+
 
 @dataclass(frozen=True)
 class Polygon:
@@ -79,10 +88,13 @@ class Polygon:
     _edges: np.ndarray = field(init=False, repr=False, compare=False)
 
     _edge_list: tuple[tuple[float, float, float, float], ...] = field(init=False, repr=False, compare=False)
+    _edge_vectors: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False, compare=False)  # (ex, ey)
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=float)
         object.__setattr__(self, "_edges", np.stack([pts, np.roll(pts, -1, axis=0)], axis=1))
+        object.__setattr__(self, "_edge_vectors", (self._edges[:, 1, 0] - self._edges[:, 0, 0],
+                                                   self._edges[:, 1, 1] - self._edges[:, 0, 1]))
         # plain floats for the scalar queries: the sim asks one point 400 times a second, numpy's
         # per-call overhead would cost more than the arithmetic
         object.__setattr__(self, "_edge_list", tuple((float(a[0]), float(a[1]), float(b[0]), float(b[1]))
@@ -143,14 +155,16 @@ class Polygon:
                 best = min(best, float(t))
         return best
 
-    def rays(self, origin: Sequence[float], bearings: np.ndarray) -> np.ndarray:
-        """ray() for many bearings at once (numpy), rays x edges in one go."""
+    def rays(self, origin: Sequence[float], bearings: np.ndarray,
+             directions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """ray() for many bearings at once (numpy), rays x edges in one go. `directions`: their cosines
+        and sines, if the caller has them (one scan asks several shapes)."""
         if self.contains(origin):
             return np.zeros(np.shape(bearings))
-        dx, dy = np.cos(bearings)[:, None], np.sin(bearings)[:, None]
+        cos, sin = directions if directions is not None else (np.cos(bearings), np.sin(bearings))
+        dx, dy = cos[:, None], sin[:, None]
         x0, y0 = self._edges[:, 0, 0] - origin[0], self._edges[:, 0, 1] - origin[1]
-        ex = self._edges[:, 1, 0] - self._edges[:, 0, 0]
-        ey = self._edges[:, 1, 1] - self._edges[:, 0, 1]
+        ex, ey = self._edge_vectors
         denom = dx * ey - dy * ex
         with np.errstate(divide="ignore", invalid="ignore"):
             t = (x0 * ey - y0 * ex) / denom
@@ -163,6 +177,9 @@ class Polygon:
         xs = [p[0] for p in self.points]
         ys = [p[1] for p in self.points]
         return (min(xs), min(ys)), (max(xs), max(ys))
+
+    def translated(self, dx: float, dy: float) -> Polygon:
+        return Polygon(tuple((x + dx, y + dy) for x, y in self.points), self.name, self.top_m)
 
 
 Shape = Circle | Polygon
@@ -286,6 +303,142 @@ def nearest(shapes: Iterable[Shape], p: Sequence[float]) -> tuple[float, Shape |
     return best, which
 
 
+# ---------------------------------------------------------------------------------------------
+# Moving obstacles: a shape, where it stands at t = 0, and a motion that translates it
+
+
+@dataclass(frozen=True)
+class Motion:
+    """Where a moving obstacle is at time t: its offset (north, east, m) from where it stands at t = 0.
+
+    Either a constant velocity (m/s), or back and forth along a polyline at a constant speed: the obstacle's
+    reference point starts at path[0] at t = 0, rides to the path's end, turns round at once and rides back to
+    path[0], and again (a period of 2 x length / speed). Only a translation: a moving shape never turns. The
+    time origin is the caller's (the sim's start, the first step offline); t < 0 runs the motion backwards.
+    """
+
+    velocity: Vec | None = None
+    path: tuple[Vec, ...] = ()
+    speed: float = 0.0
+    _along: tuple[float, ...] = field(init=False, repr=False, compare=False)  # arc length at each path point
+
+    def __post_init__(self) -> None:
+        if (self.velocity is None) == (not self.path):
+            raise ValueError("a motion is either a velocity or a path, not both or neither")
+        along = [0.0]
+        for a, b in zip(self.path, self.path[1:], strict=False):
+            if a == b:  # a segment of zero length has no direction to ride
+                raise ValueError(f"path points {len(along) - 1} and {len(along)} are the same point {list(a)}")
+            along.append(along[-1] + math.hypot(b[0] - a[0], b[1] - a[1]))
+        if self.path and (len(self.path) < 2 or not self.speed > 0.0):
+            raise ValueError("a path motion needs at least two points and a speed above 0")
+        object.__setattr__(self, "_along", tuple(along))
+
+    @property
+    def period_s(self) -> float:
+        """Time to ride the path there and back (inf for a constant velocity: it never comes back)."""
+        return 2.0 * self._along[-1] / self.speed if self.path else math.inf
+
+    def _distance_along(self, t_s: float) -> float:
+        length = self._along[-1]
+        s = (self.speed * t_s) % (2.0 * length)
+        return 2.0 * length - s if s > length else s  # on the way back past the end
+
+    def offset(self, t_s: float) -> Vec:
+        """The offset at one time (plain floats: the sim asks it 400 times a second)."""
+        if self.velocity is not None:
+            return self.velocity[0] * t_s, self.velocity[1] * t_s
+        s, along = self._distance_along(t_s), self._along
+        k = min(max(bisect.bisect_right(along, s), 1), len(along) - 1)  # s lies on segment k-1 .. k
+        f = (s - along[k - 1]) / (along[k] - along[k - 1])
+        (x0, y0), (xa, ya), (xb, yb) = self.path[0], self.path[k - 1], self.path[k]
+        return xa + f * (xb - xa) - x0, ya + f * (yb - ya) - y0
+
+    def offsets(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """offset() for many times at once (numpy): a track's clearance asks one per sample."""
+        ts = np.asarray(ts, dtype=float)
+        if self.velocity is not None:
+            return self.velocity[0] * ts, self.velocity[1] * ts
+        length = self._along[-1]
+        s = np.mod(self.speed * ts, 2.0 * length)
+        s = np.where(s > length, 2.0 * length - s, s)
+        pts = np.asarray(self.path, dtype=float)
+        return np.interp(s, self._along, pts[:, 0]) - pts[0, 0], np.interp(s, self._along, pts[:, 1]) - pts[0, 1]
+
+
+@dataclass(frozen=True)
+class MovingShape:
+    """An obstacle that moves: `shape` is where it stands at t = 0, `motion` translates it."""
+
+    shape: Shape
+    motion: Motion
+
+    @property
+    def name(self) -> str:
+        return self.shape.name
+
+    def at(self, t_s: float) -> Shape:
+        """The shape where it is at t_s."""
+        return self.shape.translated(*self.motion.offset(t_s))
+
+    def bbox_at(self, t_s: float) -> tuple[Vec, Vec]:
+        dx, dy = self.motion.offset(t_s)
+        (x0, y0), (x1, y1) = self.shape.bbox
+        return (x0 + dx, y0 + dy), (x1 + dx, y1 + dy)
+
+    def distances_at(self, ts: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """Signed distance from each point (xs[k], ys[k]) to the shape where it is at ts[k]: the points
+        move back by the offset instead of the shape moving (one shape, no copies)."""
+        dx, dy = self.motion.offsets(ts)
+        return self.shape.distances(np.asarray(xs, dtype=float) - dx, np.asarray(ys, dtype=float) - dy)
+
+
+class Scene:
+    """A world's obstacles at any time: the standing ones in a ShapeIndex, the moving ones (a few, whose boxes
+    change every step, so no index would stay valid) asked in turn. Queries take the time; with no moving
+    obstacles they are the index's own answers."""
+
+    def __init__(self, shapes: Iterable[Shape], moving: Iterable[MovingShape] = ()):
+        self.index = shapes if isinstance(shapes, ShapeIndex) else ShapeIndex(shapes)
+        self.moving: tuple[MovingShape, ...] = tuple(moving)
+
+    def at(self, t_s: float) -> list[Shape]:
+        """Every obstacle where it is at t_s: the standing ones, then the moving ones."""
+        return [*self.index.shapes, *(m.at(t_s) for m in self.moving)]
+
+    def near(self, p: Sequence[float], radius_m: float, t_s: float) -> list[Shape]:
+        """As ShapeIndex.near at t_s: every shape nearer than radius_m is among them (moving ones where they are)."""
+        found = self.index.near(p, radius_m)
+        px, py = float(p[0]), float(p[1])
+        for m in self.moving:
+            (x0, y0), (x1, y1) = m.bbox_at(t_s)
+            if x0 - radius_m <= px <= x1 + radius_m and y0 - radius_m <= py <= y1 + radius_m:
+                found.append(m.at(t_s))
+        return found
+
+    def nearest(self, p: Sequence[float], t_s: float,
+                where: Callable[[Shape], bool] | None = None) -> tuple[float, Shape | None]:
+        """Signed distance from p to the nearest shape at t_s (of those `where` accepts), and that shape."""
+        best, which = self.index.nearest(p, where)
+        for m in self.moving:
+            s = m.at(t_s)
+            if where is None or where(s):
+                d = s.distance(p)
+                if d < best:
+                    best, which = d, s
+        return best, which
+
+    def min_clearance(self, track: Sequence[Sequence[float]]) -> float:
+        """Smallest signed distance from a track of (t_s, x, y) samples to any shape, each moving one where it
+        was at the sample's time (inf without shapes)."""
+        arr = np.asarray(track, dtype=float).reshape(-1, 3)
+        best = min_clearance(self.index, arr[:, 1:])
+        for m in self.moving:
+            if len(arr):
+                best = min(best, float(np.min(m.distances_at(arr[:, 0], arr[:, 1], arr[:, 2]))))
+        return best
+
+
 def bearing_vector(bearing_rad: float) -> Vec:
     return math.cos(bearing_rad), math.sin(bearing_rad)
 
@@ -320,10 +473,13 @@ class RangeScan:
     def sector_angles(self) -> np.ndarray:
         return self.angle_offset_rad + self.increment_rad * np.arange(len(self.ranges_m))
 
-    def hit_points(self, position: Sequence[float], yaw_rad: float) -> np.ndarray:
-        """World (x north, y east) points of the sectors that saw something, shape (n, 2)."""
+    def hit_points(self, position: Sequence[float], yaw_rad: float, only: np.ndarray | None = None) -> np.ndarray:
+        """World (x north, y east) points of the sectors that saw something, shape (n, 2); `only`, a bool per
+        sector, leaves out the sectors it is False for."""
         r = np.asarray(self.ranges_m, dtype=float)
         ok = np.isfinite(r) & (r >= self.min_m) & (r <= self.max_m)
+        if only is not None:
+            ok &= only
         if not ok.any():  # the common scan in open space: nothing seen, nothing to build
             return np.zeros((0, 2))
         bearings = yaw_rad + self.sector_angles()[ok]
@@ -374,24 +530,37 @@ class RangeScan:
                    math.radians(angle_offset))
 
 
-def cast_scan(shapes: Sequence[Shape] | ShapeIndex, position: Sequence[float], yaw_rad: float, sectors: int,
-              max_range: float, min_range: float = 0.0, rays_per_sector: int = 3) -> RangeScan:
-    """The range sensor model: each sector reports the nearest of a few rays across its width."""
+@functools.lru_cache(maxsize=16)
+def _scan_rays(yaw_rad: float, sectors: int, rays_per_sector: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """The bearings of a scan's rays and their cosines and sines, read-only: the same for every scan at one
+    yaw (offline, every scan), and for every shape a scan asks."""
     inc = 2.0 * math.pi / sectors
     offsets = [inc * ((k + 0.5) / rays_per_sector - 0.5) for k in range(rays_per_sector)]
+    bearings = (yaw_rad + inc * np.arange(sectors)[:, None] + np.asarray(offsets)[None, :]).ravel()
+    out = bearings, np.cos(bearings), np.sin(bearings)
+    for a in out:
+        a.flags.writeable = False
+    return out[0], (out[1], out[2])
+
+
+def cast_scan(shapes: Sequence[Shape] | ShapeIndex, position: Sequence[float], yaw_rad: float, sectors: int,
+              max_range: float, min_range: float = 0.0, rays_per_sector: int = 3,
+              angle_offset_rad: float = 0.0) -> RangeScan:
+    """The range sensor model: each sector reports the nearest of a few rays across its width."""
+    inc = 2.0 * math.pi / sectors
     # only the shapes within range cast: an index hands over the few near ones without asking the rest
     pool = shapes.near(position, max_range) if isinstance(shapes, ShapeIndex) else shapes
     near = [s for s in pool if s.distance(position) <= max_range]
     if not near:  # open space, most steps of a kilometre world: nothing to cast against
-        return RangeScan((math.inf,) * sectors, inc, max_range, min_range)
+        return RangeScan((math.inf,) * sectors, inc, max_range, min_range, angle_offset_rad)
     # All sectors' rays at once (numpy): the same answer as cast_ray per ray, ~100x faster.
-    bearings = (yaw_rad + inc * np.arange(sectors)[:, None] + np.asarray(offsets)[None, :]).ravel()
+    bearings, directions = _scan_rays(float(yaw_rad + angle_offset_rad), int(sectors), int(rays_per_sector))
     d = np.full(bearings.shape, np.inf)
     for s in near:
-        d = np.minimum(d, s.rays(position, bearings))
+        d = np.minimum(d, s.rays(position, bearings, directions))
     d = d.reshape(sectors, rays_per_sector).min(axis=1)
     ranges = tuple(np.where(d <= max_range, d, math.inf).tolist())
-    return RangeScan(ranges, inc, max_range, min_range)
+    return RangeScan(ranges, inc, max_range, min_range, angle_offset_rad)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -405,6 +574,10 @@ Window = tuple[int, int, int, int]  # cells i0, j0, i1, j1 (the ends exclusive)
 class OccupancyGrid:
     """A boolean grid over the world bounds; cell (i, j) covers x in [x0 + i*c, x0 + (i+1)*c).
 
+    Boolean unless a `dtype` is given: the obstacle memory keeps per-cell evidence (int8) and the point
+    that marked a cell (two float32s) in grids of the same tiling, so they cost what was sensed too. A
+    zero (or a missing tile) is free; `window`, `lookup` and `put` hand and take values of the dtype.
+
     Stored sparse, as TILE x TILE tiles in a dict: a tile is allocated when a cell in it is first set,
     and a missing tile reads as free. Memory grows with what was marked, not with the bounds: a
     10 km x 10 km world at 0.5 m cells (400 M cells) costs only the tiles round what was sensed.
@@ -414,20 +587,29 @@ class OccupancyGrid:
     over the whole grid for callers and tests that think of it as one array.
     """
 
-    def __init__(self, origin: Sequence[float], cell_size: float, shape: tuple[int, int], tile: int = TILE):
+    def __init__(self, origin: Sequence[float], cell_size: float, shape: tuple[int, int], tile: int = TILE,
+                 dtype: npt.DTypeLike = bool):
         self.origin: Vec = (float(origin[0]), float(origin[1]))
         self.cell_size = float(cell_size)
         self.shape: tuple[int, int] = (int(shape[0]), int(shape[1]))
         self.tile = int(tile)
+        self.dtype = np.dtype(dtype)
         self.tiles: dict[tuple[int, int], np.ndarray] = {}
 
     @classmethod
     def empty(cls, bounds: tuple[Sequence[float], Sequence[float]], cell_size: float,
-              tile: int = TILE) -> OccupancyGrid:
+              tile: int = TILE, dtype: npt.DTypeLike = bool) -> OccupancyGrid:
         (x0, y0), (x1, y1) = bounds
         nx = max(1, int(math.ceil((x1 - x0) / cell_size - 1e-9)))
         ny = max(1, int(math.ceil((y1 - y0) / cell_size - 1e-9)))
-        return cls((x0, y0), cell_size, (nx, ny), tile)
+        return cls((x0, y0), cell_size, (nx, ny), tile, dtype)
+
+    def like(self, dtype: npt.DTypeLike) -> OccupancyGrid:
+        """An empty grid over the same cells and tiling, of another dtype."""
+        return OccupancyGrid(self.origin, self.cell_size, self.shape, self.tile, dtype)
+
+    def _new_tile(self) -> np.ndarray:
+        return np.zeros((self.tile, self.tile), dtype=self.dtype)
 
     @classmethod
     def from_array(cls, origin: Sequence[float], cell_size: float, occupied: np.ndarray,
@@ -447,7 +629,7 @@ class OccupancyGrid:
     @property
     def nbytes(self) -> int:
         """Bytes held by the allocated tiles."""
-        return len(self.tiles) * self.tile * self.tile
+        return len(self.tiles) * self.tile * self.tile * self.dtype.itemsize
 
     def any(self) -> bool:
         return any(t.any() for t in self.tiles.values())
@@ -466,7 +648,7 @@ class OccupancyGrid:
         if t is None:
             if not value:
                 return False
-            t = self.tiles[key] = np.zeros((n, n), dtype=bool)
+            t = self.tiles[key] = self._new_tile()
         old = bool(t[i % n, j % n])
         t[i % n, j % n] = bool(value)
         return old != bool(value)
@@ -525,14 +707,14 @@ class OccupancyGrid:
         """
         i0, j0, i1, j1 = self.clip(w if w is not None else (0, 0, *self.shape))
         if i1 <= i0 or j1 <= j0:
-            return np.zeros((max(i1 - i0, 0), max(j1 - j0, 0)), dtype=bool)
+            return np.zeros((max(i1 - i0, 0), max(j1 - j0, 0)), dtype=self.dtype)
         n = self.tile
         if i0 // n == (i1 - 1) // n and j0 // n == (j1 - 1) // n and (i0 // n, j0 // n) in self.tiles:
             ti, tj = i0 // n, j0 // n
             view = self.tiles[ti, tj][i0 - ti * n:i1 - ti * n, j0 - tj * n:j1 - tj * n]
             view.flags.writeable = False
             return view
-        out = np.zeros((i1 - i0, j1 - j0), dtype=bool)
+        out = np.zeros((i1 - i0, j1 - j0), dtype=self.dtype)
         for t, (ti, tj), (a0, b0, a1, b1) in self._allocated_over((i0, j0, i1, j1)):
             out[a0 - i0:a1 - i0, b0 - j0:b1 - j0] = t[a0 - ti * n:a1 - ti * n, b0 - tj * n:b1 - tj * n]
         return out
@@ -544,7 +726,7 @@ class OccupancyGrid:
         if ci.size and (ci.min() < -nx or ci.max() >= nx or cj.min() < -ny or cj.max() >= ny):
             raise IndexError(f"cells outside a grid of {self.shape}")
         ci, cj = ci % nx, cj % ny
-        out = np.zeros(ci.shape, dtype=bool)
+        out = np.zeros(ci.shape, dtype=self.dtype)
         if not self.tiles or ci.size == 0:
             return out
         n = self.tile
@@ -556,6 +738,28 @@ class OccupancyGrid:
                 m = keys == k
                 out[m] = t[ci[m] % n, cj[m] % n]
         return out
+
+    def put(self, ci: np.ndarray, cj: np.ndarray, values: np.ndarray | float) -> None:
+        """grid[ci, cj] = values for arrays of cells inside the grid, allocating the tiles written to
+        (a zero written to a missing tile allocates nothing: it reads as zero already)."""
+        ci, cj = np.asarray(ci, dtype=np.int64).ravel(), np.asarray(cj, dtype=np.int64).ravel()
+        vals = np.broadcast_to(np.asarray(values, dtype=self.dtype.base), ci.shape + self.dtype.shape)
+        n, nty = self.tile, (self.shape[1] - 1) // self.tile + 1
+        keys = (ci // n) * nty + cj // n
+        for k in np.unique(keys).tolist():
+            m = keys == k
+            key = (k // nty, k % nty)
+            t = self.tiles.get(key)
+            if t is None:
+                if not vals[m].any():
+                    continue
+                t = self.tiles[key] = self._new_tile()
+            t[ci[m] % n, cj[m] % n] = vals[m]
+
+    def has_tiles_in(self, w: Sequence[int]) -> bool:
+        """Is any tile under the window allocated: a dict lookup a tile, no cell read (a quick 'nothing here')."""
+        i0, j0, i1, j1 = self.clip(w)
+        return i1 > i0 and j1 > j0 and any(key in self.tiles for key, _ in self._tiles_over((i0, j0, i1, j1)))
 
     def _or_block(self, w: Window, mask: np.ndarray) -> int:
         """OR a mask shaped like window w into the grid, allocating only the tiles it marks; returns the
@@ -569,7 +773,7 @@ class OccupancyGrid:
                 continue
             t = self.tiles.get(key)
             if t is None:
-                t = self.tiles[key] = np.zeros((n, n), dtype=bool)
+                t = self.tiles[key] = self._new_tile()
             block = t[a0 - key[0] * n:a1 - key[0] * n, b0 - key[1] * n:b1 - key[1] * n]
             newly += int(np.count_nonzero(part & ~block))
             block |= part
@@ -586,7 +790,7 @@ class OccupancyGrid:
             if t is None:
                 if not part.any():
                     continue
-                t = self.tiles[key] = np.zeros((n, n), dtype=bool)
+                t = self.tiles[key] = self._new_tile()
             t[a0 - key[0] * n:a1 - key[0] * n, b0 - key[1] * n:b1 - key[1] * n] = part
 
     # -- cells and points ------------------------------------------------------------------------
@@ -630,7 +834,7 @@ class OccupancyGrid:
             i, j = ci_l[k], cj_l[k]
             t = tiles.get((i // n, j // n))
             if t is None:
-                t = tiles[i // n, j // n] = np.zeros((n, n), dtype=bool)
+                t = tiles[i // n, j // n] = self._new_tile()
             if not t[i % n, j % n]:
                 t[i % n, j % n] = True
                 marks[k] = True
@@ -646,10 +850,22 @@ class OccupancyGrid:
                 xs, ys = self.centers(part)
                 self._or_block(part, s.distances(xs, ys) <= inflation_m)
 
-    def stamp_discs(self, points: np.ndarray, radius_m: float) -> int:
-        """Mark the cells whose centre lies within radius_m of any point; returns cells newly marked."""
+    def stamp_discs(self, points: np.ndarray, radius_m: float, within: Window | None = None) -> int:
+        """Mark the cells whose centre lies within radius_m of any point; returns cells newly marked.
+
+        `within`: only the cells of that window, every point's disc at once (one array of centres x points,
+        the same test per cell and point): what a rebuild of one window asks, for the many points round it."""
         newly = 0
         (x0, y0), c = self.origin, self.cell_size
+        if within is not None:
+            w = self.clip(within)
+            pts = np.asarray(points, dtype=float).reshape(-1, 2)
+            if w[2] <= w[0] or w[3] <= w[1] or len(pts) == 0:
+                return 0
+            xs = x0 + (np.arange(w[0], w[2]) + 0.5) * c
+            ys = y0 + (np.arange(w[1], w[3]) + 0.5) * c
+            near = np.hypot(xs[:, None, None] - pts[None, None, :, 0], ys[None, :, None] - pts[None, None, :, 1])
+            return self._or_block(w, (near <= radius_m).any(axis=2))
         for px, py in np.asarray(points, dtype=float).reshape(-1, 2).tolist():
             w = self.window_around((px - radius_m, py - radius_m), (px + radius_m, py + radius_m))
             xs = x0 + (np.arange(w[0], w[2]) + 0.5) * c  # the cell centres, as centers() has them

@@ -85,10 +85,74 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+MAX_OBSTACLE_SPEED_M_S = 30.0  # a moving obstacle no faster than the fastest vehicle the model allows
+MOTION_TIME = ("time t = 0 is the sim's start (its vehicle clock, simulated seconds); offline (companion plan) the "
+               "vehicle stands at the start at t = 0 and step n is at n x step / max_speed; a companion flying "
+               "another vehicle counts from the autopilot's boot time as it first hears it")
+
+
+class Motion(_Strict):
+    """How an obstacle moves (a translation, it never turns): a constant velocity, or back and forth on a path."""
+
+    velocity: tuple[Finite, Finite] | None = Field(
+        None, description="constant velocity [v north, v east], m/s (0 < speed <= 30): the obstacle stands as declared "
+        f"at t = 0 and moves on for ever; {MOTION_TIME}")
+    path: list[Point] | None = Field(
+        None, min_length=2, description="back and forth: the obstacle's reference point (a circle's centre, a box's "
+        "centre, a polygon's first point) starts at path[0], which must be where the obstacle is declared, rides the "
+        "polyline to its end at `speed`, turns round and rides back, and again; [x north, y east], m; "
+        f"{MOTION_TIME}")
+    speed: Finite | None = Field(None, gt=0, le=MAX_OBSTACLE_SPEED_M_S,
+                                 description="along the path, m/s (required with a path, not with a velocity)")
+
+    @field_validator("velocity")
+    @classmethod
+    def _moves(cls, v: tuple[float, float] | None) -> tuple[float, float] | None:
+        if v is not None:
+            speed = math.hypot(*v)
+            if speed == 0.0:
+                raise ValueError("velocity is zero: leave out `motion` for an obstacle that stands still")
+            if speed > MAX_OBSTACLE_SPEED_M_S:
+                raise ValueError(f"velocity is {speed:g} m/s, faster than the {MAX_OBSTACLE_SPEED_M_S:g} m/s allowed")
+        return v
+
+    @field_validator("path")
+    @classmethod
+    def _segments(cls, path: list[Point] | None) -> list[Point] | None:
+        for i, (a, b) in enumerate(zip(path or [], (path or [])[1:], strict=False)):
+            if a == b:  # a segment of zero length has no direction to ride
+                raise ValueError(f"points {i} and {i + 1} are the same point {list(a)}")
+        return path
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> Motion:
+        if (self.velocity is None) == (self.path is None):
+            raise ValueError('give either "velocity": [v north, v east] or "path": [[x, y], ...] with "speed", '
+                             "not both or neither")
+        if self.velocity is not None and self.speed is not None:
+            raise ValueError("speed goes with a path; a velocity is its own speed")
+        if self.path is not None and self.speed is None:
+            raise ValueError("speed: required with a path (m/s along it)")
+        return self
+
+    def to_geometry(self) -> geometry.Motion:
+        if self.velocity is not None:
+            return geometry.Motion(velocity=(float(self.velocity[0]), float(self.velocity[1])))
+        return geometry.Motion(path=tuple((float(x), float(y)) for x, y in self.path), speed=float(self.speed))
+
+
 class _ObstacleBase(_Strict):
     height: Finite | None = Field(None, description="top of the obstacle, m above take-off; none: infinitely tall")
-    known: bool = Field(False, description="known before take-off (a mapped building, a no-fly zone)")
+    known: bool = Field(False, description="known before take-off (a mapped building, a no-fly zone); a moving "
+                        "obstacle cannot be")
     name: str | None = Field(None, description="a name for messages and plots")
+    motion: Motion | None = Field(None, description="none: it stands still; else how it moves (translated, never "
+                                  "turned)")
+
+    @property
+    def reference_point(self) -> tuple[float, float]:
+        """The point a motion's path carries (the subclass's: a centre or a first point)."""
+        raise NotImplementedError
 
 
 class Box(_ObstacleBase):
@@ -103,11 +167,19 @@ class Box(_ObstacleBase):
                 raise ValueError(f"box min {list(self.min)} must be below max {list(self.max)} on both axes")
         return self
 
+    @property
+    def reference_point(self) -> tuple[float, float]:
+        return (self.min[0] + self.max[0]) / 2.0, (self.min[1] + self.max[1]) / 2.0
+
 
 class Circle(_ObstacleBase):
     type: Literal["circle"]
     center: Point = Field(description="[x north, y east], m")
     radius: Finite = Field(gt=0, le=MAX_COORDINATE_M, description="m")
+
+    @property
+    def reference_point(self) -> tuple[float, float]:
+        return self.center
 
 
 class Polygon(_ObstacleBase):
@@ -123,6 +195,10 @@ class Polygon(_ObstacleBase):
         if abs(geometry.polygon_area(points)) < 1e-9:
             raise ValueError("polygon has no area (its points are on one line)")
         return points
+
+    @property
+    def reference_point(self) -> tuple[float, float]:
+        return self.points[0]
 
 
 Obstacle = Annotated[Box | Circle | Polygon, Field(discriminator="type")]
@@ -205,6 +281,11 @@ class PlannerConfig(_Strict):
     )
     astar_margin: Finite = Field(
         10.0, gt=0, le=1e3, description="local A* window: bounding box of start and local goal grown by this, m"
+    )
+    forget: bool = Field(
+        True, description="clear a sensed cell that later readings see through (hit/miss evidence: a return seen "
+        "once is gone after 2 scans that see through it, any after 6); known obstacles are never cleared. false: "
+        "every return stays for good (a static world), as before"
     )
 
 
@@ -301,15 +382,41 @@ class Mission(_Strict):
         """For each of all_shapes(), in order: known before take-off (the area outside the fence always is)."""
         return [o.known for o in self.world.obstacles] + [True] * (self.world.fence is not None)
 
+    def motions(self) -> list[geometry.Motion | None]:
+        """For each of all_shapes(), in order: how it moves (None: it stands still, as the fence does)."""
+        return [o.motion.to_geometry() if o.motion else None for o in self.world.obstacles] + \
+            [None] * (self.world.fence is not None)
+
     def shapes(self, known_only: bool = False) -> list[geometry.Shape]:
-        """The obstacles standing at the flight altitude (all, or only the known ones)."""
+        """The obstacles that stand still and reach the flight altitude (all, or only the known ones): a map.
+        The moving ones are `moving_shapes()`; `scene()` has both."""
         known = [k or not known_only for k in self.known_flags()]
-        return [s for s, k in zip(self.all_shapes(), known, strict=True)
-                if k and s in geometry.standing_at([s], self.altitude)]
+        return [s for s, k, m in zip(self.all_shapes(), known, self.motions(), strict=True)
+                if k and m is None and s in geometry.standing_at([s], self.altitude)]
+
+    def moving_shapes(self, any_height: bool = False) -> list[geometry.MovingShape]:
+        """The moving obstacles (never known before take-off), each where it stands at t = 0, with its motion;
+        those reaching the flight altitude, or all of them with any_height."""
+        return [geometry.MovingShape(s, m) for s, m in zip(self.all_shapes(), self.motions(), strict=True)
+                if m is not None and (any_height or s in geometry.standing_at([s], self.altitude))]
+
+    def scene(self, any_height: bool = False) -> geometry.Scene:
+        """The true world at any time: the obstacles reaching the flight altitude (every one with any_height,
+        as the sim needs: its vehicle climbs past the low ones), the moving ones where they are at t."""
+        if any_height:
+            standing = [s for s, m in zip(self.all_shapes(), self.motions(), strict=True) if m is None]
+        else:
+            standing = self.shapes()
+        return geometry.Scene(standing, self.moving_shapes(any_height))
+
+    @property
+    def has_moving(self) -> bool:
+        return any(o.motion is not None for o in self.world.obstacles)
 
     def with_known_map(self) -> Mission:
-        """The same mission with every obstacle known before take-off (--known-map)."""
-        world = self.world.model_copy(update={"obstacles": [o.model_copy(update={"known": True})
+        """The same mission with every standing obstacle known before take-off (--known-map); a moving one stays
+        unknown (a map holds it where it was, not where it is)."""
+        world = self.world.model_copy(update={"obstacles": [o.model_copy(update={"known": o.motion is None})
                                                             for o in self.world.obstacles]})
         return self.model_copy(update={"world": world})
 
@@ -394,6 +501,23 @@ def _check_size(source: str, mission: Mission) -> None:
                            [[x0, y0], [x1, y1]])
 
 
+def _check_motion(source: str, mission: Mission) -> None:
+    """A moving obstacle is not known before take-off, and its path starts where it is declared."""
+    for i, o in enumerate(mission.world.obstacles):
+        if o.motion is None:
+            continue
+        path = f"$.world.obstacles[{i}]"
+        if o.known:
+            raise MissionError(source, f"{path}.known", "a moving obstacle cannot be known before take-off (a map "
+                               "holds it where it was, not where it is)", True)
+        if o.motion.path is not None:
+            (px, py), (rx, ry) = o.motion.path[0], o.reference_point
+            if math.hypot(px - rx, py - ry) > 1e-6:
+                what = {"circle": "its centre", "box": "its centre", "polygon": "its first point"}[o.type]
+                raise MissionError(source, f"{path}.motion.path[0]", f"a path starts at the obstacle's reference "
+                                   f"point, {what} [{rx:g}, {ry:g}]", [px, py])
+
+
 def _check_placement(source: str, mission: Mission) -> None:
     """Start and waypoints inside the bounds and outside every inflated obstacle at altitude.
 
@@ -404,6 +528,12 @@ def _check_placement(source: str, mission: Mission) -> None:
     """
     (x0, y0), (x1, y1) = mission.world.bounds
     infl = mission.inflation_m
+    for moving in mission.moving_shapes():  # a waypoint may lie on a moving obstacle's way (it passes), the start not
+        shape = moving.at(0.0)
+        if (d := shape.distance(mission.start)) < infl:
+            raise MissionError(source, "$.start", f"point is {max(d, 0.0):.2f} m from {shape.name} where it is at "
+                               f"t = 0, inside its inflated area (vehicle radius + safety margin = {infl:.2f} m)",
+                               list(mission.start))
     index = geometry.ShapeIndex(mission.shapes())
     for i, p in enumerate([mission.start, *mission.waypoints]):
         path = "$.start" if i == 0 else f"$.waypoints[{i - 1}]"
@@ -474,6 +604,7 @@ def parse_mission(data: Any, source: str = "<mission>") -> Mission:
     except ValidationError as err:
         raise _first_error(source, err) from None
     _check_size(source, mission)
+    _check_motion(source, mission)
     _check_placement(source, mission)
     return mission
 

@@ -8,6 +8,7 @@ only a loop around `Planner.step`; the flight loop and replay drive the same obj
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -15,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from companion import geometry
+from companion.geometry import Vec
 from companion.mission import Mission
 from companion.planner import Mode, Planner
 
@@ -37,13 +39,17 @@ class PlanResult:
     astar_runs: int
     mode_switches: int
     planning_time_s: float
-    steps: int
+    steps: int  # steps of the loop, the coasted ones included (one step of `planner.step` length each)
     # the cells A* expanded, a bool mask over the planner's grid; only with keep_scanned (a plot needs it)
     scanned: np.ndarray | None = field(repr=False, default=None)
     events: list[str] = field(default_factory=list)
+    coasted_steps: int = 0  # of `steps`, those taken many at once in open space (see run_offline)
+    # (t, x, y) at every step, moved or not, when the mission has moving obstacles (empty without: the path's
+    # points say the same of standing ones): where the vehicle was when a moving one was where it was then
+    track: list[tuple[float, float, float]] = field(repr=False, default_factory=list)
 
     def to_json(self, with_path: bool = True) -> dict[str, Any]:
-        out = {k: v for k, v in self.__dict__.items() if k not in ("scanned", "modes", "path")}
+        out = {k: v for k, v in self.__dict__.items() if k not in ("scanned", "modes", "path", "track")}
         out["min_clearance_m"] = None if math.isinf(self.min_clearance_m) else round(self.min_clearance_m, 3)
         out["path_length_m"] = round(self.path_length_m, 3)
         if with_path:
@@ -52,13 +58,43 @@ class PlanResult:
         return out
 
 
+COAST_STEPS = 64  # the most steps taken at once in open space (32 m at 0.5 m steps)
+
+
+def open_space_m(truth: geometry.Scene, mission: Mission, position: Vec, within_m: float) -> float:
+    """How far (up to within_m) the vehicle can go from `position`, any way, and neither sense nor hit
+    anything: the distance to the nearest true obstacle less the sensor's range (or the vehicle's radius,
+    if more). Every scan over that stretch reads nothing (`cast_scan` casts only against shapes within
+    range) and no collision check fires.
+
+    The one predicate of the truth's side of coasting: a mission whose obstacles move answers 0 here
+    (they could come into range). The runner relies on it changing by no more than the vehicle moves
+    (a distance to fixed shapes, less a constant), to skip asking while the answer cannot reach two steps.
+    """
+    if truth.moving:  # what moves may come into range whatever the distance now: never coast
+        return 0.0
+    reach = max(mission.sensor.range, mission.vehicle.radius)
+    near = truth.index.near(position, reach + within_m)
+    clear = min((s.distance(position) for s in near), default=math.inf) - reach - 1e-6
+    return max(0.0, min(within_m, clear))
+
+
 def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None = None,
-                clock: Callable[[], float] | None = None, keep_scanned: bool = False) -> PlanResult:
+                clock: Callable[[], float] | None = None, keep_scanned: bool = False,
+                coast: bool | None = None) -> PlanResult:
     """Fly the mission with an ideal vehicle; `clock` (e.g. time.perf_counter) times the planner;
-    `keep_scanned` keeps the mask of the cells A* expanded (for a plot)."""
+    `keep_scanned` keeps the mask of the cells A* expanded (for a plot).
+
+    `coast` (default on; COMPANION_COAST=0 turns it off): in open space, where the vehicle senses nothing
+    (`open_space_m`) and the planner is sure of pure attraction (`Planner.open_steps`), take those steps in
+    one `Planner.coast` call, without the scans, memory queries and collision checks whose answers are
+    known: the same path point for point, the same modes, stats and outcome, at a fraction of the cost."""
+    if coast is None:
+        coast = os.environ.get("COMPANION_COAST", "1") != "0"
     # the true obstacles at flight altitude, indexed: each step's scan and collision check ask only the
-    # shapes near the vehicle (a 2 km world of 200 obstacles: a few a step, not 200)
-    truth = geometry.ShapeIndex(mission.shapes())
+    # shapes near the vehicle (a 2 km world of 200 obstacles: a few a step, not 200); the moving ones where
+    # they are at the step's time (t = 0 at the start, step n at n * dt)
+    truth = mission.scene()
     planner = Planner(mission, known_map=known_map, max_advances=1, keep_scanned=keep_scanned)
     step = mission.planner.step
     dt = step / mission.vehicle.max_speed  # simulated time of one step at cruise speed
@@ -66,21 +102,46 @@ def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None
     limit = max_steps or int(8 * straight / step) + 4000
     position = (float(mission.start[0]), float(mission.start[1]))
     path, modes, events = [position], [planner.mode.value], []
+    track = [(0.0, *position)] if truth.moving else []  # a moving obstacle may come to a vehicle that did not move
     collision = None
     planning = 0.0
-    n = 0
+    n = coasted = coasted_to = 0
+    asked: tuple[Vec, float] | None = None  # where the truth was last asked for open space, and its answer
     for n in range(1, limit + 1):
-        scan = geometry.cast_scan(truth, position, 0.0, mission.sensor.sectors, mission.sensor.range,
-                                  mission.sensor.min_range)
+        # coasting: steps n .. coasted_to at once where nothing can be sensed or hit and the planner is sure
+        # of pure attraction. Open space grows by at most the distance flown since it was asked: ask again
+        # only once that could make it two steps (near an obstacle, most steps are not asked)
+        if n <= coasted_to:
+            continue  # taken by the coast
+        if coast and (asked is None or asked[1] + math.dist(position, asked[0]) >= 2 * step):
+            asked = (position, open_space_m(truth, mission, position, COAST_STEPS * step))
+            k = min(int(asked[1] // step), limit - n + 1)
+            if k > 1:
+                t0 = clock() if clock else 0.0
+                k = planner.open_steps(position, k)
+                targets = planner.coast([(n + m) * dt for m in range(k)]) if k > 1 else []
+                planning += (clock() - t0) if clock else 0.0
+                if targets:
+                    path.extend(targets)
+                    modes.extend([Mode.APF.value] * len(targets))
+                    position = targets[-1]
+                    coasted_to = n + len(targets) - 1
+                    coasted += len(targets)
+                    continue
+        t = n * dt
+        scan = geometry.cast_scan(truth.near(position, mission.sensor.range, t), position, 0.0,
+                                  mission.sensor.sectors, mission.sensor.range, mission.sensor.min_range)
         t0 = clock() if clock else 0.0
-        out = planner.step(n * dt, position, 0.0, scan)
+        out = planner.step(t, position, 0.0, scan)
         planning += (clock() - t0) if clock else 0.0
         events.extend(out.events)
         if out.target != position:
             position = out.target
             path.append(position)
             modes.append(out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else modes[-1])
-        d, shape = geometry.nearest(truth.near(position, mission.vehicle.radius), position)  # a collision is near
+        if truth.moving:
+            track.append((t, *position))
+        d, shape = geometry.nearest(truth.near(position, mission.vehicle.radius, t), position)  # a collision is near
         if d < mission.vehicle.radius:
             collision = f"hit {shape.name} at ({position[0]:.2f}, {position[1]:.2f})"
             break
@@ -93,8 +154,8 @@ def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None
         waypoints_reached=planner.wp, waypoints=len(mission.waypoints),
         collided=collision is not None, collision=collision, failure=failure,
         path=path, modes=modes, path_length_m=geometry.path_length(path),
-        min_clearance_m=geometry.min_clearance(truth, path),
+        min_clearance_m=truth.min_clearance(track) if truth.moving else geometry.min_clearance(truth.index, path),
         cells_expanded=planner.stats.cells_expanded, astar_runs=planner.stats.astar_runs,
         mode_switches=planner.stats.mode_switches, planning_time_s=planning, steps=n,
-        scanned=planner.stats.scanned, events=events,
+        scanned=planner.stats.scanned, events=events, coasted_steps=coasted, track=track,
     )

@@ -1,8 +1,9 @@
 """Figures: the map from above, as the paper's figures 4-7 show it.
 
 North (x) points up and east (y) to the right, as on a map. Obstacles are drawn true (solid) and
-inflated by the vehicle radius + safety margin (dashed); known obstacles are hatched; the cells
-A* scanned are grey; the path is blue where APF flew it and orange where A* did.
+inflated by the vehicle radius + safety margin (dashed); known obstacles are hatched; a moving one
+is drawn red where it stands at t = 0, the way it moves dashed; the cells A* scanned are grey; the
+path is blue where APF flew it and orange where A* did.
 """
 
 from __future__ import annotations
@@ -30,8 +31,12 @@ def draw_map(ax: plt.Axes, mission: Mission) -> None:
     ax.add_patch(PolygonPatch([(y0, x0), (y1, x0), (y1, x1), (y0, x1)], fill=False, ec="0.4", lw=1))
     shapes = mission.all_shapes()
     standing = set(map(id, geometry.standing_at(shapes, mission.altitude)))
-    for is_known, shape in zip(mission.known_flags(), shapes, strict=True):  # the fence's outside: known
+    motions = mission.motions()
+    for is_known, shape, motion in zip(mission.known_flags(), shapes, motions, strict=True):  # fence: known
         low = id(shape) not in standing
+        if motion is not None:
+            _draw_moving(ax, mission, shape, motion, low)
+            continue
         style = {"fc": "0.85" if low else "0.3", "ec": "k", "alpha": 0.5 if low else 0.9,
                  "hatch": "//" if is_known else None}
         if isinstance(shape, geometry.Circle):
@@ -61,7 +66,14 @@ def draw_map(ax: plt.Axes, mission: Mission) -> None:
 
 def _legend_marks(ax: plt.Axes, mission: Mission, shapes: Sequence[geometry.Shape], standing: set[int]) -> None:
     """Legend entries for the map's marks, only for those the map shows (empty artists carry the labels)."""
-    kinds = {(id(s) in standing, known) for known, s in zip(mission.known_flags(), shapes, strict=True)}
+    motions = mission.motions()
+    kinds = {(id(s) in standing, known) for known, s, m in zip(mission.known_flags(), shapes, motions, strict=True)
+             if m is None}
+    if any(m is not None for m in motions):
+        ways = [w for w, there in (("back and forth", any(m and m.path for m in motions)),
+                                   ("at constant velocity", any(m and m.velocity for m in motions))) if there]
+        ax.fill([], [], fc="tab:red", ec="darkred", alpha=0.5, label="moving obstacle, where it is at t = 0")
+        ax.plot([], [], "--", color="tab:red", lw=1.2, label=f"its way ({', '.join(ways)})")
     if (True, False) in kinds:
         ax.fill([], [], fc="0.3", ec="k", alpha=0.9, label="obstacle (sensed in flight)")
     if (True, True) in kinds:
@@ -71,6 +83,28 @@ def _legend_marks(ax: plt.Axes, mission: Mission, shapes: Sequence[geometry.Shap
     if any(up for up, _ in kinds):
         ax.plot([], [], "--", color="0.5", lw=0.8,
                 label=f"inflated by radius + margin ({mission.inflation_m:.2f} m)")
+
+
+def _draw_moving(ax: plt.Axes, mission: Mission, shape: geometry.Shape, motion: geometry.Motion, low: bool) -> None:
+    """A moving obstacle where it stands at t = 0 and its way dashed: the path its reference point rides, or a
+    ray along its velocity to the edge of the world."""
+    style = {"fc": "tab:red", "ec": "darkred", "alpha": 0.25 if low else 0.5}
+    if isinstance(shape, geometry.Circle):
+        ax.add_patch(CirclePatch((shape.center[1], shape.center[0]), shape.radius, **style))
+    else:
+        ax.add_patch(PolygonPatch([(y, x) for x, y in shape.points], **style))
+    if motion.path:
+        way = np.asarray(motion.path, dtype=float)
+    else:
+        (bx0, by0), (bx1, by1) = shape.bbox
+        (x0, y0), (x1, y1) = mission.world.bounds
+        centre = np.array([(bx0 + bx1) / 2.0, (by0 + by1) / 2.0])
+        reach = float(np.hypot(x1 - x0, y1 - y0))  # far enough to leave the world
+        v = np.asarray(motion.velocity, dtype=float)
+        way = np.array([centre, centre + v / np.hypot(*v) * reach])
+        ax.annotate("", (way[0, 1] + v[1] / np.hypot(*v) * 3.0, way[0, 0] + v[0] / np.hypot(*v) * 3.0),
+                    (way[0, 1], way[0, 0]), arrowprops={"arrowstyle": "->", "color": "tab:red"})
+    ax.plot(way[:, 1], way[:, 0], "--", color="tab:red", lw=1.2)
 
 
 def _inflated_outline(ax: plt.Axes, shape: geometry.Polygon, inflation: float) -> None:

@@ -111,7 +111,7 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
     """The report of one flight: `sends_s` are the vehicle times of the setpoints sent while in offboard."""
     rec, m, e = machine.record, machine.mission, machine.ending
     track = [(x, y) for _, x, y, _ in rec.track]
-    clearance = geometry.min_clearance(machine.truth, [(x, y) for _, x, y in rec.airborne])
+    clearance = machine.truth.min_clearance([(machine.obstacle_time(t), x, y) for t, x, y in rec.airborne])
     stats = machine.planner.stats
     end_t = rec.fly_end_t if rec.fly_end_t is not None else (rec.track[-1][0] if rec.track else None)
     ok = e is not None and e.exit_code == EXIT_OK

@@ -273,7 +273,7 @@ class Autopilot:
             raise SimFailure(f"the vehicle's state is not finite at t={t:.3f} s: {v.position}, {v.velocity}")
         if not self.crashed and (self.phase != P.DISARMED or v.altitude_m > 0.0 or v.impact_m_s > 0.0):
             # a vehicle falling with its motors off hits obstacles and the ground too
-            contact = self.world.collision(v.north_m, v.east_m, v.altitude_m)
+            contact = self.world.collision(v.north_m, v.east_m, v.altitude_m, t)
             if contact is not None:
                 self._collide(contact)
             elif v.impact_m_s > CRASH_SPEED_M_S:
@@ -295,7 +295,7 @@ class Autopilot:
         self.truth.add_sample(Sample(round(t, 4), v.north_m, v.east_m, v.down_m, x, y, v.yaw_rad,
                                      math.hypot(v.vn, v.ve), str(self.phase), self.mode))
         if self.phase in AIRBORNE:
-            c = self.world.clearance_m(v.north_m, v.east_m, v.altitude_m)
+            c = self.world.clearance_m(v.north_m, v.east_m, v.altitude_m, t)
             self.truth.min_clearance_m = min(self.truth.min_clearance_m, c)
         self._next_sample_t_s += 1.0 / self.truth.sample_hz
 

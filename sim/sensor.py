@@ -3,6 +3,8 @@
 Both use companion.geometry (the planner's module), so the sensor model and the obstacle
 shapes exist once. Frames: the world is the mission frame (x north, y east, metres); the
 vehicle flies in local NED relative to its spawn point, so world = spawn + (north, east).
+Every query takes t_s, the sim's clock (simulated seconds since it started): a moving obstacle
+is where its motion puts it then (geometry.Scene; the standing ones stay in one index).
 """
 
 from __future__ import annotations
@@ -32,25 +34,27 @@ class World:
         """to_world: local NED (north, east) -> mission frame, when it is not spawn + (north, east): a vehicle
         whose home is elsewhere on the map than the mission's (geodesy.Shift, see Autopilot)."""
         self.mission = mission
-        self.shapes = mission.all_shapes()
+        self.shapes = mission.all_shapes()  # as declared: the moving ones where they stand at t = 0
         self._to_world = to_world
         self.spawn = to_world(0.0, 0.0) if to_world else (float(mission.start[0]), float(mission.start[1]))
         self.radius_m = mission.vehicle.radius
         s = mission.sensor
         self.sectors, self.range_m, self.min_range_m, self.rate_hz = s.sectors, s.range, s.min_range, s.rate_hz
-        # A bucket grid over the obstacles' boxes: the 400 Hz collision check and each scan ask only the
-        # shapes near the vehicle, so a kilometre world costs what is near, not how many there are.
-        self.index = geometry.ShapeIndex(self.shapes)
+        # A bucket grid over the standing obstacles' boxes: the 400 Hz collision check and each scan ask only
+        # the shapes near the vehicle, so a kilometre world costs what is near, not how many there are; the few
+        # moving ones are asked where they are.
+        self.scene = mission.scene(any_height=True)
 
     def to_world(self, north_m: float, east_m: float) -> tuple[float, float]:
         if self._to_world is not None:
             return self._to_world(north_m, east_m)
         return self.spawn[0] + north_m, self.spawn[1] + east_m
 
-    def collision(self, north_m: float, east_m: float, altitude_m: float) -> Contact | None:
-        """The obstacle the vehicle's disc touches at this position and altitude, if any."""
+    def collision(self, north_m: float, east_m: float, altitude_m: float, t_s: float) -> Contact | None:
+        """The obstacle the vehicle's disc touches at this position and altitude at t_s, if any (a moving one
+        that runs into a hovering vehicle too)."""
         p = self.to_world(north_m, east_m)
-        for shape in self.index.near(p, self.radius_m):  # boxes within the radius: a cheap test first
+        for shape in self.scene.near(p, self.radius_m, t_s):  # boxes within the radius: a cheap test first
             if not geometry.standing_at([shape], altitude_m):
                 continue  # flying over it
             d = shape.distance(p)
@@ -58,20 +62,21 @@ class World:
                 return Contact(shape.name, p, d)
         return None
 
-    def scan(self, north_m: float, east_m: float, altitude_m: float, yaw_rad: float) -> geometry.RangeScan:
-        """What the range sensor sees: obstacles lower than the vehicle are not seen."""
+    def scan(self, north_m: float, east_m: float, altitude_m: float, yaw_rad: float,
+             t_s: float) -> geometry.RangeScan:
+        """What the range sensor sees at t_s: obstacles lower than the vehicle are not seen."""
         p = self.to_world(north_m, east_m)
-        standing = geometry.standing_at(self.index.near(p, self.range_m), altitude_m)
+        standing = geometry.standing_at(self.scene.near(p, self.range_m, t_s), altitude_m)
         return geometry.cast_scan(standing, p, yaw_rad, self.sectors, self.range_m, self.min_range_m)
 
     def sensed(self, t_s: float, north_m: float, east_m: float, altitude_m: float, yaw_rad: float,
                faults: SensorFaults | None = None) -> geometry.RangeScan | None:
         """What the sensor reports at t_s: the scan through its faults (None: a dropout, no reading)."""
-        scan = self.scan(north_m, east_m, altitude_m, yaw_rad)
+        scan = self.scan(north_m, east_m, altitude_m, yaw_rad, t_s)
         return scan if faults is None else faults.scan(t_s, scan)
 
-    def clearance_m(self, north_m: float, east_m: float, altitude_m: float) -> float:
-        """Distance from the vehicle's disc to the nearest standing obstacle (inf without any)."""
-        d, _ = self.index.nearest(self.to_world(north_m, east_m),
+    def clearance_m(self, north_m: float, east_m: float, altitude_m: float, t_s: float) -> float:
+        """Distance from the vehicle's disc to the nearest obstacle reaching its altitude at t_s (inf without any)."""
+        d, _ = self.scene.nearest(self.to_world(north_m, east_m), t_s,
                                   where=lambda s: bool(geometry.standing_at([s], altitude_m)))
         return d - self.radius_m if math.isfinite(d) else math.inf

@@ -225,3 +225,14 @@ def test_a_local_ray_gives_the_same_rows():
         ray.shutdown()
     here = [r for rows in execute(TASKS, workers=1) for r in rows]
     assert _without_measurements(on_ray) == _without_measurements(here)
+
+
+def test_a_mission_with_moving_obstacles_has_no_exact_reference_and_says_why(capsys):
+    code = cli.main(["bench", "--runs", "1", "--json", "--no-memory", str(MISSIONS / "moving-crossing.json")])
+    out, _ = capsys.readouterr()
+    assert code == 0
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert rows and all(r["exact_m"] is None and r["path_ratio"] is None for r in rows)
+    assert all("moving obstacles" in r["notes"] for r in rows)
+    assert {r["algorithm"]: r["reached"] for r in rows if r["kind"] == "planner"}["hybrid"]
+    assert "note, moving-crossing: path_ratio None" in bench.tables(rows)

@@ -126,3 +126,21 @@ def test_sim_refuses_an_unwritable_truth_before_it_starts(monkeypatch, capsys, n
     target = not_a_folder / "truth.json"
     err = refused(capsys, cli.main(["sim", "--duration", "1", "--truth", str(target)]), "--truth", target)
     assert "link" not in err
+
+
+def test_sim_and_fly_refuse_a_known_moving_obstacle_in_one_line_before_any_socket(monkeypatch, capsys, tmp_path):
+    import json
+
+    from companion import flyshell
+
+    monkeypatch.setattr(simcmd, "_serve", never)  # no sim, no sockets
+    monkeypatch.setattr(flyshell.Flight, "run", never)
+    doc = json.loads((MISSIONS / "moving-crossing.json").read_text())
+    doc["world"]["obstacles"][0]["known"] = True
+    path = tmp_path / "moving.json"
+    path.write_text(json.dumps(doc))
+    for argv in (["sim", "--mission", str(path), "--duration", "1"], ["fly", str(path), "--no-log"]):
+        assert cli.main(argv) == cli.EXIT_BAD_INPUT, argv
+        err = capsys.readouterr().err
+        assert err.startswith("companion") and f"{path}: $.world.obstacles[0].known: a moving obstacle cannot be" in err
+        assert err.count("\n") == 1 and "Traceback" not in err

@@ -134,6 +134,37 @@ def test_the_memory_names_every_inflated_cell_a_scan_changed():
     assert len(m.changed_cells(m.version)) == 0  # nothing since the latest version
 
 
+def test_cells_the_memory_forgets_reopen_the_way_and_the_repaired_path_costs_what_a_fresh_a_star_finds():
+    # a sensed wall with a gap, and phantom returns (one scan) across the gap: D* Lite goes round the wall's
+    # end; then scans that see through the phantoms clear them, and told the cells that became free (cost
+    # decreases), it comes back through the gap at the cost of a fresh A* on the memory as it is now
+    wall = [geometry.Polygon(((20.0, 2.0), (21.0, 2.0), (21.0, 18.0), (20.0, 18.0))),
+            geometry.Polygon(((20.0, 22.0), (21.0, 22.0), (21.0, 36.0), (20.0, 36.0)))]
+    m = ObstacleMemory(((0, 0), (40, 40)), 0.5, 1.0)
+    pos = (14.0, 20.0)
+    real = geometry.cast_scan(wall, pos, 0.0, 72, 15.0, 0.2)
+    phantom = geometry.RangeScan(tuple(6.0 if k in (0, 1, 2, 70, 71) else r for k, r in enumerate(real.ranges_m)),
+                                 real.increment_rad, 15.0, 0.2)
+    m.add_scan(pos, 0.0, real)
+    m.add_scan(pos, 0.0, phantom)
+    start, goal = m.inflated.cell_of(pos), m.inflated.cell_of((30.0, 20.0))
+    d = DStarLite(m.inflated.occupied, goal)
+    blocked = d.replan(start)
+    def through_the_gap(path):  # a cell of the wall's rows (x 20..21 m) between its two parts (y 18..22 m)
+        return any(40 <= i < 42 and 36 <= j < 44 for i, j in path)
+
+    assert blocked.found and not through_the_gap(blocked.path)
+    v = m.version
+    for _ in range(2):
+        m.add_scan(pos, 0.0, real)
+    freed = m.changed_cells(v)
+    assert len(freed) and not m.inflated.occupied[freed[:, 0], freed[:, 1]].any()  # they only became free
+    r = d.replan(start, m.inflated.occupied, map(tuple, freed))
+    fresh = astar(m.inflated.occupied, start, goal)
+    assert r.found and r.cost == pytest.approx(fresh.cost) and r.cost < blocked.cost and through_the_gap(r.path)
+    assert_valid_path(r.path, m.inflated.occupied, start, goal, r.cost)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SHIPPED)
 def test_plan_with_dstar_reaches_every_shipped_mission_without_collision(name, capsys):

@@ -97,3 +97,33 @@ def test_a_segment_along_a_cell_line_counts_the_cells_on_both_sides(ay, by):
         cells = set(grid.cells_on_segment(a, b))
         for t in np.linspace(0.0, 1.0, 400):
             assert grid.cell_of((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))) in cells
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(0, 40), st.floats(0, 40)), min_size=1, max_size=30),
+       st.tuples(st.integers(0, 70), st.integers(0, 70), st.integers(1, 30), st.integers(1, 30)))
+def test_discs_stamped_within_a_window_are_the_per_point_discs_there_and_nothing_outside(pts, w):
+    # the obstacle memory rebuilds one window after forgetting a cell: every disc at once, only that window
+    i0, j0, di, dj = w
+    win = (i0, j0, i0 + di, j0 + dj)
+    every = OccupancyGrid.empty(((0, 0), (40, 40)), 0.5)
+    every.stamp_discs(np.array(pts), 1.85)
+    inside = OccupancyGrid.empty(((0, 0), (40, 40)), 0.5)
+    inside.stamp_discs(np.array(pts), 1.85, within=win)
+    expected = np.zeros(every.shape, dtype=bool)
+    a0, b0, a1, b1 = every.clip(win)
+    expected[a0:a1, b0:b1] = every.window((a0, b0, a1, b1))
+    assert np.array_equal(np.asarray(inside.occupied), expected)
+
+
+def test_a_grid_of_another_dtype_holds_values_in_the_same_sparse_tiles():
+    g = OccupancyGrid.empty(((0, 0), (1000, 1000)), 0.5).like(np.int8)
+    assert not g.has_tiles_in((0, 0, 2000, 2000))
+    g.put(np.array([10, 1500]), np.array([20, 30]), np.array([3, 5]))
+    g.put(np.array([700]), np.array([700]), 0)  # a zero into a missing tile allocates nothing
+    assert len(g.tiles) == 2 and g.nbytes == 2 * 64 * 64
+    assert g.lookup(np.array([10, 1500, 11]), np.array([20, 30, 20])).tolist() == [3, 5, 0]
+    assert g.has_tiles_in((0, 0, 64, 64)) and not g.has_tiles_in((64, 0, 128, 64))
+    pts = OccupancyGrid.empty(((0, 0), (1000, 1000)), 0.5).like((np.float32, (2,)))
+    pts.put(np.array([1]), np.array([2]), np.array([[0.25, 0.125]]))
+    assert pts.lookup(np.array([1]), np.array([2])).tolist() == [[0.25, 0.125]] and pts.nbytes == 64 * 64 * 8

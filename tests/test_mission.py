@@ -56,6 +56,13 @@ def with_obstacle(obstacle):
     return doc
 
 
+def moving(center=(40, 40), known=False, **motion):
+    """fig6 with a circle that moves: by default at a constant velocity of 1 m/s north."""
+    motion = {"velocity": [1, 0], **motion}
+    return with_obstacle({"type": "circle", "center": list(center), "radius": 2, "known": known,
+                          "motion": {k: v for k, v in motion.items() if v is not None}})
+
+
 def set_in(doc, path, value):
     target = doc
     for key in path[:-1]:
@@ -104,6 +111,35 @@ BAD = {
                                     "large box"),
     "unknown field": (set_in(fig6(), ["planer"], {}), "$.planer", "unknown field"),
     "no waypoints": (set_in(fig6(), ["waypoints"], []), "$.waypoints", "at least 1"),
+    # moving obstacles
+    "a moving obstacle known before take-off": (moving(known=True), "$.world.obstacles[1].known", "cannot be known"),
+    "both a velocity and a path": (moving(path=[[40, 40], [40, 50]], speed=1.0), "$.world.obstacles[1].motion",
+                                   "not both"),
+    "a motion with neither": (moving(velocity=None), "$.world.obstacles[1].motion", "either"),
+    "a zero velocity": (moving(velocity=[0, 0]), "$.world.obstacles[1].motion.velocity", "velocity is zero"),
+    "a velocity faster than allowed": (moving(velocity=[40, 0]), "$.world.obstacles[1].motion.velocity",
+                                       "40 m/s, faster than the 30 m/s allowed"),
+    "a velocity of 1e308": (moving(velocity=[1e308, 0]), "$.world.obstacles[1].motion.velocity", "faster"),
+    "a velocity of 3 numbers": (moving(velocity=[1, 0, 0]), "$.world.obstacles[1].motion.velocity", "[1, 0, 0]"),
+    "a speed with a velocity": (moving(speed=1.0), "$.world.obstacles[1].motion", "speed goes with a path"),
+    "a path without a speed": (moving(velocity=None, path=[[40, 40], [40, 50]]), "$.world.obstacles[1].motion",
+                               "speed: required"),
+    "a path speed of 0": (moving(velocity=None, path=[[40, 40], [40, 50]], speed=0),
+                          "$.world.obstacles[1].motion.speed", "greater than 0"),
+    "a path speed above 30 m/s": (moving(velocity=None, path=[[40, 40], [40, 50]], speed=31),
+                                  "$.world.obstacles[1].motion.speed", "less than or equal to 30"),
+    "a path of one point": (moving(velocity=None, path=[[40, 40]], speed=1), "$.world.obstacles[1].motion.path",
+                            "at least 2"),
+    "a path with a repeated point": (moving(velocity=None, path=[[40, 40], [40, 40], [40, 50]], speed=1),
+                                     "$.world.obstacles[1].motion.path", "points 0 and 1 are the same"),
+    "a path off the circle's centre": (moving(velocity=None, path=[[41, 40], [40, 50]], speed=1),
+                                       "$.world.obstacles[1].motion.path[0]", "its centre [40, 40]"),
+    "a path off the box's centre": (with_obstacle({"type": "box", "min": [38, 38], "max": [42, 44], "motion": {
+        "path": [[40, 40], [40, 50]], "speed": 1}}), "$.world.obstacles[1].motion.path[0]", "its centre [40, 41]"),
+    "a path with a coordinate of 1e7": (moving(velocity=None, path=[[40, 40], [1e7, 50]], speed=1),
+                                        "$.world.obstacles[1].motion.path[1][0]", "less than or equal to 1000000"),
+    "an unknown motion field": (moving(accel=1.0), "$.world.obstacles[1].motion.accel", "unknown field"),
+    "a moving obstacle on the start at t = 0": (moving(center=[2, 99]), "$.start", "where it is at t = 0"),
 }
 
 

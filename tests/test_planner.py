@@ -328,3 +328,57 @@ def test_a_reference_closed_in_by_new_readings_is_planned_from_the_vehicle_inste
     assert p._plan(1.0, "test")
     assert p.mode is not Mode.FAILED and p.ref == (0.0, 0.0)
     assert any("planning from the vehicle" in e for e in p._events)
+
+
+# -- returns the known map explains ---------------------------------------------------------------
+
+def test_a_return_from_a_known_obstacle_marks_nothing_but_an_unknown_one_in_front_of_it_does():
+    from companion.planner.memory import ObstacleMemory
+    wall = geometry.Polygon([(20.0, 5.0), (21.0, 5.0), (21.0, 35.0), (20.0, 35.0)], name="wall")
+    mem = ObstacleMemory(((0.0, 0.0), (40.0, 40.0)), 0.5, 1.5, [wall])
+    hits, inflated, version = mem.hits.window().sum(), mem.inflated.window().sum(), mem.version
+    # seen from an angle, the sectors' centre bearings land up to r * tan(2.5 deg) off the wall's face
+    for p in [(10.0, 3.0), (12.0, 20.0), (15.0, 37.0)]:
+        assert mem.add_scan(p, 0.0, geometry.cast_scan([wall], p, 0.0, 72, 15.0, 0.2)) == 0
+    assert (mem.hits.window().sum(), mem.inflated.window().sum(), mem.version) == (hits, inflated, version)
+    assert mem.explained > 0
+    post = geometry.Circle((16.0, 20.0), 0.5, name="post")  # not on the map, in front of the wall
+    assert mem.add_scan((12.0, 20.0), 0.0, geometry.cast_scan([wall, post], (12.0, 20.0), 0.0, 72, 15.0, 0.2)) > 0
+    assert mem.hits.get(mem.hits.cell_of((15.5, 20.0))) and mem.version == version + 1
+
+
+@pytest.mark.parametrize("name", ["paper-fig6", "concave-trap", "long-wall", "forest", "zigzag"])
+def test_full_map_astar_with_every_obstacle_known_plans_once(name):
+    # the sensor only sees what the known map holds, so nothing it reads can block the first plan
+    m = mission(name)
+    m = m.model_copy(update={"planner": m.planner.model_copy(update={"algorithm": "astar"})})
+    r = run_offline(m, known_map=True)
+    assert r.reached and not r.collided
+    assert r.astar_runs == len(m.waypoints), r.events
+
+
+def test_a_hybrid_led_round_a_cluttered_patch_plans_to_the_waypoint_itself_and_reaches():
+    # random-s1-0332: the local goals (first free point past the obstacle on the line to the goal) keep the
+    # hybrid circling a patch of walls whose way out is away from the goal; it used to give up there ("no
+    # progress for 600 steps"). After half that budget it plans A* to the waypoint on what it has sensed.
+    m = load_mission(MISSIONS.parent / "tests" / "data" / "cluttered-detour.json")
+    r = run_offline(m)
+    escalations = [e for e in r.events if "A* to the waypoint itself" in e]
+    assert len(escalations) == 1 and "for 300 steps" in escalations[0], r.events
+    assert r.reached and not r.collided and r.failure is None
+    assert r.min_clearance_m >= m.vehicle.radius
+    # the same map known: full-map A* flies far shorter; the detour is the price of exploring, not a loop
+    assert run_offline(m.with_algorithm("astar")).path_length_m < r.path_length_m < 5 * math.dist(m.start,
+                                                                                                  m.waypoints[0])
+
+
+def test_the_escalation_is_the_hybrids_alone_and_once_a_waypoint():
+    m = load_mission(MISSIONS.parent / "tests" / "data" / "cluttered-detour.json")
+    for algorithm in ("apf", "astar", "dstar"):
+        assert not any("waypoint itself" in e for e in run_offline(m.with_algorithm(algorithm)).events), algorithm
+    wall = {"type": "box", "min": [20, 0], "max": [22, 60]}  # from bound to bound: no way through
+    boxed = parse_mission({"name": "walled-off", "start": [5, 5], "waypoints": [[50, 5]],
+                           "world": {"bounds": [[0, 0], [60, 60]], "obstacles": [wall]}})
+    r = run_offline(boxed)
+    assert not r.reached and "no " in r.failure
+    assert sum("waypoint itself" in e for e in r.events) <= 1

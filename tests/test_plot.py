@@ -48,3 +48,10 @@ def test_every_command_refuses_the_same_unknown_plot_format(tmp_path, capsys):
         assert main([*argv, "--plot", str(tmp_path / "fig.jpg")]) == 2, argv
         err = capsys.readouterr().err
         assert "--plot" in err and ".png" in err and "Traceback" not in err, err
+
+
+def test_a_moving_obstacle_is_drawn_where_it_starts_with_its_way_dashed():
+    labels = legend_of("moving-crossing")
+    assert "moving obstacle, where it is at t = 0" in labels and "its way (back and forth)" in labels
+    assert not any(lb.startswith("obstacle (sensed") for lb in labels)  # nothing stands still in it
+    assert not any(lb.startswith("moving") for lb in legend_of("paper-fig6"))

@@ -660,3 +660,17 @@ def test_stream_paces_by_the_log_clock(monkeypatch) -> None:
 def test_the_flight_report_model_reads_the_shipped_sidecars() -> None:
     for log in SHIPPED:
         assert isinstance(sidecar(log).report, FlightReport)
+
+
+def test_a_log_recorded_before_the_memory_could_forget_re_runs_without_forgetting(tmp_path):
+    # a sidecar holds every field of the mission; one without planner.forget was flown by a memory that never
+    # cleared a cell, and is re-run so (the shipped logs were flown forgetting)
+    from companion.replay.load import make_setup
+
+    assert make_setup(load_log(PAPER), None, None).mission.planner.forget is True
+    doc = json.loads(PAPER.with_suffix(".json").read_text())
+    del doc["flight"]["mission"]["planner"]["forget"]
+    old = tmp_path / PAPER.name
+    shutil.copy(PAPER, old)
+    old.with_suffix(".json").write_text(json.dumps(doc))
+    assert make_setup(load_log(old), None, None).mission.planner.forget is False

@@ -49,7 +49,13 @@ def fly_ideal(mission, feed, steps=None):
 
 
 def cells(frames, key):
-    return {k for f in frames if f["type"] == "state" for k in f["cells"][key]}
+    """The cells the page holds after these frames: each frame's cleared ones erased, its new ones added."""
+    held = set()
+    for f in frames:
+        if f["type"] == "state":
+            held -= set(f.get("cleared", {}).get(key, []))
+            held |= set(f["cells"][key])
+    return held
 
 
 def scanned_cells(frames):
@@ -85,6 +91,27 @@ def test_a_planner_step_frame_has_the_path_the_new_memory_cells_and_the_vehicle(
     assert again["seq"] == frame["seq"] + 1
 
 
+def test_cells_the_memory_forgets_are_sent_as_cleared_and_the_page_and_the_catch_up_drop_them():
+    mission = load_mission(MISSIONS / "paper-fig6.json")
+    feed, picture = Feed(mission, truth=True), Picture(Feed(mission, truth=True).grid_shape)
+    planner = Planner(mission, max_advances=1)
+    pos = (10.0, 90.0)  # open space: nothing within range
+    real = geometry.cast_scan(mission.shapes(), pos, 0.0, 72, mission.sensor.range, mission.sensor.min_range)
+    phantom = geometry.RangeScan((6.0,) + real.ranges_m[1:], real.increment_rad, real.max_m, real.min_m)
+    frames = []
+    for n, sc in enumerate([phantom, real, real, real], start=1):
+        out = planner.step(n * 0.1, pos, 0.0, sc)
+        frames.append(feed.step(view_of_planner(n * 0.1, planner, out, pos)))
+        picture.apply(frames[-1])
+    added, cleared = frames[0]["cells"], frames[2]["cleared"]
+    assert len(added["hits"]) == 1 and added["inflated"]  # the phantom and its disc, sent ...
+    assert frames[1]["cleared"] == {"hits": [], "inflated": []}  # ... held after one scan seeing through it ...
+    assert cleared["hits"] == added["hits"] and sorted(cleared["inflated"]) == sorted(added["inflated"])  # ... gone
+    assert frames[3]["cleared"] == {"hits": [], "inflated": []} and not planner.memory.hits.any()
+    full = picture.frame()
+    assert full["cells"] == {"hits": [], "inflated": []} and cells(frames, "hits") == set()
+
+
 def test_over_a_whole_flight_the_frames_carry_every_memory_cell_every_scanned_cell_and_the_events():
     mission = load_mission(MISSIONS / "paper-fig6.json")
     feed = Feed(mission, truth=True)
@@ -94,9 +121,12 @@ def test_over_a_whole_flight_the_frames_carry_every_memory_cell_every_scanned_ce
     assert scanned_cells(frames) == set(np.flatnonzero(planner.stats.scanned))
     assert frames[-1]["scan"]["count"] == planner.stats.cells_expanded
     assert frames[-1]["stats"]["astar_runs"] == planner.stats.astar_runs
-    # each hit cell is sent once
-    sent = [k for f in frames for k in f["cells"]["hits"]]
-    assert len(sent) == len(set(sent))
+    # a hit cell is sent once each time it becomes occupied: never while the page already holds it, and
+    # cleared only while it does
+    held = set()
+    for f in frames:
+        assert not held & set(f["cells"]["hits"]) and set(f["cleared"]["hits"]) <= held
+        held = (held - set(f["cleared"]["hits"])) | set(f["cells"]["hits"])
     # the A* plan beyond the committed path is shown while A* flies
     assert any(f["plan"] for f in frames if f["mode"] == "A*")
     assert not any(f["plan"] for f in frames if f["mode"] == "APF")
@@ -456,3 +486,23 @@ def test_chromium_draws_the_replayed_flight(tmp_path):
     assert red > 50
     blue = (pixels[..., 2] > pixels[..., 0] + 40) & (pixels[..., 2] > 200)
     assert blue.sum() > 200
+
+
+def test_the_live_view_draws_a_moving_obstacle_where_it_is_at_each_frames_time():
+    mission = load_mission(MISSIONS / "moving-crossing.json")
+    feed = Feed(mission, truth=True)
+    motion = mission.world.obstacles[0].motion  # back and forth on x = 30 m, y = -half .. half
+    half, speed = motion.path[1][1], motion.speed
+    (item,) = feed.map_frame()["obstacles"]
+    assert item["moving"] and item["center"] == [30.0, -half] and item["way"] == [[30.0, -half], [30.0, half]]
+    planner = Planner(mission, max_advances=1)
+    out = planner.step(0.1, mission.start, 0.0, None)
+    turn = 2 * half / speed  # when it turns at the east end
+    for t, dy in ((0.0, 0.0), (turn / 2, half), (turn, 2 * half), (turn * 1.5, half)):  # from where the map drew it
+        frame = feed.step(view_of_planner(t, planner, out, mission.start))
+        assert frame["moving"] == [[0.0, dy]], t
+    assert "moving" not in Feed(mission, truth=False).map_frame()["obstacles"]  # never known: not drawn
+    fig6 = load_mission(MISSIONS / "paper-fig6.json")
+    still = Planner(fig6, max_advances=1)
+    assert "moving" not in Feed(fig6, truth=True).step(
+        view_of_planner(0.1, still, still.step(0.1, fig6.start, 0.0, None), fig6.start))

@@ -203,12 +203,12 @@ def test_the_sims_sensor_and_collision_check_equal_asking_every_obstacle():
             n, e = x - world.spawn[0], y - world.spawn[1]
             standing = geometry.standing_at(everything, alt)
             touching = [s for s in standing if s.distance((x, y)) <= world.radius_m]
-            contact = world.collision(n, e, alt)
+            contact = world.collision(n, e, alt, 0.0)
             assert (contact.obstacle if contact else None) == (touching[0].name if touching else None)
             d, _ = brute_nearest(standing, (x, y))
-            assert world.clearance_m(n, e, alt) == d - world.radius_m
+            assert world.clearance_m(n, e, alt, 0.0) == d - world.radius_m
             brute = geometry.cast_scan(standing, (x, y), 0.7, world.sectors, world.range_m, world.min_range_m)
-            assert world.scan(n, e, alt, 0.7) == brute
+            assert world.scan(n, e, alt, 0.7, 0.0) == brute
 
 
 # -- full-map A* on a window -------------------------------------------------------------------
@@ -278,12 +278,13 @@ def test_a_mission_in_10km_bounds_allocates_only_the_tiles_round_what_it_sensed(
     # every allocated tile lies within sensor range (and the inflation) of the flown path
     reach = m.sensor.range + p.memory.grow_m + 64 * 0.5
     xs, ys = np.array(path).T
-    for grid in (p.memory.hits, p.memory.inflated):
+    # (and the forgetting memory's evidence and marking points, in tiles of the same grid)
+    for grid in (p.memory.hits, p.memory.inflated, p.memory.evidence, p.memory._marked_at):
         assert grid.shape == (20000, 20000)  # 400 M cells in the bounds
         for ti, tj in grid.tiles:
             cx, cy = grid.center_of((ti * 64 + 32, tj * 64 + 32))
             assert np.min(np.hypot(xs - cx, ys - cy)) <= reach, (ti, tj)
-        assert 0 < len(grid.tiles) <= 40 and grid.nbytes <= 40 * 64 * 64  # of 97,969 tiles, 400 MB dense
+        assert 0 < len(grid.tiles) <= 40 and grid.nbytes <= 40 * 64 * 64 * grid.dtype.itemsize  # of 97,969 tiles
 
 
 def test_the_generated_worlds_are_valid_missions_and_the_same_for_a_seed():

@@ -74,6 +74,31 @@ class TrapDetector:
     def reset(self) -> None:
         self._history.clear()
 
+    def quiet_steps(self, p: Sequence[float], goal: Sequence[float], step: float, n: int) -> int:
+        """How many of n straight steps from p toward the goal, each `step` long with attraction alone, it
+        observes before it might declare a trap (n when none): a stretch the planner may coast over.
+
+        With attraction alone there is no stall and no push into an obstacle; an oscillation needs the
+        oldest point of the window to be one observed before the stretch (a window of the stretch's own
+        points moved window * step, more than progress_ratio of it). Those few are checked on the straight
+        line's points, by a micrometre's margin against the floats the steps will give.
+        """
+        d0 = math.dist(p, goal)
+        if d0 <= 0.0:
+            return 0
+        ux, uy = (goal[0] - p[0]) / d0, (goal[1] - p[1]) / d0
+        hist, tol = list(self._history), 1e-6
+        for m in range(min(n, self.window)):
+            first = len(hist) + m - self.window  # the oldest entry once the m-th point is appended
+            if first < 0:
+                continue  # the window is not full yet: no verdict
+            x0, y0, d_first = hist[first]
+            x, y, d = p[0] + ux * step * m, p[1] + uy * step * m, d0 - step * m
+            if (math.hypot(x - x0, y - y0) < self.progress_ratio * self.window * self.step + tol
+                    and d > d_first - self.progress_ratio * self.step - tol):
+                return m
+        return n
+
     def observe(self, p: Sequence[float], goal: Sequence[float], f_att: np.ndarray, f_total: np.ndarray,
                 next_free: bool) -> Trap | None:
         if not next_free:

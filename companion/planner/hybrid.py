@@ -45,9 +45,10 @@ from companion.mission import Mission
 from companion.planner.apf import TrapDetector, apf_step, attraction, repulsion
 from companion.planner.astar import AStarResult, Cell, astar, compiled, warm_up
 from companion.planner.dstar import DStarLite, DStarResult
-from companion.planner.memory import ObstacleMemory
+from companion.planner.memory import CLEAR_SCANS, ObstacleMemory
 from companion.planner.profile import ACCEL_SHARE, REACTION_S, project
 
+_NO_FORCE = np.zeros(2)  # repulsion's answer in open space, where no obstacle point is within reach
 GLOBAL = ("astar", "dstar")  # the algorithms that plan to the waypoint itself, not to a local goal
 
 
@@ -92,7 +93,7 @@ class Planner:
         self.waypoints: list[Vec] = [tuple(map(float, w)) for w in mission.waypoints]
         # the full-map A* baseline plans on the whole known map: that is what it is compared as
         known = mission.shapes(known_only=not (known_map or self.algorithm == "astar"))
-        self.memory = ObstacleMemory(mission.world.bounds, cfg.cell_size, mission.inflation_m, known)
+        self.memory = ObstacleMemory(mission.world.bounds, cfg.cell_size, mission.inflation_m, known, cfg.forget)
         if lookahead_m is None:  # offline: the ideal vehicle is always at the reference, one step a call
             self.horizon = cfg.step
         else:  # in flight: at least the braking distance at cruise speed, after reacting, and two steps
@@ -121,6 +122,8 @@ class Planner:
         self._local_goal: Vec | None = None
         self._best_dist = math.inf
         self._since_progress = 0
+        # the hybrid after half its give-up budget without progress: A* to the waypoint itself on the sensed map
+        self._escalated = False
         self._memory_version = self.memory.version
         self._events: list[str] = []
         # D* Lite (dstar, or the hybrid with local_replan "repair"): the search kept for the current goal cell,
@@ -129,6 +132,8 @@ class Planner:
         self._search: DStarLite | None = None
         self._search_version = 0
         self._search_cells: np.ndarray | None = None
+        self._blocked_at: int | None = None  # memory.scans when no path was first found: holding since then
+        self._open = False  # in `coast`: the memory queries of an APF step are known to be empty/free
 
     # -- the one entry point -------------------------------------------------------------------
 
@@ -139,6 +144,13 @@ class Planner:
         pos = (float(position[0]), float(position[1]))
         if scan is not None:
             self.memory.add_scan(pos, yaw_rad, scan)
+        self._take_step(t_s, pos)
+        ahead = self.path_ahead(pos)
+        return PlannerOutput(self.ref, self.mode, self.wp, tuple(self._events), ahead,
+                             tuple(p for p in self._stops if p in ahead[1:]))
+
+    def _take_step(self, t_s: float, pos: Vec) -> None:
+        """One step's work after the scan is in the memory: `step` and `coast` share it."""
         if self.ref is None:
             self.ref = pos
             self._committed = [pos]
@@ -163,9 +175,77 @@ class Planner:
             if self.ref != self._committed[-1]:
                 self._committed.append(self.ref)
             self._trace()
-        ahead = self.path_ahead(pos)
-        return PlannerOutput(self.ref, self.mode, self.wp, tuple(self._events), ahead,
-                             tuple(p for p in self._stops if p in ahead[1:]))
+
+    # -- open space: many steps at once (the offline runner's ideal vehicle) ----------------------
+
+    def open_steps(self, position: Sequence[float], max_steps: int) -> int:
+        """How many of the next `step` calls (up to max_steps) are sure to be pure attraction, one straight
+        step toward the waypoint each, if the vehicle is at the reference at every call and senses nothing new.
+
+        That holds while: APF mode, offline (one step a call: the horizon is one step) and the vehicle at the
+        reference; nothing remembered within the APF's influence radius of the stretch (no repulsion), no
+        inflated cell on it and all of it in bounds (each step free); the waypoint further than the stretch
+        (no arrival); the progress watch and the trap detector unable to fire on it. Whether the vehicle
+        would sense something there is the caller's to know (it has the truth); then `coast` takes them.
+        """
+        pos = (float(position[0]), float(position[1]))
+        if (max_steps < 1 or self.mode is not Mode.APF or self._await_vehicle or self.ref != pos
+                or self.horizon > self.cfg.step + 1e-9 or self.memory.version != self._memory_version):
+            return 0
+        step, goal = self.cfg.step, self.goal
+        d = math.dist(pos, goal)
+        eps = 1e-6  # the points are the one-step loop's floats; this only keeps the bounds off them
+        k = min(max_steps, int((d - eps) // step), self._watch_limit() - self._since_progress)
+        if k < 1:
+            return 0
+        hits, inflated = self.memory.hits, self.memory.inflated
+        reach, cell = self.cfg.danger_distance, self.memory.cell_size  # a cell more: segment_free's rounding
+        # a forgetting memory clears what an empty scan sees through: no sensed cell within the sensor's range
+        # of the stretch either, or the steps taken one by one would forget what the coasted ones keep
+        sees = self.mission.sensor.range + cell if self.memory.forget else 0.0
+        evidence = self.memory.evidence
+        ux, uy = (goal[0] - pos[0]) / d, (goal[1] - pos[1]) / d
+
+        def clear(n: int) -> bool:  # the box of the stretch of n steps: no hit within reach, no inflated cell
+            end = (pos[0] + ux * n * step, pos[1] + uy * n * step)
+            lo = (min(pos[0], end[0]) - eps, min(pos[1], end[1]) - eps)
+            hi = (max(pos[0], end[0]) + eps, max(pos[1], end[1]) + eps)
+            return (inflated.contains(lo) and inflated.contains(hi)
+                    and not hits.any_in(hits.window_around((lo[0] - reach, lo[1] - reach),
+                                                           (hi[0] + reach, hi[1] + reach)))
+                    and not (sees and evidence.any_in(evidence.window_around((lo[0] - sees, lo[1] - sees),
+                                                                             (hi[0] + sees, hi[1] + sees))))
+                    and not inflated.any_in(inflated.window_around((lo[0] - cell, lo[1] - cell),
+                                                                   (hi[0] + cell, hi[1] + cell))))
+
+        # the whole stretch is the common answer in open space; near what was sensed two steps decide a
+        # refusal, and only between those is the stretch halved down to what is clear
+        if not clear(k):
+            if k <= 2 or not clear(2):
+                return 0
+            n = k // 2
+            while n > 2 and not clear(n):
+                n //= 2
+            k = max(n, 2)
+        return self.traps.quiet_steps(pos, goal, step, k)
+
+    def coast(self, times: Sequence[float]) -> list[Vec]:
+        """The `step` calls at these times for a vehicle at the reference each time that senses nothing
+        (at most `open_steps` of them): the same work and state as those calls, less the memory queries
+        whose answer `open_steps` proved (no obstacle points, every step free). Returns the targets."""
+        out = []
+        self._open = True
+        try:
+            for t in times:
+                self._events = []
+                self.memory.scans += 1  # the empty scan this step stands for (scans count readings)
+                self._take_step(t, self.ref)
+                # open_steps proved these: a plain APF step that moved, nothing said
+                assert self.mode is Mode.APF and not self._events and self.ref != (out[-1] if out else None)
+                out.append(self.ref)
+        finally:
+            self._open = False
+        return out
 
     def path_ahead(self, pos: Sequence[float]) -> tuple[Vec, ...]:
         """The committed path from the vehicle's nearest point on it to the reference."""
@@ -220,7 +300,7 @@ class Planner:
         self._committed = [self.ref]  # the vehicle is at the reference: no turn back on the path behind it
         if self.mode is Mode.DONE:
             self.mode = Mode.ASTAR if self.algorithm in GLOBAL else Mode.APF
-        self._path, self._best_dist, self._since_progress = [], math.inf, 0
+        self._path, self._best_dist, self._since_progress, self._escalated = [], math.inf, 0, False
         self.traps.reset()
 
     @property
@@ -248,11 +328,12 @@ class Planner:
     def _advance_apf(self, t_s: float) -> bool:
         ref, goal, cfg = self.ref, self.goal, self.cfg
         f_att = attraction(ref, goal, cfg.attraction_gain)
-        f_rep = repulsion(ref, self.memory.obstacle_points(ref, cfg.danger_distance), cfg.repulsion_gain,
-                          cfg.danger_distance)
+        # coasting (open_steps proved it): nothing remembered within reach (no repulsion), the step free
+        f_rep = _NO_FORCE if self._open else repulsion(
+            ref, self.memory.obstacle_points(ref, cfg.danger_distance), cfg.repulsion_gain, cfg.danger_distance)
         f = f_att + f_rep
         nxt = apf_step(ref, f, cfg.step)
-        ahead_free = self.memory.segment_free(ref, nxt)
+        ahead_free = self._open or self.memory.segment_free(ref, nxt)
         trap = self.traps.observe(ref, goal, f_att, f, ahead_free)
         if trap is None:
             self.ref = nxt
@@ -266,7 +347,8 @@ class Planner:
         return self._switch_to_astar(t_s, why)
 
     def _advance_astar(self, t_s: float) -> bool:
-        if not self._path and not self._plan(t_s, "full-map A* to the waypoint"):
+        if not self._path and not self._plan(t_s, "A* to the waypoint" if self._escalated else
+                                             "full-map A* to the waypoint"):
             return False
         if self._replan is not None:
             why, self._replan = self._replan, None
@@ -302,9 +384,10 @@ class Planner:
         return False
 
     def _plan(self, t_s: float, why: str) -> bool:
-        """Plan from the reference point to a local goal (hybrid) or to the waypoint (full A*)."""
+        """Plan from the reference point to a local goal (hybrid) or to the waypoint (full A*, or the hybrid
+        once its local goals have led nowhere: `_watch_progress`)."""
         grid = self.memory.inflated
-        full = self.algorithm in GLOBAL
+        full = self._global
         target = self.goal if full else self._pick_local_goal(self.ref, self.goal)
         if not full and self.mode is Mode.ASTAR and target == self.goal:
             # replanning, and nothing sensed blocks the line to the goal any more: we are past it
@@ -350,8 +433,11 @@ class Planner:
                 self._committed, self._stops = [self.ref], []
                 self._vehicle = None  # once
                 return self._plan(t_s, why)
+            if self._hold_for_readings(target):
+                return False
             self._fail(f"no path from {_fmt(self.ref)} to {_fmt(target)} ({why})")
             return False
+        self._blocked_at = None
         points = [grid.center_of(c) for c in result.path]
         end = target if grid.is_free(target) else points[-1]
         points = [self.ref, *points[1:-1], end]  # from where we are to exactly where we are going
@@ -361,6 +447,18 @@ class Planner:
         if full:
             self._path[-1] = self.goal
         return True
+
+    def _hold_for_readings(self, target: Vec) -> bool:
+        """No path, but the memory forgets: hold where the reference is for as many scans as clear any
+        sensed cell seen through (a false return across the way is gone after a few), then give up. True
+        while holding; the plan is tried again each step."""
+        if not self.memory.forget:
+            return False
+        if self._blocked_at is None:
+            self._blocked_at = self.memory.scans
+            self._events.append(f"no path from {_fmt(self.ref)} to {_fmt(target)}: holding for up to "
+                                f"{CLEAR_SCANS} scans, for readings to clear what blocks it")
+        return self.memory.scans - self._blocked_at < CLEAR_SCANS
 
     def _repaired_search(self, start: Cell, goal: Cell, full: bool) -> DStarResult:
         """D* Lite, one search per goal cell, told the cells that changed since its last run and repaired.
@@ -434,11 +532,12 @@ class Planner:
                 i, j = ci[k] - w[0], cj[k] - w[1]
                 if 0 <= i < comp.shape[0] and 0 <= j < comp.shape[1] and comp[i, j]:
                     last = int(k)
-        samples = [(float(s_all[k]), (float(xs[k]), float(ys[k]))) for k in range(len(s_all))]
         room = 2.0 * self.memory.grow_m
         free_from = None  # where the current free stretch past the obstacle began
-        for k in range(last + 1, len(samples)):
-            s, _ = samples[k]
+        # only the samples from the obstacle on to the first free stretch are read (not the whole line's:
+        # a leg of a kilometre world is thousands)
+        for k in range(last + 1, len(s_all)):
+            s = float(s_all[k])
             if blocked[k]:
                 free_from = None
                 continue
@@ -470,20 +569,47 @@ class Planner:
     def _reach_waypoint(self) -> None:
         self._events.append(f"waypoint {self.wp + 1}/{len(self.waypoints)} reached at {_fmt(self.ref)}")
         self.wp += 1
-        self._best_dist, self._since_progress = math.inf, 0
+        self._best_dist, self._since_progress, self._escalated = math.inf, 0, False
         self.traps.reset()
         if self.wp >= len(self.waypoints):
             self.mode = Mode.DONE
         elif self.mode is Mode.ASTAR and self.algorithm == "hybrid":
             self._set_mode(Mode.APF, 0.0, "waypoint reached: APF again")
 
+    @property
+    def _global(self) -> bool:
+        """Planning to the waypoint itself, not to a local goal."""
+        return self.algorithm in GLOBAL or self._escalated
+
+    @property
+    def _may_escalate(self) -> bool:
+        return self.algorithm == "hybrid" and not self._escalated
+
+    def _watch_limit(self) -> int:
+        """Steps without progress before the watch acts: the hybrid escalates at half its budget."""
+        return self.give_up_steps // 2 if self._may_escalate else self.give_up_steps
+
     def _watch_progress(self) -> bool:
-        """Give up after give_up_steps steps that brought the reference no nearer the goal."""
+        """Give up after give_up_steps steps that brought the reference no nearer the goal.
+
+        The hybrid's local goals (the first free point past the obstacle on the line to the goal) can lead it
+        round and round a cluttered patch whose way out is away from the goal: after half the budget it plans
+        A* to the waypoint itself on what it has sensed (unknown cells free), replanned as readings block it,
+        and the watch starts again for that. Only then does it give up.
+        """
         d = math.dist(self.ref, self.goal)
         if d < self._best_dist - self.cfg.step * 0.5:
             self._best_dist, self._since_progress = d, 0
             return True
         self._since_progress += 1
+        if self._may_escalate and self._since_progress > self._watch_limit():
+            self._events.append(f"no progress toward waypoint {self.wp + 1} for {self._watch_limit()} steps: "
+                                f"A* to the waypoint itself from {_fmt(self.ref)}")
+            self._escalated, self._since_progress = True, 0
+            self._path, self._local_goal = [], None
+            self.mode = Mode.ASTAR
+            self.stats.mode_switches += 1
+            return True
         if self._since_progress > self.give_up_steps:
             self._fail(f"no progress toward waypoint {self.wp + 1} for {self.give_up_steps} steps; "
                        f"stuck near {_fmt(self.ref)}")

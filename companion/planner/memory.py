@@ -8,8 +8,40 @@ known take memory, so a kilometre world costs what the vehicle saw, not its area
   radius + safety margin + half a cell diagonal. The half diagonal makes the grid conservative:
   every point of a free cell is at least radius + margin from what was sensed, not just its centre.
 
-A* plans on `inflated`, so it plans on what has been sensed, never on the truth. Free space is
-never cleared: the world of a mission is static, and a sensed obstacle stays sensed.
+A* plans on `inflated`, so it plans on what has been sensed, never on the truth.
+
+Forgetting (`forget=True`, the default): a sensed cell holds evidence, a hit/miss count clamped as
+costmap_2d and OctoMap clamp their log-odds, kept in two more grids of the same tiling (int8 `evidence`,
+and where in its cell the point that marked it lay, so its disc can be stamped again exactly):
+- a return in a cell adds HIT = 2, up to MAX_EVIDENCE = 6; a new cell starts at 2;
+- a scan that sees through the point that marked a cell takes MISS = 1 off, at most once a scan. Seen
+  through: the sector whose centre bearing is nearest the point's has a reading (a range, or nothing up
+  to max range; a NaN sector tells nothing); the point lies within the span of that sector's rays (the
+  sim casts three, the outer ones a third of the increment off the centre; a real sensor's cone is
+  wider), or within half a cell of its centre ray near the vehicle where that span is narrower than a
+  cell; and it lies at least a cell short of the sector's return (the return is the nearest of the
+  sector's rays, placed on its centre bearing: every ray is free up to it, and the cell holding the
+  return must not be emptied by its own sector) and no nearer than the sensor's min range;
+- at 0 the cell is cleared: out of `hits`, and `inflated` rebuilt round it (known inflation | the discs
+  of the remaining sensed hits), `version` bumped and the cells that became free recorded.
+So a return seen once (a false one) is gone after 2 scans that see through it; a cell seen for a long
+time is at most 6, so an obstacle that has moved away is forgotten after 6 scans that see through it
+(0.6 s at the sensor's 10 Hz); and a cell seen every scan only ever gains: it stays while it is hit at
+least once for every two scans that see through it. What grazing rays along a wall do clear are the
+points a return short of the wall placed in front of it (the nearest of a sector's rays, put on its
+centre bearing): over the 10 shipped missions with obstacles, offline, 846 of the 851 points cleared lay
+5-42 cm clear of the true surface (5 lay on it), and each wall stays held by the returns of every
+scan. Known cells (`known` shapes, the area outside a fence) hold no evidence and are never cleared.
+With forget=False nothing is ever cleared (static worlds), as before.
+
+A return the known map already explains adds nothing. A sector reports the nearest of its rays and the
+memory places it at the sector's centre bearing, up to r * tan(increment / 2) beside the real point
+(0.44 m at 10 m with 72 sectors): marked, such a return grows a known obstacle by that much, and a path
+planned round the known obstacle's inflation is "blocked by a new reading" that is only the known
+obstacle seen again (full-map A* with every obstacle known replanned 2-6 times a random mission). So each
+sector's range is compared with what the same sensor model would read off the known shapes alone: within
+half a cell of it, the return is the known obstacle's and is not marked. Anything nearer than the known map
+predicts (an unknown obstacle in front) or farther (a known shape that is not there) is marked as before.
 """
 
 from __future__ import annotations
@@ -19,19 +51,37 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from companion.geometry import OccupancyGrid, RangeScan, Shape
+from companion.geometry import OccupancyGrid, RangeScan, Shape, ShapeIndex, cast_scan
+
+HIT = 2  # evidence a return adds to its cell
+MISS = 1  # evidence a scan that sees through a cell takes away
+MAX_EVIDENCE = 6  # the clamp: how many scans that see through a long-seen cell clear it
+CLEAR_SCANS = -(-MAX_EVIDENCE // MISS)  # scans that see through any sensed cell clear it
 
 
 class ObstacleMemory:
     def __init__(self, bounds: tuple[Sequence[float], Sequence[float]], cell_size: float, inflation_m: float,
-                 known: Sequence[Shape] = ()):
+                 known: Sequence[Shape] = (), forget: bool = True):
         self.hits = OccupancyGrid.empty(bounds, cell_size)
-        self.inflated = OccupancyGrid.empty(bounds, cell_size)
+        self.inflated = self.hits.like(bool)
         self.grow_m = inflation_m + cell_size * math.sqrt(2.0) / 2.0
-        self.version = 0  # bumped whenever a cell becomes occupied: a cue to re-check a plan
+        self.forget = forget
+        self.version = 0  # bumped whenever a cell becomes occupied or free: a cue to re-check a plan
+        self.scans = 0  # scans added: a count of readings, for waiting on them to clear a cell
         self._changes: list[tuple[int, np.ndarray]] = []  # (version, inflated cells it changed): changed_cells()
+        self._known = ShapeIndex(known) if known else None
+        self.explained = 0  # returns not marked: the known map explains them (see the module docstring)
+        # sensed cells only (known ones hold none: they are never cleared); tiles only where something was sensed
+        self.evidence = self.hits.like(np.int8)
+        self._marked_at = self.hits.like((np.float32, (2,)))  # the marking point, from its cell's low corner
+        # per evidence tile, its sensed cells (i, j in the tile) and their marking points (x, y): what every
+        # scan near it reads; rebuilt when a cell is added to or cleared from the tile
+        self._sensed: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self.hits.rasterise(known, cell_size / 2.0)
         self.inflated.rasterise(known, self.grow_m)
+        # what the known shapes alone inflate: a cleared cell's window is rebuilt from it
+        self._known_inflated = self.inflated.like(bool)
+        self._known_inflated.tiles = {k: t.copy() for k, t in self.inflated.tiles.items()}
         if known:
             self.version += 1
 
@@ -40,11 +90,18 @@ class ObstacleMemory:
         return self.hits.cell_size
 
     def add_scan(self, position: Sequence[float], yaw_rad: float, scan: RangeScan) -> int:
-        """Mark what a scan taken at `position` saw; returns how many hit cells are new."""
-        points = scan.hit_points(position, yaw_rad)
+        """Mark what a scan taken at `position` saw (and, forgetting, clear what it saw through); returns
+        how many hit cells are new."""
+        self.scans += 1
+        points = scan.hit_points(position, yaw_rad, self._unexplained(position, yaw_rad, scan))
+        if self.forget and self.evidence.tiles:
+            self._see_through(position, yaw_rad, scan, points)
         if len(points) == 0:
             return 0
-        new_points = points[self.hits.mark_points(points)]
+        marks = self.hits.mark_points(points)
+        new_points = points[marks]
+        if self.forget:
+            self._add_evidence(points, marks)
         if len(new_points):
             w = self.inflated.window_around(new_points.min(axis=0) - self.grow_m,
                                             new_points.max(axis=0) + self.grow_m)
@@ -54,6 +111,156 @@ class ObstacleMemory:
             diff = np.argwhere(before != self.inflated.window(w)) + (w[0], w[1])
             self._changes.append((self.version, diff))
         return len(new_points)
+
+    def _cell_ids(self, points: np.ndarray) -> list[tuple[int, int] | None]:
+        """The cell (i, j) of each point, None outside the grid."""
+        (x0, y0), c = self.hits.origin, self.cell_size
+        nx, ny = self.hits.shape
+        ci = np.floor((points[:, 0] - x0) / c).astype(np.int64).tolist()
+        cj = np.floor((points[:, 1] - y0) / c).astype(np.int64).tolist()
+        return [(i, j) if 0 <= i < nx and 0 <= j < ny else None for i, j in zip(ci, cj, strict=True)]
+
+    def _add_evidence(self, points: np.ndarray, marks: np.ndarray) -> None:
+        """HIT for every sensed cell a return of this scan lies in (once a scan); a new cell keeps where its
+        marking point lay. A return in a known cell (in `hits`, no evidence, not new) adds nothing.
+        A loop over plain ints: a scan has at most 72 returns, fewer than pay for numpy's calls."""
+        ev, at, n, c = self.evidence.tiles, self._marked_at.tiles, self.hits.tile, self.cell_size
+        (x0, y0) = self.hits.origin
+        seen: set[tuple[int, int]] = set()
+        pts = points.tolist()
+        for k, (cell, new) in enumerate(zip(self._cell_ids(points), marks.tolist(), strict=True)):
+            if cell is None or cell in seen:
+                continue
+            seen.add(cell)
+            i, j = cell
+            key, a, b = (i // n, j // n), i % n, j % n
+            t = ev.get(key)
+            if new:  # mark_points marked the first point of a free cell: this one
+                self._sensed.pop(key, None)
+                if t is None:
+                    t = ev[key] = self.evidence._new_tile()
+                    at[key] = self._marked_at._new_tile()
+                t[a, b] = HIT
+                at[key][a, b] = (pts[k][0] - x0 - i * c, pts[k][1] - y0 - j * c)
+            elif t is not None and t[a, b] > 0:
+                t[a, b] = min(int(t[a, b]) + HIT, MAX_EVIDENCE)
+
+    def _see_through(self, position: Sequence[float], yaw_rad: float, scan: RangeScan,
+                     points: np.ndarray) -> None:
+        """MISS for every sensed cell this scan sees through (see the module docstring); clear those at 0.
+
+        Asks only the sensed cells in the tiles within range, a tile at a time (their evidence and marking
+        points are read and written where they lie): no such tile round the vehicle (open space, most steps
+        of a kilometre world) costs a few dict lookups."""
+        px, py = float(position[0]), float(position[1])
+        reach = scan.max_m
+        n, ev, at = self.evidence.tile, self.evidence.tiles, self._marked_at.tiles
+        i0, j0, i1, j1 = self.evidence.window_around((px - reach, py - reach), (px + reach, py + reach))
+        c, (x0, y0) = self.cell_size, self.hits.origin
+        parts, dxs, dys = [], [], []
+        for ti in range(i0 // n, (i1 - 1) // n + 1):
+            for tj in range(j0 // n, (j1 - 1) // n + 1):
+                t = ev.get((ti, tj))
+                if t is None:
+                    continue
+                sensed = self._sensed.get((ti, tj))
+                if sensed is None:  # the tile's sensed cells changed since last asked: gather them again
+                    li, lj = np.nonzero(t)
+                    off = at[ti, tj][li, lj].astype(float)
+                    sensed = self._sensed[ti, tj] = (li, lj, x0 + (li + ti * n) * c + off[:, 0],
+                                                     y0 + (lj + tj * n) * c + off[:, 1])
+                li, lj, xs, ys = sensed
+                if len(li):
+                    parts.append((t, li, lj, ti * n, tj * n))
+                    dxs.append(xs - px)
+                    dys.append(ys - py)
+        if not parts:
+            return
+        dx, dy = (np.concatenate(dxs), np.concatenate(dys)) if len(parts) > 1 else (dxs[0], dys[0])
+        # the sector whose centre bearing is nearest each point's bearing (angles clockwise from north); a
+        # scan of fewer sectors than go round has no reading past its last one
+        inc, nr = scan.increment_rad, len(scan.ranges_m)
+        k = np.rint((np.arctan2(dy, dx) - (yaw_rad + scan.angle_offset_rad)) / inc).astype(np.int64)
+        k %= max(round(2.0 * math.pi / inc), 1)
+        k[k >= nr] = nr  # the NaN appended below
+        ranges = np.append(np.asarray(scan.ranges_m, dtype=float), math.nan)
+        # how far each sector's centre ray is free, less a cell: inf is nothing up to max range; NaN (no reading)
+        # stays NaN, and every comparison with it is False
+        free_to = np.where(np.isinf(ranges), scan.max_m, np.minimum(ranges, scan.max_m)) - c
+        theta = yaw_rad + scan.angle_offset_rad + inc * np.arange(nr + 1)
+        cos, sin = np.cos(theta)[k], np.sin(theta)[k]
+        # seen through: short of the return by a cell, beyond the min range, and inside the span of the
+        # sector's rays (the sim casts 3, the outer ones a third of the increment off the centre; a real
+        # sensor's cone is wider) or, near the vehicle where that span is narrow, within half a cell of its
+        # centre ray
+        along = dx * cos + dy * sin
+        across = np.abs(dy * cos - dx * sin)
+        missed = ((along <= free_to[k]) & (dx * dx + dy * dy >= scan.min_m * scan.min_m)
+                  & ((across <= c / 2.0) | (across <= along * math.tan(inc / 3.0))))
+        if not missed.any():
+            return
+        seen = {cell for cell in self._cell_ids(points) if cell is not None}  # seen this scan, not seen through
+        gone_i, gone_j = [], []
+        start = 0
+        for t, li, lj, oi, oj in parts:
+            m = missed[start:start + len(li)]
+            start += len(li)
+            if not m.any():
+                continue
+            a, b = li[m], lj[m]
+            if seen:
+                keep = [(x + oi, y + oj) not in seen for x, y in zip(a.tolist(), b.tolist(), strict=True)]
+                a, b = a[keep], b[keep]
+            t[a, b] -= MISS
+            z = t[a, b] <= 0
+            if z.any():
+                t[a[z], b[z]] = 0
+                gone_i.append(a[z] + oi)
+                gone_j.append(b[z] + oj)
+        if gone_i:
+            self._clear(np.concatenate(gone_i), np.concatenate(gone_j))
+
+    def _clear(self, ci: np.ndarray, cj: np.ndarray) -> None:
+        """Take sensed cells out of `hits` and rebuild `inflated` where their discs reached: the known
+        inflation there OR the discs of the sensed hits that remain (stamped round their own marking points,
+        as add_scan stamped them). Nothing outside the window changes: no disc of a cleared cell reaches it."""
+        c, g = self.cell_size, self.grow_m
+        self.hits.put(ci, cj, False)  # (their evidence is 0 already)
+        n = self.evidence.tile
+        for key in set(zip((ci // n).tolist(), (cj // n).tolist(), strict=True)):
+            self._sensed.pop(key, None)
+        lo = (self.hits.origin[0] + ci.min() * c - g, self.hits.origin[1] + cj.min() * c - g)
+        hi = (self.hits.origin[0] + (ci.max() + 1) * c + g, self.hits.origin[1] + (cj.max() + 1) * c + g)
+        w = self.inflated.window_around(lo, hi)
+        before = self.inflated.window(w).copy()
+        self.inflated._assign_block(w, self._known_inflated.window(w))
+        around = self.evidence.window_around((lo[0] - g - c, lo[1] - g - c), (hi[0] + g + c, hi[1] + g + c))
+        ii, jj = np.nonzero(self.evidence.window(around))
+        if len(ii):
+            ii, jj = ii + around[0], jj + around[1]
+            off = self._marked_at.lookup(ii, jj).astype(float)
+            pts = np.column_stack([self.hits.origin[0] + ii * c + off[:, 0], self.hits.origin[1] + jj * c + off[:, 1]])
+            self.inflated.stamp_discs(pts, g, within=w)
+        for grid in (self.evidence, self.hits, self.inflated):
+            _drop_empty(grid, w)
+        for key, _ in self._marked_at._tiles_over(self._marked_at.clip(w)):  # an offset of (0, 0) is a place
+            if key not in self.evidence.tiles:
+                self._marked_at.tiles.pop(key, None)
+        self.version += 1
+        diff = np.argwhere(before != self.inflated.window(w)) + (w[0], w[1])
+        self._changes.append((self.version, diff))
+
+    def _unexplained(self, position: Sequence[float], yaw_rad: float, scan: RangeScan) -> np.ndarray | None:
+        """A bool per sector: its return is not what the known shapes alone would give (None: all are not)."""
+        if self._known is None or not self._known.near(position, scan.max_m):
+            return None
+        r = np.asarray(scan.ranges_m, dtype=float)
+        expected = np.asarray(cast_scan(self._known, position, yaw_rad, len(r), scan.max_m, scan.min_m,
+                                        angle_offset_rad=scan.angle_offset_rad).ranges_m)
+        both = np.isfinite(r) & np.isfinite(expected)  # nothing in range either way: no return to mark
+        explained = both & (np.abs(np.where(both, r, 0.0) - np.where(both, expected, 0.0)) <= self.cell_size / 2.0)
+        self.explained += int(explained.sum())
+        return ~explained
 
     def changed_cells(self, since_version: int) -> np.ndarray:
         """The cells of `inflated` that changed after `since_version` (shape (n, 2), i and j): what an
@@ -108,3 +315,12 @@ class ObstacleMemory:
             comp[a0:a1, b0:b1] = grown
             rows, cols = np.flatnonzero(grown.any(axis=1)), np.flatnonzero(grown.any(axis=0))
             a0, a1, b0, b1 = a0 + rows[0], a0 + rows[-1] + 1, b0 + cols[0], b0 + cols[-1] + 1  # tight again
+
+
+def _drop_empty(grid: OccupancyGrid, w: Sequence[int]) -> None:
+    """Free the tiles under a window that hold nothing any more: a missing tile is what `has_tiles_in` and
+    `segment_free` skip quickly."""
+    for key, _ in grid._tiles_over(grid.clip(w)):
+        t = grid.tiles.get(key)
+        if t is not None and not t.any():
+            del grid.tiles[key]

@@ -136,6 +136,11 @@ def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: st
     mission, mission_from = mission_arg, mission_arg_from
     raw_mission = sidecar.flight.mission if sidecar else (doc or {}).get("flight", {}).get("mission")
     if mission is None and isinstance(raw_mission, dict):
+        planner = raw_mission.get("planner")
+        if isinstance(planner, dict) and "algorithm" in planner and "forget" not in planner:
+            # a sidecar holds every field of the mission: without `forget` it was flown before the obstacle
+            # memory could forget, and re-runs as it flew
+            raw_mission = {**raw_mission, "planner": {**planner, "forget": False}}
         try:
             mission = parse_mission(raw_mission, source=str(log.path.with_suffix(".json")))
             mission_from = f"sidecar {meta}"

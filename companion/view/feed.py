@@ -69,6 +69,7 @@ class FlightView:
     waypoint_index: int = 0
     track: Sequence[tuple[float, float, float]] = ()  # (t_s, x, y) flown so far; the feed sends the new part
     events: Sequence[tuple[float, str]] = ()  # every event so far; the feed sends the new ones
+    obstacle_t_s: float | None = None  # the time a moving obstacle's motion counts in (None: t_s)
 
 
 def _astar_plan(planner: Planner) -> tuple[Vec, ...]:
@@ -95,7 +96,7 @@ def view_of(m: FlightMachine) -> FlightView:
     p = m.planner
     return FlightView(m._t, m.phase.value, p, p.mode.value, m.position, m.yaw_rad, m.altitude_m, m.velocity,
                       m.mode, sp, _path_ahead(p, m.position), _astar_plan(p), min(p.wp, len(p.waypoints)),
-                      m.record.airborne, m.record.events)
+                      m.record.airborne, m.record.events, m.obstacle_time(m._t))
 
 
 def view_of_planner(t_s: float, planner: Planner, out: PlannerOutput, position: Sequence[float],
@@ -169,6 +170,8 @@ class Feed:
         self._track_last: Vec | None = None
         self._events_n = 0
         self._seq = 0
+        # the moving obstacles the page draws where they are (with the truth only: they are never known)
+        self._moving = [o.motion.to_geometry() for o in mission.world.obstacles if o.motion] if truth else []
 
     def map_frame(self) -> dict[str, Any]:
         m = self.mission
@@ -185,6 +188,9 @@ class Feed:
                 item.update(shape="polygon", points=_pts([(x0, y0), (x1, y0), (x1, y1), (x0, y1)]))
             else:
                 item.update(shape="polygon", points=_pts(o.points))
+            if o.motion is not None:  # drawn where it is at t = 0; each state frame says how far it has moved
+                item.update(moving=True, way=_pts(o.motion.path) if o.motion.path else None,
+                            velocity=_pts([o.motion.velocity])[0] if o.motion.velocity else None)
             obstacles.append(item)
         return {"type": "map", "mission": m.name, "description": m.description, "source": self.source,
                 "bounds": _pts(m.world.bounds), "altitude": m.altitude, "start": _pts([m.start])[0],
@@ -198,10 +204,12 @@ class Feed:
         memory = v.planner.memory
         hits: list[int] = []
         inflated: list[int] = []
-        if memory.version != self._memory_version:  # a cell became occupied since the last frame
+        hits_cleared: list[int] = []
+        inflated_cleared: list[int] = []
+        if memory.version != self._memory_version:  # a cell became occupied or free since the last frame
             self._memory_version = memory.version
-            hits = self._new_cells(memory.hits.occupied, self._hits)
-            inflated = self._new_cells(memory.inflated.occupied, self._inflated)
+            hits, hits_cleared = self._changed_cells(memory.hits.occupied, self._hits)
+            inflated, inflated_cleared = self._changed_cells(memory.inflated.occupied, self._inflated)
         stats = v.planner.stats
         frame: dict[str, Any] = {
             "type": "state", "seq": self._seq, "full": False, "t": _r(v.t_s), "phase": v.phase, "mode": v.mode,
@@ -214,19 +222,27 @@ class Feed:
                 "mode": v.setpoint[4]},
             "path": _pts(v.path), "plan": _pts(v.plan),
             "cells": {"hits": hits, "inflated": inflated},
+            # the cells the memory forgot since the last frame (later readings saw through them): the page erases them
+            "cleared": {"hits": hits_cleared, "inflated": inflated_cleared},
             "scan": self.scan.read(stats),
             "stats": {"astar_runs": stats.astar_runs, "mode_switches": stats.mode_switches},
             "track": self._new_track(v.track),
             "events": [[_r(t), text] for t, text in v.events[self._events_n:]],
         }
+        if self._moving:  # each moving obstacle's offset from where the map frame drew it, in the map's order
+            t = v.t_s if v.obstacle_t_s is None else v.obstacle_t_s
+            frame["moving"] = [[_r(dx), _r(dy)] for dx, dy in (m.offset(t) for m in self._moving)]
         self._events_n = len(v.events)
         return frame
 
     @staticmethod
-    def _new_cells(now: np.ndarray, sent: np.ndarray) -> list[int]:
-        new = now & ~sent
-        sent |= new
-        return np.flatnonzero(new).tolist()
+    def _changed_cells(now: np.ndarray, sent: np.ndarray) -> tuple[list[int], list[int]]:
+        """The cells occupied now and not yet sent, and those sent that are free now (flat indices); `sent`
+        is brought up to date."""
+        now = np.asarray(now)
+        new, gone = now & ~sent, sent & ~now
+        sent[:] = now
+        return np.flatnonzero(new).tolist(), np.flatnonzero(gone).tolist()
 
     def _new_track(self, track: Sequence[tuple[float, float, float]]) -> list[list[float | None]]:
         out = []
@@ -260,6 +276,9 @@ class Picture:
     def apply(self, frame: dict[str, Any]) -> None:
         if frame.get("type") != "state":
             return
+        cleared = frame.get("cleared", {})
+        self.hits.flat[cleared.get("hits", [])] = False
+        self.inflated.flat[cleared.get("inflated", [])] = False
         self.hits.flat[frame["cells"]["hits"]] = True
         self.inflated.flat[frame["cells"]["inflated"]] = True
         scan = frame["scan"]
@@ -281,4 +300,5 @@ class Picture:
         scan = {**self.last["scan"], "new": np.flatnonzero(self.scan).tolist()}
         return {**self.last, "full": True, "scan": scan, "events": self.events, "track": self.track,
                 "cells": {"hits": np.flatnonzero(self.hits).tolist(),
-                          "inflated": np.flatnonzero(self.inflated).tolist()}}
+                          "inflated": np.flatnonzero(self.inflated).tolist()},
+                "cleared": {"hits": [], "inflated": []}}
