@@ -64,15 +64,19 @@ def one(mission_path: str, algorithm: str) -> dict:
 
     offline.Planner = Recorded
     m = load_mission(mission_path).with_algorithm(algorithm)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     r = run_offline(m, clock=time.perf_counter)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     mem = planners[0].memory
-    grid_bytes = sum(g.nbytes if hasattr(g, "tiles") else g.occupied.nbytes for g in (mem.hits, mem.inflated))
+    # the forgetting memory's evidence and marking points are tiled grids too (absent in older memories)
+    grids = [mem.hits, mem.inflated, *(g for g in (getattr(mem, "evidence", None), getattr(mem, "_marked_at", None))
+                                       if g is not None)]
+    grid_bytes = sum(g.nbytes if hasattr(g, "tiles") else g.occupied.nbytes for g in grids)
     return {
         "mission": m.name, "algorithm": algorithm, "reached": r.reached, "failure": r.failure,
         "cells": mem.inflated.shape[0] * mem.inflated.shape[1], "path_m": round(r.path_length_m, 1),
-        "steps": r.steps, "wall_s": round(wall, 3), "planning_s": round(r.planning_time_s, 3),
+        "steps": r.steps, "coasted_steps": getattr(r, "coasted_steps", 0), "wall_s": round(wall, 3),
+        "cpu_s": round(cpu, 3), "planning_s": round(r.planning_time_s, 3),
         "astar_runs": r.astar_runs, "astar_calls": len(runs), "cells_expanded": r.cells_expanded,
         "astar_median_ms": round(statistics.median(runs) * 1e3, 2) if runs else None,
         "astar_max_ms": round(max(runs) * 1e3, 2) if runs else None,
@@ -82,8 +86,8 @@ def one(mission_path: str, algorithm: str) -> dict:
     }
 
 
-def run_case(mission: Path, algorithm: str, checkout: Path, timeout_s: float) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(checkout))
+def run_case(mission: Path, algorithm: str, checkout: Path, timeout_s: float, extra_env: dict | None = None) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(checkout), **(extra_env or {}))
     try:
         out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--one", str(mission), algorithm],
                              env=env, capture_output=True, text=True, timeout=timeout_s, cwd=str(checkout))
@@ -112,7 +116,8 @@ def worlds(sweep: list[float], corridor: bool, tmp: Path) -> list[tuple[str, Pat
     return out
 
 
-COLUMNS = ("runs", "wall_s", "planning_s", "astar_runs", "astar_median_ms", "astar_max_ms", "peak_rss_mib", "grid_mib")
+COLUMNS = ("runs", "steps", "coasted_steps", "wall_s", "cpu_s", "planning_s", "astar_runs", "astar_median_ms",
+           "astar_max_ms", "peak_rss_mib", "grid_mib")
 
 
 def collapse(rows: list[dict]) -> list[dict]:
@@ -189,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--before", type=Path, help="another checkout to run the same cases with, side by side")
     ap.add_argument("--before-max-m", type=float, default=2000.0,
                     help="run the --before checkout only on worlds up to this side (default 2000 m)")
+    ap.add_argument("--no-coast-too", action="store_true",
+                    help="run this checkout's hybrid cases with COMPANION_COAST=0 as well (version 'this, no coast')")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each case; the table shows the median (default 1)")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds for one case (default 900)")
     ap.add_argument("--json", type=Path, help="also write the rows, one JSON object a line")
@@ -213,11 +220,13 @@ def main(argv: list[str] | None = None) -> int:
         for algorithm, (kind, path, size) in ((a, c) for a in args.algorithms for c in cases):
             if kind == "corridor" and algorithm == "astar":
                 continue  # full-map A* on 400 M cells: not the case the target is about
-            versions = [("this", ROOT)]
+            versions = [("this", ROOT, None)]
+            if args.no_coast_too and algorithm == "hybrid":
+                versions.append(("this, no coast", ROOT, {"COMPANION_COAST": "0"}))
             if args.before and size <= args.before_max_m:
-                versions.append(("before", args.before))
-            for version, checkout in versions * max(args.repeat, 1):  # interleaved: noise hits both alike
-                r = run_case(path, algorithm, checkout, args.timeout)
+                versions.append(("before", args.before, None))
+            for version, checkout, extra in versions * max(args.repeat, 1):  # interleaved: noise hits all alike
+                r = run_case(path, algorithm, checkout, args.timeout, extra)
                 r.update(version=version, kind=kind, size_m=size)
                 rows.append(r)
                 print(json.dumps(r), flush=True)
