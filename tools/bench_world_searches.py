@@ -230,13 +230,10 @@ def write_docs(rows: list[dict], how: str, notes: list[str]) -> None:
     plot(rows, ROOT / "docs" / "bench-worlds-searches.png")
     md = ROOT / "docs" / "bench-worlds.md"
     note = "".join(f"\nNote: {n}\n" for n in notes)
-    block = f"{BEGIN}\n`python tools/bench_world_searches.py {how}`\n\n{table(rows)}\n{note}{END}"
-    text = md.read_text() if md.is_file() else "# Planning cost against world size\n"
-    if BEGIN in text and END in text:
-        text = text[:text.index(BEGIN)] + block + text[text.index(END) + len(END):]
-    else:
-        text += "\n" + block + "\n"
-    md.write_text(text)
+    sys.path.insert(0, str(HERE))
+    from bench_worlds import write_block
+
+    write_block(md, BEGIN, END, f"`python tools/bench_world_searches.py {how}`\n\n{table(rows)}\n{note}")
     print(f"wrote {md} and docs/bench-worlds-searches.png")
 
 

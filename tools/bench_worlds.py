@@ -245,15 +245,21 @@ def write_docs(rows: list[dict], how: str) -> None:
     (ROOT / "docs").mkdir(exist_ok=True)
     plot(rows, ROOT / "docs" / "bench-worlds.png")
     md = ROOT / "docs" / "bench-worlds.md"
-    begin, end = "<!-- table: tools/bench_worlds.py -->", "<!-- end of table -->"
-    block = f"{begin}\n`python tools/bench_worlds.py {how}`\n\n{table(rows)}\n{end}"
-    text = md.read_text() if md.is_file() else f"# Planning cost against world size\n\n{begin}\n{end}\n"
+    write_block(md, "<!-- table: tools/bench_worlds.py -->", "<!-- end of table -->",
+                f"`python tools/bench_worlds.py {how}`\n\n{table(rows)}\n")
+    print(f"wrote {md} and docs/bench-worlds.png")
+
+
+def write_block(md: Path, begin: str, end: str, body: str) -> None:
+    """Put body between the begin and end markers of md (appended with them when absent); the rest is kept,
+    so each tool rewrites only its own section of a page the others write too."""
+    block = f"{begin}\n{body}{end}"
+    text = md.read_text() if md.is_file() else "# Planning cost against world size\n"
     if begin in text and end in text:
         text = text[:text.index(begin)] + block + text[text.index(end) + len(end):]
     else:
         text += "\n" + block + "\n"
     md.write_text(text)
-    print(f"wrote {md} and docs/bench-worlds.png")
 
 
 if __name__ == "__main__":
