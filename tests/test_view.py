@@ -452,6 +452,10 @@ CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser", "goog
 
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary (apt-get install chromium)")
 def test_chromium_draws_the_replayed_flight(tmp_path):
+    # a browser's first start on a machine (fonts, profile) took over two minutes once here, right after it
+    # was installed: start it once on a blank page first, so the timed part below measures the page
+    subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'warm'}",
+                    "--dump-dom", "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
     proc = companion("replay", str(LOG), "--view", "0", "--speed", "3")  # 30 s of flight in 10 s: room for a slow start
     try:
         url = view_url(proc) + "?until=30"  # the page stops following at 30 s of vehicle time: a still of it
