@@ -9,10 +9,11 @@ Optional: COMPANION_PX4_ETC (PX4's etc folder; default BIN/../etc) and COMPANION
 parameter defaults; default Tools/autotest/default_params/copter.parm of the source tree the binary was
 built in, BIN/../../..). The binaries come from /work/shared/sitl/build-*-sitl.sh. Each test starts its own
 autopilot in a fresh folder (PX4 SIH, no Gazebo; ArduPilot Copter at 1x), flies a short mission with a box
-on the line with --virtual-sensor (SITL has no world), checks the exit code and the report, and kills
+on the line, or missions/moving-crossing.json, with --virtual-sensor (SITL has no world), checks the exit code and the report, and kills
 exactly the process it started. PX4 sends its offboard link to UDP 14540, so only one PX4 test at a time.
 """
 
+import contextlib
 import json
 import os
 import subprocess
@@ -47,9 +48,9 @@ def _binary(var: str) -> Path:
     return path
 
 
-def _fly(tmp_path: Path, url: str, timeout_s: float, *extra: str) -> tuple[dict, Path]:
+def _fly(tmp_path: Path, url: str, timeout_s: float, *extra: str, doc: dict = SHORT) -> tuple[dict, Path]:
     mission = tmp_path / "short.json"
-    mission.write_text(json.dumps(SHORT))
+    mission.write_text(json.dumps(doc))
     report, log = tmp_path / "report.json", tmp_path / "flight.tlog"
     done = subprocess.run([sys.executable, "-m", "companion.cli", "fly", str(mission), "--connect", url,
                            "--virtual-sensor", "--report", str(report), "--log", str(log), "--timeout", "120",
@@ -71,7 +72,12 @@ def _check(report: dict, log: Path) -> None:
     assert done.returncode == 0, done.stdout + done.stderr
 
 
-def test_px4_sih_flies_the_short_mission(tmp_path):
+MOVING = json.loads((ROOT / "missions" / "moving-crossing.json").read_text())
+
+
+@contextlib.contextmanager
+def px4_sih(tmp_path: Path):
+    """A PX4 SIH quadrotor in its own folder; yields the URL its offboard link reaches us on."""
     px4 = _binary("COMPANION_PX4_BIN")
     etc = Path(os.environ.get("COMPANION_PX4_ETC") or px4.parent.parent / "etc")
     if not etc.is_dir():
@@ -80,14 +86,14 @@ def test_px4_sih_flies_the_short_mission(tmp_path):
     run.mkdir()
     proc = start([str(px4), "-d", str(etc)], run, {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"})
     try:
-        report, log = _fly(tmp_path, "udpin://0.0.0.0:14540", 400)
-        assert report["autopilot"] == "px4"
-        _check(report, log)
+        yield "udpin://0.0.0.0:14540"
     finally:
         stop(proc)
 
 
-def test_ardupilot_copter_flies_the_short_mission(tmp_path):
+@contextlib.contextmanager
+def ardupilot_copter(tmp_path: Path):
+    """An ArduPilot Copter at 1x in its own folder; yields the URL it sends to."""
     copter = _binary("COMPANION_ARDUPILOT_BIN")
     defaults = Path(os.environ.get("COMPANION_ARDUPILOT_DEFAULTS")
                     or copter.parents[3] / "Tools/autotest/default_params/copter.parm")
@@ -97,10 +103,40 @@ def test_ardupilot_copter_flies_the_short_mission(tmp_path):
     run = tmp_path / "ardupilot"
     run.mkdir()
     proc = start([str(copter), "--model", "+", "--speedup", "1", "--defaults", str(defaults), "-I0",
-                   "--serial0", f"udpclient:127.0.0.1:{port}", "--serial1", "none", "--serial2", "none"], run)
+                  "--serial0", f"udpclient:127.0.0.1:{port}", "--serial1", "none", "--serial2", "none"], run)
     try:
-        report, log = _fly(tmp_path, f"udpin://127.0.0.1:{port}", 500)
-        assert report["autopilot"] == "ardupilot"
-        _check(report, log)
+        yield f"udpin://127.0.0.1:{port}"
     finally:
         stop(proc)
+
+
+def test_px4_sih_flies_the_short_mission(tmp_path):
+    with px4_sih(tmp_path) as url:
+        report, log = _fly(tmp_path, url, 400)
+    assert report["autopilot"] == "px4"
+    _check(report, log)
+
+
+def test_ardupilot_copter_flies_the_short_mission(tmp_path):
+    with ardupilot_copter(tmp_path) as url:
+        report, log = _fly(tmp_path, url, 500)
+    assert report["autopilot"] == "ardupilot"
+    _check(report, log)
+
+
+# The circle's motion counts from the autopilot's boot (its time_boot_ms at the first position), seconds
+# before the companion connects: the virtual sensor, the collision check, the report's clearance and
+# replay --check must all put it where the autopilot's clock says it is.
+
+def test_px4_sih_passes_the_moving_crossing_circle_with_the_virtual_sensor(tmp_path):
+    with px4_sih(tmp_path) as url:
+        report, log = _fly(tmp_path, url, 400, doc=MOVING)
+    assert report["autopilot"] == "px4"
+    _check(report, log)
+
+
+def test_ardupilot_copter_passes_the_moving_crossing_circle_with_the_virtual_sensor(tmp_path):
+    with ardupilot_copter(tmp_path) as url:
+        report, log = _fly(tmp_path, url, 500, doc=MOVING)
+    assert report["autopilot"] == "ardupilot"
+    _check(report, log)
