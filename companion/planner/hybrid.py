@@ -319,7 +319,7 @@ class Planner:
         if math.dist(self.ref, self.goal) < self.cfg.step and self.mode is Mode.APF:
             self._arrive_at_waypoint()
             return True
-        if not self._watch_progress():
+        if not self._watch_progress(t_s):
             return False
         if self.mode is Mode.ASTAR:
             return self._advance_astar(t_s)
@@ -589,7 +589,7 @@ class Planner:
         """Steps without progress before the watch acts: the hybrid escalates at half its budget."""
         return self.give_up_steps // 2 if self._may_escalate else self.give_up_steps
 
-    def _watch_progress(self) -> bool:
+    def _watch_progress(self, t_s: float) -> bool:
         """Give up after give_up_steps steps that brought the reference no nearer the goal.
 
         The hybrid's local goals (the first free point past the obstacle on the line to the goal) can lead it
@@ -603,12 +603,14 @@ class Planner:
             return True
         self._since_progress += 1
         if self._may_escalate and self._since_progress > self._watch_limit():
-            self._events.append(f"no progress toward waypoint {self.wp + 1} for {self._watch_limit()} steps: "
-                                f"A* to the waypoint itself from {_fmt(self.ref)}")
+            why = (f"no progress toward waypoint {self.wp + 1} for {self._watch_limit()} steps: "
+                   f"A* to the waypoint itself from {_fmt(self.ref)}")
             self._escalated, self._since_progress = True, 0
             self._path, self._local_goal = [], None
-            self.mode = Mode.ASTAR
-            self.stats.mode_switches += 1
+            if self.mode is Mode.ASTAR:  # already in A* (to a local goal): no switch, but it is news
+                self._say(t_s, why)
+            else:
+                self._set_mode(Mode.ASTAR, t_s, why)
             return True
         if self._since_progress > self.give_up_steps:
             self._fail(f"no progress toward waypoint {self.wp + 1} for {self.give_up_steps} steps; "
@@ -620,7 +622,10 @@ class Planner:
         if mode is not self.mode:
             self.stats.mode_switches += 1
             self.mode = mode
-            self._events.append(f"t={t_s:.2f}s {why}")
+            self._say(t_s, why)
+
+    def _say(self, t_s: float, why: str) -> None:
+        self._events.append(f"t={t_s:.2f}s {why}")  # the shell swaps this stamp for its own
 
     def _fail(self, why: str) -> None:
         self.mode = Mode.FAILED
