@@ -169,6 +169,7 @@ class Autopilot:
         self.dt_s = 1.0 / step_hz
         self.steps = 0  # time is steps * dt_s: no drift from summing floats
         self.phase, self.mode, self.phase_t_s = P.DISARMED, self.flavour.boot_mode, 0.0
+        self.mode_after_disarm = self.flavour.boot_mode  # see Flavour.disarm_returns_to
         self.setpoint: Setpoint | None = None
         self.last_setpoint_t_s = -math.inf
         self.hold_ned = self.vehicle.position
@@ -310,6 +311,8 @@ class Autopilot:
         if why:
             return why
         new_mode = mode or self.flavour.auto_mode(nxt, self.mode)
+        if nxt == P.DISARMED and self.flavour.disarm_returns_to is not None:
+            new_mode = self.mode_after_disarm
         if nxt == self.phase:  # e.g. GUIDED again while in GUIDED: keep targets, maybe rename
             self.mode = new_mode
             return None
@@ -327,6 +330,8 @@ class Autopilot:
                         else "Arming denied: system not ready (estimator settling)")
             if getattr(f, "unarmable_modes", ()) and self.mode in f.unarmable_modes:
                 return f"Arm: Mode {self.mode.upper()} not armable"
+            if self.mode == "offboard" and f.offboard_needs_setpoints and not self._setpoints_streaming():
+                return "Arming denied: No offboard signal (mode OFFBOARD, no setpoints streaming)"
         if event == "takeoff":
             if f.takeoff_modes is not None and self.mode not in f.takeoff_modes:
                 return f"Takeoff refused: mode {self.mode.upper()}, needs {'/'.join(sorted(f.takeoff_modes)).upper()}"
@@ -335,11 +340,14 @@ class Autopilot:
             if self.takeoff_alt_m > self.ceiling_m:
                 return (f"Takeoff refused: altitude {self.takeoff_alt_m:.1f} m is above the geofence ceiling "
                         f"{self.ceiling_m:.1f} m")
-        if event == "offboard" and f.offboard_needs_setpoints:
-            loss = f.offboard_loss(self.params)
-            if loss is None or self.t_s - self.last_setpoint_t_s > loss[0]:
-                return "Offboard refused: no setpoints streaming (send SET_POSITION_TARGET first)"
+        if event == "offboard" and f.offboard_needs_setpoints and not self._setpoints_streaming():
+            return "Offboard refused: no setpoints streaming (send SET_POSITION_TARGET first)"
         return None
+
+    def _setpoints_streaming(self) -> bool:
+        """PX4: a setpoint came within COM_OF_LOSS_T (what OFFBOARD needs, to enter it or to arm in it)."""
+        loss = self.flavour.offboard_loss(self.params)
+        return loss is not None and self.t_s - self.last_setpoint_t_s <= loss[0]
 
     def _enter(self, prev: Phase) -> None:
         v = self.vehicle
@@ -389,6 +397,7 @@ class Autopilot:
         self.truth.add_event("mode_changes", ModeChange(round(t, 4), str(self.phase), str(P.DISARMED),
                                                         self.flavour.boot_mode, "autopilot reboot"))
         self.phase, self.mode, self.phase_t_s = P.DISARMED, self.flavour.boot_mode, t
+        self.mode_after_disarm = self.flavour.boot_mode
         self.boot_t_s, self.silent_until_s = t, t + silent_s  # powered on now, heard once it has booted
         self.setpoint, self.last_setpoint_t_s, self.speed_limit_m_s, self.takeoff_alt_m = None, -math.inf, None, 0.0
         self.hold_ned = self.vehicle.position
@@ -540,6 +549,8 @@ class Autopilot:
             self._force = as_int(p[1]) in (FORCE_ARM, FORCE_DISARM)
             if round(p[0]) == 1:
                 why = self.fire("arm", "arm command")
+                if why is None and self.mode == "offboard" and self.flavour.offboard_needs_setpoints:
+                    self.fire("offboard", "armed in offboard")  # PX4 takes off toward the setpoint
             elif self.phase in AIRBORNE:
                 why = self.fire("kill", "forced disarm") if as_int(p[1]) == FORCE_DISARM else (
                     "Disarm refused: vehicle is flying (force with param2 21196)")
@@ -599,11 +610,15 @@ class Autopilot:
                 self.truth.mode_changes.append(ModeChange(round(self.t_s, 4), str(self.phase), str(self.phase),
                                                           mode, "mode command"))
             self.mode = mode
-            return None
-        event = self.flavour.mode_event.get(mode)
-        if event is None:
-            return f"Mode change refused: {mode.upper()} is not simulated"
-        return self.fire(event, "mode command", mode)
+            why = None
+        else:
+            event = self.flavour.mode_event.get(mode)
+            if event is None:
+                return f"Mode change refused: {mode.upper()} is not simulated"
+            why = self.fire(event, "mode command", mode)
+        if why is None and mode in (self.flavour.disarm_returns_to or ()):
+            self.mode_after_disarm = mode
+        return why
 
     def _on_set_mode(self, msg: Msg) -> None:
         """The SET_MODE message (pymavlink's set_mode for ArduPilot); answered like the real ones,

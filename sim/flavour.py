@@ -44,6 +44,11 @@ class Flavour:
     mode_event: dict[str, str] = {}  # mode name -> state machine event when airborne
     transitions: dict[tuple[Phase, str], Phase] = {}  # rows that override the shared table
     offboard_needs_setpoints = False  # PX4: OFFBOARD refused unless setpoints are streaming
+    # PX4: a disarm goes back to the last of these modes a mode command selected (None: the mode stays as the
+    # phase has it). PX4's UserModeIntention::onDisarm restores the last mode the user chose that does not
+    # prevent arming (Land and Return do), take-off excepted: after an offboard flight ended by a land
+    # command, that is OFFBOARD, in which PX4 will not arm again without setpoints streaming
+    disarm_returns_to: frozenset[str] | None = None
     takeoff_modes: frozenset[str] | None = None  # modes that accept NAV_TAKEOFF (None: any)
     position_before_ready = True  # ArduPilot: no position until the EKF has its origin
     base_mode = 1  # HEARTBEAT.base_mode bits besides SAFETY_ARMED

@@ -2,7 +2,8 @@
 
 Modes: custom_mode = main << 16 | sub << 24 (main: POSCTL 3, AUTO 4, OFFBOARD 6; AUTO sub:
 TAKEOFF 2, LOITER 3 = Hold, RTL 5, LAND 6). OFFBOARD needs a setpoint younger than
-COM_OF_LOSS_T; losing them for that long runs COM_OBL_RC_ACT.
+COM_OF_LOSS_T, to enter it and to arm in it; losing them for that long runs COM_OBL_RC_ACT.
+A disarm goes back to the last mode chosen that allows arming (`Flavour.disarm_returns_to`).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ class PX4(Flavour):
     ground_modes = frozenset({"hold"})
     mode_event = {"hold": "hold", "takeoff": "takeoff", "land": "land", "rtl": "rtl", "offboard": "offboard"}
     offboard_needs_setpoints = True
+    disarm_returns_to = frozenset({"hold", "offboard"})
     base_mode = 0x1D  # CUSTOM_MODE_ENABLED | AUTO | GUIDED | STABILIZE, as PX4 sends
     capabilities = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT

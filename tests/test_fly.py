@@ -7,6 +7,7 @@ is. Each flight that writes a log is re-checked with `companion replay --check`,
 """
 
 import asyncio
+import dataclasses
 import json
 import math
 import re
@@ -180,6 +181,31 @@ async def test_report_agrees_with_the_sims_ground_truth_in_vehicle_time(tmp_path
         kinds.add(m.get_type())
     assert {"HEARTBEAT", "LOCAL_POSITION_NED", "OBSTACLE_DISTANCE", "SET_POSITION_TARGET_LOCAL_NED",
             "NAMED_VALUE_INT"} <= kinds
+
+
+
+@pytest.mark.flight
+async def test_a_second_flight_on_the_same_px4_selects_hold_first_and_is_reached_too(tmp_path):
+    # PX4 goes back to OFFBOARD when it disarms after an offboard flight, and will not arm there unfed: the
+    # companion must pick Hold before it arms, as it does on a real PX4 SITL that stays up between flights
+    # (the first comes back to land at the start: the mission frame is anchored where the vehicle arms)
+    run = await Run("narrow-passage", tmp_path, on_finish="return").start()
+    try:
+        first = await asyncio.wait_for(run.task, 300.0)
+        assert first == 0 and run.flight.report.reached
+        assert run.sim.autopilot.phase == "disarmed" and run.sim.autopilot.mode == "offboard"
+        machine = dataclasses.replace(run.options.machine, on_finish="land")
+        options = dataclasses.replace(run.options, log=tmp_path / "second.tlog", machine=machine)
+        second = Flight(run.mission, options)
+        code = await asyncio.wait_for(second.run(), 300.0)
+        assert code == 0, (second.report.reason, "\n".join(f"{t:.3f} {e}" for t, e in second.machine.record.events))
+    finally:
+        await run.sim.stop()
+    assert second.report.reached and second.report.exit_code == 0, second.report.reason
+    said = [text for _, text in second.machine.record.events]
+    assert any("in OFFBOARD: selecting Hold before arming" in text for text in said), said
+    assert run.sim.truth.collisions == []
+    assert main(["replay", str(tmp_path / "second.tlog"), "--check"]) == 0
 
 
 # -- lockstep -------------------------------------------------------------------------------------

@@ -340,6 +340,40 @@ def test_land_then_auto_disarm_and_px4_mode_sequence() -> None:
     assert [c.mode for c in ap.truth.mode_changes] == ["hold", "takeoff", "hold", "land", "land", "hold"]
 
 
+
+def test_px4_goes_back_to_offboard_when_it_disarms_after_an_offboard_flight_and_will_not_arm_there_unfed() -> None:
+    # as real PX4 does (UserModeIntention::onDisarm): the last mode chosen that does not prevent arming
+    # (Land does), so a second flight must select Hold first, or stream setpoints before arming
+    ap = flying("px4", alt=3.0)
+    offboard(ap, 0.0, 0.0, -3.0)
+    assert ack(cmd(ap, M.MAV_CMD_NAV_LAND, *[NAN] * 7)) == M.MAV_RESULT_ACCEPTED
+    ap.step(ap.t_s + 3.0 / 0.7 + 3.1)
+    assert ap.phase == "disarmed" and ap.mode == "offboard" and ap.vehicle.on_ground
+    hb = ap.build(M.MAVLINK_MSG_ID_HEARTBEAT)
+    assert hb.custom_mode == 6 << 16 and not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    out = cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack(out) == M.MAV_RESULT_DENIED and "No offboard signal" in texts(out)[0] and ap.phase == "disarmed"
+    assert ack(cmd(ap, M.MAV_CMD_DO_SET_MODE, 29, 4, 3)) == M.MAV_RESULT_ACCEPTED and ap.mode == "hold"
+    assert ack(cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == M.MAV_RESULT_ACCEPTED and ap.phase == "armed"
+    assert ack(cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 0)) == M.MAV_RESULT_ACCEPTED
+    assert ap.mode == "hold"  # the last mode chosen is Hold now
+
+
+def test_px4_armed_in_offboard_with_setpoints_streaming_flies_to_them() -> None:
+    ap = flying("px4", alt=3.0)
+    offboard(ap, 0.0, 0.0, -3.0)
+    assert ack(cmd(ap, M.MAV_CMD_NAV_LAND, *[NAN] * 7)) == M.MAV_RESULT_ACCEPTED
+    ap.step(ap.t_s + 3.0 / 0.7 + 3.1)
+    assert ap.phase == "disarmed" and ap.mode == "offboard"
+    setpoint(ap, 0.0, 0.0, -4.0)
+    assert ack(cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == M.MAV_RESULT_ACCEPTED
+    assert ap.phase == "offboard"
+    for _ in range(40):
+        setpoint(ap, 0.0, 0.0, -4.0)
+        ap.step(ap.t_s + 0.25)
+    assert abs(ap.vehicle.altitude_m - 4.0) < 0.3
+
+
 # ---- parameters ----------------------------------------------------------------------------------
 
 def test_parameters_list_read_set_with_types_kept() -> None:
