@@ -49,7 +49,9 @@ def _binary(var: str) -> Path:
     return path
 
 
-def _fly(tmp_path: Path, url: str, timeout_s: float, *extra: str, doc: dict = SHORT) -> tuple[dict, Path]:
+def _fly(tmp_path: Path, url: str, timeout_s: float, *extra: str, doc: dict = SHORT) -> tuple[dict, Path, str]:
+    """Fly `doc` with `companion fly --connect url`: its report, its log and what it printed."""
+    tmp_path.mkdir(exist_ok=True)
     mission = tmp_path / "short.json"
     mission.write_text(json.dumps(doc))
     report, log = tmp_path / "report.json", tmp_path / "flight.tlog"
@@ -59,7 +61,7 @@ def _fly(tmp_path: Path, url: str, timeout_s: float, *extra: str, doc: dict = SH
                           cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
     print(done.stdout, done.stderr)
     assert done.returncode == 0, done.stdout + done.stderr
-    return json.loads(report.read_text()), log
+    return json.loads(report.read_text()), log, done.stdout
 
 
 def _check(report: dict, log: Path) -> None:
@@ -113,16 +115,27 @@ def ardupilot_copter(tmp_path: Path):
 
 def test_px4_sih_flies_the_short_mission(tmp_path):
     with px4_sih(tmp_path) as url:
-        report, log = _fly(tmp_path, url, 400)
+        report, log, _ = _fly(tmp_path, url, 400)
     assert report["autopilot"] == "px4"
     _check(report, log)
 
 
 def test_ardupilot_copter_flies_the_short_mission(tmp_path):
     with ardupilot_copter(tmp_path) as url:
-        report, log = _fly(tmp_path, url, 500)
+        report, log, _ = _fly(tmp_path, url, 500)
     assert report["autopilot"] == "ardupilot"
     _check(report, log)
+
+
+def test_px4_sih_flies_a_second_mission_without_a_restart(tmp_path):
+    # PX4 goes back to OFFBOARD when it disarms after an offboard flight and refuses to arm there without
+    # setpoints: the second flight must select Hold first (the built-in sim's PX4 flavour does the same)
+    with px4_sih(tmp_path) as url:
+        first, first_log, _ = _fly(tmp_path / "first", url, 400)
+        second, second_log, said = _fly(tmp_path / "second", url, 400)
+    _check(first, first_log)
+    _check(second, second_log)
+    assert "in OFFBOARD: selecting Hold before arming" in said
 
 
 # The circle's motion counts from the autopilot's boot (its time_boot_ms at the first position), seconds
@@ -131,13 +144,13 @@ def test_ardupilot_copter_flies_the_short_mission(tmp_path):
 
 def test_px4_sih_passes_the_moving_crossing_circle_with_the_virtual_sensor(tmp_path):
     with px4_sih(tmp_path) as url:
-        report, log = _fly(tmp_path, url, 400, doc=MOVING)
+        report, log, _ = _fly(tmp_path, url, 400, doc=MOVING)
     assert report["autopilot"] == "px4"
     _check(report, log)
 
 
 def test_ardupilot_copter_passes_the_moving_crossing_circle_with_the_virtual_sensor(tmp_path):
     with ardupilot_copter(tmp_path) as url:
-        report, log = _fly(tmp_path, url, 500, doc=MOVING)
+        report, log, _ = _fly(tmp_path, url, 500, doc=MOVING)
     assert report["autopilot"] == "ardupilot"
     _check(report, log)
