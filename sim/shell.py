@@ -369,7 +369,7 @@ class SimShell:
         loop = asyncio.get_running_loop()
         wall0, sim0 = loop.time(), self.autopilot.t_s
         max_step = self._max_step(self.speedup)
-        while True:
+        while not self._stopped:  # (a cancel can be lost: see _run_lockstep)
             now = loop.time()
             target = sim0 + (now - wall0) * self.speedup
             if target - self.autopilot.t_s > max_step:  # behind: slip the clock instead of bursting
@@ -430,7 +430,10 @@ class SimShell:
         """The clock task: steps the sim where no answer is awaited (the free and capped paces, the guard's 1x),
         and otherwise sleeps until an answer (which steps the sim itself, in _resume) or the guard is due."""
         loop = asyncio.get_running_loop()
-        while True:
+        # until stopped, not just until cancelled: Python 3.11's asyncio.wait_for loses a cancel that lands as
+        # the awaited event fires (fixed in 3.12), and this task waits on an event every step. A lost cancel
+        # left the clock stepping once a guard (0.5 s) with its links open, and stop() awaiting it for good
+        while not self._stopped:
             target = self._advance(loop.time())
             if self._waiting:
                 # answers step the sim themselves (_resume); this task wakes for the guard (its 1x pace is
@@ -438,7 +441,8 @@ class SimShell:
                 due = gate.guard_due_s(loop.time())
                 self._wake.clear()
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._wake.wait(), self.tick_s if due is None else max(due, 1e-3))
+                    async with asyncio.timeout(self.tick_s if due is None else max(due, 1e-3)):
+                        await self._wake.wait()
             elif math.isinf(target) or self._stepped_to < target:
                 await asyncio.sleep(0)  # in control and answered: on to the next position at once
             else:
@@ -476,18 +480,20 @@ class SimShell:
 
     async def stop(self) -> None:
         self._stopped = True
-        for task in [self._task, *self._tasks]:
-            if task is not None:
-                task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await task
-        for link in self.links:
-            if link.transport is not None:
-                link.transport.close()
-            if link.server is not None:
-                link.server.close()
-            for peer in link.peers.values():
-                if isinstance(peer, asyncio.StreamWriter):
-                    peer.close()
-            link.peers.clear()
-        self._task, self._tasks = None, []
+        tasks = [task for task in [self._task, *self._tasks] if task is not None]
+        for task in tasks:
+            task.cancel()
+        try:
+            # their ends, cancelled or not; a cancel of stop() itself still propagates (gather re-raises it)
+            await asyncio.gather(*tasks, return_exceptions=True)
+        finally:
+            for link in self.links:
+                if link.transport is not None:
+                    link.transport.close()
+                if link.server is not None:
+                    link.server.close()
+                for peer in link.peers.values():
+                    if isinstance(peer, asyncio.StreamWriter):
+                        peer.close()
+                link.peers.clear()
+            self._task, self._tasks = None, []

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import socket
 import time
 
 import pytest
@@ -158,3 +159,41 @@ async def test_tcp_listen_link_serves_a_client() -> None:
         await asyncio.to_thread(side)
     finally:
         await sim.stop()
+
+
+async def test_stop_ends_the_lockstep_clock_even_as_an_answer_wakes_it() -> None:
+    # Python 3.11's asyncio.wait_for loses a cancel that lands as the awaited event fires: the clock task,
+    # waiting for an answer, then ran on (a step a guard, its links open) and stop() awaited it for good.
+    # Here the clock waits for an answer and the answer's wake-up comes with the stop, in one loop turn.
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.setblocking(False)
+    sim = await SimShell.start(world(), "px4", out=[f"udpout:127.0.0.1:{listener.getsockname()[1]}"],
+                               speedup=SPEEDUP, lockstep=True)
+    advance = sim._advance
+
+    def waiting_for_an_answer(wall_s: float) -> float:
+        target = advance(wall_s)
+        sim._waiting = True
+        return target
+
+    sim._advance = waiting_for_an_answer
+    for _ in range(3):
+        await asyncio.sleep(sim.tick_s)
+    clock = sim._task
+    sim._wake.set()
+    try:
+        stop = asyncio.ensure_future(sim.stop())
+        await asyncio.wait([stop], timeout=5.0)  # a bound on a hang, not on speed (wait() cancels nothing)
+        assert stop.done() and clock.done()
+        while True:  # what was sent before the stop
+            try:
+                listener.recv(65536)
+            except BlockingIOError:
+                break
+        await asyncio.sleep(0.5)  # a guard's time: a clock left running would step and send
+        with pytest.raises(BlockingIOError):
+            listener.recv(65536)
+    finally:
+        listener.close()
+        clock.cancel()  # (a hung clock, on failure)
