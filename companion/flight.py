@@ -697,7 +697,10 @@ class FlightMachine:
                 return
         self.armed, self.mode, self.heartbeat = armed, mode, hb
         if mode != old_mode:
-            self._event(t, f"vehicle mode {mode}")
+            # PX4 goes back to the mode last chosen when it disarms: OFFBOARD after our flights; it flies nothing
+            why = (", disarmed: PX4 goes back to the last mode chosen when it disarms"
+                   if self.flavour == "px4" and not armed and is_offboard_mode(hb) else "")
+            self._event(t, f"vehicle mode {mode}{why}")
         p = self.phase
         if p is P.CONNECTING:
             self._check_found(t)

@@ -194,6 +194,8 @@ async def test_a_second_flight_on_the_same_px4_selects_hold_first_and_is_reached
         first = await asyncio.wait_for(run.task, 300.0)
         assert first == 0 and run.flight.report.reached
         assert run.sim.autopilot.phase == "disarmed" and run.sim.autopilot.mode == "offboard"
+        said = [text for _, text in run.flight.machine.record.events]
+        assert "vehicle mode OFFBOARD, disarmed: PX4 goes back to the last mode chosen when it disarms" in said
         machine = dataclasses.replace(run.options.machine, on_finish="land")
         options = dataclasses.replace(run.options, log=tmp_path / "second.tlog", machine=machine)
         second = Flight(run.mission, options)
