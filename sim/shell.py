@@ -479,13 +479,15 @@ class SimShell:
                    if self.lockstep else {})}
 
     async def stop(self) -> None:
+        """Stop the clock and the links; re-raises what ended a task of the sim's, if anything did (a bug)."""
         self._stopped = True
         tasks = [task for task in [self._task, *self._tasks] if task is not None]
         for task in tasks:
             task.cancel()
+        ends: list = []
         try:
             # their ends, cancelled or not; a cancel of stop() itself still propagates (gather re-raises it)
-            await asyncio.gather(*tasks, return_exceptions=True)
+            ends = await asyncio.gather(*tasks, return_exceptions=True)
         finally:
             for link in self.links:
                 if link.transport is not None:
@@ -497,3 +499,6 @@ class SimShell:
                         peer.close()
                 link.peers.clear()
             self._task, self._tasks = None, []
+        for end in ends:
+            if isinstance(end, Exception):  # (a CancelledError is no Exception)
+                raise end
