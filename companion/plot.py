@@ -19,8 +19,8 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle as CirclePatch  # noqa: E402
 from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
-from companion import geometry  # noqa: E402
-from companion.mission import Mission  # noqa: E402
+from companion.world import geometry  # noqa: E402
+from companion.world.mission import Mission  # noqa: E402
 
 MODE_COLOURS = {"APF": "tab:blue", "A*": "tab:orange"}
 

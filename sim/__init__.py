@@ -7,7 +7,7 @@
     await sim.stop()
 
 Modules, one idea each: vehicle.py (point mass + position controller), sensor.py (true obstacles,
-range sensor, collisions; geometry from companion.geometry), autopilot.py (the one state table,
+range sensor, collisions; geometry from companion.world.geometry), autopilot.py (the one state table,
 messages in and out), px4.py / ardupilot.py (flavours: modes, parameters, streams, policies),
 params.py (the parameter table), protocol.py (MAVLink bytes <-> messages), truth.py (ground
 truth), shell.py (asyncio sockets and the speedup clock: the only module with I/O).

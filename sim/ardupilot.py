@@ -13,7 +13,7 @@ import math
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.mission import Mission
+from companion.world.mission import Mission
 
 from . import position_control as pc
 from .flavour import Flavour, Phase, default_ceiling_m

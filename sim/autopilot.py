@@ -41,8 +41,8 @@ from dataclasses import dataclass, replace
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion import geodesy
-from companion.mission import Mission
+from companion.world import geodesy
+from companion.world.mission import Mission
 
 from .ardupilot import ArduPilot
 from .faults import FaultPlan
@@ -772,7 +772,7 @@ class Autopilot:
                 P.RTL: M.MAV_LANDED_STATE_IN_AIR}.get(self.phase, M.MAV_LANDED_STATE_ON_GROUND)
 
     def lat_lon(self) -> tuple[float, float]:
-        """Degrees: the local position about home (the EKF origin), by PX4's projection (companion/geodesy.py)."""
+        """Degrees: the local position about home (the EKF origin), by PX4's projection (companion/world/geodesy.py)."""
         dn, de, _ = self.faults.position_offset(self.t_s)  # a GPS glitch moves the estimate, not the vehicle
         return geodesy.Reference(self.home[0], self.home[1]).reproject(self.vehicle.north_m + dn,
                                                                        self.vehicle.east_m + de)

@@ -26,8 +26,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from companion.geometry import RangeScan
-from companion.mission import Faults, FaultWindow, LinkFaults
+from companion.world.geometry import RangeScan
+from companion.world.mission import Faults, FaultWindow, LinkFaults
 
 
 def _inside(windows: Sequence[FaultWindow], t_s: float) -> bool:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from enum import StrEnum
 
-from companion.mission import Mission
+from companion.world.mission import Mission
 
 from .params import ParamDef, ParamTable
 from .position_control import ArduPilotControl, PX4Control

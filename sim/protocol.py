@@ -7,7 +7,7 @@
 
 Frames are MAVLink 2 (as PX4 and ArduPilot speak once they hear MAVLink 2, and OBSTACLE_DISTANCE
 needs it), encoded once with one sequence counter and sent to every peer. Each peer has its own
-parser, because a TCP stream can split a frame anywhere (the codec: companion/codec.py, shared
+parser, because a TCP stream can split a frame anywhere (the codec: companion/link/codec.py, shared
 with the companion's link).
 
 Signing (`signing_key`): every frame out is signed, and only frames this key signed are taken, as an
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.codec import BAD_SIGNATURE, codec, decode, enable_signing, encode, split
+from companion.link.codec import BAD_SIGNATURE, codec, decode, enable_signing, encode, split
 
 from .autopilot import Autopilot, Msg
 from .faults import DelayLine

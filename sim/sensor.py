@@ -1,6 +1,6 @@
 """The sim's world: true obstacles, a 360-degree range sensor and the collision check.
 
-Both use companion.geometry (the planner's module), so the sensor model and the obstacle
+Both use companion.world.geometry (the planner's module), so the sensor model and the obstacle
 shapes exist once. Frames: the world is the mission frame (x north, y east, metres); the
 vehicle flies in local NED relative to its spawn point, so world = spawn + (north, east).
 Every query takes t_s, the sim's clock (simulated seconds since it started): a moving obstacle
@@ -14,8 +14,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from companion import geometry
-from companion.mission import Mission
+from companion.world import geometry
+from companion.world.mission import Mission
 
 if TYPE_CHECKING:
     from .faults import SensorFaults

@@ -12,7 +12,7 @@ In-process use (tests, `companion fly`), on the caller's event loop:
 Links are URLs in the pymavlink/MAVProxy style: `udpout:HOST:PORT` (send there, answer whoever
 replies), `udpin:HOST:PORT` (listen, answer every sender), `tcpin:HOST:PORT` (serve TCP clients),
 `tcpout:HOST:PORT`; MAVSDK's `udpin://...` spelling and pymavlink's `udp:` (udpin) and `tcp:` (tcpout)
-work too (`companion.mavurl`). Every frame goes to every peer of every link, as PX4 and ArduPilot do.
+work too (`companion.link.url`). Every frame goes to every peer of every link, as PX4 and ArduPilot do.
 
 Clock: simulated time = wall time x speedup, stepped every few milliseconds of wall time in the
 core's fixed 400 Hz steps. If the machine cannot keep up, simulated time slips (it never bursts
@@ -44,10 +44,10 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.codec import signing_timestamp
-from companion.mavurl import MavlinkUrl
-from companion.mission import Mission
-from companion.udp import UdpEndpoint
+from companion.link.codec import signing_timestamp
+from companion.link.udp import UdpEndpoint
+from companion.link.url import MavlinkUrl
+from companion.world.mission import Mission
 
 from .autopilot import Autopilot, Msg
 from .faults import DelayLine
@@ -275,7 +275,7 @@ class SimShell:
         kind, host, port = url.kind, url.host, url.port
         if kind == "udpout":
             # every datagram waiting is read at each turn of the loop: a client's setpoints are never
-            # queued up behind each other (see companion/udp.py)
+            # queued up behind each other (see companion/link/udp.py)
             link.transport = await UdpEndpoint.open(("0.0.0.0", 0), _on_datagram(self, link))
             link.peers.fixed((url, (host, port)), (host, port))
         elif kind == "udpin":

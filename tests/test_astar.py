@@ -14,10 +14,10 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from companion.geometry import OccupancyGrid
 from companion.planner import astar as astar_mod
 from companion.planner.astar import SQRT2, astar, astar_compiled, astar_py
 from companion.planner.hybrid import _shortcut
+from companion.world.geometry import OccupancyGrid
 
 numba = pytest.importorskip("numba", reason="the compiled kernel needs numba")
 

@@ -9,14 +9,15 @@ import math
 import numpy as np
 import pytest
 
-from companion import bench, cli, geometry
-from companion.bench import ALGORITHMS, MEASURED, Task, bench_rows, execute, summarise
-from companion.exact_path import reference, shortest_path
-from companion.mission import load_mission, mission_dict, parse_mission
-from companion.offline import run_offline
-from companion.peers import grid_problem, missing, run_peer
+from companion.bench.peers import grid_problem, missing, run_peer
+from companion.bench.random_mission import random_mission, solvable
+from companion.commands import bench, cli
+from companion.commands.bench import ALGORITHMS, MEASURED, Task, bench_rows, execute, summarise
 from companion.planner.astar import astar
-from companion.randmission import random_mission, solvable
+from companion.planner.offline import run_offline
+from companion.world import geometry
+from companion.world.exact_path import reference, shortest_path
+from companion.world.mission import load_mission, mission_dict, parse_mission
 from tests.conftest import MISSIONS
 
 FIG6 = str(MISSIONS / "paper-fig6.json")

@@ -8,8 +8,10 @@ import os
 
 import pytest
 
-from companion import bench, cli, offline, simcmd
+from companion.commands import bench, cli
+from companion.commands import sim as simcmd
 from companion.outputs import PLOT_SUFFIXES, check_writable
+from companion.planner import offline
 from tests.conftest import MISSIONS
 
 FIG6 = str(MISSIONS / "paper-fig6.json")
@@ -30,7 +32,7 @@ def not_a_folder(tmp_path):
 def refused(capsys, code, flag, path):
     """Exit 2, one line on stderr naming the flag and the path, no traceback."""
     out, err = capsys.readouterr()
-    assert code == cli.EXIT_BAD_INPUT
+    assert code == cli.ExitCode.BAD_INPUT
     assert err.startswith(f"companion: error: {flag} {path}: ")
     assert err.count("\n") == 1 and "Traceback" not in err
     return err
@@ -106,7 +108,7 @@ def test_schema_refuses_an_unwritable_out(capsys, tmp_path, not_a_folder, where)
 
 def test_schema_creates_a_missing_folder(capsys, tmp_path):
     target = tmp_path / "missions" / "schema.json"
-    assert cli.main(["schema", "--out", str(target)]) == cli.EXIT_OK
+    assert cli.main(["schema", "--out", str(target)]) == cli.ExitCode.OK
     assert target.read_text().startswith("{")
     assert capsys.readouterr().err == ""
 
@@ -116,7 +118,7 @@ def test_bench_refuses_runs_below_one(monkeypatch, capsys, runs):
     monkeypatch.setattr(bench, "bench_mission", never)
     with pytest.raises(SystemExit) as exit_:
         cli.main(["bench", FIG6, "--runs", runs])
-    assert exit_.value.code == cli.EXIT_BAD_INPUT
+    assert exit_.value.code == cli.ExitCode.BAD_INPUT
     err = capsys.readouterr().err
     assert "argument --runs:" in err.splitlines()[-1] and "Traceback" not in err
 
@@ -131,7 +133,7 @@ def test_sim_refuses_an_unwritable_truth_before_it_starts(monkeypatch, capsys, n
 def test_sim_and_fly_refuse_a_known_moving_obstacle_in_one_line_before_any_socket(monkeypatch, capsys, tmp_path):
     import json
 
-    from companion import flyshell
+    from companion.flight import shell as flyshell
 
     monkeypatch.setattr(simcmd, "_serve", never)  # no sim, no sockets
     monkeypatch.setattr(flyshell.Flight, "run", never)
@@ -140,7 +142,7 @@ def test_sim_and_fly_refuse_a_known_moving_obstacle_in_one_line_before_any_socke
     path = tmp_path / "moving.json"
     path.write_text(json.dumps(doc))
     for argv in (["sim", "--mission", str(path), "--duration", "1"], ["fly", str(path), "--no-log"]):
-        assert cli.main(argv) == cli.EXIT_BAD_INPUT, argv
+        assert cli.main(argv) == cli.ExitCode.BAD_INPUT, argv
         err = capsys.readouterr().err
         assert err.startswith("companion") and f"{path}: $.world.obstacles[0].known: a moving obstacle cannot be" in err
         assert err.count("\n") == 1 and "Traceback" not in err

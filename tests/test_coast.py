@@ -9,11 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion import geometry
-from companion.mission import load_mission, parse_mission
-from companion.offline import open_space_m, run_offline
 from companion.planner import Mode, Planner
 from companion.planner.apf import TrapDetector
+from companion.planner.offline import open_space_m, run_offline
+from companion.world import geometry
+from companion.world.mission import load_mission, parse_mission
 from tests.conftest import MISSIONS
 
 

@@ -9,13 +9,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from companion import geometry
-from companion.cli import main
-from companion.mission import load_mission
-from companion.offline import run_offline
+from companion.commands.cli import main
 from companion.planner.astar import SQRT2, astar
 from companion.planner.dstar import DStarLite
 from companion.planner.memory import ObstacleMemory
+from companion.planner.offline import run_offline
+from companion.world import geometry
+from companion.world.mission import load_mission
 from tests.conftest import MISSIONS
 
 SHIPPED = sorted(p.stem for p in MISSIONS.glob("*.json"))

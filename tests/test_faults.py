@@ -11,17 +11,17 @@ from dataclasses import replace
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion.cli import main
-from companion.flight import Action, Outcome, Phase
-from companion.flycmd import vehicle_link
-from companion.flyshell import Flight
-from companion.geometry import RangeScan
-from companion.mission import Faults, FaultWindow, LinkFaults, PositionJump, load_mission
-from companion.offboard import TYPE_MASK_POSITION, Setpoint
+from companion.commands.cli import main
+from companion.commands.fly import vehicle_link
+from companion.commands.sim import add_fault_arguments, faults_from_args
+from companion.flight.machine import Action, Outcome, Phase
+from companion.flight.offboard import TYPE_MASK_POSITION, Setpoint
+from companion.flight.shell import Flight
 from companion.sim.autopilot import Autopilot
 from companion.sim.faults import DelayLine, FaultPlan, LinkChannel, SensorFaults, _rng
 from companion.sim.shell import SimShell
-from companion.simcmd import add_fault_arguments, faults_from_args
+from companion.world.geometry import RangeScan
+from companion.world.mission import Faults, FaultWindow, LinkFaults, PositionJump, load_mission
 from tests.conftest import MISSIONS
 from tests.test_fly import SPEEDUP, Run
 
@@ -374,8 +374,8 @@ async def test_a_gps_jump_is_not_followed_the_companion_holds_where_it_is_and_la
 
 
 def test_link_health_counts_sequence_gaps_per_sender_and_not_reordering():
-    from companion.codec import codec, decode, encode
-    from companion.link import LinkHealth
+    from companion.link.codec import codec, decode, encode
+    from companion.link.relay import LinkHealth
 
     health, rx = LinkHealth(), codec()
     autopilot, camera = codec(1, 1), codec(1, 100)

@@ -6,12 +6,9 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega
 
-from companion import geometry, journal
-from companion.flight import (
-    EXIT_BAD_INPUT,
-    EXIT_FAILED,
-    EXIT_INTERRUPTED,
-    EXIT_OK,
+from companion.exitcode import ExitCode
+from companion.flight import journal
+from companion.flight.machine import (
     TRANSITIONS,
     Action,
     ActionDone,
@@ -29,8 +26,9 @@ from companion.flight import (
     Tick,
     Trigger,
 )
-from companion.mission import parse_mission
-from companion.vehicle_clock import VehicleClock
+from companion.link.clock import VehicleClock
+from companion.world import geometry
+from companion.world.mission import parse_mission
 
 M = ardupilotmega
 mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -232,7 +230,7 @@ def test_px4_flight_goes_through_every_phase_and_lands():
     v.mode = PX4_LAND
     v.land()
     e = v.machine.ending
-    assert (e.phase, e.exit_code, e.vehicle) == (Phase.FINISHED, EXIT_OK, "landed and disarmed")
+    assert (e.phase, e.exit_code, e.vehicle) == (Phase.FINISHED, ExitCode.OK, "landed and disarmed")
     assert [p for _, p in v.machine.record.phases] == [
         "connecting", "wait-position", "wait-readings", "select-mode", "arming", "taking-off", "climbing",
         "starting-offboard", "flying", "finishing", "landing", "finished"]
@@ -259,7 +257,7 @@ def test_the_wait_for_land_to_be_accepted_lasts_while_mavsdk_still_resends_it():
     assert v.phase is Phase.LANDING and not v.machine.streaming
     v.mode = PX4_LAND
     v.land()
-    assert (v.machine.ending.phase, v.machine.ending.exit_code) == (Phase.FINISHED, EXIT_OK)
+    assert (v.machine.ending.phase, v.machine.ending.exit_code) == (Phase.FINISHED, ExitCode.OK)
 
 
 def test_arm_and_take_off_answered_late_in_vehicle_time_go_on():
@@ -296,7 +294,7 @@ def test_land_unanswered_after_mavsdks_resends_is_a_fault_that_lands_again():
     v.mode = PX4_LAND
     v.land()
     e = v.machine.ending
-    assert e.exit_code != EXIT_OK and "land refused: TIMEOUT" in e.reason and e.vehicle == "landed and disarmed"
+    assert e.exit_code != ExitCode.OK and "land refused: TIMEOUT" in e.reason and e.vehicle == "landed and disarmed"
 
 
 def test_setpoints_are_in_the_vehicles_frame_at_the_mission_altitude_and_inside_the_bounds():
@@ -353,7 +351,7 @@ def test_on_finish_hold_ends_holding_in_the_autopilots_mode():
     v.mode = PX4_HOLD
     v.heartbeat()
     e = v.machine.ending
-    assert e.phase is Phase.FINISHED and e.exit_code == EXIT_OK and e.vehicle.startswith("holding in")
+    assert e.phase is Phase.FINISHED and e.exit_code == ExitCode.OK and e.vehicle.startswith("holding in")
 
 
 # -- refusals and missing inputs ------------------------------------------------------------------
@@ -362,7 +360,7 @@ def test_no_autopilot_is_bad_input_and_nothing_flies():
     v = Vehicle()
     v.done(Action.CONNECT, Outcome.TIMEOUT)
     e = v.machine.ending
-    assert e.phase is Phase.FAILED and e.exit_code == EXIT_BAD_INPUT and "no autopilot answered" in e.reason
+    assert e.phase is Phase.FAILED and e.exit_code == ExitCode.BAD_INPUT and "no autopilot answered" in e.reason
 
 
 def test_without_obstacle_readings_it_does_not_take_off_and_says_what_to_do():
@@ -375,7 +373,7 @@ def test_without_obstacle_readings_it_does_not_take_off_and_says_what_to_do():
         v.heartbeat(0.0)
         v.position(0.0)
     e = v.machine.ending
-    assert e.phase is Phase.FAILED and e.exit_code == EXIT_BAD_INPUT
+    assert e.phase is Phase.FAILED and e.exit_code == ExitCode.BAD_INPUT
     assert "--known-map" in e.reason and "--virtual-sensor" in e.reason and e.vehicle == "on the ground, disarmed"
     assert Action.ARM not in v.runs()
 
@@ -446,7 +444,7 @@ def test_a_mode_change_it_did_not_ask_for_hands_the_vehicle_over_and_stops_the_s
     v.mode = PX4_RTL  # a pilot or a ground station
     v.heartbeat()
     e = v.machine.ending
-    assert e.phase is Phase.HANDED_OVER and e.exit_code == EXIT_FAILED and "RTL" in e.reason
+    assert e.phase is Phase.HANDED_OVER and e.exit_code == ExitCode.FAILED and "RTL" in e.reason
     assert not v.machine.streaming
     n = len(v.out)
     v.fly_step()
@@ -478,7 +476,7 @@ def test_a_touch_seen_in_the_track_is_a_collision_in_any_phase_and_fails_the_fli
     v.local[0], v.local[1] = -3.0, -4.0
     v.land()
     e = v.machine.ending
-    assert e.phase is Phase.FINISHED and e.exit_code == EXIT_FAILED and "collided with shed" in e.reason
+    assert e.phase is Phase.FINISHED and e.exit_code == ExitCode.FAILED and "collided with shed" in e.reason
     assert v.machine.record.collisions[0].phase == "returning to launch"
 
 
@@ -490,7 +488,7 @@ def test_disarmed_high_while_returning_is_a_failure():
     v.armed = False  # the sim disarms on a collision
     v.heartbeat()
     e = v.machine.ending
-    assert e.phase is Phase.FAILED and e.exit_code == EXIT_FAILED and "9.0 m above the ground" in e.reason
+    assert e.phase is Phase.FAILED and e.exit_code == ExitCode.FAILED and "9.0 m above the ground" in e.reason
 
 
 def test_a_planner_failure_holds_then_lands():
@@ -506,7 +504,7 @@ def test_a_planner_failure_holds_then_lands():
     assert v.machine._pending[1].startswith(("the planner failed", "no progress"))
     v.land()
     e = v.machine.ending
-    assert e.phase is Phase.FAILED and e.exit_code == EXIT_FAILED and e.vehicle == "landed and disarmed"
+    assert e.phase is Phase.FAILED and e.exit_code == ExitCode.FAILED and e.vehicle == "landed and disarmed"
 
 
 def test_the_mission_timeout_counts_vehicle_time_and_lands():
@@ -609,7 +607,7 @@ def test_a_silent_vehicle_is_a_lost_link_within_the_timeout_and_streaming_never_
     while not v.machine.done:
         v.event(Tick, 0.25)
     e = v.machine.ending
-    assert e.phase is Phase.LINK_LOST and e.exit_code == EXIT_FAILED
+    assert e.phase is Phase.LINK_LOST and e.exit_code == ExitCode.FAILED
     assert 3.0 < v.t - silent_from <= 3.25 + 0.05  # said within the timeout (plus one tick)
     assert e.vehicle.startswith("unknown (silent); last seen airborne") and "failsafe" in e.vehicle
     assert not v.machine.streaming
@@ -646,7 +644,7 @@ def test_invalid_readings_and_attitudes_are_dropped_and_counted():
 
 
 def test_obstacle_distance_follows_the_mavlink_rules_for_zero_and_unknown():
-    from companion.offboard import scan_from_obstacle_distance
+    from companion.flight.offboard import scan_from_obstacle_distance
 
     msg = wire(M.MAVLink_obstacle_distance_message(0, 0, [0, 65535, 1501, 500] + [65535] * 68, 5, 20, 1500, 0.0,
                                                    0.0, M.MAV_FRAME_BODY_FRD))
@@ -682,7 +680,7 @@ def test_ctrl_c_on_the_ground_ends_at_once():
     v.connect()
     v.event(Interrupt)
     e = v.machine.ending
-    assert (e.phase, e.exit_code, e.vehicle) == (Phase.INTERRUPTED, EXIT_INTERRUPTED, "on the ground, disarmed")
+    assert (e.phase, e.exit_code, e.vehicle) == (Phase.INTERRUPTED, ExitCode.INTERRUPTED, "on the ground, disarmed")
 
 
 def test_ctrl_c_in_flight_holds_then_lands_and_a_second_leaves_the_landing_to_the_autopilot():
@@ -696,7 +694,7 @@ def test_ctrl_c_in_flight_holds_then_lands_and_a_second_leaves_the_landing_to_th
     assert (held.north_m + 3.0, held.east_m + 4.0) == pytest.approx(here, abs=0.01)
     v.event(Interrupt, 0.1)
     e = v.machine.ending
-    assert (e.phase, e.exit_code) == (Phase.INTERRUPTED, EXIT_INTERRUPTED)
+    assert (e.phase, e.exit_code) == (Phase.INTERRUPTED, ExitCode.INTERRUPTED)
     assert e.vehicle == "still landing under the autopilot's control"
 
 
@@ -707,7 +705,7 @@ def test_ctrl_c_in_flight_then_landed_is_interrupted_and_landed():
     v.done(Action.LAND)
     v.land()
     e = v.machine.ending
-    assert (e.phase, e.exit_code, e.vehicle) == (Phase.INTERRUPTED, EXIT_INTERRUPTED, "landed and disarmed")
+    assert (e.phase, e.exit_code, e.vehicle) == (Phase.INTERRUPTED, ExitCode.INTERRUPTED, "landed and disarmed")
 
 
 def test_stdout_closed_changes_nothing_but_the_record():
@@ -717,7 +715,7 @@ def test_stdout_closed_changes_nothing_but_the_record():
     v.fly_to_end()
     v.done(Action.LAND)
     v.land()
-    assert v.machine.ending.exit_code == EXIT_OK and v.machine.record.output_closed_t is not None
+    assert v.machine.ending.exit_code == ExitCode.OK and v.machine.record.output_closed_t is not None
 
 
 # -- the clock and the journal --------------------------------------------------------------------

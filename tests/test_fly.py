@@ -20,12 +20,12 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion import geometry
-from companion.cli import main
-from companion.flight import MachineOptions, Phase
-from companion.flyshell import Flight, FlyOptions
-from companion.mission import load_mission
+from companion.commands.cli import main
+from companion.flight.machine import MachineOptions, Phase
+from companion.flight.shell import Flight, FlyOptions
 from companion.sim.shell import SimShell
+from companion.world import geometry
+from companion.world.mission import load_mission
 from tests.conftest import MISSIONS, free_port
 
 SPEEDUP = 10.0  # a cap: in lockstep the sim runs no faster than this, and no faster than the companion answers
@@ -464,7 +464,7 @@ async def test_known_map_flight_reaches_every_waypoint():
 # -- the command in a process of its own: signals and a closed stdout -----------------------------
 
 def companion(*args, cwd):
-    return subprocess.Popen([sys.executable, "-m", "companion.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "companion.commands.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
 
@@ -594,7 +594,7 @@ def test_no_autopilot_on_the_link_exits_2_and_leaves_no_log(tmp_path, capsys):
 def test_a_mavsdk_call_that_never_returns_does_not_hold_the_exit():
     import threading
 
-    from companion.flyshell import DaemonExecutor
+    from companion.flight.shell import DaemonExecutor
 
     executor, release = DaemonExecutor(), threading.Event()
     future = executor.submit(release.wait)  # a C call blocked for good

@@ -24,11 +24,11 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion.codec import codec, decode
-from companion.mission import parse_mission
+from companion.link.codec import codec, decode
 from companion.sim.autopilot import Autopilot
 from companion.sim.protocol import Protocol
 from companion.sim.shell import MAX_PEERS, SimShell
+from companion.world.mission import parse_mission
 from tests.conftest import MISSIONS, ROOT, free_port
 
 SEEDS = [1, 2]
@@ -251,7 +251,7 @@ async def test_a_flood_from_many_source_ports_is_bounded_and_the_peer_flying_the
 
 
 def test_a_sim_that_fails_exits_3_and_still_writes_its_truth(tmp_path, monkeypatch, capsys):
-    from companion import cli
+    from companion.commands import cli
 
     real = Autopilot._physics_step
 
@@ -277,7 +277,7 @@ def test_a_fake_vehicle_sending_hostile_frames_never_crashes_the_companion():
     terminal."""
     rng = random.Random(11)
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "fly", str(MISSIONS / "paper-fig6.json"),
+    proc = subprocess.Popen([sys.executable, "-m", "companion.commands.cli", "fly", str(MISSIONS / "paper-fig6.json"),
                              "--connect", f"udpin://127.0.0.1:{port}", "--no-log", "--connect-timeout", "10",
                              "--link-timeout", "2"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -319,7 +319,7 @@ def test_a_fake_vehicle_sending_hostile_frames_never_crashes_the_companion():
 
 
 def test_the_vehicles_statustext_reaches_the_terminal_without_control_characters():
-    from companion.flight import Say
+    from companion.flight.machine import Say
     from tests.test_flight import Vehicle
 
     v = Vehicle()

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion import geometry
-from companion.geometry import Circle, OccupancyGrid, Polygon, RangeScan, cast_scan
+from companion.world import geometry
+from companion.world.geometry import Circle, OccupancyGrid, Polygon, RangeScan, cast_scan
 
 BOX = Polygon(((0.0, 0.0), (4.0, 0.0), (4.0, 2.0), (0.0, 2.0)), "box")
 U = Polygon(((40, 35), (62, 35), (62, 65), (40, 65), (40, 62), (59, 62), (59, 38), (40, 38)), "U")

@@ -2,7 +2,7 @@
 
 import pytest
 
-from companion.mavurl import MavlinkUrl
+from companion.link.url import MavlinkUrl
 
 
 @pytest.mark.parametrize(("text", "kind", "host", "port"), [

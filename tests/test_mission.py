@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from companion.cli import main
-from companion.mission import MissionError, json_schema, load_mission
+from companion.commands.cli import main
+from companion.world.mission import MissionError, json_schema, load_mission
 from tests.conftest import MISSIONS, ROOT
 
 SHIPPED = sorted(MISSIONS.glob("*.json"))
@@ -169,7 +169,7 @@ def test_unparseable_files_exit_2(text, fragment, tmp_path, capsys):
 
 def test_nan_inside_a_field_is_refused():
     with pytest.raises(MissionError) as err:
-        from companion.mission import parse_mission
+        from companion.world.mission import parse_mission
         parse_mission(set_in(fig6(), ["planner", "attraction_gain"], float("nan")), "m.json")
     assert "$.planner.attraction_gain" in str(err.value) and "finite" in str(err.value)
 
@@ -182,7 +182,7 @@ def test_missing_file_exits_2(tmp_path, capsys):
 def test_bad_input_from_the_installed_command_has_no_traceback(tmp_path):
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(set_in(fig6(), ["planner", "step"], 0)))
-    proc = subprocess.run([sys.executable, "-m", "companion.cli", "plan", str(path)], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-m", "companion.commands.cli", "plan", str(path)], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "$.planner.step" in proc.stderr
@@ -190,7 +190,7 @@ def test_bad_input_from_the_installed_command_has_no_traceback(tmp_path):
 
 
 def test_readme_documents_every_tunable_from_the_model():
-    from companion.mission import tunables_table
+    from companion.world.mission import tunables_table
 
     assert tunables_table() in (ROOT / "README.md").read_text()
 
@@ -216,7 +216,7 @@ def test_a_device_a_directory_and_an_oversized_file_are_refused(tmp_path, capsys
 def test_a_fifo_is_refused_without_blocking(tmp_path):
     fifo = tmp_path / "mission.json"
     os.mkfifo(fifo)  # nobody ever writes to it: opening it to read would block forever
-    proc = subprocess.run([sys.executable, "-m", "companion.cli", "plan", str(fifo)], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-m", "companion.commands.cli", "plan", str(fifo)], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "is a FIFO" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -258,7 +258,7 @@ def test_the_fast_placement_check_finds_the_same_first_problem_as_every_point_ag
     waypoints = [[rng.uniform(-10, 210), rng.uniform(-10, 210)] for _ in range(rng.choice([3, 30, 300]))]
     doc = {"name": "r", "start": [100, 100], "waypoints": waypoints,
            "world": {"bounds": [[0, 0], [200, 200]], "obstacles": obstacles}}
-    from companion.mission import Mission, _check_placement
+    from companion.world.mission import Mission, _check_placement
     m = Mission.model_validate(doc)
     expected = _first_problem_brute_force(m)
     if expected is None:

@@ -10,9 +10,9 @@ import math
 import numpy as np
 import pytest
 
-from companion import geometry
-from companion.mission import load_mission, parse_mission
-from companion.offline import run_offline
+from companion.planner.offline import run_offline
+from companion.world import geometry
+from companion.world.mission import load_mission, parse_mission
 from tests.conftest import MISSIONS, ROOT
 
 DATA = ROOT / "tests" / "data"

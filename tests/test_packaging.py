@@ -9,7 +9,7 @@ import zipfile
 import pytest
 
 from companion import __version__
-from companion.cli import main
+from companion.commands.cli import main
 from tests.conftest import MISSIONS, ROOT
 
 

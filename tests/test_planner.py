@@ -7,12 +7,12 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from companion import geometry
-from companion.mission import MissionError, load_mission, parse_mission
-from companion.offline import run_offline
 from companion.planner import Mode, Planner
 from companion.planner.apf import Trap, TrapDetector, apf_step, attraction, repulsion
 from companion.planner.astar import SQRT2, astar, dijkstra
+from companion.planner.offline import run_offline
+from companion.world import geometry
+from companion.world.mission import MissionError, load_mission, parse_mission
 from tests.conftest import MISSIONS
 
 
@@ -290,7 +290,7 @@ def test_no_path_point_lies_inside_an_inflated_obstacle(spec, algorithm):
 
 
 def test_bench_reports_the_hybrid_against_full_astar_side_by_side():
-    from companion.bench import bench_mission
+    from companion.commands.bench import bench_mission
 
     rows = {r["algorithm"]: r for r in bench_mission(MISSIONS / "paper-fig6.json", runs=1)}
     assert rows["hybrid"]["reached"] and rows["astar"]["reached"] and not rows["apf"]["reached"]

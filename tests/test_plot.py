@@ -6,10 +6,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pytest  # noqa: E402
 
-from companion.cli import main  # noqa: E402
-from companion.mission import load_mission  # noqa: E402
+from companion.commands.cli import main  # noqa: E402
 from companion.outputs import PLOT_SUFFIXES  # noqa: E402
 from companion.plot import draw_map  # noqa: E402
+from companion.world.mission import load_mission  # noqa: E402
 from tests.conftest import MISSIONS  # noqa: E402
 
 

@@ -13,10 +13,10 @@ from collections.abc import Callable
 
 import pytest
 
-from companion.mission import parse_mission
 from companion.sim.autopilot import Autopilot
 from companion.sim.position_control import constrain_xy, sqrt_controller
 from companion.sim.vehicle import Command
+from companion.world.mission import parse_mission
 
 DT = 1 / 400
 # The SITL builds' own defaults (the sim's defaults follow the mission's vehicle instead).

@@ -4,8 +4,6 @@ import math
 
 import pytest
 
-from companion import geometry
-from companion.mission import load_mission, parse_mission
 from companion.planner import Planner
 from companion.planner.profile import (
     ACCEL_SHARE,
@@ -19,6 +17,8 @@ from companion.planner.profile import (
 )
 from companion.sim.autopilot import Autopilot
 from companion.sim.vehicle import Command
+from companion.world import geometry
+from companion.world.mission import load_mission, parse_mission
 from tests.conftest import MISSIONS
 
 LIMITS = Limits(max_speed_m_s=5.0, max_accel_m_s2=3.0)

@@ -14,13 +14,13 @@ import math
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion import geodesy
-from companion.cli import main
-from companion.flight import Action, MachineOptions, Phase
-from companion.flyshell import Flight, FlyOptions
-from companion.mission import MissionError, MissionWarning, load_mission, parse_mission
+from companion.commands.cli import main
+from companion.flight.machine import Action, MachineOptions, Phase
+from companion.flight.shell import Flight, FlyOptions
 from companion.sim.autopilot import Autopilot
 from companion.sim.shell import SimShell
+from companion.world import geodesy
+from companion.world.mission import MissionError, MissionWarning, load_mission, parse_mission
 from tests.conftest import MISSIONS, free_port
 
 BOX = MISSIONS / "qgc-box.plan"

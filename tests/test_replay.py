@@ -25,17 +25,17 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion import journal
-from companion.cli import main
-from companion.flight import Action, Event, FlightMachine, Frame, SendSetpoint
-from companion.mission import parse_mission
+from companion.commands.cli import main
+from companion.flight import journal
+from companion.flight.machine import Action, Event, FlightMachine, Frame, SendSetpoint
+from companion.flight.report import FlightReport, Sidecar
+from companion.link.clock import VehicleClock
+from companion.link.tlog import TlogWriter, read_tlog
 from companion.replay import stream as replay_stream
 from companion.replay.load import load_log
 from companion.replay.rerun import TOLERANCE_M
 from companion.replay.summary import compare_reports, print_summary
-from companion.report import FlightReport, Sidecar
-from companion.tlog import TlogWriter, read_tlog
-from companion.vehicle_clock import VehicleClock
+from companion.world.mission import parse_mission
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "tests" / "data"

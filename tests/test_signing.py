@@ -11,16 +11,16 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion.cli import main
-from companion.codec import codec, decode, enable_signing, encode, sign_frame, signing_timestamp
-from companion.link import Relay
-from companion.mavurl import MavlinkUrl
-from companion.mission import load_mission
-from companion.signing import KEY_ENV, SigningKeyError, load_key
+from companion.commands.cli import main
+from companion.link.codec import codec, decode, enable_signing, encode, sign_frame, signing_timestamp
+from companion.link.relay import Relay
+from companion.link.signing import KEY_ENV, SigningKeyError, load_key
+from companion.link.url import MavlinkUrl
 from companion.sim.autopilot import Autopilot
 from companion.sim.flavour import Phase
 from companion.sim.protocol import Protocol
 from companion.sim.shell import SimShell
+from companion.world.mission import load_mission
 from tests.conftest import MISSIONS, free_port
 
 KEY = bytes(range(100, 132))

@@ -9,12 +9,12 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion.mission import parse_mission
 from companion.sim.autopilot import FORCE_DISARM, Autopilot
 from companion.sim.protocol import Protocol, codec, decode, encode
 from companion.sim.shell import PeerTable
 from companion.sim.truth import Sample, Truth
 from companion.sim.vehicle import Command, Limits, Vehicle
+from companion.world.mission import parse_mission
 
 NAN = math.nan
 GCS = (255, 190)

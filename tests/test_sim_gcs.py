@@ -15,8 +15,8 @@ import pytest
 os.environ["MAVLINK20"] = "1"  # the sim speaks MAVLink 2 (OBSTACLE_DISTANCE needs it)
 from pymavlink import mavutil  # noqa: E402
 
-from companion.mission import parse_mission  # noqa: E402
 from companion.sim.shell import SimShell  # noqa: E402
+from companion.world.mission import parse_mission  # noqa: E402
 from tests.conftest import free_port
 
 SPEEDUP = 5.0

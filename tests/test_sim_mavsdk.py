@@ -13,8 +13,8 @@ from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
-from companion.mission import parse_mission
 from companion.sim.shell import SimShell
+from companion.world.mission import parse_mission
 from tests.conftest import free_port
 
 mavsdk.logging.log_subscribe(lambda *a: True)  # MAVSDK prints its own log to stdout otherwise

@@ -55,7 +55,7 @@ def _fly(tmp_path: Path, url: str, timeout_s: float, *extra: str, doc: dict = SH
     mission = tmp_path / "short.json"
     mission.write_text(json.dumps(doc))
     report, log = tmp_path / "report.json", tmp_path / "flight.tlog"
-    done = subprocess.run([sys.executable, "-m", "companion.cli", "fly", str(mission), "--connect", url,
+    done = subprocess.run([sys.executable, "-m", "companion.commands.cli", "fly", str(mission), "--connect", url,
                            "--virtual-sensor", "--report", str(report), "--log", str(log), "--timeout", "120",
                            "--connect-timeout", "30", *extra],
                           cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
@@ -70,7 +70,7 @@ def _check(report: dict, log: Path) -> None:
     assert not report["collided"], report
     assert report["min_clearance_m"] is not None and report["min_clearance_m"] >= 0.5
     assert report["setpoint_rate_hz"] > 10.0
-    done = subprocess.run([sys.executable, "-m", "companion.cli", "replay", str(log), "--check"],
+    done = subprocess.run([sys.executable, "-m", "companion.commands.cli", "replay", str(log), "--check"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
 

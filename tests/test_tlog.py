@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.tlog import (
+from companion.link.tlog import (
     LINK_SENT,
     Skip,
     TlogError,
@@ -187,7 +187,7 @@ _KILLED_WRITER = textwrap.dedent(
     """
     import sys
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
-    from companion.tlog import TlogWriter
+    from companion.link.tlog import TlogWriter
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     with TlogWriter(sys.argv[1]) as w:
         k = 0

@@ -17,12 +17,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from companion import geometry
-from companion.cli import main
-from companion.mission import load_mission
+from companion.commands.cli import main
 from companion.planner import Planner
 from companion.view import server as view
 from companion.view.feed import Feed, Picture, ScanReader, view_of_planner
+from companion.world import geometry
+from companion.world.mission import load_mission
 from tests.conftest import MISSIONS, ROOT
 from tests.test_design import imports
 
@@ -342,9 +342,9 @@ async def test_a_view_that_fails_stops_with_one_line_and_never_raises_into_the_f
 async def test_a_loopback_flight_streams_the_map_then_live_frames_to_two_browsers(tmp_path):
     from dataclasses import replace
 
-    from companion.flight import MachineOptions
-    from companion.flycmd import fly_builtin
-    from companion.flyshell import FlyOptions
+    from companion.commands.fly import fly_builtin
+    from companion.flight.machine import MachineOptions
+    from companion.flight.shell import FlyOptions
 
     mission = load_mission(MISSIONS / "paper-fig6.json")
     server = view.ViewServer(Feed(mission, truth=True, source="fly"))

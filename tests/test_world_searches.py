@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.peers import missing
+from companion.bench.peers import missing
 
 TOOLS = Path(__file__).parents[1] / "tools"
 

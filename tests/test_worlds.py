@@ -9,13 +9,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from companion import geometry
-from companion.geometry import Circle, OccupancyGrid, Polygon, ShapeIndex
-from companion.mission import parse_mission
 from companion.planner import Planner
 from companion.planner.astar import astar
 from companion.planner.hybrid import _shortest_of_all
 from companion.planner.memory import ObstacleMemory
+from companion.world import geometry
+from companion.world.geometry import Circle, OccupancyGrid, Polygon, ShapeIndex
+from companion.world.mission import parse_mission
 from sim.sensor import World
 
 BOUNDS = ((-7.3, -4.1), (31.0, 22.6))  # not a whole number of tiles either way

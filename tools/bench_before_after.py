@@ -27,10 +27,10 @@ from pymavlink import mavutil
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from companion import geometry  # noqa: E402
-from companion.mission import load_mission  # noqa: E402
-from companion.offboard import is_autopilot_heartbeat, is_offboard_mode  # noqa: E402
+from companion.flight.offboard import is_autopilot_heartbeat, is_offboard_mode  # noqa: E402
 from companion.planner.profile import Limits, min_time_s  # noqa: E402
+from companion.world import geometry  # noqa: E402
+from companion.world.mission import load_mission  # noqa: E402
 
 
 def log_figures(log: Path, mission_path: Path) -> dict:
@@ -68,7 +68,7 @@ def log_figures(log: Path, mission_path: Path) -> dict:
 
 def fly(tree: Path, mission: Path, autopilot: str, speedup: float, out: Path, extra: list[str]) -> dict:
     log = out / f"{mission.stem}-{autopilot}-{speedup:g}.tlog"
-    cmd = [sys.executable, "-c", "import sys; from companion.cli import main; sys.exit(main())", "fly",
+    cmd = [sys.executable, "-c", "import sys; from companion.commands.cli import main; sys.exit(main())", "fly",
            str(mission), "--speedup", f"{speedup:g}", "--autopilot", autopilot, "--log", str(log),
            "--report", str(log.with_suffix(".report.json")), *extra]
     env = {**os.environ, "PYTHONPATH": str(tree)}

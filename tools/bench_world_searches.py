@@ -59,11 +59,11 @@ def one(mission_path: str, algorithm: str, cut: list[int] | None = None) -> dict
     A* finds them here."""
     import numpy as np
 
-    from companion import peers
-    from companion.geometry import Vec, path_length
-    from companion.mission import load_mission
+    from companion.commands.bench import peers
     from companion.planner.astar import compiled, warm_up
     from companion.planner.dstar import DStarLite
+    from companion.world.geometry import Vec, path_length
+    from companion.world.mission import load_mission
 
     if algorithm == "astar":
         if compiled() is None:

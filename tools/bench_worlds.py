@@ -37,9 +37,9 @@ DENSITY_PER_KM2 = 50  # obstacles a square km in the sweep: the 2 km world's 200
 
 def one(mission_path: str, algorithm: str) -> dict:
     """Run one case in this process (imports from whichever checkout PYTHONPATH points at)."""
-    from companion.mission import load_mission
-    from companion.offline import run_offline
     from companion.planner import hybrid
+    from companion.planner.offline import run_offline
+    from companion.world.mission import load_mission
 
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     runs: list[float] = []
@@ -55,7 +55,7 @@ def one(mission_path: str, algorithm: str) -> dict:
 
     setattr(hybrid, name, timed)
     planners = []
-    import companion.offline as offline
+    import companion.planner.offline as offline
 
     class Recorded(offline.Planner):  # keeps the planner, to read its obstacle memory afterwards
         def __init__(self, *a, **k):

@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT))
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 
 import companion.sim.position_control as pc  # noqa: E402
-from companion.mission import parse_mission  # noqa: E402
 from companion.sim.autopilot import Autopilot  # noqa: E402
+from companion.world.mission import parse_mission  # noqa: E402
 
 NAN = math.nan
 ME = (1, 195)  # a companion's identity (MAVSDK shares the autopilot's sysid)

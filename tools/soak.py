@@ -105,7 +105,7 @@ def main() -> int:
     mission_file, truth, log, report = work / "mission.json", work / "truth.json", work / "f.tlog", work / "r.json"
     mission_file.write_text(json.dumps(mission(args.minutes), indent=1))
     port = free_port()
-    py = [sys.executable, "-m", "companion.cli"]
+    py = [sys.executable, "-m", "companion.commands.cli"]
     sim = subprocess.Popen([*py, "sim", "--mission", str(mission_file), "--autopilot", args.autopilot,
                             "--out", f"udpout:127.0.0.1:{port}", "--speedup", str(args.speedup),
                             "--loss", str(args.loss), "--truth", str(truth), "--lockstep"], cwd=ROOT,

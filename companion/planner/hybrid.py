@@ -40,13 +40,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.geometry import OccupancyGrid, RangeScan, Vec, Window, path_length
-from companion.mission import Mission
 from companion.planner.apf import TrapDetector, apf_step, attraction, repulsion
 from companion.planner.astar import AStarResult, Cell, astar, compiled, warm_up
 from companion.planner.dstar import DStarLite, DStarResult
 from companion.planner.memory import CLEAR_SCANS, ObstacleMemory
 from companion.planner.profile import ACCEL_SHARE, REACTION_S, project
+from companion.world.geometry import OccupancyGrid, RangeScan, Vec, Window, path_length
+from companion.world.mission import Mission
 
 _NO_FORCE = np.zeros(2)  # repulsion's answer in open space, where no obstacle point is within reach
 GLOBAL = ("astar", "dstar")  # the algorithms that plan to the waypoint itself, not to a local goal

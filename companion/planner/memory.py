@@ -51,7 +51,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from companion.geometry import OccupancyGrid, RangeScan, Shape, ShapeIndex, cast_scan
+from companion.world.geometry import OccupancyGrid, RangeScan, Shape, ShapeIndex, cast_scan
 
 HIT = 2  # evidence a return adds to its cell
 MISS = 1  # evidence a scan that sees through a cell takes away

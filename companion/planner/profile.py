@@ -36,7 +36,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from companion.geometry import Vec
+from companion.world.geometry import Vec
 
 CORNER_WINDOW_M = 1.5  # w: the heading change at a vertex is measured this far either side
 CORNER_CUT_M = 0.25  # c: how far an arc may cut a sharp corner (a quarter of the default safety margin)

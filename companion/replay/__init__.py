@@ -18,10 +18,9 @@ import math
 import sys
 from typing import Any
 
+from companion.exitcode import ExitCode
 from companion.outputs import plot_help
 from companion.replay.rerun import TOLERANCE_M
-
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -50,7 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _bad(text: str) -> int:
     print(f"companion: error: {text}", file=sys.stderr)
-    return EXIT_BAD_INPUT
+    return ExitCode.BAD_INPUT
 
 
 def _warn(text: str) -> None:
@@ -58,13 +57,13 @@ def _warn(text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.mission import load_mission
+    from companion.link.tlog import TlogError
     from companion.outputs import PLOT_SUFFIXES, check_writable
     from companion.replay.load import expand, load_log, make_setup
     from companion.replay.rerun import check_result, rerun
     from companion.replay.stream import parse_out, stream
     from companion.replay.summary import PlotView, plot_title, print_check, print_summary, summary
-    from companion.tlog import TlogError
+    from companion.world.mission import load_mission
 
     paths, problems = expand(args.logs)
     one = len(paths) == 1 and not problems
@@ -94,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         _warn(problem)
     results: list[dict[str, Any]] = [{"log": problem.split(":")[0], "usable": False, "error": problem}
                                      for problem in problems]
-    codes = [EXIT_BAD_INPUT] * len(problems)
+    codes = [ExitCode.BAD_INPUT] * len(problems)
     for path in paths:
         entry: dict[str, Any] = {"log": str(path)}
         try:
@@ -102,13 +101,13 @@ def run(args: argparse.Namespace) -> int:
         except TlogError as err:
             _warn(str(err))
             results.append({**entry, "usable": False, "error": err.message})
-            codes.append(EXIT_BAD_INPUT)
+            codes.append(ExitCode.BAD_INPUT)
             continue
         if not log.records:
             why = "empty file" if log.size == 0 else f"not a .tlog (no MAVLink record found in {log.size} bytes)"
             _warn(f"{path}: {why}")
             results.append({**entry, "usable": False, "error": why, "damage": log.damage()})
-            codes.append(EXIT_BAD_INPUT)
+            codes.append(ExitCode.BAD_INPUT)
             continue
         setup = make_setup(log, mission_arg, f"--mission {args.mission}" if args.mission else None)
         if args.view is not None:
@@ -124,15 +123,15 @@ def run(args: argparse.Namespace) -> int:
             r = rerun(log, setup)
         s = summary(log, r)
         s["usable"] = True
-        code = EXIT_OK
+        code = ExitCode.OK
         if args.check:
             if setup.mission is None:
                 _warn(f"{path}: --check needs the mission: none in a sidecar LOG.json; pass --mission")
                 s["check"] = None
-                code = EXIT_BAD_INPUT
+                code = ExitCode.BAD_INPUT
             else:
                 s["check"] = check_result(r)
-                code = EXIT_OK if s["check"]["ok"] else EXIT_FAILED
+                code = ExitCode.OK if s["check"]["ok"] else ExitCode.FAILED
                 if not args.json:
                     print_check(path, s["check"], log, r)
         elif not args.json:
@@ -140,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
         if args.plot:
             if r.machine is None:
                 _warn(f"{path}: --plot needs the flight re-run: {r.why_not}")
-                code = EXIT_BAD_INPUT if code == EXIT_OK else code
+                code = ExitCode.BAD_INPUT if code == ExitCode.OK else code
             else:
                 from companion.plot import plot_replay
 
@@ -163,9 +162,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(_finite(doc), allow_nan=False, default=str))
     # a divergence is what a user looks for in a folder of flights; 2 only when no log was usable (the
     # unusable ones have been named on stderr)
-    if EXIT_FAILED in codes:
-        return EXIT_FAILED
-    return EXIT_OK if EXIT_OK in codes else EXIT_BAD_INPUT
+    if ExitCode.FAILED in codes:
+        return ExitCode.FAILED
+    return ExitCode.OK if ExitCode.OK in codes else ExitCode.BAD_INPUT
 
 
 def _finite(value: Any) -> Any:

@@ -14,12 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.mission import Mission, MissionError, parse_mission
+from companion.world.mission import Mission, MissionError, parse_mission
 
 if TYPE_CHECKING:  # pymavlink, numpy and pydantic models: only once a log is read
-    from companion.flight import MachineOptions
-    from companion.report import FlightReport
-    from companion.tlog import Skip, TlogRecord
+    from companion.flight.machine import MachineOptions
+    from companion.flight.report import FlightReport
+    from companion.link.tlog import Skip, TlogRecord
 
 
 @dataclass
@@ -56,7 +56,7 @@ class LoadedLog:
 
 def load_log(path: Path) -> LoadedLog:
     """Read a whole log; raises TlogError only if the file cannot be read at all."""
-    from companion.tlog import read_tlog
+    from companion.link.tlog import read_tlog
 
     reader = read_tlog(path)
     records: list[TlogRecord] = []
@@ -120,8 +120,8 @@ def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: st
     """The mission (--mission, else the sidecar's), the machine's options and the clock's rate."""
     from pydantic import ValidationError
 
-    from companion.flight import MachineOptions
-    from companion.report import FlightReport, Sidecar
+    from companion.flight.machine import MachineOptions
+    from companion.flight.report import FlightReport, Sidecar
 
     doc, problem = read_sidecar(log.path)
     notes = [problem] if problem else []

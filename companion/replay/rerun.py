@@ -29,11 +29,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from companion.exitcode import ExitCode
 from companion.replay.load import LoadedLog, Setup
 
 if TYPE_CHECKING:
-    from companion.flight import Ending, FlightMachine, Run, SendCommand
-    from companion.offboard import Setpoint
+    from companion.flight.machine import Ending, FlightMachine, Run, SendCommand
+    from companion.flight.offboard import Setpoint
 
 # The logged setpoint is float32: it resolves 0.5 mm or better within 8 km of the local origin, so 1 mm
 # absorbs the rounding of any real flight and still catches any change a planner edit would make.
@@ -141,9 +142,8 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
 
     `observe(machine, t_s)`, when given, is called after each input the machine took (the live view, which
     paces the re-run to the flight's vehicle time); whatever it raises ends the re-run there."""
-    from companion import journal
-    from companion.flight import (
-        EXIT_FAILED,
+    from companion.flight import journal
+    from companion.flight.machine import (
         IN_OFFBOARD,
         Ending,
         Event,
@@ -154,7 +154,7 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
         SendCommand,
         SendSetpoint,
     )
-    from companion.vehicle_clock import VehicleClock
+    from companion.link.clock import VehicleClock
 
     records = log.records
     r = Rerun(setup, journal_records=sum(1 for rec in records if rec.link == LINK_JOURNAL))
@@ -194,7 +194,7 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
             outs = m.handle(event)
         except Exception as err:  # the shell's _logic_died: the flight ends there, FAILED
             r.crashed = f"internal error in the flight logic: {type(err).__name__}: {err}"
-            m.ending = Ending(Phase.FAILED, r.crashed, "landing under the autopilot's control", EXIT_FAILED)
+            m.ending = Ending(Phase.FAILED, r.crashed, "landing under the autopilot's control", ExitCode.FAILED)
             outs = []
         take(outs, index)
         if r.ended and r.end_index is None:
@@ -281,7 +281,7 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
             # the flight's shell ended without the machine (its report says so): as its _finish puts it; without a
             # report the log just stops (a killed companion, a copy taken mid-flight), and so does the re-run
             if m.ending is None and not log.cut_short and setup.report is not None:
-                m.ending = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", EXIT_FAILED)
+                m.ending = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", ExitCode.FAILED)
         _tail(r, log, commands, sent_commands, runs, sent_runs, diverge)
     return r
 
@@ -322,7 +322,7 @@ def _same_command(out: SendCommand, command: int, params: tuple[float, ...]) -> 
 
 
 def _command_json(command: int, params: tuple[float, ...]) -> dict[str, Any]:
-    from companion.offboard import mavlink
+    from companion.flight.offboard import mavlink
 
     entry = mavlink.enums["MAV_CMD"].get(command)
     name = entry.name.removeprefix("MAV_CMD_") if entry is not None else f"command {command}"
@@ -336,7 +336,7 @@ def _setpoint_json(sp: Setpoint) -> dict[str, Any]:
 
 def _describe(event, index: int) -> dict[str, Any]:
     """An input of the machine, for a divergence report."""
-    from companion.flight import ActionDone, Frame
+    from companion.flight.machine import ActionDone, Frame
 
     out: dict[str, Any] = {"t_s": round(event.t_s, 4), "record": index}
     if isinstance(event, Frame):

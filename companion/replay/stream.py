@@ -7,14 +7,14 @@ import time
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from companion.tlog import TlogRecord
+    from companion.link.tlog import TlogRecord
 
 LINK_RECEIVED = 0
 
 
 def parse_out(url: str) -> tuple[str, int]:
     """udpout:HOST:PORT or udp:HOST:PORT (or the same with '://'): (host, port); ValueError otherwise."""
-    from companion.mavurl import MavlinkUrl
+    from companion.link.url import MavlinkUrl
 
     u = MavlinkUrl.parse(url, allowed=("udpout",), aliases={"udp": "udpout"})
     return u.host, u.port

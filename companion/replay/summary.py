@@ -31,7 +31,7 @@ REPORT_TIMING = {"setpoint_rate_hz": (0.03, 0.0), "max_setpoint_gap_s": (0.1, 0.
 
 
 def _enum_name(enum: str, value: int, prefix: str) -> str:
-    from companion.offboard import mavlink
+    from companion.flight.offboard import mavlink
 
     entry = mavlink.enums[enum].get(value)
     return entry.name.removeprefix(prefix) if entry is not None else f"{enum} {value}"
@@ -39,7 +39,7 @@ def _enum_name(enum: str, value: int, prefix: str) -> str:
 
 def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     """The replay as one JSON-able dict (None where a figure needs the re-run and there is none)."""
-    from companion.offboard import autopilot_name
+    from companion.flight.offboard import autopilot_name
 
     s, m = r.setup, r.machine
     scan = _scan(log, r)
@@ -68,7 +68,7 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
         out["notes"].append(f"not re-run: {r.why_not}")
     sent = scan["counts"]["sent", "SET_POSITION_TARGET_LOCAL_NED"]
     if m is None:
-        from companion.report import max_gap_s, rate_hz
+        from companion.flight.report import max_gap_s, rate_hz
 
         out["flight"] = {"path_length_m": round(scan["local_path_m"], 3), "frame": "local NED while in offboard mode"}
         out["ending"] = None
@@ -99,7 +99,7 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     if r.crashed:
         out["notes"].append(f"the flight logic raised on this log: {r.crashed}")
     out["dropped"] = dict(rec.dropped)
-    from companion.report import percentile
+    from companion.flight.report import percentile
 
     lat = [v * 1e3 for v in r.latency_s]
     out["setpoints"] = {"sent": sent, "in_offboard": len(r.sends_s), "rate_hz": report.setpoint_rate_hz,
@@ -115,7 +115,7 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
 
 def rebuilt_report(log: LoadedLog, r: Rerun):
     """The fly report, built again by the same function from the re-run machine and the sends read back."""
-    from companion.report import build_report
+    from companion.flight.report import build_report
 
     s = r.setup
     return build_report(r.machine, r.sends_s, connect=s.options.where, speedup=r.speed, mission_file=s.mission_file,
@@ -139,9 +139,9 @@ def compare_reports(mine, theirs) -> dict[str, dict[str, Any]]:
 
 def _scan(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     """What the summary reads straight off the log: the vehicle, modes and who set them, texts, counts."""
-    from companion import journal
-    from companion.flight import Action, Phase, Run
-    from companion.offboard import (
+    from companion.flight import journal
+    from companion.flight.machine import Action, Phase, Run
+    from companion.flight.offboard import (
         AUTOPILOT_COMPONENT,
         is_armed,
         is_autopilot_heartbeat,

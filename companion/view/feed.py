@@ -29,10 +29,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from companion.mission import Box, Circle, Mission
+from companion.world.mission import Box, Circle, Mission
 
 if TYPE_CHECKING:
-    from companion.flight import FlightMachine
+    from companion.flight.machine import FlightMachine
     from companion.planner.hybrid import Planner, PlannerOutput
 
 Vec = tuple[float, float]
@@ -158,7 +158,7 @@ class Feed:
     def __init__(self, mission: Mission, truth: bool, source: str = "fly"):
         self.mission, self.truth, self.source = mission, truth, source
         cfg = mission.planner
-        from companion.geometry import OccupancyGrid
+        from companion.world.geometry import OccupancyGrid
 
         grid = OccupancyGrid.empty(mission.world.bounds, cfg.cell_size)  # the memory's grid, as memory.py builds it
         self.grid_origin, self.cell_m, self.grid_shape = grid.origin, grid.cell_size, grid.shape

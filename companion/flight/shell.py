@@ -30,10 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from companion import journal
-from companion.flight import (
-    EXIT_BAD_INPUT,
-    EXIT_FAILED,
+from companion.exitcode import ExitCode
+from companion.flight import journal
+from companion.flight.machine import (
     IN_OFFBOARD,
     Action,
     ActionDone,
@@ -53,11 +52,11 @@ from companion.flight import (
     SendSetpoint,
     Tick,
 )
-from companion.link import LinkError, Relay, stamp
-from companion.mission import Mission, mission_dict
-from companion.offboard import Setpoint
-from companion.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
-from companion.vehicle_clock import VehicleClock
+from companion.flight.offboard import Setpoint
+from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
+from companion.link.clock import VehicleClock
+from companion.link.relay import LinkError, Relay, stamp
+from companion.world.mission import Mission, mission_dict
 
 SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well above
 TICK_S = 0.25  # vehicle seconds between ticks: the resolution of every timeout
@@ -175,7 +174,7 @@ class Flight:
         return self.exit_code
 
     async def _run(self) -> int:
-        from companion.tlog import TlogError, TlogWriter
+        from companion.link.tlog import TlogError, TlogWriter
 
         writer = None
         if self.log_path is not None:
@@ -186,13 +185,13 @@ class Flight:
                 writer = TlogWriter(self.log_path)
             except (TlogError, OSError) as err:
                 self._error(f"cannot write the flight log {self.log_path}: {err}; use --log FILE or --no-log")
-                return EXIT_BAD_INPUT
+                return ExitCode.BAD_INPUT
         try:
             self.relay = await Relay.open(self.options.url, writer, self.clock, signing_key=self.options.signing_key)
         except LinkError as err:
             self._error(str(err))
             self._discard_log(writer)
-            return EXIT_BAD_INPUT
+            return ExitCode.BAD_INPUT
         self._write_sidecar()
         loop = asyncio.get_running_loop()
         with contextlib.suppress(NotImplementedError, RuntimeError):
@@ -399,16 +398,16 @@ class Flight:
     async def _logic_died(self, err: Exception) -> None:
         """The machine raised (a bug): stop streaming at once, ask the autopilot to land, say so."""
         self._dead = Ending(Phase.FAILED, f"internal error in the flight logic: {type(err).__name__}: {err}",
-                            "landing under the autopilot's control", EXIT_FAILED)
+                            "landing under the autopilot's control", ExitCode.FAILED)
         self.say(f"INTERNAL ERROR in the flight logic ({type(err).__name__}: {err}): setpoints stopped, landing")
         if self._action is not None and self.machine.armed:
             try:
                 await asyncio.wait_for(self._action.land(), 10.0)
             except Exception as land_err:  # noqa: BLE001 - whatever it was, say it
                 self._dead = Ending(Phase.FAILED, self._dead.reason, f"unknown: the land command failed ({land_err})",
-                                    EXIT_FAILED)
+                                    ExitCode.FAILED)
         elif not self.machine.armed:
-            self._dead = Ending(Phase.FAILED, self._dead.reason, "on the ground, disarmed", EXIT_FAILED)
+            self._dead = Ending(Phase.FAILED, self._dead.reason, "on the ground, disarmed", ExitCode.FAILED)
         self._done.set()
 
     # -- the user's terminal ------------------------------------------------------------------------
@@ -495,7 +494,7 @@ class Flight:
         if self._dead is not None:
             m.ending = self._dead
         elif m.ending is None:
-            m.ending = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", EXIT_FAILED)
+            m.ending = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", ExitCode.FAILED)
         speed = self.clock.speed
         if self.options.lockstep:
             speed = self.clock.measured_speed or speed

@@ -42,11 +42,11 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.codec import BAD_SIGNATURE, codec, decode, enable_signing, sign_frame, signing_timestamp, split
-from companion.mavurl import MavlinkUrl
-from companion.tlog import TlogWriter
-from companion.udp import UdpEndpoint
-from companion.vehicle_clock import VehicleClock
+from companion.link.clock import VehicleClock
+from companion.link.codec import BAD_SIGNATURE, codec, decode, enable_signing, sign_frame, signing_timestamp, split
+from companion.link.tlog import TlogWriter
+from companion.link.udp import UdpEndpoint
+from companion.link.url import MavlinkUrl
 
 MAV_COMP_ID_OBSTACLE_AVOIDANCE = 196  # the component id PX4-Avoidance used for its setpoints
 # The low 2 bits of a .tlog timestamp carry a link id (pymavlink's reader exposes it as _link);

@@ -6,7 +6,7 @@
 
 By default it sends to UDP 127.0.0.1:14540 (where PX4 SITL sends its offboard link) and answers
 whoever talks to it. It prints one line per link saying how to connect. Ctrl-C stops it and
-writes the ground truth (--truth). Also runnable alone: `python -m companion.simcmd ...`.
+writes the ground truth (--truth). Also runnable alone: `python -m companion.commands.sim ...`.
 
 Exit codes: 0 stopped (--duration, Ctrl-C is 130), 1 a link could not be opened, 2 bad input (the mission,
 a flag, a link URL), 3 the sim itself failed: it says why in one line and still writes what it has of the
@@ -35,13 +35,13 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from companion import geodesy
-from companion.mission import Faults, Mission, MissionError, load_mission, parse_mission
+from companion.exitcode import ExitCode
+from companion.link.signing import KEY_ENV, SigningKeyError, load_key
 from companion.outputs import check_writable
-from companion.signing import KEY_ENV, SigningKeyError, load_key
+from companion.world import geodesy
+from companion.world.mission import Faults, Mission, MissionError, load_mission, parse_mission
 
 DEFAULT_OUT = "udpout:127.0.0.1:14540"
-EXIT_SIM_FAILED = 3
 
 
 class SimFailed(Exception):
@@ -245,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
     if args.truth and (problem := check_writable("--truth", args.truth)):
         print(f"companion: error: {problem}", file=sys.stderr)
         return 2
-    from companion.mavurl import MavlinkUrl
+    from companion.link.url import MavlinkUrl
     from companion.sim.shell import LINK_KINDS
 
     for url in (args.out or [DEFAULT_OUT]) + args.listen:  # bad input is refused before anything starts
@@ -266,7 +266,7 @@ def run(args: argparse.Namespace) -> int:
         return 130
     except SimFailed as err:
         print(f"companion sim: the sim failed: {err}", file=sys.stderr)
-        return EXIT_SIM_FAILED
+        return ExitCode.SIM_FAILED
     except OSError as err:  # a port already taken, an address not ours
         print(f"companion sim: cannot open a link: {err}", file=sys.stderr)
         return 1
@@ -274,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m companion.simcmd")
+    parser = argparse.ArgumentParser(prog="python -m companion.commands.sim")
     sub = parser.add_subparsers(dest="command")
     add_parser(sub)
     with contextlib.suppress(BrokenPipeError):

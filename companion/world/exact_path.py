@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion import geometry
-from companion.mission import Mission
+from companion.world import geometry
+from companion.world.mission import Mission
 
 Vec = tuple[float, float]
 DEFAULT_SIDES = 72  # 1/cos(pi/72) - 1 = 0.095 %: a circumscribed 72-gon is at most that far out of its circle

@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from companion import geometry
-from companion.geometry import Vec
-from companion.mission import Mission
 from companion.planner import Mode, Planner
+from companion.world import geometry
+from companion.world.geometry import Vec
+from companion.world.mission import Mission
 
 
 @dataclass

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
-from companion.geometry import RangeScan
+from companion.world.geometry import RangeScan
 
 mavlink = dialect
 

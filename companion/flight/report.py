@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from companion import geometry
-from companion.flight import EXIT_OK, FlightMachine, MachineOptions, Phase
+from companion.exitcode import ExitCode
+from companion.flight.machine import FlightMachine, MachineOptions, Phase
 from companion.planner.profile import Limits, min_time_s
+from companion.world import geometry
 
 
 def rate_hz(times_s: Sequence[float]) -> float:
@@ -114,7 +115,7 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
     clearance = machine.truth.min_clearance([(machine.obstacle_time(t), x, y) for t, x, y in rec.airborne])
     stats = machine.planner.stats
     end_t = rec.fly_end_t if rec.fly_end_t is not None else (rec.track[-1][0] if rec.track else None)
-    ok = e is not None and e.exit_code == EXIT_OK
+    ok = e is not None and e.exit_code == ExitCode.OK
     flight_s = round(end_t - rec.fly_start_t, 3) if rec.fly_start_t is not None and end_t else 0.0
     flown = [(x, y) for t, x, y, _ in rec.track if end_t is None or t <= end_t]
     length = geometry.path_length(flown)

@@ -30,7 +30,7 @@ from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, WithJsonSchema, field_validator, model_validator
 
-from companion import geodesy, geometry
+from companion.world import geodesy, geometry
 
 MAX_FILE_BYTES = 16 * 2**20
 MAX_DEPTH = 64  # of JSON arrays and objects; a mission needs 5
@@ -554,7 +554,7 @@ MAX_FROM_HOME_M = 20_000.0  # one flat mission frame: PX4's projection is exact 
 def _to_local(data: Any, source: str) -> Any:
     """The document with every {lat, lon} point replaced by [x north, y east] metres about its `home`.
 
-    PX4's projection (companion/geodesy.py), so the mission frame is the vehicle's local frame shifted
+    PX4's projection (companion/world/geodesy.py), so the mission frame is the vehicle's local frame shifted
     to home. Raises MissionError naming the point's JSON path."""
     if not isinstance(data, dict) or "home" not in data:
         ref = None
@@ -656,9 +656,9 @@ def load_mission(path: str | Path) -> Mission:
     """Load and validate a mission file; raises MissionError naming file, field and value.
 
     By its suffix: a QGroundControl plan (.plan) or a Mission Planner / QGC WPL 110 file (.waypoints) goes
-    through companion/qgc.py (which may warn, MissionWarning); anything else is our mission JSON."""
+    through companion/world/qgc.py (which may warn, MissionWarning); anything else is our mission JSON."""
     if Path(path).suffix.lower() in (".plan", ".waypoints"):
-        from companion import qgc  # imports this module: loaded only when a plan is
+        from companion.world import qgc  # imports this module: loaded only when a plan is
 
         return qgc.load(path)
     return parse_mission(read_json(path), str(path))

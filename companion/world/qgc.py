@@ -1,6 +1,6 @@
 """QGroundControl plans (.plan) and Mission Planner waypoint files (QGC WPL 110) as missions, and back.
 
-A plan becomes our mission document in the global frame (companion/mission.py's `home` and {lat, lon}
+A plan becomes our mission document in the global frame (companion/world/mission.py's `home` and {lat, lon}
 points, every latitude and longitude copied as the file gives it), which the mission loader converts to
 metres about home like any other. So `load_mission("x.plan")` is `parse_mission(plan_document(...))`,
 and `companion convert` writes that document as JSON, or writes a plan from a document, copying points
@@ -35,8 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion import geodesy
-from companion.mission import Mission, MissionError, MissionWarning, parse_mission, read_json
+from companion.world import geodesy
+from companion.world.mission import Mission, MissionError, MissionWarning, parse_mission, read_json
 
 WAYPOINT, RTL, LAND, TAKEOFF = 16, 20, 21, 22
 NAMES = {16: "NAV_WAYPOINT", 17: "NAV_LOITER_UNLIM", 18: "NAV_LOITER_TURNS", 19: "NAV_LOITER_TIME",

@@ -18,10 +18,10 @@ import math
 import random
 from typing import Any
 
-from companion import geometry
-from companion.mission import Mission, parse_mission
-from companion.peers import grid_problem
+from companion.bench.peers import grid_problem
 from companion.planner.astar import astar
+from companion.world import geometry
+from companion.world.mission import Mission, parse_mission
 
 KINDS = ("box", "circle", "wall", "u-trap")
 _WEIGHTS = (3, 3, 2, 1)

@@ -7,13 +7,13 @@ A* runs, path length and success, which are the same on every run (the planner i
 Ratios are against full-map A* measured in the same run, interleaved, so machine noise hits all alike.
 
 Every row also has `path_ratio`: its path length over the exact shortest path among the inflated
-obstacles (`companion.exact_path`; None, with a `notes` saying why, for a mission with moving obstacles: the
+obstacles (`companion.world.exact_path`; None, with a `notes` saying why, for a mission with moving obstacles: the
 exact path is one among obstacles that stand still), and `peak_mem_kib`: the peak of Python allocations (tracemalloc)
 during one extra, untimed run (tracemalloc slows allocation, so the timed runs go without it).
-Peer rows (`kind: peer`, `companion.peers`) solve the same legs on the inflated known map with our A*
+Peer rows (`kind: peer`, `companion.bench.peers`) solve the same legs on the inflated known map with our A*
 kernel, a textbook heapq A*, pyastar2d and python-pathfinding (the last two from the `bench` extra).
 
-`--random N` benches N generated solvable missions (`companion.randmission`) and ends with one summary
+`--random N` benches N generated solvable missions (`companion.bench.random_mission`) and ends with one summary
 row per algorithm. `--workers N` spreads missions over N local processes and `--ray ADDRESS` over a Ray
 cluster; the same task function runs everywhere, so every figure but the timings and peak memory is the
 same whatever runs it.
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, get_args
 
-from companion.mission import Mission, MissionError, PlannerConfig, not_a_mission
+from companion.world.mission import Mission, MissionError, PlannerConfig, not_a_mission
 
 # the algorithms the planner offers, from the mission model's one declaration (a new one joins the bench)
 ALGORITHMS: tuple[str, ...] = tuple(get_args(PlannerConfig.model_fields["algorithm"].annotation))
@@ -113,9 +113,9 @@ def bench_flight(path: str | Path, autopilot: str, speedup: float) -> dict:
     """
     import asyncio
 
-    from companion.flycmd import fly_builtin
-    from companion.flyshell import FlyOptions
-    from companion.mission import load_mission
+    from companion.commands.fly import fly_builtin
+    from companion.flight.shell import FlyOptions
+    from companion.world.mission import load_mission
 
     mission = load_mission(path)
     options = FlyOptions(url="", mission_file=str(path), echo=False)
@@ -167,10 +167,10 @@ class Task:
 
     def mission(self) -> Mission:
         if self.path is not None:
-            from companion.mission import load_mission
+            from companion.world.mission import load_mission
 
             return load_mission(self.path)
-        from companion.randmission import random_mission
+        from companion.bench.random_mission import random_mission
 
         return random_mission(self.seed, self.index, self.size_m, self.clutter)
 
@@ -187,7 +187,7 @@ def run_task(task: Task) -> list[dict[str, Any]]:
 
 def bench_mission(path: str | Path, runs: int, known_map: bool = False, peers: Iterable[str] = ()) -> list[dict]:
     """The rows of one mission file (planner rows, then peer rows if any peers are named)."""
-    from companion.mission import load_mission
+    from companion.world.mission import load_mission
 
     return bench_rows(load_mission(path), runs, known_map, tuple(peers))
 
@@ -202,9 +202,9 @@ def _peak(fn: Any) -> tuple[Any, int]:
 
 def bench_rows(mission: Mission, runs: int, known_map: bool = False, peers: tuple[str, ...] = (),
                memory: bool = True) -> list[dict[str, Any]]:
-    from companion.exact_path import reference
-    from companion.offline import run_offline
-    from companion.peers import grid_problem, run_peer
+    from companion.bench.peers import grid_problem, run_peer
+    from companion.planner.offline import run_offline
+    from companion.world.exact_path import reference
 
     exact = math.nan if mission.has_moving else reference(mission).length_m  # no static reference: NO_EXACT
     problem = grid_problem(mission) if peers else None
@@ -413,7 +413,7 @@ def tables(rows: list[dict[str, Any]], per_mission: bool = True) -> str:
 
 
 def _peers_here(no_peers: bool) -> tuple[str, ...]:
-    from companion.peers import PEERS, missing
+    from companion.bench.peers import PEERS, missing
 
     if no_peers:
         return ()
@@ -450,7 +450,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         if args.flights:
             return run_flights([Path(p) for p in paths], args)
-        from companion.mission import load_mission
+        from companion.world.mission import load_mission
 
         for p in paths:
             load_mission(p)  # a broken mission is bad input (exit 2) before any work starts

@@ -24,15 +24,16 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.flight import EXIT_BAD_INPUT, MachineOptions
-from companion.mavurl import MavlinkUrl
-from companion.mission import ALGORITHMS, Faults, Mission, load_mission
+from companion.commands.sim import add_fault_arguments, add_signing_argument, any_fault_given, faults_from_args
+from companion.exitcode import ExitCode
+from companion.flight.machine import MachineOptions
+from companion.link.signing import SigningKeyError, load_key
+from companion.link.url import MavlinkUrl
 from companion.outputs import PLOT_SUFFIXES, check_writable, plot_help
-from companion.signing import SigningKeyError, load_key
-from companion.simcmd import add_fault_arguments, add_signing_argument, any_fault_given, faults_from_args
+from companion.world.mission import ALGORITHMS, Faults, Mission, load_mission
 
 if TYPE_CHECKING:
-    from companion.flyshell import Flight, FlyOptions
+    from companion.flight.shell import Flight, FlyOptions
 
 DEFAULT_SPEEDUP = 5.0
 MAX_SPEEDUP = 100.0  # a number beyond this is no pace anyone watches: --speedup max says "as fast as it goes"
@@ -164,13 +165,13 @@ def run(args: argparse.Namespace) -> int:
     for problem in found:
         print(f"companion: error: {problem}", file=sys.stderr)
     if found:
-        return EXIT_BAD_INPUT
+        return ExitCode.BAD_INPUT
     log = None
     if not args.no_log:
-        from companion.tlog import default_log_path
+        from companion.link.tlog import default_log_path
 
         log = Path(args.log) if args.log else default_log_path("logs", mission.name, time.time())
-    from companion.flyshell import FlyOptions
+    from companion.flight.shell import FlyOptions
 
     machine = MachineOptions(known_map=args.known_map, virtual_sensor=args.virtual_sensor, on_finish=args.on_finish,
                              timeout_s=args.timeout, link_timeout_s=args.link_timeout, stall_s=args.stall,
@@ -186,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     async def fly(observer=None) -> Flight:
         flying = replace(options, observer=observer)
         if args.connect:
-            from companion.flyshell import Flight
+            from companion.flight.shell import Flight
 
             flight = Flight(mission, flying)
             await flight.run()
@@ -194,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
         return await fly_builtin(mission, flying, args.autopilot, speedup, lockstep=not args.no_lockstep,
                                  faults=faults, **extra)
 
-    from companion.simcmd import EXIT_SIM_FAILED, SimFailed
+    from companion.commands.sim import SimFailed
 
     try:
         if args.view is None:
@@ -208,10 +209,10 @@ def run(args: argparse.Namespace) -> int:
                                                  truth, fly, machine.where)).exit_code
         except view.ViewError as err:
             print(f"companion: error: {err}", file=sys.stderr)
-            return EXIT_BAD_INPUT
+            return ExitCode.BAD_INPUT
     except SimFailed as err:  # the simulator broke, not the flight nor the input: its own exit code
         print(f"companion: error: the built-in sim failed: {err}", file=sys.stderr)
-        return EXIT_SIM_FAILED
+        return ExitCode.SIM_FAILED
 
 
 async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, speedup: float,
@@ -221,7 +222,7 @@ async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, spe
     lockstep (the default): the sim waits for the companion's answer to each position in offboard, and
     speedup (math.inf: none) is only a cap; without it the sim runs at speedup x wall time, come what may.
     faults: what the sim injects (default: the mission's own faults block); the sim gets the flight's signing key."""
-    from companion.flyshell import Flight
+    from companion.flight.shell import Flight
     from companion.sim.faults import FaultPlan
     from companion.sim.shell import SimShell
 
@@ -246,7 +247,7 @@ async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, spe
         except Exception as err:  # noqa: BLE001 - reported as the sim's failure, whatever it was
             failure = err
     if failure is not None:
-        from companion.simcmd import SimFailed
+        from companion.commands.sim import SimFailed
 
         raise SimFailed(f"{type(failure).__name__}: {failure}") from failure
     return flight

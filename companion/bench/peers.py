@@ -28,11 +28,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.geometry import Vec, path_length
-from companion.mission import Mission
 from companion.planner.astar import SQRT2, astar
 from companion.planner.hybrid import _nearest_free  # the planner's own start/goal cell rule
 from companion.planner.memory import ObstacleMemory
+from companion.world.geometry import Vec, path_length
+from companion.world.mission import Mission
 
 Cell = tuple[int, int]
 PEERS = ("ours", "heapq", "pyastar2d", "pathfinding")

@@ -13,24 +13,23 @@ import time
 import warnings
 from pathlib import Path
 
-from companion.mission import ALGORITHMS, MissionError, MissionWarning, json_schema, load_mission, tunables_table
+from companion.exitcode import ExitCode
 from companion.outputs import PLOT_SUFFIXES, check_writable, plot_help
-
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+from companion.world.mission import ALGORITHMS, MissionError, MissionWarning, json_schema, load_mission, tunables_table
 
 # subcommands that live in modules of their own: name -> module with add_parser(sub) and run(args)
-EXTERNAL = {"sim": "companion.simcmd", "fly": "companion.flycmd", "replay": "companion.replay",
-            "bench": "companion.bench"}
+EXTERNAL = {"sim": "companion.commands.sim", "fly": "companion.commands.fly", "replay": "companion.replay",
+            "bench": "companion.commands.bench"}
 
 
 def bad_input(problem: str) -> int:
     """Say what is wrong with the command line in one line on stderr; the exit code for it."""
     print(f"companion: error: {problem}", file=sys.stderr)
-    return EXIT_BAD_INPUT
+    return ExitCode.BAD_INPUT
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from companion.offline import run_offline
+    from companion.planner.offline import run_offline
 
     if args.plot and (problem := check_writable("--plot", args.plot, PLOT_SUFFIXES)):
         return bad_input(problem)
@@ -53,7 +52,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
               f"mode switches {result.mode_switches}, planning time {result.planning_time_s * 1e3:.1f} ms")
         if args.plot:
             print(f"  plot: {args.plot}")
-    return EXIT_OK if result.reached else EXIT_FAILED
+    return ExitCode.OK if result.reached else ExitCode.FAILED
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
@@ -65,14 +64,14 @@ def cmd_schema(args: argparse.Namespace) -> int:
         Path(args.out).write_text(text, encoding="utf-8")
     else:
         sys.stdout.write(text)
-    return EXIT_OK
+    return ExitCode.OK
 
 
 CONVERT_SUFFIXES = (".json", ".plan", ".waypoints")
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    from companion import geodesy, qgc
+    from companion.world import geodesy, qgc
 
     if problem := check_writable("OUT", args.output, CONVERT_SUFFIXES):
         return bad_input(problem)
@@ -83,7 +82,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
     for note in qgc.convert(args.input, args.output, home):
         print(f"companion: note: {note}", file=sys.stderr)
     print(f"wrote {args.output}")
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
@@ -142,12 +141,12 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except MissionError as err:
         print(f"companion: error: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return ExitCode.BAD_INPUT
     except KeyboardInterrupt:
         print("companion: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return ExitCode.INTERRUPTED
     except BrokenPipeError:
-        return EXIT_OK
+        return ExitCode.OK
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ The mission frame is anchored where the vehicle stood when it armed: mission poi
 position - take-off position + mission start. A mission with a `home` (a place on the map) is instead
 placed where it is on the map: local NED is converted through latitude/longitude about the vehicle's global
 origin (GPS_GLOBAL_ORIGIN, else derived from HOME_POSITION) to the mission's frame about its home
-(companion/geodesy.py, PX4's projection), so it flies where it was drawn, wherever the vehicle armed.
+(companion/world/geodesy.py, PX4's projection), so it flies where it was drawn, wherever the vehicle armed.
 Every setpoint is tagged with the `time_boot_ms` of the LOCAL_POSITION_NED it answers,
 so a log says which input caused which setpoint.
 """
@@ -53,10 +53,8 @@ from typing import Any, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
-from companion import geodesy, geometry
-from companion.geometry import RangeScan
-from companion.mission import Mission
-from companion.offboard import (
+from companion.exitcode import ExitCode
+from companion.flight.offboard import (
     ARDUPILOT_GUIDED,
     AUTOPILOT_COMPONENT,
     PX4_HOLD,
@@ -73,12 +71,14 @@ from companion.offboard import (
     valid_position,
     valid_yaw,
 )
+from companion.link.clock import REBOOT_S, TIMED
 from companion.planner import Mode, Planner
 from companion.planner.profile import TRACKING_LAG_S, Limits, SpeedProfile
-from companion.vehicle_clock import REBOOT_S, TIMED
+from companion.world import geodesy, geometry
+from companion.world.geometry import RangeScan
+from companion.world.mission import Mission
 
 mavlink = dialect
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 Finish = Literal["land", "hold", "rtl", "return"]
 
 
@@ -545,19 +545,20 @@ class FlightMachine:
         self._wait(t, 10.0, f"the autopilot to accept {how}")
 
     def _end(self, phase: Phase, reason: str | None, vehicle: str, code: int, t: float) -> None:
-        if phase is P.FINISHED and code == EXIT_OK:
+        if phase is P.FINISHED and code == ExitCode.OK:
             missed = len(self.mission.waypoints) - self.record.waypoints_reached
             if self.record.collisions:
                 c = self.record.collisions[0]
-                reason, code = f"collided with {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}", EXIT_FAILED
+                reason = f"collided with {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}"
+                code = ExitCode.FAILED
             elif missed > 0:
-                reason, code = f"{missed} waypoint(s) not reached", EXIT_FAILED
+                reason, code = f"{missed} waypoint(s) not reached", ExitCode.FAILED
         self.ending = Ending(phase, reason, vehicle, code)
         self.streaming = False
         # the shell prints the verdict; the record keeps the ending beside the other events
         self.record.events.append((t, f"{phase.value}: {reason + '; ' if reason else ''}vehicle: {vehicle}"))
 
-    def _fault(self, t: float, why: str, code: int = EXIT_FAILED, ending: Phase = P.FAILED) -> None:
+    def _fault(self, t: float, why: str, code: int = ExitCode.FAILED, ending: Phase = P.FAILED) -> None:
         """A fault. On the ground: end here. Armed: hold where it is, then land, then end."""
         if self.phase in _GROUND:
             self._go(T.FAULT_GROUND, t)
@@ -567,7 +568,7 @@ class FlightMachine:
             self._go(T.FAULT, t)
             first = self._pending[1] + "; then " if self._pending else ""
             self._end(P.FAILED, first + why, "under the autopilot's control (its own failsafe once the setpoints "
-                      "stop)", EXIT_FAILED, t)
+                      "stop)", ExitCode.FAILED, t)
             return
         self._pending = (ending, why, code)
         if self.armed:
@@ -579,12 +580,12 @@ class FlightMachine:
     def _land_ended(self, t: float) -> None:
         """Disarmed while landing: where the landing was heading (FINISHED, or the fault's ending)."""
         low = self.anchor is None or self.altitude_m < GROUND_M
-        phase, why, code = self._pending or (P.FINISHED, None, EXIT_OK)
+        phase, why, code = self._pending or (P.FINISHED, None, ExitCode.OK)
         if not low:
             self._fell(t)
             self._end(P.FAILED, why or f"the vehicle disarmed {self.altitude_m:.1f} m above the ground "
                       "(a collision, a kill switch or a failsafe)", f"disarmed {self.altitude_m:.1f} m up",
-                      EXIT_FAILED, t)
+                      ExitCode.FAILED, t)
             return
         self._go({P.FINISHED: T.DISARMED, P.FAILED: T.LANDED_AFTER_FAULT,
                   P.INTERRUPTED: T.LANDED_AFTER_INTERRUPT}[phase], t)
@@ -664,7 +665,8 @@ class FlightMachine:
         was = f"it was {self.altitude_m:.1f} m up" if self.armed and self._flew else "it was on the ground"
         self._go(T.REBOOTED, t)
         self._end(P.FAILED, f"the autopilot rebooted ({how}); the companion stopped streaming and will not take "
-                  "the vehicle back", f"rebooted: disarmed, in its boot mode ({was} when it stopped)", EXIT_FAILED, t)
+                  "the vehicle back", f"rebooted: disarmed, in its boot mode ({was} when it stopped)",
+                  ExitCode.FAILED, t)
 
     def _on_statustext(self, msg, t: float) -> None:
         text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
@@ -715,24 +717,24 @@ class FlightMachine:
             if was_armed and not armed:
                 self._fell(t)
                 self._end(P.FAILED, "the vehicle disarmed in flight (a collision, a kill switch, a failsafe or an "
-                          "autopilot reboot)", f"disarmed {self.altitude_m:.1f} m up", EXIT_FAILED, t)
+                          "autopilot reboot)", f"disarmed {self.altitude_m:.1f} m up", ExitCode.FAILED, t)
             elif p in IN_OFFBOARD and not is_offboard_mode(hb) and self._silence is not None \
                     and t - self._silence[0] <= RECENT_SILENCE_S:
                 self._go(T.LINK_LOST, t)
                 self._end(P.LINK_LOST, f"the link was silent for {self._silence[1]:.1f} s and the vehicle's failsafe "
                           f"took it (now in {mode}); the companion stopped streaming and will not take it back",
-                          f"in {mode} under its own failsafe; offboard setpoints stopped", EXIT_FAILED, t)
+                          f"in {mode} under its own failsafe; offboard setpoints stopped", ExitCode.FAILED, t)
             elif p in IN_OFFBOARD and not is_offboard_mode(hb):
                 self._go(T.FOREIGN_MODE, t)
                 self._end(P.HANDED_OVER, f"the vehicle switched to {mode}, which the companion did not ask for",
                           f"in {mode} under the control of a pilot, a ground station or a failsafe; offboard "
-                          "setpoints stopped", EXIT_FAILED, t)
+                          "setpoints stopped", ExitCode.FAILED, t)
         elif p is P.FINISHING and armed:
             self._holding(t)
         elif p in (P.TAKING_OFF, P.CLIMBING, P.FINISHING) and was_armed and not armed:
             self._fell(t)
             self._end(P.FAILED, f"the vehicle disarmed while {p.value}", f"disarmed {self.altitude_m:.1f} m up",
-                      EXIT_FAILED, t)
+                      ExitCode.FAILED, t)
         elif p is P.LANDING and not armed:
             self._land_ended(t)
 
@@ -1008,7 +1010,7 @@ class FlightMachine:
                 self._check_found(t)
             elif self.phase is P.CONNECTING:
                 self._fault(t, f"no autopilot answered on {self.options.where} (no HEARTBEAT from component 1): "
-                               "is it running, and is the URL right?", EXIT_BAD_INPUT)
+                               "is it running, and is the URL right?", ExitCode.BAD_INPUT)
         elif e.action is Action.ARM and self.phase is P.ARMING and not ok:
             self._retry_t = t + RETRY_S  # ArduPilot refuses until its pre-arm checks pass: ask again
             self._last_refusal = why
@@ -1051,7 +1053,7 @@ class FlightMachine:
         """`--on-finish hold`: finished when the autopilot shows a mode of its own (its hold), not before."""
         if self.phase is P.FINISHING and self._hold_accepted and not is_offboard_mode(self.heartbeat):
             self._go(T.HOLD_OK, t)
-            self._end(P.FINISHED, None, f"holding in {self.mode} (the autopilot's own hold)", EXIT_OK, t)
+            self._end(P.FINISHED, None, f"holding in {self.mode} (the autopilot's own hold)", ExitCode.OK, t)
 
     def _refusal(self, e: ActionDone) -> str:
         texts = [s for ts, _, s in self.record.statustexts if ts >= e.t_s - 5.0]
@@ -1061,13 +1063,13 @@ class FlightMachine:
         if self.phase is P.LANDING:
             self._go(T.INTERRUPT, t)
             self._end(P.INTERRUPTED, "interrupted (Ctrl-C) again while landing",
-                      "still landing under the autopilot's control", EXIT_INTERRUPTED, t)
+                      "still landing under the autopilot's control", ExitCode.INTERRUPTED, t)
         elif self.phase in _GROUND:
             self._go(T.INTERRUPT, t)
             self._end(P.INTERRUPTED, "interrupted (Ctrl-C) before take-off", "on the ground, disarmed",
-                      EXIT_INTERRUPTED, t)
+                      ExitCode.INTERRUPTED, t)
         else:
-            self._pending = (P.INTERRUPTED, "interrupted (Ctrl-C)", EXIT_INTERRUPTED)
+            self._pending = (P.INTERRUPTED, "interrupted (Ctrl-C)", ExitCode.INTERRUPTED)
             if self.armed:
                 self._say("interrupted: holding, then landing (Ctrl-C again leaves the landing to the autopilot)")
                 self._hold_here()
@@ -1098,7 +1100,7 @@ class FlightMachine:
             vehicle = ("unknown (silent); last seen airborne: if it is alive PX4's offboard-loss failsafe "
                        "(COM_OBL_RC_ACT) has it")
         self._end(P.LINK_LOST, f"no heartbeat or position from the vehicle for {silent_s:.1f} s; "
-                  "the companion stopped streaming and will not resume", vehicle, EXIT_FAILED, t)
+                  "the companion stopped streaming and will not resume", vehicle, ExitCode.FAILED, t)
 
     def _check_retries(self, t: float) -> None:
         if self._retry_t is not None and t >= self._retry_t:
@@ -1130,7 +1132,7 @@ class FlightMachine:
         elif p is P.WAIT_READINGS:
             self._fault(t, "no obstacle readings (OBSTACLE_DISTANCE or DISTANCE_SENSOR) arrive, so the companion "
                            "will not take off; fly with --known-map (every obstacle of the mission is known) or "
-                           "--virtual-sensor (readings computed from the mission's world)", EXIT_BAD_INPUT)
+                           "--virtual-sensor (readings computed from the mission's world)", ExitCode.BAD_INPUT)
         elif p is P.ARMING:
             self._fault(t, f"arming refused: {self._last_refusal}")
         elif p is P.TAKING_OFF and self._takeoff_refused is not None:

@@ -1,0 +1,1 @@
+"""Benchmark helpers: the peer grid searches `companion bench` compares ours with, and random missions."""

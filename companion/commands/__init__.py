@@ -1,0 +1,1 @@
+"""The command line: argparse wiring for each `companion` subcommand (plan, fly, sim, replay, bench, convert)."""
