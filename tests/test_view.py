@@ -290,6 +290,48 @@ async def test_the_page_is_served_and_other_requests_are_refused():
         await server.close()
 
 
+async def raw_request(port, data: bytes) -> bytes:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(data)
+    await writer.drain()
+    try:
+        return await reader.read()
+    finally:
+        writer.close()
+
+
+async def test_a_malformed_request_an_oversized_head_and_a_connection_flood_are_refused():
+    """What faces the network is bounded: a broken request line is a 400, an oversized head is dropped, and past
+    MAX_CONNECTIONS open sockets the next is answered 503 while the page still serves once they close."""
+    server = view.ViewServer(Feed(load_mission(MISSIONS / "paper-fig6.json"), truth=True))
+    await server.start()
+    idle = []
+    try:
+        assert (await raw_request(server.port, b"GARBAGE\r\n\r\n")).startswith(b"HTTP/1.1 400")
+        assert (await raw_request(server.port, b"GET nohost HTTP/1.1\r\n\r\n")).startswith(b"HTTP/1.1 400")
+        assert (await raw_request(server.port, b"GET / HTTP/1.1\r\nX: " + b"a" * 20000 + b"\r\n\r\n")) == b""
+        for _ in range(view.MAX_CONNECTIONS):
+            idle.append(await asyncio.open_connection("127.0.0.1", server.port))
+        for _ in range(500):  # the server accepts them on its own loop turns
+            if len(server._writers) == view.MAX_CONNECTIONS:
+                break
+            await asyncio.sleep(0.01)
+        assert len(server._writers) == view.MAX_CONNECTIONS
+        assert (await raw_request(server.port, b"GET / HTTP/1.1\r\n\r\n")).startswith(b"HTTP/1.1 503")
+        for _, writer in idle:
+            writer.close()
+        idle = []
+        for _ in range(100):  # the server notices the closed sockets on its own loop turns
+            await asyncio.sleep(0.01)
+            if len(server._writers) == 0:
+                break
+        assert (await http_get(server.port, "/"))[0].startswith("HTTP/1.1 200")
+    finally:
+        for _, writer in idle:
+            writer.close()
+        await server.close()
+
+
 async def test_a_browser_that_does_not_read_never_holds_up_the_others_and_catches_up_in_one_frame():
     mission = load_mission(MISSIONS / "paper-fig6.json")
     feed = Feed(mission, truth=True)

@@ -59,7 +59,7 @@ def one(mission_path: str, algorithm: str, cut: list[int] | None = None) -> dict
     A* finds them here."""
     import numpy as np
 
-    from companion.commands.bench import peers
+    from companion.bench import peers
     from companion.planner.astar import compiled, warm_up
     from companion.planner.dstar import DStarLite
     from companion.world.geometry import Vec, path_length

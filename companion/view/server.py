@@ -11,6 +11,12 @@
 The flight never waits for a browser: `observe` hands its frame to the loop with call_soon_threadsafe and
 returns, and `publish` only puts frames in queues that drop when full; each client's socket is written by
 a task of its own. Several browsers can watch at once. Binds 127.0.0.1 unless told otherwise.
+
+Why the standard library and not an HTTP framework (aiohttp, Starlette): the server answers three GETs and
+one event stream, and its whole HTTP side is the `_handle` below. aiohttp would bring eight packages and
+~0.3 s of import to every `companion fly --view` for that. What faces the network is bounded here instead:
+a request head of at most MAX_HEAD_BYTES read within HEAD_TIMEOUT_S, at most MAX_CONNECTIONS at once (the
+next is answered 503 and closed), a malformed request line is a 400, and anything but GET/HEAD a 405.
 """
 
 from __future__ import annotations
@@ -31,6 +37,9 @@ DEFAULT_HOST = "127.0.0.1"
 FRAME_INTERVAL_S = 0.1  # wall seconds between state frames at most 10 Hz: a page needs no more
 CLIENT_QUEUE = 32  # frames a slow browser may lag behind before it is dropped to a catch-up frame
 END_GRACE_S = 1.0  # wall seconds the last frames are given to reach the browsers before the server closes
+MAX_CONNECTIONS = 64  # open connections at once; a flood of idle sockets cannot hold the event loop's memory
+MAX_HEAD_BYTES = 8192  # a request head longer than this is dropped (browsers send well under 2 KiB)
+HEAD_TIMEOUT_S = 10.0  # wall seconds a client has to send its request head
 T = TypeVar("T")
 
 
@@ -98,7 +107,7 @@ class ViewServer:
         """Listen; returns the URL. ViewError when the address cannot be bound."""
         self._loop = asyncio.get_running_loop()
         try:
-            self._server = await asyncio.start_server(self._handle, self.host, self.port)
+            self._server = await asyncio.start_server(self._handle, self.host, self.port, limit=MAX_HEAD_BYTES)
         except OSError as err:
             raise ViewError(f"--view {self.host}:{self.port}: cannot listen: {err.strerror or err}") from None
         self.port = self._server.sockets[0].getsockname()[1]
@@ -171,12 +180,23 @@ class ViewServer:
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         task = asyncio.current_task()
+        busy = len(self._writers) >= MAX_CONNECTIONS
         self._writers.add(task)
         try:
-            head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 10.0)
-            method, target, *_ = head.split(b"\r\n", 1)[0].decode("latin-1").split(" ") + ["", ""]
+            if busy:
+                await self._respond(writer, "503 Service Unavailable", b"too many connections\n", "text/plain", "GET")
+                # read what the client sent (briefly): a socket closed with unread input is reset, and the
+                # client would see the reset instead of the 503
+                with contextlib.suppress(TimeoutError, ConnectionError):
+                    await asyncio.wait_for(reader.read(MAX_HEAD_BYTES), 0.5)
+                return
+            head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), HEAD_TIMEOUT_S)
+            request_line = head.split(b"\r\n", 1)[0].decode("latin-1").split(" ")
+            method, target, version = (request_line + ["", "", ""])[:3]
             path = target.split("?", 1)[0]
-            if method not in ("GET", "HEAD"):
+            if len(request_line) != 3 or not target.startswith("/") or not version.startswith("HTTP/1."):
+                await self._respond(writer, "400 Bad Request", b"bad request line\n", "text/plain", "GET")
+            elif method not in ("GET", "HEAD"):
                 await self._respond(writer, "405 Method Not Allowed", b"GET only\n", "text/plain", method)
             elif path in ("/", "/index.html"):
                 await self._respond(writer, "200 OK", page(), "text/html; charset=utf-8", method)
