@@ -1,14 +1,13 @@
 """Coasting: `companion plan` takes the open-space steps many at once, and gives the one-step loop's plan."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from companion.bench.worlds import square
 from companion.planner import Mode, Planner
 from companion.planner.apf import TrapDetector
 from companion.planner.offline import open_space_m, run_offline
@@ -18,10 +17,7 @@ from tests.conftest import MISSIONS
 
 
 def _world_1km() -> dict:
-    spec = importlib.util.spec_from_file_location("worlds", Path(__file__).parents[1] / "tools" / "worlds.py")
-    worlds = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(worlds)
-    return worlds.square(1000.0, 50)
+    return square(1000.0, 50)
 
 
 @pytest.mark.parametrize("name", ["paper-fig6", "concave-trap", "world-1km"])

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import pytest
 
+from companion.bench.sitl_process import start, stop
 from tests.conftest import ROOT, free_port
-from tools.sitl_process import start, stop
 
 pytestmark = pytest.mark.sitl
 

@@ -1,33 +1,27 @@
-"""tools/bench_world_searches.py: one search on a world's full known map by our A*, pyastar2d and our D* Lite."""
+"""companion/bench/world_searches.py (run by tools/bench_world_searches.py): one search on a world's full known
+map by our A*, pyastar2d and our D* Lite."""
 
-import importlib.util
 import json
 import math
-from pathlib import Path
+import subprocess
+import sys
 
 import pytest
 
+from companion.bench import world_searches as searches
 from companion.bench.peers import missing
-
-TOOLS = Path(__file__).parents[1] / "tools"
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from companion.bench.worlds import square
+from tests.conftest import ROOT
 
 
 @pytest.fixture(scope="module")
 def world_250(tmp_path_factory):
     path = tmp_path_factory.mktemp("w") / "square-250.json"
-    path.write_text(json.dumps(_load("worlds").square(250.0, 3)))
+    path.write_text(json.dumps(square(250.0, 3)))
     return str(path)
 
 
 def test_astar_and_dstar_lite_find_paths_of_one_length_before_and_after_the_cut(world_250):
-    searches = _load("bench_world_searches")
     a = searches.one(world_250, "astar")
     d = searches.one(world_250, "dstar", a["cut"])  # the same cut, as the script hands it over
     assert a["cut"] == d["cut"] and a["cut_cells_changed"] == d["cut_cells_changed"] > 0
@@ -40,17 +34,18 @@ def test_astar_and_dstar_lite_find_paths_of_one_length_before_and_after_the_cut(
 
 
 def test_pyastar2d_is_run_on_the_same_grid_or_skipped_with_a_note(world_250):
-    searches = _load("bench_world_searches")
     ours = searches.one(world_250, "astar")
     r = searches.one(world_250, "pyastar2d", ours["cut"])
     if missing("pyastar2d"):
         assert "not installed" in r["skipped"]
-        assert "pyastar2d skipped" in searches._notes([{**r, "algorithm": "pyastar2d"}])[0]
+        assert "pyastar2d skipped" in searches.notes([{**r, "algorithm": "pyastar2d"}])[0]
     else:  # it cuts corners and prices a diagonal as a straight move: no shorter under our costs
         assert r["first_path_m"] >= ours["first_path_m"] - 1e-9 and r["cut_path_m"] >= ours["cut_path_m"] - 1e-9
 
 
-def test_bad_sizes_are_refused_in_one_line(capsys):
-    assert _load("bench_world_searches").main(["--sizes", "50", "--no-docs"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--sizes" in err[0]
+def test_bad_sizes_are_refused_in_one_line():
+    tool = ROOT / "tools" / "bench_world_searches.py"
+    out = subprocess.run([sys.executable, str(tool), "--sizes", "50", "--no-docs"], capture_output=True, text=True,
+                         timeout=120)
+    err = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(err) == 1 and "--sizes" in err[0]

@@ -6,9 +6,10 @@ from collections import deque
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from companion.bench import worlds
 from companion.planner import Planner
 from companion.planner.astar import astar
 from companion.planner.hybrid import _shortest_of_all
@@ -220,15 +221,15 @@ def test_a_window_proven_shortest_gives_the_whole_grids_cost(seed, density, marg
     rng = np.random.default_rng(seed)
     occ = rng.random((30, 24)) < density
     free = np.argwhere(~occ)
-    if len(free) < 2:
-        return
+    assume(len(free) >= 2)
     s, g = (tuple(int(v) for v in free[k]) for k in rng.choice(len(free), 2, replace=False))
     whole = astar(occ, s, g)
     w = (max(min(s[0], g[0]) - margin, 0), max(min(s[1], g[1]) - margin, 0),
          min(max(s[0], g[0]) + margin + 1, 30), min(max(s[1], g[1]) + margin + 1, 24))
     local = astar(occ, s, g, w)
-    if local.found and _shortest_of_all(w, s, g, local.cost, occ.shape):
-        assert local.cost == pytest.approx(whole.cost, abs=1e-9)
+    # about three examples in four find a path in the window and prove it shortest (the rest are drawn again)
+    assume(local.found and _shortest_of_all(w, s, g, local.cost, occ.shape))
+    assert local.cost == pytest.approx(whole.cost, abs=1e-9)
 
 
 def test_full_map_astar_in_wide_bounds_searches_a_window_not_the_world(monkeypatch):
@@ -288,12 +289,6 @@ def test_a_mission_in_10km_bounds_allocates_only_the_tiles_round_what_it_sensed(
 
 
 def test_the_generated_worlds_are_valid_missions_and_the_same_for_a_seed():
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location("worlds", Path(__file__).parents[1] / "tools" / "worlds.py")
-    worlds = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(worlds)
     w2 = parse_mission(worlds.world_2km())
     assert w2.world.bounds == ((0.0, 0.0), (2000.0, 2000.0)) and len(w2.world.obstacles) == 200
     corridor = parse_mission(worlds.corridor())

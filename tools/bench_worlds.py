@@ -9,7 +9,7 @@ Each case runs in a fresh process (`--one`), so its peak memory is its own: the 
 numpy, pydantic). Wall time is `run_offline` end to end (planner, sensor and collision checks, clearance);
 planning time is the planner's own (`PlanResult.planning_time_s`). Each A* run is timed where the
 planner calls it (`_astar_in_window`, or `astar` in a checkout without it: the window's copy plus the
-search). The worlds come from tools/worlds.py: `square` worlds at 50 obstacles a km^2 for the sweep
+search). The worlds come from companion/bench/worlds.py: `square` worlds at 50 obstacles a km^2 for the sweep
 (2 km: the issue's 200 obstacles), and the 10 km corridor at 0.5 m cells.
 
 Writes docs/bench-worlds.md (the tables) and docs/bench-worlds.png (time and memory against world
@@ -31,7 +31,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-HERE = Path(__file__).resolve().parent
 DENSITY_PER_KM2 = 50  # obstacles a square km in the sweep: the 2 km world's 200
 
 
@@ -99,8 +98,9 @@ def run_case(mission: Path, algorithm: str, checkout: Path, timeout_s: float, ex
 
 
 def worlds(sweep: list[float], corridor: bool, tmp: Path) -> list[tuple[str, Path, float | None]]:
-    sys.path.insert(0, str(HERE))
-    import worlds as w
+    # here, not at the top: a --one run must import companion from the checkout PYTHONPATH names (--before)
+    sys.path.insert(0, str(ROOT))
+    from companion.bench import worlds as w
 
     out = []
     for size in sweep:

@@ -39,8 +39,8 @@ sys.path.insert(0, str(ROOT))
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 
+from companion.bench.sitl_process import start, stop  # noqa: E402
 from tools.calibration_report import decimate  # noqa: E402
-from tools.sitl_process import start, stop  # noqa: E402
 
 RATE_HZ = 20.0  # setpoint stream and recording rate
 ALT_M = 5.0
