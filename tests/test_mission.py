@@ -189,10 +189,10 @@ def test_bad_input_from_the_installed_command_has_no_traceback(tmp_path):
     assert proc.stdout == ""
 
 
-def test_readme_documents_every_tunable_from_the_model():
+def test_the_manual_documents_every_tunable_from_the_model():
     from companion.world.mission import tunables_table
 
-    assert tunables_table() in (ROOT / "README.md").read_text()
+    assert tunables_table() in (ROOT / "docs" / "missions.md").read_text()
 
 
 # -- hostile files: refused in one line, before they can block, exhaust memory or overflow the stack ----------
