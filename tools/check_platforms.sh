@@ -1,9 +1,17 @@
 #!/usr/bin/env bash
-# Check what README.md "Install on a companion computer" claims: `pip install .` on each Python given, and
+# Check what docs/flying.md "On a companion computer" claims: `pip install .` on each Python given, and
 # that every runtime dependency (with its own dependencies) has a binary wheel for aarch64 Linux (a Raspberry
 # Pi 4/5 on 64-bit Raspberry Pi OS, a Jetson on JetPack 5/6) for each of those Pythons.
 #   tools/check_platforms.sh /path/to/python3.11 /path/to/python3.12 /path/to/python3.13
 set -euo pipefail
+usage="usage: tools/check_platforms.sh PYTHON [PYTHON ...]
+  pip install . in a fresh venv of each PYTHON (companion --version, python -m companion, pyserial, no top-level
+  sim, companion plan), then pip download --only-binary=:all: of every dependency for aarch64 and x86-64 Linux
+  (glibc 2.31) for that Python's version. Prints what it found; writes nothing outside a temporary folder."
+if [[ "${1:-}" == "-h" || "${1:-}" == "--help" ]]; then
+    echo "$usage"
+    exit 0
+fi
 src="$(cd "$(dirname "$0")/.." && pwd)"
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT

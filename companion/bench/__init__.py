@@ -1,1 +1,2 @@
-"""Benchmark helpers: the peer grid searches `companion bench` compares ours with, and random missions."""
+"""Benchmark helpers: the peer grid searches `companion bench` compares ours with, random missions, generated worlds
+and their searches, and a real SITL autopilot started and ended by its pid."""
