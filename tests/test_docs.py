@@ -7,6 +7,7 @@ vehicle offline. Only the planning time, the machine's own, may differ from the 
 
 import json
 import re
+import socket
 from pathlib import Path
 
 import pytest
@@ -36,6 +37,10 @@ def quoted_runs(page: str) -> list[tuple[str, str]]:
 RUNS = [(page, cmd, quoted) for page in MANUAL for cmd, quoted in quoted_runs(page)]
 
 
+def _no_socket(*args, **kwargs):
+    raise AssertionError("a quoted command opened a socket: quote only what runs offline")
+
+
 def test_the_readme_quotes_the_headline_plan():
     assert ("README.md", "plan missions/paper-fig6.json") in {(page, cmd) for page, cmd, _ in RUNS}
 
@@ -44,6 +49,7 @@ def test_the_readme_quotes_the_headline_plan():
 def test_a_quoted_command_output_is_what_the_command_prints(page, cmd, quoted, capsys, monkeypatch):
     assert cmd.split()[0] == "plan", f"{page}: only `companion plan` runs here (socket-free): {cmd}"
     monkeypatch.chdir(ROOT)
+    monkeypatch.setattr(socket, "socket", _no_socket)
     code = main(cmd.split())
     printed = capsys.readouterr().out
     assert code == 0, printed
