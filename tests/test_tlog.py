@@ -26,7 +26,6 @@ from companion.link.tlog import (
     TlogError,
     TlogWriter,
     default_log_path,
-    open_source,
     read_tlog,
 )
 
@@ -375,13 +374,3 @@ def test_default_log_path_names_the_run_by_utc_time_and_mission(tmp_path):
         == "2026-12-13T01-50-00_paper-fig6-2.tlog"
     )
 
-
-# ----------------------------------------------------------------------------------------- the source
-
-
-def test_open_source_gives_the_log_as_a_record_iterator(log):
-    path, frames, _ = log
-    assert [r.frame for r in open_source(path)] == frames
-    assert [r.frame for r in open_source(f"tlog:{path}")] == frames
-    with pytest.raises(ValueError, match="unsupported source"):
-        open_source("udpin:0.0.0.0:14550")

@@ -17,11 +17,13 @@ from dataclasses import dataclass
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
+# who the vehicle is: the link decides it (companion.link.ids); the machine and replay read it here too
+from companion.link.ids import AUTOPILOT_COMPONENT as AUTOPILOT_COMPONENT
+from companion.link.ids import is_autopilot_heartbeat as is_autopilot_heartbeat
 from companion.world.geometry import RangeScan
 
 mavlink = dialect
 
-AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
 _IGNORE_ACCEL = (mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
                  | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
 _IGNORE_VELOCITY = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
@@ -81,11 +83,6 @@ class Setpoint:
         return (abs(self.north_m - msg.x) <= tolerance_m and abs(self.east_m - msg.y) <= tolerance_m
                 and abs(self.down_m - msg.z) <= tolerance_m and abs(self.vn_m_s - msg.vx) <= tolerance_m
                 and abs(self.ve_m_s - msg.vy) <= tolerance_m and self.type_mask == msg.type_mask)
-
-
-def is_autopilot_heartbeat(msg, sysid: int | None = None) -> bool:
-    return (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == AUTOPILOT_COMPONENT
-            and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and (sysid is None or msg.get_srcSystem() == sysid))
 
 
 def is_armed(heartbeat) -> bool:

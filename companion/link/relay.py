@@ -43,15 +43,20 @@ from dataclasses import dataclass, field
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.link.clock import VehicleClock
-from companion.link.codec import BAD_SIGNATURE, codec, decode, enable_signing, sign_frame, signing_timestamp, split
+from companion.link.codec import (
+    BAD_SIGNATURE,
+    codec,
+    decode,
+    enable_signing,
+    encode,
+    sign_frame,
+    signing_timestamp,
+    split,
+)
+from companion.link.ids import COMPANION_COMPONENT, LINK_RECEIVED, LINK_SENT, is_autopilot_heartbeat
 from companion.link.tlog import TlogWriter
 from companion.link.udp import UdpEndpoint
 from companion.link.url import MavlinkUrl
-
-MAV_COMP_ID_OBSTACLE_AVOIDANCE = 196  # the component id PX4-Avoidance used for its setpoints
-# The low 2 bits of a .tlog timestamp carry a link id (pymavlink's reader exposes it as _link);
-# MAVProxy marks what it sent itself with 3. We do the same, so a log tells the two directions apart.
-LINK_RECEIVED, LINK_SENT = 0, 3
 
 
 def stamp(t_s: float, link: int) -> int:
@@ -110,8 +115,7 @@ def _autopilot_in(data: bytes, signing=None) -> int | None:
         state = enable_signing(probe, signing.secret_key, signing.link_id, signing.timestamp)
         state.stream_timestamps = dict(signing.stream_timestamps)
     for msg in decode(probe, data):
-        if (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
-                and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID):
+        if is_autopilot_heartbeat(msg):
             return msg.get_srcSystem()
     return None
 
@@ -125,7 +129,7 @@ class Relay:
         self.vehicle_clock = vehicle_clock or VehicleClock()
         self.queue: asyncio.Queue = asyncio.Queue()
         self._from_vehicle, self._from_mavsdk = codec(), codec()
-        self._ours = mavlink.MAVLink(None, srcSystem=1, srcComponent=MAV_COMP_ID_OBSTACLE_AVOIDANCE)
+        self._ours = codec(1, COMPANION_COMPONENT)  # system 1, the autopilot's, as MAVSDK's own frames share it
         self._vehicle_addr: tuple | None = None
         self._mavsdk_addr: tuple | None = None
         self._vehicle_tx: Callable[[bytes], None] | None = None
@@ -301,8 +305,7 @@ class Relay:
 
     def send(self, msg) -> int:
         """Encode and send one of the companion's own messages to the vehicle; returns its send time (us)."""
-        frame = msg.pack(self._ours)
-        self._ours.seq = (self._ours.seq + 1) % 256
+        frame = encode(self._ours, msg)
         t_us = stamp(self.clock(), LINK_SENT)
         self._log(frame, t_us)
         self.frames_out += 1

@@ -22,25 +22,22 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Literal, NamedTuple, Protocol
+from typing import Literal, NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
+from companion.link.ids import LINK_SENT
+
 __all__ = [
     "LINK_SENT",
-    "FrameSource",
     "Skip",
     "TlogError",
     "TlogReader",
     "TlogRecord",
     "TlogWriter",
     "default_log_path",
-    "open_source",
     "read_tlog",
 ]
-
-LINK_SENT = 3
-"""Link id (low 2 bits of the timestamp) MAVProxy gives the frames it sent itself."""
 
 _V1, _V2 = 0xFE, 0xFD
 _MAGIC = re.compile(b"[\xfd\xfe]")
@@ -335,25 +332,3 @@ def read_tlog(path: str | os.PathLike[str]) -> TlogReader:
     """
     return TlogReader(path)
 
-
-# ---------------------------------------------------------------------------------------------- sources
-
-
-class FrameSource(Protocol):
-    """What replay and a link have in common: decoded messages, in order, each with its time."""
-
-    def __iter__(self) -> Iterator[TlogRecord]: ...
-
-
-def open_source(url: str | os.PathLike[str]) -> FrameSource:
-    """One factory for message sources, in the spirit of `mavutil.mavlink_connection(URL)`.
-
-    Today only log files (`*.tlog`, or `tlog:<path>`); live links register here as they appear, so the
-    flight loop and replay are driven through the same interface.
-    """
-    text = os.fspath(url)
-    if text.startswith("tlog:"):
-        return read_tlog(text[len("tlog:") :])
-    if text.lower().endswith(".tlog"):
-        return read_tlog(text)
-    raise ValueError(f"unsupported source {text!r}: expected a .tlog path or tlog:<path>")

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from companion.exitcode import ExitCode
+from companion.link.ids import COMPANION_COMPONENT as COMPANION_COMPID
+from companion.link.ids import LINK_JOURNAL, LINK_RECEIVED, LINK_SENT
 from companion.replay.load import LoadedLog, Setup
 
 if TYPE_CHECKING:
@@ -39,8 +41,6 @@ if TYPE_CHECKING:
 # The logged setpoint is float32: it resolves 0.5 mm or better within 8 km of the local origin, so 1 mm
 # absorbs the rounding of any real flight and still catches any change a planner edit would make.
 TOLERANCE_M = 1e-3
-COMPANION_COMPID = 196  # the companion's own frames (link.MAV_COMP_ID_OBSTACLE_AVOIDANCE); MAVSDK's are 195
-LINK_RECEIVED, LINK_JOURNAL, LINK_SENT = 0, 2, 3  # link.LINK_RECEIVED, journal.LINK_JOURNAL, link.LINK_SENT
 
 
 @dataclass

@@ -6,10 +6,10 @@ import socket
 import time
 from typing import TYPE_CHECKING
 
+from companion.link.ids import LINK_RECEIVED
+
 if TYPE_CHECKING:
     from companion.link.tlog import TlogRecord
-
-LINK_RECEIVED = 0
 
 
 def parse_out(url: str) -> tuple[str, int]:

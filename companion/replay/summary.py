@@ -17,10 +17,18 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from companion.link.ids import (
+    AUTOPILOT_COMPONENT,
+    COMPANION_COMPONENT,
+    LINK_JOURNAL,
+    LINK_RECEIVED,
+    LINK_SENT,
+    MAVSDK_COMPONENT,
+    is_autopilot_heartbeat,
+)
 from companion.replay.load import LoadedLog
-from companion.replay.rerun import COMPANION_COMPID, LINK_JOURNAL, LINK_RECEIVED, LINK_SENT, Rerun
+from companion.replay.rerun import Rerun
 
-MAVSDK_COMPID = 195  # MAVSDK's own frames (arm, take-off, land...) in the log
 MODE_WINDOW_S = 3.0  # vehicle seconds from a request to the heartbeat that shows the new mode
 DIRECTIONS = {LINK_RECEIVED: "received", 1: "link 1", LINK_JOURNAL: "journal", LINK_SENT: "sent"}
 # The fly report's figures a replay rebuilds: exactly (the same machine on the same inputs), and the two
@@ -141,14 +149,7 @@ def _scan(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     """What the summary reads straight off the log: the vehicle, modes and who set them, texts, counts."""
     from companion.flight import journal
     from companion.flight.machine import Action, Phase, Run
-    from companion.flight.offboard import (
-        AUTOPILOT_COMPONENT,
-        is_armed,
-        is_autopilot_heartbeat,
-        is_offboard_mode,
-        mavlink,
-        mode_name,
-    )
+    from companion.flight.offboard import is_armed, is_offboard_mode, mavlink, mode_name
 
     m = r.machine
     sysid = m.sysid if m is not None and m.sysid is not None else None
@@ -179,14 +180,15 @@ def _scan(log: LoadedLog, r: Rerun) -> dict[str, Any]:
                                  "refused": False})
             continue
         if rec.link == LINK_SENT:
-            if kind == "COMMAND_LONG" and int(msg.command) == mavlink.MAV_CMD_DO_SET_MODE and comp == COMPANION_COMPID:
+            if kind == "COMMAND_LONG" and int(msg.command) == mavlink.MAV_CMD_DO_SET_MODE \
+                    and comp == COMPANION_COMPONENT:
                 requests.append({"t_s": t, "what": "DO_SET_MODE", "command": mavlink.MAV_CMD_DO_SET_MODE,
                                  "refused": False})
-            elif kind == "COMMAND_LONG" and comp == MAVSDK_COMPID and not r.journal_records \
+            elif kind == "COMMAND_LONG" and comp == MAVSDK_COMPONENT and not r.journal_records \
                     and int(msg.command) in mavsdk_mode_commands:
                 requests.append({"t_s": t, "what": f"MAVSDK {_enum_name('MAV_CMD', int(msg.command), 'MAV_CMD_')}",
                                  "command": int(msg.command), "refused": False})
-            elif kind == "SET_POSITION_TARGET_LOCAL_NED" and comp == COMPANION_COMPID and offboard and armed:
+            elif kind == "SET_POSITION_TARGET_LOCAL_NED" and comp == COMPANION_COMPONENT and offboard and armed:
                 offboard_sends.append(t)
             continue
         if rec.link != LINK_RECEIVED:
@@ -208,7 +210,7 @@ def _scan(log: LoadedLog, r: Rerun) -> dict[str, Any]:
         elif kind == "COMMAND_ACK":
             for q in reversed(requests):  # the latest request of this command not yet answered
                 if q["command"] == int(msg.command) and "answered" not in q:
-                    q["answered"], q["refused"] = True, int(msg.result) != 0
+                    q["answered"], q["refused"] = True, int(msg.result) != mavlink.MAV_RESULT_ACCEPTED
                     break
         elif kind == "STATUSTEXT":
             _statustext(texts, chunks, t, msg)
