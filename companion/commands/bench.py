@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, get_args
 
+from companion.flight.report import percentile as _percentile
 from companion.world.mission import Mission, MissionError, PlannerConfig, not_a_mission
 
 # the algorithms the planner offers, from the mission model's one declaration (a new one joins the bench)
@@ -314,15 +315,6 @@ def execute(tasks: list[Task], workers: int = 1, ray_address: str | None = None)
     else:
         for t in tasks:
             yield run_task(t)
-
-
-def _percentile(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    s = sorted(values)
-    k = (len(s) - 1) * q / 100.0  # linear between closest ranks (numpy's default)
-    lo, hi = math.floor(k), math.ceil(k)
-    return s[lo] + (s[hi] - s[lo]) * (k - lo)
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -32,7 +32,7 @@ def max_gap_s(times_s: Sequence[float]) -> float:
 
 
 def percentile(values: Sequence[float], q: float) -> float | None:
-    """numpy's (linear) percentile, q in 0..100; None without values."""
+    """numpy's (linear) percentile, q in 0..100; None without values. The one the report, replay and bench use."""
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else None
 
 
