@@ -423,6 +423,28 @@ def test_a_foreign_mode_change_is_someone_elses(tmp_path: Path) -> None:
     assert doc["ending"]["phase"] == "handed-over" and "LOITER" in doc["ending"]["reason"]
 
 
+def test_a_vehicles_escape_sequences_never_reach_the_terminal(tmp_path: Path, capsys) -> None:
+    """STATUSTEXTs are the vehicle's words, printed by `companion replay`: a hostile one (whole, or in MAVLink 2
+    chunks) shows as text with its control characters blanked, never as an escape the terminal obeys."""
+    records = prefix(PAPER, 3.0)
+    k = next(i for i, r in enumerate(records) if r.link == 0 and r.msg.get_type() == "HEARTBEAT"
+             and r.msg.get_srcComponent() == 1)
+    hostile = b"\x1b[2J\x1b]0;owned\x07\rmotor \x1b[31mfailure"
+    first = b"chunked \x1b[31m" + b"x" * 30 + b"\r\x1b[0m!!"  # a full 50-character chunk, then the last one
+    texts = [mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_CRITICAL, hostile, 0, 0),
+             mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING, first, 7, 0),
+             mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING, b"end \x1b[1A", 7, 1)]
+    log = write_log(tmp_path / "hostile.tlog", [*records[:k + 1], *(repack(records[k], t) for t in texts),
+                                                 *records[k + 1:]], src=PAPER)
+    assert main(["replay", str(log)]) == 0
+    out = capsys.readouterr().out
+    assert "statustexts:" in out and not any(c in out for c in "\x1b\x07\r")
+    assert " [2J ]0;owned  motor  [31mfailure" in out
+    assert "chunked  [31m" + "x" * 30 + "  [0m!!end  [1A" in out
+    code, doc = run_json(log)
+    assert code == 0 and all(t["text"].isprintable() for t in doc["statustexts"])
+
+
 def test_a_folder_of_flights(tmp_path: Path, capsys) -> None:
     for log in SHIPPED:
         write_log(tmp_path / log.name, prefix(log, 3.0), src=log)

@@ -26,6 +26,7 @@ from companion.link.ids import (
     MAVSDK_COMPONENT,
     is_autopilot_heartbeat,
 )
+from companion.link.statustext import StatusTextReader
 from companion.replay.load import LoadedLog
 from companion.replay.rerun import Rerun
 
@@ -158,7 +159,7 @@ def _scan(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     requests: list[dict[str, Any]] = []  # the companion's: t_s, what, refused
     changes: list[dict[str, Any]] = []
     texts: list[tuple[float, int, str]] = []
-    chunks: dict[int, list[str]] = {}
+    statustexts = StatusTextReader()
     offboard_sends: list[float] = []
     local_path = 0.0
     last_local = None
@@ -212,8 +213,8 @@ def _scan(log: LoadedLog, r: Rerun) -> dict[str, Any]:
                 if q["command"] == int(msg.command) and "answered" not in q:
                     q["answered"], q["refused"] = True, int(msg.result) != mavlink.MAV_RESULT_ACCEPTED
                     break
-        elif kind == "STATUSTEXT":
-            _statustext(texts, chunks, t, msg)
+        elif kind == "STATUSTEXT" and (text := statustexts.read(msg)) is not None:
+            texts.append((t, int(msg.severity), text))
         elif kind == "AUTOPILOT_VERSION" and firmware is None:
             v = int(msg.flight_sw_version)
             firmware = f"{v >> 24 & 0xFF}.{v >> 16 & 0xFF}.{v >> 8 & 0xFF}"
@@ -244,20 +245,6 @@ def _who(t: float, index: int, requests: list[dict[str, Any]], disarmed: bool, h
                       f"{t - q['t_s']:.1f} s before)", "companion": False}
     return {"by": "the autopilot on its own, a pilot or a ground station (the companion had asked for nothing)",
             "companion": False}
-
-
-def _statustext(out: list[tuple[float, int, str]], chunks: dict[int, list[str]], t_s: float, msg) -> None:
-    """Collect STATUSTEXTs, joining MAVLink 2's chunked ones (same id; the last chunk is under 50 chars)."""
-    text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-    ident = int(getattr(msg, "id", 0) or 0)
-    if ident == 0:
-        out.append((t_s, int(msg.severity), text))
-        return
-    parts = chunks.setdefault(ident, [])
-    parts.append(text)
-    if len(text) < 50:
-        out.append((t_s, int(msg.severity), "".join(parts)))
-        del chunks[ident]
 
 
 def _messages(counts: Counter, duration: float) -> dict[str, dict[str, dict[str, float]]]:
