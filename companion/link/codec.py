@@ -15,6 +15,7 @@ import struct
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 Msg = mavlink.MAVLink_message
+CRC_LEN = 2  # bytes of checksum after a frame's payload (pymavlink names the header lengths, not this)
 
 
 class _Sink:
@@ -105,15 +106,16 @@ def enable_signing(mav: mavlink.MAVLink, key: bytes, link_id: int, timestamp: in
 def sign_frame(frame: bytes, signing: mavlink.MAVLinkSigning) -> bytes | None:
     """One raw frame (MAVLink 1 or unsigned 2, as another program packed it: MAVSDK) as a signed MAVLink 2
     frame with the same ids, sequence and payload; None if it is no frame of a known message."""
-    if len(frame) >= 12 and frame[0] == mavlink.PROTOCOL_MARKER_V2:
+    v1, v2 = mavlink.HEADER_LEN_V1, mavlink.HEADER_LEN_V2
+    if len(frame) >= v2 + CRC_LEN and frame[0] == mavlink.PROTOCOL_MARKER_V2:
         plen = frame[1]
-        header = bytearray(frame[:10])
-        payload = frame[10:10 + plen]
+        header = bytearray(frame[:v2])
+        payload = frame[v2:v2 + plen]
         msg_id = header[7] | header[8] << 8 | header[9] << 16
-    elif len(frame) >= 8 and frame[0] == mavlink.PROTOCOL_MARKER_V1:
-        plen, (seq, sysid, compid, msg_id) = frame[1], frame[2:6]
+    elif len(frame) >= v1 + CRC_LEN and frame[0] == mavlink.PROTOCOL_MARKER_V1:
+        plen, (seq, sysid, compid, msg_id) = frame[1], frame[2:v1]
         header = bytearray([mavlink.PROTOCOL_MARKER_V2, plen, 0, 0, seq, sysid, compid, msg_id, 0, 0])
-        payload = frame[6:6 + plen]
+        payload = frame[v1:v1 + plen]
     else:
         return None
     known = mavlink.mavlink_map.get(msg_id)

@@ -26,6 +26,7 @@ from typing import Literal, NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
+from companion.link.codec import CRC_LEN
 from companion.link.ids import LINK_SENT
 
 __all__ = [
@@ -39,10 +40,9 @@ __all__ = [
     "read_tlog",
 ]
 
-_V1, _V2 = 0xFE, 0xFD
-_MAGIC = re.compile(b"[\xfd\xfe]")
+_V1, _V2 = _dialect.PROTOCOL_MARKER_V1, _dialect.PROTOCOL_MARKER_V2
+_MAGIC = re.compile(b"[" + bytes((_V2, _V1)) + b"]")
 _TS = struct.Struct(">Q")
-_SIGNATURE_LEN = 13
 # pymavlink's scan_timestamp accepts a timestamp within 3 days of the last good one; so do we.
 _MAX_JUMP_US = 3 * 24 * 3600 * 1_000_000
 # With no good record yet, a timestamp is plausible if it is before 2100: wall-clock logs and logs timed
@@ -69,13 +69,13 @@ def _frame_size(buf: bytes | bytearray | memoryview, m: int) -> int:
         if m + 2 >= n:
             return -1
         flags = buf[m + 2]
-        if flags & ~1:  # signing is the only incompat flag defined; pymavlink's parser rejects others too
+        if flags & ~_dialect.MAVLINK_IFLAG_SIGNED:  # the only incompat flag defined; pymavlink rejects others too
             return 0
-        return buf[m + 1] + 12 + (_SIGNATURE_LEN if flags else 0)
+        return buf[m + 1] + _dialect.HEADER_LEN_V2 + CRC_LEN + (_dialect.MAVLINK_SIGNATURE_BLOCK_LEN if flags else 0)
     if magic == _V1:
         if m + 1 >= n:
             return -1
-        return buf[m + 1] + 8
+        return buf[m + 1] + _dialect.HEADER_LEN_V1 + CRC_LEN
     return 0
 
 
