@@ -741,6 +741,7 @@ def test_the_vehicle_clock_runs_at_the_vehicles_rate_and_on_when_it_is_silent():
 
 def test_setpoints_sent_to_a_silent_vehicle_do_not_count_in_the_rate():
     c = VehicleClock(1.0)
+    c.observe(10.0, wire(M.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)))  # the vehicle: its frames are timed
     c.observe(10.0, timed(5_000))
     assert c.send_time(10.2) == pytest.approx(0.0)  # heard 0.2 s ago: counts at the time last heard
     assert c.send_time(10.6) is None  # silent for 0.6 s: a dead autopilot must not make the stream look dense

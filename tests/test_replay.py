@@ -445,6 +445,20 @@ def test_a_vehicles_escape_sequences_never_reach_the_terminal(tmp_path: Path, ca
     assert code == 0 and all(t["text"].isprintable() for t in doc["statustexts"])
 
 
+def test_another_systems_clock_does_not_end_the_flight(tmp_path: Path, capsys) -> None:
+    """One unsigned ATTITUDE from system 2 (1.0 s since its boot, while the vehicle is far past it) in the middle
+    of the flight: the companion times only the vehicle it flies, so the re-run still agrees with every setpoint
+    the flight sent (a clock that jumped would have ended it LINK-LOST)."""
+    records = prefix(PAPER, 3.0)
+    k = [i for i, r in enumerate(records) if is_sent_setpoint(r)][-60]  # 2 s of setpoints before the cut
+    stranger = mavlink.MAVLink(None, srcSystem=2, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
+    foreign = bytes(mavlink.MAVLink_attitude_message(1_000, 0, 0, 0, 0, 0, 0).pack(stranger))
+    log = write_log(tmp_path / "two.tlog", [*records[:k], (records[k].t_us & ~3, foreign), *records[k:]], src=PAPER)
+    code, doc = run_json(log, "--check")
+    assert code == 0 and doc["check"]["ok"], doc["check"]
+    assert "link-lost" not in [p["phase"] for p in doc["phases"]]
+
+
 def test_a_folder_of_flights(tmp_path: Path, capsys) -> None:
     for log in SHIPPED:
         write_log(tmp_path / log.name, prefix(log, 3.0), src=log)

@@ -10,12 +10,21 @@ is measured as a real vehicle's would be; `measured_speed` says what it reached.
 
     t_s = last time_boot_ms + (wall now - wall at that frame) x rate
 
+Only the vehicle the companion flies sets the clock: its autopilot component, of the system whose autopilot
+heartbeat came first (the one the flight machine flies, and mavutil's target). Another vehicle on the link,
+or a camera or gimbal of the same one, has a boot time of its own: one such frame would make the time line
+jump by the difference (and a flight end LINK-LOST). MAVSDK and MAVROS likewise keep each system apart.
+Before that heartbeat no frame sets the clock (it runs on from the first frame): the machine heeds nothing
+before it either.
+
 Pure: it is handed wall times and frames, so replay rebuilds the same times from the log's stamps.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from companion.link.ids import AUTOPILOT_COMPONENT, is_autopilot_heartbeat
 
 # messages whose time_boot_ms is the autopilot's clock
 TIMED = frozenset({"LOCAL_POSITION_NED", "ATTITUDE", "GLOBAL_POSITION_INT", "SYSTEM_TIME"})
@@ -30,6 +39,7 @@ class VehicleClock:
     time line runs on without a jump when the first timed frame arrives (or after the vehicle reboots)."""
 
     rate: float | None = None  # vehicle seconds per wall second; None: measure it
+    sysid: int | None = None  # the system timed; None: the first whose autopilot heartbeat arrives
     _first: tuple[float, float] | None = None  # (wall s, boot s) of the first timed frame since (re)boot
     _last: tuple[float, float] | None = None  # (wall s, boot s) of the latest
     _offset_s: float = 0.0  # boot s - time line s
@@ -39,7 +49,10 @@ class VehicleClock:
         """Take one frame that arrived at wall_s (seconds)."""
         if self._start_wall is None:
             self._start_wall = wall_s
-        if msg.get_type() not in TIMED:
+        if self.sysid is None and is_autopilot_heartbeat(msg):
+            self.sysid = msg.get_srcSystem()
+        if (msg.get_type() not in TIMED or msg.get_srcSystem() != self.sysid
+                or msg.get_srcComponent() != AUTOPILOT_COMPONENT):
             return
         boot_s = msg.time_boot_ms * 1e-3
         if self._last is not None and boot_s < self._last[1]:
