@@ -22,30 +22,27 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Literal, NamedTuple, Protocol
+from typing import Literal, NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
+from companion.link.codec import CRC_LEN
+from companion.link.ids import LINK_SENT
+
 __all__ = [
     "LINK_SENT",
-    "FrameSource",
     "Skip",
     "TlogError",
     "TlogReader",
     "TlogRecord",
     "TlogWriter",
     "default_log_path",
-    "open_source",
     "read_tlog",
 ]
 
-LINK_SENT = 3
-"""Link id (low 2 bits of the timestamp) MAVProxy gives the frames it sent itself."""
-
-_V1, _V2 = 0xFE, 0xFD
-_MAGIC = re.compile(b"[\xfd\xfe]")
+_V1, _V2 = _dialect.PROTOCOL_MARKER_V1, _dialect.PROTOCOL_MARKER_V2
+_MAGIC = re.compile(b"[" + bytes((_V2, _V1)) + b"]")
 _TS = struct.Struct(">Q")
-_SIGNATURE_LEN = 13
 # pymavlink's scan_timestamp accepts a timestamp within 3 days of the last good one; so do we.
 _MAX_JUMP_US = 3 * 24 * 3600 * 1_000_000
 # With no good record yet, a timestamp is plausible if it is before 2100: wall-clock logs and logs timed
@@ -72,13 +69,13 @@ def _frame_size(buf: bytes | bytearray | memoryview, m: int) -> int:
         if m + 2 >= n:
             return -1
         flags = buf[m + 2]
-        if flags & ~1:  # signing is the only incompat flag defined; pymavlink's parser rejects others too
+        if flags & ~_dialect.MAVLINK_IFLAG_SIGNED:  # the only incompat flag defined; pymavlink rejects others too
             return 0
-        return buf[m + 1] + 12 + (_SIGNATURE_LEN if flags else 0)
+        return buf[m + 1] + _dialect.HEADER_LEN_V2 + CRC_LEN + (_dialect.MAVLINK_SIGNATURE_BLOCK_LEN if flags else 0)
     if magic == _V1:
         if m + 1 >= n:
             return -1
-        return buf[m + 1] + 8
+        return buf[m + 1] + _dialect.HEADER_LEN_V1 + CRC_LEN
     return 0
 
 
@@ -335,25 +332,3 @@ def read_tlog(path: str | os.PathLike[str]) -> TlogReader:
     """
     return TlogReader(path)
 
-
-# ---------------------------------------------------------------------------------------------- sources
-
-
-class FrameSource(Protocol):
-    """What replay and a link have in common: decoded messages, in order, each with its time."""
-
-    def __iter__(self) -> Iterator[TlogRecord]: ...
-
-
-def open_source(url: str | os.PathLike[str]) -> FrameSource:
-    """One factory for message sources, in the spirit of `mavutil.mavlink_connection(URL)`.
-
-    Today only log files (`*.tlog`, or `tlog:<path>`); live links register here as they appear, so the
-    flight loop and replay are driven through the same interface.
-    """
-    text = os.fspath(url)
-    if text.startswith("tlog:"):
-        return read_tlog(text[len("tlog:") :])
-    if text.lower().endswith(".tlog"):
-        return read_tlog(text)
-    raise ValueError(f"unsupported source {text!r}: expected a .tlog path or tlog:<path>")
