@@ -1,12 +1,14 @@
 """The asyncio shell of `companion fly`: it pumps frames, time and MAVSDK calls to the FlightMachine.
 
-    vehicle <--> Relay (link.py) <--> MAVSDK: discovery, arm, take-off, land, hold, return
+    vehicle <--> Relay (link/relay.py) <--> MAVSDK: discovery, arm, take-off, land, hold, return
                    |  the vehicle's frames and the shell's own inputs (ticks, Ctrl-C, stdout closed,
                    |  MAVSDK results), in one queue, in the order the log keeps
                    v
-             FlightMachine (flight.py, pure) --> setpoints, commands, MAVSDK actions, lines to print
+             Drive (drive.py, pure; replay runs the same) --> FlightMachine (machine.py, pure)
+                   --> setpoints, commands, MAVSDK actions, lines to print
 
-The shell decides nothing: what to do on every frame, fault and ending is the machine's. It owns the
+The shell decides nothing: what to do on every frame, fault and ending is the machine's, and how its
+inputs are fed, sends counted and the fallback endings worded is the drive loop's. It owns the
 sockets, the clock, the signals, stdout and the one worker thread the machine runs on (A* must never
 hold up the event loop, which streams the setpoints). Every input it gives the machine goes to the
 log first (`journal.py`), so `companion replay --check` re-runs the flight from the log alone.
@@ -32,20 +34,18 @@ from typing import Any
 
 from companion.exitcode import ExitCode
 from companion.flight import journal
+from companion.flight.drive import Drive
 from companion.flight.machine import (
     IN_OFFBOARD,
     Action,
     ActionDone,
-    Ending,
     Event,
     FlightMachine,
-    Frame,
     Interrupt,
     MachineOptions,
     Out,
     Outcome,
     OutputClosed,
-    Phase,
     Run,
     Say,
     SendCommand,
@@ -133,34 +133,24 @@ def _silence_mavsdk_log(logging_module) -> None:
         logging_module.log_subscribe(lambda *args: True)
 
 
-@dataclass
-class SendStats:
-    times_s: list[float] = field(default_factory=list)  # vehicle time of each setpoint sent in offboard
-    latency_s: list[float] = field(default_factory=list)  # wall: position arrived -> its setpoint first sent
-
-
 class Flight:
     def __init__(self, mission: Mission, options: FlyOptions):
         self.mission, self.options = mission, options
         self.machine = FlightMachine(mission, options.machine)
         self.machine.planner.keep_scanned = options.plot is not None  # the plot's grey area
+        self.drive = Drive(self.machine)
         self.clock = VehicleClock(1.0 if options.lockstep else options.rate)
         self.relay: Relay | None = None
-        self.sends = SendStats()
         self.report: FlightReport | None = None
         self.exit_code: int | None = None
         self.planning_s = 0.0  # wall time in the machine (planner steps included)
         self.log_path = options.log
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flight-machine")
         self._done = asyncio.Event()
-        self._dead: Ending | None = None  # the machine raised: the shell's own ending
         self._mav = None
         self._action = None  # MAVSDK's action plugin, once the autopilot is found
         self._tasks: list[asyncio.Task] = []
         self._last_send_wall = 0.0
-        # time_boot_ms of a position -> its arrival (us), until its first answer goes out (then it is dropped: a long
-        # flight must not keep one entry per position)
-        self._arrivals: dict[int, int] = {}
         self._stdout_closed = False
         self._plot_written: Path | None = None
         self._tty = options.echo and sys.stdout.isatty()
@@ -224,7 +214,7 @@ class Flight:
                            asyncio.create_task(self._ticker(), name="ticker")]
             if self.options.echo:
                 self._tasks.append(asyncio.create_task(self._progress(), name="progress"))
-            self._execute(self.machine.start(0.0))
+            self._execute(self.drive.start())
             await self._done.wait()
             # A MAVSDK call still running (a take-off asked for just before a fault) runs on in a thread of its
             # own, and blocks for good once its Mavsdk is gone, and with it the process's exit: let it end
@@ -266,23 +256,7 @@ class Flight:
         """On the machine's thread: every frame and input in order (each frame's vehicle time was taken on
         arrival, by the relay: `VehicleClock.observe` then `.now` at its wall time, as replay does)."""
         t0 = time.perf_counter()
-        out: list[Out] = []
-        for t_us, item, t_s in batch:
-            if isinstance(item, Event):
-                event = item
-            else:
-                event = Frame(t_s, item)
-                if item.get_type() == "LOCAL_POSITION_NED":
-                    self._arrivals[int(item.time_boot_ms)] = t_us
-            got = self.machine.handle(event)
-            answers = [a.setpoint for a in got if isinstance(a, SendSetpoint)]
-            if answers and not isinstance(item, Event) and item.get_type() == "LOCAL_POSITION_NED":
-                # the answer to a position goes out now, not after the rest of the batch
-                self._loop.call_soon_threadsafe(self._send_answer, answers[-1])
-                got = [a for a in got if not isinstance(a, SendSetpoint)]
-            out += got
-            if self.machine.done:
-                break
+        out = self.drive.feed_batch(batch, lambda sp: self._loop.call_soon_threadsafe(self._send_answer, sp))
         self.planning_s += time.perf_counter() - t0
         if self.options.observer is not None:
             self.options.observer(self.machine)
@@ -304,14 +278,14 @@ class Flight:
                 self._tasks.append(asyncio.create_task(self._run_action(a), name=f"mavsdk-{a.action.name}"))
             elif isinstance(a, Say):
                 self.say(a.text)
-        if last is not None and self.machine.streaming and self._dead is None:
+        if last is not None and self.machine.streaming and self.drive.crashed is None:
             self._send_setpoint(last)
         if self.machine.done:
             self._done.set()
 
     def _send_answer(self, sp: Setpoint) -> None:
         """On the event loop: a setpoint the machine just computed for a position (see _feed)."""
-        if self.machine.streaming and self._dead is None and not self._done.is_set():
+        if self.machine.streaming and self.drive.crashed is None and not self._done.is_set():
             self._send_setpoint(sp)
 
     def _send_setpoint(self, sp: Setpoint) -> None:
@@ -319,11 +293,7 @@ class Flight:
             target_system=self.machine.sysid or 1, target_component=1, **sp.fields())
         t_us = self.relay.send(msg)
         self._last_send_wall = time.monotonic()
-        sent_at = self.clock.send_time(t_us * 1e-6)
-        if self.machine.phase in IN_OFFBOARD and sent_at is not None:
-            self.sends.times_s.append(sent_at)
-            if (arrived := self._arrivals.pop(sp.tag_ms, None)) is not None:
-                self.sends.latency_s.append((t_us - arrived) * 1e-6)
+        self.drive.sent(sp.tag_ms, t_us, self.clock.send_time(t_us * 1e-6))
 
     async def _keepalive(self) -> None:
         """Resend the current target whenever nothing went out for 1/SETPOINT_HZ of vehicle time."""
@@ -332,7 +302,7 @@ class Flight:
             # wake when the next one is due (not on a fixed poll): at 10x that is every 5 ms of wall time
             await asyncio.sleep(max(self._last_send_wall + period - time.monotonic(), 0.0005))
             m = self.machine
-            if (m.streaming and m.setpoint is not None and self._dead is None
+            if (m.streaming and m.setpoint is not None and self.drive.crashed is None
                     and time.monotonic() - self._last_send_wall >= 0.95 * period):
                 # nothing new from the machine (positions late or lost): the last target again, but never its
                 # velocity feed-forward, which would carry the vehicle on along a path nobody is checking
@@ -397,17 +367,15 @@ class Flight:
 
     async def _logic_died(self, err: Exception) -> None:
         """The machine raised (a bug): stop streaming at once, ask the autopilot to land, say so."""
-        self._dead = Ending(Phase.FAILED, f"internal error in the flight logic: {type(err).__name__}: {err}",
-                            "landing under the autopilot's control", ExitCode.FAILED)
+        self.drive.crash(err)
         self.say(f"INTERNAL ERROR in the flight logic ({type(err).__name__}: {err}): setpoints stopped, landing")
         if self._action is not None and self.machine.armed:
             try:
                 await asyncio.wait_for(self._action.land(), 10.0)
             except Exception as land_err:  # noqa: BLE001 - whatever it was, say it
-                self._dead = Ending(Phase.FAILED, self._dead.reason, f"unknown: the land command failed ({land_err})",
-                                    ExitCode.FAILED)
+                self.drive.crash(err, vehicle=f"unknown: the land command failed ({land_err})")
         elif not self.machine.armed:
-            self._dead = Ending(Phase.FAILED, self._dead.reason, "on the ground, disarmed", ExitCode.FAILED)
+            self.drive.crash(err, vehicle="on the ground, disarmed")
         self._done.set()
 
     # -- the user's terminal ------------------------------------------------------------------------
@@ -491,16 +459,13 @@ class Flight:
 
     def _finish(self) -> int:
         m = self.machine
-        if self._dead is not None:
-            m.ending = self._dead
-        elif m.ending is None:
-            m.ending = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", ExitCode.FAILED)
+        self.drive.finish()
         speed = self.clock.speed
         if self.options.lockstep:
             speed = self.clock.measured_speed or speed
         self.report = build_report(
-            m, self.sends.times_s, connect=self.options.machine.where, speedup=speed,
-            mission_file=self.options.mission_file, latency_s=self.sends.latency_s,
+            m, self.drive.sends.times_s, connect=self.options.machine.where, speedup=speed,
+            mission_file=self.options.mission_file, latency_s=self.drive.sends.latency_s,
             planning_time_s=self.planning_s, foreign_datagrams=self.relay.foreign_datagrams if self.relay else 0,
             log=str(self.log_path) if self.log_path else None, link=self._link_report())
         self._write_outputs()

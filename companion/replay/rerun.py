@@ -5,10 +5,11 @@
                                       at the time it carries; or a MAVSDK action the shell ran (Run)
     link 3 (sent), component 196  --> the setpoints and commands the companion sent
 
-This is what the fly shell's `_feed` does, record for record: `machine.start(0.0)` first, every input in
-log order (the relay logs each one before the machine sees it, so the log keeps the machine's order),
-the clock built with the flight's rate, and nothing more once the machine has ended. The same inputs
-rebuild the same machine, so what it computes is what the flight computed; the check compares:
+The inputs go through the flight's own drive loop (companion/flight/drive.py), record for record:
+`Drive.start` first, every input in log order (the relay logs each one before the machine sees it, so
+the log keeps the machine's order), the clock built with the flight's rate, and nothing more once the
+machine has ended; the sends are counted and the crash and no-outcome endings worded by it too. The same
+inputs rebuild the same machine, so what it computes is what the flight computed; the check compares:
 
     (a) every setpoint sent with the setpoints the machine computed for the same input (time_boot_ms),
         within TOLERANCE_M: the shell sends the newest setpoint of a batch and resends the current one
@@ -29,10 +30,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from companion.exitcode import ExitCode
 from companion.replay.load import LoadedLog, Setup
 
 if TYPE_CHECKING:
+    from companion.flight.drive import Drive
     from companion.flight.machine import Ending, FlightMachine, Run, SendCommand
     from companion.flight.offboard import Setpoint
 
@@ -104,15 +105,12 @@ class Rerun:
     """One pass over a log: each record's vehicle time and, when it could be re-run, the machine and the check."""
 
     setup: Setup
-    machine: FlightMachine | None = None
+    drive: Drive | None = None  # the flight's drive loop around the re-run machine
     why_not: str | None = None  # why the flight was not re-run
     journal_records: int = 0
     times: list[float] = field(default_factory=list)  # vehicle time of each record (the flight's clock)
     end_index: int | None = None  # the record on which the machine ended
     speed: float = 1.0  # the clock's rate over the whole log (the report's speedup: the shell reads it at the end)
-    crashed: str | None = None  # the machine raised: the shell's own ending then
-    sends_s: list[float] = field(default_factory=list)  # setpoints sent while the machine was in offboard
-    latency_s: list[float] = field(default_factory=list)  # wall: a position logged -> its setpoint first sent
     setpoints_sent: list[tuple[float, float, float]] = field(default_factory=list)  # t, x, y (mission frame)
     # the check
     setpoints_checked: int = 0
@@ -123,9 +121,28 @@ class Rerun:
     ending_note: str | None = None  # why the ending was not compared
 
     @property
+    def machine(self) -> FlightMachine | None:
+        return None if self.drive is None else self.drive.machine
+
+    @property
     def ended(self) -> bool:
         """The machine ended (or raised, which ends a flight too): nothing more is fed to it."""
-        return self.machine is not None and (self.machine.done or self.crashed is not None)
+        return self.drive is not None and self.drive.ended
+
+    @property
+    def crashed(self) -> str | None:
+        """Why the machine raised on this log (the flight's ending then), or None."""
+        return None if self.drive is None or self.drive.crashed is None else self.drive.crashed.reason
+
+    @property
+    def sends_s(self) -> list[float]:
+        """The vehicle times of the setpoints sent while the machine was in offboard, as the flight counted them."""
+        return [] if self.drive is None else self.drive.sends.times_s
+
+    @property
+    def latency_s(self) -> list[float]:
+        """Wall seconds from a position logged to its setpoint's first send, as the flight measured them."""
+        return [] if self.drive is None else self.drive.sends.latency_s
 
     @property
     def ending(self) -> Ending | None:
@@ -143,23 +160,12 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
     `observe(machine, t_s)`, when given, is called after each input the machine took (the live view, which
     paces the re-run to the flight's vehicle time); whatever it raises ends the re-run there."""
     from companion.flight import journal
-    from companion.flight.machine import (
-        IN_OFFBOARD,
-        Ending,
-        Event,
-        FlightMachine,
-        Frame,
-        Phase,
-        Run,
-        SendCommand,
-        SendSetpoint,
-    )
+    from companion.flight.drive import Drive
+    from companion.flight.machine import Event, FlightMachine, Run
     from companion.link.clock import VehicleClock
 
-    records = log.records
-    r = Rerun(setup, journal_records=sum(1 for rec in records if rec.link == LINK_JOURNAL))
+    r = Rerun(setup, journal_records=sum(1 for rec in log.records if rec.link == LINK_JOURNAL))
     clock = VehicleClock(setup.rate)
-    m: FlightMachine | None = None
     if setup.mission is None:
         r.why_not = "no mission: pass --mission (the log has no sidecar LOG.json with one)"
     elif r.journal_records == 0:
@@ -169,149 +175,159 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
     else:
         m = FlightMachine(setup.mission, setup.options)
         m.planner.keep_scanned = True  # for --plot's grey area: one byte a map cell, offline
-        r.machine = m
-    gap = log.first_inner_gap
-    computed: dict[int, list[Setpoint]] = {}  # time_boot_ms -> every setpoint the machine emitted for it
-    commands: list[tuple[SendCommand, int, Any]] = []  # the output, its record, the event that caused it
-    runs: list[tuple[Run, int, Any]] = []
-    positions: dict[int, dict[str, Any]] = {}  # time_boot_ms -> the LOCAL_POSITION_NED fed, described
-    arrivals: dict[int, int] = {}  # time_boot_ms -> its record's t_us
-    first_sent: set[int] = set()
-    sent_commands = sent_runs = 0
-    last_input: Any = None  # (event, record) the machine handled last; None: its start
-
-    def diverge(kind: str, index: int, t_s: float | None, inp, sent, got) -> None:
-        if kind not in r.first:
-            if not isinstance(inp, dict):
-                inp = _describe(*inp) if inp else {"event": "start", "t_s": 0.0, "record": None}
-            r.first[kind] = Divergence(kind, index, t_s, inp, sent, got,
-                                       after_damage=gap is not None and index >= gap)
-
-    def feed(event, index: int) -> None:
-        nonlocal last_input
-        last_input = (event, index)
-        try:
-            outs = m.handle(event)
-        except Exception as err:  # the shell's _logic_died: the flight ends there, FAILED
-            r.crashed = f"internal error in the flight logic: {type(err).__name__}: {err}"
-            m.ending = Ending(Phase.FAILED, r.crashed, "landing under the autopilot's control", ExitCode.FAILED)
-            outs = []
-        take(outs, index)
-        if r.ended and r.end_index is None:
-            r.end_index = index
-        if observe is not None:
-            observe(m, event.t_s)
-
-    def take(outs, index: int) -> None:
-        for out in outs:
-            if isinstance(out, SendSetpoint):
-                computed.setdefault(out.setpoint.tag_ms, []).append(out.setpoint)
-            elif isinstance(out, SendCommand):
-                commands.append((out, index, last_input))
-            elif isinstance(out, Run):
-                runs.append((out, index, last_input))
-
-    if m is not None:
-        take(m.start(0.0), -1)
-    for i, rec in enumerate(records):
-        wall, msg, link = rec.t_us * 1e-6, rec.msg, rec.link
-        kind = msg.get_type()
-        if link == LINK_RECEIVED:
+        r.drive = Drive(m)
+    check = _Check(r, log.first_inner_gap)
+    if r.drive is not None:
+        check.take(r.drive.start(), -1)
+    for i, rec in enumerate(log.records):
+        wall, msg = rec.t_us * 1e-6, rec.msg
+        item = journal.decode(msg) if rec.link == LINK_JOURNAL else None  # a shell input, or a Run it did
+        if rec.link == LINK_RECEIVED:
             clock.observe(wall, msg)
-            t = clock.now(wall)
-            r.times.append(t)
-            if m is not None and not r.ended:
-                if kind == "LOCAL_POSITION_NED":
-                    tag = int(msg.time_boot_ms)
-                    arrivals[tag] = rec.t_us
-                    positions[tag] = {"type": kind, "t_s": round(t, 4), "record": i, "time_boot_ms": tag,
-                                      "x": float(msg.x), "y": float(msg.y), "z": float(msg.z)}
-                feed(Frame(t, msg), i)
-            continue
-        if link == LINK_JOURNAL:
-            item = journal.decode(msg)
-            t = item.t_s if isinstance(item, Event) else clock.now(wall)
-            r.times.append(t)
-            if m is None or item is None:
-                continue
-            if isinstance(item, Run):
-                got = runs[sent_runs] if sent_runs < len(runs) else None
-                if got is None or got[0].action is not item.action:
-                    diverge("action", i, t, got[2] if got else last_input, {"action": item.action.name},
-                            {"action": got[0].action.name} if got else None)
-                sent_runs += 1
-            elif not r.ended:
-                feed(item, i)
-            continue
-        t = clock.now(wall)
+        t = item.t_s if isinstance(item, Event) else clock.now(wall)
         r.times.append(t)
-        if link != LINK_SENT or m is None or msg.get_srcComponent() != COMPANION_COMPID:
+        if r.drive is None:
             continue
-        if kind == "SET_POSITION_TARGET_LOCAL_NED":
-            tag = int(msg.time_boot_ms)
-            sent_at = clock.send_time(wall)  # as the shell counts it (flyshell._send_setpoint)
-            if m.phase in IN_OFFBOARD and sent_at is not None:  # what the shell counts for the report's rate
-                r.sends_s.append(sent_at)
-                if tag not in first_sent and tag in arrivals:
-                    first_sent.add(tag)
-                    r.latency_s.append((rec.t_us - arrivals[tag]) * 1e-6)
-            if m.anchor is not None:
-                r.setpoints_sent.append((t, *m.to_mission(float(msg.x), float(msg.y))))
-            r.setpoints_checked += 1
-            got = computed.get(tag, [])
-            # the machine's setpoint, or its position-only hold (the shell's keepalive resend: Setpoint.held)
-            if not any(sp.close_to(msg, TOLERANCE_M) or sp.held().close_to(msg, TOLERANCE_M) for sp in got):
-                r.setpoints_differing += 1
-                diverge("setpoint", i, t, positions.get(tag),
-                        {"north_m": float(msg.x), "east_m": float(msg.y), "down_m": float(msg.z),
-                         "vn_m_s": float(msg.vx), "ve_m_s": float(msg.vy), "type_mask": int(msg.type_mask),
-                         "time_boot_ms": tag}, _setpoint_json(got[-1]) if got else None)
-        elif kind == "COMMAND_LONG":
-            got = commands[sent_commands] if sent_commands < len(commands) else None
-            params = tuple(float(getattr(msg, f"param{k}")) for k in range(1, 8))
-            if got is None or not _same_command(got[0], int(msg.command), params):
-                diverge("command", i, t, got[2] if got else last_input, _command_json(int(msg.command), params),
-                        _command_json(got[0].command, got[0].params) if got else None)
-            sent_commands += 1
+        if rec.link == LINK_RECEIVED and not r.ended:
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                check.position_fed(msg, t, i)
+            _feed(r, check, msg, t, rec.t_us, i, observe)
+        elif isinstance(item, Event) and not r.ended:
+            _feed(r, check, item, t, rec.t_us, i, observe)
+        elif isinstance(item, Run):
+            check.ran(item, i, t)
+        elif rec.link == LINK_SENT and msg.get_srcComponent() == COMPANION_COMPID:
+            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                r.drive.sent(int(msg.time_boot_ms), rec.t_us, clock.send_time(wall))  # as the shell counts it
+                check.setpoint_sent(msg, i, t)
+            elif msg.get_type() == "COMMAND_LONG":
+                check.command_sent(msg, i, t)
     r.speed = clock.speed
     if setup.lockstep:  # as the shell reports it: the speed reached, measured from the vehicle's frames
         r.speed = clock.measured_speed or r.speed
-    if m is not None:
-        if r.end_index is None:
-            # the flight's shell ended without the machine (its report says so): as its _finish puts it; without a
-            # report the log just stops (a killed companion, a copy taken mid-flight), and so does the re-run
-            if m.ending is None and not log.cut_short and setup.report is not None:
-                m.ending = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", ExitCode.FAILED)
-        _tail(r, log, commands, sent_commands, runs, sent_runs, diverge)
+    if r.drive is not None:
+        # the flight's shell ended without the machine (its report says so): as its _finish puts it; without a
+        # report the log just stops (a killed companion, a copy taken mid-flight), and so does the re-run
+        if r.end_index is None and not log.cut_short and setup.report is not None:
+            r.drive.finish()
+        check.tail(log)
     return r
 
 
-def _tail(r: Rerun, log: LoadedLog, commands, sent_commands: int, runs, sent_runs: int, diverge) -> None:
-    """What the machine computed that the log never shows, and the ending."""
-    n = len(log.records)
-    r.commands, r.actions = (sent_commands, len(commands)), (sent_runs, len(runs))
-    m, report = r.machine, r.setup.report
-    # a flight that ended (its report is there) in a whole log shows every command and action; a log that is cut,
-    # or stops without a report (a killed companion), may have lost the last ones
-    if report is not None and not log.cut_short:
-        if len(commands) > sent_commands:
-            out, index, inp = commands[sent_commands]
-            diverge("command", index + 1, inp[0].t_s if inp else 0.0, inp, None, _command_json(out.command, out.params))
-        if len(runs) > sent_runs:
-            out, index, inp = runs[sent_runs]
-            diverge("action", index + 1, inp[0].t_s if inp else 0.0, inp, None, {"action": out.action.name})
-    if report is None:
-        r.ending_note = "no report in the sidecar (a flight killed before it ended?): the ending is not compared"
-        return
-    e = r.ending
-    if e is None:
-        r.ending_note = f"the log is cut short: the re-run stops in phase {m.phase.value}, the ending is not in the log"
-        return
-    if (e.phase.value, e.exit_code) != (report.ending, report.exit_code):
-        t_end = m.record.phases[-1][0] if r.ended and m.record.phases else None
-        diverge("ending", n, t_end, {"event": "the end of the flight", "t_s": t_end, "record": r.end_index},
-                {"ending": report.ending, "exit_code": report.exit_code, "reason": report.reason},
-                {"ending": e.phase.value, "exit_code": e.exit_code, "reason": e.reason})
+def _feed(r: Rerun, check: _Check, item: Any, t_s: float, t_us: int, index: int,
+          observe: Callable[[FlightMachine, float], None] | None) -> None:
+    """One input to the drive loop; a machine that raises ends the flight there, as the shell's _logic_died does."""
+    check.last_input = (item, t_s, index)
+    try:
+        outs = r.drive.feed(item, t_s, t_us)
+    except Exception as err:
+        r.drive.crash(err)
+        r.drive.finish()
+        outs = []
+    check.take(outs, index)
+    if r.ended and r.end_index is None:
+        r.end_index = index
+    if observe is not None:
+        observe(r.drive.machine, t_s)
+
+
+class _Check:
+    """The comparison of what the log shows the flight did with what the re-run machine computes."""
+
+    def __init__(self, r: Rerun, gap: int | None) -> None:
+        self.r, self.gap = r, gap
+        self.computed: dict[int, list[Setpoint]] = {}  # time_boot_ms -> every setpoint the machine emitted for it
+        self.commands: list[tuple[SendCommand, int, Any]] = []  # the output, its record, the input that caused it
+        self.runs: list[tuple[Run, int, Any]] = []
+        self.positions: dict[int, dict[str, Any]] = {}  # time_boot_ms -> the LOCAL_POSITION_NED fed, described
+        self.sent_commands = self.sent_runs = 0
+        self.last_input: Any = None  # (item, t_s, record) the machine handled last; None: its start
+
+    def diverge(self, kind: str, index: int, t_s: float | None, inp, sent, got) -> None:
+        if kind not in self.r.first:
+            if not isinstance(inp, dict):
+                inp = _describe(*inp) if inp else {"event": "start", "t_s": 0.0, "record": None}
+            self.r.first[kind] = Divergence(kind, index, t_s, inp, sent, got,
+                                            after_damage=self.gap is not None and index >= self.gap)
+
+    def position_fed(self, msg, t_s: float, index: int) -> None:
+        """A LOCAL_POSITION_NED the machine takes: the input a divergent setpoint answers."""
+        tag = int(msg.time_boot_ms)
+        self.positions[tag] = {"type": "LOCAL_POSITION_NED", "t_s": round(t_s, 4), "record": index,
+                               "time_boot_ms": tag, "x": float(msg.x), "y": float(msg.y), "z": float(msg.z)}
+
+    def take(self, outs: list, index: int) -> None:
+        from companion.flight.machine import Run, SendCommand, SendSetpoint
+
+        for out in outs:
+            if isinstance(out, SendSetpoint):
+                self.computed.setdefault(out.setpoint.tag_ms, []).append(out.setpoint)
+            elif isinstance(out, SendCommand):
+                self.commands.append((out, index, self.last_input))
+            elif isinstance(out, Run):
+                self.runs.append((out, index, self.last_input))
+
+    def ran(self, run: Run, index: int, t_s: float) -> None:
+        """A MAVSDK action the journal shows the shell ran: the machine's next Run output."""
+        got = self.runs[self.sent_runs] if self.sent_runs < len(self.runs) else None
+        if got is None or got[0].action is not run.action:
+            self.diverge("action", index, t_s, got[2] if got else self.last_input, {"action": run.action.name},
+                         {"action": got[0].action.name} if got else None)
+        self.sent_runs += 1
+
+    def setpoint_sent(self, msg, index: int, t_s: float) -> None:
+        """A setpoint sent: one the machine emitted for the same position, or its position-only hold."""
+        r, m, tag = self.r, self.r.machine, int(msg.time_boot_ms)
+        if m.anchor is not None:
+            r.setpoints_sent.append((t_s, *m.to_mission(float(msg.x), float(msg.y))))
+        r.setpoints_checked += 1
+        got = self.computed.get(tag, [])
+        # the machine's setpoint, or its position-only hold (the shell's keepalive resend: Setpoint.held)
+        if not any(sp.close_to(msg, TOLERANCE_M) or sp.held().close_to(msg, TOLERANCE_M) for sp in got):
+            r.setpoints_differing += 1
+            self.diverge("setpoint", index, t_s, self.positions.get(tag),
+                         {"north_m": float(msg.x), "east_m": float(msg.y), "down_m": float(msg.z),
+                          "vn_m_s": float(msg.vx), "ve_m_s": float(msg.vy), "type_mask": int(msg.type_mask),
+                          "time_boot_ms": tag}, _setpoint_json(got[-1]) if got else None)
+
+    def command_sent(self, msg, index: int, t_s: float) -> None:
+        """A COMMAND_LONG sent: the machine's next SendCommand output, to float32's precision."""
+        got = self.commands[self.sent_commands] if self.sent_commands < len(self.commands) else None
+        params = tuple(float(getattr(msg, f"param{k}")) for k in range(1, 8))
+        if got is None or not _same_command(got[0], int(msg.command), params):
+            self.diverge("command", index, t_s, got[2] if got else self.last_input,
+                         _command_json(int(msg.command), params),
+                         _command_json(got[0].command, got[0].params) if got else None)
+        self.sent_commands += 1
+
+    def tail(self, log: LoadedLog) -> None:
+        """What the machine computed that the log never shows, and the ending."""
+        r, n = self.r, len(log.records)
+        r.commands, r.actions = (self.sent_commands, len(self.commands)), (self.sent_runs, len(self.runs))
+        m, report = r.machine, r.setup.report
+        # a flight that ended (its report is there) in a whole log shows every command and action; a log that is
+        # cut, or stops without a report (a killed companion), may have lost the last ones
+        if report is not None and not log.cut_short:
+            if len(self.commands) > self.sent_commands:
+                out, index, inp = self.commands[self.sent_commands]
+                self.diverge("command", index + 1, inp[1] if inp else 0.0, inp, None,
+                             _command_json(out.command, out.params))
+            if len(self.runs) > self.sent_runs:
+                out, index, inp = self.runs[self.sent_runs]
+                self.diverge("action", index + 1, inp[1] if inp else 0.0, inp, None, {"action": out.action.name})
+        if report is None:
+            r.ending_note = "no report in the sidecar (a flight killed before it ended?): the ending is not compared"
+            return
+        e = r.ending
+        if e is None:
+            r.ending_note = (f"the log is cut short: the re-run stops in phase {m.phase.value}, the ending is not in "
+                             "the log")
+            return
+        if (e.phase.value, e.exit_code) != (report.ending, report.exit_code):
+            t_end = m.record.phases[-1][0] if r.ended and m.record.phases else None
+            self.diverge("ending", n, t_end, {"event": "the end of the flight", "t_s": t_end, "record": r.end_index},
+                         {"ending": report.ending, "exit_code": report.exit_code, "reason": report.reason},
+                         {"ending": e.phase.value, "exit_code": e.exit_code, "reason": e.reason})
 
 
 def _same_command(out: SendCommand, command: int, params: tuple[float, ...]) -> bool:
@@ -334,13 +350,13 @@ def _setpoint_json(sp: Setpoint) -> dict[str, Any]:
             "ve_m_s": sp.ve_m_s, "type_mask": sp.type_mask, "mode": sp.mode}
 
 
-def _describe(event, index: int) -> dict[str, Any]:
-    """An input of the machine, for a divergence report."""
-    from companion.flight.machine import ActionDone, Frame
+def _describe(event, t_s: float, index: int) -> dict[str, Any]:
+    """An input of the machine (a vehicle frame or a journal event, at vehicle time `t_s`), for a divergence report."""
+    from companion.flight.machine import ActionDone, Event
 
-    out: dict[str, Any] = {"t_s": round(event.t_s, 4), "record": index}
-    if isinstance(event, Frame):
-        msg = event.msg
+    out: dict[str, Any] = {"t_s": round(t_s, 4), "record": index}
+    if not isinstance(event, Event):
+        msg = event
         out["event"] = msg.get_type()
         if msg.get_type() == "LOCAL_POSITION_NED":
             out.update(type="LOCAL_POSITION_NED", time_boot_ms=int(msg.time_boot_ms), x=float(msg.x),

@@ -1,0 +1,105 @@
+"""The drive loop: how frames and inputs reach the flight machine, for the fly shell and for replay alike.
+
+    fly shell (asyncio: a batch from the relay's queue)  --\
+                                                            >--> Drive --> FlightMachine --> outputs
+    replay (a log, record by record)                     --/       |
+                                                                   +--> arrivals, send and latency statistics,
+                                                                        the crash and no-outcome endings
+
+Both feed the same inputs in the same order, so replay re-flies what the flight flew: the one place that
+turns a vehicle frame into the machine's event, remembers when each position arrived, counts the setpoints
+sent in offboard (the report's rate and latency) and words the two endings the machine itself never reaches.
+Sans-I/O: every time (the frame's vehicle time, the wall time of an arrival or a send) comes in as an argument.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from companion.exitcode import ExitCode
+from companion.flight.machine import IN_OFFBOARD, Ending, Event, FlightMachine, Frame, Out, Phase, SendSetpoint
+from companion.flight.offboard import Setpoint
+
+CRASH_VEHICLE = "landing under the autopilot's control"  # what the shell does once the machine raised
+NO_OUTCOME = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", ExitCode.FAILED)
+
+
+@dataclass
+class SendStats:
+    """The setpoints sent while the machine was in offboard: what the report's rate and latency are made of."""
+
+    times_s: list[float] = field(default_factory=list)  # vehicle time of each setpoint sent in offboard
+    latency_s: list[float] = field(default_factory=list)  # wall: position arrived -> its setpoint first sent
+
+
+def is_position(msg: Any) -> bool:
+    return msg.get_type() == "LOCAL_POSITION_NED"
+
+
+class Drive:
+    """One flight's drive loop around its machine; `feed` raises whatever the machine raises (see `crash`)."""
+
+    def __init__(self, machine: FlightMachine) -> None:
+        self.machine = machine
+        self.sends = SendStats()
+        self.crashed: Ending | None = None  # the machine raised: the flight's ending, whatever the machine says
+        # time_boot_ms of a position -> its arrival (wall us), until its first answer goes out (then it is dropped:
+        # a long flight must not keep one entry per position)
+        self._arrivals: dict[int, int] = {}
+
+    @property
+    def ended(self) -> bool:
+        """The machine ended, or raised (which ends a flight too): nothing more is fed to it."""
+        return self.machine.done or self.crashed is not None
+
+    def start(self) -> list[Out]:
+        return self.machine.start(0.0)
+
+    def feed(self, item: Any, t_s: float, t_us: int) -> list[Out]:
+        """One input, in the order the log keeps: a shell input (an Event, stamped already) or a vehicle frame,
+        decoded, that arrived at wall time `t_us` (microseconds), vehicle time `t_s`."""
+        if isinstance(item, Event):
+            return self.machine.handle(item)
+        if is_position(item):
+            self._arrivals[int(item.time_boot_ms)] = t_us
+        return self.machine.handle(Frame(t_s, item))
+
+    def feed_batch(self, batch: Iterable[tuple[int, Any, float]], answer: Callable[[Setpoint], None]) -> list[Out]:
+        """A batch of `(t_us, item, t_s)` in order, up to the machine's end. The answer to a position goes to
+        `answer` at once, not after the rest of the batch; everything else is returned, in order."""
+        out: list[Out] = []
+        for t_us, item, t_s in batch:
+            got = self.feed(item, t_s, t_us)
+            answers = [a.setpoint for a in got if isinstance(a, SendSetpoint)]
+            if answers and not isinstance(item, Event) and is_position(item):
+                answer(answers[-1])
+                got = [a for a in got if not isinstance(a, SendSetpoint)]
+            out += got
+            if self.machine.done:
+                break
+        return out
+
+    def sent(self, tag_ms: int, t_us: int, sent_s: float | None) -> None:
+        """A setpoint answering position `tag_ms` went out at wall time `t_us` (us), vehicle time `sent_s` (None
+        while the clock cannot tell): counted while the machine is in offboard, its latency on its first send."""
+        if self.machine.phase in IN_OFFBOARD and sent_s is not None:
+            self.sends.times_s.append(sent_s)
+            if (arrived := self._arrivals.pop(tag_ms, None)) is not None:
+                self.sends.latency_s.append((t_us - arrived) * 1e-6)
+
+    def crash(self, err: Exception, vehicle: str = CRASH_VEHICLE) -> Ending:
+        """The machine raised `err` (a bug in the flight logic): the flight's ending, and what the vehicle does."""
+        self.crashed = Ending(Phase.FAILED, f"internal error in the flight logic: {type(err).__name__}: {err}",
+                              vehicle, ExitCode.FAILED)
+        return self.crashed
+
+    def finish(self) -> Ending:
+        """The flight is over: the machine's ending, unless it raised; without either, no outcome."""
+        m = self.machine
+        if self.crashed is not None:
+            m.ending = self.crashed
+        elif m.ending is None:
+            m.ending = NO_OUTCOME
+        return m.ending
