@@ -21,6 +21,7 @@ from typing import Any
 from companion.exitcode import ExitCode
 from companion.flight.machine import IN_OFFBOARD, Ending, Event, FlightMachine, Frame, Out, Phase, SendSetpoint
 from companion.flight.offboard import Setpoint
+from companion.link.clock import VehicleClock
 
 CRASH_VEHICLE = "landing under the autopilot's control"  # what the shell does once the machine raised
 NO_OUTCOME = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", ExitCode.FAILED)
@@ -38,6 +39,12 @@ def is_position(msg: Any) -> bool:
     return msg.get_type() == "LOCAL_POSITION_NED"
 
 
+def report_speedup(clock: VehicleClock, lockstep: bool) -> float:
+    """The flight's speedup for its report: the clock's rate, or in lockstep the speed the vehicle reached (its
+    clock runs at 1x between frames, the pace of its guard)."""
+    return (clock.measured_speed or clock.speed) if lockstep else clock.speed
+
+
 class Drive:
     """One flight's drive loop around its machine; `feed` raises whatever the machine raises (see `crash`)."""
 
@@ -48,6 +55,11 @@ class Drive:
         # time_boot_ms of a position -> its arrival (wall us), until its first answer goes out (then it is dropped:
         # a long flight must not keep one entry per position)
         self._arrivals: dict[int, int] = {}
+
+    @property
+    def streaming(self) -> bool:
+        """Setpoints go out: the machine streams, and has not raised (then not one more leaves)."""
+        return self.machine.streaming and self.crashed is None
 
     @property
     def ended(self) -> bool:

@@ -34,7 +34,7 @@ from typing import Any
 
 from companion.exitcode import ExitCode
 from companion.flight import journal
-from companion.flight.drive import Drive
+from companion.flight.drive import Drive, report_speedup
 from companion.flight.machine import (
     IN_OFFBOARD,
     Action,
@@ -278,14 +278,14 @@ class Flight:
                 self._tasks.append(asyncio.create_task(self._run_action(a), name=f"mavsdk-{a.action.name}"))
             elif isinstance(a, Say):
                 self.say(a.text)
-        if last is not None and self.machine.streaming and self.drive.crashed is None:
+        if last is not None and self.drive.streaming:
             self._send_setpoint(last)
         if self.machine.done:
             self._done.set()
 
     def _send_answer(self, sp: Setpoint) -> None:
         """On the event loop: a setpoint the machine just computed for a position (see _feed)."""
-        if self.machine.streaming and self.drive.crashed is None and not self._done.is_set():
+        if self.drive.streaming and not self._done.is_set():
             self._send_setpoint(sp)
 
     def _send_setpoint(self, sp: Setpoint) -> None:
@@ -302,7 +302,7 @@ class Flight:
             # wake when the next one is due (not on a fixed poll): at 10x that is every 5 ms of wall time
             await asyncio.sleep(max(self._last_send_wall + period - time.monotonic(), 0.0005))
             m = self.machine
-            if (m.streaming and m.setpoint is not None and self.drive.crashed is None
+            if (self.drive.streaming and m.setpoint is not None
                     and time.monotonic() - self._last_send_wall >= 0.95 * period):
                 # nothing new from the machine (positions late or lost): the last target again, but never its
                 # velocity feed-forward, which would carry the vehicle on along a path nobody is checking
@@ -460,11 +460,9 @@ class Flight:
     def _finish(self) -> int:
         m = self.machine
         self.drive.finish()
-        speed = self.clock.speed
-        if self.options.lockstep:
-            speed = self.clock.measured_speed or speed
         self.report = build_report(
-            m, self.drive.sends.times_s, connect=self.options.machine.where, speedup=speed,
+            m, self.drive.sends.times_s, connect=self.options.machine.where,
+            speedup=report_speedup(self.clock, self.options.lockstep),
             mission_file=self.options.mission_file, latency_s=self.drive.sends.latency_s,
             planning_time_s=self.planning_s, foreign_datagrams=self.relay.foreign_datagrams if self.relay else 0,
             log=str(self.log_path) if self.log_path else None, link=self._link_report())

@@ -160,7 +160,7 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
     `observe(machine, t_s)`, when given, is called after each input the machine took (the live view, which
     paces the re-run to the flight's vehicle time); whatever it raises ends the re-run there."""
     from companion.flight import journal
-    from companion.flight.drive import Drive
+    from companion.flight.drive import Drive, report_speedup
     from companion.flight.machine import Event, FlightMachine, Run
     from companion.link.clock import VehicleClock
 
@@ -202,9 +202,7 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
                 check.setpoint_sent(msg, i, t)
             elif msg.get_type() == "COMMAND_LONG":
                 check.command_sent(msg, i, t)
-    r.speed = clock.speed
-    if setup.lockstep:  # as the shell reports it: the speed reached, measured from the vehicle's frames
-        r.speed = clock.measured_speed or r.speed
+    r.speed = report_speedup(clock, setup.lockstep)  # as the shell reports it
     if r.drive is not None:
         # the flight's shell ended without the machine (its report says so): as its _finish puts it; without a
         # report the log just stops (a killed companion, a copy taken mid-flight), and so does the re-run
