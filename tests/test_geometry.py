@@ -7,7 +7,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.world import geometry
 from companion.world.geometry import Circle, OccupancyGrid, Polygon, RangeScan, cast_scan
 
 BOX = Polygon(((0.0, 0.0), (4.0, 0.0), (4.0, 2.0), (0.0, 2.0)), "box")
@@ -38,7 +37,7 @@ def test_rays_hit_the_near_face():
     assert BOX.ray((-3.0, 1.0), (1.0, 0.0)) == pytest.approx(3.0)
     assert BOX.ray((-3.0, 1.0), (-1.0, 0.0)) == math.inf
     assert Circle((0.0, 5.0), 1.0).ray((0.0, 0.0), (0.0, 1.0)) == pytest.approx(4.0)
-    assert geometry.cast_ray([BOX], (-3.0, 1.0), 0.0, 2.5) == math.inf  # beyond max range
+    assert math.isinf(cast_scan([BOX], (-3.0, 1.0), 0.0, 72, 2.5).ranges_m[0])  # beyond max range
 
 
 def test_scan_sees_an_obstacle_at_the_right_sector_and_range():

@@ -43,6 +43,9 @@ def test_the_wheel_installs_the_sim_as_companion_sim_and_no_top_level_sim(tmp_pa
     top = {n.split("/")[0] for n in names}
     assert top == {"companion", f"companion-{__version__}.dist-info"}, top
     assert "companion/sim/shell.py" in names and "companion/__main__.py" in names
+    # every module of the source tree is installed: a new folder must be named in pyproject's packages
+    source = {f"companion/{p.relative_to(ROOT / 'companion').as_posix()}" for p in (ROOT / "companion").rglob("*.py")}
+    assert source - set(names) == set()
     assert any(n.endswith("licenses/LICENSE") for n in names)
 
 
