@@ -17,7 +17,8 @@ from companion.planner.astar import astar
 from companion.planner.offline import run_offline
 from companion.world import geometry
 from companion.world.exact_path import reference, shortest_path
-from companion.world.mission import load_mission, mission_dict, parse_mission
+from companion.world.load import load_mission
+from companion.world.mission import mission_dict, parse_mission
 from tests.conftest import MISSIONS
 
 FIG6 = str(MISSIONS / "paper-fig6.json")

@@ -13,7 +13,8 @@ from companion.planner import Mode, Planner
 from companion.planner.apf import TrapDetector
 from companion.planner.offline import open_space_m, run_offline
 from companion.world import geometry
-from companion.world.mission import load_mission, parse_mission
+from companion.world.load import load_mission
+from companion.world.mission import parse_mission
 from tests.conftest import MISSIONS
 
 

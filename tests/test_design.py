@@ -5,6 +5,7 @@ its folder's rules the moment it exists (no list of the pure core to keep by han
 """
 
 import ast
+import graphlib
 from pathlib import Path
 
 import pytest
@@ -132,3 +133,20 @@ def test_the_rules_see_a_forbidden_import(tmp_path):
     found = imports(bad)
     assert {"time", "companion.commands.cli", "companion.world.geometry"} <= found
     assert room("companion.commands.cli") == "commands"
+
+
+def module_name(path: Path) -> str:
+    """companion/world/geometry/__init__.py -> companion.world.geometry; sim/shell.py -> companion.sim.shell."""
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    parts = ["companion", *parts] if parts[0] == "sim" else parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def test_no_import_circle():
+    """No module imports, at any depth, one that imports it back (mission.py and qgc.py once did): each layer
+    of the world can be read, and tested, from the bottom up."""
+    graph = {module_name(p): {m for m in imports(p) if is_module(m)} for p in ours(PACKAGE) + ours(ROOT / "sim")}
+    try:
+        tuple(graphlib.TopologicalSorter(graph).static_order())
+    except graphlib.CycleError as err:
+        pytest.fail(f"import circle: {' -> '.join(err.args[1])}")

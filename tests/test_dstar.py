@@ -15,7 +15,7 @@ from companion.planner.dstar import DStarLite
 from companion.planner.memory import ObstacleMemory
 from companion.planner.offline import run_offline
 from companion.world import geometry
-from companion.world.mission import load_mission
+from companion.world.load import load_mission
 from tests.conftest import MISSIONS
 
 SHIPPED = sorted(p.stem for p in MISSIONS.glob("*.json"))

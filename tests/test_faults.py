@@ -21,7 +21,8 @@ from companion.sim.autopilot import Autopilot
 from companion.sim.faults import DelayLine, FaultPlan, LinkChannel, SensorFaults, _rng
 from companion.sim.shell import SimShell
 from companion.world.geometry import RangeScan
-from companion.world.mission import Faults, FaultWindow, LinkFaults, PositionJump, load_mission
+from companion.world.load import load_mission
+from companion.world.mission import Faults, FaultWindow, LinkFaults, PositionJump
 from tests.conftest import MISSIONS
 from tests.test_fly import SPEEDUP, Run
 

@@ -25,7 +25,7 @@ from companion.flight.machine import MachineOptions, Phase
 from companion.flight.shell import Flight, FlyOptions
 from companion.sim.shell import SimShell
 from companion.world import geometry
-from companion.world.mission import load_mission
+from companion.world.load import load_mission
 from tests.conftest import MISSIONS, free_port
 
 SPEEDUP = 10.0  # a cap: in lockstep the sim runs no faster than this, and no faster than the companion answers

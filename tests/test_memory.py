@@ -11,7 +11,8 @@ from companion.planner import Mode, Planner
 from companion.planner.memory import CLEAR_SCANS, HIT, MAX_EVIDENCE, MISS, ObstacleMemory
 from companion.planner.offline import run_offline
 from companion.world import geometry
-from companion.world.mission import Faults, load_mission, parse_mission
+from companion.world.load import load_mission
+from companion.world.mission import Faults, parse_mission
 from tests.conftest import MISSIONS
 
 BOUNDS = ((0.0, 0.0), (40.0, 40.0))

@@ -9,7 +9,8 @@ import sys
 import pytest
 
 from companion.commands.cli import main
-from companion.world.mission import MissionError, json_schema, load_mission
+from companion.world.load import load_mission
+from companion.world.mission import MissionError, json_schema
 from tests.conftest import MISSIONS, ROOT
 
 SHIPPED = sorted(MISSIONS.glob("*.json"))

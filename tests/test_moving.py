@@ -12,7 +12,8 @@ import pytest
 
 from companion.planner.offline import run_offline
 from companion.world import geometry
-from companion.world.mission import load_mission, parse_mission
+from companion.world.load import load_mission
+from companion.world.mission import parse_mission
 from tests.conftest import MISSIONS, ROOT
 
 DATA = ROOT / "tests" / "data"

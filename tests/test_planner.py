@@ -12,7 +12,8 @@ from companion.planner.apf import Trap, TrapDetector, apf_step, attraction, repu
 from companion.planner.astar import SQRT2, astar, dijkstra
 from companion.planner.offline import run_offline
 from companion.world import geometry
-from companion.world.mission import MissionError, load_mission, parse_mission
+from companion.world.load import load_mission
+from companion.world.mission import MissionError, parse_mission
 from tests.conftest import MISSIONS
 
 

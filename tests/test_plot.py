@@ -9,7 +9,7 @@ import pytest  # noqa: E402
 from companion.commands.cli import main  # noqa: E402
 from companion.outputs import PLOT_SUFFIXES  # noqa: E402
 from companion.plot import draw_map  # noqa: E402
-from companion.world.mission import load_mission  # noqa: E402
+from companion.world.load import load_mission  # noqa: E402
 from tests.conftest import MISSIONS  # noqa: E402
 
 

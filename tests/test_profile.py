@@ -18,7 +18,8 @@ from companion.planner.profile import (
 from companion.sim.autopilot import Autopilot
 from companion.sim.vehicle import Command
 from companion.world import geometry
-from companion.world.mission import load_mission, parse_mission
+from companion.world.load import load_mission
+from companion.world.mission import parse_mission
 from tests.conftest import MISSIONS
 
 LIMITS = Limits(max_speed_m_s=5.0, max_accel_m_s2=3.0)

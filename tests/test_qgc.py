@@ -20,7 +20,8 @@ from companion.flight.shell import Flight, FlyOptions
 from companion.sim.autopilot import Autopilot
 from companion.sim.shell import SimShell
 from companion.world import geodesy
-from companion.world.mission import MissionError, MissionWarning, load_mission, parse_mission
+from companion.world.load import load_mission
+from companion.world.mission import MissionError, MissionWarning, parse_mission
 from tests.conftest import MISSIONS, free_port
 
 BOX = MISSIONS / "qgc-box.plan"

@@ -20,7 +20,7 @@ from companion.sim.autopilot import Autopilot
 from companion.sim.flavour import Phase
 from companion.sim.protocol import Protocol
 from companion.sim.shell import SimShell
-from companion.world.mission import load_mission
+from companion.world.load import load_mission
 from tests.conftest import MISSIONS, free_port
 
 KEY = bytes(range(100, 132))

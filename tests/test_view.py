@@ -22,7 +22,7 @@ from companion.planner import Planner
 from companion.view import server as view
 from companion.view.feed import Feed, Picture, ScanReader, view_of_planner
 from companion.world import geometry
-from companion.world.mission import load_mission
+from companion.world.load import load_mission
 from tests.conftest import MISSIONS, ROOT
 from tests.test_design import imports
 

@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 from companion.flight.offboard import is_autopilot_heartbeat, is_offboard_mode  # noqa: E402
 from companion.planner.profile import Limits, min_time_s  # noqa: E402
 from companion.world import geometry  # noqa: E402
-from companion.world.mission import load_mission  # noqa: E402
+from companion.world.load import load_mission  # noqa: E402
 
 
 def log_figures(log: Path, mission_path: Path) -> dict:

@@ -63,7 +63,7 @@ def one(mission_path: str, algorithm: str, cut: list[int] | None = None) -> dict
     from companion.planner.astar import compiled, warm_up
     from companion.planner.dstar import DStarLite
     from companion.world.geometry import Vec, path_length
-    from companion.world.mission import load_mission
+    from companion.world.load import load_mission
 
     if algorithm == "astar":
         if compiled() is None:

@@ -39,7 +39,7 @@ def one(mission_path: str, algorithm: str) -> dict:
     """Run one case in this process (imports from whichever checkout PYTHONPATH points at)."""
     from companion.planner import hybrid
     from companion.planner.offline import run_offline
-    from companion.world.mission import load_mission
+    from companion.world.load import load_mission
 
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     runs: list[float] = []

@@ -33,7 +33,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, get_args
 
-from companion.world.mission import Mission, MissionError, PlannerConfig, not_a_mission
+# the algorithms the planner offers, from the mission model's one declaration (a new one joins the bench)
+from companion.world.load import not_a_mission
+from companion.world.mission import Mission, MissionError, PlannerConfig
 
 # the algorithms the planner offers, from the mission model's one declaration (a new one joins the bench)
 ALGORITHMS: tuple[str, ...] = tuple(get_args(PlannerConfig.model_fields["algorithm"].annotation))
@@ -115,7 +117,7 @@ def bench_flight(path: str | Path, autopilot: str, speedup: float) -> dict:
 
     from companion.commands.fly import fly_builtin
     from companion.flight.shell import FlyOptions
-    from companion.world.mission import load_mission
+    from companion.world.load import load_mission
 
     mission = load_mission(path)
     options = FlyOptions(url="", mission_file=str(path), echo=False)
@@ -167,7 +169,7 @@ class Task:
 
     def mission(self) -> Mission:
         if self.path is not None:
-            from companion.world.mission import load_mission
+            from companion.world.load import load_mission
 
             return load_mission(self.path)
         from companion.bench.random_mission import random_mission
@@ -187,7 +189,7 @@ def run_task(task: Task) -> list[dict[str, Any]]:
 
 def bench_mission(path: str | Path, runs: int, known_map: bool = False, peers: Iterable[str] = ()) -> list[dict]:
     """The rows of one mission file (planner rows, then peer rows if any peers are named)."""
-    from companion.world.mission import load_mission
+    from companion.world.load import load_mission
 
     return bench_rows(load_mission(path), runs, known_map, tuple(peers))
 
@@ -450,7 +452,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         if args.flights:
             return run_flights([Path(p) for p in paths], args)
-        from companion.world.mission import load_mission
+        from companion.world.load import load_mission
 
         for p in paths:
             load_mission(p)  # a broken mission is bad input (exit 2) before any work starts

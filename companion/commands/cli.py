@@ -15,7 +15,10 @@ from pathlib import Path
 
 from companion.exitcode import ExitCode
 from companion.outputs import PLOT_SUFFIXES, check_writable, plot_help
-from companion.world.mission import ALGORITHMS, MissionError, MissionWarning, json_schema, load_mission, tunables_table
+
+# subcommands that live in modules of their own: name -> module with add_parser(sub) and run(args)
+from companion.world.load import load_mission
+from companion.world.mission import ALGORITHMS, MissionError, MissionWarning, json_schema, tunables_table
 
 # subcommands that live in modules of their own: name -> module with add_parser(sub) and run(args)
 EXTERNAL = {"sim": "companion.commands.sim", "fly": "companion.commands.fly", "replay": "companion.replay",
@@ -71,7 +74,8 @@ CONVERT_SUFFIXES = (".json", ".plan", ".waypoints")
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    from companion.world import geodesy, qgc
+    from companion.world import geodesy
+    from companion.world.load import convert
 
     if problem := check_writable("OUT", args.output, CONVERT_SUFFIXES):
         return bad_input(problem)
@@ -79,7 +83,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
         home = geodesy.parse_lat_lon_alt(args.home) if args.home else None
     except ValueError as err:
         return bad_input(f"--home {err}")
-    for note in qgc.convert(args.input, args.output, home):
+    for note in convert(args.input, args.output, home):
         print(f"companion: note: {note}", file=sys.stderr)
     print(f"wrote {args.output}")
     return ExitCode.OK

@@ -30,7 +30,8 @@ from companion.flight.machine import MachineOptions
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.url import MavlinkUrl
 from companion.outputs import PLOT_SUFFIXES, check_writable, plot_help
-from companion.world.mission import ALGORITHMS, Faults, Mission, load_mission
+from companion.world.load import load_mission
+from companion.world.mission import ALGORITHMS, Faults, Mission
 
 if TYPE_CHECKING:
     from companion.flight.shell import Flight, FlyOptions

@@ -39,7 +39,8 @@ from companion.exitcode import ExitCode
 from companion.link.signing import KEY_ENV, SigningKeyError, load_key
 from companion.outputs import check_writable
 from companion.world import geodesy
-from companion.world.mission import Faults, Mission, MissionError, load_mission, parse_mission
+from companion.world.load import load_mission
+from companion.world.mission import Faults, Mission, MissionError, parse_mission
 
 DEFAULT_OUT = "udpout:127.0.0.1:14540"
 

@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from companion.replay.rerun import check_result, rerun
     from companion.replay.stream import parse_out, stream
     from companion.replay.summary import PlotView, plot_title, print_check, print_summary, summary
-    from companion.world.mission import load_mission
+    from companion.world.load import load_mission
 
     paths, problems = expand(args.logs)
     one = len(paths) == 1 and not problems

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from companion.world.mission import Box, Circle, Mission
+from companion.world.mission import BoxObstacle, CircleObstacle, Mission
 
 if TYPE_CHECKING:
     from companion.flight.machine import FlightMachine
@@ -181,9 +181,9 @@ class Feed:
                 continue  # not known and no truth to show: the page shows only what was sensed of it
             item: dict[str, Any] = {"known": o.known, "name": o.name or o.type,
                                     "below": o.height is not None and o.height < m.altitude}
-            if isinstance(o, Circle):
+            if isinstance(o, CircleObstacle):
                 item.update(shape="circle", center=_pts([o.center])[0], radius=_r(o.radius))
-            elif isinstance(o, Box):
+            elif isinstance(o, BoxObstacle):
                 (x0, y0), (x1, y1) = o.min, o.max
                 item.update(shape="polygon", points=_pts([(x0, y0), (x1, y0), (x1, y1), (x0, y1)]))
             else:

@@ -1,4 +1,4 @@
-"""The mission model: one declaration gives loading, validation, defaults and the JSON Schema.
+"""The mission model: one declaration gives parsing, validation, defaults and the JSON Schema.
 
 Coordinates are a local frame in metres: x north, y east (the paper's numbers can be used as
 they are). Altitudes are metres above the take-off point (positive up); NED z is -altitude.
@@ -6,10 +6,13 @@ they are). Altitudes are metres above the take-off point (positive up); NED z is
 Every tunable is declared here once, with its default, range and unit in its description,
 and `missions/schema/mission.schema.json` is generated from this module (`companion schema`).
 
-Limits on what a file may ask for, so that a hostile or mistyped one is refused in one line instead
-of exhausting memory, time or the stack later (each is checked here, at loading):
-- the file: a regular file (not a FIFO, a device such as /dev/zero, a directory) of at most
-  16 MiB (MAX_FILE_BYTES), JSON nested at most 64 deep (MAX_DEPTH);
+The model only: `parse_mission` validates a decoded document; reading files, whatever their format
+(ours, QGroundControl's .plan, Mission Planner's .waypoints), is companion/world/load.py's.
+
+Limits on what a document may ask for, so that a hostile or mistyped one is refused in one line instead
+of exhausting memory, time or the stack later (each is checked here, at parsing; the file's own size and
+kind are load.py's):
+- JSON nested at most 64 deep (MAX_DEPTH);
 - coordinates: |x|, |y| <= 1e6 m (MAX_COORDINATE_M, 1000 km: a local frame is flat-earth, and a
   float keeps millimetres there);
 - the grid: at most 1e10 cells over the world's bounds (MAX_GRID_CELLS: a 10 km x 10 km world at
@@ -23,16 +26,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import stat
-from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, WithJsonSchema, field_validator, model_validator
 
 from companion.world import geodesy, geometry
 
-MAX_FILE_BYTES = 16 * 2**20
 MAX_DEPTH = 64  # of JSON arrays and objects; a mission needs 5
 MAX_COORDINATE_M = 1e6
 MAX_GRID_CELLS = 1e10
@@ -91,7 +90,7 @@ MOTION_TIME = ("time t = 0 is the sim's start (its vehicle clock, simulated seco
                "another vehicle counts from the autopilot's boot time as it first hears it")
 
 
-class Motion(_Strict):
+class ObstacleMotion(_Strict):
     """How an obstacle moves (a translation, it never turns): a constant velocity, or back and forth on a path."""
 
     velocity: tuple[Finite, Finite] | None = Field(
@@ -125,7 +124,7 @@ class Motion(_Strict):
         return path
 
     @model_validator(mode="after")
-    def _one_kind(self) -> Motion:
+    def _one_kind(self) -> ObstacleMotion:
         if (self.velocity is None) == (self.path is None):
             raise ValueError('give either "velocity": [v north, v east] or "path": [[x, y], ...] with "speed", '
                              "not both or neither")
@@ -146,8 +145,8 @@ class _ObstacleBase(_Strict):
     known: bool = Field(False, description="known before take-off (a mapped building, a no-fly zone); a moving "
                         "obstacle cannot be")
     name: str | None = Field(None, description="a name for messages and plots")
-    motion: Motion | None = Field(None, description="none: it stands still; else how it moves (translated, never "
-                                  "turned)")
+    motion: ObstacleMotion | None = Field(None, description="none: it stands still; else how it moves (translated, "
+                                          "never turned)")
 
     @property
     def reference_point(self) -> tuple[float, float]:
@@ -155,13 +154,13 @@ class _ObstacleBase(_Strict):
         raise NotImplementedError
 
 
-class Box(_ObstacleBase):
+class BoxObstacle(_ObstacleBase):
     type: Literal["box"]
     min: Point = Field(description="south-west corner [x north, y east], m")
     max: Point = Field(description="north-east corner [x north, y east], m")
 
     @model_validator(mode="after")
-    def _ordered(self) -> Box:
+    def _ordered(self) -> BoxObstacle:
         for axis in (0, 1):
             if self.min[axis] >= self.max[axis]:
                 raise ValueError(f"box min {list(self.min)} must be below max {list(self.max)} on both axes")
@@ -172,7 +171,7 @@ class Box(_ObstacleBase):
         return (self.min[0] + self.max[0]) / 2.0, (self.min[1] + self.max[1]) / 2.0
 
 
-class Circle(_ObstacleBase):
+class CircleObstacle(_ObstacleBase):
     type: Literal["circle"]
     center: Point = Field(description="[x north, y east], m")
     radius: Finite = Field(gt=0, le=MAX_COORDINATE_M, description="m")
@@ -182,7 +181,7 @@ class Circle(_ObstacleBase):
         return self.center
 
 
-class Polygon(_ObstacleBase):
+class PolygonObstacle(_ObstacleBase):
     type: Literal["polygon"]
     points: list[Point] = Field(min_length=3, description="vertices [x north, y east], m, in order")
 
@@ -201,7 +200,7 @@ class Polygon(_ObstacleBase):
         return self.points[0]
 
 
-Obstacle = Annotated[Box | Circle | Polygon, Field(discriminator="type")]
+Obstacle = Annotated[BoxObstacle | CircleObstacle | PolygonObstacle, Field(discriminator="type")]
 
 
 class FenceCircle(_Strict):
@@ -217,7 +216,7 @@ class FencePolygon(_Strict):
     @field_validator("points")
     @classmethod
     def _has_area(cls, points: list[Point]) -> list[Point]:
-        return Polygon._has_area(points)
+        return PolygonObstacle._has_area(points)
 
 
 Fence = Annotated[FenceCircle | FencePolygon, Field(discriminator="type")]
@@ -457,9 +456,9 @@ def outside_fence(fence: FenceCircle | FencePolygon, bounds: tuple[Point, Point]
 
 def to_shape(obstacle: Obstacle, index: int) -> geometry.Shape:
     label = obstacle.name or f"obstacle {index} ({obstacle.type})"
-    if isinstance(obstacle, Circle):
+    if isinstance(obstacle, CircleObstacle):
         return geometry.Circle(obstacle.center, obstacle.radius, label, obstacle.height)
-    if isinstance(obstacle, Box):
+    if isinstance(obstacle, BoxObstacle):
         (x0, y0), (x1, y1) = obstacle.min, obstacle.max
         return geometry.Polygon(((x0, y0), (x1, y0), (x1, y1), (x0, y1)), label, obstacle.height)
     return geometry.Polygon(tuple(obstacle.points), label, obstacle.height)
@@ -623,83 +622,6 @@ def _depth(data: Any) -> int:
                 return d
             stack.extend((x, d + 1) for x in item if isinstance(x, (list, dict)))
     return deepest
-
-
-def _read_limited(path: str | Path, source: str) -> str:
-    """The text of a regular file of at most MAX_FILE_BYTES; refuses FIFOs, devices and directories before
-    opening them (a FIFO would block forever, /dev/zero would fill the memory)."""
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise MissionError(source, "", "no such file", has_value=False) from None
-    except OSError as err:
-        raise MissionError(source, "", f"cannot be read: {err.strerror or err}", has_value=False) from None
-    if not stat.S_ISREG(st.st_mode):
-        kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
-                else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "a socket"
-                if stat.S_ISSOCK(st.st_mode) else "not a regular file")
-        raise MissionError(source, "", f"is {kind}, not a mission file", has_value=False)
-    too_big = f"is larger than {MAX_FILE_BYTES // 2**20} MiB; a mission file is JSON text of a few kB to a few MB"
-    if st.st_size > MAX_FILE_BYTES:
-        raise MissionError(source, "", too_big, has_value=False)
-    try:
-        with open(path, "rb") as f:
-            data = f.read(MAX_FILE_BYTES + 1)  # the file may have grown since the stat
-        if len(data) > MAX_FILE_BYTES:
-            raise MissionError(source, "", too_big, has_value=False)
-        return data.decode("utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise MissionError(source, "", f"cannot be read: {err}", has_value=False) from None
-
-
-def load_mission(path: str | Path) -> Mission:
-    """Load and validate a mission file; raises MissionError naming file, field and value.
-
-    By its suffix: a QGroundControl plan (.plan) or a Mission Planner / QGC WPL 110 file (.waypoints) goes
-    through companion/world/qgc.py (which may warn, MissionWarning); anything else is our mission JSON."""
-    if Path(path).suffix.lower() in (".plan", ".waypoints"):
-        from companion.world import qgc  # imports this module: loaded only when a plan is
-
-        return qgc.load(path)
-    return parse_mission(read_json(path), str(path))
-
-
-def read_json(path: str | Path) -> Any:
-    """A JSON file's document; MissionError naming the file (and line) when it cannot be read or decoded."""
-    source = str(path)
-    text = _read_limited(path, source)
-    try:
-        data = json.loads(text, parse_constant=_refuse_constant)
-    except json.JSONDecodeError as err:
-        raise MissionError(source, f"line {err.lineno} column {err.colno}", f"not valid JSON: {err.msg}",
-                           has_value=False) from None
-    except RecursionError:  # the C parser's own guard, deeper than MAX_DEPTH by far
-        raise MissionError(source, "", f"JSON nested deeper than the {MAX_DEPTH} levels allowed",
-                           has_value=False) from None
-    except ValueError as err:
-        raise MissionError(source, "", str(err), has_value=False) from None
-    return data
-
-
-def not_a_mission(path: str | Path) -> str | None:
-    """Why a file a glob picked up is not a mission (a JSON Schema, say), or None when it may be one.
-
-    Only what is plainly something else is skipped; a broken mission still goes to `load_mission` and its error.
-    """
-    p = Path(path)
-    try:
-        if p.suffix.lower() != ".json" or not p.is_file() or p.stat().st_size > 16 * 2**20:
-            return None
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
-        return None
-    if isinstance(data, dict) and "$schema" in data and "properties" in data and "name" not in data:
-        return "a JSON Schema, not a mission"
-    return None
-
-
-def _refuse_constant(name: str) -> float:
-    raise ValueError(f"{name} is not a number JSON allows; numbers must be finite")
 
 
 def json_schema() -> dict[str, Any]:

@@ -2,9 +2,10 @@
 
 A plan becomes our mission document in the global frame (companion/world/mission.py's `home` and {lat, lon}
 points, every latitude and longitude copied as the file gives it), which the mission loader converts to
-metres about home like any other. So `load_mission("x.plan")` is `parse_mission(plan_document(...))`,
-and `companion convert` writes that document as JSON, or writes a plan from a document, copying points
-given as {lat, lon} unchanged: a plan -> mission JSON -> plan round trip keeps waypoints and fence exactly.
+metres about home like any other. This module opens no file: companion/world/load.py reads and writes them
+by suffix, so `load_mission("x.plan")` is `parse_mission(plan_document(...))`, and `companion convert`
+writes that document as JSON, or writes a plan from a document, copying points given as {lat, lon} unchanged:
+a plan -> mission JSON -> plan round trip keeps waypoints and fence exactly.
 
 What a plan means here (QGC's "Plan File Format", docs.qgroundcontrol.com, qgc-dev-guide/file_formats/plan):
 - `mission.plannedHomePosition` [lat, lon, AMSL alt] is the mission's home: the origin and the start.
@@ -30,13 +31,11 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from companion.world import geodesy
-from companion.world.mission import Mission, MissionError, MissionWarning, parse_mission, read_json
+from companion.world.mission import Mission, MissionError
 
 WAYPOINT, RTL, LAND, TAKEOFF = 16, 20, 21, 22
 NAMES = {16: "NAV_WAYPOINT", 17: "NAV_LOITER_UNLIM", 18: "NAV_LOITER_TURNS", 19: "NAV_LOITER_TIME",
@@ -81,46 +80,7 @@ class Item:
 # -- reading ----------------------------------------------------------------------------------------------
 
 
-def load(path: str | Path) -> Mission:
-    """A .plan or .waypoints file as a validated mission; MissionError naming the file's own field, and
-    MissionWarning for each thing flown differently from what the file asks."""
-    return load_document(path)[1]
-
-
-def load_document(path: str | Path, home: tuple[float, float, float | None] | None = None,
-                  ) -> tuple[dict[str, Any], Mission]:
-    """Any mission file (ours, .plan, .waypoints) as (its document in our format, the validated mission);
-    `home` (--home) sets the document's home. Warnings as MissionWarning."""
-    source = str(path)
-    if Path(path).suffix.lower() in (".plan", ".waypoints"):
-        doc, where, notes = read(path)
-    else:
-        doc, where, notes = read_json(path), {}, []
-    for note in notes:
-        warnings.warn(MissionWarning(f"{path}: {note}"), stacklevel=2)
-    if home is not None:
-        doc = with_home(doc, home, source)
-    try:
-        return doc, parse_mission(doc, source)
-    except MissionError as err:
-        raise _in_file(err, where) from None
-
-
-def read(path: str | Path) -> tuple[dict[str, Any], dict[str, str], list[str]]:
-    """(our mission document, doc path -> the file's path for messages, warnings) of a .plan or .waypoints."""
-    source, name = str(path), Path(path).stem
-    if Path(path).suffix.lower() == ".waypoints":
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise MissionError(source, "", "no such file", has_value=False) from None
-        except (OSError, UnicodeDecodeError) as err:
-            raise MissionError(source, "", f"cannot be read: {err}", has_value=False) from None
-        return wpl_document(text, source, name)
-    return plan_document(read_json(path), source, name)
-
-
-def _in_file(err: MissionError, where: dict[str, str]) -> MissionError:
+def in_file(err: MissionError, where: dict[str, str]) -> MissionError:
     """The document's error at the place in the plan it came from (the longest matching document path)."""
     best = ""
     for key in where:
@@ -393,26 +353,6 @@ def with_home(doc: Any, home: tuple[float, float, float | None], source: str) ->
         return doc  # the loader says what is wrong with it
     lat, lon, alt = home
     return {**doc, "home": {"lat": lat, "lon": lon, "alt": 0.0 if alt is None else alt}}
-
-
-def convert(src: str | Path, dst: str | Path, home: tuple[float, float, float | None] | None = None) -> list[str]:
-    """Write the mission in `src` (ours, .plan, .waypoints) to `dst` in the format of its suffix; the notes
-    say what the target format cannot hold. MissionError when the mission cannot fly or lacks a home."""
-    doc, mission = load_document(src, home)
-    kind = Path(dst).suffix.lower()
-    if kind in (".plan", ".waypoints") and mission.home is None:
-        raise MissionError(str(src), "$.home", "a plan is in latitude and longitude: the mission needs a home "
-                           "(a \"home\": {\"lat\", \"lon\", \"alt\"} field, or --home LAT,LON[,ALT])",
-                           has_value=False)
-    if kind == ".plan":
-        plan, notes = plan_from(doc, mission)
-        text = dumps(plan)
-    elif kind == ".waypoints":
-        text, notes = waypoints_from(doc, mission)
-    else:
-        text, notes = dumps(doc), []
-    Path(dst).write_text(text, encoding="utf-8")
-    return notes
 
 
 class _Geo:

@@ -1,0 +1,156 @@
+"""Mission files by their suffix: ours (.json), QGroundControl plans (.plan) and Mission Planner waypoint
+files (.waypoints) read into a validated mission, and `companion convert` writing one format from another.
+
+    load_mission("missions/paper-fig6.json")   # our JSON: companion/world/mission.py's model
+    load_mission("missions/qgc-box.plan")      # a plan: companion/world/qgc.py's document, then the model
+
+Every reader raises MissionError naming the file, the field (in the file's own terms: "$.mission.items[3]",
+"line 4") and the value; what a plan asks that is flown differently is a MissionWarning.
+
+Limits on the file itself, so that a hostile or mistyped one is refused in one line instead of blocking or
+exhausting memory: a regular file (not a FIFO, a device such as /dev/zero, a directory) of at most 16 MiB
+(MAX_FILE_BYTES); the document's own limits (depth, coordinates, grid size) are the model's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import warnings
+from pathlib import Path
+from typing import Any
+
+from companion.world import qgc
+from companion.world.mission import MAX_DEPTH, Mission, MissionError, MissionWarning, parse_mission
+
+MAX_FILE_BYTES = 16 * 2**20
+PLAN_SUFFIXES = (".plan", ".waypoints")  # QGroundControl's and Mission Planner's; anything else is our JSON
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Load and validate a mission file; raises MissionError naming file, field and value.
+
+    By its suffix: a QGroundControl plan (.plan) or a Mission Planner / QGC WPL 110 file (.waypoints) goes
+    through companion/world/qgc.py (which may warn, MissionWarning); anything else is our mission JSON."""
+    if Path(path).suffix.lower() in PLAN_SUFFIXES:
+        return load_document(path)[1]
+    return parse_mission(read_json(path), str(path))
+
+
+def load_document(path: str | Path, home: tuple[float, float, float | None] | None = None,
+                  ) -> tuple[dict[str, Any], Mission]:
+    """Any mission file (ours, .plan, .waypoints) as (its document in our format, the validated mission);
+    `home` (--home) sets the document's home. Warnings as MissionWarning."""
+    source = str(path)
+    if Path(path).suffix.lower() in PLAN_SUFFIXES:
+        doc, where, notes = _read_plan(path)
+    else:
+        doc, where, notes = read_json(path), {}, []
+    for note in notes:
+        warnings.warn(MissionWarning(f"{path}: {note}"), stacklevel=2)
+    if home is not None:
+        doc = qgc.with_home(doc, home, source)
+    try:
+        return doc, parse_mission(doc, source)
+    except MissionError as err:
+        raise qgc.in_file(err, where) from None
+
+
+def _read_plan(path: str | Path) -> tuple[dict[str, Any], dict[str, str], list[str]]:
+    """(our mission document, doc path -> the file's path for messages, warnings) of a .plan or .waypoints."""
+    source, name = str(path), Path(path).stem
+    if Path(path).suffix.lower() == ".waypoints":
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise MissionError(source, "", "no such file", has_value=False) from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise MissionError(source, "", f"cannot be read: {err}", has_value=False) from None
+        return qgc.wpl_document(text, source, name)
+    return qgc.plan_document(read_json(path), source, name)
+
+
+def convert(src: str | Path, dst: str | Path, home: tuple[float, float, float | None] | None = None) -> list[str]:
+    """Write the mission in `src` (ours, .plan, .waypoints) to `dst` in the format of its suffix; the notes
+    say what the target format cannot hold. MissionError when the mission cannot fly or lacks a home."""
+    doc, mission = load_document(src, home)
+    kind = Path(dst).suffix.lower()
+    if kind in PLAN_SUFFIXES and mission.home is None:
+        raise MissionError(str(src), "$.home", "a plan is in latitude and longitude: the mission needs a home "
+                           "(a \"home\": {\"lat\", \"lon\", \"alt\"} field, or --home LAT,LON[,ALT])",
+                           has_value=False)
+    if kind == ".plan":
+        plan, notes = qgc.plan_from(doc, mission)
+        text = qgc.dumps(plan)
+    elif kind == ".waypoints":
+        text, notes = qgc.waypoints_from(doc, mission)
+    else:
+        text, notes = qgc.dumps(doc), []
+    Path(dst).write_text(text, encoding="utf-8")
+    return notes
+
+
+def _read_limited(path: str | Path, source: str) -> str:
+    """The text of a regular file of at most MAX_FILE_BYTES; refuses FIFOs, devices and directories before
+    opening them (a FIFO would block forever, /dev/zero would fill the memory)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise MissionError(source, "", "no such file", has_value=False) from None
+    except OSError as err:
+        raise MissionError(source, "", f"cannot be read: {err.strerror or err}", has_value=False) from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
+                else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "a socket"
+                if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+        raise MissionError(source, "", f"is {kind}, not a mission file", has_value=False)
+    too_big = f"is larger than {MAX_FILE_BYTES // 2**20} MiB; a mission file is JSON text of a few kB to a few MB"
+    if st.st_size > MAX_FILE_BYTES:
+        raise MissionError(source, "", too_big, has_value=False)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)  # the file may have grown since the stat
+        if len(data) > MAX_FILE_BYTES:
+            raise MissionError(source, "", too_big, has_value=False)
+        return data.decode("utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise MissionError(source, "", f"cannot be read: {err}", has_value=False) from None
+
+
+def read_json(path: str | Path) -> Any:
+    """A JSON file's document; MissionError naming the file (and line) when it cannot be read or decoded."""
+    source = str(path)
+    text = _read_limited(path, source)
+    try:
+        data = json.loads(text, parse_constant=_refuse_constant)
+    except json.JSONDecodeError as err:
+        raise MissionError(source, f"line {err.lineno} column {err.colno}", f"not valid JSON: {err.msg}",
+                           has_value=False) from None
+    except RecursionError:  # the C parser's own guard, deeper than MAX_DEPTH by far
+        raise MissionError(source, "", f"JSON nested deeper than the {MAX_DEPTH} levels allowed",
+                           has_value=False) from None
+    except ValueError as err:
+        raise MissionError(source, "", str(err), has_value=False) from None
+    return data
+
+
+def not_a_mission(path: str | Path) -> str | None:
+    """Why a file a glob picked up is not a mission (a JSON Schema, say), or None when it may be one.
+
+    Only what is plainly something else is skipped; a broken mission still goes to `load_mission` and its error.
+    """
+    p = Path(path)
+    try:
+        if p.suffix.lower() != ".json" or not p.is_file() or p.stat().st_size > 16 * 2**20:
+            return None
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    if isinstance(data, dict) and "$schema" in data and "properties" in data and "name" not in data:
+        return "a JSON Schema, not a mission"
+    return None
+
+
+def _refuse_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a number JSON allows; numbers must be finite")
