@@ -34,30 +34,39 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from companion.world import geodesy
 from companion.world.mission import Mission, MissionError
 
-WAYPOINT, RTL, LAND, TAKEOFF = 16, 20, 21, 22
-NAMES = {16: "NAV_WAYPOINT", 17: "NAV_LOITER_UNLIM", 18: "NAV_LOITER_TURNS", 19: "NAV_LOITER_TIME",
-         20: "NAV_RETURN_TO_LAUNCH", 21: "NAV_LAND", 22: "NAV_TAKEOFF", 31: "NAV_LOITER_TO_ALT",
-         82: "NAV_SPLINE_WAYPOINT", 84: "NAV_VTOL_TAKEOFF", 85: "NAV_VTOL_LAND", 93: "NAV_DELAY",
-         112: "CONDITION_DELAY", 177: "DO_JUMP", 178: "DO_CHANGE_SPEED", 201: "DO_SET_ROI",
-         203: "DO_DIGICAM_CONTROL", 205: "DO_MOUNT_CONTROL", 206: "DO_SET_CAM_TRIGG_DIST"}
-AMSL_FRAMES, RELATIVE_FRAMES, TERRAIN_FRAMES = (0, 5), (3, 6), (10, 11)
+WAYPOINT, RTL = mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH
+LAND, TAKEOFF = mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_TAKEOFF
+AMSL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT)
+RELATIVE_FRAMES = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+TERRAIN_FRAMES = (mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
 ALTITUDE_TOLERANCE_M = 0.5
 BOUNDS_MARGIN_M = 20.0
 SAME_POINT_M = 0.01
 DEFAULT_HOVER_SPEED = 5.0  # QGC's default hoverSpeed, and ours
 
 
+# MAVLink's blocks of commands that change no position the companion flies to: the DO_* block (176-252: servo,
+# speed, ROI, jump, camera) and the camera and video block (2000-2999)
+DO_COMMANDS = range(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_OVERRIDE_GOTO + 1)
+CAMERA_COMMANDS = range(mavlink.MAV_CMD_IMAGE_START_CAPTURE, 3000)
+
+
 def _ignored(command: int) -> bool:
-    """DO_* commands (176-252: camera, servo, speed, ROI, jump) and the camera/video ones (2000-2999)
-    change no position the companion flies to: they are skipped with a warning."""
-    return 176 <= command <= 252 or 2000 <= command <= 2999
+    """A DO_* or camera command: skipped with a warning."""
+    return command in DO_COMMANDS or command in CAMERA_COMMANDS
 
 
 def command_name(command: int) -> str:
-    return f"MAV_CMD_{NAMES[command]} ({command})" if command in NAMES else f"MAV_CMD {command}"
+    """MAV_CMD_NAV_LOITER_TIME (19): the name pymavlink gives the number, or MAV_CMD 99999 for one it does not."""
+    known = mavlink.enums["MAV_CMD"].get(command)
+    if known is None or known.name.endswith("_ENUM_END"):
+        return f"MAV_CMD {command}"
+    return f"{known.name} ({command})"
 
 
 @dataclass(frozen=True)
@@ -387,7 +396,8 @@ def plan_from(doc: dict[str, Any], mission: Mission) -> tuple[dict[str, Any], li
 
     def item(n: int, command: int, lat: float | None, lon: float | None, z: float) -> dict[str, Any]:
         return {"AMSLAltAboveTerrain": None, "Altitude": z, "AltitudeMode": 1, "autoContinue": True,
-                "command": command, "doJumpId": n, "frame": 3, "params": [0, 0, 0, None, lat, lon, z],
+                "command": command, "doJumpId": n, "frame": mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                "params": [0, 0, 0, None, lat, lon, z],
                 "type": "SimpleItem"}
 
     # the planned home is where the vehicle takes off: our start (the origin of our metres may be elsewhere)
@@ -426,9 +436,10 @@ def plan_from(doc: dict[str, Any], mission: Mission) -> tuple[dict[str, Any], li
     plan = {"fileType": "Plan",
             "geoFence": {"circles": circles, "polygons": polygons, "version": 2},
             "groundStation": "companion",
-            "mission": {"cruiseSpeed": 15, "firmwareType": 12, "globalPlanAltitudeMode": 1,
+            "mission": {"cruiseSpeed": 15, "firmwareType": mavlink.MAV_AUTOPILOT_PX4, "globalPlanAltitudeMode": 1,
                         "hoverSpeed": mission.vehicle.max_speed, "items": items,
-                        "plannedHomePosition": [*start, home.alt], "vehicleType": 2, "version": 2},
+                        "plannedHomePosition": [*start, home.alt], "vehicleType": mavlink.MAV_TYPE_QUADROTOR,
+                        "version": 2},
             "rallyPoints": {"points": [], "version": 2},
             "version": 1}
     return plan, notes
@@ -451,9 +462,10 @@ def waypoints_from(doc: dict[str, Any], mission: Mission) -> tuple[str, list[str
     start = _Geo(mission)(doc.get("start"), mission.start)
     if mission.world.fence is not None or any(o.known for o in mission.world.obstacles):
         notes.append("a .waypoints file holds no geofence: the fence and the known obstacles are left out")
-    rows = [(0, 1, 0, 16, *start, home.alt), (1, 0, 3, TAKEOFF, 0.0, 0.0, alt)]
-    rows += [(k + 2, 0, 3, WAYPOINT, lat, lon, alt) for k, (lat, lon) in enumerate(points)]
-    rows.append((len(rows), 0, 3, LAND, points[-1][0], points[-1][1], 0.0))
+    amsl, relative = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
+    rows = [(0, 1, amsl, WAYPOINT, *start, home.alt), (1, 0, relative, TAKEOFF, 0.0, 0.0, alt)]
+    rows += [(k + 2, 0, relative, WAYPOINT, lat, lon, alt) for k, (lat, lon) in enumerate(points)]
+    rows.append((len(rows), 0, relative, LAND, points[-1][0], points[-1][1], 0.0))
     lines = ["QGC WPL 110"] + ["\t".join(map(repr, (i, cur, frame, cmd, 0.0, 0.0, 0.0, 0.0, lat, lon, z, 1)))
                                for i, cur, frame, cmd, lat, lon, z in rows]
     return "\n".join(lines) + "\n", notes
