@@ -3,10 +3,8 @@
 A command checks every output it was given first, so a bad path fails in a second with one line naming
 the flag, instead of with a traceback after the flight or the plan. The check writes nothing that stays:
 
-    problem = check_writable("--plot", args.plot, PLOT_SUFFIXES)
-    if problem:
-        print(f"companion: error: {problem}", file=sys.stderr)
-        return 2
+    if args.plot and (problem := check_writable("--plot", args.plot, PLOT_SUFFIXES)):
+        return bad_input(problem)  # companion/commands/options.py: one line, ExitCode.BAD_INPUT
 
 A path whose folder does not exist yet passes when that folder can be created: the writer must then
 create it (`Path(path).parent.mkdir(parents=True, exist_ok=True)`, as `companion.plot.save` does).

@@ -4,6 +4,7 @@ No sockets: every command here must refuse before it would open one (the work it
 function that fails the test if it is ever reached).
 """
 
+import argparse
 import os
 
 import pytest
@@ -146,3 +147,32 @@ def test_sim_and_fly_refuse_a_known_moving_obstacle_in_one_line_before_any_socke
         err = capsys.readouterr().err
         assert err.startswith("companion") and f"{path}: $.world.obstacles[0].known: a moving obstacle cannot be" in err
         assert err.count("\n") == 1 and "Traceback" not in err
+
+
+# -- abbreviations -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("argv, abbreviated", [
+    (["fly", FIG6, "--auto", "px4", "--no-log"], "--auto px4"),  # would have been --autopilot px4
+    (["plan", FIG6, "--known"], "--known"),  # would have been --known-map
+    (["bench", FIG6, "--run", "1"], "--run 1"),  # would have been --runs 1
+])
+def test_an_abbreviated_flag_is_refused_in_one_line_before_any_work(monkeypatch, capsys, argv, abbreviated):
+    from companion.flight import shell as flyshell
+
+    monkeypatch.setattr(offline, "run_offline", never)
+    monkeypatch.setattr(flyshell.Flight, "run", never)
+    monkeypatch.setattr(bench, "bench_rows", never)
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    assert exit_.value.code == cli.ExitCode.BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1] == f"companion: error: unrecognized arguments: {abbreviated}"
+    assert err.count("error") == 1 and "Traceback" not in err
+
+
+def test_no_parser_of_the_command_line_takes_an_abbreviation():
+    """Every command's parser says so itself (argparse's default is to take them), so a new command cannot forget."""
+    parser = cli.build_parser()
+    (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    assert set(commands.choices) == {"plan", "schema", "convert", "sim", "fly", "replay", "bench"}
+    assert [name for name, p in {"companion": parser, **commands.choices}.items() if p.allow_abbrev] == []

@@ -150,3 +150,22 @@ def test_no_import_circle():
         tuple(graphlib.TopologicalSorter(graph).static_order())
     except graphlib.CycleError as err:
         pytest.fail(f"import circle: {' -> '.join(err.args[1])}")
+
+
+# what two commands share (argument groups, the built-in sim's wiring); cli.py is the dispatcher
+SHARED_COMMAND_MODULES = {"options", "builtin"}
+
+
+def test_a_command_imports_no_other_command_only_the_shared_modules():
+    folder = PACKAGE / "commands"
+    commands = {p.stem for p in folder.glob("*.py")} - SHARED_COMMAND_MODULES - {"__init__", "cli"}
+    assert {"plan", "fly", "sim", "bench", "replay"} <= commands
+
+    def commands_imported(path: Path) -> set[str]:
+        return {m.split(".")[2] for m in imports(path) if m.startswith("companion.commands.")}
+
+    for p in sorted(folder.glob("*.py")):
+        if p.stem != "cli":
+            assert commands_imported(p) <= SHARED_COMMAND_MODULES, f"{p.relative_to(ROOT)} imports a command"
+    # and the dispatcher knows every command
+    assert commands_imported(folder / "cli.py") - SHARED_COMMAND_MODULES == commands

@@ -11,9 +11,9 @@ from dataclasses import replace
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from companion.commands.builtin import vehicle_link
 from companion.commands.cli import main
-from companion.commands.fly import vehicle_link
-from companion.commands.sim import add_fault_arguments, faults_from_args
+from companion.commands.options import add_fault_arguments, faults_from_args
 from companion.flight.machine import Action, Outcome, Phase
 from companion.flight.offboard import TYPE_MASK_POSITION, Setpoint
 from companion.flight.shell import Flight

@@ -342,7 +342,7 @@ async def test_a_view_that_fails_stops_with_one_line_and_never_raises_into_the_f
 async def test_a_loopback_flight_streams_the_map_then_live_frames_to_two_browsers(tmp_path):
     from dataclasses import replace
 
-    from companion.commands.fly import fly_builtin
+    from companion.commands.builtin import fly_builtin
     from companion.flight.machine import MachineOptions
     from companion.flight.shell import FlyOptions
 

@@ -22,6 +22,7 @@ same whatever runs it.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import math
 import statistics
@@ -29,12 +30,20 @@ import sys
 import time
 import tracemalloc
 from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, get_args
 
 # the algorithms the planner offers, from the mission model's one declaration (a new one joins the bench)
-from companion.world.load import not_a_mission
+from companion.bench.peers import PEERS, grid_problem, missing, run_peer
+from companion.bench.random_mission import random_mission
+from companion.commands.builtin import fly_builtin
+from companion.commands.options import bad_input
+from companion.exitcode import ExitCode
+from companion.planner.offline import run_offline
+from companion.world.exact_path import reference
+from companion.world.load import load_mission, not_a_mission
 from companion.world.mission import Mission, MissionError, PlannerConfig
 
 # the algorithms the planner offers, from the mission model's one declaration (a new one joins the bench)
@@ -77,7 +86,8 @@ def _clutter(text: str) -> float:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="the planners and peer A*s on the same maps: cells, time, path vs exact")
+    p = sub.add_parser("bench", help="the planners and peer A*s on the same maps: cells, time, path vs exact",
+                       allow_abbrev=False)
     p.add_argument("missions", nargs="*", help="mission files (default: every mission in ./missions)")
     p.add_argument("--runs", type=positive_int, default=None,
                    help="timed runs per mission and algorithm, median reported (default 5; 1 with --random)")
@@ -113,11 +123,7 @@ def bench_flight(path: str | Path, autopilot: str, speedup: float) -> dict:
     Latency is measured by the flight itself: from the wall-clock moment the relay received a
     LOCAL_POSITION_NED to the moment the setpoint computed from it was sent.
     """
-    import asyncio
-
-    from companion.commands.fly import fly_builtin
-    from companion.flight.shell import FlyOptions
-    from companion.world.load import load_mission
+    from companion.flight.shell import FlyOptions  # the asyncio shell: loaded when a flight starts (see cli.py)
 
     mission = load_mission(path)
     options = FlyOptions(url="", mission_file=str(path), echo=False)
@@ -146,7 +152,7 @@ def run_flights(paths: list[Path], args: argparse.Namespace) -> int:
                       f"{row['setpoint_rate_hz']:6.1f} {row['max_setpoint_gap_s']:6.3f} "
                       f"{row['latency_p50_ms'] or 0:6.2f} {row['latency_p99_ms'] or 0:6.2f}"
                       + (f"  {row['failure']}" if row["failure"] else ""), flush=True)
-    return 0 if failed == 0 else 1
+    return ExitCode.OK if failed == 0 else ExitCode.FAILED
 
 
 # ---------------------------------------------------------------------------------------------
@@ -169,11 +175,7 @@ class Task:
 
     def mission(self) -> Mission:
         if self.path is not None:
-            from companion.world.load import load_mission
-
             return load_mission(self.path)
-        from companion.bench.random_mission import random_mission
-
         return random_mission(self.seed, self.index, self.size_m, self.clutter)
 
 
@@ -189,8 +191,6 @@ def run_task(task: Task) -> list[dict[str, Any]]:
 
 def bench_mission(path: str | Path, runs: int, known_map: bool = False, peers: Iterable[str] = ()) -> list[dict]:
     """The rows of one mission file (planner rows, then peer rows if any peers are named)."""
-    from companion.world.load import load_mission
-
     return bench_rows(load_mission(path), runs, known_map, tuple(peers))
 
 
@@ -204,10 +204,6 @@ def _peak(fn: Any) -> tuple[Any, int]:
 
 def bench_rows(mission: Mission, runs: int, known_map: bool = False, peers: tuple[str, ...] = (),
                memory: bool = True) -> list[dict[str, Any]]:
-    from companion.bench.peers import grid_problem, run_peer
-    from companion.planner.offline import run_offline
-    from companion.world.exact_path import reference
-
     exact = math.nan if mission.has_moving else reference(mission).length_m  # no static reference: NO_EXACT
     problem = grid_problem(mission) if peers else None
     peaks: dict[str, int] = {}
@@ -300,7 +296,7 @@ def _peer_row(mission: Mission, peer: str, results: dict, times: dict, exact: fl
 def execute(tasks: list[Task], workers: int = 1, ray_address: str | None = None) -> Iterator[list[dict[str, Any]]]:
     """Each task's rows, in the order of the tasks, whoever runs them."""
     if ray_address is not None:
-        import ray
+        import ray  # the optional extra (pip install -e '.[ray]'), checked by run()
 
         if not ray.is_initialized():
             ray.init(address=ray_address)
@@ -309,8 +305,6 @@ def execute(tasks: list[Task], workers: int = 1, ray_address: str | None = None)
         for ref in refs:
             yield ray.get(ref)
     elif workers > 1 and len(tasks) > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
         with ProcessPoolExecutor(min(workers, len(tasks))) as pool:
             yield from pool.map(run_task, tasks)
     else:
@@ -415,8 +409,6 @@ def tables(rows: list[dict[str, Any]], per_mission: bool = True) -> str:
 
 
 def _peers_here(no_peers: bool) -> tuple[str, ...]:
-    from companion.bench.peers import PEERS, missing
-
     if no_peers:
         return ()
     here = []
@@ -432,15 +424,12 @@ def run(args: argparse.Namespace) -> int:
     if args.from_json:
         return _from_json(args.from_json)
     if args.random is not None and (args.missions or args.flights):
-        print("companion: error: --random generates its missions: give no mission files and no --flights",
-              file=sys.stderr)
-        return 2
+        return bad_input("--random generates its missions: give no mission files and no --flights")
     if args.ray is not None:
         try:
             import ray  # noqa: F401
         except ModuleNotFoundError:
-            print("companion: error: --ray needs ray (pip install -e '.[ray]')", file=sys.stderr)
-            return 2
+            return bad_input("--ray needs ray (pip install -e '.[ray]')")
     if args.random is None:
         paths = args.missions or sorted(Path("missions").glob("*.json"))
         for p in list(paths):
@@ -448,12 +437,9 @@ def run(args: argparse.Namespace) -> int:
                 print(f"companion: note: skipping {p}: {reason}", file=sys.stderr)
                 paths.remove(p)
         if not paths:
-            print("companion: error: no missions given and none in ./missions", file=sys.stderr)
-            return 2
+            return bad_input("no missions given and none in ./missions")
         if args.flights:
             return run_flights([Path(p) for p in paths], args)
-        from companion.world.load import load_mission
-
         for p in paths:
             load_mission(p)  # a broken mission is bad input (exit 2) before any work starts
     peers = _peers_here(args.no_peers)
@@ -481,8 +467,7 @@ def run(args: argparse.Namespace) -> int:
             else:
                 print(f"\r{k}/{len(tasks)} missions", end="", file=sys.stderr, flush=True)
     except (MissionError, ValueError) as err:
-        print(f"companion: error: {err}", file=sys.stderr)
-        return 2
+        return bad_input(str(err))
     if not args.json and args.random is not None:
         print(file=sys.stderr)
     summaries = summarise(rows) if args.random is not None else []
@@ -495,7 +480,7 @@ def run(args: argparse.Namespace) -> int:
             print(("\n" if args.random is None else "") + tables(peer_rows))
         if summaries:
             print(("\n" if args.random is None else "") + tables(summaries))
-    return 0
+    return ExitCode.OK
 
 
 def _from_json(path: str) -> int:
@@ -503,21 +488,18 @@ def _from_json(path: str) -> int:
     try:
         lines = Path(path).read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as err:
-        print(f"companion: error: --from-json {path}: cannot be read ({err})", file=sys.stderr)
-        return 2
+        return bad_input(f"--from-json {path}: cannot be read ({err})")
     for n, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
             row = json.loads(line)
         except ValueError:
-            print(f"companion: error: --from-json {path}: line {n} is not JSON", file=sys.stderr)
-            return 2
+            return bad_input(f"--from-json {path}: line {n} is not JSON")
         if not isinstance(row, dict) or "algorithm" not in row:
-            print(f"companion: error: --from-json {path}: line {n} is not a bench row", file=sys.stderr)
-            return 2
+            return bad_input(f"--from-json {path}: line {n} is not a bench row")
         rows.append(row)
     if any("seed" in r for r in rows) and not any(r.get("kind") == "summary" for r in rows):
         rows += summarise([r for r in rows if "seed" in r])  # random missions of a run cut short: sum them up
     print(tables(rows))
-    return 0
+    return ExitCode.OK

@@ -1,8 +1,8 @@
-"""`companion fly`: the command line, checked before anything starts, and the default wiring.
+"""`companion fly`: the command line, checked before anything starts.
 
 Without --connect it starts the built-in sim (sim/) on loopback ports of its own and flies the
-shell (`flyshell.Flight`) against it: this module is the only place the fly command knows a
-simulator exists. The flight itself neither imports nor asks about the sim.
+shell (`flight.shell.Flight`) against it, through commands/builtin.py: the flight itself neither
+imports nor asks about the sim.
 
 The built-in sim runs in lockstep with the companion by default (sim/lockstep.py): in offboard it
 steps on only once the companion has answered its last position, so `--speedup` is a cap, `--speedup
@@ -15,26 +15,31 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import math
-import socket
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.sim import add_fault_arguments, add_signing_argument, any_fault_given, faults_from_args
+from companion.commands.builtin import SimFailed, fly_builtin
+from companion.commands.options import (
+    add_fault_arguments,
+    add_signing_argument,
+    any_fault_given,
+    bad_input,
+    faults_from_args,
+    print_error,
+)
 from companion.exitcode import ExitCode
 from companion.flight.machine import MachineOptions
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.url import MavlinkUrl
 from companion.outputs import PLOT_SUFFIXES, check_writable, plot_help
 from companion.world.load import load_mission
-from companion.world.mission import ALGORITHMS, Faults, Mission
+from companion.world.mission import ALGORITHMS
 
 if TYPE_CHECKING:
-    from companion.flight.shell import Flight, FlyOptions
+    from companion.flight.shell import Flight
 
 DEFAULT_SPEEDUP = 5.0
 MAX_SPEEDUP = 100.0  # a number beyond this is no pace anyone watches: --speedup max says "as fast as it goes"
@@ -54,7 +59,7 @@ def speedup_arg(text: str) -> float:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("fly", help="fly a mission over MAVLink (default: against the built-in sim)")
+    p = sub.add_parser("fly", help="fly a mission over MAVLink (default: against the built-in sim)", allow_abbrev=False)
     p.add_argument("mission", help="mission file (JSON)")
     p.add_argument("--connect", metavar="URL",
                    help="vehicle link, MAVSDK syntax (udpin://0.0.0.0:14540, serial:///dev/ttyACM0:57600); "
@@ -164,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
     except (SigningKeyError, ValueError) as err:
         found.append(str(err))
     for problem in found:
-        print(f"companion: error: {problem}", file=sys.stderr)
+        bad_input(problem)
     if found:
         return ExitCode.BAD_INPUT
     log = None
@@ -196,8 +201,6 @@ def run(args: argparse.Namespace) -> int:
         return await fly_builtin(mission, flying, args.autopilot, speedup, lockstep=not args.no_lockstep,
                                  faults=faults, **extra)
 
-    from companion.commands.sim import SimFailed
-
     try:
         if args.view is None:
             return asyncio.run(fly()).exit_code
@@ -209,61 +212,7 @@ def run(args: argparse.Namespace) -> int:
             return asyncio.run(view.watch_flight(args.view, mission.with_known_map() if args.known_map else mission,
                                                  truth, fly, machine.where)).exit_code
         except view.ViewError as err:
-            print(f"companion: error: {err}", file=sys.stderr)
-            return ExitCode.BAD_INPUT
+            return bad_input(str(err))
     except SimFailed as err:  # the simulator broke, not the flight nor the input: its own exit code
-        print(f"companion: error: the built-in sim failed: {err}", file=sys.stderr)
+        print_error(f"the built-in sim failed: {err}")
         return ExitCode.SIM_FAILED
-
-
-async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, speedup: float,
-                      quiet: bool = False, lockstep: bool = True, faults: Faults | None = None, **sim: Any) -> Flight:
-    """Start the built-in sim on a loopback port of its own, fly against it, stop it; returns the flight.
-
-    lockstep (the default): the sim waits for the companion's answer to each position in offboard, and
-    speedup (math.inf: none) is only a cap; without it the sim runs at speedup x wall time, come what may.
-    faults: what the sim injects (default: the mission's own faults block); the sim gets the flight's signing key."""
-    from companion.flight.shell import Flight
-    from companion.sim.faults import FaultPlan
-    from companion.sim.shell import SimShell
-
-    port = free_udp_port()
-    shell = await SimShell.start(mission, autopilot, out=[f"udpout:127.0.0.1:{port}"], speedup=speedup,
-                                 lockstep=lockstep, faults=FaultPlan(faults if faults is not None else mission.faults),
-                                 signing_key=options.signing_key, **sim)
-    if not quiet:
-        pace = f"{speedup:g}x speed" if math.isfinite(speedup) else "full speed"
-        with contextlib.suppress(OSError):
-            print(f"built-in sim: {autopilot} at {pace}{' in lockstep' if lockstep else ''} on 127.0.0.1:{port}",
-                  flush=True)
-    failure: Exception | None = None
-    try:
-        fly = replace(options, url=f"udpin://127.0.0.1:{port}", rate=None if lockstep else speedup,
-                      lockstep=lockstep, vehicle_link=lambda: vehicle_link(shell))
-        flight = Flight(mission, fly)
-        await flight.run()
-    finally:
-        try:
-            await shell.stop()  # re-raises what ended the sim's clock task, if anything did
-        except Exception as err:  # noqa: BLE001 - reported as the sim's failure, whatever it was
-            failure = err
-    if failure is not None:
-        from companion.commands.sim import SimFailed
-
-        raise SimFailed(f"{type(failure).__name__}: {failure}") from failure
-    return flight
-
-
-def vehicle_link(shell) -> dict[str, Any]:
-    """What the built-in sim saw of the companion's link, for the report's link health."""
-    arrivals, stats = shell.truth.setpoints, shell.stats()
-    return {"vehicle_setpoints": arrivals.in_offboard, "vehicle_max_setpoint_gap_s": arrivals.max_gap_s,
-            "vehicle_setpoint_gaps_over_0_5_s": arrivals.gaps_over_0_5_s,
-            "sim": {"rejected": stats["rejected"], "invalid": stats["invalid"], "lost_in": stats["lost_in"],
-                    "setpoints_in": stats["setpoints"], "faults": stats["faults"]}}
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

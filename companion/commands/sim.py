@@ -33,20 +33,18 @@ import signal
 import sys
 from pathlib import Path
 
-from pydantic import ValidationError
-
+from companion.commands.builtin import SimFailed
+from companion.commands.options import add_fault_arguments, add_signing_argument, bad_input, faults_from_args
 from companion.exitcode import ExitCode
-from companion.link.signing import KEY_ENV, SigningKeyError, load_key
+from companion.link.signing import SigningKeyError, load_key
+from companion.link.url import MavlinkUrl
 from companion.outputs import check_writable
+from companion.sim.faults import FaultPlan
 from companion.world import geodesy
 from companion.world.load import load_mission
 from companion.world.mission import Faults, Mission, MissionError, parse_mission
 
 DEFAULT_OUT = "udpout:127.0.0.1:14540"
-
-
-class SimFailed(Exception):
-    """The sim's clock task ended with an error: a bug in the sim, not bad input."""
 
 
 def open_field() -> Mission:
@@ -64,105 +62,10 @@ def _speedup(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r}: a number of times real time, or max") from None
 
 
-def _window(text: str) -> dict[str, float]:
-    """T:D, simulated seconds: a fault from T for D seconds."""
-    try:
-        at, duration = (float(x) for x in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: T:D, start and duration in simulated seconds") from None
-    return {"at": at, "duration": duration}
-
-
-def _jump(text: str) -> dict[str, object]:
-    """T:N,E[,D]: the position estimate jumps by (N, E, D) metres at T."""
-    try:
-        at, vector = text.split(":")
-        offset = [float(x) for x in vector.split(",")]
-        if len(offset) == 2:
-            offset.append(0.0)
-        if len(offset) != 3:
-            raise ValueError
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: T:N,E[,D], a time in simulated seconds and metres") from None
-    return {"at": float(at), "offset": offset}
-
-
-def _burst(text: str) -> tuple[float, float]:
-    try:
-        enter, leave = (float(x) for x in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: ENTER:EXIT, two probabilities per datagram") from None
-    return enter, leave
-
-
-def add_fault_arguments(p: argparse.ArgumentParser) -> None:
-    """The fault knobs (sim/faults.py), shared by `companion sim` and `companion fly`; on top of a mission's own
-    `faults` block. Times are simulated seconds since the sim started; every draw is seeded."""
-    g = p.add_argument_group("faults the sim injects (vehicle time; added to the mission's faults block)")
-    g.add_argument("--loss", type=float, metavar="P", help="datagrams lost both ways, probability each")
-    g.add_argument("--loss-up", type=float, metavar="P", help="... companion -> vehicle only")
-    g.add_argument("--loss-down", type=float, metavar="P", help="... vehicle -> companion only")
-    g.add_argument("--burst", type=_burst, metavar="ENTER:EXIT",
-                   help="Gilbert-Elliott bursts both ways: per datagram, the chance the link turns bad and that it "
-                        "recovers (all lost while bad)")
-    g.add_argument("--latency", type=float, metavar="S", help="delay both ways, simulated s")
-    g.add_argument("--jitter", type=float, metavar="S", help="extra delay, uniform in [0, S], both ways")
-    g.add_argument("--blackout", type=_window, action="append", metavar="T:D", help="nothing passes from T for D s")
-    g.add_argument("--sensor-dropout", type=_window, action="append", metavar="T:D",
-                   help="no OBSTACLE_DISTANCE from T for D s")
-    g.add_argument("--sensor-noise", type=float, metavar="M", help="range noise, standard deviation in metres")
-    g.add_argument("--false-returns", type=float, metavar="P", help="a return from nothing, probability per sector")
-    g.add_argument("--gps-jump", type=_jump, action="append", metavar="T:N,E[,D]",
-                   help="LOCAL_POSITION_NED jumps by (N, E, D) m at T (a GPS glitch)")
-    g.add_argument("--reboot", type=_window, action="append", metavar="T:D",
-                   help="the autopilot restarts at T: silent D s, then back disarmed with a new boot time")
-    g.add_argument("--fault-seed", type=int, metavar="N", help="seed of the random faults (default: the mission's, 0)")
-
-
-def add_signing_argument(p: argparse.ArgumentParser, who: str) -> None:
-    p.add_argument("--signing-key", metavar="FILE",
-                   help=f"MAVLink 2 signing: FILE holds the 32-byte key as 64 hex characters; {who} (default: the "
-                        f"file ${KEY_ENV} names, else no signing)")
-
-
-def faults_from_args(args: argparse.Namespace, base: Faults | None) -> Faults | None:
-    """The mission's faults with the command line's on top; raises ValueError naming the flag."""
-    from companion.sim.faults import merged
-
-    def link(loss: float | None) -> dict[str, float]:
-        d: dict[str, float] = {}
-        if loss is not None:
-            d["loss"] = loss
-        if args.burst is not None:
-            d["burst_enter"], d["burst_exit"] = args.burst
-        if args.latency is not None:
-            d["latency"] = args.latency
-        if args.jitter is not None:
-            d["jitter"] = args.jitter
-        return d
-
-    up = args.loss if args.loss_up is None else args.loss_up
-    down = args.loss if args.loss_down is None else args.loss_down
-    try:
-        return merged(base, seed=args.fault_seed, uplink=link(up), downlink=link(down),
-                      blackouts=args.blackout or [], sensor_dropouts=args.sensor_dropout or [],
-                      sensor_noise=args.sensor_noise, false_returns=args.false_returns,
-                      position_jumps=args.gps_jump or [], reboots=args.reboot or [])
-    except ValidationError as err:
-        e = err.errors(include_url=False)[0]
-        where = ".".join(str(x) for x in e["loc"])
-        raise ValueError(f"fault {where}: {e['msg']} (got {e.get('input')!r})") from None
-
-
-def any_fault_given(args: argparse.Namespace) -> bool:
-    return any(getattr(args, k) is not None for k in (
-        "loss", "loss_up", "loss_down", "burst", "latency", "jitter", "blackout", "sensor_dropout", "sensor_noise",
-        "false_returns", "gps_jump", "reboot", "fault_seed"))
-
-
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser("sim", help="run the built-in simulated autopilot (PX4 or ArduPilot flavour)",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                              allow_abbrev=False)
     p.add_argument("--mission", help="mission file: spawn point and true obstacles (default: an open field)")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
     p.add_argument("--out", action="append", metavar="URL",
@@ -190,8 +93,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 async def _serve(args: argparse.Namespace, mission: Mission, faults: Faults | None, key: bytes | None) -> None:
-    from companion.sim.faults import FaultPlan
-    from companion.sim.shell import SimShell  # the sim is only the CLI's business, never the flight loop's
+    from companion.sim.shell import SimShell  # its asyncio shell: loaded when the sim starts (see cli.py)
 
     links = (args.out or [DEFAULT_OUT]) + args.listen
     sim = await SimShell.start(mission, args.autopilot, out=links, speedup=args.speedup, sysid=args.sysid,
@@ -223,59 +125,57 @@ async def _serve(args: argparse.Namespace, mission: Mission, faults: Faults | No
         raise SimFailed(f"{type(failure).__name__}: {failure}") from failure
 
 
+def _refuse(line: str) -> ExitCode:
+    """The sim's own one-line refusal of its input, on stderr."""
+    print(line, file=sys.stderr)
+    return ExitCode.BAD_INPUT
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         mission = load_mission(args.mission) if args.mission else open_field()
     except MissionError as err:
-        print(f"companion sim: {err}", file=sys.stderr)
-        return 2
+        return _refuse(f"companion sim: {err}")
     if args.home is not None:
         try:
             lat, lon, alt = geodesy.parse_lat_lon_alt(args.home)
         except ValueError as err:
-            print(f"companion sim: --home {err}", file=sys.stderr)
-            return 2
+            return _refuse(f"companion sim: --home {err}")
         args.home = (lat, lon, alt if alt is not None else mission.home.alt if mission.home else 0.0)
     if not args.speedup > 0:
-        print("companion sim: --speedup must be positive", file=sys.stderr)
-        return 2
+        return _refuse("companion sim: --speedup must be positive")
     if math.isinf(args.speedup) and not args.lockstep:
-        print("companion sim: --speedup max needs --lockstep (without it the sim would not know how fast to run)",
-              file=sys.stderr)
-        return 2
+        return _refuse("companion sim: --speedup max needs --lockstep (without it the sim would not know how fast "
+                       "to run)")
     if args.truth and (problem := check_writable("--truth", args.truth)):
-        print(f"companion: error: {problem}", file=sys.stderr)
-        return 2
-    from companion.link.url import MavlinkUrl
-    from companion.sim.shell import LINK_KINDS
+        return bad_input(problem)
+    from companion.sim.shell import LINK_KINDS  # as SimShell above
 
     for url in (args.out or [DEFAULT_OUT]) + args.listen:  # bad input is refused before anything starts
         try:
             MavlinkUrl.parse(url, allowed=LINK_KINDS)
         except ValueError as err:
-            print(f"companion sim: {err}", file=sys.stderr)
-            return 2
+            return _refuse(f"companion sim: {err}")
     try:
         key = load_key(args.signing_key)
         faults = faults_from_args(args, mission.faults)
     except (SigningKeyError, ValueError) as err:
-        print(f"companion sim: {err}", file=sys.stderr)
-        return 2
+        return _refuse(f"companion sim: {err}")
     try:
         asyncio.run(_serve(args, mission, faults, key))
     except (KeyboardInterrupt, asyncio.CancelledError):
-        return 130
+        return ExitCode.INTERRUPTED
     except SimFailed as err:
         print(f"companion sim: the sim failed: {err}", file=sys.stderr)
         return ExitCode.SIM_FAILED
     except OSError as err:  # a port already taken, an address not ours
         print(f"companion sim: cannot open a link: {err}", file=sys.stderr)
-        return 1
-    return 0
+        return ExitCode.FAILED
+    return ExitCode.OK
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m companion.commands.sim")
+    parser = argparse.ArgumentParser(prog="python -m companion.commands.sim", allow_abbrev=False)
     sub = parser.add_subparsers(dest="command")
     add_parser(sub)
     with contextlib.suppress(BrokenPipeError):

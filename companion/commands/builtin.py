@@ -1,0 +1,76 @@
+"""The built-in sim's wiring: start it on a loopback port of its own, fly against it, stop it.
+
+`companion fly` (without --connect) and `companion bench --flights` fly this way; `companion sim` serves the
+same sim to clients of your own. This is the only place a flight meets the simulator: the flight itself
+neither imports nor asks about it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import socket
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
+
+from companion.sim.faults import FaultPlan
+from companion.world.mission import Faults, Mission
+
+if TYPE_CHECKING:
+    from companion.flight.shell import Flight, FlyOptions
+    from companion.sim.shell import SimShell
+
+
+class SimFailed(Exception):
+    """The sim's clock task ended with an error: a bug in the sim, not bad input (exit code SIM_FAILED)."""
+
+
+async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, speedup: float,
+                      quiet: bool = False, lockstep: bool = True, faults: Faults | None = None, **sim: Any) -> Flight:
+    """Start the built-in sim on a loopback port of its own, fly against it, stop it; returns the flight.
+
+    lockstep (the default): the sim waits for the companion's answer to each position in offboard, and
+    speedup (math.inf: none) is only a cap; without it the sim runs at speedup x wall time, come what may.
+    faults: what the sim injects (default: the mission's own faults block); the sim gets the flight's signing key."""
+    from companion.flight.shell import Flight  # the asyncio shells: loaded when a flight starts (see cli.py)
+    from companion.sim.shell import SimShell
+
+    port = free_udp_port()
+    shell = await SimShell.start(mission, autopilot, out=[f"udpout:127.0.0.1:{port}"], speedup=speedup,
+                                 lockstep=lockstep, faults=FaultPlan(faults if faults is not None else mission.faults),
+                                 signing_key=options.signing_key, **sim)
+    if not quiet:
+        pace = f"{speedup:g}x speed" if math.isfinite(speedup) else "full speed"
+        with contextlib.suppress(OSError):
+            print(f"built-in sim: {autopilot} at {pace}{' in lockstep' if lockstep else ''} on 127.0.0.1:{port}",
+                  flush=True)
+    failure: Exception | None = None
+    try:
+        fly = replace(options, url=f"udpin://127.0.0.1:{port}", rate=None if lockstep else speedup,
+                      lockstep=lockstep, vehicle_link=lambda: vehicle_link(shell))
+        flight = Flight(mission, fly)
+        await flight.run()
+    finally:
+        try:
+            await shell.stop()  # re-raises what ended the sim's clock task, if anything did
+        except Exception as err:  # noqa: BLE001 - reported as the sim's failure, whatever it was
+            failure = err
+    if failure is not None:
+        raise SimFailed(f"{type(failure).__name__}: {failure}") from failure
+    return flight
+
+
+def vehicle_link(shell: SimShell) -> dict[str, Any]:
+    """What the built-in sim saw of the companion's link, for the report's link health."""
+    arrivals, stats = shell.truth.setpoints, shell.stats()
+    return {"vehicle_setpoints": arrivals.in_offboard, "vehicle_max_setpoint_gap_s": arrivals.max_gap_s,
+            "vehicle_setpoint_gaps_over_0_5_s": arrivals.gaps_over_0_5_s,
+            "sim": {"rejected": stats["rejected"], "invalid": stats["invalid"], "lost_in": stats["lost_in"],
+                    "setpoints_in": stats["setpoints"], "faults": stats["faults"]}}
+
+
+def free_udp_port() -> int:
+    """A UDP port of 127.0.0.1 free now (the system's pick), for the built-in sim's link."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -1,0 +1,123 @@
+"""What the commands share of the command line: argument groups and types, and the one-line error.
+
+A command module (fly, sim, plan, ...) imports no other command: what two of them take alike lives here
+(the fault flags and the signing key of `companion sim` and `companion fly`), or in commands/builtin.py
+(the built-in sim's wiring, for `fly` and `bench --flights`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pydantic import ValidationError
+
+from companion.exitcode import ExitCode
+from companion.link.signing import KEY_ENV
+from companion.sim.faults import merged
+from companion.world.mission import Faults
+
+
+def print_error(problem: str) -> None:
+    """One line on stderr, `companion: error: PROBLEM`, as argparse's own errors end."""
+    print(f"companion: error: {problem}", file=sys.stderr)
+
+
+def bad_input(problem: str) -> ExitCode:
+    """Say what is wrong with the command line in one line on stderr; the exit code for it."""
+    print_error(problem)
+    return ExitCode.BAD_INPUT
+
+
+def _window(text: str) -> dict[str, float]:
+    """T:D, simulated seconds: a fault from T for D seconds."""
+    try:
+        at, duration = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: T:D, start and duration in simulated seconds") from None
+    return {"at": at, "duration": duration}
+
+
+def _jump(text: str) -> dict[str, object]:
+    """T:N,E[,D]: the position estimate jumps by (N, E, D) metres at T."""
+    try:
+        at, vector = text.split(":")
+        offset = [float(x) for x in vector.split(",")]
+        if len(offset) == 2:
+            offset.append(0.0)
+        if len(offset) != 3:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: T:N,E[,D], a time in simulated seconds and metres") from None
+    return {"at": float(at), "offset": offset}
+
+
+def _burst(text: str) -> tuple[float, float]:
+    try:
+        enter, leave = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: ENTER:EXIT, two probabilities per datagram") from None
+    return enter, leave
+
+
+def add_fault_arguments(p: argparse.ArgumentParser) -> None:
+    """The fault knobs (sim/faults.py), shared by `companion sim` and `companion fly`; on top of a mission's own
+    `faults` block. Times are simulated seconds since the sim started; every draw is seeded."""
+    g = p.add_argument_group("faults the sim injects (vehicle time; added to the mission's faults block)")
+    g.add_argument("--loss", type=float, metavar="P", help="datagrams lost both ways, probability each")
+    g.add_argument("--loss-up", type=float, metavar="P", help="... companion -> vehicle only")
+    g.add_argument("--loss-down", type=float, metavar="P", help="... vehicle -> companion only")
+    g.add_argument("--burst", type=_burst, metavar="ENTER:EXIT",
+                   help="Gilbert-Elliott bursts both ways: per datagram, the chance the link turns bad and that it "
+                        "recovers (all lost while bad)")
+    g.add_argument("--latency", type=float, metavar="S", help="delay both ways, simulated s")
+    g.add_argument("--jitter", type=float, metavar="S", help="extra delay, uniform in [0, S], both ways")
+    g.add_argument("--blackout", type=_window, action="append", metavar="T:D", help="nothing passes from T for D s")
+    g.add_argument("--sensor-dropout", type=_window, action="append", metavar="T:D",
+                   help="no OBSTACLE_DISTANCE from T for D s")
+    g.add_argument("--sensor-noise", type=float, metavar="M", help="range noise, standard deviation in metres")
+    g.add_argument("--false-returns", type=float, metavar="P", help="a return from nothing, probability per sector")
+    g.add_argument("--gps-jump", type=_jump, action="append", metavar="T:N,E[,D]",
+                   help="LOCAL_POSITION_NED jumps by (N, E, D) m at T (a GPS glitch)")
+    g.add_argument("--reboot", type=_window, action="append", metavar="T:D",
+                   help="the autopilot restarts at T: silent D s, then back disarmed with a new boot time")
+    g.add_argument("--fault-seed", type=int, metavar="N", help="seed of the random faults (default: the mission's, 0)")
+
+
+def add_signing_argument(p: argparse.ArgumentParser, who: str) -> None:
+    p.add_argument("--signing-key", metavar="FILE",
+                   help=f"MAVLink 2 signing: FILE holds the 32-byte key as 64 hex characters; {who} (default: the "
+                        f"file ${KEY_ENV} names, else no signing)")
+
+
+def faults_from_args(args: argparse.Namespace, base: Faults | None) -> Faults | None:
+    """The mission's faults with the command line's on top; raises ValueError naming the flag."""
+    def link(loss: float | None) -> dict[str, float]:
+        d: dict[str, float] = {}
+        if loss is not None:
+            d["loss"] = loss
+        if args.burst is not None:
+            d["burst_enter"], d["burst_exit"] = args.burst
+        if args.latency is not None:
+            d["latency"] = args.latency
+        if args.jitter is not None:
+            d["jitter"] = args.jitter
+        return d
+
+    up = args.loss if args.loss_up is None else args.loss_up
+    down = args.loss if args.loss_down is None else args.loss_down
+    try:
+        return merged(base, seed=args.fault_seed, uplink=link(up), downlink=link(down),
+                      blackouts=args.blackout or [], sensor_dropouts=args.sensor_dropout or [],
+                      sensor_noise=args.sensor_noise, false_returns=args.false_returns,
+                      position_jumps=args.gps_jump or [], reboots=args.reboot or [])
+    except ValidationError as err:
+        e = err.errors(include_url=False)[0]
+        where = ".".join(str(x) for x in e["loc"])
+        raise ValueError(f"fault {where}: {e['msg']} (got {e.get('input')!r})") from None
+
+
+def any_fault_given(args: argparse.Namespace) -> bool:
+    return any(getattr(args, k) is not None for k in (
+        "loss", "loss_up", "loss_down", "burst", "latency", "jitter", "blackout", "sensor_dropout", "sensor_noise",
+        "false_returns", "gps_jump", "reboot", "fault_seed"))
