@@ -1,4 +1,4 @@
-"""companion: a MAVLink offboard companion with the hybrid APF + local A* planner of Yang et al.
+"""companion: a MAVLink offboard companion with the hybrid APF + local A* planner of Chen, Li and Wang (2019).
 
 The built-in simulated autopilot is `companion.sim`. Its source lives in the repository's top-level `sim/`
 folder (the layout users asked for); an install maps it under this package so that no generic top-level
