@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib.abc
 import importlib.machinery
 import importlib.metadata
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -37,6 +38,4 @@ _here = Path(__file__).resolve().parent
 _source_sim = _here.parent / "sim"
 if not (_here / "sim").is_dir() and (_source_sim / "__init__.py").is_file() \
         and not any(isinstance(f, _SourceSimFinder) for f in sys.meta_path):
-    import importlib.util
-
     sys.meta_path.append(_SourceSimFinder(_source_sim))

@@ -59,3 +59,14 @@ def test_bench_skips_the_schema_beside_the_missions_with_a_note(tmp_path, capsys
     assert "skipping" in err and "mission.schema.json" in err and "JSON Schema" in err
     rows = [json.loads(line) for line in out.splitlines()]
     assert rows and {r["mission"] for r in rows} == {"open-leg"}
+
+
+def test_plan_loads_neither_mavsdk_nor_the_sim_nor_matplotlib():
+    """What cli.py's docstring promises: the offline commands run where MAVSDK's binary cannot (and start fast)."""
+    script = ("import sys; from companion.commands.cli import main; code = main(['plan', sys.argv[1]]); "
+              "print(sorted(m for m in ('mavsdk', 'companion.sim.shell', 'companion.flight.shell', 'matplotlib') "
+              "if m in sys.modules)); sys.exit(code)")
+    out = subprocess.run([sys.executable, "-c", script, str(MISSIONS / "paper-fig6.json")], capture_output=True,
+                         text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.splitlines()[-1] == "[]"

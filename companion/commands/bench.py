@@ -427,7 +427,7 @@ def run(args: argparse.Namespace) -> int:
         return bad_input("--random generates its missions: give no mission files and no --flights")
     if args.ray is not None:
         try:
-            import ray  # noqa: F401
+            import ray  # noqa: F401 - the optional extra: is it installed?
         except ModuleNotFoundError:
             return bad_input("--ray needs ray (pip install -e '.[ray]')")
     if args.random is None:

@@ -33,6 +33,7 @@ from companion.commands.options import (
 from companion.exitcode import ExitCode
 from companion.flight.machine import MachineOptions
 from companion.link.signing import SigningKeyError, load_key
+from companion.link.tlog import default_log_path
 from companion.link.url import MavlinkUrl
 from companion.outputs import PLOT_SUFFIXES, check_writable, plot_help
 from companion.world.load import load_mission
@@ -137,7 +138,7 @@ def problems(args: argparse.Namespace) -> list[str]:
         out.append("fault injection (--loss, --blackout, ...) applies to the built-in sim only; run `companion sim` "
                    "with the faults and fly it with --connect")
     if args.view is not None:
-        from companion.view.server import parse_address
+        from companion.view.server import parse_address  # the live view's server: loaded when asked for
 
         try:
             parse_address(args.view)
@@ -174,10 +175,8 @@ def run(args: argparse.Namespace) -> int:
         return ExitCode.BAD_INPUT
     log = None
     if not args.no_log:
-        from companion.link.tlog import default_log_path
-
         log = Path(args.log) if args.log else default_log_path("logs", mission.name, time.time())
-    from companion.flight.shell import FlyOptions
+    from companion.flight.shell import FlyOptions  # the asyncio shell: loaded when a flight starts (see cli.py)
 
     machine = MachineOptions(known_map=args.known_map, virtual_sensor=args.virtual_sensor, on_finish=args.on_finish,
                              timeout_s=args.timeout, link_timeout_s=args.link_timeout, stall_s=args.stall,
@@ -193,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
     async def fly(observer=None) -> Flight:
         flying = replace(options, observer=observer)
         if args.connect:
-            from companion.flight.shell import Flight
+            from companion.flight.shell import Flight  # as FlyOptions above
 
             flight = Flight(mission, flying)
             await flight.run()
@@ -204,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.view is None:
             return asyncio.run(fly()).exit_code
-        from companion.view import server as view
+        from companion.view import server as view  # as parse_address above
 
         # the mission's unknown obstacles are the world only where the vehicle senses them: the built-in sim's
         truth = not args.connect or args.virtual_sensor
