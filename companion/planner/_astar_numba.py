@@ -162,7 +162,7 @@ def _clamp(v, n):
 
 @njit(cache=True, nogil=True)
 def segment_free(occ, i0, j0, nx, ny, ox, oy, c, ax, ay, bx, by):
-    """`OccupancyGrid.segment_free`, the same float operations in the same order (see geometry.py):
+    """`OccupancyGrid.segment_free`, the same float operations in the same order (see world/geometry/grid.py):
     every cell of the grid traversal, both side cells where it passes a corner, and both rows (columns)
     for a segment along a cell line; a segment with an end outside the grid is not free.
 
