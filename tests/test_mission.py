@@ -214,8 +214,9 @@ def test_a_device_a_directory_and_an_oversized_file_are_refused(tmp_path, capsys
     assert "larger than 16 MiB" in bad_file(big, capsys)
 
 
-def test_a_fifo_is_refused_without_blocking(tmp_path):
-    fifo = tmp_path / "mission.json"
+@pytest.mark.parametrize("name", ["mission.json", "mission.plan", "mission.waypoints"])
+def test_a_fifo_is_refused_without_blocking(tmp_path, name):
+    fifo = tmp_path / name
     os.mkfifo(fifo)  # nobody ever writes to it: opening it to read would block forever
     proc = subprocess.run([sys.executable, "-m", "companion.commands.cli", "plan", str(fifo)], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)

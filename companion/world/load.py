@@ -61,13 +61,7 @@ def _read_plan(path: str | Path) -> tuple[dict[str, Any], dict[str, str], list[s
     """(our mission document, doc path -> the file's path for messages, warnings) of a .plan or .waypoints."""
     source, name = str(path), Path(path).stem
     if Path(path).suffix.lower() == ".waypoints":
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise MissionError(source, "", "no such file", has_value=False) from None
-        except (OSError, UnicodeDecodeError) as err:
-            raise MissionError(source, "", f"cannot be read: {err}", has_value=False) from None
-        return qgc.wpl_document(text, source, name)
+        return qgc.wpl_document(_read_limited(path, source), source, name)
     return qgc.plan_document(read_json(path), source, name)
 
 
