@@ -5,6 +5,7 @@ its folder's rules the moment it exists (no list of the pure core to keep by han
 """
 
 import ast
+import graphlib
 from pathlib import Path
 
 import pytest
@@ -132,3 +133,39 @@ def test_the_rules_see_a_forbidden_import(tmp_path):
     found = imports(bad)
     assert {"time", "companion.commands.cli", "companion.world.geometry"} <= found
     assert room("companion.commands.cli") == "commands"
+
+
+def module_name(path: Path) -> str:
+    """companion/world/geometry/__init__.py -> companion.world.geometry; sim/shell.py -> companion.sim.shell."""
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    parts = ["companion", *parts] if parts[0] == "sim" else parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def test_no_import_circle():
+    """No module imports, at any depth, one that imports it back (mission.py and qgc.py once did): each layer
+    of the world can be read, and tested, from the bottom up."""
+    graph = {module_name(p): {m for m in imports(p) if is_module(m)} for p in ours(PACKAGE) + ours(ROOT / "sim")}
+    try:
+        tuple(graphlib.TopologicalSorter(graph).static_order())
+    except graphlib.CycleError as err:
+        pytest.fail(f"import circle: {' -> '.join(err.args[1])}")
+
+
+# what two commands share (argument groups, the built-in sim's wiring); cli.py is the dispatcher
+SHARED_COMMAND_MODULES = {"options", "builtin"}
+
+
+def test_a_command_imports_no_other_command_only_the_shared_modules():
+    folder = PACKAGE / "commands"
+    commands = {p.stem for p in folder.glob("*.py")} - SHARED_COMMAND_MODULES - {"__init__", "cli"}
+    assert {"plan", "fly", "sim", "bench", "replay"} <= commands
+
+    def commands_imported(path: Path) -> set[str]:
+        return {m.split(".")[2] for m in imports(path) if m.startswith("companion.commands.")}
+
+    for p in sorted(folder.glob("*.py")):
+        if p.stem != "cli":
+            assert commands_imported(p) <= SHARED_COMMAND_MODULES, f"{p.relative_to(ROOT)} imports a command"
+    # and the dispatcher knows every command
+    assert commands_imported(folder / "cli.py") - SHARED_COMMAND_MODULES == commands

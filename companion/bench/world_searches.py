@@ -19,7 +19,7 @@ from companion.bench import peers
 from companion.planner.astar import compiled, warm_up
 from companion.planner.dstar import DStarLite
 from companion.world.geometry import Vec, path_length
-from companion.world.mission import load_mission
+from companion.world.load import load_mission
 
 ALGORITHMS = ("astar", "pyastar2d", "dstar")
 LABELS = {"astar": "our A* (compiled)", "pyastar2d": "pyastar2d", "dstar": "our D* Lite (pure Python)"}
