@@ -2,12 +2,19 @@
 
 North (x) points up and east (y) to the right, as on a map. Obstacles are drawn true (solid) and
 inflated by the vehicle radius + safety margin (dashed); known obstacles are hatched; a moving one
-is drawn red where it stands at t = 0, the way it moves dashed; the cells A* scanned are grey; the
-path is blue where APF flew it and orange where A* did.
+is drawn red where it stands at t = 0, the way it moves dashed; the cells A* expanded are grey; the
+path is blue where APF produced it and orange where A* did.
+
+Each figure states what happened: an obstacle is "known" only when the run had it on its map before take-off
+(the mission's flag, or every one with --known-map); a flown track is coloured by the planner mode that produced
+the path each setpoint lay on, not the mode at the moment the vehicle passed (the planner commits up to its
+horizon ahead, so those differ by ~10 m); and a figure quotes one count of the A* work, the cells expanded as the
+console summary and the report count them (a cell expanded in two runs counts twice; the grey area shows each once).
 """
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -116,6 +123,9 @@ def _inflated_outline(ax: plt.Axes, shape: geometry.Polygon, inflation: float) -
                linewidths=0.8)
 
 
+SCANNED_LABEL = "cells A* expanded"  # no count here: the title's is the figure's one count (see the docstring)
+
+
 def draw_scanned(ax: plt.Axes, mission: Mission, mask: np.ndarray | None) -> None:
     """The cells A* expanded, grey, as in the paper's figures: `mask` is over the planner's grid
     (`PlannerStats.scanned`), None when the planner was not asked to keep it."""
@@ -132,7 +142,7 @@ def draw_scanned(ax: plt.Axes, mission: Mission, mask: np.ndarray | None) -> Non
     extent = (y0, y0 + mask.shape[1] * c, x0, x0 + mask.shape[0] * c)
     ax.imshow(np.where(mask, 1.0, np.nan), origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=2.5,
               alpha=0.6, interpolation="nearest")
-    ax.plot([], [], "s", color="0.7", label=f"A* scanned ({int(np.count_nonzero(mask))} cells)")
+    ax.plot([], [], "s", color="0.7", label=SCANNED_LABEL)
 
 
 def draw_path(ax: plt.Axes, path: Sequence[Sequence[float]], modes: Sequence[str], label: str = "path",
@@ -164,32 +174,92 @@ def save(fig: plt.Figure, out: str | Path, tight_layout: bool = True, **savefig)
     return out
 
 
-def plot_plan(mission: Mission, result, out: str | Path) -> Path:
-    """One figure of an offline plan (`companion plan --plot`)."""
+def as_run(mission: Mission, known_map: bool) -> Mission:
+    """The mission as the run knew it: with --known-map every standing obstacle is on its map (hatched, "known")."""
+    return mission.with_known_map() if known_map else mission
+
+
+def a_star_work(astar_runs: int, cells_expanded: int) -> str:
+    """The figure's one count of the A* work, in the console summary's words."""
+    return f"A* runs {astar_runs}, cells expanded {cells_expanded}"
+
+
+# how far along the planner's trace a setpoint may match ahead of the previous match, in planner horizons: past the
+# stretch a cut-back discards (up to a horizon and three steps), short of any way back over the same ground
+MATCH_HORIZONS = 3.0
+
+
+def modes_as_produced(track: Sequence[tuple[float, float, float, str]], trace: Sequence[tuple[float, float, str]],
+                      setpoints: Sequence[tuple[float, float, float]] | None, reach_m: float) -> list[str]:
+    """The planner mode that produced what the vehicle flew, at each point of `track`.
+
+    `track` [(t_s, x, y, mode)] is the flight record's, its mode the planner's as the vehicle passed (HOLD where it
+    held); `trace` [(x, y, mode)] the reference points in the order the planner produced them, each with the mode
+    that produced it (`PlannerStats.trace`); `setpoints` [(t_s, x, y)] as sent (None: the track's own positions
+    stand in, a tracking lag behind). Each setpoint is matched to the nearest trace point at most `reach_m` of trace
+    ahead of the previous match (the trace is flown in order), and each track point takes the mode of the last
+    setpoint sent at or before its time. HOLD stays HOLD: those setpoints held the vehicle where it was."""
+    if not track or not trace:
+        return [m for *_, m in track]
+    produced: list[str] = []
+    for *_, mode in trace:  # the point that ends a leg is stamped DONE (or FAILED): the mode before produced it
+        produced.append(mode if mode in MODE_COLOURS or not produced else produced[-1])
+    xy = np.asarray([(x, y) for x, y, _ in trace], dtype=float)
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    points = setpoints if setpoints is not None else [(t, x, y) for t, x, y, _ in track]
+    times, modes, k = [], [], 0
+    for t_s, x, y in points:
+        hi = int(np.searchsorted(along, along[k] + reach_m, side="right"))
+        k += int(np.argmin(np.hypot(xy[k:hi, 0] - x, xy[k:hi, 1] - y)))
+        times.append(t_s)
+        modes.append(produced[k])
+    out = []
+    for t_s, _, _, mode in track:
+        i = bisect.bisect_right(times, t_s) - 1
+        out.append(mode if mode == "HOLD" or i < 0 else modes[i])
+    return out
+
+
+def plot_plan(mission: Mission, result, out: str | Path, known_map: bool = False) -> Path:
+    """One figure of an offline plan (`companion plan --plot`); `known_map` as the plan was run."""
     fig, ax = plt.subplots(figsize=(10.5, 7.5))
     draw_scanned(ax, mission, result.scanned)
-    draw_map(ax, mission)
-    draw_path(ax, result.path, result.modes)
+    draw_map(ax, as_run(mission, known_map))
+    draw_path(ax, result.path, result.modes)  # the ideal vehicle is at the reference: each point's own mode
     verdict = "reached" if result.reached else f"FAILED: {result.failure}"
-    ax.set_title(f"{mission.name} - {result.algorithm}: {verdict}\n"
-                 f"path {result.path_length_m:.1f} m, {result.cells_expanded} cells scanned, "
-                 f"{result.astar_runs} A* runs, min clearance {result.min_clearance_m:.2f} m", fontsize=10)
+    ax.set_title(f"{mission.name} - {result.algorithm}{', known map' if known_map else ''}: {verdict}\n"
+                 f"path {result.path_length_m:.1f} m, min clearance {result.min_clearance_m:.2f} m, "
+                 f"{a_star_work(result.astar_runs, result.cells_expanded)}", fontsize=10)
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, framealpha=0.85)  # never over the map
     return save(fig, out)
 
 
 def plot_flight(mission: Mission, controller, out: str | Path) -> Path:
-    """The flown track over the map (`companion fly --plot`), coloured by planner mode."""
-    rec = controller.record
+    """The flown track over the map (`companion fly --plot`), coloured by the mode that produced it.
+
+    `controller` is the flight machine after the flight. The title's path and clearance are the report's
+    (flight/report.py defines them, a layer above this one: tests/test_plot.py holds the two equal)."""
+    rec, stats = controller.record, controller.planner.stats
     fig, ax = plt.subplots(figsize=(10.5, 7.5))
-    draw_scanned(ax, mission, controller.planner.stats.scanned)
-    draw_map(ax, mission)
-    draw_path(ax, [(x, y) for _, x, y, _ in rec.track], [m for *_, m in rec.track], label="flown")
+    draw_scanned(ax, mission, stats.scanned)
+    draw_map(ax, as_run(mission, controller.options.known_map))
+    modes = modes_as_produced(rec.track, stats.trace, None, MATCH_HORIZONS * controller.planner.replan_horizon)
+    draw_path(ax, [(x, y) for _, x, y, _ in rec.track], modes, label="flown")
     for _, x, y in rec.holds:
         ax.plot(y, x, "kx", ms=9)
-    ax.set_title(f"{mission.name}: flown track ({controller.phase.value})", fontsize=10)
+    # rounded to the millimetre first, as the report is, so that the title reads as the summary printed above it
+    length = round(geometry.path_length([(x, y) for _, x, y, _ in rec.track]), 3)
+    clearance = controller.truth.min_clearance([(controller.obstacle_time(t), x, y) for t, x, y in rec.airborne])
+    clearance = round(clearance, 3) if np.isfinite(clearance) else None
+    ax.set_title(f"{mission.name}: flown track ({controller.phase.value})\n"
+                 f"path {length:.1f} m, min clearance {_metres(clearance)}, "
+                 f"{a_star_work(stats.astar_runs, stats.cells_expanded)}", fontsize=10)
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, framealpha=0.85)  # never over the map
     return save(fig, out)
+
+
+def _metres(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f} m"
 
 
 def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> Path:
@@ -199,18 +269,18 @@ def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> P
     `track` [(t, x, y, mode)] while the companion flew, `positions` [(t, x, y)] from arming on,
     `setpoints` [(t, x, y)] as sent, `planned` [(x, y, mode)] the planner's reference path,
     `scanned` the mask of the cells A* expanded (or None), `holds` [(t, x, y)], `phases` [(t, label)]; all in
-    the mission frame.
+    the mission frame; `known_map` as the flight was flown, `horizon_m` the planner's replan horizon.
     """
     fig = plt.figure(figsize=(10.0, 12.0))
     grid = fig.add_gridspec(3, 1, height_ratios=[3.2, 1, 1], hspace=0.32)
     ax = fig.add_subplot(grid[0])
     draw_scanned(ax, mission, replay.scanned)
-    draw_map(ax, mission)
+    draw_map(ax, as_run(mission, replay.known_map))
     if replay.positions:  # climb and landing too, thin: the vehicle was not under the planner then
         p = np.asarray([(x, y) for _, x, y in replay.positions])
         ax.plot(p[:, 1], p[:, 0], "-", color="0.55", lw=0.8, label="flown outside offboard")
-    if replay.track:  # DONE: the planner has reached the waypoint and the vehicle is closing in on it
-        modes = ["last waypoint" if m == "DONE" else m for *_, m in replay.track]
+    modes = modes_as_produced(replay.track, replay.planned, replay.setpoints, MATCH_HORIZONS * replay.horizon_m)
+    if replay.track:
         draw_path(ax, [(x, y) for _, x, y, _ in replay.track], modes, label="flown", lw=2.4)
     if replay.planned:  # on top, thin: where the flown path left the plan shows
         q = np.asarray([(x, y) for x, y, _ in replay.planned])
@@ -221,7 +291,7 @@ def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> P
     # outside the map, so it never hides a waypoint or an obstacle
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, framealpha=0.85)
 
-    # below: where it was and where it was told to go, against time, with the planner's modes shaded
+    # below: where it was and where it was told to go, against time, shaded by the mode that produced it
     shade = {"A*": ("tab:orange", "A* leg"), "HOLD": ("0.6", "holding")}
     for row, (axis, name) in enumerate(((0, "north x (m)"), (1, "east y (m)"))):
         tax = fig.add_subplot(grid[row + 1])
@@ -235,8 +305,8 @@ def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> P
         start = 0
         track = replay.track
         for k in range(1, len(track) + 1):
-            if k == len(track) or track[k][3] != track[start][3]:
-                mode = track[start][3]
+            if k == len(track) or modes[k] != modes[start]:
+                mode = modes[start]
                 if mode in shade:
                     colour, text = shade[mode]
                     tax.axvspan(track[start][0], track[k - 1][0], color=colour, alpha=0.25,

@@ -40,7 +40,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if args.plot:
         from companion.plot import plot_plan
 
-        args.plot = plot_plan(mission, result, args.plot).resolve()
+        args.plot = plot_plan(mission, result, args.plot, known_map=args.known_map).resolve()
     if args.json:
         print(json.dumps(result.to_json(), allow_nan=False))
     else:

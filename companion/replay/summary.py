@@ -397,6 +397,8 @@ class PlotView:
         self.planned = m.planner.stats.trace
         self.scanned = m.planner.stats.scanned
         self.holds = rec.holds
+        self.known_map = m.options.known_map  # every standing obstacle on the map before take-off
+        self.horizon_m = m.planner.replan_horizon  # how far ahead of the vehicle the planner commits, at most
         armed = next((k for k, (_, p) in enumerate(rec.phases) if p == "arming"), 0)
         self.phases = [(t, p) for t, p in rec.phases[armed:]]
 
@@ -407,4 +409,5 @@ def plot_title(s: dict[str, Any]) -> str:
     return (f"{s['mission']} replayed from {Path(s['log']).name} ({v['autopilot']}, {s['speedup']:g}x): "
             f"{e.get('phase')}\npath {f['path_length_m']:.1f} m, waypoints {f.get('waypoints_reached')}/"
             f"{f.get('waypoints')}, min clearance {clearance}, A* runs {f.get('astar_runs')}, "
+            f"cells expanded {f.get('cells_expanded')}, "
             f"holds {len(f.get('holds', []))}")
