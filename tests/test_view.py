@@ -186,6 +186,14 @@ def test_the_scan_is_read_as_a_list_of_cells_a_mask_or_a_count():
     mask = mask.copy()
     mask[4, 9] = True
     assert coarse.read(SimpleNamespace(scanned_mask=mask, cells_expanded=9))["new"] == [49]
+    # the planner's own form: no mask before the first A* run, then a full-size one on the memory's grid
+    planner_like = ScanReader((10, 20), 0.5)
+    assert planner_like.read(SimpleNamespace(scanned=None, cells_expanded=0)) == {
+        "count": 0, "shape": [10, 20], "cell": 0.5, "new": []}
+    full = np.zeros((10, 20), dtype=bool)
+    full[2, 3] = full[9, 19] = True
+    assert planner_like.read(SimpleNamespace(scanned=full, cells_expanded=5)) == {
+        "count": 5, "shape": [10, 20], "cell": 0.5, "new": [43, 199]}
     # a count only
     assert ScanReader((10, 20), 0.5).read(SimpleNamespace(scanned=12))["count"] == 12
     assert ScanReader((10, 20), 0.5).read(SimpleNamespace(cells_expanded=5, scanned=None))["new"] == []
@@ -430,6 +438,39 @@ async def test_a_loopback_flight_streams_the_map_then_live_frames_to_two_browser
     assert late.frames[0]["type"] == "map" and late.frames[1]["full"] and cells(late.frames, "hits") == memory
     assert [e[1] for f in first.frames if f["type"] == "state" for e in f["events"]] == [
         text for _, text in flight.machine.record.events]
+
+
+# ISSUE 22 ITEM 3 (the lead removes the xfail marker when merging the line it names): the live view draws the A* scan
+# in every mode, not only when --plot also asks the planner to keep it
+KEEP_SCANNED_LINE = ("companion/flight/shell.py, Flight.__init__: `self.machine.planner.keep_scanned = "
+                     "options.plot is not None or options.observer is not None`")
+
+
+@pytest.mark.flight
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=f"needs {KEEP_SCANNED_LINE}")
+async def test_issue22_item3_a_live_view_without_plot_is_sent_every_cell_a_star_expanded():
+    from companion.commands.fly import fly_builtin
+    from companion.flight.machine import MachineOptions
+    from companion.flight.shell import FlyOptions
+    from companion.view.feed import view_of
+
+    mission = load_mission(MISSIONS / "paper-fig6.json")
+    feed, frames = Feed(mission, truth=True, source="fly"), []
+    picture = Picture(feed.grid_shape)
+
+    def observe(machine):  # what ViewServer.observe does, without the socket and the 10 Hz pacing
+        frames.append(feed.step(view_of(machine)))
+        picture.apply(frames[-1])
+
+    options = FlyOptions(url="", machine=MachineOptions(where="the built-in sim"), echo=False, observer=observe)
+    flight = await asyncio.wait_for(fly_builtin(mission, options, "px4", math.inf, quiet=True, arm_delay_s=1.0), 300)
+    assert flight.report.reached and options.plot is None
+    stats = flight.machine.planner.stats
+    assert stats.astar_runs > 0 and frames[-1]["scan"]["count"] == stats.cells_expanded > 0
+    assert stats.scanned is not None, "the planner kept no scan: the page draws no A* cells"
+    expanded = set(np.flatnonzero(stats.scanned))
+    assert scanned_cells(frames) == expanded  # every cell A* expanded reached the page ...
+    assert set(picture.frame()["scan"]["new"]) == expanded  # ... and a browser that joins late (and /state)
 
 
 def companion(*args, **kw):

@@ -17,7 +17,9 @@ Three kinds of frame, each one JSON object (`type`):
 
 The fly shell calls the feed on the flight machine's thread between two batches of inputs, so it reads a
 machine that is not moving; replay calls it between two records of the log. The A* scan is read through
-`ScanReader` alone: the planner may give the cells expanded as a list (today), a mask, or a count.
+`ScanReader` alone: the planner gives the cells expanded as a mask over its memory's grid whenever it keeps them
+(`Planner(keep_scanned=True)`: replay always does, and a flight shell must whenever a view observes it, not only
+for --plot), and the count always; a list of cells is read too.
 """
 
 from __future__ import annotations
@@ -112,9 +114,10 @@ def view_of_planner(t_s: float, planner: Planner, out: PlannerOutput, position: 
 class ScanReader:
     """The A* scan, whatever form the planner's statistics give it in: (cells expanded, new cells).
 
-    - `scanned` a list of cells in expansion order (today's PlannerStats): the new ones, on the memory's grid;
-    - a boolean mask (`scanned_mask`, `scan_mask`, or `scanned` as an array), full-size or coarse: the cells
-      set since the last read, on the mask's own grid (its cell size is the map's extent over its shape);
+    - a boolean mask (`scanned` as an array, today's PlannerStats when the planner keeps it; or `scanned_mask`,
+      `scan_mask`), full-size or coarse: the cells set since the last read, on the mask's own grid (its cell size
+      is the map's extent over its shape). Before the first A* run `scanned` is still None: the count alone;
+    - `scanned` a list of cells in expansion order: the new ones, on the memory's grid;
     - a count only (`cells_expanded`, or `scanned` as an int): the count, no cells.
     """
 
