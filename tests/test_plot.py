@@ -89,9 +89,8 @@ class Drawn:
         return {int(n.replace(",", "")) for pair in found for n in pair if n}
 
 
-@pytest.fixture
-def drawn(monkeypatch):
-    """The figures the commands draw (companion.plot.save is where each one is written)."""
+def read_figures(mp: pytest.MonkeyPatch) -> list[Drawn]:
+    """The figures the commands draw from now on, read as each is saved (companion.plot.save writes every one)."""
     figures = []
     real = plot.save
 
@@ -99,8 +98,13 @@ def drawn(monkeypatch):
         figures.append(Drawn(fig))
         return real(fig, out, *args, **kwargs)
 
-    monkeypatch.setattr(plot, "save", keep)
+    mp.setattr(plot, "save", keep)
     return figures
+
+
+@pytest.fixture
+def drawn(monkeypatch):
+    return read_figures(monkeypatch)
 
 
 def title_says(title: str, path_m: float, clearance_m: float, astar_runs: int, cells_expanded: int) -> None:
@@ -128,15 +132,8 @@ def flown(request, tmp_path_factory):
     replay, the report, the replay's summary, and the flight machine re-run from the log (its record)."""
     known = request.param
     out = tmp_path_factory.mktemp("known" if known else "sensed")
-    figures = []
-    real = plot.save
-
-    def keep(fig, path, *args, **kwargs):
-        figures.append(Drawn(fig))
-        return real(fig, path, *args, **kwargs)
-
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(plot, "save", keep)
+        figures = read_figures(mp)
         argv = ["fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "max", "--log", str(out / "f.tlog"),
                 "--report", str(out / "report.json"), "--plot", str(out / "fly.png")]
         assert main(argv + (["--known-map"] if known else [])) == 0
