@@ -184,3 +184,18 @@ def test_flown_a_star_starts_where_a_star_took_over_the_path_not_where_the_vehic
     # and nothing before that was drawn orange: every orange point is at least as far along the track
     along = [math.dist(vehicle_then, p) for line in orange for p in line]
     assert min(along) > 4.0
+
+
+def test_a_cut_back_stretch_the_vehicle_never_flew_does_not_colour_the_way_it_flew_instead():
+    """The planner's trace after a cut-back: APF committed 0..10 m north, a reading blocked it at 5 m, A* went east
+    from there. The vehicle flew north to 5 m, then east: APF then A*, whatever the mode was as it passed; the hold
+    on the way stays a hold."""
+    apf = [(float(x), 0.0, "APF") for x in range(11)]
+    a_star = [(5.0, 0.0, "A*")] + [(5.0, float(y), "A*") for y in range(1, 8)] + [(5.0, 8.0, "DONE")]
+    track = [(t, x + 0.1, 0.0, "A*" if t > 2 else "APF") for t, x in enumerate(range(6))]  # A* from 2 m: committed
+    track += [(6 + t, 5.0, y + 0.1, "HOLD" if t == 3 else "A*") for t, y in enumerate(range(1, 9))]
+    modes = plot.modes_as_produced(track, apf + a_star, None, reach_m=30.0)
+    assert modes == ["APF"] * 6 + ["A*"] * 3 + ["HOLD"] + ["A*"] * 4  # the DONE point: A* produced it
+    # with the setpoints as sent (here 0.1 m ahead of the vehicle), each track point takes the last one's mode
+    setpoints = [(t - 0.05, x + 0.1, y + 0.1) for t, x, y, _ in track]
+    assert plot.modes_as_produced(track, apf + a_star, setpoints, reach_m=30.0) == modes
