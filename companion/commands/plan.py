@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         from companion.plot import plot_plan  # matplotlib: loaded only when a figure is drawn
 
-        args.plot = plot_plan(mission, result, args.plot).resolve()
+        args.plot = plot_plan(mission, result, args.plot, known_map=args.known_map).resolve()
     if args.json:
         print(json.dumps(result.to_json(), allow_nan=False))
     else:

@@ -137,7 +137,8 @@ class Flight:
     def __init__(self, mission: Mission, options: FlyOptions):
         self.mission, self.options = mission, options
         self.machine = FlightMachine(mission, options.machine)
-        self.machine.planner.keep_scanned = options.plot is not None  # the plot's grey area
+        # the cells A* expanded: the plot's grey area and the live view's scan
+        self.machine.planner.keep_scanned = options.plot is not None or options.observer is not None
         self.drive = Drive(self.machine)
         self.clock = VehicleClock(1.0 if options.lockstep else options.rate)
         self.relay: Relay | None = None
