@@ -383,11 +383,12 @@ class Autopilot:
                 self._say(M.MAV_SEVERITY_CRITICAL, f"Failsafe: offboard signal lost, action {loss[1]}")
                 self.fire(loss[1], "offboard loss failsafe", None)
             sp, timeout = self.setpoint, f.velocity_timeout_s(self.params)
-            if (sp and sp.position_ned is None and sp.velocity_ned and any(sp.velocity_ned) and timeout is not None
-                    and t - sp.t_s > timeout):
-                # a stale velocity target becomes a zero one (mode_guided.cpp velaccel_control_run): the vehicle
-                # brakes where it is, with the flavour's shaping, and does not fly back to where it timed out
-                self.setpoint = Setpoint(None, (0.0, 0.0, 0.0), sp.yaw_rad, sp.t_s)
+            if sp and sp.velocity_ned and any(sp.velocity_ned) and timeout is not None and t - sp.t_s > timeout:
+                # a stale velocity target becomes a zero one (mode_guided.cpp velaccel_control_run and
+                # posvelaccel_control_run zero the velocity and acceleration targets after GUID_TIMEOUT): without a
+                # position the vehicle brakes where it is; with one, the controller's target, moved on by the
+                # velocity until now, moves no further and the vehicle stops there, not where the message said
+                self.setpoint = replace(sp, velocity_ned=(0.0, 0.0, 0.0))
 
     def _reboot(self, silent_s: float) -> None:
         """A restart: the motors stop (in the air the vehicle falls), nothing is heard or sent for silent_s,

@@ -38,7 +38,9 @@ is shaped toward it, jerk-limited (shape_pos_vel_accel_xy):
 
 (j = PSC_JERK_XY, a = WPNAV_ACCEL), and the vehicle tracks that desired state with
 PSC_POSXY_P and the PSC_VELXY PID plus the desired acceleration as feed-forward. A position + velocity
-target is moved on by its velocity between messages, as ArduPilot does. With the yaw ignored GUIDED
+target is moved on by its velocity between messages, as ArduPilot does, until GUID_TIMEOUT without a new
+one zeroes the velocity (sim/autopilot.py, as posvelaccel_control_run does): the target then stays where
+it has moved to, and the vehicle stops there. With the yaw ignored GUIDED
 uses the default auto-yaw (WP_YAW_BEHAVIOR 2, LOOK_AT_NEXT_WP), which is AC_PosControl's yaw: the
 direction of the desired velocity once it exceeds 5 % of the speed limit (calculate_yaw_and_rate_yaw),
 reached through the attitude controller's yaw shaping, modelled here as a square-root controller
@@ -284,7 +286,7 @@ class ArduPilotControl:
         if t.position is not None:
             if t.position != self._target_in:
                 self._target_in, self._target = t.position, t.position
-            else:  # a position + velocity target moves on by its velocity until the next message
+            else:  # a position + velocity target moves on by its velocity (until GUID_TIMEOUT zeroes it)
                 self._target = (self._target[0] + t.velocity[0] * dt_s, self._target[1] + t.velocity[1] * dt_s)
             err = (self._target[0] - pd[0], self._target[1] - pd[1])
             v_t = limit_length(sqrt_controller_2d(err, 0.5 * j_max / a_max, 0.5 * a_max, dt_s), vmax)

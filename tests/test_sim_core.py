@@ -330,6 +330,37 @@ def test_ardupilot_velocity_targets_time_out() -> None:
     assert abs(ap.vehicle.vn) < 0.05
 
 
+def test_ardupilot_stops_at_a_position_velocity_target_guid_timeout_after_the_last_one() -> None:
+    # mode_guided.cpp posvelaccel_control_run: after GUID_TIMEOUT without a target the velocity and acceleration
+    # targets are zeroed; the position target, moved on by the velocity until then, is where the vehicle stops
+    ap = flying("ardupilot", alt=5.0)
+    start = ap.t_s
+    for k in range(50):  # 5 s of a target moving north at 5 m/s, at 10 Hz, then the companion dies
+        ap.step(start + 0.1 * k)
+        n = 5.0 * 0.1 * k
+        setpoint(ap, n, 0.0, -5.0, mask=3520, vel=(5.0, 0.0, 0.0))
+    last_n, last_t = n, ap.t_s
+    ap.step(last_t + 2.5)
+    assert ap.vehicle.vn > 4.0  # within GUID_TIMEOUT the target flies on
+    ap.step(last_t + 10.0)
+    assert ap.phase == "offboard" and math.hypot(ap.vehicle.vn, ap.vehicle.ve) < 0.05
+    # where the moved-on target was at the timeout (3 s at 5 m/s), not 10 s (50 m) on
+    assert abs(ap.vehicle.north_m - (last_n + 5.0 * 3.0)) < 1.0
+
+
+def test_px4_offboard_loss_still_holds_a_position_velocity_target_after_com_of_loss_t() -> None:
+    ap = flying("px4", alt=5.0)
+    offboard(ap, 0.0, 0.0, -5.0)
+    setpoint(ap, 0.0, 0.0, -5.0, mask=3520, vel=(5.0, 0.0, 0.0))
+    last = ap.t_s
+    ap.step(last + 0.95)
+    assert ap.phase == "offboard"
+    ap.step(last + 1.05)  # COM_OF_LOSS_T 1 s, COM_OBL_RC_ACT 0: Hold where it is
+    assert ap.phase == "hold"
+    ap.step(last + 10.0)
+    assert math.hypot(ap.vehicle.vn, ap.vehicle.ve) < 0.05
+
+
 def test_land_then_auto_disarm_and_px4_mode_sequence() -> None:
     ap = flying("px4", alt=3.0)
     assert ack(cmd(ap, M.MAV_CMD_NAV_LAND, *[NAN] * 7)) == M.MAV_RESULT_ACCEPTED
