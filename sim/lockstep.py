@@ -10,7 +10,7 @@ and asks it how far the sim may advance now.
 
     gate = Lockstep(speedup=math.inf)             # or a cap: vehicle seconds per wall second
     gate.position_sent(time_boot_ms)              # after each LOCAL_POSITION_NED the sim sends
-    gate.setpoint_received(time_boot_ms, t_s)     # each SET_POSITION_TARGET_LOCAL_NED received
+    gate.setpoint_received(time_boot_ms, t_s, sender, clock_ms)   # each SET_POSITION_TARGET_LOCAL_NED received
     t = gate.target(t_s, wall_s, offboard)        # the vehicle time the sim may step to now
     gate.waiting                                  # a position waits for its answer: step no further
 
@@ -23,6 +23,13 @@ Rules, in vehicle time unless said:
   take-off is a MAVSDK call on the wall clock (a parameter set, then a command, each with ~0.5 s
   timeouts and retries); at 1x a stall of the companion's machine costs no flight. It lasts one
   MAVSDK round trip, so it costs nothing worth measuring.
+- Only the peer in control drives the gate: the first sender (the shell's key: the link and peer it came from
+  and its system id) whose setpoints arrive while no other streams, for as long as it keeps streaming
+  (STREAMING_S). A setpoint from anyone else still reaches the autopilot, but answers nothing here; and a tag
+  ahead of the vehicle's clock (no position the sim sent carries it) answers nothing either. So one forged
+  datagram (another system id, time_boot_ms 4294967295) can neither answer every position to come (the sim
+  would run away from the companion, whose setpoints then arrive too late: the offboard-loss failsafe) nor
+  take the turn from the companion. Refusals are counted (`refused`).
 - The wall-clock guard: an answer that does not come within `guard_s` wall seconds lets the sim advance
   at 1x wall pace from then on (until an answer to the newest position comes), so a dead or stuck
   companion still trips the offboard-loss failsafe in vehicle time, as it would at real speed.
@@ -33,6 +40,7 @@ Rules, in vehicle time unless said:
 from __future__ import annotations
 
 import math
+from collections.abc import Hashable
 from dataclasses import dataclass, field
 
 GUARD_S = 0.5  # wall seconds the sim waits for an answer before it advances at 1x all the same
@@ -52,6 +60,8 @@ class Lockstep:
     answered_ms: int = -1  # the newest tag answered
     last_setpoint_t_s: float = -math.inf  # vehicle time the last setpoint arrived
     guard_trips: int = 0  # times the guard let the sim advance without an answer
+    controller: Hashable | None = None  # the sender whose setpoints drive the gate (see the module docstring)
+    refused: int = 0  # setpoints that answered nothing: from another sender while one streams, or tagged ahead
     slipped_s: float = 0.0  # vehicle seconds a pace could not keep up with
     _sent_wall_s: float = field(default=0.0, repr=False)  # wall time the newest position was sent
     _tripped: bool = field(default=False, repr=False)  # the guard's 1x pace runs until the newest is answered
@@ -69,10 +79,19 @@ class Lockstep:
         if not self._tripped:
             self._sent_wall_s = wall_s
 
-    def setpoint_received(self, time_boot_ms: int, t_s: float) -> None:
-        """A setpoint answers every position up to its tag (the companion answers the newest it has)."""
+    def setpoint_received(self, time_boot_ms: int, t_s: float, sender: Hashable | None = None,
+                          clock_ms: int | None = None) -> bool:
+        """A setpoint answers every position up to its tag (the companion answers the newest it has), if it comes
+        from the sender in control (or none streams: it takes control) and its tag is not ahead of the vehicle's
+        clock (clock_ms: time_boot_ms now; None: not checked). False: it answered nothing."""
+        if (clock_ms is not None and time_boot_ms > clock_ms) or (
+                sender != self.controller and t_s - self.last_setpoint_t_s <= self.streaming_s):
+            self.refused += 1
+            return False
+        self.controller = sender
         self.answered_ms = max(self.answered_ms, int(time_boot_ms))
         self.last_setpoint_t_s = t_s
+        return True
 
     # -- the answer ------------------------------------------------------------------------------
 

@@ -58,10 +58,10 @@ MAX_SENDERS = 64  # distinct (sysid, compid) pairs counted; any more count as on
 
 
 class Protocol:
-    def __init__(self, autopilot: Autopilot, on_message: Callable[[Msg], None] | None = None,
+    def __init__(self, autopilot: Autopilot, on_message: Callable[[Hashable, Msg], None] | None = None,
                  signing_key: bytes | None = None, signing_timestamp: int = 0) -> None:
         self.autopilot = autopilot
-        self.on_message = on_message  # sees every decoded message before the autopilot (the lockstep gate)
+        self.on_message = on_message  # sees (peer, message) for each one before the autopilot (the lockstep gate)
         self._tx = codec(autopilot.sysid, autopilot.compid)
         self._signing = None
         if signing_key is not None:
@@ -99,7 +99,7 @@ class Protocol:
             if src in self.stats.senders or len(self.stats.senders) < MAX_SENDERS:
                 self.stats.senders[src] = self.stats.senders.get(src, 0) + 1
             if self.on_message is not None:
-                self.on_message(msg)
+                self.on_message(peer, msg)
             delay = uplink.decide(self.autopilot.t_s) if uplink.active else 0.0
             if delay is None:
                 self.stats.lost_in += 1

@@ -380,11 +380,13 @@ class SimShell:
             self._release()
             await asyncio.sleep(self.tick_s)
 
-    def _heard(self, msg: Msg) -> None:
-        """Every message a client sends, before the autopilot takes it: the lockstep gate's answers."""
+    def _heard(self, peer: Hashable, msg: Msg) -> None:
+        """Every message a client sends, before the autopilot takes it: the lockstep gate's answers, keyed by the
+        link and peer they came from and their system id, and bounded by the vehicle's clock."""
         if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and getattr(msg, "target_system", 0) in (
                 0, self.autopilot.sysid):
-            self.lockstep.setpoint_received(msg.time_boot_ms, self.autopilot.t_s)
+            self.lockstep.setpoint_received(msg.time_boot_ms, self.autopilot.t_s, (peer, msg.get_srcSystem()),
+                                            clock_ms=int(self.autopilot.boot_s * 1e3))
 
     def _resume(self) -> None:
         """After a client's bytes were handled: if the sim was waiting for them, take its next steps now (the
@@ -475,7 +477,8 @@ class SimShell:
                 "peers_refused": sum(link.peers.refused for link in self.links),
                 "peers_expired": sum(link.peers.expired for link in self.links),
                 "bad_frames": s.bad_frames, "refused_messages": sum(self.autopilot.truth.dropped.values()),
-                **({"guard_trips": self.lockstep.guard_trips, "waited_wall_s": self.waited_wall_s}
+                **({"guard_trips": self.lockstep.guard_trips, "waited_wall_s": self.waited_wall_s,
+                    "lockstep_refused": self.lockstep.refused}
                    if self.lockstep else {})}
 
     async def stop(self) -> None:

@@ -1,11 +1,16 @@
 """The lockstep gate (sim/lockstep.py), socket-free: it is handed vehicle and wall times and says how far the sim
-may advance. Every check counts vehicle time; the wall times are made up."""
+may advance, and whose answers count. Every check counts vehicle time; the wall times are made up."""
 
 import math
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
 
+from companion.link.codec import codec, encode
+from companion.sim.autopilot import Autopilot
 from companion.sim.lockstep import Lockstep
+from companion.sim.shell import SimShell
+from companion.world.mission import parse_mission
 
 
 def in_control(gate: Lockstep, t_s: float = 10.0) -> Lockstep:
@@ -112,3 +117,55 @@ def test_offboard_without_setpoints_is_not_control():
 def test_bad_settings_are_refused(bad):
     with pytest.raises(ValueError):
         Lockstep(**bad)
+
+
+def test_a_forged_tag_ahead_of_the_vehicle_clock_answers_nothing():
+    # issue 23.5: one datagram tagged 4294967295 answered every position to come, and the sim ran away from
+    # the companion until PX4's offboard-loss failsafe fired
+    gate = Lockstep()
+    assert gate.setpoint_received(10_000, 10.0, "companion", clock_ms=10_000)
+    gate.position_sent(10_033, 0.0)
+    assert not gate.setpoint_received(4_294_967_295, 10.033, "companion", clock_ms=10_033)
+    assert gate.waiting(10.033, offboard=True) and gate.refused == 1
+    assert gate.setpoint_received(10_033, 10.033, "companion", clock_ms=10_033)
+    gate.position_sent(10_066, 0.01)
+    assert gate.waiting(10.066, offboard=True)  # the next position waits for its own answer
+
+
+def test_only_the_sender_in_control_drives_the_gate_until_it_stops_streaming():
+    gate = Lockstep()
+    gate.setpoint_received(10_000, 10.0, ("link", 1), clock_ms=10_000)
+    gate.position_sent(10_033, 0.0)
+    assert not gate.setpoint_received(10_033, 10.033, ("link", 200), clock_ms=10_033)  # another system id
+    assert not gate.setpoint_received(10_033, 10.033, ("other link", 1), clock_ms=10_033)  # another peer
+    assert gate.waiting(10.033, offboard=True) and gate.controller == ("link", 1) and gate.refused == 2
+    assert gate.setpoint_received(10_033, 10.033, ("link", 1), clock_ms=10_033)
+    assert not gate.waiting(10.033, offboard=True)
+    # the companion died: once its setpoints stopped for STREAMING_S, whoever streams now is in control
+    t = 10.033 + gate.streaming_s + 0.01
+    assert gate.setpoint_received(int(t * 1000), t, ("other link", 1), clock_ms=int(t * 1000))
+    assert gate.controller == ("other link", 1)
+
+
+def test_the_sim_keys_the_gate_by_link_peer_and_system_id_and_bounds_tags_by_its_clock():
+    # the shell's wiring, socket-free: bytes handed to its protocol as the links would
+    mission = parse_mission({"name": "t", "start": [50, 50], "waypoints": [[90, 50]], "altitude": 5.0,
+                             "world": {"bounds": [[0, 0], [100, 100]], "obstacles": []}})
+    ap = Autopilot(mission, "px4", arm_delay_s=0.0)
+    ap.step(10.0)
+    shell = SimShell(ap, speedup=math.inf, lockstep=True)
+    gate = shell.lockstep
+
+    def setpoint(sysid: int, tag_ms: int) -> bytes:
+        return encode(codec(sysid, 196), M.MAVLink_set_position_target_local_ned_message(
+            tag_ms, 1, 1, M.MAV_FRAME_LOCAL_NED, 3576, 0, 0, -5, 0, 0, 0, 0, 0, 0, 0, 0))
+
+    companion, stranger = ("udpin", ("127.0.0.1", 14540)), ("udpin", ("127.0.0.1", 40000))
+    shell.protocol.receive(companion, setpoint(1, 10_000))
+    assert gate.controller == (companion, 1) and gate.answered_ms == 10_000
+    shell.protocol.receive(stranger, setpoint(200, 4_294_967_295))  # the probe of issue 23.5
+    shell.protocol.receive(stranger, setpoint(200, 10_000))
+    shell.protocol.receive(companion, setpoint(1, 10_001))  # ahead of the clock, even from the companion
+    assert gate.answered_ms == 10_000 and gate.refused == 3 and gate.controller == (companion, 1)
+    assert shell.stats()["lockstep_refused"] == 3
+    assert shell.protocol.stats.setpoints == 4  # the autopilot itself still hears them all
