@@ -60,6 +60,14 @@ FORCE_DISARM = 21196  # COMPONENT_ARM_DISARM param 2: disarm even in the air
 FORCE_ARM = 2989  # ... and arm skipping the pre-arm checks (ArduPilot's magic)
 MAX_TARGET_SPEED_M_S = 1000.0  # ArduPilot's sane_vel_or_acc_vector: a faster velocity target is no target
 CRASH_SPEED_M_S = 3.0  # meeting the ground faster than this is a crash (PX4 lands at 0.7 m/s; a free fall from 0.5 m)
+# A peer may ask for a stream at most this fast (SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM; faster is accepted
+# and capped, as both autopilots do). ArduPilot's stream-rate parameters SRn_* range 0-50 Hz, and PX4's onboard
+# link streams a position at 50 Hz at most (GLOBAL_POSITION_INT, HIGHRES_IMU, as measured in its SIH SITL).
+# Their hard limits are higher: ArduPilot caps an interval at 0.8 x SCHED_LOOP_RATE (GCS_MAVLINK::
+# cap_message_interval: 320 Hz on a 400 Hz Copter), PX4 at its mavlink instance's main loop (MAVLINK_MIN_INTERVAL
+# 1.5 ms: 667 Hz, less when update_rate_mult scales the streams to the link's data rate). At those a single peer
+# raised the sim's output from ~130 to ~4,000 frames per second (issue 23.6), each costing the companion a parse.
+MAX_STREAM_HZ = 50.0
 TEXT_REPEAT_S = 1.0  # the same refusal's STATUSTEXT at most this often (the ACK still answers every command)
 PREARM_BIT = M.MAV_SYS_STATUS_PREARM_CHECK  # MAVSDK's "armable" follows this health bit
 SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
@@ -648,14 +656,14 @@ class Autopilot:
             hz = self.flavour.default_streams(self.mission).get(msg_id, 4.0)
             self.intervals[msg_id] = 1.0 / hz
         else:
-            self.intervals[msg_id] = interval_us * 1e-6
+            self.intervals[msg_id] = max(interval_us * 1e-6, 1.0 / MAX_STREAM_HZ)
         self.due[msg_id] = self.t_s
         return M.MAV_RESULT_ACCEPTED, None, []
 
     def _on_request_data_stream(self, msg: Msg) -> None:
         for mid in self.flavour.stream_group(msg.req_stream_id):
             on = msg.start_stop and msg.req_message_rate > 0
-            self.intervals[mid] = 1.0 / msg.req_message_rate if on else 0.0
+            self.intervals[mid] = 1.0 / min(msg.req_message_rate, MAX_STREAM_HZ) if on else 0.0
             self.due[mid] = self.t_s
 
     def _on_set_position_target_local_ned(self, msg: Msg) -> None:

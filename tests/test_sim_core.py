@@ -9,7 +9,7 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion.sim.autopilot import FORCE_DISARM, Autopilot
+from companion.sim.autopilot import FORCE_DISARM, MAX_STREAM_HZ, Autopilot
 from companion.sim.protocol import Protocol, codec, decode, encode
 from companion.sim.shell import PeerTable
 from companion.sim.truth import Sample, Truth
@@ -306,6 +306,25 @@ def test_ardupilot_streams_nothing_but_heartbeat_until_asked() -> None:
     assert 9 <= kinds.count("LOCAL_POSITION_NED") <= 11 and "GLOBAL_POSITION_INT" in kinds
     assert ack(cmd(ap, M.MAV_CMD_SET_MESSAGE_INTERVAL, 330, 200_000)) == M.MAV_RESULT_ACCEPTED
     assert [m.get_type() for m in ap.step(7.0)].count("OBSTACLE_DISTANCE") == 5
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_peer_cannot_ask_for_a_stream_faster_than_max_stream_hz(flavour: str) -> None:
+    # issue 23.6: SET_MESSAGE_INTERVAL at 1 us raised the output from ~130 to ~4,000 frames/s (400 Hz per stream)
+    ap = Autopilot(mission(), flavour, arm_delay_s=0.0)
+    ap.step(1.0)
+    ids = [M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_VFR_HUD]
+    for msg_id in ids:
+        assert ack(cmd(ap, M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1)) == M.MAV_RESULT_ACCEPTED  # capped
+    capped = ["LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD"]
+    if flavour == "ardupilot":  # (PX4 has no legacy stream groups)
+        ap.handle(src(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_EXTRA3, 65535, 1)))
+        capped.append("OBSTACLE_DISTANCE")
+    ap.step(2.0)
+    kinds = [m.get_type() for m in ap.step(4.0)]  # 2 s of vehicle time
+    for name in capped:
+        assert 2 * MAX_STREAM_HZ - 2 <= kinds.count(name) <= 2 * MAX_STREAM_HZ + 1, name
+    assert len(kinds) <= 2 * (len(ids) + 8) * MAX_STREAM_HZ
 
 
 def test_ardupilot_takes_off_in_guided_only_and_holds_position_targets() -> None:
