@@ -99,6 +99,12 @@ def connect_hint(url: MavlinkUrl) -> str:
 
 
 MAX_PEERS = 16  # per link: every frame goes to every peer, so each one costs a send per frame
+# A TCP peer's output waiting in the sim (beyond what the kernel's socket buffer holds) is bounded by this: a client
+# that does not read loses whole datagrams, counted per link (`slow_peer_drops`), as an autopilot's telemetry skips
+# a message when the link's transmit buffer has no room for it (ArduPilot's comm_get_txspace check before each
+# send, PX4's "TX buffer full" drop); without it two clients that never read grew the sim by ~8.6 MiB a minute.
+# 64 KiB is half a second of the sim's output at 20x, and a reading client never comes near it.
+TCP_QUEUE_BYTES = 64 * 1024
 PEER_TIMEOUT_S = 10.0  # wall seconds of silence and a learned UDP peer is forgotten (MAVLink peers beat at 1 Hz)
 
 
@@ -172,6 +178,7 @@ class _Link:
     transport: Any = None
     server: Any = None
     peers: PeerTable = field(default_factory=PeerTable)
+    slow_peer_drops: int = 0  # datagrams dropped for a TCP peer whose queue was full (TCP_QUEUE_BYTES)
 
 
 def _on_datagram(shell: SimShell, link: _Link) -> Callable[[bytes, Any], None]:
@@ -338,7 +345,9 @@ class SimShell:
         for link in self.links:
             for addr_or_writer in list(link.peers.values()):
                 if link.transport is not None:
-                    link.transport.sendto(datagram, addr_or_writer)
+                    link.transport.sendto(datagram, addr_or_writer)  # (a full UDP socket drops it there)
+                elif addr_or_writer.transport.get_write_buffer_size() + len(datagram) > TCP_QUEUE_BYTES:
+                    link.slow_peer_drops += 1
                 else:
                     addr_or_writer.write(datagram)
         if tags and self.lockstep is not None:
@@ -476,6 +485,7 @@ class SimShell:
                 "peers": sum(len(link.peers) for link in self.links),
                 "peers_refused": sum(link.peers.refused for link in self.links),
                 "peers_expired": sum(link.peers.expired for link in self.links),
+                "slow_peer_drops": sum(link.slow_peer_drops for link in self.links),
                 "bad_frames": s.bad_frames, "refused_messages": sum(self.autopilot.truth.dropped.values()),
                 **({"guard_trips": self.lockstep.guard_trips, "waited_wall_s": self.waited_wall_s,
                     "lockstep_refused": self.lockstep.refused}

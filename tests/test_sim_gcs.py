@@ -15,7 +15,9 @@ import pytest
 os.environ["MAVLINK20"] = "1"  # the sim speaks MAVLink 2 (OBSTACLE_DISTANCE needs it)
 from pymavlink import mavutil  # noqa: E402
 
-from companion.sim.shell import SimShell  # noqa: E402
+from companion.link.url import MavlinkUrl  # noqa: E402
+from companion.sim.autopilot import Autopilot  # noqa: E402
+from companion.sim.shell import TCP_QUEUE_BYTES, SimShell, _Link  # noqa: E402
 from companion.world.mission import parse_mission  # noqa: E402
 from tests.conftest import free_port
 
@@ -159,6 +161,43 @@ async def test_tcp_listen_link_serves_a_client() -> None:
         await asyncio.to_thread(side)
     finally:
         await sim.stop()
+
+
+class TcpPeer:
+    """What the sim sees of a TCP client (an asyncio StreamWriter): its queue fills unless the client reads."""
+
+    def __init__(self, reads: bool) -> None:
+        self.reads, self.queued_bytes, self.datagrams, self.bytes = reads, 0, 0, 0
+        self.transport = self
+
+    def get_write_buffer_size(self) -> int:
+        return self.queued_bytes
+
+    def write(self, data: bytes) -> None:
+        self.datagrams += 1
+        self.bytes += len(data)
+        if not self.reads:
+            self.queued_bytes += len(data)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_tcp_client_that_does_not_read_loses_datagrams_and_the_sim_stays_bounded() -> None:
+    # issue 23.7: two clients that never read grew `companion sim --out tcpin:...` by ~8.6 MiB a wall minute;
+    # socket-free: the shell's delivery, with its clock stepped by hand (60 s of vehicle time)
+    shell = SimShell(Autopilot(world(), "px4", arm_delay_s=0.0), speedup=20.0)
+    link = _Link(MavlinkUrl.parse("tcpin:127.0.0.1:5760"))
+    shell.links.append(link)
+    stuck, other, reader = TcpPeer(reads=False), TcpPeer(reads=False), TcpPeer(reads=True)
+    for key, peer in (("stuck", stuck), ("other", other), ("reader", reader)):
+        assert link.peers.fixed(key, peer)
+    for k in range(1, 601):
+        shell._send(shell.protocol.step(0.1 * k))
+    assert stuck.queued_bytes <= TCP_QUEUE_BYTES and other.queued_bytes <= TCP_QUEUE_BYTES
+    assert shell.stats()["slow_peer_drops"] == link.slow_peer_drops > 0
+    assert link.slow_peer_drops == 2 * reader.datagrams - stuck.datagrams - other.datagrams  # counted, each one
+    assert reader.bytes == shell.protocol.stats.bytes_out  # the client that reads gets every frame
 
 
 async def test_stop_ends_the_lockstep_clock_even_as_an_answer_wakes_it() -> None:

@@ -208,7 +208,7 @@ async def _serve(args: argparse.Namespace, mission: Mission, faults: Faults | No
         except Exception as err:  # noqa: BLE001 - whatever broke, the truth so far is still written
             failure = err
         s = sim.stats()
-        for name in ("bad_frames", "peers_refused"):
+        for name in ("bad_frames", "peers_refused", "slow_peer_drops"):
             if s[name]:
                 sim.truth.dropped[name] = int(s[name])
         dropped = ", ".join(f"{k} {v}" for k, v in sorted(sim.truth.dropped.items()))
