@@ -1,16 +1,41 @@
 """What `pip install .` gives a user on a companion computer: the names, the entry points, the metadata."""
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 import tomllib
 import zipfile
+from pathlib import Path
 
 import pytest
 
 from companion import __version__
 from companion.commands.cli import main
 from tests.conftest import MISSIONS, ROOT
+
+# one compiled-kernel call in a fresh process (the smallest function: a compile of a second, not of the search)
+KERNEL_CALL = ("from companion.planner import astar\n"
+               "kernel = astar.compiled()\n"
+               "assert kernel is not None and kernel.jit._clamp(5, 3) == 2\n"
+               "print(kernel.jit.CACHE)")
+
+
+def numba_files(folder) -> set:
+    return {p for p in folder.rglob("*") if p.suffix in (".nbi", ".nbc")}
+
+
+def run_kernel(tmp_path, **env: str) -> tuple[subprocess.CompletedProcess, Path]:
+    """KERNEL_CALL on a copy of the package (as an install holds it: no cache of earlier runs beside it)."""
+    installed = tmp_path / "site-packages"
+    shutil.copytree(ROOT / "companion", installed / "companion", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(ROOT / "sim", installed / "companion" / "sim", ignore=shutil.ignore_patterns("__pycache__"))
+    environ = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME")}
+    environ.update(HOME=str(tmp_path / "home"), PYTHONPATH=str(installed), **env)
+    out = subprocess.run([sys.executable, "-c", KERNEL_CALL], capture_output=True, text=True, cwd=tmp_path,
+                         env=environ, timeout=300)
+    return out, installed / "companion"
 
 
 def test_version_flag_prints_the_installed_version(capsys):
@@ -56,3 +81,26 @@ def test_bench_skips_the_schema_beside_the_missions_with_a_note(tmp_path, capsys
     assert "skipping" in err and "mission.schema.json" in err and "JSON Schema" in err
     rows = [json.loads(line) for line in out.splitlines()]
     assert rows and {r["mission"] for r in rows} == {"open-leg"}
+
+
+@pytest.mark.parametrize("where", ["home", "xdg", "numba"])
+def test_the_compiled_kernel_caches_outside_the_package(where, tmp_path):
+    # issue 22.1: numba cached beside the module, in site-packages/companion/planner/__pycache__; a later
+    # `pip install -e` left that folder behind as a namespace package, and `companion --version` failed
+    pytest.importorskip("numba")
+    folder = {"home": tmp_path / "home" / ".cache" / "companion" / "numba",
+              "xdg": tmp_path / "xdg" / "companion" / "numba", "numba": tmp_path / "own"}[where]
+    env = {"xdg": {"XDG_CACHE_HOME": str(tmp_path / "xdg")}, "numba": {"NUMBA_CACHE_DIR": str(folder)}}.get(where, {})
+    out, package = run_kernel(tmp_path, **env)
+    assert out.returncode == 0 and out.stdout.strip() == "True", out.stderr[-2000:]
+    assert not numba_files(package)  # nothing written into the package
+    assert {p.suffix for p in numba_files(folder)} == {".nbi", ".nbc"}
+
+
+def test_without_a_writable_cache_folder_the_kernel_compiles_and_caches_nowhere(tmp_path):
+    pytest.importorskip("numba")
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("")  # XDG_CACHE_HOME a file: no folder can be made under it
+    out, package = run_kernel(tmp_path, XDG_CACHE_HOME=str(blocker))
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr[-2000:]
+    assert not numba_files(tmp_path)  # neither in the package nor anywhere else

@@ -1,8 +1,9 @@
 """The compiled A* kernel and line-of-sight test (numba): the same search as `astar._search_py`, move for move.
 
 Imported only by `astar.compiled()`, so `import companion` never pays numba's import or a compile. Every
-function is compiled on its first call and cached on disk (`cache=True`): beside this file in __pycache__,
-or, where site-packages is read-only, in numba's per-user cache directory (NUMBA_CACHE_DIR overrides it).
+function is compiled on its first call and cached on disk in the folder `astar.numba_cache_dir()` chose before
+(the user's NUMBA_CACHE_DIR, else ~/.cache/companion/numba), never beside this file: a cache written into
+site-packages outlives the package's files and breaks a later install (issue 22.1). No folder: no cache.
 
 State lives in arrays the caller keeps between calls (`astar._Compiled`), sized to the largest window seen.
 A cell's entries are valid only when its stamp is this call's generation (2 * gen open, 2 * gen + 1 closed),
@@ -18,15 +19,18 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import config, njit
 
 SQRT2 = math.sqrt(2.0)
 # the eight moves in the order the pure kernel tries them: four straight, then four diagonal
 DI = np.array([1, -1, 0, 0, 1, 1, -1, -1], dtype=np.int64)
 DJ = np.array([0, 0, 1, -1, 1, -1, 1, -1], dtype=np.int64)
+# astar.compiled() sets the folder first; without one (unwritable, or this module imported on its own) numba's
+# fallback would be this file's __pycache__, inside the installed package: compile on each run instead
+CACHE = bool(config.CACHE_DIR)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def _grown(a, size):
     """`a` with room for twice as many entries, and at least 8 more than its first `size`."""
     out = np.empty(max(2 * a.shape[0], size + 8), dtype=a.dtype)
@@ -34,7 +38,7 @@ def _grown(a, size):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def search(occ, si, sj, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, do_mark, gen, state, hf, hh, hc, hn):
     """A* from (si, sj) to (gi, gj) inside the window, on `occ` in place (global cell indices).
 
@@ -134,7 +138,7 @@ def search(occ, si, sj, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, d
     return False, expanded, 0, 0, hf, hh, hc, hn
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def walk_back(state, goal, h, i0, j0):
     """The path from the start to `goal` as global cells, shape (n, 2)."""
     n = 1
@@ -155,12 +159,12 @@ def walk_back(state, goal, h, i0, j0):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def _clamp(v, n):
     return min(max(v, 0), n - 1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def segment_free(occ, i0, j0, nx, ny, ox, oy, c, ax, ay, bx, by):
     """`OccupancyGrid.segment_free`, the same float operations in the same order (see geometry.py):
     every cell of the grid traversal, both side cells where it passes a corner, and both rows (columns)
@@ -219,7 +223,7 @@ def segment_free(occ, i0, j0, nx, ny, ox, oy, c, ax, ay, bx, by):
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def shortcut(occ, i0, j0, nx, ny, ox, oy, c, xs, ys):
     """`hybrid._shortcut` in one call: indices of the points kept (from each anchor, skip ahead while the
     straight segment from it stays free)."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 import heapq
 import math
 import os
+import sys
 from dataclasses import dataclass
 from types import ModuleType
 
@@ -183,15 +184,39 @@ def _walk_back(parent: dict[int, int], cur: int, ny: int) -> list[Cell]:
 _kernel: ModuleType | None | bool = False  # False: not looked for yet
 
 
+def numba_cache_dir() -> str | None:
+    """Point numba's on-disk cache of the compiled kernel outside the installed package; before numba is imported.
+
+    numba's default is beside the module, site-packages/companion/planner/__pycache__: a later `pip install -e` of
+    the same venv removes the wheel's files but not those, and the folder they keep, now a namespace package, hides
+    the editable install (`companion --version`: "cannot import name '__version__'", issue 22.1). The folder is
+    the user's own NUMBA_CACHE_DIR if set, else $XDG_CACHE_HOME/companion/numba (XDG's default: ~/.cache). When
+    it cannot be written, NUMBA_CACHE_DIR is set empty for this process and None returned: the kernel is then
+    compiled on each run and cached nowhere (numba would fall back to the package's folder)."""
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    base = xdg if os.path.isabs(xdg) else os.path.join(os.path.expanduser("~"), ".cache")  # (XDG: relative is unset)
+    folder = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(base, "companion", "numba")
+    try:
+        os.makedirs(folder, exist_ok=True)
+        writable = os.access(folder, os.W_OK | os.X_OK)
+    except OSError:
+        writable = False
+    os.environ["NUMBA_CACHE_DIR"] = folder if writable else ""
+    if (config := sys.modules.get("numba.core.config")) is not None:  # numba imported already: it read the env then
+        config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+    return folder if writable else None
+
+
 def compiled() -> ModuleType | None:
     """The compiled kernel's module, or None (numba not installed, or COMPANION_PURE_ASTAR=1).
 
     Looked up once, on the first search, so neither `import companion` nor a run that never plans pays
-    for numba's import."""
+    for numba's import. Its cache goes where `numba_cache_dir` says, never into the installed package."""
     global _kernel
     if _kernel is False:
         _kernel = None
         if os.environ.get("COMPANION_PURE_ASTAR", "") != "1":
+            numba_cache_dir()
             try:
                 from companion.planner import _astar_numba
             except ImportError:
