@@ -38,4 +38,4 @@ _here = Path(__file__).resolve().parent
 _source_sim = _here.parent / "sim"
 if not (_here / "sim").is_dir() and (_source_sim / "__init__.py").is_file() \
         and not any(isinstance(f, _SourceSimFinder) for f in sys.meta_path):
-    sys.meta_path.append(_SourceSimFinder(_source_sim))
+    sys.meta_path.insert(0, _SourceSimFinder(_source_sim))  # first: before an editable install of another checkout

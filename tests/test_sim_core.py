@@ -9,7 +9,7 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion.sim.autopilot import FORCE_DISARM, Autopilot
+from companion.sim.autopilot import FORCE_DISARM, MAX_STREAM_HZ, Autopilot
 from companion.sim.protocol import Protocol, codec, decode, encode
 from companion.sim.shell import PeerTable
 from companion.sim.truth import Sample, Truth
@@ -308,6 +308,25 @@ def test_ardupilot_streams_nothing_but_heartbeat_until_asked() -> None:
     assert [m.get_type() for m in ap.step(7.0)].count("OBSTACLE_DISTANCE") == 5
 
 
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_peer_cannot_ask_for_a_stream_faster_than_max_stream_hz(flavour: str) -> None:
+    # issue 23.6: SET_MESSAGE_INTERVAL at 1 us raised the output from ~130 to ~4,000 frames/s (400 Hz per stream)
+    ap = Autopilot(mission(), flavour, arm_delay_s=0.0)
+    ap.step(1.0)
+    ids = [M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_VFR_HUD]
+    for msg_id in ids:
+        assert ack(cmd(ap, M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1)) == M.MAV_RESULT_ACCEPTED  # capped
+    capped = ["LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD"]
+    if flavour == "ardupilot":  # (PX4 has no legacy stream groups)
+        ap.handle(src(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_EXTRA3, 65535, 1)))
+        capped.append("OBSTACLE_DISTANCE")
+    ap.step(2.0)
+    kinds = [m.get_type() for m in ap.step(4.0)]  # 2 s of vehicle time
+    for name in capped:
+        assert 2 * MAX_STREAM_HZ - 2 <= kinds.count(name) <= 2 * MAX_STREAM_HZ + 1, name
+    assert len(kinds) <= 2 * (len(ids) + 8) * MAX_STREAM_HZ
+
+
 def test_ardupilot_takes_off_in_guided_only_and_holds_position_targets() -> None:
     ap = Autopilot(mission(), "ardupilot", arm_delay_s=0.0)
     ap.step(0.1)
@@ -328,6 +347,37 @@ def test_ardupilot_velocity_targets_time_out() -> None:
     assert ap.vehicle.vn > 0.9
     ap.step(ap.t_s + 5.0)
     assert abs(ap.vehicle.vn) < 0.05
+
+
+def test_ardupilot_stops_at_a_position_velocity_target_guid_timeout_after_the_last_one() -> None:
+    # mode_guided.cpp posvelaccel_control_run: after GUID_TIMEOUT without a target the velocity and acceleration
+    # targets are zeroed; the position target, moved on by the velocity until then, is where the vehicle stops
+    ap = flying("ardupilot", alt=5.0)
+    start = ap.t_s
+    for k in range(50):  # 5 s of a target moving north at 5 m/s, at 10 Hz, then the companion dies
+        ap.step(start + 0.1 * k)
+        n = 5.0 * 0.1 * k
+        setpoint(ap, n, 0.0, -5.0, mask=3520, vel=(5.0, 0.0, 0.0))
+    last_n, last_t = n, ap.t_s
+    ap.step(last_t + 2.5)
+    assert ap.vehicle.vn > 4.0  # within GUID_TIMEOUT the target flies on
+    ap.step(last_t + 10.0)
+    assert ap.phase == "offboard" and math.hypot(ap.vehicle.vn, ap.vehicle.ve) < 0.05
+    # where the moved-on target was at the timeout (3 s at 5 m/s), not 10 s (50 m) on
+    assert abs(ap.vehicle.north_m - (last_n + 5.0 * 3.0)) < 1.0
+
+
+def test_px4_offboard_loss_still_holds_a_position_velocity_target_after_com_of_loss_t() -> None:
+    ap = flying("px4", alt=5.0)
+    offboard(ap, 0.0, 0.0, -5.0)
+    setpoint(ap, 0.0, 0.0, -5.0, mask=3520, vel=(5.0, 0.0, 0.0))
+    last = ap.t_s
+    ap.step(last + 0.95)
+    assert ap.phase == "offboard"
+    ap.step(last + 1.05)  # COM_OF_LOSS_T 1 s, COM_OBL_RC_ACT 0: Hold where it is
+    assert ap.phase == "hold"
+    ap.step(last + 10.0)
+    assert math.hypot(ap.vehicle.vn, ap.vehicle.ve) < 0.05
 
 
 def test_land_then_auto_disarm_and_px4_mode_sequence() -> None:
