@@ -48,6 +48,19 @@ class PlanResult:
     # points say the same of standing ones): where the vehicle was when a moving one was where it was then
     track: list[tuple[float, float, float]] = field(repr=False, default_factory=list)
 
+    def __repr__(self) -> str:
+        """The outcome and its figures in a few lines; the per-step lists (path, modes, events, track) by length."""
+        clearance = "inf" if math.isinf(self.min_clearance_m) else f"{self.min_clearance_m:.3f}"
+        return (f"PlanResult(mission={self.mission!r}, algorithm={self.algorithm!r}, reached={self.reached}, "
+                f"waypoints_reached={self.waypoints_reached}, waypoints={self.waypoints}, collided={self.collided},\n"
+                f"           path_length_m={self.path_length_m:.3f}, min_clearance_m={clearance}, "
+                f"astar_runs={self.astar_runs}, cells_expanded={self.cells_expanded}, "
+                f"mode_switches={self.mode_switches},\n"
+                f"           steps={self.steps}, coasted_steps={self.coasted_steps}, "
+                f"planning_time_s={self.planning_time_s:.3f}, path=<{len(self.path)} points>, "
+                f"events=<{len(self.events)}>, track=<{len(self.track)}>,\n"
+                f"           failure={self.failure!r})")
+
     def to_json(self, with_path: bool = True) -> dict[str, Any]:
         out = {k: v for k, v in self.__dict__.items() if k not in ("scanned", "modes", "path", "track")}
         out["min_clearance_m"] = None if math.isinf(self.min_clearance_m) else round(self.min_clearance_m, 3)

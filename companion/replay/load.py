@@ -31,6 +31,12 @@ class LoadedLog:
     records: list[TlogRecord]
     skipped: list[tuple[Skip, int]]  # (the gap, the number of records before it)
 
+    def __repr__(self) -> str:
+        """Two lines: the file, its size, and the records and gaps by count (a flight holds thousands)."""
+        wall = (self.records[-1].t_us - self.records[0].t_us) * 1e-6 if self.records else 0.0
+        return (f"LoadedLog(path={str(self.path)!r},\n          size={self.size}, records=<{len(self.records)} over "
+                f"{wall:.1f} s of wall time>, skipped=<{len(self.skipped)} gaps>)")
+
     def damage(self) -> list[str]:
         out = []
         for skip, before in self.skipped:
@@ -54,10 +60,11 @@ class LoadedLog:
             self.skipped[-1][0].reason == "truncated"
 
 
-def load_log(path: Path) -> LoadedLog:
+def load_log(path: str | Path) -> LoadedLog:
     """Read a whole log; raises TlogError only if the file cannot be read at all."""
     from companion.link.tlog import read_tlog
 
+    path = Path(path)  # the sidecar LOG.json is found beside it
     reader = read_tlog(path)
     records: list[TlogRecord] = []
     skipped: list[tuple[Skip, int]] = []
@@ -100,6 +107,14 @@ class Setup:
     sidecar: bool = False  # a readable sidecar gave the options and the rate
     lockstep: bool = False  # the built-in sim waited for each answer: the speed is measured, the rate is its guard's
     notes: list[str] = field(default_factory=list)
+
+    def __repr__(self) -> str:
+        """A few lines: where the mission and the clock's rate came from; the mission and report by name."""
+        mission = None if self.mission is None else self.mission.name
+        report = None if self.report is None else f"<{self.report.ending}, exit {self.report.exit_code}>"
+        return (f"Setup(mission={mission!r}, mission_from={self.mission_from!r}, mission_file={self.mission_file!r},\n"
+                f"      rate={self.rate!r}, rate_from={self.rate_from!r},\n"
+                f"      sidecar={self.sidecar}, lockstep={self.lockstep}, report={report}, notes=<{len(self.notes)}>)")
 
 
 def read_sidecar(log_path: Path) -> tuple[dict[str, Any] | None, str | None]:

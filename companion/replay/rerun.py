@@ -120,6 +120,20 @@ class Rerun:
     first: dict[str, Divergence] = field(default_factory=dict)  # the first divergence of each kind
     ending_note: str | None = None  # why the ending was not compared
 
+    def __repr__(self) -> str:
+        """A few lines: how the re-run ended and what the check counted; the per-record lists by length."""
+        mission = None if self.setup.mission is None else self.setup.mission.name
+        m, e, d = self.machine, self.ending, self.divergence
+        machine = None if m is None else f"<FlightMachine in {m.phase.value}>"
+        ending = None if e is None else f"<{e.phase.value}, exit {e.exit_code}>"
+        divergence = None if d is None else f"<{d.kind} at record {d.index}>"
+        return (f"Rerun(mission={mission!r}, machine={machine}, why_not={self.why_not!r}, "
+                f"ending={ending}, crashed={self.crashed!r},\n"
+                f"      times=<{len(self.times)} records>, speed={self.speed:.3f}, "
+                f"setpoints_sent=<{len(self.setpoints_sent)}>, setpoints_checked={self.setpoints_checked}, "
+                f"setpoints_differing={self.setpoints_differing},\n"
+                f"      commands={self.commands}, actions={self.actions}, divergence={divergence})")
+
     @property
     def machine(self) -> FlightMachine | None:
         return None if self.drive is None else self.drive.machine

@@ -259,6 +259,7 @@ def _messages(counts: Counter, duration: float) -> dict[str, dict[str, dict[str,
 
 
 def print_summary(s: dict[str, Any]) -> None:
+    """Print `summary`'s dict as `companion replay LOG` does: one block of a few dozen lines."""
     p = print
     dmg = "clean" if not s["damage"] else "; ".join(s["damage"])
     p(f"{s['log']}: {s['records']} records in {s['bytes']} bytes, {dmg}")
