@@ -1,7 +1,7 @@
 """The compiled A* kernel against the pure-Python reference: same path, cost, count and scanned cells.
 
 Both kernels must run the same search move for move (the tests compare whole paths, not just costs), so
-the planner flies the same path whichever is installed. The line-of-sight test that `_shortcut` uses is
+the planner flies the same path whichever is installed. The line-of-sight test that `path.shortcut` uses is
 held to `OccupancyGrid.segment_free` the same way.
 """
 
@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from companion.planner import astar as astar_mod
 from companion.planner.astar import SQRT2, astar, astar_compiled, astar_py
-from companion.planner.hybrid import _shortcut
+from companion.planner.path import shortcut
 from companion.world.geometry import OccupancyGrid
 
 numba = pytest.importorskip("numba", reason="the compiled kernel needs numba")
@@ -198,10 +198,10 @@ def test_the_compiled_line_of_sight_agrees_with_segment_free(case):
 def test_shortcut_keeps_the_same_points_compiled_or_not(case):
     grid, points = case
     assume(len(points) > 2)
-    compiled = _shortcut(points, grid)
+    compiled = shortcut(points, grid)
     kernel, astar_mod._kernel = astar_mod._kernel, None  # the Python loop over grid.segment_free
     try:
-        assert _shortcut(points, grid) == compiled
+        assert shortcut(points, grid) == compiled
     finally:
         astar_mod._kernel = kernel
 

@@ -199,7 +199,7 @@ def test_the_local_goal_is_the_first_free_point_past_the_obstacle_on_the_line():
     m = mission("paper-fig6").with_known_map()
     p = Planner(m)
     origin, goal = (60.0, 45.0), (99.0, 10.0)
-    lg = p._pick_local_goal(origin, goal)
+    lg = p.strategy.pick_local_goal(origin, goal)
     # on the line to the goal ...
     u = np.subtract(goal, origin) / math.dist(origin, goal)
     v = np.subtract(lg, origin)
@@ -214,7 +214,7 @@ def test_the_local_goal_is_the_first_free_point_past_the_obstacle_on_the_line():
 
 def test_the_local_goal_is_the_goal_when_nothing_blocks_the_line():
     p = Planner(mission("paper-fig6"))
-    assert p._pick_local_goal((0.0, 99.0), (99.0, 10.0)) == (99.0, 10.0)
+    assert p.strategy.pick_local_goal((0.0, 99.0), (99.0, 10.0)) == (99.0, 10.0)
 
 
 def test_astar_plans_on_what_was_sensed_not_on_the_truth():
@@ -254,7 +254,7 @@ def test_a_new_reading_that_blocks_the_committed_path_cuts_it_back():
     assert out.target[0] > 7.0  # blind: committed straight through where the box is
     scan = geometry.cast_scan(m.shapes(), (0.0, 0.0), 0.0, 72, 15.0)
     out = p.step(0.5, (0.0, 0.0), 0.0, scan)
-    assert any("blocks the path ahead" in e for e in out.events)
+    assert any("blocks the path ahead" in text and t_s == 0.5 for t_s, text in out.events)
     assert all(p.memory.segment_free(a, b) for a, b in zip(out.path, out.path[1:], strict=False))
 
 
@@ -303,10 +303,10 @@ def test_a_local_goal_in_the_start_cell_gives_a_path_not_an_error():
     p = Planner(mission("paper-fig6").with_known_map())
     p.ref = (60.1, 45.1)
     p.mode = Mode.ASTAR
-    p._pick_local_goal = lambda origin, goal: (60.2, 45.2)  # the same 0.5 m cell
-    assert p._plan(0.0, "test")
-    assert len(p._path) >= 2 and p._path[0] == (60.1, 45.1) and p._path[-1] == (60.2, 45.2)
-    assert p._advance_astar(0.0)
+    p.strategy.pick_local_goal = lambda origin, goal: (60.2, 45.2)  # the same 0.5 m cell
+    assert p.strategy.plan(0.0, "test")
+    assert len(p.route) >= 2 and p.route[0] == (60.1, 45.1) and p.route[-1] == (60.2, 45.2)
+    assert p.strategy.follow(0.0, "test")
 
 
 def test_a_reference_closed_in_by_new_readings_is_planned_from_the_vehicle_instead():
@@ -325,9 +325,9 @@ def test_a_reference_closed_in_by_new_readings_is_planned_from_the_vehicle_inste
             if max(abs(di), abs(dj)) == 3:
                 grid.occupied[ci + di, cj + dj] = True
     p.mode = Mode.ASTAR
-    assert p._plan(1.0, "test")
+    assert p.strategy.plan(1.0, "test")
     assert p.mode is not Mode.FAILED and p.ref == (0.0, 0.0)
-    assert any("planning from the vehicle" in e for e in p._events)
+    assert any("planning from the vehicle" in text and t_s == 1.0 for t_s, text in p.events)
 
 
 # -- returns the known map explains ---------------------------------------------------------------
@@ -363,7 +363,7 @@ def test_a_hybrid_led_round_a_cluttered_patch_plans_to_the_waypoint_itself_and_r
     # progress for 600 steps"). After half that budget it plans A* to the waypoint on what it has sensed.
     m = load_mission(MISSIONS.parent / "tests" / "data" / "cluttered-detour.json")
     r = run_offline(m)
-    escalations = [e for e in r.events if "A* to the waypoint itself" in e]
+    escalations = [text for _, text in r.events if "A* to the waypoint itself" in text]
     assert len(escalations) == 1 and "for 300 steps" in escalations[0], r.events
     assert r.reached and not r.collided and r.failure is None
     assert r.min_clearance_m >= m.vehicle.radius
@@ -375,10 +375,11 @@ def test_a_hybrid_led_round_a_cluttered_patch_plans_to_the_waypoint_itself_and_r
 def test_the_escalation_is_the_hybrids_alone_and_once_a_waypoint():
     m = load_mission(MISSIONS.parent / "tests" / "data" / "cluttered-detour.json")
     for algorithm in ("apf", "astar", "dstar"):
-        assert not any("waypoint itself" in e for e in run_offline(m.with_algorithm(algorithm)).events), algorithm
+        events = run_offline(m.with_algorithm(algorithm)).events
+        assert not any("waypoint itself" in text for _, text in events), algorithm
     wall = {"type": "box", "min": [20, 0], "max": [22, 60]}  # from bound to bound: no way through
     boxed = parse_mission({"name": "walled-off", "start": [5, 5], "waypoints": [[50, 5]],
                            "world": {"bounds": [[0, 0], [60, 60]], "obstacles": [wall]}})
     r = run_offline(boxed)
     assert not r.reached and "no " in r.failure
-    assert sum("waypoint itself" in e for e in r.events) <= 1
+    assert sum("waypoint itself" in text for _, text in r.events) <= 1

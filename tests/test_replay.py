@@ -168,10 +168,10 @@ def first_difference_tag(log: Path, changed: Path) -> int:
 def first_repulsion_tag(log: Path, monkeypatch) -> int:
     """The input at which APF's repulsion first pushes (the first moment a gain can matter), found by watching
     the unmodified planner's repulsion term."""
-    import companion.planner.hybrid as hybrid
+    import companion.planner.strategy as strategy
 
     current, found = {"tag": None}, []
-    on_position, repulsion = FlightMachine._on_position, hybrid.repulsion
+    on_position, repulsion = FlightMachine._on_position, strategy.repulsion
 
     def spy_position(self, msg, t_s):
         current["tag"] = int(msg.time_boot_ms)
@@ -184,7 +184,7 @@ def first_repulsion_tag(log: Path, monkeypatch) -> int:
         return f
 
     monkeypatch.setattr(FlightMachine, "_on_position", spy_position)
-    monkeypatch.setattr(hybrid, "repulsion", spy_repulsion)
+    monkeypatch.setattr(strategy, "repulsion", spy_repulsion)
     m = FlightMachine(parse_mission(sidecar(log).flight.mission), sidecar(log).flight.machine_options())
     m.start(0.0)
     for _, event in inputs(log):

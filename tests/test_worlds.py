@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 
 from companion.planner import Planner
 from companion.planner.astar import astar
-from companion.planner.hybrid import _shortest_of_all
 from companion.planner.memory import ObstacleMemory
+from companion.planner.search import shortest_of_all
 from companion.world import geometry
 from companion.world.geometry import Circle, OccupancyGrid, Polygon, ShapeIndex
 from companion.world.mission import parse_mission
@@ -227,7 +227,7 @@ def test_a_window_proven_shortest_gives_the_whole_grids_cost(seed, density, marg
     w = (max(min(s[0], g[0]) - margin, 0), max(min(s[1], g[1]) - margin, 0),
          min(max(s[0], g[0]) + margin + 1, 30), min(max(s[1], g[1]) + margin + 1, 24))
     local = astar(occ, s, g, w)
-    if local.found and _shortest_of_all(w, s, g, local.cost, occ.shape):
+    if local.found and shortest_of_all(w, s, g, local.cost, occ.shape):
         assert local.cost == pytest.approx(whole.cost, abs=1e-9)
 
 

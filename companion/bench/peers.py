@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.planner.astar import SQRT2, astar
-from companion.planner.hybrid import _nearest_free  # the planner's own start/goal cell rule
 from companion.planner.memory import ObstacleMemory
+from companion.planner.search import nearest_free  # the planner's own start/goal cell rule
 from companion.world.geometry import Vec, path_length
 from companion.world.mission import Mission
 
@@ -83,7 +83,7 @@ def grid_problem(mission: Mission) -> GridProblem:
     points = [tuple(map(float, mission.start)), *(tuple(map(float, w)) for w in mission.waypoints)]
     legs = []
     for a, b in zip(points, points[1:], strict=False):
-        s, g = _nearest_free(occupied, grid.cell_of(a)), _nearest_free(occupied, grid.cell_of(b))
+        s, g = nearest_free(occupied, grid.cell_of(a)), nearest_free(occupied, grid.cell_of(b))
         if s is None or g is None:
             return GridProblem(occupied, memory, [])
         legs.append(Leg(s, g, a, b))

@@ -960,8 +960,8 @@ class FlightMachine:
 
     def _react(self, t: float, pos: tuple[float, float], out) -> None:
         """What a fresh planner output means for the flight: its events, progress, a failure."""
-        for e in out.events:
-            self._event(t, e)
+        for t_s, text in out.events:
+            self._event(t_s, text)
         self.record.waypoints_reached = min(out.waypoint_index, len(self.mission.waypoints))
         if out.mode is Mode.FAILED:
             self._fault(t, f"the planner failed: {self.planner.stats.failure}")

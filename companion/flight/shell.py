@@ -19,7 +19,6 @@ import contextlib
 import json
 import math
 import os
-import re
 import signal
 import sys
 import threading
@@ -61,7 +60,6 @@ from companion.world.mission import Mission, mission_dict
 SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well above
 TICK_S = 0.25  # vehicle seconds between ticks: the resolution of every timeout
 MAX_LATE_TICKS = 4
-_PLANNER_STAMP = re.compile(r"^t=\d+(\.\d+)?s ")  # the planner's own stamp: the piped stamp replaces it
 PIPED_PROGRESS_S = 5.0  # vehicle seconds between progress lines when stdout is not a terminal
 MAVSDK_SETTLE_S = 10.0  # wall seconds a running MAVSDK action is given to end before the shell leaves
 # wall seconds an action may take before the shell answers TIMEOUT for it: MAVSDK's own is 2 s (4 sends
@@ -421,7 +419,7 @@ class Flight:
             if self._progress_shown:
                 sys.stdout.write("\r\x1b[K")
                 self._progress_shown = False
-            print(text if self._tty else f"[{self._vehicle_s():7.1f} s] {_PLANNER_STAMP.sub('', text)}", flush=True)
+            print(text if self._tty else f"[{self._vehicle_s():7.1f} s] {text}", flush=True)
         except (BrokenPipeError, OSError, ValueError):
             self._output_closed()
 

@@ -1,5 +1,6 @@
-"""The paper's planners: APF, A*, and the hybrid of the two, behind one `Planner` object."""
+"""The paper's planners: APF, A*, and the hybrid of the two (and D* Lite), behind one `Planner` object."""
 
-from companion.planner.hybrid import Mode, Planner, PlannerOutput, PlannerStats
+from companion.planner.output import Event, Mode, PlannerOutput, PlannerStats
+from companion.planner.planner import Planner
 
-__all__ = ["Mode", "Planner", "PlannerOutput", "PlannerStats"]
+__all__ = ["Event", "Mode", "Planner", "PlannerOutput", "PlannerStats"]

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.planner import Mode, Planner
+from companion.planner import Event, Mode, Planner
 from companion.world import geometry
 from companion.world.geometry import Vec
 from companion.world.mission import Mission
@@ -42,7 +42,7 @@ class PlanResult:
     steps: int  # steps of the loop, the coasted ones included (one step of `planner.step` length each)
     # the cells A* expanded, a bool mask over the planner's grid; only with keep_scanned (a plot needs it)
     scanned: np.ndarray | None = field(repr=False, default=None)
-    events: list[str] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)  # (t_s, text), t_s the simulated time of the step
     coasted_steps: int = 0  # of `steps`, those taken many at once in open space (see run_offline)
     # (t, x, y) at every step, moved or not, when the mission has moving obstacles (empty without: the path's
     # points say the same of standing ones): where the vehicle was when a moving one was where it was then
@@ -52,6 +52,7 @@ class PlanResult:
         out = {k: v for k, v in self.__dict__.items() if k not in ("scanned", "modes", "path", "track")}
         out["min_clearance_m"] = None if math.isinf(self.min_clearance_m) else round(self.min_clearance_m, 3)
         out["path_length_m"] = round(self.path_length_m, 3)
+        out["events"] = [{"t_s": round(t, 3), "text": text} for t, text in self.events]
         if with_path:
             out["path"] = [[round(x, 3), round(y, 3)] for x, y in self.path]
             out["modes"] = self.modes

@@ -33,7 +33,7 @@ from companion.world.mission import Box, Circle, Mission
 
 if TYPE_CHECKING:
     from companion.flight.machine import FlightMachine
-    from companion.planner.hybrid import Planner, PlannerOutput
+    from companion.planner import Planner, PlannerOutput
 
 Vec = tuple[float, float]
 EVENTS_KEPT = 60  # events a catch-up frame carries (the page shows the last few)
@@ -73,8 +73,8 @@ class FlightView:
 
 
 def _astar_plan(planner: Planner) -> tuple[Vec, ...]:
-    """The A* path not yet walked by the reference (the planner keeps it privately; absent: nothing)."""
-    path, i = getattr(planner, "_path", None), getattr(planner, "_path_i", 0)
+    """The A* path not yet walked by the reference (the planner's route; none outside A* mode)."""
+    path, i = planner.route, planner.route_i
     if planner.mode.value != "A*" or not path:
         return ()
     return tuple(path[i:])

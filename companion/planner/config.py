@@ -1,0 +1,29 @@
+"""The planner's own tunables: what the mission's `planner` section (`PlannerConfig`) leaves to the planner.
+
+The mission sets the paper's parameters (step, gains, d_0, cells, algorithm); these are the planner's, the
+same for every mission: how long it tries, how much it walks in one call, how far it checks a path, and the
+one acceptance radius a waypoint counts within.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ACCEPTANCE_FLOOR_M = 0.5  # a waypoint is reached within one step of it, and never within less than this
+
+
+@dataclass(frozen=True)
+class Tuning:
+    # steps of the reference that brought it no nearer the waypoint before the planner gives up (the hybrid
+    # plans A* to the waypoint itself after half of them)
+    give_up_steps: int = 600
+    max_advances: int = 8  # reference steps one call may walk (offline, one a call: 1)
+    horizon_steps: int = 2  # in flight the committed path reaches this many steps past the braking distance
+    replan_steps: int = 3  # an A* path is checked for new blocks this many steps past the committed horizon
+
+    def acceptance_m(self, step_m: float) -> float:
+        """How near the vehicle itself must come for a waypoint to count."""
+        return max(step_m, ACCEPTANCE_FLOOR_M)
+
+
+TUNING = Tuning()

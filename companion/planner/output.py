@@ -1,0 +1,47 @@
+"""What the planner hands back each step: its mode, the target, the committed path, its events and statistics."""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.world.geometry import Vec
+
+Event = tuple[float, str]  # (t_s, text): what the planner did and why, at the time of the step that did it
+
+
+class Mode(enum.Enum):
+    APF = "APF"
+    ASTAR = "A*"
+    DONE = "DONE"
+    FAILED = "FAILED"
+
+
+@dataclass(frozen=True)
+class PlannerOutput:
+    target: Vec  # the position target, x north / y east, m
+    mode: Mode
+    waypoint_index: int  # the waypoint being flown to; len(waypoints) once all are reached
+    events: tuple[Event, ...] = ()
+    path: tuple[Vec, ...] = ()  # the committed path from the vehicle's nearest point on it to the target
+    stops: tuple[Vec, ...] = ()  # points of `path` where the vehicle stops: where APF met an obstacle ahead
+
+
+@dataclass
+class PlannerStats:
+    astar_runs: int = 0
+    cells_expanded: int = 0
+    mode_switches: int = 0
+    # the cells A* expanded (the grey area), a bool mask over the memory's grid; kept only when asked
+    # (`Planner(keep_scanned=True)`, for a plot): `cells_expanded` is the count, always kept
+    scanned: np.ndarray | None = None
+    trace: list[tuple[float, float, str]] = field(default_factory=list)  # reference points and their mode
+    failure: str | None = None
+
+
+def fmt_point(p: Sequence[float] | None) -> str:
+    """A point as the events write it: (north, east) to the decimetre."""
+    return "?" if p is None else f"({p[0]:.1f}, {p[1]:.1f})"
