@@ -37,7 +37,10 @@ DENSITY_PER_KM2 = 50  # obstacles a square km in the sweep: the 2 km world's 200
 
 def one(mission_path: str, algorithm: str) -> dict:
     """Run one case in this process (imports from whichever checkout PYTHONPATH points at)."""
-    from companion.planner import hybrid
+    try:  # the module whose A* calls are timed: planner/search.py, or hybrid.py in a checkout before it
+        from companion.planner import search as hybrid
+    except ImportError:
+        from companion.planner import hybrid
     from companion.planner.offline import run_offline
     from companion.world.mission import load_mission
 

@@ -24,6 +24,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from companion.planner.config import TUNING
+
 
 def attraction(p: Sequence[float], goal: Sequence[float], gain: float) -> np.ndarray:
     """F_att = k_att * (g - p): magnitude k_att * |g - p|, pointing at the goal."""
@@ -67,7 +69,8 @@ class TrapDetector:
     got no nearer the goal.
     """
 
-    def __init__(self, step: float, window: int = 24, progress_ratio: float = 0.3, stall_ratio: float = 0.05):
+    def __init__(self, step: float, window: int = TUNING.trap_window,
+                 progress_ratio: float = TUNING.trap_progress_ratio, stall_ratio: float = TUNING.trap_stall_ratio):
         self.step, self.window, self.progress_ratio, self.stall_ratio = step, window, progress_ratio, stall_ratio
         self._history: deque[tuple[float, float, float]] = deque(maxlen=window + 1)  # x, y, distance to goal
 

@@ -20,6 +20,12 @@ class Tuning:
     max_advances: int = 8  # reference steps one call may walk (offline, one a call: 1)
     horizon_steps: int = 2  # in flight the committed path reaches this many steps past the braking distance
     replan_steps: int = 3  # an A* path is checked for new blocks this many steps past the committed horizon
+    # the trap detector (apf.TrapDetector): an oscillation is trap_window steps that moved less than
+    # trap_progress_ratio of their length and got no nearer; a stall a resultant under trap_stall_ratio of
+    # the attraction
+    trap_window: int = 24
+    trap_progress_ratio: float = 0.3
+    trap_stall_ratio: float = 0.05
 
     def acceptance_m(self, step_m: float) -> float:
         """How near the vehicle itself must come for a waypoint to count."""

@@ -60,7 +60,8 @@ class Planner:
         self.acceptance_m = self.tuning.acceptance_m(cfg.step) if acceptance_m is None else acceptance_m
         self.stats = PlannerStats()
         self.keep_scanned = keep_scanned  # may be set until the first A* run (a shell that plots does)
-        self.traps = TrapDetector(cfg.step)
+        t = self.tuning
+        self.traps = TrapDetector(cfg.step, t.trap_window, t.trap_progress_ratio, t.trap_stall_ratio)
         self.mode = kind.start_mode
         self.wp = 0
         self.route: list[Vec] = []  # the planned grid path the reference follows in A* mode

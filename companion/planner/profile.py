@@ -114,7 +114,7 @@ class SpeedProfile:
             v[k] = min(v[k], self._corner_speed(k))
         v[-1] = 0.0  # beyond the end nothing is planned: be able to stop there
         for k, p in enumerate(self.path):
-            if p in stops:  # the planner asks for a stop here (see Planner._switch_to_astar)
+            if p in stops:  # the planner asks for a stop here (see Hybrid.switch_to_astar)
                 v[k] = 0.0
         for k in range(n - 2, -1, -1):  # braking, backwards from the end
             v[k] = min(v[k], math.sqrt(v[k + 1] ** 2 + 2.0 * a * (self.s[k + 1] - self.s[k])))
