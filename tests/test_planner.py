@@ -1,6 +1,7 @@
 """The planner: the paper's formulas, A* against hand-computed paths and Dijkstra, the hybrid's claims."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -256,6 +257,26 @@ def test_a_new_reading_that_blocks_the_committed_path_cuts_it_back():
     out = p.step(0.5, (0.0, 0.0), 0.0, scan)
     assert any("blocks the path ahead" in text and t_s == 0.5 for t_s, text in out.events)
     assert all(p.memory.segment_free(a, b) for a, b in zip(out.path, out.path[1:], strict=False))
+
+
+@pytest.mark.parametrize("algorithm", ["hybrid", "astar", "dstar", "apf"])
+def test_every_event_carries_the_time_of_the_step_that_made_it_and_no_text_stamps_one(algorithm):
+    # the console and the journal stamp each event with its time once: a time inside the text would be a second
+    m = mission("concave-trap").with_algorithm(algorithm)
+    r = run_offline(m, coast=False)
+    dt = m.planner.step / m.vehicle.max_speed
+    steps = {round(n * dt, 9) for n in range(1, r.steps + 1)}
+    assert r.events and all(round(t_s, 9) in steps for t_s, _ in r.events)
+    assert [t_s for t_s, _ in r.events] == sorted(t_s for t_s, _ in r.events)
+    assert not any(re.match(r"t=\d", text) for _, text in r.events), r.events
+    assert run_offline(m).events == r.events  # coasting says nothing, and takes no event's time
+
+
+def test_a_waypoint_counts_within_one_acceptance_radius_a_step_and_never_under_half_a_metre():
+    for step, radius in [(0.5, 0.5), (0.3, 0.5), (1.0, 1.0)]:
+        m = mission("paper-fig6")
+        m = m.model_copy(update={"planner": m.planner.model_copy(update={"step": step})})
+        assert Planner(m).acceptance_m == radius and Planner(m, lookahead_m=8.0).acceptance_m == radius
 
 
 def test_no_flip_flop_in_front_of_a_wide_obstacle():

@@ -7,6 +7,7 @@ changed, repaired rather than restarted, and the path derived again from where t
 
 from __future__ import annotations
 
+from functools import partial
 from typing import TYPE_CHECKING
 
 from companion.planner.output import Mode
@@ -33,4 +34,4 @@ class DStarReplanner(ToTheWaypoint):
 
     def plan(self, t_s: float, why: str) -> bool:
         p = self.planner
-        return self.plan_to(t_s, why, p.goal, True, lambda start, goal: self.search.run(start, goal, True, p.stats))
+        return self.plan_to(t_s, why, p.goal, True, partial(self.search.run, full=True, stats=p.stats))

@@ -8,6 +8,8 @@ shorter (`search.shortest_of_all`): the full map's shortest path, at the cost of
 
 from __future__ import annotations
 
+from functools import partial
+
 from companion.planner.search import windowed_astar
 from companion.planner.strategy import ToTheWaypoint
 
@@ -20,5 +22,6 @@ class FullMapAStar(ToTheWaypoint):
 
     def plan(self, t_s: float, why: str) -> bool:
         p = self.planner
-        return self.plan_to(t_s, why, p.goal, True, lambda start, goal: windowed_astar(
-            p.memory.inflated, start, goal, p.cfg.astar_margin, True, p.stats, p.keep_scanned))
+        search = partial(windowed_astar, p.memory.inflated, margin_m=p.cfg.astar_margin, full=True, stats=p.stats,
+                         keep_scanned=p.keep_scanned)
+        return self.plan_to(t_s, why, p.goal, True, search)

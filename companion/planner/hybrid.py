@@ -23,6 +23,7 @@ path, instead of a fresh A* each time.
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -30,7 +31,7 @@ import numpy as np
 from companion.planner.astar import warm_up
 from companion.planner.output import Mode, fmt_point
 from companion.planner.search import RepairedSearch, windowed_astar
-from companion.planner.strategy import Search, Strategy
+from companion.planner.strategy import Strategy
 from companion.world.geometry import Vec
 
 if TYPE_CHECKING:
@@ -103,15 +104,12 @@ class Hybrid(Strategy):
             self.past_the_obstacle(t_s)
             p.route, p.route_i = [p.ref, p.ref], 0
             return True
-        if self.repair is not None and p.mode is Mode.ASTAR and self.local_goal is not None \
-                and grid.is_free(self.local_goal):
+        if (self.repair is not None and p.mode is Mode.ASTAR and self.local_goal is not None
+                and grid.is_free(self.local_goal)):
             target = self.local_goal  # the same leg: keep its local goal, so its search can be repaired
-        search: Search
-        if self.repair is not None:
-            search = lambda start, goal: self.repair.run(start, goal, full, p.stats)  # noqa: E731
-        else:
-            search = lambda start, goal: windowed_astar(  # noqa: E731
-                grid, start, goal, p.cfg.astar_margin, full, p.stats, p.keep_scanned)
+        search = (partial(self.repair.run, full=full, stats=p.stats) if self.repair is not None else
+                  partial(windowed_astar, grid, margin_m=p.cfg.astar_margin, full=full, stats=p.stats,
+                          keep_scanned=p.keep_scanned))
         return self.plan_to(t_s, why, target, full, search)
 
     def route_end(self, t_s: float) -> None:
