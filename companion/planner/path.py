@@ -11,7 +11,7 @@ vehicle. Where APF met an obstacle ahead and A* took over, the committed path ha
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -58,10 +58,14 @@ class ReferenceWalk:
             del self.committed[:i]
             self.stops = [p for p in self.stops if p in self.committed[1:]]
 
-    def walked(self) -> None:
-        """The reference took a step: commit where it is."""
-        if self.ref != self.committed[-1]:
-            self.committed.append(self.ref)
+    def walk_on(self, pos: Vec, step: Callable[[], bool], max_steps: int) -> None:
+        """Walk the reference on, one `step` at a time (False: it cannot move now), each step committed, while
+        it does not wait for the vehicle and less than the horizon is committed ahead of it; at most max_steps."""
+        for _ in range(max_steps):
+            if self.awaiting_vehicle or not self.has_room(pos) or not step():
+                return
+            if self.ref != self.committed[-1]:
+                self.committed.append(self.ref)
 
     def stop_here(self) -> None:
         self.stops.append(self.ref)

@@ -116,14 +116,14 @@ class Planner:
             walk.awaiting_vehicle = False
             if self.wp < len(self.waypoints) and math.dist(walk.ref, self.goal) < 1e-9:
                 self._reach_waypoint(t_s)
-        advances = 0
-        while (not walk.awaiting_vehicle and not self.done and advances < self.tuning.max_advances
-               and walk.has_room(pos)):
-            if not self.strategy.advance(t_s):
-                break
-            advances += 1
-            walk.walked()
-            self._trace()
+        walk.walk_on(pos, lambda: self._advance(t_s), self.tuning.max_advances)
+
+    def _advance(self, t_s: float) -> bool:
+        """One step of the reference, the algorithm's; False when it cannot move now or the plan is over."""
+        if self.done or not self.strategy.advance(t_s):
+            return False
+        self._trace()
+        return True
 
     # -- open space: many steps at once (the offline runner's ideal vehicle) ----------------------
 
