@@ -149,8 +149,6 @@ def test_load_log_takes_a_path_as_text_and_finds_its_sidecar():
     assert api.make_setup(log, None, None).sidecar
 
 
-@pytest.mark.xfail(strict=True, reason="companion/planner/hybrid.py (another room) prints every trace point of "
-                                       "PlannerStats; the __repr__ it needs is in the api branch's report")
 def test_the_repr_of_the_planners_stats_fits_a_screen(replayed):
     stats = replayed[2].machine.planner.stats  # a whole flight's: hundreds of trace points and the scanned mask
     assert fits_a_screen(repr(stats)), repr(stats)

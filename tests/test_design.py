@@ -28,10 +28,19 @@ FORBIDDEN_IN_CORE = {"asyncio", "socket", "time", "mavsdk", "threading", "select
 SIM_WIRING = {"commands"}
 
 
-def imports(path: Path) -> set[str]:
-    """Every module a file imports, at any depth of the file (functions included)."""
+def imports(path: Path, runtime_only: bool = False) -> set[str]:
+    """Every module a file imports, at any depth of the file (functions included); `runtime_only` leaves out
+    the imports under `if TYPE_CHECKING:`, which name a type and never run."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    type_only = set()
+    if runtime_only:
+        for node in ast.walk(tree):
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+                type_only |= {id(n) for stmt in node.body for n in ast.walk(stmt)}
     out = set()
-    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+    for node in ast.walk(tree):
+        if id(node) in type_only:
+            continue
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -133,6 +142,10 @@ def test_the_rules_see_a_forbidden_import(tmp_path):
     found = imports(bad)
     assert {"time", "companion.commands.cli", "companion.world.geometry"} <= found
     assert room("companion.commands.cli") == "commands"
+    typed = tmp_path / "typed.py"
+    typed.write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from companion.planner import planner\n")
+    assert "companion.planner.planner" in imports(typed)
+    assert "companion.planner.planner" not in imports(typed, runtime_only=True)
 
 
 def module_name(path: Path) -> str:
@@ -145,7 +158,9 @@ def module_name(path: Path) -> str:
 def test_no_import_circle():
     """No module imports, at any depth, one that imports it back (mission.py and qgc.py once did): each layer
     of the world can be read, and tested, from the bottom up."""
-    graph = {module_name(p): {m for m in imports(p) if is_module(m)} for p in ours(PACKAGE) + ours(ROOT / "sim")}
+    # a type named under `if TYPE_CHECKING:` is no import at run time: a strategy may name the Planner it serves
+    graph = {module_name(p): {m for m in imports(p, runtime_only=True) if is_module(m)}
+             for p in ours(PACKAGE) + ours(ROOT / "sim")}
     try:
         tuple(graphlib.TopologicalSorter(graph).static_order())
     except graphlib.CycleError as err:
