@@ -405,3 +405,32 @@ def test_the_escalation_is_the_hybrids_alone_and_once_a_waypoint():
     r = run_offline(boxed)
     assert not r.reached and "no " in r.failure
     assert sum("waypoint itself" in text for _, text in r.events) <= 1
+
+
+def test_the_compiled_shortcut_keeps_the_points_the_python_one_keeps_on_a_window(monkeypatch):
+    """The compiled line-of-sight smoothing reads a window round the points' box; a segment ending exactly on a
+    cell corner once stepped past its end cell by a rounding error and read memory outside that window, so the
+    compiled and the Python smoothing kept different points (survey-tour, full-map A*)."""
+    from companion.planner import astar as kernels
+    from companion.planner import path, strategy
+    from companion.planner.offline import run_offline
+
+    if kernels.compiled() is None:
+        pytest.skip("numba is not installed: only the Python smoothing runs")
+    original, calls, differ = path.shortcut, [], []
+
+    def both(points, grid):
+        fast = original(points, grid)
+        kernel, kernels._kernel = kernels._kernel, None
+        try:
+            slow = original(points, grid)
+        finally:
+            kernels._kernel = kernel
+        calls.append(1)
+        if fast != slow:
+            differ.append((len(points), len(fast), len(slow)))
+        return fast
+
+    monkeypatch.setattr(strategy, "shortcut", both)
+    run_offline(load_mission(MISSIONS / "survey-tour.json").with_algorithm("astar"))
+    assert calls and differ == []

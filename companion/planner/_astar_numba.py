@@ -180,6 +180,8 @@ def segment_free(occ, i0, j0, nx, ny, ox, oy, c, ax, ay, bx, by):
     i, j = _clamp(int(math.floor(x0)), nx), _clamp(int(math.floor(y0)), ny)
     ie, je = _clamp(int(math.floor(x1)), nx), _clamp(int(math.floor(y1)), ny)
     ia, ja = i, j
+    # the traversal stays in the box of the end cells, as grid.cells_on_segment's does (the window holds it)
+    ilo, ihi, jlo, jhi = min(ia, ie), max(ia, ie), min(ja, je), max(ja, je)
     dx, dy = x1 - x0, y1 - y0
     si = 1 if dx > 0 else -1
     sj = 1 if dy > 0 else -1
@@ -197,15 +199,15 @@ def segment_free(occ, i0, j0, nx, ny, ox, oy, c, ax, ay, bx, by):
     n = 1
     for _ in range(steps):
         if abs(t_x - t_y) < 1e-12:
-            ci[n], cj[n] = _clamp(i + si, nx), _clamp(j, ny)
-            ci[n + 1], cj[n + 1] = _clamp(i, nx), _clamp(j + sj, ny)
+            ci[n], cj[n] = min(max(i + si, ilo), ihi), min(max(j, jlo), jhi)
+            ci[n + 1], cj[n + 1] = min(max(i, ilo), ihi), min(max(j + sj, jlo), jhi)
             n += 2
             i, j, t_x, t_y = i + si, j + sj, t_x + t_dx, t_y + t_dy
         elif t_x < t_y:
             i, t_x = i + si, t_x + t_dx
         else:
             j, t_y = j + sj, t_y + t_dy
-        ci[n], cj[n] = _clamp(i, nx), _clamp(j, ny)
+        ci[n], cj[n] = min(max(i, ilo), ihi), min(max(j, jlo), jhi)
         n += 1
         if i == ie and j == je:
             break

@@ -343,7 +343,11 @@ class OccupancyGrid:
 
     def cells_on_segment(self, a: Sequence[float], b: Sequence[float]) -> list[tuple[int, int]]:
         """Every cell the segment passes through (grid traversal, Amanatides & Woo); where it
-        crosses a cell corner exactly, both side cells count too, so the test is conservative."""
+        crosses a cell corner exactly, both side cells count too, so the test is conservative.
+
+        The cells are kept inside the box of the two end cells: a segment that ends exactly on a cell corner
+        can step past its end cell by a rounding error, and the cells past it are not the segment's (the
+        compiled kernel reads only a window round that box, so it must not wander out of it either)."""
         c = self.cell_size
         x0, y0 = (a[0] - self.origin[0]) / c, (a[1] - self.origin[1]) / c
         x1, y1 = (b[0] - self.origin[0]) / c, (b[1] - self.origin[1]) / c
@@ -355,16 +359,17 @@ class OccupancyGrid:
         t_dy = abs(1.0 / dy) if dy else math.inf
         t_x = ((i + (si > 0)) - x0) / dx if dx else math.inf  # t at the next vertical cell line
         t_y = ((j + (sj > 0)) - y0) / dy if dy else math.inf
+        box = (min(i, i_end), max(i, i_end), min(j, j_end), max(j, j_end))
         cells = [(i, j)]
         for _ in range(abs(i_end - i) + abs(j_end - j)):
             if abs(t_x - t_y) < 1e-12:  # through a corner: touch both neighbours
-                cells += [self._clamp(i + si, j), self._clamp(i, j + sj)]
+                cells += [_in_box(i + si, j, box), _in_box(i, j + sj, box)]
                 i, j, t_x, t_y = i + si, j + sj, t_x + t_dx, t_y + t_dy
             elif t_x < t_y:
                 i, t_x = i + si, t_x + t_dx
             else:
                 j, t_y = j + sj, t_y + t_dy
-            cells.append(self._clamp(i, j))
+            cells.append(_in_box(i, j, box))
             if (i, j) == (i_end, j_end):
                 break
         # a segment along a cell line, its ends a rounding error either side of it: points along it fall in
@@ -376,8 +381,10 @@ class OccupancyGrid:
             cells += [(ii, cj) for _, cj in list(cells) for ii in (i0, i_end)]
         return cells
 
-    def _clamp(self, i: int, j: int) -> tuple[int, int]:
-        return min(max(i, 0), self.shape[0] - 1), min(max(j, 0), self.shape[1] - 1)
+
+def _in_box(i: int, j: int, box: tuple[int, int, int, int]) -> tuple[int, int]:
+    """(i, j) moved into box = (i_lo, i_hi, j_lo, j_hi), inclusive."""
+    return min(max(i, box[0]), box[1]), min(max(j, box[2]), box[3])
 
 
 class _Cells:
