@@ -501,7 +501,7 @@ def test_a_planner_failure_holds_then_lands():
             break
         v.fly_step()
     assert v.phase is Phase.LANDING and v.runs()[-1] is Action.LAND
-    assert v.machine._pending[1].startswith(("the planner failed", "no progress"))
+    assert v.machine._landing_for.why.startswith(("the planner failed", "no progress"))
     v.land()
     e = v.machine.ending
     assert e.phase is Phase.FAILED and e.exit_code == ExitCode.FAILED and e.vehicle == "landed and disarmed"
@@ -515,7 +515,7 @@ def test_the_mission_timeout_counts_vehicle_time_and_lands():
             break
         v.position(0.1)
         v.scan()
-    assert v.phase is Phase.LANDING and "did not finish within 2 s" in v.machine._pending[1]
+    assert v.phase is Phase.LANDING and "did not finish within 2 s" in v.machine._landing_for.why
 
 
 def test_no_progress_for_stall_s_ends_the_flight():
@@ -526,7 +526,7 @@ def test_no_progress_for_stall_s_ends_the_flight():
             break
         v.position(0.1)
         v.scan()
-    assert v.phase is Phase.LANDING and "no progress toward waypoint 1 for 5 s" in v.machine._pending[1]
+    assert v.phase is Phase.LANDING and "no progress toward waypoint 1 for 5 s" in v.machine._landing_for.why
 
 
 def test_a_flight_that_makes_progress_is_never_cut_short_by_default():

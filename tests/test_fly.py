@@ -335,7 +335,7 @@ async def test_a_killed_vehicle_is_a_lost_link_within_three_seconds_of_vehicle_t
     m = run.flight.machine
     assert code == 1 and report.ending == "link-lost" and "failsafe" in report.vehicle_state
     assert report.setpoint_rate_hz < 100  # the setpoints sent to the dead vehicle do not count
-    silent = m.record.phases[-1][0] - m._heard_t
+    silent = m.record.phases[-1][0] - m.vehicle.heard_t
     assert 3.0 < silent <= 3.0 + 0.25 + 0.1  # the timeout plus one tick
     run.replay_check()
 

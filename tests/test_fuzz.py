@@ -332,4 +332,4 @@ def test_the_vehicles_statustext_reaches_the_terminal_without_control_characters
     assert all(c.isprintable() for c in v.machine.record.statustexts[-1][2])
     for _ in range(500):  # a chunked text that never ends: kept to 40 chunks, then flushed
         v.feed(M.MAVLink_statustext_message(M.MAV_SEVERITY_INFO, b"x" * 50, 7, 0), dt=0.001)
-    assert len(v.machine._chunks.get(7, [])) < 40 and len(v.machine.record.statustexts) < 20
+    assert len(v.machine.vehicle._chunks.get(7, [])) < 40 and len(v.machine.record.statustexts) < 20

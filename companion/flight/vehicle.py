@@ -1,0 +1,276 @@
+"""VehicleState: what the companion knows of the vehicle, each frame decoded once.
+
+As mavutil turns each HEARTBEAT into per-system state once, `take` reads a frame of the autopilot the flight
+follows (the first one heard) and keeps its facts: armed, the mode and whether it flies offboard targets,
+the position and home, the readings, the autopilot's texts; and answers the questions the flight machine
+asks of them: is it positioned, did it reboot, did its position jump, was the link silent.
+
+The mission frame is anchored where the vehicle stood when it armed: mission point = local NED
+position - take-off position + mission start. A mission with a `home` (a place on the map) is instead
+placed where it is on the map: local NED is converted through latitude/longitude about the vehicle's global
+origin (GPS_GLOBAL_ORIGIN, else derived from HOME_POSITION) to the mission's frame about its home
+(companion/world/geodesy.py, PX4's projection), so it flies where it was drawn, wherever the vehicle armed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.flight.offboard import (
+    AUTOPILOT_COMPONENT,
+    is_armed,
+    is_autopilot_heartbeat,
+    is_offboard_mode,
+    mode_name,
+    scan_from_distance_sensor,
+    scan_from_obstacle_distance,
+    scan_in_body_frame,
+    valid_position,
+    valid_yaw,
+)
+from companion.link.clock import REBOOT_S, TIMED
+from companion.world import geodesy
+from companion.world.geometry import RangeScan
+from companion.world.mission import Mission
+
+GROUND_M = 1.0  # a disarm below this height above the take-off point is a landing
+SILENCE_S = 0.5  # vehicle seconds without a heartbeat or position that count as a silence of the link
+RECENT_SILENCE_S = 3.0  # a mode change this soon after a silence is the vehicle's link-loss failsafe
+REBOOT_GAP_S = 1.0  # silent this long, then disarmed: the autopilot rebooted
+# the position may differ from where its last position and velocity put it by this much (m) plus what
+# max_acceleration allows in the time between (a GPS glitch or an estimator reset jumps further)
+JUMP_M = 2.0
+JUMP_CHECK_S = 1.0  # positions further apart than this (vehicle s) are not compared: nothing to predict from
+BOOTING = (mavlink.MAV_STATE_BOOT,)  # (UNINIT is 0, what a careless sender leaves in the field)
+STATUSTEXT_CHUNK = 50  # characters of one STATUSTEXT; a longer text comes in chunks with one id
+
+
+class VehicleState:
+    """The facts of one vehicle, from its frames. Positions: local NED as the autopilot gives it (`position_local`),
+    the mission frame (x north, y east) once armed (`position`)."""
+
+    def __init__(self, mission: Mission, readings: bool = True):
+        self.start, self.home_on_map = mission.start, mission.home
+        self.max_acceleration = mission.vehicle.max_acceleration
+        self.readings = readings  # False: the vehicle's obstacle readings are not used (--virtual-sensor)
+        self.sysid: int | None = None
+        self.autopilot: int | None = None
+        self.heartbeat = None
+        self.armed = False
+        self.mode = "?"
+        self.position_local: tuple[float, float, float] | None = None
+        self.velocity: tuple[float, float] = (0.0, 0.0)  # m/s, x north / y east
+        self.yaw_rad = 0.0
+        self.tag = 0  # time_boot_ms of the newest position
+        self.anchor: tuple[float, float, float] | None = None  # local NED where the vehicle armed
+        self.position: tuple[float, float] | None = None  # mission frame
+        self.altitude_m = 0.0  # above the take-off point
+        self.flew = False  # ever above GROUND_M
+        self.home = False
+        self.home_geo: tuple[float, float, float, float] | None = None  # HOME_POSITION: lat, lon deg, x, y m
+        self.origin_geo: tuple[float, float] | None = None  # GPS_GLOBAL_ORIGIN: lat, lon deg
+        self.epoch_s: float | None = None  # the autopilot's boot time less our time line, at its first position
+        self.heard_t: float | None = None  # last HEARTBEAT or position from the autopilot
+        self.silence: tuple[float, float] | None = None  # (t_s it ended, seconds) of the last silence of the link
+        self.reading: tuple[RangeScan, bool] | None = None  # the newest obstacle reading, in the body frame or not
+        self.statustext: tuple[int, str] | None = None  # the newest whole text: severity, text
+        self.rebooted: str | None = None  # how its clock showed a restart
+        self._boot_ms: int | None = None  # the autopilot's newest time_boot_ms
+        self._last_fix: tuple[int, tuple[float, float], tuple[float, float]] | None = None  # boot ms, local xy, v
+        self._chunks: dict[int, list[str]] = {}
+        self._geo: tuple[geodesy.Shift, geodesy.Shift] | None = None  # (local -> mission, mission -> local)
+
+    # -- decoding -----------------------------------------------------------------------------------
+
+    def take(self, msg, dropped: Counter) -> str | None:
+        """Read one frame. Returns what it is news of for the flight: "HEARTBEAT" and "LOCAL_POSITION_NED" (read
+        them with `take_heartbeat` and `take_position`), "REBOOTED" (`rebooted` says how), "HOME_POSITION",
+        "READING" (`reading`), "STATUSTEXT" (`statustext`, whole); None: not the vehicle's, kept or dropped."""
+        kind = msg.get_type()
+        if self.sysid is None and is_autopilot_heartbeat(msg):
+            self.sysid, self.autopilot = msg.get_srcSystem(), int(msg.autopilot)  # the first autopilot heard
+        if msg.get_srcSystem() != self.sysid:
+            return None
+        if kind == "HEARTBEAT":
+            return kind if is_autopilot_heartbeat(msg, self.sysid) else None
+        if msg.get_srcComponent() != AUTOPILOT_COMPONENT and kind != "OBSTACLE_DISTANCE":
+            return None  # a camera or gimbal of the same system: not the vehicle's state
+        if kind in TIMED and self._clock_went_back(int(msg.time_boot_ms)):
+            return "REBOOTED"
+        if kind == "LOCAL_POSITION_NED" or kind == "ATTITUDE":
+            valid = valid_position(msg) if kind == "LOCAL_POSITION_NED" else valid_yaw(msg)
+            if not valid:
+                dropped[kind] += 1
+                return None
+            if kind == "ATTITUDE":
+                self.yaw_rad = float(msg.yaw)
+                return None
+            return kind
+        if kind == "HOME_POSITION":
+            self.home = True
+            if msg.latitude or msg.longitude:  # 0, 0: a home without GPS
+                self.home_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7, float(msg.x), float(msg.y))
+            return kind
+        if kind == "GPS_GLOBAL_ORIGIN" and (msg.latitude or msg.longitude):
+            self.origin_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7)
+        elif kind in ("OBSTACLE_DISTANCE", "DISTANCE_SENSOR") and self.readings:
+            return self._take_reading(msg, dropped)
+        elif kind == "STATUSTEXT":
+            return self._take_statustext(msg)
+        return None
+
+    def _take_reading(self, msg, dropped: Counter) -> str | None:
+        kind = msg.get_type()
+        scan = scan_from_obstacle_distance(msg) if kind == "OBSTACLE_DISTANCE" else scan_from_distance_sensor(msg)
+        if scan is None:
+            if kind == "OBSTACLE_DISTANCE":  # a downward DISTANCE_SENSOR is no reading, not a bad one
+                dropped[kind] += 1
+            return None
+        self.reading = (scan, scan_in_body_frame(msg))
+        return "READING"
+
+    def _take_statustext(self, msg) -> str | None:
+        text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+        # the vehicle's words reach the user's terminal: no control characters (an escape sequence, a bell, a
+        # carriage return over the line before), whatever a faulty or hostile sender put there
+        text = "".join(c if c.isprintable() else " " for c in text.rstrip("\x00"))  # same length: chunks stay whole
+        if msg.id:  # MAVLink 2 chunks: a text longer than 50 characters comes in pieces with one id
+            chunks = self._chunks.setdefault(msg.id, [])
+            chunks.append(text)
+            if len(text) == STATUSTEXT_CHUNK and len(chunks) < 40 and len(self._chunks) < 64:  # at most 2,000
+                return None  # more to come
+            text = "".join(self._chunks.pop(msg.id))
+        self.statustext = (int(msg.severity), text)
+        return "STATUSTEXT"
+
+    def take_heartbeat(self, hb) -> tuple[bool, bool]:
+        """The autopilot's heartbeat: whether it was armed before, and whether its mode changed."""
+        was_armed, old_mode = self.armed, self.mode
+        self.armed, self.mode, self.heartbeat = is_armed(hb), mode_name(hb), hb
+        return was_armed, self.mode != old_mode
+
+    def take_position(self, msg, t: float) -> float | None:
+        """A valid LOCAL_POSITION_NED that arrived at t; returns how far it jumped (`_jumped`)."""
+        local = (float(msg.x), float(msg.y), float(msg.z))
+        if self.epoch_s is None:
+            self.epoch_s = msg.time_boot_ms * 1e-3 - t
+        jump = self._jumped(int(msg.time_boot_ms), (local[0], local[1]), (float(msg.vx), float(msg.vy)))
+        self.position_local = local
+        self.velocity = (float(msg.vx), float(msg.vy))
+        return jump
+
+    def place(self, tag: int) -> None:
+        """The newest position in the mission frame (once anchored)."""
+        local = self.position_local
+        self.position, self.altitude_m = self.to_mission(local[0], local[1]), self.anchor[2] - local[2]
+        self.flew = self.flew or self.altitude_m >= GROUND_M
+        self.tag = tag
+
+    # -- facts --------------------------------------------------------------------------------------
+
+    @property
+    def flavour(self) -> str:
+        return "ardupilot" if self.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+
+    @property
+    def offboard(self) -> bool:
+        """In the mode that flies the companion's targets (PX4 OFFBOARD, ArduPilot GUIDED)."""
+        return is_offboard_mode(self.heartbeat)
+
+    @property
+    def armable_mode(self) -> bool:
+        """PX4 refuses to arm in OFFBOARD; MAVSDK's arm() would take ArduPilot from LAND to BRAKE, not armable."""
+        return (self.flavour == "px4") != self.offboard
+
+    def positioned(self) -> bool:
+        """A position estimate and a home; a mission on the map needs the vehicle's latitude and longitude too."""
+        placed = self.home_on_map is None or self.home_geo is not None
+        return self.home and placed and self.position_local is not None
+
+    @property
+    def low(self) -> bool:
+        """Near the ground it took off from (or never armed)."""
+        return self.anchor is None or self.altitude_m < GROUND_M
+
+    def heard(self, t: float, watch: bool, timeout_s: float) -> float | None:
+        """A heartbeat or a position at t: the link is alive, unless it was silent longer than timeout_s. Returns
+        how long it was silent before, when that is a silence (watch: the flight counts silences now)."""
+        gap = None if self.heard_t is None else t - self.heard_t
+        if gap is not None and gap > SILENCE_S and watch:
+            self.silence = (t, gap)
+            if gap > timeout_s:
+                return gap
+        else:
+            gap = None
+        self.heard_t = t
+        return gap
+
+    def recently_silent(self, t: float) -> bool:
+        return self.silence is not None and t - self.silence[0] <= RECENT_SILENCE_S
+
+    def reboot_shown(self, hb, t: float) -> str | None:
+        """How this heartbeat shows the autopilot restarted (None: it does not): it says it is booting, or it fell
+        silent and came back disarmed."""
+        if self.heartbeat is None:
+            return None
+        silent = self.silence is not None and self.silence[0] == t and self.silence[1] >= REBOOT_GAP_S
+        if hb.system_status in BOOTING:
+            return "its heartbeat says it is booting"
+        if self.armed and not is_armed(hb) and silent:
+            return f"it fell silent for {self.silence[1]:.1f} s and came back disarmed"
+        return None
+
+    def _clock_went_back(self, boot_ms: int) -> bool:
+        """The autopilot's clock went back further than any reordering explains: it restarted."""
+        last, self._boot_ms = self._boot_ms, max(boot_ms, self._boot_ms or 0)
+        if last is None or boot_ms >= last - REBOOT_S * 1e3:
+            return False
+        self._boot_ms = boot_ms
+        self.rebooted = f"its boot time went back from {last / 1e3:.1f} s to {boot_ms / 1e3:.1f} s"
+        return True
+
+    def _jumped(self, boot_ms: int, xy: tuple[float, float], v: tuple[float, float]) -> float | None:
+        """How far this position lies from where the last one and its velocity put the vehicle, when that is more
+        than the vehicle's acceleration allows (None: a plausible move, or nothing to compare with)."""
+        last, self._last_fix = self._last_fix, (boot_ms, xy, v)
+        if last is None:
+            return None
+        dt = (boot_ms - last[0]) * 1e-3
+        if not 0.0 < dt <= JUMP_CHECK_S:
+            return None
+        (x0, y0), (vx, vy) = last[1], last[2]
+        miss = math.hypot(xy[0] - x0 - vx * dt, xy[1] - y0 - vy * dt)
+        return miss if miss > JUMP_M + self.max_acceleration * dt * dt else None
+
+    # -- the mission frame --------------------------------------------------------------------------
+
+    def anchor_here(self) -> None:
+        """Armed: the mission frame is fixed where the vehicle stands; on the map, about its global origin."""
+        self.anchor = self.position_local
+        if self.home_on_map is None:
+            return
+        h = self.home_on_map
+        if self.origin_geo is not None:
+            origin = geodesy.Reference(*self.origin_geo)
+        else:  # HOME_POSITION's x, y are home in the local frame: the origin is that far back from it
+            lat, lon, x, y = self.home_geo
+            origin = geodesy.Reference(*geodesy.Reference(lat, lon).reproject(-x, -y))
+        home = geodesy.Reference(h.lat, h.lon)
+        self._geo = (geodesy.Shift(origin, home), geodesy.Shift(home, origin))
+
+    def to_mission(self, north_m: float, east_m: float) -> tuple[float, float]:
+        """A point of the vehicle's local NED in the mission frame (once armed)."""
+        if self._geo is not None:
+            return self._geo[0](north_m, east_m)
+        sx, sy = self.start
+        return north_m - self.anchor[0] + sx, east_m - self.anchor[1] + sy
+
+    def to_local(self, x: float, y: float) -> tuple[float, float]:
+        """A point of the mission frame in the vehicle's local NED (once armed)."""
+        if self._geo is not None:
+            return self._geo[1](x, y)
+        sx, sy = self.start
+        return x - sx + self.anchor[0], y - sy + self.anchor[1]

@@ -1,0 +1,327 @@
+"""The flight machine's vocabulary: its phases and triggers, the table of where each trigger leads and how
+each ending reads, the events it is handed, the actions it hands back, its options and the flight's record.
+
+The phases and what moves them (`TRANSITIONS` is the complete list; any other pair is a bug and raises):
+
+    CONNECTING --autopilot found--> WAIT_POSITION --position and home--> WAIT_READINGS --readings-->
+    SELECT_MODE --armable mode--> ARMING --armed--> TAKING_OFF --take-off accepted--> CLIMBING
+    --at altitude--> STARTING_OFFBOARD --offboard mode--> FLYING <--stale / fresh readings--> HOLDING
+    FLYING --last waypoint--> FINISHING --land / rtl accepted--> LANDING --disarmed--> FINISHED
+                              FINISHING --hold accepted--> FINISHED
+
+and the endings, each with what the vehicle is doing then (`ENDING_TEXTS`, by phase and trigger):
+
+    any phase, airborne: a fault (timeout, no progress, planner failed, refusal) --> LANDING, then FAILED
+    any phase: Ctrl-C --> INTERRUPTED (on the ground) or LANDING, then INTERRUPTED; a second Ctrl-C
+               while landing --> INTERRUPTED, the autopilot landing on its own
+    FLYING / HOLDING: a mode the companion did not ask for --> HANDED_OVER
+    any phase: nothing from the vehicle for `link_timeout_s` --> LINK_LOST (streaming stops for good)
+    FLYING / HOLDING: the vehicle's failsafe took it right after a silence of the link --> LINK_LOST
+    airborne: disarmed in the air --> FAILED
+    any phase: the autopilot rebooted (its boot time went back, or it fell silent and came back disarmed or
+               booting) --> FAILED; the companion never takes the vehicle back by itself
+    airborne: the position jumped further than the vehicle can fly (a GPS glitch, an estimator reset) --> LANDING
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from companion.exitcode import ExitCode
+from companion.flight.offboard import Setpoint
+
+Finish = Literal["land", "hold", "rtl", "return"]
+
+
+class Phase(enum.Enum):
+    CONNECTING = "connecting"
+    WAIT_POSITION = "wait-position"
+    WAIT_READINGS = "wait-readings"
+    SELECT_MODE = "select-mode"
+    ARMING = "arming"
+    TAKING_OFF = "taking-off"
+    CLIMBING = "climbing"
+    STARTING_OFFBOARD = "starting-offboard"
+    FLYING = "flying"
+    HOLDING = "holding"  # obstacle readings stale: hold in offboard until they are fresh
+    FINISHING = "finishing"  # land, hold or return asked of the autopilot
+    LANDING = "landing"  # the autopilot lands (or returns); waiting for the disarm
+    # the endings
+    FINISHED = "finished"
+    FAILED = "failed"
+    HANDED_OVER = "handed-over"
+    LINK_LOST = "link-lost"
+    INTERRUPTED = "interrupted"
+
+
+ENDINGS = frozenset({Phase.FINISHED, Phase.FAILED, Phase.HANDED_OVER, Phase.LINK_LOST, Phase.INTERRUPTED})
+AIRBORNE = frozenset({Phase.CLIMBING, Phase.STARTING_OFFBOARD, Phase.FLYING, Phase.HOLDING, Phase.FINISHING})
+IN_OFFBOARD = frozenset({Phase.FLYING, Phase.HOLDING})
+GROUND = frozenset({Phase.CONNECTING, Phase.WAIT_POSITION, Phase.WAIT_READINGS, Phase.SELECT_MODE})
+ALIVE = frozenset(p for p in Phase if p not in ENDINGS)
+JUMP_WATCHED = AIRBORNE | {Phase.TAKING_OFF}  # where a jump of the position lands the vehicle
+
+
+class Trigger(enum.Enum):
+    FOUND = "the autopilot answered"
+    POSITIONED = "a position estimate and a home position"
+    READINGS = "obstacle readings arrive"
+    MODE_OK = "an armable mode"
+    ARMED = "armed"
+    TAKEOFF_OK = "take-off accepted"
+    AT_ALTITUDE = "at the mission altitude"
+    OFFBOARD = "in offboard mode"
+    STALE = "obstacle readings stale"
+    FRESH = "obstacle readings fresh again"
+    MISSION_DONE = "the last waypoint reached"
+    LANDING_OK = "land or return accepted"
+    HOLD_OK = "hold accepted"
+    DISARMED = "disarmed"
+    LANDED_AFTER_FAULT = "disarmed after the companion's own landing"
+    LANDED_AFTER_INTERRUPT = "disarmed after the landing Ctrl-C asked for"
+    FAULT = "a fault: the companion lands the vehicle (on the ground, or while landing: the flight ends)"
+    FOREIGN_MODE = "a mode the companion did not ask for"
+    FAILSAFE = "the vehicle's failsafe took it after a silence of the link"
+    FELL = "disarmed in the air"
+    LINK_LOST = "nothing from the vehicle"
+    REBOOTED = "the autopilot rebooted"
+    INTERRUPT = "Ctrl-C"
+
+
+P, T = Phase, Trigger
+TRANSITIONS: dict[tuple[Phase, Trigger], Phase] = {
+    (P.CONNECTING, T.FOUND): P.WAIT_POSITION,
+    (P.WAIT_POSITION, T.POSITIONED): P.WAIT_READINGS,
+    (P.WAIT_READINGS, T.READINGS): P.SELECT_MODE,
+    (P.SELECT_MODE, T.MODE_OK): P.ARMING,
+    (P.ARMING, T.ARMED): P.TAKING_OFF,
+    (P.TAKING_OFF, T.TAKEOFF_OK): P.CLIMBING,
+    (P.CLIMBING, T.AT_ALTITUDE): P.STARTING_OFFBOARD,
+    (P.STARTING_OFFBOARD, T.OFFBOARD): P.FLYING,
+    (P.FLYING, T.STALE): P.HOLDING,
+    (P.HOLDING, T.FRESH): P.FLYING,
+    (P.FLYING, T.MISSION_DONE): P.FINISHING,
+    (P.FINISHING, T.LANDING_OK): P.LANDING,
+    (P.FINISHING, T.HOLD_OK): P.FINISHED,
+    (P.LANDING, T.DISARMED): P.FINISHED,
+    (P.LANDING, T.LANDED_AFTER_FAULT): P.FAILED,
+    (P.LANDING, T.LANDED_AFTER_INTERRUPT): P.INTERRUPTED,
+    **{(p, T.FAULT): P.FAILED for p in (*GROUND, P.LANDING)},
+    **{(p, T.FAULT): P.LANDING for p in (P.ARMING, P.TAKING_OFF, *AIRBORNE)},
+    **{(p, T.INTERRUPT): P.INTERRUPTED for p in (*GROUND, P.LANDING)},
+    **{(p, T.INTERRUPT): P.LANDING for p in (P.ARMING, P.TAKING_OFF, *AIRBORNE)},
+    **{(p, T.FOREIGN_MODE): P.HANDED_OVER for p in IN_OFFBOARD},
+    **{(p, T.FAILSAFE): P.LINK_LOST for p in IN_OFFBOARD},
+    **{(p, T.FELL): P.FAILED for p in (P.TAKING_OFF, *AIRBORNE, P.LANDING)},
+    **{(p, T.LINK_LOST): P.LINK_LOST for p in ALIVE},
+    **{(p, T.REBOOTED): P.FAILED for p in ALIVE},
+}
+
+
+@dataclass(frozen=True)
+class EndingText:
+    """How an ending reads: why (None: as asked) and what the vehicle is doing then, templates over the facts the
+    machine hands in, and the exit code. `cause_first`: a landing begun for a cause (a fault, Ctrl-C) that ends
+    this way ends with that cause as its reason."""
+
+    reason: str | None
+    vehicle: str
+    code: ExitCode = ExitCode.FAILED
+    cause_first: bool = False
+
+
+ON_GROUND = "on the ground, disarmed"
+LANDED = "landed and disarmed"
+DISARMED_UP = "disarmed {altitude_m:.1f} m up"
+# what the vehicle is doing once the link is lost: it is not heard, so what it was last seen doing
+LAST_SEEN = {
+    "back": "heard again after the silence, last in {mode}; the companion does not take it back",
+    "ground": "unknown (silent); last seen on the ground, disarmed",
+    # GUIDED targets persist; FS_GCS_ENABLE is 0 by default
+    "ardupilot": "unknown (silent); last seen airborne in GUIDED: if it is alive it holds the last target unless its "
+                 "GCS failsafe (FS_GCS_ENABLE) is set",
+    "px4": "unknown (silent); last seen airborne: if it is alive PX4's offboard-loss failsafe (COM_OBL_RC_ACT) has it",
+}
+ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
+    (P.FINISHING, T.HOLD_OK): EndingText(None, "holding in {mode} (the autopilot's own hold)", ExitCode.OK),
+    (P.LANDING, T.DISARMED): EndingText(None, "{landed}", ExitCode.OK),
+    (P.LANDING, T.LANDED_AFTER_FAULT): EndingText("{cause}", "{landed}"),
+    (P.LANDING, T.LANDED_AFTER_INTERRUPT): EndingText("{cause}", "{landed}", ExitCode.INTERRUPTED),
+    (P.LANDING, T.FAULT): EndingText("{then}{why}", "under the autopilot's control (its own failsafe once the "
+                                     "setpoints stop)"),
+    (P.LANDING, T.INTERRUPT): EndingText("interrupted (Ctrl-C) again while landing",
+                                         "still landing under the autopilot's control", ExitCode.INTERRUPTED),
+    (P.LANDING, T.FELL): EndingText("the vehicle disarmed {altitude_m:.1f} m above the ground (a collision, a kill "
+                                    "switch or a failsafe)", DISARMED_UP, cause_first=True),
+    **{(p, T.FAULT): EndingText("{why}", ON_GROUND) for p in GROUND},
+    **{(p, T.INTERRUPT): EndingText("interrupted (Ctrl-C) before take-off", ON_GROUND, ExitCode.INTERRUPTED)
+       for p in GROUND},
+    **{(p, T.FELL): EndingText("the vehicle disarmed in flight (a collision, a kill switch, a failsafe or an "
+                               "autopilot reboot)", DISARMED_UP) for p in (P.STARTING_OFFBOARD, *IN_OFFBOARD)},
+    **{(p, T.FELL): EndingText(f"the vehicle disarmed while {p.value}", DISARMED_UP)
+       for p in (P.TAKING_OFF, P.CLIMBING, P.FINISHING)},
+    **{(p, T.FOREIGN_MODE): EndingText("the vehicle switched to {mode}, which the companion did not ask for",
+                                       "in {mode} under the control of a pilot, a ground station or a failsafe; "
+                                       "offboard setpoints stopped") for p in IN_OFFBOARD},
+    **{(p, T.FAILSAFE): EndingText("the link was silent for {silent_s:.1f} s and the vehicle's failsafe took it (now "
+                                   "in {mode}); the companion stopped streaming and will not take it back",
+                                   "in {mode} under its own failsafe; offboard setpoints stopped")
+       for p in IN_OFFBOARD},
+    **{(p, T.LINK_LOST): EndingText("no heartbeat or position from the vehicle for {silent_s:.1f} s; the companion "
+                                    "stopped streaming and will not resume", "{last_seen}") for p in ALIVE},
+    **{(p, T.REBOOTED): EndingText("the autopilot rebooted ({how}); the companion stopped streaming and will not "
+                                   "take the vehicle back", "rebooted: disarmed, in its boot mode ({was} when it "
+                                   "stopped)") for p in ALIVE},
+}
+
+
+class Action(enum.IntEnum):
+    """What the shell asks MAVSDK to do for the machine (the numbers are the log's record values)."""
+
+    CONNECT = 1
+    ARM = 2
+    TAKEOFF = 3
+    LAND = 4
+    HOLD = 5
+    RTL = 6
+
+
+class Outcome(enum.IntEnum):
+    OK = 0
+    DENIED = 1
+    TIMEOUT = 2
+    FAILED = 3
+
+
+# -- events in ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Frame:
+    """A frame from the vehicle, decoded, and its arrival time (vehicle seconds)."""
+
+    t_s: float
+    msg: Any
+
+
+@dataclass(frozen=True)
+class Tick:
+    """Time passes without a frame (the shell ticks a few times a vehicle second)."""
+
+    t_s: float
+
+
+@dataclass(frozen=True)
+class ActionDone:
+    t_s: float
+    action: Action
+    outcome: Outcome
+
+
+@dataclass(frozen=True)
+class Interrupt:
+    t_s: float
+
+
+@dataclass(frozen=True)
+class OutputClosed:
+    """The user's terminal is gone (a closed pipe): the flight goes on, silently, to its end."""
+
+    t_s: float
+
+
+Event = Frame | Tick | ActionDone | Interrupt | OutputClosed
+
+
+# -- actions out --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SendSetpoint:
+    setpoint: Setpoint
+
+
+@dataclass(frozen=True)
+class SendCommand:
+    """COMMAND_LONG to the autopilot, from the companion's own component."""
+
+    command: int
+    params: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Run:
+    """A MAVSDK action to run; its result comes back as ActionDone."""
+
+    action: Action
+    altitude_m: float | None = None
+
+
+@dataclass(frozen=True)
+class Say:
+    t_s: float
+    text: str
+
+
+Out = SendSetpoint | SendCommand | Run | Say
+
+
+@dataclass(frozen=True)
+class Ending:
+    """How the flight ended: the end phase, why, what the vehicle is doing now, the exit code."""
+
+    phase: Phase
+    reason: str | None
+    vehicle: str
+    exit_code: int
+
+
+@dataclass(frozen=True)
+class Collision:
+    t_s: float
+    obstacle: str
+    x_m: float
+    y_m: float
+    phase: str
+
+
+@dataclass
+class FlightRecord:
+    """What the report needs, gathered as the flight goes (mission frame, x north / y east)."""
+
+    track: list[tuple[float, float, float, str]] = field(default_factory=list)  # t_s, x, y, mode in offboard
+    airborne: list[tuple[float, float, float]] = field(default_factory=list)  # t_s, x, y while armed
+    events: list[tuple[float, str]] = field(default_factory=list)
+    phases: list[tuple[float, str]] = field(default_factory=list)  # t_s, phase entered
+    holds: list[tuple[float, float, float]] = field(default_factory=list)  # t_s, x, y where it held
+    collisions: list[Collision] = field(default_factory=list)
+    statustexts: list[tuple[float, int, str]] = field(default_factory=list)
+    dropped: Counter = field(default_factory=Counter)  # invalid frames by type
+    waypoints_reached: int = 0
+    fly_start_t: float | None = None
+    fly_end_t: float | None = None
+    output_closed_t: float | None = None
+
+
+@dataclass(frozen=True)
+class MachineOptions:
+    """Everything that shapes the machine's decisions (and so must be the same when a log is replayed)."""
+
+    known_map: bool = False
+    virtual_sensor: bool = False
+    on_finish: Finish = "land"
+    timeout_s: float | None = None  # the whole mission, vehicle seconds in offboard; None: no limit
+    stall_s: float = 60.0  # no progress toward the waypoint this long: the flight is stuck
+    feed_forward: bool = True  # position + velocity setpoints (False: position only)
+    yaw_along_path: bool = False  # turn the nose along the path (False: leave the heading alone)
+    link_timeout_s: float = 3.0
+    stale_after_s: float = 0.5
+    position_wait_s: float = 120.0  # real ArduPilot has no position until its EKF uses GPS (~40 s)
+    where: str = "the vehicle"  # for messages: the URL or "the built-in sim"
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+FINISH_ACTION = {"land": Action.LAND, "hold": Action.HOLD, "rtl": Action.RTL, "return": Action.LAND}  # by --on-finish
