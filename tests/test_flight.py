@@ -26,6 +26,7 @@ from companion.flight.machine import (
     Tick,
     Trigger,
 )
+from companion.flight.vocabulary import ENDING_TEXTS
 from companion.link.clock import VehicleClock
 from companion.world import geometry
 from companion.world.mission import parse_mission
@@ -205,6 +206,12 @@ def test_every_phase_can_be_left_and_every_ending_is_final():
     assert ends <= set(TRANSITIONS.values())
     for p in set(Phase) - ends:  # and from every one of them, a lost link and Ctrl-C are handled
         assert (p, Trigger.LINK_LOST) in TRANSITIONS and (p, Trigger.INTERRUPT) in TRANSITIONS
+
+
+def test_every_way_into_an_ending_says_why_and_what_the_vehicle_is_doing():
+    into_ending = {key for key, to in TRANSITIONS.items() if to in set(Phase) - {p for p, _ in TRANSITIONS}}
+    assert into_ending == set(ENDING_TEXTS)  # no ending without its words, no words for a way that is not there
+    assert all(text.vehicle for text in ENDING_TEXTS.values())
 
 
 def test_a_transition_that_is_not_in_the_table_is_an_error():

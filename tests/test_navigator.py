@@ -1,0 +1,85 @@
+"""The navigator alone: handed time, position and readings, it answers with a setpoint or a fault."""
+
+import math
+
+from companion.flight.machine import MachineOptions
+from companion.flight.navigator import PLAN_PERIOD_S, Navigator
+from companion.flight.truth import TrueObstacles
+from companion.planner import Mode
+from companion.world import geometry
+from tests.test_flight import mission
+
+
+def navigator(options=None, m=None):
+    m = m or mission()
+    options = options or MachineOptions()
+    m = m.with_known_map() if options.known_map else m
+    nav = Navigator(m, options, TrueObstacles(m))
+    nav.start(0.0)  # as the machine does on entering FLYING
+    return nav, m
+
+
+def reading(m, pos):
+    return geometry.cast_scan(m.shapes(), pos, 0.0, 72, m.sensor.range)
+
+
+def test_readings_are_stale_until_one_arrives_and_again_once_it_is_old():
+    nav, m = navigator()
+    assert nav.stale(0.0) == "none received yet"
+    nav.read(1.0, reading(m, (0.0, 0.0)), False)
+    assert nav.stale(1.4) is None
+    assert nav.stale(1.6) == "last 0.60 s ago" and nav.last_speed is None  # holding: the next move starts slow
+
+
+def test_with_a_known_map_the_readings_never_go_stale():
+    nav, _ = navigator(MachineOptions(known_map=True))
+    assert nav.stale(1e6) is None
+
+
+def test_the_virtual_sensor_reads_the_true_obstacles_when_the_planner_is_due():
+    nav, m = navigator(MachineOptions(virtual_sensor=True))
+    nav.sense(0.0, (10.0, 5.0), 0.0)
+    assert nav.scan is not None and nav.scan_t == 0.0 and not nav.scan_in_body  # in the mission frame
+    assert min(nav.scan.ranges_m) < 5.0  # the shed, 3 m north-east
+    nav.plan(0.0, (10.0, 5.0), 0.0)
+    nav.sense(0.05, (10.0, 5.0), 0.05)
+    assert nav.scan is None  # the planner is not due again before PLAN_PERIOD_S
+    nav.sense(PLAN_PERIOD_S, (10.0, 5.0), PLAN_PERIOD_S)
+    assert nav.scan is not None
+
+
+def test_a_position_is_answered_from_the_plan_in_hand_and_the_new_plan_made_after():
+    nav, m = navigator()
+    nav.read(0.0, reading(m, (0.0, 0.0)), False)
+    assert not nav.defer(0.0, (0.0, 0.0))  # no plan yet: plan now
+    out, fault = nav.plan(0.0, (0.0, 0.0), 0.0)
+    assert fault is None and out.mode in (Mode.APF, Mode.ASTAR)
+    assert nav.defer(0.05, (0.1, 0.0)) and nav.deferred is None  # nothing new, not due: the plan in hand
+    nav.read(0.06, reading(m, (0.1, 0.0)), False)
+    assert nav.defer(0.07, (0.2, 0.0)) and nav.take_deferred() == (0.07, (0.2, 0.0))  # news: planned after
+    steer = nav.steer((0.2, 0.0), (1.0, 0.0), out, "px4")
+    assert steer.mode == out.mode.value and steer.target[0] > 0.2 and steer.yaw_rad is None
+
+
+def test_no_progress_for_stall_s_is_a_fault():
+    nav, m = navigator(MachineOptions(stall_s=5.0, known_map=True))
+    faults = []
+    for i in range(200):  # hovering where it started, the readings fresh
+        t = 0.1 * i
+        _, fault = nav.plan(t, (0.0, 0.0), 0.0)
+        faults.append(fault)
+    first = next(i for i, f in enumerate(faults) if f is not None)
+    assert math.isclose(0.1 * first, 5.1, abs_tol=0.11)
+    assert faults[first].startswith("no progress toward waypoint 1 for 5 s of flight (")
+
+
+def test_arrival_needs_the_planner_done_and_the_vehicle_within_the_acceptance_radius():
+    nav, m = navigator(MachineOptions(known_map=True))
+    for i in range(100):  # at the only waypoint: the planner's reference walks there and it is done
+        out, _ = nav.plan(0.1 * i, (20.0, 0.0), 0.0)
+        if out.mode is Mode.DONE:
+            break
+    assert out.mode is Mode.DONE
+    assert nav.arrived(out, (20.0, 0.0)) and not nav.arrived(out, (20.0 + 2 * nav.acceptance_m, 0.0))
+    nav.head_back(1.0)
+    assert nav.returning and nav.planner.waypoints[-1] == tuple(m.start) and nav.progress.remaining_m == math.inf
