@@ -35,8 +35,6 @@ from companion.flight.offboard import ARDUPILOT_GUIDED, PX4_HOLD, PX4_OFFBOARD, 
 from companion.flight.truth import TrueObstacles
 from companion.flight.vehicle import VehicleState
 from companion.flight.vocabulary import (
-    AIRBORNE,
-    ALIVE,
     ENDING_TEXTS,
     ENDINGS,
     FINISH_ACTION,
@@ -53,7 +51,6 @@ from companion.flight.vocabulary import (
     Ending,
     EndingText,
     Event,
-    Finish,
     FlightRecord,
     Frame,
     Interrupt,
@@ -72,10 +69,10 @@ from companion.flight.vocabulary import (
 from companion.world import geometry
 from companion.world.mission import Mission
 
-__all__ = ["AIRBORNE", "ALIVE", "ENDINGS", "GROUND", "IN_OFFBOARD", "TRANSITIONS", "Action", "ActionDone",
-           "Collision", "Ending", "Event", "Finish", "FlightMachine", "FlightRecord", "Frame", "Interrupt",
-           "MachineOptions", "Out", "Outcome", "OutputClosed", "Phase", "Run", "Say", "SendCommand", "SendSetpoint",
-           "Tick", "Trigger"]
+# the names the shell, the journal, the report, replay, the view and the tests import from here
+__all__ = ["IN_OFFBOARD", "TRANSITIONS", "Action", "ActionDone", "Ending", "Event", "FlightMachine", "FlightRecord",
+           "Frame", "Interrupt", "MachineOptions", "Out", "Outcome", "OutputClosed", "Phase", "Run", "Say",
+           "SendCommand", "SendSetpoint", "Tick", "Trigger"]
 
 P, T = Phase, Trigger
 ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0
@@ -155,7 +152,7 @@ class FlightMachine:
         # actions sent and not answered yet, by action. MAVSDK resends a command whose answer is lost on its
         # own wall-clock timer and always answers (the shell bounds it in wall time too): at a speed-up its 2 s
         # are many vehicle seconds, so a phase's vehicle-time wait for its action does not run out while that
-        # answer is due (`_check_retries`); the answer decides
+        # answer is due (`_check_time`); the answer decides
         self._unanswered: dict[Action, int] = {}
         self._retry_t: float | None = None
         self._tries = 0
@@ -438,9 +435,8 @@ class FlightMachine:
         if v.anchor is None:
             if not v.armed:
                 return
-            v.anchor_here()
-            if self.mission.home is not None:
-                self._say_placed(t)
+            for note in v.anchor_here():
+                self._event(t, note)
         v.place(int(msg.time_boot_ms))
         if jump is not None and v.armed and self.phase in JUMP_WATCHED:
             # the estimate moved where the vehicle cannot have flown: everything the companion knows (its map, the
@@ -453,15 +449,6 @@ class FlightMachine:
             self.record.airborne.append((t, v.position[0], v.position[1]))
             self._check_contact(t, v.position)
         self._react(ON_POSITION, self.phase, v.position, v.tag, t)
-
-    def _say_placed(self, t: float) -> None:
-        h, (sx, sy) = self.mission.home, self.mission.start
-        x, y = self.vehicle.to_mission(self.vehicle.anchor[0], self.vehicle.anchor[1])
-        self._event(t, f"the mission is placed on the map about its home ({h.lat:.7f}, {h.lon:.7f}); the vehicle "
-                       f"armed at ({x:.1f}, {y:.1f}) in its frame, {math.dist((x, y), (sx, sy)):.1f} m from the start")
-        (x0, y0), (x1, y1) = self.mission.world.bounds
-        if not (x0 <= x <= x1 and y0 <= y <= y1):  # its setpoints are kept inside: it will fly to the edge first
-            self._event(t, f"WARNING: the vehicle armed outside the mission's bounds {[[x0, y0], [x1, y1]]}")
 
     def _on_home(self, msg, t: float) -> None:
         self._check_positioned(t)

@@ -46,6 +46,10 @@ JUMP_M = 2.0
 JUMP_CHECK_S = 1.0  # positions further apart than this (vehicle s) are not compared: nothing to predict from
 BOOTING = (mavlink.MAV_STATE_BOOT,)  # (UNINIT is 0, what a careless sender leaves in the field)
 STATUSTEXT_CHUNK = 50  # characters of one STATUSTEXT; a longer text comes in chunks with one id
+# what each kind of frame of the autopilot's is read with (the others are not the flight's)
+READERS = {"LOCAL_POSITION_NED": "_take_position", "ATTITUDE": "_take_attitude", "HOME_POSITION": "_take_home",
+           "GPS_GLOBAL_ORIGIN": "_take_origin", "OBSTACLE_DISTANCE": "_take_reading",
+           "DISTANCE_SENSOR": "_take_reading", "STATUSTEXT": "_take_statustext"}
 
 
 class VehicleState:
@@ -53,7 +57,7 @@ class VehicleState:
     the mission frame (x north, y east) once armed (`position`)."""
 
     def __init__(self, mission: Mission, readings: bool = True):
-        self.start, self.home_on_map = mission.start, mission.home
+        self.start, self.home_on_map, self.bounds = mission.start, mission.home, mission.world.bounds
         self.max_acceleration = mission.vehicle.max_acceleration
         self.readings = readings  # False: the vehicle's obstacle readings are not used (--virtual-sensor)
         self.sysid: int | None = None
@@ -100,30 +104,35 @@ class VehicleState:
             return None  # a camera or gimbal of the same system: not the vehicle's state
         if kind in TIMED and self._clock_went_back(int(msg.time_boot_ms)):
             return "REBOOTED"
-        if kind == "LOCAL_POSITION_NED" or kind == "ATTITUDE":
-            valid = valid_position(msg) if kind == "LOCAL_POSITION_NED" else valid_yaw(msg)
-            if not valid:
-                dropped[kind] += 1
-                return None
-            if kind == "ATTITUDE":
-                self.yaw_rad = float(msg.yaw)
-                return None
-            return kind
-        if kind == "HOME_POSITION":
-            self.home = True
-            if msg.latitude or msg.longitude:  # 0, 0: a home without GPS
-                self.home_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7, float(msg.x), float(msg.y))
-            return kind
-        if kind == "GPS_GLOBAL_ORIGIN" and (msg.latitude or msg.longitude):
-            self.origin_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7)
-        elif kind in ("OBSTACLE_DISTANCE", "DISTANCE_SENSOR") and self.readings:
-            return self._take_reading(msg, dropped)
-        elif kind == "STATUSTEXT":
-            return self._take_statustext(msg)
+        read = READERS.get(kind)
+        return None if read is None else getattr(self, read)(msg, dropped)
+
+    def _take_position(self, msg, dropped: Counter) -> str | None:
+        if valid_position(msg):
+            return "LOCAL_POSITION_NED"
+        dropped["LOCAL_POSITION_NED"] += 1
         return None
+
+    def _take_attitude(self, msg, dropped: Counter) -> None:
+        if valid_yaw(msg):
+            self.yaw_rad = float(msg.yaw)
+        else:
+            dropped["ATTITUDE"] += 1
+
+    def _take_home(self, msg, dropped: Counter) -> str:
+        self.home = True
+        if msg.latitude or msg.longitude:  # 0, 0: a home without GPS
+            self.home_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7, float(msg.x), float(msg.y))
+        return "HOME_POSITION"
+
+    def _take_origin(self, msg, dropped: Counter) -> None:
+        if msg.latitude or msg.longitude:
+            self.origin_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7)
 
     def _take_reading(self, msg, dropped: Counter) -> str | None:
         kind = msg.get_type()
+        if not self.readings:
+            return None
         scan = scan_from_obstacle_distance(msg) if kind == "OBSTACLE_DISTANCE" else scan_from_distance_sensor(msg)
         if scan is None:
             if kind == "OBSTACLE_DISTANCE":  # a downward DISTANCE_SENSOR is no reading, not a bad one
@@ -132,7 +141,7 @@ class VehicleState:
         self.reading = (scan, scan_in_body_frame(msg))
         return "READING"
 
-    def _take_statustext(self, msg) -> str | None:
+    def _take_statustext(self, msg, dropped: Counter) -> str | None:
         text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
         # the vehicle's words reach the user's terminal: no control characters (an escape sequence, a bell, a
         # carriage return over the line before), whatever a faulty or hostile sender put there
@@ -247,11 +256,12 @@ class VehicleState:
 
     # -- the mission frame --------------------------------------------------------------------------
 
-    def anchor_here(self) -> None:
-        """Armed: the mission frame is fixed where the vehicle stands; on the map, about its global origin."""
+    def anchor_here(self) -> list[str]:
+        """Armed: the mission frame is fixed where the vehicle stands; on the map, about its global origin (what
+        that placed where is returned, in words)."""
         self.anchor = self.position_local
         if self.home_on_map is None:
-            return
+            return []
         h = self.home_on_map
         if self.origin_geo is not None:
             origin = geodesy.Reference(*self.origin_geo)
@@ -260,6 +270,13 @@ class VehicleState:
             origin = geodesy.Reference(*geodesy.Reference(lat, lon).reproject(-x, -y))
         home = geodesy.Reference(h.lat, h.lon)
         self._geo = (geodesy.Shift(origin, home), geodesy.Shift(home, origin))
+        x, y = self.to_mission(self.anchor[0], self.anchor[1])
+        (sx, sy), ((x0, y0), (x1, y1)) = self.start, self.bounds
+        notes = [f"the mission is placed on the map about its home ({h.lat:.7f}, {h.lon:.7f}); the vehicle armed at "
+                 f"({x:.1f}, {y:.1f}) in its frame, {math.dist((x, y), (sx, sy)):.1f} m from the start"]
+        if not (x0 <= x <= x1 and y0 <= y <= y1):  # its setpoints are kept inside: it will fly to the edge first
+            notes.append(f"WARNING: the vehicle armed outside the mission's bounds {[[x0, y0], [x1, y1]]}")
+        return notes
 
     def to_mission(self, north_m: float, east_m: float) -> tuple[float, float]:
         """A point of the vehicle's local NED in the mission frame (once armed)."""
