@@ -120,11 +120,10 @@ class Wait(NamedTuple):
 
 
 class Landing(NamedTuple):
-    """The ending a landing the companion began leads to, and why it began."""
+    """The ending a landing the companion began leads to, and why it began (the ending's code is the table's)."""
 
     phase: Phase
     why: str
-    code: ExitCode
 
 
 def _vehicle_fact(name: str) -> property:
@@ -132,6 +131,8 @@ def _vehicle_fact(name: str) -> property:
 
 
 class FlightMachine:
+    """One flight, from the first heartbeat to the ending: `start`, then `handle` each event in order."""
+
     def __init__(self, mission: Mission, options: MachineOptions | None = None):
         o = options or MachineOptions()
         self.mission = mission.with_known_map() if o.known_map else mission
@@ -228,6 +229,7 @@ class FlightMachine:
             self._react(ON_ENTRY, new, t)
 
     def _react(self, table: dict, key, *args, default: str | None = None) -> None:
+        """Run the method a rule table names for key, if it names one."""
         name = table.get(key, default)
         if name is not None:
             getattr(self, name)(*args)
@@ -239,6 +241,8 @@ class FlightMachine:
         self.record.phases.append((t, self.phase.value))
 
     def _end(self, text: EndingText, t: float, facts: dict) -> None:
+        """The flight ends as `text` reads with the facts of now; a FINISHED flight that touched an obstacle or
+        missed a waypoint did not do what it was asked (FAILED's code)."""
         v, cause = self.vehicle, self._landing_for.why if self._landing_for else None
         facts = {"mode": v.mode, "altitude_m": v.altitude_m, "landed": LANDED if v.flew else ON_GROUND,
                  "cause": cause, "then": f"{cause}; then " if cause else "", **facts}
@@ -263,12 +267,12 @@ class FlightMachine:
         if TRANSITIONS.get((self.phase, T.FAULT)) in ENDINGS:
             self._go(T.FAULT, t, why=why, code=code)
             return
-        self._land_for(Landing(P.FAILED, why, code), f"{why}: holding, then landing")
+        self._land_for(Landing(P.FAILED, why), f"{why}: holding, then landing")
         self._go(T.FAULT, t)
 
     def _on_interrupt(self, e: Interrupt, t: float) -> None:
         if TRANSITIONS.get((self.phase, T.INTERRUPT)) is P.LANDING:
-            self._land_for(Landing(P.INTERRUPTED, "interrupted (Ctrl-C)", ExitCode.INTERRUPTED),
+            self._land_for(Landing(P.INTERRUPTED, "interrupted (Ctrl-C)"),
                            "interrupted: holding, then landing (Ctrl-C again leaves the landing to the autopilot)")
         self._go(T.INTERRUPT, t)
 
@@ -523,7 +527,7 @@ class FlightMachine:
         if was_armed and not v.armed:
             self._fell(t)
         elif not v.offboard and v.recently_silent(t):
-            self._go(T.FAILSAFE, t, silent_s=v.silence[1])
+            self._go(T.FAILSAFE, t, silent_s=v.silence.seconds)
         elif not v.offboard:
             self._go(T.FOREIGN_MODE, t)
 

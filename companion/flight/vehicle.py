@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from typing import NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -52,6 +53,13 @@ READERS = {"LOCAL_POSITION_NED": "_take_position", "ATTITUDE": "_take_attitude",
            "DISTANCE_SENSOR": "_take_reading", "STATUSTEXT": "_take_statustext"}
 
 
+class Silence(NamedTuple):
+    """The last silence of the link: when it ended (our time line) and how long it was."""
+
+    ended_t_s: float
+    seconds: float
+
+
 class VehicleState:
     """The facts of one vehicle, from its frames. Positions: local NED as the autopilot gives it (`position_local`),
     the mission frame (x north, y east) once armed (`position`)."""
@@ -78,7 +86,7 @@ class VehicleState:
         self.origin_geo: tuple[float, float] | None = None  # GPS_GLOBAL_ORIGIN: lat, lon deg
         self.epoch_s: float | None = None  # the autopilot's boot time less our time line, at its first position
         self.heard_t: float | None = None  # last HEARTBEAT or position from the autopilot
-        self.silence: tuple[float, float] | None = None  # (t_s it ended, seconds) of the last silence of the link
+        self.silence: Silence | None = None
         self.reading: tuple[RangeScan, bool] | None = None  # the newest obstacle reading, in the body frame or not
         self.statustext: tuple[int, str] | None = None  # the newest whole text: severity, text
         self.rebooted: str | None = None  # how its clock showed a restart
@@ -209,7 +217,7 @@ class VehicleState:
         how long it was silent before, when that is a silence (watch: the flight counts silences now)."""
         gap = None if self.heard_t is None else t - self.heard_t
         if gap is not None and gap > SILENCE_S and watch:
-            self.silence = (t, gap)
+            self.silence = Silence(t, gap)
             if gap > timeout_s:
                 return gap
         else:
@@ -218,18 +226,18 @@ class VehicleState:
         return gap
 
     def recently_silent(self, t: float) -> bool:
-        return self.silence is not None and t - self.silence[0] <= RECENT_SILENCE_S
+        return self.silence is not None and t - self.silence.ended_t_s <= RECENT_SILENCE_S
 
     def reboot_shown(self, hb, t: float) -> str | None:
         """How this heartbeat shows the autopilot restarted (None: it does not): it says it is booting, or it fell
         silent and came back disarmed."""
         if self.heartbeat is None:
             return None
-        silent = self.silence is not None and self.silence[0] == t and self.silence[1] >= REBOOT_GAP_S
+        silent = self.silence is not None and self.silence.ended_t_s == t and self.silence.seconds >= REBOOT_GAP_S
         if hb.system_status in BOOTING:
             return "its heartbeat says it is booting"
         if self.armed and not is_armed(hb) and silent:
-            return f"it fell silent for {self.silence[1]:.1f} s and came back disarmed"
+            return f"it fell silent for {self.silence.seconds:.1f} s and came back disarmed"
         return None
 
     def _clock_went_back(self, boot_ms: int) -> bool:
