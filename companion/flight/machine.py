@@ -655,8 +655,13 @@ class FlightMachine:
         self._react(ON_ANSWER, (self.phase, e.action), e, t)
 
     def _refusal(self, e: ActionDone) -> str:
-        texts = [s for ts, _, s in self.record.statustexts if ts >= e.t_s - 5.0]
-        return texts[-1] if texts else e.outcome.name
+        text = self._last_text(e.t_s - 5.0)
+        return e.outcome.name if text is None else text
+
+    def _last_text(self, since_t: float) -> str | None:
+        """The autopilot's newest text since since_t: what it says of a refusal."""
+        texts = [s for ts, _, s in self.record.statustexts if ts >= since_t]
+        return texts[-1] if texts else None
 
     def _answer_connect(self, e: ActionDone, t: float) -> None:
         if e.outcome is Outcome.OK:
@@ -757,8 +762,8 @@ class FlightMachine:
             self._fault(t, f"take-off refused: {self._takeoff_refused}")
 
     def _not_offboard(self, t: float) -> None:
-        texts = [s for ts, _, s in self.record.statustexts if ts >= t - 10.0]
-        self._fault(t, f"offboard mode refused: {texts[-1] if texts else 'no answer'}")
+        text = self._last_text(t - 10.0)
+        self._fault(t, f"offboard mode refused: {'no answer' if text is None else text}")
 
     def _not_disarmed(self, t: float) -> None:
         self._deadline = None
