@@ -7,7 +7,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega
 
 from companion.exitcode import ExitCode
-from companion.flight import journal
+from companion.flight import journal, machine
 from companion.flight.machine import (
     TRANSITIONS,
     Action,
@@ -26,7 +26,7 @@ from companion.flight.machine import (
     Tick,
     Trigger,
 )
-from companion.flight.vocabulary import ENDING_TEXTS
+from companion.flight.vocabulary import ENDING_TEXTS, ENDINGS
 from companion.link.clock import VehicleClock
 from companion.world import geometry
 from companion.world.mission import parse_mission
@@ -212,6 +212,13 @@ def test_every_way_into_an_ending_says_why_and_what_the_vehicle_is_doing():
     into_ending = {key for key, to in TRANSITIONS.items() if to in set(Phase) - {p for p, _ in TRANSITIONS}}
     assert into_ending == set(ENDING_TEXTS)  # no ending without its words, no words for a way that is not there
     assert all(text.vehicle for text in ENDING_TEXTS.values())
+
+
+def test_every_rule_the_tables_name_is_a_method_of_the_machine():
+    tables = [machine.ON_EVENT, machine.ON_ENTRY, machine.ON_NEWS, machine.ON_HEARTBEAT, machine.ON_POSITION,
+              machine.ON_ANSWER, machine.ON_RETRY, machine.ON_DEADLINE]
+    assert all(callable(getattr(FlightMachine, name)) for table in tables for name in table.values())
+    assert not set(machine.ON_ENTRY) & ENDINGS  # an ending does nothing on entry: its words are ENDING_TEXTS'
 
 
 def test_a_transition_that_is_not_in_the_table_is_an_error():
