@@ -7,7 +7,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega
 
 from companion.exitcode import ExitCode
-from companion.flight import journal
+from companion.flight import journal, machine
 from companion.flight.machine import (
     TRANSITIONS,
     Action,
@@ -26,6 +26,7 @@ from companion.flight.machine import (
     Tick,
     Trigger,
 )
+from companion.flight.vocabulary import ENDING_TEXTS, ENDINGS
 from companion.link.clock import VehicleClock
 from companion.world import geometry
 from companion.world.mission import parse_mission
@@ -205,6 +206,19 @@ def test_every_phase_can_be_left_and_every_ending_is_final():
     assert ends <= set(TRANSITIONS.values())
     for p in set(Phase) - ends:  # and from every one of them, a lost link and Ctrl-C are handled
         assert (p, Trigger.LINK_LOST) in TRANSITIONS and (p, Trigger.INTERRUPT) in TRANSITIONS
+
+
+def test_every_way_into_an_ending_says_why_and_what_the_vehicle_is_doing():
+    into_ending = {key for key, to in TRANSITIONS.items() if to in set(Phase) - {p for p, _ in TRANSITIONS}}
+    assert into_ending == set(ENDING_TEXTS)  # no ending without its words, no words for a way that is not there
+    assert all(text.vehicle for text in ENDING_TEXTS.values())
+
+
+def test_every_rule_the_tables_name_is_a_method_of_the_machine():
+    tables = [machine.ON_EVENT, machine.ON_ENTRY, machine.ON_NEWS, machine.ON_HEARTBEAT, machine.ON_POSITION,
+              machine.ON_ANSWER, machine.ON_RETRY, machine.ON_DEADLINE]
+    assert all(callable(getattr(FlightMachine, name)) for table in tables for name in table.values())
+    assert not set(machine.ON_ENTRY) & ENDINGS  # an ending does nothing on entry: its words are ENDING_TEXTS'
 
 
 def test_a_transition_that_is_not_in_the_table_is_an_error():
@@ -501,7 +515,7 @@ def test_a_planner_failure_holds_then_lands():
             break
         v.fly_step()
     assert v.phase is Phase.LANDING and v.runs()[-1] is Action.LAND
-    assert v.machine._pending[1].startswith(("the planner failed", "no progress"))
+    assert v.machine._landing_for.why.startswith(("the planner failed", "no progress"))
     v.land()
     e = v.machine.ending
     assert e.phase is Phase.FAILED and e.exit_code == ExitCode.FAILED and e.vehicle == "landed and disarmed"
@@ -515,7 +529,7 @@ def test_the_mission_timeout_counts_vehicle_time_and_lands():
             break
         v.position(0.1)
         v.scan()
-    assert v.phase is Phase.LANDING and "did not finish within 2 s" in v.machine._pending[1]
+    assert v.phase is Phase.LANDING and "did not finish within 2 s" in v.machine._landing_for.why
 
 
 def test_no_progress_for_stall_s_ends_the_flight():
@@ -526,7 +540,7 @@ def test_no_progress_for_stall_s_ends_the_flight():
             break
         v.position(0.1)
         v.scan()
-    assert v.phase is Phase.LANDING and "no progress toward waypoint 1 for 5 s" in v.machine._pending[1]
+    assert v.phase is Phase.LANDING and "no progress toward waypoint 1 for 5 s" in v.machine._landing_for.why
 
 
 def test_a_flight_that_makes_progress_is_never_cut_short_by_default():
