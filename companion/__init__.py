@@ -39,4 +39,4 @@ if not (_here / "sim").is_dir() and (_source_sim / "__init__.py").is_file() \
         and not any(isinstance(f, _SourceSimFinder) for f in sys.meta_path):
     import importlib.util
 
-    sys.meta_path.append(_SourceSimFinder(_source_sim))
+    sys.meta_path.insert(0, _SourceSimFinder(_source_sim))  # before an editable install's finder (another checkout)

@@ -47,6 +47,7 @@ from companion.world.mission import Mission
 from .ardupilot import ArduPilot
 from .faults import FaultPlan
 from .flavour import Flavour, Phase
+from .mission_store import MissionStore
 from .params import INT32, ParamDef, ParamError, ParamTable
 from .px4 import PX4
 from .sensor import Contact, World
@@ -181,6 +182,7 @@ class Autopilot:
             self.intervals[mid] = 1.0 / hz
         self.due = dict.fromkeys(self.intervals, 0.0)
         self.truth = Truth(self.flavour.name, mission.name, self.world.spawn)
+        self.missions = MissionStore(self.flavour.name, sysid, compid, self.home)  # what it holds: sim/mission_store.py
         # the sim's own faults (sim/faults.py): the sensor's, a GPS glitch, a reboot; the shell applies the link's
         self.faults = faults or FaultPlan(mission.faults)
         self.boot_t_s = 0.0  # simulated time of the last boot: time_boot_ms counts from here
@@ -215,6 +217,7 @@ class Autopilot:
         """Advance simulated time to t_s in fixed steps; the messages those steps produced."""
         while self.t_s + self.dt_s * 0.5 <= t_s:
             self._physics_step()
+        self._emit(self.missions.tick(self.t_s))
         return self._flush()
 
     def next_due_s(self, msg_id: int) -> float | None:
@@ -501,7 +504,7 @@ class Autopilot:
         if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid:
             return []  # our own echo (MAVSDK shares sysid 1, but never compid 1)
         kind = msg.get_type()
-        handler = getattr(self, "_on_" + kind.lower(), None)
+        handler = self._on_mission if kind.startswith("MISSION_") else getattr(self, "_on_" + kind.lower(), None)
         if handler is not None:
             try:
                 handler(msg)
@@ -745,9 +748,8 @@ class Autopilot:
                                              self.params.defs[name].type, len(self.params.names),
                                              self.params.index(name))
 
-    def _on_mission_request_list(self, msg: Msg) -> None:
-        sysid, compid = self._reply_to(msg)
-        self._emit(M.MAVLink_mission_count_message(sysid, compid, 0, getattr(msg, "mission_type", 0)))
+    def _on_mission(self, msg: Msg) -> None:
+        self._emit(self.missions.handle(msg, self.t_s))
 
     def _on_timesync(self, msg: Msg) -> None:
         if msg.tc1 == 0:  # a request: answer with our time, echoing theirs
