@@ -19,7 +19,7 @@ from companion.world.mission import ALGORITHMS, MissionError, MissionWarning, js
 
 # subcommands that live in modules of their own: name -> module with add_parser(sub) and run(args)
 EXTERNAL = {"sim": "companion.commands.sim", "fly": "companion.commands.fly", "replay": "companion.replay",
-            "bench": "companion.commands.bench"}
+            "bench": "companion.commands.bench", "mission": "companion.commands.vehicle_mission"}
 
 
 def bad_input(problem: str) -> int:

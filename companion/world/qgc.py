@@ -521,3 +521,179 @@ def waypoints_from(doc: dict[str, Any], mission: Mission) -> tuple[str, list[str
 
 def dumps(data: Any) -> str:
     return json.dumps(data, indent=2, allow_nan=False) + "\n"
+
+
+# -- what the vehicle holds: a file's items as the MISSION_ITEM fields of its three lists, and back ---------------
+
+FENCE_POLYGON_INCLUSION, FENCE_POLYGON_EXCLUSION, FENCE_CIRCLE_INCLUSION, FENCE_CIRCLE_EXCLUSION = (5001, 5002,
+                                                                                                      5003, 5004)
+RALLY_POINT = 5100
+GLOBAL, MISSION_FRAME, GLOBAL_RELATIVE = 0, 2, 3
+POSITIONAL_FRAMES = AMSL_FRAMES + RELATIVE_FRAMES + TERRAIN_FRAMES
+
+
+@dataclass(frozen=True)
+class VehicleLists:
+    """A mission as an autopilot holds it: home (lat, lon, AMSL alt) and its mission, fence and rally lists, each
+    item an `Item` (params: param1-4, lat, lon, alt; None where a plan has null). Home is not in `mission`: an
+    ArduPilot upload puts it first itself (seq 0), PX4 holds none."""
+
+    home: tuple[float, float, float]
+    mission: list[Item]
+    fence: list[Item]
+    rally: list[Item]
+
+
+def vehicle_lists(path: str | Path) -> VehicleLists:
+    """The lists a file uploads: a .plan's or .waypoints' own items as written (QGC and MAVProxy upload those;
+    the vehicle, not the companion, judges them), our JSON as `convert` writes it to a plan. MissionError when
+    the file is unreadable, or ours cannot fly."""
+    source, suffix = str(path), Path(path).suffix.lower()
+    if suffix == ".plan":
+        return plan_lists(read_json(path), source)
+    if suffix == ".waypoints":
+        try:
+            return wpl_lists(Path(path).read_text(encoding="utf-8"), source)
+        except FileNotFoundError:
+            raise MissionError(source, "", "no such file", has_value=False) from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise MissionError(source, "", f"cannot be read: {err}", has_value=False) from None
+    doc, mission = load_document(path)
+    if mission.home is None:
+        raise MissionError(source, "$.home", "a vehicle holds latitudes and longitudes: the mission needs a home "
+                           "(a \"home\": {\"lat\", \"lon\", \"alt\"} field)", has_value=False)
+    return plan_lists(plan_from(doc, mission)[0], source)
+
+
+def plan_lists(plan: Any, source: str) -> VehicleLists:
+    """A decoded .plan's simple items, geofence and rally points as the vehicle's three lists."""
+    if not isinstance(plan, dict) or plan.get("fileType") != "Plan" or not isinstance(plan.get("mission"), dict):
+        raise MissionError(source, "$.fileType", 'must be "Plan" (a QGroundControl plan file)',
+                           plan.get("fileType") if isinstance(plan, dict) else plan)
+    mission = plan["mission"]
+    home_value = mission.get("plannedHomePosition")
+    if not isinstance(home_value, list) or len(home_value) != 3:
+        raise MissionError(source, "$.mission.plannedHomePosition", "must be [latitude, longitude, AMSL altitude]",
+                           home_value, "plannedHomePosition" in mission)
+    home = _lat_lon(home_value, source, "$.mission.plannedHomePosition")
+    alt = _number(home_value[2], source, "$.mission.plannedHomePosition[2]", "an altitude in metres")
+    items = []
+    for i, it in enumerate(mission.get("items") or []):
+        path = f"$.mission.items[{i}]"
+        if not isinstance(it, dict) or it.get("type") != "SimpleItem":
+            raise MissionError(source, path, "only simple items can be uploaded: in QGC, convert a survey or "
+                               "corridor scan to waypoints first", it.get("type") if isinstance(it, dict) else it)
+        params = it.get("params")
+        if not isinstance(params, list) or len(params) != 7:
+            raise MissionError(source, f"{path}.params", "must be a list of 7 parameters", params, "params" in it)
+        values = tuple(None if p is None else _number(p, source, f"{path}.params[{k}]") for k, p in enumerate(params))
+        command = int(_number(it.get("command"), source, f"{path}.command", "a MAV_CMD number"))
+        frame = int(_number(it.get("frame"), source, f"{path}.frame", "a MAV_FRAME number"))
+        items.append(Item(path, False, command, frame, values))
+    fence: list[Item] = []
+    geofence = plan.get("geoFence") if isinstance(plan.get("geoFence"), dict) else {}
+    for j, entry in enumerate(geofence.get("polygons") or []):
+        path = f"$.geoFence.polygons[{j}]"
+        points = entry.get("polygon") if isinstance(entry, dict) else None
+        if not isinstance(points, list) or len(points) < 3:
+            raise MissionError(source, f"{path}.polygon", "must be a list of at least 3 [lat, lon] points", points)
+        command = FENCE_POLYGON_INCLUSION if entry.get("inclusion", True) else FENCE_POLYGON_EXCLUSION
+        for k, p in enumerate(points):
+            ll = _lat_lon(p, source, f"{path}.polygon[{k}]")
+            fence.append(Item(f"{path}.polygon[{k}]", False, command, GLOBAL,
+                              (float(len(points)), 0.0, 0.0, 0.0, ll["lat"], ll["lon"], 0.0)))
+    for j, entry in enumerate(geofence.get("circles") or []):
+        path = f"$.geoFence.circles[{j}]"
+        circle = entry.get("circle") if isinstance(entry, dict) else None
+        if not isinstance(circle, dict):
+            raise MissionError(source, f"{path}.circle", "must be {center: [lat, lon], radius}", circle)
+        center = _lat_lon(circle.get("center"), source, f"{path}.circle.center")
+        radius = _number(circle.get("radius"), source, f"{path}.circle.radius", "a radius in metres")
+        command = FENCE_CIRCLE_INCLUSION if entry.get("inclusion", True) else FENCE_CIRCLE_EXCLUSION
+        fence.append(Item(path, False, command, GLOBAL, (radius, 0.0, 0.0, 0.0, center["lat"], center["lon"], 0.0)))
+    rally = []
+    points = plan.get("rallyPoints", {}).get("points") if isinstance(plan.get("rallyPoints"), dict) else None
+    for j, p in enumerate(points or []):
+        path = f"$.rallyPoints.points[{j}]"
+        if not isinstance(p, list) or len(p) != 3:
+            raise MissionError(source, path, "must be [latitude, longitude, altitude above home]", p)
+        ll = _lat_lon(p, source, path)
+        rally.append(Item(path, False, RALLY_POINT, GLOBAL_RELATIVE,
+                          (0.0, 0.0, 0.0, 0.0, ll["lat"], ll["lon"], _number(p[2], source, f"{path}[2]"))))
+    return VehicleLists((home["lat"], home["lon"], alt), items, fence, rally)
+
+
+def wpl_lists(text: str, source: str) -> VehicleLists:
+    """A QGC WPL 110 text's items as the vehicle's mission (line 0 is home, as Mission Planner writes it)."""
+    lines = [(n, line) for n, line in enumerate(text.splitlines(), 1) if line.strip() and not line.startswith("#")]
+    if not lines or not lines[0][1].strip().startswith("QGC WPL 110"):
+        raise MissionError(source, "line 1", 'must be "QGC WPL 110" (a Mission Planner waypoint file)',
+                           lines[0][1].strip() if lines else "", bool(lines))
+    rows = []
+    for n, line in lines[1:]:
+        fields = line.split()
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            raise MissionError(source, f"line {n}", "fields must be numbers", line.strip()) from None
+        if len(values) != 12 or not all(math.isfinite(v) for v in values):
+            raise MissionError(source, f"line {n}", "must have 12 finite numbers: INDEX CURRENT FRAME COMMAND P1 P2 "
+                               "P3 P4 LAT LON ALT AUTOCONTINUE", line.strip())
+        rows.append((n, values))
+    if not rows:
+        raise MissionError(source, f"line {lines[0][0]}", "needs the home line", has_value=False)
+    n, home_row = rows[0]
+    home = _lat_lon(home_row[8:10], source, f"line {n}")
+    items = [Item(f"line {n}", True, int(v[3]), int(v[2]), tuple(v[4:11])) for n, v in rows[1:]]
+    return VehicleLists((home["lat"], home["lon"], home_row[10]), items, [], [])
+
+
+def _json_number(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else x
+
+
+def plan_of_lists(lists: VehicleLists) -> dict[str, Any]:
+    """A QGC plan of what a vehicle holds (a downloaded mission): its items as they came, positions at lat/lon
+    0/0 as null (Mission Planner's "no position"), the fence's vertices gathered back into polygons."""
+    items = []
+    for n, it in enumerate(lists.mission, 1):
+        p = [_json_number(x) for x in it.params]
+        if it.frame in POSITIONAL_FRAMES and not p[4] and not p[5]:
+            p[4] = p[5] = None
+        relative = it.frame in RELATIVE_FRAMES
+        items.append({"AMSLAltAboveTerrain": None, "Altitude": p[6], "AltitudeMode": 1 if relative else 2,
+                      "autoContinue": True, "command": it.command, "doJumpId": n, "frame": it.frame, "params": p,
+                      "type": "SimpleItem"})
+    polygons, circles = [], []
+    k = 0
+    while k < len(lists.fence):
+        it = lists.fence[k]
+        if it.command in (FENCE_POLYGON_INCLUSION, FENCE_POLYGON_EXCLUSION):
+            count = max(int(it.params[0] or 0), 1)
+            vertices = lists.fence[k:k + count]
+            polygons.append({"inclusion": it.command == FENCE_POLYGON_INCLUSION, "version": 1,
+                             "polygon": [[v.params[4], v.params[5]] for v in vertices]})
+            k += count
+            continue
+        if it.command in (FENCE_CIRCLE_INCLUSION, FENCE_CIRCLE_EXCLUSION):
+            circles.append({"circle": {"center": [it.params[4], it.params[5]], "radius": it.params[0]},
+                            "inclusion": it.command == FENCE_CIRCLE_INCLUSION, "version": 1})
+        k += 1  # a return point (5000) has no place in a plan's geoFence
+    return {"fileType": "Plan", "geoFence": {"circles": circles, "polygons": polygons, "version": 2},
+            "groundStation": "companion",
+            "mission": {"cruiseSpeed": 15, "firmwareType": 0, "globalPlanAltitudeMode": 1,
+                        "hoverSpeed": DEFAULT_HOVER_SPEED, "items": items,
+                        "plannedHomePosition": list(lists.home), "vehicleType": 2, "version": 2},
+            "rallyPoints": {"points": [[r.params[4], r.params[5], r.params[6]] for r in lists.rally], "version": 2},
+            "version": 1}
+
+
+def wpl_of_lists(lists: VehicleLists) -> str:
+    """A QGC WPL 110 text (Mission Planner's .waypoints, MAVProxy's `wp save`) of a vehicle's mission, home first."""
+    lat, lon, alt = lists.home
+    rows = [(0, 1, GLOBAL, WAYPOINT, 0.0, 0.0, 0.0, 0.0, lat, lon, alt)]
+    for n, it in enumerate(lists.mission, 1):
+        values = [0.0 if x is None or not math.isfinite(x) else x for x in it.params]
+        rows.append((n, 0, it.frame, it.command, *values))
+    lines = ["QGC WPL 110"] + ["\t".join(map(repr, (*row, 1))) for row in rows]
+    return "\n".join(lines) + "\n"
