@@ -188,3 +188,37 @@ def test_a_silent_link_is_exit_code_1_naming_what_was_awaited(capsys) -> None:
     assert code == 1
     assert capsys.readouterr().err == (f"companion: error: no autopilot heartbeat on udpin://127.0.0.1:{port} "
                                        "within 0.3 s\n")
+
+
+@pytest.mark.flight
+async def test_a_lossy_link_costs_retries_not_the_transfer(tmp_path, capsys) -> None:
+    """PX4 recovers every loss of the protocol (its 250 ms re-request, its re-ACK of a repeated last item) and
+    our client the rest (MISSION_COUNT, MISSION_REQUEST_LIST and each request again): 5 % of the frames up and
+    10 % down lost, and the plan still comes back whole."""
+    from companion.sim.faults import FaultPlan
+    from companion.world.mission import Faults, LinkFaults
+
+    lossy = FaultPlan(Faults(seed=5, uplink=LinkFaults(loss=0.05), downlink=LinkFaults(loss=0.1)))
+
+    def side(port: int, sim: SimShell) -> None:
+        url = ["--connect", f"udpin://127.0.0.1:{port}", "--timeout", "0.3"]
+        assert main(["mission", "upload", str(MISSIONS / "qgc-field.plan"), *url]) == 0
+        assert main(["mission", "download", str(tmp_path / "back.plan"), *url]) == 0
+        faults = sim.stats()["faults"]
+        assert faults["uplink"]["lost"] > 0 and faults["downlink"]["lost"] > 0  # frames were lost on the way
+
+    await with_sim("px4", side, faults=lossy)
+    assert [it["command"] for it in plan_items(tmp_path / "back.plan")] == [
+        it["command"] for it in plan_items(MISSIONS / "qgc-field.plan")]
+
+
+async def test_a_vehicle_that_only_listens_answers_once_it_hears_our_heartbeat(tmp_path) -> None:
+    port = free_port()
+    sim = await SimShell.start(world(), "ardupilot", out=[f"udpin:127.0.0.1:{port}"], speedup=1.0)
+    try:
+        code = await asyncio.to_thread(main, ["mission", "download", str(tmp_path / "v.waypoints"), "--connect",
+                                              f"udpout://127.0.0.1:{port}", "--connect-timeout", "5"])
+    finally:
+        await sim.stop()
+    assert code == 0
+    assert (tmp_path / "v.waypoints").read_text().count("\n") == 2  # the header and home: an empty mission

@@ -106,6 +106,19 @@ def run(args: argparse.Namespace) -> int:
         return _error(str(err), ExitCode.FAILED)
 
 
+class _Heartbeat:
+    """A ground station's HEARTBEAT once a second, as QGC and MAVProxy send it: a vehicle that listens
+    (udpout to it, or a `companion sim --listen`) answers only a peer it has heard."""
+
+    def __init__(self, relay: Relay) -> None:
+        self.relay, self.next_s = relay, 0.0
+
+    def due(self, now_s: float) -> None:
+        if now_s >= self.next_s:
+            self.next_s = now_s + 1.0
+            self.relay.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+
+
 class _Link:
     """The relay, the vehicle it found, and what it said besides the transfer (its home)."""
 
@@ -113,6 +126,7 @@ class _Link:
         self.relay, self.vehicle, self.autopilot, self.timeout_s = relay, vehicle, autopilot, timeout_s
         self.own = (relay.codec.srcSystem, relay.codec.srcComponent)
         self.home: tuple[float, float, float] | None = None
+        self.heartbeat = _Heartbeat(relay)
 
     @property
     def ardupilot(self) -> bool:
@@ -130,6 +144,7 @@ class _Link:
         for m in machine.start(time.monotonic()):
             self.relay.send(m)
         while not machine.done:
+            self.heartbeat.due(time.monotonic())
             wait_s = max(0.0, min(machine.deadline_s - time.monotonic(), 1.0))
             out = []
             with contextlib.suppress(TimeoutError):
@@ -146,13 +161,14 @@ class _Link:
 async def _session(url: str, key: bytes | None, connect_timeout_s: float, timeout_s: float, work) -> int:  # noqa: ANN001
     relay = await Relay.open(url, None, signing_key=key)
     try:
-        deadline = time.monotonic() + connect_timeout_s
+        deadline, heartbeat = time.monotonic() + connect_timeout_s, _Heartbeat(relay)
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
                 return _error(f"no autopilot heartbeat on {url} within {connect_timeout_s:g} s", ExitCode.FAILED)
+            heartbeat.due(time.monotonic())
             try:
-                _, msg, _ = await asyncio.wait_for(relay.queue.get(), left)
+                _, msg, _ = await asyncio.wait_for(relay.queue.get(), min(left, 1.0))
             except TimeoutError:
                 continue
             if hasattr(msg, "get_type") and is_autopilot_heartbeat(msg):
