@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 from companion.commands.cli import main  # noqa: E402
 from companion.sim.autopilot import Autopilot  # noqa: E402
 from companion.sim.shell import SimShell  # noqa: E402
+from companion.world import qgc  # noqa: E402
 from companion.world.mission import load_mission, parse_mission  # noqa: E402
 from tests.conftest import MISSIONS, free_port  # noqa: E402
 
@@ -65,10 +66,9 @@ def recv(m, kinds, timeout=10.0):
     return msg
 
 
-async def with_sim(flavour: str, side, **core):
+async def with_sim(flavour: str, side, home=FIELD_HOME, **core):
     port = free_port()
-    sim = await SimShell.start(world(), flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=1.0, home=FIELD_HOME,
-                               **core)
+    sim = await SimShell.start(world(), flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=1.0, home=home, **core)
     try:
         return await asyncio.to_thread(side, port, sim)
     finally:
@@ -222,3 +222,21 @@ async def test_a_vehicle_that_only_listens_answers_once_it_hears_our_heartbeat(t
         await sim.stop()
     assert code == 0
     assert (tmp_path / "v.waypoints").read_text().count("\n") == 2  # the header and home: an empty mission
+
+
+@pytest.mark.flight
+async def test_a_mission_of_ours_goes_up_about_a_home_and_comes_back_as_ours(tmp_path) -> None:
+    source, origin = MISSIONS / "open-leg.json", "47.397742,8.545594,488"
+    start = qgc.vehicle_lists(source, (47.397742, 8.545594, 488.0)).home  # the vehicle stands at the start
+
+    def side(port: int, sim: SimShell) -> None:
+        url = ["--connect", f"udpin://127.0.0.1:{port}"]
+        assert main(["mission", "upload", str(source), "--home", origin, *url]) == 0
+        assert main(["mission", "download", str(tmp_path / "back.json"), *url]) == 0
+
+    await with_sim("px4", side, home=start)
+    sent, back = load_mission(source), load_mission(tmp_path / "back.json")
+    assert back.altitude == pytest.approx(sent.altitude)
+    # the route about the same home: the waypoints where they were, to MISSION_ITEM_INT's 1e-7 degree (~1 cm)
+    for (x0, y0), (x1, y1) in zip(sent.waypoints, back.waypoints, strict=True):
+        assert math.hypot(x1 - x0 - back.start[0] + sent.start[0], y1 - y0 - back.start[1] + sent.start[1]) < 0.05

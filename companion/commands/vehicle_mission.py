@@ -44,7 +44,7 @@ from companion.link.relay import LinkError, Relay
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.url import MavlinkUrl
 from companion.outputs import check_writable
-from companion.world import qgc
+from companion.world import geodesy, qgc
 from companion.world.mission import MissionError, parse_mission
 
 M = mavlink
@@ -59,6 +59,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     up = actions.add_parser("upload", help="upload FILE (.json, .plan, .waypoints) to the vehicle", allow_abbrev=False)
     up.add_argument("file", metavar="FILE", help="mission file: .json (ours), .plan or .waypoints")
+    up.add_argument("--home", metavar="LAT,LON[,ALT]", help="for a mission of ours in metres without a home field: "
+                    "where its origin is (as `companion convert --home`)")
     down = actions.add_parser("download", help="download the vehicle's mission to OUT", allow_abbrev=False)
     down.add_argument("output", metavar="OUT", help="file to write; its suffix says the format (.plan, .waypoints, "
                       ".json)")
@@ -92,7 +94,9 @@ def run(args: argparse.Namespace) -> int:
             return _error(f"{flag} {value:g}: must be a positive number of seconds", ExitCode.BAD_INPUT)
     if args.action == "upload":
         try:
-            lists = qgc.vehicle_lists(args.file)
+            lists = qgc.vehicle_lists(args.file, geodesy.parse_lat_lon_alt(args.home) if args.home else None)
+        except ValueError as err:
+            return _error(f"--home {err}", ExitCode.BAD_INPUT)
         except MissionError as err:
             return _error(str(err), ExitCode.BAD_INPUT)
         work = _upload(lists, with_fence=Path(args.file).suffix.lower() != ".waypoints")

@@ -544,10 +544,10 @@ class VehicleLists:
     rally: list[Item]
 
 
-def vehicle_lists(path: str | Path) -> VehicleLists:
+def vehicle_lists(path: str | Path, home: tuple[float, float, float | None] | None = None) -> VehicleLists:
     """The lists a file uploads: a .plan's or .waypoints' own items as written (QGC and MAVProxy upload those;
-    the vehicle, not the companion, judges them), our JSON as `convert` writes it to a plan. MissionError when
-    the file is unreadable, or ours cannot fly."""
+    the vehicle, not the companion, judges them), our JSON as `convert` writes it to a plan, about `home`
+    (--home) if given. MissionError when the file is unreadable, or ours cannot fly."""
     source, suffix = str(path), Path(path).suffix.lower()
     if suffix == ".plan":
         return plan_lists(read_json(path), source)
@@ -558,10 +558,11 @@ def vehicle_lists(path: str | Path) -> VehicleLists:
             raise MissionError(source, "", "no such file", has_value=False) from None
         except (OSError, UnicodeDecodeError) as err:
             raise MissionError(source, "", f"cannot be read: {err}", has_value=False) from None
-    doc, mission = load_document(path)
+    doc, mission = load_document(path, home)
     if mission.home is None:
         raise MissionError(source, "$.home", "a vehicle holds latitudes and longitudes: the mission needs a home "
-                           "(a \"home\": {\"lat\", \"lon\", \"alt\"} field)", has_value=False)
+                           "(a \"home\": {\"lat\", \"lon\", \"alt\"} field, or --home LAT,LON[,ALT])",
+                           has_value=False)
     return plan_lists(plan_from(doc, mission)[0], source)
 
 
