@@ -836,6 +836,8 @@ class Autopilot:
             return M.MAVLink_obstacle_distance_message(us, M.MAV_DISTANCE_SENSOR_LASER, f["distances"], f["increment"],
                                                        f["min_distance"], f["max_distance"], f["increment_f"],
                                                        f["angle_offset"], M.MAV_FRAME_BODY_FRD)
+        if msg_id == M.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return self.missions.current_message()
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return M.MAVLink_autopilot_version_message(
                 self.flavour.capabilities, self.flavour.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,

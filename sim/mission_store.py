@@ -37,8 +37,8 @@ ArduPilot (MissionItemProtocol): one upload at a time, downloads are stateless.
 - Items (AP_Mission::mavlink_int_to_mission_cmd): an unknown command is UNSUPPORTED, a positional one in a frame
   other than 0/2/3/5/6/10/11 UNSUPPORTED_FRAME, a NaN or infinite param1-4 INVALID_PARAM1-4 (param4 may be NaN
   on WAYPOINT, LAND and TAKEOFF: sanity_check_params), a DO_JUMP to 0 or past the count ERROR.
-- MISSION_CURRENT on a change (the real one streams it in EXTENDED_STATUS, which the sim does not group):
-  total = count - 1 (home excluded).
+- MISSION_CURRENT on a change and in the EXTENDED_STATUS stream (sim/ardupilot.py's groups; the autopilot
+  builds it here): total = count - 1 (home excluded).
 
 What the sim does not model: MAVLink 1 links (ArduPilot refuses fence and rally over them), partial writes
 (MISSION_WRITE_PARTIAL_LIST), the per-command packing of ArduPilot's 15-byte storage (the sim keeps the

@@ -60,6 +60,19 @@ def test_px4_streams_mission_current_at_1_hz() -> None:
                                      for m in current)
 
 
+def test_ardupilot_streams_mission_current_with_its_extended_status() -> None:
+    ap = Autopilot(world(), "ardupilot")
+    ap.step(1.0)
+    ap.handle(src(M.MAVLink_mission_count_message(1, 1, 3, 0)))
+    for seq, (command, frame) in enumerate([(16, 0), (22, 3), (16, 3)]):  # home, a take-off, a waypoint
+        out = ap.handle(src(M.MAVLink_mission_item_int_message(1, 1, seq, frame, command, 0, 1, 0, 0, 0, 0,
+                                                               473977420, 85455940, 10.0, 0)))
+    assert [m.type for m in out if m.get_type() == "MISSION_ACK"] == [M.MAV_MISSION_ACCEPTED]
+    ap.handle(src(M.MAVLink_request_data_stream_message(1, 1, M.MAV_DATA_STREAM_EXTENDED_STATUS, 2, 1)))
+    current = [m for k in range(1, 21) for m in ap.step(1.0 + k * 0.05) if m.get_type() == "MISSION_CURRENT"]
+    assert len(current) == 3 and all(m.total == 2 for m in current)  # 2 Hz for 1 s; home is not counted
+
+
 def recv(m, kinds, timeout=10.0):
     msg = m.recv_match(type=kinds, blocking=True, timeout=timeout)
     assert msg is not None, f"no {kinds} within {timeout} s"
