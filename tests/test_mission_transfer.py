@@ -293,3 +293,14 @@ def test_clear_all_and_an_empty_upload_empty_the_list(flavour: str) -> None:
     current = store.current_message()
     assert (current.total, current.mission_state) == ((65535 if flavour == "px4" else 0),
                                                       M.MISSION_STATE_NO_MISSION)
+
+
+def test_px4_asks_in_the_old_form_until_the_partner_sends_int_and_answers_int_frames_after() -> None:
+    store = MissionStore("px4", *VEHICLE, HOME)
+    first = store.handle(wire(M.MAVLink_mission_count_message(1, 1, 2, MISSION), GCS), 0.0)
+    assert [m.get_type() for m in first] == ["MISSION_REQUEST"]  # `_int_mode` starts false on a fresh link
+    second = store.handle(wire(waypoint(0).message(VEHICLE, 0, MISSION), GCS), 0.0)
+    assert [m.get_type() for m in second] == ["MISSION_REQUEST_INT"]  # it flipped with the _INT item
+    store.handle(wire(waypoint(1, frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT).message(VEHICLE, 1, MISSION), GCS), 0.0)
+    down = download(store)
+    assert [it.frame for it in down.items] == [M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT] * 2  # named _INT in _INT mode
