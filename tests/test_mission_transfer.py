@@ -304,3 +304,35 @@ def test_px4_asks_in_the_old_form_until_the_partner_sends_int_and_answers_int_fr
     store.handle(wire(waypoint(1, frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT).message(VEHICLE, 1, MISSION), GCS), 0.0)
     down = download(store)
     assert [it.frame for it in down.items] == [M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT] * 2  # named _INT in _INT mode
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+def test_hostile_mission_messages_break_nothing_and_a_clean_transfer_works_after(flavour: str) -> None:
+    """Random MISSION_* messages from two ground stations (every field drawn as tests/test_fuzz.py draws them,
+    seq and count mostly small so the transfers really start): the store never raises, everything it sends
+    encodes, and once its timeouts have passed our client uploads and downloads as if nothing had happened."""
+    import random
+
+    from tests.test_fuzz import random_message
+
+    types = [M.MAVLink_mission_count_message, M.MAVLink_mission_item_int_message, M.MAVLink_mission_item_message,
+             M.MAVLink_mission_request_int_message, M.MAVLink_mission_request_message,
+             M.MAVLink_mission_request_list_message, M.MAVLink_mission_ack_message,
+             M.MAVLink_mission_clear_all_message]
+    rng, store, t = random.Random(19), MissionStore(flavour, *VEHICLE, HOME), 0.0
+    for _ in range(3000):
+        msg = random_message(rng, types, target=1)
+        msg.target_component = rng.choice([0, 1, 190, 77])
+        for name in ("seq", "count"):
+            if hasattr(msg, name) and rng.random() < 0.8:
+                setattr(msg, name, rng.randrange(4))
+        if hasattr(msg, "mission_type") and rng.random() < 0.8:
+            msg.mission_type = rng.choice([MISSION, FENCE, RALLY])
+        t += rng.choice([0.0, 0.01, 0.3, 2.0])
+        for out in store.handle(wire(msg, rng.choice([GCS, OTHER_GCS])), t) + store.tick(t):
+            encode(codec(*VEHICLE), out)  # what it sends is valid MAVLink
+    store.tick(t + 10.0)  # every transfer it had has timed out
+    items = mission(3, flavour)
+    assert upload(store, items).error is None
+    down = download(store)
+    assert down.error is None and len(down.items) == len(items)
