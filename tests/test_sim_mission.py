@@ -253,3 +253,23 @@ async def test_a_mission_of_ours_goes_up_about_a_home_and_comes_back_as_ours(tmp
     # the route about the same home: the waypoints where they were, to MISSION_ITEM_INT's 1e-7 degree (~1 cm)
     for (x0, y0), (x1, y1) in zip(sent.waypoints, back.waypoints, strict=True):
         assert math.hypot(x1 - x0 - back.start[0] + sent.start[0], y1 - y0 - back.start[1] + sent.start[1]) < 0.05
+
+
+@pytest.mark.flight
+async def test_a_signed_link_transfers_with_the_key(tmp_path) -> None:
+    key = bytes(range(32))
+    (tmp_path / "key").write_text(key.hex())
+
+    def side(port: int, sim: SimShell) -> None:
+        url = ["--connect", f"udpin://127.0.0.1:{port}", "--signing-key", str(tmp_path / "key")]
+        assert main(["mission", "upload", str(MISSIONS / "qgc-field.waypoints"), *url]) == 0
+        assert main(["mission", "download", str(tmp_path / "back.waypoints"), *url]) == 0
+
+    await with_sim("ardupilot", side, signing_key=key)
+    def rows(path):
+        return [[float(f) for f in line.split()] for line in path.read_text().splitlines()[2:]]  # after home
+
+    back, sent = rows(tmp_path / "back.waypoints"), rows(MISSIONS / "qgc-field.waypoints")
+    assert len(back) == len(sent) == 6
+    for got, want in zip(back, sent, strict=True):
+        assert got[:8] == want[:8] and got[8:11] == pytest.approx(want[8:11], abs=1e-7)
