@@ -203,7 +203,7 @@ def test_a_download_that_loses_every_answer_for_one_item_names_it(flavour: str) 
     down = download(store, drop=lambda m, up: not up and m.get_type() == "MISSION_ITEM_INT" and m.seq == 3)
     assert down.done and down.items[:3] and len(down.items) == 3
     count = 7 if flavour == "ardupilot" else 6  # ArduPilot's count includes home
-    assert down.error == (f"mission download failed: item 3 of {count} did not arrive after 5 requests (1.5 s each); "
+    assert down.error == (f"mission download failed: item 3 of {count} did not arrive after 5 requests (0.25 s each); "
                           "3 item(s) came")
 
 

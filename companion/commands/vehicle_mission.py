@@ -31,6 +31,7 @@ from companion.link.ids import is_autopilot_heartbeat
 from companion.link.mission_transfer import (
     FENCE,
     GLOBAL_FRAMES,
+    ITEM_TIMEOUT_S,
     MISSION,
     RALLY,
     RETRIES,
@@ -71,8 +72,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--connect-timeout", type=float, default=15.0, metavar="S",
                        help="how long to wait for the autopilot's first heartbeat, wall seconds (default 15)")
         q.add_argument("--timeout", type=float, default=TIMEOUT_S, metavar="S",
-                       help=f"seconds to wait for each answer before asking again, {RETRIES} times (default "
-                            f"{TIMEOUT_S:g}, the protocol's; more on a slow radio)")
+                       help=f"seconds to wait for an answer before asking again, {RETRIES} times (default "
+                            f"{TIMEOUT_S:g}, the protocol's; a download re-requests an item after a sixth of it, as "
+                            "QGC does; more on a slow radio)")
         q.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing: FILE holds the 32-byte key as 64 "
                        "hex characters")
     p.set_defaults(func=run)
@@ -230,7 +232,8 @@ def _download(out: Path):  # noqa: ANN202 - the session's work
                                                                  M.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0))
         got: dict[int, list[MissionItem]] = {}
         for kind in kinds:
-            machine = MissionDownload(kind, link.vehicle, link.own, link.timeout_s)
+            machine = MissionDownload(kind, link.vehicle, link.own, link.timeout_s,
+                                      item_timeout_s=link.timeout_s * ITEM_TIMEOUT_S / TIMEOUT_S)
             error = await link.transfer(machine)
             if error:
                 return _error(error, ExitCode.FAILED)

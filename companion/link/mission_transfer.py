@@ -17,7 +17,8 @@ and MAVProxy's wp module run it:
   is sent again (PX4 re-ACKs it), as the final ACK may have been lost. ACCEPTED before every item was asked for
   is an error, as QGC has it.
 - Download: MISSION_REQUEST_LIST -> MISSION_COUNT -> MISSION_REQUEST_INT for each seq in turn -> MISSION_ITEM_INT,
-  then our MISSION_ACK ACCEPTED. A timeout asks again (the list, or the same item) up to `retries` times; an item
+  then our MISSION_ACK ACCEPTED. A timeout (1.5 s for the count, 0.25 s for an item, as QGC's) asks again (the
+  list, or the same item) up to `retries` times; an item
   that is not the one asked for (a duplicate, a late answer) is ignored; a MISSION_ITEM (float) is taken too.
 - Either way: a MISSION_ACK with an error ends it with that error (MAV_MISSION_INVALID_SEQUENCE excepted: ArduPilot
   sends it for an item out of order, and the transfer goes on); only the vehicle's messages for this list count.
@@ -36,8 +37,9 @@ M = mavlink
 Msg = mavlink.MAVLink_message
 MISSION, FENCE, RALLY = M.MAV_MISSION_TYPE_MISSION, M.MAV_MISSION_TYPE_FENCE, M.MAV_MISSION_TYPE_RALLY
 TYPE_NAMES = {MISSION: "mission", FENCE: "geofence", RALLY: "rally points"}
-TIMEOUT_S = 1.5  # the protocol's default timeout (mavlink-devguide: Timeouts and Retries)
-RETRIES = 5  # ... and its retries; QGC's PlanManager gives up after as many
+TIMEOUT_S = 1.5  # the protocol's default timeout (mavlink-devguide: Timeouts and Retries); QGC's PlanManager too
+ITEM_TIMEOUT_S = 0.25  # ... its item timeout: QGC's _retryTimeoutMilliseconds, re-requesting an item of a download
+RETRIES = 5  # ... and its retries; QGC's PlanManager gives up after as many (_maxRetryCount)
 GLOBAL_FRAMES = frozenset({M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_INT,
                            M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT,
                            M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
@@ -221,14 +223,20 @@ class MissionDownload(_Transfer):
     verb = "download"
 
     def __init__(self, mission_type: int, vehicle: tuple[int, int], own: tuple[int, int],
-                 timeout_s: float = TIMEOUT_S, retries: int = RETRIES) -> None:
+                 timeout_s: float = TIMEOUT_S, retries: int = RETRIES, item_timeout_s: float = ITEM_TIMEOUT_S) -> None:
         super().__init__(mission_type, vehicle, own, timeout_s, retries)
+        self.item_timeout_s = item_timeout_s
         self.count: int | None = None
         self.items: list[MissionItem] = []
 
     def start(self, t_s: float) -> list[Msg]:
         self._armed(t_s, fresh=True)
         return [self._request_list()]
+
+    def _armed(self, t_s: float, fresh: bool) -> None:
+        super()._armed(t_s, fresh)
+        if self.count is not None:  # waiting for an item: the short timeout
+            self.deadline_s = t_s + self.item_timeout_s
 
     def _request_list(self) -> Msg:
         return M.MAVLink_mission_request_list_message(*self.vehicle, self.mission_type)
@@ -279,6 +287,6 @@ class MissionDownload(_Transfer):
                 return self._fail(f"no MISSION_COUNT after {self.tries} MISSION_REQUEST_LIST "
                                   f"({self.timeout_s:g} s each): is the vehicle listening?")
             return self._fail(f"item {len(self.items)} of {self.count} did not arrive after {self.tries} requests "
-                              f"({self.timeout_s:g} s each); {len(self.items)} item(s) came")
+                              f"({self.item_timeout_s:g} s each); {len(self.items)} item(s) came")
         self._armed(t_s, fresh=False)
         return [self._request_list() if self.count is None else self._request()]
