@@ -22,7 +22,8 @@ PX4 (MavlinkMissionManager): one transfer at a time, for one partner (sysid, com
 - Items: PX4's `parse_mavlink_mission_item`: global frames 0/3 (5/6 in _INT) for positional commands, frame 2
   for the others, each from its list; anything else UNSUPPORTED or UNSUPPORTED_FRAME; a fence polygon vertex
   with fewer than 3 vertices is ERROR. Capacity (dataman.h): 10000 mission items, 64 fence, 32 rally (NO_SPACE).
-- MISSION_CURRENT at 1 Hz and on a change: total = count (UINT16_MAX when there is none).
+- MISSION_CURRENT at 1 Hz and on a change: total = count (UINT16_MAX when there is none). MISSION_SET_CURRENT
+  only when idle and within the list.
 
 ArduPilot (MissionItemProtocol): one upload at a time, downloads are stateless.
 - Upload: MISSION_COUNT (the same partner may restart it, anyone else gets DENIED) -> MISSION_REQUEST (never
@@ -37,6 +38,7 @@ ArduPilot (MissionItemProtocol): one upload at a time, downloads are stateless.
 - Items (AP_Mission::mavlink_int_to_mission_cmd): an unknown command is UNSUPPORTED, a positional one in a frame
   other than 0/2/3/5/6/10/11 UNSUPPORTED_FRAME, a NaN or infinite param1-4 INVALID_PARAM1-4 (param4 may be NaN
   on WAYPOINT, LAND and TAKEOFF: sanity_check_params), a DO_JUMP to 0 or past the count ERROR.
+- MISSION_SET_CURRENT: seq 0 means item 1; answered with MISSION_CURRENT.
 - MISSION_CURRENT on a change and in the EXTENDED_STATUS stream (sim/ardupilot.py's groups; the autopilot
   builds it here): total = count - 1 (home excluded).
 
@@ -451,6 +453,23 @@ class MissionStore:
             self.lists[t] = []
         self.current_seq = 0
         out.append(self._ack(src, M.MAV_MISSION_ACCEPTED, mtype))
+
+    def _on_mission_set_current(self, msg: Msg, t_s: float, out: list[Msg]) -> None:
+        """The item to fly next. PX4: only when idle and seq < count, no ACK, MISSION_CURRENT follows
+        (handle_mission_set_current); ArduPilot: seq 0 means item 1 (AP_Mission::set_current_cmd), answered with
+        MISSION_CURRENT (GCS_Common.cpp handle_mission_set_current)."""
+        seq, count = msg.seq, self.count(MISSION)
+        if self.px4 and self.transfer is not None:
+            self._say("WPM: IGN WP CURR CMD: Busy", out)
+            return
+        if not self.px4 and seq == 0:
+            seq = 1
+        if seq >= count:
+            if self.px4:
+                self._say("WPM: WP CURR CMD: Not in list", out)
+            return
+        self.current_seq = seq
+        out.append(self.current_message())
 
     # ---- time ---------------------------------------------------------------------------------
 

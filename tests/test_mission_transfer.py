@@ -336,3 +336,15 @@ def test_hostile_mission_messages_break_nothing_and_a_clean_transfer_works_after
     assert upload(store, items).error is None
     down = download(store)
     assert down.error is None and len(down.items) == len(items)
+
+
+@pytest.mark.parametrize(("flavour", "asked", "current"), [("px4", 0, 0), ("px4", 2, 2), ("ardupilot", 0, 1),
+                                                          ("ardupilot", 3, 3)])
+def test_mission_set_current_moves_the_item_to_fly_next(flavour: str, asked: int, current: int) -> None:
+    store = MissionStore(flavour, *VEHICLE, HOME)
+    upload(store, mission(4, flavour))
+    out = store.handle(wire(M.MAVLink_mission_set_current_message(1, 1, asked), GCS), 1.0)
+    assert [(m.get_type(), m.seq) for m in out] == [("MISSION_CURRENT", current)]
+    beyond = store.handle(wire(M.MAVLink_mission_set_current_message(1, 1, 9), GCS), 1.0)  # past the end
+    assert [m.get_type() for m in beyond] == (["STATUSTEXT"] if flavour == "px4" else [])
+    assert store.current_seq == current  # unchanged by the refusal
