@@ -174,5 +174,11 @@ def test_no_parser_of_the_command_line_takes_an_abbreviation():
     """Every command's parser says so itself (argparse's default is to take them), so a new command cannot forget."""
     parser = cli.build_parser()
     (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-    assert set(commands.choices) == {"plan", "schema", "convert", "sim", "fly", "replay", "bench"}
-    assert [name for name, p in {"companion": parser, **commands.choices}.items() if p.allow_abbrev] == []
+    assert set(commands.choices) == {"plan", "schema", "convert", "sim", "fly", "replay", "bench", "mission"}
+    parsers = {"companion": parser, **commands.choices}
+    for name, p in list(parsers.items()):  # a command's own actions (mission upload, mission download)
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                parsers |= {f"{name} {sub}": q for sub, q in action.choices.items()}
+    assert "mission upload" in parsers
+    assert [name for name, p in parsers.items() if p.allow_abbrev] == []

@@ -13,13 +13,13 @@ import sys
 import warnings
 
 from companion import __version__
-from companion.commands import bench, convert, fly, plan, replay, schema, sim
+from companion.commands import bench, convert, fly, plan, replay, schema, sim, vehicle_mission
 from companion.commands.options import print_error
 from companion.exitcode import ExitCode
 from companion.world.mission import MissionError, MissionWarning
 
 # the commands in the order `companion --help` lists them, each a module with add_parser(sub) and run(args)
-COMMANDS = (plan, schema, convert, sim, fly, replay, bench)
+COMMANDS = (plan, schema, convert, sim, fly, replay, bench, vehicle_mission)
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001

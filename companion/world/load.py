@@ -148,3 +148,20 @@ def not_a_mission(path: str | Path) -> str | None:
 
 def _refuse_constant(name: str) -> float:
     raise ValueError(f"{name} is not a number JSON allows; numbers must be finite")
+
+
+def vehicle_lists(path: str | Path, home: tuple[float, float, float | None] | None = None) -> qgc.VehicleLists:
+    """The lists a file uploads: a .plan's or .waypoints' own items as written (QGC and MAVProxy upload those;
+    the vehicle, not the companion, judges them), our JSON as `convert` writes it to a plan, about `home`
+    (--home) if given. MissionError when the file is unreadable, or ours cannot fly."""
+    source, suffix = str(path), Path(path).suffix.lower()
+    if suffix == ".plan":
+        return qgc.plan_lists(read_json(path), source)
+    if suffix == ".waypoints":
+        return qgc.wpl_lists(_read_limited(path, source), source)
+    doc, mission = load_document(path, home)
+    if mission.home is None:
+        raise MissionError(source, "$.home", "a vehicle holds latitudes and longitudes: the mission needs a home "
+                           "(a \"home\": {\"lat\", \"lon\", \"alt\"} field, or --home LAT,LON[,ALT])",
+                           has_value=False)
+    return qgc.plan_lists(qgc.plan_from(doc, mission)[0], source)
