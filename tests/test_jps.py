@@ -109,13 +109,18 @@ def test_a_serpentine_maze_and_no_path():
     assert not got.found and got.path is None and math.isinf(got.cost)
 
 
-def test_open_ground_costs_two_expansions():
-    """On an empty grid the diagonal jump from the start finds the goal: start and goal are all it expands."""
+def test_open_ground_costs_a_jump_point_a_split_not_a_quadrant():
+    """On an empty grid a jump stops only every SPLIT cells (and the plateau of equal-cost paths is crossed, not
+    scanned whole); a goal two cells away reads the same few thousand cells whatever the size of the grid."""
     occ = np.zeros((300, 200), dtype=bool)
     got = jps(occ, (0, 0), (299, 150))
-    assert got.expanded == 2
     assert got.cost == pytest.approx(149 + 150 * math.sqrt(2), abs=1e-9)
-    assert len(got.path) == 300 and got.touched >= 299
+    assert len(got.path) == 300
+    assert got.touched < occ.size / 2
+    for n in (200, 1000):
+        near = jps(np.zeros((n, n), dtype=bool), (n // 2, n // 2), (n // 2 + 2, n // 2 + 1))
+        assert near.cost == pytest.approx(1 + math.sqrt(2), abs=1e-9) and near.expanded == 2
+        assert near.touched <= 8 * (2 * jps_mod.SPLIT) ** 2 // 4
 
 
 def test_blocked_or_outside_ends_and_the_trivial_search():

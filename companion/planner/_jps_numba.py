@@ -16,6 +16,7 @@ import numpy as np
 from numba import njit
 
 SQRT2 = math.sqrt(2.0)
+SPLIT = 32  # `jps.SPLIT`: a scan stops after this many steps and its cell becomes a jump point
 
 
 @njit(cache=True, nogil=True)
@@ -160,6 +161,7 @@ def _expand(occ, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, do_mark,
             # it is blocked, scanning along (di, 0) and (0, dj) from every cell it reaches, and every jump point
             # those scans find is a successor of this one (the diagonal cells themselves are never pushed)
             i, j = ci, cj
+            run = 0
             while True:
                 on_goal = False
                 if diagonal:
@@ -169,9 +171,11 @@ def _expand(occ, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, do_mark,
                     i += di
                     j += dj
                     touched += 1
+                    run += 1
                     if do_mark:
                         mark[i - mark_i0, j - mark_j0] = True
-                    on_goal = i == gi and j == gj
+                    # the goal, or the split of a long run: pushed as a jump point, its scans left to its expansion
+                    on_goal = (i == gi and j == gj) or run == SPLIT
                 for sub in range(1 if on_goal or not diagonal else 2):
                     found = on_goal
                     x, y = i, j
@@ -181,11 +185,13 @@ def _expand(occ, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, do_mark,
                         sdi = di
                         ya, yb = y + 1, y - 1
                         va, vb = ya < j1, yb >= j0
+                        steps = 0
                         while True:
                             x += sdi
                             if x < i0 or x >= i1 or occ[x, y]:
                                 break
                             touched += 1
+                            steps += 1
                             if do_mark:
                                 mark[x - mark_i0, y - mark_j0] = True
                             if x == gi and y == gj:
@@ -193,25 +199,27 @@ def _expand(occ, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, do_mark,
                                 break
                             # a forced neighbour: a side cell free and the one behind it blocked
                             if ((va and not occ[x, ya] and occ[x - sdi, ya])
-                                    or (vb and not occ[x, yb] and occ[x - sdi, yb])):
+                                    or (vb and not occ[x, yb] and occ[x - sdi, yb]) or steps == SPLIT):
                                 found = True
                                 break
                     elif not on_goal:
                         sdj = dj  # a scan along j in row x, the same way
                         xa, xb = x + 1, x - 1
                         va, vb = xa < i1, xb >= i0
+                        steps = 0
                         while True:
                             y += sdj
                             if y < j0 or y >= j1 or occ[x, y]:
                                 break
                             touched += 1
+                            steps += 1
                             if do_mark:
                                 mark[x - mark_i0, y - mark_j0] = True
                             if x == gi and y == gj:
                                 found = True
                                 break
                             if ((va and not occ[xa, y] and occ[xa, y - sdj])
-                                    or (vb and not occ[xb, y] and occ[xb, y - sdj])):
+                                    or (vb and not occ[xb, y] and occ[xb, y - sdj]) or steps == SPLIT):
                                 found = True
                                 break
                     if not found:

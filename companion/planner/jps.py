@@ -17,6 +17,14 @@ are those of the variant without corner cutting (as in Harabor & Grastien 2014, 
 - successors of a jump point: after a diagonal move (di, dj) the moves (di, 0), (0, dj), (di, dj); after a
   straight move the move itself plus, for each forced side s, (0, s) and (di, s); from the start all eight.
 
+Two departures from the paper, both safe because a jump may be cut at any cell (the rules at that cell go on
+with exactly the scans it stopped): a diagonal jump does not stop where its straight scans find a jump point,
+it pushes what they found and runs on (the diagonal cells are never expanded, so their scans are not done twice:
+28 % fewer expansions on a random grid); and every scan stops after SPLIT steps, its cell pushed as a jump
+point, so open ground is scanned only as far as the search gets. An edge from a jump point is then a diagonal
+run and a straight one (the diagonal-first octile path): its cost is the octile distance, and the move that
+reached a jump point, which the rules need, is the last move of that path.
+
 Each jump edge is a pure straight or a pure diagonal run, so G is kept as whole counts of straight and diagonal
 moves, as A* keeps it: equal costs are equal floats, and the open list breaks ties as A*'s (smallest F, then
 smallest H, then first pushed).
@@ -43,6 +51,11 @@ import numpy as np
 
 from companion.planner.astar import SQRT2, AStarResult, Cell, Window, _run
 
+# A scan stops after this many steps and its last cell becomes a jump point (a split): the rest of a long run is
+# scanned only if the search gets there. Splitting a jump anywhere is safe (the pruning rules at the split cell
+# continue exactly the scans it stopped); without it one expansion on open ground scans a whole quadrant (a search
+# to a cell two away on an empty 4000 x 4000 grid scanned 16 million cells, 24 ms, against A*'s 13 us).
+SPLIT = 32
 # from the start: four straight moves, then four diagonal ones, in the order the compiled kernel has them
 _ALL_MOVES = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
 
@@ -113,7 +126,7 @@ def _search_py(occupied: np.ndarray, start: Cell, goal: Cell, win: Window, use_h
             mask[i - mi, j - mj] = True
 
     def jump_straight(i: int, j: int, di: int, dj: int) -> Cell | None:
-        while True:
+        for _ in range(SPLIT):
             i += di
             j += dj
             if not free(i, j):
@@ -126,19 +139,21 @@ def _search_py(occupied: np.ndarray, start: Cell, goal: Cell, win: Window, use_h
                     return i, j
             elif (free(i + 1, j) and not free(i + 1, j - dj)) or (free(i - 1, j) and not free(i - 1, j - dj)):
                 return i, j
+        return i, j  # the split of a long scan
 
     def jump_diagonal(i: int, j: int, di: int, dj: int) -> list[Cell]:
         """Every jump point found from the diagonal run: the run goes on until it is blocked (or reaches the goal)."""
         found = []
-        while True:
+        for run in range(1, SPLIT + 1):
             if not (free(i + di, j) and free(i, j + dj) and free(i + di, j + dj)):
                 return found  # the next diagonal step would cut a corner or enter a wall
             i += di
             j += dj
             step_onto(i, j)
-            if i == gi and j == gj:
+            if (i == gi and j == gj) or run == SPLIT:  # the goal, or the split of a long run: its scans wait
                 return found + [(i, j)]
             found += [c for c in (jump_straight(i, j, di, 0), jump_straight(i, j, 0, dj)) if c is not None]
+        return found
 
     g: dict[Cell, float] = {start: 0.0}
     counts: dict[Cell, tuple[int, int]] = {start: (0, 0)}  # straight and diagonal moves of the best path so far
