@@ -7,11 +7,11 @@ the full cell path (every cell between two jump points), so a caller can use it 
 
 JPS runs A* over jump points only. From a jump point it scans ("jumps") along straight lines and diagonals
 until a cell where an optimal path may have to turn: the goal, or a cell with a forced neighbour. The rules
-are those of the variant without corner cutting (as in Harabor & Grastien 2014, "Improving Jump Point Search"):
+are those of the variant without corner cutting (the MovingAI benchmarks' rules), not the 2011 paper's:
 
 - a diagonal move has no forced neighbour (both cells beside it are free, so every cell behind it is reached
-  at least as cheaply without it); a diagonal jump stops where one of its two straight sub-jumps finds a jump
-  point, and ends where its next diagonal step is not allowed;
+  at least as cheaply without it); from every cell of a diagonal run the jump scans straight along both of its
+  components, and the run ends where its next diagonal step is not allowed;
 - a straight move along i into (i, j) has a forced neighbour (i, j + s) when that cell is free and the one
   behind it, (i - di, j + s), is blocked: the parent cannot reach it diagonally, so the path may turn here;
 - successors of a jump point: after a diagonal move (di, dj) the moves (di, 0), (0, dj), (di, dj); after a
@@ -25,9 +25,8 @@ point, so open ground is scanned only as far as the search gets. An edge from a 
 run and a straight one (the diagonal-first octile path): its cost is the octile distance, and the move that
 reached a jump point, which the rules need, is the last move of that path.
 
-Each jump edge is a pure straight or a pure diagonal run, so G is kept as whole counts of straight and diagonal
-moves, as A* keeps it: equal costs are equal floats, and the open list breaks ties as A*'s (smallest F, then
-smallest H, then first pushed).
+G is kept as whole counts of straight and diagonal moves, as A* keeps it (an edge adds its octile parts): equal
+costs are equal floats, and the open list breaks ties as A*'s (smallest F, then smallest H, then first pushed).
 
 Two counts say what the search cost: `expanded`, the jump points taken off the open list (A*'s `expanded`),
 and `touched`, the cells the jumps stepped onto (a cell scanned by two jumps counts twice). The `scanned`
