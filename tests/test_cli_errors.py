@@ -176,3 +176,50 @@ def test_no_parser_of_the_command_line_takes_an_abbreviation():
     (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
     assert set(commands.choices) == {"plan", "schema", "convert", "sim", "fly", "replay", "bench"}
     assert [name for name, p in {"companion": parser, **commands.choices}.items() if p.allow_abbrev] == []
+
+
+# -- one form for every error: `companion: error: ...`, the flag's own name ------------------------------
+
+def test_replay_of_a_missing_log_says_error_in_the_one_form(capsys, tmp_path):
+    missing = tmp_path / "nope.tlog"
+    assert cli.main(["replay", str(missing)]) == cli.ExitCode.BAD_INPUT
+    assert capsys.readouterr().err == f"companion: error: {missing}: no such file\n"
+
+
+def test_sim_refuses_bad_input_in_the_one_form(monkeypatch, capsys):
+    monkeypatch.setattr(simcmd, "_serve", never)  # no sim, no sockets
+    assert cli.main(["sim", "--home", "47.39"]) == cli.ExitCode.BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.startswith("companion: error: --home ") and err.count("\n") == 1
+
+
+def test_convert_names_its_output_argument_not_a_metavar(capsys, tmp_path):
+    target = tmp_path / "fig6.gif"
+    err = refused(capsys, cli.main(["convert", FIG6, str(target)]), "output", target)
+    assert "OUT" not in err and "name it *.json, *.plan or *.waypoints" in err
+
+
+def test_convert_refuses_a_plan_that_would_drop_an_obstacle_sensed_in_flight(capsys, tmp_path):
+    target = tmp_path / "fig6.plan"
+    code = cli.main(["convert", FIG6, str(target), "--home", "47.397742,8.545594,488"])
+    err = refused(capsys, code, "output", target)
+    assert "1 obstacle(s)" in err and "(large box)" in err and "--drop-unknown-obstacles" in err
+    assert not target.exists()  # nothing written: converted back, it would fly straight through the box
+    assert cli.main(["convert", FIG6, str(target), "--home", "47.397742,8.545594,488",
+                     "--drop-unknown-obstacles"]) == cli.ExitCode.OK
+    assert target.exists() and "not known before take-off (large box)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, problem", [
+    (["--latency", "50000"], "--latency 50000 ms: must be at most 10000 ms"),
+    (["--jitter", "-5"], "--jitter -5 ms: must be at least 0 ms"),
+    (["--loss-up", "2"], "--loss-up 2: must be at most 1"),
+    (["--loss", "2"], "--loss 2: must be at most 1"),
+    (["--blackout", "10:0"], "--blackout duration 0 s: must be above 0 s"),
+])
+def test_an_out_of_range_fault_flag_is_named_with_its_unit(monkeypatch, capsys, args, problem):
+    monkeypatch.setattr(simcmd, "_serve", never)
+    for command in (["fly", FIG6, "--no-log"], ["sim"]):
+        assert cli.main([*command, *args]) == cli.ExitCode.BAD_INPUT
+        err = capsys.readouterr().err
+        assert err == f"companion: error: {problem}\n", command

@@ -148,7 +148,7 @@ def test_a_refused_take_off_that_climbs_all_the_same_goes_on():
 def test_fault_flags_add_to_the_missions_faults_block():
     p = argparse.ArgumentParser()
     add_fault_arguments(p)
-    args = p.parse_args(["--loss", "0.05", "--latency", "0.05", "--blackout", "30:2", "--gps-jump", "20:0,6",
+    args = p.parse_args(["--loss", "0.05", "--latency", "50", "--blackout", "30:2", "--gps-jump", "20:0,6",
                          "--loss-up", "0.1", "--burst", "0.01:0.3", "--fault-seed", "7"])
     base = Faults(seed=1, reboots=[FaultWindow(at=40, duration=1)], blackouts=[FaultWindow(at=10, duration=1)])
     f = faults_from_args(args, base)
@@ -160,8 +160,9 @@ def test_fault_flags_add_to_the_missions_faults_block():
 
 
 @pytest.mark.parametrize("args, fragment", [
-    (["--loss", "1.5"], "fault uplink.loss: Input should be less than or equal to 1"),
-    (["--sensor-noise", "-1"], "fault sensor_noise: Input should be greater than or equal to 0"),
+    (["--loss", "1.5"], "--loss 1.5: must be at most 1"),
+    (["--sensor-noise", "-1"], "--sensor-noise -1 m: must be at least 0 m"),
+    (["--latency", "50000"], "--latency 50000 ms: must be at most 10000 ms"),  # the flag's unit, not the field's
 ])
 def test_out_of_range_fault_flags_exit_2_with_one_line(args, fragment, capsys):
     assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", *args]) == 2

@@ -491,6 +491,8 @@ def test_piped_output_is_stamped_with_vehicle_time_and_shows_progress_every_few_
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, out + err
     lines = out.splitlines()[1:]  # the first says where the built-in sim listens, before any vehicle time
+    while lines and lines[0].startswith("[      - s] "):  # before the vehicle is heard there is no vehicle time
+        lines.pop(0)
     stamps = [re.match(r"^\[ *(\d+\.\d) s\] ", line) for line in lines]
     assert all(stamps), [line for line, m in zip(lines, stamps, strict=True) if not m]
     times = [float(m.group(1)) for m in stamps]
@@ -502,6 +504,68 @@ def test_piped_output_is_stamped_with_vehicle_time_and_shows_progress_every_few_
 
 
 @pytest.mark.flight
+def test_a_first_flight_prints_what_a_pilot_needs_in_at_most_25_lines(tmp_path):
+    """Issue 22.5: a newcomer's first `companion fly missions/paper-fig6.json` (piped here) was 64 lines, 34 of
+    them the planner's replans; the default is phases, what changes the plan, warnings and the summary."""
+    proc = companion("fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "max", "--no-log", cwd=tmp_path)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out + err
+    lines = out.splitlines()
+    assert len(lines) <= 25, out
+    text = [line.split("] ", 1)[-1] for line in lines]
+    assert not [t for t in text if t.startswith(("A* run", "A* to local goal", "a new reading", "vehicle mode"))]
+    for said in ("arming ...", "taking off to 10 m ...", "obstacle within one step ahead at", "APF again",
+                 "landing ...", "paper-fig6 [px4,", "  waypoints 1/1, path"):
+        assert any(t.startswith(said) or said in t for t in text), said
+    assert sum("reached at" in t for t in text) == 1  # one arrival, told once
+    assert [line for line in err.splitlines() if "the A* kernel" not in line] == []  # at most the compile notice
+
+
+@pytest.mark.flight
+def test_q_prints_the_summary_only_and_it_names_signing_and_the_faults(tmp_path, capsys):
+    key = tmp_path / "key.hex"
+    key.write_text("ab" * 32 + "\n")
+    log = tmp_path / "f.tlog"
+    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "-q", "--speedup", "max", "--log", str(log),
+                 "--signing-key", str(key), "--loss", "0.02", "--latency", "20"]) == 0
+    out, err = capsys.readouterr()
+    lines = [line.split("] ", 1)[-1] for line in out.splitlines()]
+    assert lines[0].startswith("paper-fig6 [px4, ") and "REACHED" in lines[0], out
+    assert lines[1].startswith("  waypoints 1/1, path ") and lines[2].startswith("  setpoints ")
+    assert lines[3] == "  link: signed (MAVLink 2), 0 unsigned or badly signed frame(s) ignored"
+    assert lines[4] == "  faults injected: uplink loss 2% latency 20 ms, downlink loss 2% latency 20 ms (seed 0)"
+    assert lines[5:] == [f"  log: {log}"] and err == ""
+    assert main(["replay", str(log)]) == 0  # and the replay's summary says the same of the link
+    replayed = capsys.readouterr().out
+    assert "  link: signed (MAVLink 2), as the flight's report says" in replayed
+    assert "  faults injected: uplink loss 2% latency 20 ms, downlink loss 2% latency 20 ms (seed 0)" in replayed
+
+
+@pytest.mark.flight
+def test_v_prints_the_planners_reasoning_too(tmp_path, capsys):
+    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "-v", "--speedup", "max", "--no-log"]) == 0
+    text = [line.split("] ", 1)[-1] for line in capsys.readouterr().out.splitlines()]
+    assert any(t.startswith("A* run 1: obstacle within one step ahead") for t in text)
+    assert "vehicle mode TAKEOFF" in text and any(t.startswith("waypoint 1/1 reached at") for t in text)
+    assert not any(re.match(r"t=\d", t) for t in text)  # the planner's stamp gives way to the console's
+
+
+@pytest.mark.flight
+def test_waiting_for_an_autopilot_says_what_for_and_how_long_is_left(monkeypatch, tmp_path, capsys):
+    from companion.flight import shell
+
+    monkeypatch.setattr(shell, "CONNECT_PROGRESS_S", 0.5)  # every 5 s in use: a test need not wait that long
+    url = f"udpin://127.0.0.1:{free_port()}"
+    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", "--connect", url,
+                 "--connect-timeout", "2"]) == 2
+    out, err = capsys.readouterr()
+    waits = [line for line in out.splitlines() if "waiting for an autopilot's heartbeat on " + url in line]
+    assert waits and all(re.search(r": \d+ s left \(--connect-timeout 2\)$", line) for line in waits), out
+    assert all(line.startswith("[      - s] ") for line in out.splitlines())  # no vehicle time before a vehicle
+    assert err.startswith("companion: error: paper-fig6 not flown: no autopilot answered") and "setpoints" not in out
+
+
+@pytest.mark.flight
 def test_ctrl_c_while_connecting_exits_130_at_once(tmp_path):
     port = free_port()
     proc = companion("fly", str(MISSIONS / "paper-fig6.json"), "--connect", f"udpin://127.0.0.1:{port}",
@@ -510,7 +574,9 @@ def test_ctrl_c_while_connecting_exits_130_at_once(tmp_path):
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)  # far below the 600 s connect timeout it would otherwise wait
     assert proc.returncode == 130, out + err
-    assert "INTERRUPTED" in out and "Traceback" not in out + err
+    # a flight that never started: only why, as an error, and no summary of a flight that never happened
+    assert "companion: error: paper-fig6 not flown: interrupted (Ctrl-C) before take-off" in err, err
+    assert "setpoints" not in out and "Traceback" not in out + err
     assert not (tmp_path / "f.tlog").exists()  # no vehicle was heard: no empty log
 
 
@@ -586,7 +652,9 @@ def test_no_autopilot_on_the_link_exits_2_and_leaves_no_log(tmp_path, capsys):
     code = main(["fly", str(MISSIONS / "paper-fig6.json"), "--log", str(log), "--connect",
                  f"udpin://127.0.0.1:{port}", "--connect-timeout", "1.5"])
     assert code == 2
-    assert "no autopilot answered" in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert err.startswith("companion: error: paper-fig6 not flown: no autopilot answered") and err.count("\n") == 1
+    assert "setpoints" not in out and "[    0.0 s]" not in out  # no summary, no vehicle time that never was
     assert not log.exists() and not log.with_suffix(".json").exists()
 
 

@@ -264,7 +264,8 @@ def test_a_metric_mission_becomes_a_plan_with_a_home_and_comes_back_within_a_cen
     refused(capsys, ["convert", str(source), str(tmp_path / "fig6.plan"), "--home", "47.39"], "--home")
     refused(capsys, ["convert", str(source), str(tmp_path / "fig6.txt"), "--home", "47.39,8.54,400"], ".txt")
     assert main(["convert", str(source), str(tmp_path / "with-home.json"), "--home", "47.397742,8.545594,488"]) == 0
-    assert main(["convert", str(source), str(tmp_path / "fig6.plan"), "--home", "47.397742,8.545594,488"]) == 0
+    assert main(["convert", str(source), str(tmp_path / "fig6.plan"), "--home", "47.397742,8.545594,488",
+                 "--drop-unknown-obstacles"]) == 0  # without the flag refused: tests/test_cli_errors.py
     assert "not known before take-off (large box)" in capsys.readouterr().err  # a plan holds what is known
     assert main(["convert", str(tmp_path / "fig6.plan"), str(tmp_path / "back.json")]) == 0
     back, original = load_mission(tmp_path / "back.json"), load_mission(source.parent / "with-home.json")

@@ -38,9 +38,10 @@ from typing import Any, get_args
 from companion.bench.peers import PEERS, grid_problem, missing, run_peer
 from companion.bench.random_mission import random_mission
 from companion.commands.builtin import fly_builtin
-from companion.commands.options import bad_input
+from companion.commands.options import add_verbosity_arguments, bad_input, warm_up_astar
 from companion.exitcode import ExitCode
 from companion.flight.report import percentile as _percentile
+from companion.outputs import Verbosity
 from companion.planner.offline import run_offline
 from companion.world.exact_path import reference
 from companion.world.load import load_mission, not_a_mission
@@ -109,6 +110,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="instead: fly each mission against the built-in sim (loopback UDP) and report the flight")
     p.add_argument("--autopilot", nargs="+", default=["px4", "ardupilot"], choices=["px4", "ardupilot"])
     p.add_argument("--speedup", nargs="+", type=float, default=[5.0, 10.0])
+    add_verbosity_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -399,6 +401,15 @@ def tables(rows: list[dict[str, Any]], per_mission: bool = True) -> str:
 # the command
 
 
+def progress(text: str, last: bool) -> None:
+    """A step of a long run on stderr: one line redrawn on a terminal; piped (a CI log), one line per step, so
+    the steps never run together in one line of \r."""
+    if sys.stderr.isatty():
+        print(f"\r{text}", end="\n" if last else "", file=sys.stderr, flush=True)
+    else:
+        print(text, file=sys.stderr, flush=True)
+
+
 def _peers_here(no_peers: bool) -> tuple[str, ...]:
     if no_peers:
         return ()
@@ -443,6 +454,7 @@ def run(args: argparse.Namespace) -> int:
         tasks = [Task(str(p), runs=runs, known_map=args.known_map, peers=peers, memory=not args.no_memory)
                  for p in paths]
     rows: list[dict[str, Any]] = []
+    warm_up_astar("astar", Verbosity.QUIET if args.json else args.verbosity)
     if not args.json and args.random is None:
         print(PLANNER_HEAD, flush=True)
     try:
@@ -455,12 +467,10 @@ def run(args: argparse.Namespace) -> int:
                 for row in task_rows:
                     if row["kind"] == "planner":
                         print(planner_line(row), flush=True)
-            else:
-                print(f"\r{k}/{len(tasks)} missions", end="", file=sys.stderr, flush=True)
+            elif args.verbosity >= Verbosity.NORMAL:
+                progress(f"{k}/{len(tasks)} missions", last=k == len(tasks))
     except (MissionError, ValueError) as err:
         return bad_input(str(err))
-    if not args.json and args.random is not None:
-        print(file=sys.stderr)
     summaries = summarise(rows) if args.random is not None else []
     if args.json:
         for row in summaries:

@@ -25,17 +25,19 @@ from companion.commands.builtin import SimFailed, fly_builtin
 from companion.commands.options import (
     add_fault_arguments,
     add_signing_argument,
+    add_verbosity_arguments,
     any_fault_given,
     bad_input,
     faults_from_args,
     print_error,
+    warm_up_astar,
 )
 from companion.exitcode import ExitCode
 from companion.flight.machine import MachineOptions
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.tlog import default_log_path
 from companion.link.url import MavlinkUrl
-from companion.outputs import PLOT_SUFFIXES, check_writable, plot_help
+from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, describe_faults, plot_help
 from companion.world.load import load_mission
 from companion.world.mission import ALGORITHMS
 
@@ -62,6 +64,7 @@ def speedup_arg(text: str) -> float:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fly", help="fly a mission over MAVLink (default: against the built-in sim)", allow_abbrev=False)
     p.add_argument("mission", help="mission file (JSON)")
+    add_verbosity_arguments(p)
     p.add_argument("--connect", metavar="URL",
                    help="vehicle link, MAVSDK syntax (udpin://0.0.0.0:14540, serial:///dev/ttyACM0:57600); "
                         "default: start the built-in sim")
@@ -173,6 +176,8 @@ def run(args: argparse.Namespace) -> int:
         bad_input(problem)
     if found:
         return ExitCode.BAD_INPUT
+    # what the sim injects (nothing a real vehicle is told of): the sidecar keeps it, for `companion replay` to show
+    mission = mission.model_copy(update={"faults": faults})
     log = None
     if not args.no_log:
         log = Path(args.log) if args.log else default_log_path("logs", mission.name, time.time())
@@ -185,7 +190,8 @@ def run(args: argparse.Namespace) -> int:
     options = FlyOptions(url=MavlinkUrl.parse(args.connect).mavsdk if args.connect else "", machine=machine,
                          mission_file=str(args.mission), log=log, report=Path(args.report) if args.report else None,
                          plot=Path(args.plot) if args.plot else None, connect_timeout_s=args.connect_timeout,
-                         signing_key=key, lockstep=bool(args.connect and args.lockstep))
+                         signing_key=key, lockstep=bool(args.connect and args.lockstep), verbosity=args.verbosity,
+                         faults=describe_faults(faults))
     extra: dict[str, Any] = {} if args.arm_delay is None else {"arm_delay_s": args.arm_delay}
     speedup = args.speedup or DEFAULT_SPEEDUP
 
@@ -198,7 +204,9 @@ def run(args: argparse.Namespace) -> int:
             await flight.run()
             return flight
         return await fly_builtin(mission, flying, args.autopilot, speedup, lockstep=not args.no_lockstep,
-                                 faults=faults, **extra)
+                                 faults=faults, quiet=args.verbosity < Verbosity.NORMAL, **extra)
+
+    warm_up_astar(mission.planner.algorithm, args.verbosity)
 
     try:
         if args.view is None:

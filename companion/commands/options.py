@@ -9,11 +9,16 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
+import time
+from typing import Any
 
 from pydantic import ValidationError
 
 from companion.exitcode import ExitCode
 from companion.link.signing import KEY_ENV
+from companion.outputs import Verbosity
+from companion.planner import astar
 from companion.sim.faults import merged
 from companion.world.mission import Faults
 
@@ -27,6 +32,51 @@ def bad_input(problem: str) -> ExitCode:
     """Say what is wrong with the command line in one line on stderr; the exit code for it."""
     print_error(problem)
     return ExitCode.BAD_INPUT
+
+
+def add_verbosity_arguments(p: argparse.ArgumentParser) -> None:
+    """-q and -v, alike on every command (args.verbosity, a Verbosity)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", dest="verbosity", action="store_const", const=Verbosity.QUIET,
+                   default=Verbosity.NORMAL, help="print the summary (and errors) only")
+    g.add_argument("-v", "--verbose", dest="verbosity", action="store_const", const=Verbosity.VERBOSE,
+                   help="print the detail too: the planner's reasoning (each A* run and why), the vehicle's modes")
+
+
+def say(args: argparse.Namespace, text: str, level: Verbosity = Verbosity.NORMAL) -> None:
+    """A command's line on stdout, when -q/-v asks for its level."""
+    if level <= args.verbosity:
+        print(text, flush=True)
+
+
+COMPILE_NOTICE_S = 1.0  # a kernel loaded from numba's cache is ready well within this; a compile takes 9-50 s
+
+
+def warm_up_astar(algorithm: str, verbosity: Verbosity) -> None:
+    """Compile the A* kernel (or load it from numba's cache) before a command plans, and say so when it takes
+    long (the first run after an install: 9-50 s that would otherwise be silence). A no-op for APF alone."""
+    if algorithm == "apf":
+        return
+    failed: list[BaseException] = []
+
+    def compile_kernel() -> None:
+        try:
+            astar.warm_up()
+        except BaseException as err:  # noqa: BLE001 - re-raised on the command's thread
+            failed.append(err)
+
+    worker = threading.Thread(target=compile_kernel, name="astar-compile", daemon=True)
+    t0 = time.monotonic()
+    worker.start()
+    worker.join(COMPILE_NOTICE_S)
+    if worker.is_alive():
+        if verbosity >= Verbosity.NORMAL:
+            print("compiling the A* kernel (first run only) ...", file=sys.stderr, flush=True)
+        worker.join()
+        if verbosity >= Verbosity.NORMAL:
+            print(f"compiled the A* kernel in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
+    if failed:
+        raise failed[0]
 
 
 def _window(text: str) -> dict[str, float]:
@@ -70,8 +120,8 @@ def add_fault_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--burst", type=_burst, metavar="ENTER:EXIT",
                    help="Gilbert-Elliott bursts both ways: per datagram, the chance the link turns bad and that it "
                         "recovers (all lost while bad)")
-    g.add_argument("--latency", type=float, metavar="S", help="delay both ways, simulated s")
-    g.add_argument("--jitter", type=float, metavar="S", help="extra delay, uniform in [0, S], both ways")
+    g.add_argument("--latency", type=float, metavar="MS", help="delay both ways, ms of simulated time")
+    g.add_argument("--jitter", type=float, metavar="MS", help="extra delay, uniform in [0, MS] ms, both ways")
     g.add_argument("--blackout", type=_window, action="append", metavar="T:D", help="nothing passes from T for D s")
     g.add_argument("--sensor-dropout", type=_window, action="append", metavar="T:D",
                    help="no OBSTACLE_DISTANCE from T for D s")
@@ -99,9 +149,9 @@ def faults_from_args(args: argparse.Namespace, base: Faults | None) -> Faults | 
         if args.burst is not None:
             d["burst_enter"], d["burst_exit"] = args.burst
         if args.latency is not None:
-            d["latency"] = args.latency
+            d["latency"] = args.latency / 1e3  # the flags take ms (a radio's delay is quoted so), Faults seconds
         if args.jitter is not None:
-            d["jitter"] = args.jitter
+            d["jitter"] = args.jitter / 1e3
         return d
 
     up = args.loss if args.loss_up is None else args.loss_up
@@ -112,9 +162,36 @@ def faults_from_args(args: argparse.Namespace, base: Faults | None) -> Faults | 
                       sensor_noise=args.sensor_noise, false_returns=args.false_returns,
                       position_jumps=args.gps_jump or [], reboots=args.reboot or [])
     except ValidationError as err:
-        e = err.errors(include_url=False)[0]
-        where = ".".join(str(x) for x in e["loc"])
-        raise ValueError(f"fault {where}: {e['msg']} (got {e.get('input')!r})") from None
+        raise ValueError(_fault_problem(args, err.errors(include_url=False)[0])) from None
+
+
+# a field of Faults -> the flag that sets it, and the flag's unit per the field's (seconds, 1 for the rest)
+_FAULT_FLAGS = {"loss": ("--loss", "", 1.0), "burst_enter": ("--burst", "", 1.0), "burst_exit": ("--burst", "", 1.0),
+                "latency": ("--latency", " ms", 1e3), "jitter": ("--jitter", " ms", 1e3),
+                "blackouts": ("--blackout", " s", 1.0), "sensor_dropouts": ("--sensor-dropout", " s", 1.0),
+                "reboots": ("--reboot", " s", 1.0), "position_jumps": ("--gps-jump", " s", 1.0),
+                "sensor_noise": ("--sensor-noise", " m", 1.0), "false_returns": ("--false-returns", "", 1.0),
+                "seed": ("--fault-seed", "", 1.0)}
+_BOUNDS = {"le": "at most", "lt": "below", "ge": "at least", "gt": "above"}
+
+
+def _fault_problem(args: argparse.Namespace, error: dict[str, Any]) -> str:
+    """A Faults validation error as the command line's problem: the flag, its value and its bound in the flag's
+    unit ("--latency 50000 ms: must be at most 10000 ms"), never the model's field name."""
+    loc = [str(x) for x in error["loc"]]
+    field = next((x for x in reversed(loc) if x in _FAULT_FLAGS), loc[0])
+    flag, unit, scale = _FAULT_FLAGS.get(field, ("a fault", "", 1.0))
+    if field == "loss":  # --loss, or the one direction's own flag
+        flag = {"uplink": "--loss-up", "downlink": "--loss-down"}[loc[0]] if getattr(
+            args, f"loss_{loc[0][:-4]}", None) is not None else "--loss"
+    value = error.get("input")
+    shown = f" {value * scale:g}{unit}" if isinstance(value, int | float) else ""
+    if len(loc) > 1 and loc[-1] in ("at", "duration", "offset"):
+        unit = " s" if loc[-1] != "offset" else " m"
+        shown = f" {loc[-1]} {value * scale:g}{unit}" if isinstance(value, int | float) else ""
+    ctx = error.get("ctx") or {}
+    bound = next((f"must be {_BOUNDS[k]} {ctx[k] * scale:g}{unit}" for k in _BOUNDS if k in ctx), error["msg"])
+    return f"{flag}{shown}: {bound}"
 
 
 def any_fault_given(args: argparse.Namespace) -> bool:

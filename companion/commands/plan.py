@@ -9,9 +9,9 @@ import argparse
 import json
 import time
 
-from companion.commands.options import bad_input
+from companion.commands.options import add_verbosity_arguments, bad_input, say, warm_up_astar
 from companion.exitcode import ExitCode
-from companion.outputs import PLOT_SUFFIXES, check_writable, plot_help
+from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, plot_help, without_stamp
 from companion.planner import offline
 from companion.world.load import load_mission
 from companion.world.mission import ALGORITHMS
@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--known-map", action="store_true", help="every obstacle is known before take-off")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", metavar="FILE", help=plot_help("draw the map, path and scanned cells"))
+    add_verbosity_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -33,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     mission = load_mission(args.mission)
     if args.algorithm:
         mission = mission.with_algorithm(args.algorithm)
+    warm_up_astar(mission.planner.algorithm, Verbosity.QUIET if args.json else args.verbosity)
     result = offline.run_offline(mission, known_map=args.known_map, clock=time.perf_counter,
                                  keep_scanned=bool(args.plot))
     if args.plot:
@@ -42,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.to_json(), allow_nan=False))
     else:
+        for event in result.events:  # -v: the planner's reasoning on the way (the default is the summary)
+            say(args, without_stamp(event), Verbosity.VERBOSE)
         verdict = "reached" if result.reached else f"NOT reached: {result.failure}"
         print(f"{mission.name} [{result.algorithm}{', known map' if args.known_map else ''}]: {verdict}")
         print(f"  waypoints {result.waypoints_reached}/{result.waypoints}, path {result.path_length_m:.1f} m, "

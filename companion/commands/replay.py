@@ -13,10 +13,10 @@ import math
 import sys
 from typing import Any
 
-from companion.commands.options import bad_input
+from companion.commands.options import add_verbosity_arguments, bad_input, print_error
 from companion.exitcode import ExitCode
 from companion.link.tlog import TlogError
-from companion.outputs import PLOT_SUFFIXES, check_writable, plot_help
+from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, plot_help
 from companion.replay.load import expand, load_log, make_setup
 from companion.replay.rerun import TOLERANCE_M, check_result, rerun
 from companion.replay.stream import parse_out, stream
@@ -46,11 +46,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "127.0.0.1; PORT 0: any free port), at the flight's pace (see --speed); one log only")
     p.add_argument("--speed", type=float, default=1.0, metavar="N",
                    help="with --view: N times the flight's vehicle time (default 1)")
+    add_verbosity_arguments(p)
     p.set_defaults(func=run)
-
-
-def _warn(text: str) -> None:
-    print(f"companion replay: {text}", file=sys.stderr)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
             return bad_input(f"--rate {args.rate:g}: must be a positive number")
     mission_arg = load_mission(args.mission) if args.mission else None  # MissionError: the CLI exits 2
     for problem in problems:
-        _warn(problem)
+        print_error(problem)
     results: list[dict[str, Any]] = [{"log": problem.split(":")[0], "usable": False, "error": problem}
                                      for problem in problems]
     codes = [ExitCode.BAD_INPUT] * len(problems)
@@ -88,13 +85,13 @@ def run(args: argparse.Namespace) -> int:
         try:
             log = load_log(path)
         except TlogError as err:
-            _warn(str(err))
+            print_error(str(err))
             results.append({**entry, "usable": False, "error": err.message})
             codes.append(ExitCode.BAD_INPUT)
             continue
         if not log.records:
             why = "empty file" if log.size == 0 else f"not a .tlog (no MAVLink record found in {log.size} bytes)"
-            _warn(f"{path}: {why}")
+            print_error(f"{path}: {why}")
             results.append({**entry, "usable": False, "error": why, "damage": log.damage()})
             codes.append(ExitCode.BAD_INPUT)
             continue
@@ -115,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         code = ExitCode.OK
         if args.check:
             if setup.mission is None:
-                _warn(f"{path}: --check needs the mission: none in a sidecar LOG.json; pass --mission")
+                print_error(f"{path}: --check needs the mission: none in a sidecar LOG.json; pass --mission")
                 s["check"] = None
                 code = ExitCode.BAD_INPUT
             else:
@@ -124,10 +121,10 @@ def run(args: argparse.Namespace) -> int:
                 if not args.json:
                     print_check(path, s["check"], log, r)
         elif not args.json:
-            print_summary(s)
+            print_summary(s, args.verbosity)
         if args.plot:
             if r.machine is None:
-                _warn(f"{path}: --plot needs the flight re-run: {r.why_not}")
+                print_error(f"{path}: --plot needs the flight re-run: {r.why_not}")
                 code = ExitCode.BAD_INPUT if code == ExitCode.OK else code
             else:
                 from companion.plot import plot_replay  # matplotlib: loaded only when a figure is drawn
@@ -139,7 +136,8 @@ def run(args: argparse.Namespace) -> int:
         if target is not None:
             host, port = target
             wall = (log.records[-1].t_us - log.records[0].t_us) * 1e-6 / args.rate
-            print(f"streaming {path} to {host}:{port} at {args.rate:g}x ({wall:.1f} s) ...", file=sys.stderr)
+            if args.verbosity >= Verbosity.NORMAL:
+                print(f"streaming {path} to {host}:{port} at {args.rate:g}x ({wall:.1f} s) ...", file=sys.stderr)
             sent, took = stream(log.records, host, port, args.rate)
             s["out"] = {"url": args.out, "rate": args.rate, "frames": sent, "wall_s": round(took, 3)}
             if not args.json:

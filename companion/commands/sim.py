@@ -34,11 +34,19 @@ import sys
 from pathlib import Path
 
 from companion.commands.builtin import SimFailed
-from companion.commands.options import add_fault_arguments, add_signing_argument, bad_input, faults_from_args
+from companion.commands.options import (
+    add_fault_arguments,
+    add_signing_argument,
+    add_verbosity_arguments,
+    bad_input,
+    faults_from_args,
+    print_error,
+    say,
+)
 from companion.exitcode import ExitCode
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.url import MavlinkUrl
-from companion.outputs import check_writable
+from companion.outputs import check_writable, describe_faults
 from companion.sim.faults import FaultPlan
 from companion.world import geodesy
 from companion.world.load import load_mission
@@ -86,6 +94,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="where the vehicle is on the map (degrees, degrees, m AMSL; default: the mission's start on "
                         "its map, or the flavour's SITL home); a mission with a home is placed round it as drawn")
     p.add_argument("--truth", metavar="FILE", help="write the ground truth (trajectory, collisions, modes) as JSON")
+    add_verbosity_arguments(p)
     add_signing_argument(p, "the sim then takes only frames signed with it and signs its own")
     add_fault_arguments(p)
     p.set_defaults(func=run)
@@ -99,7 +108,9 @@ async def _serve(args: argparse.Namespace, mission: Mission, faults: Faults | No
     sim = await SimShell.start(mission, args.autopilot, out=links, speedup=args.speedup, sysid=args.sysid,
                                lockstep=args.lockstep, arm_delay_s=args.arm_delay, home=args.home,
                                faults=FaultPlan(faults), signing_key=key)
-    print(sim.describe(), flush=True)
+    say(args, sim.describe())
+    if faults is not None and (injected := describe_faults(faults)):
+        say(args, f"sim: faults injected: {injected}")
     with contextlib.suppress(NotImplementedError):  # SIGTERM stops it as cleanly as Ctrl-C
         asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, asyncio.current_task().cancel)
     failure: BaseException | None = None
@@ -125,27 +136,21 @@ async def _serve(args: argparse.Namespace, mission: Mission, faults: Faults | No
         raise SimFailed(f"{type(failure).__name__}: {failure}") from failure
 
 
-def _refuse(line: str) -> ExitCode:
-    """The sim's own one-line refusal of its input, on stderr."""
-    print(line, file=sys.stderr)
-    return ExitCode.BAD_INPUT
-
-
 def run(args: argparse.Namespace) -> int:
     try:
         mission = load_mission(args.mission) if args.mission else open_field()
     except MissionError as err:
-        return _refuse(f"companion sim: {err}")
+        return bad_input(str(err))
     if args.home is not None:
         try:
             lat, lon, alt = geodesy.parse_lat_lon_alt(args.home)
         except ValueError as err:
-            return _refuse(f"companion sim: --home {err}")
+            return bad_input(f"--home {err}")
         args.home = (lat, lon, alt if alt is not None else mission.home.alt if mission.home else 0.0)
     if not args.speedup > 0:
-        return _refuse("companion sim: --speedup must be positive")
+        return bad_input("--speedup must be positive")
     if math.isinf(args.speedup) and not args.lockstep:
-        return _refuse("companion sim: --speedup max needs --lockstep (without it the sim would not know how fast "
+        return bad_input("--speedup max needs --lockstep (without it the sim would not know how fast "
                        "to run)")
     if args.truth and (problem := check_writable("--truth", args.truth)):
         return bad_input(problem)
@@ -155,21 +160,21 @@ def run(args: argparse.Namespace) -> int:
         try:
             MavlinkUrl.parse(url, allowed=LINK_KINDS)
         except ValueError as err:
-            return _refuse(f"companion sim: {err}")
+            return bad_input(str(err))
     try:
         key = load_key(args.signing_key)
         faults = faults_from_args(args, mission.faults)
     except (SigningKeyError, ValueError) as err:
-        return _refuse(f"companion sim: {err}")
+        return bad_input(str(err))
     try:
         asyncio.run(_serve(args, mission, faults, key))
     except (KeyboardInterrupt, asyncio.CancelledError):
         return ExitCode.INTERRUPTED
     except SimFailed as err:
-        print(f"companion sim: the sim failed: {err}", file=sys.stderr)
+        print_error(f"the sim failed: {err}")
         return ExitCode.SIM_FAILED
     except OSError as err:  # a port already taken, an address not ours
-        print(f"companion sim: cannot open a link: {err}", file=sys.stderr)
+        print_error(f"cannot open a link: {err}")
         return ExitCode.FAILED
     return ExitCode.OK
 

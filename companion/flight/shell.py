@@ -21,7 +21,6 @@ import contextlib
 import json
 import math
 import os
-import re
 import signal
 import sys
 import threading
@@ -56,18 +55,19 @@ from companion.flight.offboard import Setpoint
 from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
 from companion.link.clock import VehicleClock
 from companion.link.relay import LinkError, Relay, stamp
+from companion.outputs import Verbosity, verbosity_of, without_stamp
 from companion.world.mission import Mission, mission_dict
 
 SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well above
 TICK_S = 0.25  # vehicle seconds between ticks: the resolution of every timeout
 MAX_LATE_TICKS = 4
-_PLANNER_STAMP = re.compile(r"^t=\d+(\.\d+)?s ")  # the planner's own stamp: the piped stamp replaces it
 PIPED_PROGRESS_S = 5.0  # vehicle seconds between progress lines when stdout is not a terminal
 MAVSDK_SETTLE_S = 10.0  # wall seconds a running MAVSDK action is given to end before the shell leaves
 # wall seconds an action may take before the shell answers TIMEOUT for it: MAVSDK's own is 2 s (4 sends
 # 0.5 s apart), so this only bounds an answer that never comes; the machine waits for the answer
 ACTION_WALL_TIMEOUT_S = 10.0
 CONNECT_POLL_S = 0.5  # wall seconds per MAVSDK discovery call, so Ctrl-C is never kept waiting
+CONNECT_PROGRESS_S = 5.0  # wall seconds between the lines that say the companion still waits for the autopilot
 
 
 @dataclass(frozen=True)
@@ -86,6 +86,8 @@ class FlyOptions:
     plot: Path | None = None
     connect_timeout_s: float = 15.0  # wall seconds for the autopilot's first heartbeat
     echo: bool = True  # print the flight's lines (bench and tests turn it off; the record keeps them)
+    verbosity: Verbosity = Verbosity.NORMAL  # which of them: -q the summary, -v the planner's reasoning too
+    faults: str = ""  # the faults the vehicle injects, as the summary names them ("" none, or not known)
     signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing (link.py); never printed
     # what the vehicle saw of the link (the built-in sim's record: setpoint arrivals, frames refused), for the report
     vehicle_link: Callable[[], dict[str, Any]] | None = field(default=None, repr=False)
@@ -355,11 +357,21 @@ class Flight:
         self._input(lambda t: ActionDone(t, run.action, outcome))
 
     async def _discover(self, action_plugin) -> Outcome:
-        deadline = time.monotonic() + self.options.connect_timeout_s
+        """Wait for the autopilot's heartbeat (MAVSDK's discovery); every CONNECT_PROGRESS_S, say so: a wait is
+        never silent."""
+        start = time.monotonic()
+        deadline = start + self.options.connect_timeout_s
+        said = start
         while not self._done.is_set():
-            wait = min(CONNECT_POLL_S, deadline - time.monotonic())
+            now = time.monotonic()
+            wait = min(CONNECT_POLL_S, deadline - now)
             if wait <= 0:
                 return Outcome.TIMEOUT
+            if now - said >= CONNECT_PROGRESS_S:
+                said = now
+                self.say(f"waiting for an autopilot's heartbeat on {self.options.machine.where}: "
+                         f"{deadline - now:.0f} s left (--connect-timeout {self.options.connect_timeout_s:g})",
+                         Verbosity.NORMAL)
             system = await self._mav.first_autopilot(wait)
             if system is not None:
                 self._action = action_plugin(system)
@@ -369,7 +381,8 @@ class Flight:
     async def _logic_died(self, err: Exception) -> None:
         """The machine raised (a bug): stop streaming at once, ask the autopilot to land, say so."""
         self.drive.crash(err)
-        self.say(f"INTERNAL ERROR in the flight logic ({type(err).__name__}: {err}): setpoints stopped, landing")
+        self.say(f"INTERNAL ERROR in the flight logic ({type(err).__name__}: {err}): setpoints stopped, landing",
+                 Verbosity.QUIET)
         if self._action is not None and self.machine.armed:
             try:
                 await asyncio.wait_for(self._action.land(), 10.0)
@@ -381,16 +394,23 @@ class Flight:
 
     # -- the user's terminal ------------------------------------------------------------------------
 
-    def say(self, text: str) -> None:
-        """A line for the user. Piped (not a terminal), every line is stamped with vehicle time, so a log
-        of the console reads like the flight; on a terminal the progress line is cleared first."""
-        if self._stdout_closed or not self.options.echo:
+    def say(self, text: str, level: Verbosity | None = None) -> None:
+        """A line for the user, printed when the verbosity asked for reaches its level (default: the level
+        outputs.verbosity_of gives the flight's lines). Piped (not a terminal), every line is stamped with
+        vehicle time, so a log of the console reads like the flight; on a terminal the progress line is
+        cleared first. Before the vehicle is heard there is no vehicle time: the stamp says so."""
+        if level is None:
+            level = verbosity_of(text, len(self.mission.waypoints), self.options.machine.on_finish)
+        if self._stdout_closed or not self.options.echo or level > self.options.verbosity:
             return
+        text = without_stamp(text)
         try:
             if self._progress_shown:
                 sys.stdout.write("\r\x1b[K")
                 self._progress_shown = False
-            print(text if self._tty else f"[{self._vehicle_s():7.1f} s] {_PLANNER_STAMP.sub('', text)}", flush=True)
+            heard = self.relay is not None and self.relay.frames_in > 0
+            stamp_s = f"{self._vehicle_s():7.1f}" if heard else f"{'-':>7}"
+            print(text if self._tty else f"[{stamp_s} s] {text}", flush=True)
         except (BrokenPipeError, OSError, ValueError):
             self._output_closed()
 
@@ -416,7 +436,8 @@ class Flight:
         while True:
             await asyncio.sleep(0.25)
             m = self.machine
-            if m.phase not in IN_OFFBOARD or m.position is None or self._stdout_closed:
+            if (m.phase not in IN_OFFBOARD or m.position is None or self._stdout_closed
+                    or self.options.verbosity < Verbosity.NORMAL):
                 continue
             k = min(m.planner.wp + 1, len(self.mission.waypoints))
             togo = math.dist(m.position[:2], self.mission.waypoints[k - 1][:2])
@@ -431,7 +452,7 @@ class Flight:
                     self._progress_shown = True
                 elif (now := self._vehicle_s()) - last_line_s >= PIPED_PROGRESS_S:
                     last_line_s = now
-                    self.say(f"{m.phase.value}: {line}")
+                    self.say(f"{m.phase.value}: {line}", Verbosity.NORMAL)
             except (BrokenPipeError, OSError, ValueError):
                 self._output_closed()
 
@@ -517,23 +538,35 @@ class Flight:
             self._error(f"could not write an output: {err}")
 
     def _summary(self) -> None:
-        r = self.report
+        """The flight's summary, at every verbosity; a flight that never left the ground has none (no path, no
+        rate, no clearance to tell): only why, as an error, and the log if the vehicle was heard."""
+        r, say = self.report, lambda text: self.say(text, Verbosity.QUIET)
+        if not self.machine.record.airborne and not r.reached:
+            if self.options.echo:  # (bench and tests read the report)
+                self._error(f"{r.mission} not flown: {r.reason or r.ending}; vehicle: {r.vehicle_state}")
+            if r.log:
+                say(f"  log: {r.log}")
+            return
         verdict = "REACHED" if r.reached else r.ending.upper()
-        self.say(f"{r.mission} [{r.autopilot}, {r.speedup:.3g}x]: {verdict}"
-                 + (f" - {r.reason}" if r.reason else "") + f"; vehicle: {r.vehicle_state}")
+        say(f"{r.mission} [{r.autopilot}, {r.speedup:.3g}x]: {verdict}"
+            + (f" - {r.reason}" if r.reason else "") + f"; vehicle: {r.vehicle_state}")
         clearance = "n/a" if r.min_clearance_m is None else f"{r.min_clearance_m:.2f} m"
         collided = "yes" if r.collided else "no"
-        self.say(f"  waypoints {r.waypoints_reached}/{r.waypoints}, path {r.path_length_m:.1f} m, "
-                 f"flight {r.flight_time_s:.1f} s, min clearance {clearance}, collided: {collided}")
-        self.say(f"  setpoints {r.setpoint_rate_hz:.1f} Hz (max gap {r.max_setpoint_gap_s:.3f} s), "
-                 f"A* runs {r.astar_runs}, cells expanded {r.cells_expanded}, mode switches {r.mode_switches}")
+        say(f"  waypoints {r.waypoints_reached}/{r.waypoints}, path {r.path_length_m:.1f} m, "
+            f"flight {r.flight_time_s:.1f} s, min clearance {clearance}, collided: {collided}")
+        say(f"  setpoints {r.setpoint_rate_hz:.1f} Hz (max gap {r.max_setpoint_gap_s:.3f} s), "
+            f"A* runs {r.astar_runs}, cells expanded {r.cells_expanded}, mode switches {r.mode_switches}")
+        if r.link is not None and r.link.signed:
+            say(f"  link: signed (MAVLink 2), {r.link.rejected_unsigned} unsigned or badly signed frame(s) ignored")
+        if self.options.faults:
+            say(f"  faults injected: {self.options.faults}")
         dropped = sum(r.dropped.values())
         if dropped or r.foreign_datagrams:
-            self.say(f"  dropped: {dropped} invalid frame(s) {dict(r.dropped)}, {r.foreign_datagrams} datagram(s) "
-                     "from other senders")
+            say(f"  dropped: {dropped} invalid frame(s) {dict(r.dropped)}, {r.foreign_datagrams} datagram(s) "
+                "from other senders")
         if r.log:
-            self.say(f"  log: {r.log}")
+            say(f"  log: {r.log}")
         if self.options.report is not None:
-            self.say(f"  report: {self.options.report}")
+            say(f"  report: {self.options.report}")
         if self._plot_written is not None:
-            self.say(f"  plot: {self._plot_written}")
+            say(f"  plot: {self._plot_written}")

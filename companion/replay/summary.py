@@ -27,6 +27,7 @@ from companion.link.ids import (
     is_autopilot_heartbeat,
 )
 from companion.link.statustext import StatusTextReader
+from companion.outputs import Verbosity, describe_faults, without_stamp
 from companion.replay.load import LoadedLog
 from companion.replay.rerun import Rerun
 
@@ -72,6 +73,9 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
         "statustexts": [{"t_s": round(t, 3), "severity": _enum_name("MAV_SEVERITY", sev, "MAV_SEVERITY_"),
                          "text": text} for t, sev, text in scan["statustexts"]],
         "messages": _messages(scan["counts"], duration),
+        # what the flight's own report and mission say of the link: a .tlog keeps no signature, nor the faults
+        "signed": s.report.link.signed if s.report is not None and s.report.link is not None else None,
+        "faults": describe_faults(s.mission.faults) if s.mission is not None else "",
     }
     if r.why_not and m is None:
         out["notes"].append(f"not re-run: {r.why_not}")
@@ -258,7 +262,8 @@ def _messages(counts: Counter, duration: float) -> dict[str, dict[str, dict[str,
 # ----------------------------------------------------------------------------------------- printing
 
 
-def print_summary(s: dict[str, Any]) -> None:
+def print_summary(s: dict[str, Any], verbosity: Verbosity = Verbosity.NORMAL) -> None:
+    """The replay's summary; -v adds the flight's own lines (its events: every A* run and why), as `fly -v`."""
     p = print
     dmg = "clean" if not s["damage"] else "; ".join(s["damage"])
     p(f"{s['log']}: {s['records']} records in {s['bytes']} bytes, {dmg}")
@@ -272,6 +277,10 @@ def print_summary(s: dict[str, Any]) -> None:
         p(f"  vehicle: system {v['system']}, {v['autopilot']} (autopilot {v['autopilot_id']}), {v['type']}{fw}")
     mission = f"{s['mission']} ({s['mission_from']})" if s["mission"] else "none"
     p(f"  mission: {mission}; clock {s['speedup']:g}x ({s['clock']}); {s['journal_records']} journal records")
+    if s["signed"] is not None:
+        p(f"  link: {'signed (MAVLink 2)' if s['signed'] else 'not signed'}, as the flight's report says")
+    if s["faults"]:
+        p(f"  faults injected: {s['faults']}")
     p(f"  duration: {s['duration_s']:.1f} s of vehicle time ({s['wall_duration_s']:.1f} s wall); times below are "
       "vehicle seconds since the flight started")
     if s["phases"]:
@@ -295,6 +304,10 @@ def print_summary(s: dict[str, Any]) -> None:
         dropped = s["dropped"]
         p("  dropped: " + (", ".join(f"{k} {n}" for k, n in dropped.items()) + " invalid frame(s)" if dropped
                            else "none"))
+        if verbosity >= Verbosity.VERBOSE and f["events"]:
+            p("  events:")
+            for ev in f["events"]:
+                p(f"    {ev['t_s']:7.2f} s  {without_stamp(ev['text'])}")
     else:
         p(f"  flown: path {f['path_length_m']:.1f} m ({f['frame']})")
     e = s["ending"]
