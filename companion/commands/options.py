@@ -181,9 +181,9 @@ def _fault_problem(args: argparse.Namespace, error: dict[str, Any]) -> str:
     loc = [str(x) for x in error["loc"]]
     field = next((x for x in reversed(loc) if x in _FAULT_FLAGS), loc[0])
     flag, unit, scale = _FAULT_FLAGS.get(field, ("a fault", "", 1.0))
-    if field == "loss":  # --loss, or the one direction's own flag
-        flag = {"uplink": "--loss-up", "downlink": "--loss-down"}[loc[0]] if getattr(
-            args, f"loss_{loc[0][:-4]}", None) is not None else "--loss"
+    one_way = {"uplink": ("--loss-up", args.loss_up), "downlink": ("--loss-down", args.loss_down)}.get(loc[0])
+    if field == "loss" and one_way is not None and one_way[1] is not None:
+        flag = one_way[0]  # the direction's own flag, not --loss
     value = error.get("input")
     shown = f" {value * scale:g}{unit}" if isinstance(value, int | float) else ""
     if len(loc) > 1 and loc[-1] in ("at", "duration", "offset"):
