@@ -46,7 +46,7 @@ from companion.commands.options import (
 from companion.exitcode import ExitCode
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.url import MavlinkUrl
-from companion.outputs import check_writable, describe_faults
+from companion.outputs import check_writable
 from companion.sim.faults import FaultPlan
 from companion.world import geodesy
 from companion.world.load import load_mission
@@ -108,9 +108,7 @@ async def _serve(args: argparse.Namespace, mission: Mission, faults: Faults | No
     sim = await SimShell.start(mission, args.autopilot, out=links, speedup=args.speedup, sysid=args.sysid,
                                lockstep=args.lockstep, arm_delay_s=args.arm_delay, home=args.home,
                                faults=FaultPlan(faults), signing_key=key)
-    say(args, sim.describe())
-    if faults is not None and (injected := describe_faults(faults)):
-        say(args, f"sim: faults injected: {injected}")
+    say(args, sim.describe())  # (it names the faults it injects)
     with contextlib.suppress(NotImplementedError):  # SIGTERM stops it as cleanly as Ctrl-C
         asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, asyncio.current_task().cancel)
     failure: BaseException | None = None
