@@ -201,7 +201,7 @@ def textbook_astar(blocked: list[list[bool]], start: Cell, goal: Cell) -> tuple[
 
 
 def _pyastar2d(occupied: np.ndarray) -> Search:
-    import pyastar2d
+    import pyastar2d  # noqa: PLC0415 - an optional peer (pip install pyastar2d), checked by missing()
 
     weights = np.where(occupied, np.inf, 1.0).astype(np.float32)
 
@@ -212,9 +212,9 @@ def _pyastar2d(occupied: np.ndarray) -> Search:
 
 
 def _pathfinding(occupied: np.ndarray) -> Search:
-    from pathfinding.core.diagonal_movement import DiagonalMovement
-    from pathfinding.core.grid import Grid
-    from pathfinding.finder.a_star import AStarFinder
+    from pathfinding.core.diagonal_movement import DiagonalMovement  # noqa: PLC0415 - an optional peer, as pyastar2d
+    from pathfinding.core.grid import Grid  # noqa: PLC0415 - as above
+    from pathfinding.finder.a_star import AStarFinder  # noqa: PLC0415 - as above
 
     # its matrix is [row y][column x], > 0 walkable; our [i][j] becomes x = i, y = j
     grid = Grid(matrix=(~occupied).T.astype(int).tolist())

@@ -42,7 +42,7 @@ def one(mission_path: str, algorithm: str, cut: list[int] | None = None) -> dict
         why = peers.missing("pyastar2d")
         if why:
             return {"skipped": why}
-        import pyastar2d  # noqa: F401  (its import in the baseline, not in the search)
+        import pyastar2d  # noqa: F401, PLC0415 - the optional peer, imported in the baseline, not in the search
     base = _rss_mib()
     mission = load_mission(mission_path)
     problem = peers.grid_problem(mission)

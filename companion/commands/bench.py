@@ -123,7 +123,7 @@ def bench_flight(path: str | Path, autopilot: str, speedup: float) -> dict:
     Latency is measured by the flight itself: from the wall-clock moment the relay received a
     LOCAL_POSITION_NED to the moment the setpoint computed from it was sent.
     """
-    from companion.flight.shell import FlyOptions  # the asyncio shell: loaded when a flight starts (see cli.py)
+    from companion.flight.shell import FlyOptions  # noqa: PLC0415 - the asyncio shell: when a flight starts (cli.py)
 
     mission = load_mission(path)
     options = FlyOptions(url="", mission_file=str(path), echo=False)
@@ -296,7 +296,7 @@ def _peer_row(mission: Mission, peer: str, results: dict, times: dict, exact: fl
 def execute(tasks: list[Task], workers: int = 1, ray_address: str | None = None) -> Iterator[list[dict[str, Any]]]:
     """Each task's rows, in the order of the tasks, whoever runs them."""
     if ray_address is not None:
-        import ray  # the optional extra (pip install -e '.[ray]'), checked by run()
+        import ray  # noqa: PLC0415 - the optional extra (pip install -e '.[ray]'), checked by run()
 
         if not ray.is_initialized():
             ray.init(address=ray_address)
@@ -418,7 +418,7 @@ def run(args: argparse.Namespace) -> int:
         return bad_input("--random generates its missions: give no mission files and no --flights")
     if args.ray is not None:
         try:
-            import ray  # noqa: F401 - the optional extra: is it installed?
+            import ray  # noqa: F401, PLC0415 - the optional extra: is it installed?
         except ModuleNotFoundError:
             return bad_input("--ray needs ray (pip install -e '.[ray]')")
     if args.random is None:

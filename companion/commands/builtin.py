@@ -32,8 +32,8 @@ async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, spe
     lockstep (the default): the sim waits for the companion's answer to each position in offboard, and
     speedup (math.inf: none) is only a cap; without it the sim runs at speedup x wall time, come what may.
     faults: what the sim injects (default: the mission's own faults block); the sim gets the flight's signing key."""
-    from companion.flight.shell import Flight  # the asyncio shells: loaded when a flight starts (see cli.py)
-    from companion.sim.shell import SimShell
+    from companion.flight.shell import Flight  # noqa: PLC0415 - the asyncio shells: when a flight starts (cli.py)
+    from companion.sim.shell import SimShell  # noqa: PLC0415 - as Flight
 
     port = free_udp_port()
     shell = await SimShell.start(mission, autopilot, out=[f"udpout:127.0.0.1:{port}"], speedup=speedup,

@@ -138,7 +138,7 @@ def problems(args: argparse.Namespace) -> list[str]:
         out.append("fault injection (--loss, --blackout, ...) applies to the built-in sim only; run `companion sim` "
                    "with the faults and fly it with --connect")
     if args.view is not None:
-        from companion.view.server import parse_address  # the live view's server: loaded when asked for
+        from companion.view.server import parse_address  # noqa: PLC0415 - the live view's server: when asked for
 
         try:
             parse_address(args.view)
@@ -176,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
     log = None
     if not args.no_log:
         log = Path(args.log) if args.log else default_log_path("logs", mission.name, time.time())
-    from companion.flight.shell import FlyOptions  # the asyncio shell: loaded when a flight starts (see cli.py)
+    from companion.flight.shell import FlyOptions  # noqa: PLC0415 - the asyncio shell: when a flight starts (cli.py)
 
     machine = MachineOptions(known_map=args.known_map, virtual_sensor=args.virtual_sensor, on_finish=args.on_finish,
                              timeout_s=args.timeout, link_timeout_s=args.link_timeout, stall_s=args.stall,
@@ -192,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
     async def fly(observer=None) -> Flight:
         flying = replace(options, observer=observer)
         if args.connect:
-            from companion.flight.shell import Flight  # as FlyOptions above
+            from companion.flight.shell import Flight  # noqa: PLC0415 - as FlyOptions above
 
             flight = Flight(mission, flying)
             await flight.run()
@@ -203,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.view is None:
             return asyncio.run(fly()).exit_code
-        from companion.view import server as view  # as parse_address above
+        from companion.view import server as view  # noqa: PLC0415 - as parse_address above
 
         # the mission's unknown obstacles are the world only where the vehicle senses them: the built-in sim's
         truth = not args.connect or args.virtual_sensor

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     result = offline.run_offline(mission, known_map=args.known_map, clock=time.perf_counter,
                                  keep_scanned=bool(args.plot))
     if args.plot:
-        from companion.plot import plot_plan  # matplotlib: loaded only when a figure is drawn
+        from companion.plot import plot_plan  # noqa: PLC0415 - matplotlib: only when a figure is drawn
 
         args.plot = plot_plan(mission, result, args.plot, known_map=args.known_map).resolve()
     if args.json:

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     if (args.plot or args.out or args.view) and not one:
         return bad_input("--plot, --out and --view take exactly one log")
     if args.view is not None:
-        from companion.view.server import parse_address  # the live view's server: loaded when asked for
+        from companion.view.server import parse_address  # noqa: PLC0415 - the live view's server: when asked for
 
         try:
             parse_address(args.view)
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         if args.view is not None:
             if setup.mission is None:
                 return bad_input(f"{path}: --view needs the mission: none in a sidecar LOG.json; pass --mission")
-            from companion.view import server as view  # as above
+            from companion.view import server as view  # noqa: PLC0415 - as above
 
             try:
                 r = view.watch_replay(args.view, log, setup, args.speed, rerun)
@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
                 _warn(f"{path}: --plot needs the flight re-run: {r.why_not}")
                 code = ExitCode.BAD_INPUT if code == ExitCode.OK else code
             else:
-                from companion.plot import plot_replay  # matplotlib: loaded only when a figure is drawn
+                from companion.plot import plot_replay  # noqa: PLC0415 - matplotlib: only when a figure is drawn
 
                 written = plot_replay(setup.mission, PlotView(r), args.plot, title=plot_title(s)).resolve()
                 s["plot"] = str(written)

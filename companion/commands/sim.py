@@ -93,7 +93,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 async def _serve(args: argparse.Namespace, mission: Mission, faults: Faults | None, key: bytes | None) -> None:
-    from companion.sim.shell import SimShell  # its asyncio shell: loaded when the sim starts (see cli.py)
+    from companion.sim.shell import SimShell  # noqa: PLC0415 - its asyncio shell: when the sim starts (cli.py)
 
     links = (args.out or [DEFAULT_OUT]) + args.listen
     sim = await SimShell.start(mission, args.autopilot, out=links, speedup=args.speedup, sysid=args.sysid,
@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
                        "to run)")
     if args.truth and (problem := check_writable("--truth", args.truth)):
         return bad_input(problem)
-    from companion.sim.shell import LINK_KINDS  # as SimShell above
+    from companion.sim.shell import LINK_KINDS  # noqa: PLC0415 - as SimShell above
 
     for url in (args.out or [DEFAULT_OUT]) + args.listen:  # bad input is refused before anything starts
         try:

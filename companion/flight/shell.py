@@ -55,6 +55,7 @@ from companion.flight.offboard import Setpoint
 from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
 from companion.link.clock import VehicleClock
 from companion.link.relay import LinkError, Relay, stamp
+from companion.link.tlog import TlogError, TlogWriter
 from companion.world.mission import Mission, mission_dict
 
 SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well above
@@ -163,8 +164,6 @@ class Flight:
         return self.exit_code
 
     async def _run(self) -> int:
-        from companion.link.tlog import TlogError, TlogWriter
-
         writer = None
         if self.log_path is not None:
             try:
@@ -199,8 +198,8 @@ class Flight:
         return self._finish()
 
     async def _fly(self) -> None:
-        import mavsdk.logging
-        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+        import mavsdk.logging  # noqa: PLC0415 - MAVSDK (and its gRPC) load when a flight starts, not with FlyOptions
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: PLC0415 - as mavsdk.logging
 
         _silence_mavsdk_log(mavsdk.logging)
         asyncio.get_running_loop().set_default_executor(DaemonExecutor())
@@ -325,7 +324,7 @@ class Flight:
 
     async def _run_action(self, run: Run) -> None:
         """One MAVSDK action; its outcome goes back to the machine as an input."""
-        from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+        from mavsdk.asyncio.plugins.action import ActionAsync, ActionError  # noqa: PLC0415 - as in _fly
 
         outcome = Outcome.OK
         try:
@@ -508,7 +507,7 @@ class Flight:
                 if not self._report_is_sidecar():
                     path.write_text(self.report.model_dump_json(indent=1) + "\n")
             if self.options.plot is not None and self.machine.record.track:
-                from companion.plot import plot_flight
+                from companion.plot import plot_flight  # noqa: PLC0415 - matplotlib: only when a figure is drawn
 
                 self._plot_written = plot_flight(self.mission, self.machine, self.options.plot).resolve()
         except OSError as err:  # the log is written already; say what could not be, keep the exit code

@@ -214,7 +214,7 @@ class Relay:
 
     def _open_serial(self, device: str, baud: int) -> None:
         try:
-            import serial  # pyserial: only needed on a real companion computer
+            import serial  # noqa: PLC0415 - pyserial: only needed on a real companion computer
         except ImportError:
             raise LinkError("serial links need pyserial: pip install pyserial") from None
         try:

@@ -218,7 +218,7 @@ def compiled() -> ModuleType | None:
         if os.environ.get("COMPANION_PURE_ASTAR", "") != "1":
             numba_cache_dir()
             try:
-                from companion.planner import _astar_numba
+                from companion.planner import _astar_numba  # noqa: PLC0415 - numba, optional and heavy: on the first search
             except ImportError:
                 pass
             else:

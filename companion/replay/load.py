@@ -12,14 +12,14 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from pydantic import ValidationError
+
+from companion.flight.machine import MachineOptions
+from companion.flight.report import FlightReport, Sidecar
+from companion.link.tlog import Skip, TlogRecord, read_tlog
 from companion.world.mission import Mission, MissionError, parse_mission
-
-if TYPE_CHECKING:  # pymavlink, numpy and pydantic models: only once a log is read
-    from companion.flight.machine import MachineOptions
-    from companion.flight.report import FlightReport
-    from companion.link.tlog import Skip, TlogRecord
 
 
 @dataclass
@@ -62,8 +62,6 @@ class LoadedLog:
 
 def load_log(path: str | Path) -> LoadedLog:
     """Read a whole log; raises TlogError only if the file cannot be read at all."""
-    from companion.link.tlog import read_tlog
-
     path = Path(path)  # the sidecar LOG.json is found beside it
     reader = read_tlog(path)
     records: list[TlogRecord] = []
@@ -133,11 +131,6 @@ def read_sidecar(log_path: Path) -> tuple[dict[str, Any] | None, str | None]:
 
 def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: str | None) -> Setup:
     """The mission (--mission, else the sidecar's), the machine's options and the clock's rate."""
-    from pydantic import ValidationError
-
-    from companion.flight.machine import MachineOptions
-    from companion.flight.report import FlightReport, Sidecar
-
     doc, problem = read_sidecar(log.path)
     notes = [problem] if problem else []
     meta = log.path.with_suffix(".json").name

@@ -28,16 +28,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from companion.flight import journal
+from companion.flight.drive import Drive, report_speedup
+from companion.flight.machine import ActionDone, Ending, Event, FlightMachine, Run, SendCommand, SendSetpoint
+from companion.flight.offboard import Setpoint, mavlink
+from companion.link.clock import VehicleClock
 from companion.link.ids import COMPANION_COMPONENT as COMPANION_COMPID
 from companion.link.ids import LINK_JOURNAL, LINK_RECEIVED, LINK_SENT
 from companion.replay.load import LoadedLog, Setup
-
-if TYPE_CHECKING:
-    from companion.flight.drive import Drive
-    from companion.flight.machine import Ending, FlightMachine, Run, SendCommand
-    from companion.flight.offboard import Setpoint
 
 # The logged setpoint is float32: it resolves 0.5 mm or better within 8 km of the local origin, so 1 mm
 # absorbs the rounding of any real flight and still catches any change a planner edit would make.
@@ -173,11 +173,6 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
 
     `observe(machine, t_s)`, when given, is called after each input the machine took (the live view, which
     paces the re-run to the flight's vehicle time); whatever it raises ends the re-run there."""
-    from companion.flight import journal
-    from companion.flight.drive import Drive, report_speedup
-    from companion.flight.machine import Event, FlightMachine, Run
-    from companion.link.clock import VehicleClock
-
     r = Rerun(setup, journal_records=sum(1 for rec in log.records if rec.link == LINK_JOURNAL))
     clock = VehicleClock(setup.rate)
     if setup.mission is None:
@@ -269,8 +264,6 @@ class _Check:
                                "time_boot_ms": tag, "x": float(msg.x), "y": float(msg.y), "z": float(msg.z)}
 
     def take(self, outs: list, index: int) -> None:
-        from companion.flight.machine import Run, SendCommand, SendSetpoint
-
         for out in outs:
             if isinstance(out, SendSetpoint):
                 self.computed.setdefault(out.setpoint.tag_ms, []).append(out.setpoint)
@@ -350,8 +343,6 @@ def _same_command(out: SendCommand, command: int, params: tuple[float, ...]) -> 
 
 
 def _command_json(command: int, params: tuple[float, ...]) -> dict[str, Any]:
-    from companion.flight.offboard import mavlink
-
     entry = mavlink.enums["MAV_CMD"].get(command)
     name = entry.name.removeprefix("MAV_CMD_") if entry is not None else f"command {command}"
     return {"command": command, "name": name, "params": [p if math.isfinite(p) else None for p in params]}
@@ -364,8 +355,6 @@ def _setpoint_json(sp: Setpoint) -> dict[str, Any]:
 
 def _describe(event, t_s: float, index: int) -> dict[str, Any]:
     """An input of the machine (a vehicle frame or a journal event, at vehicle time `t_s`), for a divergence report."""
-    from companion.flight.machine import ActionDone, Event
-
     out: dict[str, Any] = {"t_s": round(t_s, 4), "record": index}
     if not isinstance(event, Event):
         msg = event

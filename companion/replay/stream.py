@@ -7,6 +7,7 @@ import time
 from typing import TYPE_CHECKING
 
 from companion.link.ids import LINK_RECEIVED
+from companion.link.url import MavlinkUrl
 
 if TYPE_CHECKING:
     from companion.link.tlog import TlogRecord
@@ -14,8 +15,6 @@ if TYPE_CHECKING:
 
 def parse_out(url: str) -> tuple[str, int]:
     """udpout:HOST:PORT or udp:HOST:PORT (or the same with '://'): (host, port); ValueError otherwise."""
-    from companion.link.url import MavlinkUrl
-
     u = MavlinkUrl.parse(url, allowed=("udpout",), aliases={"udp": "udpout"})
     return u.host, u.port
 

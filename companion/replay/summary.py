@@ -17,6 +17,10 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from companion.flight import journal
+from companion.flight.machine import Action, Phase, Run
+from companion.flight.offboard import autopilot_name, is_armed, is_offboard_mode, mavlink, mode_name
+from companion.flight.report import build_report, max_gap_s, percentile, rate_hz
 from companion.link.ids import (
     AUTOPILOT_COMPONENT,
     COMPANION_COMPONENT,
@@ -28,7 +32,7 @@ from companion.link.ids import (
 )
 from companion.link.statustext import StatusTextReader
 from companion.replay.load import LoadedLog
-from companion.replay.rerun import Rerun
+from companion.replay.rerun import TOLERANCE_M, Rerun
 
 MODE_WINDOW_S = 3.0  # vehicle seconds from a request to the heartbeat that shows the new mode
 DIRECTIONS = {LINK_RECEIVED: "received", 1: "link 1", LINK_JOURNAL: "journal", LINK_SENT: "sent"}
@@ -40,16 +44,12 @@ REPORT_TIMING = {"setpoint_rate_hz": (0.03, 0.0), "max_setpoint_gap_s": (0.1, 0.
 
 
 def _enum_name(enum: str, value: int, prefix: str) -> str:
-    from companion.flight.offboard import mavlink
-
     entry = mavlink.enums[enum].get(value)
     return entry.name.removeprefix(prefix) if entry is not None else f"{enum} {value}"
 
 
 def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     """The replay as one JSON-able dict (None where a figure needs the re-run and there is none)."""
-    from companion.flight.offboard import autopilot_name
-
     s, m = r.setup, r.machine
     scan = _scan(log, r)
     times = r.times
@@ -77,8 +77,6 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
         out["notes"].append(f"not re-run: {r.why_not}")
     sent = scan["counts"]["sent", "SET_POSITION_TARGET_LOCAL_NED"]
     if m is None:
-        from companion.flight.report import max_gap_s, rate_hz
-
         out["flight"] = {"path_length_m": round(scan["local_path_m"], 3), "frame": "local NED while in offboard mode"}
         out["ending"] = None
         out["dropped"] = None
@@ -108,7 +106,6 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     if r.crashed:
         out["notes"].append(f"the flight logic raised on this log: {r.crashed}")
     out["dropped"] = dict(rec.dropped)
-    from companion.flight.report import percentile
 
     lat = [v * 1e3 for v in r.latency_s]
     out["setpoints"] = {"sent": sent, "in_offboard": len(r.sends_s), "rate_hz": report.setpoint_rate_hz,
@@ -124,8 +121,6 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
 
 def rebuilt_report(log: LoadedLog, r: Rerun):
     """The fly report, built again by the same function from the re-run machine and the sends read back."""
-    from companion.flight.report import build_report
-
     s = r.setup
     return build_report(r.machine, r.sends_s, connect=s.options.where, speedup=r.speed, mission_file=s.mission_file,
                         latency_s=r.latency_s, log=str(log.path))
@@ -148,10 +143,6 @@ def compare_reports(mine, theirs) -> dict[str, dict[str, Any]]:
 
 def _scan(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     """What the summary reads straight off the log: the vehicle, modes and who set them, texts, counts."""
-    from companion.flight import journal
-    from companion.flight.machine import Action, Phase, Run
-    from companion.flight.offboard import is_armed, is_offboard_mode, mavlink, mode_name
-
     m = r.machine
     sysid = m.sysid if m is not None and m.sysid is not None else None
     autopilot = vtype = firmware = None
@@ -348,8 +339,6 @@ def _phase_runs(phases: list[dict[str, Any]]) -> list[str]:
 
 
 def print_check(path: Path, check: dict[str, Any], log: LoadedLog, r: Rerun) -> None:
-    from companion.replay.rerun import TOLERANCE_M
-
     dmg = f" (log damaged: {'; '.join(log.damage())})" if log.skipped else ""
     if r.machine is None:
         print(f"FAIL {path}: cannot be re-run: {r.why_not}{dmg}")

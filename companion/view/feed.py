@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from companion.world.geometry import OccupancyGrid
 from companion.world.mission import BoxObstacle, CircleObstacle, Mission
 
 if TYPE_CHECKING:
@@ -161,8 +162,6 @@ class Feed:
     def __init__(self, mission: Mission, truth: bool, source: str = "fly"):
         self.mission, self.truth, self.source = mission, truth, source
         cfg = mission.planner
-        from companion.world.geometry import OccupancyGrid
-
         grid = OccupancyGrid.empty(mission.world.bounds, cfg.cell_size)  # the memory's grid, as memory.py builds it
         self.grid_origin, self.cell_m, self.grid_shape = grid.origin, grid.cell_size, grid.shape
         self.scan = ScanReader(self.grid_shape, self.cell_m)

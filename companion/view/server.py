@@ -306,8 +306,6 @@ async def serve_during(server: ViewServer, run: Callable[[Callable[..., None]], 
 async def watch_flight(address: str, mission: Any, truth: bool, fly: Callable[..., Awaitable[Any]],
                        where: str = "") -> Any:
     """`companion fly --view`: the view on `address`, around `fly(observer)`; returns the flight."""
-    from companion.view.feed import Feed
-
     host, port = parse_address(address)
 
     def verdict(flight: Any) -> tuple[Any, str]:
@@ -322,8 +320,6 @@ async def watch_flight(address: str, mission: Any, truth: bool, fly: Callable[..
 def watch_replay(address: str, log: Any, setup: Any, speed: float, rerun: Callable[..., Any]) -> Any:
     """`companion replay --view`: the view on `address` while `rerun(log, setup, observe)` re-runs the flight on a
     thread of its own at `speed` times its vehicle time; returns the re-run (complete: the summary needs it)."""
-    from companion.view.feed import Feed
-
     host, port = parse_address(address)
     o = setup.options
     mission = setup.mission.with_known_map() if o.known_map else setup.mission
