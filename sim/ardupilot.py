@@ -16,10 +16,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.world.mission import Mission
 
 from . import position_control as pc
-from .flavour import Flavour, Phase, default_ceiling_m
+from .flavour import AutopilotState, Flavour, default_ceiling_m
 from .params import INT8, INT16, ParamDef, ParamTable
 from .position_control import ArduPilotControl
-from .vehicle import Limits
+from .vehicle import AirframeLimits
 
 MODES = {"stabilize": 0, "acro": 1, "alt_hold": 2, "auto": 3, "guided": 4, "loiter": 5, "rtl": 6,
          "circle": 7, "land": 9, "poshold": 16, "brake": 17, "smart_rtl": 21}
@@ -52,7 +52,7 @@ class ArduPilot(Flavour):
     ground_modes = frozenset(MODES)  # any mode can be selected on the ground
     mode_event = {"guided": "offboard", "land": "land", "rtl": "rtl", "smart_rtl": "rtl",
                   **{m: "hold" for m in HOLD_MODES}}
-    transitions = {(Phase.TAKEOFF, "reached"): Phase.OFFBOARD}  # the take-off ends in GUIDED
+    transitions = {(AutopilotState.TAKEOFF, "reached"): AutopilotState.OFFBOARD}  # the take-off ends in GUIDED
     takeoff_modes = frozenset({"guided"})
     position_before_ready = False
     base_mode = 0x59  # CUSTOM_MODE_ENABLED | GUIDED | STABILIZE | MANUAL_INPUT, as ArduCopter sends
@@ -111,19 +111,19 @@ class ArduPilot(Flavour):
     def mode_names(self) -> list[str]:
         return list(MODES)
 
-    def auto_mode(self, phase: Phase, mode: str) -> str:
-        if phase in (Phase.TAKEOFF, Phase.OFFBOARD):
+    def auto_mode(self, phase: AutopilotState, mode: str) -> str:
+        if phase in (AutopilotState.TAKEOFF, AutopilotState.OFFBOARD):
             return "guided"
-        if phase in (Phase.LAND, Phase.LANDED):
+        if phase in (AutopilotState.LAND, AutopilotState.LANDED):
             return "land"
-        if phase == Phase.RTL:
+        if phase == AutopilotState.RTL:
             return "rtl"
-        if phase == Phase.HOLD:
+        if phase == AutopilotState.HOLD:
             return mode if mode in HOLD_MODES else "loiter"
         return mode  # on the ground ArduPilot keeps the selected mode
 
-    def limits(self, p: ParamTable) -> Limits:
-        return Limits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100)
+    def limits(self, p: ParamTable) -> AirframeLimits:
+        return AirframeLimits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100)
 
     def controller(self, p: ParamTable) -> ArduPilotControl:
         # AC_AttitudeControl::input_thrust_vector_heading_rad: the heading rate is held to ATC_SLEW_YAW

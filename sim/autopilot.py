@@ -46,12 +46,12 @@ from companion.world.mission import Mission
 
 from .ardupilot import ArduPilot
 from .faults import FaultPlan
-from .flavour import Flavour, Phase
+from .flavour import AutopilotState, Flavour
 from .mission_store import MissionStore
 from .params import INT32, ParamDef, ParamError, ParamTable
 from .px4 import PX4
-from .sensor import Contact, World
-from .truth import Collision, ModeChange, Sample, Truth
+from .sensor import Contact, TrueWorld
+from .truth import Impact, ModeChange, Sample, Truth
 from .vehicle import Command, Vehicle
 
 M = mavlink
@@ -74,10 +74,10 @@ PREARM_BIT = M.MAV_SYS_STATUS_PREARM_CHECK  # MAVSDK's "armable" follows this he
 SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
            | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_AHRS)
 
-P = Phase
+P = AutopilotState
 AIRBORNE = (P.TAKEOFF, P.HOLD, P.OFFBOARD, P.LAND, P.RTL)
 ON_GROUND = (P.DISARMED, P.ARMED, P.LANDED)
-TRANSITIONS: dict[tuple[Phase, str], Phase] = {
+TRANSITIONS: dict[tuple[AutopilotState, str], AutopilotState] = {
     (P.DISARMED, "arm"): P.ARMED,
     (P.ARMED, "arm"): P.ARMED,
     (P.ARMED, "disarm"): P.DISARMED,
@@ -114,7 +114,7 @@ class SimFailure(RuntimeError):
 
 
 @dataclass
-class Setpoint:
+class PositionTarget:
     """One SET_POSITION_TARGET_LOCAL_NED, decoded (local NED, m, m/s, rad); finite wherever not None.
     A position axis None is free (it follows the velocity); a velocity axis not given is 0."""
 
@@ -144,21 +144,21 @@ def statustext(severity: int, text: str) -> list[Msg]:
             for k, i in enumerate(range(0, len(data), 50))]
 
 
-def _place(mission: Mission, home: tuple[float, float, float] | None) -> tuple[tuple[float, float, float], World]:
+def _place(mission: Mission, home: tuple[float, float, float] | None) -> tuple[tuple[float, float, float], TrueWorld]:
     """The sim's home (lat, lon, AMSL alt: the origin of its local NED, where it spawns) and its world.
 
     A mission without a home of its own is placed with its start at the sim's home. A mission with one is
     where it is on the map: by default the sim spawns at its start; given a home, the sim spawns there, and
     the world is the mission's frame seen from it (through lat/lon, as the vehicle's EKF would see it)."""
     if mission.home is None:
-        return home, World(mission)
+        return home, TrueWorld(mission)
     mission_ref = geodesy.Reference(mission.home.lat, mission.home.lon)
     if home is None:
         home = (*mission_ref.reproject(*mission.start), mission.home.alt)
     # on MAVLink's grid (1e-7 degree, mm), so the HOME_POSITION and GPS_GLOBAL_ORIGIN it sends are exact
     home = (round(home[0] * 1e7) / 1e7, round(home[1] * 1e7) / 1e7, round(home[2] * 1e3) / 1e3)
     shift = geodesy.Shift(geodesy.Reference(home[0], home[1]), mission_ref)
-    return home, World(mission, shift.affine())  # the 400 Hz collision check: affine, within a millimetre
+    return home, TrueWorld(mission, shift.affine())  # the 400 Hz collision check: affine, within a millimetre
 
 
 class Autopilot:
@@ -179,7 +179,7 @@ class Autopilot:
         self.steps = 0  # time is steps * dt_s: no drift from summing floats
         self.phase, self.mode, self.phase_t_s = P.DISARMED, self.flavour.boot_mode, 0.0
         self.mode_after_disarm = self.flavour.boot_mode  # see Flavour.disarm_returns_to
-        self.setpoint: Setpoint | None = None
+        self.setpoint: PositionTarget | None = None
         self.last_setpoint_t_s = -math.inf
         self.hold_ned = self.vehicle.position
         self.takeoff_alt_m = 0.0
@@ -360,7 +360,7 @@ class Autopilot:
         loss = self.flavour.offboard_loss(self.params)
         return loss is not None and self.t_s - self.last_setpoint_t_s <= loss[0]
 
-    def _enter(self, prev: Phase) -> None:
+    def _enter(self, prev: AutopilotState) -> None:
         v = self.vehicle
         if self.phase == P.ARMED:
             self.crashed = False
@@ -470,7 +470,7 @@ class Autopilot:
         v = self.vehicle
         if speed is None:
             speed = math.sqrt(v.vn ** 2 + v.ve ** 2 + v.vd ** 2)
-        self.truth.collisions.append(Collision(round(self.t_s, 4), contact.obstacle, contact.point[0],
+        self.truth.collisions.append(Impact(round(self.t_s, 4), contact.obstacle, contact.point[0],
                                                contact.point[1], v.north_m, v.east_m, v.altitude_m, speed))
         v.stop()
         self.crashed = True
@@ -692,7 +692,7 @@ class Autopilot:
         self.setpoint = sp
         self.last_setpoint_t_s = self.t_s
 
-    def _read_target(self, msg: Msg) -> tuple[Setpoint | None, str | None, str | None]:
+    def _read_target(self, msg: Msg) -> tuple[PositionTarget | None, str | None, str | None]:
         """(the setpoint, None, None), (None, None, None) when nothing in it is simulated, or (None, reason, why)."""
         mask, f = msg.type_mask, self.flavour
         raw_pos, raw_vel = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
@@ -719,14 +719,14 @@ class Autopilot:
         yaw = None if mask & 0x400 or not math.isfinite(msg.yaw) else msg.yaw  # no yaw: keep the heading
         position = None if pos == [None, None, None] else (pos[0], pos[1], pos[2])
         velocity = None if vel == [None, None, None] else tuple(0.0 if x is None else x for x in vel)
-        return Setpoint(position, velocity, yaw, self.t_s), None, None
+        return PositionTarget(position, velocity, yaw, self.t_s), None, None
 
     def _refuse_target(self, reason: str, why: str) -> None:
         """A refused target is no setpoint (the offboard-loss timer runs on); a vehicle under external control stops
         and holds where it is (PX4's "Failsafe: stop and wait", ArduPilot's "input is not valid so stop")."""
         self._refuse(reason, why)
         if self.phase == P.OFFBOARD:
-            self.setpoint = Setpoint(None, (0.0, 0.0, 0.0), None, self.t_s)
+            self.setpoint = PositionTarget(None, (0.0, 0.0, 0.0), None, self.t_s)
 
     def _on_param_request_list(self, msg: Msg) -> None:
         for name in self.params.names:

@@ -13,7 +13,7 @@ from companion.world.mission import Mission
 
 from .params import ParamDef, ParamTable
 from .position_control import ArduPilotControl, PX4Control
-from .vehicle import Limits
+from .vehicle import AirframeLimits
 
 
 def default_ceiling_m(mission: Mission) -> float:
@@ -22,7 +22,7 @@ def default_ceiling_m(mission: Mission) -> float:
     return max(100.0, mission.altitude + 50.0)
 
 
-class Phase(StrEnum):
+class AutopilotState(StrEnum):
     DISARMED = "disarmed"
     ARMED = "armed"  # on the ground, motors spinning, waiting for a take-off
     TAKEOFF = "takeoff"
@@ -42,7 +42,7 @@ class Flavour:
     boot_mode = "hold"
     ground_modes: frozenset[str] = frozenset()  # modes that can be selected on the ground
     mode_event: dict[str, str] = {}  # mode name -> state machine event when airborne
-    transitions: dict[tuple[Phase, str], Phase] = {}  # rows that override the shared table
+    transitions: dict[tuple[AutopilotState, str], AutopilotState] = {}  # rows that override the shared table
     offboard_needs_setpoints = False  # PX4: OFFBOARD refused unless setpoints are streaming
     # PX4: a disarm goes back to the last of these modes a mode command selected (None: the mode stays as the
     # phase has it). PX4's UserModeIntention::onDisarm restores the last mode the user chose that does not
@@ -70,11 +70,11 @@ class Flavour:
     def mode_names(self) -> list[str]:
         raise NotImplementedError
 
-    def auto_mode(self, phase: Phase, mode: str) -> str:
+    def auto_mode(self, phase: AutopilotState, mode: str) -> str:
         """The mode a phase shows when the autopilot enters it by itself (take-off done, landed)."""
         raise NotImplementedError
 
-    def limits(self, p: ParamTable) -> Limits:
+    def limits(self, p: ParamTable) -> AirframeLimits:
         raise NotImplementedError
 
     def controller(self, p: ParamTable) -> PX4Control | ArduPilotControl | None:

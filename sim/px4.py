@@ -15,10 +15,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.world.mission import Mission
 
 from . import position_control
-from .flavour import Flavour, Phase, default_ceiling_m
+from .flavour import AutopilotState, Flavour, default_ceiling_m
 from .params import INT32, ParamDef, ParamTable
 from .position_control import PX4Control
-from .vehicle import Limits
+from .vehicle import AirframeLimits
 
 MODES = {  # name -> (main, sub)
     "manual": (1, 0), "altctl": (2, 0), "posctl": (3, 0), "ready": (4, 1), "takeoff": (4, 2),
@@ -107,13 +107,13 @@ class PX4(Flavour):
     def mode_names(self) -> list[str]:
         return list(MODES)
 
-    def auto_mode(self, phase: Phase, mode: str) -> str:
-        if phase in (Phase.ARMED,):
+    def auto_mode(self, phase: AutopilotState, mode: str) -> str:
+        if phase in (AutopilotState.ARMED,):
             return mode
-        return {Phase.DISARMED: "hold", Phase.LANDED: "land"}.get(phase, str(phase))
+        return {AutopilotState.DISARMED: "hold", AutopilotState.LANDED: "land"}.get(phase, str(phase))
 
-    def limits(self, p: ParamTable) -> Limits:
-        return Limits(p["MPC_XY_VEL_MAX"], p["MPC_ACC_HOR_MAX"], p["MPC_Z_VEL_MAX_UP"])
+    def limits(self, p: ParamTable) -> AirframeLimits:
+        return AirframeLimits(p["MPC_XY_VEL_MAX"], p["MPC_ACC_HOR_MAX"], p["MPC_Z_VEL_MAX_UP"])
 
     def controller(self, p: ParamTable) -> PX4Control:
         return PX4Control(xy_p=p["MPC_XY_P"], vel_p=p["MPC_XY_VEL_P_ACC"], vel_i=p["MPC_XY_VEL_I_ACC"],

@@ -28,7 +28,7 @@ class Contact:
     distance_m: float  # signed distance from the centre to the obstacle's boundary
 
 
-class World:
+class TrueWorld:
     def __init__(self, mission: Mission,
                  to_world: Callable[[float, float], tuple[float, float]] | None = None) -> None:
         """to_world: local NED (north, east) -> mission frame, when it is not spawn + (north, east): a vehicle

@@ -51,7 +51,7 @@ from companion.world.mission import Mission
 
 from .autopilot import Autopilot, Msg
 from .faults import DelayLine
-from .flavour import Phase
+from .flavour import AutopilotState
 from .lockstep import Lockstep
 from .protocol import Protocol
 from .truth import Truth
@@ -401,7 +401,7 @@ class SimShell:
         """After a client's bytes were handled: if the sim was waiting for them, take its next steps now (the
         autopilot has applied the answer by then), and let the clock task know."""
         if self._waiting and not self._stopped and self.lockstep is not None and not self.lockstep.waiting(
-                self.autopilot.t_s, self.autopilot.phase is Phase.OFFBOARD):
+                self.autopilot.t_s, self.autopilot.phase is AutopilotState.OFFBOARD):
             wall = asyncio.get_running_loop().time()
             self.waited_wall_s += wall - self._wait_began
             self._waiting = False
@@ -413,11 +413,11 @@ class SimShell:
         """Step up to where the gate allows, but never past the next position while the companion is in control,
         and send what the steps produced. Returns the gate's target."""
         gate, ap = self.lockstep, self.autopilot
-        offboard = ap.phase is Phase.OFFBOARD
+        offboard = ap.phase is AutopilotState.OFFBOARD
         # a reboot, or positions lost on the way for a while (a blackout): the companion hears nothing, and its clock
         # runs on at 1x, as it would for a real vehicle; so does the sim then
         deaf = ap.faults.link_active and ap.t_s - self._delivered_t_s > DEAF_S
-        target = gate.target(ap.t_s, wall_s, offboard, armed_on_ground=ap.phase is Phase.ARMED,
+        target = gate.target(ap.t_s, wall_s, offboard, armed_on_ground=ap.phase is AutopilotState.ARMED,
                              slow=ap.rebooting or (offboard and deaf))
         # never hold the loop for long (the sockets wait), and stop at the step that sends the next position:
         # in control, that position must be answered before the sim steps on; and at the next late datagram
@@ -430,7 +430,7 @@ class SimShell:
         tags = [m.time_boot_ms if m.get_type() == LOCAL_POSITION_NED else None for m in msgs]
         self._send(self.protocol.encode(msgs), tags)
         self._release()
-        waiting = gate.waiting(ap.t_s, ap.phase is Phase.OFFBOARD)
+        waiting = gate.waiting(ap.t_s, ap.phase is AutopilotState.OFFBOARD)
         if waiting and not self._waiting:
             self._wait_began = wall_s
         self._waiting = waiting

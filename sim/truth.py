@@ -39,7 +39,7 @@ class Sample:
 
 
 @dataclass(frozen=True)
-class Collision:
+class Impact:
     t_s: float
     obstacle: str
     x_m: float  # mission frame: the vehicle's centre at contact
@@ -95,7 +95,7 @@ class Truth:
     spawn: tuple[float, float]
     sample_hz: float = 10.0
     samples: list[Sample] = field(default_factory=list)
-    collisions: list[Collision] = field(default_factory=list)
+    collisions: list[Impact] = field(default_factory=list)
     mode_changes: list[ModeChange] = field(default_factory=list)
     statustexts: list[tuple[float, int, str]] = field(default_factory=list)  # (t_s, severity, text)
     min_clearance_m: float = math.inf  # vehicle disc to the nearest standing obstacle, airborne

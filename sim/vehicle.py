@@ -37,7 +37,7 @@ class Command:
 
 
 @dataclass
-class Limits:
+class AirframeLimits:
     max_speed_m_s: float = 5.0  # horizontal
     max_accel_m_s2: float = 3.0
     max_climb_m_s: float = 2.0  # vertical, up and down
@@ -54,7 +54,7 @@ def sqrt_controller(error: float, p: float, accel: float) -> float:
 
 @dataclass
 class Vehicle:
-    limits: Limits
+    limits: AirframeLimits
     north_m: float = 0.0
     east_m: float = 0.0
     down_m: float = 0.0

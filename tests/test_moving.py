@@ -119,10 +119,10 @@ def test_a_waypoint_on_a_moving_obstacles_way_is_allowed():
 # -- the sim's world at time t (no sockets) ----------------------------------------------------------
 
 def test_the_sims_world_senses_collides_with_and_measures_the_obstacle_where_it_is_at_t():
-    from companion.sim.sensor import World
+    from companion.sim.sensor import TrueWorld
 
     m = load_mission(CROSSING)
-    world = World(m)  # spawn at the start (0, 0): local north, east = mission x, y
+    world = TrueWorld(m)  # spawn at the start (0, 0): local north, east = mission x, y
     for t in (0.0, 2.0, CROSSES, 5.5, 8.0, 12.0, 13.0, 100.0):
         y = triangle(t, -HALF, HALF, SPEED)
         there = [geometry.Circle((30.0, y), RADIUS, "crossing circle")]

@@ -17,7 +17,7 @@ from companion.link.relay import Relay
 from companion.link.signing import KEY_ENV, SigningKeyError, load_key
 from companion.link.url import MavlinkUrl
 from companion.sim.autopilot import Autopilot
-from companion.sim.flavour import Phase
+from companion.sim.flavour import AutopilotState
 from companion.sim.protocol import Protocol
 from companion.sim.shell import SimShell
 from companion.world.load import load_mission
@@ -56,10 +56,10 @@ def test_an_unsigned_or_wrong_key_client_cannot_arm_disarm_change_mode_set_a_par
     ap, proto = sim()
     bad, good = client(key), client(KEY)
     said = proto.receive("gcs", encode(bad, arm()))
-    assert ap.phase is Phase.DISARMED and proto.stats.rejected == 1
+    assert ap.phase is AutopilotState.DISARMED and proto.stats.rejected == 1
     assert [m.text for m in statustexts(said)] == ["Signing: unsigned or badly signed MAVLink refused"]
     proto.receive("ok", encode(good, arm()))
-    assert ap.phase is Phase.ARMED  # the key holder can
+    assert ap.phase is AutopilotState.ARMED  # the key holder can
     mode, param = ap.mode, ap.params["COM_OBL_RC_ACT"]
     attempts = [arm(0.0, 21196),  # force-disarm
                 M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 4, 5, 0, 0, 0, 0),  # AUTO.RTL
@@ -68,10 +68,10 @@ def test_an_unsigned_or_wrong_key_client_cannot_arm_disarm_change_mode_set_a_par
     out = []
     for msg in attempts:
         out += proto.receive("gcs", encode(bad, msg))
-    assert ap.phase is Phase.ARMED and ap.mode == mode and ap.params["COM_OBL_RC_ACT"] == param
+    assert ap.phase is AutopilotState.ARMED and ap.mode == mode and ap.params["COM_OBL_RC_ACT"] == param
     assert ap.intervals[M.MAVLINK_MSG_ID_HEARTBEAT] > 0
     assert statustexts(out) == [] and proto.stats.rejected == 5  # counted, said once only
-    ap.phase, ap.setpoint = Phase.OFFBOARD, None  # in offboard: a target from them goes nowhere
+    ap.phase, ap.setpoint = AutopilotState.OFFBOARD, None  # in offboard: a target from them goes nowhere
     proto.receive("gcs", encode(bad, M.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, M.MAV_FRAME_LOCAL_NED, 3576, 50, 50, -10, 0, 0, 0, 0, 0, 0, 0, 0)))
     assert ap.setpoint is None and proto.stats.setpoints == 0
@@ -82,16 +82,16 @@ def test_replayed_signed_frames_are_refused_on_any_peer():
     good = client(KEY)
     captured = encode(good, arm())
     proto.receive("a", captured)
-    assert ap.phase is Phase.ARMED
+    assert ap.phase is AutopilotState.ARMED
     proto.receive("a", encode(good, arm(0.0)))
-    assert ap.phase is Phase.DISARMED
+    assert ap.phase is AutopilotState.DISARMED
     for peer in ("a", "another-port"):  # one signing state for every peer: a new address is no new stream
         proto.receive(peer, captured)
-        assert ap.phase is Phase.DISARMED
+        assert ap.phase is AutopilotState.DISARMED
     assert proto.stats.rejected == 2
     old = client(KEY, timestamp=T0 - 120 * 100_000, sysid=254)  # a stream never heard, two minutes old
     proto.receive("b", encode(old, arm()))
-    assert ap.phase is Phase.DISARMED and proto.stats.rejected == 3
+    assert ap.phase is AutopilotState.DISARMED and proto.stats.rejected == 3
 
 
 def test_a_forged_frame_with_a_huge_timestamp_does_not_lock_out_the_key_holder():
@@ -99,7 +99,7 @@ def test_a_forged_frame_with_a_huge_timestamp_does_not_lock_out_the_key_holder()
     forged = client(WRONG, timestamp=2**48 - 10)  # same ids and link id as the genuine client below
     proto.receive("x", encode(forged, arm()))
     proto.receive("ok", encode(client(KEY), arm()))
-    assert ap.phase is Phase.ARMED and proto.stats.rejected == 1
+    assert ap.phase is AutopilotState.ARMED and proto.stats.rejected == 1
 
 
 def test_the_sim_signs_every_frame_it_sends():
@@ -251,14 +251,14 @@ async def test_ground_stations_with_and_without_the_key_on_the_wire():
             g.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0)
             g.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", 6.0, M.MAV_PARAM_TYPE_INT32)
         await shell.sleep(1.0)
-        assert shell.autopilot.phase is Phase.DISARMED and shell.autopilot.params["COM_OBL_RC_ACT"] == 0
+        assert shell.autopilot.phase is AutopilotState.DISARMED and shell.autopilot.params["COM_OBL_RC_ACT"] == 0
         answered = [await asyncio.to_thread(g.acks) for g in gcss]
         assert shell.protocol.stats.rejected >= 6 and answered == [[], []]
         owner = Gcs(port, KEY, 255)
         gcss.append(owner)
         owner.mav.heartbeat_send(6, 8, 0, 0, 0)
         owner.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
-        assert await shell.wait_until(lambda ap: ap.phase is Phase.ARMED, timeout_sim_s=5.0)
+        assert await shell.wait_until(lambda ap: ap.phase is AutopilotState.ARMED, timeout_sim_s=5.0)
         acks = await asyncio.to_thread(owner.acks)  # it reads the sim's signed answer
         assert [a.result for a in acks if a.command == M.MAV_CMD_COMPONENT_ARM_DISARM] == [M.MAV_RESULT_ACCEPTED]
     finally:

@@ -13,7 +13,7 @@ from companion.sim.autopilot import FORCE_DISARM, MAX_STREAM_HZ, Autopilot
 from companion.sim.protocol import Protocol, codec, decode, encode
 from companion.sim.shell import PeerTable
 from companion.sim.truth import Sample, Truth
-from companion.sim.vehicle import Command, Limits, Vehicle
+from companion.sim.vehicle import AirframeLimits, Command, Vehicle
 from companion.world.mission import parse_mission
 
 NAN = math.nan
@@ -78,7 +78,7 @@ def offboard(ap: Autopilot, n: float, e: float, d: float) -> None:
 # ---- vehicle -----------------------------------------------------------------------------------
 
 def test_vehicle_respects_limits_and_settles_with_a_small_overshoot() -> None:
-    v = Vehicle(Limits(max_speed_m_s=5.0, max_accel_m_s2=3.0, max_climb_m_s=2.0))
+    v = Vehicle(AirframeLimits(max_speed_m_s=5.0, max_accel_m_s2=3.0, max_climb_m_s=2.0))
     v.down_m = -10.0
     top_speed, peak, dt = 0.0, 0.0, 1 / 400
     prev = v.velocity

@@ -17,7 +17,7 @@ from companion.planner.search import shortest_of_all
 from companion.world import geometry
 from companion.world.geometry import Circle, OccupancyGrid, Polygon, ShapeIndex
 from companion.world.mission import parse_mission
-from sim.sensor import World
+from sim.sensor import TrueWorld
 
 BOUNDS = ((-7.3, -4.1), (31.0, 22.6))  # not a whole number of tiles either way
 CELL = 0.5
@@ -197,7 +197,7 @@ def test_the_sims_sensor_and_collision_check_equal_asking_every_obstacle():
                               "height": float(rng.choice([5.0, 30.0]))})
     m = parse_mission({"name": "random", "start": [-20, -20], "waypoints": [[426, 426]],
                        "world": {"bounds": [[-30, -30], [430, 430]], "obstacles": obstacles}})
-    world = World(m)
+    world = TrueWorld(m)
     everything = m.all_shapes()
     for x, y in rng.uniform(-20, 420, (300, 2)):
         for alt in (3.0, 10.0):

@@ -71,7 +71,7 @@ class Limits:
 
 
 @dataclass(frozen=True)
-class Reference:
+class Guidance:
     """What to fly now: a position on the path (x north, y east, m) and a velocity (m/s)."""
 
     position: Vec
@@ -171,14 +171,14 @@ class SpeedProfile:
         return math.sqrt(self.limits.max_accel_m_s2 * min(r_curve, r_cut))
 
     def reference(self, position: Sequence[float], velocity: Sequence[float], feed_forward: bool = True,
-                  last_speed_m_s: float | None = None, reaction_s: float = REACTION_S) -> Reference:
+                  last_speed_m_s: float | None = None, reaction_s: float = REACTION_S) -> Guidance:
         """The setpoint for a vehicle at `position` with `velocity` (m/s, x north / y east); `last_speed_m_s` is
         the speed the previous setpoint asked for, if it asked for one on this path."""
         i, foot = project(self.path, position)
         s0 = self.s[i] + math.dist(self.path[i], foot)
         heading = self._heading(i) if len(self.path) > 1 else None
         if heading is None or self.s[-1] - s0 < 1e-9:  # at the end of the path: stop there
-            return Reference(foot, (0.0, 0.0), 0.0, None)
+            return Guidance(foot, (0.0, 0.0), 0.0, None)
         a = self.limits.max_accel_m_s2
         v0 = max(float(velocity[0]) * math.cos(heading) + float(velocity[1]) * math.sin(heading), 0.0)
         if last_speed_m_s is not None:
@@ -195,23 +195,23 @@ class SpeedProfile:
             # autopilot closes at its own pace. Not while the vehicle still moves: to a position target d away
             # PX4 flies at 0.95 d, which brakes a coasting vehicle far less than a low velocity feed-forward does
             target, heading = self.point_at(s0 + CREEP_LEAD_M)
-            return Reference(target, (0.0, 0.0), speed, heading)
+            return Guidance(target, (0.0, 0.0), speed, heading)
         lead = speed * (SETPOINT_LEAD_S if feed_forward else 1.0 / POSITION_GAIN)
         target, heading = self.point_at(s0 + lead)
         if heading is None or not feed_forward:
-            return Reference(target, (0.0, 0.0), speed, heading)
+            return Guidance(target, (0.0, 0.0), speed, heading)
         off = math.dist(foot, (float(position[0]), float(position[1])))
         speed *= max(0.25, 1.0 - off / OFF_PATH_M)
         (qx, qy), _ = self.point_at(s0 + max(PURSUIT_MIN_M, speed * PURSUIT_S))
         dx, dy = qx - float(position[0]), qy - float(position[1])
         d = math.hypot(dx, dy)
         if d < 1e-9:
-            return Reference(target, (speed * math.cos(heading), speed * math.sin(heading)), speed, heading)
-        return Reference(target, (speed * dx / d, speed * dy / d), speed, heading)
+            return Guidance(target, (speed * math.cos(heading), speed * math.sin(heading)), speed, heading)
+        return Guidance(target, (speed * dx / d, speed * dy / d), speed, heading)
 
 
 def reference(path: Sequence[Vec], position: Sequence[float], velocity: Sequence[float], limits: Limits,
-              feed_forward: bool = True, last_speed_m_s: float | None = None) -> Reference:
+              feed_forward: bool = True, last_speed_m_s: float | None = None) -> Guidance:
     """One-off: the setpoint for a vehicle at `position` on `path` (see SpeedProfile.reference)."""
     return SpeedProfile(path, limits).reference(position, velocity, feed_forward, last_speed_m_s)
 

@@ -54,7 +54,7 @@ class ExactPath:
 
 
 @dataclass(frozen=True)
-class Reference:
+class ShortestPathBounds:
     """The feasible (circumscribed) path and the inscribed lower bound: true length in [lower_m, length_m]."""
 
     path: ExactPath
@@ -72,7 +72,7 @@ class Reference:
         return (self.path.length_m - self.lower_m) / self.lower_m
 
 
-def reference(mission: Mission, tolerance: float = 1e-3, sides: int = 32, max_sides: int = 256) -> Reference:
+def reference(mission: Mission, tolerance: float = 1e-3, sides: int = 32, max_sides: int = 256) -> ShortestPathBounds:
     """The exact-path reference of a mission (all obstacles standing at its altitude, known or not): sides
     doubled from `sides` until the gap between the circumscribed and inscribed lengths is within `tolerance`."""
     shapes = mission.shapes()
@@ -80,7 +80,7 @@ def reference(mission: Mission, tolerance: float = 1e-3, sides: int = 32, max_si
     while True:
         upper = shortest_path(shapes, mission.inflation_m, points, mission.world.bounds, sides, True)
         lower = shortest_path(shapes, mission.inflation_m, points, mission.world.bounds, sides, False)
-        ref = Reference(upper, lower.length_m)
+        ref = ShortestPathBounds(upper, lower.length_m)
         if ref.rel_gap <= tolerance or sides >= max_sides:
             return ref
         sides *= 2
