@@ -10,7 +10,7 @@ import os
 import pytest
 
 from companion.commands import bench, cli
-from companion.commands import sim as simcmd
+from companion.commands import sim as sim_command
 from companion.outputs import PLOT_SUFFIXES, check_writable
 from companion.planner import offline
 from tests.conftest import MISSIONS
@@ -125,7 +125,7 @@ def test_bench_refuses_runs_below_one(monkeypatch, capsys, runs):
 
 
 def test_sim_refuses_an_unwritable_truth_before_it_starts(monkeypatch, capsys, not_a_folder):
-    monkeypatch.setattr(simcmd, "_serve", never)  # no sim, no sockets
+    monkeypatch.setattr(sim_command, "_serve", never)  # no sim, no sockets
     target = not_a_folder / "truth.json"
     err = refused(capsys, cli.main(["sim", "--duration", "1", "--truth", str(target)]), "--truth", target)
     assert "link" not in err
@@ -134,10 +134,10 @@ def test_sim_refuses_an_unwritable_truth_before_it_starts(monkeypatch, capsys, n
 def test_sim_and_fly_refuse_a_known_moving_obstacle_in_one_line_before_any_socket(monkeypatch, capsys, tmp_path):
     import json
 
-    from companion.flight import shell as flyshell
+    from companion.flight import shell as flight_shell
 
-    monkeypatch.setattr(simcmd, "_serve", never)  # no sim, no sockets
-    monkeypatch.setattr(flyshell.Flight, "run", never)
+    monkeypatch.setattr(sim_command, "_serve", never)  # no sim, no sockets
+    monkeypatch.setattr(flight_shell.Flight, "run", never)
     doc = json.loads((MISSIONS / "moving-crossing.json").read_text())
     doc["world"]["obstacles"][0]["known"] = True
     path = tmp_path / "moving.json"
@@ -157,10 +157,10 @@ def test_sim_and_fly_refuse_a_known_moving_obstacle_in_one_line_before_any_socke
     (["bench", FIG6, "--run", "1"], "--run 1"),  # would have been --runs 1
 ])
 def test_an_abbreviated_flag_is_refused_in_one_line_before_any_work(monkeypatch, capsys, argv, abbreviated):
-    from companion.flight import shell as flyshell
+    from companion.flight import shell as flight_shell
 
     monkeypatch.setattr(offline, "run_offline", never)
-    monkeypatch.setattr(flyshell.Flight, "run", never)
+    monkeypatch.setattr(flight_shell.Flight, "run", never)
     monkeypatch.setattr(bench, "bench_rows", never)
     with pytest.raises(SystemExit) as exit_:
         cli.main(argv)

@@ -1,4 +1,4 @@
-"""The layering docs/layout.md draws and the arrows DESIGN.md forbids, checked on the source by folder.
+"""The layering docs/layout.md draws and the arrows it forbids, checked on the source by folder.
 
 No import runs and no socket opens: each file is parsed and its imports read, so a new module is held to
 its folder's rules the moment it exists (no list of the pure core to keep by hand).

@@ -23,7 +23,7 @@ RADIUS = _CIRCLE.radius
 SPEED = _CIRCLE.motion.speed  # m/s
 HALF = _CIRCLE.motion.path[1][1]  # how far off the straight line it turns, m
 CROSSES = HALF / SPEED  # when it first crosses the straight line (y = 0)
-ONCOMING = DATA / "moving-oncoming.json"  # not shipped: the hybrid is hit head-on in flight (README, moving obstacles)
+ONCOMING = DATA / "moving-oncoming.json"  # not shipped: the hybrid is hit head-on in flight (docs/missions.md)
 
 
 def triangle(t: float, lo: float, hi: float, speed: float) -> float:

@@ -1,7 +1,7 @@
 """The offboard vocabulary: the setpoint the companion streams, and how it reads the vehicle's messages.
 
-Pure functions over decoded pymavlink messages, shared by the flight machine (`flight.py`), the
-replay and the tests. Numbers come from pymavlink's enums, never typed by hand.
+Pure functions over decoded pymavlink messages, shared by the flight machine (`machine.py`, `vehicle.py`),
+the replay and the tests. Numbers come from pymavlink's enums, never typed by hand.
 
 Telemetry is checked before it is used (`valid_position`, `valid_yaw`, `scan_from_obstacle_distance`):
 a NaN, an infinity or an absurd value from a faulty estimator or a rewritten frame is dropped and

@@ -227,7 +227,7 @@ def segment_free(occ, i0, j0, nx, ny, ox, oy, c, ax, ay, bx, by):
 
 @njit(cache=CACHE, nogil=True)
 def shortcut(occ, i0, j0, nx, ny, ox, oy, c, xs, ys):
-    """`hybrid._shortcut` in one call: indices of the points kept (from each anchor, skip ahead while the
+    """`planner.path.shortcut` in one call: indices of the points kept (from each anchor, skip ahead while the
     straight segment from it stays free)."""
     m = len(xs)
     keep = np.empty(m, dtype=np.int64)

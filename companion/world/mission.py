@@ -633,7 +633,8 @@ def json_schema() -> dict[str, Any]:
 
 
 def tunables_table() -> str:
-    """A Markdown table of every optional mission field, its default and meaning (for README.md)."""
+    """A Markdown table of every optional mission field, its default and meaning
+    (`companion schema --table`, in docs/missions.md)."""
     rows = ["| field | default | meaning |", "|---|---|---|"]
     sections = [("", Mission), ("planner.", PlannerConfig), ("sensor.", SensorConfig), ("vehicle.", VehicleConfig)]
     for prefix, model in sections:
