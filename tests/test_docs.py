@@ -92,3 +92,30 @@ def test_every_relative_link_points_at_a_file_that_exists(page):
 
 def test_the_readme_is_a_landing_page():
     assert len((ROOT / "README.md").read_text().splitlines()) <= 150
+
+
+def _layout_rows() -> dict[str, str]:
+    """docs/layout.md's table of the folders: the folder (`companion/flight/`, `sim/`) -> the modules it names."""
+    rows = {}
+    for line in (ROOT / "docs" / "layout.md").read_text().splitlines():
+        m = re.match(r"\| `((?:companion|sim)/[^`]*)` \|(.*)\|$", line)
+        if m:
+            rows[m.group(1)] = m.group(2)
+    return rows
+
+
+def test_the_layout_page_names_every_module_in_its_folder():
+    """A module added, moved or renamed must be named in docs/layout.md's row of its folder, so the map of
+    the package a newcomer reads first cannot go stale (a module of world/geometry/ as `geometry/grid.py`)."""
+    rows = _layout_rows()
+    missing = []
+    for top in ("companion", "sim"):
+        for path in sorted((ROOT / top).rglob("*.py")):
+            rel = path.relative_to(ROOT / top)
+            if rel.name == "__init__.py" or "__pycache__" in rel.parts:
+                continue
+            folder = f"{top}/{rel.parts[0]}/" if top == "companion" and len(rel.parts) > 1 else f"{top}/"
+            name = "/".join(rel.parts[1:]) if folder != f"{top}/" else rel.as_posix()
+            if f"`{name}`" not in rows.get(folder, ""):
+                missing.append(f"{top}/{rel.as_posix()} (in the row of `{folder}`)")
+    assert missing == [], f"docs/layout.md does not name: {missing}"
