@@ -594,7 +594,9 @@ def test_missing_file_folder_and_bad_arguments(tmp_path: Path, capsys) -> None:
     assert "no .tlog files" in capsys.readouterr().err
     # refused before any log is read, in one line each
     for args, text in [(["--out", "tcp:127.0.0.1:5760"], "--out: bad MAVLink URL"),
-                       (["--out", "udpout:127.0.0.1:14550", "--rate", "0"], "--rate 0"),
+                       (["--out", "udpout:127.0.0.1:14550", "--speedup", "0"], "--speedup 0"),
+                       (["--out", "udpout:127.0.0.1:14550", "--rate", "0"], "--speedup 0"),  # its old name
+                       (["--view", "0", "--speed", "-1"], "--speedup -1"),  # --view's old name for it
                        (["--plot", str(tmp_path / "p.txt")], "--plot"),
                        ([str(TRAP), "--plot", str(tmp_path / "f" / "p.png")], "exactly one log"),
                        (["--mission", str(tmp_path / "none.json")], "none.json")]:
@@ -645,7 +647,7 @@ def test_out_streams_the_vehicle_frames_in_order_and_at_pace(tmp_path: Path, cap
     thread = threading.Thread(target=listen, daemon=True)
     thread.start()
     try:
-        assert main(["replay", str(log), "--out", f"udpout:127.0.0.1:{port}", "--rate", str(rate)]) == 0
+        assert main(["replay", str(log), "--out", f"udpout:127.0.0.1:{port}", "--speedup", str(rate)]) == 0
         time.sleep(0.3)
     finally:
         stop.set()

@@ -480,7 +480,7 @@ def view_url(proc):
 
 
 def test_replay_view_streams_the_logged_flight_and_then_prints_the_summary():
-    proc = companion("replay", str(LOG), "--view", "0", "--speed", "20", "--json")
+    proc = companion("replay", str(LOG), "--view", "0", "--speedup", "20", "--json")
     try:
         url = view_url(proc)
         port = int(url.rsplit(":", 1)[1].strip("/"))

@@ -40,12 +40,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="re-run the flight on the logged inputs; exit 1 at the first thing that differs")
     p.add_argument("--out", metavar="URL", help="stream the vehicle's frames to udpout:HOST:PORT (or udp:HOST:PORT) "
                                                  "in their recorded timing; one log only")
-    p.add_argument("--rate", type=float, default=1.0, metavar="X", help="with --out: X times faster (default 1)")
     p.add_argument("--view", metavar="[HOST:]PORT",
                    help="replay the flight in a live view in the browser at http://HOST:PORT/ (HOST default "
-                        "127.0.0.1; PORT 0: any free port), at the flight's pace (see --speed); one log only")
-    p.add_argument("--speed", type=float, default=1.0, metavar="N",
-                   help="with --view: N times the flight's vehicle time (default 1)")
+                        "127.0.0.1; PORT 0: any free port), at the flight's pace (see --speedup); one log only")
+    # the one time-scale name fly, sim and bench use; --rate (once --out's) and --speed (once --view's) still work:
+    # docs/replay-and-view.md showed them, and command lines in scripts may hold them
+    p.add_argument("--speedup", "--rate", "--speed", dest="speedup", type=float, default=1.0, metavar="X",
+                   help="with --out or --view: X times the flight's vehicle time (default 1; --rate and --speed: "
+                        "its old names)")
     p.set_defaults(func=run)
 
 
@@ -65,8 +67,6 @@ def run(args: argparse.Namespace) -> int:
             parse_address(args.view)
         except ValueError as err:
             return bad_input(f"--view {err}")
-        if not (math.isfinite(args.speed) and args.speed > 0):
-            return bad_input(f"--speed {args.speed:g}: must be a positive number")
     if args.plot and (problem := check_writable("--plot", args.plot, PLOT_SUFFIXES)):
         return bad_input(problem)
     target = None
@@ -75,8 +75,8 @@ def run(args: argparse.Namespace) -> int:
             target = parse_out(args.out)
         except ValueError as err:
             return bad_input(f"--out: {err}")
-        if not (math.isfinite(args.rate) and args.rate > 0):
-            return bad_input(f"--rate {args.rate:g}: must be a positive number")
+    if (args.out or args.view is not None) and not (math.isfinite(args.speedup) and args.speedup > 0):
+        return bad_input(f"--speedup {args.speedup:g}: must be a positive number")
     mission_arg = load_mission(args.mission) if args.mission else None  # MissionError: the CLI exits 2
     for problem in problems:
         _warn(problem)
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
             from companion.view import server as view  # noqa: PLC0415 - as above
 
             try:
-                r = view.watch_replay(args.view, log, setup, args.speed, rerun)
+                r = view.watch_replay(args.view, log, setup, args.speedup, rerun)
             except view.ViewError as err:
                 return bad_input(str(err))
         else:
@@ -138,10 +138,11 @@ def run(args: argparse.Namespace) -> int:
                     print(f"  plot: {written}")
         if target is not None:
             host, port = target
-            wall = (log.records[-1].t_us - log.records[0].t_us) * 1e-6 / args.rate
-            print(f"streaming {path} to {host}:{port} at {args.rate:g}x ({wall:.1f} s) ...", file=sys.stderr)
-            sent, took = stream(log.records, host, port, args.rate)
-            s["out"] = {"url": args.out, "rate": args.rate, "frames": sent, "wall_s": round(took, 3)}
+            wall = (log.records[-1].t_us - log.records[0].t_us) * 1e-6 / args.speedup
+            print(f"streaming {path} to {host}:{port} at {args.speedup:g}x ({wall:.1f} s) ...", file=sys.stderr)
+            sent, took = stream(log.records, host, port, args.speedup)
+            # "rate": the --json key scripts read since --out had --rate; its value is the speedup
+            s["out"] = {"url": args.out, "rate": args.speedup, "frames": sent, "wall_s": round(took, 3)}
             if not args.json:
                 print(f"  streamed {sent} frames to {host}:{port} in {took:.1f} s")
         results.append(s)

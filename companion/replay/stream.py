@@ -19,9 +19,9 @@ def parse_out(url: str) -> tuple[str, int]:
     return u.host, u.port
 
 
-def stream(records: list[TlogRecord], host: str, port: int, rate: float,
+def stream(records: list[TlogRecord], host: str, port: int, speedup: float,
            clock=time.perf_counter, sleep=time.sleep) -> tuple[int, float]:
-    """Send the vehicle's frames (link 0) to host:port at their recorded pace, `rate` times faster.
+    """Send the vehicle's frames (link 0) to host:port at their recorded pace, `speedup` times faster.
 
     Only what the vehicle sent is streamed: a ground station needs nothing else, and the companion's own
     setpoints, commands and journal must never reach a live vehicle listening at that address.
@@ -35,7 +35,7 @@ def stream(records: list[TlogRecord], host: str, port: int, rate: float,
         addr = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4]
         start, t_first = clock(), frames[0].t_us
         for rec in frames:
-            due = start + (rec.t_us - t_first) * 1e-6 / rate
+            due = start + (rec.t_us - t_first) * 1e-6 / speedup
             wait = due - clock()
             if wait > 0:
                 sleep(wait)

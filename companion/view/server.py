@@ -261,12 +261,12 @@ class ReplayStopped(Exception):
 
 
 class Pacer:
-    """Replay at `speed` times the flight's vehicle time: called with each input's vehicle time on the thread
+    """Replay at `speedup` times the flight's vehicle time: called with each input's vehicle time on the thread
     that re-runs the machine, it sleeps that thread until the input is due. `stop()` (from any thread) ends
     the pacing."""
 
-    def __init__(self, speed: float):
-        self.speed = speed
+    def __init__(self, speedup: float):
+        self.speedup = speedup
         self._origin: tuple[float, float] | None = None  # (wall, vehicle time) of the first input
         self._stop = threading.Event()
 
@@ -274,7 +274,7 @@ class Pacer:
         if self._origin is None:
             self._origin = (time.monotonic(), t_s)
         wall0, t0 = self._origin
-        wait = wall0 + (t_s - t0) / self.speed - time.monotonic()
+        wait = wall0 + (t_s - t0) / self.speedup - time.monotonic()
         if wait > 0.002:
             self._stop.wait(wait)
 
@@ -317,15 +317,15 @@ async def watch_flight(address: str, mission: Any, truth: bool, fly: Callable[..
     return await serve_during(ViewServer(feed, host, port), fly, verdict)
 
 
-def watch_replay(address: str, log: Any, setup: Any, speed: float, rerun: Callable[..., Any]) -> Any:
+def watch_replay(address: str, log: Any, setup: Any, speedup: float, rerun: Callable[..., Any]) -> Any:
     """`companion replay --view`: the view on `address` while `rerun(log, setup, observe)` re-runs the flight on a
-    thread of its own at `speed` times its vehicle time; returns the re-run (complete: the summary needs it)."""
+    thread of its own at `speedup` times its vehicle time; returns the re-run (complete: the summary needs it)."""
     host, port = parse_address(address)
     o = setup.options
     mission = setup.mission.with_known_map() if o.known_map else setup.mission
     truth = o.where == "the built-in sim" or o.virtual_sensor
-    server = ViewServer(Feed(mission, truth, f"replay of {log.path.name} at {speed:g}x"), host, port)
-    pacer = Pacer(speed)
+    server = ViewServer(Feed(mission, truth, f"replay of {log.path.name} at {speedup:g}x"), host, port)
+    pacer = Pacer(speedup)
 
     def observe(machine: Any, t_s: float) -> None:
         if pacer.stopped:
