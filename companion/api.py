@@ -22,7 +22,7 @@ script. Both raise `MissionError` naming the file, the field and the value.
 
 **Step the planner yourself**: `Planner(mission)` takes the vehicle's position and a `RangeScan` (the
 sensor's 360-degree sectors, in the body frame) at each call of `Planner.step(t_s, position, yaw_rad, scan)`
-and returns a `PlannerOutput`: the next position target, the `Mode` (APF, A*, DONE, FAILED), the waypoint
+and returns a `PlannerOutput`: the next position target, the `PlannerMode` (APF, A*, DONE, FAILED), the waypoint
 flown to and the committed path; `Planner.stats` (`PlannerStats`) counts A* runs, cells and mode switches.
 `cast_scan(shapes, position, yaw_rad, sectors, max_range)` is the sim's sensor model, for scans of shapes.
 
@@ -31,7 +31,7 @@ flown to and the committed path; `Planner.stats` (`PlannerStats`) counts A* runs
 >>> nothing = RangeScan(ranges_m=(math.inf,) * 72, increment_rad=math.radians(5), max_m=15.0)
 >>> out = planner.step(0.0, mission.start, 0.0, nothing)
 >>> out.mode, out.waypoint_index, planner.stats.astar_runs
-(<Mode.APF: 'APF'>, 0, 0)
+(<PlannerMode.APF: 'APF'>, 0, 0)
 
 **Read a flight log**: `load_log(path)` reads a .tlog (`LoadedLog`); `make_setup(log, None, None)` finds the
 mission and the flight's options in its sidecar LOG.json (`Setup`; pass a `Mission` and where it came from
@@ -45,7 +45,7 @@ and `print_summary` prints it as `companion replay` does.
 ('finished', 0, 1)
 """
 
-from companion.planner import Mode, Planner, PlannerOutput, PlannerStats
+from companion.planner import Planner, PlannerMode, PlannerOutput, PlannerStats
 from companion.planner.offline import PlanResult, run_offline
 from companion.replay.load import LoadedLog, Setup, load_log, make_setup
 from companion.replay.rerun import Rerun, rerun
@@ -60,7 +60,7 @@ __all__ = [
     # planned offline
     "PlanResult", "run_offline",
     # the planner, stepped by the script
-    "Mode", "Planner", "PlannerOutput", "PlannerStats", "RangeScan", "cast_scan",
+    "Planner", "PlannerMode", "PlannerOutput", "PlannerStats", "RangeScan", "cast_scan",
     # a flight log
     "LoadedLog", "Rerun", "Setup", "load_log", "make_setup", "print_summary", "rerun", "summary",
 ]

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.bench.worlds import square
-from companion.planner import Mode, Planner
+from companion.planner import Planner, PlannerMode
 from companion.planner.apf import TrapDetector
 from companion.planner.offline import open_space_m, run_offline
 from companion.world import geometry
@@ -62,10 +62,10 @@ def test_the_planner_coasts_only_in_open_space_in_apf_mode():
     hit = (targets[-1][0] + 10.0, 50.0)
     p.memory.hits.mark_points(np.array([hit]))
     assert p.open_steps(targets[-1], 40) * m.planner.step < 10.0 - m.planner.danger_distance
-    p.mode = Mode.ASTAR
+    p.mode = PlannerMode.ASTAR
     assert p.open_steps(targets[-1], 40) == 0
     # the waypoint near: never coast onto it (arrival is the one-step loop's)
-    p.mode = Mode.APF
+    p.mode = PlannerMode.APF
     assert p.open_steps(targets[-1], 1000) * m.planner.step < math.dist(targets[-1], p.goal)
     # in flight (a horizon of braking distance, several steps a call) there is no coasting
     flying = Planner(m, lookahead_m=5.0)

@@ -746,7 +746,7 @@ def test_the_vehicle_clock_runs_at_the_vehicles_rate_and_on_when_it_is_silent():
     assert c.now(101.0) == pytest.approx(1.0)  # no jump: the time line goes on
     for k in range(1, 11):
         c.observe(101.0 + 0.2 * k, timed(40_000 + 1000 * k))
-    assert c.speed == pytest.approx(5.0)
+    assert c.speedup == pytest.approx(5.0)
     assert c.now(103.0) == pytest.approx(11.0)
     assert c.now(104.0) == pytest.approx(16.0)  # silent: it runs on at the vehicle's rate
     c.observe(103.1, timed(40_000 + 9_500))  # a frame overtaken by a newer one: the clock is past it

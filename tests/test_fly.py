@@ -41,7 +41,7 @@ class Run:
         self.vehicle_port = vehicle_port or self.port  # where the sim sends (a proxy may sit between)
         self.log = tmp_path / f"{name}.tlog" if tmp_path else None
         self.lockstep = lockstep
-        self.options = FlyOptions(url=f"udpin://127.0.0.1:{self.port}", rate=None if lockstep else SPEEDUP,
+        self.options = FlyOptions(url=f"udpin://127.0.0.1:{self.port}", speedup=None if lockstep else SPEEDUP,
                                   lockstep=lockstep, echo=False,
                                   machine=MachineOptions(where="the built-in sim", **machine), log=self.log,
                                   mission_file=str(MISSIONS / f"{name}.json"))

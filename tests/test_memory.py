@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.planner import Mode, Planner
+from companion.planner import Planner, PlannerMode
 from companion.planner.memory import CLEAR_SCANS, HIT, MAX_EVIDENCE, MISS, ObstacleMemory
 from companion.planner.offline import run_offline
 from companion.world import geometry
@@ -176,25 +176,25 @@ def fly(mission, phantom_at=None, steps=600):
 
 def test_a_transient_false_return_across_a_corridor_blocks_it_for_a_few_steps_only():
     planner, blocked = fly(corridor(), phantom_at=20)
-    assert planner.mode is Mode.DONE, planner.stats.failure
+    assert planner.mode is PlannerMode.DONE, planner.stats.failure
     assert 1 <= blocked <= CLEAR_SCANS  # the phantom was in the way, and gone after a few scans
     assert not planner.memory.hits.any_in(planner.memory.hits.window_around((8.0, -3.0), (16.0, 3.0)))
 
 
 def test_without_forgetting_the_same_false_return_ends_the_flight():
     planner, _ = fly(corridor(forget=False), phantom_at=20)
-    assert planner.mode is Mode.FAILED and "no path" in planner.stats.failure
+    assert planner.mode is PlannerMode.FAILED and "no path" in planner.stats.failure
 
 
 def test_the_repair_mode_reaches_through_the_transient_false_return_too():
     planner, _ = fly(corridor(local_replan="repair"), phantom_at=20)
-    assert planner.mode is Mode.DONE, planner.stats.failure
+    assert planner.mode is PlannerMode.DONE, planner.stats.failure
 
 
 def test_a_way_that_stays_blocked_still_fails_after_the_hold():
     # a real wall across the corridor: readings never see through it, so the hold ends in the old failure
     planner, _ = fly(corridor(more=[{"type": "box", "min": [20, -4], "max": [21, 4], "name": "plug"}]))
-    assert planner.mode is Mode.FAILED and "no path" in planner.stats.failure
+    assert planner.mode is PlannerMode.FAILED and "no path" in planner.stats.failure
 
 
 def test_flying_past_a_long_wall_keeps_it_in_the_memory():
@@ -205,7 +205,7 @@ def test_flying_past_a_long_wall_keeps_it_in_the_memory():
     for forget in (False, True):
         mm = mission.model_copy(update={"planner": mission.planner.model_copy(update={"forget": forget})})
         planner, _ = fly(mm, steps=2000)
-        assert planner.mode is Mode.DONE, planner.stats.failure
+        assert planner.mode is PlannerMode.DONE, planner.stats.failure
         memories[forget] = planner.memory
     rows = [y for y in np.arange(-45.0, 95.0, 0.5)
             if not memories[False].segment_free((52.0, y), (58.0, y))]

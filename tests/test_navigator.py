@@ -5,7 +5,7 @@ import math
 from companion.flight.machine import MachineOptions
 from companion.flight.navigator import PLAN_PERIOD_S, Navigator
 from companion.flight.truth import TrueObstacles
-from companion.planner import Mode
+from companion.planner import PlannerMode
 from companion.world import geometry
 from tests.test_flight import mission
 
@@ -53,7 +53,7 @@ def test_a_position_is_answered_from_the_plan_in_hand_and_the_new_plan_made_afte
     nav.read(0.0, reading(m, (0.0, 0.0)), False)
     assert not nav.defer(0.0, (0.0, 0.0))  # no plan yet: plan now
     out, fault = nav.plan(0.0, (0.0, 0.0), 0.0)
-    assert fault is None and out.mode in (Mode.APF, Mode.ASTAR)
+    assert fault is None and out.mode in (PlannerMode.APF, PlannerMode.ASTAR)
     assert nav.defer(0.05, (0.1, 0.0)) and nav.deferred is None  # nothing new, not due: the plan in hand
     nav.read(0.06, reading(m, (0.1, 0.0)), False)
     assert nav.defer(0.07, (0.2, 0.0)) and nav.take_deferred() == (0.07, (0.2, 0.0))  # news: planned after
@@ -77,9 +77,9 @@ def test_arrival_needs_the_planner_done_and_the_vehicle_within_the_acceptance_ra
     nav, m = navigator(MachineOptions(known_map=True))
     for i in range(100):  # at the only waypoint: the planner's reference walks there and it is done
         out, _ = nav.plan(0.1 * i, (20.0, 0.0), 0.0)
-        if out.mode is Mode.DONE:
+        if out.mode is PlannerMode.DONE:
             break
-    assert out.mode is Mode.DONE
+    assert out.mode is PlannerMode.DONE
     assert nav.arrived(out, (20.0, 0.0)) and not nav.arrived(out, (20.0 + 2 * nav.acceptance_m, 0.0))
     nav.head_back(1.0)
     assert nav.returning and nav.planner.waypoints[-1] == tuple(m.start) and nav.progress.remaining_m == math.inf

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from companion.planner import Mode, Planner
+from companion.planner import Planner, PlannerMode
 from companion.planner.apf import Trap, TrapDetector, apf_step, attraction, repulsion
 from companion.planner.astar import SQRT2, astar, dijkstra
 from companion.planner.offline import run_offline
@@ -224,7 +224,7 @@ def test_astar_plans_on_what_was_sensed_not_on_the_truth():
     p = Planner(mission("paper-fig6"))
     assert not p.memory.inflated.occupied.any()
     out = p.step(0.0, (60.0, 36.0), 0.0, None)
-    assert out.mode is Mode.APF
+    assert out.mode is PlannerMode.APF
     scan = geometry.cast_scan(mission("paper-fig6").shapes(), (60.0, 36.0), 0.0, 72, 15.0)
     p.step(0.1, out.target, 0.0, scan)
     assert p.memory.inflated.occupied.any()
@@ -324,7 +324,7 @@ def test_bench_reports_the_hybrid_against_full_astar_side_by_side():
 def test_a_local_goal_in_the_start_cell_gives_a_path_not_an_error():
     p = Planner(mission("paper-fig6").with_known_map())
     p.ref = (60.1, 45.1)
-    p.mode = Mode.ASTAR
+    p.mode = PlannerMode.ASTAR
     p.strategy.pick_local_goal = lambda origin, goal: (60.2, 45.2)  # the same 0.5 m cell
     assert p.strategy.plan(0.0, "test")
     assert len(p.route) >= 2 and p.route[0] == (60.1, 45.1) and p.route[-1] == (60.2, 45.2)
@@ -346,9 +346,9 @@ def test_a_reference_closed_in_by_new_readings_is_planned_from_the_vehicle_inste
         for dj in range(-3, 4):
             if max(abs(di), abs(dj)) == 3:
                 grid.occupied[ci + di, cj + dj] = True
-    p.mode = Mode.ASTAR
+    p.mode = PlannerMode.ASTAR
     assert p.strategy.plan(1.0, "test")
-    assert p.mode is not Mode.FAILED and p.ref == (0.0, 0.0)
+    assert p.mode is not PlannerMode.FAILED and p.ref == (0.0, 0.0)
     assert any("planning from the vehicle" in text and t_s == 1.0 for t_s, text in p.events)
 
 

@@ -342,7 +342,7 @@ async def test_a_plan_flies_to_its_waypoints_where_they_are_on_the_map(tmp_path)
     sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=10.0, lockstep=True,
                                arm_delay_s=1.0, home=sim_home)
     try:
-        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", rate=None, lockstep=True, echo=False,
+        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
                              machine=MachineOptions(where="the built-in sim"), log=tmp_path / "global.tlog",
                              mission_file="small.plan")
         flight = Flight(mission, options)

@@ -46,7 +46,7 @@ async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, spe
                   flush=True)
     failure: Exception | None = None
     try:
-        fly = replace(options, url=f"udpin://127.0.0.1:{port}", rate=None if lockstep else speedup,
+        fly = replace(options, url=f"udpin://127.0.0.1:{port}", speedup=None if lockstep else speedup,
                       lockstep=lockstep, vehicle_link=lambda: vehicle_link(shell))
         flight = Flight(mission, fly)
         await flight.run()

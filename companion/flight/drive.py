@@ -42,7 +42,7 @@ def is_position(msg: Any) -> bool:
 def report_speedup(clock: VehicleClock, lockstep: bool) -> float:
     """The flight's speedup for its report: the clock's rate, or in lockstep the speed the vehicle reached (its
     clock runs at 1x between frames, the pace of its guard)."""
-    return (clock.measured_speed or clock.speed) if lockstep else clock.speed
+    return (clock.measured_speedup or clock.speedup) if lockstep else clock.speedup
 
 
 class Drive:

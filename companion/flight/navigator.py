@@ -14,14 +14,14 @@ from dataclasses import dataclass
 
 from companion.flight.truth import TrueObstacles
 from companion.flight.vocabulary import MachineOptions
-from companion.planner import Mode, Planner, PlannerOutput
+from companion.planner import Planner, PlannerMode, PlannerOutput
 from companion.planner.profile import TRACKING_LAG_S, Limits, SpeedProfile
 from companion.world.geometry import RangeScan
 from companion.world.mission import Mission
 
 PROGRESS_M = 2.0  # nearer the waypoint by this much, or a cell this wide not flown over, is progress
 PLAN_PERIOD_S = 0.1  # the planner steps on every reading and at least this often (vehicle s)
-FLYING_MODES = (Mode.APF, Mode.ASTAR)  # the planner's modes that move the vehicle (the others hold it)
+FLYING_MODES = (PlannerMode.APF, PlannerMode.ASTAR)  # the planner's modes that move the vehicle (the others hold it)
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,7 @@ class Navigator:
         self.scan = None  # each reading is fed once
         self.planned_t, self.planned = t, out
         self.profile = SpeedProfile(out.path, self.limits, stops=out.stops)
-        if out.mode is Mode.FAILED:
+        if out.mode is PlannerMode.FAILED:
             return out, f"the planner failed: {self.planner.stats.failure}"
         return out, self._stuck(t, pos, out.waypoint_index)
 
@@ -121,7 +121,7 @@ class Navigator:
 
     def arrived(self, out: PlannerOutput, pos: tuple[float, float]) -> bool:
         """At the last waypoint, as the planner says and within the acceptance radius."""
-        return out.mode is Mode.DONE and math.dist(pos, self.planner.waypoints[-1]) <= self.acceptance_m
+        return out.mode is PlannerMode.DONE and math.dist(pos, self.planner.waypoints[-1]) <= self.acceptance_m
 
     def head_back(self, t: float) -> None:
         """--on-finish return: the start becomes the last waypoint, flown round what the planner knows."""

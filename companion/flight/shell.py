@@ -75,7 +75,7 @@ class FlyOptions:
 
     url: str  # MAVSDK syntax: udpin://HOST:PORT, serial:///dev/ttyACM0:57600, ...
     machine: MachineOptions = field(default_factory=MachineOptions)
-    rate: float | None = None  # vehicle seconds per wall second when known (the built-in sim's speedup)
+    speedup: float | None = None  # vehicle seconds per wall second when known (the built-in sim's speedup)
     # the vehicle steps on only once we answered its last position (the built-in sim in lockstep): its clock runs
     # on at 1x between frames, the pace of its wall-clock guard, and the report gives the speed measured
     lockstep: bool = False
@@ -139,7 +139,7 @@ class Flight:
         # the cells A* expanded: the plot's grey area and the live view's scan
         self.machine.planner.keep_scanned = options.plot is not None or options.observer is not None
         self.drive = Drive(self.machine)
-        self.clock = VehicleClock(1.0 if options.lockstep else options.rate)
+        self.clock = VehicleClock(1.0 if options.lockstep else options.speedup)
         self.relay: Relay | None = None
         self.report: FlightReport | None = None
         self.exit_code: int | None = None
@@ -296,7 +296,7 @@ class Flight:
     async def _keepalive(self) -> None:
         """Resend the current target whenever nothing went out for 1/SETPOINT_HZ of vehicle time."""
         while True:
-            period = 1.0 / SETPOINT_HZ / self.clock.speed
+            period = 1.0 / SETPOINT_HZ / self.clock.speedup
             # wake when the next one is due (not on a fixed poll): at 10x that is every 5 ms of wall time
             await asyncio.sleep(max(self._last_send_wall + period - time.monotonic(), 0.0005))
             m = self.machine
@@ -313,7 +313,7 @@ class Flight:
         loop = asyncio.get_running_loop()
         skipped = 0
         while True:
-            period = TICK_S / self.clock.speed
+            period = TICK_S / self.clock.speedup
             due = loop.time() + period
             await asyncio.sleep(period)
             if loop.time() - due > max(2 * period, 0.02) and skipped < MAX_LATE_TICKS:
@@ -481,7 +481,7 @@ class Flight:
 
     def _setup(self) -> FlightSetup:
         return FlightSetup(mission=mission_dict(self.mission), mission_file=self.options.mission_file,
-                           rate=self.clock.rate, lockstep=self.options.lockstep,
+                           rate=self.clock.given_speedup, lockstep=self.options.lockstep,
                            options=self.options.machine.to_json())
 
     def _write_sidecar(self) -> None:

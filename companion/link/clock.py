@@ -2,13 +2,13 @@
 
 A simulator at 5x, a SITL in lockstep or a real autopilot: the only clock that counts is the vehicle's
 (`time_boot_ms`). Frames that carry it set the clock; between them (and when the vehicle falls
-silent) the clock runs on at the vehicle's rate, which is given (the built-in sim's speedup) or
+silent) the clock runs on at the vehicle's speedup, which is given (the built-in sim's speedup) or
 measured from the frames (vehicle seconds per wall second since the first one). A vehicle in
 lockstep with us (the built-in sim waits for our answer to each position) has no steady rate: its
 clock is given as 1, the pace at which such a sim runs on when it hears nothing from us, so silence
-is measured as a real vehicle's would be; `measured_speed` says what it reached.
+is measured as a real vehicle's would be; `measured_speedup` says what it reached.
 
-    t_s = last time_boot_ms + (wall now - wall at that frame) x rate
+    t_s = last time_boot_ms + (wall now - wall at that frame) x speedup
 
 Only the vehicle the companion flies sets the clock: its autopilot component, of the system whose autopilot
 heartbeat came first (the one the flight machine flies, and mavutil's target). Another vehicle on the link,
@@ -28,7 +28,7 @@ from companion.link.ids import AUTOPILOT_COMPONENT, is_autopilot_heartbeat
 
 # messages whose time_boot_ms is the autopilot's clock
 TIMED = frozenset({"LOCAL_POSITION_NED", "ATTITUDE", "GLOBAL_POSITION_INT", "SYSTEM_TIME"})
-MIN_SPAN_S = 1.0  # wall seconds of frames before a measured rate replaces the default of 1
+MIN_SPAN_S = 1.0  # wall seconds of frames before a measured speedup replaces the default of 1
 REBOOT_S = 5.0  # time_boot_ms going back this far means the vehicle restarted: start again
 SILENT_S = 0.5  # vehicle seconds without a timed frame after which a setpoint counts as unheard
 
@@ -38,7 +38,7 @@ class VehicleClock:
     """Times are vehicle seconds since the first frame: the vehicle's boot time less a fixed offset, so the
     time line runs on without a jump when the first timed frame arrives (or after the vehicle reboots)."""
 
-    rate: float | None = None  # vehicle seconds per wall second; None: measure it
+    given_speedup: float | None = None  # vehicle seconds per wall second; None: measure it
     sysid: int | None = None  # the system timed; None: the first whose autopilot heartbeat arrives
     _first: tuple[float, float] | None = None  # (wall s, boot s) of the first timed frame since (re)boot
     _last: tuple[float, float] | None = None  # (wall s, boot s) of the latest
@@ -65,7 +65,7 @@ class VehicleClock:
         self._last = (wall_s, boot_s)
 
     @property
-    def measured_speed(self) -> float | None:
+    def measured_speedup(self) -> float | None:
         """Vehicle seconds per wall second from the frames alone, whatever rate the clock runs on with: what a
         vehicle in lockstep with us reached (None before MIN_SPAN_S of frames)."""
         if self._first is None or self._last is None or self._last[0] - self._first[0] < MIN_SPAN_S:
@@ -73,20 +73,20 @@ class VehicleClock:
         return (self._last[1] - self._first[1]) / (self._last[0] - self._first[0])
 
     @property
-    def speed(self) -> float:
+    def speedup(self) -> float:
         """Vehicle seconds per wall second: given, measured, or 1 until measured."""
-        if self.rate is not None:
-            return self.rate
+        if self.given_speedup is not None:
+            return self.given_speedup
         if self._first is None or self._last is None or self._last[0] - self._first[0] < MIN_SPAN_S:
             return 1.0
         return max((self._last[1] - self._first[1]) / (self._last[0] - self._first[0]), 1e-3)
 
     def now(self, wall_s: float) -> float:
-        """The time line at wall_s: the last time_boot_ms run on at the vehicle's rate."""
+        """The time line at wall_s: the last time_boot_ms run on at the vehicle's speedup."""
         if self._last is None:
-            return 0.0 if self._start_wall is None else max(wall_s - self._start_wall, 0.0) * self.speed
+            return 0.0 if self._start_wall is None else max(wall_s - self._start_wall, 0.0) * self.speedup
         wall, boot = self._last
-        return boot - self._offset_s + max(wall_s - wall, 0.0) * self.speed
+        return boot - self._offset_s + max(wall_s - wall, 0.0) * self.speedup
 
     @property
     def heard_s(self) -> float:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from functools import partial
 from typing import TYPE_CHECKING
 
-from companion.planner.output import Mode
+from companion.planner.output import PlannerMode
 from companion.planner.search import RepairedSearch
 from companion.planner.strategy import ToTheWaypoint
 
@@ -29,7 +29,7 @@ class DStarReplanner(ToTheWaypoint):
         """A change that leaves the path free only made other ways dearer: it is still a shortest one. One
         that blocks it anywhere has the search repaired and the path re-derived."""
         p = self.planner
-        if p.replan_why is None and p.mode is Mode.ASTAR and self.search.path_blocked():
+        if p.replan_why is None and p.mode is PlannerMode.ASTAR and self.search.path_blocked():
             p.replan_why = "a new reading blocks the path"
 
     def plan(self, t_s: float, why: str) -> bool:

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from companion.planner.astar import warm_up
-from companion.planner.output import Mode, fmt_point
+from companion.planner.output import PlannerMode, fmt_point
 from companion.planner.search import RepairedSearch, windowed_astar
 from companion.planner.strategy import Strategy
 from companion.world.geometry import Vec
@@ -57,7 +57,7 @@ class Hybrid(Strategy):
             return True
         if not self.watch_progress(t_s):
             return False
-        if p.mode is Mode.ASTAR:
+        if p.mode is PlannerMode.ASTAR:
             return self.follow(t_s, "A* to the waypoint" if self.watch.escalated else "full-map A* to the waypoint")
         nxt, trap, ahead_free = self.apf_step()
         if trap is None:
@@ -72,10 +72,10 @@ class Hybrid(Strategy):
         why = (f"no progress toward waypoint {p.wp + 1} for {self.watch.escalation_steps} steps: "
                f"A* to the waypoint itself from {fmt_point(p.ref)}")
         p.route, self.local_goal = [], None
-        if p.mode is Mode.ASTAR:  # already in A* (to a local goal): no switch, but it is news
+        if p.mode is PlannerMode.ASTAR:  # already in A* (to a local goal): no switch, but it is news
             p.say(t_s, why)
         else:
-            p.set_mode(Mode.ASTAR, t_s, why)
+            p.set_mode(PlannerMode.ASTAR, t_s, why)
 
     def switch_to_astar(self, t_s: float, why: str) -> bool:
         """Stop here, one step before the obstacle, and plan round it (the paper's step 2-3).
@@ -89,7 +89,7 @@ class Hybrid(Strategy):
         if not self.plan(t_s, why):
             return False
         p.walk.stop_here()
-        p.set_mode(Mode.ASTAR, t_s, f"A* to local goal {fmt_point(self.local_goal)}")
+        p.set_mode(PlannerMode.ASTAR, t_s, f"A* to local goal {fmt_point(self.local_goal)}")
         return False
 
     def plan(self, t_s: float, why: str) -> bool:
@@ -99,12 +99,12 @@ class Hybrid(Strategy):
         grid = p.memory.inflated
         full = self.watch.escalated
         target = p.goal if full else self.pick_local_goal(p.ref, p.goal)
-        if not full and p.mode is Mode.ASTAR and target == p.goal:
+        if not full and p.mode is PlannerMode.ASTAR and target == p.goal:
             # replanning, and nothing sensed blocks the line to the goal any more: we are past it
             self.past_the_obstacle(t_s)
             p.route, p.route_i = [p.ref, p.ref], 0
             return True
-        if (self.repair is not None and p.mode is Mode.ASTAR and self.local_goal is not None
+        if (self.repair is not None and p.mode is PlannerMode.ASTAR and self.local_goal is not None
                 and grid.is_free(self.local_goal)):
             target = self.local_goal  # the same leg: keep its local goal, so its search can be repaired
         search = (partial(self.repair.run, full=full, stats=p.stats) if self.repair is not None else
@@ -121,7 +121,7 @@ class Hybrid(Strategy):
 
     def past_the_obstacle(self, t_s: float) -> None:
         p = self.planner
-        p.set_mode(Mode.APF, t_s, f"past the obstacle at {fmt_point(p.ref)}: APF again")
+        p.set_mode(PlannerMode.APF, t_s, f"past the obstacle at {fmt_point(p.ref)}: APF again")
         p.traps.reset()
 
     def pick_local_goal(self, origin: Vec, goal: Vec) -> Vec:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.planner import Event, Mode, Planner
+from companion.planner import Event, Planner, PlannerMode
 from companion.world import geometry
 from companion.world.geometry import Vec
 from companion.world.mission import Mission
@@ -137,7 +137,7 @@ def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None
                 planning += (clock() - t0) if clock else 0.0
                 if targets:
                     path.extend(targets)
-                    modes.extend([Mode.APF.value] * len(targets))
+                    modes.extend([PlannerMode.APF.value] * len(targets))
                     position = targets[-1]
                     coasted_to = n + len(targets) - 1
                     coasted += len(targets)
@@ -152,7 +152,7 @@ def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None
         if out.target != position:
             position = out.target
             path.append(position)
-            modes.append(out.mode.value if out.mode in (Mode.APF, Mode.ASTAR) else modes[-1])
+            modes.append(out.mode.value if out.mode in (PlannerMode.APF, PlannerMode.ASTAR) else modes[-1])
         if truth.moving:
             track.append((t, *position))
         d, shape = geometry.nearest(truth.near(position, mission.vehicle.radius, t), position)  # a collision is near
@@ -161,7 +161,7 @@ def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None
             break
         if planner.done:
             break
-    reached = planner.mode is Mode.DONE and collision is None
+    reached = planner.mode is PlannerMode.DONE and collision is None
     failure = collision or planner.stats.failure or (None if reached else f"gave up after {n} steps")
     return PlanResult(
         mission=mission.name, algorithm=planner.algorithm, reached=reached,

@@ -13,7 +13,7 @@ from companion.world.geometry import Vec
 Event = tuple[float, str]  # (t_s, text): what the planner did and why, at the time of the step that did it
 
 
-class Mode(enum.Enum):
+class PlannerMode(enum.Enum):
     APF = "APF"
     ASTAR = "A*"
     DONE = "DONE"
@@ -23,7 +23,7 @@ class Mode(enum.Enum):
 @dataclass(frozen=True)
 class PlannerOutput:
     target: Vec  # the position target, x north / y east, m
-    mode: Mode
+    mode: PlannerMode
     waypoint_index: int  # the waypoint being flown to; len(waypoints) once all are reached
     events: tuple[Event, ...] = ()
     path: tuple[Vec, ...] = ()  # the committed path from the vehicle's nearest point on it to the target

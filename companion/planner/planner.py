@@ -22,7 +22,7 @@ from companion.planner.dstar_replanner import DStarReplanner
 from companion.planner.full_map_astar import FullMapAStar
 from companion.planner.hybrid import Hybrid
 from companion.planner.memory import ObstacleMemory
-from companion.planner.output import Event, Mode, PlannerOutput, PlannerStats, fmt_point
+from companion.planner.output import Event, PlannerMode, PlannerOutput, PlannerStats, fmt_point
 from companion.planner.path import ReferenceWalk
 from companion.planner.profile import ACCEL_SHARE, REACTION_S
 from companion.planner.strategy import Strategy
@@ -138,7 +138,7 @@ class Planner:
         would sense something there is the caller's to know (it has the truth); then `coast` takes them.
         """
         pos = (float(position[0]), float(position[1]))
-        if (max_steps < 1 or self.mode is not Mode.APF or self.walk.awaiting_vehicle or self.ref != pos
+        if (max_steps < 1 or self.mode is not PlannerMode.APF or self.walk.awaiting_vehicle or self.ref != pos
                 or self.horizon > self.cfg.step + 1e-9 or self.memory.version != self._memory_version):
             return 0
         step, goal = self.cfg.step, self.goal
@@ -190,7 +190,7 @@ class Planner:
                 self.memory.scans += 1  # the empty scan this step stands for (scans count readings)
                 self._take_step(t, self.ref)
                 # open_steps proved these: a plain APF step that moved, nothing said
-                assert self.mode is Mode.APF and not self.events and self.ref != (out[-1] if out else None)
+                assert self.mode is PlannerMode.APF and not self.events and self.ref != (out[-1] if out else None)
                 out.append(self.ref)
         finally:
             self.coasting = False
@@ -206,14 +206,14 @@ class Planner:
         if self.wp >= len(self.waypoints):
             return 0.0
         ahead = self.path_ahead(pos)
-        rest = self.route[self.route_i:] if self.mode is Mode.ASTAR and self.route else [ahead[-1]]
+        rest = self.route[self.route_i:] if self.mode is PlannerMode.ASTAR and self.route else [ahead[-1]]
         return (path_length(ahead) + path_length(rest) + math.dist(rest[-1], self.goal))
 
     def extend(self, waypoints: Sequence[Sequence[float]]) -> None:
         """More waypoints after the last (a return to the start), flown with everything sensed so far."""
         self.waypoints.extend((float(w[0]), float(w[1])) for w in waypoints)
         self.walk.committed = [self.ref]  # the vehicle is at the reference: no turn back on the path behind it
-        if self.mode is Mode.DONE:
+        if self.mode is PlannerMode.DONE:
             self.mode = self.strategy.start_mode
         self.route = []
         self.strategy.watch.reset()
@@ -221,7 +221,7 @@ class Planner:
 
     @property
     def done(self) -> bool:
-        return self.mode in (Mode.DONE, Mode.FAILED)
+        return self.mode in (PlannerMode.DONE, PlannerMode.FAILED)
 
     @property
     def goal(self) -> Vec:
@@ -235,7 +235,7 @@ class Planner:
         self.walk.awaiting_vehicle = True
         self.route = []
 
-    def set_mode(self, mode: Mode, t_s: float, why: str) -> None:
+    def set_mode(self, mode: PlannerMode, t_s: float, why: str) -> None:
         if mode is not self.mode:
             self.stats.mode_switches += 1
             self.mode = mode
@@ -245,7 +245,7 @@ class Planner:
         self.events.append((t_s, text))
 
     def fail(self, t_s: float, why: str) -> None:
-        self.mode = Mode.FAILED
+        self.mode = PlannerMode.FAILED
         self.stats.failure = why
         self.say(t_s, f"planner failed: {why}")
 
@@ -256,9 +256,9 @@ class Planner:
         a = self.walk.cut_back_if_blocked(self.memory, pos)
         if a is None:
             return
-        if self.mode is Mode.DONE:  # the vehicle has not reached the last waypoint after all
+        if self.mode is PlannerMode.DONE:  # the vehicle has not reached the last waypoint after all
             self.mode = self.strategy.start_mode
-        if self.mode is Mode.ASTAR:
+        if self.mode is PlannerMode.ASTAR:
             self.replan_why = "the path ahead is blocked by a new reading"
         self.traps.reset()
         self.say(t_s, f"a new reading blocks the path ahead: cut back to {fmt_point(a)}")
@@ -270,9 +270,9 @@ class Planner:
         self.strategy.watch.reset()
         self.traps.reset()
         if self.wp >= len(self.waypoints):
-            self.mode = Mode.DONE
-        elif self.mode is Mode.ASTAR and self.strategy.start_mode is Mode.APF:  # the hybrid, on a leg round
-            self.set_mode(Mode.APF, t_s, "waypoint reached: APF again")
+            self.mode = PlannerMode.DONE
+        elif self.mode is PlannerMode.ASTAR and self.strategy.start_mode is PlannerMode.APF:
+            self.set_mode(PlannerMode.APF, t_s, "waypoint reached: APF again")  # the hybrid, on a leg round
 
     def _trace(self) -> None:
         self.stats.trace.append((self.ref[0], self.ref[1], self.mode.value))

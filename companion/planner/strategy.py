@@ -22,7 +22,7 @@ from companion.planner.apf import Trap, apf_step, attraction, repulsion
 from companion.planner.astar import AStarResult, Cell, warm_up
 from companion.planner.dstar import DStarResult
 from companion.planner.memory import CLEAR_SCANS
-from companion.planner.output import Mode, fmt_point
+from companion.planner.output import PlannerMode, fmt_point
 from companion.planner.path import resample, shortcut
 from companion.planner.search import nearest_free
 from companion.world.geometry import Vec
@@ -75,7 +75,7 @@ class ProgressWatch:
 class Strategy:
     """One planner algorithm, stepping the reference of `planner`; see the module docstring."""
 
-    start_mode = Mode.APF  # the mode of a new leg
+    start_mode = PlannerMode.APF  # the mode of a new leg
     plans_on_the_known_map = False  # planned on the whole known map, every obstacle marked (not only the sensed)
     search_name = "A*"  # what its events call its grid search
     escalates = False  # plans to the waypoint itself after half its give-up budget without progress
@@ -98,7 +98,7 @@ class Strategy:
     def arrive_if_near(self) -> bool:
         """APF: within one step of the waypoint, the reference goes to it and waits for the vehicle."""
         p = self.planner
-        if p.mode is Mode.APF and math.dist(p.ref, p.goal) < p.cfg.step:
+        if p.mode is PlannerMode.APF and math.dist(p.ref, p.goal) < p.cfg.step:
             p.arrive_at_waypoint()
             return True
         return False
@@ -221,7 +221,7 @@ class Strategy:
 class ToTheWaypoint(Strategy):
     """An algorithm that plans to the waypoint itself and follows that path (full-map A*, D* Lite)."""
 
-    start_mode = Mode.ASTAR
+    start_mode = PlannerMode.ASTAR
 
     def __init__(self, planner: Planner):
         super().__init__(planner)

@@ -1,7 +1,7 @@
 """Reading flight logs for replay: the records, what was damaged, folders of logs, and the sidecar.
 
     LOG.tlog  --> LoadedLog: every record the reader found, in file order, and each gap it skipped
-    LOG.json  --> Setup: the mission (or --mission), the machine's options and the clock's rate, and
+    LOG.json  --> Setup: the mission (or --mission), the machine's options and the clock's speedup, and
                   the flight's own report, so the re-run is built exactly as the flight was
 
 Nothing here runs the flight logic: `rerun.py` does.
@@ -98,20 +98,20 @@ class Setup:
     mission: Mission | None
     mission_from: str | None
     options: MachineOptions
-    rate: float | None  # the vehicle clock's given rate (the built-in sim's speedup); None: measured
-    rate_from: str
+    speedup: float | None  # the vehicle clock's given speedup (the built-in sim's); None: measured
+    speedup_from: str
     mission_file: str | None = None
     report: FlightReport | None = None
-    sidecar: bool = False  # a readable sidecar gave the options and the rate
-    lockstep: bool = False  # the built-in sim waited for each answer: the speed is measured, the rate is its guard's
+    sidecar: bool = False  # a readable sidecar gave the options and the speedup
+    lockstep: bool = False  # the built-in sim waited for each answer: its speedup is measured (1x, its guard, given)
     notes: list[str] = field(default_factory=list)
 
     def __repr__(self) -> str:
-        """A few lines: where the mission and the clock's rate came from; the mission and report by name."""
+        """A few lines: where the mission and the clock's speedup came from; the mission and report by name."""
         mission = None if self.mission is None else self.mission.name
         report = None if self.report is None else f"<{self.report.ending}, exit {self.report.exit_code}>"
         return (f"Setup(mission={mission!r}, mission_from={self.mission_from!r}, mission_file={self.mission_file!r},\n"
-                f"      rate={self.rate!r}, rate_from={self.rate_from!r},\n"
+                f"      speedup={self.speedup!r}, speedup_from={self.speedup_from!r},\n"
                 f"      sidecar={self.sidecar}, lockstep={self.lockstep}, report={report}, notes=<{len(self.notes)}>)")
 
 
@@ -130,7 +130,7 @@ def read_sidecar(log_path: Path) -> tuple[dict[str, Any] | None, str | None]:
 
 
 def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: str | None) -> Setup:
-    """The mission (--mission, else the sidecar's), the machine's options and the clock's rate."""
+    """The mission (--mission, else the sidecar's), the machine's options and the clock's speedup."""
     doc, problem = read_sidecar(log.path)
     notes = [problem] if problem else []
     meta = log.path.with_suffix(".json").name
@@ -159,29 +159,29 @@ def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: st
                      "phases, obstacles, clearance, waypoints and the check are left out")
     if sidecar is not None:
         options = sidecar.flight.machine_options()
-        rate = sidecar.flight.rate
+        speedup = sidecar.flight.rate  # the sidecar's key
         lockstep = sidecar.flight.lockstep
-        rate_from = ("measured: the built-in sim in lockstep; 1x between frames, as in flight" if lockstep
-                     else "given in the sidecar: the built-in sim's speedup" if rate is not None
+        speedup_from = ("measured: the built-in sim in lockstep; 1x between frames, as in flight" if lockstep
+                     else "given in the sidecar: the built-in sim's speedup" if speedup is not None
                      else "measured from the vehicle's clock, as in flight")
         report = sidecar.report
         mission_file = sidecar.flight.mission_file
     else:
         options, report, mission_file = MachineOptions(), None, None
-        rate, rate_from = _estimate_rate(log.records)
+        speedup, speedup_from = _estimate_speedup(log.records)
         if mission is not None:
             notes.append("no usable sidecar: the machine's options are the defaults and the clock's rate is "
-                         f"{rate_from}; a re-run may differ where the flight's were not")
+                         f"{speedup_from}; a re-run may differ where the flight's were not")
         if doc is not None and isinstance(doc.get("report"), dict):
             try:
                 report = FlightReport.model_validate(doc["report"])
             except ValidationError:
                 notes.append(f"the report in {meta} is in an older format: it is not compared")
-    return Setup(mission, mission_from, options, rate, rate_from, mission_file=mission_file, report=report,
+    return Setup(mission, mission_from, options, speedup, speedup_from, mission_file=mission_file, report=report,
                  sidecar=sidecar is not None, lockstep=sidecar is not None and sidecar.flight.lockstep, notes=notes)
 
 
-def _estimate_rate(records: list[TlogRecord]) -> tuple[float | None, str]:
+def _estimate_speedup(records: list[TlogRecord]) -> tuple[float | None, str]:
     """Without a sidecar: the rate of LOCAL_POSITION_NED's clock against the log's, as a sim's speedup (a whole
     number when it is within 5 % of one: a sim that falls behind slips below its speedup, never above), or
     None near 1x (a real vehicle, whose clock the flight measured as this replay does)."""

@@ -110,7 +110,7 @@ class Rerun:
     journal_records: int = 0
     times: list[float] = field(default_factory=list)  # vehicle time of each record (the flight's clock)
     end_index: int | None = None  # the record on which the machine ended
-    speed: float = 1.0  # the clock's rate over the whole log (the report's speedup: the shell reads it at the end)
+    speedup: float = 1.0  # the clock's over the whole log (the report's speedup: the shell reads it at the end)
     setpoints_sent: list[tuple[float, float, float]] = field(default_factory=list)  # t, x, y (mission frame)
     # the check
     setpoints_checked: int = 0
@@ -129,7 +129,7 @@ class Rerun:
         divergence = None if d is None else f"<{d.kind} at record {d.index}>"
         return (f"Rerun(mission={mission!r}, machine={machine}, why_not={self.why_not!r}, "
                 f"ending={ending}, crashed={self.crashed!r},\n"
-                f"      times=<{len(self.times)} records>, speed={self.speed:.3f}, "
+                f"      times=<{len(self.times)} records>, speedup={self.speedup:.3f}, "
                 f"setpoints_sent=<{len(self.setpoints_sent)}>, setpoints_checked={self.setpoints_checked}, "
                 f"setpoints_differing={self.setpoints_differing},\n"
                 f"      commands={self.commands}, actions={self.actions}, divergence={divergence})")
@@ -174,7 +174,7 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
     `observe(machine, t_s)`, when given, is called after each input the machine took (the live view, which
     paces the re-run to the flight's vehicle time); whatever it raises ends the re-run there."""
     r = Rerun(setup, journal_records=sum(1 for rec in log.records if rec.link == LINK_JOURNAL))
-    clock = VehicleClock(setup.rate)
+    clock = VehicleClock(setup.speedup)
     if setup.mission is None:
         r.why_not = "no mission: pass --mission (the log has no sidecar LOG.json with one)"
     elif r.journal_records == 0:
@@ -211,7 +211,7 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
                 check.setpoint_sent(msg, i, t)
             elif msg.get_type() == "COMMAND_LONG":
                 check.command_sent(msg, i, t)
-    r.speed = report_speedup(clock, setup.lockstep)  # as the shell reports it
+    r.speedup = report_speedup(clock, setup.lockstep)  # as the shell reports it
     if r.drive is not None:
         # the flight's shell ended without the machine (its report says so): as its _finish puts it; without a
         # report the log just stops (a killed companion, a copy taken mid-flight), and so does the re-run

@@ -59,7 +59,7 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     out: dict[str, Any] = {
         "log": str(log.path), "records": len(log.records), "bytes": log.size, "damage": log.damage(),
         "notes": list(s.notes), "mission": s.mission.name if s.mission else None, "mission_from": s.mission_from,
-        "speedup": round(r.speed, 3), "clock": s.rate_from, "journal_records": r.journal_records,
+        "speedup": round(r.speedup, 3), "clock": s.speedup_from, "journal_records": r.journal_records,
         "rerun": m is not None, "rerun_note": r.why_not,
         "duration_s": round(duration, 3), "wall_duration_s": round(wall, 3), "t_first_s": round(t_first, 3),
         "vehicle": {"system": scan["sysid"],
@@ -122,7 +122,7 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
 def rebuilt_report(log: LoadedLog, r: Rerun):
     """The fly report, built again by the same function from the re-run machine and the sends read back."""
     s = r.setup
-    return build_report(r.machine, r.sends_s, connect=s.options.where, speedup=r.speed, mission_file=s.mission_file,
+    return build_report(r.machine, r.sends_s, connect=s.options.where, speedup=r.speedup, mission_file=s.mission_file,
                         latency_s=r.latency_s, log=str(log.path))
 
 
