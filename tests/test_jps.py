@@ -15,10 +15,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from companion.bench.movingai import parse_map, parse_scenarios
 from companion.planner import jps as jps_mod
 from companion.planner.astar import AStarResult, astar
 from companion.planner.jps import JPSResult, jps, jps_compiled, jps_py
-from companion.planner.movingai import parse_map, parse_scenarios
 
 MOVINGAI = Path(__file__).resolve().parent / "data" / "movingai"
 

@@ -36,10 +36,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from companion.bench.movingai import parse_map, parse_scenarios  # noqa: E402
 from companion.planner import jps as jps_mod  # noqa: E402
 from companion.planner.astar import astar_compiled, astar_py, compiled  # noqa: E402
 from companion.planner.jps import jps_compiled, jps_py  # noqa: E402
-from companion.planner.movingai import parse_map, parse_scenarios  # noqa: E402
 
 MOVINGAI = ROOT / "tests" / "data" / "movingai"
 PURE = ("ours, pure Python", "JPS, pure Python")

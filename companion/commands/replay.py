@@ -40,12 +40,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="re-run the flight on the logged inputs; exit 1 at the first thing that differs")
     p.add_argument("--out", metavar="URL", help="stream the vehicle's frames to udpout:HOST:PORT (or udp:HOST:PORT) "
                                                  "in their recorded timing; one log only")
-    p.add_argument("--rate", type=float, default=1.0, metavar="X", help="with --out: X times faster (default 1)")
     p.add_argument("--view", metavar="[HOST:]PORT",
                    help="replay the flight in a live view in the browser at http://HOST:PORT/ (HOST default "
-                        "127.0.0.1; PORT 0: any free port), at the flight's pace (see --speed); one log only")
-    p.add_argument("--speed", type=float, default=1.0, metavar="N",
-                   help="with --view: N times the flight's vehicle time (default 1)")
+                        "127.0.0.1; PORT 0: any free port), at the flight's pace (see --speedup); one log only")
+    # the one time-scale name fly, sim and bench use; --rate (once --out's) and --speed (once --view's) still work:
+    # docs/replay-and-view.md showed them, and command lines in scripts may hold them
+    p.add_argument("--speedup", "--rate", "--speed", dest="speedup", type=float, default=1.0, metavar="X",
+                   help="with --out or --view: X times the flight's vehicle time (default 1; --rate and --speed: "
+                        "its old names)")
     add_verbosity_arguments(p)
     p.set_defaults(func=run)
 
@@ -56,14 +58,12 @@ def run(args: argparse.Namespace) -> int:
     if (args.plot or args.out or args.view) and not one:
         return bad_input("--plot, --out and --view take exactly one log")
     if args.view is not None:
-        from companion.view.server import parse_address  # the live view's server: loaded when asked for
+        from companion.view.server import parse_address  # noqa: PLC0415 - the live view's server: when asked for
 
         try:
             parse_address(args.view)
         except ValueError as err:
             return bad_input(f"--view {err}")
-        if not (math.isfinite(args.speed) and args.speed > 0):
-            return bad_input(f"--speed {args.speed:g}: must be a positive number")
     if args.plot and (problem := check_writable("--plot", args.plot, PLOT_SUFFIXES)):
         return bad_input(problem)
     target = None
@@ -72,8 +72,8 @@ def run(args: argparse.Namespace) -> int:
             target = parse_out(args.out)
         except ValueError as err:
             return bad_input(f"--out: {err}")
-        if not (math.isfinite(args.rate) and args.rate > 0):
-            return bad_input(f"--rate {args.rate:g}: must be a positive number")
+    if (args.out or args.view is not None) and not (math.isfinite(args.speedup) and args.speedup > 0):
+        return bad_input(f"--speedup {args.speedup:g}: must be a positive number")
     mission_arg = load_mission(args.mission) if args.mission else None  # MissionError: the CLI exits 2
     for problem in problems:
         print_error(problem)
@@ -99,10 +99,10 @@ def run(args: argparse.Namespace) -> int:
         if args.view is not None:
             if setup.mission is None:
                 return bad_input(f"{path}: --view needs the mission: none in a sidecar LOG.json; pass --mission")
-            from companion.view import server as view  # as above
+            from companion.view import server as view  # noqa: PLC0415 - as above
 
             try:
-                r = view.watch_replay(args.view, log, setup, args.speed, rerun)
+                r = view.watch_replay(args.view, log, setup, args.speedup, rerun)
             except view.ViewError as err:
                 return bad_input(str(err))
         else:
@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
                 print_error(f"{path}: --plot needs the flight re-run: {r.why_not}")
                 code = ExitCode.BAD_INPUT if code == ExitCode.OK else code
             else:
-                from companion.plot import plot_replay  # matplotlib: loaded only when a figure is drawn
+                from companion.plot import plot_replay  # noqa: PLC0415 - matplotlib: only when a figure is drawn
 
                 written = plot_replay(setup.mission, PlotView(r), args.plot, title=plot_title(s)).resolve()
                 s["plot"] = str(written)
@@ -135,11 +135,12 @@ def run(args: argparse.Namespace) -> int:
                     print(f"  plot: {written}")
         if target is not None:
             host, port = target
-            wall = (log.records[-1].t_us - log.records[0].t_us) * 1e-6 / args.rate
+            wall = (log.records[-1].t_us - log.records[0].t_us) * 1e-6 / args.speedup
             if args.verbosity >= Verbosity.NORMAL:
-                print(f"streaming {path} to {host}:{port} at {args.rate:g}x ({wall:.1f} s) ...", file=sys.stderr)
-            sent, took = stream(log.records, host, port, args.rate)
-            s["out"] = {"url": args.out, "rate": args.rate, "frames": sent, "wall_s": round(took, 3)}
+                print(f"streaming {path} to {host}:{port} at {args.speedup:g}x ({wall:.1f} s) ...", file=sys.stderr)
+            sent, took = stream(log.records, host, port, args.speedup)
+            # "rate": the --json key scripts read since --out had --rate; its value is the speedup
+            s["out"] = {"url": args.out, "rate": args.speedup, "frames": sent, "wall_s": round(took, 3)}
             if not args.json:
                 print(f"  streamed {sent} frames to {host}:{port} in {took:.1f} s")
         results.append(s)

@@ -55,6 +55,7 @@ from companion.flight.offboard import Setpoint
 from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
 from companion.link.clock import VehicleClock
 from companion.link.relay import LinkError, Relay, stamp
+from companion.link.tlog import TlogError, TlogWriter
 from companion.outputs import Verbosity, verbosity_of
 from companion.world.mission import Mission, mission_dict
 
@@ -76,7 +77,7 @@ class FlyOptions:
 
     url: str  # MAVSDK syntax: udpin://HOST:PORT, serial:///dev/ttyACM0:57600, ...
     machine: MachineOptions = field(default_factory=MachineOptions)
-    rate: float | None = None  # vehicle seconds per wall second when known (the built-in sim's speedup)
+    speedup: float | None = None  # vehicle seconds per wall second when known (the built-in sim's speedup)
     # the vehicle steps on only once we answered its last position (the built-in sim in lockstep): its clock runs
     # on at 1x between frames, the pace of its wall-clock guard, and the report gives the speed measured
     lockstep: bool = False
@@ -142,7 +143,7 @@ class Flight:
         # the cells A* expanded: the plot's grey area and the live view's scan
         self.machine.planner.keep_scanned = options.plot is not None or options.observer is not None
         self.drive = Drive(self.machine)
-        self.clock = VehicleClock(1.0 if options.lockstep else options.rate)
+        self.clock = VehicleClock(1.0 if options.lockstep else options.speedup)
         self.relay: Relay | None = None
         self.report: FlightReport | None = None
         self.exit_code: int | None = None
@@ -167,8 +168,6 @@ class Flight:
         return self.exit_code
 
     async def _run(self) -> int:
-        from companion.link.tlog import TlogError, TlogWriter
-
         writer = None
         if self.log_path is not None:
             try:
@@ -203,8 +202,8 @@ class Flight:
         return self._finish()
 
     async def _fly(self) -> None:
-        import mavsdk.logging
-        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+        import mavsdk.logging  # noqa: PLC0415 - MAVSDK (and its gRPC) load when a flight starts, not with FlyOptions
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: PLC0415 - as mavsdk.logging
 
         _silence_mavsdk_log(mavsdk.logging)
         asyncio.get_running_loop().set_default_executor(DaemonExecutor())
@@ -301,7 +300,7 @@ class Flight:
     async def _keepalive(self) -> None:
         """Resend the current target whenever nothing went out for 1/SETPOINT_HZ of vehicle time."""
         while True:
-            period = 1.0 / SETPOINT_HZ / self.clock.speed
+            period = 1.0 / SETPOINT_HZ / self.clock.speedup
             # wake when the next one is due (not on a fixed poll): at 10x that is every 5 ms of wall time
             await asyncio.sleep(max(self._last_send_wall + period - time.monotonic(), 0.0005))
             m = self.machine
@@ -318,7 +317,7 @@ class Flight:
         loop = asyncio.get_running_loop()
         skipped = 0
         while True:
-            period = TICK_S / self.clock.speed
+            period = TICK_S / self.clock.speedup
             due = loop.time() + period
             await asyncio.sleep(period)
             if loop.time() - due > max(2 * period, 0.02) and skipped < MAX_LATE_TICKS:
@@ -329,7 +328,7 @@ class Flight:
 
     async def _run_action(self, run: Run) -> None:
         """One MAVSDK action; its outcome goes back to the machine as an input."""
-        from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+        from mavsdk.asyncio.plugins.action import ActionAsync, ActionError  # noqa: PLC0415 - as in _fly
 
         outcome = Outcome.OK
         try:
@@ -504,7 +503,7 @@ class Flight:
 
     def _setup(self) -> FlightSetup:
         return FlightSetup(mission=mission_dict(self.mission), mission_file=self.options.mission_file,
-                           rate=self.clock.rate, lockstep=self.options.lockstep,
+                           rate=self.clock.given_speedup, lockstep=self.options.lockstep,
                            options=self.options.machine.to_json())
 
     def _write_sidecar(self) -> None:
@@ -530,7 +529,7 @@ class Flight:
                 if not self._report_is_sidecar():
                     path.write_text(self.report.model_dump_json(indent=1) + "\n")
             if self.options.plot is not None and self.machine.record.track:
-                from companion.plot import plot_flight
+                from companion.plot import plot_flight  # noqa: PLC0415 - matplotlib: only when a figure is drawn
 
                 self._plot_written = plot_flight(self.mission, self.machine, self.options.plot).resolve()
         except OSError as err:  # the log is written already; say what could not be, keep the exit code

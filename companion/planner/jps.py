@@ -258,7 +258,7 @@ def compiled() -> _Compiled | None:
         _kernel = None
         if os.environ.get("COMPANION_PURE_ASTAR", "") != "1":
             try:
-                from companion.planner import _jps_numba  # numba is optional: imported only when a search runs
+                from companion.planner import _jps_numba  # noqa: PLC0415 - numba: imported only when a search runs
             except ImportError:
                 pass
             else:
