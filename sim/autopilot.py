@@ -22,9 +22,12 @@ stop and wait", ArduPilot's "input is not valid so stop"), and does not count as
 offboard-loss timer. Refusals are counted in `truth.dropped` by reason; their STATUSTEXT is sent at most
 once a second for the same text, so a flood of bad messages is not answered by a flood of text.
 
-The geofence is the mission's bounds grown by SIM_FENCE_MARGIN, with a ceiling (PX4 GF_MAX_VER_DIST,
-ArduPilot FENCE_ALT_MAX). A position target outside it is refused as above (ArduPilot's GUIDED refuses a
-destination outside the fence; PX4 would fly toward it until its geofence fired). A vehicle carried out
+The geofence is the mission's, as the autopilots hold and test it (Mission.geofence_breach): its inclusion
+polygon or circle (without one, its world bounds) and its exclusion zones, each with SIM_FENCE_MARGIN of room
+for an overshoot (0: the autopilots' own test), under a ceiling (PX4 GF_MAX_VER_DIST, ArduPilot FENCE_ALT_MAX).
+A fence is no wall: the sim's sensor does not see it and nothing collides with it. A position target outside
+it is refused as above (ArduPilot's GUIDED refuses a destination outside the fence; PX4 would fly toward it
+until its geofence fired). A vehicle carried out
 of it by momentum, or by a velocity target, runs the flavour's fence action once per breach: PX4 GF_ACTION
 (default 2, Hold), ArduPilot FENCE_ACTION (default 1, RTL). A vehicle that meets the ground faster than
 CRASH_SPEED_M_S (a disarm in the air, a dive) is recorded as a collision with "ground".
@@ -105,7 +108,8 @@ SIM_PARAMS = [
     ParamDef("SIM_PRX_ENABLE", 1, INT32, 0, 1,
              description="the 360-degree range sensor: 1 fitted (OBSTACLE_DISTANCE), 0 none (a vehicle without one)"),
     ParamDef("SIM_FENCE_MARGIN", 5.0, min=0.0, max=1000.0, unit="m",
-             description="the geofence lies this far outside the mission's world bounds (room for an overshoot)"),
+             description="room for an overshoot: a breach is this far outside the mission's inclusion fence (or "
+             "world bounds) or inside an exclusion zone; 0: the autopilots' own test"),
 ]
 
 
@@ -436,13 +440,10 @@ class Autopilot:
         """Why a point (local NED; None: that axis not given) lies outside the geofence, or None."""
         if not self.flavour.fence_enabled(self.params):
             return None
-        margin = self.params["SIM_FENCE_MARGIN"]
         if north_m is not None and east_m is not None:
-            (x0, y0), (x1, y1) = self.mission.world.bounds
-            x, y = self.world.to_world(north_m, east_m)
-            if not (x0 - margin <= x <= x1 + margin and y0 - margin <= y <= y1 + margin):
-                return (f"x={x:.6g} y={y:.6g} is outside the geofence "
-                        f"[[{x0 - margin:g}, {y0 - margin:g}], [{x1 + margin:g}, {y1 + margin:g}]]")
+            why = self.mission.geofence_breach(self.world.to_world(north_m, east_m), self.params["SIM_FENCE_MARGIN"])
+            if why is not None:
+                return why
         if down_m is not None and -down_m > self.ceiling_m:
             return f"altitude {-down_m:.6g} m is above the geofence ceiling {self.ceiling_m:g} m"
         return None

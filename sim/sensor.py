@@ -34,7 +34,9 @@ class World:
         """to_world: local NED (north, east) -> mission frame, when it is not spawn + (north, east): a vehicle
         whose home is elsewhere on the map than the mission's (geodesy.Shift, see Autopilot)."""
         self.mission = mission
-        self.shapes = mission.all_shapes()  # as declared: the moving ones where they stand at t = 0
+        # what is physically there, the moving ones where they stand at t = 0: a geofence (the area outside the
+        # inclusion fence, an exclusion zone) is no wall, the autopilot checks it (Autopilot.outside_fence)
+        self.shapes = mission.all_shapes()[:len(mission.world.obstacles)]
         self._to_world = to_world
         self.spawn = to_world(0.0, 0.0) if to_world else (float(mission.start[0]), float(mission.start[1]))
         self.radius_m = mission.vehicle.radius
@@ -43,7 +45,7 @@ class World:
         # A bucket grid over the standing obstacles' boxes: the 400 Hz collision check and each scan ask only
         # the shapes near the vehicle, so a kilometre world costs what is near, not how many there are; the few
         # moving ones are asked where they are.
-        self.scene = mission.scene(any_height=True)
+        self.scene = mission.scene(any_height=True, fences=False)
 
     def to_world(self, north_m: float, east_m: float) -> tuple[float, float]:
         if self._to_world is not None:

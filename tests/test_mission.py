@@ -10,7 +10,7 @@ import pytest
 
 from companion.commands.cli import main
 from companion.world.load import load_mission
-from companion.world.mission import MissionError, json_schema
+from companion.world.mission import MissionError, json_schema, parse_mission
 from tests.conftest import MISSIONS, ROOT
 
 SHIPPED = sorted(MISSIONS.glob("*.json"))
@@ -271,3 +271,46 @@ def test_the_fast_placement_check_finds_the_same_first_problem_as_every_point_ag
     path, what = expected
     assert err.value.path == path and (what in err.value.message if what != "outside" else
                                        "outside the world bounds" in err.value.message), (expected, str(err.value))
+
+
+# -- fences and rally points --------------------------------------------------------------------------------
+
+
+def fenced(**extra):
+    """A diamond fence round [0, 100] x [0, 100], an exclusion pond, rally points where the test puts them."""
+    return parse_mission({"name": "f", "start": [50, 50], "waypoints": [[90, 50]], **extra, "world": {
+        "fence": {"type": "polygon", "points": [[50, 0], [100, 50], [50, 100], [0, 50]]},
+        "exclusions": [{"type": "circle", "center": [50, 80], "radius": 10}]}})
+
+
+def test_the_geofence_is_the_inclusion_polygon_and_the_exclusion_zones_as_the_autopilots_test_them():
+    m = fenced()
+    assert m.world.bounds == ((0, 0), (100, 100))
+    assert m.geofence_breach((10, 10)) == "x=10 y=10 is 21.21 m outside the geofence (the fence polygon)"  # in the box
+    assert m.geofence_breach((50, 75)) == "x=50 y=75 is 5.00 m inside exclusion zone 0 (circle)"
+    assert m.geofence_breach((50, 60)) is None and m.geofence_breach((10, 10), margin_m=25.0) is None
+    # the planner keeps out of the pond as out of a known obstacle as tall as the sky, the fence's outside last
+    names = [s.name for s in m.shapes(known_only=True)]
+    assert names == ["exclusion zone 0 (circle)", "outside the fence"]
+    assert [s.name for s in m.scene(any_height=True, fences=False).near((50, 80), 20.0, 0.0)] == []
+
+
+def test_a_waypoint_in_an_exclusion_zone_is_refused_naming_it():
+    with pytest.raises(MissionError, match=r"\$.waypoints\[0\]: point is 0.00 m from exclusion zone 0"):
+        parse_mission({"name": "f", "start": [50, 50], "waypoints": [[50, 80]], "world": {
+            "bounds": [[0, 0], [100, 100]], "exclusions": [{"type": "circle", "center": [50, 80], "radius": 10}]}})
+
+
+def test_nearest_rally_is_the_one_arducopters_rtl_returns_to():
+    far, near, outside = {"at": [90, 50], "altitude": 20}, {"at": [60, 40], "altitude": 15}, \
+        {"at": [90, 90], "altitude": 30}
+    with pytest.raises(MissionError, match=r"\$.rally_points\[0\].at: point is .* from outside the fence"):
+        fenced(rally_points=[outside])
+    m = fenced(rally_points=[far, near])
+    assert m.rally_points[1].at == (60, 40) and m.rally_points[1].altitude == 15
+    assert m.nearest_rally((65, 45)).at == (60, 40)  # the nearest of them
+    assert m.nearest_rally((85, 50)).at == (90, 50)
+    assert m.nearest_rally((52, 52)) is None  # home is nearer (RALLY_INCL_HOME 1)
+    assert m.nearest_rally((52, 52), home_too=False).at == (60, 40)
+    assert m.nearest_rally((85, 50), limit_m=3.0) is None  # RALLY_LIMIT_KM: too far, home
+    assert fenced().nearest_rally((85, 50)) is None  # no rally point: home

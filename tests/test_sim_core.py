@@ -21,9 +21,9 @@ GCS = (255, 190)
 MAVSDK = (1, 195)  # MAVSDK's companion identity shares the autopilot's sysid
 
 
-def mission(obstacles: list | None = None, altitude: float = 10.0):
+def mission(obstacles: list | None = None, altitude: float = 10.0, **world):
     return parse_mission({"name": "t", "start": [50, 50], "waypoints": [[90, 50]], "altitude": altitude,
-                          "world": {"bounds": [[0, 0], [100, 100]], "obstacles": obstacles or []}})
+                          "world": {"bounds": [[0, 0], [100, 100]], "obstacles": obstacles or [], **world}})
 
 
 def src(msg, ids=GCS):
@@ -53,7 +53,7 @@ def setpoint(ap: Autopilot, n: float, e: float, d: float, mask: int = 2552, vel=
 
 def flying(flavour: str = "px4", alt: float = 10.0, **kw) -> Autopilot:
     """An autopilot armed, taken off to alt and holding (GUIDED for ArduPilot)."""
-    ap = Autopilot(mission(kw.pop("obstacles", None), alt), flavour, arm_delay_s=0.0, **kw)
+    ap = Autopilot(mission(kw.pop("obstacles", None), alt, **kw.pop("world", {})), flavour, arm_delay_s=0.0, **kw)
     ap.step(0.1)
     if flavour == "ardupilot":
         assert ack(cmd(ap, M.MAV_CMD_DO_SET_MODE, 1, 4)) == M.MAV_RESULT_ACCEPTED
@@ -205,6 +205,37 @@ def test_momentum_out_of_the_fence_runs_the_flavours_fence_action(flavour, actio
     assert ap.phase == action and ap.truth.mode_changes[-1].reason == "geofence breach"
     assert any(t.startswith("Geofence breached") for t in texts(out))
     assert 54.0 < ap.vehicle.north_m < 60.0 and ap.truth.dropped["fence_breach"] == 1
+
+
+DIAMOND = {"type": "polygon", "points": [[50, 0], [100, 50], [50, 100], [0, 50]]}  # its bounding box: the bounds
+POND = {"type": "circle", "center": [50, 80], "radius": 10}
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_the_geofence_is_the_missions_inclusion_polygon_and_its_exclusion_zones(flavour) -> None:
+    """Not the fence's bounding box: a target in the box's corner, outside the diamond, is refused; one inside
+    an exclusion zone too, though no obstacle stands there (the sensor sees none, nothing collides with it)."""
+    ap = flying(flavour, world={"fence": DIAMOND, "exclusions": [POND]})
+    offboard(ap, 0.0, 0.0, -10.0)
+    for (north, east), why in [((30.0, 30.0), "7.07 m outside the geofence (the fence polygon)"),
+                               ((0.0, 30.0), "10.00 m inside exclusion zone 0 (circle)")]:
+        out = setpoint(ap, north, east, -10.0)
+        assert why in "".join(texts(out)), texts(out)  # one STATUSTEXT in 50-character chunks
+    assert ap.truth.dropped["setpoint_outside_fence"] == 2
+    assert not any("Setpoint refused" in t for t in texts(setpoint(ap, 20.0, 20.0, -10.0)))  # inside: flown to
+    assert ap.world.collision(0.0, 30.0, 10.0, ap.t_s) is None
+    assert min(ap.world.scan(0.0, 20.0, 10.0, 0.0, ap.t_s).ranges_m) == math.inf  # the pond is 10 m off
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_sim_fence_margin_is_room_beyond_the_fence_and_zero_is_the_autopilots_own_test(flavour) -> None:
+    ap = flying(flavour, world={"fence": DIAMOND})
+    offboard(ap, 0.0, 0.0, -10.0)
+    just_out = 25.0 + 1.0 / math.sqrt(2.0)  # (75.7, 75.7) is 1 m outside the diamond's north-east edge
+    assert not texts(setpoint(ap, just_out, just_out, -10.0))
+    ap.params.set("SIM_FENCE_MARGIN", 0.0)
+    ap.step(ap.t_s + 1.1)  # past the once-a-second limit on a refusal's text
+    assert "1.00 m outside the geofence" in "".join(texts(setpoint(ap, just_out, just_out, -10.0)))
 
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])

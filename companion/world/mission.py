@@ -230,6 +230,9 @@ class World(_Strict):
     fence: Fence | None = Field(
         None, description="an inclusion geofence (a QGroundControl plan's): the vehicle stays inside it; what lies "
         "between it and the bounds is a known obstacle (a no-fly zone)")
+    exclusions: list[Fence] = Field(
+        default_factory=list, description="exclusion geofences (a plan's no-fly zones): the planner keeps out of each "
+        "as out of a known obstacle as tall as the sky; the built-in sim's geofence is breached inside one")
 
     @model_validator(mode="after")
     def _bounds_from_fence(self) -> World:
@@ -349,6 +352,19 @@ class Home(_Strict):
                         ".plan's AMSL altitudes are taken from)")
 
 
+class RallyPoint(_Strict):
+    """Where a return may go instead of home (a plan's rallyPoints, a Mission Planner .rally line)."""
+
+    at: Point = Field(description="[x north, y east], m")
+    altitude: Finite = Field(gt=0, le=500, description="m above take-off (the home a plan's rally altitudes are "
+                             "relative to)")
+
+
+# ArduCopter's RALLY_LIMIT_KM default (AP:libraries/AP_Rally/AP_Rally.cpp var_info, 0.3 km on Copter): a rally
+# point further than this from the vehicle is not used; PX4 has no limit (PX4:src/modules/navigator/rtl.cpp)
+ARDUCOPTER_RALLY_LIMIT_M = 300.0
+
+
 class Mission(_Strict):
     name: str = Field(min_length=1)
     description: str = Field("", description="free text, shown by plots and reports")
@@ -363,6 +379,8 @@ class Mission(_Strict):
     sensor: SensorConfig = Field(default_factory=SensorConfig)
     vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
     faults: Faults | None = Field(None, description="faults the built-in sim injects (for tests); none by default")
+    rally_points: list[RallyPoint] = Field(default_factory=list, description="where a return may go instead of "
+                                           "home: the nearest one (see Mission.nearest_rally)")
 
     @property
     def inflation_m(self) -> float:
@@ -371,20 +389,25 @@ class Mission(_Strict):
 
     def all_shapes(self) -> list[geometry.Shape]:
         """Every obstacle as a geometry shape, whatever its height (the sim's true world); after the mission's
-        obstacles, in order, the area outside the fence (known, infinitely tall) when there is one."""
+        obstacles, in order, the exclusion zones and then the area outside the fence (known, infinitely tall)."""
         shapes = [to_shape(o, i) for i, o in enumerate(self.world.obstacles)]
+        shapes += [exclusion_shape(z, k) for k, z in enumerate(self.world.exclusions)]
         if self.world.fence is not None:
             shapes.append(outside_fence(self.world.fence, self.world.bounds))
         return shapes
 
+    def _fence_count(self) -> int:
+        """How many of all_shapes() are geofences (the last ones): the exclusion zones and the outside."""
+        return len(self.world.exclusions) + (self.world.fence is not None)
+
     def known_flags(self) -> list[bool]:
-        """For each of all_shapes(), in order: known before take-off (the area outside the fence always is)."""
-        return [o.known for o in self.world.obstacles] + [True] * (self.world.fence is not None)
+        """For each of all_shapes(), in order: known before take-off (the fences always are)."""
+        return [o.known for o in self.world.obstacles] + [True] * self._fence_count()
 
     def motions(self) -> list[geometry.Motion | None]:
-        """For each of all_shapes(), in order: how it moves (None: it stands still, as the fence does)."""
+        """For each of all_shapes(), in order: how it moves (None: it stands still, as the fences do)."""
         return [o.motion.to_geometry() if o.motion else None for o in self.world.obstacles] + \
-            [None] * (self.world.fence is not None)
+            [None] * self._fence_count()
 
     def shapes(self, known_only: bool = False) -> list[geometry.Shape]:
         """The obstacles that stand still and reach the flight altitude (all, or only the known ones): a map.
@@ -399,14 +422,54 @@ class Mission(_Strict):
         return [geometry.MovingShape(s, m) for s, m in zip(self.all_shapes(), self.motions(), strict=True)
                 if m is not None and (any_height or s in geometry.standing_at([s], self.altitude))]
 
-    def scene(self, any_height: bool = False) -> geometry.Scene:
+    def scene(self, any_height: bool = False, fences: bool = True) -> geometry.Scene:
         """The true world at any time: the obstacles reaching the flight altitude (every one with any_height,
-        as the sim needs: its vehicle climbs past the low ones), the moving ones where they are at t."""
-        if any_height:
-            standing = [s for s, m in zip(self.all_shapes(), self.motions(), strict=True) if m is None]
+        as the sim needs: its vehicle climbs past the low ones), the moving ones where they are at t. Without
+        fences, only what is physically there: the geofences are no walls (the sim checks them as a fence,
+        `geofence_breach`)."""
+        count = None if fences else len(self.world.obstacles)  # the fences are the last of all_shapes()
+        pairs = list(zip(self.all_shapes(), self.motions(), strict=True))[:count]
+        reaching = [any_height or s in geometry.standing_at([s], self.altitude) for s, _ in pairs]
+        standing = [s for (s, m), r in zip(pairs, reaching, strict=True) if m is None and r]
+        moving = [geometry.MovingShape(s, m) for (s, m), r in zip(pairs, reaching, strict=True) if m is not None and r]
+        return geometry.Scene(standing, moving)
+
+    def geofence_breach(self, point: tuple[float, float], margin_m: float = 0.0) -> str | None:
+        """Why a point of the mission frame breaches the geofence by more than margin_m, or None: outside the
+        inclusion fence (without one, the world bounds, which `convert` writes as a plan's inclusion polygon) or
+        inside an exclusion zone. The autopilots' test, at margin 0: ArduPilot breaches outside any inclusion
+        area or inside any exclusion (AP:libraries/AC_Fence/AC_PolyFence_loader.cpp:breached), PX4 passes inside
+        every inclusion and outside every exclusion (PX4:src/modules/navigator/geofence.cpp:
+        checkPointAgainstPolygonCircle)."""
+        x, y = float(point[0]), float(point[1])
+        if self.world.fence is not None:
+            inclusion, what = fence_shape(self.world.fence), f"the fence {self.world.fence.type}"
         else:
-            standing = self.shapes()
-        return geometry.Scene(standing, self.moving_shapes(any_height))
+            (x0, y0), (x1, y1) = self.world.bounds
+            inclusion, what = geometry.Polygon(((x0, y0), (x1, y0), (x1, y1), (x0, y1)), "the bounds"), \
+                f"the world bounds {[[x0, y0], [x1, y1]]}"
+        if (d := inclusion.distance((x, y))) > margin_m:
+            return f"x={x:.6g} y={y:.6g} is {d:.2f} m outside the geofence ({what})"
+        for k, zone in enumerate(self.world.exclusions):
+            if (d := fence_shape(zone).distance((x, y))) < -margin_m:
+                return f"x={x:.6g} y={y:.6g} is {-d:.2f} m inside exclusion zone {k} ({zone.type})"
+        return None
+
+    def nearest_rally(self, point: tuple[float, float], limit_m: float = math.inf,
+                      home_too: bool = True) -> RallyPoint | None:
+        """The rally point a return from `point` goes to, None for home (the start), as ArduPilot's RTL picks it
+        (AP:libraries/AP_Rally/AP_Rally.cpp:calc_best_rally_or_home_location, find_nearest_rally_point): the
+        nearest rally point inside the geofence (AP:ArduCopter/AP_Rally.cpp:is_valid), if it is within limit_m
+        (RALLY_LIMIT_KM: ARDUCOPTER_RALLY_LIMIT_M on ArduCopter, none on PX4) and, with home_too (RALLY_INCL_HOME
+        1, the default; PX4 RTL_TYPE 0 likewise), nearer than home."""
+        valid = [r for r in self.rally_points if self.geofence_breach(r.at) is None]
+        if not valid:
+            return None
+        best = min(valid, key=lambda r: math.dist(point, r.at))
+        distance_m = math.dist(point, best.at)
+        if distance_m > limit_m or (home_too and distance_m >= math.dist(point, self.start)):
+            return None
+        return best
 
     @property
     def has_moving(self) -> bool:
@@ -427,10 +490,15 @@ FENCE_NAME = "outside the fence"
 FENCE_SAGITTA_M = 0.1  # a circular fence is drawn as the polygon inside it that cuts no deeper than this
 
 
-def fence_shape(fence: FenceCircle | FencePolygon) -> geometry.Shape:
+def fence_shape(fence: FenceCircle | FencePolygon, name: str = "the fence") -> geometry.Shape:
     if isinstance(fence, FenceCircle):
-        return geometry.Circle(fence.center, fence.radius, "the fence")
-    return geometry.Polygon(tuple(fence.points), "the fence")
+        return geometry.Circle(fence.center, fence.radius, name)
+    return geometry.Polygon(tuple(fence.points), name)
+
+
+def exclusion_shape(zone: FenceCircle | FencePolygon, index: int) -> geometry.Shape:
+    """An exclusion zone as the planner's known obstacle, as tall as the sky."""
+    return fence_shape(zone, f"exclusion zone {index} ({zone.type})")
 
 
 def outside_fence(fence: FenceCircle | FencePolygon, bounds: tuple[Point, Point]) -> geometry.Polygon:
@@ -534,8 +602,9 @@ def _check_placement(source: str, mission: Mission) -> None:
                                f"t = 0, inside its inflated area (vehicle radius + safety margin = {infl:.2f} m)",
                                list(mission.start))
     index = geometry.ShapeIndex(mission.shapes())
-    for i, p in enumerate([mission.start, *mission.waypoints]):
-        path = "$.start" if i == 0 else f"$.waypoints[{i - 1}]"
+    rally = [(f"$.rally_points[{k}].at", r.at) for k, r in enumerate(mission.rally_points)]
+    for path, p in [("$.start", mission.start), *((f"$.waypoints[{i}]", w) for i, w in enumerate(mission.waypoints)),
+                    *rally]:
         if not (x0 <= p[0] <= x1 and y0 <= p[1] <= y1):
             raise MissionError(source, path, f"point is outside the world bounds {[[x0, y0], [x1, y1]]}", list(p))
         for shape in index.near(p, infl):
@@ -638,7 +707,8 @@ def tunables_table() -> str:
     sections = [("", Mission), ("planner.", PlannerConfig), ("sensor.", SensorConfig), ("vehicle.", VehicleConfig)]
     for prefix, model in sections:
         for name, f in model.model_fields.items():
-            if f.is_required() or name in ("planner", "sensor", "vehicle", "faults") or prefix == "" and name == "name":
+            data = ("planner", "sensor", "vehicle", "faults", "rally_points")  # sections and data, no tunables
+            if f.is_required() or name in data or prefix == "" and name == "name":
                 continue
             default = f.get_default(call_default_factory=True)
             rows.append(f"| `{prefix}{name}` | `{json.dumps(default)}` | {f.description or ''} |")
