@@ -101,9 +101,10 @@ def test_a_plan_is_a_mission_about_its_planned_home_named_after_the_file():
     fence = [ref.project(*p) for p in inclusion["polygon"]]
     assert m.world.bounds == ((min(p[0] for p in fence), min(p[1] for p in fence)),
                               (max(p[0] for p in fence), max(p[1] for p in fence)))
-    box = m.world.obstacles[0]
-    assert box.known and box.height is None and [tuple(p) for p in box.points] == \
-        [ref.project(*p) for p in exclusion["polygon"]]
+    assert m.world.obstacles == []  # the exclusion is a no-fly zone: a known obstacle as tall as the sky
+    box = m.world.exclusions[0]
+    assert [tuple(p) for p in box.points] == [ref.project(*p) for p in exclusion["polygon"]]
+    assert m.shapes(known_only=True)[0].name == "exclusion zone 0 (polygon)"
     outside = m.shapes(known_only=True)[-1]
     (x0, y0), (x1, y1) = m.world.bounds
     assert outside.distance((x1 - 1.0, y1 - 1.0)) < 0  # the fence's north-east corner is cut off: no-fly
@@ -117,7 +118,7 @@ def test_a_plan_with_amsl_altitudes_a_circle_fence_and_a_return(tmp_path):
     assert m.waypoints[-1] == (0.0, 0.0) and len(m.waypoints) == 4  # RETURN_TO_LAUNCH: back home round obstacles
     assert m.vehicle.max_speed == plan["mission"]["hoverSpeed"]
     assert m.world.fence.type == "circle" and m.world.fence.radius == 60
-    assert [o.type for o in m.world.obstacles] == ["polygon", "circle"] and all(o.known for o in m.world.obstacles)
+    assert [z.type for z in m.world.exclusions] == ["polygon", "circle"] and m.world.obstacles == []
     assert main(["plan", str(FIELD), "--plot", str(tmp_path / "field.png")]) == 0  # the fence drawn as known
     assert (tmp_path / "field.png").stat().st_size > 0
 
@@ -125,16 +126,29 @@ def test_a_plan_with_amsl_altitudes_a_circle_fence_and_a_return(tmp_path):
 def test_a_plan_without_a_fence_flies_in_the_box_round_its_points(tmp_path, capsys):
     plan = plan_doc()
     del plan["geoFence"]
-    plan["rallyPoints"]["points"] = [{"coordinate": [47.398, 8.545, 20], "frame": 3}]
     path = write_plan(tmp_path, plan)
     assert main(["plan", str(path)]) == 0
-    warned = capsys.readouterr().err.strip().splitlines()
-    assert len(warned) == 1 and warned[0].startswith(f"companion: warning: {path}: $.rallyPoints: 1 rally point")
+    assert "warning" not in capsys.readouterr().err
     m = load_mission(path)
     (x0, y0), (x1, y1) = m.world.bounds
     assert m.world.fence is None and m.world.obstacles == []
     assert (x0, y0) == pytest.approx((-20, m.waypoints[0][1] - 20), abs=1e-3)
     assert (x1, y1) == pytest.approx((m.waypoints[0][0] + 20, 20), abs=1e-3)
+
+
+def test_a_plans_rally_points_are_kept_with_their_altitudes_and_widen_the_box(tmp_path):
+    plan = plan_doc()
+    del plan["geoFence"]
+    home = plan["mission"]["plannedHomePosition"]
+    ref = geodesy.Reference(home[0], home[1])
+    plan["rallyPoints"]["points"] = [[*ref.reproject(-30.0, 10.0), 25.0]]  # as QGC writes one: [lat, lon, alt]
+    m = load_mission(write_plan(tmp_path, plan))
+    (x0, _), _ = m.world.bounds
+    assert math.dist(m.rally_points[0].at, (-30.0, 10.0)) < 1e-6 and m.rally_points[0].altitude == 25.0
+    assert x0 == pytest.approx(-50.0, abs=1e-3)  # the box holds the rally point too, 20 m round
+    with pytest.raises(MissionError, match=r"rallyPoints.points\[0\]: must be \[latitude, longitude, altitude"):
+        plan["rallyPoints"]["points"] = [{"coordinate": [47.398, 8.545, 20], "frame": 3}]
+        load_mission(write_plan(tmp_path, plan))
 
 
 @pytest.mark.parametrize("kind", ["survey", "CorridorScan", "StructureScan"])
@@ -276,7 +290,7 @@ def test_a_metric_mission_becomes_a_plan_with_a_home_and_comes_back_within_a_cen
         return [ref.reproject(*p) for p in points]
 
     pairs = [([back.start, *back.waypoints], [original.start, *original.waypoints]),
-             (back.world.obstacles[0].points, original.world.obstacles[1].points),
+             (back.world.exclusions[0].points, original.world.obstacles[1].points),  # a no-fly zone now
              (back.world.fence.points, [(105, -5), (105, 105), (-5, 105), (-5, -5)])]  # the bounds: the plan's fence
     for mine, theirs in pairs:
         for a, b in zip(on_map(back, mine), on_map(original, theirs), strict=True):
@@ -285,7 +299,9 @@ def test_a_metric_mission_becomes_a_plan_with_a_home_and_comes_back_within_a_cen
 
 def test_a_plan_becomes_a_mission_planner_file_and_back(tmp_path, capsys):
     assert main(["convert", str(FIELD), str(tmp_path / "field.waypoints")]) == 0
-    assert "holds no geofence" in capsys.readouterr().err
+    err = capsys.readouterr().err  # a .fen holds one inclusion polygon (and there are no rally points)
+    assert "2 exclusion zone(s) left out" in err and "the circular fence is left out" in err
+    assert not (tmp_path / "field.fen").exists() and not (tmp_path / "field.rally").exists()
     back, plan = load_mission(tmp_path / "field.waypoints"), load_mission(FIELD)
     assert back.altitude == plan.altitude and len(back.waypoints) == len(plan.waypoints)
     assert all(math.dist(a, b) < 0.01 for a, b in zip(back.waypoints, plan.waypoints, strict=True))

@@ -1,5 +1,11 @@
-"""Mission files by their suffix: ours (.json), QGroundControl plans (.plan) and Mission Planner waypoint
-files (.waypoints) read into a validated mission, and `companion convert` writing one format from another.
+"""Mission files: ours (.json), QGroundControl plans (.plan) and Mission Planner waypoint files (QGC WPL 110,
+known by that header whatever the suffix: .waypoints, .txt) read into a validated mission, and `companion
+convert` writing one format from another.
+
+Mission Planner keeps a mission's fence and rally points in files of their own (.fen; .rally or its own .ral):
+those beside a waypoint file, with its name, are read with it (a warning names each), so a set travels by name as
+a .plan does in one file, and every command that loads a mission takes them without flags of its own;
+`convert` to .waypoints writes them beside it the same way.
 
     load_mission("missions/paper-fig6.json")   # our JSON: companion/world/mission.py's model
     load_mission("missions/qgc-box.plan")      # a plan: companion/world/qgc.py's document, then the model
@@ -25,15 +31,37 @@ from companion.world import qgc
 from companion.world.mission import MAX_DEPTH, Mission, MissionError, MissionWarning, parse_mission
 
 MAX_FILE_BYTES = 16 * 2**20
-PLAN_SUFFIXES = (".plan", ".waypoints")  # QGroundControl's and Mission Planner's; anything else is our JSON
+PLAN_SUFFIXES = (".plan", ".waypoints")  # the formats `convert` writes in lat/lon: QGroundControl's, Mission Planner's
+WPL_HEADER = "QGC WPL"  # Mission Planner's test of a waypoint file (MissionPlanner:ExtLibs/Utilities/MissionFile.cs)
+FENCE_SUFFIX, RALLY_SUFFIXES = ".fen", (".rally", ".ral")  # Mission Planner's fence and rally files beside it
+JSON_SUFFIXES = (".json", ".plan")
+
+
+def kind_of(path: str | Path) -> str:
+    """"wpl" (a QGC WPL text, by its header whatever the suffix), "plan" (.plan) or "json" (ours: .json, or any
+    other suffix that holds a JSON object); MissionError naming the file for anything else."""
+    source, suffix = str(path), Path(path).suffix.lower()
+    head = _read_limited(path, source)[:4096].lstrip("\ufeff \t\r\n")
+    if head.startswith(WPL_HEADER):
+        return "wpl"
+    if suffix == ".plan":
+        return "plan"
+    if suffix in JSON_SUFFIXES or head.startswith("{"):
+        return "json"
+    if suffix == FENCE_SUFFIX or suffix in RALLY_SUFFIXES:
+        raise MissionError(source, "", "is a Mission Planner fence or rally file, not a mission: load the waypoint "
+                           "file it goes with (the same name, beside it)", has_value=False)
+    first = head.splitlines()[0][:40] if head else ""
+    raise MissionError(source, "line 1", f'is not a mission file: a Mission Planner waypoint file starts "{WPL_HEADER} '
+                       '110", ours and QGroundControl\'s are JSON (.json, .plan)', first, bool(head))
 
 
 def load_mission(path: str | Path) -> Mission:
     """Load and validate a mission file; raises MissionError naming file, field and value.
 
-    By its suffix: a QGroundControl plan (.plan) or a Mission Planner / QGC WPL 110 file (.waypoints) goes
-    through companion/world/qgc.py (which may warn, MissionWarning); anything else is our mission JSON."""
-    if Path(path).suffix.lower() in PLAN_SUFFIXES:
+    A QGroundControl plan (.plan) or a Mission Planner / QGC WPL 110 file (by its header) goes through
+    companion/world/qgc.py (which may warn, MissionWarning); anything else is our mission JSON."""
+    if kind_of(path) != "json":
         return load_document(path)[1]
     return parse_mission(read_json(path), str(path))
 
@@ -43,7 +71,7 @@ def load_document(path: str | Path, home: tuple[float, float, float | None] | No
     """Any mission file (ours, .plan, .waypoints) as (its document in our format, the validated mission);
     `home` (--home) sets the document's home. Warnings as MissionWarning."""
     source = str(path)
-    if Path(path).suffix.lower() in PLAN_SUFFIXES:
+    if kind_of(path) != "json":
         doc, where, notes = _read_plan(path)
     else:
         doc, where, notes = read_json(path), {}, []
@@ -60,9 +88,21 @@ def load_document(path: str | Path, home: tuple[float, float, float | None] | No
 def _read_plan(path: str | Path) -> tuple[dict[str, Any], dict[str, str], list[str]]:
     """(our mission document, doc path -> the file's path for messages, warnings) of a .plan or .waypoints."""
     source, name = str(path), Path(path).stem
-    if Path(path).suffix.lower() == ".waypoints":
-        return qgc.wpl_document(_read_limited(path, source), source, name)
+    if kind_of(path) == "wpl":
+        fence, rally = _beside(path, (FENCE_SUFFIX,)), _beside(path, RALLY_SUFFIXES)
+        doc, where, notes = qgc.wpl_document(_read_limited(path, source), source, name, fence, rally)
+        taken = [f for f in (fence, rally) if f is not None]
+        return doc, where, [f"read with {f[1]} beside it" for f in taken] + notes
     return qgc.plan_document(read_json(path), source, name)
+
+
+def _beside(path: str | Path, suffixes: tuple[str, ...]) -> tuple[str, str] | None:
+    """(text, name) of the first file beside `path` with its name and one of the suffixes, or None."""
+    for suffix in suffixes:
+        other = Path(path).with_suffix(suffix)
+        if other.is_file():
+            return _read_limited(other, str(other)), str(other)
+    return None
 
 
 def convert(src: str | Path, dst: str | Path, home: tuple[float, float, float | None] | None = None) -> list[str]:
@@ -79,6 +119,12 @@ def convert(src: str | Path, dst: str | Path, home: tuple[float, float, float | 
         text = qgc.dumps(plan)
     elif kind == ".waypoints":
         text, notes = qgc.waypoints_from(doc, mission)
+        fence, fence_notes = qgc.fen_from(doc, mission)
+        for other, content in ((FENCE_SUFFIX, fence), (RALLY_SUFFIXES[0], qgc.rally_from(doc, mission))):
+            if content is not None:
+                Path(dst).with_suffix(other).write_text(content, encoding="utf-8")
+                notes.append(f"wrote {Path(dst).with_suffix(other)} beside it (Mission Planner keeps it apart)")
+        notes += fence_notes
     else:
         text, notes = qgc.dumps(doc), []
     Path(dst).write_text(text, encoding="utf-8")
@@ -154,10 +200,10 @@ def vehicle_lists(path: str | Path, home: tuple[float, float, float | None] | No
     """The lists a file uploads: a .plan's or .waypoints' own items as written (QGC and MAVProxy upload those;
     the vehicle, not the companion, judges them), our JSON as `convert` writes it to a plan, about `home`
     (--home) if given. MissionError when the file is unreadable, or ours cannot fly."""
-    source, suffix = str(path), Path(path).suffix.lower()
-    if suffix == ".plan":
+    source, kind = str(path), kind_of(path)
+    if kind == "plan":
         return qgc.plan_lists(read_json(path), source)
-    if suffix == ".waypoints":
+    if kind == "wpl":
         return qgc.wpl_lists(_read_limited(path, source), source)
     doc, mission = load_document(path, home)
     if mission.home is None:

@@ -21,10 +21,13 @@ What a plan means here (QGC's "Plan File Format", docs.qgroundcontrol.com, qgc-d
   than 0.5 m off it is flown at that altitude too, with a warning naming the item.
 - `mission.hoverSpeed` is the vehicle's cruise speed (vehicle.max_speed).
 - Geofence: one inclusion polygon or circle is the world's fence (bounds = its bounding box; what lies
-  between is a known obstacle); exclusion polygons and circles are known obstacles, no-fly zones, as tall as
-  the sky. Without an inclusion fence the bounds are the box round home, waypoints and exclusions grown by 20 m.
-  Rally points are ignored (a warning).
-Mission Planner's .waypoints: line 0 is home (as Mission Planner writes it), the rest are items as above.
+  between is a known obstacle); exclusion polygons and circles are the world's exclusion zones, no-fly zones
+  the planner treats as known obstacles as tall as the sky (and the sim as its geofence). Without an inclusion
+  fence the bounds are the box round home, waypoints, rally points and exclusions grown by 20 m.
+- Rally points ([lat, lon, altitude above home]) are the mission's rally_points, with their altitudes.
+Mission Planner's .waypoints: line 0 is home (as Mission Planner writes it), the rest are items as above; its
+fence (.fen: the return point, then one inclusion polygon) and rally (.rally: RALLY lines) files are read with
+it and written beside it (companion/world/load.py).
 """
 
 from __future__ import annotations
@@ -159,16 +162,38 @@ def plan_document(plan: Any, source: str, name: str) -> tuple[dict[str, Any], di
         doc["vehicle"] = {"max_speed": _number(hover, source, "$.mission.hoverSpeed", "a speed in m/s")}
         where["$.vehicle"] = "$.mission.hoverSpeed"
     _fence(plan.get("geoFence"), doc, where, source)
-    rally = plan.get("rallyPoints")
-    if isinstance(rally, dict) and rally.get("points"):
-        notes.append(f"$.rallyPoints: {len(rally['points'])} rally point(s) ignored (the companion lands where "
-                     "the mission ends, or returns home)")
+    _rally(plan.get("rallyPoints"), doc, where, source)
     _default_bounds(doc)
     return doc, where, notes
 
 
-def wpl_document(text: str, source: str, name: str) -> tuple[dict[str, Any], dict[str, str], list[str]]:
-    """A QGC WPL 110 text (Mission Planner's .waypoints) as (document, doc path -> line, warnings)."""
+def _rally(rally: Any, doc: dict[str, Any], where: dict[str, str], source: str) -> None:
+    """rallyPoints: each [lat, lon, altitude above home] (QGC writes them in MAV_FRAME_GLOBAL_RELATIVE_ALT)."""
+    if rally is None:
+        return
+    points = rally.get("points") if isinstance(rally, dict) else None
+    if not isinstance(points, list):
+        raise MissionError(source, "$.rallyPoints.points", "must be a list of [latitude, longitude, altitude]",
+                           points, isinstance(rally, dict) and "points" in rally)
+    for k, p in enumerate(points):
+        path = f"$.rallyPoints.points[{k}]"
+        if not isinstance(p, list) or len(p) != 3:
+            raise MissionError(source, path, "must be [latitude, longitude, altitude above home]", p)
+        add_rally_point(doc, where, _lat_lon(p, source, path), _number(p[2], source, f"{path}[2]"), path)
+
+
+def add_rally_point(doc: dict[str, Any], where: dict[str, str], at: dict[str, float], altitude_m: float,
+                    path: str) -> None:
+    """A rally point (altitude above home) into the document, `path` where the file has it."""
+    k = len(doc.setdefault("rally_points", []))
+    doc["rally_points"].append({"at": at, "altitude": altitude_m})
+    where[f"$.rally_points[{k}]"] = path
+
+
+def wpl_document(text: str, source: str, name: str, fence: tuple[str, str] | None = None,
+                 rally: tuple[str, str] | None = None) -> tuple[dict[str, Any], dict[str, str], list[str]]:
+    """A QGC WPL 110 text (Mission Planner's .waypoints) as (document, doc path -> line, warnings); `fence` and
+    `rally` are the (text, file name) of the Mission Planner .fen and .rally files that go with it."""
     lines = [(n, line) for n, line in enumerate(text.splitlines(), 1) if line.strip()]
     if not lines or not lines[0][1].strip().startswith("QGC WPL"):
         raise MissionError(source, "line 1", 'must be "QGC WPL 110" (a Mission Planner waypoint file)',
@@ -198,8 +223,78 @@ def wpl_document(text: str, source: str, name: str) -> tuple[dict[str, Any], dic
              for n, v in rows[1:]]
     doc, where, notes = _document(items, home, source, name, "Mission Planner waypoint file")
     where["$.home"] = where["$.start"] = f"line {rows[0][0]}"
+    if fence is not None:
+        notes += _fen(*fence, doc, where)
+    if rally is not None:
+        _rally_lines(*rally, doc, where)
     _default_bounds(doc)
     return doc, where, notes
+
+
+def _data_lines(text: str) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of each line that is not blank or a # comment (Mission Planner's and MAVProxy's
+    fence and rally readers skip those)."""
+    return [(n, line.split()) for n, line in enumerate(text.splitlines(), 1)
+            if line.strip() and not line.lstrip().startswith("#")]
+
+
+def _fen(text: str, source: str, doc: dict[str, Any], where: dict[str, str]) -> list[str]:
+    """A Mission Planner fence file (.fen; MAVProxy's `fence save` too) as the document's inclusion fence: one
+    "lat lon" a line, the first the return point, then the polygon's vertices, closed by the first again
+    (MissionPlanner:GCSViews/FlightPlanner.cs, loadFromFileToolStripMenuItem_Click; pymavlink mavwp
+    MAVFenceLoader). The return point is not used: a return goes home or to the nearest rally point."""
+    points = []
+    for n, fields in _data_lines(text):
+        if len(fields) != 2:
+            raise MissionError(source, f"line {n}", 'must be "latitude longitude" (a Mission Planner fence file)',
+                               " ".join(fields))
+        try:
+            lat, lon = float(fields[0]), float(fields[1])
+        except ValueError:
+            raise MissionError(source, f"line {n}", "fields must be numbers", " ".join(fields)) from None
+        points.append((n, _lat_lon([lat, lon], source, f"line {n}")))
+    if points[1:] and points[-1][1] == points[1][1]:
+        points.pop()  # the closing vertex, as Mission Planner writes it
+    if len(points) < 4:
+        raise MissionError(source, f"line {points[-1][0] if points else 1}", "needs the return point and at least "
+                           "3 vertices", has_value=False)
+    doc["world"]["fence"] = {"type": "polygon", "points": [p for _, p in points[1:]]}
+    where["$.world.fence"] = where["$.world.bounds"] = f"{source} line {points[1][0]}"
+    (n, back) = points[0]
+    if _metres(doc["home"], back) > 1.0:
+        return [f"{source} line {n}: the fence's return point is not used (a return goes home or to the nearest "
+                "rally point)"]
+    return []
+
+
+RALLY_ALT_FRAME_VALID = mavlink.ALT_FRAME_VALID  # RALLY_FLAGS bit 2
+RALLY_ALT_FRAME_SHIFT = 3  # bits 3-4 of the flags: Location::AltFrame (0 AMSL, 1 above home, 2 origin, 3 terrain)
+
+
+def _rally_lines(text: str, source: str, doc: dict[str, Any], where: dict[str, str]) -> None:
+    """A Mission Planner rally file (.rally, .ral; MAVProxy's `rally save` too) as the document's rally points:
+    `RALLY lat lon alt break_alt land_dir flags` a line, alt the loiter altitude in m above home unless flags
+    say otherwise (MissionPlanner:GCSViews/FlightPlanner.cs, saveToFileToolStripMenuItem1_Click; pymavlink mavwp
+    MAVRallyLoader; AP:libraries/AP_Rally/AP_Rally.h RallyLocation). break_alt and land_dir are a plane's landing
+    and unused by a copter's RTL, so here too."""
+    for n, fields in _data_lines(text):
+        if len(fields) != 7 or fields[0].upper() != "RALLY":
+            raise MissionError(source, f"line {n}", "must be RALLY LAT LON ALT BREAK_ALT LAND_DIR FLAGS (a Mission "
+                               "Planner rally file)", " ".join(fields))
+        try:
+            lat, lon, alt, _, _ = (float(f) for f in fields[1:6])
+            flags = int(fields[6])
+        except ValueError:
+            raise MissionError(source, f"line {n}", "fields must be numbers (FLAGS an integer)",
+                               " ".join(fields)) from None
+        frame = (flags >> RALLY_ALT_FRAME_SHIFT) & 3 if flags & RALLY_ALT_FRAME_VALID else 1
+        if frame not in (0, 1):
+            raise MissionError(source, f"line {n} column 7 (flags)", "an altitude above the EKF origin or terrain "
+                               "is not supported: give it above home (flags 0)", flags)
+        if not math.isfinite(alt):
+            raise MissionError(source, f"line {n}", "numbers must be finite", " ".join(fields))
+        altitude_m = alt - doc["home"]["alt"] if frame == 0 else alt
+        add_rally_point(doc, where, _lat_lon([lat, lon], source, f"line {n}"), altitude_m, f"{source} line {n}")
 
 
 def _document(items: list[Item], home: dict[str, float], source: str, name: str,
@@ -329,20 +424,21 @@ def _fence(fence: Any, doc: dict[str, Any], where: dict[str, str], source: str) 
                 where["$.world.bounds"] = path
             else:
                 shapes.append((shape, key, j, path))
-    for k, (shape, key, j, path) in enumerate(shapes):
-        what = "polygon" if key == "polygons" else "circle"
-        world["obstacles"].append({**shape, "known": True, "name": f"exclusion fence {what} {j}"})
-        where[f"$.world.obstacles[{k}]"] = path
+    for k, (shape, _key, _j, path) in enumerate(shapes):
+        world.setdefault("exclusions", []).append(shape)
+        where[f"$.world.exclusions[{k}]"] = path
 
 
 def _default_bounds(doc: dict[str, Any]) -> None:
-    """Without an inclusion fence: the box round home, the waypoints and the exclusions, grown by 20 m."""
+    """Without an inclusion fence: the box round home, the waypoints, the rally points and the exclusions, grown
+    by 20 m."""
     world = doc["world"]
     if "fence" in world:
         return
     ref = geodesy.Reference(doc["home"]["lat"], doc["home"]["lon"])
     pts = [(0.0, 0.0)] + [ref.project(w["lat"], w["lon"]) for w in doc["waypoints"]]
-    for o in world["obstacles"]:
+    pts += [ref.project(r["at"]["lat"], r["at"]["lon"]) for r in doc.get("rally_points", [])]
+    for o in world["obstacles"] + world.get("exclusions", []):
         if o["type"] == "polygon":
             pts += [ref.project(p["lat"], p["lon"]) for p in o["points"]]
         else:
@@ -433,6 +529,8 @@ def plan_from(doc: dict[str, Any], mission: Mission) -> tuple[dict[str, Any], li
         if obstacle.height is not None:
             notes.append(f"{obstacle.name or obstacle.type}: a fence has no height ({obstacle.height:g} m here); "
                          "the plan's exclusion is as tall as the sky")
+    for given, zone in zip(world_doc.get("exclusions", []), mission.world.exclusions, strict=True):
+        (polygons if zone.type == "polygon" else circles).append(_fence_out(given, zone, geo, False))
     plan = {"fileType": "Plan",
             "geoFence": {"circles": circles, "polygons": polygons, "version": 2},
             "groundStation": "companion",
@@ -440,7 +538,9 @@ def plan_from(doc: dict[str, Any], mission: Mission) -> tuple[dict[str, Any], li
                         "hoverSpeed": mission.vehicle.max_speed, "items": items,
                         "plannedHomePosition": [*start, home.alt], "vehicleType": mavlink.MAV_TYPE_QUADROTOR,
                         "version": 2},
-            "rallyPoints": {"points": [], "version": 2},
+            "rallyPoints": {"points": [[*geo(g.get("at") if isinstance(g, dict) else None, r.at), r.altitude]
+                                       for g, r in zip(doc.get("rally_points", []), mission.rally_points,
+                                                       strict=True)], "version": 2},
             "version": 1}
     return plan, notes
 
@@ -460,8 +560,8 @@ def waypoints_from(doc: dict[str, Any], mission: Mission) -> tuple[str, list[str
     points, notes = _route_out(doc, mission)
     home, alt = mission.home, mission.altitude
     start = _Geo(mission)(doc.get("start"), mission.start)
-    if mission.world.fence is not None or any(o.known for o in mission.world.obstacles):
-        notes.append("a .waypoints file holds no geofence: the fence and the known obstacles are left out")
+    if any(o.known for o in mission.world.obstacles):
+        notes.append("a .waypoints file holds no geofence: the known obstacles are left out")
     amsl, relative = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
     rows = [(0, 1, amsl, WAYPOINT, *start, home.alt), (1, 0, relative, TAKEOFF, 0.0, 0.0, alt)]
     rows += [(k + 2, 0, relative, WAYPOINT, lat, lon, alt) for k, (lat, lon) in enumerate(points)]
@@ -469,6 +569,34 @@ def waypoints_from(doc: dict[str, Any], mission: Mission) -> tuple[str, list[str
     lines = ["QGC WPL 110"] + ["\t".join(map(repr, (i, cur, frame, cmd, 0.0, 0.0, 0.0, 0.0, lat, lon, z, 1)))
                                for i, cur, frame, cmd, lat, lon, z in rows]
     return "\n".join(lines) + "\n", notes
+
+
+def fen_from(doc: dict[str, Any], mission: Mission) -> tuple[str | None, list[str]]:
+    """Mission Planner's .fen of a mission's inclusion polygon (None without one), and what it cannot hold: the
+    return point first (the start: home), then the vertices closed by the first, as Mission Planner saves one."""
+    fence, notes = mission.world.fence, []
+    if mission.world.exclusions:
+        notes.append(f"a .fen holds one inclusion polygon: {len(mission.world.exclusions)} exclusion zone(s) "
+                     "left out")
+    if fence is None:
+        return None, notes
+    if fence.type != "polygon":
+        return None, notes + ["a .fen holds a polygon: the circular fence is left out"]
+    geo = _Geo(mission)
+    given = doc.get("world", {}).get("fence", {}).get("points") or [None] * len(fence.points)
+    ring = [geo(g, p) for g, p in zip(given, fence.points, strict=True)]
+    rows = [geo(doc.get("start"), mission.start), *ring, ring[0]]
+    return "#saved by companion\n" + "".join(f"{lat!r} {lon!r}\n" for lat, lon in rows), notes
+
+
+def rally_from(doc: dict[str, Any], mission: Mission) -> str | None:
+    """Mission Planner's rally file of a mission's rally points (None without any), altitudes above home."""
+    if not mission.rally_points:
+        return None
+    geo = _Geo(mission)
+    rows = [(*geo(g.get("at") if isinstance(g, dict) else None, r.at), r.altitude)
+            for g, r in zip(doc.get("rally_points", []), mission.rally_points, strict=True)]
+    return "#saved by companion\n" + "".join(f"RALLY\t{lat!r}\t{lon!r}\t{alt!r}\t0\t0\t0\n" for lat, lon, alt in rows)
 
 
 def dumps(data: Any) -> str:
