@@ -121,9 +121,13 @@ def convert(src: str | Path, dst: str | Path, home: tuple[float, float, float | 
         text, notes = qgc.waypoints_from(doc, mission)
         fence, fence_notes = qgc.fen_from(doc, mission)
         for other, content in ((FENCE_SUFFIX, fence), (RALLY_SUFFIXES[0], qgc.rally_from(doc, mission))):
+            beside = Path(dst).with_suffix(other)
             if content is not None:
-                Path(dst).with_suffix(other).write_text(content, encoding="utf-8")
-                notes.append(f"wrote {Path(dst).with_suffix(other)} beside it (Mission Planner keeps it apart)")
+                beside.write_text(content, encoding="utf-8")
+                notes.append(f"wrote {beside} beside it (Mission Planner keeps it apart)")
+            elif beside.exists():  # not this mission's, but it would be read with it
+                notes.append(f"{beside} lies beside it and will be read with it: remove it if it is not this "
+                             "mission's")
         notes += fence_notes
     else:
         text, notes = qgc.dumps(doc), []
