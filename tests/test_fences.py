@@ -13,10 +13,11 @@ from pathlib import Path
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.commands.cli import main
 from companion.world import geodesy
-from companion.world.load import convert, load_mission
+from companion.world.load import convert, load_mission, vehicle_lists
 from companion.world.mission import MissionError, MissionWarning
 from tests.conftest import MISSIONS
 
@@ -185,3 +186,14 @@ def test_convert_says_when_a_fence_or_rally_file_of_another_mission_lies_beside_
     (tmp_path / "set.rally").write_text("RALLY 47.39846146 8.54572686 20 0 0 0\n")
     assert main(["convert", str(MISSIONS / "qgc-box.plan"), str(tmp_path / "set.waypoints")]) == 0
     assert f"{tmp_path / 'set.rally'} lies beside it and will be read with it" in capsys.readouterr().err
+
+
+def test_a_waypoint_file_uploads_with_the_fence_and_rally_points_beside_it():
+    lists = vehicle_lists(MP_SET)
+    ring = lat_lon_lines(MP_SET.with_suffix(".fen"))[1:-1]  # no return point, not closed
+    assert [(it.command, it.params[0], *it.params[4:6]) for it in lists.fence] == \
+        [(M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, float(len(ring)), *p) for p in ring]
+    assert [(it.command, it.frame, it.params[6]) for it in lists.rally] == \
+        [(M.MAV_CMD_NAV_RALLY_POINT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, 20.0),
+         (M.MAV_CMD_NAV_RALLY_POINT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, 15.0)]
+    assert len(lists.mission) == 5  # take-off, 3 waypoints, return: the file's items as written

@@ -202,13 +202,15 @@ def _refuse_constant(name: str) -> float:
 
 def vehicle_lists(path: str | Path, home: tuple[float, float, float | None] | None = None) -> qgc.VehicleLists:
     """The lists a file uploads: a .plan's or .waypoints' own items as written (QGC and MAVProxy upload those;
+    a waypoint file's fence and rally points from the Mission Planner .fen and .rally beside it;
     the vehicle, not the companion, judges them), our JSON as `convert` writes it to a plan, about `home`
     (--home) if given. MissionError when the file is unreadable, or ours cannot fly."""
     source, kind = str(path), kind_of(path)
     if kind == "plan":
         return qgc.plan_lists(read_json(path), source)
     if kind == "wpl":
-        return qgc.wpl_lists(_read_limited(path, source), source)
+        return qgc.with_beside(qgc.wpl_lists(_read_limited(path, source), source),
+                               _beside(path, (FENCE_SUFFIX,)), _beside(path, RALLY_SUFFIXES))
     doc, mission = load_document(path, home)
     if mission.home is None:
         raise MissionError(source, "$.home", "a vehicle holds latitudes and longitudes: the mission needs a home "

@@ -710,6 +710,26 @@ def wpl_lists(text: str, source: str) -> VehicleLists:
     return VehicleLists((home["lat"], home["lon"], home_row[10]), items, [], [])
 
 
+def with_beside(lists: VehicleLists, fence: tuple[str, str] | None, rally: tuple[str, str] | None) -> VehicleLists:
+    """A waypoint file's lists with the Mission Planner .fen and .rally (text, file name) beside it: the fence's
+    polygon as inclusion vertices (its return point is not sent: PX4 has no such item), the rally points above
+    home, as QGC and Mission Planner upload them."""
+    lat, lon, alt = lists.home
+    doc: dict[str, Any] = {"home": {"lat": lat, "lon": lon, "alt": alt}, "world": {}}
+    where: dict[str, str] = {}
+    if fence is not None:
+        _fen(*fence, doc, where)
+    if rally is not None:
+        _rally_lines(*rally, doc, where)
+    ring = doc["world"].get("fence", {}).get("points", [])
+    fence_items = [Item(where["$.world.fence"], True, FENCE_POLYGON_INCLUSION, GLOBAL,
+                        (float(len(ring)), 0.0, 0.0, 0.0, p["lat"], p["lon"], 0.0)) for p in ring]
+    rally_items = [Item(where[f"$.rally_points[{k}]"], True, RALLY_POINT, GLOBAL_RELATIVE,
+                        (0.0, 0.0, 0.0, 0.0, r["at"]["lat"], r["at"]["lon"], r["altitude"]))
+                   for k, r in enumerate(doc.get("rally_points", []))]
+    return VehicleLists(lists.home, lists.mission, fence_items, rally_items)
+
+
 def _json_number(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else x
 
