@@ -21,7 +21,7 @@ RANK = {"commands": 6, "replay": 5, "view": 4, "flight": 3, "bench": 3, "plot": 
 # the sans-I/O core: every module of these folders takes time and input as arguments, and reads no clock and
 # opens no socket (flight/shell.py is the asyncio shell that pumps the flight machine)
 PURE_FOLDERS = ("planner", "world", "flight")
-PURE_MODULES = ("link/codec.py", "link/clock.py", "view/feed.py", "plot.py")
+PURE_MODULES = ("link/codec.py", "link/fastpath.py", "link/clock.py", "view/feed.py", "plot.py")
 SHELLS = {"flight/shell.py"}
 FORBIDDEN_IN_CORE = {"asyncio", "socket", "time", "mavsdk", "threading", "select", "selectors", "subprocess"}
 # the only modules of companion/ that may start the built-in sim: the command line's wiring

@@ -3,6 +3,11 @@
 One wrapper for the companion's link, the sim's protocol and their tests. pymavlink wants a file to
 write to; nothing is ever written there, frames are taken from `pack()`. Each byte stream (a peer, a
 direction) needs a parser of its own, because a TCP stream can split a frame anywhere.
+
+The hot messages of a flight (HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED, SET_POSITION_TARGET_LOCAL_NED,
+OBSTACLE_DISTANCE) take a fast path (link/fastpath.py) that gives the same frames and the same message
+objects as pymavlink; COMPANION_PURE_CODEC=1 in the environment turns it off (pymavlink alone, the
+reference: tools/bench_lockstep.py flies both ways).
 """
 
 from __future__ import annotations
@@ -10,12 +15,17 @@ from __future__ import annotations
 import functools
 import hashlib
 import hmac
+import os
 import struct
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.link import fastpath
+
 Msg = mavlink.MAVLink_message
 CRC_LEN = 2  # bytes of checksum after a frame's payload (pymavlink names the header lengths, not this)
+# read once, at import: a flight (and the sim in it) runs on one codec path from start to end
+PURE_CODEC = os.environ.get("COMPANION_PURE_CODEC", "") not in ("", "0")
 
 
 class _Sink:
@@ -32,12 +42,20 @@ def codec(sysid: int = 255, compid: int = 0) -> mavlink.MAVLink:
 
 def decode(mav: mavlink.MAVLink, data: bytes) -> list[Msg]:
     """The whole frames in data (a partial one waits in `mav` for the next bytes); BAD_DATA dropped."""
-    return [m for m in mav.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+    return [m for m in _parse(mav, data) if m.get_type() != "BAD_DATA"]
+
+
+def _parse(mav: mavlink.MAVLink, data: bytes) -> list[Msg]:
+    if PURE_CODEC:
+        return mav.parse_buffer(data) or []
+    return fastpath.parse(mav, data)
 
 
 def encode(mav: mavlink.MAVLink, msg: Msg) -> bytes:
     """One frame, with mav's ids and the next sequence number."""
-    frame = msg.pack(mav)
+    frame = None if PURE_CODEC else fastpath.encode(mav, msg)
+    if frame is None:
+        frame = msg.pack(mav)
     mav.seq = (mav.seq + 1) % 256
     return frame
 
@@ -46,7 +64,7 @@ def split(mav: mavlink.MAVLink, data: bytes) -> tuple[list[Msg], list[str]]:
     """The whole frames in data, and the reasons of those refused (bad CRC, garbage, a bad signature)."""
     good: list[Msg] = []
     bad: list[str] = []
-    for m in mav.parse_buffer(data) or []:
+    for m in _parse(mav, data):
         if m.get_type() == "BAD_DATA":
             bad.append(str(getattr(m, "reason", "")))
         else:
