@@ -178,7 +178,7 @@ def test_a_codec_that_signs_takes_pymavlinks_path():
 
 
 def test_the_fast_path_covers_the_hot_messages_with_pymavlinks_definitions():
-    assert {h.cls.msgname for h in fastpath.BY_ID.values()} == {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED",
+    assert {h.cls.msgname for h in fastpath.BY_ID.values()} >= {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED",
                                                                  "SET_POSITION_TARGET_LOCAL_NED", "OBSTACLE_DISTANCE"}
     for msg_id, hot in fastpath.BY_ID.items():
         assert hot.crc_extra == M.mavlink_map[msg_id].crc_extra and hot.unpacker is M.mavlink_map[msg_id].unpacker

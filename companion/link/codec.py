@@ -5,9 +5,9 @@ write to; nothing is ever written there, frames are taken from `pack()`. Each by
 direction) needs a parser of its own, because a TCP stream can split a frame anywhere.
 
 The hot messages of a flight (HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED, SET_POSITION_TARGET_LOCAL_NED,
-OBSTACLE_DISTANCE) take a fast path (link/fastpath.py) that gives the same frames and the same message
-objects as pymavlink; COMPANION_PURE_CODEC=1 in the environment turns it off (pymavlink alone, the
-reference: tools/bench_lockstep.py flies both ways).
+OBSTACLE_DISTANCE and the telemetry the sim streams beside them) take a fast path (link/fastpath.py) that
+gives the same frames and the same message objects as pymavlink; COMPANION_PURE_CODEC=1 in the environment
+turns it off (pymavlink alone, the reference: tools/bench_lockstep.py flies both ways).
 """
 
 from __future__ import annotations

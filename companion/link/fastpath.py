@@ -1,8 +1,8 @@
 """The codec's fast path for the hot messages: the frames a lockstep flight carries by the thousand a second.
 
-A flight at `--speedup max` moves ~130 frames per vehicle second each way through pymavlink's pure-Python
-parser (a `parse_char` per frame, a header object, the field order re-derived per frame) and packer. For
-the five messages that make up nearly all of that traffic (`HOT`) this module packs and parses MAVLink 2
+A flight at `--speedup max` moves ~130 frames per vehicle second through pymavlink's pure-Python parser
+(a `parse_char` per frame, the field order re-derived per frame) and packer. For the messages that make up
+nearly all of that traffic (`HOT`) this module packs and parses MAVLink 2
 frames itself, with pymavlink's own definitions (each message class's struct, wire order, array lengths
 and CRC_EXTRA, read from the class, none typed here) and pymavlink's own CRC function, and builds the same
 message objects pymavlink would (same class, same attributes, same bytes in `get_msgbuf()`): a caller cannot
@@ -26,7 +26,11 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-HOT = ("HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "SET_POSITION_TARGET_LOCAL_NED", "OBSTACLE_DISTANCE")
+# the five the lockstep turns on, and the four the sim streams beside them (a paper-fig6 flight in control, per
+# vehicle second: ~30 each of LOCAL_POSITION_NED, ATTITUDE, GLOBAL_POSITION_INT and setpoints, 10 each of
+# OBSTACLE_DISTANCE, VFR_HUD and ALTITUDE, 5 SYS_STATUS, 1 HEARTBEAT: all of the traffic but a frame a second)
+HOT = ("HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "SET_POSITION_TARGET_LOCAL_NED", "OBSTACLE_DISTANCE",
+       "GLOBAL_POSITION_INT", "VFR_HUD", "ALTITUDE", "SYS_STATUS")
 
 _V2 = mavlink.PROTOCOL_MARKER_V2
 _HEADER_LEN = mavlink.HEADER_LEN_V2
