@@ -189,3 +189,30 @@ def test_the_environment_turns_the_fast_path_off():
     out = subprocess.run([sys.executable, "-c", "from companion.link import codec; print(codec.PURE_CODEC)"],
                          env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(hot_messages(), min_size=1, max_size=6), ids)
+def test_hot_messages_never_reach_pymavlinks_parser_or_packer(msgs, header):
+    """The fast path is the path taken: a stream of hot frames is encoded and parsed with pymavlink's own
+    packer and parser out of reach (the ones a flight's hot traffic would otherwise go through)."""
+    reference = []  # pymavlink's frames, the sequence running on as encode() runs it
+    for k, m in enumerate(msgs):
+        ref = codec(header[1], header[2])
+        ref.seq = (header[0] + k) % 256
+        reference.append(m.pack(ref))
+    tx = codec(header[1], header[2])
+    tx.seq = header[0]
+    rx = codec()
+    rx.parse_buffer = rx.parse_char = None  # a call would raise
+    classes = {type(m) for m in msgs}
+    packers = {cls: cls.__dict__["pack"] for cls in classes}
+    try:
+        for cls in classes:
+            cls.pack = None
+        frames = [encode(tx, m) for m in msgs]
+        got = decode(rx, b"".join(frames))
+    finally:
+        for cls, pack in packers.items():
+            cls.pack = pack
+    assert frames == reference and [bytes(m.get_msgbuf()) for m in got] == frames

@@ -108,7 +108,7 @@ class HotMessage:
 
 
 def _frame(msg_id: int, crc_extra: int, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
-    """A MAVLink 2 frame, unsigned, its payload cut of trailing zeros (one byte at least) as MAVLink 2 says."""
+    """A MAVLink 2 frame, unsigned, its payload stripped of trailing zeros (one byte kept), as MAVLink 2 says."""
     payload = payload.rstrip(b"\0") or payload[:1]
     frame = _HEADER.pack(_V2, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16) + payload
     return frame + _CRC.pack(_crc16(frame[1:] + bytes((crc_extra,))))
