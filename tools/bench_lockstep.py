@@ -20,7 +20,8 @@ its log, as `companion fly` does by default, and the figures come from its repor
 
 --free-speedup N adds a what-if, "fast path, free N x": the same flight with the sim's free pace raised to N (patched
 into sim/lockstep.py's Lockstep in the flight's process, nothing else changed), to measure how far that bound
-moves and whether the flight still ends the same.
+moves and whether the flight still ends the same; its rows also give the pace's slip (the vehicle seconds the sim's
+gate asked for but could not step in time: Lockstep.slipped_s, read in the flight's process).
 
 --profile adds one py-spy recording a flavour and codec (py-spy must be installed: `pip install py-spy`), its
 samples put in the shares of the table (the innermost frame of ours or of a library that each sample is in).
@@ -50,14 +51,17 @@ from companion.link.tlog import read_tlog  # noqa: E402
 MISSION = "missions/paper-fig6.json"
 CODECS = {"pymavlink": {"COMPANION_PURE_CODEC": "1"}, "fast path": {"COMPANION_PURE_CODEC": "0"}}
 # the what-if: `companion fly` with the sim's free pace raised (its one Lockstep is built with keywords only)
-FREE_PACE = """import sys
+FREE_PACE = """import atexit, json, sys
 from companion.sim import lockstep
 from companion.commands.cli import main
-built = lockstep.Lockstep.__init__
+built, gates = lockstep.Lockstep.__init__, []
 def faster(self, *args, **kwargs):
     kwargs.setdefault("free_speedup", {pace})
     built(self, *args, **kwargs)
+    gates.append(self)
 lockstep.Lockstep.__init__ = faster
+atexit.register(lambda: gates and print("lockstep-stats " + json.dumps(dict(slipped_s=gates[0].slipped_s,
+                                         guard_trips=gates[0].guard_trips)), file=sys.stderr))
 sys.exit(main(sys.argv[1:]))
 """
 TARGET = 50.0
@@ -152,6 +156,9 @@ def fly(autopilot: str, codec: str, workdir: Path, profile: Path | None = None, 
     r = json.loads(report.read_text())
     out = {"speedup": r["speedup"], "ending": r["ending"], "path_m": r["path_length_m"], "process_wall_s": wall,
            "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), **log_figures(tlog)}
+    for line in done.stderr.splitlines():
+        if line.startswith("lockstep-stats "):
+            out.update(json.loads(line.removeprefix("lockstep-stats ")))
     if "vehicle_s" in out and r["speedup"]:
         out["flight_wall_s"] = out["vehicle_s"] / r["speedup"]
         out["free_vehicle_s"] = out["vehicle_s"] - out["control_vehicle_s"]
@@ -166,8 +173,9 @@ def med(runs: list[dict], key: str) -> float:
 
 def table(results: dict[tuple[str, str], list[dict]], flavours: list[str], variants: list[str]) -> list[str]:
     rows = ["| flavour | codec | speedup (report) | in control | wall ms a step in control | free stretch "
-            "(vehicle s at x) | ceiling | CPU s | process wall s | CPU / wall | flights |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+            "(vehicle s at x) | the pace's slip (vehicle s) | ceiling | CPU s | process wall s | CPU / wall | "
+            "flights |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for flavour in flavours:
         for codec in variants:
             runs = results[(flavour, codec)]
@@ -177,12 +185,30 @@ def table(results: dict[tuple[str, str], list[dict]], flavours: list[str], varia
             ceiling = med(runs, "vehicle_s") / med(runs, "free_wall_s")
             endings = Counter(r["ending"] for r in runs)
             each = ", ".join(f"{r['speedup']:.1f}" for r in runs)
+            slip = f"{med(runs, 'slipped_s'):.1f}" if any("slipped_s" in r for r in runs) else "not read"
             rows.append(f"| {flavour} | {codec} | **{med(runs, 'speedup'):.1f}x** ({each}) | {control:.1f}x | "
-                        f"{step_ms:.2f} | {med(runs, 'free_vehicle_s'):.1f} s at {free_x:.1f}x | {ceiling:.0f}x | "
+                        f"{step_ms:.2f} | {med(runs, 'free_vehicle_s'):.1f} s at {free_x:.1f}x | {slip} | "
+                        f"{ceiling:.0f}x | "
                         f"{med(runs, 'cpu_s'):.2f} | {med(runs, 'process_wall_s'):.1f} | "
                         f"{med(runs, 'cpu_s') / med(runs, 'process_wall_s'):.0%} | "
                         f"{', '.join(f'{n} {e}' for e, n in endings.items())} |")
     return rows
+
+
+def paired(results: dict[tuple[str, str], list[dict]], flavours: list[str], variants: list[str]) -> list[str]:
+    """Each variant against pymavlink flown in the same round (the machine's load drifts between rounds)."""
+    lines = ["Paired by round (the median over the rounds of each flight's ratio to pymavlink's flight of the same "
+             "round):", ""]
+    for flavour in flavours:
+        base = results[(flavour, "pymavlink")]
+        for codec in variants[1:]:
+            runs = results[(flavour, codec)]
+            ratio = statistics.median(r["speedup"] / b["speedup"] for r, b in zip(runs, base, strict=True))
+            control = [(r["control_vehicle_s"] / r["control_wall_s"]) / (b["control_vehicle_s"] / b["control_wall_s"])
+                       for r, b in zip(runs, base, strict=True) if "control_wall_s" in r and "control_wall_s" in b]
+            lines.append(f"- {flavour}, {codec}: {ratio:.2f}x the speedup"
+                         + (f", {statistics.median(control):.2f}x in control" if control else ""))
+    return lines
 
 
 def share_table(profiles: dict[tuple[str, str], Counter], flavours: list[str]) -> list[str]:
@@ -240,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
              f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end, on {os.cpu_count()} cores (the machine is "
              f"shared: the figures are what this machine gave then, not an idle machine's).", "",
              f"Target: >= {TARGET:g}x (the report's speedup), both flavours.", "",
-             *table(results, args.autopilot, variants), ""]
+             *table(results, args.autopilot, variants), "", *paired(results, args.autopilot, variants), ""]
     if profiles:
         lines += ["## Where the time goes (py-spy, one flight each)", "", *share_table(profiles, args.autopilot), ""]
     text = "\n".join(lines)
