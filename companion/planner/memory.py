@@ -51,6 +51,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from companion.planner import apf
+from companion.planner.fastpath import hybrid_kernel
 from companion.world.geometry import OccupancyGrid, RangeScan, Shape, ShapeIndex, cast_scan
 
 HIT = 2  # evidence a return adds to its cell
@@ -106,11 +108,24 @@ class ObstacleMemory:
             w = self.inflated.window_around(new_points.min(axis=0) - self.grow_m,
                                             new_points.max(axis=0) + self.grow_m)
             before = self.inflated.window(w).copy()
-            self.inflated.stamp_discs(new_points, self.grow_m)
+            after = self._stamp_discs(w, before, new_points)
             self.version += 1
-            diff = np.argwhere(before != self.inflated.window(w)) + (w[0], w[1])
+            diff = np.argwhere(before != after) + (w[0], w[1])
             self._changes.append((self.version, diff))
         return len(new_points)
+
+    def _stamp_discs(self, w: tuple[int, int, int, int], before: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Stamp the inflation discs of new hit points into `inflated` (window w holds them all, `before` its
+        cells until now); returns the window's cells after."""
+        kernel = hybrid_kernel()
+        if kernel is None:
+            self.inflated.stamp_discs(points, self.grow_m)
+            return self.inflated.window(w)
+        grid = self.inflated
+        after = kernel.stamp_discs(before.copy(), w[0], w[1], *grid.shape, *grid.origin, grid.cell_size,
+                                   np.ascontiguousarray(points, dtype=float), self.grow_m)
+        grid._or_block(w, after)
+        return after
 
     def _cell_ids(self, points: np.ndarray) -> list[tuple[int, int] | None]:
         """The cell (i, j) of each point, None outside the grid."""
@@ -179,24 +194,14 @@ class ObstacleMemory:
         dx, dy = (np.concatenate(dxs), np.concatenate(dys)) if len(parts) > 1 else (dxs[0], dys[0])
         # the sector whose centre bearing is nearest each point's bearing (angles clockwise from north); a
         # scan of fewer sectors than go round has no reading past its last one
-        inc, nr = scan.increment_rad, len(scan.ranges_m)
-        k = np.rint((np.arctan2(dy, dx) - (yaw_rad + scan.angle_offset_rad)) / inc).astype(np.int64)
-        k %= max(round(2.0 * math.pi / inc), 1)
-        k[k >= nr] = nr  # the NaN appended below
-        ranges = np.append(np.asarray(scan.ranges_m, dtype=float), math.nan)
-        # how far each sector's centre ray is free, less a cell: inf is nothing up to max range; NaN (no reading)
-        # stays NaN, and every comparison with it is False
-        free_to = np.where(np.isinf(ranges), scan.max_m, np.minimum(ranges, scan.max_m)) - c
-        theta = yaw_rad + scan.angle_offset_rad + inc * np.arange(nr + 1)
-        cos, sin = np.cos(theta)[k], np.sin(theta)[k]
-        # seen through: short of the return by a cell, beyond the min range, and inside the span of the
-        # sector's rays (the sim casts 3, the outer ones a third of the increment off the centre; a real
-        # sensor's cone is wider) or, near the vehicle where that span is narrow, within half a cell of its
-        # centre ray
-        along = dx * cos + dy * sin
-        across = np.abs(dy * cos - dx * sin)
-        missed = ((along <= free_to[k]) & (dx * dx + dy * dy >= scan.min_m * scan.min_m)
-                  & ((across <= c / 2.0) | (across <= along * math.tan(inc / 3.0))))
+        inc = scan.increment_rad
+        kernel = hybrid_kernel()
+        if kernel is not None:
+            missed = kernel.see_through(dx, dy, np.arctan2(dy, dx), np.asarray(scan.ranges_m, dtype=float),
+                                        yaw_rad + scan.angle_offset_rad, inc, max(round(2.0 * math.pi / inc), 1),
+                                        scan.max_m, scan.min_m, c, math.tan(inc / 3.0))
+        else:
+            missed = self._see_through_reference(dx, dy, yaw_rad, scan)
         if not missed.any():
             return
         seen = {cell for cell in self._cell_ids(points) if cell is not None}  # seen this scan, not seen through
@@ -220,6 +225,29 @@ class ObstacleMemory:
         if gone_i:
             self._clear(np.concatenate(gone_i), np.concatenate(gone_j))
 
+    def _see_through_reference(self, dx: np.ndarray, dy: np.ndarray, yaw_rad: float, scan: RangeScan) -> np.ndarray:
+        """The sensed cells at offsets dx, dy from the vehicle that the scan sees through (a bool each): the
+        numpy reference of the compiled `_hybrid_numba.see_through`."""
+        c, inc, nr = self.cell_size, scan.increment_rad, len(scan.ranges_m)
+        k = np.rint((np.arctan2(dy, dx) - (yaw_rad + scan.angle_offset_rad)) / inc).astype(np.int64)
+        k %= max(round(2.0 * math.pi / inc), 1)
+        k[k >= nr] = nr  # the NaN appended below
+        ranges = np.append(np.asarray(scan.ranges_m, dtype=float), math.nan)
+        # how far each sector's centre ray is free, less a cell: inf is nothing up to max range; NaN (no reading)
+        # stays NaN, and every comparison with it is False
+        free_to = np.where(np.isinf(ranges), scan.max_m, np.minimum(ranges, scan.max_m)) - c
+        theta = yaw_rad + scan.angle_offset_rad + inc * np.arange(nr + 1)
+        cos, sin = np.cos(theta)[k], np.sin(theta)[k]
+        # seen through: short of the return by a cell, beyond the min range, and inside the span of the
+        # sector's rays (the sim casts 3, the outer ones a third of the increment off the centre; a real
+        # sensor's cone is wider) or, near the vehicle where that span is narrow, within half a cell of its
+        # centre ray
+        along = dx * cos + dy * sin
+        across = np.abs(dy * cos - dx * sin)
+        missed = ((along <= free_to[k]) & (dx * dx + dy * dy >= scan.min_m * scan.min_m)
+                  & ((across <= c / 2.0) | (across <= along * math.tan(inc / 3.0))))
+        return missed
+
     def _clear(self, ci: np.ndarray, cj: np.ndarray) -> None:
         """Take sensed cells out of `hits` and rebuild `inflated` where their discs reached: the known
         inflation there OR the discs of the sensed hits that remain (stamped round their own marking points,
@@ -240,7 +268,13 @@ class ObstacleMemory:
             ii, jj = ii + around[0], jj + around[1]
             off = self._marked_at.lookup(ii, jj).astype(float)
             pts = np.column_stack([self.hits.origin[0] + ii * c + off[:, 0], self.hits.origin[1] + jj * c + off[:, 1]])
-            self.inflated.stamp_discs(pts, g, within=w)
+            kernel = hybrid_kernel()
+            if kernel is None:
+                self.inflated.stamp_discs(pts, g, within=w)
+            else:
+                cw = self.inflated.clip(w)
+                if cw[2] > cw[0] and cw[3] > cw[1]:
+                    self.inflated._or_block(cw, kernel.discs_within(*cw, *self.hits.origin, c, pts, g))
         for grid in (self.evidence, self.hits, self.inflated):
             _drop_empty(grid, w)
         for key, _ in self._marked_at._tiles_over(self._marked_at.clip(w)):  # an offset of (0, 0) is a place
@@ -315,6 +349,20 @@ class ObstacleMemory:
             comp[a0:a1, b0:b1] = grown
             rows, cols = np.flatnonzero(grown.any(axis=1)), np.flatnonzero(grown.any(axis=0))
             a0, a1, b0, b1 = a0 + rows[0], a0 + rows[-1] + 1, b0 + cols[0], b0 + cols[-1] + 1  # tight again
+
+
+def repulsion(memory: ObstacleMemory, p: Sequence[float], gain: float, danger_distance: float) -> np.ndarray:
+    """The APF's repulsion at p of the memory's hit cells within danger_distance: `apf.repulsion` over
+    `obstacle_points`, or one compiled pass over their window when the kernel is there (the same floats)."""
+    kernel = hybrid_kernel()
+    if kernel is None:
+        return apf.repulsion(p, memory.obstacle_points(p, danger_distance), gain, danger_distance)
+    r, hits = danger_distance, memory.hits
+    w = hits.window_around((p[0] - r, p[1] - r), (p[0] + r, p[1] + r))
+    if not hits.any_in(w):
+        return np.zeros(2)
+    return np.array(kernel.repulsion(hits.window(w), w[0], w[1], *hits.origin, hits.cell_size, float(p[0]),
+                                     float(p[1]), r, gain, danger_distance))
 
 
 def _drop_empty(grid: OccupancyGrid, w: Sequence[int]) -> None:

@@ -18,10 +18,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from companion.planner.apf import Trap, apf_step, attraction, repulsion
+from companion.planner.apf import Trap, apf_step, attraction
 from companion.planner.astar import AStarResult, Cell, warm_up
 from companion.planner.dstar import DStarResult
-from companion.planner.memory import CLEAR_SCANS
+from companion.planner.memory import CLEAR_SCANS, repulsion
 from companion.planner.output import Mode, fmt_point
 from companion.planner.path import resample, shortcut
 from companion.planner.search import nearest_free
@@ -125,8 +125,7 @@ class Strategy:
         ref, goal, cfg = p.ref, p.goal, p.cfg
         f_att = attraction(ref, goal, cfg.attraction_gain)
         # coasting (open_steps proved it): nothing remembered within reach (no repulsion), the step free
-        f_rep = _NO_FORCE if p.coasting else repulsion(
-            ref, p.memory.obstacle_points(ref, cfg.danger_distance), cfg.repulsion_gain, cfg.danger_distance)
+        f_rep = _NO_FORCE if p.coasting else repulsion(p.memory, ref, cfg.repulsion_gain, cfg.danger_distance)
         f = f_att + f_rep
         nxt = apf_step(ref, f, cfg.step)
         ahead_free = p.coasting or p.memory.segment_free(ref, nxt)

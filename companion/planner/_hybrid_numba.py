@@ -1,0 +1,100 @@
+"""The compiled kernels of the hybrid's step (numba): the APF's repulsion over the sensed cells within d0 and
+the see-through test of a forgetting memory, the same float operations in the same order as their numpy
+references (`apf.repulsion` over `ObstacleMemory.obstacle_points`, and `ObstacleMemory._see_through`).
+
+Imported only by `fastpath.hybrid_kernel()`, after `astar.numba_cache_dir()` chose the cache folder (as
+`_astar_numba.py` is): never beside this file. Each numpy call on a few dozen points costs a microsecond or
+two of dispatch; the step made a few dozen of them, these loops make one call each.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import config, njit
+
+CACHE = bool(config.CACHE_DIR)  # no folder chosen: compile on each run rather than cache into the package
+
+
+@njit(cache=CACHE, nogil=True)
+def repulsion(block, i0, j0, ox, oy, c, px, py, radius, gain, d0):
+    """The repulsive force at (px, py) of the occupied cells of `block` (a window of the hits grid, its cell
+    (0, 0) the grid's (i0, j0), the grid from (ox, oy)) whose centre lies within `radius` of it: the cells in
+    the row-major order `obstacle_points` lists them, each term added in turn as numpy's sum over them does."""
+    fx, fy = 0.0, 0.0
+    ni, nj = block.shape
+    for a in range(ni):
+        x = ox + (float(i0 + a) + 0.5) * c
+        for b in range(nj):
+            if not block[a, b]:
+                continue
+            y = oy + (float(j0 + b) + 0.5) * c
+            if not np.hypot(x - px, y - py) < radius:
+                continue
+            ax, ay = px - x, py - y
+            r = np.hypot(ax, ay)
+            if r < d0 and r > 1e-9:
+                s = (gain * (1.0 / r - 1.0 / d0) / (r * r)) / r
+                fx += s * ax
+                fy += s * ay
+    return fx, fy
+
+
+@njit(cache=CACHE, nogil=True)
+def see_through(dx, dy, bearing, ranges, base, inc, sectors_round, max_m, min_m, c, tan_third):
+    """Which sensed cells (offsets dx, dy from the vehicle, `bearing` their np.arctan2(dy, dx): numpy's atan2
+    differs from libm's in the last bit) the scan sees through: the nearest sector's centre ray is free past
+    them by a cell, they lie beyond the min range and inside the sector's span of rays."""
+    nr = len(ranges)
+    out = np.zeros(len(dx), dtype=np.bool_)
+    for m in range(len(dx)):
+        k = int(np.rint((bearing[m] - base) / inc)) % sectors_round
+        if k >= nr:
+            continue  # past the scan's last sector: no reading
+        r = ranges[k]
+        if math.isnan(r):
+            continue
+        free_to = (max_m if math.isinf(r) else min(r, max_m)) - c
+        theta = base + inc * float(k)
+        cs, sn = math.cos(theta), math.sin(theta)
+        along = dx[m] * cs + dy[m] * sn
+        across = abs(dy[m] * cs - dx[m] * sn)
+        out[m] = (along <= free_to and dx[m] * dx[m] + dy[m] * dy[m] >= min_m * min_m
+                  and (across <= c / 2.0 or across <= along * tan_third))
+    return out
+
+
+@njit(cache=CACHE, nogil=True)
+def stamp_discs(block, i0, j0, nx, ny, ox, oy, c, pts, radius):
+    """`OccupancyGrid.stamp_discs(pts, radius)` into `block`, a dense copy of the grid's window from cell
+    (i0, j0) that holds every point's disc: each point's window of cells as `window_around` clamps it, a cell
+    marked when its centre is within radius of the point."""
+    for m in range(pts.shape[0]):
+        px, py = pts[m, 0], pts[m, 1]
+        a0 = min(max(int(math.floor((px - radius - ox) / c)), 0), nx - 1)
+        b0 = min(max(int(math.floor((py - radius - oy) / c)), 0), ny - 1)
+        a1 = min(max(int(math.floor((px + radius - ox) / c)), 0), nx - 1) + 1
+        b1 = min(max(int(math.floor((py + radius - oy) / c)), 0), ny - 1) + 1
+        for i in range(a0, a1):
+            x = ox + (float(i) + 0.5) * c
+            for j in range(b0, b1):
+                if np.hypot(x - px, oy + (float(j) + 0.5) * c - py) <= radius:
+                    block[i - i0, j - j0] = True
+    return block
+
+
+@njit(cache=CACHE, nogil=True)
+def discs_within(i0, j0, i1, j1, ox, oy, c, pts, radius):
+    """`OccupancyGrid.stamp_discs(pts, radius, within=w)`'s mask over the window w: a cell marked when its
+    centre is within radius of any of the points."""
+    out = np.zeros((i1 - i0, j1 - j0), dtype=np.bool_)
+    for i in range(i0, i1):
+        x = ox + (float(i) + 0.5) * c
+        for j in range(j0, j1):
+            y = oy + (float(j) + 0.5) * c
+            for m in range(pts.shape[0]):
+                if np.hypot(x - pts[m, 0], y - pts[m, 1]) <= radius:
+                    out[i - i0, j - j0] = True
+                    break
+    return out

@@ -1,0 +1,48 @@
+"""The hybrid step's compiled kernels (`_hybrid_numba.py`), found once, and the switch back to their reference.
+
+The numpy code they replace stays where it was (`apf.repulsion`, `ObstacleMemory._see_through`) as the
+reference the tests hold them to, run for run (tests/test_hybrid_fastpath.py), and as the fallback where numba
+is missing. COMPANION_PURE_ASTAR=1 turns every compiled path off (this one and the A* kernel);
+COMPANION_PURE_HYBRID=1 this one alone; `use_reference` does it inside one process (a before/after bench).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from types import ModuleType
+
+from companion.planner.astar import numba_cache_dir
+
+_kernel: ModuleType | None | bool = False  # False: not looked for yet
+_reference = False  # `use_reference` in force
+
+
+def hybrid_kernel() -> ModuleType | None:
+    """The compiled kernels' module, or None: numba missing, a switch set, or inside `use_reference`."""
+    global _kernel
+    if _reference:
+        return None
+    if _kernel is False:
+        _kernel = None
+        if os.environ.get("COMPANION_PURE_ASTAR", "") != "1" and os.environ.get("COMPANION_PURE_HYBRID", "") != "1":
+            numba_cache_dir()
+            try:
+                from companion.planner import _hybrid_numba
+            except ImportError:
+                pass
+            else:
+                _kernel = _hybrid_numba
+    return _kernel  # type: ignore[return-value]
+
+
+@contextlib.contextmanager
+def use_reference() -> Iterator[None]:
+    """Inside: the numpy reference, whatever is installed."""
+    global _reference
+    before, _reference = _reference, True
+    try:
+        yield
+    finally:
+        _reference = before
