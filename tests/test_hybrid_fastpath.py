@@ -79,3 +79,20 @@ def test_see_through_is_the_references_bit_for_bit():
                                   max(round(2.0 * math.pi / inc), 1), scan.max_m, scan.min_m, 0.5,
                                   math.tan(inc / 3.0))
         assert ref.any() and fast.tolist() == ref.tolist()
+
+
+def test_polyline_free_is_the_references_segment_by_segment():
+    rng = np.random.default_rng(5)
+    memory = ObstacleMemory(((-20.0, -20.0), (20.0, 20.0)), 0.5, 1.0, [], True)
+    shapes = [Circle((float(x), float(y)), 0.8) for x, y in rng.uniform(-15, 15, (10, 2))]
+    for p in rng.uniform(-12, 12, (10, 2)):
+        memory.add_scan(tuple(p), 0.0, cast_scan(shapes, tuple(p), 0.0, 72, 15.0, 0.2))
+    answers = set()
+    for _ in range(400):
+        start = rng.uniform(-21, 21, 2)
+        points = [tuple(q) for q in start + np.cumsum(rng.normal(0, 0.5, (int(rng.integers(2, 12)), 2)), axis=0)]
+        points += [points[-1]] if rng.random() < 0.1 else []  # a segment of no length
+        fast = memory.polyline_free(points)
+        assert fast == all(memory.segment_free(a, b) for a, b in zip(points, points[1:], strict=False))
+        answers.add(fast)
+    assert answers == {True, False}

@@ -14,6 +14,8 @@ import math
 import numpy as np
 from numba import config, njit
 
+from companion.planner._astar_numba import segment_free
+
 CACHE = bool(config.CACHE_DIR)  # no folder chosen: compile on each run rather than cache into the package
 
 
@@ -98,3 +100,13 @@ def discs_within(i0, j0, i1, j1, ox, oy, c, pts, radius):
                     out[i - i0, j - j0] = True
                     break
     return out
+
+
+@njit(cache=CACHE, nogil=True)
+def polyline_free(occ, i0, j0, nx, ny, ox, oy, c, xs, ys):
+    """Is every segment of the polyline free (`_astar_numba.segment_free`, `occ` the window from (i0, j0) of
+    the points' box of cells and a ring round it)?"""
+    for k in range(len(xs) - 1):
+        if not segment_free(occ, i0, j0, nx, ny, ox, oy, c, xs[k], ys[k], xs[k + 1], ys[k + 1]):
+            return False
+    return True

@@ -53,7 +53,7 @@ import numpy as np
 
 from companion.planner import apf
 from companion.planner.fastpath import hybrid_kernel
-from companion.world.geometry import OccupancyGrid, RangeScan, Shape, ShapeIndex, cast_scan
+from companion.world.geometry import OccupancyGrid, RangeScan, Shape, ShapeIndex, Vec, cast_scan
 
 HIT = 2  # evidence a return adds to its cell
 MISS = 1  # evidence a scan that sees through a cell takes away
@@ -319,6 +319,19 @@ class ObstacleMemory:
 
     def segment_free(self, a: Sequence[float], b: Sequence[float]) -> bool:
         return self.inflated.segment_free(a, b)
+
+    def polyline_free(self, points: Sequence[Vec]) -> bool:
+        """Is every segment of the polyline free (`segment_free` of each)? One compiled call over the dense
+        window of the points' box when the kernel is there (as `path.shortcut` reads it)."""
+        kernel = hybrid_kernel()
+        if kernel is None or len(points) < 3:
+            return all(self.segment_free(a, b) for a, b in zip(points, points[1:], strict=False))
+        grid = self.inflated
+        pts = np.asarray(points, dtype=np.float64)
+        lo, hi = grid.cell_of(pts.min(axis=0)), grid.cell_of(pts.max(axis=0))
+        w = grid.clip((lo[0] - 1, lo[1] - 1, hi[0] + 2, hi[1] + 2))
+        return kernel.polyline_free(np.ascontiguousarray(grid.window(w)), w[0], w[1], *grid.shape, *grid.origin,
+                                    grid.cell_size, np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]))
 
     def same_obstacle(self, seed: Sequence[float], lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
         """The inflated cells connected (8-way) to the one at `seed`, within the box lo..hi: a mask over

@@ -214,7 +214,7 @@ class Strategy:
         p = self.planner
         rest = p.route[p.route_i:]
         near = rest[: int(math.ceil(p.replan_horizon / p.cfg.step)) + 1]
-        return all(p.memory.segment_free(a, b) for a, b in zip(near, near[1:], strict=False))
+        return p.memory.polyline_free(near)
 
 
 class ToTheWaypoint(Strategy):
