@@ -110,3 +110,47 @@ def polyline_free(occ, i0, j0, nx, ny, ox, oy, c, xs, ys):
         if not segment_free(occ, i0, j0, nx, ny, ox, oy, c, xs[k], ys[k], xs[k + 1], ys[k + 1]):
             return False
     return True
+
+
+@njit(cache=CACHE, nogil=True)
+def see_through_apply(stack, part, li, lj, offsets, dx, dy, bearing, ranges, base, inc, sectors_round, max_m,
+                      min_m, c, tan_third, points, x0, y0, nx, ny, miss):
+    """`ObstacleMemory._see_through` after it gathered the sensed cells round the vehicle: MISS for each one the
+    scan sees through (`see_through`) and no return of this scan lies in, 0 at least. `stack[k]` is the evidence
+    tile of part k, its cell (0, 0) the grid's offsets[k]; point m is cell (li, lj) of tile part[m]. Returns the
+    cells that reached 0 (grid i and j, in the order the reference lists them) and which parts changed."""
+    missed = see_through(dx, dy, bearing, ranges, base, inc, sectors_round, max_m, min_m, c, tan_third)
+    ns = points.shape[0]
+    si = np.empty(ns, dtype=np.int64)
+    sj = np.empty(ns, dtype=np.int64)
+    n_seen = 0
+    for m in range(ns):  # the cells of this scan's returns: seen, not seen through
+        i = int(math.floor((points[m, 0] - x0) / c))
+        j = int(math.floor((points[m, 1] - y0) / c))
+        if 0 <= i < nx and 0 <= j < ny:
+            si[n_seen], sj[n_seen] = i, j
+            n_seen += 1
+    gone_i = np.empty(len(li), dtype=np.int64)
+    gone_j = np.empty(len(li), dtype=np.int64)
+    touched = np.zeros(stack.shape[0], dtype=np.bool_)
+    n_gone = 0
+    for m in range(len(li)):
+        if not missed[m]:
+            continue
+        k = part[m]
+        gi, gj = li[m] + offsets[k, 0], lj[m] + offsets[k, 1]
+        seen = False
+        for s in range(n_seen):
+            if si[s] == gi and sj[s] == gj:
+                seen = True
+                break
+        if seen:
+            continue
+        v = stack[k, li[m], lj[m]] - miss
+        touched[k] = True
+        if v <= 0:
+            v = 0
+            gone_i[n_gone], gone_j[n_gone] = gi, gj
+            n_gone += 1
+        stack[k, li[m], lj[m]] = v
+    return gone_i[:n_gone], gone_j[:n_gone], touched

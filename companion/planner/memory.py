@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from types import ModuleType
 
 import numpy as np
 
@@ -192,16 +193,11 @@ class ObstacleMemory:
         if not parts:
             return
         dx, dy = (np.concatenate(dxs), np.concatenate(dys)) if len(parts) > 1 else (dxs[0], dys[0])
-        # the sector whose centre bearing is nearest each point's bearing (angles clockwise from north); a
-        # scan of fewer sectors than go round has no reading past its last one
-        inc = scan.increment_rad
         kernel = hybrid_kernel()
         if kernel is not None:
-            missed = kernel.see_through(dx, dy, np.arctan2(dy, dx), np.asarray(scan.ranges_m, dtype=float),
-                                        yaw_rad + scan.angle_offset_rad, inc, max(round(2.0 * math.pi / inc), 1),
-                                        scan.max_m, scan.min_m, c, math.tan(inc / 3.0))
-        else:
-            missed = self._see_through_reference(dx, dy, yaw_rad, scan)
+            self._see_through_compiled(kernel, parts, dx, dy, yaw_rad, scan, points)
+            return
+        missed = self._see_through_reference(dx, dy, yaw_rad, scan)
         if not missed.any():
             return
         seen = {cell for cell in self._cell_ids(points) if cell is not None}  # seen this scan, not seen through
@@ -224,6 +220,30 @@ class ObstacleMemory:
                 gone_j.append(b[z] + oj)
         if gone_i:
             self._clear(np.concatenate(gone_i), np.concatenate(gone_j))
+
+    def _see_through_compiled(self, kernel: ModuleType, parts: list, dx: np.ndarray, dy: np.ndarray, yaw_rad: float,
+                              scan: RangeScan, points: np.ndarray) -> None:
+        """`_see_through`'s test and evidence update in one compiled call (`_hybrid_numba.see_through_apply`)
+        over the gathered tiles, stacked (one tile: written in place)."""
+        tiles = [t for t, *_ in parts]
+        stack = tiles[0][None] if len(tiles) == 1 else np.stack(tiles)
+        if len(parts) == 1:
+            part, li, lj = np.zeros(len(dx), dtype=np.int64), parts[0][1], parts[0][2]
+        else:
+            part = np.repeat(np.arange(len(parts)), [len(p[1]) for p in parts])
+            li, lj = np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
+        offsets = np.array([(p[3], p[4]) for p in parts], dtype=np.int64)
+        inc, (nx, ny) = scan.increment_rad, self.hits.shape
+        gone_i, gone_j, touched = kernel.see_through_apply(
+            stack, part, li, lj, offsets, dx, dy, np.arctan2(dy, dx), np.asarray(scan.ranges_m, dtype=float),
+            yaw_rad + scan.angle_offset_rad, inc, max(round(2.0 * math.pi / inc), 1), scan.max_m, scan.min_m,
+            self.cell_size, math.tan(inc / 3.0), np.asarray(points, dtype=float).reshape(-1, 2), *self.hits.origin,
+            nx, ny, MISS)
+        if len(tiles) > 1:
+            for k in np.flatnonzero(touched).tolist():
+                tiles[k][:] = stack[k]
+        if len(gone_i):
+            self._clear(gone_i, gone_j)
 
     def _see_through_reference(self, dx: np.ndarray, dy: np.ndarray, yaw_rad: float, scan: RangeScan) -> np.ndarray:
         """The sensed cells at offsets dx, dy from the vehicle that the scan sees through (a bool each): the
