@@ -154,3 +154,63 @@ def see_through_apply(stack, part, li, lj, offsets, dx, dy, bearing, ranges, bas
             n_gone += 1
         stack[k, li[m], lj[m]] = v
     return gone_i[:n_gone], gone_j[:n_gone], touched
+
+
+@njit(cache=CACHE, nogil=True)
+def mark_returns(hs, es, pts, x0, y0, c, nx, ny, ti0, tj0, n, hit, max_evidence, forget):
+    """`OccupancyGrid.mark_points` then `ObstacleMemory._add_evidence` for one scan's returns, on stacked tiles:
+    hs[a, b] and es[a, b] are the hits and evidence tiles (ti0 + a, tj0 + b), zeros where none. Returns the
+    points that marked a cell, which hits and evidence tiles changed, the tiles a new cell was marked in, and
+    each new cell (i, j) with its marking point from the cell's low corner."""
+    m = pts.shape[0]
+    marks = np.zeros(m, dtype=np.bool_)
+    hit_changed = np.zeros(hs.shape[:2], dtype=np.bool_)
+    ev_changed = np.zeros(hs.shape[:2], dtype=np.bool_)
+    new_in = np.zeros(hs.shape[:2], dtype=np.bool_)
+    xmax, ymax = x0 + nx * c, y0 + ny * c
+    for k in range(m):  # mark_points: the first point in each free cell marks it
+        x, y = pts[k, 0], pts[k, 1]
+        if not (x >= x0 and x < xmax and y >= y0 and y < ymax):
+            continue
+        i = min(max(int(math.floor((x - x0) / c)), 0), nx - 1)
+        j = min(max(int(math.floor((y - y0) / c)), 0), ny - 1)
+        a, b = i // n - ti0, j // n - tj0
+        if not hs[a, b, i % n, j % n]:
+            hs[a, b, i % n, j % n] = True
+            marks[k] = True
+            hit_changed[a, b] = True
+    new_i = np.empty(m, dtype=np.int64)
+    new_j = np.empty(m, dtype=np.int64)
+    off = np.empty((m, 2))
+    q = 0
+    if not forget:
+        return marks, hit_changed, ev_changed, new_in, new_i[:0], new_j[:0], off[:0]
+    seen_i = np.empty(m, dtype=np.int64)
+    seen_j = np.empty(m, dtype=np.int64)
+    n_seen = 0
+    for k in range(m):  # _add_evidence: once a cell a scan
+        i = int(math.floor((pts[k, 0] - x0) / c))
+        j = int(math.floor((pts[k, 1] - y0) / c))
+        if not (0 <= i < nx and 0 <= j < ny):
+            continue
+        dup = False
+        for s in range(n_seen):
+            if seen_i[s] == i and seen_j[s] == j:
+                dup = True
+                break
+        if dup:
+            continue
+        seen_i[n_seen], seen_j[n_seen] = i, j
+        n_seen += 1
+        a, b, li, lj = i // n - ti0, j // n - tj0, i % n, j % n
+        if marks[k]:
+            new_in[a, b] = True
+            es[a, b, li, lj] = hit
+            ev_changed[a, b] = True
+            new_i[q], new_j[q] = i, j
+            off[q, 0], off[q, 1] = pts[k, 0] - x0 - i * c, pts[k, 1] - y0 - j * c
+            q += 1
+        elif es[a, b, li, lj] > 0:
+            es[a, b, li, lj] = min(es[a, b, li, lj] + hit, max_evidence)
+            ev_changed[a, b] = True
+    return marks, hit_changed, ev_changed, new_in, new_i[:q], new_j[:q], off[:q]

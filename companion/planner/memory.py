@@ -101,10 +101,14 @@ class ObstacleMemory:
             self._see_through(position, yaw_rad, scan, points)
         if len(points) == 0:
             return 0
-        marks = self.hits.mark_points(points)
+        kernel = hybrid_kernel()
+        if kernel is not None:
+            marks = self._mark_returns(kernel, points)
+        else:
+            marks = self.hits.mark_points(points)
+            if self.forget:
+                self._add_evidence(points, marks)
         new_points = points[marks]
-        if self.forget:
-            self._add_evidence(points, marks)
         if len(new_points):
             w = self.inflated.window_around(new_points.min(axis=0) - self.grow_m,
                                             new_points.max(axis=0) + self.grow_m)
@@ -127,6 +131,39 @@ class ObstacleMemory:
                                    np.ascontiguousarray(points, dtype=float), self.grow_m)
         grid._or_block(w, after)
         return after
+
+    def _mark_returns(self, kernel: ModuleType, points: np.ndarray) -> np.ndarray:
+        """`hits.mark_points` and `_add_evidence` in one compiled call (`_hybrid_numba.mark_returns`) on the
+        tiles under the points' box, stacked; returns the marks."""
+        hits, ev, at, n = self.hits, self.evidence, self._marked_at, self.hits.tile
+        pts = np.ascontiguousarray(points, dtype=float)
+        (i0, j0), (i1, j1) = hits.cell_of(pts.min(axis=0)), hits.cell_of(pts.max(axis=0))
+        ti0, tj0 = i0 // n, j0 // n
+        shape = (i1 // n - ti0 + 1, j1 // n - tj0 + 1, n, n)
+        hs, es = np.zeros(shape, dtype=bool), np.zeros(shape, dtype=np.int8)
+        for a in range(shape[0]):
+            for b in range(shape[1]):
+                if (t := hits.tiles.get((ti0 + a, tj0 + b))) is not None:
+                    hs[a, b] = t
+                if (t := ev.tiles.get((ti0 + a, tj0 + b))) is not None:
+                    es[a, b] = t
+        marks, hit_changed, ev_changed, new_in, new_i, new_j, off = kernel.mark_returns(
+            hs, es, pts, *hits.origin, self.cell_size, *hits.shape, ti0, tj0, n, HIT, MAX_EVIDENCE, self.forget)
+        for a, b in np.argwhere(hit_changed).tolist():
+            t = hits.tiles.get((ti0 + a, tj0 + b))
+            if t is None:
+                t = hits.tiles[ti0 + a, tj0 + b] = hits._new_tile()
+            t[:] = hs[a, b]
+        for a, b in np.argwhere(new_in).tolist():  # a new cell: the tile's sensed cells changed
+            key = (ti0 + a, tj0 + b)
+            self._sensed.pop(key, None)
+            if key not in ev.tiles:
+                ev.tiles[key], at.tiles[key] = ev._new_tile(), at._new_tile()
+        for a, b in np.argwhere(ev_changed).tolist():
+            ev.tiles[ti0 + a, tj0 + b][:] = es[a, b]
+        for i, j, (dx, dy) in zip(new_i.tolist(), new_j.tolist(), off.tolist(), strict=True):
+            at.tiles[i // n, j // n][i % n, j % n] = (dx, dy)
+        return marks
 
     def _cell_ids(self, points: np.ndarray) -> list[tuple[int, int] | None]:
         """The cell (i, j) of each point, None outside the grid."""
