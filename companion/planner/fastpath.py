@@ -13,6 +13,8 @@ import os
 from collections.abc import Iterator
 from types import ModuleType
 
+import numpy as np
+
 from companion.planner.astar import numba_cache_dir
 
 _kernel: ModuleType | None | bool = False  # False: not looked for yet
@@ -46,3 +48,21 @@ def use_reference() -> Iterator[None]:
         yield
     finally:
         _reference = before
+
+
+def warm_up() -> None:
+    """Compile the kernels now, or load them from numba's cache (as `astar.warm_up` does the A* kernel's): the
+    first call of each costs a second or more, which must not fall at the first scan of a flight."""
+    kernel = hybrid_kernel()
+    if kernel is None:
+        return
+    occ, pts, none = np.zeros((3, 3), dtype=bool), np.array([[0.5, 0.5]]), np.zeros(1, dtype=np.int64)
+    xs, f = np.array([0.5, 1.5]), np.zeros(1)
+    kernel.repulsion(occ, 0, 0, 0.0, 0.0, 1.0, 1.5, 1.5, 2.0, 1.0, 2.0)
+    kernel.stamp_discs(occ.copy(), 0, 0, 3, 3, 0.0, 0.0, 1.0, pts, 1.0)
+    kernel.discs_within(0, 0, 3, 3, 0.0, 0.0, 1.0, pts, 1.0)
+    kernel.polyline_free(occ, 0, 0, 3, 3, 0.0, 0.0, 1.0, xs, xs)
+    kernel.see_through_apply(np.zeros((1, 3, 3), dtype=np.int8), none, none, none, np.zeros((1, 2), dtype=np.int64),
+                             f, f, f, np.ones(1), 0.0, 1.0, 6, 2.0, 0.1, 1.0, 0.3, pts, 0.0, 0.0, 3, 3, 1)
+    kernel.mark_returns(np.zeros((1, 1, 3, 3), dtype=bool), np.zeros((1, 1, 3, 3), dtype=np.int8), pts, 0.0, 0.0,
+                        1.0, 3, 3, 0, 0, 3, 2, 6, True)

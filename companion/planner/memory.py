@@ -265,7 +265,8 @@ class ObstacleMemory:
         tiles = [t for t, *_ in parts]
         stack = tiles[0][None] if len(tiles) == 1 else np.stack(tiles)
         if len(parts) == 1:
-            part, li, lj = np.zeros(len(dx), dtype=np.int64), parts[0][1], parts[0][2]
+            part = np.zeros(len(dx), dtype=np.int64)
+            li, lj = np.ascontiguousarray(parts[0][1]), np.ascontiguousarray(parts[0][2])
         else:
             part = np.repeat(np.arange(len(parts)), [len(p[1]) for p in parts])
             li, lj = np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
@@ -387,8 +388,9 @@ class ObstacleMemory:
         pts = np.asarray(points, dtype=np.float64)
         lo, hi = grid.cell_of(pts.min(axis=0)), grid.cell_of(pts.max(axis=0))
         w = grid.clip((lo[0] - 1, lo[1] - 1, hi[0] + 2, hi[1] + 2))
-        return kernel.polyline_free(np.ascontiguousarray(grid.window(w)), w[0], w[1], *grid.shape, *grid.origin,
-                                    grid.cell_size, np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]))
+        occ = np.require(grid.window(w), requirements=["C", "W"])  # one array type: one compiled specialisation
+        return kernel.polyline_free(occ, w[0], w[1], *grid.shape, *grid.origin, grid.cell_size,
+                                    np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]))
 
     def same_obstacle(self, seed: Sequence[float], lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
         """The inflated cells connected (8-way) to the one at `seed`, within the box lo..hi: a mask over
@@ -431,7 +433,8 @@ def repulsion(memory: ObstacleMemory, p: Sequence[float], gain: float, danger_di
     w = hits.window_around((p[0] - r, p[1] - r), (p[0] + r, p[1] + r))
     if not hits.any_in(w):
         return np.zeros(2)
-    return np.array(kernel.repulsion(hits.window(w), w[0], w[1], *hits.origin, hits.cell_size, float(p[0]),
+    block = np.require(hits.window(w), requirements=["C", "W"])  # one array type: one compiled specialisation
+    return np.array(kernel.repulsion(block, w[0], w[1], *hits.origin, hits.cell_size, float(p[0]),
                                      float(p[1]), r, gain, danger_distance))
 
 

@@ -15,6 +15,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 
+from companion.planner import fastpath
 from companion.planner.apf import TrapDetector
 from companion.planner.apf_alone import ApfAlone
 from companion.planner.config import TUNING, Tuning
@@ -72,6 +73,7 @@ class Planner:
         self.coasting = False  # in `coast`: the memory queries of an APF step are known to be empty/free
         self.events: list[Event] = []  # this step's
         self._memory_version = self.memory.version
+        fastpath.warm_up()  # the step's kernels compiled or loaded now, not at the first scan
         self.strategy = kind(self)
 
     @property
