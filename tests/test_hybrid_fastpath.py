@@ -26,9 +26,8 @@ def outcome(mission, coast=True):
 
 
 @pytest.mark.parametrize("path", MISSIONS)
-@pytest.mark.parametrize("algorithm", ["hybrid", "apf"])
-def test_every_shipped_mission_plans_the_same_with_the_kernels_as_with_the_reference(path, algorithm):
-    mission = load_mission(path).with_algorithm(algorithm)
+def test_every_shipped_mission_plans_the_same_with_the_kernels_as_with_the_reference(path):
+    mission = load_mission(path).with_algorithm("hybrid")  # its APF steps in it
     fast = outcome(mission)
     with fastpath.use_reference():
         assert fastpath.hybrid_kernel() is None
@@ -36,10 +35,11 @@ def test_every_shipped_mission_plans_the_same_with_the_kernels_as_with_the_refer
     assert fast == reference
 
 
-def test_the_forgetting_and_repair_variants_plan_the_same_too():
+def test_the_variants_plan_the_same_too():
+    """Forgetting off, the local repair, APF alone and full-map A* (which checks its path ahead the same way)."""
     for name in ("paper-fig6", "u-trap", "forest"):
         base = load_mission(Path(__file__).parent.parent / "missions" / f"{name}.json")
-        for update in ({"forget": False}, {"local_replan": "repair"}):
+        for update in ({"forget": False}, {"local_replan": "repair"}, {"algorithm": "apf"}, {"algorithm": "astar"}):
             mission = base.model_copy(update={"planner": base.planner.model_copy(update=update)})
             fast = outcome(mission, coast=False)
             with fastpath.use_reference():
