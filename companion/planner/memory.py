@@ -48,10 +48,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from types import ModuleType
 
 import numpy as np
 
-from companion.world.geometry import OccupancyGrid, RangeScan, Shape, ShapeIndex, cast_scan
+from companion.planner import apf
+from companion.planner.hybrid_kernels import hybrid_kernel
+from companion.world.geometry import OccupancyGrid, RangeScan, Shape, ShapeIndex, Vec, cast_scan
 
 HIT = 2  # evidence a return adds to its cell
 MISS = 1  # evidence a scan that sees through a cell takes away
@@ -98,19 +101,69 @@ class ObstacleMemory:
             self._see_through(position, yaw_rad, scan, points)
         if len(points) == 0:
             return 0
-        marks = self.hits.mark_points(points)
+        kernel = hybrid_kernel()
+        if kernel is not None:
+            marks = self._mark_returns(kernel, points)
+        else:
+            marks = self.hits.mark_points(points)
+            if self.forget:
+                self._add_evidence(points, marks)
         new_points = points[marks]
-        if self.forget:
-            self._add_evidence(points, marks)
         if len(new_points):
             w = self.inflated.window_around(new_points.min(axis=0) - self.grow_m,
                                             new_points.max(axis=0) + self.grow_m)
             before = self.inflated.window(w).copy()
-            self.inflated.stamp_discs(new_points, self.grow_m)
+            after = self._stamp_discs(w, before, new_points)
             self.version += 1
-            diff = np.argwhere(before != self.inflated.window(w)) + (w[0], w[1])
+            diff = np.argwhere(before != after) + (w[0], w[1])
             self._changes.append((self.version, diff))
         return len(new_points)
+
+    def _stamp_discs(self, w: tuple[int, int, int, int], before: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Stamp the inflation discs of new hit points into `inflated` (window w holds them all, `before` its
+        cells until now); returns the window's cells after."""
+        kernel = hybrid_kernel()
+        if kernel is None:
+            self.inflated.stamp_discs(points, self.grow_m)
+            return self.inflated.window(w)
+        grid = self.inflated
+        after = kernel.stamp_discs(before.copy(), w[0], w[1], *grid.shape, *grid.origin, grid.cell_size,
+                                   np.ascontiguousarray(points, dtype=float), self.grow_m)
+        grid._or_block(w, after)
+        return after
+
+    def _mark_returns(self, kernel: ModuleType, points: np.ndarray) -> np.ndarray:
+        """`hits.mark_points` and `_add_evidence` in one compiled call (`_hybrid_numba.mark_returns`) on the
+        tiles under the points' box, stacked; returns the marks."""
+        hits, ev, at, n = self.hits, self.evidence, self._marked_at, self.hits.tile
+        pts = np.ascontiguousarray(points, dtype=float)
+        (i0, j0), (i1, j1) = hits.cell_of(pts.min(axis=0)), hits.cell_of(pts.max(axis=0))
+        ti0, tj0 = i0 // n, j0 // n
+        shape = (i1 // n - ti0 + 1, j1 // n - tj0 + 1, n, n)
+        hs, es = np.zeros(shape, dtype=bool), np.zeros(shape, dtype=np.int8)
+        for a in range(shape[0]):
+            for b in range(shape[1]):
+                if (t := hits.tiles.get((ti0 + a, tj0 + b))) is not None:
+                    hs[a, b] = t
+                if (t := ev.tiles.get((ti0 + a, tj0 + b))) is not None:
+                    es[a, b] = t
+        marks, hit_changed, ev_changed, new_in, new_i, new_j, off = kernel.mark_returns(
+            hs, es, pts, *hits.origin, self.cell_size, *hits.shape, ti0, tj0, n, HIT, MAX_EVIDENCE, self.forget)
+        for a, b in np.argwhere(hit_changed).tolist():
+            t = hits.tiles.get((ti0 + a, tj0 + b))
+            if t is None:
+                t = hits.tiles[ti0 + a, tj0 + b] = hits._new_tile()
+            t[:] = hs[a, b]
+        for a, b in np.argwhere(new_in).tolist():  # a new cell: the tile's sensed cells changed
+            key = (ti0 + a, tj0 + b)
+            self._sensed.pop(key, None)
+            if key not in ev.tiles:
+                ev.tiles[key], at.tiles[key] = ev._new_tile(), at._new_tile()
+        for a, b in np.argwhere(ev_changed).tolist():
+            ev.tiles[ti0 + a, tj0 + b][:] = es[a, b]
+        for i, j, (dx, dy) in zip(new_i.tolist(), new_j.tolist(), off.tolist(), strict=True):
+            at.tiles[i // n, j // n][i % n, j % n] = (dx, dy)
+        return marks
 
     def _cell_ids(self, points: np.ndarray) -> list[tuple[int, int] | None]:
         """The cell (i, j) of each point, None outside the grid."""
@@ -177,26 +230,11 @@ class ObstacleMemory:
         if not parts:
             return
         dx, dy = (np.concatenate(dxs), np.concatenate(dys)) if len(parts) > 1 else (dxs[0], dys[0])
-        # the sector whose centre bearing is nearest each point's bearing (angles clockwise from north); a
-        # scan of fewer sectors than go round has no reading past its last one
-        inc, nr = scan.increment_rad, len(scan.ranges_m)
-        k = np.rint((np.arctan2(dy, dx) - (yaw_rad + scan.angle_offset_rad)) / inc).astype(np.int64)
-        k %= max(round(2.0 * math.pi / inc), 1)
-        k[k >= nr] = nr  # the NaN appended below
-        ranges = np.append(np.asarray(scan.ranges_m, dtype=float), math.nan)
-        # how far each sector's centre ray is free, less a cell: inf is nothing up to max range; NaN (no reading)
-        # stays NaN, and every comparison with it is False
-        free_to = np.where(np.isinf(ranges), scan.max_m, np.minimum(ranges, scan.max_m)) - c
-        theta = yaw_rad + scan.angle_offset_rad + inc * np.arange(nr + 1)
-        cos, sin = np.cos(theta)[k], np.sin(theta)[k]
-        # seen through: short of the return by a cell, beyond the min range, and inside the span of the
-        # sector's rays (the sim casts 3, the outer ones a third of the increment off the centre; a real
-        # sensor's cone is wider) or, near the vehicle where that span is narrow, within half a cell of its
-        # centre ray
-        along = dx * cos + dy * sin
-        across = np.abs(dy * cos - dx * sin)
-        missed = ((along <= free_to[k]) & (dx * dx + dy * dy >= scan.min_m * scan.min_m)
-                  & ((across <= c / 2.0) | (across <= along * math.tan(inc / 3.0))))
+        kernel = hybrid_kernel()
+        if kernel is not None:
+            self._see_through_compiled(kernel, parts, dx, dy, yaw_rad, scan, points)
+            return
+        missed = self._see_through_reference(dx, dy, yaw_rad, scan)
         if not missed.any():
             return
         seen = {cell for cell in self._cell_ids(points) if cell is not None}  # seen this scan, not seen through
@@ -220,6 +258,54 @@ class ObstacleMemory:
         if gone_i:
             self._clear(np.concatenate(gone_i), np.concatenate(gone_j))
 
+    def _see_through_compiled(self, kernel: ModuleType, parts: list, dx: np.ndarray, dy: np.ndarray, yaw_rad: float,
+                              scan: RangeScan, points: np.ndarray) -> None:
+        """`_see_through`'s test and evidence update in one compiled call (`_hybrid_numba.see_through_apply`)
+        over the gathered tiles, stacked (one tile: written in place)."""
+        tiles = [t for t, *_ in parts]
+        stack = tiles[0][None] if len(tiles) == 1 else np.stack(tiles)
+        if len(parts) == 1:
+            part = np.zeros(len(dx), dtype=np.int64)
+            li, lj = np.ascontiguousarray(parts[0][1]), np.ascontiguousarray(parts[0][2])
+        else:
+            part = np.repeat(np.arange(len(parts)), [len(p[1]) for p in parts])
+            li, lj = np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
+        offsets = np.array([(p[3], p[4]) for p in parts], dtype=np.int64)
+        inc, (nx, ny) = scan.increment_rad, self.hits.shape
+        gone_i, gone_j, touched = kernel.see_through_apply(
+            stack, part, li, lj, offsets, dx, dy, np.arctan2(dy, dx), np.asarray(scan.ranges_m, dtype=float),
+            yaw_rad + scan.angle_offset_rad, inc, max(round(2.0 * math.pi / inc), 1), scan.max_m, scan.min_m,
+            self.cell_size, math.tan(inc / 3.0), np.asarray(points, dtype=float).reshape(-1, 2), *self.hits.origin,
+            nx, ny, MISS)
+        if len(tiles) > 1:
+            for k in np.flatnonzero(touched).tolist():
+                tiles[k][:] = stack[k]
+        if len(gone_i):
+            self._clear(gone_i, gone_j)
+
+    def _see_through_reference(self, dx: np.ndarray, dy: np.ndarray, yaw_rad: float, scan: RangeScan) -> np.ndarray:
+        """The sensed cells at offsets dx, dy from the vehicle that the scan sees through (a bool each): the
+        numpy reference of the compiled `_hybrid_numba.see_through`."""
+        c, inc, nr = self.cell_size, scan.increment_rad, len(scan.ranges_m)
+        k = np.rint((np.arctan2(dy, dx) - (yaw_rad + scan.angle_offset_rad)) / inc).astype(np.int64)
+        k %= max(round(2.0 * math.pi / inc), 1)
+        k[k >= nr] = nr  # the NaN appended below
+        ranges = np.append(np.asarray(scan.ranges_m, dtype=float), math.nan)
+        # how far each sector's centre ray is free, less a cell: inf is nothing up to max range; NaN (no reading)
+        # stays NaN, and every comparison with it is False
+        free_to = np.where(np.isinf(ranges), scan.max_m, np.minimum(ranges, scan.max_m)) - c
+        theta = yaw_rad + scan.angle_offset_rad + inc * np.arange(nr + 1)
+        cos, sin = np.cos(theta)[k], np.sin(theta)[k]
+        # seen through: short of the return by a cell, beyond the min range, and inside the span of the
+        # sector's rays (the sim casts 3, the outer ones a third of the increment off the centre; a real
+        # sensor's cone is wider) or, near the vehicle where that span is narrow, within half a cell of its
+        # centre ray
+        along = dx * cos + dy * sin
+        across = np.abs(dy * cos - dx * sin)
+        missed = ((along <= free_to[k]) & (dx * dx + dy * dy >= scan.min_m * scan.min_m)
+                  & ((across <= c / 2.0) | (across <= along * math.tan(inc / 3.0))))
+        return missed
+
     def _clear(self, ci: np.ndarray, cj: np.ndarray) -> None:
         """Take sensed cells out of `hits` and rebuild `inflated` where their discs reached: the known
         inflation there OR the discs of the sensed hits that remain (stamped round their own marking points,
@@ -240,7 +326,13 @@ class ObstacleMemory:
             ii, jj = ii + around[0], jj + around[1]
             off = self._marked_at.lookup(ii, jj).astype(float)
             pts = np.column_stack([self.hits.origin[0] + ii * c + off[:, 0], self.hits.origin[1] + jj * c + off[:, 1]])
-            self.inflated.stamp_discs(pts, g, within=w)
+            kernel = hybrid_kernel()
+            if kernel is None:
+                self.inflated.stamp_discs(pts, g, within=w)
+            else:
+                cw = self.inflated.clip(w)
+                if cw[2] > cw[0] and cw[3] > cw[1]:
+                    self.inflated._or_block(cw, kernel.discs_within(*cw, *self.hits.origin, c, pts, g))
         for grid in (self.evidence, self.hits, self.inflated):
             _drop_empty(grid, w)
         for key, _ in self._marked_at._tiles_over(self._marked_at.clip(w)):  # an offset of (0, 0) is a place
@@ -286,6 +378,20 @@ class ObstacleMemory:
     def segment_free(self, a: Sequence[float], b: Sequence[float]) -> bool:
         return self.inflated.segment_free(a, b)
 
+    def polyline_free(self, points: Sequence[Vec]) -> bool:
+        """Is every segment of the polyline free (`segment_free` of each)? One compiled call over the dense
+        window of the points' box when the kernel is there (as `path.shortcut` reads it)."""
+        kernel = hybrid_kernel()
+        if kernel is None or len(points) < 3:
+            return all(self.segment_free(a, b) for a, b in zip(points, points[1:], strict=False))
+        grid = self.inflated
+        pts = np.asarray(points, dtype=np.float64)
+        lo, hi = grid.cell_of(pts.min(axis=0)), grid.cell_of(pts.max(axis=0))
+        w = grid.clip((lo[0] - 1, lo[1] - 1, hi[0] + 2, hi[1] + 2))
+        occ = np.require(grid.window(w), requirements=["C", "W"])  # one array type: one compiled specialisation
+        return kernel.polyline_free(occ, w[0], w[1], *grid.shape, *grid.origin, grid.cell_size,
+                                    np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]))
+
     def same_obstacle(self, seed: Sequence[float], lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
         """The inflated cells connected (8-way) to the one at `seed`, within the box lo..hi: a mask over
         that window of `inflated` (see `window_around`). Grown one ring a pass, as a flood fill would; each
@@ -315,6 +421,21 @@ class ObstacleMemory:
             comp[a0:a1, b0:b1] = grown
             rows, cols = np.flatnonzero(grown.any(axis=1)), np.flatnonzero(grown.any(axis=0))
             a0, a1, b0, b1 = a0 + rows[0], a0 + rows[-1] + 1, b0 + cols[0], b0 + cols[-1] + 1  # tight again
+
+
+def repulsion(memory: ObstacleMemory, p: Sequence[float], gain: float, danger_distance: float) -> np.ndarray:
+    """The APF's repulsion at p of the memory's hit cells within danger_distance: `apf.repulsion` over
+    `obstacle_points`, or one compiled pass over their window when the kernel is there (the same floats)."""
+    kernel = hybrid_kernel()
+    if kernel is None:
+        return apf.repulsion(p, memory.obstacle_points(p, danger_distance), gain, danger_distance)
+    r, hits = danger_distance, memory.hits
+    w = hits.window_around((p[0] - r, p[1] - r), (p[0] + r, p[1] + r))
+    if not hits.any_in(w):
+        return np.zeros(2)
+    block = np.require(hits.window(w), requirements=["C", "W"])  # one array type: one compiled specialisation
+    return np.array(kernel.repulsion(block, w[0], w[1], *hits.origin, hits.cell_size, float(p[0]),
+                                     float(p[1]), r, gain, danger_distance))
 
 
 def _drop_empty(grid: OccupancyGrid, w: Sequence[int]) -> None:
