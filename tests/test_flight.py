@@ -93,8 +93,8 @@ class Vehicle:
         return self.feed(M.MAVLink_local_position_ned_message(int(round((self.t + dt) * 1000)), x, y, z, vx, vy, 0),
                          dt)
 
-    def home(self):
-        return self.feed(M.MAVLink_home_position_message(0, 0, 0, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
+    def home(self, north_m=-3.0, east_m=-4.0):  # where it booted: the mission's start (`mission_xy`)
+        return self.feed(M.MAVLink_home_position_message(0, 0, 0, north_m, east_m, 0, [1, 0, 0, 0], 0, 0, 0))
 
     def scan(self):
         x, y = self.mission_xy()
@@ -321,6 +321,19 @@ def test_setpoints_are_in_the_vehicles_frame_at_the_mission_altitude_and_inside_
         assert x0 - 3.0 <= sp.north_m <= x1 - 3.0 and y0 - 4.0 <= sp.east_m <= y1 - 4.0
     last = v.setpoints()[-1]
     assert (last.north_m + 3.0, last.east_m + 4.0) == pytest.approx((20.0, 0.0), abs=0.6)
+
+
+def test_a_vehicle_outside_the_missions_bounds_is_not_armed_and_told_where_it_stands_and_where_the_start_is():
+    v = Vehicle()
+    v.local = [97.0, -4.0, 0.0]  # 100 m north of the autopilot's home, the mission's start
+    v.connect()
+    v.position()
+    v.home()
+    v.scan()
+    assert v.phase is Phase.FAILED and Action.ARM not in v.runs()
+    assert v.machine.ending.reason.startswith("the vehicle stands at (100.0, 0.0) in the mission's frame, 100.0 m "
+                                              "from its start (0, 0) and outside its bounds [[-10.0, -10.0], "
+                                              "[40.0, 20.0]]: not arming"), v.machine.ending.reason
 
 
 def test_ardupilot_is_asked_for_its_streams_armed_in_guided_and_needs_no_mode_switch():

@@ -188,7 +188,6 @@ async def test_report_agrees_with_the_sims_ground_truth_in_vehicle_time(tmp_path
 async def test_a_second_flight_on_the_same_px4_selects_hold_first_and_is_reached_too(tmp_path):
     # PX4 goes back to OFFBOARD when it disarms after an offboard flight, and will not arm there unfed: the
     # companion must pick Hold before it arms, as it does on a real PX4 SITL that stays up between flights
-    # (the first comes back to land at the start: the mission frame is anchored where the vehicle arms)
     run = await Run("narrow-passage", tmp_path, on_finish="return").start()
     try:
         first = await asyncio.wait_for(run.task, 300.0)
@@ -207,6 +206,33 @@ async def test_a_second_flight_on_the_same_px4_selects_hold_first_and_is_reached
     said = [text for _, text in second.machine.record.events]
     assert any("in OFFBOARD: selecting Hold before arming" in text for text in said), said
     assert run.sim.truth.collisions == []
+    assert main(["replay", str(tmp_path / "second.tlog"), "--check"]) == 0
+
+
+@pytest.mark.flight
+async def test_a_second_flight_from_where_the_first_landed_flies_the_mission_where_it_is(tmp_path):
+    # the first lands on the last waypoint; the frame is the autopilot's home, not where the vehicle arms, so the
+    # second takes off there, says so, and finds the mission where it was (it used to fly it 133 m off, into the
+    # geofence). It is at its last waypoint already: it flies nothing more and lands.
+    run = await Run("paper-fig6", tmp_path).start()
+    try:
+        assert await asyncio.wait_for(run.task, 300.0) == 0 and run.flight.report.reached
+        goal = run.mission.waypoints[-1]
+        options = dataclasses.replace(run.options, log=tmp_path / "second.tlog")
+        second = Flight(run.mission, options)
+        code = await asyncio.wait_for(second.run(), 300.0)
+    finally:
+        await run.sim.stop()
+    events = [text for _, text in second.machine.record.events]
+    assert code == 0 and second.report.reached, (second.report.reason, events)
+    said = [re.search(r"armed at \(([-\d.]+), ([-\d.]+)\) in the mission's frame \(its start is the autopilot's "
+                      r"home\), ([\d.]+) m from the start: the first leg flies from there", e) for e in events]
+    x, y, off_m = (float(g) for g in next(m for m in said if m).groups())
+    assert math.dist((x, y), goal) < 1.0 and abs(off_m - math.dist(goal, run.mission.start)) < 1.0
+    assert not any("geofence" in text.lower() for _, _, text in second.machine.record.statustexts)
+    assert run.sim.truth.collisions == []
+    last = run.sim.truth.samples[-1]
+    assert math.dist((last.x_m, last.y_m), goal) < 1.0  # landed where the mission's goal is, again
     assert main(["replay", str(tmp_path / "second.tlog"), "--check"]) == 0
 
 

@@ -179,7 +179,7 @@ class FlightMachine:
         return self.phase in ENDINGS
 
     def to_mission(self, north_m: float, east_m: float) -> tuple[float, float]:
-        """A point of the vehicle's local NED in the mission frame (once armed)."""
+        """A point of the vehicle's local NED in the mission frame (once the frame is fixed, before arming)."""
         return self.vehicle.to_mission(north_m, east_m)
 
     def obstacle_time(self, t: float) -> float:
@@ -335,6 +335,10 @@ class FlightMachine:
 
     def _enter_select_mode(self, t: float) -> None:
         v = self.vehicle
+        refused = v.fix_frame()  # before arming: PX4 moves its home to where it arms
+        if refused is not None:
+            self._fault(t, refused)
+            return
         if v.armable_mode:
             self._go(T.MODE_OK, t)
             return

@@ -5,11 +5,16 @@ follows (the first one heard) and keeps its facts: armed, the mode and whether i
 the position and home, the readings, the autopilot's texts; and answers the questions the flight machine
 asks of them: is it positioned, did it reboot, did its position jump, was the link silent.
 
-The mission frame is anchored where the vehicle stood when it armed: mission point = local NED
-position - take-off position + mission start. A mission with a `home` (a place on the map) is instead
-placed where it is on the map: local NED is converted through latitude/longitude about the vehicle's global
-origin (GPS_GLOBAL_ORIGIN, else derived from HOME_POSITION) to the mission's frame about its home
-(companion/world/geodesy.py, PX4's projection), so it flies where it was drawn, wherever the vehicle armed.
+The mission frame is anchored to what does not move between flights: the autopilot's home as HOME_POSITION
+gives it in its local NED (x, y) before arming, which is where the vehicle booted or first armed, not where it
+landed last (PX4 moves its home only when it arms; ArduPilot reports 0, 0: its EKF origin, the boot place).
+Mission point = local NED - home + mission start; heights are above where the vehicle armed. A mission with a
+`home` (a place on the map) is instead placed where it is on the map: local NED is converted through
+latitude/longitude about the vehicle's global origin (GPS_GLOBAL_ORIGIN, else derived from HOME_POSITION) to
+the mission's frame about its home (companion/world/geodesy.py, PX4's projection), so it flies where it was
+drawn. Either way a vehicle that stands elsewhere than the start flies from where it stands (as a mission from
+QGroundControl does: the first leg begins where the vehicle is), and one outside the mission's bounds is
+refused before arming (its setpoints are kept inside them, and the autopilot's geofence round them would fire).
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ REBOOT_GAP_S = 1.0  # silent this long, then disarmed: the autopilot rebooted
 # the position may differ from where its last position and velocity put it by this much (m) plus what
 # max_acceleration allows in the time between (a GPS glitch or an estimator reset jumps further)
 JUMP_M = 2.0
+START_M = 2.0  # a vehicle this near the mission's start arms at it: nothing to say (hover wander, GPS drift)
 JUMP_CHECK_S = 1.0  # positions further apart than this (vehicle s) are not compared: nothing to predict from
 BOOTING = (mavlink.MAV_STATE_BOOT,)  # (UNINIT is 0, what a careless sender leaves in the field)
 # what each kind of frame of the autopilot's is read with (the others are not the flight's)
@@ -77,12 +83,15 @@ class VehicleState:
         self.velocity: tuple[float, float] = (0.0, 0.0)  # m/s, x north / y east
         self.yaw_rad = 0.0
         self.tag = 0  # time_boot_ms of the newest position
-        self.anchor: tuple[float, float, float] | None = None  # local NED where the vehicle armed
+        # local NED of the mission's start (x, y, fixed before arming) and of the ground it armed on (z)
+        self.anchor: tuple[float, float, float] | None = None
+        self.start_local: tuple[float, float] | None = None  # local NED of the mission's start, once fixed
         self.position: tuple[float, float] | None = None  # mission frame
         self.altitude_m = 0.0  # above the take-off point
         self.flew = False  # ever above GROUND_M
         self.home = False
         self.home_geo: tuple[float, float, float, float] | None = None  # HOME_POSITION: lat, lon deg, x, y m
+        self.home_local: tuple[float, float] | None = None  # HOME_POSITION's x, y: home in the local NED, m
         self.origin_geo: tuple[float, float] | None = None  # GPS_GLOBAL_ORIGIN: lat, lon deg
         self.epoch_s: float | None = None  # the autopilot's boot time less our time line, at its first position
         self.heard_t: float | None = None  # last HEARTBEAT or position from the autopilot
@@ -129,6 +138,8 @@ class VehicleState:
 
     def _take_home(self, msg, dropped: Counter) -> str:
         self.home = True
+        if self.start_local is None and math.isfinite(msg.x) and math.isfinite(msg.y):  # (PX4 moves it on arming)
+            self.home_local = (float(msg.x), float(msg.y))
         if msg.latitude or msg.longitude:  # 0, 0: a home without GPS
             self.home_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7, float(msg.x), float(msg.y))
         return "HOME_POSITION"
@@ -257,38 +268,60 @@ class VehicleState:
 
     # -- the mission frame --------------------------------------------------------------------------
 
-    def anchor_here(self) -> list[str]:
-        """Armed: the mission frame is fixed where the vehicle stands; on the map, about its global origin (what
-        that placed where is returned, in words)."""
-        self.anchor = self.position_local
-        if self.home_on_map is None:
-            return []
-        h = self.home_on_map
-        if self.origin_geo is not None:
-            origin = geodesy.Reference(*self.origin_geo)
-        else:  # HOME_POSITION's x, y are home in the local frame: the origin is that far back from it
-            lat, lon, x, y = self.home_geo
-            origin = geodesy.Reference(*geodesy.Reference(lat, lon).reproject(-x, -y))
-        home = geodesy.Reference(h.lat, h.lon)
-        self._geo = (geodesy.Shift(origin, home), geodesy.Shift(home, origin))
-        x, y = self.to_mission(self.anchor[0], self.anchor[1])
+    def fix_frame(self) -> str | None:
+        """Before arming: fix the mission frame (the home as heard before arming, or the vehicle's global origin
+        for a mission on the map) and say why the vehicle may not take off where it stands (None: it may)."""
+        if self.home_on_map is not None:
+            h = self.home_on_map
+            if self.origin_geo is not None:
+                origin = geodesy.Reference(*self.origin_geo)
+            else:  # HOME_POSITION's x, y are home in the local frame: the origin is that far back from it
+                lat, lon, x, y = self.home_geo
+                origin = geodesy.Reference(*geodesy.Reference(lat, lon).reproject(-x, -y))
+            home = geodesy.Reference(h.lat, h.lon)
+            self._geo = (geodesy.Shift(origin, home), geodesy.Shift(home, origin))
+            self.start_local = self.to_local(*self.start)
+        else:  # no home heard with a place in the local frame: where the vehicle stands is the start
+            self.start_local = self.home_local or self.position_local[:2]
+        x, y = self.to_mission(self.position_local[0], self.position_local[1])
         (sx, sy), ((x0, y0), (x1, y1)) = self.start, self.bounds
-        notes = [f"the mission is placed on the map about its home ({h.lat:.7f}, {h.lon:.7f}); the vehicle armed at "
-                 f"({x:.1f}, {y:.1f}) in its frame, {math.dist((x, y), (sx, sy)):.1f} m from the start"]
-        if not (x0 <= x <= x1 and y0 <= y <= y1):  # its setpoints are kept inside: it will fly to the edge first
-            notes.append(f"WARNING: the vehicle armed outside the mission's bounds {[[x0, y0], [x1, y1]]}")
-        return notes
+        if x0 <= x <= x1 and y0 <= y <= y1:
+            return None
+        return (f"the vehicle stands at ({x:.1f}, {y:.1f}) in the mission's frame, {math.dist((x, y), (sx, sy)):.1f} m "
+                f"from its start ({sx:g}, {sy:g}) and outside its bounds {[[x0, y0], [x1, y1]]}: not arming "
+                f"(bring it back inside, or {self._frame_words()})")
+
+    def _frame_words(self) -> str:
+        if self.home_on_map is not None:
+            return "move the mission's home: the mission is placed on the map about it"
+        return "restart the autopilot where the mission starts: the frame is anchored at the autopilot's home"
+
+    def anchor_here(self) -> list[str]:
+        """Armed: heights count from here (the frame was fixed before arming); where the vehicle armed, in words,
+        when that is not the start."""
+        self.anchor = (*self.start_local, self.position_local[2])
+        x, y = self.to_mission(self.position_local[0], self.position_local[1])
+        (sx, sy) = self.start
+        off_m = math.dist((x, y), (sx, sy))
+        if self.home_on_map is not None:
+            h = self.home_on_map
+            return [f"the mission is placed on the map about its home ({h.lat:.7f}, {h.lon:.7f}); the vehicle armed "
+                    f"at ({x:.1f}, {y:.1f}) in its frame, {off_m:.1f} m from the start"]
+        if off_m <= START_M:
+            return []
+        return [f"the vehicle armed at ({x:.1f}, {y:.1f}) in the mission's frame (its start is the autopilot's home), "
+                f"{off_m:.1f} m from the start: the first leg flies from there"]
 
     def to_mission(self, north_m: float, east_m: float) -> tuple[float, float]:
-        """A point of the vehicle's local NED in the mission frame (once armed)."""
+        """A point of the vehicle's local NED in the mission frame (once the frame is fixed)."""
         if self._geo is not None:
             return self._geo[0](north_m, east_m)
-        sx, sy = self.start
-        return north_m - self.anchor[0] + sx, east_m - self.anchor[1] + sy
+        (sx, sy), (ox, oy) = self.start, self.start_local
+        return north_m - ox + sx, east_m - oy + sy
 
     def to_local(self, x: float, y: float) -> tuple[float, float]:
-        """A point of the mission frame in the vehicle's local NED (once armed)."""
+        """A point of the mission frame in the vehicle's local NED (once the frame is fixed)."""
         if self._geo is not None:
             return self._geo[1](x, y)
-        sx, sy = self.start
-        return x - sx + self.anchor[0], y - sy + self.anchor[1]
+        (sx, sy), (ox, oy) = self.start, self.start_local
+        return x - sx + ox, y - sy + oy
