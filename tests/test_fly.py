@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from companion.commands.cli import main
 from companion.flight.machine import MachineOptions, Phase
 from companion.flight.shell import Flight, FlyOptions
+from companion.planner import offline
 from companion.sim.shell import SimShell
 from companion.world import geometry
 from companion.world.load import load_mission
@@ -234,6 +235,33 @@ async def test_a_second_flight_from_where_the_first_landed_flies_the_mission_whe
     last = run.sim.truth.samples[-1]
     assert math.dist((last.x_m, last.y_m), goal) < 1.0  # landed where the mission's goal is, again
     assert main(["replay", str(tmp_path / "second.tlog"), "--check"]) == 0
+
+
+@pytest.mark.flight
+async def test_plan_previews_the_flight_the_same_way_round_the_box(tmp_path):
+    # qgc-box.plan: the box is known, A* aims past it on the start-goal line. The flight fed each reading at
+    # a position some 1/30 s after it was taken: the known box's returns were marked 0.3 m in front of it, a
+    # "new obstacle" that blocked the path round it, and the replan cut the corner (144.8 m flown, 160.1 planned)
+    mission = load_mission(MISSIONS / "qgc-box.plan")
+    planned = offline.run_offline(mission)
+    port = free_port()
+    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP, lockstep=True,
+                               arm_delay_s=1.0)
+    try:
+        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", rate=None, lockstep=True, echo=False,
+                             machine=MachineOptions(where="the built-in sim"), log=None,
+                             mission_file="qgc-box.plan")
+        flight = Flight(mission, options)
+        code = await asyncio.wait_for(flight.run(), 300)
+    finally:
+        await sim.stop()
+    assert code == 0 and flight.report.reached, flight.report.reason
+    start_t, end_t = flight.machine.record.fly_start_t, flight.machine.record.fly_end_t
+    flown = [(x, y) for t, x, y in flight.machine.record.airborne if start_t <= t <= end_t]
+    assert abs(geometry.path_length(flown) - planned.path_length_m) < 2.0, (geometry.path_length(flown),
+                                                                             planned.path_length_m)
+    off_m = max(min(math.dist(p, q) for q in flown) for p in planned.path)
+    assert off_m < 1.5, off_m  # every point of the preview flown over (the speed profile rounds its corners)
 
 
 # -- lockstep -------------------------------------------------------------------------------------

@@ -26,7 +26,7 @@ def reading(m, pos):
 def test_readings_are_stale_until_one_arrives_and_again_once_it_is_old():
     nav, m = navigator()
     assert nav.stale(0.0) == "none received yet"
-    nav.read(1.0, reading(m, (0.0, 0.0)), False)
+    nav.read(1.0, reading(m, (0.0, 0.0)), False, (0.0, 0.0))
     assert nav.stale(1.4) is None
     assert nav.stale(1.6) == "last 0.60 s ago" and nav.last_speed is None  # holding: the next move starts slow
 
@@ -50,12 +50,12 @@ def test_the_virtual_sensor_reads_the_true_obstacles_when_the_planner_is_due():
 
 def test_a_position_is_answered_from_the_plan_in_hand_and_the_new_plan_made_after():
     nav, m = navigator()
-    nav.read(0.0, reading(m, (0.0, 0.0)), False)
+    nav.read(0.0, reading(m, (0.0, 0.0)), False, (0.0, 0.0))
     assert not nav.defer(0.0, (0.0, 0.0))  # no plan yet: plan now
     out, fault = nav.plan(0.0, (0.0, 0.0), 0.0)
     assert fault is None and out.mode in (Mode.APF, Mode.ASTAR)
     assert nav.defer(0.05, (0.1, 0.0)) and nav.deferred is None  # nothing new, not due: the plan in hand
-    nav.read(0.06, reading(m, (0.1, 0.0)), False)
+    nav.read(0.06, reading(m, (0.1, 0.0)), False, (0.1, 0.0))
     assert nav.defer(0.07, (0.2, 0.0)) and nav.take_deferred() == (0.07, (0.2, 0.0))  # news: planned after
     steer = nav.steer((0.2, 0.0), (1.0, 0.0), out, "px4")
     assert steer.mode == out.mode.value and steer.target[0] > 0.2 and steer.yaw_rad is None
@@ -83,3 +83,16 @@ def test_arrival_needs_the_planner_done_and_the_vehicle_within_the_acceptance_ra
     assert nav.arrived(out, (20.0, 0.0)) and not nav.arrived(out, (20.0 + 2 * nav.acceptance_m, 0.0))
     nav.head_back(1.0)
     assert nav.returning and nav.planner.waypoints[-1] == tuple(m.start) and nav.progress.remaining_m == math.inf
+
+
+def test_a_reading_is_placed_where_the_vehicle_was_when_it_came_not_where_the_planner_steps_next():
+    # a reading taken at (10, 5), 3 m from the shed's south face, planned on from 0.4 m further south (a
+    # position or two later at 5 m/s): the face's cells, as a reading planned on where it was taken marks them,
+    # not a row of cells 0.4 m in front of them
+    def seen(taken_at, planned_at):
+        nav, m = navigator()
+        nav.read(0.0, reading(m, (10.0, 5.0)), False, taken_at)
+        nav.plan(0.0, planned_at, 0.0)
+        return {tuple(p) for p in nav.planner.memory.obstacle_points((10.0, 5.0), m.sensor.range)}
+
+    assert seen((10.0, 5.0), (10.0, 4.6)) == seen((10.0, 5.0), (10.0, 5.0)) != seen(None, (10.0, 4.6))

@@ -259,12 +259,15 @@ def test_the_summary_counts_what_pymavlink_reads(shipped) -> None:
 
 
 def test_modes_who_set_them_and_statustexts(shipped) -> None:
-    px4 = {m["to"]: m for m in shipped[PAPER]["mode_changes"]}
+    *flown, disarming = shipped[PAPER]["mode_changes"]
+    px4 = {m["to"]: m for m in flown}
     assert px4["TAKEOFF"]["by"].startswith("the companion (MAVSDK take-off, journal")
     assert px4["OFFBOARD"]["by"].startswith("the companion (DO_SET_MODE")
     assert px4["LAND"]["by"].startswith("the companion (MAVSDK land, journal")
-    assert px4["LOITER"]["by"] == "the vehicle itself, on disarming" and not px4["LOITER"]["companion"]
     assert all(px4[k]["companion"] for k in ("TAKEOFF", "OFFBOARD", "LAND"))
+    # PX4 goes back to the mode last chosen when it disarms (OFFBOARD), by itself
+    assert disarming["to"] == "OFFBOARD" and disarming["by"] == "the vehicle itself, on disarming"
+    assert not disarming["companion"]
     # PX4 refuses to arm until its estimator settles; the machine asked again (the journal shows each ARM)
     assert "Arming denied: system not ready (estimator settling)" in [t["text"] for t in shipped[PAPER]["statustexts"]]
     ardu = shipped[TRAP]

@@ -502,7 +502,8 @@ def test_replay_view_streams_the_logged_flight_and_then_prints_the_summary():
     assert frames[-1]["type"] == "end" and frames[-1]["phase"] == "finished"
     states = [f for f in frames if f["type"] == "state"]
     assert any(f["phase"] == "flying" for f in states)
-    assert states[-1]["t"] == pytest.approx(summary["duration_s"], abs=0.1)  # the whole log, to its end
+    # the whole flight, to its ending (the log runs on a little while the shell closes the link)
+    assert states[-1]["t"] == pytest.approx(summary["phases"][-1]["t_s"], abs=0.1)
     # paced by the flight's vehicle time: 64 s at 20x is about 32 frames at 10 Hz, not a burst
     assert len(states) >= 15
     assert len(cells(frames, "hits")) > 50 and states[-1]["scan"]["count"] > 0

@@ -462,7 +462,7 @@ class FlightMachine:
         self._check_positioned(t)
 
     def _on_reading(self, msg, t: float) -> None:
-        self.nav.read(t, *self.vehicle.reading)
+        self.nav.read(t, *self.vehicle.reading, at=self.vehicle.position)
         if self._may(T.READINGS):
             self._go(T.READINGS, t)
 

@@ -53,6 +53,7 @@ class Navigator:
         self.scan: RangeScan | None = None  # the newest reading, not yet fed to the planner
         self.scan_t: float | None = None
         self.scan_in_body = True
+        self.scan_at: tuple[float, float] | None = None  # where the vehicle was when the newest reading came
         self.planned_t: float | None = None  # the planner's last step
         self.planned: PlannerOutput | None = None
         self.profile: SpeedProfile | None = None  # the speed profile along that output's path
@@ -62,9 +63,10 @@ class Navigator:
         self.visited: set[tuple[int, int]] = set()
         self.returning = False  # --on-finish return: the mission is done, the planner flies back to the start
 
-    def read(self, t: float, scan: RangeScan, in_body: bool) -> None:
-        """An obstacle reading of the vehicle's sensors."""
-        self.scan, self.scan_t, self.scan_in_body = scan, t, in_body
+    def read(self, t: float, scan: RangeScan, in_body: bool, at: tuple[float, float] | None) -> None:
+        """An obstacle reading of the vehicle's sensors, and where the vehicle was when it came (None: not yet
+        placed in the mission frame, on the ground)."""
+        self.scan, self.scan_t, self.scan_in_body, self.scan_at = scan, t, in_body, at
 
     def start(self, t: float) -> None:
         self.progress = Progress(0, math.inf, t)
@@ -75,7 +77,7 @@ class Navigator:
     def sense(self, t: float, pos: tuple[float, float], obstacle_t_s: float) -> None:
         """--virtual-sensor: the reading the mission's true obstacles give, when the planner is due."""
         if self.options.virtual_sensor and self.due(t):
-            self.read(t, self.truth.scan(pos, obstacle_t_s), False)
+            self.read(t, self.truth.scan(pos, obstacle_t_s), False, pos)
 
     def stale(self, t: float) -> str | None:
         """Why the readings are too old to fly on (None: they are fresh)."""
@@ -101,8 +103,14 @@ class Navigator:
 
     def plan(self, t: float, pos: tuple[float, float], yaw_rad: float) -> tuple[PlannerOutput, str | None]:
         """One planner step on the newest reading: its output, and the fault it shows (None: none)."""
-        out = self.planner.step(t, pos, yaw_rad if self.scan_in_body else 0.0, self.scan)
-        self.scan = None  # each reading is fed once
+        yaw = yaw_rad if self.scan_in_body else 0.0
+        if self.scan is not None:  # each reading is fed once, where it was taken: fed at a position some 1/30 s
+            # on (0.3 m at 5 m/s), a known obstacle's returns miss what the known map predicts by more than half
+            # a cell and are marked beside it, a new obstacle that blocks a path planned round the known one
+            # (qgc-box.plan flew 144.8 m where `companion plan` flies 160.1; see docs/flying.md)
+            self.planner.memory.add_scan(self.scan_at or pos, yaw, self.scan)
+            self.scan = None
+        out = self.planner.step(t, pos, yaw)
         self.planned_t, self.planned = t, out
         self.profile = SpeedProfile(out.path, self.limits, stops=out.stops)
         if out.mode is Mode.FAILED:

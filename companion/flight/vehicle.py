@@ -6,8 +6,9 @@ the position and home, the readings, the autopilot's texts; and answers the ques
 asks of them: is it positioned, did it reboot, did its position jump, was the link silent.
 
 The mission frame is anchored to what does not move between flights: the autopilot's home as HOME_POSITION
-gives it in its local NED (x, y) before arming, which is where the vehicle booted or first armed, not where it
-landed last (PX4 moves its home only when it arms; ArduPilot reports 0, 0: its EKF origin, the boot place).
+gives it in its local NED (x, y) before arming: where the vehicle booted or last armed, not where it landed
+(PX4 moves its home when it arms, so the one heard before this arming is kept; the built-in sim's home is its
+local origin; ArduPilot's x, y here are not checked against its SITL yet).
 Mission point = local NED - home + mission start; heights are above where the vehicle armed. A mission with a
 `home` (a place on the map) is instead placed where it is on the map: local NED is converted through
 latitude/longitude about the vehicle's global origin (GPS_GLOBAL_ORIGIN, else derived from HOME_POSITION) to
