@@ -54,7 +54,7 @@ def mission(**changes):
 
 class Vehicle:
     """A scripted vehicle: it reports what the test says, flies to every setpoint at once (an ideal
-    position controller), and its local origin is 3 m north, 4 m east of where it arms."""
+    position controller), and its local origin is the mission's start (it booted there)."""
 
     def __init__(self, autopilot=M.MAV_AUTOPILOT_PX4, options=None, m=None):
         self.m = m or mission()
@@ -64,7 +64,7 @@ class Vehicle:
         self.out = list(self.machine.start(0.0))
         self.mode = PX4_HOLD if autopilot == M.MAV_AUTOPILOT_PX4 else 0  # ArduPilot STABILIZE
         self.armed = False
-        self.local = [-3.0, -4.0, 0.0]
+        self.local = [0.0, 0.0, 0.0]
         self.velocity = (0.0, 0.0)  # what the next position reports, m/s north, east
 
     # what the machine is told
@@ -93,8 +93,8 @@ class Vehicle:
         return self.feed(M.MAVLink_local_position_ned_message(int(round((self.t + dt) * 1000)), x, y, z, vx, vy, 0),
                          dt)
 
-    def home(self, north_m=-3.0, east_m=-4.0):  # where it booted: the mission's start (`mission_xy`)
-        return self.feed(M.MAVLink_home_position_message(0, 0, 0, north_m, east_m, 0, [1, 0, 0, 0], 0, 0, 0))
+    def home(self):
+        return self.feed(M.MAVLink_home_position_message(0, 0, 0, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
 
     def scan(self):
         x, y = self.mission_xy()
@@ -107,7 +107,7 @@ class Vehicle:
         return self.feed(M.MAVLink_statustext_message(severity, text.encode()))
 
     def mission_xy(self):
-        return (self.local[0] + 3.0, self.local[1] + 4.0)
+        return (self.local[0] + self.m.start[0], self.local[1] + self.m.start[1])
 
     # the outputs
     def runs(self):
@@ -312,7 +312,7 @@ def test_land_unanswered_after_mavsdks_resends_is_a_fault_that_lands_again():
 
 
 def test_setpoints_are_in_the_vehicles_frame_at_the_mission_altitude_and_inside_the_bounds():
-    v = Vehicle()
+    v = Vehicle(m=mission(start=[3, 4]))  # its local origin, where it booted, is the mission's start (3, 4)
     v.offboard()
     v.fly_to_end()
     (x0, y0), (x1, y1) = v.m.world.bounds
@@ -325,7 +325,7 @@ def test_setpoints_are_in_the_vehicles_frame_at_the_mission_altitude_and_inside_
 
 def test_a_vehicle_outside_the_missions_bounds_is_not_armed_and_told_where_it_stands_and_where_the_start_is():
     v = Vehicle()
-    v.local = [97.0, -4.0, 0.0]  # 100 m north of the autopilot's home, the mission's start
+    v.local = [100.0, 0.0, 0.0]  # 100 m north of the autopilot's local origin, the mission's start
     v.connect()
     v.position()
     v.home()
@@ -456,7 +456,7 @@ def test_stale_readings_hold_in_place_then_resume():
         v.position()
     assert v.phase is Phase.HOLDING
     held = v.setpoints()[-1]
-    assert (held.north_m + 3.0, held.east_m + 4.0) == pytest.approx(here, abs=0.01) and held.mode == "HOLD"
+    assert (held.north_m, held.east_m) == pytest.approx(here, abs=0.01) and held.mode == "HOLD"
     v.scan()
     v.position()
     assert v.phase is Phase.FLYING and "fresh again" in v.said()
@@ -497,10 +497,10 @@ def test_a_touch_seen_in_the_track_is_a_collision_in_any_phase_and_fails_the_fli
     v.fly_to_end()
     v.done(Action.RTL)
     assert v.phase is Phase.LANDING
-    v.local[0], v.local[1] = 10.0 - 3.0, 9.0 - 4.0  # the autopilot's RTL flies straight through the shed
+    v.local[0], v.local[1] = 10.0, 9.0  # the autopilot's RTL flies straight through the shed
     v.position()
     assert "COLLISION: the vehicle touches shed" in v.said()
-    v.local[0], v.local[1] = -3.0, -4.0
+    v.local[0], v.local[1] = 0.0, 0.0
     v.land()
     e = v.machine.ending
     assert e.phase is Phase.FINISHED and e.exit_code == ExitCode.FAILED and "collided with shed" in e.reason
@@ -718,7 +718,7 @@ def test_ctrl_c_in_flight_holds_then_lands_and_a_second_leaves_the_landing_to_th
     v.event(Interrupt)
     assert v.phase is Phase.LANDING and v.runs()[-1] is Action.LAND
     held = v.setpoints()[-1]
-    assert (held.north_m + 3.0, held.east_m + 4.0) == pytest.approx(here, abs=0.01)
+    assert (held.north_m, held.east_m) == pytest.approx(here, abs=0.01)
     v.event(Interrupt, 0.1)
     e = v.machine.ending
     assert (e.phase, e.exit_code) == (Phase.INTERRUPTED, ExitCode.INTERRUPTED)

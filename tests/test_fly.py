@@ -212,9 +212,9 @@ async def test_a_second_flight_on_the_same_px4_selects_hold_first_and_is_reached
 
 @pytest.mark.flight
 async def test_a_second_flight_from_where_the_first_landed_flies_the_mission_where_it_is(tmp_path):
-    # the first lands on the last waypoint; the frame is the autopilot's home, not where the vehicle arms, so the
-    # second takes off there, says so, and finds the mission where it was (it used to fly it 133 m off, into the
-    # geofence). It is at its last waypoint already: it flies nothing more and lands.
+    # the first lands on the last waypoint; the frame is the autopilot's local origin, not where the vehicle
+    # arms, so the second takes off there, says so, and finds the mission where it was (it used to fly it
+    # 133 m off, into the geofence). It is at its last waypoint already: it flies nothing more and lands.
     run = await Run("paper-fig6", tmp_path).start()
     try:
         assert await asyncio.wait_for(run.task, 300.0) == 0 and run.flight.report.reached
@@ -227,7 +227,7 @@ async def test_a_second_flight_from_where_the_first_landed_flies_the_mission_whe
     events = [text for _, text in second.machine.record.events]
     assert code == 0 and second.report.reached, (second.report.reason, events)
     said = [re.search(r"armed at \(([-\d.]+), ([-\d.]+)\) in the mission's frame \(its start is the autopilot's "
-                      r"home\), ([\d.]+) m from the start: the first leg flies from there", e) for e in events]
+                      r"local origin\), ([\d.]+) m from the start: the first leg flies from there", e) for e in events]
     x, y, off_m = (float(g) for g in next(m for m in said if m).groups())
     assert math.dist((x, y), goal) < 1.0 and abs(off_m - math.dist(goal, run.mission.start)) < 1.0
     assert not any("geofence" in text.lower() for _, _, text in second.machine.record.statustexts)

@@ -370,6 +370,7 @@ def scripted(home_lat_lon, origin_lat_lon=None):
     from tests.test_flight import Vehicle
 
     v = Vehicle(m=parse_mission(global_mission()))
+    v.local = [-3.0, -4.0, 0.0]  # 3 m south, 4 m west of its local origin
     lat, lon = home_lat_lon
 
     def home():  # what the vehicle answers the machine's requests with

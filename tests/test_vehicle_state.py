@@ -89,32 +89,32 @@ def home(x=0.0, y=0.0):
     return frame(M.MAVLink_home_position_message(0, 0, 0, x, y, 0, [1, 0, 0, 0], 0, 0, 0))
 
 
-def test_the_mission_frame_is_anchored_at_the_autopilots_home_heights_where_the_vehicle_armed():
+def test_the_mission_frame_is_anchored_at_the_autopilots_local_origin_heights_where_the_vehicle_armed():
     v, dropped = VehicleState(mission(start=[1, 2])), Counter()
     v.take(heartbeat(), dropped)
-    v.take(home(-3.0, -4.0), dropped)
-    v.take_position(position(1000, -3.0, -4.0, -0.5), 1.0)
+    v.take(home(), dropped)
+    v.take_position(position(1000, 0.0, 0.0, -0.5), 1.0)
     assert v.fix_frame() is None
     assert v.anchor_here() == []  # at the start: nothing to say
-    v.take_position(position(1100, -1.0, -4.0, -10.5), 1.1)
+    v.take_position(position(1100, 2.0, 0.0, -10.5), 1.1)
     v.place(1100)
     assert v.position == (3.0, 2.0) and v.altitude_m == 10.0 and v.flew and not v.low and v.tag == 1100
     assert v.to_local(*v.to_mission(7.0, 8.0)) == (7.0, 8.0)
 
 
 def test_a_vehicle_that_landed_elsewhere_flies_the_mission_where_it_is_from_where_it_stands():
-    # after a flight to (20, 0) the autopilot's home is still where it booted, and so is the mission
+    # after a flight to (20, 0) the autopilot's home is there too (it moves its home where it arms), its local
+    # origin is not: the mission stays where it was, and the vehicle flies it from where it stands
     v, dropped = VehicleState(mission()), Counter()
     v.take(heartbeat(), dropped)
-    v.take(home(), dropped)
+    v.take(home(20.0, 0.0), dropped)
     v.take_position(position(1000, 20.0, 0.0), 1.0)
     assert v.fix_frame() is None
-    v.take(home(20.0, 0.0), dropped)  # PX4 moves its home where it arms: not the mission's start
     notes = v.anchor_here()
     v.place(1000)
     assert v.position == (20.0, 0.0) and v.to_local(0.0, 0.0) == (0.0, 0.0)
-    assert notes == ["the vehicle armed at (20.0, 0.0) in the mission's frame (its start is the autopilot's home), "
-                     "20.0 m from the start: the first leg flies from there"]
+    assert notes == ["the vehicle armed at (20.0, 0.0) in the mission's frame (its start is the autopilot's local "
+                     "origin), 20.0 m from the start: the first leg flies from there"]
 
 
 def test_a_vehicle_outside_the_missions_bounds_is_refused_before_arming_with_where_it_is():

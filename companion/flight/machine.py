@@ -335,7 +335,7 @@ class FlightMachine:
 
     def _enter_select_mode(self, t: float) -> None:
         v = self.vehicle
-        refused = v.fix_frame()  # before arming: PX4 moves its home to where it arms
+        refused = v.fix_frame()  # before arming: a vehicle outside the bounds is not armed
         if refused is not None:
             self._fault(t, refused)
             return

@@ -5,11 +5,11 @@ follows (the first one heard) and keeps its facts: armed, the mode and whether i
 the position and home, the readings, the autopilot's texts; and answers the questions the flight machine
 asks of them: is it positioned, did it reboot, did its position jump, was the link silent.
 
-The mission frame is anchored to what does not move between flights: the autopilot's home as HOME_POSITION
-gives it in its local NED (x, y) before arming: where the vehicle booted or last armed, not where it landed
-(PX4 moves its home when it arms, so the one heard before this arming is kept; the built-in sim's home is its
-local origin; ArduPilot's x, y here are not checked against its SITL yet).
-Mission point = local NED - home + mission start; heights are above where the vehicle armed. A mission with a
+The mission frame is anchored to what does not move between flights: the origin of the autopilot's local
+NED (its EKF origin, set where it booted; the built-in sim's is its spawn point), not where the vehicle arms
+nor its home (PX4 and ArduPilot move their home to wherever they arm, so after a flight that landed elsewhere
+the home is not the mission's start).
+Mission point = local NED + mission start; heights are above where the vehicle armed. A mission with a
 `home` (a place on the map) is instead placed where it is on the map: local NED is converted through
 latitude/longitude about the vehicle's global origin (GPS_GLOBAL_ORIGIN, else derived from HOME_POSITION) to
 the mission's frame about its home (companion/world/geodesy.py, PX4's projection), so it flies where it was
@@ -92,7 +92,6 @@ class VehicleState:
         self.flew = False  # ever above GROUND_M
         self.home = False
         self.home_geo: tuple[float, float, float, float] | None = None  # HOME_POSITION: lat, lon deg, x, y m
-        self.home_local: tuple[float, float] | None = None  # HOME_POSITION's x, y: home in the local NED, m
         self.origin_geo: tuple[float, float] | None = None  # GPS_GLOBAL_ORIGIN: lat, lon deg
         self.epoch_s: float | None = None  # the autopilot's boot time less our time line, at its first position
         self.heard_t: float | None = None  # last HEARTBEAT or position from the autopilot
@@ -139,8 +138,6 @@ class VehicleState:
 
     def _take_home(self, msg, dropped: Counter) -> str:
         self.home = True
-        if self.start_local is None and math.isfinite(msg.x) and math.isfinite(msg.y):  # (PX4 moves it on arming)
-            self.home_local = (float(msg.x), float(msg.y))
         if msg.latitude or msg.longitude:  # 0, 0: a home without GPS
             self.home_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7, float(msg.x), float(msg.y))
         return "HOME_POSITION"
@@ -270,8 +267,8 @@ class VehicleState:
     # -- the mission frame --------------------------------------------------------------------------
 
     def fix_frame(self) -> str | None:
-        """Before arming: fix the mission frame (the home as heard before arming, or the vehicle's global origin
-        for a mission on the map) and say why the vehicle may not take off where it stands (None: it may)."""
+        """Before arming: fix the mission frame (the vehicle's local origin, placed on the map for a mission with a
+        home) and say why the vehicle may not take off where it stands (None: it may)."""
         if self.home_on_map is not None:
             h = self.home_on_map
             if self.origin_geo is not None:
@@ -282,20 +279,20 @@ class VehicleState:
             home = geodesy.Reference(h.lat, h.lon)
             self._geo = (geodesy.Shift(origin, home), geodesy.Shift(home, origin))
             self.start_local = self.to_local(*self.start)
-        else:  # no home heard with a place in the local frame: where the vehicle stands is the start
-            self.start_local = self.home_local or self.position_local[:2]
+        else:
+            self.start_local = (0.0, 0.0)
         x, y = self.to_mission(self.position_local[0], self.position_local[1])
         (sx, sy), ((x0, y0), (x1, y1)) = self.start, self.bounds
         if x0 <= x <= x1 and y0 <= y <= y1:
             return None
         return (f"the vehicle stands at ({x:.1f}, {y:.1f}) in the mission's frame, {math.dist((x, y), (sx, sy)):.1f} m "
                 f"from its start ({sx:g}, {sy:g}) and outside its bounds {[[x0, y0], [x1, y1]]}: not arming "
-                f"(bring it back inside, or {self._frame_words()})")
+                f"(bring it back inside, or {self._start_remedy()})")
 
-    def _frame_words(self) -> str:
+    def _start_remedy(self) -> str:
         if self.home_on_map is not None:
             return "move the mission's home: the mission is placed on the map about it"
-        return "restart the autopilot where the mission starts: the frame is anchored at the autopilot's home"
+        return "restart the autopilot where the mission starts: its local origin is the mission's start"
 
     def anchor_here(self) -> list[str]:
         """Armed: heights count from here (the frame was fixed before arming); where the vehicle armed, in words,
@@ -310,8 +307,8 @@ class VehicleState:
                     f"at ({x:.1f}, {y:.1f}) in its frame, {off_m:.1f} m from the start"]
         if off_m <= START_M:
             return []
-        return [f"the vehicle armed at ({x:.1f}, {y:.1f}) in the mission's frame (its start is the autopilot's home), "
-                f"{off_m:.1f} m from the start: the first leg flies from there"]
+        return [f"the vehicle armed at ({x:.1f}, {y:.1f}) in the mission's frame (its start is the autopilot's local "
+                f"origin), {off_m:.1f} m from the start: the first leg flies from there"]
 
     def to_mission(self, north_m: float, east_m: float) -> tuple[float, float]:
         """A point of the vehicle's local NED in the mission frame (once the frame is fixed)."""
