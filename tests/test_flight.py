@@ -615,6 +615,17 @@ def test_on_finish_return_flies_back_to_the_start_then_lands():
     assert far >= 19.5  # it got to the waypoint (20, 0) first
 
 
+def test_on_finish_return_flies_to_the_nearest_rally_point_and_lands_there():
+    v = Vehicle(options=MachineOptions(on_finish="return"),
+                m=mission(rally_points=[{"at": [25.0, -5.0], "altitude": 10.0}]))
+    v.offboard()
+    v.fly_to_end(limit=4000)
+    assert v.phase is Phase.FINISHING and v.runs()[-1] is Action.LAND
+    said = v.said()
+    assert "returning to rally point 1 (25.0, -5.0)" in said and "back at rally point 1: landing ..." in said
+    assert math.dist(v.mission_xy(), (25.0, -5.0)) <= 0.5 + 1e-9
+
+
 def test_rtl_warns_when_the_straight_line_home_crosses_a_known_obstacle():
     doc = {"bounds": [[-10, -10], [40, 20]],
            "obstacles": [{"type": "box", "min": [8, -1], "max": [10, 1], "name": "post", "known": True}]}

@@ -81,8 +81,25 @@ def test_arrival_needs_the_planner_done_and_the_vehicle_within_the_acceptance_ra
             break
     assert out.mode is PlannerMode.DONE
     assert nav.arrived(out, (20.0, 0.0)) and not nav.arrived(out, (20.0 + 2 * nav.acceptance_m, 0.0))
-    nav.head_back(1.0)
+    target, name = nav.return_target((20.0, 0.0), "px4")
+    assert (target, name) == ((0.0, 0.0), "the start")  # no rally point: home
+    nav.head_back(1.0, target, name)
     assert nav.returning and nav.planner.waypoints[-1] == tuple(m.start) and nav.progress.remaining_m == math.inf
+
+
+def test_a_return_goes_to_the_nearest_rally_point_the_autopilots_rtl_would_pick():
+    """--on-finish return flies where the autopilot's own RTL would go: the nearest rally point nearer than home
+    (ArduCopter: within RALLY_LIMIT_KM, 300 m; PX4: no limit), else the start."""
+    m = mission(rally_points=[{"at": [30.0, 15.0], "altitude": 10.0}, {"at": [18.0, -5.0], "altitude": 10.0}])
+    nav, _ = navigator(MachineOptions(known_map=True), m)
+    assert nav.return_target((20.0, 0.0), "px4") == ((18.0, -5.0), "rally point 2")
+    assert nav.return_target((1.0, 0.0), "ardupilot") == ((0.0, 0.0), "the start")  # home is nearer there
+    far = mission(start=[0, 0], waypoints=[[20, 0]], rally_points=[{"at": [35.0, 15.0], "altitude": 10.0}],
+                  world={"bounds": [[-400, -400], [400, 400]], "obstacles": []})
+    nav, _ = navigator(MachineOptions(known_map=True), far)
+    assert nav.return_target((-380.0, -380.0), "ardupilot") == ((0.0, 0.0), "the start")  # past ArduCopter's 300 m
+    assert nav.return_target((-380.0, -380.0), "px4")[0] == (0.0, 0.0)  # home nearer than the rally point
+    assert nav.return_target((30.0, 10.0), "px4") == ((35.0, 15.0), "rally point 1")
 
 
 def test_a_reading_is_placed_where_the_vehicle_was_when_it_came_not_where_the_planner_steps_next():

@@ -82,8 +82,7 @@ CLIMBING_M = 0.5  # this far above the take-off point after a take-off request: 
 TAKEOFF_CHECK_S = 3.0  # vehicle s to see a refused take-off climb all the same (its first answer was lost)
 ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0),
                         (mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0), (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1.0))
-FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ...",
-               "return": "back at the start: landing ..."}
+FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ..."}  # return: where to
 LANDED_TRIGGER = {P.FINISHED: T.DISARMED, P.FAILED: T.LANDED_AFTER_FAULT, P.INTERRUPTED: T.LANDED_AFTER_INTERRUPT}
 
 # The machine's rules, by phase: the method each input runs there (by name: a test may watch one). Where a
@@ -385,7 +384,7 @@ class FlightMachine:
             self._event(t, f"WARNING: the straight line home from ({pos[0]:.1f}, {pos[1]:.1f}) to ({sx:.1f}, "
                            f"{sy:.1f}) crosses an obstacle the companion knows of; the autopilot's RTL flies that "
                            "line (use --on-finish return to fly back round it)")
-        self._say(FINISH_SAYS[how])
+        self._say(f"back at {self.nav.return_name}: landing ..." if how == "return" else FINISH_SAYS[how])
         self._out.append(Run(FINISH_ACTION[how]))
         self._wait(t, 10.0, f"the autopilot to accept {how}")
 
@@ -500,7 +499,7 @@ class FlightMachine:
         if self.phase is P.LANDING and self._landing_for is None and self.options.on_finish == "rtl":
             return "returning to launch"
         if self.nav.returning and self.phase is P.FLYING:
-            return "returning to the start"
+            return f"returning to {self.nav.return_name}"
         return {P.FLYING: "flying the mission", P.HOLDING: "holding"}.get(self.phase, self.phase.value)
 
     # -- heartbeats, by phase -----------------------------------------------------------------------
@@ -635,10 +634,10 @@ class FlightMachine:
             return
         if self.options.on_finish == "return" and not self.nav.returning:
             self.record.waypoints_reached = len(self.mission.waypoints)
-            sx, sy = self.mission.start
-            self._event(t, f"last waypoint reached at ({pos[0]:.1f}, {pos[1]:.1f}): returning to the start "
-                           f"({sx:.1f}, {sy:.1f}) round what the planner knows")
-            self.nav.head_back(t)
+            (x, y), name = self.nav.return_target(pos, self.vehicle.flavour)
+            self._event(t, f"last waypoint reached at ({pos[0]:.1f}, {pos[1]:.1f}): returning to {name} "
+                           f"({x:.1f}, {y:.1f}) round what the planner knows")
+            self.nav.head_back(t, (x, y), name)
         else:
             self._go(T.MISSION_DONE, t)
 

@@ -17,7 +17,7 @@ from companion.flight.vocabulary import MachineOptions
 from companion.planner import Planner, PlannerMode, PlannerOutput
 from companion.planner.profile import TRACKING_LAG_S, Limits, SpeedProfile
 from companion.world.geometry import RangeScan
-from companion.world.mission import Mission
+from companion.world.mission import ARDUCOPTER_RALLY_LIMIT_M, Mission
 
 PROGRESS_M = 2.0  # nearer the waypoint by this much, or a cell this wide not flown over, is progress
 PLAN_PERIOD_S = 0.1  # the planner steps on every reading and at least this often (vehicle s)
@@ -61,7 +61,8 @@ class Navigator:
         self.deferred: tuple[float, tuple[float, float]] | None = None  # a planner step left for the next event
         self.progress: Progress | None = None
         self.visited: set[tuple[int, int]] = set()
-        self.returning = False  # --on-finish return: the mission is done, the planner flies back to the start
+        self.returning = False  # --on-finish return: the mission is done, the planner flies back (return_name)
+        self.return_name = "the start"
 
     def read(self, t: float, scan: RangeScan, in_body: bool, at: tuple[float, float] | None) -> None:
         """An obstacle reading of the vehicle's sensors, and where the vehicle was when it came (None: not yet
@@ -131,10 +132,21 @@ class Navigator:
         """At the last waypoint, as the planner says and within the acceptance radius."""
         return out.mode is PlannerMode.DONE and math.dist(pos, self.planner.waypoints[-1]) <= self.acceptance_m
 
-    def head_back(self, t: float) -> None:
-        """--on-finish return: the start becomes the last waypoint, flown round what the planner knows."""
+    def return_target(self, pos: tuple[float, float], flavour: str) -> tuple[tuple[float, float], str]:
+        """--on-finish return: where to, and its name. The nearest rally point as the autopilot's own RTL picks
+        it (Mission.nearest_rally: inside the fence, nearer than home; ArduCopter's RALLY_LIMIT_KM, none on
+        PX4), else the start."""
+        limit_m = ARDUCOPTER_RALLY_LIMIT_M if flavour == "ardupilot" else math.inf
+        rally = self.mission.nearest_rally(pos, limit_m=limit_m)
+        if rally is None:
+            return (float(self.mission.start[0]), float(self.mission.start[1])), "the start"
+        return (float(rally.at[0]), float(rally.at[1])), f"rally point {self.mission.rally_points.index(rally) + 1}"
+
+    def head_back(self, t: float, target: tuple[float, float], name: str) -> None:
+        """--on-finish return: `target` becomes the last waypoint, flown round what the planner knows."""
         self.returning = True
-        self.planner.extend([self.mission.start])
+        self.return_name = name
+        self.planner.extend([target])
         self.progress = Progress(self.planner.wp, math.inf, t)
 
     def _stuck(self, t: float, pos: tuple[float, float], wp: int) -> str | None:
