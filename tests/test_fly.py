@@ -248,7 +248,7 @@ async def test_plan_previews_the_flight_the_same_way_round_the_box(tmp_path):
     sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP, lockstep=True,
                                arm_delay_s=1.0)
     try:
-        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", rate=None, lockstep=True, echo=False,
+        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
                              machine=MachineOptions(where="the built-in sim"), log=None,
                              mission_file="qgc-box.plan")
         flight = Flight(mission, options)
