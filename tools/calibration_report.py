@@ -27,11 +27,12 @@ sys.path.insert(0, str(ROOT))
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 
 import companion.sim.position_control as pc  # noqa: E402
+from companion.link.ids import MAVSDK_COMPONENT  # noqa: E402
 from companion.sim.autopilot import Autopilot  # noqa: E402
 from companion.world.mission import parse_mission  # noqa: E402
 
 NAN = math.nan
-ME = (1, 195)  # a companion's identity (MAVSDK shares the autopilot's sysid)
+ME = (1, MAVSDK_COMPONENT)  # a companion's identity (MAVSDK shares the autopilot's sysid)
 SIM_PARAMS = {  # real parameter -> the sim's (same name, same unit) where the sim has it
     "px4": ["MPC_XY_P", "MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_D_ACC", "MPC_XY_VEL_MAX",
             "MPC_TILTMAX_AIR", "MPC_ACC_HOR_MAX", "MPC_Z_VEL_MAX_UP"],

@@ -69,10 +69,13 @@ def tag_gaps(log: Path, window_s: float = 300.0) -> list[tuple[float, float, int
     time_boot_ms tags of the setpoints the companion sent in flight (what it answered, in the vehicle's time)."""
     from pymavlink import mavutil
 
+    sys.path.insert(0, str(ROOT))
+    from companion.link.ids import COMPANION_COMPONENT, LINK_SENT  # the checkout's, as the flights it starts
+
     conn = mavutil.mavlink_connection(str(log))
     tags = []
     while (m := conn.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
-        if m._link == 3 and m.get_srcComponent() == 196:
+        if m._link == LINK_SENT and m.get_srcComponent() == COMPANION_COMPONENT:
             tags.append(m.time_boot_ms * 1e-3)
     tags = sorted(set(tags))
     out: list[tuple[float, float, int]] = []

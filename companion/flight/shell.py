@@ -54,6 +54,7 @@ from companion.flight.machine import (
 from companion.flight.offboard import Setpoint
 from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
 from companion.link.clock import VehicleClock
+from companion.link.ids import AUTOPILOT_COMPONENT
 from companion.link.relay import LinkError, Relay, stamp
 from companion.link.tlog import TlogError, TlogWriter
 from companion.outputs import Verbosity, verbosity_of
@@ -273,7 +274,8 @@ class Flight:
                 last = a.setpoint  # only the newest of a batch goes out: the others are superseded
             elif isinstance(a, SendCommand):
                 codec = self.relay.codec
-                self.relay.send(codec.command_long_encode(self.machine.sysid or 1, 1, a.command, 0, *a.params))
+                self.relay.send(codec.command_long_encode(self.machine.sysid or 1, AUTOPILOT_COMPONENT, a.command, 0,
+                                                          *a.params))
             elif isinstance(a, Run):
                 t_us = stamp(time.time(), journal.LINK_JOURNAL)
                 self.relay.journal(journal.encode(a, self.clock.now(t_us * 1e-6)), t_us)
@@ -292,7 +294,7 @@ class Flight:
 
     def _send_setpoint(self, sp: Setpoint) -> None:
         msg = self.relay.codec.set_position_target_local_ned_encode(
-            target_system=self.machine.sysid or 1, target_component=1, **sp.fields())
+            target_system=self.machine.sysid or 1, target_component=AUTOPILOT_COMPONENT, **sp.fields())
         t_us = self.relay.send(msg)
         self._last_send_wall = time.monotonic()
         self.drive.sent(sp.tag_ms, t_us, self.clock.send_time(t_us * 1e-6))
