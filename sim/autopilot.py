@@ -248,6 +248,8 @@ class Autopilot:
         if state != self._last_heartbeat:  # a state change: a fresh HEARTBEAT at once
             self._emit(self.build(M.MAVLINK_MSG_ID_HEARTBEAT))
         out, self._out = self._out, []
+        if self.faults.injected.mavlink_signal_off:  # an injected MAVLink signal loss: only its ACKs go out
+            return [m for m in out if m.get_type() == "COMMAND_ACK" and m.command == M.MAV_CMD_INJECT_FAILURE]
         return out
 
     def _emit(self, msgs: Msg | list[Msg] | None) -> None:
@@ -607,6 +609,12 @@ class Autopilot:
             return ok, None, [self.build(M.MAVLINK_MSG_ID_HOME_POSITION)]
         if command == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return ok, None, [self.build(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)]
+        if command == M.MAV_CMD_INJECT_FAILURE and "SYS_FAILURE_EN" in self.params:  # PX4's; ArduPilot has none
+            if not self.params["SYS_FAILURE_EN"]:  # PX4's mavlink_receiver.cpp: DENIED unless enabled
+                return denied, "Failure injection disabled (SYS_FAILURE_EN 0)", []
+            # PX4 rounds each parameter: int(p + 0.5); the instance (param3) is ignored, the sim has one of each
+            unit, kind = as_int(p[0] + 0.5, -1), as_int(p[1] + 0.5, -1)
+            return self.faults.injected.inject(unit, kind, self.t_s), None, []
         return M.MAV_RESULT_UNSUPPORTED, None, []
 
     _force = False
@@ -683,7 +691,7 @@ class Autopilot:
             return
         if sp is None:
             return  # acceleration-only or attitude targets are not simulated
-        if sp.position_ned is not None and (off := self.faults.position_offset(self.t_s)) != (0.0, 0.0, 0.0):
+        if sp.position_ned is not None and (off := self._estimate_offset()) != (0.0, 0.0, 0.0):
             # the target is in the estimate's frame, which a GPS glitch shifted: the vehicle's is the true one
             sp = replace(sp, position_ned=tuple(None if p is None else p - o
                                                 for p, o in zip(sp.position_ned, off, strict=True)))
@@ -783,9 +791,13 @@ class Autopilot:
                 P.HOLD: M.MAV_LANDED_STATE_IN_AIR, P.OFFBOARD: M.MAV_LANDED_STATE_IN_AIR,
                 P.RTL: M.MAV_LANDED_STATE_IN_AIR}.get(self.phase, M.MAV_LANDED_STATE_ON_GROUND)
 
+    def _estimate_offset(self) -> tuple[float, float, float]:
+        """(n, e, d) m the position estimate is off the truth now (GPS jumps and injected GPS faults)."""
+        return self.faults.position_offset(self.t_s, self.vehicle.position, self.home[0])
+
     def lat_lon(self) -> tuple[float, float]:
         """Degrees: the local position about home (the EKF origin), by PX4's projection (companion/world/geodesy.py)."""
-        dn, de, _ = self.faults.position_offset(self.t_s)  # a GPS glitch moves the estimate, not the vehicle
+        dn, de, _ = self._estimate_offset()  # a GPS glitch moves the estimate, not the vehicle
         return geodesy.Reference(self.home[0], self.home[1]).reproject(self.vehicle.north_m + dn,
                                                                        self.vehicle.east_m + de)
 
@@ -807,10 +819,10 @@ class Autopilot:
             roll, pitch = v.attitude()
             return M.MAVLink_attitude_message(ms, roll, pitch, v.yaw_rad, 0.0, 0.0, 0.0)
         if msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
-            if not self.ready and not self.flavour.position_before_ready:
-                return None  # ArduPilot: no position before the EKF origin is set
+            if not self.ready and not self.flavour.position_before_ready or self.faults.injected.gps_off:
+                return None  # ArduPilot: no position before the EKF origin is set; none without a GPS
             if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-                dn, de, dd = self.faults.position_offset(self.t_s)
+                dn, de, dd = self._estimate_offset()
                 return M.MAVLink_local_position_ned_message(ms, v.north_m + dn, v.east_m + de, v.down_m + dd,
                                                             v.vn, v.ve, v.vd)
             lat, lon = self.lat_lon()

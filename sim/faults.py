@@ -5,8 +5,9 @@
                                                   #   None lost, else its delay in vehicle seconds (0: now)
     delay = plan.uplink.decide(t_s)               # a frame from the companion
     scan = plan.sensor.scan(t_s, scan)            # None in a dropout, else the scan with noise / false returns
-    plan.position_offset(t_s)                     # (n, e, d) the position estimate is off by (GPS jumps)
+    plan.position_offset(t_s, ned, lat)           # (n, e, d) the position estimate is off by (GPS jumps, faults)
     plan.reboot_due(t_s)                          # a FaultWindow once, when a reboot is due
+    plan.injected.inject(unit, kind, t_s)         # MAV_CMD_INJECT_FAILURE: the MAV_RESULT PX4 answers
 
 Everything is driven by the time it is handed (the sim's vehicle clock, never the wall), and every random
 draw comes from a generator seeded with (seed, stream name), so the same seed and the same traffic give the
@@ -26,6 +27,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.world.geodesy import EARTH_RADIUS_M
 from companion.world.geometry import RangeScan
 from companion.world.mission import Faults, FaultWindow, LinkFaults
 
@@ -75,6 +79,13 @@ class LinkChannel:
         return delay
 
 
+WRONG_DISTANCE_M = 0.5  # PX4's FAILURE_TYPE_WRONG for the distance sensor: a reading blocked at 0.5 m
+GPS_DRIFT_M_S = 0.5  # PX4's GPS drift of a vehicle at rest: 0.5 m/s north (see Injected)
+# PX4's FAILURE_TYPE_DRIFT, the FAILURE_TYPE after INTERMITTENT (7); the pymavlink installed here predates it
+FAILURE_TYPE_DRIFT = 8
+DEGREE_M = math.radians(1.0) * EARTH_RADIUS_M  # one degree of latitude on PX4's sphere, m
+
+
 @dataclass
 class SensorStats:
     scans: int = 0
@@ -90,12 +101,24 @@ class SensorFaults:
             faults.false_returns
         self.rng = rng
         self.stats = SensorStats()
+        self.injected: int = mavlink.FAILURE_TYPE_OK  # MAV_CMD_INJECT_FAILURE's OFF, STUCK or WRONG (see Injected)
+        self._last: RangeScan | None = None
 
     def scan(self, t_s: float, scan: RangeScan) -> RangeScan | None:
         self.stats.scans += 1
-        if _inside(self.dropouts, t_s):
+        if self.injected == mavlink.FAILURE_TYPE_STUCK and self._last is not None:
+            return self._last  # the last reading before the fault, again and again
+        if _inside(self.dropouts, t_s) or self.injected == mavlink.FAILURE_TYPE_OFF:
             self.stats.dropped += 1
             return None
+        if self.injected == mavlink.FAILURE_TYPE_WRONG:  # PX4: "distance sensor wrong (blocked at 0.5m)"
+            blocked_m = min(max(WRONG_DISTANCE_M, scan.min_m), scan.max_m)
+            return RangeScan((blocked_m,) * len(scan.ranges_m), scan.increment_rad, scan.max_m, scan.min_m,
+                             scan.angle_offset_rad)
+        self._last = self._faulted(scan)
+        return self._last
+
+    def _faulted(self, scan: RangeScan) -> RangeScan:
         if not (self.noise_m > 0 or self.false_p > 0):
             return scan
         lo, hi = scan.min_m, scan.max_m
@@ -110,6 +133,95 @@ class SensorFaults:
         return RangeScan(tuple(out), scan.increment_rad, scan.max_m, scan.min_m, scan.angle_offset_rad)
 
 
+class Injected:
+    """MAV_CMD_INJECT_FAILURE as PX4's simulation answers it, for the three units the sim models.
+
+    PX4 reads param1 as FAILURE_UNIT, param2 as FAILURE_TYPE, param3 as the instance (0: all; the sim has
+    one of each), each rounded (`int(p + 0.5)`), in src/modules/simulation/failure_injection/failureInjection.cpp
+    (`FailureInjection::check_failure_injections`). A type the unit does not implement is answered
+    MAV_RESULT_UNSUPPORTED and changes nothing; FAILURE_TYPE_OK ends every fault of the unit. What PX4 supports,
+    and what the sim does with it:
+
+    - FAILURE_UNIT_SENSOR_GPS: OFF (no position: LOCAL_POSITION_NED and GLOBAL_POSITION_INT stop), STUCK (the
+      estimate stays where it was, the vehicle flies on), WRONG (PX4 adds 1 degree to latitude and longitude;
+      the sim moves the estimate 1 degree north and east at home), DRIFT (PX4 integrates a drifting GPS velocity,
+      0.5 m/s north for a vehicle at rest and the velocity scaled plus a sideways part in motion; the sim drifts
+      the estimate north at GPS_DRIFT_M_S whatever the vehicle does). GARBAGE, SLOW, DELAYED, INTERMITTENT:
+      unsupported.
+    - FAILURE_UNIT_SENSOR_DISTANCE_SENSOR: OFF (no readings: OBSTACLE_DISTANCE stops), STUCK (the last reading,
+      repeated), WRONG (every sector reads WRONG_DISTANCE_M). The others: unsupported.
+    - FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL: OFF (the autopilot sends nothing; it still listens, so an OK ends it),
+      OK. The others: unsupported. PX4's failureInjection.cpp does not handle this unit and the stored sources
+      of its mavlink module read for this (mavlink_receiver.cpp, mavlink_main.cpp) show no handler either, so a
+      real PX4 may answer nothing: the sim follows MAVLink's definition of the unit and acknowledges it.
+
+    Any other unit: unsupported. SYS_FAILURE_EN = 0 (PX4's default) refuses every one of them with
+    MAV_RESULT_DENIED before it gets here (src/modules/mavlink/mavlink_receiver.cpp, MAV_CMD_INJECT_FAILURE);
+    the autopilot checks that, and ArduPilot, which has no such command (libraries/GCS_MAVLink/GCS_Common.cpp
+    falls through to MAV_RESULT_UNSUPPORTED), never calls this.
+    """
+
+    GPS_TYPES = frozenset({mavlink.FAILURE_TYPE_OK, mavlink.FAILURE_TYPE_OFF, mavlink.FAILURE_TYPE_STUCK,
+                           mavlink.FAILURE_TYPE_WRONG, FAILURE_TYPE_DRIFT})
+    DISTANCE_TYPES = frozenset({mavlink.FAILURE_TYPE_OK, mavlink.FAILURE_TYPE_OFF, mavlink.FAILURE_TYPE_STUCK,
+                                mavlink.FAILURE_TYPE_WRONG})
+    SIGNAL_TYPES = frozenset({mavlink.FAILURE_TYPE_OK, mavlink.FAILURE_TYPE_OFF})
+
+    def __init__(self, sensor: SensorFaults) -> None:
+        self.sensor = sensor
+        self.gps_off = False
+        self.gps_stuck_t_s: float | None = None  # since when the estimate has stood still
+        self.gps_wrong = False
+        self.gps_drift_t_s: float | None = None  # since when it drifts
+        self.mavlink_signal_off = False
+        self._stuck_ned: tuple[float, float, float] | None = None
+        self.log: list[tuple[float, int, int, int]] = []  # (t_s, unit, type, MAV_RESULT) of each command
+
+    def inject(self, unit: int, kind: int, t_s: float) -> int:
+        """Apply one MAV_CMD_INJECT_FAILURE at vehicle time t_s; the MAV_RESULT to answer."""
+        result = self._apply(unit, kind, t_s)
+        self.log.append((t_s, unit, kind, result))
+        return result
+
+    def _apply(self, unit: int, kind: int, t_s: float) -> int:
+        ok, unsupported = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_UNSUPPORTED
+        if unit == mavlink.FAILURE_UNIT_SENSOR_GPS and kind in self.GPS_TYPES:
+            if kind == mavlink.FAILURE_TYPE_OK:
+                self.gps_off, self.gps_stuck_t_s, self.gps_wrong, self.gps_drift_t_s = False, None, False, None
+            elif kind == mavlink.FAILURE_TYPE_OFF:
+                self.gps_off = True
+            elif kind == mavlink.FAILURE_TYPE_STUCK:
+                self.gps_stuck_t_s = t_s if self.gps_stuck_t_s is None else self.gps_stuck_t_s
+            elif kind == mavlink.FAILURE_TYPE_WRONG:
+                self.gps_wrong = True
+            else:
+                self.gps_drift_t_s = t_s if self.gps_drift_t_s is None else self.gps_drift_t_s
+            return ok
+        if unit == mavlink.FAILURE_UNIT_SENSOR_DISTANCE_SENSOR and kind in self.DISTANCE_TYPES:
+            self.sensor.injected = kind
+            return ok
+        if unit == mavlink.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL and kind in self.SIGNAL_TYPES:
+            self.mavlink_signal_off = kind == mavlink.FAILURE_TYPE_OFF
+            return ok
+        return unsupported
+
+    def gps_offset(self, t_s: float, true_ned: tuple[float, float, float],
+                   home_lat_deg: float) -> tuple[float, float, float]:
+        """(n, e, d) m the injected GPS faults put the estimate off the truth at t_s (the vehicle at true_ned)."""
+        n = e = d = 0.0
+        if self.gps_stuck_t_s is not None:
+            if self._stuck_ned is None:
+                self._stuck_ned = true_ned  # the first position asked for after the fault: where it sticks
+            n, e, d = (s - t for s, t in zip(self._stuck_ned, true_ned, strict=True))
+        else:
+            self._stuck_ned = None
+        if self.gps_wrong:
+            n, e = n + DEGREE_M, e + DEGREE_M * math.cos(math.radians(home_lat_deg))
+        if self.gps_drift_t_s is not None:
+            n += GPS_DRIFT_M_S * max(0.0, t_s - self.gps_drift_t_s)
+        return n, e, d
+
+
 class FaultPlan:
     """Every fault of one sim run (see the module docstring). FaultPlan(None) injects nothing."""
 
@@ -119,6 +231,7 @@ class FaultPlan:
         self.uplink = LinkChannel(f.uplink, f.blackouts, _rng(f.seed, "uplink"))
         self.downlink = LinkChannel(f.downlink, f.blackouts, _rng(f.seed, "downlink"))
         self.sensor = SensorFaults(f, _rng(f.seed, "sensor"))
+        self.injected = Injected(self.sensor)  # MAV_CMD_INJECT_FAILURE's, from the link at run time
         self._reboots = sorted(f.reboots, key=lambda w: w.at)
         self.reboots_done: list[float] = []
 
@@ -126,9 +239,11 @@ class FaultPlan:
     def link_active(self) -> bool:
         return self.uplink.active or self.downlink.active
 
-    def position_offset(self, t_s: float) -> tuple[float, float, float]:
-        """How far the position estimate is off the truth at t_s: the sum of the jumps so far (NED, m)."""
-        n = e = d = 0.0
+    def position_offset(self, t_s: float, true_ned: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                        home_lat_deg: float = 0.0) -> tuple[float, float, float]:
+        """How far the position estimate is off the truth at t_s (NED, m): the sum of the jumps so far and
+        the GPS faults injected over MAVLink (Injected), for a vehicle at true_ned."""
+        n, e, d = self.injected.gps_offset(t_s, true_ned, home_lat_deg)
         for j in self.faults.position_jumps:
             if t_s >= j.at:
                 n, e, d = n + j.offset[0], e + j.offset[1], d + j.offset[2]

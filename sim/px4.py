@@ -84,6 +84,8 @@ class PX4(Flavour):
             ParamDef("MPC_Z_VEL_MAX_UP", v.max_climb_rate, min=0.1, max=10.0, unit="m/s",
                      description="vertical speed limit (default: the mission's vehicle.max_climb_rate)"),
             ParamDef("MPC_LAND_SPEED", 0.7, min=0.1, max=5.0, unit="m/s", description="landing descent rate"),
+            ParamDef("SYS_FAILURE_EN", 0, INT32, 0, 1, description="accept MAV_CMD_INJECT_FAILURE (PX4's default, "
+                     "0: refused with MAV_RESULT_DENIED); see sim/faults.py Injected"),
             ParamDef("GF_ACTION", 2, INT32, 0, 5, description="geofence breach action: 0 none, 1 warning, 2 hold, "
                      "3 RTL, 4 terminate, 5 land (PX4's default, 2)"),
             ParamDef("GF_MAX_VER_DIST", default_ceiling_m(mission), min=0.0, max=10000.0, unit="m",

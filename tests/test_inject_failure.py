@@ -1,0 +1,187 @@
+"""MAV_CMD_INJECT_FAILURE in the sim's pure core (sim/faults.py Injected): PX4's answers, and each accepted
+fault showing in what the sim sends, until FAILURE_TYPE_OK ends it. Vehicle time, no sockets."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from companion.sim.autopilot import Autopilot
+from companion.sim.faults import FAILURE_TYPE_DRIFT, GPS_DRIFT_M_S, WRONG_DISTANCE_M
+from tests.test_sim_core import ack, cmd, flying, offboard, setpoint
+
+GPS, DISTANCE, SIGNAL = (M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_UNIT_SENSOR_DISTANCE_SENSOR,
+                         M.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL)
+OK, OFF, STUCK, GARBAGE, WRONG = (M.FAILURE_TYPE_OK, M.FAILURE_TYPE_OFF, M.FAILURE_TYPE_STUCK,
+                                  M.FAILURE_TYPE_GARBAGE, M.FAILURE_TYPE_WRONG)
+SUPPORTED = {GPS: {OK, OFF, STUCK, WRONG, FAILURE_TYPE_DRIFT}, DISTANCE: {OK, OFF, STUCK, WRONG}, SIGNAL: {OK, OFF}}
+ALL_TYPES = [OK, OFF, STUCK, GARBAGE, WRONG, M.FAILURE_TYPE_SLOW, M.FAILURE_TYPE_DELAYED,
+             M.FAILURE_TYPE_INTERMITTENT, FAILURE_TYPE_DRIFT]
+WALL = [{"name": "wall", "type": "box", "min": [60, 30], "max": [62, 70]}]  # 10 m north of the start
+
+
+def inject(ap: Autopilot, unit: int, kind: int) -> int:
+    return ack(cmd(ap, M.MAV_CMD_INJECT_FAILURE, unit, kind, 0))
+
+
+def enabled(**kw) -> Autopilot:
+    ap = flying("px4", obstacles=WALL, **kw)
+    ap.params.set("SYS_FAILURE_EN", 1)
+    return ap
+
+
+def sent(ap: Autopilot, seconds: float, kind: str) -> list:
+    return [m for m in ap.step(ap.t_s + seconds) if m.get_type() == kind]
+
+
+def readings(ap: Autopilot, seconds: float = 0.5) -> list[tuple[int, ...]]:
+    return [tuple(m.distances) for m in sent(ap, seconds, "OBSTACLE_DISTANCE")]
+
+
+def stream(ap: Autopilot, n: float, seconds: float) -> None:
+    """Setpoints at 10 Hz to (n, 0, -10) in the estimate's frame, for seconds of vehicle time."""
+    for _ in range(round(seconds * 10)):
+        setpoint(ap, n, 0.0, -10.0)
+        ap.step(ap.t_s + 0.1)
+
+
+def local_north(ap: Autopilot, seconds: float = 0.2) -> float:
+    return sent(ap, seconds, "LOCAL_POSITION_NED")[-1].x
+
+
+# ---- the answers ----------------------------------------------------------------------------------------------
+
+def test_px4_refuses_failure_injection_by_default_and_nothing_changes() -> None:
+    ap = flying("px4", obstacles=WALL)
+    assert ap.params["SYS_FAILURE_EN"] == 0  # PX4's default
+    for unit in SUPPORTED:
+        assert inject(ap, unit, OFF) == M.MAV_RESULT_DENIED
+    assert readings(ap) and sent(ap, 0.2, "LOCAL_POSITION_NED")  # the sensor and the GPS go on
+    assert ap.faults.injected.log == []
+
+
+def test_ardupilot_does_not_implement_the_command() -> None:
+    ap = flying("ardupilot", obstacles=WALL)
+    assert inject(ap, DISTANCE, OFF) == M.MAV_RESULT_UNSUPPORTED
+    assert ap.faults.sensor.injected == OK and ap.faults.injected.log == []
+
+
+@pytest.mark.parametrize("unit", sorted(SUPPORTED))
+def test_each_type_is_answered_as_px4_answers_it_and_an_unsupported_one_changes_nothing(unit: int) -> None:
+    for kind in ALL_TYPES:
+        ap = enabled()
+        expected = M.MAV_RESULT_ACCEPTED if kind in SUPPORTED[unit] else M.MAV_RESULT_UNSUPPORTED
+        assert inject(ap, unit, kind) == expected, (unit, kind)
+        if expected == M.MAV_RESULT_UNSUPPORTED:
+            inj = ap.faults.injected
+            assert (inj.gps_off, inj.gps_stuck_t_s, inj.gps_wrong, inj.gps_drift_t_s, inj.mavlink_signal_off,
+                    ap.faults.sensor.injected) == (False, None, False, None, False, OK)
+
+
+def test_a_unit_the_sim_does_not_model_is_unsupported() -> None:
+    ap = enabled()
+    assert inject(ap, M.FAILURE_UNIT_SYSTEM_MOTOR, OFF) == M.MAV_RESULT_UNSUPPORTED
+    assert inject(ap, M.FAILURE_UNIT_SENSOR_BARO, OFF) == M.MAV_RESULT_UNSUPPORTED
+
+
+# ---- the distance sensor --------------------------------------------------------------------------------------
+
+def test_distance_sensor_off_stops_the_readings_and_ok_brings_them_back() -> None:
+    ap = enabled()
+    assert readings(ap)
+    assert inject(ap, DISTANCE, OFF) == M.MAV_RESULT_ACCEPTED
+    assert readings(ap, 1.0) == []
+    assert inject(ap, DISTANCE, OK) == M.MAV_RESULT_ACCEPTED
+    assert readings(ap)
+
+
+def test_distance_sensor_stuck_repeats_the_last_reading_while_the_wall_comes_closer() -> None:
+    ap = enabled()
+    offboard(ap, 2.0, 0.0, -10.0)
+    stream(ap, 2.0, 3.0)
+    before = readings(ap, 0.1)[-1]
+    assert inject(ap, DISTANCE, STUCK) == M.MAV_RESULT_ACCEPTED
+    stream(ap, 6.0, 4.0)  # 4 m closer to the wall
+    assert set(readings(ap)) == {before}
+    assert inject(ap, DISTANCE, OK) == M.MAV_RESULT_ACCEPTED
+    assert min(readings(ap)[-1]) < min(before)  # nearer now, and seen again
+
+
+def test_distance_sensor_wrong_reads_half_a_metre_in_every_sector() -> None:
+    ap = enabled()
+    assert inject(ap, DISTANCE, WRONG) == M.MAV_RESULT_ACCEPTED
+    cm = round(max(WRONG_DISTANCE_M, ap.mission.sensor.min_range) * 100)
+    assert {d for r in readings(ap) for d in r} == {cm}
+    assert inject(ap, DISTANCE, OK) == M.MAV_RESULT_ACCEPTED
+    assert {d for r in readings(ap) for d in r} != {cm}
+
+
+# ---- the GPS ----------------------------------------------------------------------------------------------------
+
+def test_gps_off_stops_the_position_and_ok_restores_it() -> None:
+    ap = enabled()
+    assert inject(ap, GPS, OFF) == M.MAV_RESULT_ACCEPTED
+    assert sent(ap, 1.0, "LOCAL_POSITION_NED") == [] and sent(ap, 0.1, "GLOBAL_POSITION_INT") == []
+    assert inject(ap, GPS, OK) == M.MAV_RESULT_ACCEPTED
+    assert sent(ap, 0.2, "LOCAL_POSITION_NED")
+
+
+def test_gps_stuck_holds_the_estimate_where_it_was_while_the_vehicle_flies_on() -> None:
+    ap = enabled()
+    assert inject(ap, GPS, STUCK) == M.MAV_RESULT_ACCEPTED
+    held = local_north(ap)
+    offboard(ap, 4.0, 0.0, -10.0)
+    stream(ap, 4.0, 6.0)
+    assert local_north(ap) == pytest.approx(held, abs=1e-6)
+    assert ap.vehicle.north_m > held + 2.0  # the vehicle moved; its estimate did not
+    assert inject(ap, GPS, OK) == M.MAV_RESULT_ACCEPTED
+    assert local_north(ap) == pytest.approx(ap.vehicle.north_m, abs=1e-3)
+
+
+def test_gps_drift_carries_the_estimate_north_at_its_rate_and_ok_ends_it() -> None:
+    ap = enabled()
+    assert inject(ap, GPS, FAILURE_TYPE_DRIFT) == M.MAV_RESULT_ACCEPTED
+    t0 = ap.t_s
+    ap.step(t0 + 10.0)
+    drift = local_north(ap) - ap.vehicle.north_m
+    assert drift == pytest.approx(GPS_DRIFT_M_S * (ap.t_s - t0), abs=0.05)
+    assert inject(ap, GPS, OK) == M.MAV_RESULT_ACCEPTED
+    assert local_north(ap) == pytest.approx(ap.vehicle.north_m, abs=1e-3)
+
+
+def test_gps_wrong_puts_the_position_a_degree_off() -> None:
+    ap = enabled()
+    lat0 = sent(ap, 0.1, "GLOBAL_POSITION_INT")[-1].lat / 1e7
+    assert inject(ap, GPS, WRONG) == M.MAV_RESULT_ACCEPTED
+    fix = sent(ap, 0.1, "GLOBAL_POSITION_INT")[-1]
+    assert fix.lat / 1e7 - lat0 == pytest.approx(1.0, abs=0.01)
+    assert math.isclose(fix.lon / 1e7 - ap.home[1], 1.0, abs_tol=0.02)
+    assert inject(ap, GPS, OK) == M.MAV_RESULT_ACCEPTED
+    assert sent(ap, 0.1, "GLOBAL_POSITION_INT")[-1].lat / 1e7 == pytest.approx(lat0, abs=1e-5)
+
+
+# ---- the MAVLink signal -----------------------------------------------------------------------------------------
+
+def test_mavlink_signal_off_stops_every_frame_but_its_ack_and_ok_brings_them_back() -> None:
+    ap = enabled()
+    out = cmd(ap, M.MAV_CMD_INJECT_FAILURE, SIGNAL, OFF, 0)
+    assert [m.get_type() for m in out] == ["COMMAND_ACK"] and out[0].result == M.MAV_RESULT_ACCEPTED
+    assert ap.step(ap.t_s + 3.0) == []  # no HEARTBEAT, no position, no readings
+    assert ap.phase == "hold"  # the vehicle flies on as it was
+    assert inject(ap, SIGNAL, OK) == M.MAV_RESULT_ACCEPTED
+    assert sent(ap, 1.1, "HEARTBEAT") and readings(ap)
+
+
+def test_a_fault_injected_before_ok_on_another_unit_stays() -> None:
+    ap = enabled()
+    assert inject(ap, DISTANCE, OFF) == M.MAV_RESULT_ACCEPTED
+    assert inject(ap, GPS, OK) == M.MAV_RESULT_ACCEPTED  # OK ends the faults of its own unit only
+    assert readings(ap) == []
+
+
+def test_the_parameters_are_rounded_as_px4_rounds_them() -> None:
+    ap = enabled()
+    assert ack(cmd(ap, M.MAV_CMD_INJECT_FAILURE, DISTANCE - 0.4, OFF + 0.3, 0)) == M.MAV_RESULT_ACCEPTED
+    assert readings(ap) == []
