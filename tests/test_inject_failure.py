@@ -1,15 +1,25 @@
 """MAV_CMD_INJECT_FAILURE in the sim's pure core (sim/faults.py Injected): PX4's answers, and each accepted
-fault showing in what the sim sends, until FAILURE_TYPE_OK ends it. Vehicle time, no sockets."""
+fault showing in what the sim sends, until FAILURE_TYPE_OK ends it (vehicle time, no sockets); then one loopback
+flight with the fault injected mid-flight over MAVLink."""
 
 from __future__ import annotations
 
+import asyncio
 import math
+from dataclasses import replace
 
 import pytest
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from companion.commands.builtin import vehicle_link
+from companion.flight.machine import Phase
+from companion.flight.shell import Flight
 from companion.sim.autopilot import Autopilot
 from companion.sim.faults import FAILURE_TYPE_DRIFT, GPS_DRIFT_M_S, WRONG_DISTANCE_M
+from companion.sim.shell import SimShell
+from tests.conftest import free_port
+from tests.test_fly import SPEEDUP, Run
 from tests.test_sim_core import ack, cmd, flying, offboard, setpoint
 
 GPS, DISTANCE, SIGNAL = (M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_UNIT_SENSOR_DISTANCE_SENSOR,
@@ -185,3 +195,50 @@ def test_the_parameters_are_rounded_as_px4_rounds_them() -> None:
     ap = enabled()
     assert ack(cmd(ap, M.MAV_CMD_INJECT_FAILURE, DISTANCE - 0.4, OFF + 0.3, 0)) == M.MAV_RESULT_ACCEPTED
     assert readings(ap) == []
+
+
+# ---- a loopback flight: the fault injected over MAVLink, as PX4's own tests inject it -------------------------
+
+@pytest.mark.flight
+async def test_distance_sensor_off_mid_flight_holds_the_companion_naming_the_lost_readings_until_ok(tmp_path):
+    """A ground station's pymavlink link injects FAILURE_UNIT_SENSOR_DISTANCE_SENSOR OFF into the built-in sim
+    while the companion flies paper-fig6 in lockstep; the companion holds, naming the stale readings, and flies
+    on to the goal once FAILURE_TYPE_OK brings them back."""
+    run = Run("paper-fig6", tmp_path)
+    gcs_port = free_port()
+    run.sim = await SimShell.start(run.mission, "px4", out=[f"udpout:127.0.0.1:{run.port}",
+                                                              f"udpin:127.0.0.1:{gcs_port}"],
+                                   speedup=SPEEDUP, arm_delay_s=1.0, lockstep=True, params={"SYS_FAILURE_EN": 1})
+    run.flight = Flight(run.mission, replace(run.options, vehicle_link=lambda: vehicle_link(run.sim)))
+    run.task = asyncio.create_task(run.flight.run())
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{gcs_port}", source_system=255, source_component=190)
+    try:
+        async def send(kind: int) -> int:
+            def exchange() -> int:
+                gcs.mav.command_long_send(1, 1, M.MAV_CMD_INJECT_FAILURE, 0, DISTANCE, kind, 0, 0, 0, 0, 0)
+                reply = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10.0,
+                                       condition=f"COMMAND_ACK.command == {M.MAV_CMD_INJECT_FAILURE}")
+                assert reply is not None, "no COMMAND_ACK"
+                return reply.result
+            return await asyncio.to_thread(exchange)
+
+        await run.wait_phase(Phase.FLYING)
+        await run.sim.sleep(2.0)
+        assert await send(OFF) == M.MAV_RESULT_ACCEPTED
+        t_off = run.sim.t_s
+        await run.wait_phase(Phase.HOLDING)
+        assert run.sim.t_s - t_off < 1.5  # the staleness limit (0.5 s) and a position or two
+        await run.sim.sleep(2.0)
+        assert run.flight.machine.phase is Phase.HOLDING  # no readings, no progress
+        assert await send(OK) == M.MAV_RESULT_ACCEPTED
+        report = await run.end()
+    finally:
+        gcs.close()
+    events = [text for _, text in run.flight.machine.record.events]
+    assert any(text.startswith("obstacle readings stale") for text in events), events
+    assert any("fresh again" in text for text in events)
+    assert report.exit_code == 0 and report.reached and report.holds >= 1, report.reason
+    assert run.sim.truth.collisions == [] and not report.collided
+    assert [(unit, kind, result) for _, unit, kind, result in run.sim.autopilot.faults.injected.log] == [
+        (DISTANCE, OFF, M.MAV_RESULT_ACCEPTED), (DISTANCE, OK, M.MAV_RESULT_ACCEPTED)]
+    run.replay_check()
