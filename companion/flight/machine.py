@@ -82,6 +82,9 @@ CLIMBING_M = 0.5  # this far above the take-off point after a take-off request: 
 TAKEOFF_CHECK_S = 3.0  # vehicle s to see a refused take-off climb all the same (its first answer was lost)
 ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0),
                         (mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0), (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1.0))
+# vehicle s between requests for a stream not seen yet: a lost SET_MESSAGE_INTERVAL (or its lost first frames) is
+# asked again until the stream flows, as MAVProxy and QGroundControl re-request theirs
+STREAM_RETRY_S = 1.0
 FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ...",
                "return": "back at the start: landing ..."}
 LANDED_TRIGGER = {P.FINISHED: T.DISARMED, P.FAILED: T.LANDED_AFTER_FAULT, P.INTERRUPTED: T.LANDED_AFTER_INTERRUPT}
@@ -164,6 +167,8 @@ class FlightMachine:
         self._hold_accepted = False
         self._takeoff_refused: str | None = None  # the refusal of a take-off that may be a resend's
         self._out: list[Out] = []
+        self._streams_unseen: dict[int, float] = {}  # ArduPilot: streams asked for (id -> Hz), no frame seen yet
+        self._streams_asked_t = -math.inf
 
     sysid, autopilot, flavour = _vehicle_fact("sysid"), _vehicle_fact("autopilot"), _vehicle_fact("flavour")
     armed, mode, anchor = _vehicle_fact("armed"), _vehicle_fact("mode"), _vehicle_fact("anchor")
@@ -317,8 +322,8 @@ class FlightMachine:
         name = autopilot_name(v.autopilot)
         self._say(f"found {'an' if name[0] in 'AEIOU' else 'a'} {name} autopilot (system {v.sysid})")
         if v.flavour == "ardupilot":  # ArduPilot streams nothing it was not asked for
-            for msg_id, hz in ARDUPILOT_STREAMS_HZ:
-                self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            self._streams_unseen = dict(ARDUPILOT_STREAMS_HZ)
+            self._ask_streams(t)
         self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
         if self.mission.home is not None:  # placed on the map: the origin of the vehicle's local frame
             self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
@@ -398,6 +403,8 @@ class FlightMachine:
     # -- frames -------------------------------------------------------------------------------------
 
     def _on_frame(self, e: Frame, t: float) -> None:
+        if self._streams_unseen:
+            self._streams_unseen.pop(e.msg.get_msgId(), None)
         self._react(ON_NEWS, self.vehicle.take(e.msg, self.record.dropped), e.msg, t)
 
     def _on_output_closed(self, e: OutputClosed, t: float) -> None:
@@ -712,6 +719,8 @@ class FlightMachine:
         if heard_t is not None and t - heard_t > self.options.link_timeout_s:
             self._link_lost(t, t - heard_t)
             return
+        if self._streams_unseen and t - self._streams_asked_t >= STREAM_RETRY_S:
+            self._ask_streams(t)
         if self.phase in IN_OFFBOARD and t - self.record.fly_start_t > self.timeout_s:
             self._fault(t, f"the mission did not finish within {self.timeout_s:.0f} s of flight")
             return
@@ -722,6 +731,11 @@ class FlightMachine:
             return  # the phase's action is still to be answered by MAVSDK; its outcome decides (`_on_action`)
         if self._deadline is not None and t > self._deadline.until_s:
             self._react(ON_DEADLINE, self.phase, t, default="_timed_out")
+
+    def _ask_streams(self, t: float) -> None:
+        self._streams_asked_t = t
+        for msg_id, hz in self._streams_unseen.items():
+            self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
 
     def _retry_arm(self, t: float) -> None:
         self._retry_t = None
