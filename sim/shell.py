@@ -415,10 +415,11 @@ class SimShell:
         gate, ap = self.lockstep, self.autopilot
         offboard = ap.phase is Phase.OFFBOARD
         # a reboot, or positions lost on the way for a while (a blackout): the companion hears nothing, and its clock
-        # runs on at 1x, as it would for a real vehicle; so does the sim then
+        # runs on at 1x, as it would for a real vehicle; so does the sim then, in any mode (after PX4's offboard-loss
+        # Hold too: at the free pace a 10 s blackout passed in the companion's 0.5 s, noticed only when it ended)
         deaf = ap.faults.link_active and ap.t_s - self._delivered_t_s > DEAF_S
         target = gate.target(ap.t_s, wall_s, offboard, armed_on_ground=ap.phase is Phase.ARMED,
-                             slow=ap.rebooting or (offboard and deaf))
+                             slow=ap.rebooting or deaf)
         # never hold the loop for long (the sockets wait), and stop at the step that sends the next position:
         # in control, that position must be answered before the sim steps on; and at the next late datagram
         end = min(target, ap.t_s + MAX_STEP_S)

@@ -1,12 +1,15 @@
 """Issue 23, items 3, 4, 8 and 9: the flight under loss and over long flights, fed socket-free where it can be
 (the machine takes synthetic frames, vehicle time only); the loopback flights run the built-in sim in lockstep."""
 
+import asyncio
+
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.flight.machine import STREAM_RETRY_S, Phase, Tick
-from companion.world.mission import Faults, LinkFaults
-from tests.test_faults import start
+from companion.flight.vocabulary import MachineOptions
+from companion.world.mission import Faults, FaultWindow, LinkFaults
+from tests.test_faults import inject, start
 from tests.test_flight import Vehicle
 
 
@@ -69,3 +72,27 @@ async def test_both_flavours_reach_under_loss(flavour, name, loss, seed):
     assert report.exit_code == 0 and report.reached, report.reason
     assert run.sim.truth.collisions == [] and not report.collided
     assert run.sim.autopilot.faults.stats()["downlink"]["lost"] > 0
+
+
+# -- item 3: a blackout longer than the offboard-loss timeout, in the built-in lockstep sim -----------------
+
+
+@pytest.mark.flight
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+async def test_a_10_s_blackout_is_noticed_after_the_link_timeout_in_vehicle_time(flavour):
+    """After PX4's failsafe takes the vehicle the sim left lockstep for its free pace, while the companion, hearing
+    nothing, ran its clock on at 1x: the 10 s were noticed only when they ended ("silent for 1.2 s" at 20x)."""
+    run = await start("paper-fig6", None, flavour)
+    await run.wait_phase(Phase.FLYING)
+    await run.sim.sleep(3.0)
+    t0 = run.sim.t_s + 0.05
+    inject(run, blackouts=[FaultWindow(at=t0, duration=10.0)])
+    code = await asyncio.wait_for(run.task, 120)
+    ended_t_s = run.sim.t_s
+    report = run.flight.report
+    await run.sim.stop()
+    timeout_s = MachineOptions().link_timeout_s
+    assert code == 1 and report.ending == "link-lost", report.reason
+    assert "no heartbeat or position" in report.reason and f"vehicle for {timeout_s:.0f}." in report.reason
+    # the companion's verdict came within the link timeout of the blackout, in the vehicle's time, not after it
+    assert t0 + timeout_s <= ended_t_s <= t0 + timeout_s + 1.0
