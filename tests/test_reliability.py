@@ -6,11 +6,14 @@ import asyncio
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion.flight.machine import STREAM_RETRY_S, Phase, Tick
+from companion.exitcode import ExitCode
+from companion.flight.machine import STREAM_RETRY_S, Action, Phase, Tick
 from companion.flight.vocabulary import MachineOptions
+from companion.link.codec import codec, decode, encode
+from companion.link.relay import LinkHealth
 from companion.world.mission import Faults, FaultWindow, LinkFaults
 from tests.test_faults import inject, start
-from tests.test_flight import Vehicle
+from tests.test_flight import PX4_LAND, Vehicle
 
 
 def intervals_asked(v, since=0):
@@ -96,3 +99,40 @@ async def test_a_10_s_blackout_is_noticed_after_the_link_timeout_in_vehicle_time
     assert "no heartbeat or position" in report.reason and f"vehicle for {timeout_s:.0f}." in report.reason
     # the companion's verdict came within the link timeout of the blackout, in the vehicle's time, not after it
     assert t0 + timeout_s <= ended_t_s <= t0 + timeout_s + 1.0
+
+
+# -- item 9: the small ones -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("autopilot, mode", [(M.MAV_AUTOPILOT_PX4, PX4_LAND), (M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                                               M.COPTER_MODE_LAND)])
+def test_a_vehicle_silent_while_the_autopilot_lands_it_is_said_to_land_on_not_to_be_in_a_failsafe(autopilot, mode):
+    v = Vehicle(autopilot=autopilot)
+    v.offboard()
+    v.fly_to_end()
+    assert Action.LAND in v.runs()
+    v.done(Action.LAND)
+    v.mode = mode
+    v.heartbeat()
+    assert v.phase is Phase.LANDING and not v.machine.streaming
+    while not v.machine.done:
+        v.event(Tick, 0.25)
+    e = v.machine.ending
+    assert e.phase is Phase.LINK_LOST and e.exit_code == ExitCode.FAILED
+    assert "last seen landing in LAND" in e.vehicle and "lands on" in e.vehicle and "failsafe" not in e.vehicle
+
+
+def test_a_frame_overtaken_on_the_way_is_not_counted_lost():
+    """At 50 +/- 20 ms of jitter frames arrive out of order: each was counted lost when a newer one came first
+    (frames_lost x1.9). Late is not lost; lost is lost; a duplicate is neither."""
+    health, rx, autopilot = LinkHealth(), codec(), codec(1, 1)
+    frames = [encode(autopilot, M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)) for _ in range(600)]
+    order = list(range(600))
+    for k in range(0, 598, 3):  # every third pair swapped, across the sequence's wrap (at 256 and 512)
+        order[k], order[k + 1] = order[k + 1], order[k]
+    lost = set(range(10, 600, 50))  # and 12 lost outright
+    arrived = [frames[k] for k in order if k not in lost] + [frames[599]]  # the last one twice
+    for f in arrived:
+        for m in decode(rx, f):
+            health.seen(m)
+    assert health.sequence_gaps == {"1/1": len(lost)}

@@ -312,7 +312,8 @@ class FlightMachine:
     def _link_lost(self, t: float, silent_s: float, back: bool = False) -> None:
         """Nothing from the vehicle for silent_s (back: a frame came after it, too late)."""
         v = self.vehicle
-        seen = "back" if back else v.flavour if v.armed and self.phase not in GROUND else "ground"
+        seen = "back" if back else "ground" if not v.armed or self.phase in GROUND else \
+            "landing" if self.phase is P.LANDING and not self.streaming else v.flavour
         self._go(T.LINK_LOST, t, silent_s=silent_s, last_seen=LAST_SEEN[seen].format(mode=v.mode))
 
     # -- what each phase does on entry --------------------------------------------------------------

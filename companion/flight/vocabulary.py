@@ -144,6 +144,8 @@ LAST_SEEN = {
     "ardupilot": "unknown (silent); last seen airborne in GUIDED: if it is alive it holds the last target unless its "
                  "GCS failsafe (FS_GCS_ENABLE) is set",
     "px4": "unknown (silent); last seen airborne: if it is alive PX4's offboard-loss failsafe (COM_OBL_RC_ACT) has it",
+    # the autopilot took the landing (LAND, RTL): no offboard stream to lose, it lands on by itself
+    "landing": "unknown (silent); last seen landing in {mode}: if it is alive it lands on under the autopilot",
 }
 ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
     (P.FINISHING, T.HOLD_OK): EndingText(None, "holding in {mode} (the autopilot's own hold)", ExitCode.OK),

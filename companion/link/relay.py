@@ -82,9 +82,12 @@ class LinkHealth:
     sequence_gaps: dict[str, int] = field(default_factory=dict)  # "sysid/compid" -> frames missing by seq
     foreign_senders: int = 0  # addresses other than the vehicle's that sent to a udpin link
     _last_seq: dict[tuple[int, int], int] = field(default_factory=dict, repr=False)
+    # per sender, the sequence numbers counted missing within the last half of the sequence's wrap (at most 127)
+    _missing: dict[tuple[int, int], set[int]] = field(default_factory=dict, repr=False)
 
     def seen(self, msg) -> None:
-        """One accepted frame: its MAVLink sequence against the last of the same sender."""
+        """One accepted frame: its MAVLink sequence against the last of the same sender. A frame overtaken on the
+        way (behind the newest) was counted missing when the newer one came: it arrived, so it is lost no more."""
         self.frames += 1
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         seq = msg.get_seq()
@@ -92,12 +95,18 @@ class LinkHealth:
         if last is None and len(self._last_seq) >= MAX_STREAMS:
             return
         gap = 0 if last is None else (seq - last - 1) % 256
-        if gap >= 128:
-            return  # behind the newest: a frame overtaken on the way (already counted missing), not news
+        key = f"{src[0]}/{src[1]}"
+        missing = self._missing.setdefault(src, set())
+        if gap >= 128:  # behind the newest: late, or a duplicate (not counted missing, not news)
+            if seq in missing:
+                missing.discard(seq)
+                self.sequence_gaps[key] -= 1
+            return
         self._last_seq[src] = seq
         if gap:
-            key = f"{src[0]}/{src[1]}"
             self.sequence_gaps[key] = self.sequence_gaps.get(key, 0) + gap
+            missing.update((last + k) % 256 for k in range(1, gap + 1))
+            missing.difference_update([s for s in missing if (seq - s) % 256 >= 128])
 
     def refused(self, reasons: list[str]) -> None:
         for reason in reasons:
