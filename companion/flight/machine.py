@@ -66,6 +66,7 @@ from companion.flight.vocabulary import (
     Tick,
     Trigger,
 )
+from companion.link.ids import COMPANION_COMPONENT
 from companion.world import geometry
 from companion.world.mission import Mission
 
@@ -82,8 +83,10 @@ CLIMBING_M = 0.5  # this far above the take-off point after a take-off request: 
 TAKEOFF_CHECK_S = 3.0  # vehicle s to see a refused take-off climb all the same (its first answer was lost)
 ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0),
                         (mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0), (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1.0))
-# vehicle s between requests for a stream not seen yet: a lost SET_MESSAGE_INTERVAL (or its lost first frames) is
-# asked again until the stream flows, as MAVProxy and QGroundControl re-request theirs
+# vehicle s between requests for the streams not seen yet, while a request of the last round went unanswered: a lost
+# SET_MESSAGE_INTERVAL (or its lost answer) is asked again until it is answered or the stream flows, as MAVProxy and
+# QGroundControl re-request theirs. Answered and not flowing is the vehicle's business (ArduPilot sends no
+# LOCAL_POSITION_NED before its EKF has an origin): not asked again
 STREAM_RETRY_S = 1.0
 FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ...",
                "return": "back at the start: landing ..."}
@@ -169,6 +172,7 @@ class FlightMachine:
         self._out: list[Out] = []
         self._streams_unseen: dict[int, float] = {}  # ArduPilot: streams asked for (id -> Hz), no frame seen yet
         self._streams_asked_t = -math.inf
+        self._stream_answers = 0  # COMMAND_ACKs of SET_MESSAGE_INTERVAL since the last round of requests
 
     sysid, autopilot, flavour = _vehicle_fact("sysid"), _vehicle_fact("autopilot"), _vehicle_fact("flavour")
     armed, mode, anchor = _vehicle_fact("armed"), _vehicle_fact("mode"), _vehicle_fact("anchor")
@@ -406,6 +410,9 @@ class FlightMachine:
     def _on_frame(self, e: Frame, t: float) -> None:
         if self._streams_unseen:
             self._streams_unseen.pop(e.msg.get_msgId(), None)
+            if e.msg.get_type() == "COMMAND_ACK" and e.msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and \
+                    e.msg.get_srcSystem() == self.vehicle.sysid and e.msg.target_component == COMPANION_COMPONENT:
+                self._stream_answers += 1  # ours (MAVSDK asks for its own streams, and is answered as well)
         self._react(ON_NEWS, self.vehicle.take(e.msg, self.record.dropped), e.msg, t)
 
     def _on_output_closed(self, e: OutputClosed, t: float) -> None:
@@ -720,7 +727,8 @@ class FlightMachine:
         if heard_t is not None and t - heard_t > self.options.link_timeout_s:
             self._link_lost(t, t - heard_t)
             return
-        if self._streams_unseen and t - self._streams_asked_t >= STREAM_RETRY_S:
+        if self._streams_unseen and t - self._streams_asked_t >= STREAM_RETRY_S and \
+                self._stream_answers < len(ARDUPILOT_STREAMS_HZ):
             self._ask_streams(t)
         if self.phase in IN_OFFBOARD and t - self.record.fly_start_t > self.timeout_s:
             self._fault(t, f"the mission did not finish within {self.timeout_s:.0f} s of flight")
@@ -734,7 +742,7 @@ class FlightMachine:
             self._react(ON_DEADLINE, self.phase, t, default="_timed_out")
 
     def _ask_streams(self, t: float) -> None:
-        self._streams_asked_t = t
+        self._streams_asked_t, self._stream_answers = t, len(ARDUPILOT_STREAMS_HZ) - len(self._streams_unseen)
         for msg_id, hz in self._streams_unseen.items():
             self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
 
