@@ -106,6 +106,10 @@ MAX_PEERS = 16  # per link: every frame goes to every peer, so each one costs a 
 # 64 KiB is half a second of the sim's output at 20x, and a reading client never comes near it.
 TCP_QUEUE_BYTES = 64 * 1024
 PEER_TIMEOUT_S = 10.0  # wall seconds of silence and a learned UDP peer is forgotten (MAVLink peers beat at 1 Hz)
+# A newcomer refused while the table is full that still knocks this many wall seconds after its first try (a ground
+# station beats at 1 Hz; a flood's source port sends a few datagrams and is gone) takes the place of the learned peer
+# heard least recently: 16 peers that keep beating no longer lock every new ground station out
+KNOCK_S = 2.0
 
 
 class PeerTable:
@@ -114,7 +118,9 @@ class PeerTable:
     A UDP peer is learned from its first datagram and forgotten after PEER_TIMEOUT_S without one; a configured
     one (udpout's address) and a TCP connection stay until removed. At most MAX_PEERS: while the table is full a
     newcomer is refused (its datagrams dropped and counted, not parsed), so a flood from thousands of source ports
-    can neither multiply every frame the sim sends nor push out the peers already flying it.
+    can neither multiply every frame the sim sends nor push out the peers already flying it. A newcomer that keeps
+    knocking for KNOCK_S takes the place of the learned peer heard least recently (`evicted`; the shell forgets its
+    parser): a flood's ports do not keep knocking, a ground station does.
     """
 
     def __init__(self, max_peers: int = MAX_PEERS, timeout_s: float = PEER_TIMEOUT_S) -> None:
@@ -123,6 +129,8 @@ class PeerTable:
         self._heard: dict[Hashable, float] = {}  # learned peers only: key -> when last heard
         self.refused = 0  # datagrams (or connections) from newcomers while full
         self.expired = 0  # peers forgotten for silence
+        self.evicted: list[Hashable] = []  # learned peers that gave their place to a knocking newcomer
+        self._knocking: dict[Hashable, tuple[float, float]] = {}  # refused newcomers -> first and last knock
 
     def __len__(self) -> int:
         return len(self._peers)
@@ -150,10 +158,28 @@ class PeerTable:
         if len(self._peers) >= self.max_peers:
             self.expire(now_s)
             if len(self._peers) >= self.max_peers:
-                self.refused += 1
-                return False
+                first_s = self._knock(key, now_s)
+                if first_s is None or now_s - first_s < KNOCK_S or not self._heard:
+                    self.refused += 1
+                    return False
+                victim = min(self._heard, key=self._heard.__getitem__)
+                self.pop(victim)
+                self.evicted.append(victim)
+        self._knocking.pop(key, None)
         self._peers[key], self._heard[key] = peer, now_s
         return True
+
+    def _knock(self, key: Hashable, now_s: float) -> float | None:
+        """A refused newcomer knocks: when it first knocked (None: not remembered, too many knock at once). One that
+        stopped knocking for KNOCK_S is forgotten when room is needed."""
+        if key not in self._knocking and len(self._knocking) >= 4 * self.max_peers:
+            for k in [k for k, (_, last_s) in self._knocking.items() if now_s - last_s > KNOCK_S]:
+                del self._knocking[k]
+            if len(self._knocking) >= 4 * self.max_peers:
+                return None
+        first_s = self._knocking.get(key, (now_s, now_s))[0]
+        self._knocking[key] = (first_s, now_s)
+        return first_s
 
     def expire(self, now_s: float) -> list[Hashable]:
         """Forget the learned peers silent for longer than timeout_s; returns their keys."""
@@ -186,6 +212,8 @@ def _on_datagram(shell: SimShell, link: _Link) -> Callable[[bytes, Any], None]:
         key = (link.url, addr)
         if not link.peers.heard(key, addr, time.monotonic()):  # learn whoever talks to us, up to MAX_PEERS
             return
+        while link.peers.evicted:
+            shell.protocol.forget(link.peers.evicted.pop())
         shell._send(shell.protocol.receive(key, data))
         shell._resume()  # the answer a waiting sim needed: step on here, without a turn of the loop
     return received

@@ -7,13 +7,16 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.exitcode import ExitCode
+from companion.flight.drive import ARRIVALS_KEPT, Drive
 from companion.flight.machine import STREAM_RETRY_S, Action, Phase, Tick
-from companion.flight.vocabulary import MachineOptions
+from companion.flight.vocabulary import EVENTS_KEPT, TRACK_KEPT, MachineOptions, Thinned
 from companion.link.codec import codec, decode, encode
+from companion.link.ids import COMPANION_COMPONENT
 from companion.link.relay import LinkHealth
+from companion.sim.shell import KNOCK_S, MAX_PEERS, PeerTable
 from companion.world.mission import Faults, FaultWindow, LinkFaults
 from tests.test_faults import inject, start
-from tests.test_flight import PX4_LAND, Vehicle
+from tests.test_flight import PX4_LAND, Vehicle, wire
 
 
 def intervals_asked(v, since=0):
@@ -47,6 +50,35 @@ def test_an_ardupilot_stream_not_seen_is_asked_again_until_it_flows_and_then_no_
         v.event(Tick, STREAM_RETRY_S)
     assert intervals_asked(v, n) == []  # every stream flows: asked no more
     assert v.phase is not Phase.FAILED
+
+
+def ack():
+    return M.MAVLink_command_ack_message(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_RESULT_ACCEPTED, 0, 0, 1,
+                                         COMPANION_COMPONENT)
+
+
+def test_an_ardupilot_stream_request_that_was_answered_is_not_asked_again():
+    """ArduPilot answers SET_MESSAGE_INTERVAL and then may send nothing for a while (no LOCAL_POSITION_NED before its
+    EKF has an origin): answered is arrived, so the request is not repeated (a shipped log replays as it flew)."""
+    v = Vehicle(autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    v.connect()
+    mavsdks = M.MAVLink_command_ack_message(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_RESULT_ACCEPTED, 0, 0, 245,
+                                            M.MAV_COMP_ID_PATHPLANNER)
+    v.feed(mavsdks, dt=0.01)
+    v.heartbeat(dt=STREAM_RETRY_S)
+    assert len(intervals_asked(v)) == 8  # MAVSDK's answer is not ours: all four asked again
+    for _ in range(4):
+        v.feed(ack(), dt=0.01)
+    n = len(v.commands())
+    for _ in range(5):
+        v.heartbeat(dt=STREAM_RETRY_S)
+    assert intervals_asked(v, n) == []
+    v2 = Vehicle(autopilot=M.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    v2.connect()
+    v2.feed(ack(), dt=0.01)
+    n = len(v2.commands())
+    v2.heartbeat(dt=STREAM_RETRY_S)  # one answer of four: the other three requests (or answers) were lost
+    assert sorted(intervals_asked(v2, n)) == sorted(intervals_asked(v2)[:4])  # all four asked again
 
 
 def test_px4_is_never_asked_for_streams():
@@ -136,3 +168,71 @@ def test_a_frame_overtaken_on_the_way_is_not_counted_lost():
         for m in decode(rx, f):
             health.seen(m)
     assert health.sequence_gaps == {"1/1": len(lost)}
+
+
+# -- item 8: the flight record is bounded ------------------------------------------------------------------
+
+
+def test_an_hour_of_flight_keeps_a_bounded_record():
+    """60 vehicle minutes fed to the machine as synthetic frames (10 Hz positions, one reading every 4 s: a resume
+    and a hold each time; no stall watch, the vehicle stays put): the record's tracks and events stop
+    growing at their bounds, with the first sample, the newest and the whole flight's span kept."""
+    v = Vehicle(options=MachineOptions(stall_s=1e9))
+    v.offboard()
+    start_t, hz = v.t, 10
+    for k in range(60 * 60 * hz):
+        if k % hz == 0:
+            v.heartbeat(dt=0.0)
+        if k % (4 * hz) == 0:
+            v.scan()
+            v.t -= 0.05  # (a scan comes with the position, not 50 ms before it)
+        v.position(dt=1 / hz)
+        v.out.clear()  # (the test's own list of outputs; the shell keeps none)
+    assert v.phase in (Phase.FLYING, Phase.HOLDING), v.machine.record.events[-3:]
+    rec = v.machine.record
+    assert v.t - start_t >= 3599.9
+    assert len(rec.track) <= TRACK_KEPT + 1 and len(rec.airborne) <= TRACK_KEPT + 1
+    assert rec.track.thinned > 0 and len(rec.track) + rec.track.thinned >= 60 * 60 * hz
+    assert rec.track[0][0] <= start_t + 1.0 and rec.track[-1][0] == rec.airborne[-1][0] >= v.t - 1e-6
+    assert len(rec.events) <= EVENTS_KEPT and len(rec.holds) <= EVENTS_KEPT and rec.events.dropped > 500
+    assert rec.events[0][0] < start_t and rec.events[-1][0] > v.t - 4.5  # the flight's start and its newest
+
+
+def test_a_thinned_track_keeps_the_first_the_newest_and_one_stride_between():
+    for n in range(1, 200):
+        track = Thinned(8)
+        for k in range(n):
+            track.append(k)
+        assert track[0] == 0 and track[-1] == n - 1 and track == sorted(track) and len(track) <= 9
+        assert all(k % track.stride == 0 for k in track[:-1]) and len(track) + track.thinned == n
+
+
+def test_a_ground_station_that_keeps_knocking_gets_a_place_among_16_beating_peers_and_a_flood_does_not():
+    table = PeerTable(max_peers=MAX_PEERS)
+    beaters = [("beater", k) for k in range(MAX_PEERS)]
+    flood = iter(("flood", k) for k in range(100_000))
+    in_at = None
+    for step in range(300):  # 30 wall seconds in 0.1 s steps
+        now = step * 0.1
+        if step % 10 == 0:
+            for k, b in enumerate(beaters):
+                table.heard(b, k, now + k * 1e-3)  # every one beats at 1 Hz, for good
+        if step < 40:  # a flood first: 300 newcomers a second, three datagrams each, then gone
+            for _ in range(30):
+                port = next(flood)
+                assert not any(table.heard(port, 0, now) for _ in range(3))
+        if step >= 50 and step % 10 == 5:  # a new ground station from t = 5 s, beating at 1 Hz
+            if table.heard("gcs", 99, now) and in_at is None:
+                in_at = now
+    assert table.refused >= 40 * 30 * 3 and all(b[0] == "beater" for b in table.evicted)  # the flood took no place
+    assert in_at is not None and 5.0 + KNOCK_S <= in_at <= 5.0 + KNOCK_S + 1.0
+    assert len(table) == MAX_PEERS and len(table.evicted) >= 1
+
+
+def test_positions_never_answered_are_not_kept_for_good():
+    """A position's arrival is kept until its first answer; on the ground and while landing none goes out."""
+    v = Vehicle()
+    drive = Drive(v.machine)
+    for k in range(30 * 600):  # ten minutes of positions on the ground
+        drive.feed(wire(M.MAVLink_local_position_ned_message(k * 33, 0, 0, 0, 0, 0, 0)), k / 30, k * 33_000)
+    assert len(drive._arrivals) <= ARRIVALS_KEPT

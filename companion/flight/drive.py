@@ -27,6 +27,9 @@ CRASH_VEHICLE = "landing under the autopilot's control"  # what the shell does o
 NO_OUTCOME = Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", ExitCode.FAILED)
 
 
+ARRIVALS_KEPT = 256  # positions waiting for their first answer: 8 s at 30 Hz, far more than an answer takes
+
+
 @dataclass
 class SendStats:
     """The setpoints sent while the machine was in offboard: what the report's rate and latency are made of."""
@@ -76,6 +79,8 @@ class Drive:
             return self.machine.handle(item)
         if is_position(item):
             self._arrivals[int(item.time_boot_ms)] = t_us
+            if len(self._arrivals) > ARRIVALS_KEPT:  # positions never answered (on the ground, landing): the oldest
+                del self._arrivals[next(iter(self._arrivals))]
         return self.machine.handle(Frame(t_s, item))
 
     def feed_batch(self, batch: Iterable[tuple[int, Any, float]], answer: Callable[[Setpoint], None]) -> list[Out]:

@@ -288,15 +288,70 @@ class Collision:
     phase: str
 
 
+# A position at 30 Hz kept for a whole flight grew the companion by ~25 MiB per vehicle hour (two ~150-byte tuples
+# each). 2**15 samples are 18 minutes at 30 Hz, the whole of every shipped mission; beyond, a track keeps every
+# other sample (every 4th, ...), at most this many, ~5 MiB each.
+TRACK_KEPT = 2**15
+EVENTS_KEPT = 1000  # events (and holds) kept: the first half and the newest; the log has them all
+
+
+class Thinned(list):
+    """A time series of at most `limit` samples over the whole flight: the samples of one stride (every one, then
+    every 2nd, 4th ...: the stride doubles when the list is full and every other sample goes), and the newest
+    sample last whatever the stride (a collision check reads the last two). `thinned` counts the samples gone."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__()
+        self.limit, self.stride, self.thinned = limit, 1, 0
+        self._seen = 0  # samples appended in all
+        self._tail = False  # the last sample is off the stride: the next one takes its place
+
+    def append(self, sample: Any) -> None:
+        if self._tail:
+            self.pop()
+            self.thinned += 1
+        super().append(sample)
+        self._tail = self._seen % self.stride != 0
+        self._seen += 1
+        if len(self) - self._tail > self.limit:
+            n = len(self) - self._tail  # the samples on the stride
+            kept = self[:n:2]
+            if self._tail or (n - 1) % 2:  # the newest is off the new stride: it stays, last
+                kept.append(self[-1])
+                self._tail = True
+            self.thinned += len(self) - len(kept)
+            self[:] = kept
+            self.stride *= 2
+
+
+class Capped(list):
+    """At most `limit` items: the first half of them, and the newest. `dropped` counts those left out (a quarter
+    of the limit at a time, so appending stays cheap)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__()
+        self.limit, self.dropped = limit, 0
+
+    def append(self, item: Any) -> None:
+        super().append(item)
+        if len(self) > self.limit:
+            head, gone = self.limit // 2, self.limit // 4
+            del self[head:head + gone]
+            self.dropped += gone
+
+
 @dataclass
 class FlightRecord:
-    """What the report needs, gathered as the flight goes (mission frame, x north / y east)."""
+    """What the report needs, gathered as the flight goes (mission frame, x north / y east). Bounded whatever the
+    flight's length: every position, event and text is in the log as it comes (the journal); here the tracks keep
+    at most TRACK_KEPT samples and the events EVENTS_KEPT (see `Thinned` and `Capped`)."""
 
-    track: list[tuple[float, float, float, str]] = field(default_factory=list)  # t_s, x, y, mode in offboard
-    airborne: list[tuple[float, float, float]] = field(default_factory=list)  # t_s, x, y while armed
-    events: list[tuple[float, str]] = field(default_factory=list)
+    track: list[tuple[float, float, float, str]] = field(default_factory=lambda: Thinned(TRACK_KEPT))  # t_s, x, y,
+    # mode in offboard
+    airborne: list[tuple[float, float, float]] = field(default_factory=lambda: Thinned(TRACK_KEPT))  # t_s, x, y armed
+    events: list[tuple[float, str]] = field(default_factory=lambda: Capped(EVENTS_KEPT))
     phases: list[tuple[float, str]] = field(default_factory=list)  # t_s, phase entered
-    holds: list[tuple[float, float, float]] = field(default_factory=list)  # t_s, x, y where it held
+    holds: list[tuple[float, float, float]] = field(default_factory=lambda: Capped(EVENTS_KEPT))  # t_s, x, y held
     collisions: list[Collision] = field(default_factory=list)
     statustexts: list[tuple[float, int, str]] = field(default_factory=list)
     dropped: Counter = field(default_factory=Counter)  # invalid frames by type
