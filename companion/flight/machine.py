@@ -66,6 +66,7 @@ from companion.flight.vocabulary import (
     Tick,
     Trigger,
 )
+from companion.link.ids import COMPANION_COMPONENT
 from companion.world import geometry
 from companion.world.mission import Mission
 
@@ -82,6 +83,11 @@ CLIMBING_M = 0.5  # this far above the take-off point after a take-off request: 
 TAKEOFF_CHECK_S = 3.0  # vehicle s to see a refused take-off climb all the same (its first answer was lost)
 ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0),
                         (mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0), (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1.0))
+# vehicle s between requests for the streams not seen yet, while a request of the last round went unanswered: a lost
+# SET_MESSAGE_INTERVAL (or its lost answer) is asked again until it is answered or the stream flows, as MAVProxy and
+# QGroundControl re-request theirs. Answered and not flowing is the vehicle's business (ArduPilot sends no
+# LOCAL_POSITION_NED before its EKF has an origin): not asked again
+STREAM_RETRY_S = 1.0
 FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ..."}  # return: where to
 LANDED_TRIGGER = {P.FINISHED: T.DISARMED, P.FAILED: T.LANDED_AFTER_FAULT, P.INTERRUPTED: T.LANDED_AFTER_INTERRUPT}
 
@@ -163,6 +169,9 @@ class FlightMachine:
         self._hold_accepted = False
         self._takeoff_refused: str | None = None  # the refusal of a take-off that may be a resend's
         self._out: list[Out] = []
+        self._streams_unseen: dict[int, float] = {}  # ArduPilot: streams asked for (id -> Hz), no frame seen yet
+        self._streams_asked_t = -math.inf
+        self._stream_answers = 0  # COMMAND_ACKs of SET_MESSAGE_INTERVAL since the last round of requests
 
     sysid, autopilot, flavour = _vehicle_fact("sysid"), _vehicle_fact("autopilot"), _vehicle_fact("flavour")
     armed, mode, anchor = _vehicle_fact("armed"), _vehicle_fact("mode"), _vehicle_fact("anchor")
@@ -306,7 +315,8 @@ class FlightMachine:
     def _link_lost(self, t: float, silent_s: float, back: bool = False) -> None:
         """Nothing from the vehicle for silent_s (back: a frame came after it, too late)."""
         v = self.vehicle
-        seen = "back" if back else v.flavour if v.armed and self.phase not in GROUND else "ground"
+        seen = "back" if back else "ground" if not v.armed or self.phase in GROUND else \
+            "landing" if self.phase is P.LANDING and not self.streaming else v.flavour
         self._go(T.LINK_LOST, t, silent_s=silent_s, last_seen=LAST_SEEN[seen].format(mode=v.mode))
 
     # -- what each phase does on entry --------------------------------------------------------------
@@ -316,8 +326,8 @@ class FlightMachine:
         name = autopilot_name(v.autopilot)
         self._say(f"found {'an' if name[0] in 'AEIOU' else 'a'} {name} autopilot (system {v.sysid})")
         if v.flavour == "ardupilot":  # ArduPilot streams nothing it was not asked for
-            for msg_id, hz in ARDUPILOT_STREAMS_HZ:
-                self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            self._streams_unseen = dict(ARDUPILOT_STREAMS_HZ)
+            self._ask_streams(t)
         self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
         if self.mission.home is not None:  # placed on the map: the origin of the vehicle's local frame
             self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
@@ -401,6 +411,11 @@ class FlightMachine:
     # -- frames -------------------------------------------------------------------------------------
 
     def _on_frame(self, e: Frame, t: float) -> None:
+        if self._streams_unseen:
+            self._streams_unseen.pop(e.msg.get_msgId(), None)
+            if e.msg.get_type() == "COMMAND_ACK" and e.msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and \
+                    e.msg.get_srcSystem() == self.vehicle.sysid and e.msg.target_component == COMPANION_COMPONENT:
+                self._stream_answers += 1  # ours (MAVSDK asks for its own streams, and is answered as well)
         self._react(ON_NEWS, self.vehicle.take(e.msg, self.record.dropped), e.msg, t)
 
     def _on_output_closed(self, e: OutputClosed, t: float) -> None:
@@ -715,6 +730,9 @@ class FlightMachine:
         if heard_t is not None and t - heard_t > self.options.link_timeout_s:
             self._link_lost(t, t - heard_t)
             return
+        if self._streams_unseen and t - self._streams_asked_t >= STREAM_RETRY_S and \
+                self._stream_answers < len(ARDUPILOT_STREAMS_HZ):
+            self._ask_streams(t)
         if self.phase in IN_OFFBOARD and t - self.record.fly_start_t > self.timeout_s:
             self._fault(t, f"the mission did not finish within {self.timeout_s:.0f} s of flight")
             return
@@ -725,6 +743,11 @@ class FlightMachine:
             return  # the phase's action is still to be answered by MAVSDK; its outcome decides (`_on_action`)
         if self._deadline is not None and t > self._deadline.until_s:
             self._react(ON_DEADLINE, self.phase, t, default="_timed_out")
+
+    def _ask_streams(self, t: float) -> None:
+        self._streams_asked_t, self._stream_answers = t, len(ARDUPILOT_STREAMS_HZ) - len(self._streams_unseen)
+        for msg_id, hz in self._streams_unseen.items():
+            self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
 
     def _retry_arm(self, t: float) -> None:
         self._retry_t = None
