@@ -295,7 +295,8 @@ async def test_in_lockstep_a_companion_that_stops_answering_trips_the_offboard_l
     # the sim waited for the answer, then its wall-clock guard let it run on, and PX4's failsafe fired after
     # COM_OF_LOSS_T (1 s) of vehicle time without a setpoint, as it would at real speed
     assert run.sim.lockstep.guard_trips >= 1
-    assert 1.0 < loss[0].t_s - ap.last_setpoint_t_s <= 1.0 + 2 * ap.dt_s
+    # the truth file keeps times to 0.1 ms (round(t, 4)): a failsafe one step past 1 s can read as 9.2 - 8.2 there
+    assert 1.0 - 1e-4 < loss[0].t_s - ap.last_setpoint_t_s <= 1.0 + 2 * ap.dt_s
     assert report.exit_code == 1 and report.ending == "handed-over" and not report.reached
 
 
