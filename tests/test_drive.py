@@ -12,8 +12,9 @@ import pytest
 
 from companion.exitcode import ExitCode
 from companion.flight.drive import NO_OUTCOME, Drive
-from companion.flight.machine import Ending, FlightMachine, Frame, Phase, Say, SendSetpoint, Tick
+from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint
+from companion.flight.vocabulary import Ending, Frame, Phase, Say, SendSetpoint, Tick
 from companion.replay.load import load_log, make_setup
 from companion.replay.rerun import check_result, rerun
 

@@ -14,9 +14,9 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from companion.commands.builtin import vehicle_link
 from companion.commands.cli import main
 from companion.commands.options import add_fault_arguments, faults_from_args
-from companion.flight.machine import Action, Outcome, Phase
 from companion.flight.offboard import TYPE_MASK_POSITION, Setpoint
 from companion.flight.shell import Flight
+from companion.flight.vocabulary import Action, Outcome, Phase
 from companion.sim.autopilot import Autopilot
 from companion.sim.faults import DelayLine, FaultPlan, LinkChannel, SensorFaults, _rng
 from companion.sim.shell import SimShell

@@ -8,11 +8,13 @@ from pymavlink.dialects.v20 import ardupilotmega
 
 from companion.exitcode import ExitCode
 from companion.flight import journal, machine
-from companion.flight.machine import (
+from companion.flight.machine import FlightMachine
+from companion.flight.vocabulary import (
+    ENDING_TEXTS,
+    ENDINGS,
     TRANSITIONS,
     Action,
     ActionDone,
-    FlightMachine,
     Frame,
     Interrupt,
     MachineOptions,
@@ -26,7 +28,6 @@ from companion.flight.machine import (
     Tick,
     Trigger,
 )
-from companion.flight.vocabulary import ENDING_TEXTS, ENDINGS
 from companion.link.clock import VehicleClock
 from companion.world import geometry
 from companion.world.mission import parse_mission

@@ -21,8 +21,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.commands.cli import main
-from companion.flight.machine import MachineOptions, Phase
 from companion.flight.shell import Flight, FlyOptions
+from companion.flight.vocabulary import MachineOptions, Phase
 from companion.planner import offline
 from companion.sim.shell import SimShell
 from companion.world import geometry

@@ -319,7 +319,7 @@ def test_a_fake_vehicle_sending_hostile_frames_never_crashes_the_companion():
 
 
 def test_the_vehicles_statustext_reaches_the_terminal_without_control_characters():
-    from companion.flight.machine import Say
+    from companion.flight.vocabulary import Say
     from tests.test_flight import Vehicle
 
     v = Vehicle()

@@ -13,8 +13,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.commands.builtin import vehicle_link
-from companion.flight.machine import Phase
 from companion.flight.shell import Flight
+from companion.flight.vocabulary import Phase
 from companion.sim.autopilot import Autopilot
 from companion.sim.faults import FAILURE_TYPE_DRIFT, GPS_DRIFT_M_S, WRONG_DISTANCE_M
 from companion.sim.shell import SimShell

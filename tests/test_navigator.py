@@ -2,9 +2,9 @@
 
 import math
 
-from companion.flight.machine import MachineOptions
 from companion.flight.navigator import PLAN_PERIOD_S, Navigator
 from companion.flight.truth import TrueObstacles
+from companion.flight.vocabulary import MachineOptions
 from companion.planner import PlannerMode
 from companion.world import geometry
 from tests.test_flight import mission

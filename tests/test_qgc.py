@@ -15,8 +15,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.commands.cli import main
-from companion.flight.machine import Action, MachineOptions, Phase
 from companion.flight.shell import Flight, FlyOptions
+from companion.flight.vocabulary import Action, MachineOptions, Phase
 from companion.sim.autopilot import Autopilot
 from companion.sim.shell import SimShell
 from companion.world import geodesy

@@ -8,8 +8,8 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.exitcode import ExitCode
 from companion.flight.drive import ARRIVALS_KEPT, Drive
-from companion.flight.machine import STREAM_RETRY_S, Action, Phase, Tick
-from companion.flight.vocabulary import EVENTS_KEPT, TRACK_KEPT, MachineOptions, Thinned
+from companion.flight.machine import STREAM_RETRY_S
+from companion.flight.vocabulary import EVENTS_KEPT, TRACK_KEPT, Action, MachineOptions, Phase, Thinned, Tick
 from companion.link.codec import codec, decode, encode
 from companion.link.ids import COMPANION_COMPONENT
 from companion.link.relay import LinkHealth

@@ -27,8 +27,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.commands.cli import main
 from companion.flight import journal
-from companion.flight.machine import Action, Event, FlightMachine, Frame, SendSetpoint
+from companion.flight.machine import FlightMachine
 from companion.flight.report import FlightReport, Sidecar
+from companion.flight.vocabulary import Action, Event, Frame, SendSetpoint
 from companion.link.clock import VehicleClock
 from companion.link.tlog import TlogWriter, read_tlog
 from companion.replay import stream as replay_stream

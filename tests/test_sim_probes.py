@@ -10,8 +10,8 @@ import socket
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion.flight.machine import Phase
 from companion.flight.shell import Flight
+from companion.flight.vocabulary import Phase
 from companion.link.codec import codec, encode
 from companion.sim.shell import SimShell
 from tests.conftest import free_port

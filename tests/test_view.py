@@ -393,8 +393,8 @@ async def test_a_loopback_flight_streams_the_map_then_live_frames_to_two_browser
     from dataclasses import replace
 
     from companion.commands.builtin import fly_builtin
-    from companion.flight.machine import MachineOptions
     from companion.flight.shell import FlyOptions
+    from companion.flight.vocabulary import MachineOptions
 
     mission = load_mission(MISSIONS / "paper-fig6.json")
     server = view.ViewServer(Feed(mission, truth=True, source="fly"))
@@ -444,8 +444,8 @@ async def test_a_loopback_flight_streams_the_map_then_live_frames_to_two_browser
 async def test_a_live_view_without_plot_is_sent_every_cell_a_star_expanded():
     """Issue 22, item 3: the view draws the A* scan in every mode, not only when --plot also keeps it."""
     from companion.commands.builtin import fly_builtin
-    from companion.flight.machine import MachineOptions
     from companion.flight.shell import FlyOptions
+    from companion.flight.vocabulary import MachineOptions
     from companion.view.feed import view_of
 
     mission = load_mission(MISSIONS / "paper-fig6.json")

@@ -33,7 +33,7 @@ from companion.commands.options import (
     warm_up_astar,
 )
 from companion.exitcode import ExitCode
-from companion.flight.machine import MachineOptions
+from companion.flight.vocabulary import MachineOptions
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.tlog import default_log_path
 from companion.link.url import MavlinkUrl

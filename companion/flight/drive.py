@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from companion.exitcode import ExitCode
-from companion.flight.machine import IN_OFFBOARD, Ending, Event, FlightMachine, Frame, Out, Phase, SendSetpoint
+from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint
+from companion.flight.vocabulary import IN_OFFBOARD, Ending, Event, Frame, Out, Phase, SendSetpoint
 from companion.link.clock import VehicleClock
 
 CRASH_VEHICLE = "landing under the autopilot's control"  # what the shell does once the machine raised

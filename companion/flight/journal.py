@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.flight.machine import Action, ActionDone, Event, Interrupt, Outcome, OutputClosed, Run, Tick
+from companion.flight.vocabulary import Action, ActionDone, Event, Interrupt, Outcome, OutputClosed, Run, Tick
 from companion.link.ids import LINK_JOURNAL as LINK_JOURNAL  # the shell stamps its records with it
 
 

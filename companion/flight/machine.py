@@ -63,17 +63,11 @@ from companion.flight.vocabulary import (
     Say,
     SendCommand,
     SendSetpoint,
-    Tick,
     Trigger,
 )
 from companion.link.ids import COMPANION_COMPONENT
 from companion.world import geometry
 from companion.world.mission import Mission
-
-# the names the shell, the journal, the report, replay, the view and the tests import from here
-__all__ = ["IN_OFFBOARD", "TRANSITIONS", "Action", "ActionDone", "Ending", "Event", "FlightMachine", "FlightRecord",
-           "Frame", "Interrupt", "MachineOptions", "Out", "Outcome", "OutputClosed", "Phase", "Run", "Say",
-           "SendCommand", "SendSetpoint", "Tick", "Trigger"]
 
 P, T = Phase, Trigger
 ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0

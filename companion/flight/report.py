@@ -15,7 +15,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from companion.exitcode import ExitCode
-from companion.flight.machine import FlightMachine, MachineOptions, Phase
+from companion.flight.machine import FlightMachine
+from companion.flight.vocabulary import MachineOptions, Phase
 from companion.planner.profile import Limits, min_time_s
 from companion.world import geometry
 

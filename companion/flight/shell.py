@@ -34,12 +34,14 @@ from typing import Any
 from companion.exitcode import ExitCode
 from companion.flight import journal
 from companion.flight.drive import Drive, report_speedup
-from companion.flight.machine import (
+from companion.flight.machine import FlightMachine
+from companion.flight.offboard import Setpoint
+from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
+from companion.flight.vocabulary import (
     IN_OFFBOARD,
     Action,
     ActionDone,
     Event,
-    FlightMachine,
     Interrupt,
     MachineOptions,
     Out,
@@ -51,8 +53,6 @@ from companion.flight.machine import (
     SendSetpoint,
     Tick,
 )
-from companion.flight.offboard import Setpoint
-from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
 from companion.link.clock import VehicleClock
 from companion.link.ids import AUTOPILOT_COMPONENT
 from companion.link.relay import LinkError, Relay, stamp

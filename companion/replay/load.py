@@ -16,8 +16,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from companion.flight.machine import MachineOptions
 from companion.flight.report import FlightReport, Sidecar
+from companion.flight.vocabulary import MachineOptions
 from companion.link.tlog import Skip, TlogRecord, read_tlog
 from companion.world.mission import Mission, MissionError, parse_mission
 

@@ -32,8 +32,9 @@ from typing import Any
 
 from companion.flight import journal
 from companion.flight.drive import Drive, report_speedup
-from companion.flight.machine import ActionDone, Ending, Event, FlightMachine, Run, SendCommand, SendSetpoint
+from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint, mavlink
+from companion.flight.vocabulary import ActionDone, Ending, Event, Run, SendCommand, SendSetpoint
 from companion.link.clock import VehicleClock
 from companion.link.ids import COMPANION_COMPONENT as COMPANION_COMPID
 from companion.link.ids import LINK_JOURNAL, LINK_RECEIVED, LINK_SENT

@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from companion.flight import journal
-from companion.flight.machine import Action, Phase, Run
 from companion.flight.offboard import autopilot_name, is_armed, is_offboard_mode, mavlink, mode_name
 from companion.flight.report import build_report, max_gap_s, percentile, rate_hz
+from companion.flight.vocabulary import Action, Phase, Run
 from companion.link.ids import (
     AUTOPILOT_COMPONENT,
     COMPANION_COMPONENT,
