@@ -8,7 +8,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.exitcode import ExitCode
 from companion.flight.drive import ARRIVALS_KEPT, Drive
-from companion.flight.machine import STREAM_RETRY_S
+from companion.flight.requests import STREAM_RETRY_S
 from companion.flight.vocabulary import EVENTS_KEPT, TRACK_KEPT, Action, MachineOptions, Phase, Thinned, Tick
 from companion.link.codec import codec, decode, encode
 from companion.link.ids import COMPANION_COMPONENT

@@ -32,6 +32,17 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.exitcode import ExitCode
 from companion.flight.navigator import Navigator
 from companion.flight.offboard import ARDUPILOT_GUIDED, PX4_HOLD, PX4_OFFBOARD, Setpoint, autopilot_name
+from companion.flight.requests import (
+    ARM_WAIT_S,
+    HOME_WAIT_S,
+    MODE_WAIT_S,
+    OFFBOARD_RETRY_S,
+    OFFBOARD_TRIES,
+    READINGS_WAIT_S,
+    Asked,
+    RequestRules,
+    command_long,
+)
 from companion.flight.truth import TrueObstacles
 from companion.flight.vehicle import VehicleState
 from companion.flight.vocabulary import (
@@ -56,32 +67,18 @@ from companion.flight.vocabulary import (
     Interrupt,
     MachineOptions,
     Out,
-    Outcome,
     OutputClosed,
     Phase,
     Run,
     Say,
-    SendCommand,
     SendSetpoint,
     Trigger,
 )
-from companion.link.ids import COMPANION_COMPONENT
 from companion.world import geometry
 from companion.world.mission import Mission
 
 P, T = Phase, Trigger
-ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0
-ANSWER_GRACE_S = 5.0  # vehicle seconds after a late answer for the vehicle to show it (armed, a new mode)
-OFFBOARD_TRIES, OFFBOARD_RETRY_S = 3, 2.0
 CLIMBING_M = 0.5  # this far above the take-off point after a take-off request: the vehicle is taking off
-TAKEOFF_CHECK_S = 3.0  # vehicle s to see a refused take-off climb all the same (its first answer was lost)
-ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0),
-                        (mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0), (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1.0))
-# vehicle s between requests for the streams not seen yet, while a request of the last round went unanswered: a lost
-# SET_MESSAGE_INTERVAL (or its lost answer) is asked again until it is answered or the stream flows, as MAVProxy and
-# QGroundControl re-request theirs. Answered and not flowing is the vehicle's business (ArduPilot sends no
-# LOCAL_POSITION_NED before its EKF has an origin): not asked again
-STREAM_RETRY_S = 1.0
 FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ..."}  # return: where to
 LANDED_TRIGGER = {P.FINISHED: T.DISARMED, P.FAILED: T.LANDED_AFTER_FAULT, P.INTERRUPTED: T.LANDED_AFTER_INTERRUPT}
 
@@ -113,11 +110,6 @@ ON_DEADLINE = {P.SELECT_MODE: "_mode_unchanged", P.WAIT_POSITION: "_no_position"
                P.LANDING: "_not_disarmed"}
 
 
-class Wait(NamedTuple):
-    until_s: float
-    what: str
-
-
 class Landing(NamedTuple):
     """The ending a landing the companion began leads to, and why it began (the ending's code is the table's)."""
 
@@ -129,7 +121,7 @@ def _vehicle_fact(name: str) -> property:
     return property(lambda self: getattr(self.vehicle, name), doc=f"the vehicle's {name} (VehicleState)")
 
 
-class FlightMachine:
+class FlightMachine(RequestRules):
     """One flight, from the first heartbeat to the ending: `start`, then `handle` each event in order."""
 
     def __init__(self, mission: Mission, options: MachineOptions | None = None):
@@ -147,25 +139,12 @@ class FlightMachine:
         self.setpoint: Setpoint | None = None
         self.streaming = False
         self._t = 0.0
-        self._mavsdk_ready = False
-        self._deadline: Wait | None = None
-        # actions sent and not answered yet, by action. MAVSDK resends a command whose answer is lost on its
-        # own wall-clock timer and always answers (the shell bounds it in wall time too): at a speed-up its 2 s
-        # are many vehicle seconds, so a phase's vehicle-time wait for its action does not run out while that
-        # answer is due (`_check_time`); the answer decides
-        self._unanswered: dict[Action, int] = {}
-        self._retry_t: float | None = None
-        self._tries = 0
+        self._asked = Asked()
         self._ready_setpoints = 0
         self._hold_at: tuple[float, float] | None = None
         self._landing_for: Landing | None = None
-        self._last_refusal = "no answer"
         self._hold_accepted = False
-        self._takeoff_refused: str | None = None  # the refusal of a take-off that may be a resend's
         self._out: list[Out] = []
-        self._streams_unseen: dict[int, float] = {}  # ArduPilot: streams asked for (id -> Hz), no frame seen yet
-        self._streams_asked_t = -math.inf
-        self._stream_answers = 0  # COMMAND_ACKs of SET_MESSAGE_INTERVAL since the last round of requests
 
     sysid, autopilot, flavour = _vehicle_fact("sysid"), _vehicle_fact("autopilot"), _vehicle_fact("flavour")
     armed, mode, anchor = _vehicle_fact("armed"), _vehicle_fact("mode"), _vehicle_fact("anchor")
@@ -223,7 +202,7 @@ class FlightMachine:
         except KeyError:
             raise RuntimeError(f"no transition from {self.phase.name} on {trigger.name}") from None
         old, self.phase = self.phase, new
-        self._deadline, self._retry_t, self._tries = None, None, 0
+        self._asked.next_phase()
         self._record_phase(t)
         if new in ENDINGS:
             self._end(ENDING_TEXTS[old, trigger], t, facts)
@@ -320,15 +299,14 @@ class FlightMachine:
         name = autopilot_name(v.autopilot)
         self._say(f"found {'an' if name[0] in 'AEIOU' else 'a'} {name} autopilot (system {v.sysid})")
         if v.flavour == "ardupilot":  # ArduPilot streams nothing it was not asked for
-            self._streams_unseen = dict(ARDUPILOT_STREAMS_HZ)
-            self._ask_streams(t)
+            self._out.extend(self._asked.streams.start(t))
         self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
         if self.mission.home is not None:  # placed on the map: the origin of the vehicle's local frame
             self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
         if v.position is None:
             self._say("waiting for a position estimate ...")
         self._wait(t, self.options.position_wait_s + HOME_WAIT_S, "a position estimate and a home position")
-        self._retry_t = t + 2.0
+        self._asked.retry_t = t + 2.0
 
     def _enter_wait_readings(self, t: float) -> None:
         if self.options.known_map or self.options.virtual_sensor:
@@ -405,11 +383,7 @@ class FlightMachine:
     # -- frames -------------------------------------------------------------------------------------
 
     def _on_frame(self, e: Frame, t: float) -> None:
-        if self._streams_unseen:
-            self._streams_unseen.pop(e.msg.get_msgId(), None)
-            if e.msg.get_type() == "COMMAND_ACK" and e.msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and \
-                    e.msg.get_srcSystem() == self.vehicle.sysid and e.msg.target_component == COMPANION_COMPONENT:
-                self._stream_answers += 1  # ours (MAVSDK asks for its own streams, and is answered as well)
+        self._asked.streams.saw(e.msg, self.vehicle.sysid)
         self._react(ON_NEWS, self.vehicle.take(e.msg, self.record.dropped), e.msg, t)
 
     def _on_output_closed(self, e: OutputClosed, t: float) -> None:
@@ -487,7 +461,7 @@ class FlightMachine:
             self._say(f"vehicle {('EMERGENCY', 'ALERT', 'CRITICAL')[severity]}: {text}")
 
     def _check_found(self, t: float) -> None:
-        if self._may(T.FOUND) and self._mavsdk_ready and self.vehicle.heartbeat is not None:
+        if self._may(T.FOUND) and self._asked.connected and self.vehicle.heartbeat is not None:
             self._go(T.FOUND, t)
             self._check_positioned(t)
 
@@ -573,12 +547,12 @@ class FlightMachine:
         v = self.vehicle
         self._emit(pos, tag, "READY")
         self._ready_setpoints += 1
-        if self._ready_setpoints >= 3 and (self._retry_t is None or t >= self._retry_t) \
-                and self._tries < OFFBOARD_TRIES and not v.offboard:
+        if self._ready_setpoints >= 3 and (self._asked.retry_t is None or t >= self._asked.retry_t) \
+                and self._asked.tries < OFFBOARD_TRIES and not v.offboard:
             mode = ARDUPILOT_GUIDED if v.flavour == "ardupilot" else PX4_OFFBOARD
             self._command(mavlink.MAV_CMD_DO_SET_MODE, *mode)
-            self._tries += 1
-            self._retry_t = t + OFFBOARD_RETRY_S
+            self._asked.tries += 1
+            self._asked.retry_t = t + OFFBOARD_RETRY_S
         elif v.offboard:
             self._go(T.OFFBOARD, t)
 
@@ -588,11 +562,11 @@ class FlightMachine:
 
     def _check_climbing(self, t: float) -> bool:
         """A take-off refused as it climbs: the refusal was a resend's, the first request went through."""
-        alt = self.vehicle.altitude_m
-        if self._takeoff_refused is None or alt < CLIMBING_M:
+        alt, refused = self.vehicle.altitude_m, self._asked.takeoff_refused
+        if refused is None or alt < CLIMBING_M:
             return False
-        self._event(t, f"take-off refused ({self._takeoff_refused}), but the vehicle is climbing ({alt:.1f} m): the "
-                       "answer to the first request was lost")
+        self._event(t, f"take-off refused ({refused}), but the vehicle is climbing ({alt:.1f} m): the answer to the "
+                       "first request was lost")
         self._go(T.TAKEOFF_OK, t)
         return True
 
@@ -650,144 +624,25 @@ class FlightMachine:
         else:
             self._go(T.MISSION_DONE, t)
 
-    # -- MAVSDK's answers, by phase and action ------------------------------------------------------
-
-    def _awaited(self) -> Action | None:
-        """The action whose answer this phase waits for."""
-        return {P.ARMING: Action.ARM, P.TAKING_OFF: Action.TAKEOFF,
-                P.FINISHING: FINISH_ACTION[self.options.on_finish]}.get(self.phase)
+    # -- MAVSDK's answers and time passing: the rules are RequestRules' (requests.py) ---------------
 
     def _on_action(self, e: ActionDone, t: float) -> None:
-        if self._unanswered.get(e.action, 0) > 0:
-            self._unanswered[e.action] -= 1
-        if (e.outcome is Outcome.OK and e.action is self._awaited() and self._deadline is not None
-                and t > self._deadline.until_s - ANSWER_GRACE_S):
-            # accepted late (MAVSDK resent it): give the vehicle's heartbeat time to show what it did
-            self._deadline = Wait(t + ANSWER_GRACE_S, self._deadline.what)
+        self._asked.answer(e, self._awaited())
         self._react(ON_ANSWER, (self.phase, e.action), e, t)
 
-    def _refusal(self, e: ActionDone) -> str:
-        text = self._last_text(e.t_s - 5.0)
-        return e.outcome.name if text is None else text
-
-    def _last_text(self, since_t: float) -> str | None:
-        """The autopilot's newest text since since_t: what it says of a refusal."""
-        texts = [s for ts, _, s in self.record.statustexts if ts >= since_t]
-        return texts[-1] if texts else None
-
-    def _answer_connect(self, e: ActionDone, t: float) -> None:
-        if e.outcome is Outcome.OK:
-            self._mavsdk_ready = True
-            self._check_found(t)
-        else:
-            self._fault(t, f"no autopilot answered on {self.options.where} (no HEARTBEAT from component 1): is it "
-                           "running, and is the URL right?", ExitCode.BAD_INPUT)
-
-    def _answer_arm(self, e: ActionDone, t: float) -> None:
-        if e.outcome is not Outcome.OK:
-            self._retry_t = t + RETRY_S  # ArduPilot refuses until its pre-arm checks pass: ask again
-            self._last_refusal = self._refusal(e)
-
-    def _answer_takeoff(self, e: ActionDone, t: float) -> None:
-        if e.outcome is Outcome.OK:
-            self._go(T.TAKEOFF_OK, t)
-        elif self.vehicle.armed:
-            # MAVSDK resends a command whose answer was lost (with the same confirmation, 0), and ArduPilot
-            # refuses a take-off while taking off: the refusal may be the resend's, the first one climbing.
-            # Watch for TAKEOFF_CHECK_S: climbing, it goes on; still on the ground, the refusal stands
-            self._takeoff_refused = self._refusal(e)
-            self._wait(t, TAKEOFF_CHECK_S, "the vehicle to climb")
-            self._check_climbing(t)
-        else:
-            self._fault(t, f"take-off refused: {self._refusal(e)}")
-
-    def _answer_finish(self, e: ActionDone, t: float) -> None:
-        if e.outcome is not Outcome.OK:
-            self._fault(t, f"{self.options.on_finish} refused: {self._refusal(e)}")
-        elif e.action is Action.HOLD:
-            self._hold_accepted = True  # holding once a heartbeat shows the new mode
-            self._holding(t)
-        else:
-            self.streaming = False  # the autopilot has the vehicle now
-            self._go(T.LANDING_OK, t)
-
-    def _answer_land(self, e: ActionDone, t: float) -> None:
-        if e.outcome is Outcome.OK:
-            self.streaming = False
-        else:
-            self._fault(t, f"land refused: {self._refusal(e)}")
-
-    # -- time: the link, retries, deadlines by phase ------------------------------------------------
-
     def _check_time(self, t: float) -> None:
-        heard_t = self.vehicle.heard_t
+        heard_t, asked = self.vehicle.heard_t, self._asked
         if heard_t is not None and t - heard_t > self.options.link_timeout_s:
             self._link_lost(t, t - heard_t)
             return
-        if self._streams_unseen and t - self._streams_asked_t >= STREAM_RETRY_S and \
-                self._stream_answers < len(ARDUPILOT_STREAMS_HZ):
-            self._ask_streams(t)
+        self._out.extend(asked.streams.due(t))
         if self.phase in IN_OFFBOARD and t - self.record.fly_start_t > self.timeout_s:
             self._fault(t, f"the mission did not finish within {self.timeout_s:.0f} s of flight")
             return
-        if self._retry_t is not None and t >= self._retry_t:
+        if asked.retry_due(t):
             self._react(ON_RETRY, self.phase, t)
-        awaited = self._awaited()
-        if awaited is not None and self._unanswered.get(awaited, 0) > 0:
-            return  # the phase's action is still to be answered by MAVSDK; its outcome decides (`_on_action`)
-        if self._deadline is not None and t > self._deadline.until_s:
+        if asked.overdue(t, self._awaited()):
             self._react(ON_DEADLINE, self.phase, t, default="_timed_out")
-
-    def _ask_streams(self, t: float) -> None:
-        self._streams_asked_t, self._stream_answers = t, len(ARDUPILOT_STREAMS_HZ) - len(self._streams_unseen)
-        for msg_id, hz in self._streams_unseen.items():
-            self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
-
-    def _retry_arm(self, t: float) -> None:
-        self._retry_t = None
-        self._out.append(Run(Action.ARM))
-
-    def _retry_home(self, t: float) -> None:
-        self._retry_t = t + 2.0
-        self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
-        if self.mission.home is not None and self.vehicle.origin_geo is None:
-            self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
-
-    def _timed_out(self, t: float) -> None:
-        self._fault(t, f"timed out waiting for {self._deadline.what}")
-
-    def _mode_unchanged(self, t: float) -> None:  # try to arm all the same: the autopilot will say
-        self._go(T.MODE_OK, t)
-
-    def _no_position(self, t: float) -> None:
-        v = self.vehicle
-        missing = "a position estimate (LOCAL_POSITION_NED)" if v.position_local is None else \
-            "a home position (HOME_POSITION)" if not v.home else \
-            "a home position with a latitude and longitude (the mission has a home on the map: the vehicle " \
-            "needs GPS to be placed on it)"
-        self._fault(t, f"timed out waiting for {missing}")
-
-    def _no_readings(self, t: float) -> None:
-        self._fault(t, "no obstacle readings (OBSTACLE_DISTANCE or DISTANCE_SENSOR) arrive, so the companion will "
-                       "not take off; fly with --known-map (every obstacle of the mission is known) or "
-                       "--virtual-sensor (readings computed from the mission's world)", ExitCode.BAD_INPUT)
-
-    def _not_armed(self, t: float) -> None:
-        self._fault(t, f"arming refused: {self._last_refusal}")
-
-    def _not_taken_off(self, t: float) -> None:
-        if self._takeoff_refused is None:
-            self._timed_out(t)
-        else:
-            self._fault(t, f"take-off refused: {self._takeoff_refused}")
-
-    def _not_offboard(self, t: float) -> None:
-        text = self._last_text(t - 10.0)
-        self._fault(t, f"offboard mode refused: {'no answer' if text is None else text}")
-
-    def _not_disarmed(self, t: float) -> None:
-        self._deadline = None
-        self._fault(t, f"the vehicle did not disarm within {t - self.record.phases[-1][0]:.0f} s of landing")
 
     # -- output -------------------------------------------------------------------------------------
 
@@ -812,10 +667,7 @@ class FlightMachine:
             self._emit(v.position, v.tag, "HOLD")
 
     def _command(self, command: int, *params: float) -> None:
-        self._out.append(SendCommand(command, tuple(float(p) for p in params) + (0.0,) * (7 - len(params))))
-
-    def _wait(self, t: float, seconds: float, what: str) -> None:
-        self._deadline = Wait(t + seconds, what)
+        self._out.append(command_long(command, *params))
 
     def _event(self, t: float, text: str) -> None:
         self.record.events.append((t, text))
@@ -826,7 +678,5 @@ class FlightMachine:
 
     def _flush(self) -> list[Out]:
         out, self._out = self._out, []
-        for o in out:
-            if isinstance(o, Run):
-                self._unanswered[o.action] = self._unanswered.get(o.action, 0) + 1
+        self._asked.sent(out)
         return out
