@@ -30,8 +30,10 @@ from typing import NamedTuple
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.exitcode import ExitCode
+from companion.flight.flying import FlyingRules
+from companion.flight.frames import FrameRules
 from companion.flight.navigator import Navigator
-from companion.flight.offboard import ARDUPILOT_GUIDED, PX4_HOLD, PX4_OFFBOARD, Setpoint, autopilot_name
+from companion.flight.offboard import ARDUPILOT_GUIDED, PX4_HOLD, Setpoint, autopilot_name
 from companion.flight.requests import (
     ARM_WAIT_S,
     HOME_WAIT_S,
@@ -51,14 +53,12 @@ from companion.flight.vocabulary import (
     FINISH_ACTION,
     GROUND,
     IN_OFFBOARD,
-    JUMP_WATCHED,
     LANDED,
     LAST_SEEN,
     ON_GROUND,
     TRANSITIONS,
     Action,
     ActionDone,
-    Collision,
     Ending,
     EndingText,
     Event,
@@ -78,7 +78,6 @@ from companion.world import geometry
 from companion.world.mission import Mission
 
 P, T = Phase, Trigger
-CLIMBING_M = 0.5  # this far above the take-off point after a take-off request: the vehicle is taking off
 FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ..."}  # return: where to
 LANDED_TRIGGER = {P.FINISHED: T.DISARMED, P.FAILED: T.LANDED_AFTER_FAULT, P.INTERRUPTED: T.LANDED_AFTER_INTERRUPT}
 
@@ -121,7 +120,7 @@ def _vehicle_fact(name: str) -> property:
     return property(lambda self: getattr(self.vehicle, name), doc=f"the vehicle's {name} (VehicleState)")
 
 
-class FlightMachine(RequestRules):
+class FlightMachine(FrameRules, FlyingRules, RequestRules):
     """One flight, from the first heartbeat to the ending: `start`, then `handle` each event in order."""
 
     def __init__(self, mission: Mission, options: MachineOptions | None = None):
@@ -380,7 +379,7 @@ class FlightMachine(RequestRules):
         if not v.armed:
             self._land_ended(t)
 
-    # -- frames -------------------------------------------------------------------------------------
+    # -- frames: the rules are FrameRules' (frames.py) and in FLY FlyingRules' (flying.py) -----------
 
     def _on_frame(self, e: Frame, t: float) -> None:
         self._asked.streams.saw(e.msg, self.vehicle.sysid)
@@ -389,240 +388,14 @@ class FlightMachine(RequestRules):
     def _on_output_closed(self, e: OutputClosed, t: float) -> None:
         self.record.output_closed_t = t
 
-    def _heard(self, t: float) -> None:
-        """A heartbeat or a position: the link is alive. After a silence the ticks did not catch (a vehicle whose
-        clock ran on faster than ours), one longer than link_timeout_s is a lost link all the same."""
-        silent_s = self.vehicle.heard(t, self.phase not in GROUND, self.options.link_timeout_s)
-        if silent_s is not None:
-            self._event(t, f"the link was silent for {silent_s:.1f} s")
-            if silent_s > self.options.link_timeout_s:
-                self._link_lost(t, silent_s, back=True)
-
     def _on_heartbeat(self, hb, t: float) -> None:
-        self._heard(t)
-        if self.done:
-            return
-        v = self.vehicle
-        rebooted = v.reboot_shown(hb, t) if self.phase not in GROUND else None
-        if rebooted is not None:
-            self._reboot(t, rebooted)
-            return
-        was_armed, mode_changed = v.take_heartbeat(hb)
-        if mode_changed:
-            # PX4 goes back to the mode last chosen when it disarms: OFFBOARD after our flights; it flies nothing
-            why = (", disarmed: PX4 goes back to the last mode chosen when it disarms"
-                   if v.flavour == "px4" and not v.armed and v.offboard else "")
-            self._event(t, f"vehicle mode {v.mode}{why}")
-        self._react(ON_HEARTBEAT, self.phase, t, was_armed)
+        was_armed = self._take_heartbeat(hb, t)
+        if was_armed is not None:
+            self._react(ON_HEARTBEAT, self.phase, t, was_armed)
 
     def _on_position(self, msg, t: float) -> None:
-        self._heard(t)
-        if self.done:
-            return
-        v = self.vehicle
-        jump = v.take_position(msg, t)
-        self._check_positioned(t)
-        if v.anchor is None:
-            if not v.armed:
-                return
-            for note in v.anchor_here():
-                self._event(t, note)
-        v.place(int(msg.time_boot_ms))
-        if jump is not None and v.armed and self.phase in JUMP_WATCHED:
-            # the estimate moved where the vehicle cannot have flown: everything the companion knows (its map, the
-            # path) is anchored to the old one. Hold here, in the new estimate's frame (a target where the vehicle
-            # says it is keeps it where it really is), and land: vertically, away from nothing it cannot see
-            self._fault(t, f"the position jumped by {jump:.1f} m, further than the vehicle can fly (a GPS glitch or "
-                           "an estimator reset): the obstacle map no longer lines up with it")
-            return
-        if v.armed:
-            self.record.airborne.append((t, v.position[0], v.position[1]))
-            self._check_contact(t, v.position)
-        self._react(ON_POSITION, self.phase, v.position, v.tag, t)
-
-    def _on_home(self, msg, t: float) -> None:
-        self._check_positioned(t)
-
-    def _on_reading(self, msg, t: float) -> None:
-        self.nav.read(t, *self.vehicle.reading, at=self.vehicle.position)
-        if self._may(T.READINGS):
-            self._go(T.READINGS, t)
-
-    def _on_clock_back(self, msg, t: float) -> None:
-        self._reboot(t, self.vehicle.rebooted)
-
-    def _on_statustext(self, msg, t: float) -> None:
-        severity, text = self.vehicle.statustext
-        if len(self.record.statustexts) >= 1000:  # a vehicle (or a spoofer) that never stops talking: counted only
-            self.record.dropped["STATUSTEXT"] += 1
-            return
-        self.record.statustexts.append((t, severity, text))
-        if severity <= mavlink.MAV_SEVERITY_CRITICAL and self.vehicle.armed:
-            self._say(f"vehicle {('EMERGENCY', 'ALERT', 'CRITICAL')[severity]}: {text}")
-
-    def _check_found(self, t: float) -> None:
-        if self._may(T.FOUND) and self._asked.connected and self.vehicle.heartbeat is not None:
-            self._go(T.FOUND, t)
-            self._check_positioned(t)
-
-    def _check_positioned(self, t: float) -> None:
-        if self._may(T.POSITIONED) and self.vehicle.positioned():
-            self._go(T.POSITIONED, t)
-
-    def _check_contact(self, t: float, pos: tuple[float, float], slack_m: float = 0.0) -> None:
-        """The flown track against the mission's true obstacles, in every phase: a touch is a collision."""
-        touched = self.obstacles.touched(pos, self.obstacle_time(t), slack_m)
-        if touched is not None:
-            c = Collision(t, touched, pos[0], pos[1], self._activity())
-            self.record.collisions.append(c)
-            self._say(f"COLLISION: the vehicle touches {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}")
-
-    def _activity(self) -> str:
-        """What the vehicle is doing, in words, for messages."""
-        if self.phase is P.LANDING and self._landing_for is None and self.options.on_finish == "rtl":
-            return "returning to launch"
-        if self.nav.returning and self.phase is P.FLYING:
-            return f"returning to {self.nav.return_name}"
-        return {P.FLYING: "flying the mission", P.HOLDING: "holding"}.get(self.phase, self.phase.value)
-
-    # -- heartbeats, by phase -----------------------------------------------------------------------
-
-    def _heartbeat_connecting(self, t: float, was_armed: bool) -> None:
-        self._check_found(t)
-
-    def _heartbeat_selecting(self, t: float, was_armed: bool) -> None:
-        if self.vehicle.armable_mode:
-            self._go(T.MODE_OK, t)
-
-    def _heartbeat_arming(self, t: float, was_armed: bool) -> None:
-        if self.vehicle.armed:
-            self._go(T.ARMED, t)
-
-    def _heartbeat_airborne(self, t: float, was_armed: bool) -> None:
-        if was_armed and not self.vehicle.armed:
-            self._fell(t)
-
-    def _heartbeat_starting_offboard(self, t: float, was_armed: bool) -> None:
-        if self.vehicle.offboard and self._ready_setpoints > 0:
-            self._go(T.OFFBOARD, t)
-        else:
-            self._heartbeat_airborne(t, was_armed)
-
-    def _heartbeat_in_offboard(self, t: float, was_armed: bool) -> None:
-        v = self.vehicle
-        if was_armed and not v.armed:
-            self._fell(t)
-        elif not v.offboard and v.recently_silent(t):
-            self._go(T.FAILSAFE, t, silent_s=v.silence.seconds)
-        elif not v.offboard:
-            self._go(T.FOREIGN_MODE, t)
-
-    def _heartbeat_finishing(self, t: float, was_armed: bool) -> None:
-        if self.vehicle.armed:
-            self._holding(t)
-        else:
-            self._heartbeat_airborne(t, was_armed)
-
-    def _heartbeat_landing(self, t: float, was_armed: bool) -> None:
-        if not self.vehicle.armed:
-            self._land_ended(t)
-
-    def _holding(self, t: float) -> None:
-        """`--on-finish hold`: finished when the autopilot shows a mode of its own (its hold), not before."""
-        if self._hold_accepted and not self.vehicle.offboard:
-            self._go(T.HOLD_OK, t)
-
-    # -- positions, by phase ------------------------------------------------------------------------
-
-    def _position_taking_off(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        if self._check_climbing(t):
-            self._position_climbing(pos, tag, t)
-
-    def _position_climbing(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        if self.vehicle.altitude_m >= 0.9 * self.mission.altitude:
-            self._go(T.AT_ALTITUDE, t)
-            self._position_starting_offboard(pos, tag, t)
-
-    def _position_starting_offboard(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        v = self.vehicle
-        self._emit(pos, tag, "READY")
-        self._ready_setpoints += 1
-        if self._ready_setpoints >= 3 and (self._asked.retry_t is None or t >= self._asked.retry_t) \
-                and self._asked.tries < OFFBOARD_TRIES and not v.offboard:
-            mode = ARDUPILOT_GUIDED if v.flavour == "ardupilot" else PX4_OFFBOARD
-            self._command(mavlink.MAV_CMD_DO_SET_MODE, *mode)
-            self._asked.tries += 1
-            self._asked.retry_t = t + OFFBOARD_RETRY_S
-        elif v.offboard:
-            self._go(T.OFFBOARD, t)
-
-    def _position_held(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        if self._hold_at is not None and self.streaming:
-            self._emit(self._hold_at, tag, "HOLD")
-
-    def _check_climbing(self, t: float) -> bool:
-        """A take-off refused as it climbs: the refusal was a resend's, the first request went through."""
-        alt, refused = self.vehicle.altitude_m, self._asked.takeoff_refused
-        if refused is None or alt < CLIMBING_M:
-            return False
-        self._event(t, f"take-off refused ({refused}), but the vehicle is climbing ({alt:.1f} m): the answer to the "
-                       "first request was lost")
-        self._go(T.TAKEOFF_OK, t)
-        return True
-
-    # -- the FLY phase: the navigator ---------------------------------------------------------------
-
-    def _fly(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        nav = self.nav
-        self.record.track.append((t, pos[0], pos[1], "HOLD" if self.phase is P.HOLDING else nav.planner.mode.value))
-        nav.sense(t, pos, self.obstacle_time(t))
-        stale = nav.stale(t)
-        if stale is not None:
-            if self._may(T.STALE):
-                self._hold_at = pos
-                self.record.holds.append((t, pos[0], pos[1]))
-                self._event(t, f"obstacle readings stale ({stale}): holding at ({pos[0]:.1f}, {pos[1]:.1f})")
-                self._go(T.STALE, t)
-            self._emit(self._hold_at, tag, "HOLD")
-            return
-        if self._may(T.FRESH):
-            self._event(t, "obstacle readings fresh again: resuming")
-            self._go(T.FRESH, t)
-        if nav.defer(t, pos):
-            out = nav.planned
-        elif (out := self._plan(t, pos)) is None:
-            return
-        steer = nav.steer(pos, self.vehicle.velocity, out, self.vehicle.flavour)
-        self._emit(steer.target, tag, steer.mode, steer.velocity, steer.yaw_rad)
-        self._check_done(out, pos, t)
-
-    def _plan(self, t: float, pos: tuple[float, float]):
-        """One planner step on the newest reading; None when the flight ended or lands because of it."""
-        out, fault = self.nav.plan(t, pos, self.vehicle.yaw_rad)
-        for t_s, text in out.events:
-            self._event(t_s, text)
-        self.record.waypoints_reached = min(out.waypoint_index, len(self.mission.waypoints))
-        if fault is not None:
-            self._fault(t, fault)
-        return out if self.phase is P.FLYING else None
-
-    def _plan_deferred(self) -> None:
-        """The planner step a position left for later (see _fly), before anything else happens."""
-        t, pos = self.nav.take_deferred()
-        if self.phase is P.FLYING and (out := self._plan(t, pos)) is not None:
-            self._check_done(out, pos, t)
-
-    def _check_done(self, out, pos: tuple[float, float], t: float) -> None:
-        if not self.nav.arrived(out, pos):
-            return
-        if self.options.on_finish == "return" and not self.nav.returning:
-            self.record.waypoints_reached = len(self.mission.waypoints)
-            (x, y), name = self.nav.return_target(pos, self.vehicle.flavour)
-            self._event(t, f"last waypoint reached at ({pos[0]:.1f}, {pos[1]:.1f}): returning to {name} "
-                           f"({x:.1f}, {y:.1f}) round what the planner knows")
-            self.nav.head_back(t, (x, y), name)
-        else:
-            self._go(T.MISSION_DONE, t)
+        if self._take_position(msg, t):
+            self._react(ON_POSITION, self.phase, self.vehicle.position, self.vehicle.tag, t)
 
     # -- MAVSDK's answers and time passing: the rules are RequestRules' (requests.py) ---------------
 
