@@ -10,6 +10,7 @@ only read. Positions are the mission frame's (x north, y east, metres), times ve
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -23,7 +24,7 @@ if TYPE_CHECKING:
     from companion.flight.requests import Asked
     from companion.flight.truth import TrueObstacles
     from companion.flight.vehicle import VehicleState
-    from companion.flight.vocabulary import FlightRecord, MachineOptions
+    from companion.flight.vocabulary import FlightRecord, Landing, MachineOptions
     from companion.world.mission import Mission
 
 P, T = Phase, Trigger
@@ -45,6 +46,7 @@ class FrameRules:
     _ready_setpoints: int
     _hold_at: tuple[float, float] | None
     _hold_accepted: bool
+    _landing_for: Landing | None
 
     def _heard(self, t: float) -> None:
         """A heartbeat or a position: the link is alive. After a silence the ticks did not catch (a vehicle whose
@@ -147,6 +149,22 @@ class FrameRules:
             return f"returning to {self.nav.return_name}"
         return {P.FLYING: "flying the mission", P.HOLDING: "holding"}.get(self.phase, self.phase.value)
 
+    # -- the endings a frame shows: a disarm in the air, a reboot -----------------------------------
+
+    def _fell(self, t: float) -> None:
+        """Disarmed in the air. Within one position step of a true obstacle that is a collision: the vehicle
+        stops where it touched, before it reports the position that would show the touch."""
+        track = self.record.airborne
+        if len(track) >= 2 and not self.obstacles.in_contact:
+            (_, x0, y0), (_, x1, y1) = track[-2], track[-1]
+            self._check_contact(t, (x1, y1), slack_m=2.0 * math.dist((x0, y0), (x1, y1)))
+        self._go(T.FELL, t)
+
+    def _reboot(self, t: float, how: str) -> None:
+        v = self.vehicle
+        was = f"it was {v.altitude_m:.1f} m up" if v.armed and v.flew else "it was on the ground"
+        self._go(T.REBOOTED, t, how=how, was=was)
+
     # -- heartbeats, by phase -----------------------------------------------------------------------
 
     def _heartbeat_connecting(self, t: float, was_armed: bool) -> None:
@@ -209,14 +227,15 @@ class FrameRules:
         v = self.vehicle
         self._emit(pos, tag, "READY")
         self._ready_setpoints += 1
-        if self._ready_setpoints >= 3 and (self._asked.retry_t is None or t >= self._asked.retry_t) \
-                and self._asked.tries < OFFBOARD_TRIES and not v.offboard:
+        asked = self._asked
+        if v.offboard:
+            self._go(T.OFFBOARD, t)
+        elif self._ready_setpoints >= 3 and (asked.retry_t is None or t >= asked.retry_t) \
+                and asked.tries < OFFBOARD_TRIES:
             mode = ARDUPILOT_GUIDED if v.flavour == "ardupilot" else PX4_OFFBOARD
             self._command(mavlink.MAV_CMD_DO_SET_MODE, *mode)
-            self._asked.tries += 1
-            self._asked.retry_t = t + OFFBOARD_RETRY_S
-        elif v.offboard:
-            self._go(T.OFFBOARD, t)
+            asked.tries += 1
+            asked.retry_t = t + OFFBOARD_RETRY_S
 
     def _position_held(self, pos: tuple[float, float], tag: int, t: float) -> None:
         if self._hold_at is not None and self.streaming:

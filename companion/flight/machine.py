@@ -11,9 +11,11 @@ a whole flight.
 Its four jobs, one module each: the vocabulary (vocabulary.py: the phases, where each trigger leads,
 `TRANSITIONS`, and how each ending reads, `ENDING_TEXTS`), the vehicle's facts (vehicle.py, each frame decoded
 once), the steering in FLY (navigator.py), and here the rules, as tables by phase: what a phase does on entry
-(`ON_ENTRY`), on a heartbeat, a position, an answer and a deadline (`ON_HEARTBEAT`, `ON_POSITION`,
-`ON_ANSWER`, `ON_DEADLINE`). As h2's `H2ConnectionStateMachine`, a transition the table lacks is a bug and
-raises.
+(`ON_ENTRY`), and the rule that runs on a heartbeat, a position, an answer, a retry and a deadline
+(`ON_HEARTBEAT`, `ON_POSITION`, `ON_ANSWER`, `ON_RETRY`, `ON_DEADLINE`). The rules the tables name are the one
+class's methods, written down by what they answer: the vehicle's frames (frames.py), FLY (flying.py), MAVSDK's
+answers, the retries and the deadlines (requests.py). As h2's `H2ConnectionStateMachine`, a transition the
+table lacks is a bug and raises.
 
 Link faults: a silence shorter than the vehicle's offboard-loss timeout leaves the flight as it was (the
 keepalive repeats the last target, without its velocity). A silence after which the vehicle is in a mode of
@@ -25,7 +27,6 @@ LOCAL_POSITION_NED it answers, so a log says which input caused which setpoint.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -65,6 +66,7 @@ from companion.flight.vocabulary import (
     FlightRecord,
     Frame,
     Interrupt,
+    Landing,
     MachineOptions,
     Out,
     OutputClosed,
@@ -79,7 +81,6 @@ from companion.world.mission import Mission
 
 P, T = Phase, Trigger
 FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ..."}  # return: where to
-LANDED_TRIGGER = {P.FINISHED: T.DISARMED, P.FAILED: T.LANDED_AFTER_FAULT, P.INTERRUPTED: T.LANDED_AFTER_INTERRUPT}
 
 # The machine's rules, by phase: the method each input runs there (by name: a test may watch one). Where a
 # trigger leads and how each ending reads are the vocabulary's TRANSITIONS and ENDING_TEXTS.
@@ -107,13 +108,6 @@ ON_RETRY = {P.ARMING: "_retry_arm", P.WAIT_POSITION: "_retry_home"}
 ON_DEADLINE = {P.SELECT_MODE: "_mode_unchanged", P.WAIT_POSITION: "_no_position", P.WAIT_READINGS: "_no_readings",
                P.ARMING: "_not_armed", P.TAKING_OFF: "_not_taken_off", P.STARTING_OFFBOARD: "_not_offboard",
                P.LANDING: "_not_disarmed"}
-
-
-class Landing(NamedTuple):
-    """The ending a landing the companion began leads to, and why it began (the ending's code is the table's)."""
-
-    phase: Phase
-    why: str
 
 
 def _vehicle_fact(name: str) -> property:
@@ -228,14 +222,8 @@ class FlightMachine(FrameRules, FlyingRules, RequestRules):
                  "cause": cause, "then": f"{cause}; then " if cause else "", **facts}
         reason = cause if text.cause_first and cause else text.reason and text.reason.format(**facts)
         vehicle, code, phase = text.vehicle.format(**facts), facts.get("code", text.code), self.phase
-        if phase is P.FINISHED and code == ExitCode.OK:
-            missed = len(self.mission.waypoints) - self.record.waypoints_reached
-            if self.record.collisions:
-                c = self.record.collisions[0]
-                reason = f"collided with {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}"
-                code = ExitCode.FAILED
-            elif missed > 0:
-                reason, code = f"{missed} waypoint(s) not reached", ExitCode.FAILED
+        if phase is P.FINISHED and code == ExitCode.OK and (short := self.record.shortfall(self.mission)) is not None:
+            reason, code = short, ExitCode.FAILED
         self.ending = Ending(phase, reason, vehicle, code)
         self.streaming = False
         # the shell prints the verdict; the record keeps the ending beside the other events
@@ -247,12 +235,12 @@ class FlightMachine(FrameRules, FlyingRules, RequestRules):
         if TRANSITIONS.get((self.phase, T.FAULT)) in ENDINGS:
             self._go(T.FAULT, t, why=why, code=code)
             return
-        self._land_for(Landing(P.FAILED, why), f"{why}: holding, then landing")
+        self._land_for(Landing(T.LANDED_AFTER_FAULT, why), f"{why}: holding, then landing")
         self._go(T.FAULT, t)
 
     def _on_interrupt(self, e: Interrupt, t: float) -> None:
         if TRANSITIONS.get((self.phase, T.INTERRUPT)) is P.LANDING:
-            self._land_for(Landing(P.INTERRUPTED, "interrupted (Ctrl-C)"),
+            self._land_for(Landing(T.LANDED_AFTER_INTERRUPT, "interrupted (Ctrl-C)"),
                            "interrupted: holding, then landing (Ctrl-C again leaves the landing to the autopilot)")
         self._go(T.INTERRUPT, t)
 
@@ -264,25 +252,11 @@ class FlightMachine(FrameRules, FlyingRules, RequestRules):
             self._out.append(Run(Action.LAND))
 
     def _land_ended(self, t: float) -> None:
-        """Disarmed while landing: where the landing was heading (FINISHED, or the cause's ending)."""
+        """Disarmed while landing: where the landing was heading (as asked, or the cause's ending)."""
         if not self.vehicle.low:
             self._fell(t)
             return
-        self._go(LANDED_TRIGGER[self._landing_for.phase if self._landing_for else P.FINISHED], t)
-
-    def _fell(self, t: float) -> None:
-        """Disarmed in the air. Within one position step of a true obstacle that is a collision: the vehicle
-        stops where it touched, before it reports the position that would show the touch."""
-        track = self.record.airborne
-        if len(track) >= 2 and not self.obstacles.in_contact:
-            (_, x0, y0), (_, x1, y1) = track[-2], track[-1]
-            self._check_contact(t, (x1, y1), slack_m=2.0 * math.dist((x0, y0), (x1, y1)))
-        self._go(T.FELL, t)
-
-    def _reboot(self, t: float, how: str) -> None:
-        v = self.vehicle
-        was = f"it was {v.altitude_m:.1f} m up" if v.armed and v.flew else "it was on the ground"
-        self._go(T.REBOOTED, t, how=how, was=was)
+        self._go(self._landing_for.trigger if self._landing_for else T.DISARMED, t)
 
     def _link_lost(self, t: float, silent_s: float, back: bool = False) -> None:
         """Nothing from the vehicle for silent_s (back: a frame came after it, too late)."""
@@ -299,13 +273,10 @@ class FlightMachine(FrameRules, FlyingRules, RequestRules):
         self._say(f"found {'an' if name[0] in 'AEIOU' else 'a'} {name} autopilot (system {v.sysid})")
         if v.flavour == "ardupilot":  # ArduPilot streams nothing it was not asked for
             self._out.extend(self._asked.streams.start(t))
-        self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
-        if self.mission.home is not None:  # placed on the map: the origin of the vehicle's local frame
-            self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+        self._request_home(t, origin=self.mission.home is not None)
         if v.position is None:
             self._say("waiting for a position estimate ...")
         self._wait(t, self.options.position_wait_s + HOME_WAIT_S, "a position estimate and a home position")
-        self._asked.retry_t = t + 2.0
 
     def _enter_wait_readings(self, t: float) -> None:
         if self.options.known_map or self.options.virtual_sensor:

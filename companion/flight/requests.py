@@ -207,9 +207,14 @@ class RequestRules:
         self._out.append(Run(Action.ARM))
 
     def _retry_home(self, t: float) -> None:
+        self._request_home(t, origin=self.mission.home is not None and self.vehicle.origin_geo is None)
+
+    def _request_home(self, t: float, origin: bool) -> None:
+        """HOME_POSITION asked for, and with `origin` GPS_GLOBAL_ORIGIN (a mission placed on the map needs the
+        origin of the vehicle's local frame); asked again in 2 s while WAIT_POSITION lasts."""
         self._asked.retry_t = t + 2.0
         self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
-        if self.mission.home is not None and self.vehicle.origin_geo is None:
+        if origin:
             self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
 
     def _timed_out(self, t: float) -> None:

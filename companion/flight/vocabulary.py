@@ -28,10 +28,13 @@ from __future__ import annotations
 import enum
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 
 from companion.exitcode import ExitCode
 from companion.flight.offboard import Setpoint
+
+if TYPE_CHECKING:
+    from companion.world.mission import Mission
 
 Finish = Literal["land", "hold", "rtl", "return"]
 
@@ -279,6 +282,14 @@ class Ending:
     exit_code: int
 
 
+class Landing(NamedTuple):
+    """A landing the companion began: the trigger its disarm fires (where that leads, and how it reads, are the
+    tables'), and why it began."""
+
+    trigger: Trigger
+    why: str
+
+
 @dataclass(frozen=True)
 class Collision:
     t_s: float
@@ -359,6 +370,15 @@ class FlightRecord:
     fly_start_t: float | None = None
     fly_end_t: float | None = None
     output_closed_t: float | None = None
+
+    def shortfall(self, mission: Mission) -> str | None:
+        """Why a flight that finished as asked did not do what it was asked: it touched an obstacle, or it missed
+        a waypoint (None: it did not fall short)."""
+        if self.collisions:
+            c = self.collisions[0]
+            return f"collided with {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}"
+        missed = len(mission.waypoints) - self.waypoints_reached
+        return f"{missed} waypoint(s) not reached" if missed > 0 else None
 
 
 @dataclass(frozen=True)
