@@ -94,7 +94,7 @@ class Asked:
     # actions sent and not answered yet, by action. MAVSDK resends a command whose answer is lost on its own
     # wall-clock timer and always answers (the shell bounds it in wall time too): at a speed-up its 2 s are many
     # vehicle seconds, so a phase's vehicle-time wait for its action does not run out while that answer is due
-    # (`_check_time`); the answer decides
+    # (`overdue`); the answer decides
     unanswered: Counter = field(default_factory=Counter)
     connected: bool = False  # MAVSDK's connect succeeded
     last_refusal: str = "no answer"  # of arming
