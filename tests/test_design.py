@@ -168,8 +168,9 @@ def test_no_import_circle():
         pytest.fail(f"import circle: {' -> '.join(err.args[1])}")
 
 
-# what two commands share (argument groups, the built-in sim's wiring); cli.py is the dispatcher
-SHARED_COMMAND_MODULES = {"options", "builtin"}
+# what two commands share (argument groups, the built-in sim's wiring, the mission protocol's session); cli.py is
+# the dispatcher
+SHARED_COMMAND_MODULES = {"options", "builtin", "mission_link"}
 
 
 def test_a_command_imports_no_other_command_only_the_shared_modules():

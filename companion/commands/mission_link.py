@@ -1,0 +1,210 @@
+"""The mission protocol over a link to the vehicle, as a ground station runs it: what `companion mission` and
+`companion fly --connect` (without a mission file) share.
+
+    await session(url, key, connect_timeout_s, timeout_s, work)   # work(link) once the autopilot is heard
+    held = await download(link)                                     # its mission, fence and rally, and its home
+
+The protocol itself is companion/link/mission_transfer.py (sans-I/O); this is its asyncio shell over the relay
+(companion/link/relay.py), timing each answer on the wall clock as QGroundControl's PlanManager and MAVProxy's
+wp module do. ArduPilot holds home as its mission's seq 0 (AP_Mission: "the first command is home"), PX4 holds
+none and tells it in HOME_POSITION (asked for with MAV_CMD_REQUEST_MESSAGE).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import sys
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.link.ids import is_autopilot_heartbeat
+from companion.link.mission_transfer import (
+    FENCE,
+    GLOBAL_FRAMES,
+    ITEM_TIMEOUT_S,
+    MISSION,
+    RALLY,
+    TIMEOUT_S,
+    TYPE_NAMES,
+    MissionDownload,
+    MissionItem,
+    MissionUpload,
+)
+from companion.link.relay import Relay
+from companion.world import qgc
+
+M = mavlink
+PLAN_FRAME = {5: 0, 6: 3, 11: 10}  # a plan's items name the float frames; _INT only says x and y are integers
+ARDUPILOT = M.MAV_AUTOPILOT_ARDUPILOTMEGA  # its mission's seq 0 is home
+
+
+class TransferFailed(Exception):
+    """The vehicle was not heard, refused a transfer, or went silent in one: the line says which item."""
+
+
+class _Heartbeat:
+    """A ground station's HEARTBEAT once a second, as QGC and MAVProxy send it: a vehicle that listens
+    (udpout to it, or a `companion sim --listen`) answers only a peer it has heard."""
+
+    def __init__(self, relay: Relay) -> None:
+        self.relay, self.next_s = relay, 0.0
+
+    def due(self, now_s: float) -> None:
+        if now_s >= self.next_s:
+            self.next_s = now_s + 1.0
+            self.relay.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+
+
+class MissionLink:
+    """The relay, the vehicle it found, and what it said besides the transfer (its home)."""
+
+    def __init__(self, relay: Relay, vehicle: tuple[int, int], autopilot: int, timeout_s: float) -> None:
+        self.relay, self.vehicle, self.autopilot, self.timeout_s = relay, vehicle, autopilot, timeout_s
+        self.own = (relay.codec.srcSystem, relay.codec.srcComponent)
+        self.home: tuple[float, float, float] | None = None
+        self.heartbeat = _Heartbeat(relay)
+
+    @property
+    def ardupilot(self) -> bool:
+        return self.autopilot == ARDUPILOT
+
+    def name(self) -> str:
+        return f"system {self.vehicle[0]} ({'ArduPilot' if self.ardupilot else 'PX4'})"
+
+    def seen(self, msg) -> None:  # noqa: ANN001 - a pymavlink message
+        if msg.get_type() == "HOME_POSITION" and msg.get_srcSystem() == self.vehicle[0]:
+            self.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1e3)
+
+    async def transfer(self, machine: MissionUpload | MissionDownload) -> str | None:
+        """Run one transfer to its end; its error, or None."""
+        for m in machine.start(time.monotonic()):
+            self.relay.send(m)
+        while not machine.done:
+            self.heartbeat.due(time.monotonic())
+            wait_s = max(0.0, min(machine.deadline_s - time.monotonic(), 1.0))
+            out = []
+            with contextlib.suppress(TimeoutError):
+                _, msg, _ = await asyncio.wait_for(self.relay.queue.get(), wait_s)
+                if hasattr(msg, "get_type"):
+                    self.seen(msg)
+                    out += machine.handle(msg, time.monotonic())
+            out += machine.tick(time.monotonic())
+            for m in out:
+                self.relay.send(m)
+        return machine.error
+
+
+async def session(url: str, key: bytes | None, connect_timeout_s: float, timeout_s: float,
+                  work: Callable[[MissionLink], Awaitable[int]]) -> int:
+    """Open the link (MAVSDK syntax), wait for the autopilot's heartbeat, run `work` on it, close it.
+    TransferFailed when no autopilot is heard within connect_timeout_s (wall seconds)."""
+    relay = await Relay.open(url, None, signing_key=key)
+    try:
+        deadline, heartbeat = time.monotonic() + connect_timeout_s, _Heartbeat(relay)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TransferFailed(f"no autopilot heartbeat on {url} within {connect_timeout_s:g} s")
+            heartbeat.due(time.monotonic())
+            try:
+                _, msg, _ = await asyncio.wait_for(relay.queue.get(), min(left, 1.0))
+            except TimeoutError:
+                continue
+            if hasattr(msg, "get_type") and is_autopilot_heartbeat(msg):
+                break
+        link = MissionLink(relay, (msg.get_srcSystem(), msg.get_srcComponent()), msg.autopilot, timeout_s)
+        return await work(link)
+    finally:
+        relay.close()
+
+
+def to_vehicle(item: qgc.Item) -> MissionItem:
+    """A file's item as MISSION_ITEM_INT carries it (a null parameter as NaN, a null position as 0, 0)."""
+    p = [float("nan") if x is None else x for x in item.params]
+    if item.frame in GLOBAL_FRAMES:
+        x, y = (0 if v is None else round(v * 1e7) for v in item.params[4:6])
+    else:
+        x, y = (0 if v is None else round(v) for v in item.params[4:6])
+    return MissionItem(item.command, item.frame, tuple(p[:4]), x, y, 0.0 if item.params[6] is None else p[6])
+
+
+def from_vehicle(item: MissionItem, seq: int) -> qgc.Item:
+    """A downloaded item as a file's, named by its seq on the vehicle."""
+    scale = 1e7 if item.frame in GLOBAL_FRAMES else 1.0  # a division: 473976521 / 1e7 is 47.3976521 exactly
+    return qgc.Item(f"seq {seq}", False, item.command, PLAN_FRAME.get(item.frame, item.frame),
+                    (*item.params, item.x / scale, item.y / scale, item.z))
+
+
+def counts(lists: dict[int, list]) -> str:
+    """What a transfer carried, as its line says it: "mission 5 item(s), geofence 0 item(s), ..."."""
+    return ", ".join(f"{TYPE_NAMES[t]} {len(items)} item(s)" for t, items in lists.items())
+
+
+async def upload(link: MissionLink, lists: qgc.VehicleLists, with_fence: bool) -> str:
+    """Send the mission (and, with_fence, the geofence and rally points); the line that says what went up.
+    TransferFailed naming the item the vehicle refused or went silent at."""
+    mission = [to_vehicle(it) for it in lists.mission]
+    if link.ardupilot:  # its seq 0 is home: any decodable item, which it ignores (AP_Mission::replace_cmd)
+        lat, lon, alt = lists.home
+        mission.insert(0, MissionItem(M.MAV_CMD_NAV_WAYPOINT, M.MAV_FRAME_GLOBAL, (0.0, 0.0, 0.0, 0.0),
+                                      round(lat * 1e7), round(lon * 1e7), alt))
+    sent = {MISSION: mission}
+    if with_fence:
+        sent |= {FENCE: [to_vehicle(it) for it in lists.fence], RALLY: [to_vehicle(it) for it in lists.rally]}
+    for kind, items in sent.items():
+        error = await link.transfer(MissionUpload(items, kind, link.vehicle, link.own, link.timeout_s))
+        if error:
+            raise TransferFailed(error)
+    return f"uploaded to {link.name()}: {counts(sent)}"
+
+
+@dataclass(frozen=True)
+class HeldMission:
+    """What a vehicle holds, downloaded: the lists (home first, each item named by its seq on the vehicle), what
+    came of each type (for the line that says so), and which vehicle it was."""
+
+    lists: qgc.VehicleLists
+    counts: dict[int, list[MissionItem]]
+    vehicle: str  # "system 1 (PX4)"
+
+    def summary(self) -> str:
+        return f"downloaded from {self.vehicle}: {counts(self.counts)}"
+
+
+async def download(link: MissionLink, kinds: tuple[int, ...] = (MISSION, FENCE, RALLY)) -> HeldMission:
+    """Download the vehicle's lists of `kinds` and its home (ArduPilot's seq 0, PX4's HOME_POSITION; without either,
+    the first positioned item's, with a warning on stderr). TransferFailed naming the item the download stopped at,
+    or saying that there is no home to be had."""
+    if not link.ardupilot:  # PX4 keeps home apart from the mission
+        link.relay.send(link.relay.codec.command_long_encode(*link.vehicle, M.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                             M.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0))
+    got: dict[int, list[MissionItem]] = {}
+    for kind in kinds:
+        machine = MissionDownload(kind, link.vehicle, link.own, link.timeout_s,
+                                  item_timeout_s=link.timeout_s * ITEM_TIMEOUT_S / TIMEOUT_S)
+        error = await link.transfer(machine)
+        if error:
+            raise TransferFailed(error)
+        got[kind] = machine.items
+    mission, first_seq = got[MISSION], 0
+    if link.ardupilot and mission:
+        home_item, mission, first_seq = mission[0], mission[1:], 1
+        home = (home_item.x / 1e7, home_item.y / 1e7, home_item.z)
+    else:
+        home = link.home
+    if home is None:
+        first = next((it for it in mission if it.frame in GLOBAL_FRAMES and (it.x or it.y)), None)
+        if first is None:
+            held = "its mission has no position" if mission else "it holds no mission"
+            raise TransferFailed(f"{link.name()} sent no HOME_POSITION and {held}: a file needs a home")
+        home = (first.x / 1e7, first.y / 1e7, 0.0)
+        print(f"companion: warning: {link.name()} sent no HOME_POSITION: the file's home is the first item's "
+              "position", file=sys.stderr)
+    lists = qgc.VehicleLists(home, [from_vehicle(it, first_seq + k) for k, it in enumerate(mission)],
+                             [from_vehicle(it, k) for k, it in enumerate(got.get(FENCE, []))],
+                             [from_vehicle(it, k) for k, it in enumerate(got.get(RALLY, []))])
+    return HeldMission(lists, got, link.name())
