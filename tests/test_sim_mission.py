@@ -80,6 +80,27 @@ def recv(m, kinds, timeout=10.0):
     return msg
 
 
+def mavwp_upload(m, path, home_row: bool = True) -> mavwp.MAVWPLoader:
+    """Upload a QGC WPL file to the vehicle on `m` as MAVProxy's `wp load` does, with pymavlink's own mission
+    client: each request answered with the item it names, until the vehicle's ACK. Row 0 is home: sent as seq 0
+    (ArduPilot's home, which it ignores), or, home_row False, left out (as QGC uploads to PX4)."""
+    assert m.wait_heartbeat(timeout=10) is not None
+    loader = mavwp.MAVWPLoader(m.target_system, m.target_component)
+    loader.load(str(path))
+    if not home_row:
+        loader.remove(loader.wp(0))
+    n = loader.count()
+    m.waypoint_clear_all_send()
+    assert recv(m, "MISSION_ACK").type == M.MAV_MISSION_ACCEPTED
+    m.waypoint_count_send(n)
+    while True:  # MAVProxy's wp module: answer each request with the item it names, until the ACK
+        msg = recv(m, ["MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK"])
+        if msg.get_type() == "MISSION_ACK":
+            assert msg.type == M.MAV_MISSION_ACCEPTED
+            return loader
+        m.mav.send(loader.wp(msg.seq))
+
+
 async def with_sim(flavour: str, side, home=FIELD_HOME, **core):
     port = free_port()
     sim = await SimShell.start(world(), flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=1.0, home=home, **core)
@@ -95,18 +116,8 @@ async def test_pymavlink_mavwp_uploads_a_mission_and_downloads_it_back_item_for_
     def side(port: int, sim: SimShell) -> None:
         m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
                                        dialect="ardupilotmega")
-        assert m.wait_heartbeat(timeout=10) is not None
-        loader = mavwp.MAVWPLoader(m.target_system, m.target_component)
-        n = loader.load(str(MISSIONS / "qgc-field.waypoints"))  # row 0 is home, as MAVProxy's wp load sends it
-        m.waypoint_clear_all_send()
-        assert recv(m, "MISSION_ACK").type == M.MAV_MISSION_ACCEPTED
-        m.waypoint_count_send(n)
-        while True:  # MAVProxy's wp module: answer each request with the item it names, until the ACK
-            msg = recv(m, ["MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK"])
-            if msg.get_type() == "MISSION_ACK":
-                assert msg.type == M.MAV_MISSION_ACCEPTED
-                break
-            m.mav.send(loader.wp(msg.seq))
+        loader = mavwp_upload(m, MISSIONS / "qgc-field.waypoints")
+        n = loader.count()
         m.waypoint_request_list_send()  # and `wp list`
         count = recv(m, "MISSION_COUNT").count
         assert count == n

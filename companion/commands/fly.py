@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from companion.commands.builtin import SimFailed, fly_builtin
+from companion.commands.mission_link import TransferFailed, download, session
 from companion.commands.options import (
     add_fault_arguments,
     add_signing_argument,
@@ -30,16 +31,19 @@ from companion.commands.options import (
     bad_input,
     faults_from_args,
     print_error,
+    say,
     warm_up_astar,
 )
 from companion.exitcode import ExitCode
 from companion.flight.machine import MachineOptions
+from companion.link.mission_transfer import TIMEOUT_S
+from companion.link.relay import LinkError
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.tlog import default_log_path
 from companion.link.url import MavlinkUrl
 from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, describe_faults, plot_help
-from companion.world.load import load_mission
-from companion.world.mission import ALGORITHMS
+from companion.world.load import held_mission, load_mission, read_settings
+from companion.world.mission import ALGORITHMS, Mission, MissionError
 
 if TYPE_CHECKING:
     from companion.flight.shell import Flight
@@ -63,11 +67,16 @@ def speedup_arg(text: str) -> float:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fly", help="fly a mission over MAVLink (default: against the built-in sim)", allow_abbrev=False)
-    p.add_argument("mission", help="mission file (JSON)")
+    p.add_argument("mission", nargs="?", help="mission file (.json, .plan, .waypoints); without one, --connect "
+                   "flies the mission the vehicle holds (its mission, geofence and rally points, downloaded)")
     add_verbosity_arguments(p)
     p.add_argument("--connect", metavar="URL",
                    help="vehicle link, MAVSDK syntax (udpin://0.0.0.0:14540, serial:///dev/ttyACM0:57600); "
                         "default: start the built-in sim")
+    p.add_argument("--settings", metavar="FILE.json",
+                   help="with --connect and no mission file: the planner, sensor and vehicle settings of the "
+                        "vehicle's mission (a JSON object with those blocks, or a mission of ours whose blocks are "
+                        "taken; default: the defaults)")
     p.add_argument("--algorithm", choices=ALGORITHMS, help="override the mission's planner")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
                    help="flavour of the built-in sim (a real vehicle tells its own)")
@@ -121,6 +130,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def problems(args: argparse.Namespace) -> list[str]:
     """Everything wrong with the command line, found before anything starts."""
     out = []
+    if args.mission is None and not args.connect:
+        out.append("no mission: name a mission file, or --connect URL to fly the mission the vehicle holds")
+    if args.settings and args.mission is not None:
+        out.append("--settings applies to the vehicle's mission (--connect without a mission file); a mission file "
+                   "holds its own settings")
     for flag, value in (("--timeout", args.timeout), ("--connect-timeout", args.connect_timeout),
                         ("--link-timeout", args.link_timeout), ("--stall", args.stall)):
         if value is not None and not (math.isfinite(value) and value > 0):
@@ -161,21 +175,42 @@ def problems(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def held(args: argparse.Namespace, key: bytes | None, settings: dict[str, Any] | None) -> Mission | ExitCode:
+    """The mission the vehicle on --connect holds, downloaded (mission, geofence, rally points) and read as its plan
+    would be; the download's line said. FAILED when the download fails; MissionError (exit 2) when the vehicle holds
+    no mission or one the companion cannot fly, before anything is armed."""
+    try:
+        got = asyncio.run(session(MavlinkUrl.parse(args.connect).mavsdk, key, args.connect_timeout, TIMEOUT_S,
+                                  download))
+    except (LinkError, TransferFailed) as err:
+        print_error(f"the vehicle's mission was not downloaded: {err}")
+        return ExitCode.FAILED
+    say(args, got.summary())
+    mission = held_mission(got.lists, f"{got.vehicle} on {args.connect}", settings)
+    return mission.model_copy(update={"description": f"{mission.description}: {got.summary()}"})
+
+
 def run(args: argparse.Namespace) -> int:
-    mission = load_mission(args.mission)  # bad input exits 2 here, before anything starts
-    if args.algorithm:
-        mission = mission.with_algorithm(args.algorithm)
+    # a mission file's bad input exits 2 here, before anything starts
+    mission = load_mission(args.mission) if args.mission is not None else None
     found = problems(args)
-    key = faults = None
+    key = faults = settings = None
     try:
         key = load_key(args.signing_key)
-        faults = None if args.connect else faults_from_args(args, mission.faults)
-    except (SigningKeyError, ValueError) as err:
+        faults = faults_from_args(args, mission.faults) if mission is not None and not args.connect else None
+        settings = read_settings(args.settings) if args.settings and args.mission is None else None
+    except (SigningKeyError, ValueError, MissionError) as err:
         found.append(str(err))
     for problem in found:
         bad_input(problem)
     if found:
         return ExitCode.BAD_INPUT
+    if mission is None:
+        mission = held(args, key, settings)
+        if isinstance(mission, ExitCode):
+            return mission
+    if args.algorithm:
+        mission = mission.with_algorithm(args.algorithm)
     # what the sim injects (nothing a real vehicle is told of): the sidecar keeps it, for `companion replay` to show
     mission = mission.model_copy(update={"faults": faults})
     log = None
@@ -188,7 +223,8 @@ def run(args: argparse.Namespace) -> int:
                              feed_forward=not args.position_only, yaw_along_path=args.yaw_along_path,
                              where=args.connect or "the built-in sim")
     options = FlyOptions(url=MavlinkUrl.parse(args.connect).mavsdk if args.connect else "", machine=machine,
-                         mission_file=str(args.mission), log=log, report=Path(args.report) if args.report else None,
+                         mission_file=None if args.mission is None else str(args.mission), log=log,
+                         report=Path(args.report) if args.report else None,
                          plot=Path(args.plot) if args.plot else None, connect_timeout_s=args.connect_timeout,
                          signing_key=key, lockstep=bool(args.connect and args.lockstep), verbosity=args.verbosity,
                          faults=describe_faults(faults))

@@ -18,6 +18,7 @@ import sys
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -40,6 +41,7 @@ from companion.world import qgc
 M = mavlink
 PLAN_FRAME = {5: 0, 6: 3, 11: 10}  # a plan's items name the float frames; _INT only says x and y are integers
 ARDUPILOT = M.MAV_AUTOPILOT_ARDUPILOTMEGA  # its mission's seq 0 is home
+T = TypeVar("T")
 
 
 class TransferFailed(Exception):
@@ -99,7 +101,7 @@ class MissionLink:
 
 
 async def session(url: str, key: bytes | None, connect_timeout_s: float, timeout_s: float,
-                  work: Callable[[MissionLink], Awaitable[int]]) -> int:
+                  work: Callable[[MissionLink], Awaitable[T]]) -> T:
     """Open the link (MAVSDK syntax), wait for the autopilot's heartbeat, run `work` on it, close it.
     TransferFailed when no autopilot is heard within connect_timeout_s (wall seconds)."""
     relay = await Relay.open(url, None, signing_key=key)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import stat
 import warnings
 from pathlib import Path
@@ -217,3 +218,68 @@ def vehicle_lists(path: str | Path, home: tuple[float, float, float | None] | No
                            "(a \"home\": {\"lat\", \"lon\", \"alt\"} field, or --home LAT,LON[,ALT])",
                            has_value=False)
     return qgc.plan_lists(qgc.plan_from(doc, mission)[0], source)
+
+
+# -- the mission a vehicle holds ---------------------------------------------------------------------------
+
+HELD_NAME = "vehicle-mission"  # the name of a mission downloaded from the vehicle (its log's, its report's)
+SETTINGS_BLOCKS = ("planner", "sensor", "vehicle")
+# the smallest mission our model takes: a settings file's blocks are checked inside it, so that a bad setting is
+# refused with the model's own message, naming the settings file and the field
+_SETTINGS_PROBE = {"name": "settings", "start": [0, 0], "waypoints": [[1, 0]], "world": {"bounds": [[-5, -5], [5, 5]]}}
+
+
+def read_settings(path: str | Path) -> dict[str, Any]:
+    """The planner, sensor and vehicle blocks of a settings file (`fly --settings`), checked: a JSON object
+    with some of those three, or a whole mission of ours whose blocks are taken (its route and world are not).
+    MissionError naming the file and the field."""
+    source, data = str(path), read_json(path)
+    if not isinstance(data, dict):
+        raise MissionError(source, "$", "a settings file is a JSON object with planner, sensor and vehicle blocks "
+                           "(or a mission of ours)", type(data).__name__)
+    if "waypoints" in data or "world" in data:  # a mission of ours: it must be one
+        parse_mission(data, source)
+    else:
+        extra = sorted(set(data) - set(SETTINGS_BLOCKS))
+        if extra:
+            raise MissionError(source, f"$.{extra[0]}", "is no setting: a settings file holds planner, sensor and "
+                               "vehicle (the vehicle's mission gives the route and the world)", has_value=False)
+        parse_mission({**_SETTINGS_PROBE, **data}, source)
+    return {k: data[k] for k in SETTINGS_BLOCKS if k in data}
+
+
+def held_mission(lists: qgc.VehicleLists, source: str, settings: dict[str, Any] | None = None,
+                 name: str = HELD_NAME) -> Mission:
+    """The mission a vehicle holds (its downloaded mission, fence and rally lists) as a validated mission, read as
+    its plan would be (qgc.plan_of_lists, then qgc.plan_document): about the vehicle's home, the world its fence
+    and exclusions (bounds: the fence's box, or the box round the points grown by qgc.BOUNDS_MARGIN_M), nothing
+    else known; `settings` (read_settings) replace the planner, sensor and vehicle defaults. `source` names the
+    vehicle in every message ("system 1 (PX4) on udpin://..."), and an item by its seq on the vehicle; what is
+    flown differently is a MissionWarning, what cannot fly (an empty mission too) a MissionError."""
+    if not lists.mission:
+        raise MissionError(source, "", "holds no mission: upload one first (from QGroundControl, MAVProxy's wp load "
+                           "or `companion mission upload FILE --connect URL`), or fly a mission file",
+                           has_value=False)
+    try:
+        doc, where, notes = qgc.plan_document(qgc.plan_of_lists(lists), source, name)
+        doc["description"] = f"the mission {source} held"
+        for block, values in (settings or {}).items():
+            doc[block] = {**doc.get(block, {}), **values}
+        for note in notes:
+            warnings.warn(MissionWarning(f"{source}: {_on_vehicle(note, lists)}"), stacklevel=2)
+        try:
+            return parse_mission(doc, source)
+        except MissionError as err:
+            raise qgc.in_file(err, where) from None
+    except MissionError as err:
+        raise MissionError(source, _on_vehicle(err.path, lists), _on_vehicle(err.message, lists), err.value,
+                           err.has_value) from None
+
+
+_PLAN_ITEM = re.compile(r"\$\.mission\.items\[(\d+)\]")
+
+
+def _on_vehicle(text: str, lists: qgc.VehicleLists) -> str:
+    """A plan's place as the vehicle has it: its mission's item k is the seq the download named it by."""
+    text = _PLAN_ITEM.sub(lambda m: lists.mission[int(m[1])].path, text)
+    return text.replace("$.mission.plannedHomePosition", "home").replace("$.mission.items", "the mission")
