@@ -10,6 +10,9 @@ import asyncio
 import copy
 import json
 import math
+import tempfile
+import warnings
+from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
@@ -19,7 +22,7 @@ from companion.flight.machine import Action, MachineOptions, Phase
 from companion.flight.shell import Flight, FlyOptions
 from companion.sim.autopilot import Autopilot
 from companion.sim.shell import SimShell
-from companion.world import geodesy
+from companion.world import geodesy, qgc
 from companion.world.load import load_mission
 from companion.world.mission import MissionError, MissionWarning, parse_mission
 from tests.conftest import MISSIONS, free_port
@@ -431,3 +434,166 @@ def test_a_map_mission_does_not_arm_a_vehicle_that_cannot_say_where_it_is_on_the
             break
     assert v.phase is Phase.FAILED and Action.ARM not in v.runs()
     assert "latitude and longitude" in v.machine.ending.reason
+
+
+# -- the property: .plan -> JSON -> .waypoints -> .plan keeps every supported item ------------------------------
+# (what `companion convert` does, through companion/world/load.py's convert; tests/test_fences.py holds the fence and
+# rally points to it, this every item a plan may hold: the frames, take-off, waypoints, each ending, the fence and
+# exclusion shapes, rally points; compared as the missions they load as, field by field)
+
+from hypothesis import HealthCheck, assume, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+ROUND_TRIP_M = 0.01  # every point within 1 cm of where it was; every other number the same
+AMSL_FRAMES, RELATIVE_FRAMES = (0, 5), (3, 6)
+VEHICLE_DISC_M = 0.5 + 1.0 + 0.1  # the default vehicle radius and safety margin, and a little
+
+
+def _ring(center, radius_m, corners, turn=0.0):
+    return [(center[0] + radius_m * math.cos(turn + 2 * math.pi * k / corners),
+             center[1] + radius_m * math.sin(turn + 2 * math.pi * k / corners)) for k in range(corners)]
+
+
+@st.composite
+def vocabulary_plans(draw):
+    """A QGC plan of the items the companion flies, in any frame it takes: an optional take-off (with or without a
+    position), 1-5 waypoints, each ending (none, a land here, at the last waypoint or elsewhere, a return), no fence,
+    an inclusion polygon or circle, 0-2 exclusion zones (polygon or circle) and 0-3 rally points, about a home
+    anywhere on earth at any altitude."""
+    home = geodesy.Reference(draw(st.floats(-60.0, 60.0)), draw(st.floats(-179.0, 179.0)))
+    # a .waypoints file's 0, 0 is "no position" (Mission Planner's, ArduPilot's "here"): no point there, the format
+    # has no way to hold it
+    assume(math.hypot(home.lat_deg, home.lon_deg) > 0.01)
+    home_alt = draw(st.floats(-50.0, 3000.0))
+    altitude = draw(st.floats(2.0, 120.0))  # one altitude above home: the model flies one
+    reach = draw(st.floats(60.0, 300.0))  # every point within this of home
+    points = draw(st.lists(st.tuples(st.floats(-reach, reach), st.floats(-reach, reach)), min_size=1, max_size=6))
+    ending = draw(st.sampled_from(["none", "land-here", "land-last", "land-at", "rtl"]))
+    waypoints, land_at = (points[:-1], points[-1]) if ending == "land-at" and len(points) > 1 else (points, None)
+    zones = draw(st.lists(st.tuples(st.sampled_from(["polygon", "circle"]),
+                                    st.tuples(st.floats(-reach, reach), st.floats(-reach, reach)),
+                                    st.floats(2.0, 15.0)), max_size=2))
+    rally = draw(st.lists(st.tuples(st.tuples(st.floats(-reach, reach), st.floats(-reach, reach)),
+                                    st.floats(5.0, 120.0)), max_size=3))
+    flown = [(0.0, 0.0), *points, *(p for p, _ in rally)]
+    for _, center, radius in zones:  # nothing the vehicle flies to may lie in a no-fly zone, nor zones overlap it
+        assume(all(math.dist(p, center) > radius * math.sqrt(2) + VEHICLE_DISC_M for p in flown))
+    fence = draw(st.sampled_from(["none", "polygon", "circle"]))
+    fence_radius = reach * math.sqrt(2) * 2 + 20.0  # a triangle's inscribed circle is half its radius
+
+    def ll(p):
+        return list(home.reproject(*p))
+
+    def item(command, frame, at, alt):
+        return {"AMSLAltAboveTerrain": None, "Altitude": alt, "AltitudeMode": 1, "autoContinue": True,
+                "command": command, "doJumpId": 1, "frame": frame, "params": [0, 0, 0, None, *at, alt],
+                "type": "SimpleItem"}
+
+    def alt_in(frame):
+        return home_alt + altitude if frame in AMSL_FRAMES else altitude
+
+    frames = st.sampled_from(AMSL_FRAMES + RELATIVE_FRAMES)
+    items = []
+    if draw(st.booleans()):
+        frame = draw(frames)
+        items.append(item(22, frame, ll((0.0, 0.0)) if draw(st.booleans()) else [None, None], alt_in(frame)))
+    for w in waypoints:
+        frame = draw(frames)
+        items.append(item(16, frame, ll(w), alt_in(frame)))
+    if ending == "rtl":
+        items.append(item(20, 2, [0, 0], 0))
+    elif ending != "none":
+        at = {"land-here": [None, None], "land-last": ll(waypoints[-1])}.get(ending) or ll(land_at or waypoints[-1])
+        items.append(item(21, draw(frames), at, 0.0))
+    polygons = [{"inclusion": False, "version": 1, "polygon": [ll(p) for p in _ring(c, r, 4)]}
+                for kind, c, r in zones if kind == "polygon"]
+    circles = [{"inclusion": False, "version": 1, "circle": {"center": ll(c), "radius": r}}
+               for kind, c, r in zones if kind == "circle"]
+    if fence == "polygon":
+        corners = draw(st.integers(3, 8))
+        polygons.insert(0, {"inclusion": True, "version": 1,
+                            "polygon": [ll(p) for p in _ring((0.0, 0.0), fence_radius, corners,
+                                                             draw(st.floats(0.0, math.pi)))]})
+    elif fence == "circle":
+        circles.insert(0, {"inclusion": True, "version": 1, "circle": {"center": ll((0.0, 0.0)),
+                                                                        "radius": fence_radius}})
+    return {"fileType": "Plan", "version": 1, "groundStation": "QGroundControl",
+            "mission": {"items": items, "plannedHomePosition": [home.lat_deg, home.lon_deg, home_alt],
+                        "hoverSpeed": qgc.DEFAULT_HOVER_SPEED, "version": 2},  # see the speed's test below
+            "geoFence": {"version": 2, "circles": circles, "polygons": polygons},
+            "rallyPoints": {"version": 2, "points": [[*ll(p), alt] for p, alt in rally]}}
+
+
+def _same(got, want, where="mission"):
+    """The first difference between two missions' dumps (points to ROUND_TRIP_M, metres), or None."""
+    if isinstance(want, dict):
+        if got.keys() != want.keys():
+            return f"{where}: keys {sorted(got)} != {sorted(want)}"
+        return next((d for k in want if (d := _same(got[k], want[k], f"{where}.{k}"))), None)
+    if isinstance(want, list | tuple):
+        if len(got) != len(want):
+            return f"{where}: {len(got)} entries != {len(want)}"
+        return next((d for k, (g, w) in enumerate(zip(got, want, strict=True)) if (d := _same(g, w, f"{where}[{k}]"))),
+                    None)
+    if isinstance(want, float) and not math.isclose(got, want, rel_tol=1e-9, abs_tol=ROUND_TRIP_M):
+        return f"{where}: {got!r} != {want!r}"
+    if not isinstance(want, float) and got != want:
+        return f"{where}: {got!r} != {want!r}"
+    return None
+
+
+def _flown(mission):
+    """What of a mission a flight depends on: all but its name and description (the file's stem). A fence that is
+    the bounds' own rectangle is no fence (a plan written from a mission in metres holds its bounds as one)."""
+    dump = mission.model_dump(mode="json", exclude={"name", "description"})
+    world = dump["world"]
+    fence, ((south, west), (north, east)) = world.get("fence"), world["bounds"]
+    box = {(south, west), (south, east), (north, west), (north, east)}
+    if fence and fence["type"] == "polygon" and len(fence["points"]) == 4 and all(
+            any(math.dist(p, c) < ROUND_TRIP_M for c in box) for p in fence["points"]):
+        world["fence"] = None
+    return dump
+
+
+def plan_round_trip(folder, plan):
+    """.plan -> our JSON -> .waypoints (with the .fen and .rally beside it) -> .plan, as `companion convert` writes
+    each: the three missions, and the notes of the .waypoints step (what Mission Planner's files cannot hold)."""
+    from companion.world.load import convert  # noqa: PLC0415 - as `companion convert` does it
+
+    source = folder / "source.plan"
+    source.write_text(json.dumps(plan))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MissionWarning)
+        convert(source, folder / "mission.json")
+        notes = convert(folder / "mission.json", folder / "set.waypoints")
+        convert(folder / "set.waypoints", folder / "back.plan")
+        return [load_mission(folder / n) for n in ("source.plan", "mission.json", "back.plan")], notes
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
+@given(plan=vocabulary_plans())
+def test_plan_to_json_to_waypoints_to_plan_keeps_every_supported_item(plan):
+    with tempfile.TemporaryDirectory() as folder:  # one per example: no .fen or .rally left from the one before
+        (first, through_json, back), notes = plan_round_trip(Path(folder), plan)
+    assert _same(_flown(through_json), _flown(first)) is None  # our JSON holds every item of a plan
+    want, got = _flown(first), _flown(back)
+    # what Mission Planner's files cannot hold is said in a note, and only that is gone
+    lost = set()
+    if first.world.exclusions:
+        assert f"a .fen holds one inclusion polygon: {len(first.world.exclusions)} exclusion zone(s) left out" in notes
+        lost |= {"exclusions"} | ({"bounds"} if first.world.fence is None else set())
+    if first.world.fence is not None and first.world.fence.type == "circle":
+        assert "a .fen holds a polygon: the circular fence is left out" in notes
+        lost |= {"fence", "bounds"}
+    for key in lost:
+        want["world"].pop(key), got["world"].pop(key)
+    assert _same(got, want) is None
+
+
+@pytest.mark.xfail(strict=True, reason="a real loss the property finds (with hoverSpeed drawn): a .waypoints file "
+                   "holds a cruise speed only as a DO_CHANGE_SPEED item; convert writes none and qgc.py's item "
+                   "parsing ignores one, so the speed comes back as the default, without a note (issue 19, item 2)")
+def test_the_cruise_speed_survives_a_waypoints_file(tmp_path):
+    (first, _, back), notes = plan_round_trip(tmp_path, plan_doc(FIELD))  # hoverSpeed 4 m/s
+    assert first.vehicle.max_speed == 4.0
+    assert back.vehicle.max_speed == first.vehicle.max_speed or any("speed" in n for n in notes)
