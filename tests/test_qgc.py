@@ -519,7 +519,7 @@ def vocabulary_plans(draw):
                                                                         "radius": fence_radius}})
     return {"fileType": "Plan", "version": 1, "groundStation": "QGroundControl",
             "mission": {"items": items, "plannedHomePosition": [home.lat_deg, home.lon_deg, home_alt],
-                        "hoverSpeed": qgc.DEFAULT_HOVER_SPEED, "version": 2},  # see the speed's test below
+                        "hoverSpeed": draw(st.sampled_from([qgc.DEFAULT_HOVER_SPEED, 2.5, 12.0])), "version": 2},
             "geoFence": {"version": 2, "circles": circles, "polygons": polygons},
             "rallyPoints": {"version": 2, "points": [[*ll(p), alt] for p, alt in rally]}}
 
@@ -587,13 +587,17 @@ def test_plan_to_json_to_waypoints_to_plan_keeps_every_supported_item(plan):
         lost |= {"fence", "bounds"}
     for key in lost:
         want["world"].pop(key), got["world"].pop(key)
+    if first.vehicle.max_speed != qgc.DEFAULT_HOVER_SPEED:
+        assert any(n.startswith("a .waypoints file holds no cruise speed") for n in notes)
+        want["vehicle"].pop("max_speed"), got["vehicle"].pop("max_speed")
     assert _same(got, want) is None
 
 
-@pytest.mark.xfail(strict=True, reason="a real loss the property finds (with hoverSpeed drawn): a .waypoints file "
-                   "holds a cruise speed only as a DO_CHANGE_SPEED item; convert writes none and qgc.py's item "
-                   "parsing ignores one, so the speed comes back as the default, without a note (issue 19, item 2)")
-def test_the_cruise_speed_survives_a_waypoints_file(tmp_path):
+
+def test_the_cruise_speed_a_waypoints_file_cannot_hold_is_said(tmp_path):
+    """The one loss the property found with the speed drawn: a .waypoints holds a cruise speed only as a
+    DO_CHANGE_SPEED item, which the reader does not take yet (issue 19, item 2); so the writer says so."""
     (first, _, back), notes = plan_round_trip(tmp_path, plan_doc(FIELD))  # hoverSpeed 4 m/s
-    assert first.vehicle.max_speed == 4.0
-    assert back.vehicle.max_speed == first.vehicle.max_speed or any("speed" in n for n in notes)
+    assert first.vehicle.max_speed == 4.0 and back.vehicle.max_speed == qgc.DEFAULT_HOVER_SPEED
+    assert "a .waypoints file holds no cruise speed: vehicle.max_speed 4 m/s is left out (read back, it is 5 m/s)" \
+        in notes

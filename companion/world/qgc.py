@@ -562,6 +562,9 @@ def waypoints_from(doc: dict[str, Any], mission: Mission) -> tuple[str, list[str
     start = _Geo(mission)(doc.get("start"), mission.start)
     if any(o.known for o in mission.world.obstacles):
         notes.append("a .waypoints file holds no geofence: the known obstacles are left out")
+    if mission.vehicle.max_speed != DEFAULT_HOVER_SPEED:  # Mission Planner's would be a DO_CHANGE_SPEED, not read yet
+        notes.append(f"a .waypoints file holds no cruise speed: vehicle.max_speed {mission.vehicle.max_speed:g} m/s "
+                     f"is left out (read back, it is {DEFAULT_HOVER_SPEED:g} m/s)")
     amsl, relative = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
     rows = [(0, 1, amsl, WAYPOINT, *start, home.alt), (1, 0, relative, TAKEOFF, 0.0, 0.0, alt)]
     rows += [(k + 2, 0, relative, WAYPOINT, lat, lon, alt) for k, (lat, lon) in enumerate(points)]
