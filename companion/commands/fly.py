@@ -4,6 +4,11 @@ Without --connect it starts the built-in sim (sim/) on loopback ports of its own
 shell (`flight.shell.Flight`) against it, through commands/builtin.py: the flight itself neither
 imports nor asks about the sim.
 
+Without a mission file, `--connect` flies the mission the vehicle holds: commands/mission_link.py downloads its
+mission, geofence and rally points first (as `companion mission download` does, on a session of its own that is
+closed before the flight's opens), and world/load.py's `held_mission` reads them as the plan they make; a vehicle
+that holds none is refused in one line before anything is armed.
+
 The built-in sim runs in lockstep with the companion by default (sim/lockstep.py): in offboard it
 steps on only once the companion has answered its last position, so `--speedup` is a cap, `--speedup
 max` runs as fast as the slower side allows, and a flight's outcome does not depend on how busy the

@@ -10,6 +10,10 @@ a .plan does in one file, and every command that loads a mission takes them with
     load_mission("missions/paper-fig6.json")   # our JSON: companion/world/mission.py's model
     load_mission("missions/qgc-box.plan")      # a plan: companion/world/qgc.py's document, then the model
 
+The mission a vehicle holds (its mission, fence and rally lists, downloaded by `companion fly --connect` without a
+file) is read the same way, as the plan those lists make (`held_mission`), with the planner, sensor and vehicle
+settings of a `--settings` file (`read_settings`).
+
 Every reader raises MissionError naming the file, the field (in the file's own terms: "$.mission.items[3]",
 "line 4") and the value; what a plan asks that is flown differently is a MissionWarning.
 
