@@ -183,10 +183,11 @@ def test_without_a_fence_the_bounds_are_the_box_round_the_points_and_a_margin() 
 def test_an_item_the_companion_cannot_fly_is_named_by_its_seq_on_the_vehicle() -> None:
     lists = field_plan_lists()
     named = [qgc.Item(f"seq {k + 1}", False, it.command, it.frame, it.params) for k, it in enumerate(lists.mission)]
-    loiter = qgc.Item("seq 3", False, 17, 3, (0.0, 0.0, 0.0, 0.0, *FIRST_WAYPOINT, 12.0))  # NAV_LOITER_UNLIM
+    # a waypoint above terrain: refused without terrain data (issue 19 keeps it so)
+    terrain = qgc.Item("seq 3", False, 16, 10, (0.0, 0.0, 0.0, 0.0, *FIRST_WAYPOINT, 12.0))
     with pytest.raises(MissionError) as err:
-        held_mission(qgc.VehicleLists(lists.home, named[:2] + [loiter] + named[2:], [], []), "system 1 (ArduPilot)")
-    assert str(err.value).startswith("system 1 (ArduPilot): seq 3")
+        held_mission(qgc.VehicleLists(lists.home, named[:2] + [terrain] + named[2:], [], []), "system 1 (ArduPilot)")
+    assert str(err.value).startswith("system 1 (ArduPilot): seq 3.frame: altitude above terrain")
     assert "$.mission" not in str(err.value)
 
 
