@@ -101,13 +101,16 @@ async def test_fly_connect_flies_the_mission_mavwp_uploaded_round_what_the_senso
 @pytest.mark.flight
 async def test_the_held_fence_and_exclusions_are_the_known_world(tmp_path, capsys) -> None:
     """qgc-field.plan goes up with `companion mission upload` (its inclusion circle and two exclusion zones as
-    the vehicle's geofence); `fly --connect` brings them back as the world the planner knows."""
+    the vehicle's geofence); `fly --connect` brings them back as the world the planner knows, and flies at the
+    speed --settings gives."""
+    settings = tmp_path / "slow.json"
+    settings.write_text(json.dumps({"vehicle": {"max_speed": 3.0}}))
 
     def side(port: int, sim: SimShell) -> None:
         url = f"udpin://127.0.0.1:{port}"
         assert main(["mission", "upload", str(MISSIONS / "qgc-field.plan"), "--connect", url]) == 0
         code = main(["fly", "--connect", url, "--lockstep", "--log", str(tmp_path / "f.tlog"), "--report",
-                     str(tmp_path / "r.json"), "--connect-timeout", "20"])
+                     str(tmp_path / "r.json"), "--connect-timeout", "20", "--settings", str(settings)])
         assert code == 0, capsys.readouterr()
 
     await with_sim("px4", side)
@@ -115,7 +118,7 @@ async def test_the_held_fence_and_exclusions_are_the_known_world(tmp_path, capsy
     assert "downloaded from system 1 (PX4): mission 5 item(s), geofence 6 item(s), rally points 0 item(s)" in out
     r = json.loads((tmp_path / "r.json").read_text())
     assert r["reached"] and r["waypoints_reached"] == r["waypoints"] == 4  # three, and the return home
-    assert not r["collided"]
+    assert not r["collided"] and 2.0 < r["max_speed_m_s"] <= 3.0 * 1.1  # the plan's hoverSpeed 4 m/s gave way
     flown = parse_mission(json.loads((tmp_path / "f.json").read_text())["flight"]["mission"])  # as the log has it
     plan = load_mission(MISSIONS / "qgc-field.plan")
     # the inclusion circle, the exclusion circle and polygon, each where the plan has it to MISSION_ITEM_INT's 1e-7
@@ -166,6 +169,13 @@ def test_the_held_lists_are_the_mission_their_plan_is() -> None:
     assert held.waypoints == plan.waypoints and held.altitude == plan.altitude
     assert held.world.fence == plan.world.fence and held.world.exclusions == plan.world.exclusions
     assert held.world.bounds == plan.world.bounds and held.world.obstacles == []
+
+
+def test_the_held_rally_points_are_the_missions_with_their_altitudes() -> None:
+    plan = read_json(MISSIONS / "qgc-rally.plan")
+    held, want = held_mission(qgc.plan_lists(plan, "qgc-rally.plan"), "system 1 (PX4)"), \
+        load_mission(MISSIONS / "qgc-rally.plan")
+    assert held.rally_points == want.rally_points and len(held.rally_points) == 2  # --on-finish return goes there
 
 
 def test_without_a_fence_the_bounds_are_the_box_round_the_points_and_a_margin() -> None:
