@@ -224,6 +224,8 @@ def test_settings_replace_the_defaults_and_a_bad_one_is_refused_naming_its_file(
     (["fly", "--no-log"], "no mission: name a mission file, or --connect URL to fly the mission the vehicle holds"),
     (["fly", str(MISSIONS / "paper-fig6.json"), "--no-log", "--settings", "s.json"],
      "--settings applies to the vehicle's mission"),
+    (["fly", "--connect", "udpin://127.0.0.1:9", "--no-log", "--settings", "missing.json"],
+     "missing.json: no such file"),
 ])
 def test_a_flight_without_a_mission_or_with_misplaced_settings_is_refused_before_any_socket(argv, says,
                                                                                             capsys) -> None:
