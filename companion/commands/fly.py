@@ -40,7 +40,7 @@ from companion.commands.options import (
     warm_up_astar,
 )
 from companion.exitcode import ExitCode
-from companion.flight.machine import MachineOptions
+from companion.flight.vocabulary import MachineOptions
 from companion.link.mission_transfer import TIMEOUT_S
 from companion.link.relay import LinkError
 from companion.link.signing import SigningKeyError, load_key

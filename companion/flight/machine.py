@@ -11,9 +11,11 @@ a whole flight.
 Its four jobs, one module each: the vocabulary (vocabulary.py: the phases, where each trigger leads,
 `TRANSITIONS`, and how each ending reads, `ENDING_TEXTS`), the vehicle's facts (vehicle.py, each frame decoded
 once), the steering in FLY (navigator.py), and here the rules, as tables by phase: what a phase does on entry
-(`ON_ENTRY`), on a heartbeat, a position, an answer and a deadline (`ON_HEARTBEAT`, `ON_POSITION`,
-`ON_ANSWER`, `ON_DEADLINE`). As h2's `H2ConnectionStateMachine`, a transition the table lacks is a bug and
-raises.
+(`ON_ENTRY`), and the rule that runs on a heartbeat, a position, an answer, a retry and a deadline
+(`ON_HEARTBEAT`, `ON_POSITION`, `ON_ANSWER`, `ON_RETRY`, `ON_DEADLINE`). The rules the tables name are the one
+class's methods, written down by what they answer: the vehicle's frames (frames.py), FLY (flying.py), MAVSDK's
+answers, the retries and the deadlines (requests.py). As h2's `H2ConnectionStateMachine`, a transition the
+table lacks is a bug and raises.
 
 Link faults: a silence shorter than the vehicle's offboard-loss timeout leaves the flight as it was (the
 keepalive repeats the last target, without its velocity). A silence after which the vehicle is in a mode of
@@ -25,13 +27,25 @@ LOCAL_POSITION_NED it answers, so a log says which input caused which setpoint.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.exitcode import ExitCode
+from companion.flight.flying import FlyingRules
+from companion.flight.frames import FrameRules
 from companion.flight.navigator import Navigator
-from companion.flight.offboard import ARDUPILOT_GUIDED, PX4_HOLD, PX4_OFFBOARD, Setpoint, autopilot_name
+from companion.flight.offboard import ARDUPILOT_GUIDED, PX4_HOLD, Setpoint, autopilot_name
+from companion.flight.requests import (
+    ARM_WAIT_S,
+    HOME_WAIT_S,
+    MODE_WAIT_S,
+    OFFBOARD_RETRY_S,
+    OFFBOARD_TRIES,
+    READINGS_WAIT_S,
+    Asked,
+    RequestRules,
+    command_long,
+)
 from companion.flight.truth import TrueObstacles
 from companion.flight.vehicle import VehicleState
 from companion.flight.vocabulary import (
@@ -40,56 +54,33 @@ from companion.flight.vocabulary import (
     FINISH_ACTION,
     GROUND,
     IN_OFFBOARD,
-    JUMP_WATCHED,
     LANDED,
     LAST_SEEN,
     ON_GROUND,
     TRANSITIONS,
     Action,
     ActionDone,
-    Collision,
     Ending,
     EndingText,
     Event,
     FlightRecord,
     Frame,
     Interrupt,
+    Landing,
     MachineOptions,
     Out,
-    Outcome,
     OutputClosed,
     Phase,
     Run,
     Say,
-    SendCommand,
     SendSetpoint,
-    Tick,
     Trigger,
 )
-from companion.link.ids import COMPANION_COMPONENT
 from companion.world import geometry
 from companion.world.mission import Mission
 
-# the names the shell, the journal, the report, replay, the view and the tests import from here
-__all__ = ["IN_OFFBOARD", "TRANSITIONS", "Action", "ActionDone", "Ending", "Event", "FlightMachine", "FlightRecord",
-           "Frame", "Interrupt", "MachineOptions", "Out", "Outcome", "OutputClosed", "Phase", "Run", "Say",
-           "SendCommand", "SendSetpoint", "Tick", "Trigger"]
-
 P, T = Phase, Trigger
-ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0
-ANSWER_GRACE_S = 5.0  # vehicle seconds after a late answer for the vehicle to show it (armed, a new mode)
-OFFBOARD_TRIES, OFFBOARD_RETRY_S = 3, 2.0
-CLIMBING_M = 0.5  # this far above the take-off point after a take-off request: the vehicle is taking off
-TAKEOFF_CHECK_S = 3.0  # vehicle s to see a refused take-off climb all the same (its first answer was lost)
-ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0),
-                        (mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0), (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1.0))
-# vehicle s between requests for the streams not seen yet, while a request of the last round went unanswered: a lost
-# SET_MESSAGE_INTERVAL (or its lost answer) is asked again until it is answered or the stream flows, as MAVProxy and
-# QGroundControl re-request theirs. Answered and not flowing is the vehicle's business (ArduPilot sends no
-# LOCAL_POSITION_NED before its EKF has an origin): not asked again
-STREAM_RETRY_S = 1.0
 FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ..."}  # return: where to
-LANDED_TRIGGER = {P.FINISHED: T.DISARMED, P.FAILED: T.LANDED_AFTER_FAULT, P.INTERRUPTED: T.LANDED_AFTER_INTERRUPT}
 
 # The machine's rules, by phase: the method each input runs there (by name: a test may watch one). Where a
 # trigger leads and how each ending reads are the vocabulary's TRANSITIONS and ENDING_TEXTS.
@@ -119,23 +110,11 @@ ON_DEADLINE = {P.SELECT_MODE: "_mode_unchanged", P.WAIT_POSITION: "_no_position"
                P.LANDING: "_not_disarmed"}
 
 
-class Wait(NamedTuple):
-    until_s: float
-    what: str
-
-
-class Landing(NamedTuple):
-    """The ending a landing the companion began leads to, and why it began (the ending's code is the table's)."""
-
-    phase: Phase
-    why: str
-
-
 def _vehicle_fact(name: str) -> property:
     return property(lambda self: getattr(self.vehicle, name), doc=f"the vehicle's {name} (VehicleState)")
 
 
-class FlightMachine:
+class FlightMachine(FrameRules, FlyingRules, RequestRules):
     """One flight, from the first heartbeat to the ending: `start`, then `handle` each event in order."""
 
     def __init__(self, mission: Mission, options: MachineOptions | None = None):
@@ -153,25 +132,12 @@ class FlightMachine:
         self.setpoint: Setpoint | None = None
         self.streaming = False
         self._t = 0.0
-        self._mavsdk_ready = False
-        self._deadline: Wait | None = None
-        # actions sent and not answered yet, by action. MAVSDK resends a command whose answer is lost on its
-        # own wall-clock timer and always answers (the shell bounds it in wall time too): at a speed-up its 2 s
-        # are many vehicle seconds, so a phase's vehicle-time wait for its action does not run out while that
-        # answer is due (`_check_time`); the answer decides
-        self._unanswered: dict[Action, int] = {}
-        self._retry_t: float | None = None
-        self._tries = 0
+        self._asked = Asked()
         self._ready_setpoints = 0
         self._hold_at: tuple[float, float] | None = None
         self._landing_for: Landing | None = None
-        self._last_refusal = "no answer"
         self._hold_accepted = False
-        self._takeoff_refused: str | None = None  # the refusal of a take-off that may be a resend's
         self._out: list[Out] = []
-        self._streams_unseen: dict[int, float] = {}  # ArduPilot: streams asked for (id -> Hz), no frame seen yet
-        self._streams_asked_t = -math.inf
-        self._stream_answers = 0  # COMMAND_ACKs of SET_MESSAGE_INTERVAL since the last round of requests
 
     sysid, autopilot, flavour = _vehicle_fact("sysid"), _vehicle_fact("autopilot"), _vehicle_fact("flavour")
     armed, mode, anchor = _vehicle_fact("armed"), _vehicle_fact("mode"), _vehicle_fact("anchor")
@@ -229,7 +195,7 @@ class FlightMachine:
         except KeyError:
             raise RuntimeError(f"no transition from {self.phase.name} on {trigger.name}") from None
         old, self.phase = self.phase, new
-        self._deadline, self._retry_t, self._tries = None, None, 0
+        self._asked.next_phase()
         self._record_phase(t)
         if new in ENDINGS:
             self._end(ENDING_TEXTS[old, trigger], t, facts)
@@ -256,14 +222,8 @@ class FlightMachine:
                  "cause": cause, "then": f"{cause}; then " if cause else "", **facts}
         reason = cause if text.cause_first and cause else text.reason and text.reason.format(**facts)
         vehicle, code, phase = text.vehicle.format(**facts), facts.get("code", text.code), self.phase
-        if phase is P.FINISHED and code == ExitCode.OK:
-            missed = len(self.mission.waypoints) - self.record.waypoints_reached
-            if self.record.collisions:
-                c = self.record.collisions[0]
-                reason = f"collided with {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}"
-                code = ExitCode.FAILED
-            elif missed > 0:
-                reason, code = f"{missed} waypoint(s) not reached", ExitCode.FAILED
+        if phase is P.FINISHED and code == ExitCode.OK and (short := self.record.shortfall(self.mission)) is not None:
+            reason, code = short, ExitCode.FAILED
         self.ending = Ending(phase, reason, vehicle, code)
         self.streaming = False
         # the shell prints the verdict; the record keeps the ending beside the other events
@@ -275,12 +235,12 @@ class FlightMachine:
         if TRANSITIONS.get((self.phase, T.FAULT)) in ENDINGS:
             self._go(T.FAULT, t, why=why, code=code)
             return
-        self._land_for(Landing(P.FAILED, why), f"{why}: holding, then landing")
+        self._land_for(Landing(T.LANDED_AFTER_FAULT, why), f"{why}: holding, then landing")
         self._go(T.FAULT, t)
 
     def _on_interrupt(self, e: Interrupt, t: float) -> None:
         if TRANSITIONS.get((self.phase, T.INTERRUPT)) is P.LANDING:
-            self._land_for(Landing(P.INTERRUPTED, "interrupted (Ctrl-C)"),
+            self._land_for(Landing(T.LANDED_AFTER_INTERRUPT, "interrupted (Ctrl-C)"),
                            "interrupted: holding, then landing (Ctrl-C again leaves the landing to the autopilot)")
         self._go(T.INTERRUPT, t)
 
@@ -292,25 +252,11 @@ class FlightMachine:
             self._out.append(Run(Action.LAND))
 
     def _land_ended(self, t: float) -> None:
-        """Disarmed while landing: where the landing was heading (FINISHED, or the cause's ending)."""
+        """Disarmed while landing: where the landing was heading (as asked, or the cause's ending)."""
         if not self.vehicle.low:
             self._fell(t)
             return
-        self._go(LANDED_TRIGGER[self._landing_for.phase if self._landing_for else P.FINISHED], t)
-
-    def _fell(self, t: float) -> None:
-        """Disarmed in the air. Within one position step of a true obstacle that is a collision: the vehicle
-        stops where it touched, before it reports the position that would show the touch."""
-        track = self.record.airborne
-        if len(track) >= 2 and not self.obstacles.in_contact:
-            (_, x0, y0), (_, x1, y1) = track[-2], track[-1]
-            self._check_contact(t, (x1, y1), slack_m=2.0 * math.dist((x0, y0), (x1, y1)))
-        self._go(T.FELL, t)
-
-    def _reboot(self, t: float, how: str) -> None:
-        v = self.vehicle
-        was = f"it was {v.altitude_m:.1f} m up" if v.armed and v.flew else "it was on the ground"
-        self._go(T.REBOOTED, t, how=how, was=was)
+        self._go(self._landing_for.trigger if self._landing_for else T.DISARMED, t)
 
     def _link_lost(self, t: float, silent_s: float, back: bool = False) -> None:
         """Nothing from the vehicle for silent_s (back: a frame came after it, too late)."""
@@ -326,15 +272,11 @@ class FlightMachine:
         name = autopilot_name(v.autopilot)
         self._say(f"found {'an' if name[0] in 'AEIOU' else 'a'} {name} autopilot (system {v.sysid})")
         if v.flavour == "ardupilot":  # ArduPilot streams nothing it was not asked for
-            self._streams_unseen = dict(ARDUPILOT_STREAMS_HZ)
-            self._ask_streams(t)
-        self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
-        if self.mission.home is not None:  # placed on the map: the origin of the vehicle's local frame
-            self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+            self._out.extend(self._asked.streams.start(t))
+        self._request_home(t, origin=self.mission.home is not None)
         if v.position is None:
             self._say("waiting for a position estimate ...")
         self._wait(t, self.options.position_wait_s + HOME_WAIT_S, "a position estimate and a home position")
-        self._retry_t = t + 2.0
 
     def _enter_wait_readings(self, t: float) -> None:
         if self.options.known_map or self.options.virtual_sensor:
@@ -408,392 +350,43 @@ class FlightMachine:
         if not v.armed:
             self._land_ended(t)
 
-    # -- frames -------------------------------------------------------------------------------------
+    # -- frames: the rules are FrameRules' (frames.py) and in FLY FlyingRules' (flying.py) -----------
 
     def _on_frame(self, e: Frame, t: float) -> None:
-        if self._streams_unseen:
-            self._streams_unseen.pop(e.msg.get_msgId(), None)
-            if e.msg.get_type() == "COMMAND_ACK" and e.msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and \
-                    e.msg.get_srcSystem() == self.vehicle.sysid and e.msg.target_component == COMPANION_COMPONENT:
-                self._stream_answers += 1  # ours (MAVSDK asks for its own streams, and is answered as well)
+        self._asked.streams.saw(e.msg, self.vehicle.sysid)
         self._react(ON_NEWS, self.vehicle.take(e.msg, self.record.dropped), e.msg, t)
 
     def _on_output_closed(self, e: OutputClosed, t: float) -> None:
         self.record.output_closed_t = t
 
-    def _heard(self, t: float) -> None:
-        """A heartbeat or a position: the link is alive. After a silence the ticks did not catch (a vehicle whose
-        clock ran on faster than ours), one longer than link_timeout_s is a lost link all the same."""
-        silent_s = self.vehicle.heard(t, self.phase not in GROUND, self.options.link_timeout_s)
-        if silent_s is not None:
-            self._event(t, f"the link was silent for {silent_s:.1f} s")
-            if silent_s > self.options.link_timeout_s:
-                self._link_lost(t, silent_s, back=True)
-
     def _on_heartbeat(self, hb, t: float) -> None:
-        self._heard(t)
-        if self.done:
-            return
-        v = self.vehicle
-        rebooted = v.reboot_shown(hb, t) if self.phase not in GROUND else None
-        if rebooted is not None:
-            self._reboot(t, rebooted)
-            return
-        was_armed, mode_changed = v.take_heartbeat(hb)
-        if mode_changed:
-            # PX4 goes back to the mode last chosen when it disarms: OFFBOARD after our flights; it flies nothing
-            why = (", disarmed: PX4 goes back to the last mode chosen when it disarms"
-                   if v.flavour == "px4" and not v.armed and v.offboard else "")
-            self._event(t, f"vehicle mode {v.mode}{why}")
-        self._react(ON_HEARTBEAT, self.phase, t, was_armed)
+        was_armed = self._take_heartbeat(hb, t)
+        if was_armed is not None:
+            self._react(ON_HEARTBEAT, self.phase, t, was_armed)
 
     def _on_position(self, msg, t: float) -> None:
-        self._heard(t)
-        if self.done:
-            return
-        v = self.vehicle
-        jump = v.take_position(msg, t)
-        self._check_positioned(t)
-        if v.anchor is None:
-            if not v.armed:
-                return
-            for note in v.anchor_here():
-                self._event(t, note)
-        v.place(int(msg.time_boot_ms))
-        if jump is not None and v.armed and self.phase in JUMP_WATCHED:
-            # the estimate moved where the vehicle cannot have flown: everything the companion knows (its map, the
-            # path) is anchored to the old one. Hold here, in the new estimate's frame (a target where the vehicle
-            # says it is keeps it where it really is), and land: vertically, away from nothing it cannot see
-            self._fault(t, f"the position jumped by {jump:.1f} m, further than the vehicle can fly (a GPS glitch or "
-                           "an estimator reset): the obstacle map no longer lines up with it")
-            return
-        if v.armed:
-            self.record.airborne.append((t, v.position[0], v.position[1]))
-            self._check_contact(t, v.position)
-        self._react(ON_POSITION, self.phase, v.position, v.tag, t)
+        if self._take_position(msg, t):
+            self._react(ON_POSITION, self.phase, self.vehicle.position, self.vehicle.tag, t)
 
-    def _on_home(self, msg, t: float) -> None:
-        self._check_positioned(t)
-
-    def _on_reading(self, msg, t: float) -> None:
-        self.nav.read(t, *self.vehicle.reading, at=self.vehicle.position)
-        if self._may(T.READINGS):
-            self._go(T.READINGS, t)
-
-    def _on_clock_back(self, msg, t: float) -> None:
-        self._reboot(t, self.vehicle.rebooted)
-
-    def _on_statustext(self, msg, t: float) -> None:
-        severity, text = self.vehicle.statustext
-        if len(self.record.statustexts) >= 1000:  # a vehicle (or a spoofer) that never stops talking: counted only
-            self.record.dropped["STATUSTEXT"] += 1
-            return
-        self.record.statustexts.append((t, severity, text))
-        if severity <= mavlink.MAV_SEVERITY_CRITICAL and self.vehicle.armed:
-            self._say(f"vehicle {('EMERGENCY', 'ALERT', 'CRITICAL')[severity]}: {text}")
-
-    def _check_found(self, t: float) -> None:
-        if self._may(T.FOUND) and self._mavsdk_ready and self.vehicle.heartbeat is not None:
-            self._go(T.FOUND, t)
-            self._check_positioned(t)
-
-    def _check_positioned(self, t: float) -> None:
-        if self._may(T.POSITIONED) and self.vehicle.positioned():
-            self._go(T.POSITIONED, t)
-
-    def _check_contact(self, t: float, pos: tuple[float, float], slack_m: float = 0.0) -> None:
-        """The flown track against the mission's true obstacles, in every phase: a touch is a collision."""
-        touched = self.obstacles.touched(pos, self.obstacle_time(t), slack_m)
-        if touched is not None:
-            c = Collision(t, touched, pos[0], pos[1], self._activity())
-            self.record.collisions.append(c)
-            self._say(f"COLLISION: the vehicle touches {c.obstacle} at ({c.x_m:.1f}, {c.y_m:.1f}) while {c.phase}")
-
-    def _activity(self) -> str:
-        """What the vehicle is doing, in words, for messages."""
-        if self.phase is P.LANDING and self._landing_for is None and self.options.on_finish == "rtl":
-            return "returning to launch"
-        if self.nav.returning and self.phase is P.FLYING:
-            return f"returning to {self.nav.return_name}"
-        return {P.FLYING: "flying the mission", P.HOLDING: "holding"}.get(self.phase, self.phase.value)
-
-    # -- heartbeats, by phase -----------------------------------------------------------------------
-
-    def _heartbeat_connecting(self, t: float, was_armed: bool) -> None:
-        self._check_found(t)
-
-    def _heartbeat_selecting(self, t: float, was_armed: bool) -> None:
-        if self.vehicle.armable_mode:
-            self._go(T.MODE_OK, t)
-
-    def _heartbeat_arming(self, t: float, was_armed: bool) -> None:
-        if self.vehicle.armed:
-            self._go(T.ARMED, t)
-
-    def _heartbeat_airborne(self, t: float, was_armed: bool) -> None:
-        if was_armed and not self.vehicle.armed:
-            self._fell(t)
-
-    def _heartbeat_starting_offboard(self, t: float, was_armed: bool) -> None:
-        if self.vehicle.offboard and self._ready_setpoints > 0:
-            self._go(T.OFFBOARD, t)
-        else:
-            self._heartbeat_airborne(t, was_armed)
-
-    def _heartbeat_in_offboard(self, t: float, was_armed: bool) -> None:
-        v = self.vehicle
-        if was_armed and not v.armed:
-            self._fell(t)
-        elif not v.offboard and v.recently_silent(t):
-            self._go(T.FAILSAFE, t, silent_s=v.silence.seconds)
-        elif not v.offboard:
-            self._go(T.FOREIGN_MODE, t)
-
-    def _heartbeat_finishing(self, t: float, was_armed: bool) -> None:
-        if self.vehicle.armed:
-            self._holding(t)
-        else:
-            self._heartbeat_airborne(t, was_armed)
-
-    def _heartbeat_landing(self, t: float, was_armed: bool) -> None:
-        if not self.vehicle.armed:
-            self._land_ended(t)
-
-    def _holding(self, t: float) -> None:
-        """`--on-finish hold`: finished when the autopilot shows a mode of its own (its hold), not before."""
-        if self._hold_accepted and not self.vehicle.offboard:
-            self._go(T.HOLD_OK, t)
-
-    # -- positions, by phase ------------------------------------------------------------------------
-
-    def _position_taking_off(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        if self._check_climbing(t):
-            self._position_climbing(pos, tag, t)
-
-    def _position_climbing(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        if self.vehicle.altitude_m >= 0.9 * self.mission.altitude:
-            self._go(T.AT_ALTITUDE, t)
-            self._position_starting_offboard(pos, tag, t)
-
-    def _position_starting_offboard(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        v = self.vehicle
-        self._emit(pos, tag, "READY")
-        self._ready_setpoints += 1
-        if self._ready_setpoints >= 3 and (self._retry_t is None or t >= self._retry_t) \
-                and self._tries < OFFBOARD_TRIES and not v.offboard:
-            mode = ARDUPILOT_GUIDED if v.flavour == "ardupilot" else PX4_OFFBOARD
-            self._command(mavlink.MAV_CMD_DO_SET_MODE, *mode)
-            self._tries += 1
-            self._retry_t = t + OFFBOARD_RETRY_S
-        elif v.offboard:
-            self._go(T.OFFBOARD, t)
-
-    def _position_held(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        if self._hold_at is not None and self.streaming:
-            self._emit(self._hold_at, tag, "HOLD")
-
-    def _check_climbing(self, t: float) -> bool:
-        """A take-off refused as it climbs: the refusal was a resend's, the first request went through."""
-        alt = self.vehicle.altitude_m
-        if self._takeoff_refused is None or alt < CLIMBING_M:
-            return False
-        self._event(t, f"take-off refused ({self._takeoff_refused}), but the vehicle is climbing ({alt:.1f} m): the "
-                       "answer to the first request was lost")
-        self._go(T.TAKEOFF_OK, t)
-        return True
-
-    # -- the FLY phase: the navigator ---------------------------------------------------------------
-
-    def _fly(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        nav = self.nav
-        self.record.track.append((t, pos[0], pos[1], "HOLD" if self.phase is P.HOLDING else nav.planner.mode.value))
-        nav.sense(t, pos, self.obstacle_time(t))
-        stale = nav.stale(t)
-        if stale is not None:
-            if self._may(T.STALE):
-                self._hold_at = pos
-                self.record.holds.append((t, pos[0], pos[1]))
-                self._event(t, f"obstacle readings stale ({stale}): holding at ({pos[0]:.1f}, {pos[1]:.1f})")
-                self._go(T.STALE, t)
-            self._emit(self._hold_at, tag, "HOLD")
-            return
-        if self._may(T.FRESH):
-            self._event(t, "obstacle readings fresh again: resuming")
-            self._go(T.FRESH, t)
-        if nav.defer(t, pos):
-            out = nav.planned
-        elif (out := self._plan(t, pos)) is None:
-            return
-        steer = nav.steer(pos, self.vehicle.velocity, out, self.vehicle.flavour)
-        self._emit(steer.target, tag, steer.mode, steer.velocity, steer.yaw_rad)
-        self._check_done(out, pos, t)
-
-    def _plan(self, t: float, pos: tuple[float, float]):
-        """One planner step on the newest reading; None when the flight ended or lands because of it."""
-        out, fault = self.nav.plan(t, pos, self.vehicle.yaw_rad)
-        for t_s, text in out.events:
-            self._event(t_s, text)
-        self.record.waypoints_reached = min(out.waypoint_index, len(self.mission.waypoints))
-        if fault is not None:
-            self._fault(t, fault)
-        return out if self.phase is P.FLYING else None
-
-    def _plan_deferred(self) -> None:
-        """The planner step a position left for later (see _fly), before anything else happens."""
-        t, pos = self.nav.take_deferred()
-        if self.phase is P.FLYING and (out := self._plan(t, pos)) is not None:
-            self._check_done(out, pos, t)
-
-    def _check_done(self, out, pos: tuple[float, float], t: float) -> None:
-        if not self.nav.arrived(out, pos):
-            return
-        if self.options.on_finish == "return" and not self.nav.returning:
-            self.record.waypoints_reached = len(self.mission.waypoints)
-            (x, y), name = self.nav.return_target(pos, self.vehicle.flavour)
-            self._event(t, f"last waypoint reached at ({pos[0]:.1f}, {pos[1]:.1f}): returning to {name} "
-                           f"({x:.1f}, {y:.1f}) round what the planner knows")
-            self.nav.head_back(t, (x, y), name)
-        else:
-            self._go(T.MISSION_DONE, t)
-
-    # -- MAVSDK's answers, by phase and action ------------------------------------------------------
-
-    def _awaited(self) -> Action | None:
-        """The action whose answer this phase waits for."""
-        return {P.ARMING: Action.ARM, P.TAKING_OFF: Action.TAKEOFF,
-                P.FINISHING: FINISH_ACTION[self.options.on_finish]}.get(self.phase)
+    # -- MAVSDK's answers and time passing: the rules are RequestRules' (requests.py) ---------------
 
     def _on_action(self, e: ActionDone, t: float) -> None:
-        if self._unanswered.get(e.action, 0) > 0:
-            self._unanswered[e.action] -= 1
-        if (e.outcome is Outcome.OK and e.action is self._awaited() and self._deadline is not None
-                and t > self._deadline.until_s - ANSWER_GRACE_S):
-            # accepted late (MAVSDK resent it): give the vehicle's heartbeat time to show what it did
-            self._deadline = Wait(t + ANSWER_GRACE_S, self._deadline.what)
+        self._asked.answer(e, self._awaited())
         self._react(ON_ANSWER, (self.phase, e.action), e, t)
 
-    def _refusal(self, e: ActionDone) -> str:
-        text = self._last_text(e.t_s - 5.0)
-        return e.outcome.name if text is None else text
-
-    def _last_text(self, since_t: float) -> str | None:
-        """The autopilot's newest text since since_t: what it says of a refusal."""
-        texts = [s for ts, _, s in self.record.statustexts if ts >= since_t]
-        return texts[-1] if texts else None
-
-    def _answer_connect(self, e: ActionDone, t: float) -> None:
-        if e.outcome is Outcome.OK:
-            self._mavsdk_ready = True
-            self._check_found(t)
-        else:
-            self._fault(t, f"no autopilot answered on {self.options.where} (no HEARTBEAT from component 1): is it "
-                           "running, and is the URL right?", ExitCode.BAD_INPUT)
-
-    def _answer_arm(self, e: ActionDone, t: float) -> None:
-        if e.outcome is not Outcome.OK:
-            self._retry_t = t + RETRY_S  # ArduPilot refuses until its pre-arm checks pass: ask again
-            self._last_refusal = self._refusal(e)
-
-    def _answer_takeoff(self, e: ActionDone, t: float) -> None:
-        if e.outcome is Outcome.OK:
-            self._go(T.TAKEOFF_OK, t)
-        elif self.vehicle.armed:
-            # MAVSDK resends a command whose answer was lost (with the same confirmation, 0), and ArduPilot
-            # refuses a take-off while taking off: the refusal may be the resend's, the first one climbing.
-            # Watch for TAKEOFF_CHECK_S: climbing, it goes on; still on the ground, the refusal stands
-            self._takeoff_refused = self._refusal(e)
-            self._wait(t, TAKEOFF_CHECK_S, "the vehicle to climb")
-            self._check_climbing(t)
-        else:
-            self._fault(t, f"take-off refused: {self._refusal(e)}")
-
-    def _answer_finish(self, e: ActionDone, t: float) -> None:
-        if e.outcome is not Outcome.OK:
-            self._fault(t, f"{self.options.on_finish} refused: {self._refusal(e)}")
-        elif e.action is Action.HOLD:
-            self._hold_accepted = True  # holding once a heartbeat shows the new mode
-            self._holding(t)
-        else:
-            self.streaming = False  # the autopilot has the vehicle now
-            self._go(T.LANDING_OK, t)
-
-    def _answer_land(self, e: ActionDone, t: float) -> None:
-        if e.outcome is Outcome.OK:
-            self.streaming = False
-        else:
-            self._fault(t, f"land refused: {self._refusal(e)}")
-
-    # -- time: the link, retries, deadlines by phase ------------------------------------------------
-
     def _check_time(self, t: float) -> None:
-        heard_t = self.vehicle.heard_t
+        heard_t, asked = self.vehicle.heard_t, self._asked
         if heard_t is not None and t - heard_t > self.options.link_timeout_s:
             self._link_lost(t, t - heard_t)
             return
-        if self._streams_unseen and t - self._streams_asked_t >= STREAM_RETRY_S and \
-                self._stream_answers < len(ARDUPILOT_STREAMS_HZ):
-            self._ask_streams(t)
+        self._out.extend(asked.streams.due(t))
         if self.phase in IN_OFFBOARD and t - self.record.fly_start_t > self.timeout_s:
             self._fault(t, f"the mission did not finish within {self.timeout_s:.0f} s of flight")
             return
-        if self._retry_t is not None and t >= self._retry_t:
+        if asked.retry_due(t):
             self._react(ON_RETRY, self.phase, t)
-        awaited = self._awaited()
-        if awaited is not None and self._unanswered.get(awaited, 0) > 0:
-            return  # the phase's action is still to be answered by MAVSDK; its outcome decides (`_on_action`)
-        if self._deadline is not None and t > self._deadline.until_s:
+        if asked.overdue(t, self._awaited()):
             self._react(ON_DEADLINE, self.phase, t, default="_timed_out")
-
-    def _ask_streams(self, t: float) -> None:
-        self._streams_asked_t, self._stream_answers = t, len(ARDUPILOT_STREAMS_HZ) - len(self._streams_unseen)
-        for msg_id, hz in self._streams_unseen.items():
-            self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
-
-    def _retry_arm(self, t: float) -> None:
-        self._retry_t = None
-        self._out.append(Run(Action.ARM))
-
-    def _retry_home(self, t: float) -> None:
-        self._retry_t = t + 2.0
-        self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
-        if self.mission.home is not None and self.vehicle.origin_geo is None:
-            self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
-
-    def _timed_out(self, t: float) -> None:
-        self._fault(t, f"timed out waiting for {self._deadline.what}")
-
-    def _mode_unchanged(self, t: float) -> None:  # try to arm all the same: the autopilot will say
-        self._go(T.MODE_OK, t)
-
-    def _no_position(self, t: float) -> None:
-        v = self.vehicle
-        missing = "a position estimate (LOCAL_POSITION_NED)" if v.position_local is None else \
-            "a home position (HOME_POSITION)" if not v.home else \
-            "a home position with a latitude and longitude (the mission has a home on the map: the vehicle " \
-            "needs GPS to be placed on it)"
-        self._fault(t, f"timed out waiting for {missing}")
-
-    def _no_readings(self, t: float) -> None:
-        self._fault(t, "no obstacle readings (OBSTACLE_DISTANCE or DISTANCE_SENSOR) arrive, so the companion will "
-                       "not take off; fly with --known-map (every obstacle of the mission is known) or "
-                       "--virtual-sensor (readings computed from the mission's world)", ExitCode.BAD_INPUT)
-
-    def _not_armed(self, t: float) -> None:
-        self._fault(t, f"arming refused: {self._last_refusal}")
-
-    def _not_taken_off(self, t: float) -> None:
-        if self._takeoff_refused is None:
-            self._timed_out(t)
-        else:
-            self._fault(t, f"take-off refused: {self._takeoff_refused}")
-
-    def _not_offboard(self, t: float) -> None:
-        text = self._last_text(t - 10.0)
-        self._fault(t, f"offboard mode refused: {'no answer' if text is None else text}")
-
-    def _not_disarmed(self, t: float) -> None:
-        self._deadline = None
-        self._fault(t, f"the vehicle did not disarm within {t - self.record.phases[-1][0]:.0f} s of landing")
 
     # -- output -------------------------------------------------------------------------------------
 
@@ -818,10 +411,7 @@ class FlightMachine:
             self._emit(v.position, v.tag, "HOLD")
 
     def _command(self, command: int, *params: float) -> None:
-        self._out.append(SendCommand(command, tuple(float(p) for p in params) + (0.0,) * (7 - len(params))))
-
-    def _wait(self, t: float, seconds: float, what: str) -> None:
-        self._deadline = Wait(t + seconds, what)
+        self._out.append(command_long(command, *params))
 
     def _event(self, t: float, text: str) -> None:
         self.record.events.append((t, text))
@@ -832,7 +422,5 @@ class FlightMachine:
 
     def _flush(self) -> list[Out]:
         out, self._out = self._out, []
-        for o in out:
-            if isinstance(o, Run):
-                self._unanswered[o.action] = self._unanswered.get(o.action, 0) + 1
+        self._asked.sent(out)
         return out
