@@ -221,6 +221,19 @@ class Planner:
         self.strategy.watch.reset()
         self.traps.reset()
 
+    def retarget(self, position: Sequence[float], waypoints: Sequence[Sequence[float]]) -> None:
+        """A new route from where the vehicle is, on everything sensed so far (the guard's takeover from the
+        autopilot's own mission, companion/flight/guard.py): the reference restarts at the vehicle."""
+        self.waypoints = [(float(w[0]), float(w[1])) for w in waypoints]
+        self.wp = 0
+        self.walk.restart((float(position[0]), float(position[1])))
+        self.walk.awaiting_vehicle = False
+        self.mode = self.strategy.start_mode
+        self.route, self.route_i, self.replan_why, self.blocked_at = [], 0, None, None
+        self.strategy.local_goal = None
+        self.strategy.watch.reset()
+        self.traps.reset()
+
     @property
     def done(self) -> bool:
         return self.mode in (PlannerMode.DONE, PlannerMode.FAILED)

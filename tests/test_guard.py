@@ -1,0 +1,226 @@
+"""The guard's decisions (companion/flight/guard.py) on missions flown by an ideal vehicle: in AUTO it flies the
+mission's straight legs at max_speed, as the autopilot would; taken over, it flies the planner's committed path.
+Socket-free; time is the vehicle's (0.1 s steps, the sensor's 10 Hz)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.flight.guard import AutoGuard, HandBack, MissionStep, TakeOver, mission_steps
+from companion.flight.truth import TrueObstacles
+from companion.planner import Planner
+from companion.planner.memory import ObstacleMemory
+from companion.world import geodesy, qgc
+from companion.world.geometry import Vec
+from companion.world.mission import Mission, parse_mission
+
+HOME = {"lat": 47.397742, "lon": 8.545594, "alt": 488.0}
+WAYPOINT, CHANGE_SPEED = mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_DO_CHANGE_SPEED
+DT_S = 0.1
+
+
+def box(x0: float, y0: float, x1: float, y1: float, name: str, known: bool = False) -> dict:
+    return {"type": "box", "min": [x0, y0], "max": [x1, y1], "name": name, "known": known}
+
+
+def guarded(route: list[Vec | int], obstacles: list[dict], sensor_range_m: float = 30.0,
+            first_seq: int = 0) -> tuple[Mission, list[MissionStep]]:
+    """A mission of waypoints (points) and DO_CHANGE_SPEED items (ints: the speed) as the vehicle holds it, and
+    its steps as the guard reads them (through mission_steps, from the items' latitudes and longitudes)."""
+    points = [p for p in route if not isinstance(p, int)]
+    xs, ys = [0.0] + [p[0] for p in points], [0.0] + [p[1] for p in points]
+    bounds = [[min(xs) - 30, min(ys) - 40], [max(xs) + 30, max(ys) + 40]]
+    mission = parse_mission({"name": "guarded", "home": HOME, "start": [0, 0], "waypoints": [list(p) for p in points],
+                             "world": {"bounds": bounds, "obstacles": obstacles},
+                             "sensor": {"range": sensor_range_m}}, "test")
+    ref = geodesy.Reference(HOME["lat"], HOME["lon"])
+    items = []
+    for k, p in enumerate(route):
+        if isinstance(p, int):
+            items.append(qgc.Item(f"seq {k}", False, CHANGE_SPEED, 2, (1.0, float(p), -1.0, 0.0, 0.0, 0.0, 0.0)))
+        else:
+            lat, lon = ref.reproject(*p)
+            items.append(qgc.Item(f"seq {k}", False, WAYPOINT, 3, (0.0, 0.0, 0.0, 0.0, lat, lon, 10.0)))
+    return mission, mission_steps(items, mission, first_seq)
+
+
+class Flight:
+    """The guard watching an ideal vehicle: the autopilot's own mission in AUTO, the planner under a takeover."""
+
+    def __init__(self, mission: Mission, steps: list[MissionStep]):
+        self.mission, self.steps = mission, steps
+        self.guard = AutoGuard(mission, steps)
+        self.planner = Planner(mission, lookahead_m=mission.planner.lookahead)
+        self.truth = TrueObstacles(mission)
+        self.pos: Vec = (0.0, 0.0)
+        self.velocity: Vec = (0.0, 0.0)
+        self.current = 0  # index into steps: the autopilot's current item
+        self.auto = True
+        self.reached: list[int] = []  # seqs in the order the autopilot reached (or ran) them
+        self.track: list[tuple[float, float, float]] = []
+        self.decisions: list[TakeOver | HandBack] = []
+        self.memory_at_takeover: list[ObstacleMemory] = []
+
+    def fly(self, limit_s: float = 300.0) -> Flight:
+        t = 0.0
+        while self.current < len(self.steps) and t < limit_s:
+            self.planner.memory.add_scan(self.pos, 0.0, self.truth.scan(self.pos, t))
+            decision = self.guard.step(t, self.steps[self.current].seq, self.pos, self.velocity, self.planner.memory)
+            if isinstance(decision, TakeOver):
+                self.auto = False
+                self.planner.retarget(self.pos, self.guard.avoidance_route())
+            elif isinstance(decision, HandBack):
+                self.auto = True
+                self.current = next(k for k, s in enumerate(self.steps) if s.seq == decision.seq)
+            if decision is not None:
+                self.decisions.append(decision)
+            self._fly_auto() if self.auto else self._fly_planner(t)
+            t += DT_S
+            self.track.append((t, *self.pos))
+        return self
+
+    def _move_along(self, path: list[Vec], distance_m: float) -> None:
+        start, left = self.pos, distance_m
+        for a, b in zip(path, path[1:], strict=False):
+            d = math.dist(a, b)
+            if d >= left:
+                f = left / d if d else 0.0
+                self.pos = (a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f)
+                break
+            left -= d
+            self.pos = b
+        self.velocity = ((self.pos[0] - start[0]) / DT_S, (self.pos[1] - start[1]) / DT_S)
+
+    def _fly_auto(self) -> None:
+        step = self.steps[self.current]
+        if step.point is None:  # the autopilot runs a DO item at once and goes on
+            self.reached.append(step.seq)
+            self.current += 1
+            return
+        self._move_along([self.pos, step.point], self.mission.vehicle.max_speed * DT_S)
+        if math.dist(self.pos, step.point) <= self.guard.acceptance_m:
+            self.reached.append(step.seq)
+            self.current += 1
+
+    def _fly_planner(self, t: float) -> None:
+        out = self.planner.step(t, self.pos)
+        self._move_along(list(out.path), self.mission.vehicle.max_speed * DT_S)
+
+    @property
+    def takeovers(self) -> list[TakeOver]:
+        return [d for d in self.decisions if isinstance(d, TakeOver)]
+
+    @property
+    def handbacks(self) -> list[HandBack]:
+        return [d for d in self.decisions if isinstance(d, HandBack)]
+
+    def clearance_m(self) -> float:
+        return self.mission.scene().min_clearance(self.track)
+
+
+def crosses(mission: Mission, a: Vec, b: Vec) -> bool:
+    """The straight leg a-b passes through one of the mission's obstacles (what AUTO alone would fly into)."""
+    n = 200
+    return any(s.distance((a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n)) < 0
+               for s in mission.shapes() for k in range(n + 1))
+
+
+def test_the_predicted_path_runs_from_the_vehicle_to_the_current_item_then_on_along_the_legs():
+    mission, steps = guarded([(40.0, 0.0), 3, (40.0, 40.0), (0.0, 40.0)], [])
+    guard = AutoGuard(mission, steps)
+    path = guard.predicted_path((10.0, 5.0), current_seq=0, length_m=80.0)
+    assert [p.at for p in path[:3]] == [(10.0, 5.0), pytest.approx((40.0, 0.0)), pytest.approx((40.0, 40.0))]
+    assert [p.seq for p in path] == [0, 0, 2, 3]  # the DO item (seq 1) goes nowhere: no leg ends at it
+    assert path[-1].s_m == pytest.approx(80.0)  # cut at the length asked for, on the leg to seq 3
+    assert path[-1].at[1] == pytest.approx(40.0) and 0.0 < path[-1].at[0] < 40.0
+    # heading for the DO item (PX4's MISSION_CURRENT on it for a moment): the path goes on to the next waypoint
+    assert guard.predicted_path((40.0, 0.0), current_seq=1)[1].at == pytest.approx((40.0, 40.0))
+
+
+def test_a_known_box_on_the_leg_is_taken_over_at_the_watch_distance_with_the_rejoin_point_past_it():
+    mission, steps = guarded([(100.0, 0.0)], [box(50, -5, 60, 5, "the box", known=True)])
+    guard = AutoGuard(mission, steps)
+    memory = Planner(mission, lookahead_m=mission.planner.lookahead).memory
+    watch = guard.watch_m()
+    assert watch >= guard.braking_m() + mission.planner.lookahead
+    decision, x = None, 0.0
+    while decision is None and x < 50.0:
+        decision = guard.step(x / 5.0, 0, (x, 0.0), (5.0, 0.0), memory)
+        x += 0.5
+    assert isinstance(decision, TakeOver)
+    assert decision.blocked.by == "the box"
+    # the block is where the leg meets the box's inflation, first seen within the watch distance, not nearer
+    # than braking + lookahead
+    assert decision.blocked.at[0] == pytest.approx(50.0 - mission.inflation_m, abs=memory.cell_size)
+    assert guard.braking_m() + mission.planner.lookahead <= decision.blocked.distance_m <= watch
+    assert decision.rejoin[0] > 60.0 + mission.inflation_m and decision.rejoin[1] == pytest.approx(0.0)
+    assert decision.rejoin_seq == 0
+
+
+def test_open_space_and_a_box_beside_the_leg_give_no_takeover():
+    # the box's side is 3 m off the leg: beyond the inflation (radius + margin, 1.5 m, and half a cell)
+    mission, steps = guarded([(100.0, 0.0), (100.0, 60.0)], [box(40, 3, 60, 13, "beside the leg")])
+    assert not crosses(mission, (0.0, 0.0), (100.0, 0.0))
+    flight = Flight(mission, steps).fly()
+    assert flight.decisions == []
+    assert flight.reached == [0, 1]
+
+
+def test_a_leg_through_a_box_is_taken_over_once_flown_round_and_handed_back_at_the_current_item():
+    mission, steps = guarded([(100.0, 0.0), (100.0, 50.0)], [box(45, -6, 55, 6, "the box")])
+    assert crosses(mission, (0.0, 0.0), (100.0, 0.0))  # AUTO alone would fly into it
+    flight = Flight(mission, steps).fly()
+    guard = flight.guard
+    assert len(flight.takeovers) == 1 and len(flight.handbacks) == 1
+    takeover, handback = flight.takeovers[0], flight.handbacks[0]
+    assert takeover.blocked.distance_m >= guard.braking_m() + mission.planner.lookahead
+    assert takeover.blocked.at[0] < 45.0 and takeover.rejoin[0] > takeover.blocked.at[0]
+    # the rejoin point at the takeover lies past the face then sensed; the one reached, past the box's far side
+    assert handback.rejoin[0] > 55.0 + mission.inflation_m and handback.at[0] >= handback.rejoin[0] - 0.5
+    assert handback.seq == 0  # the waypoint beyond the box is still ahead: the mission resumes at it
+    assert flight.reached == [0, 1]
+    assert flight.clearance_m() >= mission.vehicle.radius
+
+
+def test_two_boxes_on_two_legs_give_two_takeovers():
+    mission, steps = guarded([(100.0, 0.0), (100.0, 100.0)],
+                             [box(45, -6, 55, 6, "first"), box(94, 45, 106, 55, "second")])
+    flight = Flight(mission, steps).fly()
+    assert [t.rejoin_seq for t in flight.takeovers] == [0, 1]
+    assert [h.seq for h in flight.handbacks] == [0, 1]
+    assert flight.reached == [0, 1]
+    assert flight.clearance_m() >= mission.vehicle.radius
+
+
+def test_a_waypoint_passed_under_the_companion_hands_back_at_the_do_item_after_it():
+    # the box stands on the leg after the corner (seq 0): seen before the corner, taken over there; the planner
+    # flies through the corner and round the box, the rejoin point on the leg to seq 2, past the DO item (seq 1)
+    mission, steps = guarded([(40.0, 0.0), 3, (40.0, 100.0)], [box(34, 6, 46, 16, "the box")])
+    assert crosses(mission, (40.0, 0.0), (40.0, 100.0))
+    flight = Flight(mission, steps).fly()
+    assert len(flight.takeovers) == 1 and len(flight.handbacks) == 1
+    assert flight.takeovers[0].rejoin_seq == 2 and flight.takeovers[0].blocked.seq == 2
+    assert flight.handbacks[0].seq == 1  # no later than the DO item, and not back to the waypoint passed
+    assert flight.reached == [1, 2]  # the autopilot ran the DO item, then flew on
+    assert flight.clearance_m() >= mission.vehicle.radius
+
+
+def test_the_steps_of_an_ardupilot_mission_count_from_seq_1_and_a_return_flies_to_the_start():
+    mission, steps = guarded([(40.0, 0.0), 3], [], first_seq=1)
+    rtl = qgc.Item("seq 3", False, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, 2, (0.0,) * 7)
+    steps = steps + mission_steps([rtl], mission, first_seq=3)
+    assert [(s.seq, s.point is None) for s in steps] == [(1, False), (2, True), (3, False)]
+    assert steps[0].point == pytest.approx((40.0, 0.0), abs=1e-6) and steps[2].point == (0.0, 0.0)
+    path = AutoGuard(mission, steps).predicted_path((40.0, 0.0), current_seq=2)
+    assert [p.seq for p in path] == [3, 3] and path[-1].at == (0.0, 0.0)
+
+
+def test_a_sensor_shorter_than_the_watch_distance_is_said():
+    short, _ = guarded([(100.0, 0.0)], [], sensor_range_m=15.0)
+    long, steps = guarded([(100.0, 0.0)], [], sensor_range_m=30.0)
+    guard = AutoGuard(short, steps)
+    assert guard.sensor_short_by_m() == pytest.approx(guard.watch_m() + short.inflation_m - 15.0)
+    assert AutoGuard(long, steps).sensor_short_by_m() == 0.0
