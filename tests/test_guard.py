@@ -9,13 +9,17 @@ import math
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.exitcode import ExitCode
 from companion.flight.guard import AutoGuard, HandBack, MissionStep, TakeOver, mission_steps
+from companion.flight.machine import FlightMachine
 from companion.flight.truth import TrueObstacles
+from companion.flight.vocabulary import Action, Interrupt, MachineOptions, Phase, Tick
 from companion.planner import Planner
 from companion.planner.memory import ObstacleMemory
 from companion.world import geodesy, qgc
 from companion.world.geometry import Vec
 from companion.world.mission import Mission, parse_mission
+from tests.test_flight import M, Vehicle
 
 HOME = {"lat": 47.397742, "lon": 8.545594, "alt": 488.0}
 WAYPOINT, CHANGE_SPEED = mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_DO_CHANGE_SPEED
@@ -224,3 +228,155 @@ def test_a_sensor_shorter_than_the_watch_distance_is_said():
     guard = AutoGuard(short, steps)
     assert guard.sensor_short_by_m() == pytest.approx(guard.watch_m() + short.inflation_m - 15.0)
     assert AutoGuard(long, steps).sensor_short_by_m() == 0.0
+
+
+# -- the guard phases of the flight machine, fed by a scripted vehicle ----------------------------------------
+
+PX4_MISSION_MODE, PX4_OFFBOARD_MODE, PX4_POSCTL = (4 << 16) | (4 << 24), 6 << 16, 3 << 16
+
+
+class GuardedVehicle(Vehicle):
+    """test_flight's scripted PX4 vehicle flying its own mission: in Mission mode it flies the legs at max_speed
+    to the current item (a DO item run at once), in OFFBOARD it is at the newest setpoint; it obeys the mode and
+    current-item commands the machine sends."""
+
+    def __init__(self, m: Mission, steps: list[MissionStep]):
+        super().__init__(m=m)
+        self.steps = steps
+        self.machine = FlightMachine(m, MachineOptions(), guarded=steps)
+        self.out = list(self.machine.start(0.0))
+        self.current = 0
+        self._obeyed = 0
+
+    def home(self):
+        """Home where the mission's is, at the local origin (the vehicle booted at the mission's start)."""
+        lat, lon = int(HOME["lat"] * 1e7), int(HOME["lon"] * 1e7)
+        self.feed(M.MAVLink_gps_global_origin_message(lat, lon, 488000))
+        return self.feed(M.MAVLink_home_position_message(lat, lon, 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
+
+    def to_guarding(self) -> None:
+        self.take_off()
+        while self.phase is Phase.CLIMBING:
+            self.local[2] -= 1.0
+            self.position()
+            self.scan()
+        assert self.phase is Phase.GUARDING
+
+    def obey(self) -> None:
+        for c in self.commands()[self._obeyed:]:
+            if c.command == M.MAV_CMD_DO_SET_MODE:
+                self.mode = int(c.params[1]) << 16 | int(c.params[2]) << 24
+            elif c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT:
+                self.current = next(k for k, s in enumerate(self.steps) if s.seq == int(c.params[0]))
+        self._obeyed = len(self.commands())
+
+    def step(self) -> None:
+        self.obey()
+        self.heartbeat(dt=0.0)
+        if self.machine.done:
+            return
+        if self.mode == PX4_MISSION_MODE and self.current < len(self.steps):
+            s = self.steps[self.current]
+            if s.point is None:
+                self.current += 1
+            else:
+                x, y = self.mission_xy()
+                d = math.dist((x, y), s.point)
+                f = min(1.0, self.m.vehicle.max_speed * 0.05 / d) if d else 1.0
+                self.local[0] += (s.point[0] - x) * f
+                self.local[1] += (s.point[1] - y) * f
+                self.velocity = ((s.point[0] - x) * f / 0.05, (s.point[1] - y) * f / 0.05)
+                if math.dist(self.mission_xy(), s.point) <= 0.5:
+                    self.current += 1
+            self.feed(M.MAVLink_mission_current_message(self.steps[min(self.current, len(self.steps) - 1)].seq),
+                      dt=0.0)
+            self.scan()
+            self.position()
+        elif self.mode == PX4_OFFBOARD_MODE:
+            self.fly_step()
+        else:
+            self.scan()
+            self.position()
+
+    def fly_until(self, done, limit: int = 4000) -> None:
+        for _ in range(limit):
+            if done() or self.machine.done:
+                return
+            self.step()
+        raise AssertionError("the guarded flight did not get there")
+
+    def phases(self) -> list[str]:
+        return [p for _, p in self.machine.record.phases]
+
+
+def box_mission() -> tuple[Mission, list[MissionStep]]:
+    return guarded([(80.0, 0.0)], [box(40, -6, 50, 6, "the box")])
+
+
+def test_the_machine_takes_over_at_a_box_and_hands_back_to_the_mission_then_it_lands_at_its_end():
+    v = GuardedVehicle(*box_mission())
+    v.to_guarding()
+    assert v.commands()[-1].params[1:3] == (4, 4)  # AUTO.MISSION asked at the take-off's altitude
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)
+    assert v.mode == PX4_OFFBOARD_MODE and "taking over" in v.said()
+    v.fly_until(lambda: v.phase is Phase.GUARDING)
+    set_current = [c for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT]
+    assert [c.params[0] for c in set_current] == [0.0]  # the waypoint past the box: still ahead
+    assert v.commands()[-1].command == M.MAV_CMD_DO_SET_MODE  # the item first, then the mode
+    assert v.mode == PX4_MISSION_MODE and not v.machine.streaming
+    n = len(v.setpoints())
+    v.fly_until(lambda: v.current >= len(v.steps))
+    assert len(v.setpoints()) == n  # nothing streamed while the autopilot flies its mission
+    v.land()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.FINISHED, ExitCode.OK), e
+    assert v.phases()[-6:] == ["guarding", "taking-over", "avoiding", "handing-back", "guarding", "finished"]
+    assert not v.machine.record.collisions
+
+
+def test_a_mission_with_nothing_on_its_legs_is_flown_without_a_takeover():
+    v = GuardedVehicle(*guarded([(80.0, 0.0)], [box(40, 4, 50, 14, "beside the leg")]))
+    v.to_guarding()
+    v.fly_until(lambda: v.current >= len(v.steps))
+    v.land()
+    assert v.machine.ending.phase is Phase.FINISHED and "taking-over" not in v.phases()
+    assert v.setpoints() == [] or all(s.mode == "HOLD" for s in v.setpoints())
+
+
+def test_a_mode_change_by_someone_else_during_a_takeover_ends_the_guard_at_once():
+    v = GuardedVehicle(*box_mission())
+    v.to_guarding()
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)
+    v.step()
+    v.mode = PX4_POSCTL  # the pilot takes the sticks
+    v.heartbeat()
+    e = v.machine.ending
+    assert e.phase is Phase.HANDED_OVER and "while avoiding" in e.reason and not v.machine.streaming
+    n = len(v.out)
+    v.step()
+    assert v.out[n:] == []  # the companion sends nothing more
+
+
+def test_a_lost_link_during_a_takeover_ends_as_in_fly():
+    v = GuardedVehicle(*box_mission())
+    v.to_guarding()
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)
+    v.event(Tick, 3.5)
+    e = v.machine.ending
+    assert e.phase is Phase.LINK_LOST and "offboard-loss failsafe" in e.vehicle and not v.machine.streaming
+
+
+def test_ctrl_c_while_guarding_leaves_the_mission_flying_and_during_a_takeover_holds_if_still_blocked():
+    v = GuardedVehicle(*box_mission())
+    v.to_guarding()
+    v.step()
+    v.event(Interrupt)
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.INTERRUPTED, ExitCode.INTERRUPTED) and "flying its mission on" in e.vehicle
+    w = GuardedVehicle(*box_mission())
+    w.to_guarding()
+    w.fly_until(lambda: w.phase is Phase.AVOIDING)
+    w.event(Interrupt)  # the box still blocks the mission's path: the autopilot's hold, not the mission
+    e = w.machine.ending
+    assert e.phase is Phase.INTERRUPTED and "blocks the mission's path" in e.vehicle and w.runs()[-1] is Action.HOLD
+    assert not [c for c in w.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT]

@@ -219,7 +219,9 @@ class FrameRules:
             self._position_climbing(pos, tag, t)
 
     def _position_climbing(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        if self.vehicle.altitude_m >= 0.9 * self.mission.altitude:
+        if self.vehicle.altitude_m >= 0.9 * self.mission.altitude and self.guard is not None:
+            self._go(T.GUARD, t)
+        elif self.vehicle.altitude_m >= 0.9 * self.mission.altitude:
             self._go(T.AT_ALTITUDE, t)
             self._position_starting_offboard(pos, tag, t)
 

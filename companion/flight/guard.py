@@ -210,6 +210,20 @@ class AutoGuard:
         that item's point (or the next item's that has one), then on along the legs, up to length_m."""
         return self._route(self._first_index(current_seq), (float(position[0]), float(position[1])), length_m)
 
+    @property
+    def resume_seq(self) -> int | None:
+        """During a takeover: the item the mission would resume at now (None: no takeover)."""
+        return None if self.avoiding is None else self.steps[self.avoiding.resume].seq
+
+    def blocked_ahead(self, position: Sequence[float], velocity: Sequence[float],
+                      memory: ObstacleMemory) -> Blocked | None:
+        """During a takeover: what blocks the path the mission would fly if it resumed from here now."""
+        if self.avoiding is None:
+            return None
+        pos = (float(position[0]), float(position[1]))
+        return self._first_block(self._route(self.avoiding.resume, pos), memory,
+                                 self.watch_m(math.hypot(float(velocity[0]), float(velocity[1]))))
+
     def avoidance_route(self) -> list[Vec]:
         """During a takeover: the points the planner flies to, the mission's from the first item not passed on."""
         if self.avoiding is None:

@@ -33,6 +33,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.exitcode import ExitCode
 from companion.flight.flying import FlyingRules
 from companion.flight.frames import FrameRules
+from companion.flight.guard import AutoGuard, MissionStep
+from companion.flight.guarding import GuardRules
 from companion.flight.navigator import Navigator
 from companion.flight.offboard import ARDUPILOT_GUIDED, PX4_HOLD, Setpoint, autopilot_name
 from companion.flight.requests import (
@@ -53,6 +55,7 @@ from companion.flight.vocabulary import (
     ENDINGS,
     FINISH_ACTION,
     GROUND,
+    GUARDED,
     IN_OFFBOARD,
     LANDED,
     LAST_SEEN,
@@ -89,17 +92,22 @@ ON_EVENT = {Frame: "_on_frame", ActionDone: "_on_action", Interrupt: "_on_interr
 ON_ENTRY = {P.WAIT_POSITION: "_enter_wait_position", P.WAIT_READINGS: "_enter_wait_readings",
             P.SELECT_MODE: "_enter_select_mode", P.ARMING: "_enter_arming", P.TAKING_OFF: "_enter_taking_off",
             P.CLIMBING: "_enter_climbing", P.STARTING_OFFBOARD: "_enter_starting_offboard", P.FLYING: "_enter_flying",
-            P.FINISHING: "_enter_finishing", P.LANDING: "_enter_landing"}
+            P.FINISHING: "_enter_finishing", P.LANDING: "_enter_landing", P.GUARDING: "_enter_guarding",
+            P.TAKING_OVER: "_enter_taking_over", P.AVOIDING: "_enter_avoiding", P.HANDING_BACK: "_enter_handing_back"}
 ON_NEWS = {"HEARTBEAT": "_on_heartbeat", "LOCAL_POSITION_NED": "_on_position", "HOME_POSITION": "_on_home",
            "READING": "_on_reading", "REBOOTED": "_on_clock_back", "STATUSTEXT": "_on_statustext"}
 ON_HEARTBEAT = {P.CONNECTING: "_heartbeat_connecting", P.SELECT_MODE: "_heartbeat_selecting",
                 P.ARMING: "_heartbeat_arming", P.TAKING_OFF: "_heartbeat_airborne", P.CLIMBING: "_heartbeat_airborne",
                 P.STARTING_OFFBOARD: "_heartbeat_starting_offboard", P.FLYING: "_heartbeat_in_offboard",
                 P.HOLDING: "_heartbeat_in_offboard", P.FINISHING: "_heartbeat_finishing",
-                P.LANDING: "_heartbeat_landing"}
+                P.LANDING: "_heartbeat_landing", P.GUARDING: "_heartbeat_guarding",
+                P.TAKING_OVER: "_heartbeat_taking_over", P.AVOIDING: "_heartbeat_in_offboard",
+                P.HANDING_BACK: "_heartbeat_handing_back"}
 ON_POSITION = {P.TAKING_OFF: "_position_taking_off", P.CLIMBING: "_position_climbing",
                P.STARTING_OFFBOARD: "_position_starting_offboard", P.FLYING: "_fly", P.HOLDING: "_fly",
-               P.FINISHING: "_position_held", P.LANDING: "_position_held"}
+               P.FINISHING: "_position_held", P.LANDING: "_position_held", P.GUARDING: "_position_guarding",
+               P.TAKING_OVER: "_position_handing", P.AVOIDING: "_position_avoiding",
+               P.HANDING_BACK: "_position_handing"}
 ON_ANSWER = {(P.CONNECTING, Action.CONNECT): "_answer_connect", (P.ARMING, Action.ARM): "_answer_arm",
              (P.TAKING_OFF, Action.TAKEOFF): "_answer_takeoff",
              **dict.fromkeys([(P.FINISHING, a) for a in (Action.LAND, Action.RTL, Action.HOLD)], "_answer_finish"),
@@ -114,10 +122,13 @@ def _vehicle_fact(name: str) -> property:
     return property(lambda self: getattr(self.vehicle, name), doc=f"the vehicle's {name} (VehicleState)")
 
 
-class FlightMachine(FrameRules, FlyingRules, RequestRules):
-    """One flight, from the first heartbeat to the ending: `start`, then `handle` each event in order."""
+class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
+    """One flight, from the first heartbeat to the ending: `start`, then `handle` each event in order. With
+    `guarded` (the vehicle's mission as guard.py's steps) it guards the autopilot's own mission instead of flying
+    the waypoints itself."""
 
-    def __init__(self, mission: Mission, options: MachineOptions | None = None):
+    def __init__(self, mission: Mission, options: MachineOptions | None = None,
+                 guarded: list[MissionStep] | None = None):
         o = options or MachineOptions()
         self.mission = mission.with_known_map() if o.known_map else mission
         self.options = o
@@ -126,6 +137,9 @@ class FlightMachine(FrameRules, FlyingRules, RequestRules):
         self.truth = self.obstacles.scene  # the true obstacles, a moving one where it is at obstacle_time
         self.vehicle = VehicleState(self.mission, readings=not o.virtual_sensor)
         self.nav = Navigator(self.mission, o, self.obstacles)
+        self.guard = AutoGuard(self.mission, guarded) if guarded else None
+        self._takeover = self._handback = None
+        self._in_mission_seen = False
         self.phase = Phase.CONNECTING
         self.record = FlightRecord()
         self.ending: Ending | None = None
@@ -239,6 +253,9 @@ class FlightMachine(FrameRules, FlyingRules, RequestRules):
         self._go(T.FAULT, t)
 
     def _on_interrupt(self, e: Interrupt, t: float) -> None:
+        if self.phase in GUARDED:
+            self._interrupt_guarding(t)
+            return
         if TRANSITIONS.get((self.phase, T.INTERRUPT)) is P.LANDING:
             self._land_for(Landing(T.LANDED_AFTER_INTERRUPT, "interrupted (Ctrl-C)"),
                            "interrupted: holding, then landing (Ctrl-C again leaves the landing to the autopilot)")
@@ -262,7 +279,8 @@ class FlightMachine(FrameRules, FlyingRules, RequestRules):
         """Nothing from the vehicle for silent_s (back: a frame came after it, too late)."""
         v = self.vehicle
         seen = "back" if back else "ground" if not v.armed or self.phase in GROUND else \
-            "landing" if self.phase is P.LANDING and not self.streaming else v.flavour
+            "landing" if self.phase is P.LANDING and not self.streaming else \
+            "mission" if self.phase is P.GUARDING else v.flavour
         self._go(T.LINK_LOST, t, silent_s=silent_s, last_seen=LAST_SEEN[seen].format(mode=v.mode))
 
     # -- what each phase does on entry --------------------------------------------------------------

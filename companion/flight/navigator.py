@@ -104,6 +104,17 @@ class Navigator:
 
     def plan(self, t: float, pos: tuple[float, float], yaw_rad: float) -> tuple[PlannerOutput, str | None]:
         """One planner step on the newest reading: its output, and the fault it shows (None: none)."""
+        yaw = self.remember(pos, yaw_rad)
+        out = self.planner.step(t, pos, yaw)
+        self.planned_t, self.planned = t, out
+        self.profile = SpeedProfile(out.path, self.limits, stops=out.stops)
+        if out.mode is PlannerMode.FAILED:
+            return out, f"the planner failed: {self.planner.stats.failure}"
+        return out, self._stuck(t, pos, out.waypoint_index)
+
+    def remember(self, pos: tuple[float, float], yaw_rad: float) -> float:
+        """The newest reading into the planner's memory, once (the guard reads the memory while the autopilot
+        flies); returns the yaw the readings are turned by."""
         yaw = yaw_rad if self.scan_in_body else 0.0
         if self.scan is not None:  # each reading is fed once, where it was taken: fed at a position some 1/30 s
             # on (0.3 m at 5 m/s), a known obstacle's returns miss what the known map predicts by more than half
@@ -111,12 +122,7 @@ class Navigator:
             # (qgc-box.plan flew 144.8 m where `companion plan` flies 160.1; see docs/flying.md)
             self.planner.memory.add_scan(self.scan_at or pos, yaw, self.scan)
             self.scan = None
-        out = self.planner.step(t, pos, yaw)
-        self.planned_t, self.planned = t, out
-        self.profile = SpeedProfile(out.path, self.limits, stops=out.stops)
-        if out.mode is PlannerMode.FAILED:
-            return out, f"the planner failed: {self.planner.stats.failure}"
-        return out, self._stuck(t, pos, out.waypoint_index)
+        return yaw
 
     def steer(self, pos: tuple[float, float], velocity: tuple[float, float], out: PlannerOutput,
               flavour: str) -> Steer:
@@ -141,6 +147,14 @@ class Navigator:
         if rally is None:
             return (float(self.mission.start[0]), float(self.mission.start[1])), "the start"
         return (float(rally.at[0]), float(rally.at[1])), f"rally point {self.mission.rally_points.index(rally) + 1}"
+
+    def retarget(self, t: float, pos: tuple[float, float], route: list[tuple[float, float]]) -> None:
+        """A guard's takeover: the planner flies `route` from where the vehicle is, on everything sensed so far;
+        the plan in hand (a previous takeover's) is dropped."""
+        self.planner.retarget(pos, route)
+        self.planned_t = self.planned = self.profile = self.last_speed = self.deferred = None
+        self.progress = Progress(0, math.inf, t)
+        self.visited = set()
 
     def head_back(self, t: float, target: tuple[float, float], name: str) -> None:
         """--on-finish return: `target` becomes the last waypoint, flown round what the planner knows."""

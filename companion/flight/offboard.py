@@ -41,6 +41,10 @@ PX4_OFFBOARD = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavutil.PX4_CUSTOM_MA
 PX4_HOLD = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavutil.PX4_CUSTOM_MAIN_MODE_AUTO,
             mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER)
 ARDUPILOT_GUIDED = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavlink.COPTER_MODE_GUIDED, 0)
+# the autopilot's own mission: PX4's AUTO.MISSION, ArduCopter's AUTO
+PX4_MISSION = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavutil.PX4_CUSTOM_MAIN_MODE_AUTO,
+               mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION)
+ARDUPILOT_AUTO = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavlink.COPTER_MODE_AUTO, 0)
 
 
 @dataclass(frozen=True)
@@ -94,6 +98,14 @@ def is_offboard_mode(heartbeat) -> bool:
     if heartbeat.autopilot == mavlink.MAV_AUTOPILOT_PX4:
         return (heartbeat.custom_mode >> 16) & 0xFF == mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD
     return heartbeat.custom_mode == mavlink.COPTER_MODE_GUIDED
+
+
+def is_mission_mode(heartbeat) -> bool:
+    """PX4 AUTO.MISSION or ArduPilot AUTO: the autopilot flies its own mission."""
+    if heartbeat.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        main, sub = (heartbeat.custom_mode >> 16) & 0xFF, (heartbeat.custom_mode >> 24) & 0xFF
+        return main == mavutil.PX4_CUSTOM_MAIN_MODE_AUTO and sub == mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION
+    return heartbeat.custom_mode == mavlink.COPTER_MODE_AUTO
 
 
 def mode_name(heartbeat) -> str:

@@ -57,7 +57,8 @@ BOOTING = (mavlink.MAV_STATE_BOOT,)  # (UNINIT is 0, what a careless sender leav
 # what each kind of frame of the autopilot's is read with (the others are not the flight's)
 READERS = {"LOCAL_POSITION_NED": "_take_position", "ATTITUDE": "_take_attitude", "HOME_POSITION": "_take_home",
            "GPS_GLOBAL_ORIGIN": "_take_origin", "OBSTACLE_DISTANCE": "_take_reading",
-           "DISTANCE_SENSOR": "_take_reading", "STATUSTEXT": "_take_statustext"}
+           "DISTANCE_SENSOR": "_take_reading", "STATUSTEXT": "_take_statustext",
+           "MISSION_CURRENT": "_take_mission_current"}
 
 
 class Silence(NamedTuple):
@@ -99,6 +100,7 @@ class VehicleState:
         self.reading: tuple[RangeScan, bool] | None = None  # the newest obstacle reading, in the body frame or not
         self.statustext: tuple[int, str] | None = None  # the newest whole text: severity, text
         self.rebooted: str | None = None  # how its clock showed a restart
+        self.mission_current: int | None = None  # MISSION_CURRENT's seq
         self._boot_ms: int | None = None  # the autopilot's newest time_boot_ms
         self._last_fix: tuple[int, tuple[float, float], tuple[float, float]] | None = None  # boot ms, local xy, v
         self._statustexts = StatusTextReader()
@@ -157,6 +159,9 @@ class VehicleState:
             return None
         self.reading = (scan, scan_in_body_frame(msg))
         return "READING"
+
+    def _take_mission_current(self, msg, dropped: Counter) -> None:
+        self.mission_current = int(msg.seq)  # the item its own mission flies to (the guard's)
 
     def _take_statustext(self, msg, dropped: Counter) -> str | None:
         text = self._statustexts.read(msg)  # whole and printable: the vehicle's words reach the user's terminal

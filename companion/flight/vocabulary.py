@@ -9,12 +9,21 @@ The phases and what moves them (`TRANSITIONS` is the complete list; any other pa
     FLYING --last waypoint--> FINISHING --land / rtl accepted--> LANDING --disarmed--> FINISHED
                               FINISHING --hold accepted--> FINISHED
 
+and, guarding the autopilot's own mission (companion/flight/guard.py decides when):
+
+    CLIMBING --at altitude, guarding--> GUARDING --the mission's path blocked--> TAKING_OVER --offboard mode-->
+    AVOIDING --past the obstacle, the path clear--> HANDING_BACK --back in the mission's mode--> GUARDING
+    GUARDING --disarmed on the ground (the autopilot landed at its mission's end)--> FINISHED
+
 and the endings, each with what the vehicle is doing then (`ENDING_TEXTS`, by phase and trigger):
 
     any phase, airborne: a fault (timeout, no progress, planner failed, refusal) --> LANDING, then FAILED
     any phase: Ctrl-C --> INTERRUPTED (on the ground) or LANDING, then INTERRUPTED; a second Ctrl-C
                while landing --> INTERRUPTED, the autopilot landing on its own
     FLYING / HOLDING: a mode the companion did not ask for --> HANDED_OVER
+    GUARDING and a takeover: a mode the companion did not ask for --> HANDED_OVER (streaming stops at once)
+    GUARDING: Ctrl-C --> INTERRUPTED, the vehicle flying its mission on, unguarded; during a takeover: handed
+              back to the mission if nothing blocks its path, else the autopilot's hold asked, then INTERRUPTED
     any phase: nothing from the vehicle for `link_timeout_s` --> LINK_LOST (streaming stops for good)
     FLYING / HOLDING: the vehicle's failsafe took it right after a silence of the link --> LINK_LOST
     airborne: disarmed in the air --> FAILED
@@ -52,6 +61,11 @@ class Phase(enum.Enum):
     HOLDING = "holding"  # obstacle readings stale: hold in offboard until they are fresh
     FINISHING = "finishing"  # land, hold or return asked of the autopilot
     LANDING = "landing"  # the autopilot lands (or returns); waiting for the disarm
+    # guarding the autopilot's own mission
+    GUARDING = "guarding"  # the autopilot flies its mission (AUTO / Mission mode); the companion watches its path
+    TAKING_OVER = "taking-over"  # the path is blocked: hold setpoints streaming, offboard mode asked
+    AVOIDING = "avoiding"  # the planner flies round the obstacle to the rejoin point
+    HANDING_BACK = "handing-back"  # the mission's current item set, its mode asked; holding until it takes
     # the endings
     FINISHED = "finished"
     FAILED = "failed"
@@ -65,7 +79,9 @@ AIRBORNE = frozenset({Phase.CLIMBING, Phase.STARTING_OFFBOARD, Phase.FLYING, Pha
 IN_OFFBOARD = frozenset({Phase.FLYING, Phase.HOLDING})
 GROUND = frozenset({Phase.CONNECTING, Phase.WAIT_POSITION, Phase.WAIT_READINGS, Phase.SELECT_MODE})
 ALIVE = frozenset(p for p in Phase if p not in ENDINGS)
-JUMP_WATCHED = AIRBORNE | {Phase.TAKING_OFF}  # where a jump of the position lands the vehicle
+TAKEN_OVER = frozenset({Phase.TAKING_OVER, Phase.AVOIDING, Phase.HANDING_BACK})  # the companion has the vehicle
+GUARDED = TAKEN_OVER | {Phase.GUARDING}
+JUMP_WATCHED = AIRBORNE | GUARDED | {Phase.TAKING_OFF}  # where a jump of the position lands the vehicle
 
 
 class Trigger(enum.Enum):
@@ -92,6 +108,10 @@ class Trigger(enum.Enum):
     LINK_LOST = "nothing from the vehicle"
     REBOOTED = "the autopilot rebooted"
     INTERRUPT = "Ctrl-C"
+    GUARD = "at the mission altitude, guarding the autopilot's mission"
+    BLOCKED = "the mission's path is blocked ahead"
+    REJOINED = "past the obstacle, the mission's path clear"
+    IN_MISSION = "back in the mission's mode"
 
 
 P, T = Phase, Trigger
@@ -121,6 +141,18 @@ TRANSITIONS: dict[tuple[Phase, Trigger], Phase] = {
     **{(p, T.FELL): P.FAILED for p in (P.TAKING_OFF, *AIRBORNE, P.LANDING)},
     **{(p, T.LINK_LOST): P.LINK_LOST for p in ALIVE},
     **{(p, T.REBOOTED): P.FAILED for p in ALIVE},
+    # guarding the autopilot's mission
+    (P.CLIMBING, T.GUARD): P.GUARDING,
+    (P.GUARDING, T.BLOCKED): P.TAKING_OVER,
+    (P.TAKING_OVER, T.OFFBOARD): P.AVOIDING,
+    (P.AVOIDING, T.REJOINED): P.HANDING_BACK,
+    (P.HANDING_BACK, T.IN_MISSION): P.GUARDING,
+    (P.GUARDING, T.DISARMED): P.FINISHED,
+    (P.AVOIDING, T.FAILSAFE): P.LINK_LOST,
+    **{(p, T.FAULT): P.LANDING for p in GUARDED},
+    **{(p, T.INTERRUPT): P.INTERRUPTED for p in GUARDED},
+    **{(p, T.FOREIGN_MODE): P.HANDED_OVER for p in GUARDED},
+    **{(p, T.FELL): P.FAILED for p in GUARDED},
 }
 
 
@@ -147,6 +179,8 @@ LAST_SEEN = {
     "ardupilot": "unknown (silent); last seen airborne in GUIDED: if it is alive it holds the last target unless its "
                  "GCS failsafe (FS_GCS_ENABLE) is set",
     "px4": "unknown (silent); last seen airborne: if it is alive PX4's offboard-loss failsafe (COM_OBL_RC_ACT) has it",
+    # guarding: the autopilot flies its own mission, no offboard stream to lose
+    "mission": "unknown (silent); last seen flying its mission in {mode}: if it is alive it flies on, unguarded",
     # the autopilot took the landing (LAND, RTL): no offboard stream to lose, it lands on by itself
     "landing": "unknown (silent); last seen landing in {mode}: if it is alive it lands on under the autopilot",
 }
@@ -180,6 +214,18 @@ ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
     **{(p, T.REBOOTED): EndingText("the autopilot rebooted ({how}); the companion stopped streaming and will not "
                                    "take the vehicle back", "rebooted: disarmed, in its boot mode ({was} when it "
                                    "stopped)") for p in ALIVE},
+    (P.GUARDING, T.DISARMED): EndingText(None, "{landed} at its mission's end", ExitCode.OK),
+    (P.AVOIDING, T.FAILSAFE): EndingText("the link was silent for {silent_s:.1f} s and the vehicle's failsafe took it "
+                                         "during a takeover (now in {mode}); the companion stopped streaming and will "
+                                         "not take it back", "in {mode} under its own failsafe; offboard setpoints "
+                                         "stopped"),
+    **{(p, T.INTERRUPT): EndingText("interrupted (Ctrl-C) while guarding", "{left}", ExitCode.INTERRUPTED)
+       for p in GUARDED},
+    **{(p, T.FOREIGN_MODE): EndingText("the vehicle switched to {mode}, which the companion did not ask for, while "
+                                       f"{p.value}", "in {mode} under the control of a pilot, a ground station or a "
+                                       "failsafe; the guard stopped (no setpoints, no takeover)") for p in GUARDED},
+    **{(p, T.FELL): EndingText(f"the vehicle disarmed in flight while {p.value} (a collision, a kill switch or a "
+                               "failsafe)", DISARMED_UP) for p in GUARDED},
 }
 
 

@@ -1,0 +1,192 @@
+"""The guard phases' rules: while the autopilot flies its own mission (GUARDING), each position goes to the guard
+(guard.py) with MISSION_CURRENT and the obstacle memory; a block ahead takes the vehicle over (TAKING_OVER: hold
+setpoints streaming, then the offboard mode asked), the planner flies round (AVOIDING), and past the obstacle the
+mission is handed back (HANDING_BACK: its current item set, then its mode asked) until the vehicle is back in it.
+
+`GuardRules` is the part of `FlightMachine` (machine.py) that guards: its tables name these methods for the guard
+phases. The pilot stays in charge: a mode the companion did not ask for ends the guard at once (HANDED_OVER); a
+lost link ends it as in `fly`; Ctrl-C while the companion has the vehicle hands it back if nothing blocks the
+mission's path, else asks the autopilot to hold. Positions are the mission frame's (x north, y east, metres),
+times vehicle seconds.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.flight.guard import AutoGuard, HandBack, TakeOver
+from companion.flight.offboard import ARDUPILOT_AUTO, ARDUPILOT_GUIDED, PX4_MISSION, PX4_OFFBOARD, is_mission_mode
+from companion.flight.vocabulary import Action, Phase, Run, Trigger
+
+if TYPE_CHECKING:
+    from companion.flight.navigator import Navigator
+    from companion.flight.vehicle import VehicleState
+    from companion.flight.vocabulary import FlightRecord
+    from companion.world.mission import Mission
+
+P, T = Phase, Trigger
+
+
+class GuardRules:
+    """The machine's rules in GUARDING, TAKING_OVER, AVOIDING and HANDING_BACK (a part of FlightMachine)."""
+
+    phase: Phase
+    mission: Mission
+    vehicle: VehicleState
+    nav: Navigator
+    record: FlightRecord
+    streaming: bool
+    guard: AutoGuard | None
+    _takeover: TakeOver | None
+    _handback: HandBack | None
+    _in_mission_seen: bool
+
+    def _mission_mode(self) -> tuple[float, ...]:
+        return ARDUPILOT_AUTO if self.vehicle.flavour == "ardupilot" else PX4_MISSION
+
+    def _hand_back_to(self, seq: int) -> None:
+        """The item first, then the mode: both autopilots resume a stopped mission at its current item
+        (guard.py says where each does it)."""
+        self._command(mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, float(seq))
+        self._command(mavlink.MAV_CMD_DO_SET_MODE, *self._mission_mode())
+
+    # -- on entry ---------------------------------------------------------------------------------------------
+
+    def _enter_guarding(self, t: float) -> None:
+        self.streaming = False
+        v = self.vehicle
+        self._in_mission_seen = v.heartbeat is not None and is_mission_mode(v.heartbeat)
+        if not self._in_mission_seen:  # at the take-off's altitude: the mission starts (again) from its item
+            self._command(mavlink.MAV_CMD_DO_SET_MODE, *self._mission_mode())
+        self._say(f"guarding the mission ({len(self.guard.steps)} items): the autopilot flies it, the companion "
+                  f"takes over only where its path is blocked within {self.guard.watch_m():.1f} m")
+
+    def _enter_taking_over(self, t: float) -> None:
+        d = self._takeover
+        b = d.blocked
+        self._event(t, f"the mission's path is blocked {b.distance_m:.1f} m ahead at ({b.at[0]:.1f}, {b.at[1]:.1f}) "
+                       f"by {b.by}: taking over, to rejoin the mission at ({d.rejoin[0]:.1f}, {d.rejoin[1]:.1f}) "
+                       f"on the leg to item {d.rejoin_seq}")
+        self.streaming = True  # setpoints first, then the mode switch: PX4 refuses OFFBOARD without them
+        self._hold_here()
+        self._command(mavlink.MAV_CMD_DO_SET_MODE, *(ARDUPILOT_GUIDED if self.vehicle.flavour == "ardupilot"
+                                                     else PX4_OFFBOARD))
+
+    def _enter_avoiding(self, t: float) -> None:
+        self.nav.retarget(t, self.vehicle.position, self.guard.avoidance_route())
+
+    def _enter_handing_back(self, t: float) -> None:
+        d = self._handback
+        self._event(t, f"past the obstacle at ({d.at[0]:.1f}, {d.at[1]:.1f}), the mission's path clear: handing back "
+                       f"to the mission at item {d.seq}")
+        self._hold_here()
+        self._hand_back_to(d.seq)
+
+    # -- heartbeats -------------------------------------------------------------------------------------------
+
+    def _heartbeat_guarding(self, t: float, was_armed: bool) -> None:
+        v = self.vehicle
+        if was_armed and not v.armed:
+            self._guard_disarmed(t)
+        elif is_mission_mode(v.heartbeat):
+            self._in_mission_seen = True
+        elif self._in_mission_seen:  # the mission was the vehicle's, and someone else took it from there
+            self._go(T.FOREIGN_MODE, t)
+
+    def _heartbeat_taking_over(self, t: float, was_armed: bool) -> None:
+        v = self.vehicle
+        if was_armed and not v.armed:
+            self._fell(t)
+        elif v.offboard:
+            self._go(T.OFFBOARD, t)
+        elif not is_mission_mode(v.heartbeat):  # still in the mission until the switch takes; anything else is not ours
+            self._go(T.FOREIGN_MODE, t)
+
+    def _heartbeat_handing_back(self, t: float, was_armed: bool) -> None:
+        v = self.vehicle
+        if was_armed and not v.armed:
+            self._fell(t)
+        elif is_mission_mode(v.heartbeat):
+            self._go(T.IN_MISSION, t)
+        elif not v.offboard:
+            self._go(T.FOREIGN_MODE, t)
+
+    def _guard_disarmed(self, t: float) -> None:
+        """Disarmed while the autopilot flew its mission: on the ground, its mission ended in a landing."""
+        if not self.vehicle.low:
+            self._fell(t)
+            return
+        self.record.waypoints_reached = self._waypoints_flown()
+        self._go(T.DISARMED, t)
+
+    def _waypoints_flown(self) -> int:
+        """The mission's waypoints before the item the vehicle was last at (all of them at the last item)."""
+        steps, seq = self.guard.steps, self.vehicle.mission_current
+        if seq is None:
+            return 0
+        if seq >= steps[-1].seq:
+            return len(self.mission.waypoints)
+        flown = [s for s in steps if s.seq < seq and s.point is not None and s.command != mavlink.MAV_CMD_NAV_TAKEOFF]
+        return min(len(flown), len(self.mission.waypoints))
+
+    # -- positions --------------------------------------------------------------------------------------------
+
+    def _look(self, pos: tuple[float, float], t: float):
+        """The newest reading into the memory, then the guard's decision on it."""
+        nav, v = self.nav, self.vehicle
+        nav.sense(t, pos, self.obstacle_time(t))
+        nav.remember(pos, v.yaw_rad)
+        seq = v.mission_current if v.mission_current is not None else self.guard.steps[0].seq
+        return self.guard.step(t, seq, pos, v.velocity, nav.planner.memory)
+
+    def _position_guarding(self, pos: tuple[float, float], tag: int, t: float) -> None:
+        self.record.track.append((t, pos[0], pos[1], "AUTO"))
+        decision = self._look(pos, t)
+        if isinstance(decision, TakeOver):
+            self._takeover = decision
+            self._go(T.BLOCKED, t)
+
+    def _position_handing(self, pos: tuple[float, float], tag: int, t: float) -> None:
+        """Taking over or handing back: hold setpoints while the mode switch takes, the memory kept up to date."""
+        self.nav.sense(t, pos, self.obstacle_time(t))
+        self.nav.remember(pos, self.vehicle.yaw_rad)
+        self._position_held(pos, tag, t)
+
+    def _position_avoiding(self, pos: tuple[float, float], tag: int, t: float) -> None:
+        nav = self.nav
+        self.record.track.append((t, pos[0], pos[1], nav.planner.mode.value))
+        nav.sense(t, pos, self.obstacle_time(t))
+        out, fault = nav.plan(t, pos, self.vehicle.yaw_rad)
+        for t_s, text in out.events:
+            self._event(t_s, text)
+        if fault is not None:
+            self._fault(t, fault)
+            return
+        steer = nav.steer(pos, self.vehicle.velocity, out, self.vehicle.flavour)
+        self._emit(steer.target, tag, steer.mode, steer.velocity, steer.yaw_rad)
+        decision = self.guard.step(t, self.guard.resume_seq, pos, self.vehicle.velocity, nav.planner.memory)
+        if isinstance(decision, HandBack):
+            self._handback = decision
+            self._go(T.REJOINED, t)
+
+    # -- Ctrl-C -----------------------------------------------------------------------------------------------
+
+    def _interrupt_guarding(self, t: float) -> None:
+        """Ctrl-C: in the mission, the vehicle flies on; taken over, handed back if nothing blocks the mission's
+        path from here, else the autopilot's own hold asked (the companion streams nothing once it has ended)."""
+        v = self.vehicle
+        if self.phase is P.GUARDING:
+            self._go(T.INTERRUPT, t, left=f"flying its mission on in {v.mode}, unguarded")
+            return
+        blocked = self.guard.blocked_ahead(v.position, v.velocity, self.nav.planner.memory)
+        if blocked is None:
+            seq = self.guard.resume_seq
+            self._hand_back_to(seq)
+            left = f"handed back to its mission at item {seq} (its mode asked), unguarded"
+        else:
+            self._out.append(Run(Action.HOLD))
+            left = (f"holding under the autopilot's hold (asked): {blocked.by} blocks the mission's path "
+                    f"{blocked.distance_m:.1f} m ahead")
+        self._go(T.INTERRUPT, t, left=left)
