@@ -235,18 +235,27 @@ def test_a_sensor_shorter_than_the_watch_distance_is_said():
 PX4_MISSION_MODE, PX4_OFFBOARD_MODE, PX4_POSCTL = (4 << 16) | (4 << 24), 6 << 16, 3 << 16
 
 
-class GuardedVehicle(Vehicle):
-    """test_flight's scripted PX4 vehicle flying its own mission: in Mission mode it flies the legs at max_speed
-    to the current item (a DO item run at once), in OFFBOARD it is at the newest setpoint; it obeys the mode and
-    current-item commands the machine sends."""
+PX4, ARDUPILOT = M.MAV_AUTOPILOT_PX4, M.MAV_AUTOPILOT_ARDUPILOTMEGA
 
-    def __init__(self, m: Mission, steps: list[MissionStep]):
-        super().__init__(m=m)
+
+class GuardedVehicle(Vehicle):
+    """test_flight's scripted vehicle flying its own mission: in its mission's mode (PX4 Mission, ArduPilot AUTO)
+    it flies the legs at max_speed to the current item (a DO item run at once), in its offboard mode (OFFBOARD,
+    GUIDED) it is at the newest setpoint; it obeys the mode and current-item commands the machine sends."""
+
+    def __init__(self, m: Mission, steps: list[MissionStep], autopilot: int = PX4):
+        super().__init__(autopilot=autopilot, m=m)
+        px4 = autopilot == PX4
+        self.mission_mode = PX4_MISSION_MODE if px4 else M.COPTER_MODE_AUTO
+        self.offboard_mode = PX4_OFFBOARD_MODE if px4 else M.COPTER_MODE_GUIDED
+        if not px4:  # ArduPilot's mission starts at seq 1, after home
+            steps = [MissionStep(s.seq + 1, s.command, s.point) for s in steps]
         self.steps = steps
         self.machine = FlightMachine(m, MachineOptions(), guarded=steps)
         self.out = list(self.machine.start(0.0))
         self.current = 0
         self._obeyed = 0
+        self.ignores_modes = False
 
     def home(self):
         """Home where the mission's is, at the local origin (the vehicle booted at the mission's start)."""
@@ -264,8 +273,9 @@ class GuardedVehicle(Vehicle):
 
     def obey(self) -> None:
         for c in self.commands()[self._obeyed:]:
-            if c.command == M.MAV_CMD_DO_SET_MODE:
-                self.mode = int(c.params[1]) << 16 | int(c.params[2]) << 24
+            if c.command == M.MAV_CMD_DO_SET_MODE and not self.ignores_modes:
+                p1, p2 = int(c.params[1]), int(c.params[2])
+                self.mode = p1 << 16 | p2 << 24 if self.autopilot == PX4 else p1
             elif c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT:
                 self.current = next(k for k, s in enumerate(self.steps) if s.seq == int(c.params[0]))
         self._obeyed = len(self.commands())
@@ -275,7 +285,7 @@ class GuardedVehicle(Vehicle):
         self.heartbeat(dt=0.0)
         if self.machine.done:
             return
-        if self.mode == PX4_MISSION_MODE and self.current < len(self.steps):
+        if self.mode == self.mission_mode and self.current < len(self.steps):
             s = self.steps[self.current]
             if s.point is None:
                 self.current += 1
@@ -292,7 +302,7 @@ class GuardedVehicle(Vehicle):
                       dt=0.0)
             self.scan()
             self.position()
-        elif self.mode == PX4_OFFBOARD_MODE:
+        elif self.mode == self.offboard_mode:
             self.fly_step()
         else:
             self.scan()
@@ -313,17 +323,23 @@ def box_mission() -> tuple[Mission, list[MissionStep]]:
     return guarded([(80.0, 0.0)], [box(40, -6, 50, 6, "the box")])
 
 
-def test_the_machine_takes_over_at_a_box_and_hands_back_to_the_mission_then_it_lands_at_its_end():
-    v = GuardedVehicle(*box_mission())
+@pytest.mark.parametrize("autopilot", [PX4, ARDUPILOT])
+def test_the_machine_takes_over_at_a_box_and_hands_back_to_the_mission_then_it_lands_at_its_end(autopilot):
+    m, steps = box_mission()
+    v = GuardedVehicle(m, steps, autopilot)
+    v.machine = FlightMachine(m, MachineOptions(), guarded=v.steps)
+    v.out = list(v.machine.start(0.0))
     v.to_guarding()
-    assert v.commands()[-1].params[1:3] == (4, 4)  # AUTO.MISSION asked at the take-off's altitude
+    assert v.commands()[-1].command == M.MAV_CMD_DO_SET_MODE
+    v.obey()
+    assert v.mode == v.mission_mode  # the mission's mode asked at the take-off's altitude
     v.fly_until(lambda: v.phase is Phase.AVOIDING)
-    assert v.mode == PX4_OFFBOARD_MODE and "taking over" in v.said()
+    assert v.mode == v.offboard_mode and "taking over" in v.said()
     v.fly_until(lambda: v.phase is Phase.GUARDING)
     set_current = [c for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT]
-    assert [c.params[0] for c in set_current] == [0.0]  # the waypoint past the box: still ahead
+    assert [c.params[0] for c in set_current] == [v.steps[0].seq]  # the waypoint past the box: still ahead
     assert v.commands()[-1].command == M.MAV_CMD_DO_SET_MODE  # the item first, then the mode
-    assert v.mode == PX4_MISSION_MODE and not v.machine.streaming
+    assert v.mode == v.mission_mode and not v.machine.streaming
     n = len(v.setpoints())
     v.fly_until(lambda: v.current >= len(v.steps))
     assert len(v.setpoints()) == n  # nothing streamed while the autopilot flies its mission
@@ -380,3 +396,43 @@ def test_ctrl_c_while_guarding_leaves_the_mission_flying_and_during_a_takeover_h
     e = w.machine.ending
     assert e.phase is Phase.INTERRUPTED and "blocks the mission's path" in e.vehicle and w.runs()[-1] is Action.HOLD
     assert not [c for c in w.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT]
+
+
+def test_ctrl_c_during_a_takeover_past_the_obstacle_hands_back_to_the_mission():
+    v = GuardedVehicle(*box_mission())
+    v.to_guarding()
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)
+    # on round the box until the mission's path from where the vehicle is would be clear (the guard's own test)
+    guard, memory = v.machine.guard, v.machine.nav.planner.memory
+    v.fly_until(lambda: guard.blocked_ahead(v.mission_xy(), v.velocity, memory) is None)
+    assert v.phase is Phase.AVOIDING
+    v.event(Interrupt)
+    e = v.machine.ending
+    assert e.phase is Phase.INTERRUPTED and "handed back to its mission at item 0" in e.vehicle
+    assert [c.command for c in v.commands()[-2:]] == [M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_DO_SET_MODE]
+    assert Action.HOLD not in v.runs()
+
+
+def test_a_takeover_the_autopilot_refuses_is_a_fault_that_lands():
+    v = GuardedVehicle(*box_mission())
+    v.to_guarding()
+    v.fly_until(lambda: v.phase is Phase.TAKING_OVER)
+    v.ignores_modes = True  # the vehicle refuses the switch: it stays in its mission
+    v.fly_until(lambda: v.phase is not Phase.TAKING_OVER, limit=200)
+    assert v.phase is Phase.LANDING and "timed out waiting for offboard mode for the takeover" in v.said()
+    assert v.runs()[-1] is Action.LAND
+
+
+def test_stale_readings_during_a_takeover_hold_where_the_vehicle_is():
+    v = GuardedVehicle(*box_mission())
+    v.to_guarding()
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)
+    for _ in range(3):
+        v.fly_step()
+    here = v.mission_xy()
+    for _ in range(20):  # positions without readings: 1 s
+        v.position()
+    held = v.setpoints()[-1]
+    assert held.mode == "HOLD" and (held.north_m, held.east_m) == pytest.approx(tuple(v.local[:2]), abs=0.3)
+    assert "readings stale" in v.said() and math.dist(here, v.mission_xy()) < 1.0
+    assert v.phase is Phase.AVOIDING

@@ -18,10 +18,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.flight.guard import AutoGuard, HandBack, TakeOver
 from companion.flight.offboard import ARDUPILOT_AUTO, ARDUPILOT_GUIDED, PX4_MISSION, PX4_OFFBOARD, is_mission_mode
+from companion.flight.requests import MODE_WAIT_S
 from companion.flight.vocabulary import Action, Phase, Run, Trigger
 
 if TYPE_CHECKING:
     from companion.flight.navigator import Navigator
+    from companion.flight.requests import Asked
     from companion.flight.vehicle import VehicleState
     from companion.flight.vocabulary import FlightRecord
     from companion.world.mission import Mission
@@ -42,6 +44,8 @@ class GuardRules:
     _takeover: TakeOver | None
     _handback: HandBack | None
     _in_mission_seen: bool
+    _hold_at: tuple[float, float] | None
+    _asked: Asked
 
     def _mission_mode(self) -> tuple[float, ...]:
         return ARDUPILOT_AUTO if self.vehicle.flavour == "ardupilot" else PX4_MISSION
@@ -60,6 +64,7 @@ class GuardRules:
         self._in_mission_seen = v.heartbeat is not None and is_mission_mode(v.heartbeat)
         if not self._in_mission_seen:  # at the take-off's altitude: the mission starts (again) from its item
             self._command(mavlink.MAV_CMD_DO_SET_MODE, *self._mission_mode())
+            self._wait(t, MODE_WAIT_S, "the mission's mode")  # a refusal is a fault: hold, then land
         self._say(f"guarding the mission ({len(self.guard.steps)} items): the autopilot flies it, the companion "
                   f"takes over only where its path is blocked within {self.guard.watch_m():.1f} m")
 
@@ -73,8 +78,10 @@ class GuardRules:
         self._hold_here()
         self._command(mavlink.MAV_CMD_DO_SET_MODE, *(ARDUPILOT_GUIDED if self.vehicle.flavour == "ardupilot"
                                                      else PX4_OFFBOARD))
+        self._wait(t, MODE_WAIT_S, "offboard mode for the takeover")
 
     def _enter_avoiding(self, t: float) -> None:
+        self._hold_at = None
         self.nav.retarget(t, self.vehicle.position, self.guard.avoidance_route())
 
     def _enter_handing_back(self, t: float) -> None:
@@ -83,6 +90,7 @@ class GuardRules:
                        f"to the mission at item {d.seq}")
         self._hold_here()
         self._hand_back_to(d.seq)
+        self._wait(t, MODE_WAIT_S, "the mission's mode for the hand-back")
 
     # -- heartbeats -------------------------------------------------------------------------------------------
 
@@ -92,6 +100,7 @@ class GuardRules:
             self._guard_disarmed(t)
         elif is_mission_mode(v.heartbeat):
             self._in_mission_seen = True
+            self._asked.deadline = None  # no more waiting: the vehicle flies its mission for as long as it takes
         elif self._in_mission_seen:  # the mission was the vehicle's, and someone else took it from there
             self._go(T.FOREIGN_MODE, t)
 
@@ -156,8 +165,18 @@ class GuardRules:
 
     def _position_avoiding(self, pos: tuple[float, float], tag: int, t: float) -> None:
         nav = self.nav
-        self.record.track.append((t, pos[0], pos[1], nav.planner.mode.value))
         nav.sense(t, pos, self.obstacle_time(t))
+        stale = nav.stale(t)
+        self.record.track.append((t, pos[0], pos[1], "HOLD" if stale else nav.planner.mode.value))
+        if stale is not None:  # as FLY holds: nothing to plan round on (it goes on when they are fresh)
+            if self._hold_at is None:
+                self._hold_at = pos
+                self.record.holds.append((t, pos[0], pos[1]))
+                self._event(t, f"obstacle readings stale ({stale}) during the takeover: holding at "
+                               f"({pos[0]:.1f}, {pos[1]:.1f})")
+            self._emit(self._hold_at, tag, "HOLD")
+            return
+        self._hold_at = None
         out, fault = nav.plan(t, pos, self.vehicle.yaw_rad)
         for t_s, text in out.events:
             self._event(t_s, text)
