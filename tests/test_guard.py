@@ -373,13 +373,19 @@ def test_a_mode_change_by_someone_else_during_a_takeover_ends_the_guard_at_once(
     assert v.out[n:] == []  # the companion sends nothing more
 
 
-def test_a_lost_link_during_a_takeover_ends_as_in_fly():
+def test_a_lost_link_ends_as_in_fly_saying_what_the_vehicle_was_last_seen_doing():
     v = GuardedVehicle(*box_mission())
     v.to_guarding()
     v.fly_until(lambda: v.phase is Phase.AVOIDING)
     v.event(Tick, 3.5)
     e = v.machine.ending
     assert e.phase is Phase.LINK_LOST and "offboard-loss failsafe" in e.vehicle and not v.machine.streaming
+    w = GuardedVehicle(*box_mission())
+    w.to_guarding()
+    w.step()
+    w.event(Tick, 3.5)
+    e = w.machine.ending
+    assert e.phase is Phase.LINK_LOST and "flying its mission" in e.vehicle and "unguarded" in e.vehicle
 
 
 def test_ctrl_c_while_guarding_leaves_the_mission_flying_and_during_a_takeover_holds_if_still_blocked():

@@ -20,6 +20,7 @@ from companion.flight.requests import OFFBOARD_RETRY_S, OFFBOARD_TRIES
 from companion.flight.vocabulary import GROUND, JUMP_WATCHED, Collision, Phase, Trigger
 
 if TYPE_CHECKING:
+    from companion.flight.guard import AutoGuard
     from companion.flight.navigator import Navigator
     from companion.flight.requests import Asked
     from companion.flight.truth import TrueObstacles
@@ -42,6 +43,7 @@ class FrameRules:
     obstacles: TrueObstacles
     record: FlightRecord
     streaming: bool
+    guard: AutoGuard | None  # guarding the autopilot's own mission (guarding.py's phases)
     _asked: Asked
     _ready_setpoints: int
     _hold_at: tuple[float, float] | None

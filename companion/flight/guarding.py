@@ -158,9 +158,13 @@ class GuardRules:
             self._go(T.BLOCKED, t)
 
     def _position_handing(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        """Taking over or handing back: hold setpoints while the mode switch takes, the memory kept up to date."""
+        """Taking over or handing back: hold setpoints while the mode switch takes, the memory kept up to date.
+        Taking over, the hold is where the vehicle is now: the autopilot flies its mission on until the switch
+        takes, and a hold where the takeover began would pull it back along the leg."""
         self.nav.sense(t, pos, self.obstacle_time(t))
         self.nav.remember(pos, self.vehicle.yaw_rad)
+        if self.phase is P.TAKING_OVER:
+            self._hold_at = pos
         self._position_held(pos, tag, t)
 
     def _position_avoiding(self, pos: tuple[float, float], tag: int, t: float) -> None:
