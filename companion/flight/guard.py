@@ -40,13 +40,13 @@ What a hand-back sends, and why (the shell's to send; the guard names the seq):
   first item only when the mission changed or the vehicle disarmed meanwhile), replays the cached DO items
   before it (speed, camera, gimbal) and flies to the current item from where the vehicle is; it steps back to
   the previous position item only when the camera was triggering.
-What the prediction does not follow (each step starts again from MISSION_CURRENT, so a wrong guess lasts until
-the vehicle shows where it flies): a DO_JUMP (the path runs on past it, not back to its target), a NAV_LOITER_TURNS
-circle (taken as its centre), a spline leg (taken as straight).
-
 So setting the item before the mode switch is what makes both resume where the guard says; an item the vehicle
 has not passed is never skipped, because a DO item the autopilot did not run (a servo, a gripper) is not replayed
 by either (PX4 replays only its cached kinds; ArduPilot runs DO commands only on the way to a NAV command).
+
+What the prediction does not follow (each step starts again from MISSION_CURRENT, so a wrong guess lasts until
+the vehicle shows where it flies): a DO_JUMP (the path runs on past it, not back to its target), a NAV_LOITER_TURNS
+circle (taken as its centre), a spline leg (taken as straight).
 """
 
 from __future__ import annotations
