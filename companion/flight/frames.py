@@ -20,6 +20,7 @@ from companion.flight.requests import OFFBOARD_RETRY_S, OFFBOARD_TRIES
 from companion.flight.vocabulary import GROUND, JUMP_WATCHED, Collision, Phase, Trigger
 
 if TYPE_CHECKING:
+    from companion.flight.guard import AutoGuard
     from companion.flight.navigator import Navigator
     from companion.flight.requests import Asked
     from companion.flight.truth import TrueObstacles
@@ -42,6 +43,7 @@ class FrameRules:
     obstacles: TrueObstacles
     record: FlightRecord
     streaming: bool
+    guard: AutoGuard | None  # guarding the autopilot's own mission (guarding.py's phases)
     _asked: Asked
     _ready_setpoints: int
     _hold_at: tuple[float, float] | None
@@ -219,7 +221,9 @@ class FrameRules:
             self._position_climbing(pos, tag, t)
 
     def _position_climbing(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        if self.vehicle.altitude_m >= 0.9 * self.mission.altitude:
+        if self.vehicle.altitude_m >= 0.9 * self.mission.altitude and self.guard is not None:
+            self._go(T.GUARD, t)
+        elif self.vehicle.altitude_m >= 0.9 * self.mission.altitude:
             self._go(T.AT_ALTITUDE, t)
             self._position_starting_offboard(pos, tag, t)
 
