@@ -21,7 +21,7 @@ from companion.sim.autopilot import Autopilot
 from companion.sim.shell import SimShell
 from companion.world import geodesy
 from companion.world.load import load_mission
-from companion.world.mission import MissionError, MissionWarning, parse_mission
+from companion.world.mission import MissionError, parse_mission
 from tests.conftest import MISSIONS, free_port
 
 BOX = MISSIONS / "qgc-box.plan"
@@ -162,7 +162,7 @@ def test_complex_items_are_refused_naming_the_item(capsys, tmp_path, kind):
 
 @pytest.mark.parametrize("change, where, says", [
     (lambda p: p["mission"]["items"][1].update(frame=10), "$.mission.items[1].frame", "above terrain"),
-    (lambda p: p["mission"]["items"][1].update(command=19), "$.mission.items[1].command", "NAV_LOITER_TIME (19)"),
+    (lambda p: p["mission"]["items"][1].update(command=84), "$.mission.items[1].command", "NAV_VTOL_TAKEOFF (84)"),
     (lambda p: p["mission"]["items"].append(copy.deepcopy(p["mission"]["items"][1])), "$.mission.items[3]",
      "after MAV_CMD_NAV_LAND"),
     (lambda p: p["mission"].update(plannedHomePosition=[47.39, 8.54]), "$.mission.plannedHomePosition", "AMSL"),
@@ -180,7 +180,7 @@ def test_what_cannot_fly_is_refused_in_one_line_at_its_place_in_the_plan(capsys,
     refused(capsys, ["plan", str(write_plan(tmp_path, plan))], where, says)
 
 
-def test_what_is_flown_differently_is_said_and_the_first_waypoints_altitude_is_flown(tmp_path):
+def test_each_waypoint_keeps_its_altitude_and_a_speed_change_is_its_legs(tmp_path):
     plan = plan_doc()
     items = plan["mission"]["items"]
     second = copy.deepcopy(items[1])
@@ -188,12 +188,10 @@ def test_what_is_flown_differently_is_said_and_the_first_waypoints_altitude_is_f
     items.insert(1, second)  # a waypoint at 25 m before the goal at 10 m
     items.insert(1, {"type": "SimpleItem", "command": 178, "frame": 2, "params": [1, 3, -1, 0, 0, 0, 0],
                      "autoContinue": True, "doJumpId": 9})
-    with pytest.warns(MissionWarning) as caught:
-        m = load_mission(write_plan(tmp_path, plan))
-    said = [str(w.message) for w in caught]
-    assert any("$.mission.items[1]" in s and "DO_CHANGE_SPEED" in s and "ignored" in s for s in said), said
-    assert any("$.mission.items[3].params[6]" in s and "one altitude, 25 m" in s for s in said), said
-    assert m.altitude == 25 and len(m.waypoints) == 2
+    m = load_mission(write_plan(tmp_path, plan))
+    assert m.altitude == 25 and m.altitudes == [25, 10] and len(m.waypoints) == 2
+    assert m.tasks[0].leg[0].kind == "speed" and m.tasks[0].leg[0].speed == 3
+    assert m.tasks[0].leg[0].source == "$.mission.items[1]" and not m.tasks[1].leg
 
 
 def test_a_mission_planner_waypoints_file_is_a_mission(tmp_path):
@@ -210,8 +208,8 @@ def test_a_mission_planner_waypoints_file_is_a_mission(tmp_path):
     m = load_mission(path)
     assert m.name == "cmac" and m.altitude == 15 and m.home.alt == 584.0
     assert [tuple(round(c, 6) for c in w) for w in m.waypoints] == [(30.0, 0.0), (30.0, 25.0), (0.0, 0.0)]
-    path.write_text(text.replace("\t22\t", "\t19\t"))
-    with pytest.raises(MissionError, match=r"line 3 column 4 \(command\): MAV_CMD_NAV_LOITER_TIME"):
+    path.write_text(text.replace("\t22\t", "\t84\t"))
+    with pytest.raises(MissionError, match=r"line 3 column 4 \(command\): MAV_CMD_NAV_VTOL_TAKEOFF"):
         load_mission(path)
 
 

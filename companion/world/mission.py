@@ -365,6 +365,62 @@ class RallyPoint(_Strict):
 ARDUCOPTER_RALLY_LIMIT_M = 300.0
 
 
+class _ItemAction(_Strict):
+    """What a DO or CONDITION item of a QGC plan or Mission Planner file does once the mission reaches it
+    (companion/world/items.py reads them; companion/flight/navigator.py does them)."""
+
+    source: str = Field("", description="where the item is in its file, for messages")
+    after: Finite = Field(0.0, ge=0, le=86400, description="s into the leg before it takes effect (the "
+                          "CONDITION_DELAYs before it on its leg)")
+    within: Finite | None = Field(None, gt=0, le=MAX_COORDINATE_M, description="takes effect only once the vehicle is "
+                                  "this near the leg's waypoint, m (a CONDITION_DISTANCE before it)")
+
+
+class SpeedChange(_ItemAction):
+    kind: Literal["speed"]
+    speed: Finite | None = Field(description="the cruise speed from here on, m/s, at most vehicle.max_speed "
+                                 "(DO_CHANGE_SPEED); null: vehicle.max_speed again")
+
+
+class HeadingChange(_ItemAction):
+    kind: Literal["heading"]
+    heading: Finite = Field(ge=-360, le=360, description="the nose's heading, degrees clockwise from north "
+                            "(CONDITION_YAW), held until the next leg starts")
+    relative: bool = Field(False, description="heading is a turn from the heading the vehicle has then")
+
+
+class RegionOfInterest(_ItemAction):
+    kind: Literal["roi"]
+    at: Point | None = Field(description="the nose points at it from here on (DO_SET_ROI_LOCATION); null: no "
+                             "more (DO_SET_ROI_NONE)")
+
+
+class DeviceCommand(_ItemAction):
+    kind: Literal["command"]
+    command: int = Field(ge=0, le=65535, description="the MAV_CMD for the autopilot (a gripper, servo, relay, "
+                         "camera, mount, parachute, ...)")
+    params: list[Finite] = Field(min_length=7, max_length=7, description="its param1-7 as the file gives them")
+
+
+ItemAction = Annotated[SpeedChange | HeadingChange | RegionOfInterest | DeviceCommand, Field(discriminator="kind")]
+
+
+class WaypointTask(_Strict):
+    """What the vehicle does on the way to one waypoint and at it."""
+
+    source: str = Field("", description="where the waypoint is in its file, for messages")
+    hold: Finite = Field(0.0, ge=0, le=86400, description="s the vehicle holds at the waypoint once there "
+                         "(NAV_WAYPOINT's hold, NAV_LOITER_TIME, NAV_DELAY)")
+    acceptance: Finite | None = Field(None, gt=0, le=1000, description="the waypoint is reached this near it, m, "
+                                      "never nearer than the planner's own radius (NAV_WAYPOINT param2); none: the "
+                                      "planner's")
+    leg: list[ItemAction] = Field(default_factory=list, description="take effect in order on the way to it, from "
+                                  "when the leg starts (the items between the previous waypoint and this one); "
+                                  "those still waiting for a condition when it is reached are dropped")
+    reached: list[ItemAction] = Field(default_factory=list, description="take effect once it is reached (the items "
+                                      "after the last waypoint)")
+
+
 class Mission(_Strict):
     name: str = Field(min_length=1)
     description: str = Field("", description="free text, shown by plots and reports")
@@ -374,6 +430,9 @@ class Mission(_Strict):
     start: Point = Field(description="take-off point [x north, y east], m")
     waypoints: list[Point] = Field(min_length=1, description="visited in order, [x north, y east], m")
     altitude: Finite = Field(10.0, gt=0, le=500, description="flight altitude above take-off, m")
+    altitudes: list[Finite] | None = Field(
+        None, description="each waypoint's altitude above take-off, m, in the order of `waypoints` (none: every "
+        "waypoint at `altitude`)")
     world: World
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     sensor: SensorConfig = Field(default_factory=SensorConfig)
@@ -381,6 +440,20 @@ class Mission(_Strict):
     faults: Faults | None = Field(None, description="faults the built-in sim injects (for tests); none by default")
     rally_points: list[RallyPoint] = Field(default_factory=list, description="where a return may go instead of "
                                            "home: the nearest one (see Mission.nearest_rally)")
+    tasks: list[WaypointTask] | None = Field(
+        None, description="what the vehicle does on the way to and at each waypoint, in the order of `waypoints` "
+        "(holds, speed and heading changes, commands for the autopilot: a QGC plan's or Mission Planner file's items); "
+        "none: it flies through each")
+
+    @model_validator(mode="after")
+    def _a_task_per_waypoint(self) -> Mission:
+        if self.tasks is not None and len(self.tasks) != len(self.waypoints):
+            raise ValueError(f"tasks: {len(self.tasks)} given for {len(self.waypoints)} waypoints (one each)")
+        return self
+
+    def task(self, waypoint: int) -> WaypointTask:
+        """What the vehicle does on the way to waypoint `waypoint` (0-based) and at it."""
+        return self.tasks[waypoint] if self.tasks is not None and waypoint < len(self.tasks) else WaypointTask()
 
     @property
     def inflation_m(self) -> float:
@@ -708,7 +781,7 @@ def tunables_table() -> str:
     sections = [("", Mission), ("planner.", PlannerConfig), ("sensor.", SensorConfig), ("vehicle.", VehicleConfig)]
     for prefix, model in sections:
         for name, f in model.model_fields.items():
-            data = ("planner", "sensor", "vehicle", "faults", "rally_points")  # sections and data, no tunables
+            data = ("planner", "sensor", "vehicle", "faults", "rally_points", "tasks")  # sections and data, no tunables
             if f.is_required() or name in data or prefix == "" and name == "name":
                 continue
             default = f.get_default(call_default_factory=True)

@@ -9,16 +9,14 @@ a plan -> mission JSON -> plan round trip keeps waypoints and fence exactly.
 
 What a plan means here (QGC's "Plan File Format", docs.qgroundcontrol.com, qgc-dev-guide/file_formats/plan):
 - `mission.plannedHomePosition` [lat, lon, AMSL alt] is the mission's home: the origin and the start.
-- Simple items: NAV_WAYPOINT (16) is a waypoint; NAV_TAKEOFF (22) the take-off (its position is ignored: a
-  multicopter climbs where it stands); NAV_LAND (21) lands, at its position if it has one (a last waypoint);
-  NAV_RETURN_TO_LAUNCH (20) flies back to home round the obstacles (a last waypoint at home) and lands.
-  Items after a land or return are refused. DO_* and camera commands are ignored with a warning; any other
-  command, and every complex item (survey, corridor scan, structure scan), is refused naming its index.
-- Frames: MAV_FRAME_GLOBAL (0, 5) is AMSL, taken relative to the planned home's altitude; GLOBAL_RELATIVE_ALT
-  (3, 6) is relative to home. GLOBAL_TERRAIN_ALT (10, 11) is refused: without terrain data the companion
-  cannot hold a height above terrain, and flying it as relative could fly into a hillside.
-- One altitude: the mission flies at the first waypoint's altitude; any waypoint (or the take-off) more
-  than 0.5 m off it is flown at that altitude too, with a warning naming the item.
+- Simple items are read as the autopilot runs them (companion/world/items.py: what each MAV_CMD means, DO_JUMP
+  unrolled, ArduPilot's lat/lon 0 = here and altitude 0 = the previous one, the frames): each waypoint with its
+  altitude above home (`altitudes`) and its task (holds, loiters, delays, speed and heading changes, commands for
+  the autopilot); NAV_TAKEOFF is the take-off (its position ignored: a multicopter climbs where it stands);
+  NAV_LAND lands, at its position if it has one (a last waypoint); NAV_RETURN_TO_LAUNCH flies back to home round
+  the obstacles (a last waypoint at home) and lands. Items after a land or return are refused, and so is any
+  command the companion does not fly and every complex item (survey, corridor scan, structure scan), naming
+  its index or line. `altitude` is the first waypoint's.
 - `mission.hoverSpeed` is the vehicle's cruise speed (vehicle.max_speed).
 - Geofence: one inclusion polygon or circle is the world's fence (bounds = its bounding box; what lies
   between is a known obstacle); exclusion polygons and circles are the world's exclusion zones, no-fly zones
@@ -40,53 +38,13 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.world import geodesy
+from companion.world.items import AMSL_FRAMES, RELATIVE_FRAMES, TERRAIN_FRAMES, Item, route
 from companion.world.mission import Mission, MissionError
 
 WAYPOINT, RTL = mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH
 LAND, TAKEOFF = mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_TAKEOFF
-AMSL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT)
-RELATIVE_FRAMES = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
-TERRAIN_FRAMES = (mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
-ALTITUDE_TOLERANCE_M = 0.5
 BOUNDS_MARGIN_M = 20.0
-SAME_POINT_M = 0.01
 DEFAULT_HOVER_SPEED = 5.0  # QGC's default hoverSpeed, and ours
-
-
-# MAVLink's blocks of commands that change no position the companion flies to: the DO_* block (176-252: servo,
-# speed, ROI, jump, camera) and the camera and video block (2000-2999)
-DO_COMMANDS = range(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_OVERRIDE_GOTO + 1)
-CAMERA_COMMANDS = range(mavlink.MAV_CMD_IMAGE_START_CAPTURE, 3000)
-
-
-def _ignored(command: int) -> bool:
-    """A DO_* or camera command: skipped with a warning."""
-    return command in DO_COMMANDS or command in CAMERA_COMMANDS
-
-
-def command_name(command: int) -> str:
-    """MAV_CMD_NAV_LOITER_TIME (19): the name pymavlink gives the number, or MAV_CMD 99999 for one it does not."""
-    known = mavlink.enums["MAV_CMD"].get(command)
-    if known is None or known.name.endswith("_ENUM_END"):
-        return f"MAV_CMD {command}"
-    return f"{known.name} ({command})"
-
-
-@dataclass(frozen=True)
-class Item:
-    """One simple mission item: where it is in its file, and its MISSION_ITEM fields."""
-
-    path: str  # "$.mission.items[3]" or "line 4"
-    text: bool  # from a .waypoints file: fields are columns, not JSON keys
-    command: int
-    frame: int
-    params: tuple[float | None, ...]  # param1-4, x (lat), y (lon), z (alt); None where the file has null
-
-    def at(self, what: str) -> str:
-        if self.text:
-            return f"{self.path} column {dict(frame=3, command=4, params=5, lat=9, alt=11)[what]} ({what})"
-        return self.path + {"frame": ".frame", "command": ".command", "params": ".params",
-                            "lat": ".params[4]", "alt": ".params[6]"}[what]
 
 
 # -- reading ----------------------------------------------------------------------------------------------
@@ -154,7 +112,9 @@ def plan_document(plan: Any, source: str, name: str) -> tuple[dict[str, Any], di
         values = tuple(None if p is None else _number(p, source, f"{path}.params[{k}]") for k, p in enumerate(params))
         command = _number(it.get("command"), source, f"{path}.command", "a MAV_CMD number")
         frame = _number(it.get("frame"), source, f"{path}.frame", "a MAV_FRAME number")
-        items.append(Item(path, False, int(command), int(frame), values))
+        seq = it.get("doJumpId")
+        items.append(Item(path, False, int(command), int(frame), values,
+                          seq if isinstance(seq, int) and not isinstance(seq, bool) else None))
     doc, where, notes = _document(items, home, source, name, "QGroundControl plan")
     where["$.home"] = where["$.start"] = "$.mission.plannedHomePosition"
     hover = mission.get("hoverSpeed")
@@ -219,7 +179,7 @@ def wpl_document(text: str, source: str, name: str, fence: tuple[str, str] | Non
     home["alt"] = home_row[10]
     # frame 0 at 0, 0 in Mission Planner means "no position": the same as a plan's null
     items = [Item(f"line {n}", True, int(v[3]), int(v[2]),
-                  tuple(v[4:8]) + ((None, None) if v[8] == 0 and v[9] == 0 else (v[8], v[9])) + (v[10],))
+                  tuple(v[4:8]) + ((None, None) if v[8] == 0 and v[9] == 0 else (v[8], v[9])) + (v[10],), int(v[0]))
              for n, v in rows[1:]]
     doc, where, notes = _document(items, home, source, name, "Mission Planner waypoint file")
     where["$.home"] = where["$.start"] = f"line {rows[0][0]}"
@@ -299,80 +259,29 @@ def _rally_lines(text: str, source: str, doc: dict[str, Any], where: dict[str, s
 
 def _document(items: list[Item], home: dict[str, float], source: str, name: str,
               kind: str) -> tuple[dict[str, Any], dict[str, str], list[str]]:
-    """The route of a list of simple items: waypoints ({lat, lon} as given), one altitude, warnings."""
-    waypoints: list[tuple[dict[str, float], Item]] = []
-    altitudes: list[tuple[float, Item]] = []
-    takeoff: tuple[float, Item] | None = None
-    notes: list[str] = []
-    ended: Item | None = None
-    for item in items:
-        c = item.command
-        if ended is not None:
-            raise MissionError(source, item.path, f"an item after {command_name(ended.command)} at {ended.path}: "
-                               "the mission ends there", has_value=False)
-        if _ignored(c):
-            notes.append(f"{item.path}: {command_name(c)} ignored (the companion flies its own path and speed)")
-            continue
-        if c not in (WAYPOINT, RTL, LAND, TAKEOFF):
-            raise MissionError(source, item.at("command"), f"{command_name(c)} is not supported; the companion "
-                               "flies NAV_WAYPOINT, NAV_TAKEOFF, NAV_LAND and NAV_RETURN_TO_LAUNCH", c)
-        if c == RTL:
-            waypoints.append(({"lat": home["lat"], "lon": home["lon"]}, item))
-            ended = item
-            continue
-        p = item.params
-        has_position = p[4] is not None and p[5] is not None
-        if c == WAYPOINT or c == TAKEOFF or (c == LAND and has_position):
-            if item.frame in TERRAIN_FRAMES:
-                raise MissionError(source, item.at("frame"), "altitude above terrain (MAV_FRAME_GLOBAL_TERRAIN_ALT) "
-                                   "is not supported: the companion has no terrain data; give the item a relative "
-                                   "or AMSL altitude", item.frame)
-            if item.frame not in AMSL_FRAMES + RELATIVE_FRAMES:
-                raise MissionError(source, item.at("frame"), "must be MAV_FRAME_GLOBAL (0) or "
-                                   "MAV_FRAME_GLOBAL_RELATIVE_ALT (3) (or their _INT forms, 5 and 6)", item.frame)
-        if c == WAYPOINT and not has_position:
-            raise MissionError(source, item.at("lat"), "a waypoint needs a latitude and longitude", has_value=False)
-        if c in (WAYPOINT, LAND) and has_position:
-            point = _lat_lon([p[4], p[5]], source, item.at("lat"))
-            if c == LAND and waypoints and _metres(waypoints[-1][0], point) <= SAME_POINT_M:
-                pass  # a landing at the last waypoint (as `convert` writes one) adds no waypoint
-            else:
-                waypoints.append((point, item))
-        if c in (WAYPOINT, TAKEOFF) and p[6] is not None:
-            alt = p[6] - home["alt"] if item.frame in AMSL_FRAMES else p[6]
-            if c == WAYPOINT:
-                altitudes.append((alt, item))
-            else:
-                takeoff = (alt, item)
-        if c == WAYPOINT and p[0]:
-            notes.append(f"{item.path}: hold time {p[0]:g} s ignored (the companion does not stop at waypoints)")
-        if c == TAKEOFF and has_position and _metres(home, _lat_lon([p[4], p[5]], source, item.at("lat"))) > 1.0:
-            notes.append(f"{item.path}: the take-off's position is ignored: the vehicle climbs where it stands")
-        if c == LAND:
-            ended = item
-    if not waypoints:
+    """The route of a list of simple items (companion/world/items.py): waypoints ({lat, lon} as given), each one's
+    altitude and task, warnings."""
+    flown = route(items, home, source)
+    if not flown.waypoints:
         raise MissionError(source, "$.mission.items" if items[0].path.startswith("$") else items[-1].path,
-                           "no waypoint: the mission needs a NAV_WAYPOINT, a NAV_LAND with a position or a "
-                           "NAV_RETURN_TO_LAUNCH", has_value=False)
-    if altitudes:
-        altitude, first = altitudes[0]
-    elif takeoff is not None:
-        altitude, first = takeoff
-    else:
-        raise MissionError(source, waypoints[0][1].path, "no altitude: give a waypoint or the take-off one",
-                           has_value=False)
-    for alt, item in altitudes[1:] + ([takeoff] if takeoff and takeoff[1] is not first else []):
-        if abs(alt - altitude) > ALTITUDE_TOLERANCE_M:
-            notes.append(f"{item.at('alt')}: altitude {alt:g} m above home differs from the mission's {altitude:g} m "
-                         f"({first.path}'s); the companion flies one altitude, {altitude:g} m")
+                           "no waypoint: the mission needs a NAV_WAYPOINT (or a loiter), a NAV_LAND with a position "
+                           "or a NAV_RETURN_TO_LAUNCH", has_value=False)
     doc: dict[str, Any] = {"name": name, "description": f"from {name} ({kind})", "home": dict(home),
                            "start": {"lat": home["lat"], "lon": home["lon"]},
-                           "waypoints": [w for w, _ in waypoints], "altitude": altitude,
-                           "world": {"obstacles": []}}
-    where = {f"$.waypoints[{k}]": it.at("lat") if it.command != RTL else it.path
-             for k, (_, it) in enumerate(waypoints)}
-    where["$.altitude"] = first.at("alt")
-    return doc, where, notes
+                           "waypoints": flown.waypoints, "altitude": flown.altitudes[0],
+                           "altitudes": flown.altitudes, "world": {"obstacles": []}}
+    where = {}
+    for k, it in enumerate(flown.sources):
+        where[f"$.waypoints[{k}]"] = it.at("lat") if it.has_position else it.path
+        where[f"$.altitudes[{k}]"] = where[f"$.tasks[{k}]"] = it.path
+    where["$.altitude"] = flown.sources[0].at("alt")
+    if flown.has_tasks():
+        doc["tasks"] = flown.tasks
+        for k, task in enumerate(flown.tasks):
+            for key in ("leg", "reached"):
+                for j, act in enumerate(task[key]):
+                    where[f"$.tasks[{k}].{key}[{j}]"] = act["source"]
+    return doc, where, flown.notes
 
 
 def _metres(a: dict[str, float], b: dict[str, float]) -> float:
