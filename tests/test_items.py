@@ -13,9 +13,11 @@ import warnings
 import pytest
 
 from companion.commands.cli import main
+from companion.flight.machine import MachineOptions, Phase
 from companion.world import geodesy
 from companion.world.load import load_mission
 from companion.world.mission import MissionError
+from tests.test_flight import Vehicle, mission
 
 HOME = (-35.363261, 149.165230, 584.0)
 REF = geodesy.Reference(HOME[0], HOME[1])
@@ -173,3 +175,75 @@ def test_a_spline_waypoint_is_flown_through_its_point_and_the_return_is_said(tmp
     m, words = said(wpl(tmp_path, (SPLINE, Z, (30, 0), 15), (SPLINE, Z, (30, 30), 15), (RTL, Z, None, 0)))
     assert [(round(x), round(y)) for x, y in m.waypoints] == [(30, 0), (30, 30), (0, 0)]
     assert any("NAV_SPLINE_WAYPOINT" in w for w in words) and any("return home" in w for w in words), words
+
+
+# -- flown: the flight machine and its navigator, fed by a scripted ideal vehicle (tests/test_flight.py) ----------
+
+
+def flown(tasks, waypoints=((20, 0), (20, 10)), options=None, limit=4000):
+    """A flight of the items' tasks, in vehicle time, to its end: the scripted vehicle, its setpoints."""
+    m = mission(waypoints=[list(w) for w in waypoints], tasks=tasks,
+                world={"bounds": [[-10, -10], [40, 30]], "obstacles": []})
+    v = Vehicle(m=m, options=options or MachineOptions(known_map=True))
+    v.offboard()
+    v.fly_to_end(limit)
+    assert v.phase is Phase.FINISHING, v.said()
+    return v
+
+
+def at_point(v, point, tol=0.3):
+    """The vehicle's times at a point of the mission frame: (first, last)."""
+    times = [t for t, x, y, _ in v.machine.record.track if math.dist((x, y), point) <= tol]
+    return (min(times), max(times)) if times else None
+
+
+def test_a_hold_keeps_the_vehicle_at_its_waypoint_for_its_seconds_of_vehicle_time_then_it_flies_on():
+    plain = flown(None)
+    held = flown([{"hold": 6, "source": "line 3"}, {"hold": 4, "source": "line 4"}])
+    first, last = at_point(held, (20, 0))
+    assert 6.0 <= last - first <= 6.6  # held, counted in vehicle time from arrival
+    assert held.setpoints()[-1].mode == "HOLD" and "holding 6 s at waypoint 1 (line 3)" in held.said()
+    # the last waypoint's hold comes before the landing: the flight is ~10 s longer than without
+    assert 9.5 <= held.machine.record.phases[-1][0] - plain.machine.record.phases[-1][0] <= 11.5
+    first, last = at_point(held, (20, 10))
+    assert last - first >= 4.0
+
+
+def test_a_speed_change_is_the_cruise_speed_from_its_leg_on():
+    def top_speed(v, north_from, north_to):
+        speeds = [math.hypot(sp.vn_m_s, sp.ve_m_s) for sp in v.setpoints() if sp.mode == "APF"
+                  and north_from <= sp.north_m <= north_to]
+        return max(speeds)
+    plain = flown(None, waypoints=((30, 0), (30, 30)))
+    slow = flown([{}, {"leg": [{"kind": "speed", "speed": 2.0, "source": "line 4"}]}], waypoints=((30, 0), (30, 30)))
+    assert top_speed(plain, 5, 25) > 4.5 and top_speed(slow, 5, 25) > 4.5  # the first leg at cruise
+    east = [math.hypot(sp.vn_m_s, sp.ve_m_s) for sp in slow.setpoints() if sp.mode == "APF" and sp.east_m > 5]
+    assert east and max(east) <= 2.0 + 1e-6  # the second leg at the changed speed
+    assert "line 4: cruise speed 2 m/s" in slow.said()
+
+
+def test_condition_yaw_holds_the_heading_for_its_leg_and_an_roi_points_the_nose_at_its_point():
+    v = flown([{"leg": [{"kind": "heading", "heading": 90, "source": "line 3"}]},
+               {"leg": [{"kind": "roi", "at": [40, 10], "source": "line 5"}]}])
+    first_leg = [sp.yaw_rad for sp in v.setpoints() if sp.mode == "APF" and sp.north_m < 18]
+    assert first_leg and all(abs(y - math.pi / 2) < 1e-9 for y in first_leg)  # east, as asked, not along the path
+    second = [(sp, sp.yaw_rad) for sp in v.setpoints() if sp.mode == "APF" and sp.east_m > 2]
+    assert second and all(abs(y - math.atan2(10 - sp.east_m, 40 - sp.north_m)) < 0.05 for sp, y in second)
+
+
+def test_an_acceptance_radius_counts_the_waypoint_reached_that_far_from_it_and_items_left_waiting_are_dropped():
+    v = flown([{"acceptance": 6, "leg": [{"kind": "heading", "heading": 45, "within": 0.1, "source": "line 3"}]},
+               {}])
+    (t, text), = [(t, s) for t, s in v.machine.record.events if s.startswith("waypoint 1/2 reached")]
+    where = [(x, y) for tt, x, y, _ in v.machine.record.track if tt <= t][-1]
+    assert 4.0 <= math.dist(where, (20, 0)) <= 6.0  # reached 6 m out, not at the default 0.5 m
+    assert "waypoint 1 reached before 1 item(s) of its leg took effect (line 3 first): dropped" in v.said()
+
+
+def test_a_device_item_is_recorded_for_the_autopilot_when_its_leg_starts_after_the_hold():
+    v = flown([{"hold": 3, "source": "line 3"},
+               {"leg": [{"kind": "command", "command": 211, "params": [1, 0, 0, 0, 0, 0, 0], "source": "line 4"}]}])
+    (t, command), = v.machine.nav.items.commands
+    first, last = at_point(v, (20, 0))
+    assert command.command == 211 and abs(t - (first + 3)) <= 0.2 and t < last  # once the hold is over
+    assert "line 4: MAV_CMD 211 (1, 0, 0, 0, 0, 0, 0) reached: recorded for the autopilot (not sent yet)" in v.said()

@@ -5,10 +5,14 @@ the progress watch. The planner runs on every reading and at least every `PLAN_P
 answers every position, so a setpoint never waits for the planner (an A* run takes from a millisecond to tens
 of them): with a plan in hand, a position is answered from it and the new plan is made before the next event
 (`defer`, `take_deferred`), flying from the next position on, 1/30 s later.
+
+It also does the mission's items (`ItemRunner`: a QGC plan's or Mission Planner file's holds, loiters, delays,
+speed and heading changes, companion/world/items.py), in vehicle time, as the planner reaches the waypoints.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -17,7 +21,7 @@ from companion.flight.vocabulary import MachineOptions
 from companion.planner import Planner, PlannerMode, PlannerOutput
 from companion.planner.profile import TRACKING_LAG_S, Limits, SpeedProfile
 from companion.world.geometry import RangeScan
-from companion.world.mission import ARDUCOPTER_RALLY_LIMIT_M, Mission
+from companion.world.mission import ARDUCOPTER_RALLY_LIMIT_M, DeviceCommand, ItemAction, Mission
 
 PROGRESS_M = 2.0  # nearer the waypoint by this much, or a cell this wide not flown over, is progress
 PLAN_PERIOD_S = 0.1  # the planner steps on every reading and at least this often (vehicle s)
@@ -43,6 +47,121 @@ class Progress:
     t_s: float
 
 
+@dataclass(frozen=True)
+class Hold:
+    """The vehicle held at a waypoint (`at`, the mission frame) until `until_s`, vehicle time, for `why`."""
+
+    at: tuple[float, float]
+    until_s: float
+    why: str
+
+
+ROI_NEAR_M = 1.0  # nearer the ROI than this the bearing to it means nothing: the heading is kept
+
+
+class ItemRunner:
+    """The mission's tasks (companion/world/mission.py's WaypointTask), done in vehicle time as the planner
+    reaches each waypoint, as the autopilots do them:
+    - a hold (NAV_WAYPOINT param1, NAV_LOITER_TIME, NAV_DELAY) keeps the vehicle at the waypoint for its
+      seconds from when it is reached, and only then does the next leg start (PX4:src/modules/navigator/
+      mission_block.cpp is_mission_item_reached_or_completed, time_inside; AP:ArduCopter/mode_auto.cpp
+      verify_nav_wp, loiter_time_max);
+    - a leg's DO and CONDITION items take effect in order from when the leg starts, each once the
+      CONDITION_DELAY seconds and the CONDITION_DISTANCE before it are met; those still waiting when the
+      waypoint is reached are dropped, as AP:libraries/AP_Mission/AP_Mission.cpp drops the DO items of a NAV
+      command that is done;
+    - DO_CHANGE_SPEED is the speed profile's cruise speed from then on (at most vehicle.max_speed);
+      CONDITION_YAW the nose's heading until the next leg starts (AP:ArduCopter/mode_auto.cpp do_yaw, wp_start
+      resets it); DO_SET_ROI points the nose at its point until DO_SET_ROI_NONE (autoyaw.cpp, roi);
+    - a device command (gripper, servo, camera, ...) is recorded as reached (`commands`), for the autopilot.
+    It only says what holds and what the vehicle does: the Navigator steers by it."""
+
+    def __init__(self, mission: Mission):
+        self.mission = mission
+        self.reached = 0  # waypoints the planner has reached so far
+        self.hold: Hold | None = None
+        self.leg_t_s: float | None = None  # when the current leg starts (after the last hold)
+        self.leg_started = False
+        self.waiting: list[ItemAction] = []  # the leg's items not yet in effect, in order
+        self.speed_m_s: float | None = None  # DO_CHANGE_SPEED's (None: vehicle.max_speed)
+        self.heading_rad: float | None = None  # CONDITION_YAW's
+        self.roi: tuple[float, float] | None = None  # DO_SET_ROI's point
+        self.commands: list[tuple[float, DeviceCommand]] = []  # device commands reached, with the time
+        self.events: list[tuple[float, str]] = []  # what it did, for the flight's events (taken by the Navigator)
+
+    def start(self, t_s: float) -> None:
+        self._leg(0, t_s)
+
+    def _leg(self, k: int, t_s: float) -> None:
+        """Leg k (to waypoint k) starts at t_s: its items wait for it."""
+        self.leg_t_s, self.leg_started = t_s, False
+        self.waiting = list(self.mission.task(k).leg)
+
+    def holding(self, t_s: float) -> Hold | None:
+        return self.hold if self.hold is not None and t_s < self.hold.until_s else None
+
+    def update(self, t_s: float, pos: tuple[float, float], reached: int, yaw_rad: float) -> None:
+        """The planner has reached `reached` waypoints by t_s, the vehicle at pos with heading yaw_rad."""
+        while self.reached < min(reached, len(self.mission.waypoints)):
+            self._arrive(self.reached, t_s, yaw_rad)
+            self.reached += 1
+        if self.leg_t_s is None or t_s < self.leg_t_s:
+            return
+        if not self.leg_started:  # a new leg starts with the default heading (the ROI stays)
+            self.leg_started, self.heading_rad = True, None
+        goal = self.mission.waypoints[min(self.reached, len(self.mission.waypoints) - 1)]
+        while self.waiting:
+            act = self.waiting[0]
+            if t_s - self.leg_t_s < act.after or (act.within is not None and math.dist(pos, goal) > act.within):
+                return
+            self._act(self.waiting.pop(0), t_s, yaw_rad)
+
+    def _arrive(self, k: int, t_s: float, yaw_rad: float) -> None:
+        task = self.mission.task(k)
+        if self.waiting:
+            self.events.append((t_s, f"waypoint {k + 1} reached before {len(self.waiting)} item(s) of its leg took "
+                                     f"effect ({self.waiting[0].source} first): dropped, as the autopilot drops them"))
+            self.waiting = []
+        for act in task.reached:
+            self._act(act, t_s, yaw_rad)
+        start_s = t_s
+        if task.hold > 0:
+            start_s = max(t_s, self.hold.until_s if self.hold is not None else t_s) + task.hold
+            at = self.mission.waypoints[k]
+            self.hold = Hold((float(at[0]), float(at[1])), start_s, f"{task.source or f'waypoint {k + 1}'}'s hold")
+            self.events.append((t_s, f"holding {task.hold:g} s at waypoint {k + 1} ({task.source})"))
+        if k + 1 < len(self.mission.waypoints):
+            self._leg(k + 1, start_s)
+
+    def _act(self, act: ItemAction, t_s: float, yaw_rad: float) -> None:
+        said = f"{act.source}: "
+        if act.kind == "speed":
+            top = self.mission.vehicle.max_speed
+            self.speed_m_s = None if act.speed is None else min(act.speed, top)
+            said += f"cruise speed {self.speed_m_s or top:g} m/s" + (
+                f" (asked {act.speed:g}, vehicle.max_speed is {top:g})" if act.speed and act.speed > top else "")
+        elif act.kind == "heading":
+            self.heading_rad = math.remainder(math.radians(act.heading) + (yaw_rad if act.relative else 0.0),
+                                              2 * math.pi)
+            self.roi = None
+            said += f"heading {math.degrees(self.heading_rad) % 360:.0f} deg"
+        elif act.kind == "roi":
+            self.roi = None if act.at is None else (float(act.at[0]), float(act.at[1]))
+            self.heading_rad = None
+            said += "no region of interest" if act.at is None else f"the nose at ({act.at[0]:.1f}, {act.at[1]:.1f})"
+        else:
+            self.commands.append((t_s, act))
+            params = ", ".join(f"{p:g}" for p in act.params)
+            said += f"MAV_CMD {act.command} ({params}) reached: recorded for the autopilot (not sent yet)"
+        self.events.append((t_s, said))
+
+    def yaw(self, pos: tuple[float, float]) -> float | None:
+        """The heading the items ask for at pos (rad from north, clockwise), None: none."""
+        if self.roi is not None and math.dist(pos, self.roi) > ROI_NEAR_M:
+            return math.atan2(self.roi[1] - pos[1], self.roi[0] - pos[0])
+        return self.heading_rad
+
+
 class Navigator:
     def __init__(self, mission: Mission, options: MachineOptions, truth: TrueObstacles):
         self.mission, self.options, self.truth = mission, options, truth
@@ -50,6 +169,8 @@ class Navigator:
         self.planner = Planner(mission, known_map=options.known_map, lookahead_m=mission.planner.lookahead)
         self.acceptance_m = self.planner.acceptance_m  # the planner config's one acceptance radius
         self.limits = Limits(mission.vehicle.max_speed, mission.vehicle.max_acceleration)
+        self.items = ItemRunner(mission)
+        self.t_s = -math.inf  # the newest time the navigator was handed
         self.scan: RangeScan | None = None  # the newest reading, not yet fed to the planner
         self.scan_t: float | None = None
         self.scan_in_body = True
@@ -71,12 +192,14 @@ class Navigator:
 
     def start(self, t: float) -> None:
         self.progress = Progress(0, math.inf, t)
+        self.items.start(t)
 
     def due(self, t: float) -> bool:
         return self.planned_t is None or t - self.planned_t >= PLAN_PERIOD_S
 
     def sense(self, t: float, pos: tuple[float, float], obstacle_t_s: float) -> None:
         """--virtual-sensor: the reading the mission's true obstacles give, when the planner is due."""
+        self.t_s = max(self.t_s, t)
         if self.options.virtual_sensor and self.due(t):
             self.read(t, self.truth.scan(pos, obstacle_t_s), False, pos)
 
@@ -111,26 +234,50 @@ class Navigator:
             # (qgc-box.plan flew 144.8 m where `companion plan` flies 160.1; see docs/flying.md)
             self.planner.memory.add_scan(self.scan_at or pos, yaw, self.scan)
             self.scan = None
-        out = self.planner.step(t, pos, yaw)
+        self.t_s = max(self.t_s, t)
+        self.planner.acceptance_m = self.waypoint_acceptance_m(self.planner.wp)
+        out = self._do_items(t, pos, yaw_rad, self.planner.step(t, pos, yaw))
         self.planned_t, self.planned = t, out
         self.profile = SpeedProfile(out.path, self.limits, stops=out.stops)
         if out.mode is PlannerMode.FAILED:
             return out, f"the planner failed: {self.planner.stats.failure}"
         return out, self._stuck(t, pos, out.waypoint_index)
 
+    def waypoint_acceptance_m(self, k: int) -> float:
+        """How near waypoint k the vehicle must come: its item's acceptance radius, never below the planner's."""
+        return max(self.acceptance_m, self.mission.task(k).acceptance or 0.0)
+
+    def _do_items(self, t: float, pos: tuple[float, float], yaw_rad: float, out: PlannerOutput) -> PlannerOutput:
+        """The mission's items at this step (ItemRunner): the speed they ask for, what they did as events."""
+        items = self.items
+        items.update(t, pos, out.waypoint_index, yaw_rad)
+        speed = items.speed_m_s or self.mission.vehicle.max_speed
+        if speed != self.limits.max_speed_m_s:
+            self.limits = Limits(speed, self.mission.vehicle.max_acceleration)
+        if not items.events:
+            return out
+        events, items.events = tuple(items.events), []
+        return dataclasses.replace(out, events=out.events + events)
+
     def steer(self, pos: tuple[float, float], velocity: tuple[float, float], out: PlannerOutput,
               flavour: str) -> Steer:
-        """The setpoint for this position along the plan's speed profile."""
+        """The setpoint for this position along the plan's speed profile (held where an item holds)."""
+        if (hold := self.items.holding(self.t_s)) is not None:
+            self.last_speed = None
+            return Steer(hold.at, "HOLD", (0.0, 0.0), self.items.yaw(pos))
         ref = self.profile.reference(pos, velocity, self.options.feed_forward, self.last_speed,
                                      TRACKING_LAG_S[flavour])
         moving = out.mode in FLYING_MODES
         self.last_speed = ref.speed_m_s if moving else None
         yaw = ref.heading_rad if self.options.yaw_along_path and ref.speed_m_s > 0.5 else None
+        yaw = item_yaw if (item_yaw := self.items.yaw(pos)) is not None else yaw
         return Steer(ref.position, out.mode.value if moving else "HOLD", ref.velocity, yaw)
 
     def arrived(self, out: PlannerOutput, pos: tuple[float, float]) -> bool:
         """At the last waypoint, as the planner says and within the acceptance radius."""
-        return out.mode is PlannerMode.DONE and math.dist(pos, self.planner.waypoints[-1]) <= self.acceptance_m
+        last = len(self.planner.waypoints) - 1
+        return (out.mode is PlannerMode.DONE and self.items.holding(self.t_s) is None
+                and math.dist(pos, self.planner.waypoints[-1]) <= self.waypoint_acceptance_m(last))
 
     def return_target(self, pos: tuple[float, float], flavour: str) -> tuple[tuple[float, float], str]:
         """--on-finish return: where to, and its name. The nearest rally point as the autopilot's own RTL picks
@@ -155,6 +302,9 @@ class Navigator:
         by PROGRESS_M below its best, and no new ground flown over (a PROGRESS_M cell not flown over on this
         leg). A detour round a trap is progress; hovering or going round in circles is not."""
         if wp >= len(self.planner.waypoints):
+            return None
+        if self.items.holding(t) is not None:  # held by an item: no progress is asked for
+            self.progress = Progress(wp, math.inf, t)
             return None
         d = self.planner.remaining_m(pos)
         cell = (math.floor(pos[0] / PROGRESS_M), math.floor(pos[1] / PROGRESS_M))
