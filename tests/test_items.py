@@ -6,6 +6,7 @@ the autopilot, ArduPilot's "here" and "keep the altitude"), and anything the com
 in one line naming the item, its line and what to do instead.
 """
 
+import asyncio
 import json
 import math
 import warnings
@@ -14,9 +15,12 @@ import pytest
 
 from companion.commands.cli import main
 from companion.flight.machine import MachineOptions, Phase
+from companion.flight.shell import Flight, FlyOptions
+from companion.sim.shell import SimShell
 from companion.world import geodesy
 from companion.world.load import load_mission
-from companion.world.mission import MissionError
+from companion.world.mission import MissionError, mission_dict, parse_mission
+from tests.conftest import MISSIONS, free_port
 from tests.test_flight import Vehicle, mission
 
 HOME = (-35.363261, 149.165230, 584.0)
@@ -171,10 +175,10 @@ def test_what_is_not_flown_is_refused_in_one_line_naming_the_item_and_its_line(c
     assert len(err) == 1 and f"{path}: {where}" in err[0] and says in err[0], err
 
 
-def test_a_spline_waypoint_is_flown_through_its_point_and_the_return_is_said(tmp_path):
+def test_a_spline_waypoint_is_flown_through_its_point_and_a_return_ends_at_home(tmp_path):
     m, words = said(wpl(tmp_path, (SPLINE, Z, (30, 0), 15), (SPLINE, Z, (30, 30), 15), (RTL, Z, None, 0)))
     assert [(round(x), round(y)) for x, y in m.waypoints] == [(30, 0), (30, 30), (0, 0)]
-    assert any("NAV_SPLINE_WAYPOINT" in w for w in words) and any("return home" in w for w in words), words
+    assert any("NAV_SPLINE_WAYPOINT" in w for w in words), words
 
 
 # -- flown: the flight machine and its navigator, fed by a scripted ideal vehicle (tests/test_flight.py) ----------
@@ -247,3 +251,74 @@ def test_a_device_item_is_recorded_for_the_autopilot_when_its_leg_starts_after_t
     first, last = at_point(v, (20, 0))
     assert command.command == 211 and abs(t - (first + 3)) <= 0.2 and t < last  # once the hold is over
     assert "line 4: MAV_CMD 211 (1, 0, 0, 0, 0, 0, 0) reached: recorded for the autopilot (not sent yet)" in v.said()
+
+
+# -- the shipped examples: offline, and against the built-in sim --------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["loiter-jump", "circle"])
+def test_the_shipped_examples_are_the_same_mission_as_plan_and_as_waypoints_and_plan_offline(capsys, name):
+    plan, waypoints = load(MISSIONS / f"{name}.plan"), load(MISSIONS / f"{name}.waypoints")
+    assert len(plan.waypoints) == len(waypoints.waypoints) and plan.altitudes == waypoints.altitudes
+    assert all(math.dist(a, b) < 0.01 for a, b in zip(plan.waypoints, waypoints.waypoints, strict=True))
+    strip = [[(a.kind, a.after, a.within) for a in t.leg + t.reached] + [t.hold, t.acceptance]
+             for t in (plan.tasks or [])]
+    assert strip == [[(a.kind, a.after, a.within) for a in t.leg + t.reached] + [t.hold, t.acceptance]
+                     for t in (waypoints.tasks or [])]
+    for suffix in (".plan", ".waypoints"):
+        assert main(["plan", str(MISSIONS / f"{name}{suffix}")]) == 0
+        assert f"waypoints {len(plan.waypoints)}/{len(plan.waypoints)}" in capsys.readouterr().out
+
+
+def test_the_loiter_and_jump_example_unrolls_its_jump_and_holds_where_its_items_say():
+    m = load(MISSIONS / "loiter-jump.plan")
+    corners = [(round(x), round(y)) for x, y in m.waypoints]
+    assert corners == [(40, 0), (40, 30), (10, 30)] * 2 + [(10, 30), (10, 0), (0, 0)]  # jumped back once
+    assert [t.hold for t in m.tasks] == [0, 8, 0, 0, 8, 0, 5, 4, 0] and m.tasks[0].acceptance == 2
+    assert m.altitudes == [15, 20, 20, 15, 20, 20, 20, 15, 15]  # 0 keeps the altitude flown
+    assert [a.kind for a in m.tasks[2].leg] == ["speed"] and m.tasks[2].leg[0].after == 3
+    assert [a.kind for a in m.tasks[7].leg] == ["roi", "heading"]
+
+
+def test_the_circle_example_goes_round_the_mast_twice_at_its_radius():
+    m = load(MISSIONS / "circle.plan")
+    circle = [w for w in m.waypoints if abs(math.dist(w, (45, 0)) - 15) < 0.05]
+    assert len(circle) >= 2 * 8 + 1 and m.tasks[1].leg[0].kind == "roi"
+
+
+@pytest.mark.flight
+@pytest.mark.parametrize("flavour, suffix", [("px4", ".plan"), ("ardupilot", ".waypoints")])
+async def test_the_loiter_and_jump_example_flies_against_the_built_in_sim(tmp_path, flavour, suffix):
+    mission = load(MISSIONS / f"loiter-jump{suffix}")
+    port = free_port()
+    sim = await SimShell.start(mission, flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=20.0, lockstep=True,
+                               arm_delay_s=1.0)
+    try:
+        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
+                             machine=MachineOptions(where="the built-in sim"), log=tmp_path / "items.tlog",
+                             mission_file=f"loiter-jump{suffix}")
+        flight = Flight(mission, options)
+        code = await asyncio.wait_for(flight.run(), 300)
+    finally:
+        await sim.stop()
+    report = flight.report
+    assert code == 0 and report.reached and sim.truth.collisions == [], report.reason
+    airborne = [s for s in sim.truth.samples if s.phase == "offboard"]
+    for w in mission.waypoints:
+        assert min(math.dist((s.x_m, s.y_m), w) for s in airborne) < 2.1  # the first within its 2 m radius
+    # the loiter at (40, 30): twice 8 s (the jump), the vehicle still there
+    still = [s.t_s for s in airborne if math.dist((s.x_m, s.y_m), (40, 30)) < 1.0]  # the sim overshoots 0.7 m
+    spans, start = [], still[0]
+    for a, b in zip(still, still[1:] + [math.inf], strict=True):
+        if b - a > 1.0:
+            spans.append(a - start)
+            start = b
+    assert len(spans) == 2 and all(8.0 <= s <= 10.5 for s in spans), spans
+    said = [text for _, text in flight.machine.record.events]
+    assert any("cruise speed 2.5 m/s" in t for t in said) and any("the nose at (25.0, 15.0)" in t for t in said)
+    assert main(["replay", str(tmp_path / "items.tlog"), "--check"]) == 0
+
+
+def test_a_missions_tasks_survive_the_logs_sidecar_which_leaves_out_what_is_null():
+    m = load(MISSIONS / "loiter-jump.plan")
+    assert parse_mission(mission_dict(m)) == m  # an ROI cleared (at null) and a speed back to the default

@@ -271,8 +271,6 @@ class _Reader:
             self.waypoint({"lat": self.home["lat"], "lon": self.home["lon"]},
                           self.altitude(_no_altitude(item, C.MAV_FRAME_GLOBAL_RELATIVE_ALT)), item)
             r.ended = item
-            r.notes.append(f"{item.path}: NAV_RETURN_TO_LAUNCH: the mission ends with a return home, flown round "
-                           "what the companion knows, and a landing")
         elif c == C.MAV_CMD_CONDITION_DELAY:
             self.after_s += _seconds(self, item, 0)  # AP_Mission: the DO items after it wait (do_wait_delay)
         elif c == C.MAV_CMD_CONDITION_DISTANCE:

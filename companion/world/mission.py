@@ -378,7 +378,7 @@ class _ItemAction(_Strict):
 
 class SpeedChange(_ItemAction):
     kind: Literal["speed"]
-    speed: Finite | None = Field(description="the cruise speed from here on, m/s, at most vehicle.max_speed "
+    speed: Finite | None = Field(None, description="the cruise speed from here on, m/s, at most vehicle.max_speed "
                                  "(DO_CHANGE_SPEED); null: vehicle.max_speed again")
 
 
@@ -391,7 +391,7 @@ class HeadingChange(_ItemAction):
 
 class RegionOfInterest(_ItemAction):
     kind: Literal["roi"]
-    at: Point | None = Field(description="the nose points at it from here on (DO_SET_ROI_LOCATION); null: no "
+    at: Point | None = Field(None, description="the nose points at it from here on (DO_SET_ROI_LOCATION); null: no "
                              "more (DO_SET_ROI_NONE)")
 
 
