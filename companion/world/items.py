@@ -348,8 +348,9 @@ class _Reader:
         self.action("roi", item, at=self.position(item))
 
     def speed(self, item: Item) -> None:
-        """DO_CHANGE_SPEED: param1 the speed's kind (0 air, 1 ground, 2 climb, 3 descent), param2 m/s (-1 no change;
-        PX4: -2 back to the default) (ArduCopter do_change_speed; PX4 mission_block.cpp, DO_CHANGE_SPEED)."""
+        """DO_CHANGE_SPEED: param1 the speed's kind (0 air, 1 ground, 2 climb, 3 descent), param2 m/s (-1 no change,
+        -2 back to the default: MAVLink's common.xml) (AP:ArduCopter/mode_auto.cpp do_change_speed; PX4 takes it,
+        PX4:src/modules/mavlink/mavlink_mission.cpp)."""
         kind, speed = int(item.param(0)), item.param(1)
         if kind in (2, 3):
             self.route.notes.append(f"{item.path}: DO_CHANGE_SPEED of the {'climb' if kind == 2 else 'descent'} "
