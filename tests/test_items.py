@@ -322,3 +322,32 @@ async def test_the_loiter_and_jump_example_flies_against_the_built_in_sim(tmp_pa
 def test_a_missions_tasks_survive_the_logs_sidecar_which_leaves_out_what_is_null():
     m = load(MISSIONS / "loiter-jump.plan")
     assert parse_mission(mission_dict(m)) == m  # an ROI cleared (at null) and a speed back to the default
+
+
+def same_route(a, b):
+    """Two missions fly the same route: waypoints within 1 cm, the same altitudes and tasks (but where they were)."""
+    def tasks(m):
+        return [t.model_dump(exclude={"source"}, exclude_none=True) | {
+            "leg": [x.model_dump(exclude={"source", "at"}) for x in t.leg],
+            "reached": [x.model_dump(exclude={"source", "at"}) for x in t.reached]} for t in (m.tasks or [])]
+    assert len(a.waypoints) == len(b.waypoints)
+    assert all(math.dist(p, q) < 0.01 for p, q in zip(a.waypoints, b.waypoints, strict=True))
+    assert [round(x, 6) for x in a.altitudes] == [round(x, 6) for x in b.altitudes]
+    assert tasks(a) == tasks(b)
+    rois = [(x.at is None, x.at) for m in (a, b) for t in (m.tasks or []) for x in t.leg + t.reached if x.kind == "roi"]
+    half = len(rois) // 2
+    assert all(n == m and (p is None or math.dist(p, q) < 0.01) for (n, p), (m, q) in zip(rois[:half], rois[half:],
+                                                                                        strict=True))
+
+
+@pytest.mark.parametrize("name", ["loiter-jump.plan", "loiter-jump.waypoints", "circle.plan"])
+def test_convert_plan_to_json_to_waypoints_to_plan_keeps_every_item_the_companion_flies(tmp_path, name):
+    first = load(MISSIONS / name)
+    json_path, wpl_path, plan_path = tmp_path / "m.json", tmp_path / "m.waypoints", tmp_path / "m.plan"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["convert", str(MISSIONS / name), str(json_path)]) == 0
+        assert main(["convert", str(json_path), str(wpl_path)]) == 0
+        assert main(["convert", str(wpl_path), str(plan_path)]) == 0
+    for path in (json_path, wpl_path, plan_path):
+        same_route(first, load(path))

@@ -392,6 +392,50 @@ def _route_out(doc: dict[str, Any], mission: Mission) -> tuple[list[tuple[float,
     return points, notes
 
 
+Row = tuple[int, int, tuple[float, float, float, float], float, float, float]  # command, frame, param1-4, lat, lon, z
+
+
+def _route_rows(doc: dict[str, Any], mission: Mission, points: list[tuple[float, float]]) -> list[Row]:
+    """The mission's waypoints with their altitudes and tasks as items, between the take-off and the landing:
+    each leg's DO and CONDITION items (a CONDITION_DELAY or CONDITION_DISTANCE where what holds them back
+    changes) before its waypoint, whose param1 is its hold and param2 its acceptance radius, and the items after
+    the last waypoint after it: what companion/world/items.py reads back as the same tasks."""
+    geo, rows = _Geo(mission), []
+    relative = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
+    given_tasks = doc.get("tasks") or []
+
+    def actions(acts: list[Any], given: list[Any]) -> None:
+        after, within = 0.0, None
+        for j, act in enumerate(acts):
+            if act.after > after:
+                rows.append((mavlink.MAV_CMD_CONDITION_DELAY, MISSION_FRAME, (act.after - after, 0, 0, 0), 0, 0, 0))
+                after = act.after
+            if act.within is not None and act.within != within:
+                rows.append((mavlink.MAV_CMD_CONDITION_DISTANCE, MISSION_FRAME, (act.within, 0, 0, 0), 0, 0, 0))
+                within = act.within
+            if act.kind == "speed":
+                rows.append((mavlink.MAV_CMD_DO_CHANGE_SPEED, MISSION_FRAME, (1, act.speed or -2, -1, 0), 0, 0, 0))
+            elif act.kind == "heading":
+                rows.append((mavlink.MAV_CMD_CONDITION_YAW, MISSION_FRAME, (act.heading, 0, 0, int(act.relative)),
+                             0, 0, 0))
+            elif act.kind == "roi" and act.at is None:
+                rows.append((mavlink.MAV_CMD_DO_SET_ROI_NONE, MISSION_FRAME, (0, 0, 0, 0), 0, 0, 0))
+            elif act.kind == "roi":
+                g = given[j].get("at") if j < len(given) and isinstance(given[j], dict) else None
+                rows.append((mavlink.MAV_CMD_DO_SET_ROI_LOCATION, relative, (0, 0, 0, 0), *geo(g, act.at), 0))
+            else:
+                rows.append((act.command, MISSION_FRAME, tuple(act.params[:4]), *act.params[4:]))
+
+    altitudes = mission.altitudes or [mission.altitude] * len(points)
+    for k, (lat, lon) in enumerate(points):
+        task = mission.task(k)
+        given = given_tasks[k] if k < len(given_tasks) and isinstance(given_tasks[k], dict) else {}
+        actions(task.leg, given.get("leg") or [])
+        rows.append((WAYPOINT, relative, (task.hold, task.acceptance or 0, 0, 0), lat, lon, altitudes[k]))
+        actions(task.reached, given.get("reached") or [])
+    return rows
+
+
 def plan_from(doc: dict[str, Any], mission: Mission) -> tuple[dict[str, Any], list[str]]:
     """A QGC plan of a mission (its document and the validated model, which must have a home), and notes
     on what a plan cannot hold. Points the document gives as {lat, lon} are copied unchanged."""
@@ -399,16 +443,19 @@ def plan_from(doc: dict[str, Any], mission: Mission) -> tuple[dict[str, Any], li
     points, notes = _route_out(doc, mission)
     home, alt = mission.home, mission.altitude
 
-    def item(n: int, command: int, lat: float | None, lon: float | None, z: float) -> dict[str, Any]:
+    def item(n: int, command: int, lat: float | None, lon: float | None, z: float,
+             params: tuple[float, ...] = (0, 0, 0, 0), frame: int = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+             ) -> dict[str, Any]:
         return {"AMSLAltAboveTerrain": None, "Altitude": z, "AltitudeMode": 1, "autoContinue": True,
-                "command": command, "doJumpId": n, "frame": mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                "params": [0, 0, 0, None, lat, lon, z],
+                "command": command, "doJumpId": n, "frame": frame,
+                "params": [*params[:3], params[3] if params[3] or frame == MISSION_FRAME else None, lat, lon, z],
                 "type": "SimpleItem"}
 
     # the planned home is where the vehicle takes off: our start (the origin of our metres may be elsewhere)
     start = geo(doc.get("start"), mission.start)
     items = [item(1, TAKEOFF, *start, alt)]
-    items += [item(k + 2, WAYPOINT, lat, lon, alt) for k, (lat, lon) in enumerate(points)]
+    items += [item(n, command, lat, lon, z, params, frame)
+              for n, (command, frame, params, lat, lon, z) in enumerate(_route_rows(doc, mission, points), 2)]
     items.append(item(len(items) + 1, LAND, points[-1][0], points[-1][1], 0))
     polygons, circles = [], []
     world_doc = doc.get("world", {})
@@ -472,11 +519,14 @@ def waypoints_from(doc: dict[str, Any], mission: Mission) -> tuple[str, list[str
     if any(o.known for o in mission.world.obstacles):
         notes.append("a .waypoints file holds no geofence: the known obstacles are left out")
     amsl, relative = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
-    rows = [(0, 1, amsl, WAYPOINT, *start, home.alt), (1, 0, relative, TAKEOFF, 0.0, 0.0, alt)]
-    rows += [(k + 2, 0, relative, WAYPOINT, lat, lon, alt) for k, (lat, lon) in enumerate(points)]
-    rows.append((len(rows), 0, relative, LAND, points[-1][0], points[-1][1], 0.0))
-    lines = ["QGC WPL 110"] + ["\t".join(map(repr, (i, cur, frame, cmd, 0.0, 0.0, 0.0, 0.0, lat, lon, z, 1)))
-                               for i, cur, frame, cmd, lat, lon, z in rows]
+    none = (0.0, 0.0, 0.0, 0.0)
+    rows = [(0, 1, amsl, WAYPOINT, none, *start, home.alt), (1, 0, relative, TAKEOFF, none, 0.0, 0.0, alt)]
+    rows += [(n, 0, frame, command, params, lat, lon, z)
+             for n, (command, frame, params, lat, lon, z) in enumerate(_route_rows(doc, mission, points), 2)]
+    rows.append((len(rows), 0, relative, LAND, none, points[-1][0], points[-1][1], 0.0))
+    lines = ["QGC WPL 110"] + ["\t".join(map(repr, (i, cur, frame, cmd, *map(float, params), float(lat), float(lon),
+                                                    float(z), 1)))
+                               for i, cur, frame, cmd, params, lat, lon, z in rows]
     return "\n".join(lines) + "\n", notes
 
 
