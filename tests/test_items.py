@@ -113,6 +113,11 @@ def test_a_delay_holds_where_the_vehicle_is_and_a_time_of_day_is_refused(tmp_pat
         load_mission(wpl(tmp_path, (WP, Z, (30, 0), 15), (DELAY, (-1, 14, 30, 0), None, 0)))
 
 
+def test_a_delay_before_any_waypoint_holds_at_the_start_at_the_take_off_altitude(tmp_path):
+    m = load(wpl(tmp_path, (DELAY, (6, 0, 0, 0), None, 0), (WP, Z, (30, 0), 0), (LAND, Z, None, 0)))
+    assert near(m.waypoints[0], m.start) and m.tasks[0].hold == 6 and m.altitudes == [15, 15]
+
+
 def test_do_and_condition_items_act_on_the_next_leg_in_order_held_back_by_the_conditions(tmp_path):
     m = load(wpl(tmp_path, (SPEED, (1, 3, -1, 0), None, 0, 2), (WP, Z, (30, 0), 15),
                  (C_DELAY, (4, 0, 0, 0), None, 0, 2), (C_YAW, (90, 20, 1, 0), None, 0, 2),

@@ -378,8 +378,8 @@ class _ItemAction(_Strict):
 
 class SpeedChange(_ItemAction):
     kind: Literal["speed"]
-    speed: Finite | None = Field(None, description="the cruise speed from here on, m/s, at most vehicle.max_speed "
-                                 "(DO_CHANGE_SPEED); null: vehicle.max_speed again")
+    speed: Finite | None = Field(None, gt=0, description="the cruise speed from here on, m/s, at most "
+                                 "vehicle.max_speed (DO_CHANGE_SPEED); null: vehicle.max_speed again")
 
 
 class HeadingChange(_ItemAction):
