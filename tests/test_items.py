@@ -356,3 +356,42 @@ def test_convert_plan_to_json_to_waypoints_to_plan_keeps_every_item_the_companio
         assert main(["convert", str(wpl_path), str(plan_path)]) == 0
     for path in (json_path, wpl_path, plan_path):
         same_route(first, load(path))
+
+
+def survey_plan(tmp_path, kind="survey", generated=True):
+    """A plan whose survey QGC saved with its generated items (TransectStyleComplexItem.Items), as QGC 4 writes it."""
+    def simple(command, frame, params, n):
+        return {"autoContinue": True, "command": command, "doJumpId": n, "frame": frame, "params": params,
+                "type": "SimpleItem"}
+    legs = [(10, 0), (10, 30), (20, 30), (20, 0)]
+    inner = [simple(206, 2, [25, 0, 1, 0, 0, 0, 0], 2)]
+    inner += [simple(WP, 3, [0, 0, 0, 0, *at(n, e), 30], k) for k, (n, e) in enumerate(legs, 3)]
+    inner.append(simple(206, 2, [0, 0, 1, 0, 0, 0, 0], 7))
+    survey = {"type": "ComplexItem", "complexItemType": kind, "version": 5, "angle": 0,
+              "polygon": [list(at(10, 0)), list(at(10, 30)), list(at(20, 30)), list(at(20, 0))],
+              "TransectStyleComplexItem": {"version": 1, "Items": inner if generated else [], "CameraShots": 8,
+                                           "VisualTransectPoints": [list(at(n, e)) for n, e in legs]}}
+    items = [simple(TAKEOFF, 3, [0, 0, 0, None, None, None, 30], 1), survey, simple(RTL, 2, [0] * 7, 8)]
+    plan = {"fileType": "Plan", "version": 1, "geoFence": {}, "rallyPoints": {"points": []},
+            "mission": {"plannedHomePosition": list(HOME), "items": items, "version": 2, "hoverSpeed": 5}}
+    path = tmp_path / "survey.plan"
+    path.write_text(json.dumps(plan))
+    return path
+
+
+def test_a_qgc_survey_is_flown_as_the_items_qgc_generated_for_it(tmp_path):
+    m, words = said(survey_plan(tmp_path))
+    assert [(round(x), round(y)) for x, y in m.waypoints] == [(10, 0), (10, 30), (20, 30), (20, 0), (0, 0)]
+    assert m.altitudes == [30] * 5
+    trigger_on, trigger_off = m.tasks[0].leg[0], m.tasks[4].leg[0]
+    assert (trigger_on.command, trigger_on.params[0], trigger_off.params[0]) == (206, 25, 0)
+    assert trigger_on.source == "$.mission.items[1].TransectStyleComplexItem.Items[0]"
+    assert any("$.mission.items[1]: survey flown as the 6 items QGC generated" in w for w in words), words
+
+
+@pytest.mark.parametrize("kind, generated", [("StructureScan", True), ("survey", False)])
+def test_a_complex_item_without_generated_items_is_refused_in_one_line(capsys, tmp_path, kind, generated):
+    path = survey_plan(tmp_path, kind, generated)
+    assert main(["plan", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"$.mission.items[1]: complex item {kind!r} is not supported" in err[0], err

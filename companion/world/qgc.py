@@ -15,8 +15,9 @@ What a plan means here (QGC's "Plan File Format", docs.qgroundcontrol.com, qgc-d
   the autopilot); NAV_TAKEOFF is the take-off (its position ignored: a multicopter climbs where it stands);
   NAV_LAND lands, at its position if it has one (a last waypoint); NAV_RETURN_TO_LAUNCH flies back to home round
   the obstacles (a last waypoint at home) and lands. Items after a land or return are refused, and so is any
-  command the companion does not fly and every complex item (survey, corridor scan, structure scan), naming
-  its index or line. `altitude` is the first waypoint's.
+  command the companion does not fly, naming its index or line. A survey or corridor scan is flown as the items
+  QGC generated and saved with it; a structure scan (QGC saves none) is refused. `altitude` is the first
+  waypoint's.
 - `mission.hoverSpeed` is the vehicle's cruise speed (vehicle.max_speed).
 - Geofence: one inclusion polygon or circle is the world's fence (bounds = its bounding box; what lies
   between is a known obstacle); exclusion polygons and circles are the world's exclusion zones, no-fly zones
@@ -76,6 +77,41 @@ def _lat_lon(value: Any, source: str, path: str) -> dict[str, float]:
     return {"lat": lat, "lon": lon}
 
 
+def _simple_item(it: Any, path: str, source: str, kind: Any) -> Item:
+    """A plan's SimpleItem (QGC's MissionItem::save: command, frame, params, doJumpId)."""
+    if kind != "SimpleItem":
+        raise MissionError(source, f"{path}.type", 'must be "SimpleItem" or "ComplexItem"', kind)
+    params = it.get("params")
+    if not isinstance(params, list) or len(params) != 7:
+        raise MissionError(source, f"{path}.params", "must be a list of 7 parameters", params, "params" in it)
+    values = tuple(None if p is None else _number(p, source, f"{path}.params[{k}]") for k, p in enumerate(params))
+    command = _number(it.get("command"), source, f"{path}.command", "a MAV_CMD number")
+    frame = _number(it.get("frame"), source, f"{path}.frame", "a MAV_FRAME number")
+    seq = it.get("doJumpId")
+    return Item(path, False, int(command), int(frame), values,
+                seq if isinstance(seq, int) and not isinstance(seq, bool) else None)
+
+
+TRANSECT_ITEMS = ("survey", "CorridorScan")  # QGC's TransectStyleComplexItem kinds, which save their items
+
+
+def _generated_items(it: dict[str, Any], path: str, source: str) -> list[Item]:
+    """A survey's or corridor scan's items as QGC generated and saved them (QGC:src/MissionManager/
+    TransectStyleComplexItem.cc, _save: `TransectStyleComplexItem.Items`, each a MissionItem's JSON): the
+    waypoints of its transects and its camera items, flown like any simple item. A structure scan saves none
+    (QGC generates them on load), so it is refused."""
+    kind = it.get("complexItemType")
+    inner = it.get("TransectStyleComplexItem")
+    generated = inner.get("Items") if isinstance(inner, dict) else None
+    if kind not in TRANSECT_ITEMS or not isinstance(generated, list) or not generated:
+        raise MissionError(source, path, f"complex item {kind!r} is not supported: the companion flies a survey's "
+                           "or corridor scan's generated items, and this one has none; in QGC, convert it to "
+                           "waypoints or leave it out", has_value=False)
+    inner_path = f"{path}.TransectStyleComplexItem.Items"
+    return [_simple_item(g, f"{inner_path}[{j}]", source, g.get("type") if isinstance(g, dict) else None)
+            for j, g in enumerate(generated)]
+
+
 def plan_document(plan: Any, source: str, name: str) -> tuple[dict[str, Any], dict[str, str], list[str]]:
     """A decoded .plan as (our mission document, doc path -> plan path, warnings); MissionError if it cannot fly."""
     if not isinstance(plan, dict):
@@ -96,26 +132,20 @@ def plan_document(plan: Any, source: str, name: str) -> tuple[dict[str, Any], di
     if not isinstance(raw_items, list) or not raw_items:
         raise MissionError(source, "$.mission.items", "must be a list of at least one mission item", raw_items,
                            "items" in mission)
-    items = []
+    items: list[Item] = []
+    notes: list[str] = []
     for i, it in enumerate(raw_items):
         path = f"$.mission.items[{i}]"
         kind = it.get("type") if isinstance(it, dict) else None
         if kind == "ComplexItem":
-            raise MissionError(source, path, f"complex item {it.get('complexItemType')!r} is not supported: the "
-                               "companion flies simple items (waypoint, take-off, land, return); in QGC, convert it "
-                               "to waypoints or leave it out", has_value=False)
-        if kind != "SimpleItem":
-            raise MissionError(source, f"{path}.type", 'must be "SimpleItem" or "ComplexItem"', kind)
-        params = it.get("params")
-        if not isinstance(params, list) or len(params) != 7:
-            raise MissionError(source, f"{path}.params", "must be a list of 7 parameters", params, "params" in it)
-        values = tuple(None if p is None else _number(p, source, f"{path}.params[{k}]") for k, p in enumerate(params))
-        command = _number(it.get("command"), source, f"{path}.command", "a MAV_CMD number")
-        frame = _number(it.get("frame"), source, f"{path}.frame", "a MAV_FRAME number")
-        seq = it.get("doJumpId")
-        items.append(Item(path, False, int(command), int(frame), values,
-                          seq if isinstance(seq, int) and not isinstance(seq, bool) else None))
-    doc, where, notes = _document(items, home, source, name, "QGroundControl plan")
+            generated = _generated_items(it, path, source)
+            items += generated
+            notes.append(f"{path}: {it.get('complexItemType')} flown as the {len(generated)} items QGC generated for "
+                         "it (TransectStyleComplexItem.Items)")
+            continue
+        items.append(_simple_item(it, path, source, kind))
+    doc, where, said = _document(items, home, source, name, "QGroundControl plan")
+    notes += said
     where["$.home"] = where["$.start"] = "$.mission.plannedHomePosition"
     hover = mission.get("hoverSpeed")
     if hover is not None:
