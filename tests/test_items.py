@@ -395,3 +395,16 @@ def test_a_complex_item_without_generated_items_is_refused_in_one_line(capsys, t
     assert main(["plan", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"$.mission.items[1]: complex item {kind!r} is not supported" in err[0], err
+
+
+def test_a_condition_delay_and_distance_hold_back_the_items_after_them_in_vehicle_time_and_space():
+    v = flown([{"hold": 2, "source": "line 3"},
+               {"leg": [{"kind": "command", "command": 183, "params": [9, 1900, 0, 0, 0, 0, 0], "after": 3,
+                         "source": "line 5"},
+                        {"kind": "command", "command": 183, "params": [9, 1100, 0, 0, 0, 0, 0], "after": 3,
+                         "within": 4, "source": "line 7"}]}])
+    (t_delay, _), (t_near, _) = v.machine.nav.items.commands
+    first, _ = at_point(v, (20, 0))
+    assert abs(t_delay - (first + 2 + 3)) <= 0.2  # 3 s into the leg, which starts once the 2 s hold is over
+    where = [(x, y) for t, x, y, _ in v.machine.record.track if t <= t_near][-1]
+    assert 3.0 <= math.dist(where, (20, 10)) <= 4.0 + 1e-6  # once 4 m from the leg's waypoint, not before

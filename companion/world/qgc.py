@@ -77,8 +77,9 @@ def _lat_lon(value: Any, source: str, path: str) -> dict[str, float]:
     return {"lat": lat, "lon": lon}
 
 
-def _simple_item(it: Any, path: str, source: str, kind: Any) -> Item:
-    """A plan's SimpleItem (QGC's MissionItem::save: command, frame, params, doJumpId)."""
+def _simple_item(it: Any, path: str, source: str, kind: Any, seq: int | None = None) -> Item:
+    """A plan's SimpleItem (QGC's MissionItem::save: command, frame, params, doJumpId); `seq` its sequence number
+    where it has no doJumpId (QGC numbers the items from 1, home being 0)."""
     if kind != "SimpleItem":
         raise MissionError(source, f"{path}.type", 'must be "SimpleItem" or "ComplexItem"', kind)
     params = it.get("params")
@@ -87,9 +88,9 @@ def _simple_item(it: Any, path: str, source: str, kind: Any) -> Item:
     values = tuple(None if p is None else _number(p, source, f"{path}.params[{k}]") for k, p in enumerate(params))
     command = _number(it.get("command"), source, f"{path}.command", "a MAV_CMD number")
     frame = _number(it.get("frame"), source, f"{path}.frame", "a MAV_FRAME number")
-    seq = it.get("doJumpId")
+    given = it.get("doJumpId")
     return Item(path, False, int(command), int(frame), values,
-                seq if isinstance(seq, int) and not isinstance(seq, bool) else None)
+                given if isinstance(given, int) and not isinstance(given, bool) else seq)
 
 
 TRANSECT_ITEMS = ("survey", "CorridorScan")  # QGC's TransectStyleComplexItem kinds, which save their items
@@ -143,7 +144,7 @@ def plan_document(plan: Any, source: str, name: str) -> tuple[dict[str, Any], di
             notes.append(f"{path}: {it.get('complexItemType')} flown as the {len(generated)} items QGC generated for "
                          "it (TransectStyleComplexItem.Items)")
             continue
-        items.append(_simple_item(it, path, source, kind))
+        items.append(_simple_item(it, path, source, kind, i + 1))
     doc, where, said = _document(items, home, source, name, "QGroundControl plan")
     notes += said
     where["$.home"] = where["$.start"] = "$.mission.plannedHomePosition"
