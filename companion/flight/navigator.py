@@ -49,11 +49,10 @@ class Progress:
 
 @dataclass(frozen=True)
 class Hold:
-    """The vehicle held at a waypoint (`at`, the mission frame) until `until_s`, vehicle time, for `why`."""
+    """The vehicle held at a waypoint (`at`, the mission frame) until `until_s`, vehicle time."""
 
     at: tuple[float, float]
     until_s: float
-    why: str
 
 
 ROI_NEAR_M = 1.0  # nearer the ROI than this the bearing to it means nothing: the heading is kept
@@ -124,11 +123,11 @@ class ItemRunner:
             self.waiting = []
         for act in task.reached:
             self._act(act, t_s, yaw_rad)
-        start_s = t_s
+        start_s = max(t_s, self.hold.until_s) if self.hold is not None else t_s  # after a hold still running
         if task.hold > 0:
-            start_s = max(t_s, self.hold.until_s if self.hold is not None else t_s) + task.hold
+            start_s += task.hold
             at = self.mission.waypoints[k]
-            self.hold = Hold((float(at[0]), float(at[1])), start_s, f"{task.source or f'waypoint {k + 1}'}'s hold")
+            self.hold = Hold((float(at[0]), float(at[1])), start_s)
             self.events.append((t_s, f"holding {task.hold:g} s at waypoint {k + 1} ({task.source})"))
         if k + 1 < len(self.mission.waypoints):
             self._leg(k + 1, start_s)
