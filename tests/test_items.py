@@ -408,3 +408,29 @@ def test_a_condition_delay_and_distance_hold_back_the_items_after_them_in_vehicl
     assert abs(t_delay - (first + 2 + 3)) <= 0.2  # 3 s into the leg, which starts once the 2 s hold is over
     where = [(x, y) for t, x, y, _ in v.machine.record.track if t <= t_near][-1]
     assert 3.0 <= math.dist(where, (20, 10)) <= 4.0 + 1e-6  # once 4 m from the leg's waypoint, not before
+
+
+@pytest.mark.flight
+@pytest.mark.slow
+async def test_the_circle_example_flies_round_the_mast_against_the_built_in_sim(tmp_path):
+    mission = load(MISSIONS / "circle.plan")
+    port = free_port()
+    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=20.0, lockstep=True,
+                               arm_delay_s=1.0)
+    try:
+        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
+                             machine=MachineOptions(where="the built-in sim"), log=tmp_path / "circle.tlog",
+                             mission_file="circle.plan")
+        flight = Flight(mission, options)
+        code = await asyncio.wait_for(flight.run(), 300)
+    finally:
+        await sim.stop()
+    assert code == 0 and flight.report.reached and sim.truth.collisions == [], flight.report.reason
+    airborne = [s for s in sim.truth.samples if s.phase == "offboard"]
+    on = [k for k, s in enumerate(airborne) if abs(math.dist((s.x_m, s.y_m), (45, 0)) - 15) < 0.5]
+    circling = airborne[on[0]:on[-1] + 1]  # from the vehicle's first point on the circle to its last
+    radii = [math.dist((s.x_m, s.y_m), (45, 0)) for s in circling]
+    assert min(radii) > 13.5 and max(radii) < 16.5  # on the 15 m circle, round the mast's 4 m exclusion
+    bearings = [math.atan2(s.y_m, s.x_m - 45) for s in circling]
+    swept = sum(math.remainder(b - a, 2 * math.pi) for a, b in zip(bearings, bearings[1:], strict=False))
+    assert swept > 2 * 2 * math.pi - 0.5  # twice round, clockwise
