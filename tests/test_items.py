@@ -15,6 +15,7 @@ import pytest
 
 from companion.commands.cli import main
 from companion.flight.machine import MachineOptions, Phase
+from companion.flight.navigator import ItemRunner
 from companion.flight.shell import Flight, FlyOptions
 from companion.sim.shell import SimShell
 from companion.world import geodesy
@@ -434,3 +435,16 @@ async def test_the_circle_example_flies_round_the_mast_against_the_built_in_sim(
     bearings = [math.atan2(s.y_m, s.x_m - 45) for s in circling]
     swept = sum(math.remainder(b - a, 2 * math.pi) for a, b in zip(bearings, bearings[1:], strict=False))
     assert swept > 2 * 2 * math.pi - 0.5  # twice round, clockwise
+
+
+def test_a_relative_heading_turns_from_the_heading_then_and_a_speed_above_the_vehicles_is_its_limit():
+    m = mission(waypoints=[[20, 0]], tasks=[{"leg": [
+        {"kind": "heading", "heading": 90, "relative": True, "source": "line 3"},
+        {"kind": "speed", "speed": 12, "source": "line 4"}]}])
+    items = ItemRunner(m)
+    items.start(0.0)
+    items.update(0.1, (0.0, 0.0), 0, math.radians(135))
+    assert math.isclose(items.yaw((0.0, 0.0)), math.radians(-135))  # 135 + 90 = 225 deg, wrapped
+    assert items.speed_m_s == m.vehicle.max_speed == 5
+    assert [text for _, text in items.events] == ["line 3: heading 225 deg",
+                                                  "line 4: cruise speed 5 m/s (asked 12, vehicle.max_speed is 5)"]
