@@ -448,3 +448,19 @@ def test_a_relative_heading_turns_from_the_heading_then_and_a_speed_above_the_ve
     assert items.speed_m_s == m.vehicle.max_speed == 5
     assert [text for _, text in items.events] == ["line 3: heading 225 deg",
                                                   "line 4: cruise speed 5 m/s (asked 12, vehicle.max_speed is 5)"]
+
+
+def test_a_take_off_then_do_items_then_a_landing_here_is_one_waypoint_where_it_took_off(tmp_path):
+    m = load(wpl(tmp_path, (GRIPPER, (0, 1, 0, 0), None, 0, 0), (GRIPPER, Z, None, 0, 0), (LAND, Z, None, 0)))
+    assert len(m.waypoints) == 1 and near(m.waypoints[0], m.start) and m.altitudes == [15]
+    assert [(a.command, a.params[1]) for a in m.tasks[0].leg] == [(211, 1), (211, 0)]  # after the take-off
+    parachute = load(wpl(tmp_path, (208, (2, 0, 0, 0), None, 0, 0)))  # no ending at all: hover, then as --on-finish
+    assert len(parachute.waypoints) == 1 and parachute.tasks[0].leg[0].command == 208
+
+
+def test_a_heading_of_more_than_a_turn_is_flown_as_the_autopilot_wraps_it():
+    m = mission(waypoints=[[20, 0]], tasks=[{"leg": [{"kind": "heading", "heading": 640, "source": "line 5"}]}])
+    items = ItemRunner(m)
+    items.start(0.0)
+    items.update(0.1, (0.0, 0.0), 0, 0.0)
+    assert math.isclose(items.yaw((0.0, 0.0)), math.radians(280 - 360))

@@ -206,8 +206,11 @@ class _Reader:
         self.leg.append(act)
 
     def finish(self) -> Route:
-        """The items after the last waypoint take effect once it is reached (before the landing)."""
+        """The items after the last waypoint take effect once it is reached (before the landing); a mission of a
+        take-off and DO items alone (a payload drop, a parachute test) is one waypoint where it took off."""
         r = self.route
+        if not r.waypoints and r.takeoff is not None:
+            self.waypoint(self.here(), r.takeoff[0], r.takeoff[1])
         if self.leg and r.tasks:
             r.tasks[-1]["reached"] = self.leg
         self.leg = []

@@ -384,7 +384,7 @@ class SpeedChange(_ItemAction):
 
 class HeadingChange(_ItemAction):
     kind: Literal["heading"]
-    heading: Finite = Field(ge=-360, le=360, description="the nose's heading, degrees clockwise from north "
+    heading: Finite = Field(description="the nose's heading, degrees clockwise from north, any turn (640 is 280) "
                             "(CONDITION_YAW), held until the next leg starts")
     relative: bool = Field(False, description="heading is a turn from the heading the vehicle has then")
 
