@@ -322,6 +322,13 @@ async def test_the_loiter_and_jump_example_flies_against_the_built_in_sim(tmp_pa
     assert len(spans) == 2 and all(8.0 <= s <= 10.5 for s in spans), spans
     said = [text for _, text in flight.machine.record.events]
     assert any("cruise speed 2.5 m/s" in t for t in said) and any("the nose at (25.0, 15.0)" in t for t in said)
+    # the nose: at the ROI (25, 15) while held at (10, 30), then south (CONDITION_YAW 180) on the leg west
+    at_roi = [s for s in airborne if math.dist((s.x_m, s.y_m), (10, 30)) < 0.5
+              and abs(math.remainder(s.yaw_rad - math.atan2(15 - 30, 25 - 10), math.tau)) < math.radians(5)]
+    assert at_roi and at_roi[-1].t_s - at_roi[0].t_s >= 2.0
+    west = [s for s in airborne if abs(s.x_m - 10) < 1.0 and 2 < s.y_m < 20]
+    assert west and sum(abs(math.remainder(s.yaw_rad - math.pi, math.tau)) < math.radians(5) for s in west) >= \
+        0.8 * len(west)
     assert main(["replay", str(tmp_path / "items.tlog"), "--check"]) == 0
 
 
