@@ -21,6 +21,7 @@ from companion.sim.shell import SimShell
 from companion.world import geodesy
 from companion.world.load import load_mission
 from companion.world.mission import MissionError, mission_dict, parse_mission
+from companion.world.qgc import plan_lists
 from tests.conftest import MISSIONS, free_port
 from tests.test_flight import Vehicle, mission
 
@@ -471,3 +472,8 @@ def test_a_heading_of_more_than_a_turn_is_flown_as_the_autopilot_wraps_it():
     items.start(0.0)
     items.update(0.1, (0.0, 0.0), 0, 0.0)
     assert math.isclose(items.yaw((0.0, 0.0)), math.radians(280 - 360))
+
+
+def test_a_survey_goes_up_to_the_vehicle_as_qgc_uploads_it_its_generated_items(tmp_path):
+    lists = plan_lists(json.loads(survey_plan(tmp_path).read_text()), "survey.plan")
+    assert [it.command for it in lists.mission] == [TAKEOFF, 206, WP, WP, WP, WP, 206, RTL]

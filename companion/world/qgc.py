@@ -629,19 +629,11 @@ def plan_lists(plan: Any, source: str) -> VehicleLists:
                            home_value, "plannedHomePosition" in mission)
     home = _lat_lon(home_value, source, "$.mission.plannedHomePosition")
     alt = _number(home_value[2], source, "$.mission.plannedHomePosition[2]", "an altitude in metres")
-    items = []
-    for i, it in enumerate(mission.get("items") or []):
+    items: list[Item] = []
+    for i, it in enumerate(mission.get("items") or []):  # a survey goes up as QGC uploads it: its generated items
         path = f"$.mission.items[{i}]"
-        if not isinstance(it, dict) or it.get("type") != "SimpleItem":
-            raise MissionError(source, path, "only simple items can be uploaded: in QGC, convert a survey or "
-                               "corridor scan to waypoints first", it.get("type") if isinstance(it, dict) else it)
-        params = it.get("params")
-        if not isinstance(params, list) or len(params) != 7:
-            raise MissionError(source, f"{path}.params", "must be a list of 7 parameters", params, "params" in it)
-        values = tuple(None if p is None else _number(p, source, f"{path}.params[{k}]") for k, p in enumerate(params))
-        command = int(_number(it.get("command"), source, f"{path}.command", "a MAV_CMD number"))
-        frame = int(_number(it.get("frame"), source, f"{path}.frame", "a MAV_FRAME number"))
-        items.append(Item(path, False, command, frame, values))
+        kind = it.get("type") if isinstance(it, dict) else None
+        items += _generated_items(it, path, source) if kind == "ComplexItem" else [_simple_item(it, path, source, kind)]
     fence: list[Item] = []
     geofence = plan.get("geoFence") if isinstance(plan.get("geoFence"), dict) else {}
     for j, entry in enumerate(geofence.get("polygons") or []):
