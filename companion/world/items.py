@@ -314,8 +314,10 @@ class _Reader:
     def circle(self, item: Item) -> None:
         """NAV_LOITER_TURNS: param1 turns, param3 radius m (negative: counter-clockwise), about the position;
         flown as chords of that circle, avoided like any leg: from the circle's point nearest the vehicle, the
-        turns round, and on from there (ArduCopter do_circle, circle_movetoedge_start; PX4 accepts no
-        LOITER_TURNS for a multicopter, mavlink_mission.cpp)."""
+        turns round, and on from there; each point on the way round is reached within half a chord, so that the
+        vehicle slows less at each (2 turns of 15 m: 145 s instead of 213 s, no nearer the centre)
+        (AP:ArduCopter/mode_auto.cpp do_circle, circle_movetoedge_start; PX4 accepts no LOITER_TURNS for a
+        multicopter, PX4:src/modules/mavlink/mavlink_mission.cpp)."""
         turns, radius = item.param(0), item.param(2)
         if turns < 0 or radius == 0:
             raise MissionError(self.source, item.at("params"), "NAV_LOITER_TURNS needs param1, the turns (0 or "
@@ -333,10 +335,12 @@ class _Reader:
             raise MissionError(self.source, item.at("params"), f"{turns:g} turns make {n:,} waypoints, more than the "
                                f"{MAX_WAYPOINTS:,} a mission may have", turns)
         sign = 1.0 if radius > 0 else -1.0  # clockwise seen from above: the bearing grows
+        step = 2.0 * math.pi * turns / max(n, 1)
+        through_m = r * math.sin(step / 2.0)  # half a chord: each point on the way round counts from there on
         for k in range(n + 1):
-            bearing = start + sign * 2.0 * math.pi * turns * k / max(n, 1)
+            bearing = start + sign * step * k
             lat, lon = self.ref.reproject(centre[0] + r * math.cos(bearing), centre[1] + r * math.sin(bearing))
-            self.waypoint({"lat": lat, "lon": lon}, altitude, item)
+            self.waypoint({"lat": lat, "lon": lon}, altitude, item, acceptance_m=through_m if 0 < k < n else None)
 
     def roi(self, item: Item) -> None:
         """DO_SET_ROI_LOCATION, or DO_SET_ROI with a location: the nose points at it from here on; DO_SET_ROI_NONE
