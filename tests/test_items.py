@@ -74,6 +74,10 @@ def test_a_waypoints_hold_and_acceptance_radius_and_each_altitude_are_kept(tmp_p
     assert [round(a, 6) for a in m.altitudes] == [20, 40] and m.altitude == 20
     assert m.tasks[0].hold == 5 and m.tasks[0].acceptance == 3
     assert m.tasks[1].hold == 0 and m.tasks[1].acceptance is None and m.tasks[1].source == "line 5"
+    _, words = said(wpl(tmp_path, (WP, (0, 0, 0, 90), (30, 0), 20), (WP, (0, 0, 0, 45), (30, 20), 40)))
+    assert [w.split(": ", 1)[1] for w in words if "param4" in w] == [
+        "line 4: NAV_WAYPOINT param4, the heading at the waypoint (90 deg), is ignored, as ArduCopter ignores it (PX4 "
+        "turns to it): give a CONDITION_YAW after it"]  # said once, of the first
 
 
 def test_ardupilots_here_and_keep_the_altitude_and_an_amsl_frame_are_read_as_it_reads_them(tmp_path):

@@ -129,6 +129,7 @@ class _Reader:
         self.after_s = 0.0  # CONDITION_DELAYs read since the last waypoint: they hold back what follows
         self.within_m: float | None = None  # a CONDITION_DISTANCE read since the last waypoint
         self.spline_said = False
+        self.yaw_said = False
 
     # -- where and how high ---------------------------------------------------------------------------
 
@@ -231,6 +232,10 @@ class _Reader:
             # delay at the waypoint (mode_auto.cpp do_nav_wp, loiter_time_max), param2 unused (WPNAV_RADIUS)
             self.waypoint(self.position(item), self.altitude(item), item, _seconds(self, item, 0),
                           p(1) if p(1) > 0 else None)
+            if item.params[3] and not self.yaw_said:  # null (QGC's default) and 0 (Mission Planner's) ask for none
+                self.yaw_said = True
+                r.notes.append(f"{item.path}: NAV_WAYPOINT param4, the heading at the waypoint ({p(3):g} deg), is "
+                               "ignored, as ArduCopter ignores it (PX4 turns to it): give a CONDITION_YAW after it")
         elif c == C.MAV_CMD_NAV_SPLINE_WAYPOINT:
             # ArduCopter only (PX4 refuses it): a curve through the point (mode_auto.cpp do_spline_wp); the
             # companion's own path goes through it, round what it senses
