@@ -2,7 +2,9 @@
 
 Streams only HEARTBEAT until asked (REQUEST_DATA_STREAM or SET_MESSAGE_INTERVAL); refuses to
 arm ("PreArm: ...") until its start-up delay has passed; takes off only in GUIDED and stays in
-GUIDED afterwards; disarms when armed without a take-off for DISARM_DELAY seconds. Position
+GUIDED afterwards; flies the held mission in AUTO (3: sim/auto_mission.py), which it will not arm in, and
+which starts on the ground only after MAV_CMD_MISSION_START (auto_armed, as without RC throttle); disarms
+when armed without a take-off for DISARM_DELAY seconds. Position
 targets are offsets from the EKF origin (the spawn point). No setpoint-loss failsafe
 (FS_GCS_ENABLE is 0 by default on ArduPilot), but velocity targets time out (GUID_TIMEOUT).
 """
@@ -16,6 +18,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.world.mission import Mission
 
 from . import position_control as pc
+from .auto_mission import AP_REACHED_DO, AutoPolicy
 from .flavour import AutopilotState, Flavour, default_ceiling_m
 from .params import INT8, INT16, ParamDef, ParamTable
 from .position_control import ArduPilotControl
@@ -50,8 +53,9 @@ class ArduPilot(Flavour):
     arm_delay_s = 5.0  # SITL needs ~40 s; a few seconds keep the same refusal without the wait
     boot_mode = "stabilize"
     ground_modes = frozenset(MODES)  # any mode can be selected on the ground
-    mode_event = {"guided": "offboard", "land": "land", "rtl": "rtl", "smart_rtl": "rtl",
+    mode_event = {"guided": "offboard", "land": "land", "rtl": "rtl", "smart_rtl": "rtl", "auto": "auto",
                   **{m: "hold" for m in HOLD_MODES}}
+    mission_mode = "auto"
     transitions = {(AutopilotState.TAKEOFF, "reached"): AutopilotState.OFFBOARD}  # the take-off ends in GUIDED
     takeoff_modes = frozenset({"guided"})
     position_before_ready = False
@@ -87,6 +91,9 @@ class ArduPilot(Flavour):
             ParamDef("ATC_ACCEL_Y_MAX", 27000, min=0, max=72000, unit="cdeg/s/s", description="yaw acceleration limit"),
             ParamDef("WP_YAW_BEHAVIOR", 2, INT8, 0, 3, description="yaw when a target ignores it: 0 hold, "
                      "1-3 face along the path (GUIDED: the desired velocity)"),
+            # AUTO (sim/auto_mission.py): ArduCopter's defaults (AC_WPNav.cpp, AP_Mission.cpp)
+            ParamDef("WPNAV_RADIUS", 200, min=5, max=1000, unit="cm", description="AUTO waypoint radius (3-D)"),
+            ParamDef("MIS_RESTART", 0, INT8, 0, 1, description="AUTO re-entered: 0 resumes the mission, 1 restarts it"),
             ParamDef("LAND_SPEED", 50, INT16, 30, 200, "cm/s", "final descent rate"),
             ParamDef("DISARM_DELAY", 10, INT16, 0, 127, "s", "disarm when armed on the ground this long (0: never)"),
             ParamDef("GUID_TIMEOUT", 3.0, min=0.1, max=5.0, unit="s", description="GUIDED velocity targets time out"),
@@ -114,6 +121,8 @@ class ArduPilot(Flavour):
     def auto_mode(self, phase: AutopilotState, mode: str) -> str:
         if phase in (AutopilotState.TAKEOFF, AutopilotState.OFFBOARD):
             return "guided"
+        if phase == AutopilotState.AUTO or (phase == AutopilotState.LANDED and mode == "auto"):
+            return "auto"  # a landing inside AUTO stays in AUTO
         if phase in (AutopilotState.LAND, AutopilotState.LANDED):
             return "land"
         if phase == AutopilotState.RTL:
@@ -121,6 +130,13 @@ class ArduPilot(Flavour):
         if phase == AutopilotState.HOLD:
             return mode if mode in HOLD_MODES else "loiter"
         return mode  # on the ground ArduPilot keeps the selected mode
+
+    def auto_policy(self, p: ParamTable) -> AutoPolicy:
+        return AutoPolicy(first_seq=1, acceptance_m=p["WPNAV_RADIUS"] / 100, item_radius=False,
+                          vertical_acceptance_m=None, cruise_m_s=p["WPNAV_SPEED"] / 100,
+                          land_speed_m_s=p["LAND_SPEED"] / 100, takeoff_lat_lon=False, zero_is_here=True,
+                          whole_seconds=True, reached_do=AP_REACHED_DO, current_shows_do=False, rtl_in_auto=True,
+                          restart_on_entry=bool(p["MIS_RESTART"]), jump_forever=True)
 
     def limits(self, p: ParamTable) -> AirframeLimits:
         return AirframeLimits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100)

@@ -48,9 +48,10 @@ from companion.world import geodesy
 from companion.world.mission import Mission
 
 from .ardupilot import ArduPilot
+from .auto_mission import AutoMission, AutoStep
 from .faults import FaultPlan
 from .flavour import AutopilotState, Flavour
-from .mission_store import MissionStore
+from .mission_store import MISSION, MissionStore
 from .params import INT32, ParamDef, ParamError, ParamTable
 from .px4 import PX4
 from .sensor import Contact, TrueWorld
@@ -78,7 +79,7 @@ SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | 
            | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_AHRS)
 
 P = AutopilotState
-AIRBORNE = (P.TAKEOFF, P.HOLD, P.OFFBOARD, P.LAND, P.RTL)
+AIRBORNE = (P.TAKEOFF, P.HOLD, P.OFFBOARD, P.LAND, P.RTL, P.AUTO)
 ON_GROUND = (P.DISARMED, P.ARMED, P.LANDED)
 TRANSITIONS: dict[tuple[AutopilotState, str], AutopilotState] = {
     (P.DISARMED, "arm"): P.ARMED,
@@ -90,12 +91,16 @@ TRANSITIONS: dict[tuple[AutopilotState, str], AutopilotState] = {
     (P.ARMED, "takeoff"): P.TAKEOFF,
     (P.LANDED, "takeoff"): P.TAKEOFF,
     (P.ARMED, "offboard"): P.OFFBOARD,  # PX4 takes off toward an offboard setpoint
+    (P.ARMED, "auto"): P.AUTO,  # the mission's take-off (PX4: armed in Mission; ArduPilot: MISSION_START)
+    (P.AUTO, "touchdown"): P.LANDED,  # the mission's LAND (or ArduPilot's RTL inside AUTO) is done
+    (P.AUTO, "disarm"): P.DISARMED,  # ArduPilot on the ground in AUTO, before MISSION_START
     (P.TAKEOFF, "reached"): P.HOLD,  # PX4 holds by itself at altitude (ArduPilot overrides)
     (P.RTL, "home"): P.LAND,
     (P.LAND, "touchdown"): P.LANDED,
     **{(p, "hold"): P.HOLD for p in AIRBORNE},
     **{(p, "offboard"): P.OFFBOARD for p in AIRBORNE},
-    **{(p, "land"): P.LAND for p in (P.TAKEOFF, P.HOLD, P.OFFBOARD, P.RTL, P.LAND)},
+    **{(p, "land"): P.LAND for p in (P.TAKEOFF, P.HOLD, P.OFFBOARD, P.RTL, P.LAND, P.AUTO)},
+    **{(p, "auto"): P.AUTO for p in AIRBORNE},
     **{(p, "rtl"): P.RTL for p in AIRBORNE},
     **{(p, "kill"): P.DISARMED for p in AIRBORNE},  # forced disarm or a terminate failsafe
     **{(p, "collision"): P.DISARMED for p in (*AIRBORNE, P.ARMED, P.LANDED)},
@@ -188,6 +193,10 @@ class Autopilot:
         self.hold_ned = self.vehicle.position
         self.takeoff_alt_m = 0.0
         self.speed_limit_m_s: float | None = None  # DO_CHANGE_SPEED
+        self.auto: AutoMission | None = None  # the mission flown in AUTO / Mission (sim/auto_mission.py)
+        self.auto_armed = False  # ArduPilot: AUTO on the ground waits for this (MISSION_START, a take-off)
+        self._auto_step: AutoStep | None = None
+        self._auto_version = 0
         self.crashed = False
         self.intervals = dict.fromkeys(self.flavour.default_streams(mission), 0.0)
         for mid, hz in self.flavour.default_streams(mission).items():
@@ -357,9 +366,50 @@ class Autopilot:
             if self.takeoff_alt_m > self.ceiling_m:
                 return (f"Takeoff refused: altitude {self.takeoff_alt_m:.1f} m is above the geofence ceiling "
                         f"{self.ceiling_m:.1f} m")
+        if event == "auto" and (why := self._auto_refusal()):
+            return why
         if event == "offboard" and f.offboard_needs_setpoints and not self._setpoints_streaming():
             return "Offboard refused: no setpoints streaming (send SET_POSITION_TARGET first)"
         return None
+
+    def _auto_refusal(self) -> str | None:
+        """Why the mission mode cannot be entered now (ModeAuto::init; PX4's auto_mission_available), or None."""
+        items = self.missions.held(MISSION)[self.flavour.auto_policy(self.params).first_seq:]
+        if not items:
+            return f"Mode change refused: {self.flavour.mission_mode.upper()} needs a mission (none is held)"
+        if self.flavour.name == "ardupilot" and self.phase == P.ARMED:
+            first_nav = next((i.command for i in items if i.command < M.MAV_CMD_NAV_LAST), None)
+            if first_nav != M.MAV_CMD_NAV_TAKEOFF:
+                return "Auto: Missing Takeoff Cmd"
+        return None
+
+    def _auto_executor(self) -> AutoMission:
+        """The mission executor, built on first use and given the held items again after an upload."""
+        if self.auto is None:
+            self.auto = AutoMission(self.missions.held(MISSION), self.flavour.auto_policy(self.params), self.home)
+            self.auto.set_current(self.missions.current_seq)  # a set-current before AUTO is the start point
+            self._auto_version = self.missions.version
+        elif self._auto_version != self.missions.version:
+            self.auto.replace_items(self.missions.held(MISSION))
+            self._auto_version = self.missions.version
+        return self.auto
+
+    def _auto_command(self) -> Command:
+        """One step of the mission in AUTO: its target for the position controller, its messages out."""
+        v, run = self.vehicle, self._auto_executor()
+        if self.flavour.name == "ardupilot" and not self.auto_armed and v.on_ground:
+            return Command(velocity_ned=(0.0, 0.0, 0.5))  # ArduPilot's motors wait for auto_armed (MISSION_START)
+        step = self._auto_step = run.step(self.t_s, v)
+        self.missions.current_seq = step.current_seq
+        self.missions.mission_state = M.MISSION_STATE_COMPLETE if run.finished else M.MISSION_STATE_ACTIVE
+        self._emit([M.MAVLink_mission_item_reached_message(seq) for seq in step.reached])
+        for text in step.texts:
+            self._say(M.MAV_SEVERITY_INFO, text)
+        if step.request == "rtl":  # PX4: the RTL item hands over to Return mode, which ends the mission
+            self.fire("rtl", "mission RTL item", "rtl")
+        elif step.request == "touchdown":
+            self.fire("touchdown", "mission landed")
+        return Command(step.position_ned, step.velocity_ned, max_speed_m_s=step.max_speed_m_s)
 
     def _setpoints_streaming(self) -> bool:
         """PX4: a setpoint came within COM_OF_LOSS_T (what OFFBOARD needs, to enter it or to arm in it)."""
@@ -368,6 +418,15 @@ class Autopilot:
 
     def _enter(self, prev: AutopilotState) -> None:
         v = self.vehicle
+        if self.phase == P.AUTO:
+            self._auto_executor().enter(self.t_s, v)
+        elif prev == P.AUTO and self.auto is not None and not self.auto.finished:
+            self.missions.mission_state = M.MISSION_STATE_PAUSED  # left mid-mission: resumed on re-entry
+        if self.phase == P.DISARMED:
+            self.auto_armed = False
+            if self.auto is not None:
+                self.auto.disarmed()
+                self.missions.current_seq, self.missions.mission_state = self.auto.shown_seq(), None
         if self.phase == P.ARMED:
             self.crashed = False
         elif self.phase == P.TAKEOFF:
@@ -418,6 +477,7 @@ class Autopilot:
         self.mode_after_disarm = self.flavour.boot_mode
         self.boot_t_s, self.silent_until_s = t, t + silent_s  # powered on now, heard once it has booted
         self.setpoint, self.last_setpoint_t_s, self.speed_limit_m_s, self.takeoff_alt_m = None, -math.inf, None, 0.0
+        self.auto, self.auto_armed = None, False  # the mission is kept (in storage), where it was flown is not
         self.hold_ned = self.vehicle.position
         self.vehicle.controller = self.flavour.controller(self.params)
         streams = self.flavour.default_streams(self.mission)
@@ -452,7 +512,7 @@ class Autopilot:
 
     def _fence(self, t: float) -> None:
         """A breach by momentum (or a velocity target): the flavour's fence action, once until back inside."""
-        if self.phase not in (P.TAKEOFF, P.HOLD, P.OFFBOARD) or self.crashed:
+        if self.phase not in (P.TAKEOFF, P.HOLD, P.OFFBOARD, P.AUTO) or self.crashed:
             self._fence_breached = False
             return
         v = self.vehicle
@@ -491,6 +551,8 @@ class Autopilot:
         if self.phase == P.LAND:
             return Command((self.hold_ned[0], self.hold_ned[1], v.down_m),
                            (0.0, 0.0, self.flavour.land_speed_m_s(self.params)))
+        if self.phase == P.AUTO:
+            return self._auto_command()
         if self.phase == P.OFFBOARD and self.setpoint is not None:
             sp = self.setpoint
             pos = sp.position_ned
@@ -566,7 +628,9 @@ class Autopilot:
                 why = self.fire("arm", "arm command")
                 if why is None and self.mode == "offboard" and self.flavour.offboard_needs_setpoints:
                     self.fire("offboard", "armed in offboard")  # PX4 takes off toward the setpoint
-            elif self.phase in AIRBORNE:
+                elif why is None and self.mode == self.flavour.mission_mode:
+                    self.fire("auto", "armed in mission", self.mode)  # PX4 takes off into its mission
+            elif self.phase in AIRBORNE and not (self.phase == P.AUTO and self.vehicle.on_ground):
                 why = self.fire("kill", "forced disarm") if as_int(p[1]) == FORCE_DISARM else (
                     "Disarm refused: vehicle is flying (force with param2 21196)")
             elif self.phase == P.DISARMED:
@@ -581,6 +645,8 @@ class Autopilot:
             why = self.fire("takeoff", "takeoff command", "takeoff" if self.flavour.name == "px4" else None)
             if why:
                 self.takeoff_alt_m = before  # a refused command changes nothing
+            else:
+                self.auto_armed = True  # ArduPilot's Mode::do_user_takeoff sets it
             return self._result(why)
         if command == M.MAV_CMD_NAV_LAND:
             return self._result(self.fire("land", "land command", "land"))
@@ -598,6 +664,10 @@ class Autopilot:
                     return denied, f"Speed change refused: {p[1]} m/s", []
                 self.speed_limit_m_s = p[1]  # above the vehicle's own limit it changes nothing
             return ok, None, []
+        if command == M.MAV_CMD_MISSION_START:
+            return self._mission_start(p)
+        if command == M.MAV_CMD_DO_SET_MISSION_CURRENT:
+            return self._set_mission_current(p)
         if command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             if not (math.isfinite(p[0]) and math.isfinite(p[1])):
                 return denied, f"Message interval refused: {p[0]}, {p[1]} us", []
@@ -619,6 +689,54 @@ class Autopilot:
 
     _force = False
 
+    def _mission_start(self, p: list[float]) -> tuple[int, str | None, list[Msg]]:
+        """MAV_CMD_MISSION_START. PX4 (Commander::handle_command, Navigator::run): param1 the first item (-1: the
+        current one), switches to Mission and arms. ArduPilot (GCS_MAVLINK_Copter::handle_MAV_CMD_MISSION_START):
+        param1 and param2 must be 0; sets AUTO and auto_armed (it does not arm)."""
+        denied, mode = M.MAV_RESULT_DENIED, self.flavour.mission_mode
+        if self.flavour.name == "ardupilot":
+            if p[0] != 0.0 or p[1] != 0.0:
+                return denied, "Mission start refused: param1 and param2 must be 0", []
+            why = self._set_mode_named(mode)
+            if why:
+                return M.MAV_RESULT_FAILED, why, []
+            self.auto_armed = True
+            return M.MAV_RESULT_ACCEPTED, None, []
+        count = len(self.missions.held(MISSION))
+        if not count:
+            return denied, "Mission start denied! No valid mission", []
+        if not (math.isfinite(p[0]) and -1 <= p[0] < count):
+            return denied, f"Mission start denied: item {p[0]} of {count}", []
+        if p[0] >= 0:
+            self._auto_executor().set_current(int(p[0]))
+        if self.phase == P.DISARMED:
+            why = self.fire("arm", "mission start")
+            if why:
+                return denied, why, []
+        if self.phase == P.ARMED or self.phase in AIRBORNE:
+            why = self.fire("auto", "mission start", mode)
+            if why:
+                return denied, why, []
+        return M.MAV_RESULT_ACCEPTED, None, []
+
+    def _set_mission_current(self, p: list[float]) -> tuple[int, str | None, list[Msg]]:
+        """MAV_CMD_DO_SET_MISSION_CURRENT: param1 the item (PX4: -1 keeps it), param2 1 resets the jump counters.
+        PX4 (Navigator::run): a param2 other than 0/1 DENIED, an item out of range FAILED. ArduPilot
+        (GCS_MAVLINK::handle_command_do_set_mission_current): an item past the count DENIED; MISSION_CURRENT
+        follows the ACK. In AUTO the vehicle turns for the item at once; else it is where the mission resumes."""
+        if not (math.isfinite(p[0]) and math.isfinite(p[1])) or p[1] not in (0.0, 1.0) or p[0] < -1:
+            return M.MAV_RESULT_DENIED, f"Set mission current refused: {p[0]}, {p[1]}", []
+        count, run = len(self.missions.held(MISSION)), self._auto_executor()
+        seq = run.seq if p[0] == -1 and self.flavour.name == "px4" else int(p[0])
+        if self.flavour.name == "ardupilot":
+            if seq >= count:
+                return M.MAV_RESULT_DENIED, f"Set mission current refused: item {seq} of {count}", []
+            seq = max(seq, 1)  # AP_Mission::set_current_cmd: 0 is home, item 1 flies
+        if not run.set_current(seq, reset_jumps=p[1] == 1.0):
+            return M.MAV_RESULT_FAILED, f"Set mission current failed: item {seq} of {count}", []
+        self.missions.current_seq = run.shown_seq()
+        return M.MAV_RESULT_ACCEPTED, None, [self.missions.current_message()]
+
     def _result(self, why: str | None) -> tuple[int, str | None, list[Msg]]:
         return (M.MAV_RESULT_DENIED, why, []) if why else (M.MAV_RESULT_ACCEPTED, None, [])
 
@@ -626,7 +744,14 @@ class Autopilot:
         mode = self.flavour.decode_mode(base, custom, sub)
         if mode is None:
             return f"Mode change refused: unknown mode {int(custom)}/{int(sub)}"
-        if self.phase in ON_GROUND and mode in self.flavour.ground_modes:
+        return self._set_mode_named(mode)
+
+    def _set_mode_named(self, mode: str) -> str | None:
+        if mode == self.flavour.mission_mode and (why := self._auto_refusal()):
+            return why
+        if self.phase == P.ARMED and mode == self.flavour.mission_mode:
+            why = self.fire("auto", "mode command", mode)  # armed on the ground: into the mission's take-off
+        elif self.phase in ON_GROUND and mode in self.flavour.ground_modes:
             if mode != self.mode:
                 self.truth.mode_changes.append(ModeChange(round(self.t_s, 4), str(self.phase), str(self.phase),
                                                           mode, "mode command"))
@@ -757,6 +882,8 @@ class Autopilot:
             self.params.set(name, self.params.from_wire(name, msg.param_value, msg.param_type))
             if name in self.flavour.controller_params:  # takes effect at once; its shaping state starts again
                 self.vehicle.controller = self.flavour.controller(self.params)
+            if self.auto is not None:  # the mission's radius and speeds, at once too
+                self.auto.policy = self.flavour.auto_policy(self.params)
         except ParamError as err:
             self._refuse("param_out_of_range", f"Param set refused: {err}")
         self._emit(self._param_value(name))  # echo the value now held, changed or not
@@ -767,7 +894,12 @@ class Autopilot:
                                              self.params.index(name))
 
     def _on_mission(self, msg: Msg) -> None:
-        self._emit(self.missions.handle(msg, self.t_s))
+        out = self.missions.handle(msg, self.t_s)
+        self._emit(out)
+        if msg.get_type() == "MISSION_SET_CURRENT" and any(m.get_type() == "MISSION_CURRENT" for m in out):
+            # taken: in AUTO the vehicle turns for it at once, else the mission resumes there (ArduPilot: seq 0
+            # is item 1 and resets the jump counters, AP_Mission::set_current_cmd)
+            self._auto_executor().set_current(self.missions.current_seq, reset_jumps=msg.seq == 0)
 
     def _on_timesync(self, msg: Msg) -> None:
         if msg.tc1 == 0:  # a request: answer with our time, echoing theirs
@@ -789,7 +921,16 @@ class Autopilot:
     def landed_state(self) -> int:
         return {P.TAKEOFF: M.MAV_LANDED_STATE_TAKEOFF, P.LAND: M.MAV_LANDED_STATE_LANDING,
                 P.HOLD: M.MAV_LANDED_STATE_IN_AIR, P.OFFBOARD: M.MAV_LANDED_STATE_IN_AIR,
-                P.RTL: M.MAV_LANDED_STATE_IN_AIR}.get(self.phase, M.MAV_LANDED_STATE_ON_GROUND)
+                P.RTL: M.MAV_LANDED_STATE_IN_AIR, P.AUTO: self._auto_landed_state()}.get(self.phase,
+                                                                        M.MAV_LANDED_STATE_ON_GROUND)
+
+    def _auto_landed_state(self) -> int:
+        step = self._auto_step
+        if step is None or self.phase != P.AUTO:
+            return M.MAV_LANDED_STATE_IN_AIR
+        if step.landing:
+            return M.MAV_LANDED_STATE_LANDING
+        return M.MAV_LANDED_STATE_TAKEOFF if step.climbing else M.MAV_LANDED_STATE_IN_AIR
 
     def _estimate_offset(self) -> tuple[float, float, float]:
         """(n, e, d) m the position estimate is off the truth now (GPS jumps and injected GPS faults)."""

@@ -11,6 +11,7 @@ from enum import StrEnum
 
 from companion.world.mission import Mission
 
+from .auto_mission import AutoPolicy
 from .params import ParamDef, ParamTable
 from .position_control import ArduPilotControl, PX4Control
 from .vehicle import AirframeLimits
@@ -28,6 +29,7 @@ class AutopilotState(StrEnum):
     TAKEOFF = "takeoff"
     HOLD = "hold"
     OFFBOARD = "offboard"  # PX4 OFFBOARD, ArduPilot GUIDED: external position/velocity targets
+    AUTO = "auto"  # PX4 Mission, ArduPilot AUTO: the held mission flown by sim/auto_mission.py
     LAND = "land"
     RTL = "rtl"
     LANDED = "landed"  # touched down, armed, until the auto-disarm
@@ -57,6 +59,7 @@ class Flavour:
     controller_params: frozenset[str] = frozenset()  # a PARAM_SET of one of these rebuilds the controller
     setpoint_mask_per_axis = False  # PX4: each type_mask bit ignores one axis; ArduPilot: one bit, the group
     nan_is_unset = False  # PX4: a NaN in a setpoint field is "not set"; ArduPilot: an invalid target
+    mission_mode: str | None = None  # the mode that flies the held mission (PX4 "mission", ArduPilot "auto")
 
     def params(self, mission: Mission) -> list[ParamDef]:
         raise NotImplementedError
@@ -75,6 +78,10 @@ class Flavour:
         raise NotImplementedError
 
     def limits(self, p: ParamTable) -> AirframeLimits:
+        raise NotImplementedError
+
+    def auto_policy(self, p: ParamTable) -> AutoPolicy:
+        """How this autopilot flies its mission in mission_mode (sim/auto_mission.py)."""
         raise NotImplementedError
 
     def controller(self, p: ParamTable) -> PX4Control | ArduPilotControl | None:

@@ -44,7 +44,8 @@ ArduPilot (MissionItemProtocol): one upload at a time, downloads are stateless.
 
 What the sim does not model: MAVLink 1 links (ArduPilot refuses fence and rally over them), partial writes
 (MISSION_WRITE_PARTIAL_LIST), the per-command packing of ArduPilot's 15-byte storage (the sim keeps the
-params as sent, NaN stored as 0 as an integer store would), and flying the mission: MISSION_CURRENT stays at 0.
+params as sent, NaN stored as 0 as an integer store would). Flying the mission is sim/auto_mission.py's: the
+autopilot moves `current_seq` and `mission_state` as it flies, and reads `version` to see a new upload.
 """
 
 from __future__ import annotations
@@ -139,9 +140,11 @@ class MissionStore:
         self.transfer: Transfer | None = None
         self.int_mode = False  # PX4: requests and downloads in _INT once the partner has shown it speaks them
         self.current_seq = 0
+        self.mission_state: int | None = None  # MISSION_STATE_* while flown (None: NOT_STARTED or NO_MISSION)
+        self.version = 0  # counts changes to the held mission (an item written, a list replaced or cleared)
         self.finished: Transfer | None = None  # PX4: the last upload, to re-ACK its last item arriving again
         self._next_current_s = 0.0
-        self._sent_current: tuple[int, int] | None = None
+        self._sent_current: tuple[int, int, int | None] | None = None
         self.statustexts: list[str] = []  # what it said, for the tests and the truth
 
     # ---- what it holds -----------------------------------------------------------------------
@@ -209,6 +212,7 @@ class MissionStore:
                 return
             if count == 0:
                 self.lists[mtype] = []
+                self.version += mtype == MISSION
                 out.append(self._ack(src, M.MAV_MISSION_ACCEPTED, mtype))
                 return
         else:
@@ -225,6 +229,7 @@ class MissionStore:
                 return
             if mtype != FENCE:  # truncated now, written item by item
                 self.lists[mtype] = self.lists[mtype][:max(count - (mtype == MISSION), 0)]
+                self.version += mtype == MISSION
             if count == 0:
                 if mtype == FENCE:
                     self.lists[FENCE] = []
@@ -292,6 +297,7 @@ class MissionStore:
             return
         if self.px4 or tr.mission_type == FENCE:
             self.lists[tr.mission_type] = tr.items  # the inactive slot becomes the list
+        self.version += tr.mission_type == MISSION
         self.transfer, self.finished = None, tr
         out.append(self._ack(src, M.MAV_MISSION_ACCEPTED, mtype))
         if not self.px4 and tr.mission_type == MISSION:
@@ -309,6 +315,7 @@ class MissionStore:
             if tr.seq == 0:
                 return  # home: ArduPilot keeps its own
             index = tr.seq - 1
+            self.version += 1  # written at once: an aborted upload leaves a mixed mission
         else:
             index = tr.seq
         held = self.lists[tr.mission_type]
@@ -451,7 +458,7 @@ class MissionStore:
             return
         for t in types:
             self.lists[t] = []
-        self.current_seq = 0
+        self.current_seq, self.version = 0, self.version + 1
         out.append(self._ack(src, M.MAV_MISSION_ACCEPTED, mtype))
 
     def _on_mission_set_current(self, msg: Msg, t_s: float, out: list[Msg]) -> None:
@@ -500,12 +507,12 @@ class MissionStore:
             total = n if n else 65535
         else:
             total = n  # count - 1: home is not counted
-        state = M.MISSION_STATE_NOT_STARTED if n else M.MISSION_STATE_NO_MISSION
-        self._sent_current = (self.current_seq, n)
+        state = (self.mission_state or M.MISSION_STATE_NOT_STARTED) if n else M.MISSION_STATE_NO_MISSION
+        self._sent_current = (self.current_seq, n, self.mission_state)
         return M.MAVLink_mission_current_message(self.current_seq, total, state, 0)
 
     def _current_if_changed(self) -> list[Msg]:
-        if self._sent_current is not None and self._sent_current == (self.current_seq, len(self.lists[MISSION])):
+        if self._sent_current == (self.current_seq, len(self.lists[MISSION]), self.mission_state):
             return []
         if self._sent_current is None and not self.lists[MISSION]:
             return []  # nothing held, nothing changed yet

@@ -1,8 +1,10 @@
 """The PX4 flavour: PX4 custom modes, PX4 parameter names, PX4's unprompted streams.
 
 Modes: custom_mode = main << 16 | sub << 24 (main: POSCTL 3, AUTO 4, OFFBOARD 6; AUTO sub:
-TAKEOFF 2, LOITER 3 = Hold, RTL 5, LAND 6). OFFBOARD needs a setpoint younger than
-COM_OF_LOSS_T, to enter it and to arm in it; losing them for that long runs COM_OBL_RC_ACT.
+TAKEOFF 2, LOITER 3 = Hold, MISSION 4, RTL 5, LAND 6). Mission flies the held mission (sim/auto_mission.py); it
+can be chosen on the ground, and arming in it (or MAV_CMD_MISSION_START, which arms) takes off into it.
+OFFBOARD needs a setpoint younger than COM_OF_LOSS_T, to enter it and to arm in it; losing them for that long
+runs COM_OBL_RC_ACT.
 A disarm goes back to the last mode chosen that allows arming (`Flavour.disarm_returns_to`).
 """
 
@@ -15,6 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.world.mission import Mission
 
 from . import position_control
+from .auto_mission import AutoPolicy
 from .flavour import AutopilotState, Flavour, default_ceiling_m
 from .params import INT32, ParamDef, ParamTable
 from .position_control import PX4Control
@@ -40,10 +43,12 @@ class PX4(Flavour):
     home = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
     arm_delay_s = 2.0  # PX4 SITL is armable ~5 s after boot; shorter here, the sim has no EKF
     boot_mode = "hold"
-    ground_modes = frozenset({"hold"})
-    mode_event = {"hold": "hold", "takeoff": "takeoff", "land": "land", "rtl": "rtl", "offboard": "offboard"}
+    ground_modes = frozenset({"hold", "mission"})  # Mission is chosen on the ground; arming in it takes off
+    mode_event = {"hold": "hold", "takeoff": "takeoff", "land": "land", "rtl": "rtl", "offboard": "offboard",
+                  "mission": "auto"}
+    mission_mode = "mission"
     offboard_needs_setpoints = True
-    disarm_returns_to = frozenset({"hold", "offboard"})
+    disarm_returns_to = frozenset({"hold", "offboard", "mission"})
     base_mode = 0x1D  # CUSTOM_MODE_ENABLED | AUTO | GUIDED | STABILIZE, as PX4 sends
     capabilities = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -66,7 +71,16 @@ class PX4(Flavour):
             ParamDef("COM_DISARM_LAND", 2.0, min=-1.0, max=20.0, unit="s", description="disarm after landing"),
             ParamDef("COM_DISARM_PRFLT", 10.0, min=-1.0, max=20.0, unit="s",
                      description="disarm when armed without take-off (<=0: never)"),
-            ParamDef("MIS_TAKEOFF_ALT", 2.5, min=0.0, max=500.0, unit="m", description="take-off altitude"),
+            ParamDef("MIS_TAKEOFF_ALT", 2.5, min=0.0, max=500.0, unit="m", description="take-off altitude (and a "
+                     "mission take-off's least altitude)"),
+            # Mission mode (sim/auto_mission.py): PX4's multicopter defaults (rc.mc_defaults, navigator_params.c)
+            ParamDef("NAV_ACC_RAD", 2.0, min=0.05, max=200.0, unit="m",
+                     description="mission waypoint acceptance radius, horizontal (a waypoint's param2 > 0 overrides)"),
+            ParamDef("NAV_MC_ALT_RAD", 0.8, min=0.05, max=200.0, unit="m",
+                     description="mission waypoint acceptance, vertical"),
+            ParamDef("MPC_XY_CRUISE", v.max_speed, min=3.0, max=20.0, unit="m/s",
+                     description="mission leg speed (default: the mission's vehicle.max_speed); DO_CHANGE_SPEED "
+                     "overrides it"),
             ParamDef("MPC_XY_VEL_MAX", v.max_speed, min=0.0, max=30.0, unit="m/s",
                      description="horizontal speed limit (default: the mission's vehicle.max_speed)"),
             ParamDef("MPC_ACC_HOR_MAX", v.max_acceleration, min=0.1, max=30.0, unit="m/s^2",
@@ -110,9 +124,17 @@ class PX4(Flavour):
         return list(MODES)
 
     def auto_mode(self, phase: AutopilotState, mode: str) -> str:
-        if phase in (AutopilotState.ARMED,):
-            return mode
+        if phase in (AutopilotState.ARMED,) or (phase == AutopilotState.LANDED and mode == "mission"):
+            return mode  # a mission's landing stays in Mission mode
+        if phase == AutopilotState.AUTO:
+            return "mission"
         return {AutopilotState.DISARMED: "hold", AutopilotState.LANDED: "land"}.get(phase, str(phase))
+
+    def auto_policy(self, p: ParamTable) -> AutoPolicy:
+        return AutoPolicy(first_seq=0, acceptance_m=p["NAV_ACC_RAD"], item_radius=True,
+                          vertical_acceptance_m=p["NAV_MC_ALT_RAD"], cruise_m_s=p["MPC_XY_CRUISE"],
+                          land_speed_m_s=p["MPC_LAND_SPEED"], takeoff_min_alt_m=p["MIS_TAKEOFF_ALT"],
+                          finished_text="Mission finished, ")
 
     def limits(self, p: ParamTable) -> AirframeLimits:
         return AirframeLimits(p["MPC_XY_VEL_MAX"], p["MPC_ACC_HOR_MAX"], p["MPC_Z_VEL_MAX_UP"])
