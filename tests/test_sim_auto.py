@@ -15,7 +15,9 @@ os.environ["MAVLINK20"] = "1"  # mavwp builds MAVLink 2 MISSION_ITEMs (with miss
 from pymavlink import mavutil, mavwp  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 
+from companion.sim.auto_mission import AutoMission, AutoPolicy  # noqa: E402
 from companion.sim.autopilot import Autopilot  # noqa: E402
+from companion.sim.mission_store import StoredItem  # noqa: E402
 from companion.sim.shell import SimShell  # noqa: E402
 from companion.world import geodesy  # noqa: E402
 from companion.world.mission import parse_mission  # noqa: E402
@@ -95,7 +97,7 @@ class Log:
     """What the autopilot sent and did, step by step in vehicle time (as the shell pumps it, 20 Hz)."""
 
     def __init__(self, ap: Autopilot) -> None:
-        self.ap, self.reached, self.current, self.texts = ap, [], [], []
+        self.ap, self.reached, self.current, self.texts, self.states = ap, [], [], [], []
         self.track: list[tuple[float, float, float, float]] = []  # t, north, east, altitude
 
     def fly(self, until_s: float, stop=None) -> Log:
@@ -104,8 +106,11 @@ class Log:
             for m in ap.step(ap.t_s + 0.05):
                 if m.get_type() == "MISSION_ITEM_REACHED":
                     self.reached.append((round(ap.t_s, 3), m.seq))
-                elif m.get_type() == "MISSION_CURRENT" and (not self.current or self.current[-1] != m.seq):
-                    self.current.append(m.seq)
+                elif m.get_type() == "MISSION_CURRENT":
+                    if not self.current or self.current[-1] != m.seq:
+                        self.current.append(m.seq)
+                    if not self.states or self.states[-1] != m.mission_state:
+                        self.states.append(m.mission_state)
                 elif m.get_type() == "STATUSTEXT":
                     self.texts.append(m.text)
             v = ap.vehicle
@@ -127,6 +132,45 @@ class Log:
 
 def autopilot(flavour: str, obstacles: list | None = None, **params: float) -> Autopilot:
     return Autopilot(world(obstacles), flavour, arm_delay_s=0.0, params=params or None)
+
+
+# ---- the executor alone ------------------------------------------------------------------------------------------
+
+class Point:
+    """A vehicle that is wherever the test puts it (local NED about home)."""
+
+    def __init__(self, north_m: float = 0.0, east_m: float = 0.0, down_m: float = -ALT) -> None:
+        self.north_m, self.east_m, self.down_m = north_m, east_m, down_m
+
+    @property
+    def on_ground(self) -> bool:
+        return self.down_m >= 0.0
+
+
+def test_the_executor_targets_each_item_and_reports_it_reached_once_however_often_it_is_stepped() -> None:
+    home = (47.397742, 8.545594, 488.0)
+    ref = geodesy.Reference(home[0], home[1])
+    points = [(30.0, 0.0, 10.0), (30.0, 40.0, 15.0), (-20.0, 10.0, 25.0)]
+    items = []
+    for north, east, alt in points:
+        lat, lon = ref.reproject(north, east)
+        items.append(StoredItem(M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, WP, 1, (0.0, 0.0, 0.0, NAN),
+                                round(lat * 1e7), round(lon * 1e7), alt))
+    items[2] = StoredItem(M.MAV_FRAME_GLOBAL_INT, WP, 1, (0.0, 0.0, 0.0, NAN), items[2].x, items[2].y,
+                          home[2] + 25.0)  # AMSL: the same 25 m above home
+    run = AutoMission(items, AutoPolicy(first_seq=0, acceptance_m=2.0, item_radius=True, vertical_acceptance_m=0.8,
+                                        cruise_m_s=5.0, land_speed_m_s=0.7), home)
+    vehicle, reached, t = Point(), [], 0.0
+    run.enter(t, vehicle)
+    for k, (north, east, alt) in enumerate(points):
+        step = run.step(t, vehicle)
+        assert step.current_seq == k and step.max_speed_m_s == 5.0
+        assert step.position_ned == pytest.approx((north, east, -alt), abs=0.01)  # 1e-7 degrees is ~1 cm
+        vehicle.north_m, vehicle.east_m, vehicle.down_m = step.position_ned  # it got there
+        for _ in range(5):
+            t += 0.1
+            reached += run.step(t, vehicle).reached
+    assert reached == [0, 1, 2] and run.finished
 
 
 # ---- the control: AUTO does no avoidance ----------------------------------------------------------------------
@@ -155,6 +199,7 @@ def test_a_mission_is_flown_item_by_item_and_each_is_reported_reached_once_in_or
     # MISSION_CURRENT follows the items; disarmed after the finished mission, both go back to the first item
     # (ArduPilot on every disarm, AP_Arming_Copter::disarm; PX4 once finished, MissionBase::checkMissionRestart)
     assert log.current == [seq_of(ap, k) for k in range(5)] + [seq_of(ap, 0)]
+    assert log.states == [M.MISSION_STATE_ACTIVE, M.MISSION_STATE_COMPLETE, M.MISSION_STATE_NOT_STARTED]
     times = [t for t, _ in log.reached]
     assert times == sorted(times) and times[1] - times[0] > 4.0  # 30 m at 5 m/s takes time: no teleport
     assert ap.phase == "disarmed" and ap.vehicle.on_ground  # landed at the last item and disarmed itself
@@ -212,7 +257,7 @@ def test_a_waypoint_hold_and_a_loiter_time_keep_the_vehicle_there_before_it_is_r
     radius = ap.flavour.auto_policy(ap.params).acceptance_m
     for k, (north, east) in ((1, (30, 0)), (2, (30, 30))):
         waited = log.when(seq_of(ap, k)) - log.first_within(north, east, radius)
-        assert held_s - 0.1 <= waited <= held_s + 0.5  # ArduPilot keeps whole seconds
+        assert waited == pytest.approx(held_s, abs=0.1)  # ArduPilot keeps whole seconds
         during = [math.hypot(n - north, e - east) for t, n, e, _ in log.track
                   if log.first_within(north, east, radius) + 1.5 <= t <= log.when(seq_of(ap, k))]
         assert during and max(during) < radius  # it stays there
@@ -302,6 +347,7 @@ def test_a_mode_change_away_and_back_resumes_as_the_flavour_does(flavour: str, r
     hold, auto = ((1, 4, 3), (1, 4, 4)) if flavour == "px4" else ((1, 5), (1, 3))
     assert cmd(ap, M.MAV_CMD_DO_SET_MODE, *hold) == M.MAV_RESULT_ACCEPTED and ap.phase == "hold"
     log.fly(ap.t_s + 5.0)
+    assert log.states[-2:] == [M.MISSION_STATE_ACTIVE, M.MISSION_STATE_PAUSED]
     paused = (ap.vehicle.north_m, ap.vehicle.east_m)
     assert math.hypot(paused[0] - 30, paused[1] - 12) < 6.0  # held near where it was, not flying on
     assert cmd(ap, M.MAV_CMD_DO_SET_MODE, *auto) == M.MAV_RESULT_ACCEPTED and ap.phase == "auto"
@@ -387,3 +433,51 @@ async def test_pymavlink_uploads_with_mavwp_starts_the_mission_and_sees_every_it
     assert reached == list(range(first, first + 4))
     v = sim.autopilot.vehicle
     assert v.on_ground and math.hypot(v.north_m - 25, v.east_m - 25) < 1.5 and not sim.truth.collisions
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+def test_at_the_end_it_holds_there_and_only_arducopter_starts_a_completed_mission_over(flavour: str) -> None:
+    ap = autopilot(flavour)
+    upload(ap, [item(TAKEOFF), item(WP, 25, 0), item(WP, 25, 25)])
+    start(ap)
+    log = Log(ap).fly(90.0, stop=lambda log: seq_of(ap, 2) in log.seqs)
+    log.fly(ap.t_s + 10.0)
+    assert ap.phase == "auto" and ap.mode == ap.flavour.mission_mode  # still in the mission's mode, holding
+    assert math.hypot(ap.vehicle.north_m - 25, ap.vehicle.east_m - 25) < 2.0 and ap.vehicle.altitude_m > 9.0
+    assert ("Mission finished, loitering" in log.texts) == (flavour == "px4")
+    hold, auto = ((1, 4, 3), (1, 4, 4)) if flavour == "px4" else ((1, 5), (1, 3))
+    assert cmd(ap, M.MAV_CMD_DO_SET_MODE, *hold) == M.MAV_RESULT_ACCEPTED
+    assert cmd(ap, M.MAV_CMD_DO_SET_MODE, *auto) == M.MAV_RESULT_ACCEPTED
+    done = len(log.seqs)
+    log.fly(ap.t_s + 30.0)
+    if flavour == "px4":  # a finished mission stays finished in the air (MissionBase::on_activation)
+        assert log.seqs[done:] == []
+    else:  # AP_Mission::start_or_resume: a completed mission starts again at item 1
+        assert log.seqs[done:][:2] == [1, 2]
+
+
+def test_arducopter_taken_off_in_guided_then_switched_to_auto_passes_its_take_off_item_at_once() -> None:
+    ap = autopilot("ardupilot")
+    upload(ap, [item(TAKEOFF), item(WP, 30, 0)])
+    ap.step(0.1)
+    assert cmd(ap, M.MAV_CMD_DO_SET_MODE, 1, 4) == M.MAV_RESULT_ACCEPTED  # GUIDED
+    assert cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert cmd(ap, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, ALT) == M.MAV_RESULT_ACCEPTED
+    Log(ap).fly(12.0)
+    assert cmd(ap, M.MAV_CMD_DO_SET_MODE, 1, 3) == M.MAV_RESULT_ACCEPTED  # AUTO, in the air: no MISSION_START
+    log = Log(ap).fly(60.0, stop=lambda log: 2 in log.seqs)
+    assert log.seqs == [1, 2] and log.when(1) < 12.2  # already at the take-off's altitude
+
+
+def test_px4_mission_start_arms_and_flies_from_the_item_param1_names() -> None:
+    ap = autopilot("px4")
+    upload(ap, [item(TAKEOFF), item(WP, 30, 0), item(WP, 30, 30)])
+    ap.step(0.1)
+    assert cmd(ap, M.MAV_CMD_MISSION_START, 5) == M.MAV_RESULT_DENIED  # past the mission
+    assert ap.phase == "disarmed"
+    assert cmd(ap, M.MAV_CMD_MISSION_START, 2) == M.MAV_RESULT_ACCEPTED
+    assert ap.phase == "auto" and ap.mode == "mission"  # armed and in Mission mode
+    log = Log(ap).fly(60.0, stop=lambda log: 2 in log.seqs)
+    assert log.seqs == [2]  # items 0 and 1 skipped
+    climbed = next(t for t, _, _, alt in log.track if alt > 8.0)
+    assert all(math.hypot(n, e) < 0.5 for t, n, e, _ in log.track if t <= climbed)  # straight up first
