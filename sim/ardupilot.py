@@ -136,7 +136,7 @@ class ArduPilot(Flavour):
                           vertical_acceptance_m=None, cruise_m_s=p["WPNAV_SPEED"] / 100,
                           land_speed_m_s=p["LAND_SPEED"] / 100, takeoff_lat_lon=False, zero_is_here=True,
                           whole_seconds=True, reached_do=AP_REACHED_DO, current_shows_do=False, rtl_in_auto=True,
-                          restart_on_entry=bool(p["MIS_RESTART"]), jump_forever=True)
+                          restart_on_entry=bool(p["MIS_RESTART"]), jump_forever=True, speed_kept_on_entry=False)
 
     def limits(self, p: ParamTable) -> AirframeLimits:
         return AirframeLimits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100)

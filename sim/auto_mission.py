@@ -26,8 +26,9 @@ PX4 (`src/modules/navigator/mission_base.cpp`, `mission.cpp`, `mission_block.cpp
   which ends the mission (the sim's RTL phase; the item is not reported reached).
 - DO_JUMP: param1 is the target seq, param2 the repeats (the jump is taken that many times; the counters reset
   when the mission completes). DO_CHANGE_SPEED: param2 > 0 sets the cruise speed, anything else restores
-  MPC_XY_CRUISE (Navigator::run). Other DO and CONDITION items are passed over at once (reported reached): the sim
-  models no camera, gimbal, servo or ROI. (PX4's feasibility check refuses CONDITION items; the sim does not.)
+  MPC_XY_CRUISE (Navigator::run), and is replayed on resume (MissionBase::replayCachedSpeedChangeItems). Other
+  DO and CONDITION items are passed over at once (reported reached): the sim models no camera, gimbal, servo or
+  ROI. (PX4's feasibility check refuses CONDITION items; the sim does not.)
 - After the last item: "Mission finished, loitering" (or "landed"): it holds there, still in Mission mode.
 - Leaving Mission keeps the current item; re-entering resumes it (MissionBase::on_activation), from where the
   vehicle is. MISSION_SET_CURRENT and MAV_CMD_DO_SET_MISSION_CURRENT (param2 1 resets the jump counters) move
@@ -48,7 +49,8 @@ ArduPilot Copter (`ArduCopter/mode_auto.cpp`, `libraries/AP_Mission/AP_Mission.c
   then down (the sim's RTL, flown by the executor); reached once landed (verify_RTL).
 - DO_JUMP: param1 target seq, param2 repeats, -1 for ever (AP_Mission::get_next_cmd); the counters reset on every
   disarm and when set-current moves to 0. DO_CHANGE_SPEED: param1 0/1 (horizontal) with param2 > 0 sets the
-  speed (do_change_speed); climb and descent speeds (param1 2, 3) are not modelled. Other DO items pass at once.
+  speed (do_change_speed), until AUTO is entered again (ModeAuto::init resets the speeds); climb and descent
+  speeds (param1 2, 3) are not modelled. Other DO items pass at once.
 - After the last item: loiter there in AUTO (ModeAuto::exit_mission: loiter_start), or disarm if landed.
 - Leaving AUTO stops the mission (ModeAuto::exit); re-entering resumes the current nav item, restarted from where
   the vehicle is (AP_Mission::resume), with MIS_RESTART 0 (the default); MIS_RESTART 1 starts again at item 1 with
@@ -108,6 +110,7 @@ class AutoPolicy:
     rtl_in_auto: bool = False  # ArduPilot flies RTL inside AUTO; PX4 switches to Return mode
     restart_on_entry: bool = False  # ArduPilot MIS_RESTART 1
     jump_forever: bool = False  # ArduPilot: a DO_JUMP repeat count of -1 jumps for ever
+    speed_kept_on_entry: bool = True  # PX4 replays a DO_CHANGE_SPEED on resume; ArduPilot's ModeAuto::init drops it
     finished_text: str | None = None  # PX4 says "Mission finished, loitering"
 
 
@@ -173,6 +176,8 @@ class AutoMission:
         """AUTO / Mission entered: resume the current item from where the vehicle is, as each flavour does."""
         if self.policy.restart_on_entry or (self.finished and not self.policy.finished_text):
             self.restart()  # ArduPilot: MIS_RESTART 1, or a completed mission, starts over
+        if not self.policy.speed_kept_on_entry:
+            self.speed_m_s = None
         self._target = (vehicle.north_m, vehicle.east_m, vehicle.down_m)
         self._started = False
 
@@ -190,8 +195,9 @@ class AutoMission:
         return True
 
     def disarmed(self) -> None:
-        """ArduPilot resets its mission on every disarm (AP_Arming_Copter::disarm); PX4 only a finished one."""
-        if not self.policy.finished_text or self.finished:
+        """ArduPilot resets its mission on every disarm (AP_Arming_Copter::disarm); PX4 one it finished or whose
+        last item it was on (MissionBase::checkMissionRestart)."""
+        if not self.policy.finished_text or self.finished or self.seq >= len(self.items) - 1:
             self.restart()
 
     # ---- flying -------------------------------------------------------------------------------
@@ -359,6 +365,6 @@ class AutoMission:
     def _finish(self, vehicle: VehicleState) -> None:
         """Nothing left to fly: hold where the last item left the vehicle."""
         if self._stage != "hold":
-            self._stage = "hold"
-            if self._target == (0.0, 0.0, 0.0):
+            if self._stage == "descend":  # a landing that did not end on the ground: hold where it got to
                 self._target = (vehicle.north_m, vehicle.east_m, vehicle.down_m)
+            self._stage = "hold"

@@ -481,3 +481,20 @@ def test_px4_mission_start_arms_and_flies_from_the_item_param1_names() -> None:
     assert log.seqs == [2]  # items 0 and 1 skipped
     climbed = next(t for t, _, _, alt in log.track if alt > 8.0)
     assert all(math.hypot(n, e) < 0.5 for t, n, e, _ in log.track if t <= climbed)  # straight up first
+
+
+@pytest.mark.parametrize(("flavour", "resumed_at_m_s"), [("px4", 2.0), ("ardupilot", 5.0)])
+def test_a_changed_speed_is_kept_on_resume_by_px4_and_dropped_by_arducopter(flavour, resumed_at_m_s) -> None:
+    ap = autopilot(flavour)
+    upload(ap, [item(TAKEOFF), item(SPEED, p1=1, p2=2.0), item(WP, 80, 0)])
+    start(ap)
+    log = Log(ap).fly(90.0, stop=lambda log: log.ap.vehicle.north_m > 10.0)
+    hold, auto = ((1, 4, 3), (1, 4, 4)) if flavour == "px4" else ((1, 5), (1, 3))
+    assert cmd(ap, M.MAV_CMD_DO_SET_MODE, *hold) == M.MAV_RESULT_ACCEPTED
+    log.fly(ap.t_s + 5.0)
+    assert cmd(ap, M.MAV_CMD_DO_SET_MODE, *auto) == M.MAV_RESULT_ACCEPTED
+    resumed = ap.t_s
+    log.fly(ap.t_s + 12.0)
+    cruise = [math.hypot(n1 - n0, e1 - e0) / (t1 - t0) for (t0, n0, e0, _), (t1, n1, e1, _)
+              in zip(log.track, log.track[1:], strict=False) if t0 > resumed + 6.0]
+    assert max(cruise) == pytest.approx(resumed_at_m_s, abs=0.3)
