@@ -257,6 +257,10 @@ class AutoMission:
         self._stage = "fly"
         if cmd == TAKEOFF:
             point = self._point(item, vehicle)
+            if item.x == 0 and item.y == 0:
+                # no position: a take-off whose lat/lon a plan left null (MISSION_ITEM_INT carries it as 0/0);
+                # PX4 would read lat 0, lon 0, but QGC always fills in a take-off's position, so read it as here
+                point = (here[0], here[1], point[2])
             alt = max(-point[2], p.takeoff_min_alt_m)
             self._target = (here[0], here[1], -alt)
             self._takeoff_point = (point[0], point[1], -alt) if p.takeoff_lat_lon else None
@@ -312,7 +316,7 @@ class AutoMission:
                     return False, None
                 self._stage = "fly"
                 self._target = self._point(item, vehicle)
-            return False, None
+            # up: on to the same item's horizontal part, checked now (it may be there already)
         if cmd == RTL and not p.rtl_in_auto:
             return False, "rtl"
         if cmd == DELAY:

@@ -20,8 +20,9 @@ from companion.sim.autopilot import Autopilot  # noqa: E402
 from companion.sim.mission_store import StoredItem  # noqa: E402
 from companion.sim.shell import SimShell  # noqa: E402
 from companion.world import geodesy  # noqa: E402
+from companion.world.load import load_mission  # noqa: E402
 from companion.world.mission import parse_mission  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
+from tests.conftest import MISSIONS, free_port  # noqa: E402
 
 GCS = (255, 190)
 FLAVOURS = ["px4", "ardupilot"]
@@ -173,6 +174,19 @@ def test_the_executor_targets_each_item_and_reports_it_reached_once_however_ofte
     assert reached == [0, 1, 2] and run.finished
 
 
+def test_a_take_off_without_a_position_climbs_where_the_vehicle_is() -> None:
+    takeoff = StoredItem(M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, TAKEOFF, 1, (0.0, 0.0, 0.0, NAN), 0, 0, 12.0)
+    policy = AutoPolicy(first_seq=0, acceptance_m=2.0, item_radius=True, vertical_acceptance_m=0.8, cruise_m_s=5.0,
+                        land_speed_m_s=0.7, takeoff_min_alt_m=2.5)
+    run = AutoMission([takeoff], policy, (47.397742, 8.545594, 488.0))
+    vehicle = Point(3.0, -4.0, 0.0)
+    run.enter(0.0, vehicle)
+    step = run.step(0.0, vehicle)
+    assert step.position_ned == (3.0, -4.0, -12.0) and step.climbing  # a null lat/lon (0/0 on the wire) is here
+    vehicle.down_m = -11.5  # within NAV_MC_ALT_RAD of it: reached, and then there is nothing to fly to
+    assert run.step(1.0, vehicle).reached == (0,) and run.finished
+
+
 # ---- the control: AUTO does no avoidance ----------------------------------------------------------------------
 
 @pytest.mark.parametrize("flavour", FLAVOURS)
@@ -185,6 +199,19 @@ def test_an_auto_flight_whose_leg_crosses_an_obstacle_collides_with_it(flavour: 
     assert hit.obstacle == "shed" and 17.0 <= hit.north_m <= 19.0 and abs(hit.east_m) < 1.0
     assert hit.speed_m_s > 2.0  # flying the leg at the mission's speed, not creeping
     assert ap.phase == "disarmed" and seq_of(ap, 1) not in log.seqs  # the waypoint past it is never reached
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+def test_the_shipped_long_wall_mission_flown_in_auto_flies_into_its_wall(flavour: str) -> None:
+    mission = load_mission(MISSIONS / "long-wall.json")
+    ap = Autopilot(mission, flavour, arm_delay_s=0.0)
+    (goal,) = [(x - mission.start[0], y - mission.start[1]) for x, y in mission.waypoints]  # local: from the start
+    upload(ap, [item(TAKEOFF, alt=mission.altitude), item(WP, *goal, alt=mission.altitude),
+                item(LAND, *goal, alt=0.0)])
+    start(ap)
+    Log(ap).fly(90.0, stop=lambda log: bool(log.ap.truth.collisions))
+    (hit,) = ap.truth.collisions
+    assert hit.obstacle == "long wall" and 52.0 < hit.x_m < 54.0 and hit.y_m == pytest.approx(50.0, abs=0.5)
 
 
 # ---- items flown in order ---------------------------------------------------------------------------------------
