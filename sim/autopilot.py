@@ -394,10 +394,15 @@ class Autopilot:
             self._auto_version = self.missions.version
         return self.auto
 
+    @property
+    def _auto_waiting(self) -> bool:
+        """ArduPilot in AUTO on the ground before MISSION_START or a take-off (Copter::update_auto_armed)."""
+        return self.flavour.name == "ardupilot" and not self.auto_armed and self.vehicle.on_ground
+
     def _auto_command(self) -> Command:
         """One step of the mission in AUTO: its target for the position controller, its messages out."""
         v, run = self.vehicle, self._auto_executor()
-        if self.flavour.name == "ardupilot" and not self.auto_armed and v.on_ground:
+        if self._auto_waiting:
             return Command(velocity_ned=(0.0, 0.0, 0.5))  # ArduPilot's motors wait for auto_armed (MISSION_START)
         step = self._auto_step = run.step(self.t_s, v)
         self.missions.current_seq = step.current_seq
@@ -445,6 +450,10 @@ class Autopilot:
         if self.phase == P.ARMED and age >= f.preflight_disarm_s(self.params):
             self._say(M.MAV_SEVERITY_INFO, "Disarming: no takeoff after arming")
             self.fire("idle_timeout", "no takeoff after arming")
+        elif self.phase == P.AUTO and self._auto_waiting and age >= f.preflight_disarm_s(self.params):
+            # ArduPilot's AUTO on the ground waiting for MISSION_START disarms as any landed mode does
+            self._say(M.MAV_SEVERITY_INFO, "Disarming: no takeoff after arming")
+            self.fire("disarm", "no takeoff after arming")
         elif self.phase == P.LANDED and age >= f.land_disarm_s(self.params):
             self.fire("idle_timeout", "landed")
         elif self.phase == P.TAKEOFF and v.altitude_m >= self.takeoff_alt_m - 0.1:
@@ -709,6 +718,7 @@ class Autopilot:
             return denied, f"Mission start denied: item {p[0]} of {count}", []
         if p[0] >= 0:
             self._auto_executor().set_current(int(p[0]))
+        self.mode_after_disarm = mode  # chosen, as a mode command would: a disarm comes back to it
         if self.phase == P.DISARMED:
             why = self.fire("arm", "mission start")
             if why:

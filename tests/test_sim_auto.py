@@ -254,6 +254,18 @@ def test_a_mission_is_refused_without_one_and_arducopter_will_not_start_auto_wit
         assert ap.phase == "armed"
 
 
+def test_arducopter_armed_in_auto_on_the_ground_waits_for_mission_start_then_disarms_after_disarm_delay() -> None:
+    ap = autopilot("ardupilot")
+    upload(ap, [item(TAKEOFF), item(WP, 30, 0)])
+    ap.step(0.1)
+    assert cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert cmd(ap, M.MAV_CMD_DO_SET_MODE, 1, 3) == M.MAV_RESULT_ACCEPTED and ap.phase == "auto"
+    log = Log(ap).fly(9.5)
+    assert ap.phase == "auto" and ap.vehicle.on_ground and log.seqs == []  # no take-off without MISSION_START
+    log.fly(11.0)
+    assert ap.phase == "disarmed" and "Disarming: no takeoff after arming" in log.texts  # DISARM_DELAY 10 s
+
+
 # ---- acceptance radius and hold ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize(("flavour", "param2", "params", "radius"), [
