@@ -537,3 +537,33 @@ def test_a_changed_speed_is_kept_on_resume_by_px4_and_dropped_by_arducopter(flav
     cruise = [math.hypot(n1 - n0, e1 - e0) / (t1 - t0) for (t0, n0, e0, _), (t1, n1, e1, _)
               in zip(log.track, log.track[1:], strict=False) if t0 > resumed + 6.0]
     assert max(cruise) == pytest.approx(resumed_at_m_s, abs=0.3)
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+def test_set_current_outside_auto_is_where_the_mission_resumes(flavour: str) -> None:
+    ap = autopilot(flavour)
+    upload(ap, [item(TAKEOFF), item(WP, 30, 0), item(WP, 30, 30), item(WP, 0, 30)])
+    start(ap)
+    log = Log(ap).fly(60.0, stop=lambda log: seq_of(ap, 1) in log.seqs)
+    hold, auto = ((1, 4, 3), (1, 4, 4)) if flavour == "px4" else ((1, 5), (1, 3))
+    assert cmd(ap, M.MAV_CMD_DO_SET_MODE, *hold) == M.MAV_RESULT_ACCEPTED
+    out = ap.handle(src(M.MAVLink_mission_set_current_message(1, 1, seq_of(ap, 3))))
+    assert [m.seq for m in out if m.get_type() == "MISSION_CURRENT"] == [seq_of(ap, 3)]
+    log.fly(ap.t_s + 5.0)
+    assert ap.phase == "hold" and seq_of(ap, 2) not in log.seqs  # it waits in hold: nothing flown meanwhile
+    assert cmd(ap, M.MAV_CMD_DO_SET_MODE, *auto) == M.MAV_RESULT_ACCEPTED
+    log.fly(ap.t_s + 40.0, stop=lambda log: seq_of(ap, 3) in log.seqs)
+    assert log.seqs == [seq_of(ap, 0), seq_of(ap, 1), seq_of(ap, 3)]
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+def test_a_mission_uploaded_in_flight_is_flown_from_the_same_seq(flavour: str) -> None:
+    ap = autopilot(flavour)
+    upload(ap, [item(TAKEOFF), item(WP, 40, 0), item(WP, 40, 40)])
+    start(ap)
+    log = Log(ap).fly(60.0, stop=lambda log: log.ap.vehicle.north_m > 10.0)  # on the leg to item 1
+    upload(ap, [item(TAKEOFF), item(WP, -30, 0), item(WP, -30, -30)])  # the same seq is now elsewhere
+    log.fly(ap.t_s + 60.0, stop=lambda log: seq_of(ap, 2) in log.seqs)
+    assert log.seqs == [seq_of(ap, 0), seq_of(ap, 1), seq_of(ap, 2)]
+    assert math.hypot(ap.vehicle.north_m + 30, ap.vehicle.east_m + 30) < 2.5  # at the new mission's item 2
+    assert max(n for t, n, _, _ in log.track) < 25.0  # it turned for the new item 1, never reaching the old one
