@@ -73,6 +73,7 @@ class ObstacleMemory:
         self.scans = 0  # scans added: a count of readings, for waiting on them to clear a cell
         self._changes: list[tuple[int, np.ndarray]] = []  # (version, inflated cells it changed): changed_cells()
         self._known = ShapeIndex(known) if known else None
+        self._known_shapes = list(known)  # what `set_known` compares a leg's known map with
         self.explained = 0  # returns not marked: the known map explains them (see the module docstring)
         # sensed cells only (known ones hold none: they are never cleared); tiles only where something was sensed
         self.evidence = self.hits.like(np.int8)
@@ -91,6 +92,55 @@ class ObstacleMemory:
     @property
     def cell_size(self) -> float:
         return self.hits.cell_size
+
+    def set_known(self, known: Sequence[Shape]) -> bool:
+        """Another leg's known map (the known obstacles reaching its altitude band, Mission.shapes): the known
+        cells are rasterised again, the sensed ones kept; returns whether `inflated` changed (then `version` is
+        bumped and the changed cells recorded, as for a reading).
+
+        A sensed cell keeps its place on every leg: a horizontal range sensor's return at altitude h says only
+        that the obstacle reaches h, a lower bound of its top, so no leg higher up may fly through it on that
+        evidence; a scan at the new altitude that sees through it forgets it as any scan does (forget=True). A
+        sensed cell under a known one of the old map is taken for the known obstacle (its returns were
+        explained by it) and goes with it."""
+        known = list(known)
+        if known == self._known_shapes:
+            return False
+        old_known = self.hits.like(bool)
+        old_known.rasterise(self._known_shapes, self.cell_size / 2.0)
+        n, c, (x0, y0) = self.hits.tile, self.cell_size, self.hits.origin
+        sensed = [np.argwhere(t & ~old_known.tiles[k]) + (k[0] * n, k[1] * n) if k in old_known.tiles
+                  else np.argwhere(t) + (k[0] * n, k[1] * n) for k, t in self.hits.tiles.items()]
+        cells = np.concatenate(sensed) if sensed else np.zeros((0, 2), dtype=np.int64)
+        before = dict(self.inflated.tiles)
+        self.hits.tiles, self.inflated.tiles = {}, {}  # the grids themselves stay: the strategies hold them
+        self.hits.rasterise(known, c / 2.0)
+        self.inflated.rasterise(known, self.grow_m)
+        self._known_inflated = self.inflated.like(bool)
+        self._known_inflated.tiles = {k: t.copy() for k, t in self.inflated.tiles.items()}
+        if len(cells):
+            ci, cj = cells[:, 0], cells[:, 1]
+            self.hits.put(ci, cj, True)
+            points = np.column_stack([x0 + (ci + 0.5) * c, y0 + (cj + 0.5) * c])  # the cell's centre, or ...
+            marked = self.evidence.lookup(ci, cj) > 0
+            if marked.any():  # ... the point that marked it, where the memory keeps one (forgetting)
+                off = self._marked_at.lookup(ci[marked], cj[marked]).astype(float)
+                points[marked] = np.column_stack([x0 + ci[marked] * c + off[:, 0], y0 + cj[marked] * c + off[:, 1]])
+            self.inflated.stamp_discs(points, self.grow_m)
+        self._known, self._known_shapes = (ShapeIndex(known) if known else None), known
+        diff = []
+        for k in set(before) | set(self.inflated.tiles):
+            old, new = before.get(k), self.inflated.tiles.get(k)
+            if old is None and new is None:
+                continue
+            changed = (old if new is None else new) if old is None or new is None else old != new
+            diff.append(np.argwhere(changed) + (k[0] * n, k[1] * n))
+        diff = np.concatenate(diff) if diff else np.zeros((0, 2), dtype=np.int64)
+        if not len(diff):
+            return False
+        self.version += 1
+        self._changes.append((self.version, diff))
+        return True
 
     def add_scan(self, position: Sequence[float], yaw_rad: float, scan: RangeScan) -> int:
         """Mark what a scan taken at `position` saw (and, forgetting, clear what it saw through); returns

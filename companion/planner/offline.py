@@ -72,6 +72,18 @@ class PlanResult:
         return out
 
 
+def _min_clearance(legs: list[tuple[geometry.Scene, int, int]], path: list[Vec],
+                   track: list[tuple[float, float, float]]) -> float:
+    """The least clearance over the legs, each from its own truth: (truth, where in the path and the track the
+    leg begins), in order (one entry for a one-altitude mission)."""
+    best = math.inf
+    for n, (scene, i, k) in enumerate(legs):
+        end_i, end_k = (legs[n + 1][1] + 1, legs[n + 1][2] + 1) if n + 1 < len(legs) else (None, None)
+        best = min(best, scene.min_clearance(track[k:end_k]) if scene.moving
+                   else geometry.min_clearance(scene.index, path[i:end_i]))
+    return best
+
+
 COAST_STEPS = 64  # the most steps taken at once in open space (32 m at 0.5 m steps)
 
 
@@ -108,7 +120,17 @@ def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None
     # the true obstacles at flight altitude, indexed: each step's scan and collision check ask only the
     # shapes near the vehicle (a 2 km world of 200 obstacles: a few a step, not 200); the moving ones where
     # they are at the step's time (t = 0 at the start, step n at n * dt)
-    truth = mission.scene()
+    # each leg's: what reaches the lowest altitude it flies through (the ideal vehicle is anywhere in its band)
+    scenes: dict[float, geometry.Scene] = {}
+
+    def leg_truth(wp: int) -> geometry.Scene:
+        low = mission.leg_band(wp)[0]
+        if low not in scenes:
+            scenes[low] = mission.scene(altitude_m=low)
+        return scenes[low]
+
+    truth = leg_truth(0)
+    legs = [(truth, 0, 0)]  # (the truth, where in path and in track the leg begins)
     planner = Planner(mission, known_map=known_map, max_advances=1, keep_scanned=keep_scanned)
     step = mission.planner.step
     dt = step / mission.vehicle.max_speed  # simulated time of one step at cruise speed
@@ -155,6 +177,9 @@ def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None
             modes.append(out.mode.value if out.mode in (PlannerMode.APF, PlannerMode.ASTAR) else modes[-1])
         if truth.moving:
             track.append((t, *position))
+        if planner.wp < len(mission.waypoints) and leg_truth(planner.wp) is not truth:  # a leg at another altitude
+            truth, asked = leg_truth(planner.wp), None
+            legs.append((truth, len(path) - 1, max(len(track) - 1, 0)))
         d, shape = geometry.nearest(truth.near(position, mission.vehicle.radius, t), position)  # a collision is near
         if d < mission.vehicle.radius:
             collision = f"hit {shape.name} at ({position[0]:.2f}, {position[1]:.2f})"
@@ -168,7 +193,7 @@ def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None
         waypoints_reached=planner.wp, waypoints=len(mission.waypoints),
         collided=collision is not None, collision=collision, failure=failure,
         path=path, modes=modes, path_length_m=geometry.path_length(path),
-        min_clearance_m=truth.min_clearance(track) if truth.moving else geometry.min_clearance(truth.index, path),
+        min_clearance_m=_min_clearance(legs, path, track),
         cells_expanded=planner.stats.cells_expanded, astar_runs=planner.stats.astar_runs,
         mode_switches=planner.stats.mode_switches, planning_time_s=planning, steps=n,
         scanned=planner.stats.scanned, events=events, coasted_steps=coasted, track=track,

@@ -48,7 +48,8 @@ class Planner:
         kind = STRATEGIES[self.algorithm]
         self.waypoints: list[Vec] = [tuple(map(float, w)) for w in mission.waypoints]
         # the full-map A* baseline plans on the whole known map: that is what it is compared as
-        known = mission.shapes(known_only=not (known_map or kind.plans_on_the_known_map))
+        self.known_only = not (known_map or kind.plans_on_the_known_map)
+        known = mission.shapes(known_only=self.known_only, band=mission.leg_band(0))
         self.memory = ObstacleMemory(mission.world.bounds, cfg.cell_size, mission.inflation_m, known, cfg.forget)
         if lookahead_m is None:  # offline: the ideal vehicle is always at the reference, one step a call
             horizon = cfg.step
@@ -271,10 +272,20 @@ class Planner:
         self.wp += 1
         self.strategy.watch.reset()
         self.traps.reset()
+        self._known_for_leg(t_s)
         if self.wp >= len(self.waypoints):
             self.mode = PlannerMode.DONE
         elif self.mode is PlannerMode.ASTAR and self.strategy.start_mode is PlannerMode.APF:
             self.set_mode(PlannerMode.APF, t_s, "waypoint reached: APF again")  # the hybrid, on a leg round
+
+    def _known_for_leg(self, t_s: float) -> None:
+        """The known map of the leg to waypoint `wp`: what reaches the altitude band that leg flies through
+        (Mission.leg_band; a one-altitude mission keeps one map). Sensed cells stay (ObstacleMemory.set_known)."""
+        if self.wp < len(self.waypoints) and self.memory.set_known(
+                self.mission.shapes(known_only=self.known_only, band=self.mission.leg_band(self.wp))):
+            lo, hi = self.mission.leg_band(self.wp)
+            band = f"{lo:g} m" if lo == hi else f"{lo:g}-{hi:g} m"
+            self.say(t_s, f"the leg to waypoint {self.wp + 1} flies at {band}: its known map changes")
 
     def _trace(self) -> None:
         self.stats.trace.append((self.ref[0], self.ref[1], self.mode.value))

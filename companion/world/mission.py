@@ -36,6 +36,7 @@ MAX_DEPTH = 64  # of JSON arrays and objects; a mission needs 5
 MAX_COORDINATE_M = 1e6
 MAX_GRID_CELLS = 1e10
 MIN_CELL_M = 0.01  # the floor of cell_size and step
+MAX_ALTITUDE_M = 500.0  # above take-off: the most a mission's altitude, and each waypoint's, may ask for
 
 # A finite float: NaN and infinities are refused with the field's JSON path.
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -284,6 +285,9 @@ class PlannerConfig(_Strict):
     astar_margin: Finite = Field(
         10.0, gt=0, le=1e3, description="local A* window: bounding box of start and local goal grown by this, m"
     )
+    vertical_margin: Finite = Field(
+        2.0, ge=0, le=100, description="on each leg the planner avoids what reaches up to this far below the lowest "
+        "altitude the leg flies through, m (an obstacle lower than that is flown over)")
     forget: bool = Field(
         True, description="clear a sensed cell that later readings see through (hit/miss evidence: a return seen "
         "once is gone after 2 scans that see through it, any after 6); known obstacles are never cleared. false: "
@@ -374,6 +378,9 @@ class Mission(_Strict):
     start: Point = Field(description="take-off point [x north, y east], m")
     waypoints: list[Point] = Field(min_length=1, description="visited in order, [x north, y east], m")
     altitude: Finite = Field(10.0, gt=0, le=500, description="flight altitude above take-off, m")
+    altitudes: list[Finite] | None = Field(
+        None, description="each waypoint's altitude above take-off, m, in the order of `waypoints` (none: every "
+        "waypoint at `altitude`)")
     world: World
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     sensor: SensorConfig = Field(default_factory=SensorConfig)
@@ -381,6 +388,19 @@ class Mission(_Strict):
     faults: Faults | None = Field(None, description="faults the built-in sim injects (for tests); none by default")
     rally_points: list[RallyPoint] = Field(default_factory=list, description="where a return may go instead of "
                                            "home: the nearest one (see Mission.nearest_rally)")
+
+    def altitude_of(self, i: int) -> float:
+        """Waypoint i's altitude above take-off, m (`altitude` for every one without `altitudes`; an index past
+        the last waypoint, a return added in flight, keeps the last one's)."""
+        if self.altitudes is None:
+            return float(self.altitude)
+        return float(self.altitudes[min(i, len(self.altitudes) - 1)])
+
+    def leg_band(self, i: int) -> tuple[float, float]:
+        """The altitudes the vehicle flies through on the leg to waypoint i, m (low, high): from the one before
+        (the take-off altitude `altitude` for the first leg) to waypoint i's."""
+        before = float(self.altitude) if i == 0 else self.altitude_of(i - 1)
+        return min(before, self.altitude_of(i)), max(before, self.altitude_of(i))
 
     @property
     def inflation_m(self) -> float:
@@ -409,12 +429,15 @@ class Mission(_Strict):
         return [o.motion.to_geometry() if o.motion else None for o in self.world.obstacles] + \
             [None] * self._fence_count()
 
-    def shapes(self, known_only: bool = False) -> list[geometry.Shape]:
-        """The obstacles that stand still and reach the flight altitude (all, or only the known ones): a map.
-        The moving ones are `moving_shapes()`; `scene()` has both."""
+    def shapes(self, known_only: bool = False, band: tuple[float, float] | None = None) -> list[geometry.Shape]:
+        """The obstacles that stand still and reach the altitude band a leg flies through (all, or only the known
+        ones): the planner's map of that leg. An obstacle counts when its top is at least the band's low edge less
+        the planner's vertical_margin (band, m above take-off, (low, high): `leg_band(i)`; none: `altitude`, the
+        only band of a one-altitude mission). The moving ones are `moving_shapes()`; `scene()` has both."""
+        floor_m = (float(self.altitude) if band is None else band[0]) - self.planner.vertical_margin
         known = [k or not known_only for k in self.known_flags()]
         return [s for s, k, m in zip(self.all_shapes(), known, self.motions(), strict=True)
-                if k and m is None and s in geometry.standing_at([s], self.altitude)]
+                if k and m is None and s in geometry.standing_at([s], floor_m)]
 
     def moving_shapes(self, any_height: bool = False) -> list[geometry.MovingShape]:
         """The moving obstacles (never known before take-off), each where it stands at t = 0, with its motion;
@@ -422,14 +445,15 @@ class Mission(_Strict):
         return [geometry.MovingShape(s, m) for s, m in zip(self.all_shapes(), self.motions(), strict=True)
                 if m is not None and (any_height or s in geometry.standing_at([s], self.altitude))]
 
-    def scene(self, any_height: bool = False, fences: bool = True) -> geometry.Scene:
-        """The true world at any time: the obstacles reaching the flight altitude (every one with any_height,
-        as the sim needs: its vehicle climbs past the low ones), the moving ones where they are at t. Without
-        fences, only what is physically there: the geofences are no walls (the sim checks them as a fence,
-        `geofence_breach`)."""
+    def scene(self, any_height: bool = False, fences: bool = True, altitude_m: float | None = None) -> geometry.Scene:
+        """The true world at any time: the obstacles reaching altitude_m (none: the take-off altitude `altitude`;
+        every one with any_height, as the sim needs: its vehicle climbs past the low ones), the moving ones where
+        they are at t. Without fences, only what is physically there: the geofences are no walls (the sim checks
+        them as a fence, `geofence_breach`)."""
         count = None if fences else len(self.world.obstacles)  # the fences are the last of all_shapes()
         pairs = list(zip(self.all_shapes(), self.motions(), strict=True))[:count]
-        reaching = [any_height or s in geometry.standing_at([s], self.altitude) for s, _ in pairs]
+        at = float(self.altitude) if altitude_m is None else altitude_m
+        reaching = [any_height or s in geometry.standing_at([s], at) for s, _ in pairs]
         standing = [s for (s, m), r in zip(pairs, reaching, strict=True) if m is None and r]
         moving = [geometry.MovingShape(s, m) for (s, m), r in zip(pairs, reaching, strict=True) if m is not None and r]
         return geometry.Scene(standing, moving)
@@ -568,6 +592,19 @@ def _check_size(source: str, mission: Mission) -> None:
                            [[x0, y0], [x1, y1]])
 
 
+def _check_altitudes(source: str, mission: Mission) -> None:
+    """One altitude per waypoint, each above take-off and at most MAX_ALTITUDE_M (as `altitude` is)."""
+    if mission.altitudes is None:
+        return
+    if len(mission.altitudes) != len(mission.waypoints):
+        raise MissionError(source, "$.altitudes", f"{len(mission.altitudes)} altitudes for {len(mission.waypoints)} "
+                           "waypoints: give one for each waypoint, in the order of `waypoints`", mission.altitudes)
+    for i, alt in enumerate(mission.altitudes):
+        if not 0.0 < alt <= MAX_ALTITUDE_M:
+            raise MissionError(source, f"$.altitudes[{i}]", f"a waypoint's altitude must be above take-off and at most "
+                               f"{MAX_ALTITUDE_M:g} m", alt)
+
+
 def _check_motion(source: str, mission: Mission) -> None:
     """A moving obstacle is not known before take-off, and its path starts where it is declared."""
     for i, o in enumerate(mission.world.obstacles):
@@ -586,7 +623,8 @@ def _check_motion(source: str, mission: Mission) -> None:
 
 
 def _check_placement(source: str, mission: Mission) -> None:
-    """Start and waypoints inside the bounds and outside every inflated obstacle at altitude.
+    """Start, waypoints and rally points inside the bounds and outside every inflated obstacle that reaches their
+    altitude (less the planner's vertical_margin: `shapes`).
 
     The first offending point in file order is reported (the start, then each waypoint), and for it the
     first obstacle in file order. Each point asks only the obstacles near it (geometry.ShapeIndex, a bucket
@@ -601,13 +639,20 @@ def _check_placement(source: str, mission: Mission) -> None:
             raise MissionError(source, "$.start", f"point is {max(d, 0.0):.2f} m from {shape.name} where it is at "
                                f"t = 0, inside its inflated area (vehicle radius + safety margin = {infl:.2f} m)",
                                list(mission.start))
-    index = geometry.ShapeIndex(mission.shapes())
-    rally = [(f"$.rally_points[{k}].at", r.at) for k, r in enumerate(mission.rally_points)]
-    for path, p in [("$.start", mission.start), *((f"$.waypoints[{i}]", w) for i, w in enumerate(mission.waypoints)),
-                    *rally]:
+    indexes: dict[float, geometry.ShapeIndex] = {}  # by altitude: a waypoint is checked at its own
+
+    def index(altitude_m: float) -> geometry.ShapeIndex:
+        if altitude_m not in indexes:
+            indexes[altitude_m] = geometry.ShapeIndex(mission.shapes(band=(altitude_m, altitude_m)))
+        return indexes[altitude_m]
+
+    rally = [(f"$.rally_points[{k}].at", r.at, float(r.altitude)) for k, r in enumerate(mission.rally_points)]
+    for path, p, alt in [("$.start", mission.start, float(mission.altitude)),
+                         *((f"$.waypoints[{i}]", w, mission.altitude_of(i)) for i, w in enumerate(mission.waypoints)),
+                         *rally]:
         if not (x0 <= p[0] <= x1 and y0 <= p[1] <= y1):
             raise MissionError(source, path, f"point is outside the world bounds {[[x0, y0], [x1, y1]]}", list(p))
-        for shape in index.near(p, infl):
+        for shape in index(alt).near(p, infl):
             d = shape.distance(p)
             if d < infl:
                 raise MissionError(
@@ -672,6 +717,7 @@ def parse_mission(data: Any, source: str = "<mission>") -> Mission:
     except ValidationError as err:
         raise _first_error(source, err) from None
     _check_size(source, mission)
+    _check_altitudes(source, mission)
     _check_motion(source, mission)
     _check_placement(source, mission)
     return mission
