@@ -67,14 +67,20 @@ class ArduPilot(Flavour):
                                    "WP_YAW_BEHAVIOR"})
 
     def params(self, mission: Mission) -> list[ParamDef]:
-        v = mission.vehicle
+        v, z = mission.vehicle, mission.vertical_limits("ardupilot")
         return [
             ParamDef("WPNAV_SPEED", v.max_speed * 100, min=10, max=3000, unit="cm/s",
                      description="horizontal speed limit (default: the mission's vehicle.max_speed)"),
             ParamDef("WPNAV_ACCEL", v.max_acceleration * 100, min=10, max=3000, unit="cm/s/s",
                      description="acceleration limit (default: the mission's vehicle.max_acceleration)"),
-            ParamDef("WPNAV_SPEED_UP", v.max_climb_rate * 100, min=10, max=1000, unit="cm/s",
-                     description="climb rate limit (default: the mission's vehicle.max_climb_rate)"),
+            ParamDef("WPNAV_SPEED_UP", z.up_m_s * 100, min=10, max=1000, unit="cm/s",
+                     description="climb rate limit (ArduCopter's 250 cm/s, at most the mission's "
+                     "vehicle.max_climb_rate)"),
+            ParamDef("WPNAV_SPEED_DN", z.down_m_s * 100, min=10, max=500, unit="cm/s",
+                     description="descent rate limit (ArduCopter's 150 cm/s, at most the mission's "
+                     "vehicle.max_climb_rate)"),
+            ParamDef("WPNAV_ACCEL_Z", z.accel_up_m_s2 * 100, min=50, max=500, unit="cm/s/s",
+                     description="vertical acceleration limit (ArduCopter's default)"),
             # GUIDED position control (AC_PosControl), ArduCopter's defaults; see sim/position_control.py.
             ParamDef("PSC_POSXY_P", 1.0, min=0.5, max=2.0, unit="1/s", description="horizontal position gain"),
             ParamDef("PSC_VELXY_P", 2.0, min=0.1, max=6.0, unit="1/s", description="horizontal velocity P gain"),
@@ -123,7 +129,9 @@ class ArduPilot(Flavour):
         return mode  # on the ground ArduPilot keeps the selected mode
 
     def limits(self, p: ParamTable) -> AirframeLimits:
-        return AirframeLimits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100)
+        return AirframeLimits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100,
+                              max_descent_m_s=p["WPNAV_SPEED_DN"] / 100, max_accel_up_m_s2=p["WPNAV_ACCEL_Z"] / 100,
+                              max_accel_down_m_s2=p["WPNAV_ACCEL_Z"] / 100)
 
     def controller(self, p: ParamTable) -> ArduPilotControl:
         # AC_AttitudeControl::input_thrust_vector_heading_rad: the heading rate is held to ATC_SLEW_YAW

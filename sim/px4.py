@@ -57,7 +57,7 @@ class PX4(Flavour):
                                    "MPC_XY_VEL_MAX", "MPC_TILTMAX_AIR"})
 
     def params(self, mission: Mission) -> list[ParamDef]:
-        v = mission.vehicle
+        v, z = mission.vehicle, mission.vertical_limits("px4")
         return [
             ParamDef("COM_OF_LOSS_T", 1.0, min=0.0, max=60.0, unit="s",
                      description="offboard setpoints older than this: offboard lost"),
@@ -70,7 +70,7 @@ class PX4(Flavour):
             ParamDef("MPC_XY_VEL_MAX", v.max_speed, min=0.0, max=30.0, unit="m/s",
                      description="horizontal speed limit (default: the mission's vehicle.max_speed)"),
             ParamDef("MPC_ACC_HOR_MAX", v.max_acceleration, min=0.1, max=30.0, unit="m/s^2",
-                     description="the sim's vertical acceleration limit (default: the mission's "
+                     description="the acceleration limit of the sim's plain vehicle (default: the mission's "
                      "vehicle.max_acceleration); OFFBOARD's horizontal one is the tilt, MPC_TILTMAX_AIR"),
             # Offboard position control (PositionControl.cpp), PX4's defaults; see sim/position_control.py.
             ParamDef("MPC_XY_P", 0.95, min=0.0, max=2.0, unit="1/s", description="horizontal position gain"),
@@ -81,8 +81,14 @@ class PX4(Flavour):
             ParamDef("MPC_XY_VEL_D_ACC", 0.2, min=0.1, max=2.0, unit="s", description="horizontal velocity D gain"),
             ParamDef("MPC_TILTMAX_AIR", 45.0, min=20.0, max=89.0, unit="deg",
                      description="tilt limit in flight: offboard's only horizontal acceleration limit"),
-            ParamDef("MPC_Z_VEL_MAX_UP", v.max_climb_rate, min=0.1, max=10.0, unit="m/s",
-                     description="vertical speed limit (default: the mission's vehicle.max_climb_rate)"),
+            ParamDef("MPC_Z_VEL_MAX_UP", z.up_m_s, min=0.1, max=10.0, unit="m/s",
+                     description="climb rate limit (PX4's 3 m/s, at most the mission's vehicle.max_climb_rate)"),
+            ParamDef("MPC_Z_VEL_MAX_DN", z.down_m_s, min=0.1, max=10.0, unit="m/s",
+                     description="descent rate limit (PX4's 1.5 m/s, at most the mission's vehicle.max_climb_rate)"),
+            ParamDef("MPC_ACC_UP_MAX", z.accel_up_m_s2, min=0.1, max=15.0, unit="m/s^2",
+                     description="upward acceleration limit (PX4's default)"),
+            ParamDef("MPC_ACC_DOWN_MAX", z.accel_down_m_s2, min=0.1, max=15.0, unit="m/s^2",
+                     description="downward acceleration limit (PX4's default)"),
             ParamDef("MPC_LAND_SPEED", 0.7, min=0.1, max=5.0, unit="m/s", description="landing descent rate"),
             ParamDef("SYS_FAILURE_EN", 0, INT32, 0, 1, description="accept MAV_CMD_INJECT_FAILURE (PX4's default, "
                      "0: refused with MAV_RESULT_DENIED); see sim/faults.py Injected"),
@@ -115,7 +121,9 @@ class PX4(Flavour):
         return {AutopilotState.DISARMED: "hold", AutopilotState.LANDED: "land"}.get(phase, str(phase))
 
     def limits(self, p: ParamTable) -> AirframeLimits:
-        return AirframeLimits(p["MPC_XY_VEL_MAX"], p["MPC_ACC_HOR_MAX"], p["MPC_Z_VEL_MAX_UP"])
+        return AirframeLimits(p["MPC_XY_VEL_MAX"], p["MPC_ACC_HOR_MAX"], p["MPC_Z_VEL_MAX_UP"],
+                              max_descent_m_s=p["MPC_Z_VEL_MAX_DN"], max_accel_up_m_s2=p["MPC_ACC_UP_MAX"],
+                              max_accel_down_m_s2=p["MPC_ACC_DOWN_MAX"])
 
     def controller(self, p: ParamTable) -> PX4Control:
         return PX4Control(xy_p=p["MPC_XY_P"], vel_p=p["MPC_XY_VEL_P_ACC"], vel_i=p["MPC_XY_VEL_I_ACC"],

@@ -40,8 +40,24 @@ class Command:
 class AirframeLimits:
     max_speed_m_s: float = 5.0  # horizontal
     max_accel_m_s2: float = 3.0
-    max_climb_m_s: float = 2.0  # vertical, up and down
+    max_climb_m_s: float = 2.0  # vertical, up (and down, without max_descent_m_s)
     max_yaw_rate_rad_s: float = math.radians(90.0)
+    # the flavour's vertical limits (MPC_Z_VEL_MAX_DN, MPC_ACC_UP_MAX / _DOWN_MAX; WPNAV_SPEED_DN, WPNAV_ACCEL_Z);
+    # None: max_climb_m_s down, max_accel_m_s2 either way
+    max_descent_m_s: float | None = None
+    max_accel_up_m_s2: float | None = None
+    max_accel_down_m_s2: float | None = None
+
+    def climb_range(self) -> tuple[float, float]:
+        """The vertical speed allowed, NED (down positive): (the fastest climb, negative; the fastest descent)."""
+        down = self.max_climb_m_s if self.max_descent_m_s is None else self.max_descent_m_s
+        return -self.max_climb_m_s, down
+
+    def vertical_accel_range(self) -> tuple[float, float]:
+        """The vertical acceleration allowed, NED: (the hardest upward, negative; the hardest downward)."""
+        up = self.max_accel_m_s2 if self.max_accel_up_m_s2 is None else self.max_accel_up_m_s2
+        down = self.max_accel_m_s2 if self.max_accel_down_m_s2 is None else self.max_accel_down_m_s2
+        return -up, down
 
 
 def sqrt_controller(error: float, p: float, accel: float) -> float:
@@ -161,7 +177,8 @@ class Vehicle:
         h = math.hypot(vn, ve)
         if h > vmax:
             vn, ve = vn * vmax / h, ve * vmax / h
-        vd = max(-lim.max_climb_m_s, min(lim.max_climb_m_s, vd))
+        up, down = lim.climb_range()
+        vd = max(up, min(down, vd))
         an, ae, ad = self.kp_vel * (vn - self.vn), self.kp_vel * (ve - self.ve), self.kp_vel * (vd - self.vd)
         a = math.sqrt(an * an + ae * ae + ad * ad)
         if a > lim.max_accel_m_s2:
@@ -172,11 +189,13 @@ class Vehicle:
     def _vertical(self, cmd: Command) -> float:
         """The vertical axis alone, as the cascade above (a flavour's controller does the horizontal)."""
         lim = self.limits
+        accel_up, accel_down = lim.vertical_accel_range()
         vd = cmd.velocity_ned[2]
         if cmd.position_ned is not None and cmd.position_ned[2] is not None:
-            vd += sqrt_controller(cmd.position_ned[2] - self.down_m, self.kp_pos, lim.max_accel_m_s2)
-        vd = max(-lim.max_climb_m_s, min(lim.max_climb_m_s, vd))
-        return max(-lim.max_accel_m_s2, min(lim.max_accel_m_s2, self.kp_vel * (vd - self.vd)))
+            vd += sqrt_controller(cmd.position_ned[2] - self.down_m, self.kp_pos, min(-accel_up, accel_down))
+        up, down = lim.climb_range()
+        vd = max(up, min(down, vd))
+        return max(accel_up, min(accel_down, self.kp_vel * (vd - self.vd)))
 
     def attitude(self) -> tuple[float, float]:
         """(roll, pitch) in radians a real copter would need for the current acceleration."""

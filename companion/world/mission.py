@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, WithJsonSchema, field_validator, model_validator
@@ -369,6 +370,24 @@ class RallyPoint(_Strict):
 ARDUCOPTER_RALLY_LIMIT_M = 300.0
 
 
+@dataclass(frozen=True)
+class VerticalLimits:
+    """How fast an autopilot climbs and descends between waypoints, m/s, and its vertical accelerations, m/s^2."""
+
+    up_m_s: float
+    down_m_s: float
+    accel_up_m_s2: float
+    accel_down_m_s2: float
+
+
+# The autopilots' defaults. PX4: MPC_Z_VEL_MAX_UP 3, MPC_Z_VEL_MAX_DN 1.5
+# (PX4:src/modules/mc_pos_control/multicopter_position_control_limits_params.c), MPC_ACC_UP_MAX 4, MPC_ACC_DOWN_MAX 3
+# (PX4:src/modules/mc_pos_control/multicopter_altitude_mode_params.c). ArduCopter: WPNAV_SPEED_UP 250 cm/s,
+# WPNAV_SPEED_DN 150 cm/s, WPNAV_ACCEL_Z 100 cm/s/s (AP:libraries/AC_WPNav/AC_WPNav.cpp, WPNAV_WP_SPEED_UP,
+# WPNAV_WP_SPEED_DOWN, WPNAV_WP_ACCEL_Z_DEFAULT)
+AUTOPILOT_VERTICAL_LIMITS = {"px4": VerticalLimits(3.0, 1.5, 4.0, 3.0), "ardupilot": VerticalLimits(2.5, 1.5, 1.0, 1.0)}
+
+
 class Mission(_Strict):
     name: str = Field(min_length=1)
     description: str = Field("", description="free text, shown by plots and reports")
@@ -401,6 +420,14 @@ class Mission(_Strict):
         (the take-off altitude `altitude` for the first leg) to waypoint i's."""
         before = float(self.altitude) if i == 0 else self.altitude_of(i - 1)
         return min(before, self.altitude_of(i)), max(before, self.altitude_of(i))
+
+    def vertical_limits(self, autopilot: str) -> VerticalLimits:
+        """The vertical limits a leg climbs and descends with on this autopilot ('px4' or 'ardupilot'; another
+        gets PX4's): its defaults (AUTOPILOT_VERTICAL_LIMITS), no speed above the mission's max_climb_rate (the
+        built-in sim's parameters default to the same)."""
+        d = AUTOPILOT_VERTICAL_LIMITS.get(autopilot, AUTOPILOT_VERTICAL_LIMITS["px4"])
+        v = self.vehicle.max_climb_rate
+        return VerticalLimits(min(v, d.up_m_s), min(v, d.down_m_s), d.accel_up_m_s2, d.accel_down_m_s2)
 
     @property
     def inflation_m(self) -> float:
