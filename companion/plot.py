@@ -249,7 +249,7 @@ def plot_flight(mission: Mission, controller, out: str | Path) -> Path:
         ax.plot(y, x, "kx", ms=9)
     # rounded to the millimetre first, as the report is, so that the title reads as the summary printed above it
     length = round(geometry.path_length([(x, y) for _, x, y, _ in rec.track]), 3)
-    clearance = controller.truth.min_clearance([(controller.obstacle_time(t), x, y) for t, x, y in rec.airborne])
+    clearance = controller.obstacles.min_clearance_m
     clearance = round(clearance, 3) if np.isfinite(clearance) else None
     ax.set_title(f"{mission.name}: flown track ({controller.phase.value})\n"
                  f"path {length:.1f} m, min clearance {_metres(clearance)}, "

@@ -28,16 +28,6 @@ class Contact:
     distance_m: float  # signed distance from the centre to the obstacle's boundary
 
 
-def distance_3d(shape: geometry.Shape, p: tuple[float, float], altitude_m: float) -> float:
-    """Distance from a point at altitude_m above take-off to an obstacle standing from the ground to its top
-    (m; negative inside it, then the horizontal depth): beside it, the horizontal distance; above its roof, the
-    distance to the nearest point of the roof or of its top edge."""
-    d = shape.distance(p)
-    if shape.top_m is None or altitude_m <= shape.top_m:
-        return d
-    return math.hypot(max(d, 0.0), altitude_m - shape.top_m)
-
-
 class TrueWorld:
     def __init__(self, mission: Mission,
                  to_world: Callable[[float, float], tuple[float, float]] | None = None) -> None:
@@ -65,10 +55,11 @@ class TrueWorld:
     def collision(self, north_m: float, east_m: float, altitude_m: float, t_s: float) -> Contact | None:
         """The obstacle the vehicle touches at this position and altitude at t_s, if any (a moving one that runs
         into a hovering vehicle too): the vehicle a ball of its radius, an obstacle a prism from the ground to its
-        top (`distance_3d`). Flying over one clears it by more than the radius; a descent onto its roof touches."""
+        top (`geometry.distance_3d`). Flying over one clears it by more than the radius; a descent onto its roof
+        touches."""
         p = self.to_world(north_m, east_m)
         for shape in self.scene.near(p, self.radius_m, t_s):  # boxes within the radius: a cheap test first
-            d = distance_3d(shape, p, altitude_m)
+            d = geometry.distance_3d(shape, p, altitude_m)
             if d <= self.radius_m:
                 return Contact(shape.name, p, shape.distance(p))
         return None

@@ -503,7 +503,7 @@ class FlightMachine:
 
     def _check_contact(self, t: float, pos: tuple[float, float], slack_m: float = 0.0) -> None:
         """The flown track against the mission's true obstacles, in every phase: a touch is a collision."""
-        touched = self.obstacles.touched(pos, self.obstacle_time(t), slack_m)
+        touched = self.obstacles.touched(pos, self.obstacle_time(t), slack_m, self.vehicle.altitude_m)
         if touched is not None:
             c = Collision(t, touched, pos[0], pos[1], self._activity())
             self.record.collisions.append(c)
@@ -624,8 +624,9 @@ class FlightMachine:
             out = nav.planned
         elif (out := self._plan(t, pos)) is None:
             return
-        steer = nav.steer(pos, self.vehicle.velocity, out, self.vehicle.flavour)
-        self._emit(steer.target, tag, steer.mode, steer.velocity, steer.yaw_rad)
+        steer = nav.steer(pos, self.vehicle.velocity, out, self.vehicle.flavour, self.vehicle.altitude_m,
+                          self.vehicle.climb_m_s)
+        self._emit(steer.target, tag, steer.mode, steer.velocity, steer.yaw_rad, steer.climb_m_s)
         self._check_done(out, pos, t)
 
     def _plan(self, t: float, pos: tuple[float, float]):
@@ -798,14 +799,14 @@ class FlightMachine:
     # -- output -------------------------------------------------------------------------------------
 
     def _emit(self, target: tuple[float, float], tag: int, mode: str, velocity: tuple[float, float] = (0.0, 0.0),
-              yaw_rad: float | None = None) -> None:
+              yaw_rad: float | None = None, climb_m_s: float = 0.0) -> None:
         (x0, y0), (x1, y1) = self.mission.world.bounds
         x, y = min(max(target[0], x0), x1), min(max(target[1], y0), y1)  # never outside the bounds
         north, east = self.vehicle.to_local(x, y)
         if yaw_rad is None and self.options.yaw_along_path and self.setpoint is not None:
             yaw_rad = self.setpoint.yaw_rad  # slow or holding: keep the last heading asked for
-        self.setpoint = Setpoint(north, east, self.vehicle.anchor[2] - self.mission.altitude, tag, mode,
-                                 velocity[0], velocity[1], self.options.feed_forward, yaw_rad)
+        self.setpoint = Setpoint(north, east, self.vehicle.anchor[2] - self.nav.altitude_target_m, tag, mode,
+                                 velocity[0], velocity[1], self.options.feed_forward, yaw_rad, -climb_m_s)
         if self.streaming:
             self._out.append(SendSetpoint(self.setpoint))
 

@@ -15,12 +15,15 @@ from dataclasses import dataclass
 from companion.flight.truth import TrueObstacles
 from companion.flight.vocabulary import MachineOptions
 from companion.planner import Planner, PlannerMode, PlannerOutput
-from companion.planner.profile import TRACKING_LAG_S, Limits, SpeedProfile
+from companion.planner.profile import TRACKING_LAG_S, Limits, SpeedProfile, VerticalGuidance, vertical_reference
 from companion.world.geometry import RangeScan
 from companion.world.mission import ARDUCOPTER_RALLY_LIMIT_M, Mission
 
 PROGRESS_M = 2.0  # nearer the waypoint by this much, or a cell this wide not flown over, is progress
 PLAN_PERIOD_S = 0.1  # the planner steps on every reading and at least this often (vehicle s)
+# a waypoint counts only with the vehicle this near its altitude (issue 19 asks for 0.5 m at each waypoint; PX4's
+# NAV_MC_ALT_RAD is 0.8 m, PX4:src/modules/navigator/navigator_params.c)
+ALTITUDE_ACCEPTANCE_M = 0.3
 FLYING_MODES = (PlannerMode.APF, PlannerMode.ASTAR)  # the planner's modes that move the vehicle (the others hold it)
 
 
@@ -32,6 +35,8 @@ class Steer:
     mode: str
     velocity: tuple[float, float]
     yaw_rad: float | None
+    altitude_m: float | None = None  # m above take-off (None: the mission's one altitude)
+    climb_m_s: float = 0.0  # the vertical feed-forward, up positive
 
 
 @dataclass
@@ -63,6 +68,14 @@ class Navigator:
         self.visited: set[tuple[int, int]] = set()
         self.returning = False  # --on-finish return: the mission is done, the planner flies back (return_name)
         self.return_name = "the start"
+        # a mission with altitude steps flies each leg to its waypoint's altitude; one with one altitude keeps its
+        # altitude target, as it always flew (logs recorded before altitudes replay unchanged)
+        self.one_altitude = all(mission.altitude_of(i) == mission.altitude for i in range(len(mission.waypoints)))
+        self.altitude_target_m = float(mission.altitude)  # what the last setpoint asked for
+        self.altitude_m: float | None = None  # the vehicle's, at the last steer
+        self.reached_wp = 0  # waypoints whose altitude error is recorded
+        # at each waypoint reached: the vehicle's altitude less the asked, m (None: no altitude known then)
+        self.altitude_errors_m: list[float | None] = []
 
     def read(self, t: float, scan: RangeScan, in_body: bool, at: tuple[float, float] | None) -> None:
         """An obstacle reading of the vehicle's sensors, and where the vehicle was when it came (None: not yet
@@ -78,7 +91,8 @@ class Navigator:
     def sense(self, t: float, pos: tuple[float, float], obstacle_t_s: float) -> None:
         """--virtual-sensor: the reading the mission's true obstacles give, when the planner is due."""
         if self.options.virtual_sensor and self.due(t):
-            self.read(t, self.truth.scan(pos, obstacle_t_s), False, pos)
+            at = None if self.one_altitude else self.altitude_m  # one altitude: sensed there, as it always was
+            self.read(t, self.truth.scan(pos, obstacle_t_s, at), False, pos)
 
     def stale(self, t: float) -> str | None:
         """Why the readings are too old to fly on (None: they are fresh)."""
@@ -111,7 +125,10 @@ class Navigator:
             # (qgc-box.plan flew 144.8 m where `companion plan` flies 160.1; see docs/flying.md)
             self.planner.memory.add_scan(self.scan_at or pos, yaw, self.scan)
             self.scan = None
+        self.planner.at_altitude = self.one_altitude or self.altitude_m is None or abs(
+            self.altitude_m - self.mission.altitude_of(self.planner.wp)) <= ALTITUDE_ACCEPTANCE_M
         out = self.planner.step(t, pos, yaw)
+        self._record_altitudes(out.waypoint_index)
         self.planned_t, self.planned = t, out
         self.profile = SpeedProfile(out.path, self.limits, stops=out.stops)
         if out.mode is PlannerMode.FAILED:
@@ -119,14 +136,40 @@ class Navigator:
         return out, self._stuck(t, pos, out.waypoint_index)
 
     def steer(self, pos: tuple[float, float], velocity: tuple[float, float], out: PlannerOutput,
-              flavour: str) -> Steer:
-        """The setpoint for this position along the plan's speed profile."""
+              flavour: str, altitude_m: float | None = None, climb_m_s: float = 0.0) -> Steer:
+        """The setpoint for this position along the plan's speed profile, and toward the leg's altitude (the
+        vehicle at altitude_m, climbing at climb_m_s) with the flavour's vertical limits: a horizontal speed that
+        reaches the waypoint no sooner than its altitude (3D braking)."""
+        self.altitude_m = altitude_m
+        vertical = self._vertical(out, flavour, altitude_m, climb_m_s)
+        cap = math.inf if vertical is None else vertical.speed_cap_m_s(self.planner.remaining_m(pos))
         ref = self.profile.reference(pos, velocity, self.options.feed_forward, self.last_speed,
-                                     TRACKING_LAG_S[flavour])
+                                     TRACKING_LAG_S[flavour], speed_cap_m_s=cap)
         moving = out.mode in FLYING_MODES
         self.last_speed = ref.speed_m_s if moving else None
         yaw = ref.heading_rad if self.options.yaw_along_path and ref.speed_m_s > 0.5 else None
-        return Steer(ref.position, out.mode.value if moving else "HOLD", ref.velocity, yaw)
+        if vertical is None:
+            return Steer(ref.position, out.mode.value if moving else "HOLD", ref.velocity, yaw)
+        self.altitude_target_m = vertical.altitude_m
+        return Steer(ref.position, out.mode.value if moving else "HOLD", ref.velocity, yaw, vertical.altitude_m,
+                     vertical.climb_m_s)
+
+    def _vertical(self, out: PlannerOutput, flavour: str, altitude_m: float | None,
+                  climb_m_s: float) -> VerticalGuidance | None:
+        """Toward the altitude of the waypoint the planner flies to (None: a one-altitude mission, or no altitude
+        known yet)."""
+        if self.one_altitude or altitude_m is None:
+            return None
+        target = self.mission.altitude_of(out.waypoint_index)
+        return vertical_reference(altitude_m, climb_m_s, target, self.mission.vertical_limits(flavour),
+                                  self.options.feed_forward)
+
+    def _record_altitudes(self, waypoint_index: int) -> None:
+        """The altitude error at each waypoint the planner has just counted (reached altitude less asked)."""
+        while self.reached_wp < min(waypoint_index, len(self.mission.waypoints)):
+            asked = self.mission.altitude_of(self.reached_wp)
+            self.altitude_errors_m.append(None if self.altitude_m is None else self.altitude_m - asked)
+            self.reached_wp += 1
 
     def arrived(self, out: PlannerOutput, pos: tuple[float, float]) -> bool:
         """At the last waypoint, as the planner says and within the acceptance radius."""

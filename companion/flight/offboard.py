@@ -59,12 +59,13 @@ class Setpoint:
     ve_m_s: float = 0.0
     feed_forward: bool = False
     yaw_rad: float | None = None
+    vd_m_s: float = 0.0  # down positive (NED): a climb is negative
 
     def held(self) -> Setpoint:
         """The same target as a position-only hold (what a resend without news must be)."""
-        if not self.feed_forward and self.vn_m_s == 0.0 and self.ve_m_s == 0.0:
+        if not self.feed_forward and self.vn_m_s == 0.0 and self.ve_m_s == 0.0 and self.vd_m_s == 0.0:
             return self
-        return dataclasses.replace(self, vn_m_s=0.0, ve_m_s=0.0, feed_forward=False)
+        return dataclasses.replace(self, vn_m_s=0.0, ve_m_s=0.0, vd_m_s=0.0, feed_forward=False)
 
     @property
     def type_mask(self) -> int:
@@ -75,14 +76,15 @@ class Setpoint:
         """The fields of SET_POSITION_TARGET_LOCAL_NED (targets are filled in by the link)."""
         return {"time_boot_ms": self.tag_ms & 0xFFFFFFFF, "coordinate_frame": mavlink.MAV_FRAME_LOCAL_NED,
                 "type_mask": self.type_mask, "x": self.north_m, "y": self.east_m, "z": self.down_m,
-                "vx": self.vn_m_s, "vy": self.ve_m_s, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0,
+                "vx": self.vn_m_s, "vy": self.ve_m_s, "vz": self.vd_m_s, "afx": 0.0, "afy": 0.0, "afz": 0.0,
                 "yaw": 0.0 if self.yaw_rad is None else self.yaw_rad, "yaw_rate": 0.0}
 
     def close_to(self, msg, tolerance_m: float) -> bool:
         """Whether a logged SET_POSITION_TARGET_LOCAL_NED carries this target (float32 on the wire)."""
         return (abs(self.north_m - msg.x) <= tolerance_m and abs(self.east_m - msg.y) <= tolerance_m
                 and abs(self.down_m - msg.z) <= tolerance_m and abs(self.vn_m_s - msg.vx) <= tolerance_m
-                and abs(self.ve_m_s - msg.vy) <= tolerance_m and self.type_mask == msg.type_mask)
+                and abs(self.ve_m_s - msg.vy) <= tolerance_m and abs(self.vd_m_s - msg.vz) <= tolerance_m
+                and self.type_mask == msg.type_mask)
 
 
 def is_armed(heartbeat) -> bool:

@@ -77,6 +77,8 @@ class FlightReport(BaseModel):
     reached: bool
     waypoints_reached: int
     waypoints: int
+    # at each waypoint reached, in order: the vehicle's altitude then less the waypoint's, m (None: not known)
+    altitude_errors_m: list[float | None] = []
     collided: bool
     collisions: list[str]
     min_clearance_m: float | None
@@ -112,7 +114,7 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
     """The report of one flight: `sends_s` are the vehicle times of the setpoints sent while in offboard."""
     rec, m, e = machine.record, machine.mission, machine.ending
     track = [(x, y) for _, x, y, _ in rec.track]
-    clearance = machine.truth.min_clearance([(machine.obstacle_time(t), x, y) for t, x, y in rec.airborne])
+    clearance = machine.obstacles.min_clearance_m  # 3D, over every position the vehicle reported armed
     stats = machine.planner.stats
     end_t = rec.fly_end_t if rec.fly_end_t is not None else (rec.track[-1][0] if rec.track else None)
     ok = e is not None and e.exit_code == ExitCode.OK
@@ -126,7 +128,8 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
         exit_code=e.exit_code if e else 1, ending=e.phase.value if e else machine.phase.value,
         reason=e.reason if e else "the flight did not end", vehicle_state=e.vehicle if e else "unknown",
         reached=ok and e.phase is Phase.FINISHED, waypoints_reached=rec.waypoints_reached,
-        waypoints=len(m.waypoints), collided=bool(rec.collisions),
+        waypoints=len(m.waypoints), altitude_errors_m=[_round(e, 3) for e in machine.nav.altitude_errors_m],
+        collided=bool(rec.collisions),
         collisions=[f"{c.obstacle} at ({c.x_m:.2f}, {c.y_m:.2f}) while {c.phase}" for c in rec.collisions],
         min_clearance_m=_round(clearance, 3), path_length_m=round(geometry.path_length(track), 3),
         flight_time_s=flight_s, mean_speed_m_s=round(length / flight_s, 3) if flight_s > 0 else 0.0,

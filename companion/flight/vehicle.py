@@ -82,6 +82,7 @@ class VehicleState:
         self.mode = "?"
         self.position_local: tuple[float, float, float] | None = None
         self.velocity: tuple[float, float] = (0.0, 0.0)  # m/s, x north / y east
+        self.climb_m_s = 0.0  # m/s, up positive
         self.yaw_rad = 0.0
         self.tag = 0  # time_boot_ms of the newest position
         # local NED of the mission's start (x, y, fixed before arming) and of the ground it armed on (z)
@@ -179,6 +180,7 @@ class VehicleState:
         jump = self._jumped(int(msg.time_boot_ms), (local[0], local[1]), (float(msg.vx), float(msg.vy)))
         self.position_local = local
         self.velocity = (float(msg.vx), float(msg.vy))
+        self.climb_m_s = -float(msg.vz)
         return jump
 
     def place(self, tag: int) -> None:

@@ -6,7 +6,9 @@ committed path is cut back if a new reading blocks it, and the reference walks o
 steps the algorithm's (`Strategy.advance`: APF alone, the hybrid, full-map A* or D* Lite). In flight the
 committed path reaches up to `horizon` metres ahead of the vehicle, the braking distance at cruise speed and
 some; offline (an ideal vehicle that reaches each target) it advances one step a call. A waypoint counts
-once the vehicle itself is within `acceptance_m` of it: the reference waits there until then.
+once the vehicle itself is within `acceptance_m` of it, and at its altitude (`at_altitude`, the navigator's to
+say): the reference waits there until then. Each leg plans on the known obstacles that reach the altitudes it
+flies through (Mission.leg_band, `_known_for_leg`).
 """
 
 from __future__ import annotations
@@ -61,6 +63,9 @@ class Planner:
         # a waypoint counts only once the vehicle itself is this near it
         self.acceptance_m = self.tuning.acceptance_m(cfg.step) if acceptance_m is None else acceptance_m
         self.stats = PlannerStats()
+        # the vehicle is at the leg's altitude (the navigator says, in flight; the ideal vehicle always is): a
+        # waypoint counts only then, so it is reached at its altitude
+        self.at_altitude = True
         self.keep_scanned = keep_scanned  # may be set until the first A* run (a shell that plots does)
         t = self.tuning
         self.traps = TrapDetector(cfg.step, t.trap_window, t.trap_progress_ratio, t.trap_stall_ratio)
@@ -115,7 +120,7 @@ class Planner:
             self._memory_version = self.memory.version
             self._cut_back_if_blocked(t_s, pos)
             self.strategy.on_reading(t_s)
-        if walk.awaiting_vehicle and math.dist(pos, walk.ref) <= self.acceptance_m:
+        if walk.awaiting_vehicle and self.at_altitude and math.dist(pos, walk.ref) <= self.acceptance_m:
             walk.awaiting_vehicle = False
             if self.wp < len(self.waypoints) and math.dist(walk.ref, self.goal) < 1e-9:
                 self._reach_waypoint(t_s)

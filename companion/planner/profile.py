@@ -37,6 +37,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from companion.world.geometry import Vec
+from companion.world.mission import VerticalLimits
 
 CORNER_WINDOW_M = 1.5  # w: the heading change at a vertex is measured this far either side
 CORNER_CUT_M = 0.25  # c: how far an arc may cut a sharp corner (a quarter of the default safety margin)
@@ -62,6 +63,12 @@ ACCEL_SHARE = 0.7
 # the feed-forward points at the path this far ahead (at least PURSUIT_MIN_M): off the path it steers back to
 # it rather than flying parallel to it; and it slows by up to 75 % as the vehicle strays up to OFF_PATH_M
 PURSUIT_S, PURSUIT_MIN_M, OFF_PATH_M = 0.5, 1.0, 2.0
+
+
+# within this of a leg's altitude the vertical target is that altitude, with no climb feed-forward
+ALTITUDE_SETTLED_M = 0.1
+# 3D braking allows the autopilot this long to follow a vertical command (its climb lags the feed-forward)
+VERTICAL_LAG_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -171,9 +178,11 @@ class SpeedProfile:
         return math.sqrt(self.limits.max_accel_m_s2 * min(r_curve, r_cut))
 
     def reference(self, position: Sequence[float], velocity: Sequence[float], feed_forward: bool = True,
-                  last_speed_m_s: float | None = None, reaction_s: float = REACTION_S) -> Guidance:
+                  last_speed_m_s: float | None = None, reaction_s: float = REACTION_S,
+                  speed_cap_m_s: float = math.inf) -> Guidance:
         """The setpoint for a vehicle at `position` with `velocity` (m/s, x north / y east); `last_speed_m_s` is
-        the speed the previous setpoint asked for, if it asked for one on this path."""
+        the speed the previous setpoint asked for, if it asked for one on this path; `speed_cap_m_s` a limit
+        from elsewhere (3D braking: VerticalGuidance.speed_cap_m_s)."""
         i, foot = project(self.path, position)
         s0 = self.s[i] + math.dist(self.path[i], foot)
         heading = self._heading(i) if len(self.path) > 1 else None
@@ -190,6 +199,7 @@ class SpeedProfile:
             if self.s[k] >= at:                 # no corner in that stretch may be taken faster than its limit
                 break
             speed = min(speed, self.v[k])
+        speed = min(speed, speed_cap_m_s)
         if speed < CREEP_M_S and v0 < 2.0 * CREEP_M_S:
             # stopped (or nearly) short of a stop or a sharp turn: a position target a little on, which the
             # autopilot closes at its own pace. Not while the vehicle still moves: to a position target d away
@@ -208,6 +218,56 @@ class SpeedProfile:
         if d < 1e-9:
             return Guidance(target, (speed * math.cos(heading), speed * math.sin(heading)), speed, heading)
         return Guidance(target, (speed * dx / d, speed * dy / d), speed, heading)
+
+
+@dataclass(frozen=True)
+class VerticalGuidance:
+    """What to fly vertically now: an altitude target (m above take-off), a climb rate feed-forward (m/s, up
+    positive), and the least time the vehicle needs to reach the leg's altitude (s, 0 once there)."""
+
+    altitude_m: float
+    climb_m_s: float
+    time_to_go_s: float
+
+    def speed_cap_m_s(self, remaining_m: float) -> float:
+        """3D braking: the horizontal speed that reaches the waypoint, remaining_m away, no sooner than the
+        altitude (inf once the altitude is reached)."""
+        if self.time_to_go_s <= 0.0:
+            return math.inf
+        return remaining_m / (self.time_to_go_s + VERTICAL_LAG_S)
+
+
+def vertical_reference(altitude_m: float, climb_m_s: float, target_m: float, limits: VerticalLimits,
+                       feed_forward: bool = True, accel_share: float = ACCEL_SHARE) -> VerticalGuidance:
+    """The vertical setpoint toward a leg's altitude for a vehicle at altitude_m climbing at climb_m_s: the
+    climb rate is the least of the autopilot's limit that way and the braking limit sqrt(2 a d) (a the
+    acceleration that stops the climb, its share as the horizontal profile plans with); the altitude target
+    leads the vehicle as the horizontal one does (SETPOINT_LEAD_S with the feed-forward, v / k_p without)."""
+    error = target_m - altitude_m
+    if abs(error) <= ALTITUDE_SETTLED_M:
+        return VerticalGuidance(target_m, 0.0, 0.0)
+    up, d = error > 0.0, abs(error)
+    v_max = limits.up_m_s if up else limits.down_m_s
+    a_go = (limits.accel_up_m_s2 if up else limits.accel_down_m_s2) * accel_share
+    a_stop = (limits.accel_down_m_s2 if up else limits.accel_up_m_s2) * accel_share  # a climb stops pointing down
+    v = min(v_max, math.sqrt(2.0 * a_stop * d))
+    lead = min(d, v * (SETPOINT_LEAD_S if feed_forward else 1.0 / POSITION_GAIN))
+    sign = 1.0 if up else -1.0
+    t = _time_to_go_s(d, max(sign * climb_m_s, 0.0), v_max, a_go, a_stop)
+    return VerticalGuidance(altitude_m + sign * lead, sign * v if feed_forward else 0.0, t)
+
+
+def _time_to_go_s(d: float, v0: float, v_max: float, a_go: float, a_stop: float) -> float:
+    """The least time to cover d and stop, from v0 toward the end, at most v_max, accelerating at a_go and
+    braking at a_stop (a trapezoid, or a triangle when d is too short to reach v_max)."""
+    v0 = min(v0, v_max)
+    d_go, d_stop = (v_max ** 2 - v0 ** 2) / (2.0 * a_go), v_max ** 2 / (2.0 * a_stop)
+    if d_go + d_stop <= d:
+        return (v_max - v0) / a_go + (d - d_go - d_stop) / v_max + v_max / a_stop
+    peak = math.sqrt(max((2.0 * d + v0 ** 2 / a_go) / (1.0 / a_go + 1.0 / a_stop), 0.0))
+    if peak < v0:  # too fast to stop in d: braking at once is the best there is
+        return v0 / a_stop
+    return (peak - v0) / a_go + peak / a_stop
 
 
 def reference(path: Sequence[Vec], position: Sequence[float], velocity: Sequence[float], limits: Limits,

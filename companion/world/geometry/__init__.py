@@ -9,7 +9,7 @@ Pure: no I/O, no clocks. Scalar queries for the sim's physics, vectorised ones (
 One module per part, each using only the ones above it; this package names them all, so callers write
 `geometry.Polygon` or `from companion.world.geometry import OccupancyGrid` whatever module holds it:
 
-- shapes: Circle, Polygon (signed distances, rays), standing_at, path_length, min_clearance
+- shapes: Circle, Polygon (signed distances, rays), standing_at, distance_3d, path_length, min_clearance
 - index: ShapeIndex, a bucket grid answering which shapes are near a point; nearest
 - moving: Motion, MovingShape, and Scene, the world's obstacles at any time
 - scan: RangeScan (OBSTACLE_DISTANCE's sector layout) and cast_scan, the range sensor model
@@ -25,6 +25,7 @@ from companion.world.geometry.shapes import (
                                              Polygon,
                                              Shape,
                                              Vec,
+                                             distance_3d,
                                              min_clearance,
                                              path_length,
                                              polygon_area,
@@ -32,5 +33,5 @@ from companion.world.geometry.shapes import (
 )
 
 __all__ = ["TILE", "UINT16_UNKNOWN", "Circle", "Motion", "MovingShape", "OccupancyGrid", "Polygon", "RangeScan",
-           "Scene", "Shape", "ShapeIndex", "Vec", "Window", "cast_scan", "min_clearance", "nearest", "path_length",
-           "polygon_area", "standing_at"]
+           "Scene", "Shape", "ShapeIndex", "Vec", "Window", "cast_scan", "distance_3d", "min_clearance", "nearest",
+           "path_length", "polygon_area", "standing_at"]

@@ -181,6 +181,16 @@ def standing_at(shapes: Iterable[Shape], altitude_m: float) -> list[Shape]:
     return [s for s in shapes if s.top_m is None or s.top_m >= altitude_m]
 
 
+def distance_3d(shape: Shape, p: tuple[float, float], altitude_m: float) -> float:
+    """Distance from a point at altitude_m above take-off to an obstacle standing from the ground to its top
+    (m; negative inside it, then the horizontal depth): beside it, the horizontal distance; above its roof, the
+    distance to the nearest point of the roof or of its top edge."""
+    d = shape.distance(p)
+    if shape.top_m is None or altitude_m <= shape.top_m:
+        return d
+    return math.hypot(max(d, 0.0), altitude_m - shape.top_m)
+
+
 def path_length(points: Sequence[Sequence[float]]) -> float:
     return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(points, points[1:], strict=False)))
 
