@@ -18,8 +18,9 @@ from .vehicle import AirframeLimits
 
 def default_ceiling_m(mission: Mission) -> float:
     """The geofence ceiling both flavours default to: ArduPilot's FENCE_ALT_MAX of 100 m, or higher for a
-    mission that flies higher (its altitude + 50 m)."""
-    return max(100.0, mission.altitude + 50.0)
+    mission that flies higher (its highest altitude, the take-off's or a waypoint's, + 50 m)."""
+    highest = max([mission.altitude, *(mission.altitudes or [])])
+    return max(100.0, highest + 50.0)
 
 
 class AutopilotState(StrEnum):

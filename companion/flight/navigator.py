@@ -194,12 +194,15 @@ class Navigator:
 
     def _stuck(self, t: float, pos: tuple[float, float], wp: int) -> str | None:
         """Stuck is what ends a flight early: for stall_s of vehicle time no waypoint reached, the planned
-        distance left to the waypoint (the committed path, the A* path, then the straight line) not shortened
+        distance left to the waypoint (the committed path, the A* path, then the straight line; and the climb or
+        descent left to its altitude) not shortened
         by PROGRESS_M below its best, and no new ground flown over (a PROGRESS_M cell not flown over on this
         leg). A detour round a trap is progress; hovering or going round in circles is not."""
         if wp >= len(self.planner.waypoints):
             return None
         d = self.planner.remaining_m(pos)
+        if not self.one_altitude and self.altitude_m is not None:  # a climb toward the waypoint is progress too
+            d += abs(self.mission.altitude_of(wp) - self.altitude_m)
         cell = (math.floor(pos[0] / PROGRESS_M), math.floor(pos[1] / PROGRESS_M))
         best = self.progress
         if wp != best.waypoint:
