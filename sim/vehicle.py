@@ -9,7 +9,8 @@ and overshoots a little, as real copters do. Pure: step(dt_s, command) only.
 
 That is the default. An autopilot flavour gives the vehicle its own horizontal controller instead
 (`controller`, sim/position_control.py: PX4's offboard loop, ArduPilot's GUIDED shaper, each
-calibrated on its SITL); the vertical axis and the ground stay as here.
+calibrated on its SITL); the vertical axis and the ground stay as here, within the flavour's vertical limits
+(AirframeLimits: climb and descent rates, upward and downward accelerations).
 """
 
 from __future__ import annotations

@@ -34,6 +34,10 @@ centre bearing): over the 10 shipped missions with obstacles, offline, 846 of th
 scan. Known cells (`known` shapes, the area outside a fence) hold no evidence and are never cleared.
 With forget=False nothing is ever cleared (static worlds), as before.
 
+Per leg (`set_known`): the known shapes are those reaching the leg's altitude band (Mission.shapes), so a leg
+at another altitude swaps the known layer and keeps every sensed cell: a horizontal range sensor says that an
+obstacle reaches the altitude it was seen at, not how tall it is, so its height is never taken as known.
+
 A return the known map already explains adds nothing. A sector reports the nearest of its rays and the
 memory places it at the sector's centre bearing, up to r * tan(increment / 2) beside the real point
 (0.44 m at 10 m with 72 sectors): marked, such a return grows a known obstacle by that much, and a path

@@ -24,6 +24,12 @@ feed-forward the position sits just ahead of the vehicle (the autopilot's positi
 corrects the cross-track error); without it (position-only targets) the position leads by
 v / k_p, so that a position controller with gain k_p flies at about v.
 
+Vertically (`vertical_reference`, a mission with altitude steps): toward the leg's altitude at the least of
+the autopilot's climb or descent limit and sqrt(2 a d) (a its share of the acceleration that stops the climb),
+the altitude target leading the vehicle as the horizontal one does; and the 3D braking: the horizontal speed
+is at most the distance left to the waypoint over the time the climb still needs (a trapezoid from the
+vehicle's climb rate) plus VERTICAL_LAG_S, so the waypoint comes no sooner than its altitude.
+
 `SpeedProfile` (the path-only part: corners and braking) is built once per planner output; the
 `reference` for each position report is a projection and a few square roots. Pure Python: the
 paths are a few dozen points, where numpy's per-call cost would dominate.
