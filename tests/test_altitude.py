@@ -302,3 +302,15 @@ async def test_a_mission_with_altitude_steps_is_flown_at_each_waypoints_altitude
     if autopilot == "px4":  # the vertical setpoints replay exactly as they were sent
         assert main(["replay", str(tmp_path / "steps.tlog"), "--check"]) == 0
 
+
+
+def test_convert_writes_each_waypoints_altitude(tmp_path):
+    doc = steps_doc()
+    doc["home"] = {"lat": 47.397742, "lon": 8.545594, "alt": 488.0}
+    (tmp_path / "steps.json").write_text(json.dumps(doc))
+    assert main(["convert", str(tmp_path / "steps.json"), str(tmp_path / "steps.plan")]) == 0
+    items = json.loads((tmp_path / "steps.plan").read_text())["mission"]["items"]
+    assert [i["Altitude"] for i in items] == [20.0, 40.0, 40.0, 20.0, 0]  # take-off, the three, the landing
+    assert main(["convert", str(tmp_path / "steps.json"), str(tmp_path / "steps.waypoints")]) == 0
+    rows = [line.split("\t") for line in (tmp_path / "steps.waypoints").read_text().splitlines()[1:]]
+    assert [float(r[10]) for r in rows[2:5]] == [40.0, 40.0, 20.0]

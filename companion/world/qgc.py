@@ -499,7 +499,7 @@ def plan_from(doc: dict[str, Any], mission: Mission) -> tuple[dict[str, Any], li
     # the planned home is where the vehicle takes off: our start (the origin of our metres may be elsewhere)
     start = geo(doc.get("start"), mission.start)
     items = [item(1, TAKEOFF, *start, alt)]
-    items += [item(k + 2, WAYPOINT, lat, lon, alt) for k, (lat, lon) in enumerate(points)]
+    items += [item(k + 2, WAYPOINT, lat, lon, mission.altitude_of(k)) for k, (lat, lon) in enumerate(points)]
     items.append(item(len(items) + 1, LAND, points[-1][0], points[-1][1], 0))
     polygons, circles = [], []
     world_doc = doc.get("world", {})
@@ -564,7 +564,7 @@ def waypoints_from(doc: dict[str, Any], mission: Mission) -> tuple[str, list[str
         notes.append("a .waypoints file holds no geofence: the known obstacles are left out")
     amsl, relative = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
     rows = [(0, 1, amsl, WAYPOINT, *start, home.alt), (1, 0, relative, TAKEOFF, 0.0, 0.0, alt)]
-    rows += [(k + 2, 0, relative, WAYPOINT, lat, lon, alt) for k, (lat, lon) in enumerate(points)]
+    rows += [(k + 2, 0, relative, WAYPOINT, lat, lon, mission.altitude_of(k)) for k, (lat, lon) in enumerate(points)]
     rows.append((len(rows), 0, relative, LAND, points[-1][0], points[-1][1], 0.0))
     lines = ["QGC WPL 110"] + ["\t".join(map(repr, (i, cur, frame, cmd, 0.0, 0.0, 0.0, 0.0, lat, lon, z, 1)))
                                for i, cur, frame, cmd, lat, lon, z in rows]
