@@ -82,14 +82,18 @@ def test_a_non_finite_altitude_is_refused_by_the_model():
     assert err.value.path == "$.altitudes[1]"
 
 
-def test_a_waypoint_is_checked_against_what_reaches_its_own_altitude():
+def test_a_waypoint_is_checked_against_what_reaches_the_legs_to_and_from_it():
     doc = steps_doc()
-    doc["waypoints"][1] = [80.0, 0.0]  # on the 30 m building's roof, at 40 m: flown over
+    doc["waypoints"][1] = [80.0, 0.0]  # over the 30 m building's roof at 40 m, and on at 40 m: flown over
+    doc["altitudes"] = [40.0, 40.0, 40.0]
     assert parse_mission(doc, "m.json").waypoints[1] == (80.0, 0.0)
-    doc["altitudes"][1] = 31.0  # 1 m above its roof: within the 2 m vertical margin
-    with pytest.raises(MissionError) as err:
-        parse_mission(doc, "m.json")
-    assert err.value.path == "$.waypoints[1]" and "30 m building" in err.value.message
+    for altitudes in ([40.0, 31.0, 31.0], [40.0, 40.0, 20.0]):  # 1 m over the roof (within the 2 m vertical
+        doc["altitudes"] = altitudes  # margin); or the next leg descends to 20 m, starting inside it
+        with pytest.raises(MissionError) as err:
+            parse_mission(doc, "m.json")
+        low = min(altitudes[1:])
+        assert err.value.path == "$.waypoints[1]" and "30 m building" in err.value.message
+        assert err.value.message.endswith(f"on a leg that flies down to {low:g} m")
 
 
 # -- the band filter ---------------------------------------------------------------------------------------

@@ -651,7 +651,9 @@ def _check_motion(source: str, mission: Mission) -> None:
 
 def _check_placement(source: str, mission: Mission) -> None:
     """Start, waypoints and rally points inside the bounds and outside every inflated obstacle that reaches their
-    altitude (less the planner's vertical_margin: `shapes`).
+    altitude (less the planner's vertical_margin: `shapes`). A waypoint ends one leg and starts the next, so the
+    lower of the two legs' bands counts (one over a roof, followed by a descent below it, would start that leg
+    inside the building's inflated area); the start, the first leg's.
 
     The first offending point in file order is reported (the start, then each waypoint), and for it the
     first obstacle in file order. Each point asks only the obstacles near it (geometry.ShapeIndex, a bucket
@@ -673,9 +675,12 @@ def _check_placement(source: str, mission: Mission) -> None:
             indexes[altitude_m] = geometry.ShapeIndex(mission.shapes(band=(altitude_m, altitude_m)))
         return indexes[altitude_m]
 
+    def lowest(i: int) -> float:  # the lowest altitude the legs to and from waypoint i fly through
+        return min(mission.leg_band(k)[0] for k in (i, i + 1) if k < len(mission.waypoints))
+
     rally = [(f"$.rally_points[{k}].at", r.at, float(r.altitude)) for k, r in enumerate(mission.rally_points)]
-    for path, p, alt in [("$.start", mission.start, float(mission.altitude)),
-                         *((f"$.waypoints[{i}]", w, mission.altitude_of(i)) for i, w in enumerate(mission.waypoints)),
+    for path, p, alt in [("$.start", mission.start, mission.leg_band(0)[0]),
+                         *((f"$.waypoints[{i}]", w, lowest(i)) for i, w in enumerate(mission.waypoints)),
                          *rally]:
         if not (x0 <= p[0] <= x1 and y0 <= p[1] <= y1):
             raise MissionError(source, path, f"point is outside the world bounds {[[x0, y0], [x1, y1]]}", list(p))
@@ -685,7 +690,8 @@ def _check_placement(source: str, mission: Mission) -> None:
                 raise MissionError(
                     source, path,
                     f"point is {max(d, 0.0):.2f} m from {shape.name}, inside its inflated area "
-                    f"(vehicle radius + safety margin = {infl:.2f} m)", list(p))
+                    f"(vehicle radius + safety margin = {infl:.2f} m)"
+                    + ("" if mission.altitudes is None else f" on a leg that flies down to {alt:g} m"), list(p))
 
 
 MAX_FROM_HOME_M = 20_000.0  # one flat mission frame: PX4's projection is exact from home, the planner's map is not
