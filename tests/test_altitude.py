@@ -262,6 +262,26 @@ def test_the_profile_brakes_in_3d_a_horizontal_speed_that_arrives_with_the_altit
     assert 40.0 / capped.speed_m_s >= climb.time_to_go_s  # the waypoint no sooner than its altitude
 
 
+def test_a_waypoint_counts_only_at_its_altitude_and_its_error_is_recorded():
+    from companion.flight.navigator import ALTITUDE_ACCEPTANCE_M, Navigator
+
+    m = steps(waypoints=[[10, 0], [20, 0], [30, 0]])  # short legs: the vehicle stands at each while it climbs
+    nav = Navigator(m, MachineOptions(known_map=True), TrueObstacles(m))
+    nav.start(0.0)
+    out, _ = nav.plan(0.0, (0.0, 0.0), 0.0)
+    pos, t = (10.0, 0.0), 0.0
+    for altitude in (20.0, 30.0, 40.0 - 2 * ALTITUDE_ACCEPTANCE_M):  # over the waypoint, still climbing
+        for _ in range(40):  # 4 s there: far more than the reference needs to reach it
+            t += 0.1
+            steer = nav.steer(pos, (0.0, 0.0), out, "px4", altitude, 1.0)
+            out, _ = nav.plan(t, pos, 0.0)
+        assert out.waypoint_index == 0 and nav.altitude_errors_m == [], altitude
+        assert steer.altitude_m > altitude and steer.climb_m_s > 0.0  # the setpoint still climbs
+    nav.steer(pos, (0.0, 0.0), out, "px4", 39.8, 0.2)
+    out, _ = nav.plan(t + 0.1, pos, 0.0)
+    assert out.waypoint_index == 1 and nav.altitude_errors_m == [pytest.approx(-0.2)]
+
+
 def test_a_setpoint_carries_its_vertical_velocity():
     sp = Setpoint(1.0, 2.0, -40.0, 5, "APF", 3.0, 0.0, True, None, -1.5)
     fields = sp.fields()
