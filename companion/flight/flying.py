@@ -53,8 +53,9 @@ class FlyingRules:
             out = nav.planned
         elif (out := self._plan(t, pos)) is None:
             return
-        steer = nav.steer(pos, self.vehicle.velocity, out, self.vehicle.flavour)
-        self._emit(steer.target, tag, steer.mode, steer.velocity, steer.yaw_rad)
+        steer = nav.steer(pos, self.vehicle.velocity, out, self.vehicle.flavour, self.vehicle.altitude_m,
+                          self.vehicle.climb_m_s)
+        self._emit(steer.target, tag, steer.mode, steer.velocity, steer.yaw_rad, steer.climb_m_s)
         self._check_done(out, pos, t)
 
     def _plan(self, t: float, pos: tuple[float, float]) -> PlannerOutput | None:

@@ -137,7 +137,7 @@ class FrameRules:
 
     def _check_contact(self, t: float, pos: tuple[float, float], slack_m: float = 0.0) -> None:
         """The flown track against the mission's true obstacles, in every phase: a touch is a collision."""
-        touched = self.obstacles.touched(pos, self.obstacle_time(t), slack_m)
+        touched = self.obstacles.touched(pos, self.obstacle_time(t), slack_m, self.vehicle.altitude_m)
         if touched is not None:
             c = Collision(t, touched, pos[0], pos[1], self._activity())
             self.record.collisions.append(c)

@@ -409,14 +409,14 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
     # -- output -------------------------------------------------------------------------------------
 
     def _emit(self, target: tuple[float, float], tag: int, mode: str, velocity: tuple[float, float] = (0.0, 0.0),
-              yaw_rad: float | None = None) -> None:
+              yaw_rad: float | None = None, climb_m_s: float = 0.0) -> None:
         (x0, y0), (x1, y1) = self.mission.world.bounds
         x, y = min(max(target[0], x0), x1), min(max(target[1], y0), y1)  # never outside the bounds
         north, east = self.vehicle.to_local(x, y)
         if yaw_rad is None and self.options.yaw_along_path and self.setpoint is not None:
             yaw_rad = self.setpoint.yaw_rad  # slow or holding: keep the last heading asked for
-        self.setpoint = Setpoint(north, east, self.vehicle.anchor[2] - self.mission.altitude, tag, mode,
-                                 velocity[0], velocity[1], self.options.feed_forward, yaw_rad)
+        self.setpoint = Setpoint(north, east, self.vehicle.anchor[2] - self.nav.altitude_target_m, tag, mode,
+                                 velocity[0], velocity[1], self.options.feed_forward, yaw_rad, -climb_m_s)
         if self.streaming:
             self._out.append(SendSetpoint(self.setpoint))
 

@@ -457,12 +457,12 @@ def _route_rows(doc: dict[str, Any], mission: Mission, points: list[tuple[float,
             else:
                 rows.append((act.command, MISSION_FRAME, tuple(act.params[:4]), *act.params[4:]))
 
-    altitudes = mission.altitudes or [mission.altitude] * len(points)
     for k, (lat, lon) in enumerate(points):
         task = mission.task(k)
         given = given_tasks[k] if k < len(given_tasks) and isinstance(given_tasks[k], dict) else {}
         actions(task.leg, given.get("leg") or [])
-        rows.append((WAYPOINT, relative, (task.hold, task.acceptance or 0, 0, 0), lat, lon, altitudes[k]))
+        rows.append((WAYPOINT, relative, (task.hold, task.acceptance or 0, 0, 0), lat, lon,
+                     mission.altitude_of(k)))
         actions(task.reached, given.get("reached") or [])
     return rows
 
