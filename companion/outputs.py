@@ -14,6 +14,7 @@ create it (`Path(path).parent.mkdir(parents=True, exist_ok=True)`, as `companion
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import tempfile
@@ -51,6 +52,14 @@ _PLANNER_STAMP = re.compile(r"^t=\d+(\.\d+)?s ")  # the planner's own time stamp
 # the planner's arrival: "waypoint 2/2 reached at (x, y)"; at the mission's last waypoint the flight machine says
 # "last waypoint reached at ..." too, and with --on-finish return the planner counts the start as one more
 _PLANNER_ARRIVAL = re.compile(r"^waypoint (\d+)/\d+ reached at ")
+
+
+def clearance_text(clearance_m: float | None) -> str:
+    """The least clearance as a summary line says it: none known, no obstacle ever in range (an infinite
+    clearance), or metres."""
+    if clearance_m is None:
+        return "n/a"
+    return f"{clearance_m:.2f} m" if math.isfinite(clearance_m) else "none (no obstacle on the way)"
 
 
 def without_stamp(text: str) -> str:

@@ -26,6 +26,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle as CirclePatch  # noqa: E402
 from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
+from companion.outputs import clearance_text  # noqa: E402
 from companion.world import geometry  # noqa: E402
 from companion.world.mission import Mission  # noqa: E402
 
@@ -228,7 +229,7 @@ def plot_plan(mission: Mission, result, out: str | Path, known_map: bool = False
     draw_path(ax, result.path, result.modes)  # the ideal vehicle is at the reference: each point's own mode
     verdict = "reached" if result.reached else f"FAILED: {result.failure}"
     ax.set_title(f"{mission.name} - {result.algorithm}{', known map' if known_map else ''}: {verdict}\n"
-                 f"path {result.path_length_m:.1f} m, min clearance {result.min_clearance_m:.2f} m, "
+                 f"path {result.path_length_m:.1f} m, min clearance {clearance_text(result.min_clearance_m)}, "
                  f"{a_star_work(result.astar_runs, result.cells_expanded)}", fontsize=10)
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, framealpha=0.85)  # never over the map
     return save(fig, out)
@@ -252,14 +253,10 @@ def plot_flight(mission: Mission, controller, out: str | Path) -> Path:
     clearance = controller.obstacles.min_clearance_m
     clearance = round(clearance, 3) if np.isfinite(clearance) else None
     ax.set_title(f"{mission.name}: flown track ({controller.phase.value})\n"
-                 f"path {length:.1f} m, min clearance {_metres(clearance)}, "
+                 f"path {length:.1f} m, min clearance {clearance_text(clearance)}, "
                  f"{a_star_work(stats.astar_runs, stats.cells_expanded)}", fontsize=10)
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, framealpha=0.85)  # never over the map
     return save(fig, out)
-
-
-def _metres(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.2f} m"
 
 
 def plot_replay(mission: Mission, replay, out: str | Path, title: str = "") -> Path:

@@ -11,7 +11,7 @@ import time
 import pytest
 
 from companion.commands import bench, cli, options
-from companion.outputs import Verbosity, describe_faults, verbosity_of, without_stamp
+from companion.outputs import Verbosity, clearance_text, describe_faults, verbosity_of, without_stamp
 from companion.planner import astar
 from companion.world.mission import Faults, FaultWindow, LinkFaults, PositionJump
 from tests.conftest import MISSIONS
@@ -98,6 +98,13 @@ def test_plan_prints_the_summary_by_default_and_the_planners_reasoning_with_v(ca
     assert verbose[-3:] == default[:2] + verbose[-1:] and any(line.startswith("A* run 1: ") for line in verbose)
     assert not any(line.startswith("t=") for line in verbose)
 
+
+
+def test_a_flight_past_no_obstacle_says_so_instead_of_an_infinite_clearance(capsys):
+    assert cli.main(["plan", str(MISSIONS / "loiter-jump.plan")]) == 0
+    summary = capsys.readouterr().out
+    assert "min clearance none (no obstacle on the way)" in summary and "inf" not in summary
+    assert [clearance_text(None), clearance_text(1.234)] == ["n/a", "1.23 m"]
 
 # -- waiting is never silent --------------------------------------------------------------------
 

@@ -11,7 +11,7 @@ import time
 
 from companion.commands.options import add_verbosity_arguments, bad_input, say, warm_up_astar
 from companion.exitcode import ExitCode
-from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, plot_help
+from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, clearance_text, plot_help
 from companion.planner import offline
 from companion.world.load import load_mission
 from companion.world.mission import ALGORITHMS
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         verdict = "reached" if result.reached else f"NOT reached: {result.failure}"
         print(f"{mission.name} [{result.algorithm}{', known map' if args.known_map else ''}]: {verdict}")
         print(f"  waypoints {result.waypoints_reached}/{result.waypoints}, path {result.path_length_m:.1f} m, "
-              f"min clearance {result.min_clearance_m:.2f} m, collided: {'yes' if result.collided else 'no'}")
+              f"min clearance {clearance_text(result.min_clearance_m)}, collided: {'yes' if result.collided else 'no'}")
         print(f"  A* runs {result.astar_runs}, cells expanded {result.cells_expanded}, "
               f"mode switches {result.mode_switches}, planning time {result.planning_time_s * 1e3:.1f} ms")
         if args.plot:

@@ -57,7 +57,7 @@ from companion.link.clock import VehicleClock
 from companion.link.ids import AUTOPILOT_COMPONENT
 from companion.link.relay import LinkError, Relay, stamp
 from companion.link.tlog import TlogError, TlogWriter
-from companion.outputs import Verbosity, verbosity_of
+from companion.outputs import Verbosity, clearance_text, verbosity_of
 from companion.world.mission import Mission, mission_dict
 
 SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well above
@@ -550,7 +550,7 @@ class Flight:
         verdict = "REACHED" if r.reached else r.ending.upper()
         say(f"{r.mission} [{r.autopilot}, {r.speedup:.3g}x]: {verdict}"
             + (f" - {r.reason}" if r.reason else "") + f"; vehicle: {r.vehicle_state}")
-        clearance = "n/a" if r.min_clearance_m is None else f"{r.min_clearance_m:.2f} m"
+        clearance = clearance_text(r.min_clearance_m)
         collided = "yes" if r.collided else "no"
         say(f"  waypoints {r.waypoints_reached}/{r.waypoints}, path {r.path_length_m:.1f} m, "
             f"flight {r.flight_time_s:.1f} s, min clearance {clearance}, collided: {collided}")

@@ -31,7 +31,7 @@ from companion.link.ids import (
     is_autopilot_heartbeat,
 )
 from companion.link.statustext import StatusTextReader
-from companion.outputs import Verbosity, describe_faults, without_stamp
+from companion.outputs import Verbosity, clearance_text, describe_faults, without_stamp
 from companion.replay.load import LoadedLog
 from companion.replay.rerun import TOLERANCE_M, Rerun
 
@@ -283,7 +283,7 @@ def print_summary(s: dict[str, Any], verbosity: Verbosity = Verbosity.NORMAL) ->
             p(f"    {mc['t_s']:7.2f} s  {mc['from']} -> {mc['to']}: by {mc['by']}")
     f = s["flight"]
     if "waypoints" in f:
-        clearance = "n/a" if f["min_clearance_m"] is None else f"{f['min_clearance_m']:.2f} m"
+        clearance = clearance_text(f["min_clearance_m"])
         p(f"  flown: path {f['path_length_m']:.1f} m in {f['flight_time_s']:.1f} s, waypoints "
           f"{f['waypoints_reached']}/{f['waypoints']}, min clearance {clearance}")
         for c in f["collisions"]:
@@ -396,7 +396,7 @@ class PlotView:
 
 def plot_title(s: dict[str, Any]) -> str:
     f, v, e = s["flight"], s["vehicle"], s["ending"] or {}
-    clearance = "n/a" if f.get("min_clearance_m") is None else f"{f['min_clearance_m']:.2f} m"
+    clearance = clearance_text(f.get("min_clearance_m"))
     return (f"{s['mission']} replayed from {Path(s['log']).name} ({v['autopilot']}, {s['speedup']:g}x): "
             f"{e.get('phase')}\npath {f['path_length_m']:.1f} m, waypoints {f.get('waypoints_reached')}/"
             f"{f.get('waypoints')}, min clearance {clearance}, A* runs {f.get('astar_runs')}, "
