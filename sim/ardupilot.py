@@ -19,7 +19,7 @@ from companion.world.mission import Mission
 
 from . import position_control as pc
 from .auto_mission import AP_REACHED_DO, AutoPolicy
-from .flavour import AutopilotState, Flavour, default_ceiling_m
+from .flavour import AutopilotState, DeviceAnswer, Flavour, default_ceiling_m
 from .params import INT8, INT16, ParamDef, ParamTable
 from .position_control import ArduPilotControl
 from .vehicle import AirframeLimits
@@ -32,6 +32,9 @@ HOLD_MODES = ("loiter", "brake", "poshold", "alt_hold", "stabilize")
 FENCE_ACTION = {0: None, 1: "rtl", 2: "land", 3: "rtl", 4: "hold", 5: "rtl"}
 
 M = mavlink
+MOTOR_OUTPUTS = 4  # a quad's SERVO1-4_FUNCTION are its motors (33-36): DO_SET_SERVO may not move them
+SERVO_OUTPUTS = 16
+RELAYS = 6  # AP_Relay's instances
 # REQUEST_DATA_STREAM groups, as ArduPilot's SRn_* groups (only the messages the sim has).
 # OBSTACLE_DISTANCE is the sim's range sensor; it rides in EXTRA3 with ArduPilot's
 # DISTANCE_SENSOR, or can be asked for alone with SET_MESSAGE_INTERVAL 330.
@@ -110,6 +113,14 @@ class ArduPilot(Flavour):
             ParamDef("FENCE_ALT_MAX", default_ceiling_m(mission), min=10.0, max=1000.0, unit="m",
                      description="geofence ceiling above home (ArduPilot's default 100 m; higher for a mission "
                      "flown higher)"),
+            ParamDef("GRIP_ENABLE", 0, INT8, 0, 1, description="a gripper is fitted: DO_GRIPPER is done (ArduPilot's "
+                     "default 0: DO_GRIPPER FAILED)"),
+            ParamDef("CHUTE_ENABLED", 0, INT8, 0, 1, description="the parachute is armed: a DO_PARACHUTE release "
+                     "fires it (0: accepted, \"Parachute: Not enabled\")"),
+            ParamDef("CAM1_TYPE", 0, INT8, 0, 7, description="a camera backend: the camera commands are done "
+                     "(ArduPilot's default 0: FAILED)"),
+            ParamDef("MNT1_TYPE", 0, INT8, 0, 9, description="a mount backend: DO_MOUNT_CONTROL is done "
+                     "(ArduPilot's default 0: FAILED)"),
         ]
 
     def custom_mode(self, mode: str) -> int:
@@ -183,6 +194,42 @@ class ArduPilot(Flavour):
 
     def fence_ceiling_m(self, p: ParamTable) -> float:
         return p["FENCE_ALT_MAX"]
+
+    def device_answer(self, command: int, p: list[float], params: ParamTable) -> DeviceAnswer | None:
+        """ArduCopter's answers (AP:libraries/GCS_MAVLink/GCS_Common.cpp handle_command_int_packet and
+        AP:ArduCopter/GCS_Mavlink.cpp):
+        - DO_GRIPPER: FAILED unless GRIP_ENABLE, or for an action (param2) other than 0 release / 1 grab;
+        - DO_SET_SERVO / DO_REPEAT_SERVO (handle_servorelay_message, AP_ServoRelayEvents): FAILED for an output
+          that is a motor or does not exist ("ServoRelayEvent: Channel N is already in use"), else ACCEPTED;
+          DO_SET_RELAY / DO_REPEAT_RELAY: ACCEPTED for one of the RELAYS;
+        - DO_PARACHUTE (handle_MAV_CMD_DO_PARACHUTE): ACCEPTED for 0 disable, 1 enable, 2 release (a release
+          without CHUTE_ENABLED only says "Parachute: Not enabled", parachute_manual_release), else FAILED;
+        - DO_AUX_FUNCTION (handle_command_do_aux_function): DENIED for a switch position (param2) above 2;
+        - the camera's (handle_command_camera) and the mount's (handle_command_mount): FAILED without a backend
+          (CAM1_TYPE, MNT1_TYPE 0)."""
+        ok, failed = M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_FAILED
+        if command == M.MAV_CMD_DO_GRIPPER:
+            return DeviceAnswer(ok if params["GRIP_ENABLE"] and round(p[1]) in (0, 1) else failed)
+        if command in (M.MAV_CMD_DO_SET_SERVO, M.MAV_CMD_DO_REPEAT_SERVO):
+            channel = round(p[0])
+            if MOTOR_OUTPUTS < channel <= SERVO_OUTPUTS:
+                return DeviceAnswer(ok)
+            return DeviceAnswer(failed, f"ServoRelayEvent: Channel {channel} is already in use")
+        if command in (M.MAV_CMD_DO_SET_RELAY, M.MAV_CMD_DO_REPEAT_RELAY):
+            return DeviceAnswer(ok if 0 <= round(p[0]) < RELAYS else failed)
+        if command == M.MAV_CMD_DO_PARACHUTE:
+            action = round(p[0])
+            if action not in (0, 1, 2):
+                return DeviceAnswer(failed)
+            return DeviceAnswer(ok, "Parachute: Not enabled" if action == 2 and not params["CHUTE_ENABLED"] else None)
+        if command == M.MAV_CMD_DO_AUX_FUNCTION:
+            return DeviceAnswer(M.MAV_RESULT_DENIED if p[1] > 2 else ok)
+        if command in (M.MAV_CMD_DO_DIGICAM_CONTROL, M.MAV_CMD_DO_DIGICAM_CONFIGURE, M.MAV_CMD_DO_SET_CAM_TRIGG_DIST,
+                       M.MAV_CMD_IMAGE_START_CAPTURE, M.MAV_CMD_IMAGE_STOP_CAPTURE):
+            return DeviceAnswer(ok if params["CAM1_TYPE"] else failed)
+        if command in (M.MAV_CMD_DO_MOUNT_CONTROL, M.MAV_CMD_DO_MOUNT_CONFIGURE):
+            return DeviceAnswer(ok if params["MNT1_TYPE"] else failed)
+        return None
 
     def default_streams(self, mission: Mission) -> dict[int, float]:
         return {M.MAVLINK_MSG_ID_HEARTBEAT: 1.0}

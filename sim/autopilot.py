@@ -618,6 +618,9 @@ class Autopilot:
             result, why, after = self._run_command(command, p)
         except (ValueError, OverflowError) as err:  # NaN where a number was needed, and the like
             result, why = M.MAV_RESULT_DENIED, f"command {command}: {err}"
+        if result is None:  # the module that would answer is not running: no one answers
+            self.truth.dropped["command_unanswered"] += 1
+            return
         sysid, compid = self._reply_to(msg)
         self._emit(M.MAVLink_command_ack_message(command, result, 0, 0, sysid, compid))
         if result != M.MAV_RESULT_ACCEPTED:
@@ -626,8 +629,8 @@ class Autopilot:
             self._warn(why, M.MAV_SEVERITY_WARNING if result == M.MAV_RESULT_DENIED else M.MAV_SEVERITY_INFO)
         self._emit(after)
 
-    def _run_command(self, command: int, p: list[float]) -> tuple[int, str | None, list[Msg]]:
-        """(MAV_RESULT, a reason to print, messages to send after the ACK)."""
+    def _run_command(self, command: int, p: list[float]) -> tuple[int | None, str | None, list[Msg]]:
+        """(MAV_RESULT or None for no answer at all, a reason to print, messages to send after the ACK)."""
         ok, denied = M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED
         if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
             if not math.isfinite(p[0]) or round(p[0]) not in (0, 1):  # PX4: "Unsupported ARM_DISARM param"
@@ -694,6 +697,8 @@ class Autopilot:
             # PX4 rounds each parameter: int(p + 0.5); the instance (param3) is ignored, the sim has one of each
             unit, kind = as_int(p[0] + 0.5, -1), as_int(p[1] + 0.5, -1)
             return self.faults.injected.inject(unit, kind, self.t_s), None, []
+        if (device := self.flavour.device_answer(command, p, self.params)) is not None:
+            return device.result, device.text, []  # a gripper, servo, camera, ... (sim/px4.py, sim/ardupilot.py)
         return M.MAV_RESULT_UNSUPPORTED, None, []
 
     _force = False

@@ -8,6 +8,7 @@ it differs in a transition it overrides one row of the table (`transitions`).
 from __future__ import annotations
 
 from enum import StrEnum
+from typing import NamedTuple
 
 from companion.world.mission import Mission
 
@@ -34,6 +35,15 @@ class AutopilotState(StrEnum):
     LAND = "land"
     RTL = "rtl"
     LANDED = "landed"  # touched down, armed, until the auto-disarm
+
+
+class DeviceAnswer(NamedTuple):
+    """How an autopilot answers a device command (a gripper, servo, relay, camera, mount, parachute) sent as
+    COMMAND_LONG: its MAV_RESULT (None: no COMMAND_ACK at all, the module that would answer is not running), and
+    what it says of it (a STATUSTEXT, None: nothing)."""
+
+    result: int | None
+    text: str | None = None
 
 
 class Flavour:
@@ -120,6 +130,11 @@ class Flavour:
 
     def velocity_timeout_s(self, p: ParamTable) -> float | None:
         """Velocity targets older than this are dropped (ArduPilot GUID_TIMEOUT); None: never."""
+        return None
+
+    def device_answer(self, command: int, p: list[float], params: ParamTable) -> DeviceAnswer | None:
+        """The answer to device command `command` with params p (param1-7); None: not a device command of this
+        autopilot's (the autopilot answers UNSUPPORTED, as to any command it does not know)."""
         return None
 
     def default_streams(self, mission: Mission) -> dict[int, float]:

@@ -18,7 +18,7 @@ from companion.world.mission import Mission
 
 from . import position_control
 from .auto_mission import AutoPolicy
-from .flavour import AutopilotState, Flavour, default_ceiling_m
+from .flavour import AutopilotState, DeviceAnswer, Flavour, default_ceiling_m
 from .params import INT32, ParamDef, ParamTable
 from .position_control import PX4Control
 from .vehicle import AirframeLimits
@@ -33,6 +33,19 @@ MODES = {  # name -> (main, sub)
 OBL_ACTION = {0: "hold", 1: "hold", 2: "hold", 3: "rtl", 4: "land", 5: "hold", 6: "kill", 7: "kill"}
 # GF_ACTION values: 0 None, 1 Warning, 2 Hold mode, 3 Return mode, 4 Terminate, 5 Land mode.
 GF_ACTION = {0: None, 1: None, 2: "hold", 3: "rtl", 4: "kill", 5: "land"}
+# The device commands Commander::handle_command (PX4:src/modules/commander/Commander.cpp) leaves to the module
+# that does them ("handled by other parts of the system"), with the parameter that starts that module: it answers
+# them when it runs, and no one answers when it does not. DO_GRIPPER: payload_deliverer (PD_GRIPPER_EN;
+# PX4:src/modules/payload_deliverer/payload_deliverer.cpp answers ACCEPTED once released); the camera trigger's
+# (TRIG_MODE > 0; PX4:src/drivers/camera_trigger/camera_trigger.cpp); the mount's (MNT_MODE_IN >= 0;
+# PX4:src/modules/gimbal). DO_SET_ACTUATOR is in the same list, and the actuator outputs take it unanswered.
+M = mavlink
+MODULE_COMMANDS = {M.MAV_CMD_DO_GRIPPER: "PD_GRIPPER_EN", M.MAV_CMD_DO_DIGICAM_CONTROL: "TRIG_MODE",
+                   M.MAV_CMD_DO_DIGICAM_CONFIGURE: "TRIG_MODE", M.MAV_CMD_DO_SET_CAM_TRIGG_DIST: "TRIG_MODE",
+                   M.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL: "TRIG_MODE", M.MAV_CMD_DO_TRIGGER_CONTROL: "TRIG_MODE",
+                   M.MAV_CMD_DO_MOUNT_CONTROL: "MNT_MODE_IN", M.MAV_CMD_DO_MOUNT_CONFIGURE: "MNT_MODE_IN",
+                   M.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW: "MNT_MODE_IN", M.MAV_CMD_DO_SET_ACTUATOR: None}
+MODULE_OFF = {"PD_GRIPPER_EN": 0, "TRIG_MODE": 0, "MNT_MODE_IN": -1}  # the value with which the module is not started
 
 
 
@@ -111,6 +124,12 @@ class PX4(Flavour):
             ParamDef("GF_MAX_VER_DIST", default_ceiling_m(mission), min=0.0, max=10000.0, unit="m",
                      description="geofence ceiling above home, 0: none (PX4's default is 0; the sim fences the "
                      "mission)"),
+            ParamDef("PD_GRIPPER_EN", 0, INT32, 0, 1, description="the payload deliverer runs and answers DO_GRIPPER "
+                     "(PX4's default 0: DO_GRIPPER goes unanswered)"),
+            ParamDef("TRIG_MODE", 0, INT32, 0, 4, description="the camera trigger runs and answers DO_DIGICAM_CONTROL "
+                     "and DO_SET_CAM_TRIGG_* (PX4's default 0: unanswered)"),
+            ParamDef("MNT_MODE_IN", -1, INT32, -1, 4, description="the gimbal input runs and answers "
+                     "DO_MOUNT_CONTROL (PX4's default -1: unanswered)"),
         ]
 
     def custom_mode(self, mode: str) -> int:
@@ -174,6 +193,17 @@ class PX4(Flavour):
 
     def fence_ceiling_m(self, p: ParamTable) -> float:
         return p["GF_MAX_VER_DIST"] if p["GF_MAX_VER_DIST"] > 0 else math.inf
+
+    def device_answer(self, command: int, p: list[float], params: ParamTable) -> DeviceAnswer | None:
+        """PX4: a module's command is answered ACCEPTED while its module runs and not at all otherwise
+        (MODULE_COMMANDS); the rest (DO_SET_SERVO, DO_SET_RELAY, DO_REPEAT_*, DO_PARACHUTE, DO_AUX_FUNCTION,
+        IMAGE_START_CAPTURE) fall to Commander's default, UNSUPPORTED."""
+        if command not in MODULE_COMMANDS:
+            return None
+        param = MODULE_COMMANDS[command]
+        if param is None or params[param] == MODULE_OFF[param]:
+            return DeviceAnswer(None)
+        return DeviceAnswer(mavlink.MAV_RESULT_ACCEPTED)
 
     def default_streams(self, mission: Mission) -> dict[int, float]:
         # PX4 streams all of these unasked. The rates are PX4's onboard-link rates, with

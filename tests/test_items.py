@@ -261,7 +261,7 @@ def test_a_device_item_is_recorded_for_the_autopilot_when_its_leg_starts_after_t
     (t, command), = v.machine.nav.items.commands
     first, last = at_point(v, (20, 0))
     assert command.command == 211 and abs(t - (first + 3)) <= 0.2 and t < last  # once the hold is over
-    assert "line 4: MAV_CMD 211 (1, 0, 0, 0, 0, 0, 0) reached: recorded for the autopilot (not sent yet)" in v.said()
+    assert "line 4: MAV_CMD_DO_GRIPPER (211) (1, 0, 0, 0, 0, 0, 0) reached: sent to the autopilot" in v.said()
 
 
 # -- the shipped examples: offline, and against the built-in sim --------------------------------------------------

@@ -45,6 +45,7 @@ from companion.flight.requests import (
     OFFBOARD_TRIES,
     READINGS_WAIT_S,
     Asked,
+    DeviceRequests,
     RequestRules,
     command_long,
 )
@@ -142,6 +143,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         self._in_mission_seen = False
         self.phase = Phase.CONNECTING
         self.record = FlightRecord()
+        self.devices = DeviceRequests(self.record.device_commands)  # the mission's device commands (requests.py)
         self.ending: Ending | None = None
         self.setpoint: Setpoint | None = None
         self.streaming = False
@@ -372,6 +374,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
 
     def _on_frame(self, e: Frame, t: float) -> None:
         self._asked.streams.saw(e.msg, self.vehicle.sysid)
+        self._device_answer(e.msg, t)
         self._react(ON_NEWS, self.vehicle.take(e.msg, self.record.dropped), e.msg, t)
 
     def _on_output_closed(self, e: OutputClosed, t: float) -> None:
@@ -398,6 +401,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
             self._link_lost(t, t - heard_t)
             return
         self._out.extend(asked.streams.due(t))
+        self._ask_devices(t)
         if self.phase in IN_OFFBOARD and t - self.record.fly_start_t > self.timeout_s:
             self._fault(t, f"the mission did not finish within {self.timeout_s:.0f} s of flight")
             return

@@ -21,6 +21,7 @@ from companion.flight.vocabulary import MachineOptions
 from companion.planner import Planner, PlannerMode, PlannerOutput
 from companion.planner.profile import TRACKING_LAG_S, Limits, SpeedProfile, VerticalGuidance, vertical_reference
 from companion.world.geometry import RangeScan
+from companion.world.items import command_name
 from companion.world.mission import ARDUCOPTER_RALLY_LIMIT_M, DeviceCommand, ItemAction, Mission
 
 PROGRESS_M = 2.0  # nearer the waypoint by this much, or a cell this wide not flown over, is progress
@@ -77,7 +78,8 @@ class ItemRunner:
     - DO_CHANGE_SPEED is the speed profile's cruise speed from then on (at most vehicle.max_speed);
       CONDITION_YAW the nose's heading until the next leg starts (AP:ArduCopter/mode_auto.cpp do_yaw, wp_start
       resets it); DO_SET_ROI points the nose at its point until DO_SET_ROI_NONE (autoyaw.cpp, roi);
-    - a device command (gripper, servo, camera, ...) is recorded as reached (`commands`), for the autopilot.
+    - a device command (gripper, servo, camera, ...) is recorded as reached (`commands`): the machine sends it to
+      the autopilot (requests.py DeviceRequests).
     It only says what holds and what the vehicle does: the Navigator steers by it."""
 
     def __init__(self, mission: Mission):
@@ -156,7 +158,7 @@ class ItemRunner:
         else:
             self.commands.append((t_s, act))
             params = ", ".join(f"{p:g}" for p in act.params)
-            said += f"MAV_CMD {act.command} ({params}) reached: recorded for the autopilot (not sent yet)"
+            said += f"{command_name(act.command)} ({params}) reached: sent to the autopilot"
         self.events.append((t_s, said))
 
     def yaw(self, pos: tuple[float, float]) -> float | None:

@@ -63,6 +63,19 @@ class LinkReport(BaseModel):
     sim: dict[str, Any] | None = None  # the built-in sim's counters: frames refused, faults injected
 
 
+class DeviceCommandReport(BaseModel):
+    """One device command of the mission (a gripper, servo, camera, ...) and the autopilot's answer to it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    command: str  # pymavlink's name and the number: MAV_CMD_DO_GRIPPER (211)
+    params: list[float]
+    where: str  # its item in the mission file, and the waypoints reached before it
+    reached_t_s: float  # vehicle time the mission reached it (it went out then)
+    tries: int
+    result: str  # ACCEPTED, DENIED, UNSUPPORTED, FAILED, ...; unanswered; pending: the flight ended first
+
+
 class FlightReport(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -80,6 +93,7 @@ class FlightReport(BaseModel):
     waypoints: int
     # at each waypoint reached, in order: the vehicle's altitude then less the waypoint's, m (None: not known)
     altitude_errors_m: list[float | None] = []
+    device_commands: list[DeviceCommandReport] = []  # in the order the mission reached them
     collided: bool
     collisions: list[str]
     min_clearance_m: float | None
@@ -130,6 +144,9 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
         reason=e.reason if e else "the flight did not end", vehicle_state=e.vehicle if e else "unknown",
         reached=ok and e.phase is Phase.FINISHED, waypoints_reached=rec.waypoints_reached,
         waypoints=len(m.waypoints), altitude_errors_m=[_round(e, 3) for e in machine.nav.altitude_errors_m],
+        device_commands=[DeviceCommandReport(command=r.name, params=list(r.command.params), where=r.where,
+                                             reached_t_s=round(r.reached_t_s, 3), tries=r.tries,
+                                             result=r.result or "pending") for r in rec.device_commands],
         collided=bool(rec.collisions),
         collisions=[f"{c.obstacle} at ({c.x_m:.2f}, {c.y_m:.2f}) while {c.phase}" for c in rec.collisions],
         min_clearance_m=_round(clearance, 3), path_length_m=round(geometry.path_length(track), 3),

@@ -19,11 +19,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.exitcode import ExitCode
 from companion.flight.vocabulary import FINISH_ACTION, Action, ActionDone, Outcome, Phase, Run, SendCommand, Trigger
 from companion.link.ids import COMPANION_COMPONENT
+from companion.world.items import command_name
 
 if TYPE_CHECKING:
+    from companion.flight.navigator import Navigator
     from companion.flight.vehicle import VehicleState
     from companion.flight.vocabulary import FlightRecord, MachineOptions, Out
-    from companion.world.mission import Mission
+    from companion.world.mission import DeviceCommand, Mission
 
 P, T = Phase, Trigger
 ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0
@@ -37,6 +39,14 @@ ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavl
 # QGroundControl re-request theirs. Answered and not flowing is the vehicle's business (ArduPilot sends no
 # LOCAL_POSITION_NED before its EKF has an origin): not asked again
 STREAM_RETRY_S = 1.0
+
+
+# A mission's device command (a gripper, servo, camera, ...) is sent as MAVSDK's MavlinkCommandSender sends a
+# command: up to DEVICE_TRIES times, DEVICE_RETRY_S apart while no COMMAND_ACK comes (MAVSDK:src/mavsdk/core/
+# mavlink_command_sender.h DEFAULT_RETRIES 3; its default timeout 0.5 s, mavsdk_impl.h DEFAULT_TIMEOUT_S), so
+# one unanswered DEVICE_TRIES * DEVICE_RETRY_S = 1.5 s of vehicle time after it first went out is given up
+DEVICE_TRIES, DEVICE_RETRY_S = 3, 0.5
+UNANSWERED = "unanswered"  # a device command's result when no COMMAND_ACK came for any of its tries
 
 
 def command_long(command: int, *params: float) -> SendCommand:
@@ -81,6 +91,82 @@ class StreamRequests:
         self.asked_t, self.answers = t_s, len(ARDUPILOT_STREAMS_HZ) - len(self.unseen)
         return [command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
                 for msg_id, hz in self.unseen.items()]
+
+
+def result_name(result: int) -> str:
+    """ACCEPTED, DENIED, ...: a MAV_RESULT as pymavlink names it, without its prefix."""
+    known = mavlink.enums["MAV_RESULT"].get(result)
+    return known.name.removeprefix("MAV_RESULT_") if known is not None else f"MAV_RESULT {result}"
+
+
+@dataclass
+class DeviceRequest:
+    """One device command of the mission: when the mission reached it, its tries, and the autopilot's answer."""
+
+    command: DeviceCommand
+    name: str  # pymavlink's MAV_CMD name and its number: MAV_CMD_DO_GRIPPER (211)
+    where: str  # its item in the mission file, and the waypoints reached before it
+    reached_t_s: float
+    sent_t_s: float | None = None  # its last try
+    tries: int = 0
+    in_progress: bool = False  # answered IN_PROGRESS: the final answer is waited for, not asked again
+    result: str | None = None  # ACCEPTED, DENIED, UNSUPPORTED, FAILED, ..., UNANSWERED; None: not settled
+    answered_t_s: float | None = None
+
+    def send(self, t_s: float) -> SendCommand:
+        self.sent_t_s, self.tries = t_s, self.tries + 1
+        return command_long(self.command.command, *self.command.params)
+
+
+class DeviceRequests:
+    """The mission's device commands, each sent as COMMAND_LONG once the mission reaches it and settled by the
+    vehicle's COMMAND_ACK or by DEVICE_TRIES tries unanswered. A COMMAND_ACK names only the command, so one of a
+    command is in flight at a time (MAVSDK queues a second of the same command behind the first); the others
+    go on. `requests` is the flight record's list (FlightRecord.device_commands), in the order reached."""
+
+    def __init__(self, requests: list[DeviceRequest]) -> None:
+        self.requests = requests
+
+    def reached(self, t_s: float, command: DeviceCommand, where: str) -> None:
+        self.requests.append(DeviceRequest(command, command_name(command.command), where, t_s))
+
+    def saw(self, msg, sysid: int | None, t_s: float) -> DeviceRequest | None:
+        """A frame: the request it settles (or shows in progress), None: not an answer to one of ours."""
+        if msg.get_type() != "COMMAND_ACK" or msg.get_srcSystem() != sysid or \
+                getattr(msg, "target_component", 0) not in (0, COMPANION_COMPONENT):
+            return None
+        flying = next((r for r in self.requests if r.result is None and r.tries and r.command.command == msg.command),
+                      None)
+        if flying is None:
+            return None
+        if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
+            flying.in_progress = True
+        else:
+            flying.result, flying.answered_t_s = result_name(msg.result), t_s
+        return flying
+
+    def due(self, t_s: float) -> tuple[list[SendCommand], list[DeviceRequest]]:
+        """The COMMAND_LONGs to send now (first tries and tries again), and the requests given up unanswered."""
+        sends: list[SendCommand] = []
+        given_up: list[DeviceRequest] = []
+        busy: set[int] = set()
+        for r in self.requests:
+            if r.result is not None or r.command.command in busy:
+                continue
+            busy.add(r.command.command)
+            if r.tries == 0:
+                sends.append(r.send(t_s))
+            elif not r.in_progress and t_s - r.sent_t_s >= DEVICE_RETRY_S:
+                if r.tries < DEVICE_TRIES:
+                    sends.append(r.send(t_s))
+                else:
+                    r.result = UNANSWERED
+                    busy.discard(r.command.command)
+                    given_up.append(r)
+        if given_up:  # the next of a command given up goes out now, not a step later
+            more, _ = self.due(t_s)
+            sends += more
+        return sends, given_up
 
 
 @dataclass
@@ -140,6 +226,30 @@ class RequestRules:
     _asked: Asked
     _hold_accepted: bool
     _out: list[Out]
+    nav: Navigator
+    devices: DeviceRequests
+
+    def _ask_devices(self, t: float) -> None:
+        """The device commands the mission reached since the last event (the navigator's ItemRunner.commands) and
+        the tries now due go out; one given up is a warning, never an end: the setpoints go on meanwhile."""
+        items, devices = self.nav.items, self.devices
+        for t_s, command in items.commands[len(devices.requests):]:
+            devices.reached(t_s, command, f"{command.source}, after waypoint {items.reached}")
+        sends, given_up = devices.due(t)
+        self._out.extend(sends)
+        for r in given_up:
+            self._event(t, f"WARNING: {r.name} ({r.where}) unanswered after {r.tries} tries in "
+                           f"{r.tries * DEVICE_RETRY_S:g} s: the autopilot may not have done it; the flight goes on")
+
+    def _device_answer(self, msg, t: float) -> None:
+        """A COMMAND_ACK of the vehicle's: the answer to a device command logged; a refusal is a warning."""
+        r = self.devices.saw(msg, self.vehicle.sysid, t)
+        if r is None or r.result is None:
+            return
+        if r.result == "ACCEPTED":
+            self._event(t, f"{r.name} ({r.where}): accepted by the autopilot")
+        else:
+            self._event(t, f"WARNING: {r.name} ({r.where}) refused by the autopilot: {r.result}; the flight goes on")
 
     def _awaited(self) -> Action | None:
         """The action whose answer this phase waits for."""

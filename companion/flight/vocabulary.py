@@ -413,6 +413,7 @@ class FlightRecord:
     statustexts: list[tuple[float, int, str]] = field(default_factory=list)
     dropped: Counter = field(default_factory=Counter)  # invalid frames by type
     waypoints_reached: int = 0
+    device_commands: list = field(default_factory=list)  # requests.py's DeviceRequest: each device command reached
     fly_start_t: float | None = None
     fly_end_t: float | None = None
     output_closed_t: float | None = None
