@@ -22,6 +22,7 @@ from companion.link.ids import COMPANION_COMPONENT
 from companion.world.items import command_name
 
 if TYPE_CHECKING:
+    from companion.flight.guard import AutoGuard
     from companion.flight.navigator import Navigator
     from companion.flight.vehicle import VehicleState
     from companion.flight.vocabulary import FlightRecord, MachineOptions, Out
@@ -228,12 +229,14 @@ class RequestRules:
     _out: list[Out]
     nav: Navigator
     devices: DeviceRequests
+    guard: AutoGuard | None
 
     def _ask_devices(self, t: float) -> None:
         """The device commands the mission reached since the last event (the navigator's ItemRunner.commands) and
-        the tries now due go out; one given up is a warning, never an end: the setpoints go on meanwhile."""
+        the tries now due go out; one given up is a warning, never an end: the setpoints go on meanwhile. Guarding
+        the autopilot's own mission (guarding.py), the autopilot does its DO items itself: none is sent twice."""
         items, devices = self.nav.items, self.devices
-        for t_s, command in items.commands[len(devices.requests):]:
+        for t_s, command in items.commands[len(devices.requests):] if self.guard is None else ():
             devices.reached(t_s, command, f"{command.source}, after waypoint {items.reached}")
         sends, given_up = devices.due(t)
         self._out.extend(sends)
