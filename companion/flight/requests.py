@@ -1,5 +1,6 @@
 """What the flight machine asks of the vehicle and how long it waits: MAVSDK's answers to its actions, the
-retries, the deadlines by phase, and ArduPilot's streams asked for until they are answered.
+retries, the deadlines by phase, ArduPilot's streams asked for until they are answered, and the mission's device
+commands (a gripper, servo, camera, ...: `DeviceRequests`) sent as COMMAND_LONG and settled by their COMMAND_ACK.
 
 `RequestRules` is the part of `FlightMachine` (machine.py) that answers to these: the machine's tables
 `ON_ANSWER`, `ON_RETRY` and `ON_DEADLINE` name its methods, which run on the machine's state and move it with
