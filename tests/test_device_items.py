@@ -15,15 +15,16 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from companion.commands.cli import main
 from companion.flight.machine import MachineOptions, Phase
 from companion.flight.report import build_report
-from companion.flight.requests import DEVICE_RETRY_S, DEVICE_TRIES
+from companion.flight.requests import DEVICE_RETRY_S, DEVICE_TRIES, DeviceRequests
 from companion.flight.shell import Flight, FlyOptions
 from companion.flight.vocabulary import SendCommand, SendSetpoint
 from companion.link.ids import COMPANION_COMPONENT
 from companion.sim.autopilot import Autopilot
 from companion.sim.shell import SimShell
 from companion.world.load import load_mission
+from companion.world.mission import DeviceCommand
 from tests.conftest import MISSIONS, free_port
-from tests.test_flight import Vehicle, mission
+from tests.test_flight import Vehicle, mission, wire
 
 GRIPPER, SERVO, PARACHUTE, AUX = M.MAV_CMD_DO_GRIPPER, M.MAV_CMD_DO_SET_SERVO, M.MAV_CMD_DO_PARACHUTE, \
     M.MAV_CMD_DO_AUX_FUNCTION
@@ -130,6 +131,22 @@ def test_a_second_command_of_the_same_kind_waits_for_the_first_answer_which_name
     assert (release.result, release.tries, grab.result, grab.tries) == ("unanswered", 3, "ACCEPTED", 1)
     params = [p[1] for _, p in sent(v, GRIPPER)]
     assert params == [0.0, 0.0, 0.0, 1.0]  # the grab went out only once the release was given up
+
+
+def test_an_in_progress_answer_stops_the_tries_and_the_final_answer_settles_the_command():
+    requests = DeviceRequests([])
+    requests.reached(10.0, DeviceCommand(kind="command", command=GRIPPER, params=RELEASE, source="line 4"),
+                     "line 4, after waypoint 1")
+    assert [s.command for s in requests.due(10.0)[0]] == [GRIPPER]
+
+    def ack(result):
+        return wire(M.MAVLink_command_ack_message(GRIPPER, result, 0, 0, 255, COMPANION_COMPONENT))
+    assert requests.saw(ack(M.MAV_RESULT_IN_PROGRESS), 1, 10.2).result is None
+    assert requests.due(10.0 + 4 * DEVICE_RETRY_S) == ([], [])  # the gripper is at it: not asked again, not given up
+    assert requests.saw(ack(M.MAV_RESULT_ACCEPTED), 2, 12.0) is None  # another system's answer
+    (r,) = requests.requests
+    assert requests.saw(ack(M.MAV_RESULT_ACCEPTED), 1, 12.5) is r and (r.result, r.tries, r.answered_t_s) == \
+        ("ACCEPTED", 1, 12.5)
 
 
 # -- the built-in sim answers as each flavour does --------------------------------------------------------------------
