@@ -8,21 +8,27 @@ folder (the layout users asked for); an install maps it under this package so th
 
 from __future__ import annotations
 
-import importlib.abc
-import importlib.machinery
-import importlib.metadata
 import importlib.util
 import sys
 from pathlib import Path
 
-try:
-    __version__ = importlib.metadata.version("companion")
-except importlib.metadata.PackageNotFoundError:  # a source checkout that was never installed
-    __version__ = "0+unknown"
+
+def __getattr__(name: str) -> str:
+    """`companion.__version__`, the installed distribution's, looked up when asked for: importlib.metadata costs
+    about as much as the interpreter's own start, which every command but `--version` would pay for nothing."""
+    if name != "__version__":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib.metadata  # noqa: PLC0415 - only `companion --version` and the tests ask
+
+    try:
+        return importlib.metadata.version("companion")
+    except importlib.metadata.PackageNotFoundError:  # a source checkout that was never installed
+        return "0+unknown"
 
 
-class _SourceSimFinder(importlib.abc.MetaPathFinder):
-    """Resolve `companion.sim` to the checkout's `sim/` when this package runs from its source folder."""
+class _SourceSimFinder:
+    """Resolve `companion.sim` to the checkout's `sim/` when this package runs from its source folder (a meta
+    path finder needs only find_spec: importlib.abc's base class would import importlib.resources for nothing)."""
 
     def __init__(self, folder: Path) -> None:
         self.folder = folder

@@ -183,5 +183,7 @@ def test_a_command_imports_no_other_command_only_the_shared_modules():
     for p in sorted(folder.glob("*.py")):
         if p.stem != "cli":
             assert commands_imported(p) <= SHARED_COMMAND_MODULES, f"{p.relative_to(ROOT)} imports a command"
-    # and the dispatcher knows every command
-    assert commands_imported(folder / "cli.py") - SHARED_COMMAND_MODULES == commands
+    # and the dispatcher knows every command (by name: it imports only the one a command line names)
+    from companion.commands.cli import COMMANDS
+
+    assert {module.split(".")[2] for module in COMMANDS.values()} == commands

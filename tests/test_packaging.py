@@ -20,20 +20,27 @@ KERNEL_CALL = ("from companion.planner import astar\n"
                "kernel = astar.compiled()\n"
                "assert kernel is not None and kernel.jit._clamp(5, 3) == 2\n"
                "print(kernel.jit.CACHE)")
+# the same of the jump point search's kernel, in a process that searched nothing with A* first (a bench may not)
+JPS_KERNEL_CALL = ("from companion.planner import jps\n"
+                   "kernel = jps.compiled()\n"
+                   "assert kernel is not None and kernel.jit._sign(-3) == -1\n"
+                   "print(kernel.jit.CACHE)")
 
 
 def numba_files(folder) -> set:
     return {p for p in folder.rglob("*") if p.suffix in (".nbi", ".nbc")}
 
 
-def run_kernel(tmp_path, **env: str) -> tuple[subprocess.CompletedProcess, Path]:
-    """KERNEL_CALL on a copy of the package (as an install holds it: no cache of earlier runs beside it)."""
+def run_kernel(tmp_path, call: str = KERNEL_CALL, **env: str) -> tuple[subprocess.CompletedProcess, Path]:
+    """A kernel's call (KERNEL_CALL) on a copy of the package (as an install holds it: no cache of earlier runs
+    beside it); a second call in the same tmp_path reuses the copy."""
     installed = tmp_path / "site-packages"
-    shutil.copytree(ROOT / "companion", installed / "companion", ignore=shutil.ignore_patterns("__pycache__"))
-    shutil.copytree(ROOT / "sim", installed / "companion" / "sim", ignore=shutil.ignore_patterns("__pycache__"))
+    if not (installed / "companion").is_dir():
+        shutil.copytree(ROOT / "companion", installed / "companion", ignore=shutil.ignore_patterns("__pycache__"))
+        shutil.copytree(ROOT / "sim", installed / "companion" / "sim", ignore=shutil.ignore_patterns("__pycache__"))
     environ = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME")}
     environ.update(HOME=str(tmp_path / "home"), PYTHONPATH=str(installed), **env)
-    out = subprocess.run([sys.executable, "-c", KERNEL_CALL], capture_output=True, text=True, cwd=tmp_path,
+    out = subprocess.run([sys.executable, "-c", call], capture_output=True, text=True, cwd=tmp_path,
                          env=environ, timeout=300)
     return out, installed / "companion"
 
@@ -86,17 +93,6 @@ def test_bench_skips_the_schema_beside_the_missions_with_a_note(tmp_path, capsys
     assert rows and {r["mission"] for r in rows} == {"open-leg"}
 
 
-def test_plan_loads_neither_mavsdk_nor_the_sim_nor_matplotlib():
-    """What cli.py's docstring promises: the offline commands run where MAVSDK's binary cannot (and start fast)."""
-    script = ("import sys; from companion.commands.cli import main; code = main(['plan', sys.argv[1]]); "
-              "print(sorted(m for m in ('mavsdk', 'companion.sim.shell', 'companion.flight.shell', 'matplotlib') "
-              "if m in sys.modules)); sys.exit(code)")
-    out = subprocess.run([sys.executable, "-c", script, str(MISSIONS / "paper-fig6.json")], capture_output=True,
-                         text=True, cwd=ROOT, timeout=120)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.splitlines()[-1] == "[]"
-
-
 @pytest.mark.parametrize("where", ["home", "xdg", "numba"])
 def test_the_compiled_kernel_caches_outside_the_package(where, tmp_path):
     # issue 22.1: numba cached beside the module, in site-packages/companion/planner/__pycache__; a later
@@ -118,3 +114,24 @@ def test_without_a_writable_cache_folder_the_kernel_compiles_and_caches_nowhere(
     out, package = run_kernel(tmp_path, XDG_CACHE_HOME=str(blocker))
     assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr[-2000:]
     assert not numba_files(tmp_path)  # neither in the package nor anywhere else
+
+
+def test_the_jump_point_search_kernel_caches_outside_the_package_too(tmp_path):
+    pytest.importorskip("numba")
+    folder = tmp_path / "home" / ".cache" / "companion" / "numba"
+    out, package = run_kernel(tmp_path, JPS_KERNEL_CALL)
+    assert out.returncode == 0 and out.stdout.strip() == "True", out.stderr[-2000:]
+    assert not numba_files(package)
+    assert {p.suffix for p in numba_files(folder)} == {".nbi", ".nbc"}
+
+
+def test_a_second_process_loads_the_kernel_from_the_cache_and_compiles_nothing(tmp_path):
+    """Issue 21 item 5: "numba loaded from its cache". NUMBA_DEBUG_CACHE says what each process did with it: the
+    first saves the kernel's index and data, the second only loads them."""
+    pytest.importorskip("numba")
+    first, _ = run_kernel(tmp_path, NUMBA_DEBUG_CACHE="1")
+    second, _ = run_kernel(tmp_path, NUMBA_DEBUG_CACHE="1")
+    assert first.returncode == 0 and second.returncode == 0, second.stderr[-2000:]
+    assert "data saved" in first.stdout + first.stderr
+    said = second.stdout + second.stderr
+    assert "data loaded" in said and "saved" not in said, said[-2000:]

@@ -11,7 +11,7 @@ import argparse
 import sys
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
@@ -19,8 +19,9 @@ from companion.exitcode import ExitCode
 from companion.link.signing import KEY_ENV
 from companion.outputs import Verbosity
 from companion.planner import astar
-from companion.sim.faults import merged
-from companion.world.mission import Faults
+
+if TYPE_CHECKING:
+    from companion.world.mission import Faults
 
 
 def print_error(problem: str) -> None:
@@ -153,6 +154,8 @@ def faults_from_args(args: argparse.Namespace, base: Faults | None) -> Faults | 
         if args.jitter is not None:
             d["jitter"] = args.jitter / 1e3
         return d
+
+    from companion.sim.faults import merged  # noqa: PLC0415 - the sim's model, pymavlink's dialect: not for `plan`
 
     up = args.loss if args.loss_up is None else args.loss_up
     down = args.loss if args.loss_down is None else args.loss_down

@@ -1,7 +1,8 @@
 """The compiled jump point search kernel (numba): the same search as `jps._search_py`, move for move.
 
 Imported only by `jps.compiled()`, so `import companion` never pays numba's import or a compile; every function
-is compiled on its first call and cached on disk (`cache=True`), as the A* kernel is (see `_astar_numba.py`).
+is compiled on its first call and cached on disk in the folder `astar.numba_cache_dir()` chose, as the A* kernel
+is (see `_astar_numba.py`): never beside this file, inside the installed package (issue 22.1).
 
 State lives in arrays the caller keeps between calls (`jps._Compiled`), sized to the largest window seen. A
 cell's entries are valid only when its stamp is this call's generation (2 * gen open, 2 * gen + 1 closed), so
@@ -13,13 +14,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import config, njit
 
 SQRT2 = math.sqrt(2.0)
 SPLIT = 32  # `jps.SPLIT`: a scan stops after this many steps and its cell becomes a jump point
+CACHE = bool(config.CACHE_DIR)  # no folder chosen: compile on each run rather than cache into the package
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def _grown(a, size, room):
     """`a` with room for twice as many entries, and at least `room` more than its first `size`."""
     out = np.empty((max(2 * a.shape[0], size + room), a.shape[1]), dtype=a.dtype)
@@ -27,12 +29,12 @@ def _grown(a, size, room):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def _sign(v):
     return (v > 0) - (v < 0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def search(occ, si, sj, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, do_mark, gen, state, heap):
     """JPS from (si, sj) to (gi, gj) inside the window, on `occ` in place (global cell indices).
 
@@ -68,7 +70,7 @@ def search(occ, si, sj, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, d
 _NOT_FOUND, _FOUND, _NEEDS_ROOM = 0, 1, 2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def _expand(occ, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, do_mark, gen, state, heap,
             size, counter, expanded, touched):
     """The search loop of `search`, from the open list as it is, until it ends or the heap has no room left for
@@ -259,7 +261,7 @@ def _expand(occ, gi, gj, i0, j0, i1, j1, use_h, mark, mark_i0, mark_j0, do_mark,
     return _NOT_FOUND, size, counter, expanded, touched, 0, 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=CACHE, nogil=True)
 def full_path(state, goal, h, i0, j0):
     """The cell path from the start to `goal` as global cells, shape (n, 2): every cell of the diagonal-first
     octile path between each jump point and its parent (walked back: straight moves first, then diagonal)."""

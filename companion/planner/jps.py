@@ -48,7 +48,7 @@ from types import ModuleType
 
 import numpy as np
 
-from companion.planner.astar import SQRT2, AStarResult, Cell, Window, _run
+from companion.planner.astar import SQRT2, AStarResult, Cell, Window, _run, numba_cache_dir
 
 # A scan stops after this many steps and its last cell becomes a jump point (a split): the rest of a long run is
 # scanned only if the search gets there. Splitting a jump anywhere is safe (the pruning rules at the split cell
@@ -257,6 +257,7 @@ def compiled() -> _Compiled | None:
     if _kernel is False:
         _kernel = None
         if os.environ.get("COMPANION_PURE_ASTAR", "") != "1":
+            numba_cache_dir()  # the A* kernel's folder, before numba is imported (a bench may search JPS first)
             try:
                 from companion.planner import _jps_numba  # noqa: PLC0415 - numba: imported only when a search runs
             except ImportError:

@@ -25,10 +25,12 @@ import os
 import stat
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from companion.world import qgc
 from companion.world.mission import MAX_DEPTH, Mission, MissionError, MissionWarning, parse_mission
+
+if TYPE_CHECKING:
+    from companion.world import qgc
 
 MAX_FILE_BYTES = 16 * 2**20
 PLAN_SUFFIXES = (".plan", ".waypoints")  # the formats `convert` writes in lat/lon: QGroundControl's, Mission Planner's
@@ -78,15 +80,21 @@ def load_document(path: str | Path, home: tuple[float, float, float | None] | No
     for note in notes:
         warnings.warn(MissionWarning(f"{path}: {note}"), stacklevel=2)
     if home is not None:
+        from companion.world import qgc  # noqa: PLC0415 - pymavlink's dialect: only for a plan
+
         doc = qgc.with_home(doc, home, source)
     try:
         return doc, parse_mission(doc, source)
     except MissionError as err:
+        from companion.world import qgc  # noqa: PLC0415 - pymavlink's dialect: only for a plan
+
         raise qgc.in_file(err, where) from None
 
 
 def _read_plan(path: str | Path) -> tuple[dict[str, Any], dict[str, str], list[str]]:
     """(our mission document, doc path -> the file's path for messages, warnings) of a .plan or .waypoints."""
+    from companion.world import qgc  # noqa: PLC0415 - pymavlink's dialect: only for a plan
+
     source, name = str(path), Path(path).stem
     if kind_of(path) == "wpl":
         fence, rally = _beside(path, (FENCE_SUFFIX,)), _beside(path, RALLY_SUFFIXES)
@@ -108,6 +116,8 @@ def _beside(path: str | Path, suffixes: tuple[str, ...]) -> tuple[str, str] | No
 def convert(src: str | Path, dst: str | Path, home: tuple[float, float, float | None] | None = None) -> list[str]:
     """Write the mission in `src` (ours, .plan, .waypoints) to `dst` in the format of its suffix; the notes
     say what the target format cannot hold. MissionError when the mission cannot fly or lacks a home."""
+    from companion.world import qgc  # noqa: PLC0415 - pymavlink's dialect: only for a plan
+
     doc, mission = load_document(src, home)
     kind = Path(dst).suffix.lower()
     if kind in PLAN_SUFFIXES and mission.home is None:
@@ -205,6 +215,8 @@ def vehicle_lists(path: str | Path, home: tuple[float, float, float | None] | No
     a waypoint file's fence and rally points from the Mission Planner .fen and .rally beside it;
     the vehicle, not the companion, judges them), our JSON as `convert` writes it to a plan, about `home`
     (--home) if given. MissionError when the file is unreadable, or ours cannot fly."""
+    from companion.world import qgc  # noqa: PLC0415 - pymavlink's dialect: only for a plan
+
     source, kind = str(path), kind_of(path)
     if kind == "plan":
         return qgc.plan_lists(read_json(path), source)
