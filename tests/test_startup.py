@@ -100,3 +100,14 @@ def test_a_flight_without_plot_does_not_import_matplotlib():
     loaded = loaded_after(code)
     assert {"mavsdk", "companion.flight.shell", "companion.sim.shell", "companion.planner.planner"} <= loaded
     assert "matplotlib" not in loaded and "companion.plot" not in loaded
+
+
+def test_the_process_s_own_command_line_skips_the_last_collections_and_a_caller_s_does_not():
+    """main() of the console script freezes what is left when its command ends (the interpreter's last garbage
+    collections over numba's and pydantic's objects were a third of `companion plan`'s time); main(argv) called
+    by a program that goes on (a test, a script) must leave that program's garbage collector as it was."""
+    code = ("import gc, sys\nfrom companion.commands.cli import main\n"
+            "assert main(['schema', '--table']) == 0 and gc.get_freeze_count() == 0\n"
+            "sys.argv = ['companion', 'schema', '--table']\n"
+            "assert main() == 0 and gc.get_freeze_count() > 0\n")
+    assert "companion.world.mission" in loaded_after(code)

@@ -15,8 +15,9 @@ shells): issue 21 item 5, "imports only what the command uses".
 
 Then --flights flights of paper-fig6 as issue 23 item 8 measured them: `companion sim --lockstep` in a process of
 its own and `companion fly --connect ... --lockstep --no-log` against it, the companion's VmRSS read from /proc
-when it says "arming ..." (before take-off), and its peak RSS at the end; once with the compiled kernels and
-once with COMPANION_PURE_ASTAR=1 (no numba, no LLVM), interleaved.
+when it says "arming ..." (before take-off) with the private part of it (smaps_rollup), and its peak RSS at the
+end; once with the compiled kernels and once with COMPANION_PURE_ASTAR=1 (no numba, no LLVM), interleaved. And
+what that memory is made of: a fresh process takes a flight's imports one at a time and reads its memory after each.
 
 With --out it writes its section (between `<!-- bench_startup LABEL -->` markers; another label's section stays)
 into that Markdown page, else it prints the section. Not a test: it measures, on the machine it runs on.
@@ -106,9 +107,12 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def vm_rss_mib(pid: int) -> float:
-    status = Path(f"/proc/{pid}/status").read_text()
-    return next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:")) / 1024.0
+def memory_mib(pid: int) -> tuple[float, float]:
+    """(RSS, private) MiB of a live process, from /proc/PID/smaps_rollup: private is its own pages (Private_Clean +
+    Private_Dirty), RSS those and the shared ones it touched, such as the code of the libraries it runs."""
+    fields = {line.split(":")[0]: int(line.split()[1]) for line in
+              Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()[1:]}
+    return fields["Rss"] / 1024.0, (fields["Private_Clean"] + fields["Private_Dirty"]) / 1024.0
 
 
 def flight(tree: Path, pycache: Path, **extra: str) -> dict:
@@ -128,7 +132,7 @@ def flight(tree: Path, pycache: Path, **extra: str) -> dict:
             deadline = time.monotonic() + FLIGHT_TIMEOUT_S
             for line in fly.stdout:  # type: ignore[union-attr]
                 if before_takeoff is None and re.search(r"\] arming \.\.\.", line):
-                    before_takeoff = vm_rss_mib(fly.pid)
+                    before_takeoff = memory_mib(fly.pid)
                 if time.monotonic() > deadline:
                     break
             _, status, usage = os.wait4(fly.pid, 0)
@@ -147,7 +151,8 @@ def flight(tree: Path, pycache: Path, **extra: str) -> dict:
     if fly.returncode != 0 or before_takeoff is None:
         raise SystemExit(f"bench_startup: the flight exited {fly.returncode} (arming seen: "
                          f"{before_takeoff is not None}): {text.strip()[-500:]}")
-    return {"before_takeoff_mib": before_takeoff, "peak_mib": usage.ru_maxrss / 1024.0, "loads": loaded(text)}
+    return {"before_takeoff_mib": before_takeoff[0], "private_mib": before_takeoff[1],
+            "peak_mib": usage.ru_maxrss / 1024.0, "loads": loaded(text)}
 
 
 def flights(tree: Path, pycache: Path, runs: int) -> list[dict]:
@@ -156,9 +161,46 @@ def flights(tree: Path, pycache: Path, runs: int) -> list[dict]:
     for _ in range(runs):
         for name, extra in kinds.items():
             samples[name].append(flight(tree, pycache, **extra))
-    return [{"flight": name, "before_takeoff_mib": statistics.median(r["before_takeoff_mib"] for r in rs),
-             "peak_mib": statistics.median(r["peak_mib"] for r in rs), "loads": rs[-1]["loads"]}
-            for name, rs in samples.items() if rs]
+    return [{"flight": name, **{k: statistics.median(r[k] for r in rs) for k in ("before_takeoff_mib", "private_mib",
+                                                                                "peak_mib")},
+             "loads": rs[-1]["loads"]} for name, rs in samples.items() if rs]
+
+
+# what a flight's memory is made of: a fresh process takes a flight's imports one step at a time, in the order a
+# flight meets them, and says its memory after each; the last step is what --plot would add
+COMPOSITION = (
+    ("numpy", "import numpy"),
+    ("pydantic and the mission model", "import companion.world.mission"),
+    ("pymavlink (its dialect: the codec's messages)", "import pymavlink.dialects.v20.ardupilotmega"),
+    ("the flight's shell, machine, planner and link", "import companion.commands.fly, companion.flight.shell"),
+    ("MAVSDK (its modules; mavsdk_server is a process of its own)",
+     "import mavsdk.asyncio, mavsdk.asyncio.plugins.action"),
+    ("numba imported", "import numba"),
+    ("the A* kernel loaded from numba's cache (LLVM and numba's CPU target set up)",
+     "from companion.planner import astar; astar.warm_up()"),
+    ("the hybrid step's kernels loaded", "from companion.planner import hybrid_kernels; hybrid_kernels.warm_up()"),
+    ("(not in a flight: matplotlib, for --plot)", "import companion.plot, matplotlib.pyplot"),
+)
+# COMPOSITION's steps in one fresh process, memory_mib (this file's) read after each
+PROBE = ("import os, sys\n"
+         "sys.path.insert(0, sys.argv[1])\n"
+         "from bench_startup import memory_mib\n"
+         "print(*memory_mib(os.getpid()), flush=True)\n"
+         "for step in sys.argv[2:]:\n"
+         "    exec(step)\n"
+         "    print(*memory_mib(os.getpid()), flush=True)\n")
+
+
+def composition(tree: Path, pycache: Path) -> list[tuple[str, float, float]]:
+    """(step, RSS MiB, private MiB) after the interpreter's start and after each step of COMPOSITION."""
+    out = subprocess.run([sys.executable, "-c", PROBE, str(Path(__file__).resolve().parent),
+                          *(code for _, code in COMPOSITION)], cwd=tree,
+                         env=environment(tree, pycache), capture_output=True, text=True, timeout=FLIGHT_TIMEOUT_S)
+    if out.returncode != 0:
+        raise SystemExit(f"bench_startup: the memory probe failed: {out.stderr.strip()[-500:]}")
+    figures = [tuple(float(x) for x in line.split()) for line in out.stdout.splitlines()]
+    return [(name, rss, private) for name, (rss, private) in zip(["the interpreter"] + [n for n, _ in COMPOSITION],
+                                                                  figures, strict=True)]
 
 
 def commit_of(tree: Path) -> str:
@@ -166,7 +208,8 @@ def commit_of(tree: Path) -> str:
     return out.stdout.strip()[:90] if out.returncode == 0 else "(not a git checkout)"
 
 
-def section(label: str, tree: Path, runs: int, rows: list[dict], flown: list[dict], flight_runs: int) -> str:
+def section(label: str, tree: Path, runs: int, rows: list[dict], flown: list[dict], flight_runs: int,
+            parts: list[tuple[str, float, float]]) -> str:
     load = " / ".join(f"{x:.2f}" for x in os.getloadavg())
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines = [f"<!-- bench_startup {label} -->", f"### {label}", "",
@@ -183,9 +226,19 @@ def section(label: str, tree: Path, runs: int, rows: list[dict], flown: list[dic
     if flown:
         lines += ["", f"paper-fig6 flown by `companion fly --connect ... --lockstep --no-log` against `companion sim "
                   f"--lockstep --speedup 20` in its own process; medians of {flight_runs}:", "",
-                  "| companion | RSS before take-off | peak RSS | imports (of the heavy ones) |", "|---|---|---|---|"]
-        lines += [f"| {f['flight']} | {f['before_takeoff_mib']:.0f} MiB | {f['peak_mib']:.0f} MiB | "
-                  f"{', '.join(f['loads']) or 'none'} |" for f in flown]
+                  "| companion | RSS before take-off | of it private | peak RSS | imports (of the heavy ones) |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {f['flight']} | {f['before_takeoff_mib']:.0f} MiB | {f['private_mib']:.0f} MiB | "
+                  f"{f['peak_mib']:.0f} MiB | {', '.join(f['loads']) or 'none'} |" for f in flown]
+    if parts:
+        lines += ["", "What a flight's memory is made of: its imports one step at a time in a fresh process (private: "
+                  "the process's own pages; the rest of RSS is shared library code it touched, such as LLVM's):", "",
+                  "| step | RSS after | added | private after | added |", "|---|---|---|---|---|"]
+        previous = (0.0, 0.0)
+        for name, rss, private in parts:
+            lines.append(f"| {name} | {rss:.1f} MiB | {rss - previous[0]:+.1f} | {private:.1f} MiB | "
+                         f"{private - previous[1]:+.1f} |")
+            previous = (rss, private)
     return "\n".join([*lines, f"<!-- /bench_startup {label} -->"])
 
 
@@ -218,8 +271,14 @@ def main() -> int:
     tree = args.tree.resolve()
     with tempfile.TemporaryDirectory(prefix="bench-startup-pyc-") as pycache:
         rows = startup(tree, Path(pycache), args.runs)
+        parts = []
+        if args.flights:
+            # a flight's modules compiled to byte code first (the compile of pymavlink's dialect alone leaves tens
+            # of MiB behind in the process that does it): then what is measured is what an installed package does
+            composition(tree, Path(pycache))
+            parts = composition(tree, Path(pycache))
         flown = flights(tree, Path(pycache), args.flights)
-    text = section(args.label, tree, args.runs, rows, flown, args.flights)
+    text = section(args.label, tree, args.runs, rows, flown, args.flights, parts)
     if args.out:
         write(args.out, args.label, text)
     print(text)

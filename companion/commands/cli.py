@@ -12,6 +12,7 @@ matplotlib) is imported inside the command when it runs, so `companion plan` nev
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import sys
 import warnings
@@ -73,7 +74,10 @@ def build_parser(commands: Iterable[str] | None = None) -> argparse.ArgumentPars
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    """Run the command line `argv`; None: this process's own (the console script, `python -m companion`), which
+    ends with the command."""
+    whole_process = argv is None
+    argv = sys.argv[1:] if whole_process else list(argv)
     args = build_parser(named_commands(argv)).parse_args(argv)
     warnings.showwarning = _show_warning
     try:
@@ -91,6 +95,12 @@ def main(argv: list[str] | None = None) -> int:
 
         print_error(str(err))
         return ExitCode.BAD_INPUT
+    finally:
+        if whole_process:
+            # the process ends here, and its memory with it: frozen, the objects numba, LLVM's bindings and pydantic
+            # made are not walked again by the interpreter's last collections, which took 1.2 s of a loaded
+            # machine's 3.8 s `companion plan` (0.08 s frozen); atexit handlers (MAVSDK's) still run
+            gc.freeze()
 
 
 if __name__ == "__main__":
