@@ -79,26 +79,42 @@ def loaded(stderr: str) -> list[str]:
     return line[len(MODULES_MARK):].split()
 
 
+PURE = "COMPANION_PURE_ASTAR=1"  # the switch to the pure-Python kernels: no numba, no LLVM
+
+
 def startup(tree: Path, pycache: Path, runs: int) -> list[dict]:
-    """Each command's median wall time, its ratio to `python -c pass`, its peak RSS and what it loaded."""
+    """Each command's median wall time, its ratio to `python -c pass`, its peak RSS and what it loaded; `plan` also
+    on the pure-Python kernels, for what numba's start costs it."""
     env = environment(tree, pycache)
     cases = {"python -c pass": [sys.executable, "-c", "pass"],
              "companion --version": [sys.executable, "-c", RUN_COMPANION, "--version"],
-             f"companion plan {MISSION}": [sys.executable, "-c", RUN_COMPANION, "plan", MISSION]}
+             f"companion plan {MISSION}": [sys.executable, "-c", RUN_COMPANION, "plan", MISSION],
+             f"{PURE} companion plan {MISSION}": [sys.executable, "-c", RUN_COMPANION, "plan", MISSION]}
+    envs = {name: environment(tree, pycache, COMPANION_PURE_ASTAR="1") if name.startswith(PURE) else env
+            for name in cases}
     samples: dict[str, list[tuple[float, float, str]]] = {name: [] for name in cases}
-    for argv in cases.values():  # the first run: byte code and numba's cache written, not counted
-        timed(argv, tree, env)
+    for name, argv in cases.items():  # the first run: byte code and numba's cache written, not counted
+        timed(argv, tree, envs[name])
     for _ in range(runs):
         for name, argv in cases.items():
-            samples[name].append(timed(argv, tree, env))
+            samples[name].append(timed(argv, tree, envs[name]))
     bare = statistics.median(s[0] for s in samples["python -c pass"])
     rows = []
     for name, runs_of in samples.items():
         wall = statistics.median(s[0] for s in runs_of)
         rows.append({"command": name, "median_s": wall, "ratio": wall / bare, "target": TARGETS.get(name),
                      "rss_mib": statistics.median(s[1] for s in runs_of),
-                     "loads": loaded(runs_of[-1][2]) if name.startswith("companion") else None})
+                     "loads": loaded(runs_of[-1][2]) if "companion" in name else None})
     return rows
+
+
+def numba_cache_use(tree: Path, pycache: Path) -> tuple[int, int]:
+    """(kernels loaded from numba's cache, kernels compiled and saved to it) by one more `companion plan`: what
+    numba says of its cache with NUMBA_DEBUG_CACHE=1 (on stdout)."""
+    out = subprocess.run([sys.executable, "-m", "companion", "plan", MISSION], cwd=tree, capture_output=True,
+                         text=True, env=environment(tree, pycache, NUMBA_DEBUG_CACHE="1"), timeout=FLIGHT_TIMEOUT_S)
+    said = out.stdout + out.stderr
+    return said.count("[cache] data loaded"), said.count("[cache] data saved")
 
 
 def free_udp_port() -> int:
@@ -156,7 +172,7 @@ def flight(tree: Path, pycache: Path, **extra: str) -> dict:
 
 
 def flights(tree: Path, pycache: Path, runs: int) -> list[dict]:
-    kinds = {"compiled kernels (numba)": {}, "COMPANION_PURE_ASTAR=1 (no numba)": {"COMPANION_PURE_ASTAR": "1"}}
+    kinds = {"compiled kernels (numba)": {}, f"{PURE} (no numba)": {"COMPANION_PURE_ASTAR": "1"}}
     samples: dict[str, list[dict]] = {name: [] for name in kinds}
     for _ in range(runs):
         for name, extra in kinds.items():
@@ -173,7 +189,7 @@ COMPOSITION = (
     ("pydantic and the mission model", "import companion.world.mission"),
     ("pymavlink (its dialect: the codec's messages)", "import pymavlink.dialects.v20.ardupilotmega"),
     ("the flight's shell, machine, planner and link", "import companion.commands.fly, companion.flight.shell"),
-    ("MAVSDK (its modules; mavsdk_server is a process of its own)",
+    ("MAVSDK (its modules and C++ library; its threads and buffers come with the connection)",
      "import mavsdk.asyncio, mavsdk.asyncio.plugins.action"),
     ("numba imported", "import numba"),
     ("the A* kernel loaded from numba's cache (LLVM and numba's CPU target set up)",
@@ -208,8 +224,8 @@ def commit_of(tree: Path) -> str:
     return out.stdout.strip()[:90] if out.returncode == 0 else "(not a git checkout)"
 
 
-def section(label: str, tree: Path, runs: int, rows: list[dict], flown: list[dict], flight_runs: int,
-            parts: list[tuple[str, float, float]]) -> str:
+def section(label: str, tree: Path, runs: int, rows: list[dict], cache: tuple[int, int], flown: list[dict],
+            flight_runs: int, parts: list[tuple[str, float, float]]) -> str:
     load = " / ".join(f"{x:.2f}" for x in os.getloadavg())
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines = [f"<!-- bench_startup {label} -->", f"### {label}", "",
@@ -223,6 +239,8 @@ def section(label: str, tree: Path, runs: int, rows: list[dict], flown: list[dic
         loads = "" if r["loads"] is None else (", ".join(r["loads"]) or "none")
         lines.append(f"| `{r['command']}` | {r['median_s'] * 1e3:.0f} ms | {r['ratio']:.1f} | {target} | "
                      f"{r['rss_mib']:.0f} MiB | {loads} |")
+    lines += ["", f"numba's cache in one more `companion plan {MISSION}` (NUMBA_DEBUG_CACHE=1): {cache[0]} "
+              f"kernels loaded from it, {cache[1]} compiled."]
     if flown:
         lines += ["", f"paper-fig6 flown by `companion fly --connect ... --lockstep --no-log` against `companion sim "
                   f"--lockstep --speedup 20` in its own process; medians of {flight_runs}:", "",
@@ -248,7 +266,8 @@ Generated by `python tools/bench_startup.py --label LABEL --out docs/bench-start
 says how it measures); each section is one tree measured against a bare `python -c pass` in the same run.
 Issue 21 item 5's targets: `companion --version` <= 8x a bare interpreter's start and `companion plan
 missions/paper-fig6.json` <= 25x, after the first run, fresh processes, medians of 5. Issue 23 item 8: a
-companion's RSS for a flight well under 200 MiB.
+companion's RSS for a flight well under 200 MiB. Peak RSS is the process's ru_maxrss, counted from the fork: a
+process smaller than the bench itself (`python -c pass`) reads as the bench's ~15 MiB.
 """
 
 
@@ -271,6 +290,7 @@ def main() -> int:
     tree = args.tree.resolve()
     with tempfile.TemporaryDirectory(prefix="bench-startup-pyc-") as pycache:
         rows = startup(tree, Path(pycache), args.runs)
+        cache = numba_cache_use(tree, Path(pycache))
         parts = []
         if args.flights:
             # a flight's modules compiled to byte code first (the compile of pymavlink's dialect alone leaves tens
@@ -278,7 +298,7 @@ def main() -> int:
             composition(tree, Path(pycache))
             parts = composition(tree, Path(pycache))
         flown = flights(tree, Path(pycache), args.flights)
-    text = section(args.label, tree, args.runs, rows, flown, args.flights, parts)
+    text = section(args.label, tree, args.runs, rows, cache, flown, args.flights, parts)
     if args.out:
         write(args.out, args.label, text)
     print(text)
