@@ -15,6 +15,7 @@ import pytest
 
 from companion.commands.cli import COMMANDS
 from tests.conftest import MISSIONS, ROOT
+from tests.test_design import SHARED_COMMAND_MODULES
 
 FIG6 = str(MISSIONS / "paper-fig6.json")
 HEAVY = ("numba", "llvmlite", "pydantic", "numpy", "pymavlink", "mavsdk", "grpc", "matplotlib", "importlib.metadata")
@@ -52,7 +53,7 @@ def test_importing_companion_costs_no_version_lookup_and_the_version_is_still_th
 def test_a_command_line_imports_its_own_command_and_no_other(name):
     loaded = loaded_after(main_of(name, "--help"))
     commands = {m.rsplit(".", 1)[1] for m in loaded if m.startswith("companion.commands.")}
-    assert commands - {"cli", "options", "builtin"} == {COMMANDS[name].rsplit(".", 1)[1]}
+    assert commands - {"cli"} - SHARED_COMMAND_MODULES == {COMMANDS[name].rsplit(".", 1)[1]}
 
 
 def test_help_lists_every_command():

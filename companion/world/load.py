@@ -272,6 +272,8 @@ def held_mission(lists: qgc.VehicleLists, source: str, settings: dict[str, Any] 
     else known; `settings` (read_settings) replace the planner, sensor and vehicle defaults. `source` names the
     vehicle in every message ("system 1 (PX4) on udpin://..."), and an item by its seq on the vehicle; what is
     flown differently is a MissionWarning, what cannot fly (an empty mission too) a MissionError."""
+    from companion.world import qgc  # noqa: PLC0415 - pymavlink's dialect: only for a plan
+
     if not lists.mission:
         raise MissionError(source, "", "holds no mission: upload one first (from QGroundControl, MAVProxy's wp load "
                            "or `companion mission upload FILE --connect URL`), or fly a mission file",
