@@ -53,15 +53,15 @@ class TrueWorld:
         return self.spawn[0] + north_m, self.spawn[1] + east_m
 
     def collision(self, north_m: float, east_m: float, altitude_m: float, t_s: float) -> Contact | None:
-        """The obstacle the vehicle's disc touches at this position and altitude at t_s, if any (a moving one
-        that runs into a hovering vehicle too)."""
+        """The obstacle the vehicle touches at this position and altitude at t_s, if any (a moving one that runs
+        into a hovering vehicle too): the vehicle a ball of its radius, an obstacle a prism from the ground to its
+        top (`geometry.distance_3d`). Flying over one clears it by more than the radius; a descent onto its roof
+        touches."""
         p = self.to_world(north_m, east_m)
         for shape in self.scene.near(p, self.radius_m, t_s):  # boxes within the radius: a cheap test first
-            if not geometry.standing_at([shape], altitude_m):
-                continue  # flying over it
-            d = shape.distance(p)
+            d = geometry.distance_3d(shape, p, altitude_m)
             if d <= self.radius_m:
-                return Contact(shape.name, p, d)
+                return Contact(shape.name, p, shape.distance(p))
         return None
 
     def scan(self, north_m: float, east_m: float, altitude_m: float, yaw_rad: float,

@@ -41,6 +41,10 @@ PX4_OFFBOARD = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavutil.PX4_CUSTOM_MA
 PX4_HOLD = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavutil.PX4_CUSTOM_MAIN_MODE_AUTO,
             mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER)
 ARDUPILOT_GUIDED = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavlink.COPTER_MODE_GUIDED, 0)
+# the autopilot's own mission: PX4's AUTO.MISSION, ArduCopter's AUTO
+PX4_MISSION = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavutil.PX4_CUSTOM_MAIN_MODE_AUTO,
+               mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION)
+ARDUPILOT_AUTO = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavlink.COPTER_MODE_AUTO, 0)
 
 
 @dataclass(frozen=True)
@@ -59,12 +63,13 @@ class Setpoint:
     ve_m_s: float = 0.0
     feed_forward: bool = False
     yaw_rad: float | None = None
+    vd_m_s: float = 0.0  # down positive (NED): a climb is negative
 
     def held(self) -> Setpoint:
         """The same target as a position-only hold (what a resend without news must be)."""
-        if not self.feed_forward and self.vn_m_s == 0.0 and self.ve_m_s == 0.0:
+        if not self.feed_forward and self.vn_m_s == 0.0 and self.ve_m_s == 0.0 and self.vd_m_s == 0.0:
             return self
-        return dataclasses.replace(self, vn_m_s=0.0, ve_m_s=0.0, feed_forward=False)
+        return dataclasses.replace(self, vn_m_s=0.0, ve_m_s=0.0, vd_m_s=0.0, feed_forward=False)
 
     @property
     def type_mask(self) -> int:
@@ -75,14 +80,15 @@ class Setpoint:
         """The fields of SET_POSITION_TARGET_LOCAL_NED (targets are filled in by the link)."""
         return {"time_boot_ms": self.tag_ms & 0xFFFFFFFF, "coordinate_frame": mavlink.MAV_FRAME_LOCAL_NED,
                 "type_mask": self.type_mask, "x": self.north_m, "y": self.east_m, "z": self.down_m,
-                "vx": self.vn_m_s, "vy": self.ve_m_s, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0,
+                "vx": self.vn_m_s, "vy": self.ve_m_s, "vz": self.vd_m_s, "afx": 0.0, "afy": 0.0, "afz": 0.0,
                 "yaw": 0.0 if self.yaw_rad is None else self.yaw_rad, "yaw_rate": 0.0}
 
     def close_to(self, msg, tolerance_m: float) -> bool:
         """Whether a logged SET_POSITION_TARGET_LOCAL_NED carries this target (float32 on the wire)."""
         return (abs(self.north_m - msg.x) <= tolerance_m and abs(self.east_m - msg.y) <= tolerance_m
                 and abs(self.down_m - msg.z) <= tolerance_m and abs(self.vn_m_s - msg.vx) <= tolerance_m
-                and abs(self.ve_m_s - msg.vy) <= tolerance_m and self.type_mask == msg.type_mask)
+                and abs(self.ve_m_s - msg.vy) <= tolerance_m and abs(self.vd_m_s - msg.vz) <= tolerance_m
+                and self.type_mask == msg.type_mask)
 
 
 def is_armed(heartbeat) -> bool:
@@ -94,6 +100,14 @@ def is_offboard_mode(heartbeat) -> bool:
     if heartbeat.autopilot == mavlink.MAV_AUTOPILOT_PX4:
         return (heartbeat.custom_mode >> 16) & 0xFF == mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD
     return heartbeat.custom_mode == mavlink.COPTER_MODE_GUIDED
+
+
+def is_mission_mode(heartbeat) -> bool:
+    """PX4 AUTO.MISSION or ArduPilot AUTO: the autopilot flies its own mission."""
+    if heartbeat.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        main, sub = (heartbeat.custom_mode >> 16) & 0xFF, (heartbeat.custom_mode >> 24) & 0xFF
+        return main == mavutil.PX4_CUSTOM_MAIN_MODE_AUTO and sub == mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION
+    return heartbeat.custom_mode == mavlink.COPTER_MODE_AUTO
 
 
 def mode_name(heartbeat) -> str:

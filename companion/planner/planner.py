@@ -6,7 +6,9 @@ committed path is cut back if a new reading blocks it, and the reference walks o
 steps the algorithm's (`Strategy.advance`: APF alone, the hybrid, full-map A* or D* Lite). In flight the
 committed path reaches up to `horizon` metres ahead of the vehicle, the braking distance at cruise speed and
 some; offline (an ideal vehicle that reaches each target) it advances one step a call. A waypoint counts
-once the vehicle itself is within `acceptance_m` of it: the reference waits there until then.
+once the vehicle itself is within `acceptance_m` of it, and at its altitude (`at_altitude`, the navigator's to
+say): the reference waits there until then. Each leg plans on the known obstacles that reach the altitudes it
+flies through (Mission.leg_band, `_known_for_leg`).
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ class Planner:
         kind = STRATEGIES[self.algorithm]
         self.waypoints: list[Vec] = [tuple(map(float, w)) for w in mission.waypoints]
         # the full-map A* baseline plans on the whole known map: that is what it is compared as
-        known = mission.shapes(known_only=not (known_map or kind.plans_on_the_known_map))
+        self.known_only = not (known_map or kind.plans_on_the_known_map)
+        known = mission.shapes(known_only=self.known_only, band=mission.leg_band(0))
         self.memory = ObstacleMemory(mission.world.bounds, cfg.cell_size, mission.inflation_m, known, cfg.forget)
         if lookahead_m is None:  # offline: the ideal vehicle is always at the reference, one step a call
             horizon = cfg.step
@@ -60,6 +63,9 @@ class Planner:
         # a waypoint counts only once the vehicle itself is this near it
         self.acceptance_m = self.tuning.acceptance_m(cfg.step) if acceptance_m is None else acceptance_m
         self.stats = PlannerStats()
+        # the vehicle is at the leg's altitude (the navigator says, in flight; the ideal vehicle always is): a
+        # waypoint counts only then, so it is reached at its altitude
+        self.at_altitude = True
         self.keep_scanned = keep_scanned  # may be set until the first A* run (a shell that plots does)
         t = self.tuning
         self.traps = TrapDetector(cfg.step, t.trap_window, t.trap_progress_ratio, t.trap_stall_ratio)
@@ -114,7 +120,7 @@ class Planner:
             self._memory_version = self.memory.version
             self._cut_back_if_blocked(t_s, pos)
             self.strategy.on_reading(t_s)
-        if walk.awaiting_vehicle and math.dist(pos, walk.ref) <= self.acceptance_m:
+        if walk.awaiting_vehicle and self.at_altitude and math.dist(pos, walk.ref) <= self.acceptance_m:
             walk.awaiting_vehicle = False
             if self.wp < len(self.waypoints) and math.dist(walk.ref, self.goal) < 1e-9:
                 self._reach_waypoint(t_s)
@@ -221,6 +227,19 @@ class Planner:
         self.strategy.watch.reset()
         self.traps.reset()
 
+    def retarget(self, position: Sequence[float], waypoints: Sequence[Sequence[float]]) -> None:
+        """A new route from where the vehicle is, on everything sensed so far (the guard's takeover from the
+        autopilot's own mission, companion/flight/guard.py): the reference restarts at the vehicle."""
+        self.waypoints = [(float(w[0]), float(w[1])) for w in waypoints]
+        self.wp = 0
+        self.walk.restart((float(position[0]), float(position[1])))
+        self.walk.awaiting_vehicle = False
+        self.mode = self.strategy.start_mode
+        self.route, self.route_i, self.replan_why, self.blocked_at = [], 0, None, None
+        self.strategy.local_goal = None
+        self.strategy.watch.reset()
+        self.traps.reset()
+
     @property
     def done(self) -> bool:
         return self.mode in (PlannerMode.DONE, PlannerMode.FAILED)
@@ -271,10 +290,20 @@ class Planner:
         self.wp += 1
         self.strategy.watch.reset()
         self.traps.reset()
+        self._known_for_leg(t_s)
         if self.wp >= len(self.waypoints):
             self.mode = PlannerMode.DONE
         elif self.mode is PlannerMode.ASTAR and self.strategy.start_mode is PlannerMode.APF:
             self.set_mode(PlannerMode.APF, t_s, "waypoint reached: APF again")  # the hybrid, on a leg round
+
+    def _known_for_leg(self, t_s: float) -> None:
+        """The known map of the leg to waypoint `wp`: what reaches the altitude band that leg flies through
+        (Mission.leg_band; a one-altitude mission keeps one map). Sensed cells stay (ObstacleMemory.set_known)."""
+        if self.wp < len(self.waypoints) and self.memory.set_known(
+                self.mission.shapes(known_only=self.known_only, band=self.mission.leg_band(self.wp))):
+            lo, hi = self.mission.leg_band(self.wp)
+            band = f"{lo:g} m" if lo == hi else f"{lo:g}-{hi:g} m"
+            self.say(t_s, f"the leg to waypoint {self.wp + 1} flies at {band}: its known map changes")
 
     def _trace(self) -> None:
         self.stats.trace.append((self.ref[0], self.ref[1], self.mode.value))

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, WithJsonSchema, field_validator, model_validator
@@ -36,6 +37,7 @@ MAX_DEPTH = 64  # of JSON arrays and objects; a mission needs 5
 MAX_COORDINATE_M = 1e6
 MAX_GRID_CELLS = 1e10
 MIN_CELL_M = 0.01  # the floor of cell_size and step
+MAX_ALTITUDE_M = 500.0  # above take-off: the most a mission's altitude, and each waypoint's, may ask for
 
 # A finite float: NaN and infinities are refused with the field's JSON path.
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -284,6 +286,9 @@ class PlannerConfig(_Strict):
     astar_margin: Finite = Field(
         10.0, gt=0, le=1e3, description="local A* window: bounding box of start and local goal grown by this, m"
     )
+    vertical_margin: Finite = Field(
+        2.0, ge=0, le=100, description="on each leg the planner avoids what reaches up to this far below the lowest "
+        "altitude the leg flies through, m (an obstacle lower than that is flown over)")
     forget: bool = Field(
         True, description="clear a sensed cell that later readings see through (hit/miss evidence: a return seen "
         "once is gone after 2 scans that see through it, any after 6); known obstacles are never cleared. false: "
@@ -365,6 +370,80 @@ class RallyPoint(_Strict):
 ARDUCOPTER_RALLY_LIMIT_M = 300.0
 
 
+class _ItemAction(_Strict):
+    """What a DO or CONDITION item of a QGC plan or Mission Planner file does once the mission reaches it
+    (companion/world/items.py reads them; companion/flight/navigator.py does them)."""
+
+    source: str = Field("", description="where the item is in its file, for messages")
+    after: Finite = Field(0.0, ge=0, le=86400, description="s into the leg before it takes effect (the "
+                          "CONDITION_DELAYs before it on its leg)")
+    within: Finite | None = Field(None, gt=0, le=MAX_COORDINATE_M, description="takes effect only once the vehicle is "
+                                  "this near the leg's waypoint, m (a CONDITION_DISTANCE before it)")
+
+
+class SpeedChange(_ItemAction):
+    kind: Literal["speed"]
+    speed: Finite | None = Field(None, gt=0, description="the cruise speed from here on, m/s, at most "
+                                 "vehicle.max_speed (DO_CHANGE_SPEED); null: vehicle.max_speed again")
+
+
+class HeadingChange(_ItemAction):
+    kind: Literal["heading"]
+    heading: Finite = Field(description="the nose's heading, degrees clockwise from north, any turn (640 is 280) "
+                            "(CONDITION_YAW), held until the next leg starts")
+    relative: bool = Field(False, description="heading is a turn from the heading the vehicle has then")
+
+
+class RegionOfInterest(_ItemAction):
+    kind: Literal["roi"]
+    at: Point | None = Field(None, description="the nose points at it from here on (DO_SET_ROI_LOCATION); null: no "
+                             "more (DO_SET_ROI_NONE)")
+
+
+class DeviceCommand(_ItemAction):
+    kind: Literal["command"]
+    command: int = Field(ge=0, le=65535, description="the MAV_CMD for the autopilot (a gripper, servo, relay, "
+                         "camera, mount, parachute, ...)")
+    params: list[Finite] = Field(min_length=7, max_length=7, description="its param1-7 as the file gives them")
+
+
+ItemAction = Annotated[SpeedChange | HeadingChange | RegionOfInterest | DeviceCommand, Field(discriminator="kind")]
+
+
+class WaypointTask(_Strict):
+    """What the vehicle does on the way to one waypoint and at it."""
+
+    source: str = Field("", description="where the waypoint is in its file, for messages")
+    hold: Finite = Field(0.0, ge=0, le=86400, description="s the vehicle holds at the waypoint once there "
+                         "(NAV_WAYPOINT's hold, NAV_LOITER_TIME, NAV_DELAY)")
+    acceptance: Finite | None = Field(None, gt=0, le=1000, description="the waypoint is reached this near it, m, "
+                                      "never nearer than the planner's own radius (NAV_WAYPOINT param2); none: the "
+                                      "planner's")
+    leg: list[ItemAction] = Field(default_factory=list, description="take effect in order on the way to it, from "
+                                  "when the leg starts (the items between the previous waypoint and this one); "
+                                  "those still waiting for a condition when it is reached are dropped")
+    reached: list[ItemAction] = Field(default_factory=list, description="take effect once it is reached (the items "
+                                      "after the last waypoint)")
+
+
+@dataclass(frozen=True)
+class VerticalLimits:
+    """How fast an autopilot climbs and descends between waypoints, m/s, and its vertical accelerations, m/s^2."""
+
+    up_m_s: float
+    down_m_s: float
+    accel_up_m_s2: float
+    accel_down_m_s2: float
+
+
+# The autopilots' defaults. PX4: MPC_Z_VEL_MAX_UP 3, MPC_Z_VEL_MAX_DN 1.5
+# (PX4:src/modules/mc_pos_control/multicopter_position_control_limits_params.c), MPC_ACC_UP_MAX 4, MPC_ACC_DOWN_MAX 3
+# (PX4:src/modules/mc_pos_control/multicopter_altitude_mode_params.c). ArduCopter: WPNAV_SPEED_UP 250 cm/s,
+# WPNAV_SPEED_DN 150 cm/s, WPNAV_ACCEL_Z 100 cm/s/s (AP:libraries/AC_WPNav/AC_WPNav.cpp, WPNAV_WP_SPEED_UP,
+# WPNAV_WP_SPEED_DOWN, WPNAV_WP_ACCEL_Z_DEFAULT)
+AUTOPILOT_VERTICAL_LIMITS = {"px4": VerticalLimits(3.0, 1.5, 4.0, 3.0), "ardupilot": VerticalLimits(2.5, 1.5, 1.0, 1.0)}
+
+
 class Mission(_Strict):
     name: str = Field(min_length=1)
     description: str = Field("", description="free text, shown by plots and reports")
@@ -374,6 +453,9 @@ class Mission(_Strict):
     start: Point = Field(description="take-off point [x north, y east], m")
     waypoints: list[Point] = Field(min_length=1, description="visited in order, [x north, y east], m")
     altitude: Finite = Field(10.0, gt=0, le=500, description="flight altitude above take-off, m")
+    altitudes: list[Finite] | None = Field(
+        None, description="each waypoint's altitude above take-off, m, in the order of `waypoints` (none: every "
+        "waypoint at `altitude`)")
     world: World
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     sensor: SensorConfig = Field(default_factory=SensorConfig)
@@ -381,6 +463,41 @@ class Mission(_Strict):
     faults: Faults | None = Field(None, description="faults the built-in sim injects (for tests); none by default")
     rally_points: list[RallyPoint] = Field(default_factory=list, description="where a return may go instead of "
                                            "home: the nearest one (see Mission.nearest_rally)")
+    tasks: list[WaypointTask] | None = Field(
+        None, description="what the vehicle does on the way to and at each waypoint, in the order of `waypoints` "
+        "(holds, speed and heading changes, commands for the autopilot: a QGC plan's or Mission Planner file's items); "
+        "none: it flies through each")
+
+    @model_validator(mode="after")
+    def _a_task_per_waypoint(self) -> Mission:
+        if self.tasks is not None and len(self.tasks) != len(self.waypoints):
+            raise ValueError(f"tasks: {len(self.tasks)} given for {len(self.waypoints)} waypoints (one each)")
+        return self
+
+    def task(self, waypoint: int) -> WaypointTask:
+        """What the vehicle does on the way to waypoint `waypoint` (0-based) and at it."""
+        return self.tasks[waypoint] if self.tasks is not None and waypoint < len(self.tasks) else WaypointTask()
+
+    def altitude_of(self, i: int) -> float:
+        """Waypoint i's altitude above take-off, m (`altitude` for every one without `altitudes`; an index past
+        the last waypoint, a return added in flight, keeps the last one's)."""
+        if self.altitudes is None:
+            return float(self.altitude)
+        return float(self.altitudes[min(i, len(self.altitudes) - 1)])
+
+    def leg_band(self, i: int) -> tuple[float, float]:
+        """The altitudes the vehicle flies through on the leg to waypoint i, m (low, high): from the one before
+        (the take-off altitude `altitude` for the first leg) to waypoint i's."""
+        before = float(self.altitude) if i == 0 else self.altitude_of(i - 1)
+        return min(before, self.altitude_of(i)), max(before, self.altitude_of(i))
+
+    def vertical_limits(self, autopilot: str) -> VerticalLimits:
+        """The vertical limits a leg climbs and descends with on this autopilot ('px4' or 'ardupilot'; another
+        gets PX4's): its defaults (AUTOPILOT_VERTICAL_LIMITS), no speed above the mission's max_climb_rate (the
+        built-in sim's parameters default to the same)."""
+        d = AUTOPILOT_VERTICAL_LIMITS.get(autopilot, AUTOPILOT_VERTICAL_LIMITS["px4"])
+        v = self.vehicle.max_climb_rate
+        return VerticalLimits(min(v, d.up_m_s), min(v, d.down_m_s), d.accel_up_m_s2, d.accel_down_m_s2)
 
     @property
     def inflation_m(self) -> float:
@@ -409,12 +526,15 @@ class Mission(_Strict):
         return [o.motion.to_geometry() if o.motion else None for o in self.world.obstacles] + \
             [None] * self._fence_count()
 
-    def shapes(self, known_only: bool = False) -> list[geometry.Shape]:
-        """The obstacles that stand still and reach the flight altitude (all, or only the known ones): a map.
-        The moving ones are `moving_shapes()`; `scene()` has both."""
+    def shapes(self, known_only: bool = False, band: tuple[float, float] | None = None) -> list[geometry.Shape]:
+        """The obstacles that stand still and reach the altitude band a leg flies through (all, or only the known
+        ones): the planner's map of that leg. An obstacle counts when its top is at least the band's low edge less
+        the planner's vertical_margin (band, m above take-off, (low, high): `leg_band(i)`; none: `altitude`, the
+        only band of a one-altitude mission). The moving ones are `moving_shapes()`; `scene()` has both."""
+        floor_m = (float(self.altitude) if band is None else band[0]) - self.planner.vertical_margin
         known = [k or not known_only for k in self.known_flags()]
         return [s for s, k, m in zip(self.all_shapes(), known, self.motions(), strict=True)
-                if k and m is None and s in geometry.standing_at([s], self.altitude)]
+                if k and m is None and s in geometry.standing_at([s], floor_m)]
 
     def moving_shapes(self, any_height: bool = False) -> list[geometry.MovingShape]:
         """The moving obstacles (never known before take-off), each where it stands at t = 0, with its motion;
@@ -422,14 +542,15 @@ class Mission(_Strict):
         return [geometry.MovingShape(s, m) for s, m in zip(self.all_shapes(), self.motions(), strict=True)
                 if m is not None and (any_height or s in geometry.standing_at([s], self.altitude))]
 
-    def scene(self, any_height: bool = False, fences: bool = True) -> geometry.Scene:
-        """The true world at any time: the obstacles reaching the flight altitude (every one with any_height,
-        as the sim needs: its vehicle climbs past the low ones), the moving ones where they are at t. Without
-        fences, only what is physically there: the geofences are no walls (the sim checks them as a fence,
-        `geofence_breach`)."""
+    def scene(self, any_height: bool = False, fences: bool = True, altitude_m: float | None = None) -> geometry.Scene:
+        """The true world at any time: the obstacles reaching altitude_m (none: the take-off altitude `altitude`;
+        every one with any_height, as the sim needs: its vehicle climbs past the low ones), the moving ones where
+        they are at t. Without fences, only what is physically there: the geofences are no walls (the sim checks
+        them as a fence, `geofence_breach`)."""
         count = None if fences else len(self.world.obstacles)  # the fences are the last of all_shapes()
         pairs = list(zip(self.all_shapes(), self.motions(), strict=True))[:count]
-        reaching = [any_height or s in geometry.standing_at([s], self.altitude) for s, _ in pairs]
+        at = float(self.altitude) if altitude_m is None else altitude_m
+        reaching = [any_height or s in geometry.standing_at([s], at) for s, _ in pairs]
         standing = [s for (s, m), r in zip(pairs, reaching, strict=True) if m is None and r]
         moving = [geometry.MovingShape(s, m) for (s, m), r in zip(pairs, reaching, strict=True) if m is not None and r]
         return geometry.Scene(standing, moving)
@@ -568,6 +689,19 @@ def _check_size(source: str, mission: Mission) -> None:
                            [[x0, y0], [x1, y1]])
 
 
+def _check_altitudes(source: str, mission: Mission) -> None:
+    """One altitude per waypoint, each above take-off and at most MAX_ALTITUDE_M (as `altitude` is)."""
+    if mission.altitudes is None:
+        return
+    if len(mission.altitudes) != len(mission.waypoints):
+        raise MissionError(source, "$.altitudes", f"{len(mission.altitudes)} altitudes for {len(mission.waypoints)} "
+                           "waypoints: give one for each waypoint, in the order of `waypoints`", mission.altitudes)
+    for i, alt in enumerate(mission.altitudes):
+        if not 0.0 < alt <= MAX_ALTITUDE_M:
+            raise MissionError(source, f"$.altitudes[{i}]", f"a waypoint's altitude must be above take-off and at most "
+                               f"{MAX_ALTITUDE_M:g} m", alt)
+
+
 def _check_motion(source: str, mission: Mission) -> None:
     """A moving obstacle is not known before take-off, and its path starts where it is declared."""
     for i, o in enumerate(mission.world.obstacles):
@@ -586,7 +720,10 @@ def _check_motion(source: str, mission: Mission) -> None:
 
 
 def _check_placement(source: str, mission: Mission) -> None:
-    """Start and waypoints inside the bounds and outside every inflated obstacle at altitude.
+    """Start, waypoints and rally points inside the bounds and outside every inflated obstacle that reaches their
+    altitude (less the planner's vertical_margin: `shapes`). A waypoint ends one leg and starts the next, so the
+    lower of the two legs' bands counts (one over a roof, followed by a descent below it, would start that leg
+    inside the building's inflated area); the start, the first leg's.
 
     The first offending point in file order is reported (the start, then each waypoint), and for it the
     first obstacle in file order. Each point asks only the obstacles near it (geometry.ShapeIndex, a bucket
@@ -601,19 +738,30 @@ def _check_placement(source: str, mission: Mission) -> None:
             raise MissionError(source, "$.start", f"point is {max(d, 0.0):.2f} m from {shape.name} where it is at "
                                f"t = 0, inside its inflated area (vehicle radius + safety margin = {infl:.2f} m)",
                                list(mission.start))
-    index = geometry.ShapeIndex(mission.shapes())
-    rally = [(f"$.rally_points[{k}].at", r.at) for k, r in enumerate(mission.rally_points)]
-    for path, p in [("$.start", mission.start), *((f"$.waypoints[{i}]", w) for i, w in enumerate(mission.waypoints)),
-                    *rally]:
+    indexes: dict[float, geometry.ShapeIndex] = {}  # by altitude: a waypoint is checked at its own
+
+    def index(altitude_m: float) -> geometry.ShapeIndex:
+        if altitude_m not in indexes:
+            indexes[altitude_m] = geometry.ShapeIndex(mission.shapes(band=(altitude_m, altitude_m)))
+        return indexes[altitude_m]
+
+    def lowest(i: int) -> float:  # the lowest altitude the legs to and from waypoint i fly through
+        return min(mission.leg_band(k)[0] for k in (i, i + 1) if k < len(mission.waypoints))
+
+    rally = [(f"$.rally_points[{k}].at", r.at, float(r.altitude)) for k, r in enumerate(mission.rally_points)]
+    for path, p, alt in [("$.start", mission.start, mission.leg_band(0)[0]),
+                         *((f"$.waypoints[{i}]", w, lowest(i)) for i, w in enumerate(mission.waypoints)),
+                         *rally]:
         if not (x0 <= p[0] <= x1 and y0 <= p[1] <= y1):
             raise MissionError(source, path, f"point is outside the world bounds {[[x0, y0], [x1, y1]]}", list(p))
-        for shape in index.near(p, infl):
+        for shape in index(alt).near(p, infl):
             d = shape.distance(p)
             if d < infl:
                 raise MissionError(
                     source, path,
                     f"point is {max(d, 0.0):.2f} m from {shape.name}, inside its inflated area "
-                    f"(vehicle radius + safety margin = {infl:.2f} m)", list(p))
+                    f"(vehicle radius + safety margin = {infl:.2f} m)"
+                    + ("" if mission.altitudes is None else f" on a leg that flies down to {alt:g} m"), list(p))
 
 
 MAX_FROM_HOME_M = 20_000.0  # one flat mission frame: PX4's projection is exact from home, the planner's map is not
@@ -672,6 +820,7 @@ def parse_mission(data: Any, source: str = "<mission>") -> Mission:
     except ValidationError as err:
         raise _first_error(source, err) from None
     _check_size(source, mission)
+    _check_altitudes(source, mission)
     _check_motion(source, mission)
     _check_placement(source, mission)
     return mission
@@ -708,7 +857,7 @@ def tunables_table() -> str:
     sections = [("", Mission), ("planner.", PlannerConfig), ("sensor.", SensorConfig), ("vehicle.", VehicleConfig)]
     for prefix, model in sections:
         for name, f in model.model_fields.items():
-            data = ("planner", "sensor", "vehicle", "faults", "rally_points")  # sections and data, no tunables
+            data = ("planner", "sensor", "vehicle", "faults", "rally_points", "tasks")  # sections and data, no tunables
             if f.is_required() or name in data or prefix == "" and name == "name":
                 continue
             default = f.get_default(call_default_factory=True)
