@@ -39,6 +39,12 @@ SHORT = {
 }
 
 
+# the way back: the mission frame is the autopilot's local origin, so a second flight after SHORT arms at its goal
+# and flies from there (as QGroundControl's first leg does), back past the box to the start
+BACK = {**SHORT, "name": "sitl-short-back", "description": "SITL check: back 30 m south past the box.",
+        "waypoints": [[0, 0]]}
+
+
 def _binary(var: str) -> Path:
     value = os.environ.get(var)
     if not value:
@@ -132,10 +138,13 @@ def test_px4_sih_flies_a_second_mission_without_a_restart(tmp_path):
     # setpoints: the second flight must select Hold first (the built-in sim's PX4 flavour does the same)
     with px4_sih(tmp_path) as url:
         first, first_log, _ = _fly(tmp_path / "first", url, 400)
-        second, second_log, said = _fly(tmp_path / "second", url, 400)
+        second, second_log, said = _fly(tmp_path / "second", url, 400, doc=BACK)
     _check(first, first_log)
     _check(second, second_log)
     assert "in OFFBOARD: selecting Hold before arming" in said
+    # it armed where the first flight landed, near (30, 0), and flew the 30 m back round the box
+    assert "the first leg flies from there" in said
+    assert second["path_length_m"] > 28.0, second
 
 
 # The circle's motion counts from the autopilot's boot (its time_boot_ms at the first position), seconds
