@@ -147,6 +147,19 @@ def test_px4_sih_flies_a_second_mission_without_a_restart(tmp_path):
     assert second["path_length_m"] > 28.0, second
 
 
+def test_ardupilot_copter_flies_a_second_mission_without_a_restart(tmp_path):
+    # ArduCopter stays in LAND after the first flight lands, and MAVSDK's arm() from LAND would select BRAKE,
+    # which is not armable: the second flight must select GUIDED first
+    with ardupilot_copter(tmp_path) as url:
+        first, first_log, _ = _fly(tmp_path / "first", url, 500)
+        second, second_log, said = _fly(tmp_path / "second", url, 500, doc=BACK)
+    _check(first, first_log)
+    _check(second, second_log)
+    assert "in LAND: selecting GUIDED before arming" in said
+    assert "the first leg flies from there" in said
+    assert second["path_length_m"] > 28.0, second
+
+
 # The circle's motion counts from the autopilot's boot (its time_boot_ms at the first position), seconds
 # before the companion connects: the virtual sensor, the collision check, the report's clearance and
 # replay --check must all put it where the autopilot's clock says it is.
