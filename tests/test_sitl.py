@@ -9,9 +9,9 @@ Optional: COMPANION_PX4_ETC (PX4's etc folder; default BIN/../etc) and COMPANION
 parameter defaults; default Tools/autotest/default_params/copter.parm of the source tree the binary was
 built in, BIN/../../..). The binaries come from /work/shared/sitl/build-*-sitl.sh. Each test starts its own
 autopilot in a fresh folder (PX4 SIH, no Gazebo; ArduPilot Copter at 1x), flies a short mission with a box
-on the line, or missions/moving-crossing.json, with --virtual-sensor (SITL has no world), checks the exit
-code and the report, and kills exactly the process it started. PX4 sends its offboard link to UDP 14540,
-so only one PX4 test at a time.
+on the line (then, on the same start, back again), or missions/moving-crossing.json, with --virtual-sensor
+(SITL has no world), checks the exit code and the report, and kills exactly the process it started. PX4 sends
+its offboard link to UDP 14540, so only one PX4 test at a time. The last run's figures: docs/sitl.md.
 """
 
 import contextlib
