@@ -9,9 +9,9 @@ Optional: COMPANION_PX4_ETC (PX4's etc folder; default BIN/../etc) and COMPANION
 parameter defaults; default Tools/autotest/default_params/copter.parm of the source tree the binary was
 built in, BIN/../../..). The binaries come from /work/shared/sitl/build-*-sitl.sh. Each test starts its own
 autopilot in a fresh folder (PX4 SIH, no Gazebo; ArduPilot Copter at 1x), flies a short mission with a box
-on the line, or missions/moving-crossing.json, with --virtual-sensor (SITL has no world), checks the exit
-code and the report, and kills exactly the process it started. PX4 sends its offboard link to UDP 14540,
-so only one PX4 test at a time.
+on the line (then, on the same start, back again), or missions/moving-crossing.json, with --virtual-sensor
+(SITL has no world), checks the exit code and the report, and kills exactly the process it started. PX4 sends
+its offboard link to UDP 14540, so only one PX4 test at a time. The last run's figures: docs/sitl.md.
 """
 
 import contextlib
@@ -37,6 +37,12 @@ SHORT = {
     "world": {"bounds": [[-10, -20], [45, 20]],
               "obstacles": [{"type": "box", "min": [13, -3], "max": [17, 3], "name": "box"}]},
 }
+
+
+# the way back: the mission frame is the autopilot's local origin, so a second flight after SHORT arms at its goal
+# and flies from there (as QGroundControl's first leg does), back past the box to the start
+BACK = {**SHORT, "name": "sitl-short-back", "description": "SITL check: back 30 m south past the box.",
+        "waypoints": [[0, 0]]}
 
 
 def _binary(var: str) -> Path:
@@ -132,10 +138,26 @@ def test_px4_sih_flies_a_second_mission_without_a_restart(tmp_path):
     # setpoints: the second flight must select Hold first (the built-in sim's PX4 flavour does the same)
     with px4_sih(tmp_path) as url:
         first, first_log, _ = _fly(tmp_path / "first", url, 400)
-        second, second_log, said = _fly(tmp_path / "second", url, 400)
+        second, second_log, said = _fly(tmp_path / "second", url, 400, doc=BACK)
     _check(first, first_log)
     _check(second, second_log)
     assert "in OFFBOARD: selecting Hold before arming" in said
+    # it armed where the first flight landed, near (30, 0), and flew the 30 m back round the box
+    assert "the first leg flies from there" in said
+    assert second["path_length_m"] > 28.0, second
+
+
+def test_ardupilot_copter_flies_a_second_mission_without_a_restart(tmp_path):
+    # ArduCopter stays in LAND after the first flight lands, and MAVSDK's arm() from LAND would select BRAKE,
+    # which is not armable: the second flight must select GUIDED first
+    with ardupilot_copter(tmp_path) as url:
+        first, first_log, _ = _fly(tmp_path / "first", url, 500)
+        second, second_log, said = _fly(tmp_path / "second", url, 500, doc=BACK)
+    _check(first, first_log)
+    _check(second, second_log)
+    assert "in LAND: selecting GUIDED before arming" in said
+    assert "the first leg flies from there" in said
+    assert second["path_length_m"] > 28.0, second
 
 
 # The circle's motion counts from the autopilot's boot (its time_boot_ms at the first position), seconds
