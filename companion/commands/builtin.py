@@ -10,15 +10,19 @@ from __future__ import annotations
 import contextlib
 import math
 import socket
+from collections.abc import Awaitable, Callable
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 from companion.sim.faults import FaultPlan
-from companion.world.mission import Faults, Mission
+from companion.world import geodesy
+from companion.world.mission import Faults, Home, Mission
 
 if TYPE_CHECKING:
     from companion.flight.shell import Flight, FlyOptions
     from companion.sim.shell import SimShell
+
+Prepare = Callable[[str, "FlyOptions"], Awaitable["FlyOptions"]]
 
 
 class SimFailed(Exception):
@@ -26,12 +30,15 @@ class SimFailed(Exception):
 
 
 async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, speedup: float,
-                      quiet: bool = False, lockstep: bool = True, faults: Faults | None = None, **sim: Any) -> Flight:
+                      quiet: bool = False, lockstep: bool = True, faults: Faults | None = None,
+                      prepare: Prepare | None = None, **sim: Any) -> Flight:
     """Start the built-in sim on a loopback port of its own, fly against it, stop it; returns the flight.
 
     lockstep (the default): the sim waits for the companion's answer to each position in offboard, and
     speedup (math.inf: none) is only a cap; without it the sim runs at speedup x wall time, come what may.
-    faults: what the sim injects (default: the mission's own faults block); the sim gets the flight's signing key."""
+    faults: what the sim injects (default: the mission's own faults block); the sim gets the flight's signing key.
+    prepare: run on the sim's link (MAVSDK syntax) before the flight opens it, returns the options to fly with
+    (`fly --guard` uploads the mission there, on a session of its own)."""
     from companion.flight.shell import Flight  # noqa: PLC0415 - the asyncio shells: when a flight starts (cli.py)
     from companion.sim.shell import SimShell  # noqa: PLC0415 - as Flight
 
@@ -48,6 +55,8 @@ async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, spe
     try:
         fly = replace(options, url=f"udpin://127.0.0.1:{port}", speedup=None if lockstep else speedup,
                       lockstep=lockstep, vehicle_link=lambda: vehicle_link(shell))
+        if prepare is not None:
+            fly = await prepare(fly.url, fly)
         flight = Flight(mission, fly)
         await flight.run()
     finally:
@@ -74,3 +83,17 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def anchored(mission: Mission, autopilot: str) -> Mission:
+    """The mission placed on the map as the built-in sim and `fly` place it: one without a home of its own gets
+    the home (its frame's origin) that puts its start at the sim's spawn point, the flavour's SITL home. So the
+    latitudes and longitudes uploaded to the sim (`fly --guard`) are where the flight's frame has its points;
+    `companion mission upload --home` puts the origin itself at the home given, which is another map."""
+    if mission.home is not None:
+        return mission
+    from companion.sim.autopilot import FLAVOURS  # noqa: PLC0415 - the sim's core: only when a guard flight starts
+
+    lat, lon, alt = FLAVOURS[autopilot].home
+    origin = geodesy.Reference(lat, lon).reproject(-float(mission.start[0]), -float(mission.start[1]))
+    return mission.model_copy(update={"home": Home(lat=origin[0], lon=origin[1], alt=alt)})

@@ -21,13 +21,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.builtin import SimFailed, fly_builtin
-from companion.commands.mission_link import TransferFailed, download, session
+from companion.commands.builtin import SimFailed, anchored, fly_builtin
+from companion.commands.mission_link import TransferFailed, download, session, upload_to_guard
 from companion.commands.options import (
     add_fault_arguments,
     add_signing_argument,
@@ -47,11 +48,11 @@ from companion.link.signing import SigningKeyError, load_key
 from companion.link.tlog import default_log_path
 from companion.link.url import MavlinkUrl
 from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, describe_faults, plot_help
-from companion.world.load import held_mission, load_mission, read_settings
+from companion.world.load import held_mission, load_mission, read_settings, vehicle_lists
 from companion.world.mission import ALGORITHMS, Mission, MissionError
 
 if TYPE_CHECKING:
-    from companion.flight.shell import Flight
+    from companion.flight.shell import Flight, FlyOptions
 
 DEFAULT_SPEEDUP = 5.0
 MAX_SPEEDUP = 100.0  # a number beyond this is no pace anyone watches: --speedup max says "as fast as it goes"
@@ -83,6 +84,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "vehicle's mission (a JSON object with those blocks, or a mission of ours whose blocks are "
                         "taken; default: the defaults)")
     p.add_argument("--algorithm", choices=ALGORITHMS, help="override the mission's planner")
+    p.add_argument("--guard", action="store_true",
+                   help="upload the mission (with its geofence and rally points) and let the autopilot fly it in "
+                        "AUTO / Mission mode; the companion takes over (GUIDED / OFFBOARD) only where an obstacle "
+                        "blocks the leg ahead, flies round it and hands back to the mission (docs/flying.md)")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
                    help="flavour of the built-in sim (a real vehicle tells its own)")
     p.add_argument("--speedup", type=speedup_arg, default=None, metavar="N|max",
@@ -137,6 +142,8 @@ def problems(args: argparse.Namespace) -> list[str]:
     out = []
     if args.mission is None and not args.connect:
         out.append("no mission: name a mission file, or --connect URL to fly the mission the vehicle holds")
+    if args.guard and args.mission is None:
+        out.append("--guard flies a mission file in the autopilot's own mission mode: name the file")
     if args.settings and args.mission is not None:
         out.append("--settings applies to the vehicle's mission (--connect without a mission file); a mission file "
                    "holds its own settings")
@@ -195,6 +202,24 @@ def held(args: argparse.Namespace, key: bytes | None, settings: dict[str, Any] |
     return mission.model_copy(update={"description": f"{mission.description}: {got.summary()}"})
 
 
+def guard_upload(args: argparse.Namespace, mission: Mission, key: bytes | None):  # noqa: ANN201 - builtin's Prepare
+    """--guard: before the flight, on a session of its own, the mission (its geofence and rally points) goes up as
+    `companion mission upload` sends it, about the home the flight's frame has (builtin.anchored), and the
+    flight is told the items as the vehicle holds them (their seqs: ArduPilot's from 1)."""
+    from companion.flight.guard import mission_steps  # noqa: PLC0415 - as FlyOptions in run
+
+    lists = vehicle_lists(args.mission, (mission.home.lat, mission.home.lon, mission.home.alt))
+
+    async def prepare(url: str, options: FlyOptions) -> FlyOptions:
+        up = await session(url, key, args.connect_timeout, TIMEOUT_S, lambda link: upload_to_guard(link, lists))
+        say(args, up.line)
+        for warning in up.warnings:
+            print(f"companion: warning: {warning}", file=sys.stderr, flush=True)
+        return replace(options, guarded=mission_steps(lists.mission, mission, up.first_seq))
+
+    return prepare
+
+
 def run(args: argparse.Namespace) -> int:
     # a mission file's bad input exits 2 here, before anything starts
     mission = load_mission(args.mission) if args.mission is not None else None
@@ -216,6 +241,11 @@ def run(args: argparse.Namespace) -> int:
             return mission
     if args.algorithm:
         mission = mission.with_algorithm(args.algorithm)
+    if args.guard:
+        if args.connect and mission.home is None:
+            return bad_input(f"{args.mission}: --guard --connect uploads latitudes and longitudes: the mission needs "
+                             "a home (a \"home\": {\"lat\", \"lon\", \"alt\"} field)")
+        mission = anchored(mission, args.autopilot)
     # what the sim injects (nothing a real vehicle is told of): the sidecar keeps it, for `companion replay` to show
     mission = mission.model_copy(update={"faults": faults})
     log = None
@@ -234,6 +264,8 @@ def run(args: argparse.Namespace) -> int:
                          signing_key=key, lockstep=bool(args.connect and args.lockstep), verbosity=args.verbosity,
                          faults=describe_faults(faults))
     extra: dict[str, Any] = {} if args.arm_delay is None else {"arm_delay_s": args.arm_delay}
+    if args.guard:
+        extra["prepare"] = guard_upload(args, mission, key)
     speedup = args.speedup or DEFAULT_SPEEDUP
 
     async def fly(observer=None) -> Flight:
@@ -241,6 +273,8 @@ def run(args: argparse.Namespace) -> int:
         if args.connect:
             from companion.flight.shell import Flight  # noqa: PLC0415 - as FlyOptions above
 
+            if args.guard:
+                flying = await extra["prepare"](flying.url, flying)
             flight = Flight(mission, flying)
             await flight.run()
             return flight
@@ -261,6 +295,9 @@ def run(args: argparse.Namespace) -> int:
                                                  truth, fly, machine.where)).exit_code
         except view.ViewError as err:
             return bad_input(str(err))
+    except (LinkError, TransferFailed) as err:  # --guard's upload
+        print_error(f"the mission was not uploaded for the guard: {err}")
+        return ExitCode.FAILED
     except SimFailed as err:  # the simulator broke, not the flight nor the input: its own exit code
         print_error(f"the built-in sim failed: {err}")
         return ExitCode.SIM_FAILED

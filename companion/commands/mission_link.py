@@ -3,6 +3,7 @@
 
     await session(url, key, connect_timeout_s, timeout_s, work)   # work(link) once the autopilot is heard
     held = await download(link)                                     # its mission, fence and rally, and its home
+    guarded = await upload_to_guard(link, lists)                    # `fly --guard`: up, and how it resumes
 
 The protocol itself is companion/link/mission_transfer.py (sans-I/O); this is its asyncio shell over the relay
 (companion/link/relay.py), timing each answer on the wall clock as QGroundControl's PlanManager and MAVProxy's
@@ -210,3 +211,53 @@ async def download(link: MissionLink, kinds: tuple[int, ...] = (MISSION, FENCE, 
                              [from_vehicle(it, k) for k, it in enumerate(got.get(FENCE, []))],
                              [from_vehicle(it, k) for k, it in enumerate(got.get(RALLY, []))])
     return HeldMission(lists, got, link.name())
+
+
+RESUMES = "MIS_RESTART"  # ArduPilot's AUTO re-entered: 0 resumes at the current item, 1 starts at item 1 again
+PARAM_TRIES = 3
+
+
+async def read_param(link: MissionLink, name: str) -> float | None:
+    """A parameter's value as the vehicle sends it (PARAM_REQUEST_READ by name, asked up to PARAM_TRIES times,
+    link.timeout_s apart); None when it does not answer. Integers as ArduPilot sends them: the value cast to float
+    (its GCS_Param.cpp; PX4 sends an int's bytes, which this does not read)."""
+    for _ in range(PARAM_TRIES):
+        link.relay.send(M.MAVLink_param_request_read_message(*link.vehicle, name.encode(), -1))
+        deadline = time.monotonic() + link.timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            link.heartbeat.due(time.monotonic())
+            try:
+                _, msg, _ = await asyncio.wait_for(link.relay.queue.get(), min(left, 1.0))
+            except TimeoutError:
+                continue
+            if hasattr(msg, "get_type") and msg.get_type() == "PARAM_VALUE" and msg.param_id == name \
+                    and msg.get_srcSystem() == link.vehicle[0]:
+                return float(msg.param_value)
+    return None
+
+
+@dataclass(frozen=True)
+class GuardUpload:
+    """A mission uploaded for the guard: the line that says so, the seq its first item has on the vehicle
+    (ArduPilot's 1: its 0 is home) and what the guard must be warned of (the resume parameter)."""
+
+    line: str
+    first_seq: int
+    warnings: list[str]
+
+
+async def upload_to_guard(link: MissionLink, lists: qgc.VehicleLists) -> GuardUpload:
+    """Upload the mission, geofence and rally points the vehicle will fly in AUTO / Mission mode, and read how it
+    resumes: a hand-back sets the current item, then the mission's mode, and ArduPilot resumes there only with
+    MIS_RESTART 0 (ArduCopter/mode_auto.cpp start_or_resume: 1 calls mission.start(), item 1 again). PX4 resumes
+    at its current item on re-entry (navigator/mission_base.cpp on_activation): nothing to read."""
+    line, warnings = await upload(link, lists, with_fence=True), []
+    if link.ardupilot:
+        restart = await read_param(link, RESUMES)
+        if restart is None:
+            warnings.append(f"{link.name()} did not say its {RESUMES}: a hand-back resumes the mission at the item "
+                            f"the guard sets only with {RESUMES} 0")
+        elif restart != 0:
+            warnings.append(f"{link.name()} has {RESUMES} {restart:g}: each hand-back starts its mission again at "
+                            f"item 1 (set {RESUMES} 0 to resume where the guard hands back)")
+    return GuardUpload(line, 1 if link.ardupilot else 0, warnings)

@@ -60,7 +60,11 @@ class GuardRules:
 
     def _enter_guarding(self, t: float) -> None:
         self.streaming = False
-        v = self.vehicle
+        rec, v = self.record, self.vehicle
+        if rec.fly_start_t is None:
+            rec.fly_start_t = t
+        if rec.takeovers and rec.takeovers[-1][1] is None:  # back from a takeover
+            rec.takeovers[-1][1:] = [t, self.nav.planner.stats.cells_expanded - rec.takeovers[-1][2]]
         self._in_mission_seen = v.heartbeat is not None and is_mission_mode(v.heartbeat)
         if not self._in_mission_seen:  # at the take-off's altitude: the mission starts (again) from its item
             self._command(mavlink.MAV_CMD_DO_SET_MODE, *self._mission_mode())
@@ -74,6 +78,7 @@ class GuardRules:
         self._event(t, f"the mission's path is blocked {b.distance_m:.1f} m ahead at ({b.at[0]:.1f}, {b.at[1]:.1f}) "
                        f"by {b.by}: taking over, to rejoin the mission at ({d.rejoin[0]:.1f}, {d.rejoin[1]:.1f}) "
                        f"on the leg to item {d.rejoin_seq}")
+        self.record.takeovers.append([t, None, self.nav.planner.stats.cells_expanded])
         self.streaming = True  # setpoints first, then the mode switch: PX4 refuses OFFBOARD without them
         self._hold_here()
         self._command(mavlink.MAV_CMD_DO_SET_MODE, *(ARDUPILOT_GUIDED if self.vehicle.flavour == "ardupilot"
@@ -127,12 +132,19 @@ class GuardRules:
         if not self.vehicle.low:
             self._fell(t)
             return
+        self.record.fly_end_t = t
         self.record.waypoints_reached = self._waypoints_flown()
         self._go(T.DISARMED, t)
 
     def _waypoints_flown(self) -> int:
-        """The mission's waypoints before the item the vehicle was last at (all of them at the last item)."""
+        """The mission's waypoints the vehicle said it reached (MISSION_ITEM_REACHED); from one that says none, those
+        before the item it was last at (all of them at the last item)."""
         steps, seq = self.guard.steps, self.vehicle.mission_current
+        if self.vehicle.items_reached:
+            at = {s.seq: s for s in steps}
+            flown = [at[k] for k in set(self.vehicle.items_reached) if k in at]
+            return min(sum(s.point is not None and s.command != mavlink.MAV_CMD_NAV_TAKEOFF for s in flown),
+                       len(self.mission.waypoints))
         if seq is None:
             return 0
         if seq >= steps[-1].seq:

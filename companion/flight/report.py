@@ -63,6 +63,34 @@ class LinkReport(BaseModel):
     sim: dict[str, Any] | None = None  # the built-in sim's counters: frames refused, faults injected
 
 
+class Takeover(BaseModel):
+    """One takeover of a guarded flight: when and where it began, why, how long the companion had the vehicle
+    (until it was back in its mission's mode; None: it never was), the A* cells it expanded, where it handed back."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    t_s: float
+    at: tuple[float, float]  # where the path was blocked (mission frame, m)
+    blocked_by: str
+    blocked_ahead_m: float  # along the predicted path, from the vehicle
+    rejoin: tuple[float, float]
+    duration_s: float | None
+    cells_expanded: int | None
+    handed_back_to: int | None  # the mission item set current at the hand-back (its seq on the vehicle)
+
+
+class GuardReport(BaseModel):
+    """`fly --guard`: the takeovers, the items in the order the vehicle reported reaching them, and how the time
+    airborne split between the autopilot's mission and the companion."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    takeovers: list[Takeover]
+    items_reached: list[int]
+    in_mission_s: float
+    under_companion_s: float
+
+
 class FlightReport(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -106,6 +134,7 @@ class FlightReport(BaseModel):
     known_map: bool
     virtual_sensor: bool
     log: str | None = None
+    guard: GuardReport | None = None
 
 
 def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: str, speedup: float,
@@ -144,7 +173,28 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
         dropped=dict(rec.dropped), foreign_datagrams=foreign_datagrams,
         link=None if link is None else link.model_copy(update={"dropped_telemetry": sum(rec.dropped.values())}),
         output_closed=rec.output_closed_t is not None, on_finish=machine.options.on_finish,
-        known_map=machine.options.known_map, virtual_sensor=machine.options.virtual_sensor, log=log)
+        known_map=machine.options.known_map, virtual_sensor=machine.options.virtual_sensor, log=log,
+        guard=_guard_report(machine, end_t))
+
+
+def _guard_report(machine: FlightMachine, end_t: float | None) -> GuardReport | None:
+    """The guard's part of the report: its decisions (guard.py) beside the spans the machine recorded."""
+    guard, rec = machine.guard, machine.record
+    if guard is None:
+        return None
+    takeovers = []
+    for k, decision in enumerate(guard.takeovers):
+        began, back, cells = rec.takeovers[k] if k < len(rec.takeovers) else (decision.t_s, None, None)
+        b = decision.blocked
+        takeovers.append(Takeover(
+            t_s=round(decision.t_s, 3), at=(round(b.at[0], 2), round(b.at[1], 2)), blocked_by=b.by,
+            blocked_ahead_m=round(b.distance_m, 2), rejoin=(round(decision.rejoin[0], 2), round(decision.rejoin[1], 2)),
+            duration_s=None if back is None else round(back - began, 3), cells_expanded=None if back is None else cells,
+            handed_back_to=guard.handbacks[k].seq if k < len(guard.handbacks) else None))
+    under = sum((back if back is not None else (end_t or began)) - began for began, back, _ in rec.takeovers)
+    airborne = (end_t - rec.fly_start_t) if rec.fly_start_t is not None and end_t is not None else 0.0
+    return GuardReport(takeovers=takeovers, items_reached=list(machine.vehicle.items_reached),
+                       in_mission_s=round(max(0.0, airborne - under), 3), under_companion_s=round(under, 3))
 
 
 def _max_speed(track: Sequence[tuple[float, float, float, str]], window_s: float = 0.5) -> float:

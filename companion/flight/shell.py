@@ -34,6 +34,7 @@ from typing import Any
 from companion.exitcode import ExitCode
 from companion.flight import journal
 from companion.flight.drive import Drive, report_speedup
+from companion.flight.guard import MissionStep
 from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint
 from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
@@ -96,6 +97,8 @@ class FlyOptions:
     # called with the machine after each batch of inputs, on the machine's thread (the live view, companion/view/);
     # it must return at once and never raise
     observer: Callable[[FlightMachine], None] | None = None
+    # --guard: the mission the vehicle holds, as the guard reads it (guard.py's steps); the autopilot flies it
+    guarded: list[MissionStep] | None = None
 
 
 class DaemonExecutor(ThreadPoolExecutor):  # (asyncio takes a ThreadPoolExecutor only; none of its threads)
@@ -140,7 +143,7 @@ def _silence_mavsdk_log(logging_module) -> None:
 class Flight:
     def __init__(self, mission: Mission, options: FlyOptions):
         self.mission, self.options = mission, options
-        self.machine = FlightMachine(mission, options.machine)
+        self.machine = FlightMachine(mission, options.machine, guarded=options.guarded)
         # the cells A* expanded: the plot's grey area and the live view's scan
         self.machine.planner.keep_scanned = options.plot is not None or options.observer is not None
         self.drive = Drive(self.machine)
@@ -556,6 +559,14 @@ class Flight:
             f"flight {r.flight_time_s:.1f} s, min clearance {clearance}, collided: {collided}")
         say(f"  setpoints {r.setpoint_rate_hz:.1f} Hz (max gap {r.max_setpoint_gap_s:.3f} s), "
             f"A* runs {r.astar_runs}, cells expanded {r.cells_expanded}, mode switches {r.mode_switches}")
+        if r.guard is not None:
+            say(f"  guard: {len(r.guard.takeovers)} takeover(s), {r.guard.in_mission_s:.1f} s in the mission, "
+                f"{r.guard.under_companion_s:.1f} s under the companion; items reached {r.guard.items_reached}")
+            for k in r.guard.takeovers:
+                back = "never handed back" if k.handed_back_to is None else f"handed back to item {k.handed_back_to}"
+                took = "" if k.duration_s is None else f" for {k.duration_s:.1f} s"
+                say(f"    at {k.t_s:.1f} s: {k.blocked_by} {k.blocked_ahead_m:.1f} m ahead at ({k.at[0]:.1f}, "
+                    f"{k.at[1]:.1f}), taken over{took}, {back}")
         if r.link is not None and r.link.signed:
             say(f"  link: signed (MAVLink 2), {r.link.rejected_unsigned} unsigned or badly signed frame(s) ignored")
         if self.options.faults:

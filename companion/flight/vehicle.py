@@ -58,7 +58,7 @@ BOOTING = (mavlink.MAV_STATE_BOOT,)  # (UNINIT is 0, what a careless sender leav
 READERS = {"LOCAL_POSITION_NED": "_take_position", "ATTITUDE": "_take_attitude", "HOME_POSITION": "_take_home",
            "GPS_GLOBAL_ORIGIN": "_take_origin", "OBSTACLE_DISTANCE": "_take_reading",
            "DISTANCE_SENSOR": "_take_reading", "STATUSTEXT": "_take_statustext",
-           "MISSION_CURRENT": "_take_mission_current"}
+           "MISSION_CURRENT": "_take_mission_current", "MISSION_ITEM_REACHED": "_take_item_reached"}
 
 
 class Silence(NamedTuple):
@@ -102,6 +102,7 @@ class VehicleState:
         self.statustext: tuple[int, str] | None = None  # the newest whole text: severity, text
         self.rebooted: str | None = None  # how its clock showed a restart
         self.mission_current: int | None = None  # MISSION_CURRENT's seq
+        self.items_reached: list[int] = []  # MISSION_ITEM_REACHED's seqs, in order (the guard's report)
         self._boot_ms: int | None = None  # the autopilot's newest time_boot_ms
         self._last_fix: tuple[int, tuple[float, float], tuple[float, float]] | None = None  # boot ms, local xy, v
         self._statustexts = StatusTextReader()
@@ -163,6 +164,11 @@ class VehicleState:
 
     def _take_mission_current(self, msg, dropped: Counter) -> None:
         self.mission_current = int(msg.seq)  # the item its own mission flies to (the guard's)
+
+    def _take_item_reached(self, msg, dropped: Counter) -> None:
+        seq = int(msg.seq)
+        if not self.items_reached or self.items_reached[-1] != seq:  # PX4 repeats it (MissionBase's reached flag)
+            self.items_reached.append(seq)
 
     def _take_statustext(self, msg, dropped: Counter) -> str | None:
         text = self._statustexts.read(msg)  # whole and printable: the vehicle's words reach the user's terminal

@@ -413,6 +413,8 @@ class FlightRecord:
     statustexts: list[tuple[float, int, str]] = field(default_factory=list)
     dropped: Counter = field(default_factory=Counter)  # invalid frames by type
     waypoints_reached: int = 0
+    # --guard: each takeover's (t_s it began, t_s the vehicle was back in its mission or None, cells A* expanded)
+    takeovers: list[list] = field(default_factory=list)
     fly_start_t: float | None = None
     fly_end_t: float | None = None
     output_closed_t: float | None = None
