@@ -27,7 +27,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.builtin import SimFailed, anchored, fly_builtin
+from companion.commands.builtin import Prepare, SimFailed, anchored, fly_builtin
 from companion.commands.mission_link import TransferFailed, download, session, upload_to_guard
 from companion.commands.options import (
     add_fault_arguments,
@@ -202,17 +202,19 @@ def held(args: argparse.Namespace, key: bytes | None, settings: dict[str, Any] |
     return mission.model_copy(update={"description": f"{mission.description}: {got.summary()}"})
 
 
-def guard_upload(args: argparse.Namespace, mission: Mission, key: bytes | None):  # noqa: ANN201 - builtin's Prepare
+def guard_upload(mission_file: str, mission: Mission, key: bytes | None, connect_timeout_s: float,
+                 quiet: bool = False) -> Prepare:
     """--guard: before the flight, on a session of its own, the mission (its geofence and rally points) goes up as
     `companion mission upload` sends it, about the home the flight's frame has (builtin.anchored), and the
     flight is told the items as the vehicle holds them (their seqs: ArduPilot's from 1)."""
     from companion.flight.guard import mission_steps  # noqa: PLC0415 - as FlyOptions in run
 
-    lists = vehicle_lists(args.mission, (mission.home.lat, mission.home.lon, mission.home.alt))
+    lists = vehicle_lists(mission_file, (mission.home.lat, mission.home.lon, mission.home.alt))
 
     async def prepare(url: str, options: FlyOptions) -> FlyOptions:
-        up = await session(url, key, args.connect_timeout, TIMEOUT_S, lambda link: upload_to_guard(link, lists))
-        say(args, up.line)
+        up = await session(url, key, connect_timeout_s, TIMEOUT_S, lambda link: upload_to_guard(link, lists))
+        if not quiet:
+            print(up.line, flush=True)
         for warning in up.warnings:
             print(f"companion: warning: {warning}", file=sys.stderr, flush=True)
         return replace(options, guarded=mission_steps(lists.mission, mission, up.first_seq))
@@ -265,7 +267,8 @@ def run(args: argparse.Namespace) -> int:
                          faults=describe_faults(faults))
     extra: dict[str, Any] = {} if args.arm_delay is None else {"arm_delay_s": args.arm_delay}
     if args.guard:
-        extra["prepare"] = guard_upload(args, mission, key)
+        extra["prepare"] = guard_upload(args.mission, mission, key, args.connect_timeout,
+                                        quiet=args.verbosity < Verbosity.NORMAL)
     speedup = args.speedup or DEFAULT_SPEEDUP
 
     async def fly(observer=None) -> Flight:

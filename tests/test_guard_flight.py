@@ -1,0 +1,121 @@
+"""`companion fly MISSION --guard` end to end: the built-in sim flies the uploaded mission in AUTO / Mission mode, the
+companion guards it over loopback UDP and takes over only where the leg ahead is blocked. Every check is on the
+sim's ground truth and the report, in vehicle time. The control, the same leg flown in AUTO unguarded into the
+wall, is tests/test_sim_auto.py's (socket-free): here the guard must turn it into a flight with no contact."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import pytest
+
+from companion.commands.builtin import anchored
+from companion.commands.cli import main
+from companion.commands.fly import guard_upload
+from companion.flight.shell import Flight, FlyOptions
+from companion.flight.vocabulary import MachineOptions
+from companion.sim.shell import SimShell
+from companion.world.load import load_mission
+from tests.conftest import MISSIONS, free_port
+
+SPEEDUP = 20.0  # a cap: in AUTO the sim runs free at it, under a takeover in lockstep with the companion
+
+
+def crosses(mission, a, b, n: int = 400) -> bool:
+    """The straight leg a-b passes through one of the mission's obstacles (what AUTO alone flies into)."""
+    return any(s.distance((a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n)) < 0
+               for s in mission.shapes() for k in range(n + 1))
+
+
+async def guarded_flight(name: str, flavour: str, tmp_path, params: dict | None = None) -> tuple[Flight, SimShell]:
+    """One `fly --guard` flight as the command wires it: the mission anchored where the sim spawns, uploaded on a
+    session of its own, then guarded; returns the flight and the sim (its truth)."""
+    path = str(MISSIONS / f"{name}.json")
+    mission = anchored(load_mission(path), flavour)
+    port = free_port()
+    sim = await SimShell.start(mission, flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP, arm_delay_s=1.0,
+                               lockstep=True, **({"params": params} if params else {}))
+    options = FlyOptions(url=f"udpin://127.0.0.1:{port}", lockstep=True, echo=False, log=tmp_path / f"{name}.tlog",
+                         machine=MachineOptions(where="the built-in sim"), mission_file=path)
+    try:
+        options = await guard_upload(path, mission, None, 15.0, quiet=True)(options.url, options)
+        flight = Flight(mission, options)
+        await asyncio.wait_for(flight.run(), 400.0)
+    finally:
+        await sim.stop()
+    return flight, sim
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+async def test_the_long_wall_guarded_reaches_every_item_in_order_round_the_wall(flavour, tmp_path):
+    flight, sim = await guarded_flight("long-wall", flavour, tmp_path)
+    m, r = flight.machine, flight.report
+    steps = m.guard.steps
+    assert crosses(m.mission, m.mission.start, m.mission.waypoints[0])  # AUTO alone flies into the wall
+    assert r.exit_code == 0 and r.ending == "finished" and r.reached, r.reason
+    assert sim.truth.collisions == []  # the sim's own contact check, at its own rate
+    assert r.guard.items_reached == [s.seq for s in steps]  # take-off, the waypoint, the land: in order
+    assert len(r.guard.takeovers) >= 1
+    for k in r.guard.takeovers:
+        assert k.handed_back_to is not None and k.duration_s > 0 and k.cells_expanded > 0
+        # where the leg meets the wall's inflation (its face at 54 m, less the vehicle's radius and margin)
+        assert k.at[0] == pytest.approx(54.0 - m.mission.inflation_m, abs=m.planner.memory.cell_size)
+    assert r.guard.takeovers[0].handed_back_to == steps[1].seq  # the waypoint past the wall, still ahead
+    assert r.guard.under_companion_s > 0 and r.guard.in_mission_s > 0
+    # the autopilot flew its own mission until the wall came within the watch distance of the vehicle
+    first = r.guard.takeovers[0]
+    assert first.blocked_ahead_m <= m.guard.watch_m(m.mission.vehicle.max_speed) + 1.0
+
+
+async def test_a_mission_with_nothing_on_its_leg_is_flown_in_px4s_mission_mode_with_no_takeover(tmp_path):
+    flight, sim = await guarded_flight("open-leg", "px4", tmp_path)
+    r = flight.report
+    assert r.exit_code == 0 and r.reached, r.reason
+    assert r.guard.takeovers == [] and r.guard.under_companion_s == 0
+    assert r.guard.items_reached == [s.seq for s in flight.machine.guard.steps]
+    assert sim.truth.collisions == [] and r.setpoint_rate_hz == 0.0
+    assert all(mode == "AUTO" for _, _, _, mode in flight.machine.record.track)
+
+
+async def test_an_ardupilot_that_restarts_its_mission_on_reentry_is_warned_of(tmp_path, capsys):
+    mission = anchored(load_mission(MISSIONS / "long-wall.json"), "ardupilot")
+    port = free_port()
+    sim = await SimShell.start(mission, "ardupilot", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP,
+                               params={"MIS_RESTART": 1})
+    try:
+        options = FlyOptions(url=f"udpin://127.0.0.1:{port}")
+        options = await guard_upload(str(MISSIONS / "long-wall.json"), mission, None, 15.0, quiet=True)(options.url,
+                                                                                                         options)
+    finally:
+        await sim.stop()
+    err = capsys.readouterr().err
+    assert "has MIS_RESTART 1: each hand-back starts its mission again at item 1" in err
+    assert [s.seq for s in options.guarded] == [1, 2, 3]  # ArduPilot's seq 0 is home
+
+
+def test_the_uploaded_items_are_where_the_flight_has_its_points():
+    # a mission of metres without a home: its start is where the sim spawns, and its waypoint projects back to the
+    # same metres (not shifted by the start, as an upload about the origin would be)
+    from companion.flight.guard import mission_steps
+    from companion.world.load import vehicle_lists
+
+    for flavour in ("px4", "ardupilot"):
+        mission = anchored(load_mission(MISSIONS / "long-wall.json"), flavour)
+        lists = vehicle_lists(MISSIONS / "long-wall.json", (mission.home.lat, mission.home.lon, mission.home.alt))
+        steps = mission_steps(lists.mission, mission, 0)
+        assert math.dist(steps[1].point, (100.0, 50.0)) < 0.01
+        from companion.sim.autopilot import FLAVOURS
+
+        spawn = FLAVOURS[flavour].home
+        start = lists.mission[0].params[4:6]
+        assert math.dist(start, spawn[:2]) < 1e-6  # the take-off item stands at the spawn (degrees)
+
+
+def test_guard_without_a_mission_file_or_a_home_on_a_real_vehicle_is_refused_in_one_line(capsys, tmp_path):
+    assert main(["fly", "--guard", "--connect", "udpin://127.0.0.1:1", "--no-log"]) == 2
+    assert "--guard flies a mission file" in capsys.readouterr().err
+    code = main(["fly", str(MISSIONS / "long-wall.json"), "--guard", "--connect", "udpin://127.0.0.1:1", "--no-log"])
+    err = capsys.readouterr().err
+    assert code == 2 and "the mission needs a home" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
