@@ -66,6 +66,8 @@ async def test_the_long_wall_guarded_reaches_every_item_in_order_round_the_wall(
     # the autopilot flew its own mission until the wall came within the watch distance of the vehicle
     first = r.guard.takeovers[0]
     assert first.blocked_ahead_m <= m.guard.watch_m(m.mission.vehicle.max_speed) + 1.0
+    # the log re-flies through the same guard: the sidecar keeps the vehicle's items as the guard read them
+    assert main(["replay", str(tmp_path / "long-wall.tlog"), "--check"]) == 0
 
 
 async def test_a_mission_with_nothing_on_its_leg_is_flown_in_px4s_mission_mode_with_no_takeover(tmp_path):

@@ -15,6 +15,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from companion.exitcode import ExitCode
+from companion.flight.guard import MissionStep
 from companion.flight.machine import FlightMachine
 from companion.flight.vocabulary import MachineOptions, Phase
 from companion.planner.profile import Limits, min_time_s
@@ -223,6 +224,11 @@ class FlightSetup(BaseModel):
     rate: float | None = None  # the vehicle clock's rate when it was given (the built-in sim's speedup)
     lockstep: bool = False  # the vehicle waited for our answer to each position (rate is then 1, its guard's pace)
     options: dict[str, Any]
+    # --guard: the vehicle's mission as the guard read it, each item (seq, command, point or None)
+    guarded: list[tuple[int, int, tuple[float, float] | None]] | None = None
+
+    def guarded_steps(self) -> list[MissionStep] | None:
+        return None if self.guarded is None else [MissionStep(seq, c, p) for seq, c, p in self.guarded]
 
     def machine_options(self) -> MachineOptions:
         known = set(MachineOptions.__dataclass_fields__)

@@ -509,7 +509,9 @@ class Flight:
     def _setup(self) -> FlightSetup:
         return FlightSetup(mission=mission_dict(self.mission), mission_file=self.options.mission_file,
                            rate=self.clock.given_speedup, lockstep=self.options.lockstep,
-                           options=self.options.machine.to_json())
+                           options=self.options.machine.to_json(),
+                           guarded=None if self.options.guarded is None else
+                           [(s.seq, s.command, s.point) for s in self.options.guarded])
 
     def _write_sidecar(self) -> None:
         if self.log_path is not None:

@@ -16,6 +16,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from companion.flight.guard import MissionStep
 from companion.flight.report import FlightReport, Sidecar
 from companion.flight.vocabulary import MachineOptions
 from companion.link.tlog import Skip, TlogRecord, read_tlog
@@ -105,6 +106,7 @@ class Setup:
     sidecar: bool = False  # a readable sidecar gave the options and the speedup
     lockstep: bool = False  # the built-in sim waited for each answer: its speedup is measured (1x, its guard, given)
     notes: list[str] = field(default_factory=list)
+    guarded: list[MissionStep] | None = None  # a --guard flight's: the vehicle's mission as the guard read it
 
     def __repr__(self) -> str:
         """A few lines: where the mission and the clock's speedup came from; the mission and report by name."""
@@ -178,7 +180,8 @@ def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: st
             except ValidationError:
                 notes.append(f"the report in {meta} is in an older format: it is not compared")
     return Setup(mission, mission_from, options, speedup, speedup_from, mission_file=mission_file, report=report,
-                 sidecar=sidecar is not None, lockstep=sidecar is not None and sidecar.flight.lockstep, notes=notes)
+                 sidecar=sidecar is not None, lockstep=sidecar is not None and sidecar.flight.lockstep, notes=notes,
+                 guarded=sidecar.flight.guarded_steps() if sidecar is not None else None)
 
 
 def _estimate_speedup(records: list[TlogRecord]) -> tuple[float | None, str]:

@@ -183,7 +183,7 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
                      "it was written by a companion fly older than the flight machine, so its flight cannot be "
                      "re-run exactly")
     else:
-        m = FlightMachine(setup.mission, setup.options)
+        m = FlightMachine(setup.mission, setup.options, guarded=setup.guarded)
         m.planner.keep_scanned = True  # for --plot's grey area: one byte a map cell, offline
         r.drive = Drive(m)
     check = _Check(r, log.first_inner_gap)
