@@ -70,6 +70,40 @@ async def test_the_long_wall_guarded_reaches_every_item_in_order_round_the_wall(
     assert main(["replay", str(tmp_path / "long-wall.tlog"), "--check"]) == 0
 
 
+async def test_the_control_the_same_upload_started_in_mission_mode_unguarded_flies_into_the_wall(tmp_path):
+    # what the guard turns round: the very items `fly --guard` uploads, started as a ground station starts PX4's
+    # mission (Mission mode, then arm) and left alone
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    from companion.commands.mission_link import session
+
+    path = str(MISSIONS / "long-wall.json")
+    mission = anchored(load_mission(path), "px4")
+    port = free_port()
+    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP, arm_delay_s=1.0,
+                               lockstep=True)
+    url = f"udpin://127.0.0.1:{port}"
+
+    async def start_and_watch(link) -> None:
+        for command, params in ((mav.MAV_CMD_DO_SET_MODE, (1, 4, 4)), (mav.MAV_CMD_COMPONENT_ARM_DISARM, (1,))):
+            link.relay.send(link.relay.codec.command_long_encode(*link.vehicle, command, 0, *params,
+                                                                 *(0,) * (7 - len(params))))
+            await asyncio.sleep(0.5)
+        for _ in range(600):  # 60 s of wall time at most: the wall is ~45 m of leg away, 9 s at 5 m/s
+            link.heartbeat.due(asyncio.get_running_loop().time())
+            if sim.truth.collisions:
+                return
+            await asyncio.sleep(0.1)
+
+    try:
+        await guard_upload(path, mission, None, 15.0, quiet=True)(url, FlyOptions(url=url))
+        await session(url, None, 15.0, 1.5, start_and_watch)
+    finally:
+        await sim.stop()
+    hit = sim.truth.collisions[0]
+    assert hit.obstacle == "long wall" and 52.0 < hit.x_m < 54.0 and hit.y_m == pytest.approx(50.0, abs=0.5)
+
+
 async def test_a_mission_with_nothing_on_its_leg_is_flown_in_px4s_mission_mode_with_no_takeover(tmp_path):
     flight, sim = await guarded_flight("open-leg", "px4", tmp_path)
     r = flight.report

@@ -215,6 +215,9 @@ async def download(link: MissionLink, kinds: tuple[int, ...] = (MISSION, FENCE, 
 
 RESUMES = "MIS_RESTART"  # ArduPilot's AUTO re-entered: 0 resumes at the current item, 1 starts at item 1 again
 PARAM_TRIES = 3
+# a whole upload tried again: the built-in sim counts the protocol's timeouts in vehicle time (PX4's 5 s), which at
+# a high speedup on a busy machine is a fraction of a wall second between two items
+UPLOAD_TRIES = 3
 
 
 async def read_param(link: MissionLink, name: str) -> float | None:
@@ -251,7 +254,13 @@ async def upload_to_guard(link: MissionLink, lists: qgc.VehicleLists) -> GuardUp
     resumes: a hand-back sets the current item, then the mission's mode, and ArduPilot resumes there only with
     MIS_RESTART 0 (ArduCopter/mode_auto.cpp start_or_resume: 1 calls mission.start(), item 1 again). PX4 resumes
     at its current item on re-entry (navigator/mission_base.cpp on_activation): nothing to read."""
-    line, warnings = await upload(link, lists, with_fence=True), []
+    for attempt in range(1, UPLOAD_TRIES + 1):
+        try:
+            line, warnings = await upload(link, lists, with_fence=True), []
+            break
+        except TransferFailed:
+            if attempt == UPLOAD_TRIES:
+                raise
     if link.ardupilot:
         restart = await read_param(link, RESUMES)
         if restart is None:
