@@ -104,8 +104,9 @@ async def test_the_control_the_same_upload_started_in_mission_mode_unguarded_fli
     assert hit.obstacle == "long wall" and 52.0 < hit.x_m < 54.0 and hit.y_m == pytest.approx(50.0, abs=0.5)
 
 
-async def test_a_mission_with_nothing_on_its_leg_is_flown_in_px4s_mission_mode_with_no_takeover(tmp_path):
-    flight, sim = await guarded_flight("open-leg", "px4", tmp_path)
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+async def test_a_mission_with_nothing_on_its_leg_is_flown_in_the_mission_mode_with_no_takeover(flavour, tmp_path):
+    flight, sim = await guarded_flight("open-leg", flavour, tmp_path)
     r = flight.report
     assert r.exit_code == 0 and r.reached, r.reason
     assert r.guard.takeovers == [] and r.guard.under_companion_s == 0
