@@ -6,6 +6,7 @@ wall, is tests/test_sim_auto.py's (socket-free): here the guard must turn it int
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 
 import pytest
@@ -156,3 +157,16 @@ def test_guard_without_a_mission_file_or_a_home_on_a_real_vehicle_is_refused_in_
     err = capsys.readouterr().err
     assert code == 2 and "the mission needs a home" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_the_command_line_flies_the_long_wall_guarded_against_the_built_in_sim(tmp_path, capsys):
+    report = tmp_path / "report.json"
+    code = main(["fly", str(MISSIONS / "long-wall.json"), "--guard", "--speedup", "20", "--no-log",
+                 "--report", str(report)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    r = json.loads(report.read_text())
+    assert r["ending"] == "finished" and r["reached"] and not r["collided"]
+    assert r["guard"]["items_reached"] == [0, 1, 2] and len(r["guard"]["takeovers"]) >= 1
+    assert "uploaded to system 1 (PX4): mission 3 item(s)" in out
+    assert "guard: " in out and "handed back to item 1" in out
