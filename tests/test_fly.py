@@ -510,6 +510,7 @@ async def test_virtual_sensor_flies_the_sense_and_avoid_loop_without_readings():
 
 
 @pytest.mark.flight
+@pytest.mark.slow  # 13 s; known obstacles are also flown by the qgc, fence and held-mission flights
 async def test_known_map_flight_reaches_every_waypoint():
     run = await Run("survey-tour", known_map=True).start()
     report = await run.end()

@@ -99,6 +99,7 @@ async def test_fly_connect_flies_the_mission_mavwp_uploaded_round_what_the_senso
 
 
 @pytest.mark.flight
+@pytest.mark.slow  # 13-28 s; the held mission itself is flown in every run by the mavwp flights
 async def test_the_held_fence_and_exclusions_are_the_known_world(tmp_path, capsys) -> None:
     """qgc-field.plan goes up with `companion mission upload` (its inclusion circle and two exclusion zones as
     the vehicle's geofence); `fly --connect` brings them back as the world the planner knows, and flies at the
