@@ -81,8 +81,11 @@ class LinkChannel:
 
 WRONG_DISTANCE_M = 0.5  # PX4's FAILURE_TYPE_WRONG for the distance sensor: a reading blocked at 0.5 m
 GPS_DRIFT_M_S = 0.5  # PX4's GPS drift of a vehicle at rest: 0.5 m/s north (see Injected)
-# PX4's FAILURE_TYPE_DRIFT, the FAILURE_TYPE after INTERMITTENT (7); the pymavlink installed here predates it
-FAILURE_TYPE_DRIFT = 8
+# FAILURE_TYPE_DRIFT is PX4's, not yet MAVLink's: PX4-Autopilot msg/versioned/VehicleCommand.msg declares
+# `uint8 FAILURE_TYPE_DRIFT = 8` (its GPS simulation drifts the fix on it), while MAVLink's common.xml, as pymavlink
+# 2.4.50 builds it, ends FAILURE_TYPE at INTERMITTENT (7; FAILURE_TYPE_ENUM_END = 8). Every other type and unit is
+# pymavlink's name; this one too, once a pymavlink has it.
+FAILURE_TYPE_DRIFT: int = getattr(mavlink, "FAILURE_TYPE_DRIFT", 8)
 DEGREE_M = math.radians(1.0) * EARTH_RADIUS_M  # one degree of latitude on PX4's sphere, m
 
 

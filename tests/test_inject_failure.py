@@ -242,3 +242,11 @@ async def test_distance_sensor_off_mid_flight_holds_the_companion_naming_the_los
     assert [(unit, kind, result) for _, unit, kind, result in run.sim.autopilot.faults.injected.log] == [
         (DISTANCE, OFF, M.MAV_RESULT_ACCEPTED), (DISTANCE, OK, M.MAV_RESULT_ACCEPTED)]
     run.replay_check()
+
+
+def test_drift_is_px4s_type_8_and_every_other_type_is_pymavlinks_own():
+    """MAVLink's common.xml (pymavlink 2.4.50) ends FAILURE_TYPE at INTERMITTENT; PX4's VehicleCommand.msg adds DRIFT
+    as 8. The sim's number must be PX4's, and must not be any type pymavlink names otherwise."""
+    types = {v: k for k, v in vars(M).items() if k.startswith("FAILURE_TYPE_") and k != "FAILURE_TYPE_ENUM_END"}
+    assert FAILURE_TYPE_DRIFT == 8 == M.FAILURE_TYPE_INTERMITTENT + 1
+    assert types.get(FAILURE_TYPE_DRIFT, "FAILURE_TYPE_DRIFT") == "FAILURE_TYPE_DRIFT"
