@@ -7,8 +7,9 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.exitcode import ExitCode
-from companion.flight.drive import ARRIVALS_KEPT, Drive
+from companion.flight.drive import ARRIVALS_KEPT, OFFBOARD_BURST, OFFBOARD_MAX_HZ, Drive, PositionGate
 from companion.flight.machine import STREAM_RETRY_S, Action, Phase, Tick
+from companion.flight.report import max_gap_s, rate_hz
 from companion.flight.vocabulary import EVENTS_KEPT, TRACK_KEPT, MachineOptions, Thinned
 from companion.link.codec import codec, decode, encode
 from companion.link.ids import COMPANION_COMPONENT
@@ -237,3 +238,61 @@ def test_positions_never_answered_are_not_kept_for_good():
     for k in range(30 * 600):  # ten minutes of positions on the ground
         drive.feed(wire(M.MAVLink_local_position_ned_message(k * 33, 0, 0, 0, 0, 0, 0)), k / 30, k * 33_000)
     assert len(drive._arrivals) <= ARRIVALS_KEPT
+
+
+# -- item 6: the setpoint stream has its own rate, whatever the telemetry's ------------------------------------
+
+
+def offboard_through_the_drive(position_hz, seconds=5.0):
+    """`seconds` of vehicle time in offboard with positions at `position_hz`, fed as the shell feeds them (through
+    the drive loop, each answer sent at once at its position's time); a reading every 0.1 s, a heartbeat every 1 s.
+    Returns the drive and the tags of the positions fed."""
+    v = Vehicle(options=MachineOptions(stall_s=1e9))
+    v.offboard()
+    drive = Drive(v.machine)
+    t0, fed = v.t, []
+    now = {"t": t0}
+
+    def send(sp):
+        drive.sent(sp.tag_ms, int(now["t"] * 1e6) + 500, now["t"] + 0.0005)
+
+    for k in range(int(seconds * position_hz)):
+        t = t0 + k / position_hz
+        if int(t * 10) != int((t - 1 / position_hz) * 10):
+            v.t = t
+            v.scan()
+            if int(t) != int(t - 1 / position_hz):
+                v.heartbeat(dt=0.0)
+        now["t"] = v.t = t
+        tag = int(round(t * 1000))
+        x, y, z = v.local
+        drive.feed_batch([(int(t * 1e6), wire(M.MAVLink_local_position_ned_message(tag, x, y, z, 0, 0, 0)), t)], send)
+        fed.append(tag)
+    assert v.phase in (Phase.FLYING, Phase.HOLDING), v.machine.record.events[-3:]
+    return drive, fed
+
+
+def test_a_flood_of_positions_is_answered_at_the_offboard_streams_own_rate_not_the_telemetrys():
+    """Issue 23.6: a peer's SET_MESSAGE_INTERVAL took LOCAL_POSITION_NED to ~300 Hz and the companion answered each
+    one (a planner step and a setpoint each, p99 latency 43 ms). The stream stays within OFFBOARD_MAX_HZ (60 Hz, 1.2 x
+    the 50 Hz cap PX4 gives an onboard position stream), and at its bound: it thins the flood, it does not stop."""
+    drive, fed = offboard_through_the_drive(300.0)
+    rate = rate_hz(drive.sends.times_s)
+    assert OFFBOARD_MAX_HZ * 0.95 <= rate <= OFFBOARD_MAX_HZ * 1.02, rate
+    assert drive.positions.skipped >= len(fed) * 0.75  # the machine planned for one position in five
+    assert max_gap_s(drive.sends.times_s) <= 2.5 / OFFBOARD_MAX_HZ
+
+
+@pytest.mark.parametrize("position_hz", [30.0, 50.0])
+def test_an_autopilot_at_its_own_stream_cap_has_every_position_answered(position_hz):
+    """PX4's 30 Hz and the 50 Hz cap: every position answered (a lockstepped sim waits for each answer)."""
+    drive, fed = offboard_through_the_drive(position_hz)
+    assert drive.positions.skipped == 0 and len(drive.sends.times_s) == len(fed)
+
+
+def test_the_gate_starts_again_when_the_vehicles_clock_does_and_reordered_positions_refill_nothing():
+    gate = PositionGate()
+    assert all(gate.admit(1000 + k) for k in range(OFFBOARD_BURST))  # a burst, back to back
+    assert not gate.admit(1003) and not gate.admit(990)  # nothing left; one overtaken on the way refills nothing
+    assert gate.admit(1003 + round(1000 / OFFBOARD_MAX_HZ))  # one period on: one more
+    assert gate.admit(10) and gate.admit(11)  # a reboot's clock (back by 1 s or more): a new gate

@@ -129,7 +129,13 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "loss-matrix.md")
     ap.add_argument("--resume", action="store_true", help="keep the flights in --results, fly only the others")
     ap.add_argument("--no-docs", action="store_true", help="print the page, write neither file")
+    ap.add_argument("--page-only", action="store_true", help="fly nothing: the page again from --results")
     args = ap.parse_args()
+    if args.page_only:
+        rows = [json.loads(line) for line in args.results.read_text().splitlines() if line.strip()]
+        args.out.write_text(page(rows, "python tools/loss_matrix.py"))
+        print(f"wrote {os.path.relpath(args.out, ROOT)} ({len(rows)} flights)")
+        return 0
 
     done: list[dict] = []
     if args.resume and args.results.exists():

@@ -10,6 +10,12 @@ Both feed the same inputs in the same order, so replay re-flies what the flight 
 turns a vehicle frame into the machine's event, remembers when each position arrived, counts the setpoints
 sent in offboard (the report's rate and latency) and words the two endings the machine itself never reaches.
 Sans-I/O: every time (the frame's vehicle time, the wall time of an arrival or a send) comes in as an argument.
+
+The offboard stream has a rate of its own, whatever the telemetry's (issue 23.6): the machine answers each
+position it is fed with a setpoint, so the positions it is fed are bounded to OFFBOARD_MAX_HZ of the vehicle's
+time (`PositionGate`, on the positions' own time_boot_ms, so replay skips the same ones). A peer that asks the
+autopilot for LOCAL_POSITION_NED at 300 Hz then costs the companion the parse of each frame, not a planner step
+and a setpoint for each.
 """
 
 from __future__ import annotations
@@ -28,6 +34,37 @@ NO_OUTCOME = Ending(Phase.FAILED, "the flight ended without an outcome", "unknow
 
 
 ARRIVALS_KEPT = 256  # positions waiting for their first answer: 8 s at 30 Hz, far more than an answer takes
+# The setpoint stream's bound, in vehicle time: 1.2 x the fastest position stream PX4 gives an onboard link (50 Hz,
+# as sim/autopilot.py's MAX_STREAM_HZ caps it), so an autopilot streaming at its own cap is answered every time (a
+# lockstepped sim waits for each answer). Beyond it positions go to the log, not to the machine.
+OFFBOARD_MAX_HZ = 60.0
+OFFBOARD_BURST = 3  # positions answered back to back at most: tags bunched by the autopilot's scheduler
+REBOOT_BACK_S = 1.0  # a position this much older than the newest is a new boot's clock: the gate starts again
+
+
+@dataclass
+class PositionGate:
+    """A token bucket on the positions' time_boot_ms: at most `max_hz` a vehicle second in the long run, `burst`
+    back to back. Reordered positions (a little older than the newest) refill nothing; a clock that went back by
+    more than REBOOT_BACK_S (the autopilot rebooted) starts the gate again."""
+
+    max_hz: float = OFFBOARD_MAX_HZ
+    burst: float = OFFBOARD_BURST
+    tokens: float = OFFBOARD_BURST
+    newest_ms: int | None = None
+    skipped: int = 0  # positions beyond the rate, not fed to the machine
+
+    def admit(self, time_boot_ms: int) -> bool:
+        if self.newest_ms is None or time_boot_ms < self.newest_ms - REBOOT_BACK_S * 1e3:
+            self.newest_ms, self.tokens = time_boot_ms, self.burst
+        elif time_boot_ms > self.newest_ms:
+            self.tokens = min(self.burst, self.tokens + (time_boot_ms - self.newest_ms) * 1e-3 * self.max_hz)
+            self.newest_ms = time_boot_ms
+        if self.tokens < 1.0:
+            self.skipped += 1
+            return False
+        self.tokens -= 1.0
+        return True
 
 
 @dataclass
@@ -55,6 +92,7 @@ class Drive:
         self.machine = machine
         self.sends = SendStats()
         self.crashed: Ending | None = None  # the machine raised: the flight's ending, whatever the machine says
+        self.positions = PositionGate()
         # time_boot_ms of a position -> its arrival (wall us), until its first answer goes out (then it is dropped:
         # a long flight must not keep one entry per position)
         self._arrivals: dict[int, int] = {}
@@ -78,6 +116,8 @@ class Drive:
         if isinstance(item, Event):
             return self.machine.handle(item)
         if is_position(item):
+            if not self.positions.admit(int(item.time_boot_ms)):
+                return []
             self._arrivals[int(item.time_boot_ms)] = t_us
             if len(self._arrivals) > ARRIVALS_KEPT:  # positions never answered (on the ground, landing): the oldest
                 del self._arrivals[next(iter(self._arrivals))]

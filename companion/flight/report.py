@@ -55,6 +55,7 @@ class LinkReport(BaseModel):
     dropped_telemetry: int = 0  # frames that arrived but failed the telemetry checks (the report's `dropped`)
     foreign_datagrams: int = 0
     foreign_senders: int = 0  # other addresses that sent to a udpin link
+    positions_over_rate: int = 0  # positions beyond the setpoint stream's bound (drive.py), logged, not answered
     # as the vehicle saw it (the built-in sim's own record of setpoint arrivals in OFFBOARD; None elsewhere)
     vehicle_setpoints: int | None = None
     vehicle_max_setpoint_gap_s: float | None = None

@@ -501,7 +501,8 @@ class Flight:
                           frames_sent=self.relay.frames_out, sequence_gaps=dict(h.sequence_gaps),
                           frames_lost=sum(h.sequence_gaps.values()), invalid_frames=h.invalid,
                           rejected_unsigned=h.rejected, foreign_datagrams=self.relay.foreign_datagrams,
-                          foreign_senders=h.foreign_senders, **vehicle)
+                          foreign_senders=h.foreign_senders, positions_over_rate=self.drive.positions.skipped,
+                          **vehicle)
 
     def _setup(self) -> FlightSetup:
         return FlightSetup(mission=mission_dict(self.mission), mission_file=self.options.mission_file,
