@@ -76,8 +76,9 @@ def test_latency_runs_from_a_positions_arrival_to_its_first_send_in_offboard():
     drive.sent(100, 1_060_000, None)  # the clock cannot place it yet: not counted
     machine.phase = Phase.STARTING_OFFBOARD
     drive.sent(100, 1_070_000, 1.070)  # not in offboard: not the report's rate
-    assert drive.sends.times_s == [1.004, 1.054]
-    assert drive.sends.latency_s == pytest.approx([0.004])
+    sends = drive.sends
+    assert (sends.count, sends.first_s, sends.last_s) == (2, 1.004, 1.054) and sends.max_gap_s == pytest.approx(0.05)
+    assert sends.latency.n == 1 and sends.latency.quantile(50) == pytest.approx(0.004)
 
 
 def test_the_crash_ending_wins_and_a_flight_with_no_ending_says_so():

@@ -2,14 +2,16 @@
 (the machine takes synthetic frames, vehicle time only); the loopback flights run the built-in sim in lockstep."""
 
 import asyncio
+import tracemalloc
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.exitcode import ExitCode
 from companion.flight.drive import ARRIVALS_KEPT, OFFBOARD_BURST, OFFBOARD_MAX_HZ, Drive, PositionGate
 from companion.flight.machine import STREAM_RETRY_S, Action, Phase, Tick
-from companion.flight.report import max_gap_s, rate_hz
+from companion.flight.report import LATENCY_BIN_RATIO, LATENCY_MIN_S, LatencyHistogram, SendStats
 from companion.flight.vocabulary import EVENTS_KEPT, TRACK_KEPT, MachineOptions, Thinned
 from companion.link.codec import codec, decode, encode
 from companion.link.ids import COMPANION_COMPONENT
@@ -277,17 +279,17 @@ def test_a_flood_of_positions_is_answered_at_the_offboard_streams_own_rate_not_t
     one (a planner step and a setpoint each, p99 latency 43 ms). The stream stays within OFFBOARD_MAX_HZ (60 Hz, 1.2 x
     the 50 Hz cap PX4 gives an onboard position stream), and at its bound: it thins the flood, it does not stop."""
     drive, fed = offboard_through_the_drive(300.0)
-    rate = rate_hz(drive.sends.times_s)
+    rate = drive.sends.rate_hz
     assert OFFBOARD_MAX_HZ * 0.95 <= rate <= OFFBOARD_MAX_HZ * 1.02, rate
     assert drive.positions.skipped >= len(fed) * 0.75  # the machine planned for one position in five
-    assert max_gap_s(drive.sends.times_s) <= 2.5 / OFFBOARD_MAX_HZ
+    assert drive.sends.max_gap_s <= 2.5 / OFFBOARD_MAX_HZ
 
 
 @pytest.mark.parametrize("position_hz", [30.0, 50.0])
 def test_an_autopilot_at_its_own_stream_cap_has_every_position_answered(position_hz):
     """PX4's 30 Hz and the 50 Hz cap: every position answered (a lockstepped sim waits for each answer)."""
     drive, fed = offboard_through_the_drive(position_hz)
-    assert drive.positions.skipped == 0 and len(drive.sends.times_s) == len(fed)
+    assert drive.positions.skipped == 0 and drive.sends.count == len(fed)
 
 
 def test_the_gate_starts_again_when_the_vehicles_clock_does_and_reordered_positions_refill_nothing():
@@ -296,3 +298,39 @@ def test_the_gate_starts_again_when_the_vehicles_clock_does_and_reordered_positi
     assert not gate.admit(1003) and not gate.admit(990)  # nothing left; one overtaken on the way refills nothing
     assert gate.admit(1003 + round(1000 / OFFBOARD_MAX_HZ))  # one period on: one more
     assert gate.admit(10) and gate.admit(11)  # a reboot's clock (back by 1 s or more): a new gate
+
+
+# -- item 8: the send and latency statistics are bounded -------------------------------------------------------
+
+
+@pytest.mark.parametrize("q", [0, 1, 50, 90, 99, 99.9, 100])
+def test_a_latency_quantile_from_the_histogram_is_numpys_percentile_within_half_a_percent(q):
+    rng = np.random.default_rng(7)
+    # what a flight measures: most answers in a few ms, a long tail (a planner step, a loaded machine), a few stalls
+    samples = np.concatenate([rng.lognormal(np.log(0.003), 0.5, 20000), rng.uniform(0.02, 0.2, 300),
+                              [1.5, 4e-7, 0.0]])
+    hist = LatencyHistogram()
+    for s in rng.permutation(samples):
+        hist.add(float(s))
+    exact = float(np.percentile(samples, q))
+    assert abs(hist.quantile(q) - exact) <= max(exact * (LATENCY_BIN_RATIO ** 0.5 - 1), LATENCY_MIN_S)
+    assert hist.n == len(samples) and hist.max_s == 1.5 and hist.min_s == 0.0
+
+
+def test_three_hours_of_sends_and_latencies_take_no_more_memory_than_one():
+    """The statistics were two lists of samples, ~7 MiB per vehicle hour at 30 Hz; now their memory is constant."""
+    def grown(seconds):
+        tracemalloc.start()
+        stats = SendStats()
+        before = tracemalloc.get_traced_memory()[0]
+        for k in range(int(seconds * 10)):  # (10 Hz: under tracemalloc every sample costs ~30 us)
+            stats.sent(k / 10)
+            stats.latency.add(0.002 + (k % 97) * 1e-4)
+        size = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+        return size, stats
+    hour, stats = grown(3600)
+    three_hours, _ = grown(3 * 3600)
+    # the bins are allocated up front (15 KiB); a count past 256 is an int object of its own, one per bin at most
+    assert three_hours <= hour + 1024 and hour < 64 * 1024
+    assert stats.count == 36000 and stats.rate_hz == pytest.approx(10.0) and stats.max_gap_s == pytest.approx(0.1)

@@ -21,12 +21,13 @@ and a setpoint for each.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from companion.exitcode import ExitCode
 from companion.flight.machine import IN_OFFBOARD, Ending, Event, FlightMachine, Frame, Out, Phase, SendSetpoint
 from companion.flight.offboard import Setpoint
+from companion.flight.report import SendStats
 from companion.link.clock import VehicleClock
 
 CRASH_VEHICLE = "landing under the autopilot's control"  # what the shell does once the machine raised
@@ -65,14 +66,6 @@ class PositionGate:
             return False
         self.tokens -= 1.0
         return True
-
-
-@dataclass
-class SendStats:
-    """The setpoints sent while the machine was in offboard: what the report's rate and latency are made of."""
-
-    times_s: list[float] = field(default_factory=list)  # vehicle time of each setpoint sent in offboard
-    latency_s: list[float] = field(default_factory=list)  # wall: position arrived -> its setpoint first sent
 
 
 def is_position(msg: Any) -> bool:
@@ -142,9 +135,9 @@ class Drive:
         """A setpoint answering position `tag_ms` went out at wall time `t_us` (us), vehicle time `sent_s` (None
         while the clock cannot tell): counted while the machine is in offboard, its latency on its first send."""
         if self.machine.phase in IN_OFFBOARD and sent_s is not None:
-            self.sends.times_s.append(sent_s)
+            self.sends.sent(sent_s)
             if (arrived := self._arrivals.pop(tag_ms, None)) is not None:
-                self.sends.latency_s.append((t_us - arrived) * 1e-6)
+                self.sends.latency.add((t_us - arrived) * 1e-6)
 
     def crash(self, err: Exception, vehicle: str = CRASH_VEHICLE) -> Ending:
         """The machine raised `err` (a bug in the flight logic): the flight's ending, and what the vehicle does."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -19,20 +20,105 @@ from companion.flight.machine import FlightMachine, MachineOptions, Phase
 from companion.planner.profile import Limits, min_time_s
 from companion.world import geometry
 
+# The latency histogram's bins: one below LATENCY_MIN_S, then log-spaced, each LATENCY_BIN_RATIO wide, up to
+# LATENCY_MAX_S (1,853 bins, 15 KiB, whatever the flight's length). A quantile read from it lies within 0.5 %
+# (sqrt(1.01) - 1) of numpy's linear percentile of the same samples, or within LATENCY_MIN_S of it (the bottom bin).
+LATENCY_BIN_RATIO = 1.01
+LATENCY_MIN_S = 1e-6
+LATENCY_MAX_S = 100.0
+_LOG_RATIO = math.log(LATENCY_BIN_RATIO)
+LATENCY_BINS = 1 + math.ceil(math.log(LATENCY_MAX_S / LATENCY_MIN_S) / _LOG_RATIO)
+
+
+class LatencyHistogram:
+    """Latencies (seconds) in fixed log-spaced bins, with the exact count, smallest and largest: what the report's
+    p50 and p99 are read from. A list of samples grew ~7 MiB per vehicle hour (issue 23.8); this does not grow."""
+
+    def __init__(self) -> None:
+        self.counts = [0] * LATENCY_BINS
+        self.n = 0
+        self.min_s, self.max_s = math.inf, -math.inf
+
+    def add(self, seconds: float) -> None:
+        self.n += 1
+        self.min_s, self.max_s = min(self.min_s, seconds), max(self.max_s, seconds)
+        self.counts[self._bin(seconds)] += 1
+
+    @staticmethod
+    def _bin(seconds: float) -> int:
+        if not seconds >= LATENCY_MIN_S:
+            return 0
+        return min(1 + int(math.log(seconds / LATENCY_MIN_S) / _LOG_RATIO), LATENCY_BINS - 1)
+
+    def _order_statistic(self, k: int) -> float:
+        """The k-th smallest sample (0-based): the smallest and the largest exactly, any other as its bin's
+        geometric centre (the bottom bin's middle), clamped to the samples' range."""
+        if k <= 0 or k >= self.n - 1:
+            return self.min_s if k <= 0 else self.max_s
+        seen = 0
+        for i, c in enumerate(self.counts):
+            seen += c
+            if seen > k:
+                centre = LATENCY_MIN_S * (LATENCY_BIN_RATIO ** (i - 0.5) if i else 0.5)
+                return min(max(centre, self.min_s), self.max_s)
+        return self.max_s
+
+    def quantile(self, q: float) -> float | None:
+        """numpy's linear percentile (q in 0..100) of the samples, within the bins' 0.5 %; None without samples."""
+        if self.n == 0:
+            return None
+        rank = q / 100.0 * (self.n - 1)
+        lo = math.floor(rank)
+        low = self._order_statistic(lo)
+        return low if rank == lo else low + (rank - lo) * (self._order_statistic(lo + 1) - low)
+
+
+@dataclass
+class SendStats:
+    """The setpoints sent while the machine was in offboard, as the report's rate, gap and latency need them, in
+    constant memory: their count, first and last vehicle time and longest gap, and the latency histogram."""
+
+    count: int = 0
+    first_s: float | None = None
+    last_s: float | None = None
+    max_gap_s: float = 0.0  # vehicle seconds between two sends, at most
+    latency: LatencyHistogram = field(default_factory=LatencyHistogram)  # wall: position arrived -> first send
+
+    def sent(self, t_s: float) -> None:
+        if self.last_s is not None:
+            self.max_gap_s = max(self.max_gap_s, t_s - self.last_s)
+        else:
+            self.first_s = t_s
+        self.count += 1
+        self.last_s = t_s
+
+    @property
+    def rate_hz(self) -> float:
+        """Sends per vehicle second over their span (0 for fewer than two)."""
+        if self.count < 2 or self.first_s is None or self.last_s <= self.first_s:
+            return 0.0
+        return (self.count - 1) / (self.last_s - self.first_s)
+
+    @classmethod
+    def of(cls, times_s: Sequence[float]) -> SendStats:
+        stats = cls()
+        for t in times_s:
+            stats.sent(t)
+        return stats
+
 
 def rate_hz(times_s: Sequence[float]) -> float:
     """Events per second over the span of their times (0 for fewer than two)."""
-    if len(times_s) < 2 or times_s[-1] <= times_s[0]:
-        return 0.0
-    return (len(times_s) - 1) / (times_s[-1] - times_s[0])
+    return SendStats.of(times_s).rate_hz
 
 
 def max_gap_s(times_s: Sequence[float]) -> float:
-    return float(np.max(np.diff(times_s))) if len(times_s) >= 2 else 0.0
+    return SendStats.of(times_s).max_gap_s
 
 
 def percentile(values: Sequence[float], q: float) -> float | None:
-    """numpy's (linear) percentile, q in 0..100; None without values. The one the report, replay and bench use."""
+    """numpy's (linear) percentile, q in 0..100; None without values. The one replay's log scan and bench use (a
+    flight's latency is a `LatencyHistogram`)."""
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else None
 
 
@@ -106,11 +192,10 @@ class FlightReport(BaseModel):
     log: str | None = None
 
 
-def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: str, speedup: float,
-                 mission_file: str | None = None, latency_s: Sequence[float] = (),
-                 planning_time_s: float | None = None, foreign_datagrams: int = 0,
+def build_report(machine: FlightMachine, sends: SendStats, *, connect: str, speedup: float,
+                 mission_file: str | None = None, planning_time_s: float | None = None, foreign_datagrams: int = 0,
                  log: str | None = None, link: LinkReport | None = None) -> FlightReport:
-    """The report of one flight: `sends_s` are the vehicle times of the setpoints sent while in offboard."""
+    """The report of one flight: `sends` are the setpoints sent while in offboard (the drive loop's count)."""
     rec, m, e = machine.record, machine.mission, machine.ending
     track = [(x, y) for _, x, y, _ in rec.track]
     clearance = machine.truth.min_clearance([(machine.obstacle_time(t), x, y) for t, x, y in rec.airborne])
@@ -133,9 +218,9 @@ def build_report(machine: FlightMachine, sends_s: Sequence[float], *, connect: s
         flight_time_s=flight_s, mean_speed_m_s=round(length / flight_s, 3) if flight_s > 0 else 0.0,
         max_speed_m_s=round(_max_speed(rec.track), 3), min_time_s=_round(fastest, 3),
         time_ratio=_round(flight_s / fastest, 3) if fastest and flight_s > 0 else None,
-        setpoint_rate_hz=round(rate_hz(sends_s), 2), max_setpoint_gap_s=round(max_gap_s(sends_s), 4),
-        latency_p50_ms=_round(_ms(percentile(latency_s, 50)), 3),
-        latency_p99_ms=_round(_ms(percentile(latency_s, 99)), 3),
+        setpoint_rate_hz=round(sends.rate_hz, 2), max_setpoint_gap_s=round(sends.max_gap_s, 4),
+        latency_p50_ms=_round(_ms(sends.latency.quantile(50)), 3),
+        latency_p99_ms=_round(_ms(sends.latency.quantile(99)), 3),
         astar_runs=stats.astar_runs, cells_expanded=stats.cells_expanded,
         planning_time_s=_round(planning_time_s, 4), mode_switches=stats.mode_switches, holds=len(rec.holds),
         dropped=dict(rec.dropped), foreign_datagrams=foreign_datagrams,

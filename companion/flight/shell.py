@@ -483,9 +483,8 @@ class Flight:
         m = self.machine
         self.drive.finish()
         self.report = build_report(
-            m, self.drive.sends.times_s, connect=self.options.machine.where,
-            speedup=report_speedup(self.clock, self.options.lockstep),
-            mission_file=self.options.mission_file, latency_s=self.drive.sends.latency_s,
+            m, self.drive.sends, connect=self.options.machine.where,
+            speedup=report_speedup(self.clock, self.options.lockstep), mission_file=self.options.mission_file,
             planning_time_s=self.planning_s, foreign_datagrams=self.relay.foreign_datagrams if self.relay else 0,
             log=str(self.log_path) if self.log_path else None, link=self._link_report())
         self._write_outputs()

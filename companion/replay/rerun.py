@@ -34,6 +34,7 @@ from companion.flight import journal
 from companion.flight.drive import Drive, report_speedup
 from companion.flight.machine import ActionDone, Ending, Event, FlightMachine, Run, SendCommand, SendSetpoint
 from companion.flight.offboard import Setpoint, mavlink
+from companion.flight.report import SendStats
 from companion.link.clock import VehicleClock
 from companion.link.ids import COMPANION_COMPONENT as COMPANION_COMPID
 from companion.link.ids import LINK_JOURNAL, LINK_RECEIVED, LINK_SENT
@@ -149,14 +150,9 @@ class Rerun:
         return None if self.drive is None or self.drive.crashed is None else self.drive.crashed.reason
 
     @property
-    def sends_s(self) -> list[float]:
-        """The vehicle times of the setpoints sent while the machine was in offboard, as the flight counted them."""
-        return [] if self.drive is None else self.drive.sends.times_s
-
-    @property
-    def latency_s(self) -> list[float]:
-        """Wall seconds from a position logged to its setpoint's first send, as the flight measured them."""
-        return [] if self.drive is None else self.drive.sends.latency_s
+    def sends(self) -> SendStats:
+        """The setpoints sent while the machine was in offboard and their latencies, as the flight counted them."""
+        return SendStats() if self.drive is None else self.drive.sends
 
     @property
     def ending(self) -> Ending | None:

@@ -20,7 +20,7 @@ from typing import Any
 from companion.flight import journal
 from companion.flight.machine import Action, Phase, Run
 from companion.flight.offboard import autopilot_name, is_armed, is_offboard_mode, mavlink, mode_name
-from companion.flight.report import build_report, max_gap_s, percentile, rate_hz
+from companion.flight.report import build_report, max_gap_s, rate_hz
 from companion.link.ids import (
     AUTOPILOT_COMPONENT,
     COMPANION_COMPONENT,
@@ -111,12 +111,12 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
         out["notes"].append(f"the flight logic raised on this log: {r.crashed}")
     out["dropped"] = dict(rec.dropped)
 
-    lat = [v * 1e3 for v in r.latency_s]
-    out["setpoints"] = {"sent": sent, "in_offboard": len(r.sends_s), "rate_hz": report.setpoint_rate_hz,
+    lat = r.sends.latency
+    out["setpoints"] = {"sent": sent, "in_offboard": r.sends.count, "rate_hz": report.setpoint_rate_hz,
                         "max_gap_s": report.max_setpoint_gap_s, "counted": "while the machine was in offboard",
-                        "latency_ms": None if not lat else {"p50": round(percentile(lat, 50), 3),
-                                                            "p99": round(percentile(lat, 99), 3),
-                                                            "max": round(max(lat), 3)}}
+                        "latency_ms": None if not lat.n else {"p50": report.latency_p50_ms,
+                                                              "p99": report.latency_p99_ms,
+                                                              "max": round(lat.max_s * 1e3, 3)}}
     out["report"] = report.model_dump(mode="json")
     if s.report is not None:
         out["report_differences"] = compare_reports(report, s.report)
@@ -126,8 +126,8 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
 def rebuilt_report(log: LoadedLog, r: Rerun):
     """The fly report, built again by the same function from the re-run machine and the sends read back."""
     s = r.setup
-    return build_report(r.machine, r.sends_s, connect=s.options.where, speedup=r.speedup, mission_file=s.mission_file,
-                        latency_s=r.latency_s, log=str(log.path))
+    return build_report(r.machine, r.sends, connect=s.options.where, speedup=r.speedup, mission_file=s.mission_file,
+                        log=str(log.path))
 
 
 def compare_reports(mine, theirs) -> dict[str, dict[str, Any]]:
