@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from companion.commands.cli import main
+from companion.flight.vocabulary import Capped, Thinned
 from companion.planner import Planner
 from companion.view import server as view
 from companion.view.feed import Feed, Picture, ScanReader, view_of_planner
@@ -588,3 +589,33 @@ def test_the_live_view_draws_a_moving_obstacle_where_it_is_at_each_frames_time()
     still = Planner(fig6, max_advances=1)
     assert "moving" not in Feed(fig6, truth=True).step(
         view_of_planner(0.1, still, still.step(0.1, fig6.start, 0.0, None), fig6.start))
+
+
+def test_the_view_reads_a_thinned_record_by_time_and_count_not_by_position():
+    """The flight record is bounded (a track of TRACK_KEPT samples whose stride doubles, events whose middle goes):
+    after ~18 minutes it thinned and a view reading it by index drew nothing more. Here the record thins within a
+    second of flight: every new point and every new event still reaches the page, in order, once."""
+    mission = load_mission(MISSIONS / "paper-fig6.json")
+    planner = Planner(mission, max_advances=1)
+    pos = tuple(map(float, mission.start))
+    s = mission.sensor
+    out = planner.step(0.0, pos, 0.0, geometry.cast_scan(mission.shapes(), pos, 0.0, s.sectors, s.range, s.min_range))
+    track, events = Thinned(8), Capped(8)
+    flown, said = [], []
+    feed, picture = Feed(mission, truth=True), Picture(Feed(mission, truth=True).grid_shape)
+    sent_track, sent_events = [], []
+    for n in range(600):
+        t, p = n * 0.1, (pos[0] + 0.3 * n, pos[1])  # 0.3 m a step: every point beyond TRACK_STEP_M
+        track.append((t, *p))
+        flown.append([round(p[0], 2), round(p[1], 2)])
+        for k in range(n % 3):  # none, one or two events a frame
+            events.append((t, f"event {n}.{k}"))
+            said.append([round(t, 2), f"event {n}.{k}"])
+        frame = feed.step(view_of_planner(t, planner, out, p, track=track, events=events))
+        picture.apply(frame)
+        sent_track += frame["track"]
+        sent_events += frame["events"]
+        assert frame["track"] == [flown[-1]]  # the newest point, at once
+    assert track.thinned > 500 and events.dropped > 500  # the record did thin
+    assert sent_track == flown and sent_events == said
+    assert picture.frame()["events"] == said[-60:]

@@ -168,9 +168,12 @@ class Feed:
         self._hits = np.zeros(self.grid_shape, dtype=bool)
         self._inflated = np.zeros(self.grid_shape, dtype=bool)
         self._memory_version = -1
-        self._track_n = 0
+        # what was sent of the record, by keys that survive its thinning (issue 23.8 bounds it: a track of
+        # TRACK_KEPT samples whose stride doubles, events whose middle goes): the newest sample's time, and the
+        # number of events ever appended (the ones kept plus the record's `dropped`)
+        self._track_t = -math.inf
         self._track_last: Vec | None = None
-        self._events_n = 0
+        self._events_seen = 0
         self._seq = 0
         # the moving obstacles the page draws where they are (with the truth only: they are never known)
         self._moving = [o.motion.to_geometry() for o in mission.world.obstacles if o.motion] if truth else []
@@ -229,12 +232,11 @@ class Feed:
             "scan": self.scan.read(stats),
             "stats": {"astar_runs": stats.astar_runs, "mode_switches": stats.mode_switches},
             "track": self._new_track(v.track),
-            "events": [[_r(t), text] for t, text in v.events[self._events_n:]],
+            "events": [[_r(t), text] for t, text in self._new_events(v.events)],
         }
         if self._moving:  # each moving obstacle's offset from where the map frame drew it, in the map's order
             t = v.t_s if v.obstacle_t_s is None else v.obstacle_t_s
             frame["moving"] = [[_r(dx), _r(dy)] for dx, dy in (m.offset(t) for m in self._moving)]
-        self._events_n = len(v.events)
         return frame
 
     @staticmethod
@@ -246,13 +248,25 @@ class Feed:
         sent[:] = now
         return np.flatnonzero(new).tolist(), np.flatnonzero(gone).tolist()
 
+    def _new_events(self, events: Sequence[tuple[float, str]]) -> Sequence[tuple[float, str]]:
+        """The events appended since the last frame: the newest ones, counted by every event ever appended (a
+        capped record keeps its newest last and counts the ones it let go in `dropped`)."""
+        seen = len(events) + getattr(events, "dropped", 0)
+        new, self._events_seen = seen - self._events_seen, seen
+        return events[len(events) - min(new, len(events)):] if new > 0 else []
+
     def _new_track(self, track: Sequence[tuple[float, float, float]]) -> list[list[float | None]]:
+        """The samples newer than the last one sent, read back from the newest (a thinned track keeps the newest
+        last, so no index into it stays valid)."""
+        k = len(track)
+        while k > 0 and track[k - 1][0] > self._track_t:
+            k -= 1
         out = []
-        for _, x, y in track[self._track_n:]:
+        for t, x, y in track[k:]:
+            self._track_t = t
             if self._track_last is None or math.dist(self._track_last, (x, y)) >= TRACK_STEP_M:
                 self._track_last = (x, y)
                 out.append([_r(x), _r(y)])
-        self._track_n = len(track)
         return out
 
 
