@@ -2,6 +2,9 @@
 (the machine takes synthetic frames, vehicle time only); the loopback flights run the built-in sim in lockstep."""
 
 import asyncio
+import json
+import subprocess
+import sys
 import tracemalloc
 
 import numpy as np
@@ -12,12 +15,15 @@ from companion.exitcode import ExitCode
 from companion.flight.drive import ARRIVALS_KEPT, OFFBOARD_BURST, OFFBOARD_MAX_HZ, Drive, PositionGate
 from companion.flight.machine import STREAM_RETRY_S, Action, Phase, Tick
 from companion.flight.report import LATENCY_BIN_RATIO, LATENCY_MIN_S, LatencyHistogram, SendStats
+from companion.flight.shell import Flight, FlyOptions
 from companion.flight.vocabulary import EVENTS_KEPT, TRACK_KEPT, MachineOptions, Thinned
 from companion.link.codec import codec, decode, encode
 from companion.link.ids import COMPANION_COMPONENT
 from companion.link.relay import LinkHealth
 from companion.sim.shell import KNOCK_S, MAX_PEERS, PeerTable
+from companion.world.load import load_mission
 from companion.world.mission import Faults, FaultWindow, LinkFaults
+from tests.conftest import MISSIONS, ROOT, free_port
 from tests.test_faults import inject, start
 from tests.test_flight import PX4_LAND, Vehicle, wire
 
@@ -111,6 +117,35 @@ async def test_both_flavours_reach_under_loss(flavour, name, loss, seed):
     assert report.exit_code == 0 and report.reached, report.reason
     assert run.sim.truth.collisions == [] and not report.collided
     assert run.sim.autopilot.faults.stats()["downlink"]["lost"] > 0
+
+
+# ... and against a separate sim (`companion sim --lockstep` in a process of its own, as `fly --connect` flies it),
+# where 2 of 10 seeds once ended on the ground: one ArduPilot flight in the default run, the matrix of both flavours,
+# both losses and 10 seeds `slow` (tools/loss_matrix.py flies both matrices and writes docs/loss-matrix.md)
+SEPARATE_IN_EVERY_RUN = [("ardupilot", "paper-fig6", 0.2, 1)]
+
+
+@pytest.mark.flight
+@pytest.mark.parametrize("flavour, name, loss, seed", SEPARATE_IN_EVERY_RUN + [
+    pytest.param(*r, marks=pytest.mark.slow) for r in LOSS_MATRIX if r not in SEPARATE_IN_EVERY_RUN])
+async def test_both_flavours_reach_under_loss_against_a_separate_sim(flavour, name, loss, seed, tmp_path):
+    port, truth_file = free_port(), tmp_path / "truth.json"
+    sim = subprocess.Popen([sys.executable, "-m", "companion.commands.cli", "sim", "--mission",
+                            str(MISSIONS / f"{name}.json"), "--autopilot", flavour, "--out", f"udpout:127.0.0.1:{port}",
+                            "--lockstep", "--speedup", "max", "--loss", str(loss), "--fault-seed", str(seed),
+                            "--truth", str(truth_file), "-q"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        flight = Flight(load_mission(MISSIONS / f"{name}.json"), FlyOptions(
+            url=f"udpin://127.0.0.1:{port}", lockstep=True, echo=False,
+            machine=MachineOptions(where="a separate companion sim")))
+        code = await asyncio.wait_for(flight.run(), 300.0)
+    finally:
+        sim.terminate()  # SIGTERM: the sim stops and writes its truth
+        _, err = sim.communicate(timeout=60)
+    report, truth = flight.report, json.loads(truth_file.read_text())
+    assert code == 0 and report.reached, report.reason
+    assert truth["collisions"] == [] and not report.collided and report.link.frames_lost > 0, err
 
 
 # -- item 3: a blackout longer than the offboard-loss timeout, in the built-in lockstep sim -----------------
