@@ -190,8 +190,10 @@ def cases() -> dict[str, tuple[str, Callable[[Ctx, float], Awaitable[None]]]]:
                          _windowed(lambda t0: {"blackouts": [FaultWindow(at=t0, duration=10.0)]})),
         "sensor-dropout": ("no obstacle readings for 5 s",
                            _windowed(lambda t0: {"sensor_dropouts": [FaultWindow(at=t0, duration=5.0)]})),
-        "sensor-noise": ("readings with 0.1 m noise and 2 % false returns",
-                         _windowed(lambda t0: {"sensor_noise": 0.1, "false_returns": 0.02})),
+        "sensor-noise": ("readings with 5 cm noise and 0.2 % false returns (docs/faults-and-signing.md's row)",
+                         _windowed(lambda t0: {"sensor_noise": 0.05, "false_returns": 0.002})),
+        "sensor-noise-harsh": ("readings with 0.1 m noise and 2 % false returns",
+                               _windowed(lambda t0: {"sensor_noise": 0.1, "false_returns": 0.02})),
         "position-jump": ("the position estimate jumps 6 m east (a GPS glitch)",
                           _windowed(lambda t0: {"position_jumps": [PositionJump(at=t0, offset=(0.0, 6.0, 0.0))]})),
         "reboot": ("the autopilot reboots (5 s silent, back disarmed)",
@@ -343,10 +345,12 @@ def page(rows: list[dict], command: str) -> str:
              f"{INTO_FLIGHT_S:g} s of vehicle time into the FLY phase (t0); times are vehicle seconds after t0. "
              "*Vehicle* is the sim's truth: its first mode changes after t0 (with the autopilot's reason), when it "
              "first stood still, collisions after t0, and its state at the end. *Companion* is the report's verdict "
-             "and exit code, and its first event after t0 (its reaction). The inject-* rows send "
+             "and exit code, its first line after t0 (its reaction, where the fault asked for one; a planner's "
+             "line where it flew on) and when its flight ended. The inject-* rows send "
              "MAV_CMD_INJECT_FAILURE from a ground station on a link of the sim's own, with SYS_FAILURE_EN = 1 on "
              "PX4 (the ACK's result is in the row); ArduPilot has no such command.", "",
-             "| case | flavour | vehicle (truth) | companion's verdict | exit | companion reacted | vehicle reacted |",
+             "| case | flavour | vehicle (truth) | companion's verdict | exit | companion's first line after t0; its "
+             "end | vehicle's first mode change; first still |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
         if "error" in r:
