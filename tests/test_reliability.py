@@ -280,10 +280,12 @@ def test_positions_never_answered_are_not_kept_for_good():
 # -- item 6: the setpoint stream has its own rate, whatever the telemetry's ------------------------------------
 
 
-def offboard_through_the_drive(position_hz, seconds=5.0):
+def offboard_through_the_drive(position_hz, seconds=5.0, foreign_per_position=0):
     """`seconds` of vehicle time in offboard with positions at `position_hz`, fed as the shell feeds them (through
-    the drive loop, each answer sent at once at its position's time); a reading every 0.1 s, a heartbeat every 1 s.
-    Returns the drive and the tags of the positions fed."""
+    the drive loop, each answer sent at once at its position's time); a reading every 0.1 s, a heartbeat every 1 s;
+    after each, `foreign_per_position` positions from system 2 tagged a millisecond apart just before the next.
+    Returns the drive and the tags of the vehicle's positions fed."""
+    foreign = codec(2, 1)
     v = Vehicle(options=MachineOptions(stall_s=1e9))
     v.offboard()
     drive = Drive(v.machine)
@@ -305,6 +307,10 @@ def offboard_through_the_drive(position_hz, seconds=5.0):
         x, y, z = v.local
         drive.feed_batch([(int(t * 1e6), wire(M.MAVLink_local_position_ned_message(tag, x, y, z, 0, 0, 0)), t)], send)
         fed.append(tag)
+        for j in range(1, foreign_per_position + 1):
+            ahead = tag + round(1000 / position_hz) - j
+            [msg] = decode(codec(), encode(foreign, M.MAVLink_local_position_ned_message(ahead, 50, 50, -9, 0, 0, 0)))
+            drive.feed_batch([(int(t * 1e6) + j, msg, t)], send)
     assert v.phase in (Phase.FLYING, Phase.HOLDING), v.machine.record.events[-3:]
     return drive, fed
 
@@ -316,7 +322,7 @@ def test_a_flood_of_positions_is_answered_at_the_offboard_streams_own_rate_not_t
     drive, fed = offboard_through_the_drive(300.0)
     rate = drive.sends.rate_hz
     assert OFFBOARD_MAX_HZ * 0.95 <= rate <= OFFBOARD_MAX_HZ * 1.02, rate
-    assert drive.positions.skipped >= len(fed) * 0.75  # the machine planned for one position in five
+    assert drive.positions_over_rate >= len(fed) * 0.75  # the machine planned for one position in five
     assert drive.sends.max_gap_s <= 2.5 / OFFBOARD_MAX_HZ
 
 
@@ -324,7 +330,14 @@ def test_a_flood_of_positions_is_answered_at_the_offboard_streams_own_rate_not_t
 def test_an_autopilot_at_its_own_stream_cap_has_every_position_answered(position_hz):
     """PX4's 30 Hz and the 50 Hz cap: every position answered (a lockstepped sim waits for each answer)."""
     drive, fed = offboard_through_the_drive(position_hz)
-    assert drive.positions.skipped == 0 and drive.sends.count == len(fed)
+    assert drive.positions_over_rate == 0 and drive.sends.count == len(fed)
+
+
+def test_another_systems_positions_do_not_spend_the_vehicles_share_of_the_stream():
+    """A router may carry another vehicle's LOCAL_POSITION_NED (the machine ignores them): ten of them tagged just
+    before each of the vehicle's own must not take its answers (one gate for all senders answered one in three)."""
+    drive, fed = offboard_through_the_drive(30.0, foreign_per_position=10)
+    assert drive.sends.count == len(fed)
 
 
 def test_the_gate_starts_again_when_the_vehicles_clock_does_and_reordered_positions_refill_nothing():

@@ -41,6 +41,7 @@ ARRIVALS_KEPT = 256  # positions waiting for their first answer: 8 s at 30 Hz, f
 OFFBOARD_MAX_HZ = 60.0
 OFFBOARD_BURST = 3  # positions answered back to back at most: tags bunched by the autopilot's scheduler
 REBOOT_BACK_S = 1.0  # a position this much older than the newest is a new boot's clock: the gate starts again
+GATES_KEPT = 16  # senders of positions a gate is kept for (the vehicle, and a few others on a router)
 
 
 @dataclass
@@ -85,7 +86,9 @@ class Drive:
         self.machine = machine
         self.sends = SendStats()
         self.crashed: Ending | None = None  # the machine raised: the flight's ending, whatever the machine says
-        self.positions = PositionGate()
+        # one gate per sender (system, component): another system's positions, which the machine ignores, must not
+        # spend the vehicle's own (a flood of them tagged just ahead would starve its answers)
+        self._gates: dict[tuple[int, int], PositionGate] = {}
         # time_boot_ms of a position -> its arrival (wall us), until its first answer goes out (then it is dropped:
         # a long flight must not keep one entry per position)
         self._arrivals: dict[int, int] = {}
@@ -109,7 +112,7 @@ class Drive:
         if isinstance(item, Event):
             return self.machine.handle(item)
         if is_position(item):
-            if not self.positions.admit(int(item.time_boot_ms)):
+            if not self._gate(item).admit(int(item.time_boot_ms)):
                 return []
             self._arrivals[int(item.time_boot_ms)] = t_us
             if len(self._arrivals) > ARRIVALS_KEPT:  # positions never answered (on the ground, landing): the oldest
@@ -130,6 +133,19 @@ class Drive:
             if self.machine.done:
                 break
         return out
+
+    @property
+    def positions_over_rate(self) -> int:
+        """Positions beyond the stream's bound, of every sender: logged, not fed to the machine."""
+        return sum(g.skipped for g in self._gates.values())
+
+    def _gate(self, msg: Any) -> PositionGate:
+        key = (getattr(msg, "get_srcSystem", lambda: 0)(), getattr(msg, "get_srcComponent", lambda: 0)())
+        if key not in self._gates:
+            if len(self._gates) >= GATES_KEPT:  # senders come and go: the oldest goes first
+                del self._gates[next(iter(self._gates))]
+            self._gates[key] = PositionGate()
+        return self._gates[key]
 
     def sent(self, tag_ms: int, t_us: int, sent_s: float | None) -> None:
         """A setpoint answering position `tag_ms` went out at wall time `t_us` (us), vehicle time `sent_s` (None

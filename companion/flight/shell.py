@@ -500,7 +500,7 @@ class Flight:
                           frames_sent=self.relay.frames_out, sequence_gaps=dict(h.sequence_gaps),
                           frames_lost=sum(h.sequence_gaps.values()), invalid_frames=h.invalid,
                           rejected_unsigned=h.rejected, foreign_datagrams=self.relay.foreign_datagrams,
-                          foreign_senders=h.foreign_senders, positions_over_rate=self.drive.positions.skipped,
+                          foreign_senders=h.foreign_senders, positions_over_rate=self.drive.positions_over_rate,
                           **vehicle)
 
     def _setup(self) -> FlightSetup:
