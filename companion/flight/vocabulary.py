@@ -289,9 +289,10 @@ class Collision:
 
 
 # A position at 30 Hz kept for a whole flight grew the companion by ~25 MiB per vehicle hour (two ~150-byte tuples
-# each). 2**15 samples are 18 minutes at 30 Hz, the whole of every shipped mission; beyond, a track keeps every
-# other sample (every 4th, ...), at most this many, ~5 MiB each.
-TRACK_KEPT = 2**15
+# each). 2**13 samples are 4.5 minutes at 30 Hz, the whole of every shipped mission; beyond, a track keeps every
+# other sample (every 4th, ...), at most this many: ~2 MiB for both tracks. (2**15 was ~7.5 MiB, reached after 18
+# vehicle minutes: most of an hour's RSS growth, docs/soak-hour.md.)
+TRACK_KEPT = 2**13
 EVENTS_KEPT = 1000  # events (and holds) kept: the first half and the newest; the log has them all
 
 
