@@ -37,6 +37,8 @@ MISSIONS = ("paper-fig6", "concave-trap")
 LOSSES = (0.05, 0.2)
 SIMS = ("builtin", "separate")
 PY = [sys.executable, "-m", "companion.commands.cli"]
+COMMIT = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                        text=True).stdout.strip() or None  # (None outside a git checkout)
 
 
 def fly_once(sim: str, flavour: str, mission: str, loss: float, seed: int, timeout_s: float) -> dict:
@@ -81,7 +83,7 @@ def fly_once(sim: str, flavour: str, mission: str, loss: float, seed: int, timeo
             "reason": report.get("reason") or (err[0] if code else None), "collided": collided,
             "truth_collisions": truth_collisions, "flight_time_s": report.get("flight_time_s"),
             "frames_lost": link.get("frames_lost"), "frames_received": link.get("frames_received"),
-            "setpoint_rate_hz": report.get("setpoint_rate_hz"), "wall_s": round(wall, 1)}
+            "setpoint_rate_hz": report.get("setpoint_rate_hz"), "wall_s": round(wall, 1), "commit": COMMIT}
 
 
 def page(rows: list[dict], command: str) -> str:
@@ -107,7 +109,10 @@ def page(rows: list[dict], command: str) -> str:
                      f"{sum(times) / len(times) if times else 0:.1f} | {sum(lost) / len(lost) if lost else 0:.1f} | "
                      f"{sum(r['wall_s'] for r in g) / len(g):.1f} |")
     failed = [r for r in rows if not r["reached"]]
-    lines += ["", f"{len(rows) - len(failed)} of {len(rows)} flights reached.", ""]
+    commits = sorted({r.get("commit") or "not recorded" for r in rows})
+    wall_min = sum(r["wall_s"] for r in rows) / 60
+    lines += ["", f"{len(rows) - len(failed)} of {len(rows)} flights reached; {wall_min:.0f} min of wall time in all; "
+              f"flown from commit(s): {', '.join(commits)}.", ""]
     if failed:
         lines += ["Not reached:", "", "| flavour | mission | loss | sim | seed | exit | ending | reason |",
                   "|---|---|---|---|---|---|---|---|"]
