@@ -2,19 +2,28 @@
 (the machine takes synthetic frames, vehicle time only); the loopback flights run the built-in sim in lockstep."""
 
 import asyncio
+import json
+import subprocess
+import sys
+import tracemalloc
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.exitcode import ExitCode
-from companion.flight.drive import ARRIVALS_KEPT, Drive
+from companion.flight.drive import ARRIVALS_KEPT, OFFBOARD_BURST, OFFBOARD_MAX_HZ, Drive, PositionGate
+from companion.flight.report import LATENCY_BIN_RATIO, LATENCY_MIN_S, LatencyHistogram, SendStats
 from companion.flight.requests import STREAM_RETRY_S
+from companion.flight.shell import Flight, FlyOptions
 from companion.flight.vocabulary import EVENTS_KEPT, TRACK_KEPT, Action, MachineOptions, Phase, Thinned, Tick
 from companion.link.codec import codec, decode, encode
 from companion.link.ids import COMPANION_COMPONENT
 from companion.link.relay import LinkHealth
 from companion.sim.shell import KNOCK_S, MAX_PEERS, PeerTable
+from companion.world.load import load_mission
 from companion.world.mission import Faults, FaultWindow, LinkFaults
+from tests.conftest import MISSIONS, ROOT, free_port
 from tests.test_faults import inject, start
 from tests.test_flight import PX4_LAND, Vehicle, wire
 
@@ -108,6 +117,35 @@ async def test_both_flavours_reach_under_loss(flavour, name, loss, seed):
     assert report.exit_code == 0 and report.reached, report.reason
     assert run.sim.truth.collisions == [] and not report.collided
     assert run.sim.autopilot.faults.stats()["downlink"]["lost"] > 0
+
+
+# ... and against a separate sim (`companion sim --lockstep` in a process of its own, as `fly --connect` flies it),
+# where 2 of 10 seeds once ended on the ground: one ArduPilot flight in the default run, the matrix of both flavours,
+# both losses and 10 seeds `slow` (tools/loss_matrix.py flies both matrices and writes docs/loss-matrix.md)
+SEPARATE_IN_EVERY_RUN = [("ardupilot", "paper-fig6", 0.2, 1)]
+
+
+@pytest.mark.flight
+@pytest.mark.parametrize("flavour, name, loss, seed", SEPARATE_IN_EVERY_RUN + [
+    pytest.param(*r, marks=pytest.mark.slow) for r in LOSS_MATRIX if r not in SEPARATE_IN_EVERY_RUN])
+async def test_both_flavours_reach_under_loss_against_a_separate_sim(flavour, name, loss, seed, tmp_path):
+    port, truth_file = free_port(), tmp_path / "truth.json"
+    sim = subprocess.Popen([sys.executable, "-m", "companion.commands.cli", "sim", "--mission",
+                            str(MISSIONS / f"{name}.json"), "--autopilot", flavour, "--out", f"udpout:127.0.0.1:{port}",
+                            "--lockstep", "--speedup", "max", "--loss", str(loss), "--fault-seed", str(seed),
+                            "--truth", str(truth_file), "-q"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        flight = Flight(load_mission(MISSIONS / f"{name}.json"), FlyOptions(
+            url=f"udpin://127.0.0.1:{port}", lockstep=True, echo=False,
+            machine=MachineOptions(where="a separate companion sim")))
+        code = await asyncio.wait_for(flight.run(), 300.0)
+    finally:
+        sim.terminate()  # SIGTERM: the sim stops and writes its truth
+        _, err = sim.communicate(timeout=60)
+    report, truth = flight.report, json.loads(truth_file.read_text())
+    assert code == 0 and report.reached, report.reason
+    assert truth["collisions"] == [] and not report.collided and report.link.frames_lost > 0, err
 
 
 # -- item 3: a blackout longer than the offboard-loss timeout, in the built-in lockstep sim -----------------
@@ -237,3 +275,110 @@ def test_positions_never_answered_are_not_kept_for_good():
     for k in range(30 * 600):  # ten minutes of positions on the ground
         drive.feed(wire(M.MAVLink_local_position_ned_message(k * 33, 0, 0, 0, 0, 0, 0)), k / 30, k * 33_000)
     assert len(drive._arrivals) <= ARRIVALS_KEPT
+
+
+# -- item 6: the setpoint stream has its own rate, whatever the telemetry's ------------------------------------
+
+
+def offboard_through_the_drive(position_hz, seconds=5.0, foreign_per_position=0):
+    """`seconds` of vehicle time in offboard with positions at `position_hz`, fed as the shell feeds them (through
+    the drive loop, each answer sent at once at its position's time); a reading every 0.1 s, a heartbeat every 1 s;
+    after each, `foreign_per_position` positions from system 2 tagged a millisecond apart just before the next.
+    Returns the drive and the tags of the vehicle's positions fed."""
+    foreign = codec(2, 1)
+    v = Vehicle(options=MachineOptions(stall_s=1e9))
+    v.offboard()
+    drive = Drive(v.machine)
+    t0, fed = v.t, []
+    now = {"t": t0}
+
+    def send(sp):
+        drive.sent(sp.tag_ms, int(now["t"] * 1e6) + 500, now["t"] + 0.0005)
+
+    for k in range(int(seconds * position_hz)):
+        t = t0 + k / position_hz
+        if int(t * 10) != int((t - 1 / position_hz) * 10):
+            v.t = t
+            v.scan()
+            if int(t) != int(t - 1 / position_hz):
+                v.heartbeat(dt=0.0)
+        now["t"] = v.t = t
+        tag = int(round(t * 1000))
+        x, y, z = v.local
+        drive.feed_batch([(int(t * 1e6), wire(M.MAVLink_local_position_ned_message(tag, x, y, z, 0, 0, 0)), t)], send)
+        fed.append(tag)
+        for j in range(1, foreign_per_position + 1):
+            ahead = tag + round(1000 / position_hz) - j
+            [msg] = decode(codec(), encode(foreign, M.MAVLink_local_position_ned_message(ahead, 50, 50, -9, 0, 0, 0)))
+            drive.feed_batch([(int(t * 1e6) + j, msg, t)], send)
+    assert v.phase in (Phase.FLYING, Phase.HOLDING), v.machine.record.events[-3:]
+    return drive, fed
+
+
+def test_a_flood_of_positions_is_answered_at_the_offboard_streams_own_rate_not_the_telemetrys():
+    """Issue 23.6: a peer's SET_MESSAGE_INTERVAL took LOCAL_POSITION_NED to ~300 Hz and the companion answered each
+    one (a planner step and a setpoint each, p99 latency 43 ms). The stream stays within OFFBOARD_MAX_HZ (60 Hz, 1.2 x
+    the 50 Hz cap PX4 gives an onboard position stream), and at its bound: it thins the flood, it does not stop."""
+    drive, fed = offboard_through_the_drive(300.0)
+    rate = drive.sends.rate_hz
+    assert OFFBOARD_MAX_HZ * 0.95 <= rate <= OFFBOARD_MAX_HZ * 1.02, rate
+    assert drive.positions_over_rate >= len(fed) * 0.75  # the machine planned for one position in five
+    assert drive.sends.max_gap_s <= 2.5 / OFFBOARD_MAX_HZ
+
+
+@pytest.mark.parametrize("position_hz", [30.0, 50.0])
+def test_an_autopilot_at_its_own_stream_cap_has_every_position_answered(position_hz):
+    """PX4's 30 Hz and the 50 Hz cap: every position answered (a lockstepped sim waits for each answer)."""
+    drive, fed = offboard_through_the_drive(position_hz)
+    assert drive.positions_over_rate == 0 and drive.sends.count == len(fed)
+
+
+def test_another_systems_positions_do_not_spend_the_vehicles_share_of_the_stream():
+    """A router may carry another vehicle's LOCAL_POSITION_NED (the machine ignores them): ten of them tagged just
+    before each of the vehicle's own must not take its answers (one gate for all senders answered one in three)."""
+    drive, fed = offboard_through_the_drive(30.0, foreign_per_position=10)
+    assert drive.sends.count == len(fed)
+
+
+def test_the_gate_starts_again_when_the_vehicles_clock_does_and_reordered_positions_refill_nothing():
+    gate = PositionGate()
+    assert all(gate.admit(1000 + k) for k in range(OFFBOARD_BURST))  # a burst, back to back
+    assert not gate.admit(1003) and not gate.admit(990)  # nothing left; one overtaken on the way refills nothing
+    assert gate.admit(1003 + round(1000 / OFFBOARD_MAX_HZ))  # one period on: one more
+    assert gate.admit(10) and gate.admit(11)  # a reboot's clock (back by 1 s or more): a new gate
+
+
+# -- item 8: the send and latency statistics are bounded -------------------------------------------------------
+
+
+@pytest.mark.parametrize("q", [0, 1, 50, 90, 99, 99.9, 100])
+def test_a_latency_quantile_from_the_histogram_is_numpys_percentile_within_half_a_percent(q):
+    rng = np.random.default_rng(7)
+    # what a flight measures: most answers in a few ms, a long tail (a planner step, a loaded machine), a few stalls
+    samples = np.concatenate([rng.lognormal(np.log(0.003), 0.5, 20000), rng.uniform(0.02, 0.2, 300),
+                              [1.5, 4e-7, 0.0]])
+    hist = LatencyHistogram()
+    for s in rng.permutation(samples):
+        hist.add(float(s))
+    exact = float(np.percentile(samples, q))
+    assert abs(hist.quantile(q) - exact) <= max(exact * (LATENCY_BIN_RATIO ** 0.5 - 1), LATENCY_MIN_S)
+    assert hist.n == len(samples) and hist.max_s == 1.5 and hist.min_s == 0.0
+
+
+def test_three_hours_of_sends_and_latencies_take_no_more_memory_than_one():
+    """The statistics were two lists of samples, ~7 MiB per vehicle hour at 30 Hz; now their memory is constant."""
+    def grown(seconds):
+        tracemalloc.start()
+        stats = SendStats()
+        before = tracemalloc.get_traced_memory()[0]
+        for k in range(int(seconds * 10)):  # (10 Hz: under tracemalloc every sample costs ~30 us)
+            stats.sent(k / 10)
+            stats.latency.add(0.002 + (k % 97) * 1e-4)
+        size = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+        return size, stats
+    hour, stats = grown(3600)
+    three_hours, _ = grown(3 * 3600)
+    # the bins are allocated up front (15 KiB); a count past 256 is an int object of its own, one per bin at most
+    assert three_hours <= hour + 1024 and hour < 64 * 1024
+    assert stats.count == 36000 and stats.rate_hz == pytest.approx(10.0) and stats.max_gap_s == pytest.approx(0.1)

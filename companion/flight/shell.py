@@ -486,9 +486,8 @@ class Flight:
         m = self.machine
         self.drive.finish()
         self.report = build_report(
-            m, self.drive.sends.times_s, connect=self.options.machine.where,
-            speedup=report_speedup(self.clock, self.options.lockstep),
-            mission_file=self.options.mission_file, latency_s=self.drive.sends.latency_s,
+            m, self.drive.sends, connect=self.options.machine.where,
+            speedup=report_speedup(self.clock, self.options.lockstep), mission_file=self.options.mission_file,
             planning_time_s=self.planning_s, foreign_datagrams=self.relay.foreign_datagrams if self.relay else 0,
             log=str(self.log_path) if self.log_path else None, link=self._link_report())
         self._write_outputs()
@@ -504,7 +503,8 @@ class Flight:
                           frames_sent=self.relay.frames_out, sequence_gaps=dict(h.sequence_gaps),
                           frames_lost=sum(h.sequence_gaps.values()), invalid_frames=h.invalid,
                           rejected_unsigned=h.rejected, foreign_datagrams=self.relay.foreign_datagrams,
-                          foreign_senders=h.foreign_senders, **vehicle)
+                          foreign_senders=h.foreign_senders, positions_over_rate=self.drive.positions_over_rate,
+                          **vehicle)
 
     def _setup(self) -> FlightSetup:
         return FlightSetup(mission=mission_dict(self.mission), mission_file=self.options.mission_file,
