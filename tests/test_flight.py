@@ -9,6 +9,7 @@ from pymavlink.dialects.v20 import ardupilotmega
 from companion.exitcode import ExitCode
 from companion.flight import journal, machine
 from companion.flight.machine import FlightMachine
+from companion.flight.requests import FINAL_ASKS
 from companion.flight.vocabulary import (
     ENDING_TEXTS,
     ENDINGS,
@@ -295,7 +296,7 @@ def test_arm_and_take_off_answered_late_in_vehicle_time_go_on():
     assert v.phase is Phase.CLIMBING
 
 
-def test_land_unanswered_after_mavsdks_resends_is_a_fault_that_lands_again():
+def _finishing_after_a_long_wait() -> Vehicle:
     v = Vehicle()
     v.offboard()
     v.fly_to_end()
@@ -303,6 +304,26 @@ def test_land_unanswered_after_mavsdks_resends_is_a_fault_that_lands_again():
         v.position(dt=0.05)
         v.heartbeat(dt=0.05)
     assert v.phase is Phase.FINISHING
+    return v
+
+
+def test_a_land_unanswered_once_is_asked_again_and_a_landing_then_is_a_finished_flight():
+    v = _finishing_after_a_long_wait()
+    lands = v.runs().count(Action.LAND)
+    v.done(Action.LAND, Outcome.TIMEOUT)  # MAVSDK's resends all lost (20 % loss each way: ~5 % of the time)
+    assert v.phase is Phase.FINISHING and v.runs().count(Action.LAND) == lands + 1 and v.machine.ending is None
+    v.done(Action.LAND)
+    v.mode = PX4_LAND
+    v.land()
+    e = v.machine.ending
+    assert e.exit_code == ExitCode.OK and e.vehicle == "landed and disarmed", e
+
+
+def test_land_unanswered_after_three_rounds_of_resends_is_a_fault_that_lands_again():
+    v = _finishing_after_a_long_wait()
+    for _ in range(FINAL_ASKS - 1):
+        v.done(Action.LAND, Outcome.TIMEOUT)
+        assert v.phase is Phase.FINISHING and v.runs()[-1] is Action.LAND
     v.done(Action.LAND, Outcome.TIMEOUT)
     assert v.phase is not Phase.FINISHING and v.runs()[-1] is Action.LAND  # asked again, holding meanwhile
     v.done(Action.LAND)

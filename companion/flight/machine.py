@@ -39,6 +39,7 @@ from companion.flight.navigator import Navigator
 from companion.flight.offboard import ARDUPILOT_GUIDED, PX4_HOLD, Setpoint, autopilot_name
 from companion.flight.requests import (
     ARM_WAIT_S,
+    FINISH_ACCEPT_S,
     HOME_WAIT_S,
     MODE_WAIT_S,
     OFFBOARD_RETRY_S,
@@ -358,7 +359,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
                            "line (use --on-finish return to fly back round it)")
         self._say(f"back at {self.nav.return_name}: landing ..." if how == "return" else FINISH_SAYS[how])
         self._out.append(Run(FINISH_ACTION[how]))
-        self._wait(t, 10.0, f"the autopilot to accept {how}")
+        self._wait(t, FINISH_ACCEPT_S, f"the autopilot to accept {how}")
 
     def _enter_landing(self, t: float) -> None:
         # the hold setpoint goes on until the autopilot accepts the land (then it has the vehicle)

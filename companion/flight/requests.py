@@ -41,6 +41,11 @@ ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavl
 # QGroundControl re-request theirs. Answered and not flowing is the vehicle's business (ArduPilot sends no
 # LOCAL_POSITION_NED before its EKF has an origin): not asked again
 STREAM_RETRY_S = 1.0
+# rounds of MAVSDK's own resends a land or a finish is asked before it is given up: on a lossy link a TIMEOUT is
+# as often a lost answer as a lost command, and asking again is harmless (the vehicle holds its setpoint, or is
+# already landing); at 20 % loss each way one round is lost ~5 % of the time, three ~0.01 %
+FINAL_ASKS = 3
+FINISH_ACCEPT_S = 10.0  # vehicle s for the autopilot to accept the finish (land, RTL, hold), each time it is asked
 
 
 # A mission's device command (a gripper, servo, camera, ...) is sent as MAVSDK's MavlinkCommandSender sends a
@@ -297,7 +302,8 @@ class RequestRules:
 
     def _answer_finish(self, e: ActionDone, t: float) -> None:
         if e.outcome is not Outcome.OK:
-            self._fault(t, f"{self.options.on_finish} refused: {self._refusal(e)}")
+            if not self._asked_again(e):
+                self._fault(t, f"{self.options.on_finish} refused: {self._refusal(e)}")
         elif e.action is Action.HOLD:
             self._hold_accepted = True  # holding once a heartbeat shows the new mode
             self._holding(t)
@@ -308,8 +314,18 @@ class RequestRules:
     def _answer_land(self, e: ActionDone, t: float) -> None:
         if e.outcome is Outcome.OK:
             self.streaming = False
-        else:
+        elif not self._asked_again(e):
             self._fault(t, f"land refused: {self._refusal(e)}")
+
+    def _asked_again(self, e: ActionDone) -> bool:
+        """A land or finish that went unanswered (TIMEOUT, not a refusal) is asked again, FINAL_ASKS rounds."""
+        if e.outcome is not Outcome.TIMEOUT or self._asked.tries + 1 >= FINAL_ASKS:
+            return False
+        self._asked.tries += 1
+        self._out.append(Run(e.action))
+        if self.phase is P.FINISHING and self._asked.deadline is not None:  # the new ask gets the phase's wait
+            self._wait(e.t_s, FINISH_ACCEPT_S, self._asked.deadline.what)
+        return True
 
     # -- retries and deadlines, by phase -----------------------------------------------------------
 
