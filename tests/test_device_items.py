@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.commands.cli import main
 from companion.flight.machine import MachineOptions, Phase
-from companion.flight.report import build_report
+from companion.flight.report import SendStats, build_report
 from companion.flight.requests import DEVICE_RETRY_S, DEVICE_TRIES, DeviceRequests
 from companion.flight.shell import Flight, FlyOptions
 from companion.flight.vocabulary import SendCommand, SendSetpoint
@@ -73,7 +73,7 @@ def sent(v, command):
 
 
 def report_of(v):
-    return build_report(v.machine, [], connect="scripted", speedup=1.0).device_commands
+    return build_report(v.machine, SendStats(), connect="scripted", speedup=1.0).device_commands
 
 
 def test_a_device_command_goes_out_once_with_its_params_when_its_item_is_reached_and_its_ack_is_logged():
