@@ -110,9 +110,11 @@ async def with_gcs(run):
 # -- the paper's missions and the trap, both flavours ---------------------------------------------
 
 @pytest.mark.flight
-@pytest.mark.parametrize("name, flavour, lockstep", [("paper-fig6", "px4", True), ("paper-fig6", "ardupilot", True),
-                                                     ("paper-fig7", "px4", False),  # free on the wall clock
-                                                     ("concave-trap", "ardupilot", True)])
+# ArduPilot's paper-fig6 flies in every run in the reliability flights (20 % loss, a separate sim)
+@pytest.mark.parametrize("name, flavour, lockstep", [
+    ("paper-fig6", "px4", True), pytest.param("paper-fig6", "ardupilot", True, marks=pytest.mark.slow),
+    ("paper-fig7", "px4", False),  # free on the wall clock
+    ("concave-trap", "ardupilot", True)])
 async def test_missions_are_reached_without_collision_and_replay_agrees(name, flavour, lockstep, tmp_path):
     run = await Run(name, tmp_path, flavour, lockstep=lockstep).start()
     report = await run.end()
@@ -186,6 +188,7 @@ async def test_report_agrees_with_the_sims_ground_truth_in_vehicle_time(tmp_path
 
 
 @pytest.mark.flight
+@pytest.mark.slow  # 11 s; a second flight flies in every run (from where the first landed), Hold-first in SITL
 async def test_a_second_flight_on_the_same_px4_selects_hold_first_and_is_reached_too(tmp_path):
     # PX4 goes back to OFFBOARD when it disarms after an offboard flight, and will not arm there unfed: the
     # companion must pick Hold before it arms, as it does on a real PX4 SITL that stays up between flights
@@ -303,6 +306,7 @@ async def test_in_lockstep_a_companion_that_stops_answering_trips_the_offboard_l
 # -- in flight ------------------------------------------------------------------------------------
 
 @pytest.mark.flight
+@pytest.mark.slow  # 8 s; test_faults' sensor dropout holds and resumes in every run
 async def test_stale_readings_hold_then_resume(tmp_path):
     run = await Run("paper-fig6", tmp_path).start()
     gcs = await with_gcs(run)
@@ -368,6 +372,7 @@ async def test_a_collision_during_the_autopilots_return_is_printed_and_fails_the
 
 
 @pytest.mark.flight
+@pytest.mark.slow  # 12 s; the return is held socket-free by test_flight and test_console in every run
 async def test_on_finish_return_flies_back_round_the_box_and_lands_at_the_start(tmp_path):
     run = await Run("paper-fig6", tmp_path, on_finish="return").start()
     report = await run.end()

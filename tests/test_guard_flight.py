@@ -105,7 +105,7 @@ async def test_the_control_the_same_upload_started_in_mission_mode_unguarded_fli
     assert hit.obstacle == "long wall" and 52.0 < hit.x_m < 54.0 and hit.y_m == pytest.approx(50.0, abs=0.5)
 
 
-@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+@pytest.mark.parametrize("flavour", ["px4", pytest.param("ardupilot", marks=pytest.mark.slow)])
 async def test_a_mission_with_nothing_on_its_leg_is_flown_in_the_mission_mode_with_no_takeover(flavour, tmp_path):
     flight, sim = await guarded_flight("open-leg", flavour, tmp_path)
     r = flight.report

@@ -64,7 +64,7 @@ def upload_field_waypoints(port: int, flavour: str) -> int:
 
 
 @pytest.mark.flight
-@pytest.mark.parametrize("flavour", FLAVOURS)
+@pytest.mark.parametrize("flavour", ["px4", pytest.param("ardupilot", marks=pytest.mark.slow)])
 async def test_fly_connect_flies_the_mission_mavwp_uploaded_round_what_the_sensor_finds(flavour, tmp_path,
                                                                                         capsys) -> None:
     # a post 2 m across on the first leg, 22 m out: on no list the vehicle holds, so only the sensor can find it

@@ -169,7 +169,7 @@ def test_a_static_missions_offline_run_keeps_no_track():
 # -- loopback flights: the sim's truth ------------------------------------------------------------------
 
 @pytest.mark.flight
-@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+@pytest.mark.parametrize("flavour", ["px4", pytest.param("ardupilot", marks=pytest.mark.slow)])
 async def test_the_hybrid_flies_past_the_crossing_circle_without_a_collision(flavour, tmp_path):
     from tests.test_fly import Run
 

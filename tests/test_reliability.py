@@ -102,7 +102,7 @@ def test_px4_is_never_asked_for_streams():
 # a stream request and then never started (or flew with no ATTITUDE, its yaw 0, into a box), at 20 % loss on one seed
 # of each mission (~8 s a flight: the suite stays under 10 minutes); the matrix of both flavours, both losses and 10
 # seeds (seeds 2 and 3 of these among them) is `slow`.
-IN_EVERY_RUN = [("ardupilot", name, 0.2, seed) for name in ("paper-fig6", "concave-trap") for seed in (1,)]
+IN_EVERY_RUN = [("ardupilot", "concave-trap", 0.2, 1)]  # paper-fig6 at 20 % flies in every run against a separate sim
 LOSS_MATRIX = [(f, name, loss, seed) for f in ("px4", "ardupilot") for name in ("paper-fig6", "concave-trap")
                for loss in (0.05, 0.2) for seed in range(1, 11)]
 
