@@ -113,7 +113,8 @@ async def with_gcs(run):
 # ArduPilot's paper-fig6 flies in every run in the reliability flights (20 % loss, a separate sim)
 @pytest.mark.parametrize("name, flavour, lockstep", [
     ("paper-fig6", "px4", True), pytest.param("paper-fig6", "ardupilot", True, marks=pytest.mark.slow),
-    ("paper-fig7", "px4", False),  # free on the wall clock
+    # free on the wall clock, so its setpoint-gap check depends on the machine's speed: `slow`, run by hand
+    pytest.param("paper-fig7", "px4", False, marks=pytest.mark.slow),
     ("concave-trap", "ardupilot", True)])
 async def test_missions_are_reached_without_collision_and_replay_agrees(name, flavour, lockstep, tmp_path):
     run = await Run(name, tmp_path, flavour, lockstep=lockstep).start()

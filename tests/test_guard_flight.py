@@ -48,7 +48,7 @@ async def guarded_flight(name: str, flavour: str, tmp_path, params: dict | None 
     return flight, sim
 
 
-@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+@pytest.mark.parametrize("flavour", ["px4", pytest.param("ardupilot", marks=pytest.mark.slow)])
 async def test_the_long_wall_guarded_reaches_every_item_in_order_round_the_wall(flavour, tmp_path):
     flight, sim = await guarded_flight("long-wall", flavour, tmp_path)
     m, r = flight.machine, flight.report

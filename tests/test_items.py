@@ -299,7 +299,8 @@ def test_the_circle_example_goes_round_the_mast_twice_at_its_radius():
 
 @pytest.mark.flight
 @pytest.mark.parametrize("flavour, suffix", [  # ArduPilot flies the device items' .waypoints in every run
-    ("px4", ".plan"), pytest.param("ardupilot", ".waypoints", marks=pytest.mark.slow)])
+    pytest.param("px4", ".plan", marks=pytest.mark.slow),  # the delivery flights fly items in every run
+    pytest.param("ardupilot", ".waypoints", marks=pytest.mark.slow)])
 async def test_the_loiter_and_jump_example_flies_against_the_built_in_sim(tmp_path, flavour, suffix):
     mission = load(MISSIONS / f"loiter-jump{suffix}")
     port = free_port()
