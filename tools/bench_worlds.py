@@ -6,7 +6,11 @@
 
 Each case runs in a fresh process (`--one`), so its peak memory is its own: the process's peak RSS
 (ru_maxrss) and, beside it, the RSS after the imports, before the mission is loaded (the interpreter,
-numpy, pydantic). Wall time is `run_offline` end to end (planner, sensor and collision checks, clearance);
+numpy, pydantic). Then (unless --no-command) `companion plan MISSION --algorithm A` itself runs in another
+fresh process, as a user runs it: the cmd_* columns are its wall time from spawn to exit, its CPU time
+(user + system, the compile thread's included: less hurt by the machine's load than wall time), the
+planning time it prints and its peak RSS (wait4's ru_maxrss). Wall time is `run_offline` end to end
+(planner, sensor and collision checks, clearance);
 planning time is the planner's own (`PlanResult.planning_time_s`). Each A* run is timed where the
 planner calls it (`_astar_in_window`, or `astar` in a checkout without it: the window's copy plus the
 search). The worlds come from companion/bench/worlds.py: `square` worlds at 50 obstacles a km^2 for the sweep
@@ -22,11 +26,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import resource
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -88,7 +94,8 @@ def one(mission_path: str, algorithm: str) -> dict:
     }
 
 
-def run_case(mission: Path, algorithm: str, checkout: Path, timeout_s: float, extra_env: dict | None = None) -> dict:
+def run_case(mission: Path, algorithm: str, checkout: Path, timeout_s: float, extra_env: dict | None = None,
+             command: bool = True) -> dict:
     env = dict(os.environ, PYTHONPATH=str(checkout), **(extra_env or {}))
     try:
         out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--one", str(mission), algorithm],
@@ -97,7 +104,36 @@ def run_case(mission: Path, algorithm: str, checkout: Path, timeout_s: float, ex
         return {"mission": mission.stem, "algorithm": algorithm, "failure": f"timed out after {timeout_s:.0f} s"}
     if out.returncode != 0:
         return {"mission": mission.stem, "algorithm": algorithm, "failure": out.stderr.strip().splitlines()[-1]}
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    if command:
+        row.update(run_command(mission, algorithm, env, checkout, timeout_s))
+    return row
+
+
+def run_command(mission: Path, algorithm: str, env: dict, checkout: Path, timeout_s: float) -> dict:
+    """`companion plan MISSION` itself, as a user runs it, in a fresh process: its wall time from the spawn to
+    the exit (the interpreter's start, the imports, numba's cache load, the run, the printing), the planning
+    time it prints and the process's own peak RSS (its ru_maxrss, from wait4)."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "plan", str(mission), "--algorithm", algorithm],
+                            env=env, cwd=str(checkout), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    killer = threading.Timer(timeout_s, proc.kill)  # a run past the timeout is ended by its own pid
+    killer.start()
+    try:
+        stdout = proc.stdout.read()  # to the end: the child closes it as it exits
+        _, status, usage = os.wait4(proc.pid, 0)  # reaped here, not by Popen: its own rusage, not the children's sum
+    finally:
+        killer.cancel()
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    proc.stdout.close()
+    if proc.returncode < 0:
+        return {"cmd_failure": f"ended by signal {-proc.returncode} (timeout {timeout_s:.0f} s)"}
+    planning = re.search(r"planning time ([0-9.]+) ms", stdout)
+    return {"cmd_wall_s": round(wall, 3), "cmd_cpu_s": round(usage.ru_utime + usage.ru_stime, 3),
+            "cmd_exit": proc.returncode,
+            "cmd_planning_s": round(float(planning.group(1)) / 1e3, 3) if planning else None,
+            "cmd_peak_rss_mib": round(usage.ru_maxrss / 1024.0, 1)}
 
 
 def worlds(sweep: list[float], corridor: bool, tmp: Path) -> list[tuple[str, Path, float | None]]:
@@ -119,8 +155,11 @@ def worlds(sweep: list[float], corridor: bool, tmp: Path) -> list[tuple[str, Pat
     return out
 
 
-COLUMNS = ("runs", "steps", "coasted_steps", "wall_s", "cpu_s", "planning_s", "astar_runs", "astar_median_ms",
-           "astar_max_ms", "peak_rss_mib", "grid_mib")
+# cmd_*: `companion plan` itself (run_command); the rest: run_offline in the --one process (one())
+COLUMNS = ("runs", "steps", "coasted_steps", "cmd_wall_s", "cmd_cpu_s", "cmd_planning_s", "cmd_peak_rss_mib",
+           "wall_s", "cpu_s", "planning_s", "astar_runs", "astar_median_ms", "astar_max_ms", "peak_rss_mib",
+           "grid_mib")
+MB = 1e6 / 2**20  # the issue's targets are in MB (10^6 bytes); RSS is shown in MiB
 
 
 def collapse(rows: list[dict]) -> list[dict]:
@@ -151,6 +190,8 @@ def table(rows: list[dict]) -> str:
 
 
 def plot(rows: list[dict], out: Path) -> None:
+    """Time and memory of `companion plan` against world size: its wall time and planning time, the wall time
+    per step, and its peak RSS (the 10 km corridor as a star), with issue 21's targets dotted."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -164,23 +205,33 @@ def plot(rows: list[dict], out: Path) -> None:
         done = [r for r in rows if r["version"] == version and r["algorithm"] == algorithm and "wall_s" in r]
         pts = sorted((r["size_m"], r) for r in done if r.get("kind") == "sweep")
         label = f"{algorithm} ({version})"
+        wall = "cmd_wall_s" if all("cmd_wall_s" in r for _, r in pts) else "wall_s"  # rows of an older run: none
+        planning = "cmd_planning_s" if wall == "cmd_wall_s" else "planning_s"
+        rss = "cmd_peak_rss_mib" if wall == "cmd_wall_s" else "peak_rss_mib"
         if pts:
             xs = [s / 1000.0 for s, _ in pts]
-            a.plot(xs, [r["wall_s"] for _, r in pts], style, color=colour, label=label)
+            a.plot(xs, [r[wall] for _, r in pts], style, color=colour, label=f"wall, {label}")
+            a.plot(xs, [r[planning] for _, r in pts], style.replace("-", ":"), color=colour, alpha=0.7,
+                   label=f"planning, {label}")
             b.plot(xs, [r["wall_s"] / r["steps"] * 1e3 for _, r in pts], style, color=colour, label=label)
-            c.plot(xs, [r["peak_rss_mib"] for _, r in pts], style, color=colour, label=label)
+            c.plot(xs, [r[rss] for _, r in pts], style, color=colour, label=label)
         for r in done:
             if r.get("kind") == "corridor":
-                c.plot([r["size_m"] / 1000.0], [r["peak_rss_mib"]], "*", ms=12, color=colour,
+                c.plot([r["size_m"] / 1000.0], [r.get(rss, r["peak_rss_mib"])], "*", ms=12, color=colour,
                        label=f"10 km corridor, {label}")
-    a.set(xlabel="world side, km (50 obstacles a km²)", ylabel="wall time of `companion plan`, s", yscale="log")
-    b.set(xlabel="world side, km", ylabel="wall time per step (0.5 m of path), ms", yscale="log")
-    c.set(xlabel="world side, km (★: the 10 km corridor, 0.5 m cells)", ylabel="peak RSS of the process, MiB",
-          xscale="log")
+    for ax, value, text in ((a, 2.0, "target: wall < 2 s (2 km)"), (a, 1.0, "target: planning < 1 s (2 km)"),
+                            (c, 250 * MB, "target: < 250 MB (2 km)"), (c, 300 * MB, "target: < 300 MB (corridor)")):
+        ax.axhline(value, color="grey", ls=":", lw=1)
+        ax.text(0.25, value, text, fontsize=7, color="grey", va="bottom")
+    a.set(xlabel="world side, km (50 obstacles a km²)", ylabel="`companion plan`: wall and planning time, s",
+          yscale="log")
+    b.set(xlabel="world side, km", ylabel="run_offline wall time per step (0.5 m of path), ms", yscale="log")
+    c.set(xlabel="world side, km (★: the 10 km corridor, 0.5 m cells)",
+          ylabel="peak RSS of `companion plan`, MiB", xscale="log")
     for ax in (a, b, c):
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle("Planning cost against world size (tools/bench_worlds.py; a shared 2-core machine)")
+        ax.legend(fontsize=7)
+    fig.suptitle("`companion plan` against world size (tools/bench_worlds.py; a shared 2-core machine)")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
@@ -199,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the --before checkout only on worlds up to this side (default 2000 m)")
     ap.add_argument("--no-coast-too", action="store_true",
                     help="run this checkout's hybrid cases with COMPANION_COAST=0 as well (version 'this, no coast')")
+    ap.add_argument("--no-command", action="store_true",
+                    help="skip timing `companion plan` itself in a fresh process (the cmd_* columns)")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each case; the table shows the median (default 1)")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds for one case (default 900)")
     ap.add_argument("--json", type=Path, help="also write the rows, one JSON object a line")
@@ -213,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = [json.loads(line) for line in args.from_json.read_text().splitlines() if line.startswith("{")]
         write_docs(rows, f"(rows of {args.from_json.name})")
         return 0
-    if args.before and not (args.before / "companion" / "offline.py").is_file():
+    if args.before and not any((args.before / "companion" / f).is_file() for f in ("offline.py", "planner/offline.py")):
         print(f"bench_worlds: error: --before {args.before} is not a companion checkout", file=sys.stderr)
         return 2
     rows = []
@@ -229,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.before and size <= args.before_max_m:
                 versions.append(("before", args.before, None))
             for version, checkout, extra in versions * max(args.repeat, 1):  # interleaved: noise hits all alike
-                r = run_case(path, algorithm, checkout, args.timeout, extra)
+                r = run_case(path, algorithm, checkout, args.timeout, extra, command=not args.no_command)
                 r.update(version=version, kind=kind, size_m=size)
                 rows.append(r)
                 print(json.dumps(r), flush=True)
