@@ -294,3 +294,34 @@ def test_the_generated_worlds_are_valid_missions_and_the_same_for_a_seed():
     corridor = parse_mission(worlds.corridor())
     assert corridor.world.bounds == ((0.0, 0.0), (10000.0, 10000.0)) and corridor.planner.cell_size == 0.5
     assert worlds.world_2km() == worlds.world_2km() and worlds.square(500, 10, seed=2) != worlds.square(500, 10)
+
+
+def test_companion_plan_keeps_its_start_up_out_of_the_collections_and_hands_the_collector_back(monkeypatch):
+    """`companion plan`'s run sees the start-up's objects (numba's, pydantic's) frozen, so no collection walks
+    them (they cost 0.26-0.43 s of a 2 km plan); a program that plans in process gets its collector back as it
+    had it, and one that set its collector up itself is left alone."""
+    import gc
+
+    from companion.commands.cli import main
+    from companion.planner import offline
+    from tests.conftest import MISSIONS
+
+    seen = []
+    run = offline.run_offline
+
+    def recorded(*a, **k):
+        seen.append((gc.isenabled(), gc.get_freeze_count() > 0))
+        return run(*a, **k)
+
+    monkeypatch.setattr(offline, "run_offline", recorded)
+    fig6 = str(MISSIONS / "paper-fig6.json")
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    assert main(["plan", fig6]) == 0
+    assert seen == [(True, True)]  # the run: collecting, the start-up frozen
+    assert gc.isenabled() and gc.get_freeze_count() == 0  # the caller's collector as it was
+    gc.disable()
+    try:
+        assert main(["plan", fig6]) == 0
+        assert seen[-1] == (False, False) and not gc.isenabled() and gc.get_freeze_count() == 0
+    finally:
+        gc.enable()

@@ -20,13 +20,10 @@ get the same float, and the rule sees every tie (summing 1s and sqrt 2s in float
 
 from __future__ import annotations
 
-import contextlib
-import gc
 import heapq
 import math
 import os
 import sys
-from collections.abc import Iterator
 from dataclasses import dataclass
 from types import ModuleType
 
@@ -232,38 +229,11 @@ def compiled() -> ModuleType | None:
 def warm_up() -> None:
     """Compile the kernel now, or load it from numba's cache: the first call costs seconds (tens of seconds
     cold on a small board), which must not fall in the middle of a flight. A no-op without numba."""
-    with _collector_paused():
-        kernel = compiled()
-        if kernel is not None:
-            astar(np.zeros((3, 3), dtype=bool), (0, 0), (2, 2), scanned=True)
-            xs = np.array([0.5, 1.5, 2.5])
-            kernel.shortcut(np.zeros((3, 3), dtype=bool), 0, 0, 3, 3, 0.0, 0.0, 1.0, xs, xs)
-
-
-_start_frozen = False  # the start-up's objects moved out of the collector's reach (once a process)
-
-
-@contextlib.contextmanager
-def _collector_paused() -> Iterator[None]:
-    """No cyclic collection while numba is imported and its kernels first loaded, then every object so far frozen
-    (`gc.freeze`: never walked again), once a process.
-
-    numba's import and its first cache load (the typing registries, LLVM's bindings) make ~110,000 objects
-    that live as long as the process; made with the collector on, they cost two full collections and some
-    twenty of the middle generation while they are made (0.25-0.30 s of a 2.9 s `companion plan` of the 2 km
-    world on a loaded 2-core machine), and every full collection after walks them again. What the pause
-    leaves uncollected is the start-up's own few cycles."""
-    global _start_frozen
-    if _start_frozen or not gc.isenabled():
-        yield
-        return
-    gc.disable()
-    try:
-        yield
-    finally:
-        _start_frozen = True
-        gc.freeze()
-        gc.enable()
+    kernel = compiled()
+    if kernel is not None:
+        astar(np.zeros((3, 3), dtype=bool), (0, 0), (2, 2), scanned=True)
+        xs = np.array([0.5, 1.5, 2.5])
+        kernel.shortcut(np.zeros((3, 3), dtype=bool), 0, 0, 3, 3, 0.0, 0.0, 1.0, xs, xs)
 
 
 class _Compiled:
