@@ -163,13 +163,16 @@ MB = 1e6 / 2**20  # the issue's targets are in MB (10^6 bytes); RSS is shown in 
 
 
 def collapse(rows: list[dict]) -> list[dict]:
-    """One row per (version, mission, algorithm): of repeated runs, the one with the median wall time."""
+    """One row per (version, mission, algorithm): of repeated runs, the one with the median wall time (of
+    `companion plan` itself where every run has it, else of run_offline)."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["version"], r["mission"], r["algorithm"]), []).append(r)
     out = []
     for group in groups.values():
-        timed = sorted((r for r in group if "wall_s" in r), key=lambda r: r["wall_s"])
+        timed = [r for r in group if "wall_s" in r]
+        key = "cmd_wall_s" if all("cmd_wall_s" in r for r in timed) else "wall_s"
+        timed.sort(key=lambda r: r[key])
         pick = dict(timed[(len(timed) - 1) // 2] if timed else group[0])
         pick["runs"] = len(group)
         out.append(pick)
