@@ -365,10 +365,13 @@ class ObstacleMemory:
         inflation there OR the discs of the sensed hits that remain (stamped round their own marking points,
         as add_scan stamped them). Nothing outside the window changes: no disc of a cleared cell reaches it."""
         c, g = self.cell_size, self.grow_m
-        self.hits.put(ci, cj, False)  # (their evidence is 0 already)
-        n = self.evidence.tile
-        for key in set(zip((ci // n).tolist(), (cj // n).tolist(), strict=True)):
-            self._sensed.pop(key, None)
+        n, hits = self.evidence.tile, self.hits.tiles
+        # `hits.put(ci, cj, False)` for the few cells of one scan, a cell at a time (their evidence is 0 already):
+        # put's grouping by tile costs more numpy calls than there are cells
+        for i, j in zip(ci.tolist(), cj.tolist(), strict=True):
+            if (t := hits.get((i // n, j // n))) is not None:
+                t[i % n, j % n] = False
+            self._sensed.pop((i // n, j // n), None)
         lo = (self.hits.origin[0] + ci.min() * c - g, self.hits.origin[1] + cj.min() * c - g)
         hi = (self.hits.origin[0] + (ci.max() + 1) * c + g, self.hits.origin[1] + (cj.max() + 1) * c + g)
         w = self.inflated.window_around(lo, hi)
@@ -377,8 +380,9 @@ class ObstacleMemory:
         around = self.evidence.window_around((lo[0] - g - c, lo[1] - g - c), (hi[0] + g + c, hi[1] + g + c))
         ii, jj = np.nonzero(self.evidence.window(around))
         if len(ii):
+            # every sensed cell's tile has its marking points' tile: read them off the same window
+            off = self._marked_at.window(around)[ii, jj].astype(float)
             ii, jj = ii + around[0], jj + around[1]
-            off = self._marked_at.lookup(ii, jj).astype(float)
             pts = np.column_stack([self.hits.origin[0] + ii * c + off[:, 0], self.hits.origin[1] + jj * c + off[:, 1]])
             kernel = hybrid_kernel()
             if kernel is None:
