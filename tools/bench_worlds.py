@@ -214,7 +214,7 @@ def plot(rows: list[dict], out: Path) -> None:
         if pts:
             xs = [s / 1000.0 for s, _ in pts]
             a.plot(xs, [r[wall] for _, r in pts], style, color=colour, label=f"wall, {label}")
-            a.plot(xs, [r[planning] for _, r in pts], style.replace("-", ":"), color=colour, alpha=0.7,
+            a.plot(xs, [r[planning] for _, r in pts], style[0] + ":", color=colour, alpha=0.7,
                    label=f"planning, {label}")
             b.plot(xs, [r["wall_s"] / r["steps"] * 1e3 for _, r in pts], style, color=colour, label=label)
             c.plot(xs, [r[rss] for _, r in pts], style, color=colour, label=label)
