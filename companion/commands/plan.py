@@ -68,12 +68,13 @@ def start_up_spared() -> Iterator[Callable[[], None]]:
     object made so far frozen (`gc.freeze`: out of every collection's walk) until the block ends; after it,
     the collector as it was (unfrozen, enabled).
 
-    The start-up's objects (the imports', numba's typing registries, LLVM's bindings: ~160,000) live as long
-    as the process. Made with the collector on, they cost two full collections and some twenty of the middle
-    generation while they are made, and each full collection of the run walks them again: 0.26-0.43 s of a
-    2.9-4.5 s `companion plan` of the 2 km world on a loaded 2-core machine, 0.07-0.11 s spared (measured by
-    gc.callbacks, 2026-12-24). A caller that set its collector up itself (disabled, or objects frozen) is left
-    alone; one that plans in process (main(argv)) gets its own collector back as it was."""
+    The start-up's objects (the imports', numba's typing registries, LLVM's bindings: ~140,000 when the run
+    starts) live as long as the process. Made with the collector on, they cost two full collections and some
+    twenty of the middle generation while they are made, and each full collection of the run walks them
+    again: 0.25-0.43 s of collections in a 2.9-4.5 s `companion plan` of the 2 km world on a loaded 2-core
+    machine, 0.04-0.09 s with this (gc.callbacks, 2026-12-24; docs/bench-worlds.md). A caller that set its
+    collector up itself (disabled, or objects frozen) is left alone; one that plans in process (main(argv))
+    gets its own collector back as it was."""
     if not gc.isenabled() or gc.get_freeze_count():
         yield lambda: None
         return
