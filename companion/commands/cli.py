@@ -24,8 +24,8 @@ from companion.exitcode import ExitCode
 # the commands in the order `companion --help` lists them: name -> its module, with add_parser(sub) and run(args)
 COMMANDS = {"plan": "companion.commands.plan", "schema": "companion.commands.schema",
             "convert": "companion.commands.convert", "sim": "companion.commands.sim", "fly": "companion.commands.fly",
-            "replay": "companion.commands.replay", "bench": "companion.commands.bench",
-            "mission": "companion.commands.vehicle_mission"}
+            "guard": "companion.commands.guard", "replay": "companion.commands.replay",
+            "bench": "companion.commands.bench", "mission": "companion.commands.vehicle_mission"}
 _MISSION_MODEL = "companion.world.mission"  # pydantic's: looked at only once a command has loaded it
 
 

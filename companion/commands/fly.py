@@ -23,6 +23,7 @@ import asyncio
 import math
 import sys
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -166,6 +167,12 @@ def problems(args: argparse.Namespace) -> list[str]:
     if args.connect and any_fault_given(args):
         out.append("fault injection (--loss, --blackout, ...) applies to the built-in sim only; run `companion sim` "
                    "with the faults and fly it with --connect")
+    return out + output_problems(args)
+
+
+def output_problems(args: argparse.Namespace) -> list[str]:
+    """--view, --connect, --report, --plot and --log as every command that flies checks them (`fly`, `guard`)."""
+    out = []
     if args.view is not None:
         from companion.view.server import parse_address  # noqa: PLC0415 - the live view's server: when asked for
 
@@ -220,6 +227,21 @@ def guard_upload(mission_file: str, mission: Mission, key: bytes | None, connect
         return replace(options, guarded=mission_steps(lists.mission, mission, up.first_seq))
 
     return prepare
+
+
+def fly_watched(args: argparse.Namespace, mission: Mission, fly: Callable[..., Awaitable[Flight]], where: str,
+                truth: bool) -> int:
+    """Run `fly(observer)` to its end, under the live view when --view asks for one (`truth`: the mission's unknown
+    obstacles are shown as the world); the flight's exit code (bad input when the view cannot serve)."""
+    if args.view is None:
+        return asyncio.run(fly()).exit_code
+    from companion.view import server as view  # noqa: PLC0415 - as parse_address in output_problems
+
+    try:
+        return asyncio.run(view.watch_flight(args.view, mission.with_known_map() if args.known_map else mission,
+                                             truth, fly, where)).exit_code
+    except view.ViewError as err:
+        return bad_input(str(err))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -287,17 +309,8 @@ def run(args: argparse.Namespace) -> int:
     warm_up_astar(mission.planner.algorithm, args.verbosity)
 
     try:
-        if args.view is None:
-            return asyncio.run(fly()).exit_code
-        from companion.view import server as view  # noqa: PLC0415 - as parse_address above
-
         # the mission's unknown obstacles are the world only where the vehicle senses them: the built-in sim's
-        truth = not args.connect or args.virtual_sensor
-        try:
-            return asyncio.run(view.watch_flight(args.view, mission.with_known_map() if args.known_map else mission,
-                                                 truth, fly, machine.where)).exit_code
-        except view.ViewError as err:
-            return bad_input(str(err))
+        return fly_watched(args, mission, fly, machine.where, truth=not args.connect or args.virtual_sensor)
     except (LinkError, TransferFailed) as err:  # --guard's upload
         print_error(f"the mission was not uploaded for the guard: {err}")
         return ExitCode.FAILED

@@ -87,7 +87,9 @@ class FrameRules:
         jump = v.take_position(msg, t)
         self._check_positioned(t)
         if v.anchor is None:
-            if not v.armed:
+            # armed before the frame is fixed: a vehicle `companion guard` found flying (the frame is fixed, and
+            # anchored at its home, once it is positioned: guarding.py's _enter_wait_mission)
+            if not v.armed or v.start_local is None:
                 return False
             for note in v.anchor_here():
                 self._event(t, note)
@@ -112,7 +114,7 @@ class FrameRules:
     def _on_reading(self, msg, t: float) -> None:
         self.nav.read(t, *self.vehicle.reading, at=self.vehicle.position)
         if self._may(T.READINGS):
-            self._go(T.READINGS, t)
+            self._readings_arrived(t)
 
     def _on_clock_back(self, msg, t: float) -> None:
         self._reboot(t, self.vehicle.rebooted)

@@ -12,6 +12,7 @@ times vehicle seconds.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -25,10 +26,14 @@ if TYPE_CHECKING:
     from companion.flight.navigator import Navigator
     from companion.flight.requests import Asked
     from companion.flight.vehicle import VehicleState
-    from companion.flight.vocabulary import FlightRecord
+    from companion.flight.vocabulary import FlightRecord, MachineOptions
     from companion.world.mission import Mission
 
 P, T = Phase, Trigger
+# a last item of these ends the mission on the ground: the guard ends at the disarm, not when it is reached
+LANDING_ITEMS = frozenset({mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+                           mavlink.MAV_CMD_NAV_VTOL_LAND})
+HELD_M_S = 0.5  # slower than this at the last item (m/s, 3D): the autopilot holds there, its mission done
 
 
 class GuardRules:
@@ -46,9 +51,13 @@ class GuardRules:
     _in_mission_seen: bool
     _hold_at: tuple[float, float] | None
     _asked: Asked
+    options: MachineOptions
 
     def _mission_mode(self) -> tuple[float, ...]:
         return ARDUPILOT_AUTO if self.vehicle.flavour == "ardupilot" else PX4_MISSION
+
+    def _mission_mode_name(self) -> str:
+        return "AUTO" if self.vehicle.flavour == "ardupilot" else "Mission mode"
 
     def _hand_back_to(self, seq: int) -> None:
         """The item first, then the mode: both autopilots resume a stopped mission at its current item
@@ -71,6 +80,35 @@ class GuardRules:
             self._wait(t, MODE_WAIT_S, "the mission's mode")  # a refusal is a fault: hold, then land
         self._say(f"guarding the mission ({len(self.guard.steps)} items): the autopilot flies it, the companion "
                   f"takes over only where its path is blocked within {self.guard.watch_m():.1f} m")
+
+    def _enter_wait_mission(self, t: float) -> None:
+        """`companion guard`: the mission is someone else's. The frame is fixed as before arming (a vehicle found
+        armed counts its heights from its home, where it armed); then wait for it to be armed and in its mission's
+        mode, which the companion never asks for."""
+        v = self.vehicle
+        refused = v.fix_frame()
+        if refused is not None:
+            self._fault(t, refused.replace("not arming", "not guarding"))
+            return
+        if v.armed and v.anchor is None:
+            v.anchor_at_home()
+        self._say(f"waiting for the vehicle to fly its mission (armed, in {self._mission_mode_name()}): the companion "
+                  "neither arms it nor starts the mission")
+        self._wait(t, self.options.mission_wait_s, "the vehicle to fly its mission")
+        self._heartbeat_waiting_mission(t, v.armed)
+
+    def _heartbeat_waiting_mission(self, t: float, was_armed: bool) -> None:
+        v = self.vehicle
+        if v.armed and v.heartbeat is not None and is_mission_mode(v.heartbeat):
+            self._go(T.GUARD, t)
+
+    def _mission_not_flown(self, t: float) -> None:
+        v = self.vehicle
+        self._asked.deadline = None
+        state = "armed" if v.armed else "disarmed"
+        self._fault(t, f"the vehicle did not fly its mission within {self.options.mission_wait_s:g} s (it is {state} "
+                       f"in {v.mode}): start it from the ground station (arm, then {self._mission_mode_name()}) and "
+                       "run `companion guard` again, or wait longer (--wait S)")
 
     def _enter_taking_over(self, t: float) -> None:
         d = self._takeover
@@ -162,8 +200,19 @@ class GuardRules:
         seq = v.mission_current if v.mission_current is not None else self.guard.steps[0].seq
         return self.guard.step(t, seq, pos, v.velocity, nav.planner.memory)
 
+    def _mission_held(self) -> bool:
+        """The vehicle reported its last item reached, and holds there (its mission's end, not a landing)."""
+        v, last = self.vehicle, self.guard.steps[-1]
+        return (bool(v.items_reached) and v.items_reached[-1] == last.seq and last.command not in LANDING_ITEMS
+                and math.hypot(*v.velocity, v.climb_m_s) < HELD_M_S)
+
     def _position_guarding(self, pos: tuple[float, float], tag: int, t: float) -> None:
         self.record.track.append((t, pos[0], pos[1], "AUTO"))
+        if self._mission_held():
+            self.record.fly_end_t = t
+            self.record.waypoints_reached = self._waypoints_flown()
+            self._go(T.MISSION_DONE, t)
+            return
         decision = self._look(pos, t)
         if isinstance(decision, TakeOver):
             self._takeover = decision

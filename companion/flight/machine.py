@@ -95,7 +95,8 @@ ON_ENTRY = {P.WAIT_POSITION: "_enter_wait_position", P.WAIT_READINGS: "_enter_wa
             P.SELECT_MODE: "_enter_select_mode", P.ARMING: "_enter_arming", P.TAKING_OFF: "_enter_taking_off",
             P.CLIMBING: "_enter_climbing", P.STARTING_OFFBOARD: "_enter_starting_offboard", P.FLYING: "_enter_flying",
             P.FINISHING: "_enter_finishing", P.LANDING: "_enter_landing", P.GUARDING: "_enter_guarding",
-            P.TAKING_OVER: "_enter_taking_over", P.AVOIDING: "_enter_avoiding", P.HANDING_BACK: "_enter_handing_back"}
+            P.TAKING_OVER: "_enter_taking_over", P.AVOIDING: "_enter_avoiding", P.HANDING_BACK: "_enter_handing_back",
+            P.WAIT_MISSION: "_enter_wait_mission"}
 ON_NEWS = {"HEARTBEAT": "_on_heartbeat", "LOCAL_POSITION_NED": "_on_position", "HOME_POSITION": "_on_home",
            "READING": "_on_reading", "REBOOTED": "_on_clock_back", "STATUSTEXT": "_on_statustext"}
 ON_HEARTBEAT = {P.CONNECTING: "_heartbeat_connecting", P.SELECT_MODE: "_heartbeat_selecting",
@@ -104,7 +105,7 @@ ON_HEARTBEAT = {P.CONNECTING: "_heartbeat_connecting", P.SELECT_MODE: "_heartbea
                 P.HOLDING: "_heartbeat_in_offboard", P.FINISHING: "_heartbeat_finishing",
                 P.LANDING: "_heartbeat_landing", P.GUARDING: "_heartbeat_guarding",
                 P.TAKING_OVER: "_heartbeat_taking_over", P.AVOIDING: "_heartbeat_in_offboard",
-                P.HANDING_BACK: "_heartbeat_handing_back"}
+                P.HANDING_BACK: "_heartbeat_handing_back", P.WAIT_MISSION: "_heartbeat_waiting_mission"}
 ON_POSITION = {P.TAKING_OFF: "_position_taking_off", P.CLIMBING: "_position_climbing",
                P.STARTING_OFFBOARD: "_position_starting_offboard", P.FLYING: "_fly", P.HOLDING: "_fly",
                P.FINISHING: "_position_held", P.LANDING: "_position_held", P.GUARDING: "_position_guarding",
@@ -117,7 +118,7 @@ ON_ANSWER = {(P.CONNECTING, Action.CONNECT): "_answer_connect", (P.ARMING, Actio
 ON_RETRY = {P.ARMING: "_retry_arm", P.WAIT_POSITION: "_retry_home"}
 ON_DEADLINE = {P.SELECT_MODE: "_mode_unchanged", P.WAIT_POSITION: "_no_position", P.WAIT_READINGS: "_no_readings",
                P.ARMING: "_not_armed", P.TAKING_OFF: "_not_taken_off", P.STARTING_OFFBOARD: "_not_offboard",
-               P.LANDING: "_not_disarmed"}
+               P.LANDING: "_not_disarmed", P.WAIT_MISSION: "_mission_not_flown"}
 
 
 def _vehicle_fact(name: str) -> property:
@@ -236,6 +237,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         missed a waypoint did not do what it was asked (FAILED's code)."""
         v, cause = self.vehicle, self._landing_for.why if self._landing_for else None
         facts = {"mode": v.mode, "altitude_m": v.altitude_m, "landed": LANDED if v.flew else ON_GROUND,
+                 "armed": "armed" if v.armed else "disarmed",
                  "cause": cause, "then": f"{cause}; then " if cause else "", **facts}
         reason = cause if text.cause_first and cause else text.reason and text.reason.format(**facts)
         vehicle, code, phase = text.vehicle.format(**facts), facts.get("code", text.code), self.phase
@@ -281,7 +283,8 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
     def _link_lost(self, t: float, silent_s: float, back: bool = False) -> None:
         """Nothing from the vehicle for silent_s (back: a frame came after it, too late)."""
         v = self.vehicle
-        seen = "back" if back else "ground" if not v.armed or self.phase in GROUND else \
+        seen = "back" if back else "watched" if self.phase is P.WAIT_MISSION else \
+            "ground" if not v.armed or self.phase in GROUND else \
             "landing" if self.phase is P.LANDING and not self.streaming else \
             "mission" if self.phase is P.GUARDING else v.flavour
         self._go(T.LINK_LOST, t, silent_s=silent_s, last_seen=LAST_SEEN[seen].format(mode=v.mode))
@@ -301,9 +304,13 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
 
     def _enter_wait_readings(self, t: float) -> None:
         if self.options.known_map or self.options.virtual_sensor:
-            self._go(T.READINGS, t)
+            self._readings_arrived(t)
         else:
             self._wait(t, READINGS_WAIT_S, "obstacle readings")
+
+    def _readings_arrived(self, t: float) -> None:
+        """Readings (or none needed): on to arming, or watching only (`companion guard`) to wait for the mission."""
+        self._go(T.WATCH if self.options.watch_only else T.READINGS, t)
 
     def _enter_select_mode(self, t: float) -> None:
         v = self.vehicle

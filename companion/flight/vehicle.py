@@ -94,6 +94,7 @@ class VehicleState:
         self.flew = False  # ever above GROUND_M
         self.home = False
         self.home_geo: tuple[float, float, float, float] | None = None  # HOME_POSITION: lat, lon deg, x, y m
+        self.home_z_local = 0.0  # HOME_POSITION's z, local NED (m)
         self.origin_geo: tuple[float, float] | None = None  # GPS_GLOBAL_ORIGIN: lat, lon deg
         self.epoch_s: float | None = None  # the autopilot's boot time less our time line, at its first position
         self.heard_t: float | None = None  # last HEARTBEAT or position from the autopilot
@@ -142,6 +143,7 @@ class VehicleState:
 
     def _take_home(self, msg, dropped: Counter) -> str:
         self.home = True
+        self.home_z_local = float(msg.z)  # the ground the vehicle armed on (both autopilots move home there)
         if msg.latitude or msg.longitude:  # 0, 0: a home without GPS
             self.home_geo = (msg.latitude * 1e-7, msg.longitude * 1e-7, float(msg.x), float(msg.y))
         return "HOME_POSITION"
@@ -322,6 +324,10 @@ class VehicleState:
             return []
         return [f"the vehicle armed at ({x:.1f}, {y:.1f}) in the mission's frame (its start is the autopilot's local "
                 f"origin), {off_m:.1f} m from the start: the first leg flies from there"]
+
+    def anchor_at_home(self) -> None:
+        """Found armed (`companion guard`: someone else armed it): heights count from its home, where it armed."""
+        self.anchor = (*self.start_local, self.home_z_local)
 
     def to_mission(self, north_m: float, east_m: float) -> tuple[float, float]:
         """A point of the vehicle's local NED in the mission frame (once the frame is fixed)."""

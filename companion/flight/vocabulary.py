@@ -14,6 +14,12 @@ and, guarding the autopilot's own mission (companion/flight/guard.py decides whe
     CLIMBING --at altitude, guarding--> GUARDING --the mission's path blocked--> TAKING_OVER --offboard mode-->
     AVOIDING --past the obstacle, the path clear--> HANDING_BACK --back in the mission's mode--> GUARDING
     GUARDING --disarmed on the ground (the autopilot landed at its mission's end)--> FINISHED
+    GUARDING --its last item reached, the autopilot holding there in its mission's mode--> FINISHED
+
+and, guarding a mission someone else started (`companion guard`: the companion never arms, uploads or starts):
+
+    WAIT_READINGS --readings, watching only--> WAIT_MISSION --armed, in AUTO / Mission mode--> GUARDING
+    WAIT_MISSION: not so within `mission_wait_s`, or Ctrl-C --> FAILED / INTERRUPTED, the vehicle as it was
 
 and the endings, each with what the vehicle is doing then (`ENDING_TEXTS`, by phase and trigger):
 
@@ -66,6 +72,7 @@ class Phase(enum.Enum):
     TAKING_OVER = "taking-over"  # the path is blocked: hold setpoints streaming, offboard mode asked
     AVOIDING = "avoiding"  # the planner flies round the obstacle to the rejoin point
     HANDING_BACK = "handing-back"  # the mission's current item set, its mode asked; holding until it takes
+    WAIT_MISSION = "wait-mission"  # `companion guard`: waiting for the vehicle to be armed and flying its mission
     # the endings
     FINISHED = "finished"
     FAILED = "failed"
@@ -112,6 +119,7 @@ class Trigger(enum.Enum):
     BLOCKED = "the mission's path is blocked ahead"
     REJOINED = "past the obstacle, the mission's path clear"
     IN_MISSION = "back in the mission's mode"
+    WATCH = "obstacle readings arrive, watching only (a mission someone else started)"
 
 
 P, T = Phase, Trigger
@@ -149,6 +157,11 @@ TRANSITIONS: dict[tuple[Phase, Trigger], Phase] = {
     (P.HANDING_BACK, T.IN_MISSION): P.GUARDING,
     (P.GUARDING, T.DISARMED): P.FINISHED,
     (P.AVOIDING, T.FAILSAFE): P.LINK_LOST,
+    (P.GUARDING, T.MISSION_DONE): P.FINISHED,
+    (P.WAIT_READINGS, T.WATCH): P.WAIT_MISSION,
+    (P.WAIT_MISSION, T.GUARD): P.GUARDING,
+    (P.WAIT_MISSION, T.FAULT): P.FAILED,
+    (P.WAIT_MISSION, T.INTERRUPT): P.INTERRUPTED,
     **{(p, T.FAULT): P.LANDING for p in GUARDED},
     **{(p, T.INTERRUPT): P.INTERRUPTED for p in GUARDED},
     **{(p, T.FOREIGN_MODE): P.HANDED_OVER for p in GUARDED},
@@ -171,6 +184,7 @@ class EndingText:
 ON_GROUND = "on the ground, disarmed"
 LANDED = "landed and disarmed"
 DISARMED_UP = "disarmed {altitude_m:.1f} m up"
+UNTOUCHED = "as it was, {armed} in {mode}: the companion sent it nothing"  # `companion guard` before its mission
 # what the vehicle is doing once the link is lost: it is not heard, so what it was last seen doing
 LAST_SEEN = {
     "back": "heard again after the silence, last in {mode}; the companion does not take it back",
@@ -181,6 +195,8 @@ LAST_SEEN = {
     "px4": "unknown (silent); last seen airborne: if it is alive PX4's offboard-loss failsafe (COM_OBL_RC_ACT) has it",
     # guarding: the autopilot flies its own mission, no offboard stream to lose
     "mission": "unknown (silent); last seen flying its mission in {mode}: if it is alive it flies on, unguarded",
+    # `companion guard` before its mission: the companion sent it nothing
+    "watched": "unknown (silent); last seen in {mode}, not yet guarded: the companion sent it nothing",
     # the autopilot took the landing (LAND, RTL): no offboard stream to lose, it lands on by itself
     "landing": "unknown (silent); last seen landing in {mode}: if it is alive it lands on under the autopilot",
 }
@@ -215,6 +231,11 @@ ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
                                    "take the vehicle back", "rebooted: disarmed, in its boot mode ({was} when it "
                                    "stopped)") for p in ALIVE},
     (P.GUARDING, T.DISARMED): EndingText(None, "{landed} at its mission's end", ExitCode.OK),
+    (P.GUARDING, T.MISSION_DONE): EndingText(None, "holding at its mission's last item in {mode} (the autopilot's "
+                                             "own hold)", ExitCode.OK),
+    (P.WAIT_MISSION, T.FAULT): EndingText("{why}", UNTOUCHED),
+    (P.WAIT_MISSION, T.INTERRUPT): EndingText("interrupted (Ctrl-C) before the vehicle flew its mission", UNTOUCHED,
+                                              ExitCode.INTERRUPTED),
     (P.AVOIDING, T.FAILSAFE): EndingText("the link was silent for {silent_s:.1f} s and the vehicle's failsafe took it "
                                          "during a takeover (now in {mode}); the companion stopped streaming and will "
                                          "not take it back", "in {mode} under its own failsafe; offboard setpoints "
@@ -445,6 +466,10 @@ class MachineOptions:
     link_timeout_s: float = 3.0
     stale_after_s: float = 0.5
     position_wait_s: float = 120.0  # real ArduPilot has no position until its EKF uses GPS (~40 s)
+    # `companion guard`: the vehicle's mission is someone else's (a ground station uploaded and started it): the
+    # machine never arms, takes off or starts it, it waits up to mission_wait_s for the vehicle to fly it, then guards
+    watch_only: bool = False
+    mission_wait_s: float = 60.0
     where: str = "the vehicle"  # for messages: the URL or "the built-in sim"
 
     def to_json(self) -> dict[str, Any]:
