@@ -31,14 +31,15 @@ def box(x0: float, y0: float, x1: float, y1: float, name: str, known: bool = Fal
 
 
 def guarded(route: list[Vec | int], obstacles: list[dict], sensor_range_m: float = 30.0,
-            first_seq: int = 0) -> tuple[Mission, list[MissionStep]]:
+            first_seq: int = 0, fence: dict | None = None) -> tuple[Mission, list[MissionStep]]:
     """A mission of waypoints (points) and DO_CHANGE_SPEED items (ints: the speed) as the vehicle holds it, and
     its steps as the guard reads them (through mission_steps, from the items' latitudes and longitudes)."""
     points = [p for p in route if not isinstance(p, int)]
     xs, ys = [0.0] + [p[0] for p in points], [0.0] + [p[1] for p in points]
     bounds = [[min(xs) - 30, min(ys) - 40], [max(xs) + 30, max(ys) + 40]]
     mission = parse_mission({"name": "guarded", "home": HOME, "start": [0, 0], "waypoints": [list(p) for p in points],
-                             "world": {"bounds": bounds, "obstacles": obstacles},
+                             "world": {"bounds": bounds, "obstacles": obstacles,
+                                       **({"fence": fence} if fence else {})},
                              "sensor": {"range": sensor_range_m}}, "test")
     ref = geodesy.Reference(HOME["lat"], HOME["lon"])
     items = []
@@ -187,6 +188,16 @@ def test_a_leg_through_a_box_is_taken_over_once_flown_round_and_handed_back_at_t
     assert handback.seq == 0  # the waypoint beyond the box is still ahead: the mission resumes at it
     assert flight.reached == [0, 1]
     assert flight.clearance_m() >= mission.vehicle.radius
+
+
+def test_a_sensed_box_inside_a_fence_is_named_as_sensed_not_as_the_fence():
+    # the outside of a fence is a known shape whose box holds everything: what blocks is what is near the block
+    # (the downloaded mission of `companion guard` always has its fence: the report said "outside the fence")
+    fence = {"type": "polygon", "points": [[-30, -40], [130, -40], [130, 40], [-30, 40]]}
+    mission, steps = guarded([(100.0, 0.0)], [box(45, -6, 55, 6, "the box")], fence=fence)
+    flight = Flight(mission, steps).fly()
+    assert flight.takeovers and flight.takeovers[0].blocked.by.startswith("an obstacle sensed at (")
+    assert flight.reached == [0]
 
 
 def test_two_boxes_on_two_legs_give_two_takeovers():
@@ -442,3 +453,27 @@ def test_stale_readings_during_a_takeover_hold_where_the_vehicle_is():
     assert held.mode == "HOLD" and (held.north_m, held.east_m) == pytest.approx(tuple(v.local[:2]), abs=0.3)
     assert "readings stale" in v.said() and math.dist(here, v.mission_xy()) < 1.0
     assert v.phase is Phase.AVOIDING
+
+
+def test_the_setpoint_rate_of_a_guarded_flight_is_over_its_takeovers_not_the_whole_flight():
+    # the companion streams only while it has the vehicle: two takeovers at 20 Hz, 40 s of the mission between
+    from companion.flight.drive import Drive
+
+    mission, steps = box_mission()
+    m = FlightMachine(mission, MachineOptions(), guarded=steps)
+    drive = Drive(m)
+    m.phase = Phase.GUARDING
+    drive.sent(0, 0, 1.0)  # (nothing is streamed in the mission: were it, it would not count)
+    for began in (10.0, 60.0):
+        m.phase = Phase.AVOIDING
+        m.record.takeovers.append([began, None, 0])
+        for k in range(101):  # 5 s at 20 Hz
+            drive.sent(0, 0, began + k * 0.05)
+        m.phase = Phase.GUARDING
+    s = drive.sends
+    assert s.count == 202 and s.streams == 2
+    assert s.rate_hz == pytest.approx(20.0) and s.max_gap_s == pytest.approx(0.05)
+    # one stream (offboard) is counted as before: over its span
+    from companion.flight.report import SendStats
+
+    assert SendStats.of([0.0, 0.5, 1.0]).rate_hz == pytest.approx(2.0)

@@ -28,7 +28,7 @@ from companion.exitcode import ExitCode
 from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint
 from companion.flight.report import SendStats
-from companion.flight.vocabulary import IN_OFFBOARD, Ending, Event, Frame, Out, Phase, SendSetpoint
+from companion.flight.vocabulary import IN_OFFBOARD, TAKEN_OVER, Ending, Event, Frame, Out, Phase, SendSetpoint
 from companion.link.clock import VehicleClock
 
 CRASH_VEHICLE = "landing under the autopilot's control"  # what the shell does once the machine raised
@@ -93,6 +93,7 @@ class Drive:
         # time_boot_ms of a position -> its arrival (wall us), until its first answer goes out (then it is dropped:
         # a long flight must not keep one entry per position)
         self._arrivals: dict[int, int] = {}
+        self._stream: int | None = None  # the stream the last send counted was of (sent)
 
     @property
     def streaming(self) -> bool:
@@ -150,11 +151,17 @@ class Drive:
 
     def sent(self, tag_ms: int, t_us: int, sent_s: float | None) -> None:
         """A setpoint answering position `tag_ms` went out at wall time `t_us` (us), vehicle time `sent_s` (None
-        while the clock cannot tell): counted while the machine is in offboard, its latency on its first send."""
-        if self.machine.phase in IN_OFFBOARD and sent_s is not None:
-            self.sends.sent(sent_s)
-            if (arrived := self._arrivals.pop(tag_ms, None)) is not None:
-                self.sends.latency.add((t_us - arrived) * 1e-6)
+        while the clock cannot tell): counted while the companion has the vehicle (offboard, or a guard's takeover),
+        its latency on its first send."""
+        m = self.machine
+        if sent_s is None or not (m.phase in IN_OFFBOARD or m.phase in TAKEN_OVER):
+            return
+        # guarding, each takeover is a stream of its own: the mission flown between two is no gap in it
+        stream = len(m.record.takeovers) if m.phase in TAKEN_OVER else 0
+        self.sends.sent(sent_s, new_stream=stream != self._stream)
+        self._stream = stream
+        if (arrived := self._arrivals.pop(tag_ms, None)) is not None:
+            self.sends.latency.add((t_us - arrived) * 1e-6)
 
     def crash(self, err: Exception, vehicle: str = CRASH_VEHICLE) -> Ending:
         """The machine raised `err` (a bug in the flight logic): the flight's ending, and what the vehicle does."""

@@ -353,7 +353,10 @@ class AutoGuard:
 
     def _what(self, p: Vec, memory: ObstacleMemory) -> str:
         """What blocks at p: a known obstacle by its name, else the sensed cell nearest p."""
-        near = self._known.near(p, memory.grow_m + memory.cell_size)  # the path is read at a quarter cell
+        reach = memory.grow_m + memory.cell_size  # the path is read at a quarter cell
+        # (near() gives the shapes whose box is near: the outside of a fence is near everything, and blocks only
+        # within reach of its edge)
+        near = [shape for shape in self._known.near(p, reach) if shape.distance(p) <= reach]
         if near:
             return min(near, key=lambda shape: shape.distance(p)).name
         hits = memory.obstacle_points(p, memory.grow_m + memory.cell_size)

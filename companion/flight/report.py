@@ -77,29 +77,37 @@ class LatencyHistogram:
 
 @dataclass
 class SendStats:
-    """The setpoints sent while the machine was in offboard, as the report's rate, gap and latency need them, in
-    constant memory: their count, first and last vehicle time and longest gap, and the latency histogram."""
+    """The setpoints sent while the companion had the vehicle (in offboard; guarding, in each takeover), as the
+    report's rate, gap and latency need them, in constant memory: their count, first and last vehicle time, the
+    longest gap and the time streaming (within each stream: a guarded flight streams only in its takeovers, and
+    the time the autopilot flew its mission between two is no gap), and the latency histogram."""
 
     count: int = 0
     first_s: float | None = None
     last_s: float | None = None
-    max_gap_s: float = 0.0  # vehicle seconds between two sends, at most
+    max_gap_s: float = 0.0  # vehicle seconds between two sends of one stream, at most
+    streams: int = 0  # offboard: one; guarded: one per takeover that sent any
+    streaming_s: float = 0.0  # vehicle seconds from the first send to the last of each stream, summed
     latency: LatencyHistogram = field(default_factory=LatencyHistogram)  # wall: position arrived -> first send
 
-    def sent(self, t_s: float) -> None:
-        if self.last_s is not None:
+    def sent(self, t_s: float, new_stream: bool = False) -> None:
+        if self.last_s is not None and not new_stream:
             self.max_gap_s = max(self.max_gap_s, t_s - self.last_s)
+            self.streaming_s += t_s - self.last_s
         else:
-            self.first_s = t_s
+            self.streams += 1
+            if self.first_s is None:
+                self.first_s = t_s
         self.count += 1
         self.last_s = t_s
 
     @property
     def rate_hz(self) -> float:
-        """Sends per vehicle second over their span (0 for fewer than two)."""
-        if self.count < 2 or self.first_s is None or self.last_s <= self.first_s:
+        """Sends per vehicle second while streaming (0 without two sends in a stream): over their span in
+        offboard, over the takeovers' spans when guarding."""
+        if self.count - self.streams < 1 or self.streaming_s <= 0.0:
             return 0.0
-        return (self.count - 1) / (self.last_s - self.first_s)
+        return (self.count - self.streams) / self.streaming_s
 
     @classmethod
     def of(cls, times_s: Sequence[float]) -> SendStats:
@@ -299,6 +307,17 @@ def _guard_report(machine: FlightMachine, end_t: float | None) -> GuardReport | 
     airborne = (end_t - rec.fly_start_t) if rec.fly_start_t is not None and end_t is not None else 0.0
     return GuardReport(takeovers=takeovers, items_reached=list(machine.vehicle.items_reached),
                        in_mission_s=round(max(0.0, airborne - under), 3), under_companion_s=round(under, 3))
+
+
+def setpoints_text(r: FlightReport) -> str:
+    """The summary's words for the setpoint stream: its rate and longest gap, and for a guarded flight over what
+    time (its takeovers: the autopilot flew the rest itself, and the companion streamed nothing then)."""
+    if r.guard is None:
+        return f"setpoints {r.setpoint_rate_hz:.1f} Hz (max gap {r.max_setpoint_gap_s:.3f} s)"
+    if not r.guard.takeovers:
+        return "setpoints: none (the autopilot flew the whole mission itself)"
+    return (f"setpoints {r.setpoint_rate_hz:.1f} Hz over the {r.guard.under_companion_s:.1f} s under the companion "
+            f"(its takeovers; max gap {r.max_setpoint_gap_s:.3f} s)")
 
 
 def _max_speed(track: Sequence[tuple[float, float, float, str]], window_s: float = 0.5) -> float:

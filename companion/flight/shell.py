@@ -37,7 +37,7 @@ from companion.flight.drive import Drive, report_speedup
 from companion.flight.guard import MissionStep
 from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint
-from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report
+from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report, setpoints_text
 from companion.flight.vocabulary import (
     IN_OFFBOARD,
     Action,
@@ -559,8 +559,8 @@ class Flight:
         collided = "yes" if r.collided else "no"
         say(f"  waypoints {r.waypoints_reached}/{r.waypoints}, path {r.path_length_m:.1f} m, "
             f"flight {r.flight_time_s:.1f} s, min clearance {clearance}, collided: {collided}")
-        say(f"  setpoints {r.setpoint_rate_hz:.1f} Hz (max gap {r.max_setpoint_gap_s:.3f} s), "
-            f"A* runs {r.astar_runs}, cells expanded {r.cells_expanded}, mode switches {r.mode_switches}")
+        say(f"  {setpoints_text(r)}, A* runs {r.astar_runs}, cells expanded {r.cells_expanded}, "
+            f"mode switches {r.mode_switches}")
         if r.guard is not None:
             say(f"  guard: {len(r.guard.takeovers)} takeover(s), {r.guard.in_mission_s:.1f} s in the mission, "
                 f"{r.guard.under_companion_s:.1f} s under the companion; items reached {r.guard.items_reached}")
