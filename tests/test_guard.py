@@ -254,7 +254,8 @@ class GuardedVehicle(Vehicle):
     it flies the legs at max_speed to the current item (a DO item run at once), in its offboard mode (OFFBOARD,
     GUIDED) it is at the newest setpoint; it obeys the mode and current-item commands the machine sends."""
 
-    def __init__(self, m: Mission, steps: list[MissionStep], autopilot: int = PX4):
+    def __init__(self, m: Mission, steps: list[MissionStep], autopilot: int = PX4,
+                 options: MachineOptions | None = None):
         super().__init__(autopilot=autopilot, m=m)
         px4 = autopilot == PX4
         self.mission_mode = PX4_MISSION_MODE if px4 else M.COPTER_MODE_AUTO
@@ -262,7 +263,7 @@ class GuardedVehicle(Vehicle):
         if not px4:  # ArduPilot's mission starts at seq 1, after home
             steps = [MissionStep(s.seq + 1, s.command, s.point) for s in steps]
         self.steps = steps
-        self.machine = FlightMachine(m, MachineOptions(), guarded=steps)
+        self.machine = FlightMachine(m, options or MachineOptions(), guarded=steps)
         self.out = list(self.machine.start(0.0))
         self.current = 0
         self._obeyed = 0
@@ -477,3 +478,95 @@ def test_the_setpoint_rate_of_a_guarded_flight_is_over_its_takeovers_not_the_who
     from companion.flight.report import SendStats
 
     assert SendStats.of([0.0, 0.5, 1.0]).rate_hz == pytest.approx(2.0)
+
+
+# -- `companion guard`: watching only, the mission someone else's -----------------------------------------------
+
+NEVER_SENT = (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_MISSION_START, M.MAV_CMD_NAV_TAKEOFF)
+
+
+def watching(mission: tuple[Mission, list[MissionStep]], wait_s: float = 60.0) -> GuardedVehicle:
+    return GuardedVehicle(*mission, options=MachineOptions(watch_only=True, mission_wait_s=wait_s))
+
+
+def positioned(v: GuardedVehicle) -> None:
+    v.connect()
+    v.home()
+    v.position()
+    v.scan()
+
+
+def sent_nothing_of_its_own(v: GuardedVehicle) -> bool:
+    return not [c for c in v.commands() if c.command in NEVER_SENT] and v.runs() == [Action.CONNECT]
+
+
+def test_a_vehicle_found_flying_its_mission_is_guarded_from_there_never_armed_nor_started():
+    v = watching(box_mission())
+    v.armed, v.mode, v.local = True, v.mission_mode, [0.0, 0.0, -10.0]  # someone else's mission, 10 m up
+    positioned(v)
+    assert v.phase is Phase.GUARDING and sent_nothing_of_its_own(v)
+    assert v.phases()[-3:] == ["wait-readings", "wait-mission", "guarding"]
+    v.position()
+    assert v.machine.altitude_m == pytest.approx(10.0)  # heights from its home, where it armed
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)  # the same guard as `fly --guard`'s: the box taken over
+    v.fly_until(lambda: v.phase is Phase.GUARDING)
+    assert [c.params[0] for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT] == [0]
+    v.fly_until(lambda: v.current >= len(v.steps))
+    v.land()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.FINISHED, ExitCode.OK) and not v.machine.record.collisions
+    assert Action.ARM not in v.runs() and Action.TAKEOFF not in v.runs()
+
+
+def test_a_mission_started_while_the_guard_waits_is_guarded_and_one_never_started_fails_saying_what_to_do():
+    v = watching(box_mission(), wait_s=20.0)
+    positioned(v)
+    assert v.phase is Phase.WAIT_MISSION and "waiting for the vehicle to fly its mission" in v.said()
+    for _ in range(20):  # 10 s on the ground, disarmed in Hold: the guard waits, sending nothing of its own
+        v.heartbeat(dt=0.5)
+    assert v.phase is Phase.WAIT_MISSION
+    v.armed, v.mode = True, v.mission_mode  # the ground station starts it
+    v.heartbeat()
+    assert v.phase is Phase.GUARDING and sent_nothing_of_its_own(v)
+    w = watching(box_mission(), wait_s=20.0)
+    positioned(w)
+    for _ in range(50):
+        w.heartbeat(dt=0.5)
+    e = w.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.FAILED, ExitCode.FAILED), e
+    assert "did not fly its mission within 20 s (it is disarmed in LOITER)" in e.reason
+    assert "start it from the ground station (arm, then Mission mode)" in e.reason
+    assert e.vehicle == "as it was, disarmed in LOITER: the companion sent it nothing" and sent_nothing_of_its_own(w)
+
+
+def test_ctrl_c_or_a_lost_link_while_the_guard_waits_leave_the_vehicle_as_it_was():
+    v = watching(box_mission())
+    positioned(v)
+    v.event(Interrupt)
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.INTERRUPTED, ExitCode.INTERRUPTED)
+    assert "before the vehicle flew its mission" in e.reason and "the companion sent it nothing" in e.vehicle
+    w = watching(box_mission())
+    w.armed = True
+    positioned(w)
+    w.event(Tick, 3.5)
+    e = w.machine.ending
+    assert e.phase is Phase.LINK_LOST and "not yet guarded: the companion sent it nothing" in e.vehicle
+
+
+def test_a_mission_that_ends_holding_at_its_last_item_finishes_the_guard():
+    v = watching(guarded([(80.0, 0.0)], [box(40, 4, 50, 14, "beside the leg")]))
+    v.armed, v.mode, v.local = True, v.mission_mode, [0.0, 0.0, -10.0]
+    positioned(v)
+    v.fly_until(lambda: v.current >= len(v.steps))
+    v.step()
+    assert v.phase is Phase.GUARDING  # arrived, not yet said so
+    v.feed(M.MAVLink_mission_item_reached_message(v.steps[-1].seq))
+    v.step()
+    assert v.phase is Phase.GUARDING  # still moving: the autopilot has not settled into its hold
+    v.velocity = (0.0, 0.0)
+    v.step()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.FINISHED, ExitCode.OK), e
+    assert e.vehicle == "holding at its mission's last item in MISSION (the autopilot's own hold)"
+    assert v.machine.record.waypoints_reached == 1 and sent_nothing_of_its_own(v)

@@ -126,7 +126,7 @@ async def test_a_pilot_mode_change_during_a_takeover_ends_the_guard_handed_over(
     code, out, r, sim = await guarded("px4", tmp_path, act)
     assert code == 1 and r["ending"] == "handed-over", out
     assert "which the companion did not ask for" in r["reason"] and "guard stopped" in r["vehicle_state"]
-    assert sim.truth.collisions == []
+    assert sim.autopilot.mode == "hold" and sim.truth.collisions == []
 
 
 @pytest.mark.flight
@@ -141,8 +141,10 @@ async def test_ctrl_c_during_a_takeover_holds_while_the_wall_still_blocks_and_ex
 
     code, out, r, sim = await guarded("px4", tmp_path, act)
     assert code == 130 and r["ending"] == "interrupted", out
-    assert "holding under the autopilot's hold" in r["vehicle_state"] and "long wall" in r["vehicle_state"]
-    assert sim.truth.collisions == []
+    # the wall is on no list the vehicle holds: what blocks is what the sensor found of it
+    assert "holding under the autopilot's hold" in r["vehicle_state"] and "an obstacle sensed at" in r["vehicle_state"]
+    assert sim.autopilot.mode == "hold" and sim.truth.collisions == []
+    assert len(r["guard"]["takeovers"]) == 1 and r["guard"]["takeovers"][0]["handed_back_to"] is None
 
 
 def test_guard_without_a_url_says_there_is_no_built_in_sim_to_guard_in_one_line(capsys):
