@@ -23,7 +23,6 @@ import asyncio
 import math
 import sys
 import time
-from collections.abc import Awaitable, Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -37,6 +36,8 @@ from companion.commands.options import (
     any_fault_given,
     bad_input,
     faults_from_args,
+    fly_watched,
+    output_problems,
     print_error,
     say,
     warm_up_astar,
@@ -48,7 +49,7 @@ from companion.link.relay import LinkError
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.tlog import default_log_path
 from companion.link.url import MavlinkUrl
-from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, describe_faults, plot_help
+from companion.outputs import Verbosity, describe_faults, plot_help
 from companion.world.load import held_mission, load_mission, read_settings, vehicle_lists
 from companion.world.mission import ALGORITHMS, Mission, MissionError
 
@@ -170,30 +171,6 @@ def problems(args: argparse.Namespace) -> list[str]:
     return out + output_problems(args)
 
 
-def output_problems(args: argparse.Namespace) -> list[str]:
-    """--view, --connect, --report, --plot and --log as every command that flies checks them (`fly`, `guard`)."""
-    out = []
-    if args.view is not None:
-        from companion.view.server import parse_address  # noqa: PLC0415 - the live view's server: when asked for
-
-        try:
-            parse_address(args.view)
-        except ValueError as err:
-            out.append(f"--view {err}")
-    if args.connect:
-        try:
-            MavlinkUrl.parse(args.connect)
-        except ValueError as err:
-            out.append(f"--connect: {err}")
-    for flag, path, suffixes in (("--report", args.report, ()), ("--plot", args.plot, PLOT_SUFFIXES),
-                                 ("--log", args.log, ())):
-        if path and (problem := check_writable(flag, path, suffixes)):
-            out.append(problem)
-    if not args.log and not args.no_log and (problem := check_writable("logs/", Path("logs") / ".probe")):
-        out.append(f"{problem}; name a log with --log FILE.tlog or fly with --no-log")
-    return out
-
-
 def held(args: argparse.Namespace, key: bytes | None, settings: dict[str, Any] | None) -> Mission | ExitCode:
     """The mission the vehicle on --connect holds, downloaded (mission, geofence, rally points) and read as its plan
     would be; the download's line said. FAILED when the download fails; MissionError (exit 2) when the vehicle holds
@@ -227,21 +204,6 @@ def guard_upload(mission_file: str, mission: Mission, key: bytes | None, connect
         return replace(options, guarded=mission_steps(lists.mission, mission, up.first_seq))
 
     return prepare
-
-
-def fly_watched(args: argparse.Namespace, mission: Mission, fly: Callable[..., Awaitable[Flight]], where: str,
-                truth: bool) -> int:
-    """Run `fly(observer)` to its end, under the live view when --view asks for one (`truth`: the mission's unknown
-    obstacles are shown as the world); the flight's exit code (bad input when the view cannot serve)."""
-    if args.view is None:
-        return asyncio.run(fly()).exit_code
-    from companion.view import server as view  # noqa: PLC0415 - as parse_address in output_problems
-
-    try:
-        return asyncio.run(view.watch_flight(args.view, mission.with_known_map() if args.known_map else mission,
-                                             truth, fly, where)).exit_code
-    except view.ViewError as err:
-        return bad_input(str(err))
 
 
 def run(args: argparse.Namespace) -> int:

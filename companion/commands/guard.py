@@ -23,7 +23,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.fly import fly_watched, output_problems
 from companion.commands.mission_link import (
     RESUMES,
     HeldMission,
@@ -37,6 +36,8 @@ from companion.commands.options import (
     add_signing_argument,
     add_verbosity_arguments,
     bad_input,
+    fly_watched,
+    output_problems,
     print_error,
     say,
     warm_up_astar,

@@ -1,7 +1,8 @@
 """What the commands share of the command line: argument groups and types, and the one-line error.
 
 A command module (fly, sim, plan, ...) imports no other command: what two of them take alike lives here
-(the fault flags and the signing key of `companion sim` and `companion fly`), or in commands/builtin.py
+(the fault flags and the signing key of `companion sim` and `companion fly`, the output checks and the live
+view's run of `companion fly` and `companion guard`), or in commands/builtin.py
 (the built-in sim's wiring, for `fly` and `bench --flights`).
 """
 
@@ -11,17 +12,21 @@ import argparse
 import sys
 import threading
 import time
+from collections.abc import Awaitable, Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
 from companion.exitcode import ExitCode
 from companion.link.signing import KEY_ENV
-from companion.outputs import Verbosity
+from companion.link.url import MavlinkUrl
+from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable
 from companion.planner import astar
 
 if TYPE_CHECKING:
-    from companion.world.mission import Faults
+    from companion.flight.shell import Flight
+    from companion.world.mission import Faults, Mission
 
 
 def print_error(problem: str) -> None:
@@ -201,3 +206,44 @@ def any_fault_given(args: argparse.Namespace) -> bool:
     return any(getattr(args, k) is not None for k in (
         "loss", "loss_up", "loss_down", "burst", "latency", "jitter", "blackout", "sensor_dropout", "sensor_noise",
         "false_returns", "gps_jump", "reboot", "fault_seed"))
+
+
+def output_problems(args: argparse.Namespace) -> list[str]:
+    """--view, --connect, --report, --plot and --log as every command that flies checks them (`fly`, `guard`)."""
+    out = []
+    if args.view is not None:
+        from companion.view.server import parse_address  # noqa: PLC0415 - the live view's server: when asked for
+
+        try:
+            parse_address(args.view)
+        except ValueError as err:
+            out.append(f"--view {err}")
+    if args.connect:
+        try:
+            MavlinkUrl.parse(args.connect)
+        except ValueError as err:
+            out.append(f"--connect: {err}")
+    for flag, path, suffixes in (("--report", args.report, ()), ("--plot", args.plot, PLOT_SUFFIXES),
+                                 ("--log", args.log, ())):
+        if path and (problem := check_writable(flag, path, suffixes)):
+            out.append(problem)
+    if not args.log and not args.no_log and (problem := check_writable("logs/", Path("logs") / ".probe")):
+        out.append(f"{problem}; name a log with --log FILE.tlog or fly with --no-log")
+    return out
+
+
+def fly_watched(args: argparse.Namespace, mission: Mission, fly: Callable[..., Awaitable[Flight]], where: str,
+                truth: bool) -> int:
+    """Run `fly(observer)` to its end, under the live view when --view asks for one (`truth`: the mission's unknown
+    obstacles are shown as the world); the flight's exit code (bad input when the view cannot serve)."""
+    import asyncio  # noqa: PLC0415 - a flight's: not for the commands that fly nothing
+
+    if args.view is None:
+        return asyncio.run(fly()).exit_code
+    from companion.view import server as view  # noqa: PLC0415 - as parse_address in output_problems
+
+    try:
+        return asyncio.run(view.watch_flight(args.view, mission.with_known_map() if args.known_map else mission,
+                                             truth, fly, where)).exit_code
+    except view.ViewError as err:
+        return bad_input(str(err))
