@@ -570,3 +570,28 @@ def test_a_mission_that_ends_holding_at_its_last_item_finishes_the_guard():
     assert (e.phase, e.exit_code) == (Phase.FINISHED, ExitCode.OK), e
     assert e.vehicle == "holding at its mission's last item in MISSION (the autopilot's own hold)"
     assert v.machine.record.waypoints_reached == 1 and sent_nothing_of_its_own(v)
+
+
+def test_the_report_gives_each_takeover_where_why_how_long_its_cells_and_where_and_to_which_item_it_handed_back():
+    from companion.flight.report import SendStats, build_report, takeover_lines
+
+    v = watching(box_mission())
+    v.armed, v.mode, v.local = True, v.mission_mode, [0.0, 0.0, -10.0]
+    positioned(v)
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)
+    v.fly_until(lambda: v.phase is Phase.GUARDING)
+    v.fly_until(lambda: v.current >= len(v.steps))
+    v.land()
+    r = build_report(v.machine, SendStats(), connect="test", speedup=1.0)
+    (k,) = r.guard.takeovers
+    face = 40.0 - v.m.inflation_m  # where the leg meets the box's inflation, as the sensor found the box (cells)
+    assert k.at[0] == pytest.approx(face, abs=2 * v.machine.nav.planner.memory.cell_size)
+    assert k.blocked_by.startswith("an obstacle sensed at (")
+    assert k.began_at[0] < k.at[0] and k.began_at[0] == pytest.approx(k.at[0] - k.blocked_ahead_m, abs=0.5)
+    assert k.duration_s > 0 and k.cells_expanded > 0
+    assert k.handed_back_to == 0 and k.handed_back_at[0] > 50.0 + v.m.inflation_m  # past the box, to the waypoint
+    assert r.guard.under_companion_s == pytest.approx(k.duration_s) and r.guard.in_mission_s > 0
+    (line,) = takeover_lines(r.guard)
+    assert f"taken over at ({k.began_at[0]:.1f}, {k.began_at[1]:.1f}) for {k.duration_s:.1f} s" in line
+    assert f"({k.cells_expanded} cells expanded), handed back at ({k.handed_back_at[0]:.1f}" in line
+    assert line.endswith("to item 0")

@@ -134,6 +134,7 @@ class TakeOver:
     rejoin: Vec
     rejoin_seq: int  # the item whose leg the rejoin point lies on
     watch_m: float
+    vehicle_at: Vec = (0.0, 0.0)  # where the vehicle was when the guard took over
 
 
 @dataclass(frozen=True)
@@ -246,7 +247,7 @@ class AutoGuard:
         # the mission resumes no later than the current item, a DO item the autopilot has not run yet included
         resume = self._index.get(current_seq, self._first_index(current_seq))
         self.avoiding = _Avoidance(blocked, route, rejoin, rejoin_s, rejoin_seq, resume)
-        decision = TakeOver(t_s, blocked, rejoin, rejoin_seq, watch)
+        decision = TakeOver(t_s, blocked, rejoin, rejoin_seq, watch, pos)
         self.takeovers.append(decision)
         return decision
 

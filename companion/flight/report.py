@@ -174,11 +174,13 @@ class DeviceCommandReport(BaseModel):
 
 class Takeover(BaseModel):
     """One takeover of a guarded flight: when and where it began, why, how long the companion had the vehicle
-    (until it was back in its mission's mode; None: it never was), the A* cells it expanded, where it handed back."""
+    (until it was back in its mission's mode; None: it never was), the A* cells it expanded, where it handed back
+    and to which item."""
 
     model_config = ConfigDict(extra="forbid")
 
     t_s: float
+    began_at: tuple[float, float]  # where the vehicle was when the guard took over (mission frame, m)
     at: tuple[float, float]  # where the path was blocked (mission frame, m)
     blocked_by: str
     blocked_ahead_m: float  # along the predicted path, from the vehicle
@@ -186,6 +188,7 @@ class Takeover(BaseModel):
     duration_s: float | None
     cells_expanded: int | None
     handed_back_to: int | None  # the mission item set current at the hand-back (its seq on the vehicle)
+    handed_back_at: tuple[float, float] | None  # where the vehicle was then (mission frame, m)
 
 
 class GuardReport(BaseModel):
@@ -299,14 +302,32 @@ def _guard_report(machine: FlightMachine, end_t: float | None) -> GuardReport | 
         began, back, cells = rec.takeovers[k] if k < len(rec.takeovers) else (decision.t_s, None, None)
         b = decision.blocked
         takeovers.append(Takeover(
-            t_s=round(decision.t_s, 3), at=(round(b.at[0], 2), round(b.at[1], 2)), blocked_by=b.by,
+            t_s=round(decision.t_s, 3), began_at=_xy(decision.vehicle_at), at=_xy(b.at), blocked_by=b.by,
             blocked_ahead_m=round(b.distance_m, 2), rejoin=(round(decision.rejoin[0], 2), round(decision.rejoin[1], 2)),
             duration_s=None if back is None else round(back - began, 3), cells_expanded=None if back is None else cells,
-            handed_back_to=guard.handbacks[k].seq if k < len(guard.handbacks) else None))
+            handed_back_to=guard.handbacks[k].seq if k < len(guard.handbacks) else None,
+            handed_back_at=_xy(guard.handbacks[k].at) if k < len(guard.handbacks) else None))
     under = sum((back if back is not None else (end_t or began)) - began for began, back, _ in rec.takeovers)
     airborne = (end_t - rec.fly_start_t) if rec.fly_start_t is not None and end_t is not None else 0.0
     return GuardReport(takeovers=takeovers, items_reached=list(machine.vehicle.items_reached),
                        in_mission_s=round(max(0.0, airborne - under), 3), under_companion_s=round(under, 3))
+
+
+def _xy(p: Sequence[float]) -> tuple[float, float]:
+    return round(float(p[0]), 2), round(float(p[1]), 2)
+
+
+def takeover_lines(guard: GuardReport) -> list[str]:
+    """The summary's line for each takeover: when, what blocked where, from where the companion flew, for how long
+    and how many cells A* expanded, where and to which item it handed back."""
+    out = []
+    for k in guard.takeovers:
+        back = ("never handed back" if k.handed_back_to is None else
+                f"handed back at ({k.handed_back_at[0]:.1f}, {k.handed_back_at[1]:.1f}) to item {k.handed_back_to}")
+        took = "" if k.duration_s is None else f" for {k.duration_s:.1f} s ({k.cells_expanded} cells expanded)"
+        out.append(f"at {k.t_s:.1f} s: {k.blocked_by} {k.blocked_ahead_m:.1f} m ahead at ({k.at[0]:.1f}, "
+                   f"{k.at[1]:.1f}), taken over at ({k.began_at[0]:.1f}, {k.began_at[1]:.1f}){took}, {back}")
+    return out
 
 
 def setpoints_text(r: FlightReport) -> str:

@@ -37,7 +37,15 @@ from companion.flight.drive import Drive, report_speedup
 from companion.flight.guard import MissionStep
 from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint
-from companion.flight.report import FlightReport, FlightSetup, LinkReport, Sidecar, build_report, setpoints_text
+from companion.flight.report import (
+    FlightReport,
+    FlightSetup,
+    LinkReport,
+    Sidecar,
+    build_report,
+    setpoints_text,
+    takeover_lines,
+)
 from companion.flight.vocabulary import (
     IN_OFFBOARD,
     Action,
@@ -564,11 +572,8 @@ class Flight:
         if r.guard is not None:
             say(f"  guard: {len(r.guard.takeovers)} takeover(s), {r.guard.in_mission_s:.1f} s in the mission, "
                 f"{r.guard.under_companion_s:.1f} s under the companion; items reached {r.guard.items_reached}")
-            for k in r.guard.takeovers:
-                back = "never handed back" if k.handed_back_to is None else f"handed back to item {k.handed_back_to}"
-                took = "" if k.duration_s is None else f" for {k.duration_s:.1f} s"
-                say(f"    at {k.t_s:.1f} s: {k.blocked_by} {k.blocked_ahead_m:.1f} m ahead at ({k.at[0]:.1f}, "
-                    f"{k.at[1]:.1f}), taken over{took}, {back}")
+            for line in takeover_lines(r.guard):
+                say(f"    {line}")
         if r.link is not None and r.link.signed:
             say(f"  link: signed (MAVLink 2), {r.link.rejected_unsigned} unsigned or badly signed frame(s) ignored")
         if self.options.faults:
