@@ -619,3 +619,35 @@ def test_the_view_reads_a_thinned_record_by_time_and_count_not_by_position():
     assert track.thinned > 500 and events.dropped > 500  # the record did thin
     assert sent_track == flown and sent_events == said
     assert picture.frame()["events"] == said[-60:]
+
+
+def test_the_live_view_shows_a_guarded_flights_legs_current_item_watched_path_and_each_takeover():
+    from companion.flight.vocabulary import Phase
+    from companion.view.feed import view_of
+    from tests.test_guard import box_mission, positioned, watching
+
+    v = watching(box_mission())  # the box across the only leg, to (80, 0); found flying its mission, 10 m up
+    v.armed, v.mode, v.local = True, v.mission_mode, [0.0, 0.0, -10.0]
+    positioned(v)
+    v.step()
+    feed, picture = Feed(v.m, truth=True), Picture(Feed(v.m, truth=True).grid_shape)
+    g = feed.step(view_of(v.machine))["guard"]
+    assert g["items"] == [[0, 80.0, 0.0]] and g["current"] == 0 and g["takeovers"] == [] and g["resume"] is None
+    # the path the guard watches: from the vehicle along the leg, its watch distance long
+    (x0, y0), (x1, y1) = g["watched"][0], g["watched"][-1]
+    assert (x0, y0) == pytest.approx(v.mission_xy(), abs=0.01) and y1 == 0.0
+    assert x1 - x0 == pytest.approx(v.machine.guard.watch_m(math.hypot(*v.velocity)), abs=0.05)
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)
+    frame = feed.step(view_of(v.machine))
+    picture.apply(frame)
+    (k,) = frame["guard"]["takeovers"]
+    assert k["ended"] is None and k["to"] is None and frame["guard"]["resume"] == 0 and frame["guard"]["watched"] == []
+    assert k["began"][0] < k["blocked"][0] < 40.0 < k["rejoin"][0] and k["by"].startswith("an obstacle sensed")
+    assert picture.frame()["guard"] == frame["guard"]  # a browser that joins now is sent it too
+    v.fly_until(lambda: v.phase is Phase.GUARDING)
+    (k,) = feed.step(view_of(v.machine))["guard"]["takeovers"]
+    assert k["to"] == 0 and k["ended"][0] > 50.0  # handed back past the box, to the waypoint
+    mission = load_mission(MISSIONS / "paper-fig6.json")  # an offboard flight has no guard block
+    planner = Planner(mission, max_advances=1)
+    out = planner.step(0.1, mission.start, 0.0, None)
+    assert "guard" not in Feed(mission, truth=True).step(view_of_planner(0.1, planner, out, mission.start))

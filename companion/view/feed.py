@@ -10,7 +10,9 @@ Three kinds of frame, each one JSON object (`type`):
   the obstacles that are truth: the mission's known ones always; its others only where they are the world
   the vehicle senses (the built-in sim, --virtual-sensor), flagged `known: false` and drawn faintly.
 - "state": time, phase, planner mode, the autopilot's mode, vehicle, setpoint, the committed path, the rest
-  of the A* plan, and only what is new since the last frame of the memory (hit and inflated cells, as flat
+  of the A* plan, a guarded flight's mission (`guard`: its legs by the vehicle's seqs, the current item, the path
+  the guard watches, each takeover's start, block, rejoin point and hand-back), and only what is new since the last
+  frame of the memory (hit and inflated cells, as flat
   indices i * ny + j on the memory's grid), of the A* scan, of the flown track and of the events. A
   catch-up frame (`full: true`, from `Picture`) carries everything so far in the same fields.
 - "end": the flight (or its replay) is over, with the verdict.
@@ -73,6 +75,7 @@ class FlightView:
     track: Sequence[tuple[float, float, float]] = ()  # (t_s, x, y) flown so far; the feed sends the new part
     events: Sequence[tuple[float, str]] = ()  # every event so far; the feed sends the new ones
     obstacle_t_s: float | None = None  # the time a moving obstacle's motion counts in (None: t_s)
+    guard: dict[str, Any] | None = None  # a guarded flight's mission and takeovers (guard_of), as the frame sends it
 
 
 def _astar_plan(planner: Planner) -> tuple[Vec, ...]:
@@ -89,6 +92,33 @@ def _path_ahead(planner: Planner, pos: Vec | None) -> tuple[Vec, ...]:
     return tuple(planner.path_ahead(pos))
 
 
+def guard_of(m: FlightMachine) -> dict[str, Any] | None:
+    """A guarded flight as the page draws it (None: not guarded): the mission's legs (each item that flies
+    somewhere: its seq on the vehicle and its point), the item the vehicle flies to (MISSION_CURRENT), the path the
+    guard watches ahead of the vehicle while the autopilot flies (its watch distance of the predicted path), and
+    each takeover: where the vehicle was when it began, where the path was blocked and by what, the rejoin point,
+    and where it handed back and to which item (None while it lasts, or when it never did)."""
+    g = m.guard
+    if g is None:
+        return None
+    current = m.vehicle.mission_current
+    watched: list[Vec] = []
+    if m.phase.value == "guarding" and m.position is not None:
+        seq = current if current is not None else g.steps[0].seq
+        watched = [p.at for p in g.predicted_path(m.position, seq, g.watch_m(math.hypot(*m.velocity)))]
+    takeovers = []
+    for k, d in enumerate(g.takeovers):
+        back = g.handbacks[k] if k < len(g.handbacks) else None
+        takeovers.append({"began": _pts([d.vehicle_at])[0], "blocked": _pts([d.blocked.at])[0], "by": d.blocked.by,
+                          "rejoin": _pts([g.avoiding.rejoin if g.avoiding is not None and back is None
+                                          and k == len(g.takeovers) - 1 else d.rejoin])[0],
+                          "ended": None if back is None else _pts([back.at])[0],
+                          "to": None if back is None else back.seq, "t": _r(d.t_s)})
+    return {"items": [[s.seq, _r(s.point[0]), _r(s.point[1])] for s in g.steps if s.point is not None],
+            "current": current, "resume": g.resume_seq, "watched": _pts(watched), "takeovers": takeovers,
+            "reached": list(m.vehicle.items_reached)}
+
+
 def view_of(m: FlightMachine) -> FlightView:
     """The flight machine as the page shows it (read between two inputs, on the machine's thread)."""
     sp = None
@@ -99,7 +129,7 @@ def view_of(m: FlightMachine) -> FlightView:
     p = m.planner
     return FlightView(m._t, m.phase.value, p, p.mode.value, m.position, m.yaw_rad, m.altitude_m, m.velocity,
                       m.mode, sp, _path_ahead(p, m.position), _astar_plan(p), min(p.wp, len(p.waypoints)),
-                      m.record.airborne, m.record.events, m.obstacle_time(m._t))
+                      m.record.airborne, m.record.events, m.obstacle_time(m._t), guard_of(m))
 
 
 def view_of_planner(t_s: float, planner: Planner, out: PlannerOutput, position: Sequence[float],
@@ -234,6 +264,8 @@ class Feed:
             "track": self._new_track(v.track),
             "events": [[_r(t), text] for t, text in self._new_events(v.events)],
         }
+        if v.guard is not None:  # small: the legs, the current item, the watched path and the takeovers, whole
+            frame["guard"] = v.guard
         if self._moving:  # each moving obstacle's offset from where the map frame drew it, in the map's order
             t = v.t_s if v.obstacle_t_s is None else v.obstacle_t_s
             frame["moving"] = [[_r(dx), _r(dy)] for dx, dy in (m.offset(t) for m in self._moving)]
