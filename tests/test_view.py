@@ -645,8 +645,11 @@ def test_the_live_view_shows_a_guarded_flights_legs_current_item_watched_path_an
     assert k["began"][0] < k["blocked"][0] < 40.0 < k["rejoin"][0] and k["by"].startswith("an obstacle sensed")
     assert picture.frame()["guard"] == frame["guard"]  # a browser that joins now is sent it too
     v.fly_until(lambda: v.phase is Phase.GUARDING)
-    (k,) = feed.step(view_of(v.machine))["guard"]["takeovers"]
+    frame = feed.step(view_of(v.machine))
+    (k,) = frame["guard"]["takeovers"]
     assert k["to"] == 0 and k["ended"][0] > 50.0  # handed back past the box, to the waypoint
+    # the autopilot flies again: no planner path, A* plan nor setpoint of the takeover's is drawn as if flown
+    assert frame["path"] == [] and frame["plan"] == [] and frame["setpoint"] is None
     mission = load_mission(MISSIONS / "paper-fig6.json")  # an offboard flight has no guard block
     planner = Planner(mission, max_advances=1)
     out = planner.step(0.1, mission.start, 0.0, None)

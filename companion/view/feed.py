@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from companion.flight.vocabulary import TAKEN_OVER
 from companion.world.geometry import OccupancyGrid
 from companion.world.mission import BoxObstacle, CircleObstacle, Mission
 
@@ -127,8 +128,11 @@ def view_of(m: FlightMachine) -> FlightView:
         s = m.setpoint
         sp = (s.north_m - ax + sx, s.east_m - ay + sy, s.vn_m_s, s.ve_m_s, s.mode)
     p = m.planner
+    path, plan = _path_ahead(p, m.position), _astar_plan(p)
+    if m.guard is not None and m.phase not in TAKEN_OVER:  # the autopilot flies: the last takeover's plan is no
+        sp, path, plan = None, (), ()  # path of the vehicle's, nor its last hold a target (the legs are)
     return FlightView(m._t, m.phase.value, p, p.mode.value, m.position, m.yaw_rad, m.altitude_m, m.velocity,
-                      m.mode, sp, _path_ahead(p, m.position), _astar_plan(p), min(p.wp, len(p.waypoints)),
+                      m.mode, sp, path, plan, min(p.wp, len(p.waypoints)),
                       m.record.airborne, m.record.events, m.obstacle_time(m._t), guard_of(m))
 
 
