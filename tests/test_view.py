@@ -654,3 +654,39 @@ def test_the_live_view_shows_a_guarded_flights_legs_current_item_watched_path_an
     planner = Planner(mission, max_advances=1)
     out = planner.step(0.1, mission.start, 0.0, None)
     assert "guard" not in Feed(mission, truth=True).step(view_of_planner(0.1, planner, out, mission.start))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary (apt-get install chromium)")
+def test_chromium_draws_a_guarded_flight_its_legs_current_item_and_takeover(tmp_path):
+    subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'warm'}",
+                    "--dump-dom", "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+    # the wall is met ~15 s in (vehicle time), the takeover lasts ~40 s: a still at 25 s is in it
+    proc = companion("fly", str(MISSIONS / "long-wall.json"), "--guard", "--view", "0", "--speedup", "2", "--no-log",
+                     cwd=tmp_path)
+    try:
+        line = proc.stdout.readline()  # fly says where it serves on stdout, before the sim's line
+        m = re.match(r"live view: (http://127\.0\.0\.1:\d+/)", line)
+        assert m, line + proc.stderr.read()
+        url = m.group(1) + "?until=25"
+        shot = tmp_path / "guard.png"
+        browsers = [subprocess.Popen([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                                      f"--user-data-dir={tmp_path / profile}", "--window-size=1200,800",
+                                      "--virtual-time-budget=3000", *args, url],
+                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                    for profile, args in (("a", ["--dump-dom"]), ("b", [f"--screenshot={shot}"]))]
+        dom = browsers[0].communicate(timeout=300)[0]
+        browsers[1].communicate(timeout=300)
+    finally:
+        proc.kill()
+    attrs = dict(re.findall(r'data-(\w+)="([^"]*)"', re.search(r"<body([^>]*)>", dom).group(1)))
+    assert attrs["ended"] == "still" and attrs["phase"] == "avoiding" and attrs["takeovers"] == "1"
+    assert re.search(r'id="item">#1 \(items #0 to #2\), resumes at #1', dom)
+    assert re.search(r'id="takes">1: under the companion since \d+\.\d s \(an obstacle sensed at', dom)
+    # the picture: the current item's orange ring (more orange than the setpoint's cross alone) and the takeover's
+    # red marker and label (a colour nothing else on the page has); the legs share the waypoints' blue
+    from matplotlib import image
+
+    pixels = (image.imread(shot)[..., :3] * 255).round().astype(int)
+    for rgb, at_least in (([0xe6, 0x7e, 0x00], 150), ([0xc0, 0x39, 0x2b], 30)):
+        assert np.all(np.abs(pixels - rgb) <= 10, axis=-1).sum() >= at_least, rgb
