@@ -100,6 +100,8 @@ async def test_guard_connect_guards_a_mission_a_ground_station_started_round_the
     assert code == 0, out
     assert r["ending"] == "finished" and not r["collided"], out
     assert sim.truth.collisions == []  # the sim's own contact check: AUTO alone flies into the wall (test_guard_flight)
+    # the wall is on no list the vehicle holds (the report's clearance is to its fence): the sim's is to the wall
+    assert sim.truth.min_clearance_m >= 0.5  # (the planner keeps 1 m of margin: 1.02 m measured, docs/flying.md)
     first = 1 if flavour == "ardupilot" else 0
     assert r["guard"]["items_reached"] == [first, first + 1, first + 2]  # take-off, the waypoint, the land
     takeovers = r["guard"]["takeovers"]
