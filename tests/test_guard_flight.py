@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import re
 
 import pytest
 
@@ -169,4 +170,4 @@ def test_the_command_line_flies_the_long_wall_guarded_against_the_built_in_sim(t
     assert r["ending"] == "finished" and r["reached"] and not r["collided"]
     assert r["guard"]["items_reached"] == [0, 1, 2] and len(r["guard"]["takeovers"]) >= 1
     assert "uploaded to system 1 (PX4): mission 3 item(s)" in out
-    assert "guard: " in out and "handed back to item 1" in out
+    assert "guard: " in out and re.search(r"handed back at \(-?\d+\.\d, -?\d+\.\d\) to item 1", out)
