@@ -152,7 +152,7 @@ class Rerun:
 
     @property
     def sends(self) -> SendStats:
-        """The setpoints sent while the machine was in offboard and their latencies, as the flight counted them."""
+        """The setpoints sent while the companion had the vehicle and their latencies, as the flight counted them."""
         return SendStats() if self.drive is None else self.drive.sends
 
     @property

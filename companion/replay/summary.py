@@ -113,7 +113,8 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
 
     lat = r.sends.latency
     out["setpoints"] = {"sent": sent, "in_offboard": r.sends.count, "rate_hz": report.setpoint_rate_hz,
-                        "max_gap_s": report.max_setpoint_gap_s, "counted": "while the machine was in offboard",
+                        "max_gap_s": report.max_setpoint_gap_s,
+                        "counted": "while the companion had the vehicle (offboard, or a guard's takeovers)",
                         "latency_ms": None if not lat.n else {"p50": report.latency_p50_ms,
                                                               "p99": report.latency_p99_ms,
                                                               "max": round(lat.max_s * 1e3, 3)}}
