@@ -595,3 +595,18 @@ def test_the_report_gives_each_takeover_where_why_how_long_its_cells_and_where_a
     assert f"taken over at ({k.began_at[0]:.1f}, {k.began_at[1]:.1f}) for {k.duration_s:.1f} s" in line
     assert f"({k.cells_expanded} cells expanded), handed back at ({k.handed_back_at[0]:.1f}" in line
     assert line.endswith("to item 0")
+
+
+def test_a_vehicle_that_disarms_on_the_ground_in_its_mission_mode_before_taking_off_did_not_fly_it():
+    # ArduPilot in AUTO on the ground without MISSION_START disarms after a while: no mission's end
+    v = watching(box_mission())
+    v.armed, v.mode = True, v.mission_mode
+    positioned(v)
+    assert v.phase is Phase.GUARDING
+    v.position()
+    v.armed = False
+    v.heartbeat()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.FAILED, ExitCode.FAILED), e
+    assert "before it took off: its mission was not flown" in e.reason and e.vehicle == "on the ground, disarmed"
+    assert Action.LAND not in v.runs() and sent_nothing_of_its_own(v)

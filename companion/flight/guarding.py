@@ -166,9 +166,14 @@ class GuardRules:
             self._go(T.FOREIGN_MODE, t)
 
     def _guard_disarmed(self, t: float) -> None:
-        """Disarmed while the autopilot flew its mission: on the ground, its mission ended in a landing."""
+        """Disarmed while the autopilot flew its mission: on the ground, its mission ended in a landing; never off
+        the ground (`companion guard` found it armed in its mission's mode on the ground, and it disarmed there, as
+        ArduPilot's AUTO does without MISSION_START), its mission was not flown."""
         if not self.vehicle.low:
             self._fell(t)
+            return
+        if not self.vehicle.flew:
+            self._fault(t, "the vehicle disarmed on the ground before it took off: its mission was not flown")
             return
         self.record.fly_end_t = t
         self.record.waypoints_reached = self._waypoints_flown()
