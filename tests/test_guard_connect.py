@@ -52,7 +52,7 @@ async def start_mission(link: MissionLink) -> None:
     command(link, mav.MAV_CMD_MISSION_START, 0, 0)
 
 
-async def guarded(flavour: str, tmp_path, act) -> tuple[int, str, dict | None, SimShell]:
+async def guarded(flavour: str, tmp_path, act, *extra: str) -> tuple[int, str, dict | None, SimShell]:
     """long-wall.json uploaded and started by the ground station, guarded by `companion guard` in a process of its
     own; `act(line, link, proc)` runs on each line the guard prints (returning True when it has done its part).
     Returns the exit code, everything printed, the report and the sim."""
@@ -67,7 +67,7 @@ async def guarded(flavour: str, tmp_path, act) -> tuple[int, str, dict | None, S
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "companion", "guard", "--connect", f"udpin://127.0.0.1:{guard_port}", "--lockstep",
-            "--report", str(report), "--log", str(tmp_path / "guard.tlog"), "--connect-timeout", "30",
+            "--report", str(report), "--log", str(tmp_path / "guard.tlog"), "--connect-timeout", "30", *extra,
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=tmp_path, env=env)
 
         async def station(link: MissionLink) -> None:
