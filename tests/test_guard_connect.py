@@ -167,3 +167,21 @@ async def test_a_vehicle_that_holds_no_mission_is_refused_in_one_line_before_any
     assert code == 2 and "holds no mission: upload one first" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
     assert sim.autopilot.phase == "disarmed"
+
+
+async def test_guard_reads_how_an_ardupilot_resumes_and_the_seq_its_mission_begins_at():
+    from companion.commands.guard import find
+
+    mission = anchored(load_mission(MISSIONS / "long-wall.json"), "ardupilot")
+    port = free_port()
+    url = f"udpin://127.0.0.1:{port}"
+    sim = await SimShell.start(mission, "ardupilot", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP,
+                               params={"MIS_RESTART": 1})
+    try:
+        await guard_upload(str(MISSIONS / "long-wall.json"), mission, None, 15.0, quiet=True)(url, FlyOptions(url=url))
+        found = await session(url, None, 15.0, 1.5, find)
+    finally:
+        await sim.stop()
+    assert found.first_seq == 1 and [it.path for it in found.held.lists.mission] == ["seq 1", "seq 2", "seq 3"]
+    (warning,) = found.warnings
+    assert "has MIS_RESTART 1: each hand-back starts its mission again at item 1" in warning

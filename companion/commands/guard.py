@@ -23,15 +23,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.mission_link import (
-    RESUMES,
-    HeldMission,
-    MissionLink,
-    TransferFailed,
-    download,
-    read_param,
-    session,
-)
+from companion.commands.mission_link import HeldMission, MissionLink, TransferFailed, download, resume_warnings, session
 from companion.commands.options import (
     add_signing_argument,
     add_verbosity_arguments,
@@ -126,16 +118,7 @@ class Found:
 async def find(link: MissionLink) -> Found:
     """The download, then on ArduPilot its MIS_RESTART (as `fly --guard`'s upload reads it)."""
     held = await download(link)
-    warnings = []
-    if link.ardupilot:
-        restart = await read_param(link, RESUMES)
-        if restart is None:
-            warnings.append(f"{link.name()} did not say its {RESUMES}: a hand-back resumes the mission at the item "
-                            f"the guard sets only with {RESUMES} 0")
-        elif restart != 0:
-            warnings.append(f"{link.name()} has {RESUMES} {restart:g}: each hand-back starts its mission again at "
-                            f"item 1 (set {RESUMES} 0 to resume where the guard hands back)")
-    return Found(held, 1 if link.ardupilot else 0, warnings)
+    return Found(held, 1 if link.ardupilot else 0, await resume_warnings(link))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -261,12 +261,20 @@ async def upload_to_guard(link: MissionLink, lists: qgc.VehicleLists) -> GuardUp
         except TransferFailed:
             if attempt == UPLOAD_TRIES:
                 raise
-    if link.ardupilot:
-        restart = await read_param(link, RESUMES)
-        if restart is None:
-            warnings.append(f"{link.name()} did not say its {RESUMES}: a hand-back resumes the mission at the item "
-                            f"the guard sets only with {RESUMES} 0")
-        elif restart != 0:
-            warnings.append(f"{link.name()} has {RESUMES} {restart:g}: each hand-back starts its mission again at "
-                            f"item 1 (set {RESUMES} 0 to resume where the guard hands back)")
-    return GuardUpload(line, 1 if link.ardupilot else 0, warnings)
+    return GuardUpload(line, 1 if link.ardupilot else 0, warnings + await resume_warnings(link))
+
+
+async def resume_warnings(link: MissionLink) -> list[str]:
+    """What the guard must be warned of in how the vehicle resumes its mission after a hand-back: on ArduPilot its
+    MIS_RESTART, read (`fly --guard` after its upload, `companion guard` after its download); PX4 resumes at its
+    current item whatever its parameters."""
+    if not link.ardupilot:
+        return []
+    restart = await read_param(link, RESUMES)
+    if restart is None:
+        return [f"{link.name()} did not say its {RESUMES}: a hand-back resumes the mission at the item the guard "
+                f"sets only with {RESUMES} 0"]
+    if restart != 0:
+        return [f"{link.name()} has {RESUMES} {restart:g}: each hand-back starts its mission again at item 1 (set "
+                f"{RESUMES} 0 to resume where the guard hands back)"]
+    return []
