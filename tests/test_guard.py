@@ -5,6 +5,7 @@ Socket-free; time is the vehicle's (0.1 s steps, the sensor's 10 Hz)."""
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -610,3 +611,20 @@ def test_a_vehicle_that_disarms_on_the_ground_in_its_mission_mode_before_taking_
     assert (e.phase, e.exit_code) == (Phase.FAILED, ExitCode.FAILED), e
     assert "before it took off: its mission was not flown" in e.reason and e.vehicle == "on the ground, disarmed"
     assert Action.LAND not in v.runs() and sent_nothing_of_its_own(v)
+
+
+def test_the_summary_says_over_what_time_a_guarded_flights_setpoints_were_counted():
+    from companion.flight.report import GuardReport, Takeover, setpoints_text
+
+    def report(guard):
+        return SimpleNamespace(setpoint_rate_hz=30.24, max_setpoint_gap_s=0.265, guard=guard)
+
+    took = Takeover(t_s=15.0, began_at=(29.3, 0.0), at=(42.1, 0.0), blocked_by="a sensed obstacle",
+                    blocked_ahead_m=12.8, rejoin=(46.7, 0.0), duration_s=28.7, cells_expanded=7834, handed_back_to=1,
+                    handed_back_at=(48.4, 46.2))
+    guarded = GuardReport(takeovers=[took], items_reached=[0, 1, 2], in_mission_s=43.6, under_companion_s=28.7)
+    assert setpoints_text(report(guarded)) == ("setpoints 30.2 Hz over the 28.7 s under the companion (its takeovers; "
+                                               "max gap 0.265 s)")
+    assert setpoints_text(report(guarded.model_copy(update={"takeovers": [], "under_companion_s": 0.0}))) == (
+        "setpoints: none (the autopilot flew the whole mission itself)")
+    assert setpoints_text(report(None)) == "setpoints 30.2 Hz (max gap 0.265 s)"  # offboard, as before
