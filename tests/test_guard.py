@@ -5,6 +5,7 @@ Socket-free; time is the vehicle's (0.1 s steps, the sensor's 10 Hz)."""
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -31,14 +32,15 @@ def box(x0: float, y0: float, x1: float, y1: float, name: str, known: bool = Fal
 
 
 def guarded(route: list[Vec | int], obstacles: list[dict], sensor_range_m: float = 30.0,
-            first_seq: int = 0) -> tuple[Mission, list[MissionStep]]:
+            first_seq: int = 0, fence: dict | None = None) -> tuple[Mission, list[MissionStep]]:
     """A mission of waypoints (points) and DO_CHANGE_SPEED items (ints: the speed) as the vehicle holds it, and
     its steps as the guard reads them (through mission_steps, from the items' latitudes and longitudes)."""
     points = [p for p in route if not isinstance(p, int)]
     xs, ys = [0.0] + [p[0] for p in points], [0.0] + [p[1] for p in points]
     bounds = [[min(xs) - 30, min(ys) - 40], [max(xs) + 30, max(ys) + 40]]
     mission = parse_mission({"name": "guarded", "home": HOME, "start": [0, 0], "waypoints": [list(p) for p in points],
-                             "world": {"bounds": bounds, "obstacles": obstacles},
+                             "world": {"bounds": bounds, "obstacles": obstacles,
+                                       **({"fence": fence} if fence else {})},
                              "sensor": {"range": sensor_range_m}}, "test")
     ref = geodesy.Reference(HOME["lat"], HOME["lon"])
     items = []
@@ -189,6 +191,16 @@ def test_a_leg_through_a_box_is_taken_over_once_flown_round_and_handed_back_at_t
     assert flight.clearance_m() >= mission.vehicle.radius
 
 
+def test_a_sensed_box_inside_a_fence_is_named_as_sensed_not_as_the_fence():
+    # the outside of a fence is a known shape whose box holds everything: what blocks is what is near the block
+    # (the downloaded mission of `companion guard` always has its fence: the report said "outside the fence")
+    fence = {"type": "polygon", "points": [[-30, -40], [130, -40], [130, 40], [-30, 40]]}
+    mission, steps = guarded([(100.0, 0.0)], [box(45, -6, 55, 6, "the box")], fence=fence)
+    flight = Flight(mission, steps).fly()
+    assert flight.takeovers and flight.takeovers[0].blocked.by.startswith("an obstacle sensed at (")
+    assert flight.reached == [0]
+
+
 def test_two_boxes_on_two_legs_give_two_takeovers():
     mission, steps = guarded([(100.0, 0.0), (100.0, 100.0)],
                              [box(45, -6, 55, 6, "first"), box(94, 45, 106, 55, "second")])
@@ -243,7 +255,8 @@ class GuardedVehicle(Vehicle):
     it flies the legs at max_speed to the current item (a DO item run at once), in its offboard mode (OFFBOARD,
     GUIDED) it is at the newest setpoint; it obeys the mode and current-item commands the machine sends."""
 
-    def __init__(self, m: Mission, steps: list[MissionStep], autopilot: int = PX4):
+    def __init__(self, m: Mission, steps: list[MissionStep], autopilot: int = PX4,
+                 options: MachineOptions | None = None):
         super().__init__(autopilot=autopilot, m=m)
         px4 = autopilot == PX4
         self.mission_mode = PX4_MISSION_MODE if px4 else M.COPTER_MODE_AUTO
@@ -251,7 +264,7 @@ class GuardedVehicle(Vehicle):
         if not px4:  # ArduPilot's mission starts at seq 1, after home
             steps = [MissionStep(s.seq + 1, s.command, s.point) for s in steps]
         self.steps = steps
-        self.machine = FlightMachine(m, MachineOptions(), guarded=steps)
+        self.machine = FlightMachine(m, options or MachineOptions(), guarded=steps)
         self.out = list(self.machine.start(0.0))
         self.current = 0
         self._obeyed = 0
@@ -442,3 +455,176 @@ def test_stale_readings_during_a_takeover_hold_where_the_vehicle_is():
     assert held.mode == "HOLD" and (held.north_m, held.east_m) == pytest.approx(tuple(v.local[:2]), abs=0.3)
     assert "readings stale" in v.said() and math.dist(here, v.mission_xy()) < 1.0
     assert v.phase is Phase.AVOIDING
+
+
+def test_the_setpoint_rate_of_a_guarded_flight_is_over_its_takeovers_not_the_whole_flight():
+    # the companion streams only while it has the vehicle: two takeovers at 20 Hz, 40 s of the mission between
+    from companion.flight.drive import Drive
+
+    mission, steps = box_mission()
+    m = FlightMachine(mission, MachineOptions(), guarded=steps)
+    drive = Drive(m)
+    m.phase = Phase.GUARDING
+    drive.sent(0, 0, 1.0)  # (nothing is streamed in the mission: were it, it would not count)
+    for began in (10.0, 60.0):
+        m.phase = Phase.AVOIDING
+        m.record.takeovers.append([began, None, 0])
+        for k in range(101):  # 5 s at 20 Hz
+            drive.sent(0, 0, began + k * 0.05)
+        m.phase = Phase.GUARDING
+    s = drive.sends
+    assert s.count == 202 and s.streams == 2
+    assert s.rate_hz == pytest.approx(20.0) and s.max_gap_s == pytest.approx(0.05)
+    # one stream (offboard) is counted as before: over its span
+    from companion.flight.report import SendStats
+
+    assert SendStats.of([0.0, 0.5, 1.0]).rate_hz == pytest.approx(2.0)
+
+
+# -- `companion guard`: watching only, the mission someone else's -----------------------------------------------
+
+NEVER_SENT = (M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_MISSION_START, M.MAV_CMD_NAV_TAKEOFF)
+
+
+def watching(mission: tuple[Mission, list[MissionStep]], wait_s: float = 60.0) -> GuardedVehicle:
+    return GuardedVehicle(*mission, options=MachineOptions(watch_only=True, mission_wait_s=wait_s))
+
+
+def positioned(v: GuardedVehicle) -> None:
+    v.connect()
+    v.home()
+    v.position()
+    v.scan()
+
+
+def sent_nothing_of_its_own(v: GuardedVehicle) -> bool:
+    return not [c for c in v.commands() if c.command in NEVER_SENT] and v.runs() == [Action.CONNECT]
+
+
+def test_a_vehicle_found_flying_its_mission_is_guarded_from_there_never_armed_nor_started():
+    v = watching(box_mission())
+    v.armed, v.mode, v.local = True, v.mission_mode, [0.0, 0.0, -10.0]  # someone else's mission, 10 m up
+    positioned(v)
+    assert v.phase is Phase.GUARDING and sent_nothing_of_its_own(v)
+    assert v.phases()[-3:] == ["wait-readings", "wait-mission", "guarding"]
+    v.position()
+    assert v.machine.altitude_m == pytest.approx(10.0)  # heights from its home, where it armed
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)  # the same guard as `fly --guard`'s: the box taken over
+    v.fly_until(lambda: v.phase is Phase.GUARDING)
+    assert [c.params[0] for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT] == [0]
+    v.fly_until(lambda: v.current >= len(v.steps))
+    v.land()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.FINISHED, ExitCode.OK) and not v.machine.record.collisions
+    assert Action.ARM not in v.runs() and Action.TAKEOFF not in v.runs()
+
+
+def test_a_mission_started_while_the_guard_waits_is_guarded_and_one_never_started_fails_saying_what_to_do():
+    v = watching(box_mission(), wait_s=20.0)
+    positioned(v)
+    assert v.phase is Phase.WAIT_MISSION and "waiting for the vehicle to fly its mission" in v.said()
+    for _ in range(20):  # 10 s on the ground, disarmed in Hold: the guard waits, sending nothing of its own
+        v.heartbeat(dt=0.5)
+    assert v.phase is Phase.WAIT_MISSION
+    v.armed, v.mode = True, v.mission_mode  # the ground station starts it
+    v.heartbeat()
+    assert v.phase is Phase.GUARDING and sent_nothing_of_its_own(v)
+    w = watching(box_mission(), wait_s=20.0)
+    positioned(w)
+    for _ in range(50):
+        w.heartbeat(dt=0.5)
+    e = w.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.FAILED, ExitCode.FAILED), e
+    assert "did not fly its mission within 20 s (it is disarmed in LOITER)" in e.reason
+    assert "start it from the ground station (arm, then Mission mode)" in e.reason
+    assert e.vehicle == "as it was, disarmed in LOITER: the companion sent it nothing" and sent_nothing_of_its_own(w)
+
+
+def test_ctrl_c_or_a_lost_link_while_the_guard_waits_leave_the_vehicle_as_it_was():
+    v = watching(box_mission())
+    positioned(v)
+    v.event(Interrupt)
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.INTERRUPTED, ExitCode.INTERRUPTED)
+    assert "before the vehicle flew its mission" in e.reason and "the companion sent it nothing" in e.vehicle
+    w = watching(box_mission())
+    w.armed = True
+    positioned(w)
+    w.event(Tick, 3.5)
+    e = w.machine.ending
+    assert e.phase is Phase.LINK_LOST and "not yet guarded: the companion sent it nothing" in e.vehicle
+
+
+def test_a_mission_that_ends_holding_at_its_last_item_finishes_the_guard():
+    v = watching(guarded([(80.0, 0.0)], [box(40, 4, 50, 14, "beside the leg")]))
+    v.armed, v.mode, v.local = True, v.mission_mode, [0.0, 0.0, -10.0]
+    positioned(v)
+    v.fly_until(lambda: v.current >= len(v.steps))
+    v.step()
+    assert v.phase is Phase.GUARDING  # arrived, not yet said so
+    v.feed(M.MAVLink_mission_item_reached_message(v.steps[-1].seq))
+    v.step()
+    assert v.phase is Phase.GUARDING  # still moving: the autopilot has not settled into its hold
+    v.velocity = (0.0, 0.0)
+    v.step()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.FINISHED, ExitCode.OK), e
+    assert e.vehicle == "holding at its mission's last item in MISSION (the autopilot's own hold)"
+    assert v.machine.record.waypoints_reached == 1 and sent_nothing_of_its_own(v)
+
+
+def test_the_report_gives_each_takeover_where_why_how_long_its_cells_and_where_and_to_which_item_it_handed_back():
+    from companion.flight.report import SendStats, build_report, takeover_lines
+
+    v = watching(box_mission())
+    v.armed, v.mode, v.local = True, v.mission_mode, [0.0, 0.0, -10.0]
+    positioned(v)
+    v.fly_until(lambda: v.phase is Phase.AVOIDING)
+    v.fly_until(lambda: v.phase is Phase.GUARDING)
+    v.fly_until(lambda: v.current >= len(v.steps))
+    v.land()
+    r = build_report(v.machine, SendStats(), connect="test", speedup=1.0)
+    (k,) = r.guard.takeovers
+    face = 40.0 - v.m.inflation_m  # where the leg meets the box's inflation, as the sensor found the box (cells)
+    assert k.at[0] == pytest.approx(face, abs=2 * v.machine.nav.planner.memory.cell_size)
+    assert k.blocked_by.startswith("an obstacle sensed at (")
+    assert k.began_at[0] < k.at[0] and k.began_at[0] == pytest.approx(k.at[0] - k.blocked_ahead_m, abs=0.5)
+    assert k.duration_s > 0 and k.cells_expanded > 0
+    assert k.handed_back_to == 0 and k.handed_back_at[0] > 50.0 + v.m.inflation_m  # past the box, to the waypoint
+    assert r.guard.under_companion_s == pytest.approx(k.duration_s) and r.guard.in_mission_s > 0
+    (line,) = takeover_lines(r.guard)
+    assert f"taken over at ({k.began_at[0]:.1f}, {k.began_at[1]:.1f}) for {k.duration_s:.1f} s" in line
+    assert f"({k.cells_expanded} cells expanded), handed back at ({k.handed_back_at[0]:.1f}" in line
+    assert line.endswith("to item 0")
+
+
+def test_a_vehicle_that_disarms_on_the_ground_in_its_mission_mode_before_taking_off_did_not_fly_it():
+    # ArduPilot in AUTO on the ground without MISSION_START disarms after a while: no mission's end
+    v = watching(box_mission())
+    v.armed, v.mode = True, v.mission_mode
+    positioned(v)
+    assert v.phase is Phase.GUARDING
+    v.position()
+    v.armed = False
+    v.heartbeat()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code) == (Phase.FAILED, ExitCode.FAILED), e
+    assert "before it took off: its mission was not flown" in e.reason and e.vehicle == "on the ground, disarmed"
+    assert Action.LAND not in v.runs() and sent_nothing_of_its_own(v)
+
+
+def test_the_summary_says_over_what_time_a_guarded_flights_setpoints_were_counted():
+    from companion.flight.report import GuardReport, Takeover, setpoints_text
+
+    def report(guard):
+        return SimpleNamespace(setpoint_rate_hz=30.24, max_setpoint_gap_s=0.265, guard=guard)
+
+    took = Takeover(t_s=15.0, began_at=(29.3, 0.0), at=(42.1, 0.0), blocked_by="a sensed obstacle",
+                    blocked_ahead_m=12.8, rejoin=(46.7, 0.0), duration_s=28.7, cells_expanded=7834, handed_back_to=1,
+                    handed_back_at=(48.4, 46.2))
+    guarded = GuardReport(takeovers=[took], items_reached=[0, 1, 2], in_mission_s=43.6, under_companion_s=28.7)
+    assert setpoints_text(report(guarded)) == ("setpoints 30.2 Hz over the 28.7 s under the companion (its takeovers; "
+                                               "max gap 0.265 s)")
+    assert setpoints_text(report(guarded.model_copy(update={"takeovers": [], "under_companion_s": 0.0}))) == (
+        "setpoints: none (the autopilot flew the whole mission itself)")
+    assert setpoints_text(report(None)) == "setpoints 30.2 Hz (max gap 0.265 s)"  # offboard, as before

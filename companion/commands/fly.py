@@ -36,6 +36,8 @@ from companion.commands.options import (
     any_fault_given,
     bad_input,
     faults_from_args,
+    fly_watched,
+    output_problems,
     print_error,
     say,
     warm_up_astar,
@@ -47,7 +49,7 @@ from companion.link.relay import LinkError
 from companion.link.signing import SigningKeyError, load_key
 from companion.link.tlog import default_log_path
 from companion.link.url import MavlinkUrl
-from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, describe_faults, plot_help
+from companion.outputs import Verbosity, describe_faults, plot_help
 from companion.world.load import held_mission, load_mission, read_settings, vehicle_lists
 from companion.world.mission import ALGORITHMS, Mission, MissionError
 
@@ -166,25 +168,7 @@ def problems(args: argparse.Namespace) -> list[str]:
     if args.connect and any_fault_given(args):
         out.append("fault injection (--loss, --blackout, ...) applies to the built-in sim only; run `companion sim` "
                    "with the faults and fly it with --connect")
-    if args.view is not None:
-        from companion.view.server import parse_address  # noqa: PLC0415 - the live view's server: when asked for
-
-        try:
-            parse_address(args.view)
-        except ValueError as err:
-            out.append(f"--view {err}")
-    if args.connect:
-        try:
-            MavlinkUrl.parse(args.connect)
-        except ValueError as err:
-            out.append(f"--connect: {err}")
-    for flag, path, suffixes in (("--report", args.report, ()), ("--plot", args.plot, PLOT_SUFFIXES),
-                                 ("--log", args.log, ())):
-        if path and (problem := check_writable(flag, path, suffixes)):
-            out.append(problem)
-    if not args.log and not args.no_log and (problem := check_writable("logs/", Path("logs") / ".probe")):
-        out.append(f"{problem}; name a log with --log FILE.tlog or fly with --no-log")
-    return out
+    return out + output_problems(args)
 
 
 def held(args: argparse.Namespace, key: bytes | None, settings: dict[str, Any] | None) -> Mission | ExitCode:
@@ -287,17 +271,8 @@ def run(args: argparse.Namespace) -> int:
     warm_up_astar(mission.planner.algorithm, args.verbosity)
 
     try:
-        if args.view is None:
-            return asyncio.run(fly()).exit_code
-        from companion.view import server as view  # noqa: PLC0415 - as parse_address above
-
         # the mission's unknown obstacles are the world only where the vehicle senses them: the built-in sim's
-        truth = not args.connect or args.virtual_sensor
-        try:
-            return asyncio.run(view.watch_flight(args.view, mission.with_known_map() if args.known_map else mission,
-                                                 truth, fly, machine.where)).exit_code
-        except view.ViewError as err:
-            return bad_input(str(err))
+        return fly_watched(args, mission, fly, machine.where, truth=not args.connect or args.virtual_sensor)
     except (LinkError, TransferFailed) as err:  # --guard's upload
         print_error(f"the mission was not uploaded for the guard: {err}")
         return ExitCode.FAILED

@@ -134,6 +134,7 @@ class TakeOver:
     rejoin: Vec
     rejoin_seq: int  # the item whose leg the rejoin point lies on
     watch_m: float
+    vehicle_at: Vec = (0.0, 0.0)  # where the vehicle was when the guard took over
 
 
 @dataclass(frozen=True)
@@ -246,7 +247,7 @@ class AutoGuard:
         # the mission resumes no later than the current item, a DO item the autopilot has not run yet included
         resume = self._index.get(current_seq, self._first_index(current_seq))
         self.avoiding = _Avoidance(blocked, route, rejoin, rejoin_s, rejoin_seq, resume)
-        decision = TakeOver(t_s, blocked, rejoin, rejoin_seq, watch)
+        decision = TakeOver(t_s, blocked, rejoin, rejoin_seq, watch, pos)
         self.takeovers.append(decision)
         return decision
 
@@ -353,7 +354,10 @@ class AutoGuard:
 
     def _what(self, p: Vec, memory: ObstacleMemory) -> str:
         """What blocks at p: a known obstacle by its name, else the sensed cell nearest p."""
-        near = self._known.near(p, memory.grow_m + memory.cell_size)  # the path is read at a quarter cell
+        reach = memory.grow_m + memory.cell_size  # the path is read at a quarter cell
+        # (near() gives the shapes whose box is near: the outside of a fence is near everything, and blocks only
+        # within reach of its edge)
+        near = [shape for shape in self._known.near(p, reach) if shape.distance(p) <= reach]
         if near:
             return min(near, key=lambda shape: shape.distance(p)).name
         hits = memory.obstacle_points(p, memory.grow_m + memory.cell_size)

@@ -77,29 +77,37 @@ class LatencyHistogram:
 
 @dataclass
 class SendStats:
-    """The setpoints sent while the machine was in offboard, as the report's rate, gap and latency need them, in
-    constant memory: their count, first and last vehicle time and longest gap, and the latency histogram."""
+    """The setpoints sent while the companion had the vehicle (in offboard; guarding, in each takeover), as the
+    report's rate, gap and latency need them, in constant memory: their count, first and last vehicle time, the
+    longest gap and the time streaming (within each stream: a guarded flight streams only in its takeovers, and
+    the time the autopilot flew its mission between two is no gap), and the latency histogram."""
 
     count: int = 0
     first_s: float | None = None
     last_s: float | None = None
-    max_gap_s: float = 0.0  # vehicle seconds between two sends, at most
+    max_gap_s: float = 0.0  # vehicle seconds between two sends of one stream, at most
+    streams: int = 0  # offboard: one; guarded: one per takeover that sent any
+    streaming_s: float = 0.0  # vehicle seconds from the first send to the last of each stream, summed
     latency: LatencyHistogram = field(default_factory=LatencyHistogram)  # wall: position arrived -> first send
 
-    def sent(self, t_s: float) -> None:
-        if self.last_s is not None:
+    def sent(self, t_s: float, new_stream: bool = False) -> None:
+        if self.last_s is not None and not new_stream:
             self.max_gap_s = max(self.max_gap_s, t_s - self.last_s)
+            self.streaming_s += t_s - self.last_s
         else:
-            self.first_s = t_s
+            self.streams += 1
+            if self.first_s is None:
+                self.first_s = t_s
         self.count += 1
         self.last_s = t_s
 
     @property
     def rate_hz(self) -> float:
-        """Sends per vehicle second over their span (0 for fewer than two)."""
-        if self.count < 2 or self.first_s is None or self.last_s <= self.first_s:
+        """Sends per vehicle second while streaming (0 without two sends in a stream): over their span in
+        offboard, over the takeovers' spans when guarding."""
+        if self.count - self.streams < 1 or self.streaming_s <= 0.0:
             return 0.0
-        return (self.count - 1) / (self.last_s - self.first_s)
+        return (self.count - self.streams) / self.streaming_s
 
     @classmethod
     def of(cls, times_s: Sequence[float]) -> SendStats:
@@ -166,11 +174,13 @@ class DeviceCommandReport(BaseModel):
 
 class Takeover(BaseModel):
     """One takeover of a guarded flight: when and where it began, why, how long the companion had the vehicle
-    (until it was back in its mission's mode; None: it never was), the A* cells it expanded, where it handed back."""
+    (until it was back in its mission's mode; None: it never was), the A* cells it expanded, where it handed back
+    and to which item."""
 
     model_config = ConfigDict(extra="forbid")
 
     t_s: float
+    began_at: tuple[float, float]  # where the vehicle was when the guard took over (mission frame, m)
     at: tuple[float, float]  # where the path was blocked (mission frame, m)
     blocked_by: str
     blocked_ahead_m: float  # along the predicted path, from the vehicle
@@ -178,6 +188,7 @@ class Takeover(BaseModel):
     duration_s: float | None
     cells_expanded: int | None
     handed_back_to: int | None  # the mission item set current at the hand-back (its seq on the vehicle)
+    handed_back_at: tuple[float, float] | None  # where the vehicle was then (mission frame, m)
 
 
 class GuardReport(BaseModel):
@@ -291,14 +302,43 @@ def _guard_report(machine: FlightMachine, end_t: float | None) -> GuardReport | 
         began, back, cells = rec.takeovers[k] if k < len(rec.takeovers) else (decision.t_s, None, None)
         b = decision.blocked
         takeovers.append(Takeover(
-            t_s=round(decision.t_s, 3), at=(round(b.at[0], 2), round(b.at[1], 2)), blocked_by=b.by,
+            t_s=round(decision.t_s, 3), began_at=_xy(decision.vehicle_at), at=_xy(b.at), blocked_by=b.by,
             blocked_ahead_m=round(b.distance_m, 2), rejoin=(round(decision.rejoin[0], 2), round(decision.rejoin[1], 2)),
             duration_s=None if back is None else round(back - began, 3), cells_expanded=None if back is None else cells,
-            handed_back_to=guard.handbacks[k].seq if k < len(guard.handbacks) else None))
+            handed_back_to=guard.handbacks[k].seq if k < len(guard.handbacks) else None,
+            handed_back_at=_xy(guard.handbacks[k].at) if k < len(guard.handbacks) else None))
     under = sum((back if back is not None else (end_t or began)) - began for began, back, _ in rec.takeovers)
     airborne = (end_t - rec.fly_start_t) if rec.fly_start_t is not None and end_t is not None else 0.0
     return GuardReport(takeovers=takeovers, items_reached=list(machine.vehicle.items_reached),
                        in_mission_s=round(max(0.0, airborne - under), 3), under_companion_s=round(under, 3))
+
+
+def _xy(p: Sequence[float]) -> tuple[float, float]:
+    return round(float(p[0]), 2), round(float(p[1]), 2)
+
+
+def takeover_lines(guard: GuardReport) -> list[str]:
+    """The summary's line for each takeover: when, what blocked where, from where the companion flew, for how long
+    and how many cells A* expanded, where and to which item it handed back."""
+    out = []
+    for k in guard.takeovers:
+        back = ("never handed back" if k.handed_back_to is None else
+                f"handed back at ({k.handed_back_at[0]:.1f}, {k.handed_back_at[1]:.1f}) to item {k.handed_back_to}")
+        took = "" if k.duration_s is None else f" for {k.duration_s:.1f} s ({k.cells_expanded} cells expanded)"
+        out.append(f"at {k.t_s:.1f} s: {k.blocked_by} {k.blocked_ahead_m:.1f} m ahead at ({k.at[0]:.1f}, "
+                   f"{k.at[1]:.1f}), taken over at ({k.began_at[0]:.1f}, {k.began_at[1]:.1f}){took}, {back}")
+    return out
+
+
+def setpoints_text(r: FlightReport) -> str:
+    """The summary's words for the setpoint stream: its rate and longest gap, and for a guarded flight over what
+    time (its takeovers: the autopilot flew the rest itself, and the companion streamed nothing then)."""
+    if r.guard is None:
+        return f"setpoints {r.setpoint_rate_hz:.1f} Hz (max gap {r.max_setpoint_gap_s:.3f} s)"
+    if not r.guard.takeovers:
+        return "setpoints: none (the autopilot flew the whole mission itself)"
+    return (f"setpoints {r.setpoint_rate_hz:.1f} Hz over the {r.guard.under_companion_s:.1f} s under the companion "
+            f"(its takeovers; max gap {r.max_setpoint_gap_s:.3f} s)")
 
 
 def _max_speed(track: Sequence[tuple[float, float, float, str]], window_s: float = 0.5) -> float:
