@@ -213,7 +213,7 @@ def at_point(v, point, tol=0.3):
 
 
 def test_a_hold_keeps_the_vehicle_at_its_waypoint_for_its_seconds_of_vehicle_time_then_it_flies_on():
-    plain = flown(None)
+    plain = flown([{"stop": True}, {}])  # stopping at the first waypoint as the held flight does, no hold
     held = flown([{"hold": 6, "source": "line 3"}, {"hold": 4, "source": "line 4"}])
     first, last = at_point(held, (20, 0))
     assert 6.0 <= last - first <= 6.6  # held, counted in vehicle time from arrival

@@ -174,6 +174,7 @@ class Navigator:
         self.stale_after_s = math.inf if options.known_map else options.stale_after_s
         self.planner = Planner(mission, known_map=options.known_map, lookahead_m=mission.planner.lookahead)
         self.acceptance_m = self.planner.acceptance_m  # the planner config's one acceptance radius
+        self.planner.acceptance_for = self.waypoint_acceptance_m  # a waypoint flown through: its item's radius
         self.limits = Limits(mission.vehicle.max_speed, mission.vehicle.max_acceleration)
         self.items = ItemRunner(mission)
         self.t_s = -math.inf  # the newest time the navigator was handed

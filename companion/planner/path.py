@@ -5,7 +5,8 @@ ahead of it; the points it walked that the vehicle has not yet flown past are th
 (`PlannerOutput.path`, which `profile.py` turns into a speed and a setpoint). The committed path is only
 ever walked in free space of the obstacle memory; when a new reading blocks it, it is cut back to the last
 free point before the block (the vehicle brakes for that end). At a waypoint the reference waits for the
-vehicle. Where APF met an obstacle ahead and A* took over, the committed path has a stop.
+vehicle (or, at one flown through, walks on: planner.py). Where APF met an obstacle ahead and A* took over,
+the committed path has a stop.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ class ReferenceWalk:
         self.committed: list[Vec] = []
         self.stops: list[Vec] = []  # committed points where APF met an obstacle ahead and A* took over
         self.awaiting_vehicle = False  # the reference waits at a waypoint for the vehicle
+        self.paused = False  # the reference passed a flown-through waypoint: it walks on at the next call
 
     def restart(self, at: Vec) -> None:
         """A committed path of one point, the reference there: no turn back on the path behind it."""
@@ -62,7 +64,7 @@ class ReferenceWalk:
         """Walk the reference on, one `step` at a time (False: it cannot move now), each step committed, while
         it does not wait for the vehicle and less than the horizon is committed ahead of it; at most max_steps."""
         for _ in range(max_steps):
-            if self.awaiting_vehicle or not self.has_room(pos) or not step():
+            if self.awaiting_vehicle or self.paused or not self.has_room(pos) or not step():
                 return
             if self.ref != self.committed[-1]:
                 self.committed.append(self.ref)

@@ -7,7 +7,12 @@ steps the algorithm's (`Strategy.advance`: APF alone, the hybrid, full-map A* or
 committed path reaches up to `horizon` metres ahead of the vehicle, the braking distance at cruise speed and
 some; offline (an ideal vehicle that reaches each target) it advances one step a call. A waypoint counts
 once the vehicle itself is within `acceptance_m` of it, and at its altitude (`at_altitude`, the navigator's to
-say): the reference waits there until then. Each leg plans on the known obstacles that reach the altitudes it
+say): the reference waits there until then, unless the waypoint is flown through (`Mission.flies_through`: no
+hold, not the last, no altitude change at it): then the reference walks on to the next waypoint at once, so the
+committed path carries on round the turn and the speed profile brakes only as much as the turn needs, and the
+waypoint counts once the vehicle is within `acceptance_m` of it or has flown past it on the committed path
+(`passing`; ArduCopter's fly-through waypoint, AP:ArduCopter/mode_auto.cpp set_next_wp; PX4's acceptance
+radius, PX4:src/modules/navigator/mission_block.cpp). Each leg plans on the known obstacles that reach the altitudes it
 flies through (Mission.leg_band, `_known_for_leg`).
 """
 
@@ -15,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from companion.planner import hybrid_kernels
 from companion.planner.apf import TrapDetector
@@ -27,7 +32,7 @@ from companion.planner.hybrid import Hybrid
 from companion.planner.memory import ObstacleMemory
 from companion.planner.output import Event, PlannerMode, PlannerOutput, PlannerStats, fmt_point
 from companion.planner.path import ReferenceWalk
-from companion.planner.profile import ACCEL_SHARE, REACTION_S
+from companion.planner.profile import ACCEL_SHARE, REACTION_S, project
 from companion.planner.strategy import Strategy
 from companion.world.geometry import RangeScan, Vec, path_length
 from companion.world.mission import Mission
@@ -70,7 +75,13 @@ class Planner:
         t = self.tuning
         self.traps = TrapDetector(cfg.step, t.trap_window, t.trap_progress_ratio, t.trap_stall_ratio)
         self.mode = kind.start_mode
-        self.wp = 0
+        self.wp = 0  # the waypoint the reference flies to (`reached`: the waypoints the vehicle has reached)
+        # which waypoints are flown through without a stop (the mission's; a route handed in flight stops at each)
+        self.through: list[bool] = [mission.flies_through(k) for k in range(len(self.waypoints))]
+        self.passing: list[int] = []  # flown-through waypoints the reference has passed and the vehicle not yet
+        # how near a flown-through waypoint the vehicle must come (the navigator's per-item radius), m
+        self.acceptance_for: Callable[[int], float] | None = None
+        self.t_s = 0.0  # the time of the step in hand (for what the strategies' calls say)
         self.route: list[Vec] = []  # the planned grid path the reference follows in A* mode
         self.route_i = 0  # the reference's index on it
         self.replan_why: str | None = None  # why the route must be planned again before it is followed
@@ -106,14 +117,23 @@ class Planner:
             self.memory.add_scan(pos, yaw_rad, scan)
         self._take_step(t_s, pos)
         ahead = self.walk.ahead(pos)
-        return PlannerOutput(self.ref, self.mode, self.wp, tuple(self.events), ahead, self.walk.stops_ahead(ahead))
+        return PlannerOutput(self.ref, self.mode, self.reached, tuple(self.events), ahead,
+                             self.walk.stops_ahead(ahead))
+
+    @property
+    def reached(self) -> int:
+        """The waypoints the vehicle has reached (`wp` less those the reference flew through ahead of it)."""
+        return self.wp - len(self.passing)
 
     def _take_step(self, t_s: float, pos: Vec) -> None:
         """One step's work after the scan is in the memory: `step` and `coast` share it."""
         walk = self.walk
+        self.t_s = t_s
+        walk.paused = False
         if walk.ref is None:
             walk.restart(pos)
             self._trace()
+        self._pass_waypoints(t_s, pos)  # before the trim, which forgets the points flown past
         walk.trim(pos)
         self.vehicle = pos  # where a replan can start if the reference's pocket closes (see Strategy.plan_to)
         if self.memory.version != self._memory_version:
@@ -125,6 +145,35 @@ class Planner:
             if self.wp < len(self.waypoints) and math.dist(walk.ref, self.goal) < 1e-9:
                 self._reach_waypoint(t_s)
         walk.walk_on(pos, lambda: self._advance(t_s), self.tuning.max_advances)
+
+    def _pass_waypoints(self, t_s: float, pos: Vec) -> None:
+        """The flown-through waypoints the vehicle has now passed: within their acceptance radius, or beyond them
+        on the committed path (the vehicle's nearest point on it is past theirs)."""
+        while self.passing:
+            k = self.passing[0]
+            point = self.waypoints[k]
+            radius = self.acceptance_m if self.acceptance_for is None else self.acceptance_for(k)
+            committed = self.walk.committed
+            i, _ = project(committed, pos)
+            if point not in committed:
+                self._fly_to_passed(t_s)  # the reference restarted short of it (from the vehicle): fly to it again
+                return
+            if math.dist(pos, point) > radius and point in committed[i + 1:]:
+                return
+            self.passing.pop(0)
+            self.say(t_s, f"waypoint {k + 1}/{len(self.waypoints)} reached at {fmt_point(point)}, flown through")
+
+    def _fly_to_passed(self, t_s: float) -> None:
+        """The committed path no longer goes through the first waypoint flown through ahead of the vehicle: the
+        reference flies to it again, as the leg to it (what it planned beyond it is dropped)."""
+        self.wp, self.passing = self.passing[0], []
+        self.route, self.replan_why = [], None
+        if self.mode is PlannerMode.DONE:
+            self.mode = self.strategy.start_mode
+        self.strategy.watch.reset()
+        self.traps.reset()
+        self._known_for_leg(t_s)
+        self.say(t_s, f"the path no longer passes waypoint {self.wp + 1}: flying to it again")
 
     def _advance(self, t_s: float) -> bool:
         """One step of the reference, the algorithm's; False when it cannot move now or the plan is over."""
@@ -146,7 +195,8 @@ class Planner:
         would sense something there is the caller's to know (it has the truth); then `coast` takes them.
         """
         pos = (float(position[0]), float(position[1]))
-        if (max_steps < 1 or self.mode is not PlannerMode.APF or self.walk.awaiting_vehicle or self.ref != pos
+        if (max_steps < 1 or self.mode is not PlannerMode.APF or self.walk.awaiting_vehicle or self.passing
+                or self.ref != pos
                 or self.horizon > self.cfg.step + 1e-9 or self.memory.version != self._memory_version):
             return 0
         step, goal = self.cfg.step, self.goal
@@ -220,6 +270,7 @@ class Planner:
     def extend(self, waypoints: Sequence[Sequence[float]]) -> None:
         """More waypoints after the last (a return to the start), flown with everything sensed so far."""
         self.waypoints.extend((float(w[0]), float(w[1])) for w in waypoints)
+        self.through.extend(False for _ in waypoints)
         self.walk.committed = [self.ref]  # the vehicle is at the reference: no turn back on the path behind it
         if self.mode is PlannerMode.DONE:
             self.mode = self.strategy.start_mode
@@ -231,6 +282,7 @@ class Planner:
         """A new route from where the vehicle is, on everything sensed so far (the guard's takeover from the
         autopilot's own mission, companion/flight/guard.py): the reference restarts at the vehicle."""
         self.waypoints = [(float(w[0]), float(w[1])) for w in waypoints]
+        self.through, self.passing = [False] * len(self.waypoints), []
         self.wp = 0
         self.walk.restart((float(position[0]), float(position[1])))
         self.walk.awaiting_vehicle = False
@@ -251,10 +303,17 @@ class Planner:
     # -- what the strategies call ------------------------------------------------------------------
 
     def arrive_at_waypoint(self) -> None:
-        """The reference is at the waypoint: it waits there until the vehicle is too."""
+        """The reference is at the waypoint: it waits there until the vehicle is too, or, at one flown through,
+        goes on to the next leg now (the walk pauses for this call: the offline vehicle, one step a call, takes
+        the same steps as at a stop), the waypoint counted once the vehicle passes it (`_pass_waypoints`)."""
         self.ref = self.goal
-        self.walk.awaiting_vehicle = True
         self.route = []
+        if self.wp < len(self.through) and self.through[self.wp]:
+            self.passing.append(self.wp)
+            self.walk.paused = True
+            self._next_leg(self.t_s)
+            return
+        self.walk.awaiting_vehicle = True
 
     def set_mode(self, mode: PlannerMode, t_s: float, why: str) -> None:
         if mode is not self.mode:
@@ -277,6 +336,8 @@ class Planner:
         a = self.walk.cut_back_if_blocked(self.memory, pos)
         if a is None:
             return
+        if self.passing and self.waypoints[self.passing[0]] not in self.walk.committed:
+            self._fly_to_passed(t_s)  # cut back before a waypoint the reference flew through
         if self.mode is PlannerMode.DONE:  # the vehicle has not reached the last waypoint after all
             self.mode = self.strategy.start_mode
         if self.mode is PlannerMode.ASTAR:
@@ -287,6 +348,10 @@ class Planner:
 
     def _reach_waypoint(self, t_s: float) -> None:
         self.say(t_s, f"waypoint {self.wp + 1}/{len(self.waypoints)} reached at {fmt_point(self.ref)}")
+        self._next_leg(t_s)
+
+    def _next_leg(self, t_s: float) -> None:
+        """The reference flies to the next waypoint (DONE after the last)."""
         self.wp += 1
         self.strategy.watch.reset()
         self.traps.reset()

@@ -241,8 +241,8 @@ class _Reader:
             # companion's own path goes through it, round what it senses
             if not self.spline_said:
                 self.spline_said = True
-                r.notes.append(f"{item.path}: NAV_SPLINE_WAYPOINT is flown through the point on the companion's "
-                               "own path round obstacles, not on ArduCopter's spline curve")
+                r.notes.append(f"{item.path}: NAV_SPLINE_WAYPOINT is flown through the point without a stop, "
+                               "on the companion's own path round obstacles, not on ArduCopter's spline curve")
             self.waypoint(self.position(item), self.altitude(item), item, _seconds(self, item, 0))
         elif c == C.MAV_CMD_NAV_LOITER_TIME:
             # param1 s at the point (PX4 time_inside; ArduCopter do_loiter_time loiter_time_max); a copter

@@ -422,6 +422,9 @@ class WaypointTask(_Strict):
     leg: list[ItemAction] = Field(default_factory=list, description="take effect in order on the way to it, from "
                                   "when the leg starts (the items between the previous waypoint and this one); "
                                   "those still waiting for a condition when it is reached are dropped")
+    stop: bool = Field(False, description="the vehicle stops at it even with no hold (ArduCopter stops at a "
+                       "waypoint whose next NAV item is not a waypoint or a loiter: a land, a circle, a climb); "
+                       "false: flown through when it may be (Mission.flies_through)")
     reached: list[ItemAction] = Field(default_factory=list, description="take effect once it is reached (the items "
                                       "after the last waypoint)")
 
@@ -477,6 +480,23 @@ class Mission(_Strict):
     def task(self, waypoint: int) -> WaypointTask:
         """What the vehicle does on the way to waypoint `waypoint` (0-based) and at it."""
         return self.tasks[waypoint] if self.tasks is not None and waypoint < len(self.tasks) else WaypointTask()
+
+    def flies_through(self, k: int) -> bool:
+        """Whether waypoint k is flown through without a stop, the next leg started inside its acceptance radius
+        with the speed carried round the turn: every waypoint but the last, unless its task holds there or asks
+        for a stop, or the altitude changes into it or out of it (each leg is planned on what reaches its own
+        altitude band, so the vehicle is at k's altitude before the next leg's map applies). As the autopilots
+        do: ArduCopter flies through a waypoint with no hold whose next NAV item is a waypoint, a spline or a
+        loiter (AP:ArduCopter/mode_auto.cpp set_next_wp; AP:libraries/AC_WPNav/AC_WPNav.cpp, the fast
+        waypoint), PX4 switches to the next item inside the acceptance radius
+        (PX4:src/modules/navigator/mission_block.cpp is_mission_item_reached_or_completed)."""
+        if not 0 <= k < len(self.waypoints) - 1:
+            return False
+        task = self.task(k)
+        if task.hold > 0 or task.stop:
+            return False
+        before = float(self.altitude) if k == 0 else self.altitude_of(k - 1)
+        return before == self.altitude_of(k) == self.altitude_of(k + 1)
 
     def altitude_of(self, i: int) -> float:
         """Waypoint i's altitude above take-off, m (`altitude` for every one without `altitudes`; an index past
