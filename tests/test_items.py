@@ -172,7 +172,10 @@ def test_a_plans_jump_names_its_target_by_do_jump_id(tmp_path):
 @pytest.mark.parametrize("rows, where, says", [
     ([(WP, Z, (30, 0), 15, 10)], "line 4 column 3 (frame)", "above terrain"),
     ([(WP, Z, (30, 0), 15), (179, Z, None, 0, 2)], "line 5 column 4 (command)", "DO_SET_HOME (179) is not supported"),
-    ([(WP, Z, (30, 0), 15), (LAND, Z, None, 0), (TAKEOFF, Z, None, 15)], "line 6", "fly it as two missions"),
+    ([(WP, Z, (30, 0), 15), (LAND, Z, None, 0), (DELAY, (2, 0, 0, 0), None, 0), (TAKEOFF, Z, None, 15)], "line 6",
+     "a NAV_TAKEOFF right after it takes off again"),
+    ([(WP, Z, (30, 0), 15), (LAND, Z, None, 0), (TAKEOFF, Z, None, 0)], "line 6 column 11 (alt)",
+     "a NAV_TAKEOFF after a NAV_LAND needs its altitude"),
     ([(WP, Z, (30, 0), 15), (TAKEOFF, Z, None, 15)], "line 5", "takes off once"),
     ([(TURNS, (2, 0, 0, 0), (30, 0), 15)], "line 4 column 5 (params)", "radius"),
     ([(ROI, (2, 0, 0, 0), None, 0, 2), (WP, Z, (30, 0), 15)], "line 4 column 5 (params)", "DO_SET_ROI mode 2"),

@@ -75,6 +75,9 @@ class FlyingRules:
             self._check_done(out, pos, t)
 
     def _check_done(self, out: PlannerOutput, pos: tuple[float, float], t: float) -> None:
+        if self.nav.landing_due(pos) is not None:  # a landing at a waypoint, to take off again
+            self._go(T.LAND_MIDWAY, t)
+            return
         if not self.nav.arrived(out, pos):
             return
         if self.options.on_finish == "return" and not self.nav.returning:

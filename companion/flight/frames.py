@@ -47,6 +47,7 @@ class FrameRules:
     _asked: Asked
     _ready_setpoints: int
     _hold_at: tuple[float, float] | None
+    takeoff_altitude_m: float  # the machine's: the mission's altitude, or a take-off's after a landing midway
     _hold_accepted: bool
     _landing_for: Landing | None
 
@@ -221,9 +222,10 @@ class FrameRules:
             self._position_climbing(pos, tag, t)
 
     def _position_climbing(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        if self.vehicle.altitude_m >= 0.9 * self.mission.altitude and self.guard is not None:
+        alt = self.takeoff_altitude_m  # the mission's, or a take-off's after a landing at a waypoint
+        if self.vehicle.altitude_m >= 0.9 * alt and self.guard is not None:
             self._go(T.GUARD, t)
-        elif self.vehicle.altitude_m >= 0.9 * self.mission.altitude:
+        elif self.vehicle.altitude_m >= 0.9 * alt:
             self._go(T.AT_ALTITUDE, t)
             self._position_starting_offboard(pos, tag, t)
 

@@ -95,7 +95,8 @@ ON_ENTRY = {P.WAIT_POSITION: "_enter_wait_position", P.WAIT_READINGS: "_enter_wa
             P.SELECT_MODE: "_enter_select_mode", P.ARMING: "_enter_arming", P.TAKING_OFF: "_enter_taking_off",
             P.CLIMBING: "_enter_climbing", P.STARTING_OFFBOARD: "_enter_starting_offboard", P.FLYING: "_enter_flying",
             P.FINISHING: "_enter_finishing", P.LANDING: "_enter_landing", P.GUARDING: "_enter_guarding",
-            P.TAKING_OVER: "_enter_taking_over", P.AVOIDING: "_enter_avoiding", P.HANDING_BACK: "_enter_handing_back"}
+            P.TAKING_OVER: "_enter_taking_over", P.AVOIDING: "_enter_avoiding", P.HANDING_BACK: "_enter_handing_back",
+            P.LANDING_MIDWAY: "_enter_landing_midway"}
 ON_NEWS = {"HEARTBEAT": "_on_heartbeat", "LOCAL_POSITION_NED": "_on_position", "HOME_POSITION": "_on_home",
            "READING": "_on_reading", "REBOOTED": "_on_clock_back", "STATUSTEXT": "_on_statustext"}
 ON_HEARTBEAT = {P.CONNECTING: "_heartbeat_connecting", P.SELECT_MODE: "_heartbeat_selecting",
@@ -104,20 +105,21 @@ ON_HEARTBEAT = {P.CONNECTING: "_heartbeat_connecting", P.SELECT_MODE: "_heartbea
                 P.HOLDING: "_heartbeat_in_offboard", P.FINISHING: "_heartbeat_finishing",
                 P.LANDING: "_heartbeat_landing", P.GUARDING: "_heartbeat_guarding",
                 P.TAKING_OVER: "_heartbeat_taking_over", P.AVOIDING: "_heartbeat_in_offboard",
-                P.HANDING_BACK: "_heartbeat_handing_back"}
+                P.HANDING_BACK: "_heartbeat_handing_back", P.LANDING_MIDWAY: "_heartbeat_landing_midway"}
 ON_POSITION = {P.TAKING_OFF: "_position_taking_off", P.CLIMBING: "_position_climbing",
                P.STARTING_OFFBOARD: "_position_starting_offboard", P.FLYING: "_fly", P.HOLDING: "_fly",
                P.FINISHING: "_position_held", P.LANDING: "_position_held", P.GUARDING: "_position_guarding",
                P.TAKING_OVER: "_position_handing", P.AVOIDING: "_position_avoiding",
-               P.HANDING_BACK: "_position_handing"}
+               P.HANDING_BACK: "_position_handing", P.LANDING_MIDWAY: "_position_held"}
 ON_ANSWER = {(P.CONNECTING, Action.CONNECT): "_answer_connect", (P.ARMING, Action.ARM): "_answer_arm",
              (P.TAKING_OFF, Action.TAKEOFF): "_answer_takeoff",
              **dict.fromkeys([(P.FINISHING, a) for a in (Action.LAND, Action.RTL, Action.HOLD)], "_answer_finish"),
-             **dict.fromkeys([(P.LANDING, a) for a in (Action.LAND, Action.RTL, Action.HOLD)], "_answer_land")}
+             **dict.fromkeys([(P.LANDING, a) for a in (Action.LAND, Action.RTL, Action.HOLD)], "_answer_land"),
+             (P.LANDING_MIDWAY, Action.LAND): "_answer_land"}
 ON_RETRY = {P.ARMING: "_retry_arm", P.WAIT_POSITION: "_retry_home"}
 ON_DEADLINE = {P.SELECT_MODE: "_mode_unchanged", P.WAIT_POSITION: "_no_position", P.WAIT_READINGS: "_no_readings",
                P.ARMING: "_not_armed", P.TAKING_OFF: "_not_taken_off", P.STARTING_OFFBOARD: "_not_offboard",
-               P.LANDING: "_not_disarmed"}
+               P.LANDING: "_not_disarmed", P.LANDING_MIDWAY: "_not_disarmed"}
 
 
 def _vehicle_fact(name: str) -> property:
@@ -326,14 +328,21 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         self._out.append(Run(Action.ARM))
         self._wait(t, ARM_WAIT_S, "the vehicle to arm")
 
+    @property
+    def takeoff_altitude_m(self) -> float:
+        """The take-off's altitude: the mission's, or after a landing at a waypoint the take-off's that follows."""
+        again = self.nav.relaunch_altitude_m()
+        return float(self.mission.altitude) if again is None else float(again)
+
     def _enter_taking_off(self, t: float) -> None:
-        self._say(f"taking off to {self.mission.altitude:g} m ...")
-        self._out.append(Run(Action.TAKEOFF, self.mission.altitude))
+        alt = self.takeoff_altitude_m
+        self._say(f"taking off to {alt:g} m ...")
+        self._out.append(Run(Action.TAKEOFF, alt))
         self._wait(t, 30.0, "the take-off to be accepted")
 
     def _enter_climbing(self, t: float) -> None:
-        m = self.mission
-        self._wait(t, 3.0 * m.altitude / m.vehicle.max_climb_rate + 20.0, f"the mission altitude ({m.altitude:g} m)")
+        alt = self.takeoff_altitude_m
+        self._wait(t, 3.0 * alt / self.mission.vehicle.max_climb_rate + 20.0, f"the mission altitude ({alt:g} m)")
 
     def _enter_starting_offboard(self, t: float) -> None:
         self._say(f"at altitude {self.vehicle.altitude_m:.1f} m: ready for offboard control")
@@ -346,6 +355,29 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
             self.record.fly_start_t = t
             self.nav.start(t)
             self._say(f"offboard control in {self.vehicle.mode}: flying {len(self.mission.waypoints)} waypoint(s)")
+        elif self.nav.relaunch_altitude_m() is not None:  # up again after a landing at a waypoint
+            self.nav.resume(t)
+            self._say(f"offboard control in {self.vehicle.mode} again: flying on to waypoint "
+                      f"{min(self.nav.planner.reached + 1, len(self.mission.waypoints))}")
+
+    def _enter_landing_midway(self, t: float) -> None:
+        """A landing at a waypoint, to take off again: the autopilot's LAND there (the hold setpoint goes on
+        until it takes it), then the disarm it ends with on both autopilots (PX4's land detector and
+        COM_DISARM_LAND, ArduCopter's LAND)."""
+        v = self.vehicle
+        self._say(f"landing at waypoint {self.nav.planner.reached} to take off again ...")
+        self._hold_here()
+        self._out.append(Run(Action.LAND))
+        self._wait(t, 3.0 * max(v.altitude_m, 1.0) / 0.5 + 30.0, "the vehicle to land and disarm")
+
+    def _heartbeat_landing_midway(self, t: float, was_armed: bool) -> None:
+        if self.vehicle.armed:
+            return
+        if not self.vehicle.low:
+            self._fell(t)
+            return
+        self._event(t, "landed and disarmed at the waypoint: arming to take off again")
+        self._go(T.LANDED_MIDWAY, t)
 
     def _enter_finishing(self, t: float) -> None:
         pos, how = self.vehicle.position, self.options.on_finish

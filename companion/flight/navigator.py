@@ -92,6 +92,9 @@ class ItemRunner:
         self.speed_m_s: float | None = None  # DO_CHANGE_SPEED's (None: vehicle.max_speed)
         self.heading_rad: float | None = None  # CONDITION_YAW's
         self.roi: tuple[float, float] | None = None  # DO_SET_ROI's point
+        # a landing at a waypoint to take off again (land_and_take_off): its index and when it is due (after the
+        # hold); the next leg starts only once the vehicle is back up (`relaunched`)
+        self.touchdown: tuple[int, float] | None = None
         self.commands: list[tuple[float, DeviceCommand]] = []  # device commands reached, with the time
         self.events: list[tuple[float, str]] = []  # what it did, for the flight's events (taken by the Navigator)
 
@@ -136,8 +139,24 @@ class ItemRunner:
             at = self.mission.waypoints[k]
             self.hold = Hold((float(at[0]), float(at[1])), start_s)
             self.events.append((t_s, f"holding {task.hold:g} s at waypoint {k + 1} ({task.source})"))
-        if k + 1 < len(self.mission.waypoints):
+        if task.land_and_take_off is not None and k + 1 < len(self.mission.waypoints):
+            self.touchdown, self.leg_t_s = (k, start_s), None
+            self.events.append((t_s, f"waypoint {k + 1}: landing there once reached, then taking off again to "
+                                     f"{task.land_and_take_off:g} m ({task.source})"))
+        elif k + 1 < len(self.mission.waypoints):
             self._leg(k + 1, start_s)
+
+    def landing_due(self, t_s: float) -> int | None:
+        """The waypoint to land at now (its hold done), None: none."""
+        if self.touchdown is None or t_s < self.touchdown[1]:
+            return None
+        return self.touchdown[0]
+
+    def relaunched(self, t_s: float) -> None:
+        """Back up after a landing at a waypoint: the next leg starts now."""
+        if self.touchdown is not None:
+            k, self.touchdown = self.touchdown[0], None
+            self._leg(k + 1, t_s)
 
     def _act(self, act: ItemAction, t_s: float, yaw_rad: float) -> None:
         said = f"{act.source}: "
@@ -332,6 +351,28 @@ class Navigator:
         last = len(self.planner.waypoints) - 1
         return (out.mode is PlannerMode.DONE and self.items.holding(self.t_s) is None
                 and math.dist(pos, self.planner.waypoints[-1]) <= self.waypoint_acceptance_m(last))
+
+    def landing_due(self, pos: tuple[float, float]) -> int | None:
+        """A waypoint to land at and take off again from, reached, its hold done and the vehicle there (None:
+        none): the machine lands there (LANDING_MIDWAY)."""
+        k = self.items.landing_due(self.t_s)
+        if k is None or math.dist(pos, self.mission.waypoints[k]) > self.waypoint_acceptance_m(k):
+            return None
+        return k
+
+    def relaunch_altitude_m(self) -> float | None:
+        """The altitude of the take-off after a landing at a waypoint (None: no landing under way)."""
+        due = self.items.touchdown
+        return None if due is None else self.mission.task(due[0]).land_and_take_off
+
+    def resume(self, t: float) -> None:
+        """In offboard again after a landing at a waypoint and the take-off: the next leg starts now, with its
+        progress watch (the time on the ground is no stall) and no speed carried from before the landing."""
+        self.items.relaunched(t)
+        self.progress = Progress(self.planner.reached, math.inf, t)
+        self.visited = set()
+        self.last_speed = None
+        self.planned_t = None  # plan at once from where the vehicle climbed to
 
     def return_target(self, pos: tuple[float, float], flavour: str) -> tuple[tuple[float, float], str]:
         """--on-finish return: where to, and its name. The nearest rally point as the autopilot's own RTL picks

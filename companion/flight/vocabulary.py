@@ -8,6 +8,8 @@ The phases and what moves them (`TRANSITIONS` is the complete list; any other pa
     --at altitude--> STARTING_OFFBOARD --offboard mode--> FLYING <--stale / fresh readings--> HOLDING
     FLYING --last waypoint--> FINISHING --land / rtl accepted--> LANDING --disarmed--> FINISHED
                               FINISHING --hold accepted--> FINISHED
+    FLYING --a waypoint to land at and take off again from--> LANDING_MIDWAY --disarmed there--> SELECT_MODE
+    (and on as at the start: arming, the take-off to the mission's next altitude, offboard, FLYING again)
 
 and, guarding the autopilot's own mission (companion/flight/guard.py decides when):
 
@@ -61,6 +63,7 @@ class Phase(enum.Enum):
     HOLDING = "holding"  # obstacle readings stale: hold in offboard until they are fresh
     FINISHING = "finishing"  # land, hold or return asked of the autopilot
     LANDING = "landing"  # the autopilot lands (or returns); waiting for the disarm
+    LANDING_MIDWAY = "landing-midway"  # the autopilot lands at a waypoint of the mission, to take off again
     # guarding the autopilot's own mission
     GUARDING = "guarding"  # the autopilot flies its mission (AUTO / Mission mode); the companion watches its path
     TAKING_OVER = "taking-over"  # the path is blocked: hold setpoints streaming, offboard mode asked
@@ -112,6 +115,8 @@ class Trigger(enum.Enum):
     BLOCKED = "the mission's path is blocked ahead"
     REJOINED = "past the obstacle, the mission's path clear"
     IN_MISSION = "back in the mission's mode"
+    LAND_MIDWAY = "a waypoint to land at and take off again from"
+    LANDED_MIDWAY = "disarmed on the ground at the mission's landing, to take off again"
 
 
 P, T = Phase, Trigger
@@ -153,6 +158,12 @@ TRANSITIONS: dict[tuple[Phase, Trigger], Phase] = {
     **{(p, T.INTERRUPT): P.INTERRUPTED for p in GUARDED},
     **{(p, T.FOREIGN_MODE): P.HANDED_OVER for p in GUARDED},
     **{(p, T.FELL): P.FAILED for p in GUARDED},
+    # a landing at a waypoint, and the take-off again (a NAV_LAND then a NAV_TAKEOFF mid-mission)
+    (P.FLYING, T.LAND_MIDWAY): P.LANDING_MIDWAY,
+    (P.LANDING_MIDWAY, T.LANDED_MIDWAY): P.SELECT_MODE,
+    (P.LANDING_MIDWAY, T.FAULT): P.LANDING,
+    (P.LANDING_MIDWAY, T.INTERRUPT): P.LANDING,
+    (P.LANDING_MIDWAY, T.FELL): P.FAILED,
 }
 
 
@@ -226,6 +237,8 @@ ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
                                        "failsafe; the guard stopped (no setpoints, no takeover)") for p in GUARDED},
     **{(p, T.FELL): EndingText(f"the vehicle disarmed in flight while {p.value} (a collision, a kill switch or a "
                                "failsafe)", DISARMED_UP) for p in GUARDED},
+    (P.LANDING_MIDWAY, T.FELL): EndingText("the vehicle disarmed {altitude_m:.1f} m above the ground while landing "
+                                           "at a waypoint (a collision, a kill switch or a failsafe)", DISARMED_UP),
 }
 
 

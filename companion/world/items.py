@@ -115,7 +115,8 @@ class Route:
     ended: Item | None = None  # the NAV_LAND, NAV_RETURN_TO_LAUNCH or NAV_LOITER_UNLIM the mission ends with
 
     def has_tasks(self) -> bool:
-        return any(t.get("hold") or t.get("acceptance") or t["leg"] or t["reached"] for t in self.tasks)
+        return any(t.get("hold") or t.get("acceptance") or t.get("land_and_take_off") or t["leg"] or t["reached"]
+                   for t in self.tasks)
 
 
 class _Reader:
@@ -222,9 +223,12 @@ class _Reader:
     def read(self, item: Item) -> None:
         """One item, as the module docstring and docs/missions.md say. The jumps are `run`'s."""
         c, r, p = item.command, self.route, item.param
+        if r.ended is not None and c == C.MAV_CMD_NAV_TAKEOFF and r.ended.command == C.MAV_CMD_NAV_LAND:
+            self.relaunch(item)
+            return
         if r.ended is not None:
-            again = " (a landing and a take-off again is not flown yet: fly it as two missions)" \
-                if c == C.MAV_CMD_NAV_TAKEOFF and r.ended.command == C.MAV_CMD_NAV_LAND else ""
+            again = " (a NAV_TAKEOFF right after it takes off again; no item between them)" \
+                if r.ended.command == C.MAV_CMD_NAV_LAND else ""
             raise MissionError(self.source, item.path, f"an item after {command_name(r.ended.command)} at "
                                f"{r.ended.path}: the mission ends there{again}", has_value=False)
         if c == C.MAV_CMD_NAV_WAYPOINT:
@@ -315,6 +319,29 @@ class _Reader:
             r.takeoff = (self.altitude(item), item)
         if item.has_position and _metres(self.ref, self.home, self.position(item)) > 1.0:
             r.notes.append(f"{item.path}: the take-off's position is ignored: the vehicle climbs where it stands")
+
+    def relaunch(self, item: Item) -> None:
+        """A NAV_TAKEOFF right after a NAV_LAND: the mission lands at the landing's waypoint and takes off again
+        there to the take-off's altitude, then flies on. ArduCopter disarms on touchdown unless MIS_OPTIONS bit 2
+        is set, then takes off again at a NAV_TAKEOFF (AP:libraries/AP_Mission/AP_Mission.cpp
+        continue_after_land_check_for_takeoff; mode_auto.cpp verify_land); PX4 stays armed, landed mid-mission,
+        and flies the take-off (PX4:src/modules/commander/Commander.cpp handleAutoDisarm). The companion lands
+        with the autopilot's LAND, which disarms on both, and arms and takes off again as at the start."""
+        r = self.route
+        land = r.ended
+        if not r.waypoints:  # a landing where it took off: a waypoint there to land at
+            self.waypoint(self.here(), self.altitude(_no_position(land)), land)
+        self.check_frame(item)
+        if not item.params[6]:
+            raise MissionError(self.source, item.at("alt"), "a NAV_TAKEOFF after a NAV_LAND needs its altitude (the "
+                               "take-off's, above home)", item.params[6])
+        r.tasks[-1]["land_and_take_off"] = self.altitude(item)
+        r.ended = None
+        if self.leg:  # the items between the waypoint and the landing: once there, before it lands
+            r.tasks[-1]["reached"] = r.tasks[-1]["reached"] + self.leg
+            self.leg, self.after_s, self.within_m = [], 0.0, None
+        if item.has_position and _metres(self.ref, r.waypoints[-1], self.position(item)) > 1.0:
+            r.notes.append(f"{item.path}: the take-off's position is ignored: the vehicle climbs where it landed")
 
     def circle(self, item: Item) -> None:
         """NAV_LOITER_TURNS: param1 turns, param3 radius m (negative: counter-clockwise), about the position;

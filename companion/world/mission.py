@@ -425,6 +425,9 @@ class WaypointTask(_Strict):
     stop: bool = Field(False, description="the vehicle stops at it even with no hold (ArduCopter stops at a "
                        "waypoint whose next NAV item is not a waypoint or a loiter: a land, a circle, a climb); "
                        "false: flown through when it may be (Mission.flies_through)")
+    land_and_take_off: Finite | None = Field(
+        None, gt=0, le=500, description="land at the waypoint once reached (after its hold) and take off again to "
+        "this altitude above take-off, m, then fly on (a NAV_LAND then a NAV_TAKEOFF mid-mission); none: no landing")
     reached: list[ItemAction] = Field(default_factory=list, description="take effect once it is reached (the items "
                                       "after the last waypoint)")
 
@@ -493,7 +496,7 @@ class Mission(_Strict):
         if not 0 <= k < len(self.waypoints) - 1:
             return False
         task = self.task(k)
-        if task.hold > 0 or task.stop:
+        if task.hold > 0 or task.stop or task.land_and_take_off is not None:
             return False
         before = float(self.altitude) if k == 0 else self.altitude_of(k - 1)
         return before == self.altitude_of(k) == self.altitude_of(k + 1)
@@ -509,6 +512,8 @@ class Mission(_Strict):
         """The altitudes the vehicle flies through on the leg to waypoint i, m (low, high): from the one before
         (the take-off altitude `altitude` for the first leg) to waypoint i's."""
         before = float(self.altitude) if i == 0 else self.altitude_of(i - 1)
+        if i > 0 and (relaunch := self.task(i - 1).land_and_take_off) is not None:
+            before = float(relaunch)  # landed at the waypoint before: the leg starts at the take-off's altitude
         return min(before, self.altitude_of(i)), max(before, self.altitude_of(i))
 
     def vertical_limits(self, autopilot: str) -> VerticalLimits:

@@ -464,6 +464,9 @@ def _route_rows(doc: dict[str, Any], mission: Mission, points: list[tuple[float,
         rows.append((WAYPOINT, relative, (task.hold, task.acceptance or 0, 0, 0), lat, lon,
                      mission.altitude_of(k)))
         actions(task.reached, given.get("reached") or [])
+        if task.land_and_take_off is not None:  # land here and take off again (items.py, _Reader.relaunch)
+            rows.append((LAND, relative, (0, 0, 0, 0), 0, 0, 0))
+            rows.append((TAKEOFF, relative, (0, 0, 0, 0), 0, 0, task.land_and_take_off))
     return rows
 
 
