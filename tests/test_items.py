@@ -91,8 +91,13 @@ def test_loiters_hold_at_their_point_and_an_unlimited_one_ends_the_mission(tmp_p
     m = load(wpl(tmp_path, (TIME, (12, 0, 5, 0), (20, 0), 15), (TO_ALT, Z, (20, 10), 30), (UNLIM, Z, (0, 10), 0)))
     assert m.tasks[0].hold == 12 and m.altitudes[1] == 30 and m.altitudes[2] == 30
     assert near(m.waypoints[2], (0, 10))
+    assert m.finish == "hold"  # it holds there for good: the companion ends with the autopilot's hold
     _, words = said(wpl(tmp_path, (UNLIM, Z, (0, 10), 15)))
-    assert any("line 4: NAV_LOITER_UNLIM" in w and "--on-finish hold" in w for w in words), words
+    assert any("line 4: NAV_LOITER_UNLIM" in w and "autopilot's hold" in w for w in words), words
+    # a waypoint and then the loiter at that very point: one waypoint, held there
+    m = load(wpl(tmp_path, (WP, Z, (20, 0), 15), (UNLIM, Z, (20, 0), 15)))
+    assert len(m.waypoints) == 1 and m.finish == "hold"
+    assert load(wpl(tmp_path, (WP, Z, (20, 0), 15), (LAND, Z, None, 0))).finish is None
     with pytest.raises(MissionError, match=r"line 5: an item after MAV_CMD_NAV_LOITER_UNLIM \(17\) at line 4"):
         load_mission(wpl(tmp_path, (UNLIM, Z, (0, 10), 15), (WP, Z, (20, 10), 15)))
 

@@ -114,10 +114,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stall", type=float, default=60.0, metavar="S",
                    help="a flight that reaches no waypoint, shortens its planned path and flies over no new "
                         "ground for S seconds of vehicle time is stuck and lands (default 60)")
-    p.add_argument("--on-finish", choices=["land", "hold", "rtl", "return"], default="land",
+    p.add_argument("--on-finish", choices=["land", "hold", "rtl", "return"], default=None,
                    help="after the last waypoint: land there (default), hold there, rtl (the autopilot's own "
                         "return, a straight line home), or return (fly back to the start round what the planner "
-                        "knows, then land)")
+                        "knows, then land); a mission that ends in NAV_LOITER_UNLIM holds by default")
     p.add_argument("--position-only", action="store_true",
                    help="send position-only setpoints (type_mask 3576) instead of position + velocity "
                         "feed-forward (3520), for autopilots that take no velocity")
@@ -255,7 +255,9 @@ def run(args: argparse.Namespace) -> int:
         log = Path(args.log) if args.log else default_log_path("logs", mission.name, time.time())
     from companion.flight.shell import FlyOptions  # noqa: PLC0415 - the asyncio shell: when a flight starts (cli.py)
 
-    machine = MachineOptions(known_map=args.known_map, virtual_sensor=args.virtual_sensor, on_finish=args.on_finish,
+    # the mission's own end (a NAV_LOITER_UNLIM holds for good) unless the command line says otherwise
+    on_finish = args.on_finish or mission.finish or "land"
+    machine = MachineOptions(known_map=args.known_map, virtual_sensor=args.virtual_sensor, on_finish=on_finish,
                              timeout_s=args.timeout, link_timeout_s=args.link_timeout, stall_s=args.stall,
                              feed_forward=not args.position_only, yaw_along_path=args.yaw_along_path,
                              where=args.connect or "the built-in sim")

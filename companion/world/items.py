@@ -253,10 +253,16 @@ class _Reader:
             # loiters on the point, whatever param3's radius (ArduCopter do_loiter_unlimited)
             self.waypoint(self.position(item), self.altitude(item), item, _seconds(self, item, 0))
         elif c == C.MAV_CMD_NAV_LOITER_UNLIM:
-            self.waypoint(self.position(item), self.altitude(item), item)
+            # both autopilots fly to the point and hover there for good (ArduCopter do_loiter_unlimited,
+            # verify_loiter_unlimited never completes; PX4 NAV_CMD_LOITER_UNLIMITED): the mission ends holding
+            # there (Mission.finish), unless the waypoint before is that very point at that altitude
+            point, altitude = self.position(item), self.altitude(item)
+            if not r.waypoints or self.leg or _metres(self.ref, r.waypoints[-1], point) > SAME_POINT_M \
+                    or abs(r.altitudes[-1] - altitude) > SAME_POINT_M:
+                self.waypoint(point, altitude, item)
             r.ended = item
             r.notes.append(f"{item.path}: NAV_LOITER_UNLIM: the mission ends holding there for good; the companion "
-                           "ends as --on-finish says (it lands by default: give --on-finish hold to keep holding)")
+                           "ends handing the vehicle the autopilot's hold there (an --on-finish given says otherwise)")
         elif c == C.MAV_CMD_NAV_LOITER_TO_ALT:
             # to the point, then climb or descend there to the altitude (ArduCopter do_loiter_to_alt; PX4
             # NAV_CMD_LOITER_TO_ALT): a waypoint at the new altitude

@@ -469,6 +469,10 @@ class Mission(_Strict):
     faults: Faults | None = Field(None, description="faults the built-in sim injects (for tests); none by default")
     rally_points: list[RallyPoint] = Field(default_factory=list, description="where a return may go instead of "
                                            "home: the nearest one (see Mission.nearest_rally)")
+    finish: Literal["hold"] | None = Field(
+        None, description="how the mission's own items end it: hold (a NAV_LOITER_UNLIM last: the vehicle holds "
+        "there for good, and the companion ends handing it the autopilot's hold); none: as `fly --on-finish` says "
+        "(it lands by default). An --on-finish given on the command line wins")
     tasks: list[WaypointTask] | None = Field(
         None, description="what the vehicle does on the way to and at each waypoint, in the order of `waypoints` "
         "(holds, speed and heading changes, commands for the autopilot: a QGC plan's or Mission Planner file's items); "

@@ -306,6 +306,8 @@ def _document(items: list[Item], home: dict[str, float], source: str, name: str,
         where[f"$.waypoints[{k}]"] = it.at("lat") if it.has_position else it.path
         where[f"$.altitudes[{k}]"] = where[f"$.tasks[{k}]"] = it.path
     where["$.altitude"] = flown.sources[0].at("alt")
+    if flown.ended is not None and flown.ended.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM:
+        doc["finish"] = "hold"  # it holds there for good (items.py)
     if flown.has_tasks():
         doc["tasks"] = flown.tasks
         for k, task in enumerate(flown.tasks):
@@ -490,7 +492,11 @@ def plan_from(doc: dict[str, Any], mission: Mission) -> tuple[dict[str, Any], li
     items = [item(1, TAKEOFF, *start, alt)]
     items += [item(n, command, lat, lon, z, params, frame)
               for n, (command, frame, params, lat, lon, z) in enumerate(_route_rows(doc, mission, points), 2)]
-    items.append(item(len(items) + 1, LAND, points[-1][0], points[-1][1], 0))
+    if mission.finish == "hold":  # it ends holding at the last waypoint for good
+        items.append(item(len(items) + 1, mavlink.MAV_CMD_NAV_LOITER_UNLIM, points[-1][0], points[-1][1],
+                          mission.altitude_of(len(points) - 1)))
+    else:
+        items.append(item(len(items) + 1, LAND, points[-1][0], points[-1][1], 0))
     polygons, circles = [], []
     world_doc = doc.get("world", {})
     fence = mission.world.fence
@@ -560,7 +566,11 @@ def waypoints_from(doc: dict[str, Any], mission: Mission) -> tuple[str, list[str
     rows = [(0, 1, amsl, WAYPOINT, none, *start, home.alt), (1, 0, relative, TAKEOFF, none, 0.0, 0.0, alt)]
     rows += [(n, 0, frame, command, params, lat, lon, z)
              for n, (command, frame, params, lat, lon, z) in enumerate(_route_rows(doc, mission, points), 2)]
-    rows.append((len(rows), 0, relative, LAND, none, points[-1][0], points[-1][1], 0.0))
+    if mission.finish == "hold":  # it ends holding at the last waypoint for good
+        rows.append((len(rows), 0, relative, mavlink.MAV_CMD_NAV_LOITER_UNLIM, none, points[-1][0], points[-1][1],
+                     mission.altitude_of(len(points) - 1)))
+    else:
+        rows.append((len(rows), 0, relative, LAND, none, points[-1][0], points[-1][1], 0.0))
     lines = ["QGC WPL 110"] + ["\t".join(map(repr, (i, cur, frame, cmd, *map(float, params), float(lat), float(lon),
                                                     float(z), 1)))
                                for i, cur, frame, cmd, params, lat, lon, z in rows]
