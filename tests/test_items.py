@@ -115,6 +115,7 @@ def test_loiter_turns_is_a_circle_of_its_radius_and_turns_from_the_point_nearest
     chord = max(math.dist(a, b) for a, b in zip(circle, circle[1:], strict=False))
     sagitta = abs(radius) - math.sqrt(radius ** 2 - (chord / 2) ** 2)
     assert sagitta <= 0.25 + 1e-6 and all(a == 20 for a in m.altitudes[1:-1])
+    assert all(m.flies_through(k) for k in range(2, len(m.waypoints) - 1))  # round without a stop
 
 
 def test_a_delay_holds_where_the_vehicle_is_and_a_time_of_day_is_refused(tmp_path):
@@ -457,6 +458,10 @@ async def test_the_circle_example_flies_round_the_mast_against_the_built_in_sim(
     bearings = [math.atan2(s.y_m, s.x_m - 45) for s in circling]
     swept = sum(math.remainder(b - a, 2 * math.pi) for a, b in zip(bearings, bearings[1:], strict=False))
     assert swept > 2 * 2 * math.pi - 0.5  # twice round, clockwise
+    # round without a stop at each chord, near the speed the radius allows (sqrt(2.1 m/s^2 x 15 m) is above
+    # max_speed 5 m/s): measured 3.3 m/s in vehicle time (2.2 m/s when each chord point was a stop)
+    mean_speed = swept * 15.0 / (circling[-1].t_s - circling[0].t_s)
+    assert mean_speed > 2.8, mean_speed
 
 
 def test_a_relative_heading_turns_from_the_heading_then_and_a_speed_above_the_vehicles_is_its_limit():

@@ -40,8 +40,13 @@ TERRAIN_FRAMES = (C.MAV_FRAME_GLOBAL_TERRAIN_ALT, C.MAV_FRAME_GLOBAL_TERRAIN_ALT
 
 MAX_WAYPOINTS = 10_000  # what a file may unroll to (DO_JUMP, NAV_LOITER_TURNS): the model's 10,000-waypoint missions
 MAX_ITEMS_RUN = 100_000  # items read while unrolling jumps: a jump loop with no waypoint in it stops here
-CIRCLE_SAGITTA_M = 0.25  # a NAV_LOITER_TURNS circle is flown as chords cutting no deeper inside it than this
-CIRCLE_CHORDS = (8, 72)  # chords per turn, at least and at most
+# a NAV_LOITER_TURNS circle is flown as chords a little longer than the speed profile's CORNER_WINDOW_M (1.5 m,
+# companion/planner/profile.py), over which it measures a turn: so that each window holds one vertex, whose turn
+# (chord / radius) gives the profile's corner radius close to the circle's (1.5 / 1.65 of it), and the vehicle
+# goes round at about the speed the radius allows, sqrt(a r), a the profile's share of vehicle.max_acceleration.
+# Shorter chords put two vertices in a window (half the radius: slower); longer ones, one sharper vertex
+CIRCLE_CHORD_M = 1.65
+CIRCLE_CHORDS = (8, 720)  # chords per turn, at least and at most
 SAME_POINT_M = 0.01
 
 # The items that only make the autopilot act (a gripper, a camera, ...): recorded with their parameters as a
@@ -351,9 +356,10 @@ class _Reader:
 
     def circle(self, item: Item) -> None:
         """NAV_LOITER_TURNS: param1 turns, param3 radius m (negative: counter-clockwise), about the position;
-        flown as chords of that circle, avoided like any leg: from the circle's point nearest the vehicle, the
-        turns round, and on from there; each point on the way round is reached within half a chord, so that the
-        vehicle slows less at each (2 turns of 15 m: 145 s instead of 213 s, no nearer the centre)
+        flown as chords of that circle (CIRCLE_CHORD_M), avoided like any leg: from the circle's point nearest the
+        vehicle, the turns round, and on from there; each point on the way round is flown through (no hold, the
+        altitude the same: Mission.flies_through), counted within half a chord, so the vehicle goes round at about
+        the speed the radius allows
         (AP:ArduCopter/mode_auto.cpp do_circle, circle_movetoedge_start; PX4 accepts no LOITER_TURNS for a
         multicopter, PX4:src/modules/mavlink/mavlink_mission.cpp)."""
         turns, radius = item.param(0), item.param(2)
@@ -366,8 +372,7 @@ class _Reader:
         x, y = self.ref.project(*_ll(self.here()))
         r = abs(radius)
         start = math.atan2(y - centre[1], x - centre[0]) if math.dist((x, y), centre) > SAME_POINT_M else 0.0
-        chords = min(max(math.ceil(math.pi / math.acos(max(1.0 - CIRCLE_SAGITTA_M / r, -1.0))), CIRCLE_CHORDS[0]),
-                     CIRCLE_CHORDS[1])
+        chords = min(max(math.floor(2.0 * math.pi * r / CIRCLE_CHORD_M), CIRCLE_CHORDS[0]), CIRCLE_CHORDS[1])
         n = math.ceil(turns * chords - 1e-9)
         if n > MAX_WAYPOINTS:
             raise MissionError(self.source, item.at("params"), f"{turns:g} turns make {n:,} waypoints, more than the "
