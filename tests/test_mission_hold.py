@@ -16,12 +16,14 @@ def unlimited(tmp_path):
 
 
 @pytest.mark.flight
-@pytest.mark.parametrize("given, ends", [(None, "holding in"), ("land", "landed and disarmed")])
+@pytest.mark.parametrize("given, ends, flavour", [(None, "holding in", "ardupilot"),
+                                                  ("land", "landed and disarmed", "ardupilot"),
+                                                  pytest.param(None, "holding in", "px4", marks=pytest.mark.slow)])
 def test_a_mission_ending_in_an_unlimited_loiter_ends_holding_there_unless_told_otherwise(tmp_path, capsys, given,
-                                                                                           ends):
+                                                                                           ends, flavour):
     path = unlimited(tmp_path)
     report = tmp_path / "r.json"
-    args = ["fly", str(path), "-q", "--no-log", "--report", str(report), "--autopilot", "ardupilot"]
+    args = ["fly", str(path), "-q", "--no-log", "--report", str(report), "--autopilot", flavour]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         code = main(args + (["--on-finish", given] if given else []))

@@ -3,7 +3,8 @@ transects from 15 to 25 m), over a 20 m building the plan knows nothing of (a pl
 this one is sensed in flight): the 25 m transects fly straight over it, undeflected, and every waypoint is reached
 at its altitude. The same building 30 m tall is in their band and is flown round (the check can fail).
 
-Offline (`run_offline`) and one flight against the built-in sim (ArduPilot), the one that proves the feature."""
+Offline (`run_offline`) and one flight against the built-in sim (ArduPilot: the one that proves the feature; PX4
+with -m slow)."""
 
 import asyncio
 import warnings
@@ -56,11 +57,12 @@ def test_a_building_lower_than_a_legs_band_does_not_deflect_it_offline(height_m,
 
 
 @pytest.mark.flight
-async def test_the_survey_flies_each_transect_at_its_altitude_over_the_lower_building(tmp_path):
+@pytest.mark.parametrize("flavour", ["ardupilot", pytest.param("px4", marks=pytest.mark.slow)])
+async def test_the_survey_flies_each_transect_at_its_altitude_over_the_lower_building(tmp_path, flavour):
     mission = survey(20)
     port = free_port()
     # the sim's world has the building; the companion's mission (the plan) does not: it is sensed, or not, in flight
-    sim = await SimShell.start(mission, "ardupilot", out=[f"udpout:127.0.0.1:{port}"], speedup=20.0, lockstep=True,
+    sim = await SimShell.start(mission, flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=20.0, lockstep=True,
                                arm_delay_s=1.0)
     try:
         with warnings.catch_warnings():

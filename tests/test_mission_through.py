@@ -70,3 +70,19 @@ def test_a_stop_hold_or_altitude_change_still_stops():
     track = fly(stop)
     assert track[-1][3] == 2
     assert min(near(track, (50, 0))) < 0.35
+
+
+def test_a_waypoint_the_reference_flew_through_is_flown_to_again_when_a_new_obstacle_cuts_the_path_before_it():
+    m = mission([[30, 0], [30, 30]])
+    planner = Planner(m, lookahead_m=m.planner.lookahead)
+    for k in range(40):  # the vehicle at (22, 0): the reference walks on past the waypoint, 8 m ahead, and round
+        out = planner.step(k * DT, (22.0, 0.0))
+    assert planner.passing == [0] and out.waypoint_index == 0 and planner.wp == 1
+    # an obstacle appears between the vehicle and the waypoint: the path is cut back short of the waypoint
+    box = parse_mission({"name": "b", "start": [0, 0], "waypoints": [[1, 1]], "altitude": 10,
+                         "world": {"bounds": [[-20, -20], [120, 120]],
+                                   "obstacles": [{"type": "box", "min": [25, -3], "max": [27, 3], "known": True}]}})
+    planner.memory.set_known(box.shapes(known_only=True))
+    out = planner.step(40 * DT, (22.0, 0.0))
+    assert planner.wp == 0 and planner.passing == [] and out.waypoint_index == 0
+    assert any("no longer passes waypoint 1" in text for _, text in out.events)
