@@ -17,7 +17,8 @@ def unlimited(tmp_path):
 
 @pytest.mark.flight
 @pytest.mark.parametrize("given, ends, flavour", [(None, "holding in", "ardupilot"),
-                                                  ("land", "landed and disarmed", "ardupilot"),
+                                                  pytest.param("land", "landed and disarmed", "ardupilot",
+                                                               marks=pytest.mark.slow),  # as every other mission
                                                   pytest.param(None, "holding in", "px4", marks=pytest.mark.slow)])
 def test_a_mission_ending_in_an_unlimited_loiter_ends_holding_there_unless_told_otherwise(tmp_path, capsys, given,
                                                                                            ends, flavour):
