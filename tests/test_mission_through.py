@@ -8,6 +8,7 @@ velocity (vehicle time only)."""
 
 import math
 
+from companion.flight.navigator import ItemRunner
 from companion.planner import Planner
 from companion.planner.profile import Limits, SpeedProfile
 from companion.world.mission import parse_mission
@@ -86,3 +87,16 @@ def test_a_waypoint_the_reference_flew_through_is_flown_to_again_when_a_new_obst
     out = planner.step(40 * DT, (22.0, 0.0))
     assert planner.wp == 0 and planner.passing == [] and out.waypoint_index == 0
     assert any("no longer passes waypoint 1" in text for _, text in out.events)
+
+
+def test_the_items_of_a_leg_flown_in_no_time_take_effect_when_both_waypoints_count_at_once():
+    # a waypoint flown through onto one at the same point (a NAV_DELAY after it, with an ROI between): the vehicle
+    # counts both at once, and the ROI of the leg between them still takes effect, as it does at a stop
+    m = mission([[30, 0], [30, 0], [60, 0]], tasks=[
+        {}, {"hold": 2, "leg": [{"kind": "roi", "at": [40, 10], "source": "line 5"}]}, {}])
+    assert m.flies_through(0)
+    items = ItemRunner(m)
+    items.start(0.0)
+    items.update(10.0, (30.0, 0.0), 2, 0.0)
+    assert items.roi == (40.0, 10.0)
+    assert not any("dropped" in text for _, text in items.events)

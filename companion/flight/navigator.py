@@ -112,8 +112,12 @@ class ItemRunner:
     def update(self, t_s: float, pos: tuple[float, float], reached: int, yaw_rad: float) -> None:
         """The planner has reached `reached` waypoints by t_s, the vehicle at pos with heading yaw_rad."""
         while self.reached < min(reached, len(self.mission.waypoints)):
-            self._arrive(self.reached, t_s, yaw_rad)
+            self._arrive(self.reached, t_s, yaw_rad, pos)
             self.reached += 1
+        self._take_due(t_s, pos, yaw_rad)
+
+    def _take_due(self, t_s: float, pos: tuple[float, float], yaw_rad: float) -> None:
+        """The leg's items whose conditions are met by t_s with the vehicle at pos, in order."""
         if self.leg_t_s is None or t_s < self.leg_t_s:
             return
         if not self.leg_started:  # a new leg starts with the default heading (the ROI stays)
@@ -125,8 +129,10 @@ class ItemRunner:
                 return
             self._act(self.waiting.pop(0), t_s, yaw_rad)
 
-    def _arrive(self, k: int, t_s: float, yaw_rad: float) -> None:
+    def _arrive(self, k: int, t_s: float, yaw_rad: float, pos: tuple[float, float]) -> None:
         task = self.mission.task(k)
+        # a leg flown in no time (a waypoint flown through onto one at the same point): what is due takes effect
+        self._take_due(t_s, pos, yaw_rad)
         if self.waiting:
             self.events.append((t_s, f"waypoint {k + 1} reached before {len(self.waiting)} item(s) of its leg took "
                                      f"effect ({self.waiting[0].source} first): dropped, as the autopilot drops them"))
