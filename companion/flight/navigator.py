@@ -79,7 +79,10 @@ class ItemRunner:
       CONDITION_YAW the nose's heading until the next leg starts (AP:ArduCopter/mode_auto.cpp do_yaw, wp_start
       resets it); DO_SET_ROI points the nose at its point until DO_SET_ROI_NONE (autoyaw.cpp, roi);
     - a device command (gripper, servo, camera, ...) is recorded as reached (`commands`): the machine sends it to
-      the autopilot (requests.py DeviceRequests).
+      the autopilot (requests.py DeviceRequests);
+    - a landing at a waypoint to take off again (a NAV_LAND then a NAV_TAKEOFF: `land_and_take_off`) is due once
+      it is reached and held (`landing_due`: the machine lands, LANDING_MIDWAY); the next leg starts when the
+      vehicle is back up (`relaunched`).
     It only says what holds and what the vehicle does: the Navigator steers by it."""
 
     def __init__(self, mission: Mission):
