@@ -6,8 +6,10 @@ vehicle itself gets there. A stop is kept where a hold, a stop asked by the item
 Socket-free: the planner in its flight configuration and an ideal vehicle that flies the speed profile's
 velocity (vehicle time only)."""
 
+import json
 import math
 
+from companion.commands.cli import main
 from companion.flight.navigator import ItemRunner
 from companion.planner import Planner
 from companion.planner.profile import Limits, SpeedProfile
@@ -100,3 +102,12 @@ def test_the_items_of_a_leg_flown_in_no_time_take_effect_when_both_waypoints_cou
     items.update(10.0, (30.0, 0.0), 2, 0.0)
     assert items.roi == (40.0, 10.0)
     assert not any("dropped" in text for _, text in items.events)
+
+
+def test_convert_says_a_stop_with_no_hold_is_not_in_a_plan(tmp_path, capsys):
+    doc = {"name": "st", "home": {"lat": 47.397742, "lon": 8.545594, "alt": 488.0}, "start": [0, 0],
+           "waypoints": [[20, 0], [20, 20]], "world": {"bounds": [[-10, -10], [40, 40]], "obstacles": []},
+           "tasks": [{"stop": True}, {}]}
+    (tmp_path / "st.json").write_text(json.dumps(doc))
+    assert main(["convert", str(tmp_path / "st.json"), str(tmp_path / "st.plan")]) == 0
+    assert "waypoint(s) 1: a stop with no hold" in capsys.readouterr().err

@@ -422,6 +422,10 @@ def _route_out(doc: dict[str, Any], mission: Mission) -> tuple[list[tuple[float,
     if unknown:
         notes.append(f"{len(unknown)} obstacle(s) not known before take-off ({', '.join(unknown[:3])}"
                      f"{', ...' if len(unknown) > 3 else ''}) are not in a plan: a plan holds what is known")
+    stops = [k + 1 for k in range(len(points)) if mission.task(k).stop]
+    if stops:  # no item says "stop here" with no hold: read back, such a waypoint is flown through
+        notes.append(f"waypoint(s) {', '.join(map(str, stops[:5]))}{', ...' if len(stops) > 5 else ''}: a stop "
+                     "with no hold (tasks[].stop) has no mission item; read back, it is flown through")
     return points, notes
 
 
