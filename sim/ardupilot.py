@@ -103,6 +103,8 @@ class ArduPilot(Flavour):
             # AUTO (sim/auto_mission.py): ArduCopter's defaults (AC_WPNav.cpp, AP_Mission.cpp)
             ParamDef("WPNAV_RADIUS", 200, min=5, max=1000, unit="cm", description="AUTO waypoint radius (3-D)"),
             ParamDef("MIS_RESTART", 0, INT8, 0, 1, description="AUTO re-entered: 0 resumes the mission, 1 restarts it"),
+            ParamDef("MIS_OPTIONS", 0, INT16, 0, 255, description="bit 2 (4): a NAV_LAND then a NAV_TAKEOFF stays "
+                     "armed and takes off again (else it disarms on touchdown)"),
             ParamDef("LAND_SPEED", 50, INT16, 30, 200, "cm/s", "final descent rate"),
             ParamDef("DISARM_DELAY", 10, INT16, 0, 127, "s", "disarm when armed on the ground this long (0: never)"),
             ParamDef("GUID_TIMEOUT", 3.0, min=0.1, max=5.0, unit="s", description="GUIDED velocity targets time out"),
@@ -153,7 +155,8 @@ class ArduPilot(Flavour):
                           vertical_acceptance_m=None, cruise_m_s=p["WPNAV_SPEED"] / 100,
                           land_speed_m_s=p["LAND_SPEED"] / 100, takeoff_lat_lon=False, zero_is_here=True,
                           whole_seconds=True, reached_do=AP_REACHED_DO, current_shows_do=False, rtl_in_auto=True,
-                          restart_on_entry=bool(p["MIS_RESTART"]), jump_forever=True, speed_kept_on_entry=False)
+                          restart_on_entry=bool(p["MIS_RESTART"]), jump_forever=True, speed_kept_on_entry=False,
+                          takeoff_after_land=bool(int(p["MIS_OPTIONS"]) & 4))
 
     def limits(self, p: ParamTable) -> AirframeLimits:
         return AirframeLimits(p["WPNAV_SPEED"] / 100, p["WPNAV_ACCEL"] / 100, p["WPNAV_SPEED_UP"] / 100,

@@ -22,7 +22,8 @@ PX4 (`src/modules/navigator/mission_base.cpp`, `mission.cpp`, `mission_block.cpp
   item's lat/lon is flown to as a waypoint (in the air a take-off is a plain waypoint).
 - NAV_LOITER_TIME: param1 s once there; NAV_LOITER_UNLIM: hover there for ever (never reached); NAV_DELAY: param1
   s where it is. NAV_LAND: to the item's lat/lon at the current altitude if further than the acceptance radius,
-  then down at MPC_LAND_SPEED; reached on touchdown. NAV_RETURN_TO_LAUNCH: commander switches to Return mode,
+  then down at MPC_LAND_SPEED; reached on touchdown; with a NAV_TAKEOFF next it stays armed, landed mid-mission
+  (Commander::handleAutoDisarm), and takes off again. NAV_RETURN_TO_LAUNCH: commander switches to Return mode,
   which ends the mission (the sim's RTL phase; the item is not reported reached).
 - DO_JUMP: param1 is the target seq, param2 the repeats (the jump is taken that many times; the counters reset
   when the mission completes). DO_CHANGE_SPEED: param2 > 0 sets the cruise speed, anything else restores
@@ -45,8 +46,10 @@ ArduPilot Copter (`ArduCopter/mode_auto.cpp`, `libraries/AP_Mission/AP_Mission.c
   (loc_from_cmd). NAV_TAKEOFF: straight up from where it is to the altitude, lat/lon ignored (takeoff_start,
   verify_takeoff). NAV_LOITER_TIME: param1 whole s once there; NAV_LOITER_UNLIM: for ever; NAV_DELAY: param1 s.
   NAV_LAND: to a non-zero lat/lon at the current altitude, then down at LAND_SPEED (do_land); reached on
-  touchdown, when it disarms (verify_land). NAV_RETURN_TO_LAUNCH: RTL inside AUTO: home at the current altitude,
-  then down (the sim's RTL, flown by the executor); reached once landed (verify_RTL).
+  touchdown, when it disarms (verify_land), unless MIS_OPTIONS bit 2 is set and the next NAV item is a
+  NAV_TAKEOFF: then it stays armed and takes off again (AP_Mission::continue_after_land_check_for_takeoff).
+  NAV_RETURN_TO_LAUNCH: RTL inside AUTO: home at the current altitude, then down (the sim's RTL, flown by the
+  executor); reached once landed (verify_RTL).
 - DO_JUMP: param1 target seq, param2 repeats, -1 for ever (AP_Mission::get_next_cmd); the counters reset on every
   disarm and when set-current moves to 0. DO_CHANGE_SPEED: param1 0/1 (horizontal) with param2 > 0 sets the
   speed (do_change_speed), until AUTO is entered again (ModeAuto::init resets the speeds); climb and descent
@@ -112,6 +115,11 @@ class AutoPolicy:
     jump_forever: bool = False  # ArduPilot: a DO_JUMP repeat count of -1 jumps for ever
     speed_kept_on_entry: bool = True  # PX4 replays a DO_CHANGE_SPEED on resume; ArduPilot's ModeAuto::init drops it
     finished_text: str | None = None  # PX4 says "Mission finished, loitering"
+    # landed by a NAV_LAND whose next NAV item is a NAV_TAKEOFF: it stays armed and takes off again. PX4 does
+    # (no auto-disarm landed mid-mission: PX4:src/modules/commander/Commander.cpp handleAutoDisarm); ArduCopter
+    # only with MIS_OPTIONS bit 2 (AP:libraries/AP_Mission/AP_Mission.cpp continue_after_land_check_for_takeoff),
+    # else it disarms on touchdown (mode_auto.cpp verify_land) and the disarm resets the mission
+    takeoff_after_land: bool = False
 
 
 class VehicleState(Protocol):
@@ -323,6 +331,8 @@ class AutoMission:
             return t_s - self._item_t_s >= self._seconds(max(item.params[0], 0.0)), None
         if self._stage == "descend":
             if vehicle.on_ground and -vehicle.down_m <= LANDED_ALT_M:
+                if cmd == LAND and p.takeoff_after_land and self._next_nav() == TAKEOFF:
+                    return True, None  # landed mid-mission: still armed, on to the take-off
                 return True, "touchdown"
             return False, None
         if self._arrived_t_s is None:
@@ -336,6 +346,13 @@ class AutoMission:
             return False, None
         hold = item.params[0] if cmd in (WAYPOINT, LOITER_TIME) else 0.0
         return t_s - self._arrived_t_s >= self._seconds(max(hold, 0.0)), None
+
+    def _next_nav(self) -> int | None:
+        """The command of the next NAV item after the current one (None: none)."""
+        for it in self.items[self.seq + 1:]:
+            if it.command in NAV_COMMANDS:
+                return it.command
+        return None
 
     def _advance(self, item: StoredItem) -> None:
         """The current item is done: report it, run what it does, and move to the next."""

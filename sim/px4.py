@@ -159,7 +159,7 @@ class PX4(Flavour):
         return AutoPolicy(first_seq=0, acceptance_m=p["NAV_ACC_RAD"], item_radius=True,
                           vertical_acceptance_m=p["NAV_MC_ALT_RAD"], cruise_m_s=p["MPC_XY_CRUISE"],
                           land_speed_m_s=p["MPC_LAND_SPEED"], takeoff_min_alt_m=p["MIS_TAKEOFF_ALT"],
-                          finished_text="Mission finished, ")
+                          finished_text="Mission finished, ", takeoff_after_land=True)
 
     def limits(self, p: ParamTable) -> AirframeLimits:
         return AirframeLimits(p["MPC_XY_VEL_MAX"], p["MPC_ACC_HOR_MAX"], p["MPC_Z_VEL_MAX_UP"],

@@ -567,3 +567,21 @@ def test_a_mission_uploaded_in_flight_is_flown_from_the_same_seq(flavour: str) -
     assert log.seqs == [seq_of(ap, 0), seq_of(ap, 1), seq_of(ap, 2)]
     assert math.hypot(ap.vehicle.north_m + 30, ap.vehicle.east_m + 30) < 2.5  # at the new mission's item 2
     assert max(n for t, n, _, _ in log.track) < 25.0  # it turned for the new item 1, never reaching the old one
+
+
+@pytest.mark.parametrize("flavour, options, again", [("px4", 0, True), ("ardupilot", 0, False),
+                                                     ("ardupilot", 4, True)])
+def test_a_land_then_a_take_off_mid_mission_flies_on_as_each_flavour_does(flavour: str, options: int,
+                                                                          again: bool) -> None:
+    """PX4 stays armed landed mid-mission and flies the take-off; ArduCopter disarms on touchdown unless
+    MIS_OPTIONS bit 2 is set."""
+    ap = autopilot(flavour, **({"MIS_OPTIONS": options} if flavour == "ardupilot" else {}))
+    upload(ap, [item(TAKEOFF), item(WP, 20, 0), item(LAND, 20, 0, 0.0), item(TAKEOFF, 20, 0), item(WP, 20, 20),
+                item(LAND, 20, 20, 0.0)])
+    start(ap)
+    log = Log(ap).fly(200.0, stop=lambda log: log.ap.phase == "disarmed")
+    assert ap.phase == "disarmed"
+    landed_midway = [t for t, n, e, alt in log.track if alt < 0.1 and math.hypot(n - 20, e) < 1.5 and t > 5]
+    assert landed_midway
+    at_second = math.hypot(ap.vehicle.north_m - 20, ap.vehicle.east_m - 20) < 1.5
+    assert at_second is again
