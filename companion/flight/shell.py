@@ -442,7 +442,7 @@ class Flight:
             if (m.phase not in IN_OFFBOARD or m.position is None or self._stdout_closed
                     or self.options.verbosity < Verbosity.NORMAL):
                 continue
-            k = min(m.planner.wp + 1, len(self.mission.waypoints))
+            k = min(m.planner.reached + 1, len(self.mission.waypoints))  # the vehicle's next waypoint
             togo = math.dist(m.position[:2], self.mission.waypoints[k - 1][:2])
             speed = math.hypot(*m.velocity)
             mode = m.record.track[-1][3] if m.record.track else ""
