@@ -190,7 +190,7 @@ def run_offline(mission: Mission, known_map: bool = False, max_steps: int | None
     failure = collision or planner.stats.failure or (None if reached else f"gave up after {n} steps")
     return PlanResult(
         mission=mission.name, algorithm=planner.algorithm, reached=reached,
-        waypoints_reached=planner.wp, waypoints=len(mission.waypoints),
+        waypoints_reached=planner.reached, waypoints=len(mission.waypoints),
         collided=collision is not None, collision=collision, failure=failure,
         path=path, modes=modes, path_length_m=geometry.path_length(path),
         min_clearance_m=_min_clearance(legs, path, track),
