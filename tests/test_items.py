@@ -91,8 +91,13 @@ def test_loiters_hold_at_their_point_and_an_unlimited_one_ends_the_mission(tmp_p
     m = load(wpl(tmp_path, (TIME, (12, 0, 5, 0), (20, 0), 15), (TO_ALT, Z, (20, 10), 30), (UNLIM, Z, (0, 10), 0)))
     assert m.tasks[0].hold == 12 and m.altitudes[1] == 30 and m.altitudes[2] == 30
     assert near(m.waypoints[2], (0, 10))
+    assert m.finish == "hold"  # it holds there for good: the companion ends with the autopilot's hold
     _, words = said(wpl(tmp_path, (UNLIM, Z, (0, 10), 15)))
-    assert any("line 4: NAV_LOITER_UNLIM" in w and "--on-finish hold" in w for w in words), words
+    assert any("line 4: NAV_LOITER_UNLIM" in w and "autopilot's hold" in w for w in words), words
+    # a waypoint and then the loiter at that very point: one waypoint, held there
+    m = load(wpl(tmp_path, (WP, Z, (20, 0), 15), (UNLIM, Z, (20, 0), 15)))
+    assert len(m.waypoints) == 1 and m.finish == "hold"
+    assert load(wpl(tmp_path, (WP, Z, (20, 0), 15), (LAND, Z, None, 0))).finish is None
     with pytest.raises(MissionError, match=r"line 5: an item after MAV_CMD_NAV_LOITER_UNLIM \(17\) at line 4"):
         load_mission(wpl(tmp_path, (UNLIM, Z, (0, 10), 15), (WP, Z, (20, 10), 15)))
 
@@ -110,6 +115,7 @@ def test_loiter_turns_is_a_circle_of_its_radius_and_turns_from_the_point_nearest
     chord = max(math.dist(a, b) for a, b in zip(circle, circle[1:], strict=False))
     sagitta = abs(radius) - math.sqrt(radius ** 2 - (chord / 2) ** 2)
     assert sagitta <= 0.25 + 1e-6 and all(a == 20 for a in m.altitudes[1:-1])
+    assert all(m.flies_through(k) for k in range(2, len(m.waypoints) - 1))  # round without a stop
 
 
 def test_a_delay_holds_where_the_vehicle_is_and_a_time_of_day_is_refused(tmp_path):
@@ -172,7 +178,10 @@ def test_a_plans_jump_names_its_target_by_do_jump_id(tmp_path):
 @pytest.mark.parametrize("rows, where, says", [
     ([(WP, Z, (30, 0), 15, 10)], "line 4 column 3 (frame)", "above terrain"),
     ([(WP, Z, (30, 0), 15), (179, Z, None, 0, 2)], "line 5 column 4 (command)", "DO_SET_HOME (179) is not supported"),
-    ([(WP, Z, (30, 0), 15), (LAND, Z, None, 0), (TAKEOFF, Z, None, 15)], "line 6", "fly it as two missions"),
+    ([(WP, Z, (30, 0), 15), (LAND, Z, None, 0), (DELAY, (2, 0, 0, 0), None, 0), (TAKEOFF, Z, None, 15)], "line 6",
+     "a NAV_TAKEOFF right after it takes off again"),
+    ([(WP, Z, (30, 0), 15), (LAND, Z, None, 0), (TAKEOFF, Z, None, 0)], "line 6 column 11 (alt)",
+     "a NAV_TAKEOFF after a NAV_LAND needs its altitude"),
     ([(WP, Z, (30, 0), 15), (TAKEOFF, Z, None, 15)], "line 5", "takes off once"),
     ([(TURNS, (2, 0, 0, 0), (30, 0), 15)], "line 4 column 5 (params)", "radius"),
     ([(ROI, (2, 0, 0, 0), None, 0, 2), (WP, Z, (30, 0), 15)], "line 4 column 5 (params)", "DO_SET_ROI mode 2"),
@@ -213,7 +222,7 @@ def at_point(v, point, tol=0.3):
 
 
 def test_a_hold_keeps_the_vehicle_at_its_waypoint_for_its_seconds_of_vehicle_time_then_it_flies_on():
-    plain = flown(None)
+    plain = flown([{"stop": True}, {}])  # stopping at the first waypoint as the held flight does, no hold
     held = flown([{"hold": 6, "source": "line 3"}, {"hold": 4, "source": "line 4"}])
     first, last = at_point(held, (20, 0))
     assert 6.0 <= last - first <= 6.6  # held, counted in vehicle time from arrival
@@ -449,6 +458,10 @@ async def test_the_circle_example_flies_round_the_mast_against_the_built_in_sim(
     bearings = [math.atan2(s.y_m, s.x_m - 45) for s in circling]
     swept = sum(math.remainder(b - a, 2 * math.pi) for a, b in zip(bearings, bearings[1:], strict=False))
     assert swept > 2 * 2 * math.pi - 0.5  # twice round, clockwise
+    # round without a stop at each chord, near the speed the radius allows (sqrt(2.1 m/s^2 x 15 m) is above
+    # max_speed 5 m/s): measured 3.3 m/s in vehicle time (2.2 m/s when each chord point was a stop)
+    mean_speed = swept * 15.0 / (circling[-1].t_s - circling[0].t_s)
+    assert mean_speed > 2.8, mean_speed
 
 
 def test_a_relative_heading_turns_from_the_heading_then_and_a_speed_above_the_vehicles_is_its_limit():

@@ -79,7 +79,10 @@ class ItemRunner:
       CONDITION_YAW the nose's heading until the next leg starts (AP:ArduCopter/mode_auto.cpp do_yaw, wp_start
       resets it); DO_SET_ROI points the nose at its point until DO_SET_ROI_NONE (autoyaw.cpp, roi);
     - a device command (gripper, servo, camera, ...) is recorded as reached (`commands`): the machine sends it to
-      the autopilot (requests.py DeviceRequests).
+      the autopilot (requests.py DeviceRequests);
+    - a landing at a waypoint to take off again (a NAV_LAND then a NAV_TAKEOFF: `land_and_take_off`) is due once
+      it is reached and held (`landing_due`: the machine lands, LANDING_MIDWAY); the next leg starts when the
+      vehicle is back up (`relaunched`).
     It only says what holds and what the vehicle does: the Navigator steers by it."""
 
     def __init__(self, mission: Mission):
@@ -92,6 +95,9 @@ class ItemRunner:
         self.speed_m_s: float | None = None  # DO_CHANGE_SPEED's (None: vehicle.max_speed)
         self.heading_rad: float | None = None  # CONDITION_YAW's
         self.roi: tuple[float, float] | None = None  # DO_SET_ROI's point
+        # a landing at a waypoint to take off again (land_and_take_off): its index and when it is due (after the
+        # hold); the next leg starts only once the vehicle is back up (`relaunched`)
+        self.touchdown: tuple[int, float] | None = None
         self.commands: list[tuple[float, DeviceCommand]] = []  # device commands reached, with the time
         self.events: list[tuple[float, str]] = []  # what it did, for the flight's events (taken by the Navigator)
 
@@ -109,8 +115,12 @@ class ItemRunner:
     def update(self, t_s: float, pos: tuple[float, float], reached: int, yaw_rad: float) -> None:
         """The planner has reached `reached` waypoints by t_s, the vehicle at pos with heading yaw_rad."""
         while self.reached < min(reached, len(self.mission.waypoints)):
-            self._arrive(self.reached, t_s, yaw_rad)
+            self._arrive(self.reached, t_s, yaw_rad, pos)
             self.reached += 1
+        self._take_due(t_s, pos, yaw_rad)
+
+    def _take_due(self, t_s: float, pos: tuple[float, float], yaw_rad: float) -> None:
+        """The leg's items whose conditions are met by t_s with the vehicle at pos, in order."""
         if self.leg_t_s is None or t_s < self.leg_t_s:
             return
         if not self.leg_started:  # a new leg starts with the default heading (the ROI stays)
@@ -122,8 +132,10 @@ class ItemRunner:
                 return
             self._act(self.waiting.pop(0), t_s, yaw_rad)
 
-    def _arrive(self, k: int, t_s: float, yaw_rad: float) -> None:
+    def _arrive(self, k: int, t_s: float, yaw_rad: float, pos: tuple[float, float]) -> None:
         task = self.mission.task(k)
+        # a leg flown in no time (a waypoint flown through onto one at the same point): what is due takes effect
+        self._take_due(t_s, pos, yaw_rad)
         if self.waiting:
             self.events.append((t_s, f"waypoint {k + 1} reached before {len(self.waiting)} item(s) of its leg took "
                                      f"effect ({self.waiting[0].source} first): dropped, as the autopilot drops them"))
@@ -136,8 +148,24 @@ class ItemRunner:
             at = self.mission.waypoints[k]
             self.hold = Hold((float(at[0]), float(at[1])), start_s)
             self.events.append((t_s, f"holding {task.hold:g} s at waypoint {k + 1} ({task.source})"))
-        if k + 1 < len(self.mission.waypoints):
+        if task.land_and_take_off is not None and k + 1 < len(self.mission.waypoints):
+            self.touchdown, self.leg_t_s = (k, start_s), None
+            self.events.append((t_s, f"waypoint {k + 1}: landing there once reached, then taking off again to "
+                                     f"{task.land_and_take_off:g} m ({task.source})"))
+        elif k + 1 < len(self.mission.waypoints):
             self._leg(k + 1, start_s)
+
+    def landing_due(self, t_s: float) -> int | None:
+        """The waypoint to land at now (its hold done), None: none."""
+        if self.touchdown is None or t_s < self.touchdown[1]:
+            return None
+        return self.touchdown[0]
+
+    def relaunched(self, t_s: float) -> None:
+        """Back up after a landing at a waypoint: the next leg starts now."""
+        if self.touchdown is not None:
+            k, self.touchdown = self.touchdown[0], None
+            self._leg(k + 1, t_s)
 
     def _act(self, act: ItemAction, t_s: float, yaw_rad: float) -> None:
         said = f"{act.source}: "
@@ -174,6 +202,7 @@ class Navigator:
         self.stale_after_s = math.inf if options.known_map else options.stale_after_s
         self.planner = Planner(mission, known_map=options.known_map, lookahead_m=mission.planner.lookahead)
         self.acceptance_m = self.planner.acceptance_m  # the planner config's one acceptance radius
+        self.planner.acceptance_for = self.waypoint_acceptance_m  # a waypoint flown through: its item's radius
         self.limits = Limits(mission.vehicle.max_speed, mission.vehicle.max_acceleration)
         self.items = ItemRunner(mission)
         self.t_s = -math.inf  # the newest time the navigator was handed
@@ -331,6 +360,28 @@ class Navigator:
         last = len(self.planner.waypoints) - 1
         return (out.mode is PlannerMode.DONE and self.items.holding(self.t_s) is None
                 and math.dist(pos, self.planner.waypoints[-1]) <= self.waypoint_acceptance_m(last))
+
+    def landing_due(self, pos: tuple[float, float]) -> int | None:
+        """A waypoint to land at and take off again from, reached, its hold done and the vehicle there (None:
+        none): the machine lands there (LANDING_MIDWAY)."""
+        k = self.items.landing_due(self.t_s)
+        if k is None or math.dist(pos, self.mission.waypoints[k]) > self.waypoint_acceptance_m(k):
+            return None
+        return k
+
+    def relaunch_altitude_m(self) -> float | None:
+        """The altitude of the take-off after a landing at a waypoint (None: no landing under way)."""
+        due = self.items.touchdown
+        return None if due is None else self.mission.task(due[0]).land_and_take_off
+
+    def resume(self, t: float) -> None:
+        """In offboard again after a landing at a waypoint and the take-off: the next leg starts now, with its
+        progress watch (the time on the ground is no stall) and no speed carried from before the landing."""
+        self.items.relaunched(t)
+        self.progress = Progress(self.planner.reached, math.inf, t)
+        self.visited = set()
+        self.last_speed = None
+        self.planned_t = None  # plan at once from where the vehicle climbed to
 
     def return_target(self, pos: tuple[float, float], flavour: str) -> tuple[tuple[float, float], str]:
         """--on-finish return: where to, and its name. The nearest rally point as the autopilot's own RTL picks

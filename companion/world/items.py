@@ -40,8 +40,13 @@ TERRAIN_FRAMES = (C.MAV_FRAME_GLOBAL_TERRAIN_ALT, C.MAV_FRAME_GLOBAL_TERRAIN_ALT
 
 MAX_WAYPOINTS = 10_000  # what a file may unroll to (DO_JUMP, NAV_LOITER_TURNS): the model's 10,000-waypoint missions
 MAX_ITEMS_RUN = 100_000  # items read while unrolling jumps: a jump loop with no waypoint in it stops here
-CIRCLE_SAGITTA_M = 0.25  # a NAV_LOITER_TURNS circle is flown as chords cutting no deeper inside it than this
-CIRCLE_CHORDS = (8, 72)  # chords per turn, at least and at most
+# a NAV_LOITER_TURNS circle is flown as chords a little longer than the speed profile's CORNER_WINDOW_M (1.5 m,
+# companion/planner/profile.py), over which it measures a turn: so that each window holds one vertex, whose turn
+# (chord / radius) gives the profile's corner radius close to the circle's (1.5 / 1.65 of it), and the vehicle
+# goes round at about the speed the radius allows, sqrt(a r), a the profile's share of vehicle.max_acceleration.
+# Shorter chords put two vertices in a window (half the radius: slower); longer ones, one sharper vertex
+CIRCLE_CHORD_M = 1.65
+CIRCLE_CHORDS = (8, 720)  # chords per turn, at least and at most
 SAME_POINT_M = 0.01
 
 # The items that only make the autopilot act (a gripper, a camera, ...): recorded with their parameters as a
@@ -115,7 +120,8 @@ class Route:
     ended: Item | None = None  # the NAV_LAND, NAV_RETURN_TO_LAUNCH or NAV_LOITER_UNLIM the mission ends with
 
     def has_tasks(self) -> bool:
-        return any(t.get("hold") or t.get("acceptance") or t["leg"] or t["reached"] for t in self.tasks)
+        return any(t.get("hold") or t.get("acceptance") or t.get("land_and_take_off") or t["leg"] or t["reached"]
+                   for t in self.tasks)
 
 
 class _Reader:
@@ -222,9 +228,12 @@ class _Reader:
     def read(self, item: Item) -> None:
         """One item, as the module docstring and docs/missions.md say. The jumps are `run`'s."""
         c, r, p = item.command, self.route, item.param
+        if r.ended is not None and c == C.MAV_CMD_NAV_TAKEOFF and r.ended.command == C.MAV_CMD_NAV_LAND:
+            self.relaunch(item)
+            return
         if r.ended is not None:
-            again = " (a landing and a take-off again is not flown yet: fly it as two missions)" \
-                if c == C.MAV_CMD_NAV_TAKEOFF and r.ended.command == C.MAV_CMD_NAV_LAND else ""
+            again = " (a NAV_TAKEOFF right after it takes off again; no item between them)" \
+                if r.ended.command == C.MAV_CMD_NAV_LAND else ""
             raise MissionError(self.source, item.path, f"an item after {command_name(r.ended.command)} at "
                                f"{r.ended.path}: the mission ends there{again}", has_value=False)
         if c == C.MAV_CMD_NAV_WAYPOINT:
@@ -241,18 +250,24 @@ class _Reader:
             # companion's own path goes through it, round what it senses
             if not self.spline_said:
                 self.spline_said = True
-                r.notes.append(f"{item.path}: NAV_SPLINE_WAYPOINT is flown through the point on the companion's "
-                               "own path round obstacles, not on ArduCopter's spline curve")
+                r.notes.append(f"{item.path}: NAV_SPLINE_WAYPOINT is flown through the point without a stop, "
+                               "on the companion's own path round obstacles, not on ArduCopter's spline curve")
             self.waypoint(self.position(item), self.altitude(item), item, _seconds(self, item, 0))
         elif c == C.MAV_CMD_NAV_LOITER_TIME:
             # param1 s at the point (PX4 time_inside; ArduCopter do_loiter_time loiter_time_max); a copter
             # loiters on the point, whatever param3's radius (ArduCopter do_loiter_unlimited)
             self.waypoint(self.position(item), self.altitude(item), item, _seconds(self, item, 0))
         elif c == C.MAV_CMD_NAV_LOITER_UNLIM:
-            self.waypoint(self.position(item), self.altitude(item), item)
+            # both autopilots fly to the point and hover there for good (ArduCopter do_loiter_unlimited,
+            # verify_loiter_unlimited never completes; PX4 NAV_CMD_LOITER_UNLIMITED): the mission ends holding
+            # there (Mission.finish), unless the waypoint before is that very point at that altitude
+            point, altitude = self.position(item), self.altitude(item)
+            if not r.waypoints or self.leg or _metres(self.ref, r.waypoints[-1], point) > SAME_POINT_M \
+                    or abs(r.altitudes[-1] - altitude) > SAME_POINT_M:
+                self.waypoint(point, altitude, item)
             r.ended = item
             r.notes.append(f"{item.path}: NAV_LOITER_UNLIM: the mission ends holding there for good; the companion "
-                           "ends as --on-finish says (it lands by default: give --on-finish hold to keep holding)")
+                           "ends handing the vehicle the autopilot's hold there (an --on-finish given says otherwise)")
         elif c == C.MAV_CMD_NAV_LOITER_TO_ALT:
             # to the point, then climb or descend there to the altitude (ArduCopter do_loiter_to_alt; PX4
             # NAV_CMD_LOITER_TO_ALT): a waypoint at the new altitude
@@ -316,11 +331,35 @@ class _Reader:
         if item.has_position and _metres(self.ref, self.home, self.position(item)) > 1.0:
             r.notes.append(f"{item.path}: the take-off's position is ignored: the vehicle climbs where it stands")
 
+    def relaunch(self, item: Item) -> None:
+        """A NAV_TAKEOFF right after a NAV_LAND: the mission lands at the landing's waypoint and takes off again
+        there to the take-off's altitude, then flies on. ArduCopter disarms on touchdown unless MIS_OPTIONS bit 2
+        is set, then takes off again at a NAV_TAKEOFF (AP:libraries/AP_Mission/AP_Mission.cpp
+        continue_after_land_check_for_takeoff; mode_auto.cpp verify_land); PX4 stays armed, landed mid-mission,
+        and flies the take-off (PX4:src/modules/commander/Commander.cpp handleAutoDisarm). The companion lands
+        with the autopilot's LAND, which disarms on both, and arms and takes off again as at the start."""
+        r = self.route
+        land = r.ended
+        if not r.waypoints:  # a landing where it took off: a waypoint there to land at
+            self.waypoint(self.here(), self.altitude(_no_position(land)), land)
+        self.check_frame(item)
+        if not item.params[6]:
+            raise MissionError(self.source, item.at("alt"), "a NAV_TAKEOFF after a NAV_LAND needs its altitude (the "
+                               "take-off's, above home)", item.params[6])
+        r.tasks[-1]["land_and_take_off"] = self.altitude(item)
+        r.ended = None
+        if self.leg:  # the items between the waypoint and the landing: once there, before it lands
+            r.tasks[-1]["reached"] = r.tasks[-1]["reached"] + self.leg
+            self.leg, self.after_s, self.within_m = [], 0.0, None
+        if item.has_position and _metres(self.ref, r.waypoints[-1], self.position(item)) > 1.0:
+            r.notes.append(f"{item.path}: the take-off's position is ignored: the vehicle climbs where it landed")
+
     def circle(self, item: Item) -> None:
         """NAV_LOITER_TURNS: param1 turns, param3 radius m (negative: counter-clockwise), about the position;
-        flown as chords of that circle, avoided like any leg: from the circle's point nearest the vehicle, the
-        turns round, and on from there; each point on the way round is reached within half a chord, so that the
-        vehicle slows less at each (2 turns of 15 m: 145 s instead of 213 s, no nearer the centre)
+        flown as chords of that circle (CIRCLE_CHORD_M), avoided like any leg: from the circle's point nearest the
+        vehicle, the turns round, and on from there; each point on the way round is flown through (no hold, the
+        altitude the same: Mission.flies_through), counted within half a chord, so the vehicle goes round at about
+        the speed the radius allows
         (AP:ArduCopter/mode_auto.cpp do_circle, circle_movetoedge_start; PX4 accepts no LOITER_TURNS for a
         multicopter, PX4:src/modules/mavlink/mavlink_mission.cpp)."""
         turns, radius = item.param(0), item.param(2)
@@ -333,8 +372,7 @@ class _Reader:
         x, y = self.ref.project(*_ll(self.here()))
         r = abs(radius)
         start = math.atan2(y - centre[1], x - centre[0]) if math.dist((x, y), centre) > SAME_POINT_M else 0.0
-        chords = min(max(math.ceil(math.pi / math.acos(max(1.0 - CIRCLE_SAGITTA_M / r, -1.0))), CIRCLE_CHORDS[0]),
-                     CIRCLE_CHORDS[1])
+        chords = min(max(math.floor(2.0 * math.pi * r / CIRCLE_CHORD_M), CIRCLE_CHORDS[0]), CIRCLE_CHORDS[1])
         n = math.ceil(turns * chords - 1e-9)
         if n > MAX_WAYPOINTS:
             raise MissionError(self.source, item.at("params"), f"{turns:g} turns make {n:,} waypoints, more than the "

@@ -422,6 +422,12 @@ class WaypointTask(_Strict):
     leg: list[ItemAction] = Field(default_factory=list, description="take effect in order on the way to it, from "
                                   "when the leg starts (the items between the previous waypoint and this one); "
                                   "those still waiting for a condition when it is reached are dropped")
+    stop: bool = Field(False, description="the vehicle stops at it even with no hold (ArduCopter stops at a "
+                       "waypoint whose next NAV item is not a waypoint or a loiter: a land, a circle, a climb); "
+                       "false: flown through when it may be (Mission.flies_through)")
+    land_and_take_off: Finite | None = Field(
+        None, gt=0, le=500, description="land at the waypoint once reached (after its hold) and take off again to "
+        "this altitude above take-off, m, then fly on (a NAV_LAND then a NAV_TAKEOFF mid-mission); none: no landing")
     reached: list[ItemAction] = Field(default_factory=list, description="take effect once it is reached (the items "
                                       "after the last waypoint)")
 
@@ -463,6 +469,10 @@ class Mission(_Strict):
     faults: Faults | None = Field(None, description="faults the built-in sim injects (for tests); none by default")
     rally_points: list[RallyPoint] = Field(default_factory=list, description="where a return may go instead of "
                                            "home: the nearest one (see Mission.nearest_rally)")
+    finish: Literal["hold"] | None = Field(
+        None, description="how the mission's own items end it: hold (a NAV_LOITER_UNLIM last: the vehicle holds "
+        "there for good, and the companion ends handing it the autopilot's hold); none: as `fly --on-finish` says "
+        "(it lands by default). An --on-finish given on the command line wins")
     tasks: list[WaypointTask] | None = Field(
         None, description="what the vehicle does on the way to and at each waypoint, in the order of `waypoints` "
         "(holds, speed and heading changes, commands for the autopilot: a QGC plan's or Mission Planner file's items); "
@@ -478,6 +488,23 @@ class Mission(_Strict):
         """What the vehicle does on the way to waypoint `waypoint` (0-based) and at it."""
         return self.tasks[waypoint] if self.tasks is not None and waypoint < len(self.tasks) else WaypointTask()
 
+    def flies_through(self, k: int) -> bool:
+        """Whether waypoint k is flown through without a stop, the next leg started inside its acceptance radius
+        with the speed carried round the turn: every waypoint but the last, unless its task holds there or asks
+        for a stop, or the altitude changes into it or out of it (each leg is planned on what reaches its own
+        altitude band, so the vehicle is at k's altitude before the next leg's map applies). As the autopilots
+        do: ArduCopter flies through a waypoint with no hold whose next NAV item is a waypoint, a spline or a
+        loiter (AP:ArduCopter/mode_auto.cpp set_next_wp; AP:libraries/AC_WPNav/AC_WPNav.cpp, the fast
+        waypoint), PX4 switches to the next item inside the acceptance radius
+        (PX4:src/modules/navigator/mission_block.cpp is_mission_item_reached_or_completed)."""
+        if not 0 <= k < len(self.waypoints) - 1:
+            return False
+        task = self.task(k)
+        if task.hold > 0 or task.stop or task.land_and_take_off is not None:
+            return False
+        before = float(self.altitude) if k == 0 else self.altitude_of(k - 1)
+        return before == self.altitude_of(k) == self.altitude_of(k + 1)
+
     def altitude_of(self, i: int) -> float:
         """Waypoint i's altitude above take-off, m (`altitude` for every one without `altitudes`; an index past
         the last waypoint, a return added in flight, keeps the last one's)."""
@@ -489,6 +516,8 @@ class Mission(_Strict):
         """The altitudes the vehicle flies through on the leg to waypoint i, m (low, high): from the one before
         (the take-off altitude `altitude` for the first leg) to waypoint i's."""
         before = float(self.altitude) if i == 0 else self.altitude_of(i - 1)
+        if i > 0 and (relaunch := self.task(i - 1).land_and_take_off) is not None:
+            before = float(relaunch)  # landed at the waypoint before: the leg starts at the take-off's altitude
         return min(before, self.altitude_of(i)), max(before, self.altitude_of(i))
 
     def vertical_limits(self, autopilot: str) -> VerticalLimits:
