@@ -122,10 +122,9 @@ async def test_both_flavours_reach_under_loss(flavour, name, loss, seed):
 # ... and against a separate sim (`companion sim --lockstep` in a process of its own, as `fly --connect` flies it),
 # where 2 of 10 seeds once ended on the ground: one ArduPilot flight in the default run, the matrix of both flavours,
 # both losses and 10 seeds `slow` (tools/loss_matrix.py flies both matrices and writes docs/loss-matrix.md)
-# none in every run: at 20 % loss a land whose answer is lost after the vehicle took it can end "the vehicle
-# disarmed while finishing" (FAILED, the vehicle landed and disarmed): a known fault of the finish, in the closing
-# note; the 80 flights are `slow` until it is fixed
-SEPARATE_IN_EVERY_RUN: list[tuple[str, str, float, int]] = []
+# (it was slow for a while: a land whose answer was lost after the vehicle took it ended "the vehicle disarmed
+# while finishing", FAILED with the vehicle landed; test_a_land_whose_answer_is_lost_... holds the fix)
+SEPARATE_IN_EVERY_RUN = [("ardupilot", "paper-fig6", 0.2, 1)]
 
 
 @pytest.mark.flight
@@ -385,3 +384,35 @@ def test_three_hours_of_sends_and_latencies_take_no_more_memory_than_one():
     # the bins are allocated up front (15 KiB); a count past 256 is an int object of its own, one per bin at most
     assert three_hours <= hour + 1024 and hour < 64 * 1024
     assert stats.count == 36000 and stats.rate_hz == pytest.approx(10.0) and stats.max_gap_s == pytest.approx(0.1)
+
+
+# -- the finish under loss: a land whose answer was lost, and the vehicle lands all the same --------------------
+
+
+@pytest.mark.parametrize("autopilot, land_mode", [(M.MAV_AUTOPILOT_PX4, PX4_LAND),
+                                                  (M.MAV_AUTOPILOT_ARDUPILOTMEGA, M.COPTER_MODE_LAND)])
+def test_a_land_whose_answer_is_lost_and_the_vehicle_lands_is_a_finished_flight(autopilot, land_mode):
+    """At 20 % loss against a separate sim the COMMAND_ACK of the land was lost while the vehicle took it: it landed
+    and disarmed while the machine still waited in FINISHING for MAVSDK's answer, and the flight ended FAILED "the
+    vehicle disarmed while finishing". Asked to land, landed and disarmed on the ground is the flight's end."""
+    v = Vehicle(autopilot=autopilot)
+    v.offboard()
+    v.fly_to_end()
+    assert v.phase is Phase.FINISHING and v.runs()[-1] is Action.LAND  # asked; no answer comes
+    v.mode = land_mode
+    v.heartbeat()
+    v.land()
+    e = v.machine.ending
+    assert e is not None and (e.phase, e.exit_code, e.vehicle) == (Phase.FINISHED, ExitCode.OK, "landed and disarmed")
+    assert e.reason is None and v.machine.done
+
+
+def test_a_disarm_in_the_air_while_finishing_is_still_a_fall():
+    v = Vehicle()
+    v.offboard()
+    v.fly_to_end()
+    assert v.phase is Phase.FINISHING
+    v.armed = False  # 10 m up: not a landing
+    v.heartbeat()
+    e = v.machine.ending
+    assert e.phase is Phase.FAILED and "disarmed while finishing" in e.reason and "m up" in e.vehicle

@@ -101,7 +101,7 @@ ON_NEWS = {"HEARTBEAT": "_on_heartbeat", "LOCAL_POSITION_NED": "_on_position", "
 ON_HEARTBEAT = {P.CONNECTING: "_heartbeat_connecting", P.SELECT_MODE: "_heartbeat_selecting",
                 P.ARMING: "_heartbeat_arming", P.TAKING_OFF: "_heartbeat_airborne", P.CLIMBING: "_heartbeat_airborne",
                 P.STARTING_OFFBOARD: "_heartbeat_starting_offboard", P.FLYING: "_heartbeat_in_offboard",
-                P.HOLDING: "_heartbeat_in_offboard", P.FINISHING: "_heartbeat_finishing",
+                P.HOLDING: "_heartbeat_in_offboard", P.FINISHING: "_heartbeat_finishing_landed",
                 P.LANDING: "_heartbeat_landing", P.GUARDING: "_heartbeat_guarding",
                 P.TAKING_OVER: "_heartbeat_taking_over", P.AVOIDING: "_heartbeat_in_offboard",
                 P.HANDING_BACK: "_heartbeat_handing_back"}
@@ -372,6 +372,20 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
             self._land_ended(t)
 
     # -- frames: the rules are FrameRules' (frames.py) and in FLY FlyingRules' (flying.py) -----------
+
+    def _heartbeat_finishing_landed(self, t: float, was_armed: bool) -> None:
+        """FINISHING, a land (or RTL) asked: a vehicle that disarms on the ground has landed, answered or not.
+        Under loss the land's COMMAND_ACK (and MAVSDK's resends) can be lost while the vehicle took the land: it
+        landed and disarmed while the machine still waited for the answer, and that is the flight's end as asked,
+        not a fall. A disarm in the air, or after a hold was asked, is what FrameRules says (a fall)."""
+        v, asked = self.vehicle, FINISH_ACTION[self.options.on_finish]
+        if was_armed and not v.armed and v.low and asked is not Action.HOLD:
+            self._event(t, f"the vehicle landed and disarmed before the autopilot's answer to {asked.name.lower()} "
+                           "came (lost on the link): it took the land")
+            self.streaming = False
+            self._go(T.LANDING_OK, t)  # LANDING's entry sees the disarm on the ground: FINISHED, landed
+            return
+        self._heartbeat_finishing(t, was_armed)
 
     def _on_frame(self, e: Frame, t: float) -> None:
         self._asked.streams.saw(e.msg, self.vehicle.sysid)
