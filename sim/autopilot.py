@@ -462,6 +462,12 @@ class Autopilot:
             self.fire("touchdown", "touchdown")
         elif self.phase == P.RTL and math.hypot(v.north_m, v.east_m) < 0.5:
             self.fire("home", "home reached")
+        elif self.phase in (P.OFFBOARD, P.HOLD) and f.name == "px4" and not self.faults.injected.estimate_valid(t):
+            # PX4's commander: offboard position control with an invalid local position is an offboard loss
+            # (HealthAndArmingChecks/checks/offboardCheck.cpp), and its action, Hold, needs a position, as the Hold it
+            # would be in does: the mode fallback without one is Descend, a land on the altitude estimate alone
+            self._say(M.MAV_SEVERITY_CRITICAL, "Failsafe: no valid local position, action descend")
+            self.fire("land", "position estimate lost: descend")
         elif self.phase == P.OFFBOARD:
             loss = f.offboard_loss(self.params)
             if loss is not None and t - self.last_setpoint_t_s > loss[0]:
@@ -975,8 +981,9 @@ class Autopilot:
             roll, pitch = v.attitude()
             return M.MAVLink_attitude_message(ms, roll, pitch, v.yaw_rad, 0.0, 0.0, 0.0)
         if msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
-            if not self.ready and not self.flavour.position_before_ready or self.faults.injected.gps_off:
-                return None  # ArduPilot: no position before the EKF origin is set; none without a GPS
+            if not self.ready and not self.flavour.position_before_ready or \
+                    not self.faults.injected.estimate_valid(self.t_s):
+                return None  # ArduPilot: no position before the EKF origin is set; PX4 sends only a valid one
             if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
                 dn, de, dd = self._estimate_offset()
                 return M.MAVLink_local_position_ned_message(ms, v.north_m + dn, v.east_m + de, v.down_m + dd,

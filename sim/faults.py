@@ -81,6 +81,11 @@ class LinkChannel:
 
 WRONG_DISTANCE_M = 0.5  # PX4's FAILURE_TYPE_WRONG for the distance sensor: a reading blocked at 0.5 m
 GPS_DRIFT_M_S = 0.5  # PX4's GPS drift of a vehicle at rest: 0.5 m/s north (see Injected)
+# EKF2 (src/modules/ekf2/EKF/common.h): valid_timeout_max, EKF2_NOAID_TOUT's default, is how long it dead-reckons with
+# no horizontal aiding before it reports the estimate invalid; reset_timeout_max is how long a rejected source may go
+# unfused before the filter resets its states to it. The sim's dead-reckoning has no drift (its IMU is perfect).
+DEAD_RECKON_S = 5.0
+GPS_RESET_S = 7.0
 # FAILURE_TYPE_DRIFT is PX4's, not yet MAVLink's: PX4-Autopilot msg/versioned/VehicleCommand.msg declares
 # `uint8 FAILURE_TYPE_DRIFT = 8` (its GPS simulation drifts the fix on it), while MAVLink's common.xml, as pymavlink
 # 2.4.50 builds it, ends FAILURE_TYPE at INTERMITTENT (7; FAILURE_TYPE_ENUM_END = 8). Every other type and unit is
@@ -145,9 +150,13 @@ class Injected:
     MAV_RESULT_UNSUPPORTED and changes nothing; FAILURE_TYPE_OK ends every fault of the unit. What PX4 supports,
     and what the sim does with it:
 
-    - FAILURE_UNIT_SENSOR_GPS: OFF (no position: LOCAL_POSITION_NED and GLOBAL_POSITION_INT stop), STUCK (the
-      estimate stays where it was, the vehicle flies on), WRONG (PX4 adds 1 degree to latitude and longitude;
-      the sim moves the estimate 1 degree north and east at home), DRIFT (PX4 integrates a drifting GPS velocity,
+    - FAILURE_UNIT_SENSOR_GPS: OFF (PX4 publishes no GPS sample; EKF2 dead-reckons on, its estimate still valid,
+      for EKF2_NOAID_TOUT = DEAD_RECKON_S, then reports it invalid: LOCAL_POSITION_NED and GLOBAL_POSITION_INT stop,
+      as PX4's streams send only a valid one, and the commander's failsafe takes the vehicle, see `estimate_valid`),
+      STUCK (the estimate stays where it was, the vehicle flies on), WRONG (PX4 adds 1 degree to latitude and
+      longitude and skews the GPS velocity; EKF2 rejects every sample at its innovation gate, so it dead-reckons as
+      for OFF, invalid after DEAD_RECKON_S, and resets to the GPS after reset_timeout_max = GPS_RESET_S: from then
+      the estimate is 1 degree north and east at home and valid again), DRIFT (PX4 integrates a drifting GPS velocity,
       0.5 m/s north for a vehicle at rest and the velocity scaled plus a sideways part in motion; the sim drifts
       the estimate north at GPS_DRIFT_M_S whatever the vehicle does). GARBAGE, SLOW, DELAYED, INTERMITTENT:
       unsupported.
@@ -173,8 +182,10 @@ class Injected:
     def __init__(self, sensor: SensorFaults) -> None:
         self.sensor = sensor
         self.gps_off = False
+        self.gps_off_t_s: float | None = None  # since when no GPS sample reaches the estimator
         self.gps_stuck_t_s: float | None = None  # since when the estimate has stood still
         self.gps_wrong = False
+        self.gps_wrong_t_s: float | None = None  # since when every GPS sample is a degree off
         self.gps_drift_t_s: float | None = None  # since when it drifts
         self.mavlink_signal_off = False
         self._stuck_ned: tuple[float, float, float] | None = None
@@ -191,12 +202,15 @@ class Injected:
         if unit == mavlink.FAILURE_UNIT_SENSOR_GPS and kind in self.GPS_TYPES:
             if kind == mavlink.FAILURE_TYPE_OK:
                 self.gps_off, self.gps_stuck_t_s, self.gps_wrong, self.gps_drift_t_s = False, None, False, None
+                self.gps_off_t_s = self.gps_wrong_t_s = None
             elif kind == mavlink.FAILURE_TYPE_OFF:
                 self.gps_off = True
+                self.gps_off_t_s = t_s if self.gps_off_t_s is None else self.gps_off_t_s
             elif kind == mavlink.FAILURE_TYPE_STUCK:
                 self.gps_stuck_t_s = t_s if self.gps_stuck_t_s is None else self.gps_stuck_t_s
             elif kind == mavlink.FAILURE_TYPE_WRONG:
                 self.gps_wrong = True
+                self.gps_wrong_t_s = t_s if self.gps_wrong_t_s is None else self.gps_wrong_t_s
             else:
                 self.gps_drift_t_s = t_s if self.gps_drift_t_s is None else self.gps_drift_t_s
             return ok
@@ -208,6 +222,19 @@ class Injected:
             return ok
         return unsupported
 
+    def estimate_valid(self, t_s: float) -> bool:
+        """Whether EKF2 reports its horizontal estimate valid at t_s: not once it has dead-reckoned DEAD_RECKON_S with
+        no GPS fused (OFF; WRONG until it resets to the wrong GPS at GPS_RESET_S)."""
+        if self.gps_off_t_s is not None and t_s - self.gps_off_t_s >= DEAD_RECKON_S:
+            return False
+        return not (self.gps_wrong_t_s is not None and DEAD_RECKON_S <= t_s - self.gps_wrong_t_s < GPS_RESET_S
+                    and self.gps_off_t_s is None)
+
+    def _wrong_fused(self, t_s: float) -> bool:
+        """The estimate has been reset to the wrong GPS (GPS_RESET_S after WRONG, while the GPS is on)."""
+        return (self.gps_wrong_t_s is not None and t_s - self.gps_wrong_t_s >= GPS_RESET_S
+                and self.gps_off_t_s is None)
+
     def gps_offset(self, t_s: float, true_ned: tuple[float, float, float],
                    home_lat_deg: float) -> tuple[float, float, float]:
         """(n, e, d) m the injected GPS faults put the estimate off the truth at t_s (the vehicle at true_ned)."""
@@ -218,7 +245,7 @@ class Injected:
             n, e, d = (s - t for s, t in zip(self._stuck_ned, true_ned, strict=True))
         else:
             self._stuck_ned = None
-        if self.gps_wrong:
+        if self._wrong_fused(t_s):
             n, e = n + DEGREE_M, e + DEGREE_M * math.cos(math.radians(home_lat_deg))
         if self.gps_drift_t_s is not None:
             n += GPS_DRIFT_M_S * max(0.0, t_s - self.gps_drift_t_s)

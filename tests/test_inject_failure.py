@@ -16,7 +16,7 @@ from companion.commands.builtin import vehicle_link
 from companion.flight.shell import Flight
 from companion.flight.vocabulary import Phase
 from companion.sim.autopilot import Autopilot
-from companion.sim.faults import FAILURE_TYPE_DRIFT, GPS_DRIFT_M_S, WRONG_DISTANCE_M
+from companion.sim.faults import DEAD_RECKON_S, FAILURE_TYPE_DRIFT, GPS_DRIFT_M_S, GPS_RESET_S, WRONG_DISTANCE_M
 from companion.sim.shell import SimShell
 from tests.conftest import free_port
 from tests.test_fly import SPEEDUP, Run
@@ -130,12 +130,29 @@ def test_distance_sensor_wrong_reads_half_a_metre_in_every_sector() -> None:
 
 # ---- the GPS ----------------------------------------------------------------------------------------------------
 
-def test_gps_off_stops_the_position_and_ok_restores_it() -> None:
+def test_gps_off_leaves_the_estimate_valid_while_ekf2_dead_reckons_then_stops_it_and_ok_restores_it() -> None:
+    # PX4: no GPS sample; EKF2 dead-reckons EKF2_NOAID_TOUT (5 s), then its estimate is invalid and PX4's streams,
+    # which send only a valid LOCAL_POSITION_NED, stop
     ap = enabled()
     assert inject(ap, GPS, OFF) == M.MAV_RESULT_ACCEPTED
+    assert sent(ap, DEAD_RECKON_S - 0.5, "LOCAL_POSITION_NED")
+    ap.step(ap.t_s + 0.6)
     assert sent(ap, 1.0, "LOCAL_POSITION_NED") == [] and sent(ap, 0.1, "GLOBAL_POSITION_INT") == []
     assert inject(ap, GPS, OK) == M.MAV_RESULT_ACCEPTED
     assert sent(ap, 0.2, "LOCAL_POSITION_NED")
+
+
+@pytest.mark.parametrize("kind", [OFF, WRONG])
+def test_px4_in_offboard_descends_once_its_estimate_is_invalid(kind) -> None:
+    # offboardCheck.cpp: position offboard with an invalid local position is an offboard loss; its Hold needs a
+    # position too, so PX4 falls back to Descend (a land on the altitude alone)
+    ap = enabled()
+    offboard(ap, 0.0, 0.0, -10.0)
+    assert inject(ap, GPS, kind) == M.MAV_RESULT_ACCEPTED
+    stream(ap, 0.0, DEAD_RECKON_S - 0.5)
+    assert ap.phase == "offboard"
+    stream(ap, 0.0, 1.0)  # setpoints still come: the estimate, not the link, is what is lost
+    assert ap.phase == "land" and "position estimate lost" in ap.truth.mode_changes[-1].reason
 
 
 def test_gps_stuck_holds_the_estimate_where_it_was_while_the_vehicle_flies_on() -> None:
@@ -161,10 +178,16 @@ def test_gps_drift_carries_the_estimate_north_at_its_rate_and_ok_ends_it() -> No
     assert local_north(ap) == pytest.approx(ap.vehicle.north_m, abs=1e-3)
 
 
-def test_gps_wrong_puts_the_position_a_degree_off() -> None:
+def test_gps_wrong_is_rejected_by_ekf2_until_it_resets_to_it_a_degree_off() -> None:
+    # every sample a degree off fails EKF2's innovation gate: it dead-reckons (valid for 5 s, then invalid) and after
+    # reset_timeout_max (7 s) resets its states to the GPS: from then the estimate is a degree off, and valid
     ap = enabled()
     lat0 = sent(ap, 0.1, "GLOBAL_POSITION_INT")[-1].lat / 1e7
     assert inject(ap, GPS, WRONG) == M.MAV_RESULT_ACCEPTED
+    assert sent(ap, 0.1, "GLOBAL_POSITION_INT")[-1].lat / 1e7 == pytest.approx(lat0, abs=1e-5)
+    ap.step(ap.t_s + DEAD_RECKON_S)
+    assert sent(ap, 1.0, "GLOBAL_POSITION_INT") == []
+    ap.step(ap.t_s + GPS_RESET_S - DEAD_RECKON_S - 1.0)
     fix = sent(ap, 0.1, "GLOBAL_POSITION_INT")[-1]
     assert fix.lat / 1e7 - lat0 == pytest.approx(1.0, abs=0.01)
     assert math.isclose(fix.lon / 1e7 - ap.home[1], 1.0, abs_tol=0.02)

@@ -416,3 +416,69 @@ def test_a_disarm_in_the_air_while_finishing_is_still_a_fall():
     v.heartbeat()
     e = v.machine.ending
     assert e.phase is Phase.FAILED and "disarmed while finishing" in e.reason and "m up" in e.vehicle
+
+
+# -- a lost position estimate (PX4's GPS off or wrong): named as such, not as a silent link ----------------------
+
+
+def _position_stops(v, seconds, attitude_hz=20, mode_at=None, mode=None):
+    """`seconds` of vehicle time in which the autopilot still beats (1 Hz) and sends ATTITUDE, but no valid
+    position: its estimator reports none (PX4 sends only a valid LOCAL_POSITION_NED). With mode_at, its heartbeat
+    shows `mode` from then (its failsafe)."""
+    start = v.t
+    for k in range(1, int(seconds * attitude_hz) + 1):
+        t = start + k / attitude_hz
+        if mode_at is not None and t - start >= mode_at:
+            v.mode = mode
+        if k % attitude_hz == 0 or (mode_at is not None and abs(t - start - mode_at) < 0.5 / attitude_hz):
+            v.heartbeat(dt=t - v.t)
+        else:
+            v.feed(M.MAVLink_attitude_message(int(t * 1000), 0, 0, 0, 0, 0, 0), dt=t - v.t)
+        if v.machine.done or v.phase is Phase.LANDING:
+            return
+
+
+def test_positions_that_stop_while_the_autopilot_beats_are_a_lost_position_estimate_and_it_lands():
+    v = Vehicle()
+    v.offboard()
+    for _ in range(20):
+        v.fly_step()
+    assert v.phase is Phase.FLYING
+    lost_at = v.t
+    _position_stops(v, 3.0)
+    assert v.phase is Phase.LANDING and v.runs()[-1] is Action.LAND
+    events = [text for t, text in v.machine.record.events if t > lost_at]
+    assert not any("silent" in e for e in events), events  # the link was never silent: ATTITUDE and heartbeats came
+    assert any("position estimate was lost" in e for e in events), events
+    assert v.t - lost_at <= 1.5
+    v.done(Action.LAND)
+    v.mode = PX4_LAND
+    v.heartbeat()
+    v.armed = False  # it lands with no position reported: its last one is still 10 m up
+    v.heartbeat()
+    e = v.machine.ending
+    assert e.phase is Phase.FAILED and e.exit_code == ExitCode.FAILED and "position estimate was lost" in e.reason
+    assert e.vehicle.startswith("landed and disarmed") and "m up" not in e.vehicle
+
+
+def test_a_failsafe_descend_as_the_positions_stop_is_named_the_lost_position_not_a_mode_nobody_asked_for():
+    v = Vehicle()
+    v.offboard()
+    for _ in range(20):
+        v.fly_step()
+    _position_stops(v, 2.0, mode_at=0.4, mode=PX4_LAND)  # PX4's Descend shows 0.4 s after the last position
+    assert v.phase is Phase.LANDING, v.machine.record.events[-3:]
+    assert "position estimate was lost" in v.said() and "did not ask for" not in v.said()
+
+
+def test_a_land_chosen_by_someone_else_while_the_positions_come_is_still_handed_over():
+    v = Vehicle()
+    v.offboard()
+    for _ in range(5):
+        v.fly_step()
+    v.mode = PX4_LAND  # a ground station's LAND: positions go on
+    v.heartbeat(dt=0.01)
+    assert not v.machine.streaming  # the setpoints stop at once
+    v.position(dt=0.03)
+    e = v.machine.ending
+    assert e.phase is Phase.HANDED_OVER and "LAND" in e.reason and "position" not in e.reason

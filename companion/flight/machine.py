@@ -81,11 +81,22 @@ from companion.flight.vocabulary import (
     SendSetpoint,
     Trigger,
 )
+from companion.link.ids import AUTOPILOT_COMPONENT
 from companion.world import geometry
 from companion.world.mission import Mission
 
 P, T = Phase, Trigger
 FINISH_SAYS = {"land": "landing ...", "hold": "holding", "rtl": "returning to launch ..."}  # return: where to
+# A position estimate lost while the link lives (PX4 sends LOCAL_POSITION_NED only while its estimate is valid: its GPS
+# off, or every fix rejected by EKF2): no valid position for POSITION_LOST_S while the autopilot is heard ends the
+# flight as a fault (hold, land). A mode change of the vehicle's own when the newest position is older than
+# POSITION_GAP_S (~7 periods of the 30 Hz stream both flavours send) is PX4's failsafe for that loss (offboardCheck:
+# position offboard with no local position is an offboard loss; its Hold needs a position too: Descend)
+POSITION_LOST_S = 1.0
+POSITION_GAP_S = 0.25
+POSITION_LOST_MODE = "LAND"  # PX4's Descend shows AUTO_LAND; ArduPilot's EKF failsafe (FS_EKF_ACTION 1) LAND
+LANDED_UNSEEN = ("landed and disarmed (by the autopilot's landing: no position came after the loss, so its height "
+                 "is the autopilot's word)")
 
 # The machine's rules, by phase: the method each input runs there (by name: a test may watch one). Where a
 # trigger leads and how each ending reads are the vocabulary's TRANSITIONS and ENDING_TEXTS.
@@ -100,8 +111,8 @@ ON_NEWS = {"HEARTBEAT": "_on_heartbeat", "LOCAL_POSITION_NED": "_on_position", "
            "READING": "_on_reading", "REBOOTED": "_on_clock_back", "STATUSTEXT": "_on_statustext"}
 ON_HEARTBEAT = {P.CONNECTING: "_heartbeat_connecting", P.SELECT_MODE: "_heartbeat_selecting",
                 P.ARMING: "_heartbeat_arming", P.TAKING_OFF: "_heartbeat_airborne", P.CLIMBING: "_heartbeat_airborne",
-                P.STARTING_OFFBOARD: "_heartbeat_starting_offboard", P.FLYING: "_heartbeat_in_offboard",
-                P.HOLDING: "_heartbeat_in_offboard", P.FINISHING: "_heartbeat_finishing_landed",
+                P.STARTING_OFFBOARD: "_heartbeat_starting_offboard", P.FLYING: "_heartbeat_in_offboard_positioned",
+                P.HOLDING: "_heartbeat_in_offboard_positioned", P.FINISHING: "_heartbeat_finishing_landed",
                 P.LANDING: "_heartbeat_landing", P.GUARDING: "_heartbeat_guarding",
                 P.TAKING_OVER: "_heartbeat_taking_over", P.AVOIDING: "_heartbeat_in_offboard",
                 P.HANDING_BACK: "_heartbeat_handing_back"}
@@ -154,6 +165,9 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         self._hold_at: tuple[float, float] | None = None
         self._landing_for: Landing | None = None
         self._hold_accepted = False
+        self._position_t: float | None = None  # when the newest valid position arrived (our time line)
+        self._position_lost = False
+        self._foreign_mode_t: float | None = None  # a mode of the vehicle's own, its verdict pending
         self._out: list[Out] = []
 
     sysid, autopilot, flavour = _vehicle_fact("sysid"), _vehicle_fact("autopilot"), _vehicle_fact("flavour")
@@ -272,11 +286,21 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
             self._out.append(Run(Action.LAND))
 
     def _land_ended(self, t: float) -> None:
-        """Disarmed while landing: where the landing was heading (as asked, or the cause's ending)."""
-        if not self.vehicle.low:
+        """Disarmed while landing: where the landing was heading (as asked, or the cause's ending). After a lost
+        position estimate the newest height is from before the loss: the autopilot's disarm in its land is the word."""
+        if not self.vehicle.low and not self._position_lost:
             self._fell(t)
             return
-        self._go(self._landing_for.trigger if self._landing_for else T.DISARMED, t)
+        facts = {"landed": LANDED_UNSEEN} if self._position_lost and not self.vehicle.low else {}
+        self._go(self._landing_for.trigger if self._landing_for else T.DISARMED, t, **facts)
+
+    def _lose_position(self, t: float) -> None:
+        """No valid position while the autopilot is heard: the estimate, not the link, is lost. Hold (the last
+        target) and land: the autopilot lands on its altitude alone, as PX4's own failsafe does (Descend)."""
+        age = t - self._position_t
+        self._position_lost = True
+        self._fault(t, f"the position estimate was lost: no valid position (LOCAL_POSITION_NED) for {age:.1f} s while "
+                       "the autopilot is still heard (its GPS lost, or its estimator rejecting it)")
 
     def _link_lost(self, t: float, silent_s: float, back: bool = False) -> None:
         """Nothing from the vehicle for silent_s (back: a frame came after it, too late)."""
@@ -390,7 +414,45 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
     def _on_frame(self, e: Frame, t: float) -> None:
         self._asked.streams.saw(e.msg, self.vehicle.sysid)
         self._device_answer(e.msg, t)
-        self._react(ON_NEWS, self.vehicle.take(e.msg, self.record.dropped), e.msg, t)
+        news = self.vehicle.take(e.msg, self.record.dropped)
+        if news is None and e.msg.get_srcSystem() == self.vehicle.sysid and \
+                e.msg.get_srcComponent() == AUTOPILOT_COMPONENT:
+            # any frame of the autopilot's (ATTITUDE, an invalid position) says the link lives: with no valid
+            # position the heartbeats alone are 1 s apart, which read as silences of the link
+            self._heard(t)
+        self._react(ON_NEWS, news, e.msg, t)
+
+    def _heartbeat_in_offboard_positioned(self, t: float, was_armed: bool) -> None:
+        """FLYING / HOLDING: a mode of the vehicle's own while its positions have stopped is its failsafe for the
+        lost position estimate (PX4's Descend), named as such; otherwise FrameRules' rule. PX4 stops the position
+        stream and switches mode in one step, so the heartbeat showing the new mode may come before a position is
+        missed: the setpoints stop at once, and the verdict waits for the next position (a mode someone else chose)
+        or POSITION_GAP_S without one (the lost estimate)."""
+        v = self.vehicle
+        if not (v.armed and was_armed and not v.offboard and not v.recently_silent(t)):
+            self._heartbeat_in_offboard(t, was_armed)
+        elif v.mode != POSITION_LOST_MODE and (self._position_t is None or t - self._position_t <= POSITION_GAP_S):
+            self._heartbeat_in_offboard(t, was_armed)  # not the failsafe's mode, and positions come: handed over
+        elif self._position_t is not None and t - self._position_t > POSITION_GAP_S:
+            self._lose_position(t)
+        elif self._foreign_mode_t is None:
+            self._foreign_mode_t = t
+            self.streaming = False  # not the companion's vehicle now, whatever the verdict
+
+    def _foreign_mode_settled(self, t: float) -> bool:
+        """A mode change waiting for its verdict (`_heartbeat_in_offboard_positioned`): settled now? A position
+        came (someone else's mode: FrameRules' rule at the heartbeat's time), or none for POSITION_GAP_S."""
+        if self._foreign_mode_t is None or self.phase not in IN_OFFBOARD:
+            return False
+        if self._position_t is not None and self._position_t > self._foreign_mode_t:
+            self._heartbeat_in_offboard(t, True)
+            if not self.done:  # back in offboard meanwhile: nothing ended, the stream goes on
+                self._foreign_mode_t, self.streaming = None, True
+            return self.done
+        if t - self._position_t > POSITION_GAP_S:
+            self._lose_position(t)
+            return True
+        return False
 
     def _on_output_closed(self, e: OutputClosed, t: float) -> None:
         self.record.output_closed_t = t
@@ -401,6 +463,9 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
             self._react(ON_HEARTBEAT, self.phase, t, was_armed)
 
     def _on_position(self, msg, t: float) -> None:
+        self._position_t = t
+        if self._foreign_mode_settled(t):
+            return
         if self._take_position(msg, t):
             self._react(ON_POSITION, self.phase, self.vehicle.position, self.vehicle.tag, t)
 
@@ -414,6 +479,12 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         heard_t, asked = self.vehicle.heard_t, self._asked
         if heard_t is not None and t - heard_t > self.options.link_timeout_s:
             self._link_lost(t, t - heard_t)
+            return
+        if self._foreign_mode_settled(t):
+            return
+        if self.phase in IN_OFFBOARD and self.vehicle.armed and self._position_t is not None and \
+                t - self._position_t > POSITION_LOST_S and heard_t is not None and heard_t > self._position_t:
+            self._lose_position(t)
             return
         self._out.extend(asked.streams.due(t))
         self._ask_devices(t)
