@@ -39,7 +39,7 @@ def test_the_numbers_in_the_docstring():
 def test_a_return_seen_once_is_cleared_by_the_second_scan_that_sees_through_it():
     m = ObstacleMemory(BOUNDS, 0.5, 1.5)
     pos = (10.0, 10.0)
-    m.add_scan(pos, 0.0, scan({0: 5.0}))  # sector 0 looks north: a return at (15, 10)
+    m.add_scan(pos, 0.0, scan({0: 5.0, 1: 5.0}))  # sector 0 looks north: a return at (15, 10), and one beside it
     assert held(m, (15.0, 10.0)) and m.inflated.occupied.any()
     v = m.version
     before = m.inflated.occupied.copy()
@@ -50,6 +50,25 @@ def test_a_return_seen_once_is_cleared_by_the_second_scan_that_sees_through_it()
     # D* Lite is told exactly the cells that became free
     assert sorted(map(tuple, m.changed_cells(v))) == sorted(map(tuple, np.argwhere(before)))
     assert not m.evidence.tiles and not m.hits.tiles and not m.inflated.tiles  # the emptied tiles are freed
+
+
+def test_an_isolated_return_is_marked_only_once_the_next_scan_confirms_it():
+    # a false return lies alone in free space (no return in the sectors beside it): held for a scan, marked only
+    # when the next one has a return near it; an obstacle seen in one sector is seen again (issue 23: 2 % false
+    # returns, each marked at once, cut the path back ~14 times a second and the flight never ended)
+    m = ObstacleMemory(BOUNDS, 0.5, 1.5)
+    assert m.add_scan((10.0, 10.0), 0.0, scan({0: 5.0})) == 0 and not held(m, (15.0, 10.0))
+    assert m.add_scan((10.0, 10.0), 0.0, scan({0: 5.1})) > 0 and held(m, (15.0, 10.0))
+    m2 = ObstacleMemory(BOUNDS, 0.5, 1.5)
+    m2.add_scan((10.0, 10.0), 0.0, scan({0: 5.0}))
+    m2.add_scan((10.0, 10.0), 0.0, scan({40: 7.0}))  # the next isolated one elsewhere: nothing confirms either
+    assert not m2.hits.tiles and m2.unconfirmed == 2
+    rng = np.random.default_rng(3)
+    m3 = ObstacleMemory(BOUNDS, 0.5, 1.5)
+    marked = sum(m3.add_scan((25.0, 25.0), 0.0, scan({int(k): float(rng.uniform(0.2, 15.0))
+                                                       for k in np.flatnonzero(rng.random(N) < 0.02)}))
+                 for _ in range(200))  # 20 s of 2 % false returns at 10 Hz: ~290 returns
+    assert marked <= 30 and m3.unconfirmed >= 250  # a tenth of them at most (a false one beside another is marked)
 
 
 def test_a_cell_seen_for_a_long_time_is_cleared_after_six_scans_that_see_through_it():
@@ -65,7 +84,7 @@ def test_a_cell_seen_for_a_long_time_is_cleared_after_six_scans_that_see_through
 def test_a_wall_seen_every_scan_stays_and_one_seen_every_other_scan_too():
     m = ObstacleMemory(BOUNDS, 0.5, 1.5)
     for k in range(40):  # a return, then a scan that sees through it, in turn: +2 -1 each pair
-        m.add_scan((10.0, 10.0), 0.0, scan({0: 5.0} if k % 2 == 0 else None))
+        m.add_scan((10.0, 10.0), 0.0, scan({0: 5.0, 1: 5.0} if k % 2 == 0 else None))
         assert held(m, (15.0, 10.0)), k
 
 
@@ -84,7 +103,7 @@ def test_a_ray_short_of_its_return_by_less_than_a_cell_does_not_clear_it():
 
 def test_no_reading_and_the_min_range_clear_nothing():
     m = ObstacleMemory(BOUNDS, 0.5, 1.5)
-    m.add_scan((10.0, 10.0), 0.0, scan({0: 5.0}))
+    m.add_scan((10.0, 10.0), 0.0, scan({0: 5.0, 1: 5.0}))
     blind = geometry.RangeScan((math.nan,) * N, INC, 15.0, 0.2)
     for _ in range(10):
         m.add_scan((10.0, 10.0), 0.0, blind)  # NaN: no reading in any sector
@@ -134,7 +153,7 @@ def test_a_cleared_cell_leaves_the_inflation_of_what_remains_and_the_known_map_a
 
 def test_without_forgetting_nothing_is_ever_cleared():
     m = ObstacleMemory(BOUNDS, 0.5, 1.5, forget=False)
-    m.add_scan((10.0, 10.0), 0.0, scan({0: 5.0}))
+    m.add_scan((10.0, 10.0), 0.0, scan({0: 5.0, 1: 5.0}))
     for _ in range(20):
         m.add_scan((10.0, 10.0), 0.0, scan())
     assert held(m, (15.0, 10.0)) and not m.evidence.tiles

@@ -64,6 +64,7 @@ HIT = 2  # evidence a return adds to its cell
 MISS = 1  # evidence a scan that sees through a cell takes away
 MAX_EVIDENCE = 6  # the clamp: how many scans that see through a long-seen cell clear it
 CLEAR_SCANS = -(-MAX_EVIDENCE // MISS)  # scans that see through any sensed cell clear it
+CONFIRM_CELLS = 2.0  # an isolated return is marked once the scan before had one within this many cells of it
 
 
 class ObstacleMemory:
@@ -79,6 +80,8 @@ class ObstacleMemory:
         self._known = ShapeIndex(known) if known else None
         self._known_shapes = list(known)  # what `set_known` compares a leg's known map with
         self.explained = 0  # returns not marked: the known map explains them (see the module docstring)
+        self.unconfirmed = 0  # isolated returns not marked: no return of the scan before lay near them
+        self._isolated_before = np.zeros((0, 2))  # the isolated returns of the scan before, world points
         # sensed cells only (known ones hold none: they are never cleared); tiles only where something was sensed
         self.evidence = self.hits.like(np.int8)
         self._marked_at = self.hits.like((np.float32, (2,)))  # the marking point, from its cell's low corner
@@ -150,7 +153,8 @@ class ObstacleMemory:
         """Mark what a scan taken at `position` saw (and, forgetting, clear what it saw through); returns
         how many hit cells are new."""
         self.scans += 1
-        points = scan.hit_points(position, yaw_rad, self._unexplained(position, yaw_rad, scan))
+        points = scan.hit_points(position, yaw_rad, self._confirmed(position, yaw_rad, scan,
+                                                                    self._unexplained(position, yaw_rad, scan)))
         if self.forget and self.evidence.tiles:
             self._see_through(position, yaw_rad, scan, points)
         if len(points) == 0:
@@ -407,6 +411,42 @@ class ObstacleMemory:
         explained = both & (np.abs(np.where(both, r, 0.0) - np.where(both, expected, 0.0)) <= self.cell_size / 2.0)
         self.explained += int(explained.sum())
         return ~explained
+
+    def _confirmed(self, position: Sequence[float], yaw_rad: float, scan: RangeScan,
+                   only: np.ndarray | None) -> np.ndarray | None:
+        """`only` (a bool per sector, None: all) less the isolated returns no return of the scan before confirms.
+
+        Isolated: a return whose neighbour sectors (either side) have none. A false return (a sensor's spurious
+        echo at a random range) lies alone in free space; an obstacle's edge is seen in the sectors beside it, and
+        one seen in a single sector is seen again in the next scan, its point within CONFIRM_CELLS cells of this
+        one (the sector's centre-bearing placement moves with the vehicle). Marked at once, each false return cut
+        the committed path back and replanned (2 % false returns on 72 sectors: ~14 a second, the flight never
+        ended); held for a scan, one is marked only when the next lands near it by chance."""
+        r = np.asarray(scan.ranges_m, dtype=float)
+        ret = np.isfinite(r) & (r >= scan.min_m) & (r <= scan.max_m)
+        if ret.sum() == 0:
+            self._isolated_before = np.zeros((0, 2))
+            return only
+        left, right = np.roll(ret, 1), np.roll(ret, -1)
+        if abs(len(r) * scan.increment_rad - 2.0 * math.pi) > 1e-6:  # not a full circle: no neighbour past the ends
+            left[0] = right[-1] = False
+        isolated = ret & ~left & ~right
+        if only is not None:
+            isolated &= only
+        if not isolated.any():
+            self._isolated_before = np.zeros((0, 2))
+            return only
+        pts = scan.hit_points(position, yaw_rad, isolated)
+        before, self._isolated_before = self._isolated_before, pts
+        near = np.zeros(len(pts), dtype=bool)
+        if len(before):
+            d2 = ((pts[:, None, :] - before[None, :, :]) ** 2).sum(axis=2)
+            near = (d2 <= (CONFIRM_CELLS * self.cell_size) ** 2).any(axis=1)
+        keep = np.ones(len(r), dtype=bool) if only is None else only.copy()
+        unconfirmed = np.flatnonzero(isolated)[~near]
+        keep[unconfirmed] = False
+        self.unconfirmed += len(unconfirmed)
+        return keep
 
     def changed_cells(self, since_version: int) -> np.ndarray:
         """The cells of `inflated` that changed after `since_version` (shape (n, 2), i and j): what an
