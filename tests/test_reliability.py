@@ -3,6 +3,7 @@
 
 import asyncio
 import json
+import math
 import subprocess
 import sys
 import tracemalloc
@@ -482,3 +483,43 @@ def test_a_land_chosen_by_someone_else_while_the_positions_come_is_still_handed_
     v.position(dt=0.03)
     e = v.machine.ending
     assert e.phase is Phase.HANDED_OVER and "LAND" in e.reason and "position" not in e.reason
+
+
+# -- item 1's Done-when, measured: the ArduPilot flavour halts within GUID_TIMEOUT plus its braking ----------------
+
+
+def test_ardupilot_halts_within_guid_timeout_and_its_braking_once_the_setpoints_stop():
+    """The fault matrix's kill row read "still +9.7 s": the vehicle halts GUID_TIMEOUT (3 s) plus its braking at
+    WPNAV_ACCEL after the last target, past the point the moved-on target had reached, and then flies back to that
+    point (ArduCopter's posvelaccel_control_run keeps guided_pos_target_cm and zeroes only the velocity and
+    acceleration), where it settles: the 9.7 s are the way back, at a walking pace, not a vehicle flying on."""
+    from tests.test_sim_core import flying, setpoint
+    ap = flying("ardupilot", alt=5.0)
+    start = ap.t_s
+    for k in range(50):  # 5 s of a target moving north at 5 m/s, at 10 Hz; then nothing (the companion killed)
+        ap.step(start + 0.1 * k)
+        setpoint(ap, 5.0 * 0.1 * k, 0.0, -5.0, mask=3520, vel=(5.0, 0.0, 0.0))
+    last_t, speed = ap.t_s, math.hypot(ap.vehicle.vn, ap.vehicle.ve)
+    timeout_s, accel = ap.params["GUID_TIMEOUT"], ap.params["WPNAV_ACCEL"] / 100.0
+    halted = None
+    trace = []
+    while ap.t_s < last_t + 15.0:
+        ap.step(ap.t_s + 0.02)
+        v = math.hypot(ap.vehicle.vn, ap.vehicle.ve)
+        trace.append((ap.t_s - last_t, v, ap.vehicle.north_m))
+        if halted is None and ap.t_s - last_t > timeout_s and v < 0.2:
+            halted = ap.t_s - last_t
+    braking_s = speed / accel + accel / (ap.params["PSC_JERK_XY"])  # v / a, plus the jerk-limited ramp to a
+    assert halted is not None and halted <= timeout_s + braking_s + 0.3, (halted, speed)
+    assert max(v for t, v, _ in trace if t > halted) < 0.6 * speed  # after the halt: the way back, slower
+    assert ap.phase == "offboard" and trace[-1][1] < 0.05  # settled, in GUIDED
+
+
+def test_a_blackout_that_ends_with_a_frame_before_the_first_position_is_not_a_lost_position_estimate():
+    v = Vehicle()
+    v.offboard()
+    for _ in range(10):
+        v.fly_step()
+    v.feed(M.MAVLink_attitude_message(int((v.t + 2.0) * 1000), 0, 0, 0, 0, 0, 0), dt=2.0)  # 2 s of nothing, then this
+    v.event(Tick, 0.05)
+    assert "position estimate was lost" not in v.said() and v.phase is Phase.FLYING

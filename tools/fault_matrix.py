@@ -241,9 +241,13 @@ def _vehicle(sim: SimShell, t0: float) -> dict[str, Any]:
     truth, ap = sim.truth, sim.autopilot
     changes = [c for c in truth.mode_changes if c.t_s >= t0]
     stopped = next((s.t_s for s in truth.samples if s.t_s >= t0 + 0.5 and s.speed_m_s < 0.1), None)
+    # halted: its first stop (under 0.2 m/s), where "still" may come later (ArduPilot, its setpoints gone, brakes past
+    # the target the timeout left and flies back to it: posvelaccel_control_run keeps the position target)
+    halted = next((s.t_s for s in truth.samples if s.t_s >= t0 + 0.5 and s.speed_m_s < 0.2), None)
     return {"modes": [f"{c.mode} at +{c.t_s - t0:.1f} s ({c.reason})" for c in changes[:3]],
             "first_mode_s": round(changes[0].t_s - t0, 2) if changes else None,
             "stopped_s": None if stopped is None else round(stopped - t0, 2),
+            "halted_s": None if halted is None else round(halted - t0, 2),
             "collisions": len([c for c in truth.collisions if c.t_s >= t0]),
             "final": f"{ap.phase}, {ap.mode}, {ap.vehicle.altitude_m:.1f} m up, "
                      f"{math.hypot(ap.vehicle.vn, ap.vehicle.ve):.1f} m/s"}
@@ -346,7 +350,8 @@ def page(rows: list[dict], command: str) -> str:
              f"row is one lockstep flight of paper-fig6 at `--speedup max` with the built-in sim, the fault started "
              f"{INTO_FLIGHT_S:g} s of vehicle time into the FLY phase (t0); times are vehicle seconds after t0. "
              "*Vehicle* is the sim's truth: its first mode changes after t0 (with the autopilot's reason), when it "
-             "first stood still, collisions after t0, and its state at the end. *Companion* is the report's verdict "
+             "first halted (under 0.2 m/s) and first stood still (under 0.1 m/s), collisions after t0, and its state "
+             "at the end. *Companion* is the report's verdict "
              "and exit code, its first line after t0 (its reaction, where the fault asked for one; a planner's "
              "line where it flew on) and when its flight ended. The inject-* rows send "
              "MAV_CMD_INJECT_FAILURE from a ground station on a link of the sim's own, with SYS_FAILURE_EN = 1 on "
@@ -355,7 +360,7 @@ def page(rows: list[dict], command: str) -> str:
              f"out) over the whole flight: on the shared 2-core development machine p99 spreads over {spread} ms "
              "whatever the fault, so a row's latency is to be read against the others'.", "",
              "| case | flavour | vehicle (truth) | companion's verdict | exit | companion's first line after t0; its "
-             "end | vehicle's first mode change; first still | setpoints Hz, p99 ms |",
+             "end | vehicle's first mode change; halted; first still | setpoints Hz, p99 ms |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "error" in r:
@@ -377,6 +382,8 @@ def page(rows: list[dict], command: str) -> str:
         if r.get("ended_s") is not None:
             reacted += f"; ended +{r['ended_s']:.1f} s"
         vehicle_reacted = "-" if v["first_mode_s"] is None else f"mode +{v['first_mode_s']:.2f} s"
+        if v.get("halted_s") is not None and v["halted_s"] != v["stopped_s"]:
+            vehicle_reacted += f"; halted +{v['halted_s']:.1f} s"
         if v["stopped_s"] is not None:
             vehicle_reacted += f"; still +{v['stopped_s']:.1f} s"
         lines.append(f"| {r['case']} | {r['flavour']} | {_cell(did)} | {_cell(verdict)} | {r['exit_code']} | "

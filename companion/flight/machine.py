@@ -294,6 +294,14 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         facts = {"landed": LANDED_UNSEEN} if self._position_lost and not self.vehicle.low else {}
         self._go(self._landing_for.trigger if self._landing_for else T.DISARMED, t, **facts)
 
+    def _positions_stopped(self, t: float) -> bool:
+        """No valid position for POSITION_LOST_S while the autopilot was heard all along (no silence of the link
+        since the newest position: after a blackout the first frame is late, not a lost estimate)."""
+        v = self.vehicle
+        return (v.armed and self._position_t is not None and t - self._position_t > POSITION_LOST_S
+                and v.heard_t is not None and v.heard_t > self._position_t
+                and (v.silence is None or v.silence.ended_t_s <= self._position_t))
+
     def _lose_position(self, t: float) -> None:
         """No valid position while the autopilot is heard: the estimate, not the link, is lost. Hold (the last
         target) and land: the autopilot lands on its altitude alone, as PX4's own failsafe does (Descend)."""
@@ -482,8 +490,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
             return
         if self._foreign_mode_settled(t):
             return
-        if self.phase in IN_OFFBOARD and self.vehicle.armed and self._position_t is not None and \
-                t - self._position_t > POSITION_LOST_S and heard_t is not None and heard_t > self._position_t:
+        if self.phase in IN_OFFBOARD and self._positions_stopped(t):
             self._lose_position(t)
             return
         self._out.extend(asked.streams.due(t))
