@@ -439,9 +439,9 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         v = self.vehicle
         if not (v.armed and was_armed and not v.offboard and not v.recently_silent(t)):
             self._heartbeat_in_offboard(t, was_armed)
-        elif v.mode != POSITION_LOST_MODE and (self._position_t is None or t - self._position_t <= POSITION_GAP_S):
+        elif self._position_t is None or (v.mode != POSITION_LOST_MODE and t - self._position_t <= POSITION_GAP_S):
             self._heartbeat_in_offboard(t, was_armed)  # not the failsafe's mode, and positions come: handed over
-        elif self._position_t is not None and t - self._position_t > POSITION_GAP_S:
+        elif t - self._position_t > POSITION_GAP_S:
             self._lose_position(t)
         elif self._foreign_mode_t is None:
             self._foreign_mode_t = t
