@@ -37,7 +37,8 @@ With forget=False nothing is ever cleared (static worlds), as before.
 An isolated return (none in the sectors either side of it) is not trusted alone: it is marked only when the scan
 before had an isolated return within CONFIRM_CELLS cells of it (`_confirmed`). A false return lies alone in free
 space and the next one lands elsewhere; an obstacle's edge is seen by its neighbouring sectors, and one seen by a
-single sector is seen again a scan later (0.1 s at 10 Hz), so no shipped flight's path changed.
+single sector is seen again a scan later (0.1 s at 10 Hz): the recorded flights of tests/data replay unchanged
+(`replay --check`, tests/test_replay.py).
 
 Per leg (`set_known`): the known shapes are those reaching the leg's altitude band (Mission.shapes), so a leg
 at another altitude swaps the known layer and keeps every sensed cell: a horizontal range sensor says that an
