@@ -523,3 +523,30 @@ def test_a_blackout_that_ends_with_a_frame_before_the_first_position_is_not_a_lo
     v.feed(M.MAVLink_attitude_message(int((v.t + 2.0) * 1000), 0, 0, 0, 0, 0, 0), dt=2.0)  # 2 s of nothing, then this
     v.event(Tick, 0.05)
     assert "position estimate was lost" not in v.said() and v.phase is Phase.FLYING
+
+
+@pytest.mark.parametrize("answered_first", [False, True])
+def test_a_land_refused_because_the_vehicle_has_landed_is_a_landing_not_a_fault(answered_first):
+    """The loss matrix, PX4 concave-trap at 20 % against a separate sim, seed 10: the land went through, its answer
+    was lost, and a resend was refused "vehicle is landed": FAILED "land refused", the vehicle landed and disarmed.
+    On the ground is what the land asked for."""
+    from companion.flight.vocabulary import Outcome
+    v = Vehicle()
+    v.offboard()
+    v.fly_to_end()
+    assert v.phase is Phase.FINISHING
+    if answered_first:
+        v.done(Action.LAND)
+        assert v.phase is Phase.LANDING
+    v.mode = PX4_LAND
+    v.heartbeat()
+    while v.local[2] < 0:
+        v.local[2] = min(v.local[2] + 2.0, 0.0)
+        v.position()
+    v.statustext("land refused: vehicle is landed", M.MAV_SEVERITY_WARNING)
+    v.done(Action.LAND, Outcome.DENIED)
+    assert v.machine.ending is None and v.phase is Phase.LANDING
+    v.armed = False
+    v.heartbeat()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code, e.vehicle) == (Phase.FINISHED, ExitCode.OK, "landed and disarmed"), e

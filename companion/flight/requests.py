@@ -300,8 +300,18 @@ class RequestRules:
         else:
             self._fault(t, f"take-off refused: {self._refusal(e)}")
 
+    def _landed_anyway(self, e: ActionDone) -> bool:
+        """A land (or RTL) refused while the vehicle is on the ground, armed or not: an earlier ask went through and
+        its answer was lost (a resend is refused "vehicle is landed"): the vehicle did what was asked."""
+        return e.action is not Action.HOLD and self.vehicle.flew and self.vehicle.low
+
     def _answer_finish(self, e: ActionDone, t: float) -> None:
-        if e.outcome is not Outcome.OK:
+        if e.outcome is not Outcome.OK and self._landed_anyway(e):
+            self._event(t, f"{e.action.name.lower()} refused ({self._refusal(e)}), but the vehicle is on the ground: "
+                           "an earlier ask went through and its answer was lost")
+            self.streaming = False
+            self._go(T.LANDING_OK, t)
+        elif e.outcome is not Outcome.OK:
             if not self._asked_again(e):
                 self._fault(t, f"{self.options.on_finish} refused: {self._refusal(e)}")
         elif e.action is Action.HOLD:
@@ -312,8 +322,8 @@ class RequestRules:
             self._go(T.LANDING_OK, t)
 
     def _answer_land(self, e: ActionDone, t: float) -> None:
-        if e.outcome is Outcome.OK:
-            self.streaming = False
+        if e.outcome is Outcome.OK or self._landed_anyway(e):
+            self.streaming = False  # (landed anyway: the disarm is waited for as after an answer)
         elif not self._asked_again(e):
             self._fault(t, f"land refused: {self._refusal(e)}")
 
