@@ -550,3 +550,24 @@ def test_a_land_refused_because_the_vehicle_has_landed_is_a_landing_not_a_fault(
     v.heartbeat()
     e = v.machine.ending
     assert (e.phase, e.exit_code, e.vehicle) == (Phase.FINISHED, ExitCode.OK, "landed and disarmed"), e
+
+
+def test_an_offboard_mode_request_lost_three_times_is_asked_again_until_it_goes_through():
+    """The loss matrix, PX4 paper-fig6 at 20 % against a separate sim, seed 2, ended "offboard mode refused: no
+    answer" (not reproduced on a second run: the loss falls by wall-clock order); three DO_SET_MODE all lost is a way
+    there, 0.2^3 = 0.8 % of flights at 20 % loss."""
+    from tests.test_flight import PX4_OFFBOARD
+    v = Vehicle()
+    v.climb()
+    assert v.phase is Phase.STARTING_OFFBOARD
+    asked = 0
+    while asked < 4 and v.phase is Phase.STARTING_OFFBOARD:
+        v.position(dt=0.05)
+        v.scan()
+        if v.t % 1.0 < 0.05:
+            v.heartbeat(dt=0.0)
+        asked = len([c for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MODE])
+    assert asked == 4 and v.phase is Phase.STARTING_OFFBOARD, (asked, v.machine.record.events[-2:])
+    v.mode = PX4_OFFBOARD  # the fourth went through
+    v.heartbeat()
+    assert v.phase is Phase.FLYING

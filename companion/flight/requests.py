@@ -32,7 +32,9 @@ if TYPE_CHECKING:
 P, T = Phase, Trigger
 ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0
 ANSWER_GRACE_S = 5.0  # vehicle seconds after a late answer for the vehicle to show it (armed, a new mode)
-OFFBOARD_TRIES, OFFBOARD_RETRY_S = 3, 2.0
+# six tries: each DO_SET_MODE can be lost; at 20 % loss three are all lost in 0.2^3 = 0.8 % of flights (one flight
+# of the loss matrix ended "offboard mode refused: no answer"), six in 0.006 %; the vehicle hovers in its hold meanwhile
+OFFBOARD_TRIES, OFFBOARD_RETRY_S = 6, 2.0
 TAKEOFF_CHECK_S = 3.0  # vehicle s to see a refused take-off climb all the same (its first answer was lost)
 ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0),
                         (mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0), (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1.0))
