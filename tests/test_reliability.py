@@ -3,6 +3,7 @@
 
 import asyncio
 import json
+import math
 import subprocess
 import sys
 import tracemalloc
@@ -122,10 +123,9 @@ async def test_both_flavours_reach_under_loss(flavour, name, loss, seed):
 # ... and against a separate sim (`companion sim --lockstep` in a process of its own, as `fly --connect` flies it),
 # where 2 of 10 seeds once ended on the ground: one ArduPilot flight in the default run, the matrix of both flavours,
 # both losses and 10 seeds `slow` (tools/loss_matrix.py flies both matrices and writes docs/loss-matrix.md)
-# none in every run: at 20 % loss a land whose answer is lost after the vehicle took it can end "the vehicle
-# disarmed while finishing" (FAILED, the vehicle landed and disarmed): a known fault of the finish, in the closing
-# note; the 80 flights are `slow` until it is fixed
-SEPARATE_IN_EVERY_RUN: list[tuple[str, str, float, int]] = []
+# (it was slow for a while: a land whose answer was lost after the vehicle took it ended "the vehicle disarmed
+# while finishing", FAILED with the vehicle landed; test_a_land_whose_answer_is_lost_... holds the fix)
+SEPARATE_IN_EVERY_RUN = [("ardupilot", "paper-fig6", 0.2, 1)]
 
 
 @pytest.mark.flight
@@ -385,3 +385,189 @@ def test_three_hours_of_sends_and_latencies_take_no_more_memory_than_one():
     # the bins are allocated up front (15 KiB); a count past 256 is an int object of its own, one per bin at most
     assert three_hours <= hour + 1024 and hour < 64 * 1024
     assert stats.count == 36000 and stats.rate_hz == pytest.approx(10.0) and stats.max_gap_s == pytest.approx(0.1)
+
+
+# -- the finish under loss: a land whose answer was lost, and the vehicle lands all the same --------------------
+
+
+@pytest.mark.parametrize("autopilot, land_mode", [(M.MAV_AUTOPILOT_PX4, PX4_LAND),
+                                                  (M.MAV_AUTOPILOT_ARDUPILOTMEGA, M.COPTER_MODE_LAND)])
+def test_a_land_whose_answer_is_lost_and_the_vehicle_lands_is_a_finished_flight(autopilot, land_mode):
+    """At 20 % loss against a separate sim the COMMAND_ACK of the land was lost while the vehicle took it: it landed
+    and disarmed while the machine still waited in FINISHING for MAVSDK's answer, and the flight ended FAILED "the
+    vehicle disarmed while finishing". Asked to land, landed and disarmed on the ground is the flight's end."""
+    v = Vehicle(autopilot=autopilot)
+    v.offboard()
+    v.fly_to_end()
+    assert v.phase is Phase.FINISHING and v.runs()[-1] is Action.LAND  # asked; no answer comes
+    v.mode = land_mode
+    v.heartbeat()
+    v.land()
+    e = v.machine.ending
+    assert e is not None and (e.phase, e.exit_code, e.vehicle) == (Phase.FINISHED, ExitCode.OK, "landed and disarmed")
+    assert e.reason is None and v.machine.done
+
+
+def test_a_disarm_in_the_air_while_finishing_is_still_a_fall():
+    v = Vehicle()
+    v.offboard()
+    v.fly_to_end()
+    assert v.phase is Phase.FINISHING
+    v.armed = False  # 10 m up: not a landing
+    v.heartbeat()
+    e = v.machine.ending
+    assert e.phase is Phase.FAILED and "disarmed while finishing" in e.reason and "m up" in e.vehicle
+
+
+# -- a lost position estimate (PX4's GPS off or wrong): named as such, not as a silent link ----------------------
+
+
+def _position_stops(v, seconds, attitude_hz=20, mode_at=None, mode=None):
+    """`seconds` of vehicle time in which the autopilot still beats (1 Hz) and sends ATTITUDE, but no valid
+    position: its estimator reports none (PX4 sends only a valid LOCAL_POSITION_NED). With mode_at, its heartbeat
+    shows `mode` from then (its failsafe)."""
+    start = v.t
+    for k in range(1, int(seconds * attitude_hz) + 1):
+        t = start + k / attitude_hz
+        if mode_at is not None and t - start >= mode_at:
+            v.mode = mode
+        if k % attitude_hz == 0 or (mode_at is not None and abs(t - start - mode_at) < 0.5 / attitude_hz):
+            v.heartbeat(dt=t - v.t)
+        else:
+            v.feed(M.MAVLink_attitude_message(int(t * 1000), 0, 0, 0, 0, 0, 0), dt=t - v.t)
+        if v.machine.done or v.phase is Phase.LANDING:
+            return
+
+
+def test_positions_that_stop_while_the_autopilot_beats_are_a_lost_position_estimate_and_it_lands():
+    v = Vehicle()
+    v.offboard()
+    for _ in range(20):
+        v.fly_step()
+    assert v.phase is Phase.FLYING
+    lost_at = v.t
+    _position_stops(v, 3.0)
+    assert v.phase is Phase.LANDING and v.runs()[-1] is Action.LAND
+    events = [text for t, text in v.machine.record.events if t > lost_at]
+    assert not any("silent" in e for e in events), events  # the link was never silent: ATTITUDE and heartbeats came
+    assert any("position estimate was lost" in e for e in events), events
+    assert v.t - lost_at <= 1.5
+    v.done(Action.LAND)
+    v.mode = PX4_LAND
+    v.heartbeat()
+    v.armed = False  # it lands with no position reported: its last one is still 10 m up
+    v.heartbeat()
+    e = v.machine.ending
+    assert e.phase is Phase.FAILED and e.exit_code == ExitCode.FAILED and "position estimate was lost" in e.reason
+    assert e.vehicle.startswith("landed and disarmed") and "m up" not in e.vehicle
+
+
+def test_a_failsafe_descend_as_the_positions_stop_is_named_the_lost_position_not_a_mode_nobody_asked_for():
+    v = Vehicle()
+    v.offboard()
+    for _ in range(20):
+        v.fly_step()
+    _position_stops(v, 2.0, mode_at=0.4, mode=PX4_LAND)  # PX4's Descend shows 0.4 s after the last position
+    assert v.phase is Phase.LANDING, v.machine.record.events[-3:]
+    assert "position estimate was lost" in v.said() and "did not ask for" not in v.said()
+
+
+def test_a_land_chosen_by_someone_else_while_the_positions_come_is_still_handed_over():
+    v = Vehicle()
+    v.offboard()
+    for _ in range(5):
+        v.fly_step()
+    v.mode = PX4_LAND  # a ground station's LAND: positions go on
+    v.heartbeat(dt=0.01)
+    assert not v.machine.streaming  # the setpoints stop at once
+    v.position(dt=0.03)
+    e = v.machine.ending
+    assert e.phase is Phase.HANDED_OVER and "LAND" in e.reason and "position" not in e.reason
+
+
+# -- item 1's Done-when, measured: the ArduPilot flavour halts within GUID_TIMEOUT plus its braking ----------------
+
+
+def test_ardupilot_halts_within_guid_timeout_and_its_braking_once_the_setpoints_stop():
+    """The fault matrix's kill row read "still +9.7 s": the vehicle halts GUID_TIMEOUT (3 s) plus its braking at
+    WPNAV_ACCEL after the last target, past the point the moved-on target had reached, and then flies back to that
+    point (ArduCopter's posvelaccel_control_run keeps guided_pos_target_cm and zeroes only the velocity and
+    acceleration), where it settles: the 9.7 s are the way back, at a walking pace, not a vehicle flying on."""
+    from tests.test_sim_core import flying, setpoint
+    ap = flying("ardupilot", alt=5.0)
+    start = ap.t_s
+    for k in range(50):  # 5 s of a target moving north at 5 m/s, at 10 Hz; then nothing (the companion killed)
+        ap.step(start + 0.1 * k)
+        setpoint(ap, 5.0 * 0.1 * k, 0.0, -5.0, mask=3520, vel=(5.0, 0.0, 0.0))
+    last_t, speed = ap.t_s, math.hypot(ap.vehicle.vn, ap.vehicle.ve)
+    timeout_s, accel = ap.params["GUID_TIMEOUT"], ap.params["WPNAV_ACCEL"] / 100.0
+    halted = None
+    trace = []
+    while ap.t_s < last_t + 15.0:
+        ap.step(ap.t_s + 0.02)
+        v = math.hypot(ap.vehicle.vn, ap.vehicle.ve)
+        trace.append((ap.t_s - last_t, v, ap.vehicle.north_m))
+        if halted is None and ap.t_s - last_t > timeout_s and v < 0.2:
+            halted = ap.t_s - last_t
+    braking_s = speed / accel + accel / (ap.params["PSC_JERK_XY"])  # v / a, plus the jerk-limited ramp to a
+    assert halted is not None and halted <= timeout_s + braking_s + 0.3, (halted, speed)
+    assert max(v for t, v, _ in trace if t > halted) < 0.6 * speed  # after the halt: the way back, slower
+    assert ap.phase == "offboard" and trace[-1][1] < 0.05  # settled, in GUIDED
+
+
+def test_a_blackout_that_ends_with_a_frame_before_the_first_position_is_not_a_lost_position_estimate():
+    v = Vehicle()
+    v.offboard()
+    for _ in range(10):
+        v.fly_step()
+    v.feed(M.MAVLink_attitude_message(int((v.t + 2.0) * 1000), 0, 0, 0, 0, 0, 0), dt=2.0)  # 2 s of nothing, then this
+    v.event(Tick, 0.05)
+    assert "position estimate was lost" not in v.said() and v.phase is Phase.FLYING
+
+
+@pytest.mark.parametrize("answered_first", [False, True])
+def test_a_land_refused_because_the_vehicle_has_landed_is_a_landing_not_a_fault(answered_first):
+    """The loss matrix, PX4 concave-trap at 20 % against a separate sim, seed 10: the land went through, its answer
+    was lost, and a resend was refused "vehicle is landed": FAILED "land refused", the vehicle landed and disarmed.
+    On the ground is what the land asked for."""
+    from companion.flight.vocabulary import Outcome
+    v = Vehicle()
+    v.offboard()
+    v.fly_to_end()
+    assert v.phase is Phase.FINISHING
+    if answered_first:
+        v.done(Action.LAND)
+        assert v.phase is Phase.LANDING
+    v.mode = PX4_LAND
+    v.heartbeat()
+    while v.local[2] < 0:
+        v.local[2] = min(v.local[2] + 2.0, 0.0)
+        v.position()
+    v.statustext("land refused: vehicle is landed", M.MAV_SEVERITY_WARNING)
+    v.done(Action.LAND, Outcome.DENIED)
+    assert v.machine.ending is None and v.phase is Phase.LANDING
+    v.armed = False
+    v.heartbeat()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code, e.vehicle) == (Phase.FINISHED, ExitCode.OK, "landed and disarmed"), e
+
+
+def test_an_offboard_mode_request_lost_three_times_is_asked_again_until_it_goes_through():
+    """The loss matrix, PX4 paper-fig6 at 20 % against a separate sim, seed 2, ended "offboard mode refused: no
+    answer" (not reproduced on a second run: the loss falls by wall-clock order); three DO_SET_MODE all lost is a way
+    there, 0.2^3 = 0.8 % of flights at 20 % loss."""
+    from tests.test_flight import PX4_OFFBOARD
+    v = Vehicle()
+    v.climb()
+    assert v.phase is Phase.STARTING_OFFBOARD
+    asked = 0
+    while asked < 4 and v.phase is Phase.STARTING_OFFBOARD:
+        v.position(dt=0.05)
+        v.scan()
+        if v.t % 1.0 < 0.05:
+            v.heartbeat(dt=0.0)
+        asked = len([c for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MODE])
+    assert asked == 4 and v.phase is Phase.STARTING_OFFBOARD, (asked, v.machine.record.events[-2:])
+    v.mode = PX4_OFFBOARD  # the fourth went through
+    v.heartbeat()
+    assert v.phase is Phase.FLYING

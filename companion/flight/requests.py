@@ -32,7 +32,9 @@ if TYPE_CHECKING:
 P, T = Phase, Trigger
 ARM_WAIT_S, RETRY_S, MODE_WAIT_S, READINGS_WAIT_S, HOME_WAIT_S = 60.0, 0.5, 5.0, 5.0, 30.0
 ANSWER_GRACE_S = 5.0  # vehicle seconds after a late answer for the vehicle to show it (armed, a new mode)
-OFFBOARD_TRIES, OFFBOARD_RETRY_S = 3, 2.0
+# six tries: each DO_SET_MODE can be lost; at 20 % loss three are all lost in 0.2^3 = 0.8 % of flights (one flight
+# of the loss matrix ended "offboard mode refused: no answer"), six in 0.006 %; the vehicle hovers in its hold meanwhile
+OFFBOARD_TRIES, OFFBOARD_RETRY_S = 6, 2.0
 TAKEOFF_CHECK_S = 3.0  # vehicle s to see a refused take-off climb all the same (its first answer was lost)
 ARDUPILOT_STREAMS_HZ = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0),
                         (mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0), (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1.0))
@@ -300,8 +302,18 @@ class RequestRules:
         else:
             self._fault(t, f"take-off refused: {self._refusal(e)}")
 
+    def _landed_anyway(self, e: ActionDone) -> bool:
+        """A land (or RTL) refused while the vehicle is on the ground, armed or not: an earlier ask went through and
+        its answer was lost (a resend is refused "vehicle is landed"): the vehicle did what was asked."""
+        return e.action is not Action.HOLD and self.vehicle.flew and self.vehicle.low
+
     def _answer_finish(self, e: ActionDone, t: float) -> None:
-        if e.outcome is not Outcome.OK:
+        if e.outcome is not Outcome.OK and self._landed_anyway(e):
+            self._event(t, f"{e.action.name.lower()} refused ({self._refusal(e)}), but the vehicle is on the ground: "
+                           "an earlier ask went through and its answer was lost")
+            self.streaming = False
+            self._go(T.LANDING_OK, t)
+        elif e.outcome is not Outcome.OK:
             if not self._asked_again(e):
                 self._fault(t, f"{self.options.on_finish} refused: {self._refusal(e)}")
         elif e.action is Action.HOLD:
@@ -312,8 +324,8 @@ class RequestRules:
             self._go(T.LANDING_OK, t)
 
     def _answer_land(self, e: ActionDone, t: float) -> None:
-        if e.outcome is Outcome.OK:
-            self.streaming = False
+        if e.outcome is Outcome.OK or self._landed_anyway(e):
+            self.streaming = False  # (landed anyway: the disarm is waited for as after an answer)
         elif not self._asked_again(e):
             self._fault(t, f"land refused: {self._refusal(e)}")
 
