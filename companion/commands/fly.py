@@ -202,6 +202,43 @@ def held(args: argparse.Namespace, key: bytes | None, settings: dict[str, Any] |
     return mission.model_copy(update={"description": f"{mission.description}: {got.summary()}"})
 
 
+def release_llvm_pages() -> int:
+    """Drop from this process the pages of LLVM's library (llvmlite, under numba) it has not written; returns
+    the bytes let go (0: numba not loaded, or not Linux).
+
+    Loading LLVM runs its static initialisers, spread over its whole ~80 MiB of code: about 100 MiB of RSS a
+    flight holds from then on, though once the kernels are loaded (astar.warm_up; the hybrid step's kernels load
+    with the planner, a few pages) LLVM runs again only to compile a kernel anew. Only mappings without a written
+    page go (no write permission, no private or anonymous page: the file's bytes as they are), so a later touch
+    reads them back from the file; the page cache keeps them for other processes, free for the kernel to reclaim."""
+    if "llvmlite.binding" not in sys.modules:
+        return 0
+    import ctypes  # noqa: PLC0415 - only when numba is loaded, on Linux
+    import mmap  # noqa: PLC0415 - as ctypes
+
+    try:
+        smaps = Path("/proc/self/smaps").read_text()
+        libc = ctypes.CDLL(None, use_errno=True)
+    except OSError:
+        return 0
+    libc.madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    mappings: list[dict] = []
+    for line in smaps.splitlines():
+        head = line.split()
+        if not head[0].endswith(":"):  # a mapping's first line: "start-end perms offset dev inode [path]"
+            start, end = (int(x, 16) for x in head[0].split("-"))
+            mappings.append({"start": start, "end": end, "perms": head[1], "path": head[5] if len(head) > 5 else ""})
+        elif head[0] in ("Private_Dirty:", "Anonymous:") and mappings:
+            mappings[-1][head[0]] = int(head[1])
+    released = 0
+    for m in mappings:
+        if ("llvmlite" in m["path"] and "w" not in m["perms"] and not m.get("Private_Dirty:")
+                and not m.get("Anonymous:")
+                and libc.madvise(m["start"], m["end"] - m["start"], mmap.MADV_DONTNEED) == 0):
+            released += m["end"] - m["start"]
+    return released
+
+
 def guard_upload(mission_file: str, mission: Mission, key: bytes | None, connect_timeout_s: float,
                  quiet: bool = False) -> Prepare:
     """--guard: before the flight, on a session of its own, the mission (its geofence and rally points) goes up as
@@ -285,6 +322,10 @@ def run(args: argparse.Namespace) -> int:
                                  faults=faults, quiet=args.verbosity < Verbosity.NORMAL, **extra)
 
     warm_up_astar(mission.planner.algorithm, args.verbosity)
+    from companion.planner import hybrid_kernels  # noqa: PLC0415 - numba: when a flight starts, as the A* kernel
+
+    hybrid_kernels.warm_up()  # (as the planner does when the flight builds it): then LLVM's pages can go
+    release_llvm_pages()
 
     try:
         if args.view is None:
