@@ -2,16 +2,57 @@
 length, and the LLVM pages `companion fly` lets go before take-off come back when LLVM runs again. Socket-free,
 no flight: the numbers a flight reaches are measured by tools/soak.py (docs/soak-hour.md)."""
 
+import math
 import sys
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from companion.commands.fly import release_llvm_pages
-from companion.planner import astar, hybrid_kernels
+from companion.planner import Planner, astar, hybrid_kernels, output
+from companion.planner.output import TRACE_KEPT, Thinned
+from companion.world.mission import parse_mission
 
 LINUX = Path("/proc/self/smaps").exists()
+
+
+def test_the_planners_trace_is_thinned_to_its_bound_keeping_the_start_and_the_newest_in_order(monkeypatch):
+    """The trace (the reference points and their modes, for a plot) was one tuple a reference step for the whole
+    flight: ~29,000 an hour at 4 m/s, ~2.5 MiB. Now it keeps TRACE_KEPT (here 64) as the flight record's tracks do."""
+    monkeypatch.setattr(output, "TRACE_KEPT", 64)
+    mission = parse_mission({"name": "open", "start": [0, 0], "waypoints": [[400, 0]], "altitude": 10.0,
+                             "world": {"bounds": [[-10, -10], [410, 10]], "obstacles": []}}, source="test")
+    planner = Planner(mission)
+    position, t = (0.0, 0.0), 0.0
+    while not planner.done and t < 2000.0:
+        t += 0.1
+        position = planner.step(t, position, 0.0, None).target
+    trace = planner.stats.trace
+    assert planner.done and math.dist(position, (400.0, 0.0)) < 1.0
+    assert len(trace) <= 64 + 1 and trace.thinned > 600  # (400 m in 0.5 m steps)
+    assert trace[0][:2] == (0.0, 0.0) and trace[-1][:2] == planner.ref  # the first point and the newest
+    xs = [x for x, _, _ in trace]
+    assert xs == sorted(xs) and max(b - a for a, b in zip(xs, xs[1:], strict=False)) <= 0.5 * trace.stride + 1e-9
+
+
+def test_three_hours_of_trace_take_no_more_memory_than_one():
+    """An hour of reference steps at 4 m/s (0.5 m each: 28,800) and three hours: the trace's memory is the same."""
+    def grown(steps):
+        tracemalloc.start()
+        trace = Thinned(TRACE_KEPT)
+        before = tracemalloc.get_traced_memory()[0]
+        for k in range(steps):
+            trace.append((k * 0.5, float(k % 400), "APF"))
+        size = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+        return size, trace
+    hour, trace = grown(28_800)
+    three_hours, _ = grown(3 * 28_800)
+    assert len(trace) <= TRACE_KEPT + 1 and trace[-1][0] == 28_799 * 0.5
+    # ~100 bytes a point kept (a tuple and two floats; the mode's string is shared), whatever the flight's length
+    assert three_hours <= hour * 1.05 and hour < TRACE_KEPT * 160
 
 
 def llvm_mappings() -> list[dict]:

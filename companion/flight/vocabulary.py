@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 
 from companion.exitcode import ExitCode
 from companion.flight.offboard import Setpoint
+from companion.planner.output import Thinned  # the flight record's tracks are thinned as the planner's trace is
 
 if TYPE_CHECKING:
     from companion.world.mission import Mission
@@ -351,35 +352,6 @@ class Collision:
 # vehicle minutes: most of an hour's RSS growth, docs/soak-hour.md.)
 TRACK_KEPT = 2**13
 EVENTS_KEPT = 1000  # events (and holds) kept: the first half and the newest; the log has them all
-
-
-class Thinned(list):
-    """A time series of at most `limit` samples over the whole flight: the samples of one stride (every one, then
-    every 2nd, 4th ...: the stride doubles when the list is full and every other sample goes), and the newest
-    sample last whatever the stride (a collision check reads the last two). `thinned` counts the samples gone."""
-
-    def __init__(self, limit: int) -> None:
-        super().__init__()
-        self.limit, self.stride, self.thinned = limit, 1, 0
-        self._seen = 0  # samples appended in all
-        self._tail = False  # the last sample is off the stride: the next one takes its place
-
-    def append(self, sample: Any) -> None:
-        if self._tail:
-            self.pop()
-            self.thinned += 1
-        super().append(sample)
-        self._tail = self._seen % self.stride != 0
-        self._seen += 1
-        if len(self) - self._tail > self.limit:
-            n = len(self) - self._tail  # the samples on the stride
-            kept = self[:n:2]
-            if self._tail or (n - 1) % 2:  # the newest is off the new stride: it stays, last
-                kept.append(self[-1])
-                self._tail = True
-            self.thinned += len(self) - len(kept)
-            self[:] = kept
-            self.stride *= 2
 
 
 class Capped(list):
