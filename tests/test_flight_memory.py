@@ -13,6 +13,8 @@ import pytest
 from companion.commands.fly import release_llvm_pages
 from companion.planner import Planner, astar, hybrid_kernels, output
 from companion.planner.output import TRACE_KEPT, Thinned
+from companion.planner.profile import Limits, SpeedProfile, min_time_s
+from companion.world import geometry
 from companion.world.mission import parse_mission
 
 LINUX = Path("/proc/self/smaps").exists()
@@ -99,3 +101,53 @@ def test_the_llvm_pages_let_go_come_back_when_llvm_compiles_and_the_kernels_answ
 def test_without_numba_loaded_nothing_is_let_go(monkeypatch):
     monkeypatch.delitem(sys.modules, "llvmlite.binding", raising=False)
     assert release_llvm_pages() == 0
+
+
+def min_time_s_before(path, limits, spacing_m=0.5):
+    """min_time_s as it was (two lists of the resampled points), the yardstick the leaner one must equal."""
+    pts = [tuple(path[0])]
+    for p in path[1:]:
+        d = math.dist(p, pts[-1])
+        if d >= spacing_m:
+            n = int(d // spacing_m)
+            x0, y0 = pts[-1]
+            pts.extend((x0 + (p[0] - x0) * k / n, y0 + (p[1] - y0) * k / n) for k in range(1, n + 1))
+    if math.dist(pts[-1], path[-1]) > 1e-9:
+        pts.append(tuple(path[-1]))
+    prof = SpeedProfile(pts, limits, corner_cut_m=None, accel_share=1.0)
+    v, a, t = list(prof.v), limits.max_accel_m_s2, 0.0
+    v[0] = 0.0
+    for k in range(len(pts) - 1):
+        ds = prof.s[k + 1] - prof.s[k]
+        v[k + 1] = min(v[k + 1], math.sqrt(v[k] ** 2 + 2.0 * a * ds))
+        if ds > 0:
+            t += 2.0 * ds / max(v[k] + v[k + 1], 1e-9)
+    return t
+
+
+def lawn_mower(legs: int, every_m: float = 1.8) -> list[tuple[float, float]]:
+    """A thinned hour's track, as the report gets it: 200 m legs 20 m apart, a point every ~1.8 m."""
+    corners = [(0.0, 0.0)]
+    for k in range(legs):
+        x = 200.0 if k % 2 == 0 else 0.0
+        corners += [(x, corners[-1][1]), (x, corners[-1][1] + 20.0)]
+    out = []
+    for a, b in zip(corners, corners[1:], strict=False):
+        n = max(int(math.dist(a, b) / every_m), 1)
+        out += [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(n)]
+    return [*out, corners[-1]]
+
+
+def test_the_reports_least_time_is_as_before_with_one_list_of_the_resampled_track_not_two():
+    """The report's min_time_s resamples the flown track every 0.5 m: ~29,000 points after an hour's 14.6 km, a
+    one-off at the end of the flight that was ~190 bytes a point at its peak; the same figure now, for less."""
+    limits = Limits(5.0, 2.0)
+    for path in ([(0.0, 0.0), (100.0, 0.0)], [(0.0, 0.0), (0.2, 0.1), (0.3, 0.0)], lawn_mower(3), lawn_mower(14)):
+        assert min_time_s(path, limits) == min_time_s_before(path, limits)
+    path = lawn_mower(14)  # 3.1 km: ~6,200 resampled points
+    points = geometry.path_length(path) / 0.5
+    tracemalloc.start()
+    min_time_s(path, limits)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 150 * points, peak / points

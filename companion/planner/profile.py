@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
 from companion.world.geometry import Vec
@@ -113,7 +113,7 @@ def project(path: Sequence[Vec], p: Sequence[float]) -> tuple[int, Vec]:
 class SpeedProfile:
     """The corner and braking limits along one committed path (path[-1] is where it must be able to stop)."""
 
-    def __init__(self, path: Sequence[Vec], limits: Limits, corner_cut_m: float | None = CORNER_CUT_M,
+    def __init__(self, path: Iterable[Vec], limits: Limits, corner_cut_m: float | None = CORNER_CUT_M,
                  accel_share: float = ACCEL_SHARE, stops: Sequence[Vec] = ()):
         self.path = [(float(x), float(y)) for x, y in path] or [(0.0, 0.0)]
         self.limits = Limits(limits.max_speed_m_s, limits.max_accel_m_s2 * accel_share)
@@ -285,19 +285,25 @@ def reference(path: Sequence[Vec], position: Sequence[float], velocity: Sequence
 def min_time_s(path: Sequence[Vec], limits: Limits, spacing_m: float = 0.5) -> float:
     """The least time a point vehicle needs for `path` from rest to rest at `limits`: the profile's
     curvature and braking limits with the acceleration limit from the start (the bench's yardstick)."""
-    pts = [tuple(path[0])]
-    for p in path[1:]:  # points about spacing_m apart: fewer where the track is dense, more on long legs
-        d = math.dist(p, pts[-1])
-        if d >= spacing_m:
-            n = int(d // spacing_m)
-            x0, y0 = pts[-1]
-            pts.extend((x0 + (p[0] - x0) * k / n, y0 + (p[1] - y0) * k / n) for k in range(1, n + 1))
-    if math.dist(pts[-1], path[-1]) > 1e-9:
-        pts.append(tuple(path[-1]))
-    prof = SpeedProfile(pts, limits, corner_cut_m=None, accel_share=1.0)
-    v, a, t = list(prof.v), limits.max_accel_m_s2, 0.0
+    def resampled() -> Iterator[Vec]:  # points about spacing_m apart: fewer where the track is dense, more on long legs
+        last = tuple(path[0])
+        yield last
+        for p in path[1:]:
+            d = math.dist(p, last)
+            if d >= spacing_m:
+                n = int(d // spacing_m)
+                x0, y0 = last
+                for k in range(1, n + 1):
+                    last = (x0 + (p[0] - x0) * k / n, y0 + (p[1] - y0) * k / n)
+                    yield last
+        if math.dist(last, path[-1]) > 1e-9:
+            yield tuple(path[-1])
+
+    # the points go straight into the profile's own list (an hour's flight is ~30,000 of them: one list, not two)
+    prof = SpeedProfile(resampled(), limits, corner_cut_m=None, accel_share=1.0)
+    v, a, t = prof.v, limits.max_accel_m_s2, 0.0  # (the profile is this function's own: its speeds are changed)
     v[0] = 0.0
-    for k in range(len(pts) - 1):
+    for k in range(len(prof.path) - 1):
         ds = prof.s[k + 1] - prof.s[k]
         v[k + 1] = min(v[k + 1], math.sqrt(v[k] ** 2 + 2.0 * a * ds))
         if ds > 0:
