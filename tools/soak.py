@@ -5,7 +5,9 @@
 
 It writes a lawn-mower mission over an open field with a few posts (long enough for --minutes of flight at
 about 4 m/s), starts `companion sim` with `--loss` on it and `companion fly --connect` against it, and every
---every wall seconds reads each process's resident memory (VmRSS) and CPU time from /proc. Both run in
+--every wall seconds reads each process's resident memory (VmRSS, and the private part of it from smaps_rollup)
+and CPU time from /proc; the companion's also when it says "arming ..." (before take-off), and each sample is
+placed in vehicle time by the companion's newest stamped line (its progress lines in flight). Both run in
 lockstep (`companion sim --lockstep`, `companion fly --connect ... --lockstep`), as `companion fly`
 runs its built-in sim: the sim steps on only once each position is answered, so a loaded machine slows the
 flight down instead of changing it. At the end it takes the companion's report (setpoint rate and
@@ -19,10 +21,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -53,15 +57,44 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def sample(pid: int) -> tuple[float, float] | None:
-    """(RSS MiB, CPU s) of a live process."""
+def sample(pid: int) -> tuple[float, float, float] | None:
+    """(RSS MiB, CPU s, private MiB) of a live process: private is its own pages (smaps_rollup's Private_Clean +
+    Private_Dirty: its heap, its Python objects, what it wrote), the rest of RSS is shared library code and
+    data it touched, which the kernel can take back and read again from the file."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
         stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        rollup = Path(f"/proc/{pid}/smaps_rollup").read_text()
     except OSError:
         return None
     rss_kb = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:"))
-    return rss_kb / 1024.0, (int(stat[11]) + int(stat[12])) / CLK_TCK
+    private_kb = sum(int(line.split()[1]) for line in rollup.splitlines()
+                     if line.startswith(("Private_Clean:", "Private_Dirty:")))
+    return rss_kb / 1024.0, (int(stat[11]) + int(stat[12])) / CLK_TCK, private_kb / 1024.0
+
+
+STAMP = re.compile(r"^\[\s*([0-9.]+) s\] (.*)")  # a piped line of `companion fly`: vehicle seconds, then the text
+
+
+class Console:
+    """`companion fly`'s stdout, read as it comes (a pipe left unread would block the flight once full): the
+    vehicle time of its newest line, whether that line was a progress line in flight, the companion's memory
+    when it said "arming ..." (before take-off), and its last lines."""
+
+    def __init__(self, fly: subprocess.Popen) -> None:
+        self.fly, self.vehicle_s, self.flying, self.before_takeoff = fly, None, False, None
+        self.lines: list[str] = []
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+
+    def _read(self) -> None:
+        for line in self.fly.stdout:
+            if (m := STAMP.match(line)) is not None:
+                self.vehicle_s = float(m.group(1))
+                self.flying = m.group(2).startswith("flying:")
+                if self.before_takeoff is None and m.group(2).startswith("arming ..."):
+                    self.before_takeoff = sample(self.fly.pid)
+            self.lines = [*self.lines[-3:], line.rstrip()]
 
 
 def tag_gaps(log: Path, window_s: float = 300.0) -> list[tuple[float, float, int]]:
@@ -115,14 +148,17 @@ def main() -> int:
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     fly = subprocess.Popen([*py, "fly", str(mission_file), "--connect", f"udpin://127.0.0.1:{port}",
                             "--log", str(log), "--report", str(report), "--stall", "120", "--lockstep"], cwd=ROOT,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    samples: list[tuple[float, tuple | None, tuple | None]] = []
+                           stdout=subprocess.PIPE, stderr=(work / "fly.err").open("w"), text=True)
+    samples: list[tuple] = []  # (wall s, sim, companion, vehicle s of the companion's newest line, in flight)
     wall0 = time.monotonic()
+    console = Console(fly)
     try:
         while fly.poll() is None:
-            samples.append((time.monotonic() - wall0, sample(sim.pid), sample(fly.pid)))
+            samples.append((time.monotonic() - wall0, sample(sim.pid), sample(fly.pid), console.vehicle_s,
+                            console.flying))
             time.sleep(args.every)
-        fly_out, fly_err = fly.communicate()
+        console.thread.join()
+        fly.wait()
     finally:
         if fly.poll() is None:
             fly.kill()
@@ -135,13 +171,13 @@ def main() -> int:
     r = json.loads(report.read_text()) if report.exists() else {}
     t = json.loads(truth.read_text()) if truth.exists() else {}
     write_summary(args, samples, wall, r, t, tag_gaps(log) if log.exists() else [], fly.returncode,
-                  fly_out.strip().splitlines()[-4:])
+                  console.lines, console.before_takeoff)
     print(args.out.read_text())
     return 0
 
 
-def write_summary(args, samples, wall, report, truth, windows, code, last_lines) -> None:
-    rows = [(w, s, c) for w, s, c in samples if s is not None and c is not None]
+def write_summary(args, samples, wall, report, truth, windows, code, last_lines, before_takeoff) -> None:
+    rows = [x for x in samples if x[1] is not None and x[2] is not None]
     warm = [x for x in rows if x[0] >= 60.0] or rows  # after a minute of wall time: imports, MAVSDK, take-off
 
     def rss(x, k):
@@ -192,11 +228,41 @@ def write_summary(args, samples, wall, report, truth, windows, code, last_lines)
         "|---|---|---|",
     ]
     lines += [f"| {start / 60:.0f} | {n} | {gap:.3f} s |" for start, gap, n in windows]
-    lines += ["", "RSS over the run (MiB, every tenth sample):", "", "| wall s | sim | companion |", "|---|---|---|"]
-    lines += [f"| {w:.0f} | {s[0]:.1f} | {c[0]:.1f} |" for w, s, c in rows[::10]]
+    lines += ["", *companion_memory(rows, before_takeoff), ""]
+    lines += ["RSS over the run (MiB, every tenth sample; private: the companion's own pages):", "",
+              "| wall s | vehicle min | sim | companion | of it private |", "|---|---|---|---|---|"]
+    lines += [f"| {w:.0f} | {'-' if v is None else f'{v / 60:.1f}'} | {s[0]:.1f} | {c[0]:.1f} | {c[2]:.1f} |"
+              for w, s, c, v, _ in rows[::10]]
     lines += ["", "Last lines of the flight:", "", "```", *last_lines, "```", ""]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines))
+
+
+def companion_memory(rows: list[tuple], before_takeoff: tuple | None) -> list[str]:
+    """The companion's memory at the moments issue 23 item 8 names: before take-off, from vehicle minute 10 (the
+    tracks full, the field mapped) to its last sample in flight, and to its last sample of all (landing, the
+    report and the outputs written: the last before the process exited)."""
+    def cell(x: tuple | None) -> str:
+        return "-" if x is None else f"{x[0]:.1f} MiB ({x[2]:.1f} private)"
+
+    minute10 = next((x for x in rows if x[3] is not None and x[3] >= 600.0), None)
+    in_flight = [x for x in rows if x[4]]
+    last_flying, last = (in_flight[-1] if in_flight else None), (rows[-1] if rows else None)
+
+    def growth(x: tuple | None) -> str:
+        if x is None or minute10 is None:
+            return "-"
+        return f"{x[2][0] - minute10[2][0]:+.1f} MiB ({x[2][2] - minute10[2][2]:+.1f} private)"
+
+    def at(x: tuple | None) -> str:
+        return "-" if x is None or x[3] is None else f"{x[3] / 60:.1f}"
+
+    return ["The companion's memory (RSS, and of it private: its own pages; the rest is shared library code it "
+            "touched):", "",
+            "| before take-off | at vehicle minute 10 | growth in flight (minute 10 to the last sample in flight) "
+            "| growth to the end (landing and report included) |", "|---|---|---|---|",
+            f"| {cell(before_takeoff)} | {cell(minute10 and minute10[2])} | {growth(last_flying)} (to minute "
+            f"{at(last_flying)}) | {growth(last)} (last sample, minute {at(last)}) |"]
 
 
 if __name__ == "__main__":
