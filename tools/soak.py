@@ -152,13 +152,17 @@ def main() -> int:
     samples: list[tuple] = []  # (wall s, sim, companion, vehicle s of the companion's newest line, in flight)
     wall0 = time.monotonic()
     console = Console(fly)
+    peak_mib = None  # the companion's peak RSS over its whole run (ru_maxrss), whenever it came
     try:
-        while fly.poll() is None:
+        while True:
+            pid, status, usage = os.wait4(fly.pid, os.WNOHANG)
+            if pid:
+                fly.returncode, peak_mib = os.waitstatus_to_exitcode(status), usage.ru_maxrss / 1024.0
+                break
             samples.append((time.monotonic() - wall0, sample(sim.pid), sample(fly.pid), console.vehicle_s,
                             console.flying))
             time.sleep(args.every)
         console.thread.join()
-        fly.wait()
     finally:
         if fly.poll() is None:
             fly.kill()
@@ -171,12 +175,12 @@ def main() -> int:
     r = json.loads(report.read_text()) if report.exists() else {}
     t = json.loads(truth.read_text()) if truth.exists() else {}
     write_summary(args, samples, wall, r, t, tag_gaps(log) if log.exists() else [], fly.returncode,
-                  console.lines, console.before_takeoff)
+                  console.lines, console.before_takeoff, peak_mib)
     print(args.out.read_text())
     return 0
 
 
-def write_summary(args, samples, wall, report, truth, windows, code, last_lines, before_takeoff) -> None:
+def write_summary(args, samples, wall, report, truth, windows, code, last_lines, before_takeoff, peak_mib) -> None:
     rows = [x for x in samples if x[1] is not None and x[2] is not None]
     warm = [x for x in rows if x[0] >= 60.0] or rows  # after a minute of wall time: imports, MAVSDK, take-off
 
@@ -228,7 +232,7 @@ def write_summary(args, samples, wall, report, truth, windows, code, last_lines,
         "|---|---|---|",
     ]
     lines += [f"| {start / 60:.0f} | {n} | {gap:.3f} s |" for start, gap, n in windows]
-    lines += ["", *companion_memory(rows, before_takeoff), ""]
+    lines += ["", *companion_memory(rows, before_takeoff, peak_mib), ""]
     lines += ["RSS over the run (MiB, every tenth sample; private: the companion's own pages):", "",
               "| wall s | vehicle min | sim | companion | of it private |", "|---|---|---|---|---|"]
     lines += [f"| {w:.0f} | {'-' if v is None else f'{v / 60:.1f}'} | {s[0]:.1f} | {c[0]:.1f} | {c[2]:.1f} |"
@@ -238,10 +242,11 @@ def write_summary(args, samples, wall, report, truth, windows, code, last_lines,
     args.out.write_text("\n".join(lines))
 
 
-def companion_memory(rows: list[tuple], before_takeoff: tuple | None) -> list[str]:
+def companion_memory(rows: list[tuple], before_takeoff: tuple | None, peak_mib: float | None) -> list[str]:
     """The companion's memory at the moments issue 23 item 8 names: before take-off, from vehicle minute 10 (the
-    tracks full, the field mapped) to its last sample in flight, and to its last sample of all (landing, the
-    report and the outputs written: the last before the process exited)."""
+    tracks full, the field mapped) to its last sample in flight, and to its last sample of all (the last before
+    the process exited: it may come before the report is built, a second at the end), and its peak RSS over the
+    whole run (ru_maxrss, as the kernel counted it: the report's build included)."""
     def cell(x: tuple | None) -> str:
         return "-" if x is None else f"{x[0]:.1f} MiB ({x[2]:.1f} private)"
 
@@ -260,9 +265,10 @@ def companion_memory(rows: list[tuple], before_takeoff: tuple | None) -> list[st
     return ["The companion's memory (RSS, and of it private: its own pages; the rest is shared library code it "
             "touched):", "",
             "| before take-off | at vehicle minute 10 | growth in flight (minute 10 to the last sample in flight) "
-            "| growth to the end (landing and report included) |", "|---|---|---|---|",
+            "| growth to the last sample | peak RSS (the whole run) |", "|---|---|---|---|---|",
             f"| {cell(before_takeoff)} | {cell(minute10 and minute10[2])} | {growth(last_flying)} (to minute "
-            f"{at(last_flying)}) | {growth(last)} (last sample, minute {at(last)}) |"]
+            f"{at(last_flying)}) | {growth(last)} (minute {at(last)}) | "
+            f"{'-' if peak_mib is None else f'{peak_mib:.1f} MiB'} |"]
 
 
 if __name__ == "__main__":
