@@ -250,7 +250,8 @@ def build_report(machine: FlightMachine, sends: SendStats, *, connect: str, spee
     end_t = rec.fly_end_t if rec.fly_end_t is not None else (rec.track[-1][0] if rec.track else None)
     ok = e is not None and e.exit_code == ExitCode.OK
     flight_s = round(end_t - rec.fly_start_t, 3) if rec.fly_start_t is not None and end_t else 0.0
-    flown = [(x, y) for t, x, y, _ in rec.track if end_t is None or t <= end_t]
+    # the same (x, y) tuples as `track`, not new ones (after an hour both lists are TRACK_KEPT long)
+    flown = [xy for xy, sample in zip(track, rec.track, strict=True) if end_t is None or sample[0] <= end_t]
     length = geometry.path_length(flown)
     fastest = min_time_s(flown, Limits(m.vehicle.max_speed, m.vehicle.max_acceleration)) if len(flown) > 1 else None
     return FlightReport(
