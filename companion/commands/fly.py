@@ -225,6 +225,8 @@ def release_llvm_pages() -> int:
     mappings: list[dict] = []
     for line in smaps.splitlines():
         head = line.split()
+        if not head:
+            continue
         if not head[0].endswith(":"):  # a mapping's first line: "start-end perms offset dev inode [path]"
             start, end = (int(x, 16) for x in head[0].split("-"))
             mappings.append({"start": start, "end": end, "perms": head[1], "path": head[5] if len(head) > 5 else ""})
