@@ -19,6 +19,7 @@ asserts, it measures. Linux only (/proc).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -94,6 +95,10 @@ class Console:
                 self.flying = m.group(2).startswith("flying:")
                 if self.before_takeoff is None and m.group(2).startswith("arming ..."):
                     self.before_takeoff = sample(self.fly.pid)
+                    # the peak RSS counted from here (ru_maxrss at its exit): "5" resets it (proc(5), clear_refs);
+                    # the start-up's peak (numba loading, before fly lets LLVM's pages go) is not the flight's
+                    with contextlib.suppress(OSError):
+                        Path(f"/proc/{self.fly.pid}/clear_refs").write_text("5")
             self.lines = [*self.lines[-3:], line.rstrip()]
 
 
@@ -152,7 +157,7 @@ def main() -> int:
     samples: list[tuple] = []  # (wall s, sim, companion, vehicle s of the companion's newest line, in flight)
     wall0 = time.monotonic()
     console = Console(fly)
-    peak_mib = None  # the companion's peak RSS over its whole run (ru_maxrss), whenever it came
+    peak_mib = None  # the companion's peak RSS from take-off to its exit (ru_maxrss; see Console)
     try:
         while True:
             pid, status, usage = os.wait4(fly.pid, os.WNOHANG)
@@ -245,8 +250,8 @@ def write_summary(args, samples, wall, report, truth, windows, code, last_lines,
 def companion_memory(rows: list[tuple], before_takeoff: tuple | None, peak_mib: float | None) -> list[str]:
     """The companion's memory at the moments issue 23 item 8 names: before take-off, from vehicle minute 10 (the
     tracks full, the field mapped) to its last sample in flight, and to its last sample of all (the last before
-    the process exited: it may come before the report is built, a second at the end), and its peak RSS over the
-    whole run (ru_maxrss, as the kernel counted it: the report's build included)."""
+    the process exited: it may come before the report is built, a second at the end), and its peak RSS from
+    take-off to its exit (ru_maxrss, reset at "arming ...": the landing and the report's build included)."""
     def cell(x: tuple | None) -> str:
         return "-" if x is None else f"{x[0]:.1f} MiB ({x[2]:.1f} private)"
 
@@ -265,7 +270,7 @@ def companion_memory(rows: list[tuple], before_takeoff: tuple | None, peak_mib: 
     return ["The companion's memory (RSS, and of it private: its own pages; the rest is shared library code it "
             "touched):", "",
             "| before take-off | at vehicle minute 10 | growth in flight (minute 10 to the last sample in flight) "
-            "| growth to the last sample | peak RSS (the whole run) |", "|---|---|---|---|---|",
+            "| growth to the last sample | peak RSS (take-off to exit) |", "|---|---|---|---|---|",
             f"| {cell(before_takeoff)} | {cell(minute10 and minute10[2])} | {growth(last_flying)} (to minute "
             f"{at(last_flying)}) | {growth(last)} (minute {at(last)}) | "
             f"{'-' if peak_mib is None else f'{peak_mib:.1f} MiB'} |"]
