@@ -301,7 +301,12 @@ async def test_in_lockstep_a_companion_that_stops_answering_trips_the_offboard_l
     assert run.sim.lockstep.guard_trips >= 1
     # the truth file keeps times to 0.1 ms (round(t, 4)): a failsafe one step past 1 s can read as 9.2 - 8.2 there
     assert 1.0 - 1e-4 < loss[0].t_s - ap.last_setpoint_t_s <= 1.0 + 2 * ap.dt_s
-    assert report.exit_code == 1 and report.ending == "handed-over" and not report.reached
+    # the stall the sim waits out (its 0.5 s wall-clock guard) is also a silence to the companion (SILENCE_S is
+    # 0.5 s): whether the stall read as one depends on this machine's pace, so either verdict is the truth here;
+    # both leave the vehicle to the autopilot's failsafe, and both say so with exit 1
+    assert report.exit_code == 1 and report.ending in ("handed-over", "link-lost") and not report.reached, \
+        report.reason
+    assert "failsafe" in report.reason or report.ending == "handed-over", report.reason
 
 
 # -- in flight ------------------------------------------------------------------------------------
