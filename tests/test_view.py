@@ -98,14 +98,15 @@ def test_cells_the_memory_forgets_are_sent_as_cleared_and_the_page_and_the_catch
     planner = Planner(mission, max_advances=1)
     pos = (10.0, 90.0)  # open space: nothing within range
     real = geometry.cast_scan(mission.shapes(), pos, 0.0, 72, mission.sensor.range, mission.sensor.min_range)
-    phantom = geometry.RangeScan((6.0,) + real.ranges_m[1:], real.increment_rad, real.max_m, real.min_m)
+    # two neighbouring sectors: an isolated return is not marked before the next scan has one near it (memory.py)
+    phantom = geometry.RangeScan((6.0, 6.0) + real.ranges_m[2:], real.increment_rad, real.max_m, real.min_m)
     frames = []
     for n, sc in enumerate([phantom, real, real, real], start=1):
         out = planner.step(n * 0.1, pos, 0.0, sc)
         frames.append(feed.step(view_of_planner(n * 0.1, planner, out, pos)))
         picture.apply(frames[-1])
     added, cleared = frames[0]["cells"], frames[2]["cleared"]
-    assert len(added["hits"]) == 1 and added["inflated"]  # the phantom and its disc, sent ...
+    assert len(added["hits"]) == 2 and added["inflated"]  # the phantom's two cells and their discs, sent ...
     assert frames[1]["cleared"] == {"hits": [], "inflated": []}  # ... held after one scan seeing through it ...
     assert cleared["hits"] == added["hits"] and sorted(cleared["inflated"]) == sorted(added["inflated"])  # ... gone
     assert frames[3]["cleared"] == {"hits": [], "inflated": []} and not planner.memory.hits.any()
