@@ -445,7 +445,9 @@ class SimShell:
         # a reboot, or positions lost on the way for a while (a blackout): the companion hears nothing, and its clock
         # runs on at 1x, as it would for a real vehicle; so does the sim then, in any mode (after PX4's offboard-loss
         # Hold too: at the free pace a 10 s blackout passed in the companion's 0.5 s, noticed only when it ended)
-        deaf = ap.faults.link_active and ap.t_s - self._delivered_t_s > DEAF_S
+        # (an injected MAVLink signal loss, INJECT_FAILURE mavlink_signal OFF, silences the link as a blackout does)
+        silenced = ap.faults.link_active or ap.faults.injected.mavlink_signal_off
+        deaf = silenced and ap.t_s - self._delivered_t_s > DEAF_S
         target = gate.target(ap.t_s, wall_s, offboard, armed_on_ground=ap.phase is AutopilotState.ARMED,
                              slow=ap.rebooting or deaf)
         # never hold the loop for long (the sockets wait), and stop at the step that sends the next position:

@@ -175,6 +175,25 @@ async def test_a_10_s_blackout_is_noticed_after_the_link_timeout_in_vehicle_time
     assert t0 + timeout_s <= ended_t_s <= t0 + timeout_s + 1.0
 
 
+@pytest.mark.flight
+async def test_an_injected_mavlink_signal_loss_in_lockstep_is_noticed_after_the_link_timeout_in_vehicle_time():
+    """PX4's MAV_CMD_INJECT_FAILURE mavlink_signal OFF silences the vehicle as a blackout does: the lockstep sim
+    must then keep the companion's 1x pace too (it ran free, and the silence was noticed only when OK ended it)."""
+    run = await start("paper-fig6", None, "px4")
+    await run.wait_phase(Phase.FLYING)
+    await run.sim.sleep(3.0)
+    t0 = run.sim.t_s
+    injected = run.sim.autopilot.faults.injected
+    assert injected.inject(M.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL, M.FAILURE_TYPE_OFF, t0) == M.MAV_RESULT_ACCEPTED
+    code = await asyncio.wait_for(run.task, 120)
+    ended_t_s = run.sim.t_s
+    report = run.flight.report
+    await run.sim.stop()
+    timeout_s = MachineOptions().link_timeout_s
+    assert code == 1 and report.ending == "link-lost", report.reason
+    assert t0 + timeout_s <= ended_t_s <= t0 + timeout_s + 1.0, (t0, ended_t_s)
+
+
 # -- item 9: the small ones -----------------------------------------------------------------------------
 
 
