@@ -110,6 +110,9 @@ def test_a_lost_ack_is_asked_again_as_mavsdk_asks_then_reported_unanswered_and_t
             M.MAV_RESULT_ACCEPTED)
     tries = sent(v, GRIPPER)
     assert len(tries) == DEVICE_TRIES and all(p == tuple(float(x) for x in RELEASE) for _, p in tries)
+    # each try again counts itself in COMMAND_LONG's confirmation, as MAVLink's command protocol asks
+    assert [a.confirmation for a in v.out if isinstance(a, SendCommand) and a.command == GRIPPER] == \
+        list(range(DEVICE_TRIES))
     gaps = [b - a for (a, _), (b, _) in zip(tries, tries[1:], strict=False)]
     assert all(abs(g - DEVICE_RETRY_S) <= 0.06 for g in gaps), gaps  # in vehicle time, MAVSDK's 0.5 s
     assert f"MAV_CMD_DO_GRIPPER (211) (line 4, after waypoint 1) unanswered after {DEVICE_TRIES} tries in 1.5 s" \

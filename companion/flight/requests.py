@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -124,7 +124,8 @@ class DeviceRequest:
 
     def send(self, t_s: float) -> SendCommand:
         self.sent_t_s, self.tries = t_s, self.tries + 1
-        return command_long(self.command.command, *self.command.params)
+        # a try again says so (COMMAND_LONG's confirmation, 1-255), as MAVSDK's and QGroundControl's resends do
+        return replace(command_long(self.command.command, *self.command.params), confirmation=min(self.tries - 1, 255))
 
 
 class DeviceRequests:

@@ -285,8 +285,8 @@ class Flight:
                 last = a.setpoint  # only the newest of a batch goes out: the others are superseded
             elif isinstance(a, SendCommand):
                 codec = self.relay.codec
-                self.relay.send(codec.command_long_encode(self.machine.sysid or 1, AUTOPILOT_COMPONENT, a.command, 0,
-                                                          *a.params))
+                self.relay.send(codec.command_long_encode(self.machine.sysid or 1, AUTOPILOT_COMPONENT, a.command,
+                                                          a.confirmation, *a.params))
             elif isinstance(a, Run):
                 t_us = stamp(time.time(), journal.LINK_JOURNAL)
                 self.relay.journal(journal.encode(a, self.clock.now(t_us * 1e-6)), t_us)

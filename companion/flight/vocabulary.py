@@ -334,6 +334,7 @@ class SendCommand:
 
     command: int
     params: tuple[float, ...]
+    confirmation: int = 0  # MAVLink's count of the tries before this one (0: the first transmission)
 
 
 @dataclass(frozen=True)
