@@ -174,7 +174,7 @@ def test_no_parser_of_the_command_line_takes_an_abbreviation():
     """Every command's parser says so itself (argparse's default is to take them), so a new command cannot forget."""
     parser = cli.build_parser()
     (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-    assert set(commands.choices) == {"plan", "schema", "convert", "sim", "fly", "replay", "bench", "mission"}
+    assert set(commands.choices) == {"plan", "schema", "convert", "sim", "fly", "replay", "bench", "mission", "guard"}
     parsers = {"companion": parser, **commands.choices}
     for name, p in list(parsers.items()):  # a command's own actions (mission upload, mission download)
         for action in p._actions:
