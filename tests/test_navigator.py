@@ -48,6 +48,20 @@ def test_the_virtual_sensor_reads_the_true_obstacles_when_the_planner_is_due():
     assert nav.scan is not None
 
 
+def test_the_virtual_sensor_reads_every_plan_period_when_the_planner_steps_on_every_position():
+    # a guard's takeover (flight/guarding.py AVOIDING) plans on each position, 30 Hz: read only when the planner
+    # was due, the virtual sensor never read again and the readings went stale every 0.5 s (the takeover held)
+    nav, m = navigator(MachineOptions(virtual_sensor=True))
+    reads = 0
+    for k in range(60):  # 2 s of positions at 30 Hz
+        t = k / 30.0
+        nav.sense(t, (10.0, 5.0), t)
+        reads += nav.scan is not None
+        assert nav.stale(t) is None, t
+        nav.plan(t, (10.0, 5.0), 0.0)
+    assert 2.0 / (PLAN_PERIOD_S + 1 / 30) - 1 <= reads <= 2.0 / PLAN_PERIOD_S + 1  # each period, one position late
+
+
 def test_a_position_is_answered_from_the_plan_in_hand_and_the_new_plan_made_after():
     nav, m = navigator()
     nav.read(0.0, reading(m, (0.0, 0.0)), False, (0.0, 0.0))

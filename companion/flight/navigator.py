@@ -212,9 +212,11 @@ class Navigator:
         return self.planned_t is None or t - self.planned_t >= PLAN_PERIOD_S
 
     def sense(self, t: float, pos: tuple[float, float], obstacle_t_s: float) -> None:
-        """--virtual-sensor: the reading the mission's true obstacles give, when the planner is due."""
+        """--virtual-sensor: the reading the mission's true obstacles give, when the planner is due, and at least
+        every PLAN_PERIOD_S: a guard's takeover plans on every position, and read only when due it would read
+        nothing (its readings went stale every 0.5 s and it held)."""
         self.t_s = max(self.t_s, t)
-        if self.options.virtual_sensor and self.due(t):
+        if self.options.virtual_sensor and (self.due(t) or self.scan_t is None or t - self.scan_t >= PLAN_PERIOD_S):
             at = None if self.one_altitude else self.altitude_m  # one altitude: sensed there, as it always was
             self.read(t, self.truth.scan(pos, obstacle_t_s, at), False, pos)
 
