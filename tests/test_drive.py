@@ -82,6 +82,21 @@ def test_latency_runs_from_a_positions_arrival_to_its_first_send_in_offboard():
     assert sends.latency.n == 1 and sends.latency.quantile(50) == pytest.approx(0.004)
 
 
+def test_a_guard_takeovers_setpoints_count_in_the_latency_but_not_in_the_offboard_rate():
+    # the report's p99 position-to-setpoint latency of a guarded flight (docs/sitl.md) is its takeovers'; their
+    # rate and gaps would span the mission flown in AUTO between two takeovers
+    machine = ScriptedMachine(phase=Phase.AVOIDING)
+    drive = Drive(machine)
+    drive.feed(Position(100), 1.0, 1_000_000)
+    drive.sent(100, 1_006_000, 1.006)
+    machine.phase = Phase.GUARDING  # the autopilot flies its mission: nothing of ours counts
+    drive.feed(Position(200), 2.0, 2_000_000)
+    drive.sent(200, 2_009_000, 2.009)
+    sends = drive.sends
+    assert sends.count == 0
+    assert sends.latency.n == 1 and sends.latency.quantile(50) == pytest.approx(0.006)
+
+
 def test_the_crash_ending_wins_and_a_flight_with_no_ending_says_so():
     assert Drive(ScriptedMachine()).finish() == NO_OUTCOME
     assert NO_OUTCOME == Ending(Phase.FAILED, "the flight ended without an outcome", "unknown", ExitCode.FAILED)

@@ -28,7 +28,7 @@ from companion.exitcode import ExitCode
 from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint
 from companion.flight.report import SendStats
-from companion.flight.vocabulary import IN_OFFBOARD, Ending, Event, Frame, Out, Phase, SendSetpoint
+from companion.flight.vocabulary import IN_OFFBOARD, TAKEN_OVER, Ending, Event, Frame, Out, Phase, SendSetpoint
 from companion.link.clock import VehicleClock
 
 CRASH_VEHICLE = "landing under the autopilot's control"  # what the shell does once the machine raised
@@ -150,9 +150,13 @@ class Drive:
 
     def sent(self, tag_ms: int, t_us: int, sent_s: float | None) -> None:
         """A setpoint answering position `tag_ms` went out at wall time `t_us` (us), vehicle time `sent_s` (None
-        while the clock cannot tell): counted while the machine is in offboard, its latency on its first send."""
-        if self.machine.phase in IN_OFFBOARD and sent_s is not None:
-            self.sends.sent(sent_s)
+        while the clock cannot tell): counted while the machine is in offboard, its latency on its first send. A
+        guard's takeover (TAKEN_OVER) counts in the latency alone: its rate and gaps would span the mission flown
+        in AUTO between two takeovers."""
+        phase = self.machine.phase
+        if (phase in IN_OFFBOARD or phase in TAKEN_OVER) and sent_s is not None:
+            if phase in IN_OFFBOARD:
+                self.sends.sent(sent_s)
             if (arrived := self._arrivals.pop(tag_ms, None)) is not None:
                 self.sends.latency.add((t_us - arrived) * 1e-6)
 
