@@ -276,8 +276,12 @@ class GuardedVehicle(Vehicle):
             if c.command == M.MAV_CMD_DO_SET_MODE and not self.ignores_modes:
                 p1, p2 = int(c.params[1]), int(c.params[2])
                 self.mode = p1 << 16 | p2 << 24 if self.autopilot == PX4 else p1
-            elif c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT:
+            elif c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT and self.autopilot != PX4:  # PX4: UNSUPPORTED
                 self.current = next(k for k, s in enumerate(self.steps) if s.seq == int(c.params[0]))
+            elif c.command == M.MAV_CMD_MISSION_START and self.autopilot == PX4 and c.params[0] >= 0:
+                self.current = next(k for k, s in enumerate(self.steps) if s.seq == int(c.params[0]))
+                if not self.ignores_modes:
+                    self.mode = self.mission_mode
         self._obeyed = len(self.commands())
 
     def step(self) -> None:
@@ -336,9 +340,13 @@ def test_the_machine_takes_over_at_a_box_and_hands_back_to_the_mission_then_it_l
     v.fly_until(lambda: v.phase is Phase.AVOIDING)
     assert v.mode == v.offboard_mode and "taking over" in v.said()
     v.fly_until(lambda: v.phase is Phase.GUARDING)
-    set_current = [c for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT]
+    # the item first, then the mode: ArduPilot's DO_SET_MISSION_CURRENT, then AUTO; PX4 answers that command
+    # UNSUPPORTED (measured on SIH), its MISSION_START param1 = seq does both
+    hand_back = M.MAV_CMD_MISSION_START if autopilot == PX4 else M.MAV_CMD_DO_SET_MISSION_CURRENT
+    set_current = [c for c in v.commands() if c.command == hand_back]
     assert [c.params[0] for c in set_current] == [v.steps[0].seq]  # the waypoint past the box: still ahead
-    assert v.commands()[-1].command == M.MAV_CMD_DO_SET_MODE  # the item first, then the mode
+    assert v.commands()[-1].command == (hand_back if autopilot == PX4 else M.MAV_CMD_DO_SET_MODE)
+    assert not [c for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT] or autopilot != PX4
     assert v.mode == v.mission_mode and not v.machine.streaming
     n = len(v.setpoints())
     v.fly_until(lambda: v.current >= len(v.steps))
@@ -415,7 +423,7 @@ def test_ctrl_c_during_a_takeover_past_the_obstacle_hands_back_to_the_mission():
     v.event(Interrupt)
     e = v.machine.ending
     assert e.phase is Phase.INTERRUPTED and "handed back to its mission at item 0" in e.vehicle
-    assert [c.command for c in v.commands()[-2:]] == [M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_DO_SET_MODE]
+    assert v.commands()[-1].command == M.MAV_CMD_MISSION_START and v.commands()[-1].params[0] == 0  # PX4's
     assert Action.HOLD not in v.runs()
 
 

@@ -52,7 +52,13 @@ class GuardRules:
 
     def _hand_back_to(self, seq: int) -> None:
         """The item first, then the mode: both autopilots resume a stopped mission at its current item
-        (guard.py says where each does it)."""
+        (guard.py says where each does it). PX4 has no MAV_CMD_DO_SET_MISSION_CURRENT (Commander answers
+        UNSUPPORTED: measured on PX4 SIH, docs/sitl.md), so it would resume at the item it left at; its
+        MAV_CMD_MISSION_START with param1 = seq sets the item (Navigator::run) and selects Mission (Commander;
+        arming an armed vehicle changes nothing): both in one command."""
+        if self.vehicle.flavour != "ardupilot":
+            self._command(mavlink.MAV_CMD_MISSION_START, float(seq))
+            return
         self._command(mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, float(seq))
         self._command(mavlink.MAV_CMD_DO_SET_MODE, *self._mission_mode())
 
