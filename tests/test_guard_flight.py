@@ -69,6 +69,13 @@ async def test_the_long_wall_guarded_reaches_every_item_in_order_round_the_wall(
     assert first.blocked_ahead_m <= m.guard.watch_m(m.mission.vehicle.max_speed) + 1.0
     # the log re-flies through the same guard: the sidecar keeps the vehicle's items as the guard read them
     assert main(["replay", str(tmp_path / "long-wall.tlog"), "--check"]) == 0
+    # each switch back to the mission was the companion's hand-back (PX4's is a MISSION_START), not the autopilot's
+    from companion.api import load_log, make_setup, rerun, summary
+
+    log = load_log(tmp_path / "long-wall.tlog")
+    changes = summary(log, rerun(log, make_setup(log, None, None)))["mode_changes"]
+    back = [c for c in changes if c["from"] in ("OFFBOARD", "GUIDED") and c["to"] in ("MISSION", "AUTO")]
+    assert len(back) == len(r.guard.takeovers) and all(c["companion"] for c in back), back
 
 
 async def test_the_control_the_same_upload_started_in_mission_mode_unguarded_flies_into_the_wall(tmp_path):

@@ -163,6 +163,7 @@ def _scan(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     # a log without a journal (an older companion) shows MAVSDK's own commands, from its component
     mavsdk_mode_commands = (mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
                             mavlink.MAV_CMD_DO_SET_MODE)
+    mode_commands = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_MISSION_START)  # ours
     mode_actions = {Action.TAKEOFF: "take-off", Action.LAND: "land", Action.HOLD: "hold", Action.RTL: "return"}
     for i, rec in enumerate(log.records):
         msg, t = rec.msg, r.times[i]
@@ -176,10 +177,11 @@ def _scan(log: LoadedLog, r: Rerun) -> dict[str, Any]:
                                  "refused": False})
             continue
         if rec.link == LINK_SENT:
-            if kind == "COMMAND_LONG" and int(msg.command) == mavlink.MAV_CMD_DO_SET_MODE \
+            # MISSION_START: a guard's hand-back to PX4 selects Mission with it (flight/guarding.py)
+            if kind == "COMMAND_LONG" and int(msg.command) in mode_commands \
                     and comp == COMPANION_COMPONENT:
-                requests.append({"t_s": t, "what": "DO_SET_MODE", "command": mavlink.MAV_CMD_DO_SET_MODE,
-                                 "refused": False})
+                what = _enum_name("MAV_CMD", int(msg.command), "MAV_CMD_")
+                requests.append({"t_s": t, "what": what, "command": int(msg.command), "refused": False})
             elif kind == "COMMAND_LONG" and comp == MAVSDK_COMPONENT and not r.journal_records \
                     and int(msg.command) in mavsdk_mode_commands:
                 requests.append({"t_s": t, "what": f"MAVSDK {_enum_name('MAV_CMD', int(msg.command), 'MAV_CMD_')}",
