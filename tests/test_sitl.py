@@ -85,15 +85,19 @@ MOVING = json.loads((ROOT / "missions" / "moving-crossing.json").read_text())
 
 
 @contextlib.contextmanager
-def px4_sih(tmp_path: Path):
-    """A PX4 SIH quadrotor in its own folder; yields the URL its offboard link reaches us on."""
+def px4_sih(tmp_path: Path, home: dict | None = None):
+    """A PX4 SIH quadrotor in its own folder (at `home`, {lat, lon, alt}: PX4_HOME_* as px4-rc.sihsim reads them;
+    default its own); yields the URL its offboard link reaches us on."""
     px4 = _binary("COMPANION_PX4_BIN")
     etc = Path(os.environ.get("COMPANION_PX4_ETC") or px4.parent.parent / "etc")
     if not etc.is_dir():
         pytest.skip(f"PX4 etc folder {etc} not found (set COMPANION_PX4_ETC)")
     run = tmp_path / "px4"
     run.mkdir()
-    proc = start([str(px4), "-d", str(etc)], run, {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"})
+    env = {"PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"}
+    if home is not None:
+        env |= {"PX4_HOME_LAT": str(home["lat"]), "PX4_HOME_LON": str(home["lon"]), "PX4_HOME_ALT": str(home["alt"])}
+    proc = start([str(px4), "-d", str(etc)], run, env)
     try:
         yield "udpin://0.0.0.0:14540"
     finally:
@@ -101,8 +105,9 @@ def px4_sih(tmp_path: Path):
 
 
 @contextlib.contextmanager
-def ardupilot_copter(tmp_path: Path):
-    """An ArduPilot Copter at 1x in its own folder; yields the URL it sends to."""
+def ardupilot_copter(tmp_path: Path, home: dict | None = None):
+    """An ArduPilot Copter at 1x in its own folder (at `home`, {lat, lon, alt}: --home; default its own); yields
+    the URL it sends to."""
     copter = _binary("COMPANION_ARDUPILOT_BIN")
     defaults = Path(os.environ.get("COMPANION_ARDUPILOT_DEFAULTS")
                     or copter.parents[3] / "Tools/autotest/default_params/copter.parm")
@@ -112,7 +117,8 @@ def ardupilot_copter(tmp_path: Path):
     run = tmp_path / "ardupilot"
     run.mkdir()
     proc = start([str(copter), "--model", "+", "--speedup", "1", "--defaults", str(defaults), "-I0",
-                  "--serial0", f"udpclient:127.0.0.1:{port}", "--serial1", "none", "--serial2", "none"], run)
+                  "--serial0", f"udpclient:127.0.0.1:{port}", "--serial1", "none", "--serial2", "none",
+                  *(["--home", f"{home['lat']},{home['lon']},{home['alt']},0"] if home else [])], run)
     try:
         yield f"udpin://127.0.0.1:{port}"
     finally:
@@ -176,3 +182,180 @@ def test_ardupilot_copter_passes_the_moving_crossing_circle_with_the_virtual_sen
         report, log, _ = _fly(tmp_path, url, 500, doc=MOVING)
     assert report["autopilot"] == "ardupilot"
     _check(report, log)
+
+
+# --- the guard (issue 20): the autopilot flies the uploaded mission in AUTO / Mission mode; the companion takes
+# over only where the leg ahead is blocked, flies round and hands back. The box is unknown (the virtual sensor
+# finds it) and lies across the first leg 33-37 m north, beyond the guard's watch distance from the take-off, so
+# the autopilot flies its own mission first. Each autopilot is started at the mission's home (the flavours' SITL
+# homes), so that the latitudes and longitudes uploaded are where the flight's frame has its points.
+
+HOMES = {"px4": {"lat": 47.397742, "lon": 8.545594, "alt": 488.0},
+         "ardupilot": {"lat": -35.363261, "lon": 149.165230, "alt": 584.0}}
+BOX = {"type": "box", "min": [33, -3], "max": [37, 3], "name": "box"}
+
+
+def guarded_doc(autopilot: str) -> dict:
+    return {"name": "sitl-guard", "home": HOMES[autopilot],
+            "description": "SITL guard check: 50 m north through a box, then 20 m east, flown in the autopilot's "
+                           "own mission mode.",
+            "start": [0, 0], "waypoints": [[50, 0], [50, 20]], "altitude": 5.0,
+            "world": {"bounds": [[-10, -20], [65, 35]], "obstacles": [BOX]}}
+
+
+def leg_crosses_the_box(doc: dict) -> bool:
+    """The straight first leg, start to first waypoint (what AUTO alone flies), passes through an obstacle."""
+    from companion.world.mission import parse_mission
+
+    mission = parse_mission(doc)
+    (x0, y0), (x1, y1) = mission.start, mission.waypoints[0]
+    return any(shape.distance((x0 + (x1 - x0) * k / 400, y0 + (y1 - y0) * k / 400)) < 0
+               for shape in mission.shapes() for k in range(401))
+
+
+def _replayed(log: Path) -> dict:
+    done = subprocess.run([sys.executable, "-m", "companion.commands.cli", "replay", str(log), "--json"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return json.loads(done.stdout)
+
+
+def _check_guarded(report: dict, log: Path, said: str) -> dict:
+    """A guarded flight's checks; its figures (printed, for docs/sitl.md)."""
+    g = report["guard"]
+    assert report["reached"] and report["ending"] == "finished", report
+    assert report["waypoints_reached"] == 2
+    assert not report["collided"], report
+    assert report["min_clearance_m"] is not None and report["min_clearance_m"] > 0.0
+    # every item (take-off, the two waypoints, the land; ArduPilot's from seq 1) reached, in order
+    seqs = [0, 1, 2, 3] if report["autopilot"] == "px4" else [1, 2, 3, 4]
+    assert g["items_reached"] == seqs, g
+    assert len(g["takeovers"]) >= 1, g
+    for k in g["takeovers"]:
+        assert k["handed_back_to"] is not None and k["duration_s"] > 0, k
+    assert g["takeovers"][0]["handed_back_to"] == seqs[1]  # the waypoint past the box: still ahead
+    assert g["in_mission_s"] > 0 and g["under_companion_s"] > 0
+    assert "handing back to the mission" in said
+    replay = _replayed(log)
+    phases = replay["phases"]
+    taking = next(p["t_s"] for p in phases if p["phase"] == "taking-over")
+    avoiding = next(p["t_s"] for p in phases if p["phase"] == "avoiding" and p["t_s"] >= taking)
+    figures = {"takeovers": len(g["takeovers"]), "takeover_to_offboard_s": round(avoiding - taking, 3),
+               "blocked_ahead_m": g["takeovers"][0]["blocked_ahead_m"],
+               "least_clearance_m": report["min_clearance_m"], "items_reached": g["items_reached"],
+               "in_mission_s": g["in_mission_s"], "under_companion_s": g["under_companion_s"],
+               "latency_p50_ms": report["latency_p50_ms"], "latency_p99_ms": report["latency_p99_ms"],
+               "setpoint_rate_hz": report["setpoint_rate_hz"], "flight_time_s": report["flight_time_s"]}
+    print("GUARD FIGURES", json.dumps(figures))
+    done = subprocess.run([sys.executable, "-m", "companion.commands.cli", "replay", str(log), "--check"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return figures
+
+
+def test_px4_sih_guarded_mission_goes_round_the_box_and_reaches_every_item_in_order(tmp_path):
+    doc = guarded_doc("px4")
+    assert leg_crosses_the_box(doc)  # Mission mode alone flies through it
+    with px4_sih(tmp_path, HOMES["px4"]) as url:
+        report, log, said = _fly(tmp_path, url, 400, "--guard", doc=doc)
+    assert report["autopilot"] == "px4"
+    _check_guarded(report, log, said)
+
+
+def test_ardupilot_copter_guarded_mission_goes_round_the_box_and_reaches_every_item_in_order(tmp_path):
+    doc = guarded_doc("ardupilot")
+    assert leg_crosses_the_box(doc)  # AUTO alone flies through it
+    with ardupilot_copter(tmp_path, HOMES["ardupilot"]) as url:
+        report, log, said = _fly(tmp_path, url, 500, "--guard", doc=doc)
+    assert report["autopilot"] == "ardupilot"
+    _check_guarded(report, log, said)
+
+
+# The control: the same mission uploaded as `companion mission upload` sends it and started as a ground station
+# starts it (PX4: MISSION_START, which arms; ArduCopter: GUIDED, arm, AUTO, MISSION_START), with no companion
+# flying: the straight leg is flown through the box. Its truth is the least signed distance of the flown track
+# (LOCAL_POSITION_NED: the autopilot's origin is the mission's home) to the box, negative inside.
+
+def _unguarded(tmp_path: Path, url: str, doc: dict, ardupilot: bool, wall_s: float = 240.0) -> float:
+    import time
+
+    from pymavlink import mavutil
+
+    from companion.world.mission import parse_mission
+
+    tmp_path.mkdir(exist_ok=True)
+    mission_file = tmp_path / "unguarded.json"
+    mission_file.write_text(json.dumps(doc))
+    done = subprocess.run([sys.executable, "-m", "companion.commands.cli", "mission", "upload", str(mission_file),
+                           "--connect", url, "--connect-timeout", "30"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    print(done.stdout, done.stderr)
+    assert done.returncode == 0, done.stdout + done.stderr
+    box = parse_mission(doc).shapes()[0]
+    link = mavutil.mavlink_connection(url.replace("udpin://", "udpin:"), source_system=255)
+    M = mavutil.mavlink
+    try:
+        hb = None
+        while hb is None or hb.autopilot == M.MAV_AUTOPILOT_INVALID:  # the autopilot's, not a camera's
+            hb = link.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
+            assert hb is not None, "no heartbeat"
+        link.target_system, link.target_component = hb.get_srcSystem(), hb.get_srcComponent()
+        link.mav.command_long_send(link.target_system, link.target_component, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e5, 0, 0, 0, 0, 0)
+
+        def command(cmd: int, *params: float) -> int | None:
+            link.mav.command_long_send(link.target_system, link.target_component, cmd, 0,
+                                       *params, *(0.0,) * (7 - len(params)))
+            end = time.monotonic() + 3.0
+            while time.monotonic() < end:
+                ack = link.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)
+                if ack is not None and ack.command == cmd:
+                    return ack.result
+            return None
+
+        start = time.monotonic()
+        while True:  # until the autopilot takes the start (ArduPilot: about 40 s until its EKF uses GPS)
+            assert time.monotonic() - start < 150, "the unguarded mission was never started"
+            link.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            if ardupilot:
+                command(M.MAV_CMD_DO_SET_MODE, 1, 4)  # GUIDED: ArduCopter does not arm in AUTO
+                if command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED:
+                    command(M.MAV_CMD_DO_SET_MODE, 1, 3)  # AUTO, then the start: auto_armed, the take-off
+                    if command(M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_ACCEPTED:
+                        break
+            elif command(M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_ACCEPTED:
+                break
+            time.sleep(2.0)
+        least, flown, armed_seen, end = float("inf"), 0, False, time.monotonic() + wall_s
+        while time.monotonic() < end:
+            link.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            msg = link.recv_match(type=["LOCAL_POSITION_NED", "HEARTBEAT"], blocking=True, timeout=1.0)
+            if msg is None:
+                continue
+            if msg.get_type() == "HEARTBEAT":
+                if (msg.get_srcSystem(), msg.get_srcComponent()) != (link.target_system, link.target_component):
+                    continue
+                armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+                armed_seen |= armed
+                if armed_seen and not armed:
+                    break  # the mission landed
+                continue
+            if -msg.z > 2.0:  # airborne: the leg, not the take-off
+                least = min(least, box.distance((msg.x, msg.y)))
+                flown += 1
+        print(f"UNGUARDED least signed distance to the box {least:.2f} m over {flown} positions")
+        return least
+    finally:
+        link.close()
+
+
+def test_px4_sih_unguarded_the_same_mission_flies_through_the_box(tmp_path):
+    with px4_sih(tmp_path, HOMES["px4"]) as url:
+        least = _unguarded(tmp_path, url, guarded_doc("px4"), ardupilot=False)
+    assert least < 0.0  # inside the box: what the guard turns round
+
+
+def test_ardupilot_copter_unguarded_the_same_mission_flies_through_the_box(tmp_path):
+    with ardupilot_copter(tmp_path, HOMES["ardupilot"]) as url:
+        least = _unguarded(tmp_path, url, guarded_doc("ardupilot"), ardupilot=True)
+    assert least < 0.0
