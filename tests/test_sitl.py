@@ -237,6 +237,8 @@ def _check_guarded(report: dict, log: Path, said: str) -> dict:
     assert g["in_mission_s"] > 0 and g["under_companion_s"] > 0
     assert "handing back to the mission" in said
     replay = _replayed(log)
+    back = [c for c in replay["mode_changes"] if c["from"] in ("OFFBOARD", "GUIDED") and c["to"] in ("MISSION", "AUTO")]
+    assert len(back) == len(g["takeovers"]) and all(c["companion"] for c in back), back  # the hand-backs
     phases = replay["phases"]
     taking = next(p["t_s"] for p in phases if p["phase"] == "taking-over")
     avoiding = next(p["t_s"] for p in phases if p["phase"] == "avoiding" and p["t_s"] >= taking)
