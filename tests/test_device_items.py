@@ -238,3 +238,15 @@ async def test_the_delivery_flies_against_the_built_in_sim_and_reports_the_autop
     hold_end = max(t for t, text in flight.machine.record.events if "holding 5 s at waypoint 2" in text) + 5.0
     assert all(abs(r.reached_t_s - hold_end) < 0.5 for r in report.device_commands)
     assert main(["replay", str(tmp_path / "delivery.tlog"), "--check"]) == 0
+
+
+@pytest.mark.flight
+def test_the_delivery_guarded_on_px4_is_refused_at_upload_in_one_line_naming_the_servo_item(capsys):
+    # real PX4 (mavlink_mission.cpp parse_mavlink_mission_item) has no DO_SET_SERVO among its mission commands:
+    # MISSION_ACK MAV_MISSION_UNSUPPORTED at that item and the upload ends there, as the sim's PX4 flavour does.
+    # The refusal is not tried again (a retry's answer, while the vehicle closed the first, could hide it)
+    code = main(["fly", str(MISSIONS / "delivery.plan"), "--guard", "--speedup", "max", "--no-log", "-q"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1, err
+    assert "MAV_MISSION_UNSUPPORTED" in err[0] and "item 4 of 7 (MAV_CMD_DO_SET_SERVO (183))" in err[0]
+    assert "DO_SET_ACTUATOR (187)" in err[0] and "Traceback" not in err[0]

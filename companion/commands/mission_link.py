@@ -46,7 +46,12 @@ T = TypeVar("T")
 
 
 class TransferFailed(Exception):
-    """The vehicle was not heard, refused a transfer, or went silent in one: the line says which item."""
+    """The vehicle was not heard, refused a transfer, or went silent in one: the line says which item. `refused`:
+    the vehicle's MISSION_ACK result when it refused (sending the same again gets the same answer)."""
+
+    def __init__(self, text: str, refused: int | None = None) -> None:
+        super().__init__(text)
+        self.refused = refused
 
 
 class _Heartbeat:
@@ -147,6 +152,21 @@ def counts(lists: dict[int, list]) -> str:
     return ", ".join(f"{TYPE_NAMES[t]} {len(items)} item(s)" for t, items in lists.items())
 
 
+# what PX4 takes in a mission's place, for the commands of ours its upload refuses (PX4:src/modules/mavlink/
+# mavlink_mission.cpp parse_mavlink_mission_item: the rest is MAV_MISSION_UNSUPPORTED)
+PX4_INSTEAD = {M.MAV_CMD_DO_SET_SERVO: "PX4 runs no DO_SET_SERVO in a mission; DO_SET_ACTUATOR (187) sets its outputs",
+               M.MAV_CMD_DO_SET_RELAY: "PX4 runs no DO_SET_RELAY in a mission; DO_SET_ACTUATOR (187) sets its outputs"}
+
+
+def _unsupported_hint(link: MissionLink, items: list[MissionItem], machine: MissionUpload) -> str:
+    """For PX4's MAV_MISSION_UNSUPPORTED at an item it has no such command for: what it takes instead."""
+    seq = machine.last_asked
+    if link.ardupilot or machine.refused != M.MAV_MISSION_UNSUPPORTED or seq is None or seq >= len(items):
+        return ""
+    hint = PX4_INSTEAD.get(items[seq].command)
+    return f": {hint}" if hint else ""
+
+
 async def upload(link: MissionLink, lists: qgc.VehicleLists, with_fence: bool) -> str:
     """Send the mission (and, with_fence, the geofence and rally points); the line that says what went up.
     TransferFailed naming the item the vehicle refused or went silent at."""
@@ -159,9 +179,10 @@ async def upload(link: MissionLink, lists: qgc.VehicleLists, with_fence: bool) -
     if with_fence:
         sent |= {FENCE: [to_vehicle(it) for it in lists.fence], RALLY: [to_vehicle(it) for it in lists.rally]}
     for kind, items in sent.items():
-        error = await link.transfer(MissionUpload(items, kind, link.vehicle, link.own, link.timeout_s))
+        machine = MissionUpload(items, kind, link.vehicle, link.own, link.timeout_s)
+        error = await link.transfer(machine)
         if error:
-            raise TransferFailed(error)
+            raise TransferFailed(error + _unsupported_hint(link, items, machine), machine.refused)
     return f"uploaded to {link.name()}: {counts(sent)}"
 
 
@@ -258,8 +279,10 @@ async def upload_to_guard(link: MissionLink, lists: qgc.VehicleLists) -> GuardUp
         try:
             line, warnings = await upload(link, lists, with_fence=True), []
             break
-        except TransferFailed:
-            if attempt == UPLOAD_TRIES:
+        except TransferFailed as err:
+            # a refusal is the vehicle's answer, the same each time (and a retry's answer to a transfer still
+            # closing can hide it); silence is tried again
+            if attempt == UPLOAD_TRIES or err.refused is not None:
                 raise
     if link.ardupilot:
         restart = await read_param(link, RESUMES)

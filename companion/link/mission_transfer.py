@@ -97,6 +97,7 @@ class _Transfer:
         self.timeout_s, self.retries = timeout_s, retries
         self.done = False
         self.error: str | None = None
+        self.refused: int | None = None  # the MISSION_ACK result the vehicle refused the transfer with
         self.deadline_s = math.inf
         self.tries = 0  # sends of what is awaited without an answer
         self.ignored = 0  # messages of this list that were not the one awaited (duplicates, late answers)
@@ -197,6 +198,7 @@ class MissionUpload(_Transfer):
             self.ignored += 1  # ArduPilot: an item out of order; it asks for the one it wants
             return []
         where = "at MISSION_COUNT" if self.last_asked is None else f"at {self._item_text(self.last_asked)}"
+        self.refused = result
         return self._fail(f"the vehicle answered {result_name(result)} {where}")
 
     def _timeout(self, t_s: float) -> list[Msg]:
