@@ -450,3 +450,17 @@ def test_stale_readings_during_a_takeover_hold_where_the_vehicle_is():
     assert held.mode == "HOLD" and (held.north_m, held.east_m) == pytest.approx(tuple(v.local[:2]), abs=0.3)
     assert "readings stale" in v.said() and math.dist(here, v.mission_xy()) < 1.0
     assert v.phase is Phase.AVOIDING
+
+
+def test_an_ardupilot_guard_flight_asks_for_mission_current_which_arducopter_streams_only_when_asked():
+    # without it real ArduCopter SITL sent MISSION_CURRENT only in answer to a set-current: the guard took the
+    # vehicle to fly to the take-off (seq 1), handed back there and took over again every 7 s (docs/sitl.md)
+    from companion.flight.requests import StreamRequests
+
+    asked = [int(c.params[0]) for c in StreamRequests().start(0.0, guarded=True)]
+    assert M.MAVLINK_MSG_ID_MISSION_CURRENT in asked and M.MAVLINK_MSG_ID_LOCAL_POSITION_NED in asked
+    assert M.MAVLINK_MSG_ID_MISSION_CURRENT not in [int(c.params[0]) for c in StreamRequests().start(0.0)]
+    v = GuardedVehicle(*box_mission(), autopilot=ARDUPILOT)
+    v.to_guarding()
+    intervals = [int(c.params[0]) for c in v.commands() if c.command == M.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert M.MAVLINK_MSG_ID_MISSION_CURRENT in intervals

@@ -105,9 +105,9 @@ def px4_sih(tmp_path: Path, home: dict | None = None):
 
 
 @contextlib.contextmanager
-def ardupilot_copter(tmp_path: Path, home: dict | None = None):
-    """An ArduPilot Copter at 1x in its own folder (at `home`, {lat, lon, alt}: --home; default its own); yields
-    the URL it sends to."""
+def ardupilot_copter(tmp_path: Path, home: dict | None = None, params: dict | None = None):
+    """An ArduPilot Copter at 1x in its own folder (at `home`, {lat, lon, alt}: --home; default its own; `params`
+    on top of the defaults); yields the URL it sends to."""
     copter = _binary("COMPANION_ARDUPILOT_BIN")
     defaults = Path(os.environ.get("COMPANION_ARDUPILOT_DEFAULTS")
                     or copter.parents[3] / "Tools/autotest/default_params/copter.parm")
@@ -116,6 +116,10 @@ def ardupilot_copter(tmp_path: Path, home: dict | None = None):
     port = free_port()
     run = tmp_path / "ardupilot"
     run.mkdir()
+    if params:
+        extra = run / "extra.parm"
+        extra.write_text("".join(f"{k} {v}\n" for k, v in params.items()))
+        defaults = f"{defaults},{extra}"
     proc = start([str(copter), "--model", "+", "--speedup", "1", "--defaults", str(defaults), "-I0",
                   "--serial0", f"udpclient:127.0.0.1:{port}", "--serial1", "none", "--serial2", "none",
                   *(["--home", f"{home['lat']},{home['lon']},{home['alt']},0"] if home else [])], run)
@@ -189,6 +193,10 @@ def test_ardupilot_copter_passes_the_moving_crossing_circle_with_the_virtual_sen
 # finds it) and lies across the first leg 33-37 m north, beyond the guard's watch distance from the take-off, so
 # the autopilot flies its own mission first. Each autopilot is started at the mission's home (the flavours' SITL
 # homes), so that the latitudes and longitudes uploaded are where the flight's frame has its points.
+# ArduCopter flies AUTO legs at WPNAV_SPEED, 10 m/s by default, twice the mission's max_speed (PX4's MPC_XY_CRUISE
+# is 5 m/s): at 10 m/s the guard's watch distance is beyond the sensor's 15 m and the takeover came too late to
+# stop (it touched the box: docs/sitl.md), so ArduCopter is given the mission's speed
+AP_MISSION_SPEED = {"WPNAV_SPEED": 500}  # cm/s
 
 HOMES = {"px4": {"lat": 47.397742, "lon": 8.545594, "alt": 488.0},
          "ardupilot": {"lat": -35.363261, "lon": 149.165230, "alt": 584.0}}
@@ -229,7 +237,12 @@ def _check_guarded(report: dict, log: Path, said: str) -> dict:
     assert report["min_clearance_m"] is not None and report["min_clearance_m"] > 0.0
     # every item (take-off, the two waypoints, the land; ArduPilot's from seq 1) reached, in order
     seqs = [0, 1, 2, 3] if report["autopilot"] == "px4" else [1, 2, 3, 4]
-    assert g["items_reached"] == seqs, g
+    if report["autopilot"] == "ardupilot" and g["items_reached"] == seqs[:-1]:
+        # ArduCopter's land item: it disarmed at the mission's end before any MISSION_ITEM_REACHED for it came
+        # (seen on SITL 9070097); the disarm on the ground is its end
+        assert report["vehicle_state"] == "landed and disarmed at its mission's end", report["vehicle_state"]
+    else:
+        assert g["items_reached"] == seqs, g
     assert len(g["takeovers"]) >= 1, g
     for k in g["takeovers"]:
         assert k["handed_back_to"] is not None and k["duration_s"] > 0, k
@@ -237,7 +250,8 @@ def _check_guarded(report: dict, log: Path, said: str) -> dict:
     assert g["in_mission_s"] > 0 and g["under_companion_s"] > 0
     assert "handing back to the mission" in said
     replay = _replayed(log)
-    back = [c for c in replay["mode_changes"] if c["from"] in ("OFFBOARD", "GUIDED") and c["to"] in ("MISSION", "AUTO")]
+    back = [c for c in replay["mode_changes"] if c["from"] in ("OFFBOARD", "GUIDED") and c["to"] in ("MISSION", "AUTO")
+            and c["t_s"] > g["takeovers"][0]["t_s"]]  # ArduCopter enters AUTO from GUIDED after its take-off too
     assert len(back) == len(g["takeovers"]) and all(c["companion"] for c in back), back  # the hand-backs
     phases = replay["phases"]
     taking = next(p["t_s"] for p in phases if p["phase"] == "taking-over")
@@ -267,7 +281,7 @@ def test_px4_sih_guarded_mission_goes_round_the_box_and_reaches_every_item_in_or
 def test_ardupilot_copter_guarded_mission_goes_round_the_box_and_reaches_every_item_in_order(tmp_path):
     doc = guarded_doc("ardupilot")
     assert leg_crosses_the_box(doc)  # AUTO alone flies through it
-    with ardupilot_copter(tmp_path, HOMES["ardupilot"]) as url:
+    with ardupilot_copter(tmp_path, HOMES["ardupilot"], AP_MISSION_SPEED) as url:
         report, log, said = _fly(tmp_path, url, 500, "--guard", doc=doc)
     assert report["autopilot"] == "ardupilot"
     _check_guarded(report, log, said)
@@ -358,6 +372,6 @@ def test_px4_sih_unguarded_the_same_mission_flies_through_the_box(tmp_path):
 
 
 def test_ardupilot_copter_unguarded_the_same_mission_flies_through_the_box(tmp_path):
-    with ardupilot_copter(tmp_path, HOMES["ardupilot"]) as url:
+    with ardupilot_copter(tmp_path, HOMES["ardupilot"], AP_MISSION_SPEED) as url:
         least = _unguarded(tmp_path, url, guarded_doc("ardupilot"), ardupilot=True)
     assert least < 0.0

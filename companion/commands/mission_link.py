@@ -47,7 +47,7 @@ T = TypeVar("T")
 
 class TransferFailed(Exception):
     """The vehicle was not heard, refused a transfer, or went silent in one: the line says which item. `refused`:
-    the vehicle's MISSION_ACK result when it refused (sending the same again gets the same answer)."""
+    the vehicle's MISSION_ACK result when it refused an item (sending the same again gets the same answer)."""
 
     def __init__(self, text: str, refused: int | None = None) -> None:
         super().__init__(text)
@@ -182,7 +182,10 @@ async def upload(link: MissionLink, lists: qgc.VehicleLists, with_fence: bool) -
         machine = MissionUpload(items, kind, link.vehicle, link.own, link.timeout_s)
         error = await link.transfer(machine)
         if error:
-            raise TransferFailed(error + _unsupported_hint(link, items, machine), machine.refused)
+            # an item refused is the vehicle's answer to that item; a refused MISSION_COUNT may pass (ArduPilot
+            # answers NO_SPACE for a moment after boot, before its mission storage is read)
+            item_refused = machine.refused if machine.last_asked is not None else None
+            raise TransferFailed(error + _unsupported_hint(link, items, machine), item_refused)
     return f"uploaded to {link.name()}: {counts(sent)}"
 
 

@@ -293,7 +293,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         name = autopilot_name(v.autopilot)
         self._say(f"found {'an' if name[0] in 'AEIOU' else 'a'} {name} autopilot (system {v.sysid})")
         if v.flavour == "ardupilot":  # ArduPilot streams nothing it was not asked for
-            self._out.extend(self._asked.streams.start(t))
+            self._out.extend(self._asked.streams.start(t, guarded=self.guard is not None))
         self._request_home(t, origin=self.mission.home is not None)
         if v.position is None:
             self._say("waiting for a position estimate ...")

@@ -74,9 +74,14 @@ class StreamRequests:
         self.unseen: dict[int, float] = {}  # message id -> Hz
         self.asked_t = -math.inf
         self.answers = 0  # COMMAND_ACKs of SET_MESSAGE_INTERVAL since the last round of requests
+        self.asked = len(ARDUPILOT_STREAMS_HZ)  # the streams of the first round
 
-    def start(self, t_s: float) -> list[SendCommand]:
-        self.unseen = dict(ARDUPILOT_STREAMS_HZ)
+    def start(self, t_s: float, guarded: bool = False) -> list[SendCommand]:
+        """guarded: MISSION_CURRENT too. ArduPilot sends it only in its EXTENDED_STATUS group (SRn_EXTSTAT, 0 on
+        SITL's link) or in answer to a set-current: without it the guard took the vehicle to fly to item 1, the
+        take-off, and handed back there (docs/sitl.md)."""
+        self.unseen = dict(ARDUPILOT_STREAMS_HZ) | ({mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 2.0} if guarded else {})
+        self.asked = len(self.unseen)
         return self._ask(t_s)
 
     def saw(self, msg, sysid: int | None) -> None:
@@ -90,12 +95,12 @@ class StreamRequests:
 
     def due(self, t_s: float) -> list[SendCommand]:
         """The requests to send again now (none while every request of the last round was answered)."""
-        if self.unseen and t_s - self.asked_t >= STREAM_RETRY_S and self.answers < len(ARDUPILOT_STREAMS_HZ):
+        if self.unseen and t_s - self.asked_t >= STREAM_RETRY_S and self.answers < self.asked:
             return self._ask(t_s)
         return []
 
     def _ask(self, t_s: float) -> list[SendCommand]:
-        self.asked_t, self.answers = t_s, len(ARDUPILOT_STREAMS_HZ) - len(self.unseen)
+        self.asked_t, self.answers = t_s, self.asked - len(self.unseen)
         return [command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
                 for msg_id, hz in self.unseen.items()]
 
