@@ -302,10 +302,14 @@ def _unguarded(tmp_path: Path, url: str, doc: dict, ardupilot: bool, wall_s: flo
     tmp_path.mkdir(exist_ok=True)
     mission_file = tmp_path / "unguarded.json"
     mission_file.write_text(json.dumps(doc))
-    done = subprocess.run([sys.executable, "-m", "companion.commands.cli", "mission", "upload", str(mission_file),
-                           "--connect", url, "--connect-timeout", "30"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
-    print(done.stdout, done.stderr)
+    for _ in range(5):  # ArduCopter answers MAV_MISSION_NO_SPACE for a moment after boot
+        done = subprocess.run([sys.executable, "-m", "companion.commands.cli", "mission", "upload",
+                               str(mission_file), "--connect", url, "--connect-timeout", "30"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        print(done.stdout, done.stderr)
+        if done.returncode == 0 or "NO_SPACE" not in done.stderr:
+            break
+        time.sleep(3.0)
     assert done.returncode == 0, done.stdout + done.stderr
     box = parse_mission(doc).shapes()[0]
     link = mavutil.mavlink_connection(url.replace("udpin://", "udpin:"), source_system=255)
