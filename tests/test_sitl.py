@@ -10,7 +10,9 @@ parameter defaults; default Tools/autotest/default_params/copter.parm of the sou
 built in, BIN/../../..). The binaries come from /work/shared/sitl/build-*-sitl.sh. Each test starts its own
 autopilot in a fresh folder (PX4 SIH, no Gazebo; ArduPilot Copter at 1x), flies a short mission with a box
 on the line (then, on the same start, back again), or missions/moving-crossing.json, with --virtual-sensor
-(SITL has no world), checks the exit code and the report, and kills exactly the process it started. PX4 sends
+(SITL has no world), checks the exit code and the report, and kills exactly the process it started. The guard
+tests (issue 20) fly a mission through a box with `--guard` in the autopilot's own mission mode, and its control
+uploads the same mission and starts it with no companion flying (it goes through the box). PX4 sends
 its offboard link to UDP 14540, so only one PX4 test at a time. The last run's figures: docs/sitl.md.
 """
 
