@@ -74,7 +74,8 @@ async def test_the_long_wall_guarded_reaches_every_item_in_order_round_the_wall(
 
     log = load_log(tmp_path / "long-wall.tlog")
     changes = summary(log, rerun(log, make_setup(log, None, None)))["mode_changes"]
-    back = [c for c in changes if c["from"] in ("OFFBOARD", "GUIDED") and c["to"] in ("MISSION", "AUTO")]
+    back = [c for c in changes if c["from"] in ("OFFBOARD", "GUIDED") and c["to"] in ("MISSION", "AUTO")
+            and c["t_s"] > r.guard.takeovers[0].t_s]  # ArduCopter enters AUTO from GUIDED after its take-off too
     assert len(back) == len(r.guard.takeovers) and all(c["companion"] for c in back), back
 
 
