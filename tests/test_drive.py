@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -80,6 +81,22 @@ def test_latency_runs_from_a_positions_arrival_to_its_first_send_in_offboard():
     sends = drive.sends
     assert (sends.count, sends.first_s, sends.last_s) == (2, 1.004, 1.054) and sends.max_gap_s == pytest.approx(0.05)
     assert sends.latency.n == 1 and sends.latency.quantile(50) == pytest.approx(0.004)
+
+
+def test_a_guard_takeovers_setpoints_count_and_the_missions_own_legs_do_not():
+    # the report's p99 position-to-setpoint latency of a guarded flight (docs/sitl.md) is its takeovers', and so
+    # is its rate: each takeover a stream of its own (test_guard), the mission flown in AUTO no gap in it
+    machine = ScriptedMachine(phase=Phase.AVOIDING)
+    machine.record = SimpleNamespace(takeovers=[[0.9, None, 0]])  # the takeover under way (what drive reads)
+    drive = Drive(machine)
+    drive.feed(Position(100), 1.0, 1_000_000)
+    drive.sent(100, 1_006_000, 1.006)
+    machine.phase = Phase.GUARDING  # the autopilot flies its mission: nothing of ours counts
+    drive.feed(Position(200), 2.0, 2_000_000)
+    drive.sent(200, 2_009_000, 2.009)
+    sends = drive.sends
+    assert sends.count == 1
+    assert sends.latency.n == 1 and sends.latency.quantile(50) == pytest.approx(0.006)
 
 
 def test_the_crash_ending_wins_and_a_flight_with_no_ending_says_so():

@@ -289,8 +289,12 @@ class GuardedVehicle(Vehicle):
             if c.command == M.MAV_CMD_DO_SET_MODE and not self.ignores_modes:
                 p1, p2 = int(c.params[1]), int(c.params[2])
                 self.mode = p1 << 16 | p2 << 24 if self.autopilot == PX4 else p1
-            elif c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT:
+            elif c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT and self.autopilot != PX4:  # PX4: UNSUPPORTED
                 self.current = next(k for k, s in enumerate(self.steps) if s.seq == int(c.params[0]))
+            elif c.command == M.MAV_CMD_MISSION_START and self.autopilot == PX4 and c.params[0] >= 0:
+                self.current = next(k for k, s in enumerate(self.steps) if s.seq == int(c.params[0]))
+                if not self.ignores_modes:
+                    self.mode = self.mission_mode
         self._obeyed = len(self.commands())
 
     def step(self) -> None:
@@ -349,9 +353,13 @@ def test_the_machine_takes_over_at_a_box_and_hands_back_to_the_mission_then_it_l
     v.fly_until(lambda: v.phase is Phase.AVOIDING)
     assert v.mode == v.offboard_mode and "taking over" in v.said()
     v.fly_until(lambda: v.phase is Phase.GUARDING)
-    set_current = [c for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT]
+    # the item first, then the mode: ArduPilot's DO_SET_MISSION_CURRENT, then AUTO; PX4 answers that command
+    # UNSUPPORTED (measured on SIH), its MISSION_START param1 = seq does both
+    hand_back = M.MAV_CMD_MISSION_START if autopilot == PX4 else M.MAV_CMD_DO_SET_MISSION_CURRENT
+    set_current = [c for c in v.commands() if c.command == hand_back]
     assert [c.params[0] for c in set_current] == [v.steps[0].seq]  # the waypoint past the box: still ahead
-    assert v.commands()[-1].command == M.MAV_CMD_DO_SET_MODE  # the item first, then the mode
+    assert v.commands()[-1].command == (hand_back if autopilot == PX4 else M.MAV_CMD_DO_SET_MODE)
+    assert not [c for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT] or autopilot != PX4
     assert v.mode == v.mission_mode and not v.machine.streaming
     n = len(v.setpoints())
     v.fly_until(lambda: v.current >= len(v.steps))
@@ -428,7 +436,7 @@ def test_ctrl_c_during_a_takeover_past_the_obstacle_hands_back_to_the_mission():
     v.event(Interrupt)
     e = v.machine.ending
     assert e.phase is Phase.INTERRUPTED and "handed back to its mission at item 0" in e.vehicle
-    assert [c.command for c in v.commands()[-2:]] == [M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_DO_SET_MODE]
+    assert v.commands()[-1].command == M.MAV_CMD_MISSION_START and v.commands()[-1].params[0] == 0  # PX4's
     assert Action.HOLD not in v.runs()
 
 
@@ -511,7 +519,8 @@ def test_a_vehicle_found_flying_its_mission_is_guarded_from_there_never_armed_no
     assert v.machine.altitude_m == pytest.approx(10.0)  # heights from its home, where it armed
     v.fly_until(lambda: v.phase is Phase.AVOIDING)  # the same guard as `fly --guard`'s: the box taken over
     v.fly_until(lambda: v.phase is Phase.GUARDING)
-    assert [c.params[0] for c in v.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT] == [0]
+    # handed back at the item it left (PX4: MISSION_START param1 = seq, the item and the mode in one command)
+    assert [c.params[0] for c in v.commands() if c.command == M.MAV_CMD_MISSION_START] == [0]
     v.fly_until(lambda: v.current >= len(v.steps))
     v.land()
     e = v.machine.ending
@@ -628,3 +637,17 @@ def test_the_summary_says_over_what_time_a_guarded_flights_setpoints_were_counte
     assert setpoints_text(report(guarded.model_copy(update={"takeovers": [], "under_companion_s": 0.0}))) == (
         "setpoints: none (the autopilot flew the whole mission itself)")
     assert setpoints_text(report(None)) == "setpoints 30.2 Hz (max gap 0.265 s)"  # offboard, as before
+
+
+def test_an_ardupilot_guard_flight_asks_for_mission_current_which_arducopter_streams_only_when_asked():
+    # without it real ArduCopter SITL sent MISSION_CURRENT only in answer to a set-current: the guard took the
+    # vehicle to fly to the take-off (seq 1), handed back there and took over again every 7 s (docs/sitl.md)
+    from companion.flight.requests import StreamRequests
+
+    asked = [int(c.params[0]) for c in StreamRequests().start(0.0, guarded=True)]
+    assert M.MAVLINK_MSG_ID_MISSION_CURRENT in asked and M.MAVLINK_MSG_ID_LOCAL_POSITION_NED in asked
+    assert M.MAVLINK_MSG_ID_MISSION_CURRENT not in [int(c.params[0]) for c in StreamRequests().start(0.0)]
+    v = GuardedVehicle(*box_mission(), autopilot=ARDUPILOT)
+    v.to_guarding()
+    intervals = [int(c.params[0]) for c in v.commands() if c.command == M.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert M.MAVLINK_MSG_ID_MISSION_CURRENT in intervals
