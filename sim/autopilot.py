@@ -684,6 +684,10 @@ class Autopilot:
             return ok, None, []
         if command == M.MAV_CMD_MISSION_START:
             return self._mission_start(p)
+        if command == M.MAV_CMD_DO_SET_MISSION_CURRENT and self.flavour.name == "px4":
+            # no module of PX4 handles it (none at 752ecd3, the SIH build of docs/sitl.md): Commander's default
+            # answer, and the item stays; PX4 takes MISSION_SET_CURRENT, or MISSION_START with param1 = seq
+            return M.MAV_RESULT_UNSUPPORTED, None, []
         if command == M.MAV_CMD_DO_SET_MISSION_CURRENT:
             return self._set_mission_current(p)
         if command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -741,18 +745,17 @@ class Autopilot:
         return M.MAV_RESULT_ACCEPTED, None, []
 
     def _set_mission_current(self, p: list[float]) -> tuple[int, str | None, list[Msg]]:
-        """MAV_CMD_DO_SET_MISSION_CURRENT: param1 the item (PX4: -1 keeps it), param2 1 resets the jump counters.
-        PX4 (Navigator::run): a param2 other than 0/1 DENIED, an item out of range FAILED. ArduPilot
-        (GCS_MAVLINK::handle_command_do_set_mission_current): an item past the count DENIED; MISSION_CURRENT
-        follows the ACK. In AUTO the vehicle turns for the item at once; else it is where the mission resumes."""
-        if not (math.isfinite(p[0]) and math.isfinite(p[1])) or p[1] not in (0.0, 1.0) or p[0] < -1:
+        """ArduPilot's MAV_CMD_DO_SET_MISSION_CURRENT (PX4 answers it UNSUPPORTED, see `_command`): param1 the
+        item, param2 1 resets the jump counters (GCS_MAVLINK::handle_command_do_set_mission_current): an item past
+        the count DENIED; MISSION_CURRENT follows the ACK. In AUTO the vehicle turns for the item at once; else it
+        is where the mission resumes."""
+        if not (math.isfinite(p[0]) and math.isfinite(p[1])) or p[1] not in (0.0, 1.0) or p[0] < 0:
             return M.MAV_RESULT_DENIED, f"Set mission current refused: {p[0]}, {p[1]}", []
         count, run = len(self.missions.held(MISSION)), self._auto_executor()
-        seq = run.seq if p[0] == -1 and self.flavour.name == "px4" else int(p[0])
-        if self.flavour.name == "ardupilot":
-            if seq >= count:
-                return M.MAV_RESULT_DENIED, f"Set mission current refused: item {seq} of {count}", []
-            seq = max(seq, 1)  # AP_Mission::set_current_cmd: 0 is home, item 1 flies
+        seq = int(p[0])
+        if seq >= count:
+            return M.MAV_RESULT_DENIED, f"Set mission current refused: item {seq} of {count}", []
+        seq = max(seq, 1)  # AP_Mission::set_current_cmd: 0 is home, item 1 flies
         if not run.set_current(seq, reset_jumps=p[1] == 1.0):
             return M.MAV_RESULT_FAILED, f"Set mission current failed: item {seq} of {count}", []
         self.missions.current_seq = run.shown_seq()

@@ -340,12 +340,22 @@ def test_an_unlimited_loiter_holds_until_the_current_item_is_moved_past_it(flavo
     start(ap)
     log = Log(ap).fly(60.0)
     assert log.seqs == [seq_of(ap, 0)] and math.hypot(ap.vehicle.north_m - 20, ap.vehicle.east_m) < 1.0
-    assert cmd(ap, M.MAV_CMD_DO_SET_MISSION_CURRENT, seq_of(ap, 2), 0) == M.MAV_RESULT_ACCEPTED
+    set_current(ap, seq_of(ap, 2))
     log.fly(90.0, stop=lambda log: seq_of(ap, 2) in log.seqs)
     assert log.seqs == [seq_of(ap, 0), seq_of(ap, 2)]
 
 
 # ---- set current, mode changes and resume ----------------------------------------------------------------------------
+
+def set_current(ap, seq: int) -> None:
+    """The item to fly next, as a ground station sets it: MISSION_SET_CURRENT on PX4 (it has no
+    DO_SET_MISSION_CURRENT), MAV_CMD_DO_SET_MISSION_CURRENT on ArduPilot."""
+    if ap.flavour.name == "px4":
+        out = ap.handle(src(M.MAVLink_mission_set_current_message(1, 1, seq)))
+        assert [m.seq for m in out if m.get_type() == "MISSION_CURRENT"] == [seq]
+    else:
+        assert cmd(ap, M.MAV_CMD_DO_SET_MISSION_CURRENT, seq, 0) == M.MAV_RESULT_ACCEPTED
+
 
 @pytest.mark.parametrize("how", ["MISSION_SET_CURRENT", "DO_SET_MISSION_CURRENT"])
 @pytest.mark.parametrize("flavour", FLAVOURS)
@@ -358,6 +368,9 @@ def test_set_current_in_flight_turns_the_vehicle_for_that_item_at_once(flavour: 
     if how == "MISSION_SET_CURRENT":
         out = ap.handle(src(M.MAVLink_mission_set_current_message(1, 1, target)))
         assert [m.seq for m in out if m.get_type() == "MISSION_CURRENT"] == [target]
+    elif flavour == "px4":  # no module of PX4 handles the command (752ecd3): UNSUPPORTED, the item stays
+        assert cmd(ap, M.MAV_CMD_DO_SET_MISSION_CURRENT, target, 0) == M.MAV_RESULT_UNSUPPORTED
+        assert cmd(ap, M.MAV_CMD_MISSION_START, target, 0) == M.MAV_RESULT_ACCEPTED  # what PX4 takes instead
     else:
         assert cmd(ap, M.MAV_CMD_DO_SET_MISSION_CURRENT, target, 0) == M.MAV_RESULT_ACCEPTED
     log.fly(120.0, stop=lambda log: target in log.seqs)
@@ -372,8 +385,8 @@ def test_set_current_out_of_range_is_refused_and_changes_nothing(flavour: str) -
     start(ap)
     Log(ap).fly(ap.t_s + 3.0)
     before = ap.auto.seq
-    result = cmd(ap, M.MAV_CMD_DO_SET_MISSION_CURRENT, 7, 0)
-    assert result == (M.MAV_RESULT_FAILED if flavour == "px4" else M.MAV_RESULT_DENIED)
+    result = cmd(ap, M.MAV_CMD_DO_SET_MISSION_CURRENT if flavour == "ardupilot" else M.MAV_CMD_MISSION_START, 7, 0)
+    assert result == M.MAV_RESULT_DENIED
     assert ap.auto.seq == before and ap.phase == "auto"
 
 
