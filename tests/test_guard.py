@@ -340,6 +340,19 @@ def box_mission() -> tuple[Mission, list[MissionStep]]:
     return guarded([(80.0, 0.0)], [box(40, -6, 50, 6, "the box")])
 
 
+def test_a_sensor_that_sees_less_far_than_the_watch_distance_is_warned_of_when_the_guard_starts():
+    # on ArduCopter SITL at its default WPNAV_SPEED a guarded flight with a 15 m sensor hit the box (docs/sitl.md)
+    for sensor_range_m, warned in ((15.0, True), (30.0, False)):
+        m, steps = guarded([(80.0, 0.0)], [box(40, -6, 50, 6, "the box")], sensor_range_m=sensor_range_m)
+        v = GuardedVehicle(m, steps, PX4)
+        v.machine = FlightMachine(m, MachineOptions(), guarded=v.steps)
+        v.out = list(v.machine.start(0.0))
+        v.to_guarding()
+        said = v.said()
+        assert ("WARNING: the sensor's range (15 m) ends" in said) is warned, said
+        assert ("keep the autopilot's mission speed (WPNAV_SPEED / MPC_XY_CRUISE) below 5 m/s" in said) is warned
+
+
 @pytest.mark.parametrize("autopilot", [PX4, ARDUPILOT])
 def test_the_machine_takes_over_at_a_box_and_hands_back_to_the_mission_then_it_lands_at_its_end(autopilot):
     m, steps = box_mission()

@@ -86,6 +86,14 @@ class GuardRules:
             self._wait(t, MODE_WAIT_S, "the mission's mode")  # a refusal is a fault: hold, then land
         self._say(f"guarding the mission ({len(self.guard.steps)} items): the autopilot flies it, the companion "
                   f"takes over only where its path is blocked within {self.guard.watch_m():.1f} m")
+        if (short_m := self.guard.sensor_short_by_m()) > 0 and len(rec.takeovers) == 0 and rec.fly_start_t == t:
+            # the watch distance assumes the autopilot flies its mission at vehicle.max_speed at most (on ArduCopter
+            # SITL at its default WPNAV_SPEED, 10 m/s, a guarded flight hit the box: docs/sitl.md)
+            m = self.mission
+            self._say(f"WARNING: the sensor's range ({m.sensor.range:g} m) ends {short_m:.1f} m short of the watch "
+                      f"distance plus the inflation: an obstacle is first seen too late to take over at the braking "
+                      f"distance; keep the autopilot's mission speed (WPNAV_SPEED / MPC_XY_CRUISE) below "
+                      f"{m.vehicle.max_speed:g} m/s, or give a sensor of longer range")
 
     def _enter_wait_mission(self, t: float) -> None:
         """`companion guard`: the mission is someone else's. The frame is fixed as before arming (a vehicle found
