@@ -242,6 +242,7 @@ async def test_every_shipped_mission_is_reached_under_5_percent_loss_and_50_ms_l
 
 
 @pytest.mark.flight
+@pytest.mark.slow  # 9 s; the loss flights of test_reliability and the shipped missions under loss run every time
 async def test_paper_fig6_from_its_faults_block_reports_the_link_as_the_vehicle_saw_it(tmp_path):
     lossy = LinkFaults(loss=0.05, latency=0.05)
     mission = load_mission(MISSIONS / "paper-fig6.json")
@@ -277,7 +278,9 @@ async def test_a_blackout_shorter_than_the_offboard_loss_timeout_leaves_the_flig
 
 
 @pytest.mark.flight
-@pytest.mark.parametrize("seconds, how", [(2.0, "failsafe took it"), (6.0, "no heartbeat or position")])
+# the 6 s one with -m slow: test_reliability's 10 s blackouts end the same way in every run, on both flavours
+@pytest.mark.parametrize("seconds, how", [(2.0, "failsafe took it"),
+                                          pytest.param(6.0, "no heartbeat or position", marks=pytest.mark.slow)])
 async def test_a_longer_blackout_leaves_the_vehicle_to_its_failsafe_and_the_companion_lets_go(seconds, how, tmp_path):
     run = await start("paper-fig6", tmp_path)
     await run.wait_phase(Phase.FLYING)

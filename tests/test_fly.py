@@ -215,6 +215,7 @@ async def test_a_second_flight_on_the_same_px4_selects_hold_first_and_is_reached
 
 
 @pytest.mark.flight
+@pytest.mark.slow  # 9 s; tests/test_sitl.py flies two flights in a row on real PX4 and ArduPilot
 async def test_a_second_flight_from_where_the_first_landed_flies_the_mission_where_it_is(tmp_path):
     # the first lands on the last waypoint; the frame is the autopilot's local origin, not where the vehicle
     # arms, so the second takes off there, says so, and finds the mission where it was (it used to fly it
@@ -242,6 +243,7 @@ async def test_a_second_flight_from_where_the_first_landed_flies_the_mission_whe
 
 
 @pytest.mark.flight
+@pytest.mark.slow  # 8 s; plan and fly share the planner (test_planner, test_replay hold its paths in every run)
 async def test_plan_previews_the_flight_the_same_way_round_the_box(tmp_path):
     # qgc-box.plan: the box is known, A* aims past it on the start-goal line. The flight fed each reading at
     # a position some 1/30 s after it was taken: the known box's returns were marked 0.3 m in front of it, a
