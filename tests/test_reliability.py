@@ -544,6 +544,23 @@ def test_a_blackout_that_ends_with_a_frame_before_the_first_position_is_not_a_lo
     assert "position estimate was lost" not in v.said() and v.phase is Phase.FLYING
 
 
+def test_one_frame_after_the_last_position_then_silence_is_a_lost_link_not_a_lost_position_estimate():
+    # the fault matrix's PX4 mavlink_signal OFF: the injection's ACK came after the last position, then nothing;
+    # the companion named a lost estimate at +1.4 s and asked a land, where the link had gone silent
+    v = Vehicle()
+    v.offboard()
+    for _ in range(10):
+        v.fly_step()
+    v.feed(M.MAVLink_attitude_message(int((v.t + 0.03) * 1000), 0, 0, 0, 0, 0, 0), dt=0.03)
+    for _ in range(40):
+        v.event(Tick, 0.1)
+        if v.machine.done:
+            break
+    e = v.machine.ending
+    assert e is not None and e.phase is Phase.LINK_LOST, e
+    assert "position estimate was lost" not in v.said() and Action.LAND not in v.runs()
+
+
 @pytest.mark.parametrize("answered_first", [False, True])
 def test_a_land_refused_because_the_vehicle_has_landed_is_a_landing_not_a_fault(answered_first):
     """The loss matrix, PX4 concave-trap at 20 % against a separate sim, seed 10: the land went through, its answer

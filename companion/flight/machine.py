@@ -51,7 +51,7 @@ from companion.flight.requests import (
     command_long,
 )
 from companion.flight.truth import TrueObstacles
-from companion.flight.vehicle import VehicleState
+from companion.flight.vehicle import SILENCE_S, VehicleState
 from companion.flight.vocabulary import (
     ENDING_TEXTS,
     ENDINGS,
@@ -300,10 +300,12 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
 
     def _positions_stopped(self, t: float) -> bool:
         """No valid position for POSITION_LOST_S while the autopilot was heard all along (no silence of the link
-        since the newest position: after a blackout the first frame is late, not a lost estimate)."""
+        since the newest position: after a blackout the first frame is late, not a lost estimate) and is heard
+        still (one frame after the last position, then nothing, is the link going silent: PX4's injected MAVLink
+        signal loss answers its command, then sends nothing)."""
         v = self.vehicle
         return (v.armed and self._position_t is not None and t - self._position_t > POSITION_LOST_S
-                and v.heard_t is not None and v.heard_t > self._position_t
+                and v.heard_t is not None and v.heard_t > self._position_t and t - v.heard_t < SILENCE_S
                 and (v.silence is None or v.silence.ended_t_s <= self._position_t))
 
     def _lose_position(self, t: float) -> None:
