@@ -309,7 +309,8 @@ async def fly(tmp_path, autopilot: str, log: bool = False):
 
 
 @pytest.mark.flight
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+# PX4's with -m slow: the survey-steps flight (test_mission_survey) steps altitudes on ArduPilot in every run too
+@pytest.mark.parametrize("autopilot", [pytest.param("px4", marks=pytest.mark.slow), "ardupilot"])
 async def test_a_mission_with_altitude_steps_is_flown_at_each_waypoints_altitude(tmp_path, autopilot):
     code, flight, sim = await fly(tmp_path, autopilot, log=autopilot == "px4")
     report = flight.report

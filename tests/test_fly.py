@@ -115,7 +115,8 @@ async def with_gcs(run):
     ("paper-fig6", "px4", True), pytest.param("paper-fig6", "ardupilot", True, marks=pytest.mark.slow),
     # free on the wall clock, so its setpoint-gap check depends on the machine's speed: `slow`, run by hand
     pytest.param("paper-fig7", "px4", False, marks=pytest.mark.slow),
-    ("concave-trap", "ardupilot", True)])
+    # test_reliability flies ArduPilot's concave-trap (20 % loss) in every run
+    pytest.param("concave-trap", "ardupilot", True, marks=pytest.mark.slow)])
 async def test_missions_are_reached_without_collision_and_replay_agrees(name, flavour, lockstep, tmp_path):
     run = await Run(name, tmp_path, flavour, lockstep=lockstep).start()
     report = await run.end()
