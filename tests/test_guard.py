@@ -350,7 +350,33 @@ def test_a_sensor_that_sees_less_far_than_the_watch_distance_is_warned_of_when_t
         v.to_guarding()
         said = v.said()
         assert ("WARNING: the sensor's range (15 m) ends" in said) is warned, said
-        assert ("keep the autopilot's mission speed (WPNAV_SPEED / MPC_XY_CRUISE) below 5 m/s" in said) is warned
+        # the speed named is the one at which the 15 m would do (3.1 m/s: the last test holds the root)
+        fast = AutoGuard(m, steps).speed_sensed_in_time_m_s()
+        assert (f"keep the autopilot's mission speed (WPNAV_SPEED / MPC_XY_CRUISE) at or below {fast:.1f} m/s"
+                in said) is warned
+        assert 0 < fast < m.vehicle.max_speed or not warned
+
+
+def test_an_autopilot_that_flies_its_mission_faster_than_max_speed_is_watched_for_at_its_speed():
+    # ArduCopter SITL flies AUTO legs at WPNAV_SPEED, 10 m/s by default, whatever the mission's max_speed says
+    m, steps = guarded([(80.0, 0.0)], [box(40, -6, 50, 6, "the box")], sensor_range_m=30.0)
+    ours, theirs = AutoGuard(m, steps), AutoGuard(m, steps, auto_speed_m_s=10.0)
+    assert ours.cruise_m_s == m.vehicle.max_speed == 5.0 and theirs.cruise_m_s == 10.0
+    assert theirs.braking_m() == pytest.approx(4.0 * ours.braking_m())  # v^2 / 2a
+    assert AutoGuard(m, steps, auto_speed_m_s=3.0).watch_m() == ours.watch_m()  # a slower one: ours still
+    # the 30 m sensor is enough at 5 m/s, not at 10: the guard says so, with the speed it watches for
+    v = GuardedVehicle(m, steps, PX4)
+    v.machine = FlightMachine(m, MachineOptions(auto_speed_m_s=10.0), guarded=v.steps)
+    v.out = list(v.machine.start(0.0))
+    v.to_guarding()
+    said = v.said()
+    assert "the autopilot flies its mission at up to 10 m/s" in said, said
+    assert f"within {theirs.watch_m():.1f} m" in said
+    assert "WARNING: the sensor's range (30 m) ends" in said and "at 10 m/s" in said
+    # and the speed it names is the one whose watch distance the 30 m just covers
+    fast = theirs.speed_sensed_in_time_m_s()
+    edge = AutoGuard(m, steps, auto_speed_m_s=fast)
+    assert edge.watch_m() + m.inflation_m == pytest.approx(m.sensor.range)
 
 
 @pytest.mark.parametrize("autopilot", [PX4, ARDUPILOT])

@@ -176,12 +176,13 @@ async def test_guard_reads_how_an_ardupilot_resumes_and_the_seq_its_mission_begi
     port = free_port()
     url = f"udpin://127.0.0.1:{port}"
     sim = await SimShell.start(mission, "ardupilot", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP,
-                               params={"MIS_RESTART": 1})
+                               params={"MIS_RESTART": 1, "WPNAV_SPEED": 750})
     try:
         await guard_upload(str(MISSIONS / "long-wall.json"), mission, None, 15.0, quiet=True)(url, FlyOptions(url=url))
         found = await session(url, None, 15.0, 1.5, find)
     finally:
         await sim.stop()
     assert found.first_seq == 1 and [it.path for it in found.held.lists.mission] == ["seq 1", "seq 2", "seq 3"]
+    assert found.speed_m_s == pytest.approx(7.5)  # WPNAV_SPEED 750 cm/s
     (warning,) = found.warnings
     assert "has MIS_RESTART 1: each hand-back starts its mission again at item 1" in warning

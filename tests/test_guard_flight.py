@@ -129,7 +129,7 @@ async def test_an_ardupilot_that_restarts_its_mission_on_reentry_is_warned_of(tm
     mission = anchored(load_mission(MISSIONS / "long-wall.json"), "ardupilot")
     port = free_port()
     sim = await SimShell.start(mission, "ardupilot", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP,
-                               params={"MIS_RESTART": 1})
+                               params={"MIS_RESTART": 1, "WPNAV_SPEED": 1000})
     try:
         options = FlyOptions(url=f"udpin://127.0.0.1:{port}")
         options = await guard_upload(str(MISSIONS / "long-wall.json"), mission, None, 15.0, quiet=True)(options.url,
@@ -139,6 +139,21 @@ async def test_an_ardupilot_that_restarts_its_mission_on_reentry_is_warned_of(tm
     err = capsys.readouterr().err
     assert "has MIS_RESTART 1: each hand-back starts its mission again at item 1" in err
     assert [s.seq for s in options.guarded] == [1, 2, 3]  # ArduPilot's seq 0 is home
+    assert options.machine.auto_speed_m_s == pytest.approx(10.0)  # its WPNAV_SPEED, cm/s: the guard watches for it
+
+
+async def test_the_guard_upload_reads_the_speed_px4_flies_its_mission_at():
+    mission = anchored(load_mission(MISSIONS / "long-wall.json"), "px4")
+    port = free_port()
+    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP,
+                               params={"MPC_XY_CRUISE": 8.0})
+    try:
+        url = f"udpin://127.0.0.1:{port}"
+        options = await guard_upload(str(MISSIONS / "long-wall.json"), mission, None, 15.0, quiet=True)(
+            url, FlyOptions(url=url))
+    finally:
+        await sim.stop()
+    assert [s.seq for s in options.guarded] == [0, 1, 2] and options.machine.auto_speed_m_s == pytest.approx(8.0)
 
 
 def test_the_uploaded_items_are_where_the_flight_has_its_points():

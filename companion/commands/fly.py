@@ -240,7 +240,8 @@ def guard_upload(mission_file: str, mission: Mission, key: bytes | None, connect
             print(up.line, flush=True)
         for warning in up.warnings:
             print(f"companion: warning: {warning}", file=sys.stderr, flush=True)
-        return replace(options, guarded=mission_steps(lists.mission, mission, up.first_seq))
+        return replace(options, guarded=mission_steps(lists.mission, mission, up.first_seq),
+                       machine=replace(options.machine, auto_speed_m_s=up.speed_m_s))
 
     return prepare
 

@@ -23,7 +23,15 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.mission_link import HeldMission, MissionLink, TransferFailed, download, resume_warnings, session
+from companion.commands.mission_link import (
+    HeldMission,
+    MissionLink,
+    TransferFailed,
+    download,
+    mission_speed,
+    resume_warnings,
+    session,
+)
 from companion.commands.options import (
     add_signing_argument,
     add_verbosity_arguments,
@@ -108,17 +116,20 @@ def problems(args: argparse.Namespace) -> list[str]:
 @dataclass(frozen=True)
 class Found:
     """What the vehicle holds, and what the guard must know of it: the seq of its mission's first item (ArduPilot's
-    1: its 0 is home) and whether it resumes where a hand-back sets it (MIS_RESTART)."""
+    1: its 0 is home), whether it resumes where a hand-back sets it (MIS_RESTART) and the speed it flies the
+    mission at (m/s; None: not said)."""
 
     held: HeldMission
     first_seq: int
     warnings: list[str]
+    speed_m_s: float | None = None
 
 
 async def find(link: MissionLink) -> Found:
-    """The download, then on ArduPilot its MIS_RESTART (as `fly --guard`'s upload reads it)."""
+    """The download, then on ArduPilot its MIS_RESTART, and the autopilot's mission speed (as `fly --guard`'s
+    upload reads them)."""
     held = await download(link)
-    return Found(held, 1 if link.ardupilot else 0, await resume_warnings(link))
+    return Found(held, 1 if link.ardupilot else 0, await resume_warnings(link), await mission_speed(link))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -163,7 +174,8 @@ def run(args: argparse.Namespace) -> int:
         log = Path(args.log) if args.log else default_log_path("logs", mission.name, time.time())
     machine = MachineOptions(known_map=args.known_map, virtual_sensor=args.virtual_sensor,
                              link_timeout_s=args.link_timeout, feed_forward=not args.position_only,
-                             where=args.connect, watch_only=True, mission_wait_s=args.wait)
+                             where=args.connect, watch_only=True, mission_wait_s=args.wait,
+                             auto_speed_m_s=got.speed_m_s)
     options = FlyOptions(url=url, machine=machine, log=log, report=Path(args.report) if args.report else None,
                          plot=Path(args.plot) if args.plot else None, connect_timeout_s=args.connect_timeout,
                          signing_key=key, lockstep=args.lockstep, verbosity=args.verbosity, guarded=steps)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import sys
 import time
 from collections.abc import Awaitable, Callable
@@ -263,14 +264,29 @@ async def read_param(link: MissionLink, name: str) -> float | None:
     return None
 
 
+# the speed the autopilot flies its mission's legs at, unless an item changes it: ArduCopter's WPNAV_SPEED, cm/s
+# (libraries/AC_WPNav/AC_WPNav.cpp), PX4's MPC_XY_CRUISE, m/s (Navigator::get_cruising_speed)
+MISSION_SPEED = {True: ("WPNAV_SPEED", 0.01), False: ("MPC_XY_CRUISE", 1.0)}  # by link.ardupilot: name, to m/s
+
+
+async def mission_speed(link: MissionLink) -> float | None:
+    """The autopilot's own mission speed, m/s (the guard watches as far ahead as that speed brakes in); None when
+    the vehicle does not say it."""
+    name, to_m_s = MISSION_SPEED[link.ardupilot]
+    value = await read_param(link, name)
+    return None if value is None or not math.isfinite(value) or value <= 0 else value * to_m_s
+
+
 @dataclass(frozen=True)
 class GuardUpload:
     """A mission uploaded for the guard: the line that says so, the seq its first item has on the vehicle
-    (ArduPilot's 1: its 0 is home) and what the guard must be warned of (the resume parameter)."""
+    (ArduPilot's 1: its 0 is home), what the guard must be warned of (the resume parameter) and the speed the
+    autopilot flies the mission at (m/s, None: not said)."""
 
     line: str
     first_seq: int
     warnings: list[str]
+    speed_m_s: float | None = None
 
 
 async def upload_to_guard(link: MissionLink, lists: qgc.VehicleLists) -> GuardUpload:
@@ -287,7 +303,8 @@ async def upload_to_guard(link: MissionLink, lists: qgc.VehicleLists) -> GuardUp
             # closing can hide it); silence is tried again
             if attempt == UPLOAD_TRIES or err.refused is not None:
                 raise
-    return GuardUpload(line, 1 if link.ardupilot else 0, warnings + await resume_warnings(link))
+    return GuardUpload(line, 1 if link.ardupilot else 0, warnings + await resume_warnings(link),
+                       await mission_speed(link))
 
 
 async def resume_warnings(link: MissionLink) -> list[str]:

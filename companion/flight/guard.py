@@ -13,7 +13,9 @@ What it answers, each `step`:
   the mission's next legs; an autopilot flies straight legs between its waypoints (ArduCopter's
   AC_WPNav, PX4's FlightTaskAuto), and straight from where it is to the current item when it resumes;
 - whether that path is blocked within the watch distance (`watch_m`): the braking distance v^2 / 2a (v the
-  vehicle's speed, at least its max_speed; a 70 % of max_acceleration, as the speed profile plans,
+  vehicle's speed, at least the speed the autopilot flies its mission at: the mission's max_speed, or the
+  autopilot's own WPNAV_SPEED / MPC_XY_CRUISE when it says a faster one, since it flies its legs at that and
+  not at ours; a 70 % of max_acceleration, as the speed profile plans,
   companion/planner/profile.py ACCEL_SHARE), plus the planner's lookahead, plus what the vehicle flies while the
   mode switch is asked for and taken (REACTION_S): by what (a known obstacle by name, or the sensed cell nearest
   the block) and where (the first point of the path in the inflated memory, its distance along the path);
@@ -166,11 +168,13 @@ class _Avoidance:
 class AutoGuard:
     """The guard's decisions over one mission (see the module docstring); `step` is the one entry point."""
 
-    def __init__(self, mission: Mission, steps: Sequence[MissionStep]):
+    def __init__(self, mission: Mission, steps: Sequence[MissionStep], auto_speed_m_s: float | None = None):
         if not any(s.point is not None for s in steps):
             raise ValueError("the mission has no item that flies anywhere")
         self.mission, self.steps = mission, list(steps)
         v = mission.vehicle
+        # the fastest the autopilot flies a leg of its mission: ours, or its own when it says a faster one
+        self.cruise_m_s = max(v.max_speed, auto_speed_m_s or 0.0)
         self.accel_m_s2 = v.max_acceleration * ACCEL_SHARE
         self.lookahead_m = mission.planner.lookahead
         self.acceptance_m = TUNING.acceptance_m(mission.planner.step)  # the planner's: it flies the takeover
@@ -183,19 +187,28 @@ class AutoGuard:
     # -- the figures -------------------------------------------------------------------------------------------
 
     def braking_m(self, speed_m_s: float = 0.0) -> float:
-        """v^2 / 2a at the vehicle's speed, at least its max_speed (an autopilot may fly faster than it is now)."""
-        v = max(speed_m_s, self.mission.vehicle.max_speed)
+        """v^2 / 2a at the vehicle's speed, at least the mission's cruise (an autopilot may fly faster than now)."""
+        v = max(speed_m_s, self.cruise_m_s)
         return v * v / (2.0 * self.accel_m_s2)
 
     def watch_m(self, speed_m_s: float = 0.0) -> float:
         """How far ahead a block makes the guard take over: braking, the planner's lookahead, and the reaction."""
-        v = max(speed_m_s, self.mission.vehicle.max_speed)
+        v = max(speed_m_s, self.cruise_m_s)
         return self.braking_m(speed_m_s) + self.lookahead_m + v * REACTION_S
 
     def sensor_short_by_m(self) -> float:
         """How much nearer than the watch distance (plus the inflation) the sensor's range ends (0: it does not):
         an obstacle is first seen that much too late for the takeover to begin at the watch distance."""
         return max(0.0, self.watch_m() + self.mission.inflation_m - self.mission.sensor.range)
+
+    def speed_sensed_in_time_m_s(self) -> float:
+        """The fastest mission speed at which the sensor's range covers the watch distance plus the inflation:
+        the positive root of v^2 / 2a + v t_r = range - inflation - lookahead (0: not even hovering)."""
+        room = self.mission.sensor.range - self.mission.inflation_m - self.lookahead_m
+        if room <= 0:
+            return 0.0
+        a, t_r = self.accel_m_s2, REACTION_S
+        return a * (math.sqrt(t_r * t_r + 2.0 * room / a) - t_r)
 
     # -- the one entry point -----------------------------------------------------------------------------------
 

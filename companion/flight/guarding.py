@@ -84,16 +84,23 @@ class GuardRules:
         if not self._in_mission_seen:  # at the take-off's altitude: the mission starts (again) from its item
             self._command(mavlink.MAV_CMD_DO_SET_MODE, *self._mission_mode())
             self._wait(t, MODE_WAIT_S, "the mission's mode")  # a refusal is a fault: hold, then land
-        self._say(f"guarding the mission ({len(self.guard.steps)} items): the autopilot flies it, the companion "
-                  f"takes over only where its path is blocked within {self.guard.watch_m():.1f} m")
-        if (short_m := self.guard.sensor_short_by_m()) > 0 and len(rec.takeovers) == 0 and rec.fly_start_t == t:
-            # the watch distance assumes the autopilot flies its mission at vehicle.max_speed at most (on ArduCopter
-            # SITL at its default WPNAV_SPEED, 10 m/s, a guarded flight hit the box: docs/sitl.md)
-            m = self.mission
+        g, m = self.guard, self.mission
+        first = len(rec.takeovers) == 0 and rec.fly_start_t == t
+        if first and g.cruise_m_s > m.vehicle.max_speed:
+            # the autopilot flies its legs at its own speed, not the mission's (ArduCopter SITL: WPNAV_SPEED 10 m/s)
+            self._say(f"the autopilot flies its mission at up to {g.cruise_m_s:g} m/s (its WPNAV_SPEED / "
+                      f"MPC_XY_CRUISE), faster than the mission's max_speed {m.vehicle.max_speed:g} m/s: the guard "
+                      f"watches for that speed; its takeovers fly at {m.vehicle.max_speed:g} m/s")
+        self._say(f"guarding the mission ({len(g.steps)} items): the autopilot flies it, the companion "
+                  f"takes over only where its path is blocked within {g.watch_m():.1f} m")
+        if first and (short_m := g.sensor_short_by_m()) > 0:
+            # on ArduCopter SITL at its default WPNAV_SPEED, 10 m/s, a guarded flight with a 15 m sensor hit the
+            # box (docs/sitl.md): the obstacle was sensed after the braking distance had gone by
             self._say(f"WARNING: the sensor's range ({m.sensor.range:g} m) ends {short_m:.1f} m short of the watch "
-                      f"distance plus the inflation: an obstacle is first seen too late to take over at the braking "
-                      f"distance; keep the autopilot's mission speed (WPNAV_SPEED / MPC_XY_CRUISE) below "
-                      f"{m.vehicle.max_speed:g} m/s, or give a sensor of longer range")
+                      f"distance plus the inflation at {g.cruise_m_s:g} m/s: an obstacle is first seen too late to "
+                      f"take over at the braking distance; keep the autopilot's mission speed (WPNAV_SPEED / "
+                      f"MPC_XY_CRUISE) at or below {g.speed_sensed_in_time_m_s():.1f} m/s, or give a sensor of "
+                      f"longer range")
 
     def _enter_wait_mission(self, t: float) -> None:
         """`companion guard`: the mission is someone else's. The frame is fixed as before arming (a vehicle found

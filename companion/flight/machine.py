@@ -153,7 +153,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         self.truth = self.obstacles.scene  # the true obstacles, a moving one where it is at obstacle_time
         self.vehicle = VehicleState(self.mission, readings=not o.virtual_sensor)
         self.nav = Navigator(self.mission, o, self.obstacles)
-        self.guard = AutoGuard(self.mission, guarded) if guarded else None
+        self.guard = AutoGuard(self.mission, guarded, o.auto_speed_m_s) if guarded else None
         self._takeover = self._handback = None
         self._in_mission_seen = False
         self.phase = Phase.CONNECTING

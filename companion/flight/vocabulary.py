@@ -456,6 +456,9 @@ class MachineOptions:
     # machine never arms, takes off or starts it, it waits up to mission_wait_s for the vehicle to fly it, then guards
     watch_only: bool = False
     mission_wait_s: float = 60.0
+    # guarding: the speed the autopilot flies its mission at, as it says (WPNAV_SPEED, MPC_XY_CRUISE), m/s; the
+    # guard watches as far ahead as the faster of it and vehicle.max_speed brakes in (None: not said)
+    auto_speed_m_s: float | None = None
     where: str = "the vehicle"  # for messages: the URL or "the built-in sim"
 
     def to_json(self) -> dict[str, Any]:
