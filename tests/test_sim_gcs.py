@@ -142,7 +142,8 @@ async def test_px4_offboard_loss_failsafe_over_the_wire() -> None:
         recv(m, "HEARTBEAT", cond=hold, timeout=5)
         change = sim.truth.mode_changes[-1]
         assert change.reason == "offboard loss failsafe" and change.to_phase == "hold"
-        assert 1.0 < change.t_s - sim.autopilot.last_setpoint_t_s <= 1.0 + 2 * sim.autopilot.dt_s
+        # the truth rounds its times to 0.1 ms: the step that fired (more than 1 s after) may read as 1.0 s
+        assert 1.0 - 1e-4 < change.t_s - sim.autopilot.last_setpoint_t_s <= 1.0 + 2 * sim.autopilot.dt_s
 
     await with_sim("px4", side, arm_delay_s=0.5)
 
