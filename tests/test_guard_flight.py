@@ -12,6 +12,7 @@ import re
 
 import pytest
 
+from companion.commands import mission_link
 from companion.commands.builtin import anchored
 from companion.commands.cli import main
 from companion.commands.fly import guard_upload
@@ -154,6 +155,25 @@ async def test_the_guard_upload_reads_the_speed_px4_flies_its_mission_at():
     finally:
         await sim.stop()
     assert [s.seq for s in options.guarded] == [0, 1, 2] and options.machine.auto_speed_m_s == pytest.approx(8.0)
+
+
+async def test_an_autopilot_that_does_not_say_its_mission_speed_is_warned_of(monkeypatch, capsys):
+    # a vehicle that does not answer the parameter (an older firmware, a renamed one): the guard watches for the
+    # mission's max_speed, and says it could not tell (the sim knows no such name, as an autopilot ignores it)
+    monkeypatch.setattr(mission_link, "MISSION_SPEED", {False: ("NO_SUCH_SPEED", 1.0), True: ("NO_SUCH_SPEED", 1.0)})
+    monkeypatch.setattr(mission_link, "PARAM_TRIES", 1)
+    mission = anchored(load_mission(MISSIONS / "long-wall.json"), "px4")
+    port = free_port()
+    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP)
+    try:
+        url = f"udpin://127.0.0.1:{port}"
+        options = await guard_upload(str(MISSIONS / "long-wall.json"), mission, None, 15.0, quiet=True)(
+            url, FlyOptions(url=url))
+    finally:
+        await sim.stop()
+    assert options.machine.auto_speed_m_s is None and [s.seq for s in options.guarded] == [0, 1, 2]
+    err = capsys.readouterr().err
+    assert "did not say its NO_SUCH_SPEED: the guard watches ahead for the mission's max_speed" in err
 
 
 def test_the_uploaded_items_are_where_the_flight_has_its_points():

@@ -31,6 +31,7 @@ from companion.commands.mission_link import (
     mission_speed,
     resume_warnings,
     session,
+    speed_warnings,
 )
 from companion.commands.options import (
     add_signing_argument,
@@ -129,7 +130,8 @@ async def find(link: MissionLink) -> Found:
     """The download, then on ArduPilot its MIS_RESTART, and the autopilot's mission speed (as `fly --guard`'s
     upload reads them)."""
     held = await download(link)
-    return Found(held, 1 if link.ardupilot else 0, await resume_warnings(link), await mission_speed(link))
+    speed = await mission_speed(link)
+    return Found(held, 1 if link.ardupilot else 0, await resume_warnings(link) + speed_warnings(link, speed), speed)
 
 
 def run(args: argparse.Namespace) -> int:

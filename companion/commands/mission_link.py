@@ -277,6 +277,16 @@ async def mission_speed(link: MissionLink) -> float | None:
     return None if value is None or not math.isfinite(value) or value <= 0 else value * to_m_s
 
 
+def speed_warnings(link: MissionLink, speed_m_s: float | None) -> list[str]:
+    """What the guard must be warned of when the autopilot did not say its mission speed: it then watches for the
+    mission's max_speed, and an autopilot that flies faster meets an obstacle sooner than it expects."""
+    if speed_m_s is not None:
+        return []
+    name = MISSION_SPEED[link.ardupilot][0]
+    return [f"{link.name()} did not say its {name}: the guard watches ahead for the mission's max_speed; if the "
+            f"autopilot flies its mission faster, it may see an obstacle too late to take over"]
+
+
 @dataclass(frozen=True)
 class GuardUpload:
     """A mission uploaded for the guard: the line that says so, the seq its first item has on the vehicle
@@ -303,8 +313,9 @@ async def upload_to_guard(link: MissionLink, lists: qgc.VehicleLists) -> GuardUp
             # closing can hide it); silence is tried again
             if attempt == UPLOAD_TRIES or err.refused is not None:
                 raise
-    return GuardUpload(line, 1 if link.ardupilot else 0, warnings + await resume_warnings(link),
-                       await mission_speed(link))
+    speed = await mission_speed(link)
+    return GuardUpload(line, 1 if link.ardupilot else 0,
+                       warnings + await resume_warnings(link) + speed_warnings(link, speed), speed)
 
 
 async def resume_warnings(link: MissionLink) -> list[str]:
