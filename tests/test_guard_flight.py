@@ -16,6 +16,7 @@ from companion.commands import mission_link
 from companion.commands.builtin import anchored
 from companion.commands.cli import main
 from companion.commands.fly import guard_upload
+from companion.commands.mission_link import TransferFailed
 from companion.flight.shell import Flight, FlyOptions
 from companion.flight.vocabulary import MachineOptions
 from companion.sim.shell import SimShell
@@ -214,3 +215,26 @@ def test_the_command_line_flies_the_long_wall_guarded_against_the_built_in_sim(t
     assert r["guard"]["items_reached"] == [0, 1, 2] and len(r["guard"]["takeovers"]) >= 1
     assert "uploaded to system 1 (PX4): mission 3 item(s)" in out
     assert "guard: " in out and re.search(r"handed back at \(-?\d+\.\d, -?\d+\.\d\) to item 1", out)
+
+
+async def test_an_upload_refused_at_its_count_is_tried_again_and_a_refused_item_is_not(monkeypatch):
+    # ArduCopter answers MISSION_COUNT with NO_SPACE for a moment after boot (before its mission storage is read):
+    # `companion mission upload` and the guard's upload try the whole upload again; an item's refusal is final
+    answers = [TransferFailed("the vehicle answered MAV_MISSION_NO_SPACE to MISSION_COUNT"), "uploaded"]
+
+    async def upload(link, lists, with_fence):
+        answer = answers.pop(0)
+        if isinstance(answer, Exception):
+            raise answer
+        return answer
+
+    monkeypatch.setattr(mission_link, "upload", upload)
+    assert await mission_link.upload_tried(None, None, True) == "uploaded" and answers == []
+    answers[:] = [TransferFailed("item 3 refused: MAV_MISSION_UNSUPPORTED", refused=3), "uploaded"]
+    with pytest.raises(TransferFailed, match="item 3 refused"):
+        await mission_link.upload_tried(None, None, True)
+    assert answers == ["uploaded"]  # not tried again
+    answers[:] = [TransferFailed("no answer to MISSION_COUNT")] * mission_link.UPLOAD_TRIES + ["uploaded"]
+    with pytest.raises(TransferFailed, match="no answer"):
+        await mission_link.upload_tried(None, None, True)
+    assert answers == ["uploaded"]  # UPLOAD_TRIES in all

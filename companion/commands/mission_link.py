@@ -190,6 +190,19 @@ async def upload(link: MissionLink, lists: qgc.VehicleLists, with_fence: bool) -
     return f"uploaded to {link.name()}: {counts(sent)}"
 
 
+async def upload_tried(link: MissionLink, lists: qgc.VehicleLists, with_fence: bool) -> str:
+    """`upload`, tried again (UPLOAD_TRIES in all) while the vehicle is silent or refuses the count: ArduCopter
+    answers MISSION_COUNT with NO_SPACE for a moment after boot (docs/sitl.md). An item refused is the vehicle's
+    answer, the same each time (and a retry's answer to a transfer still closing can hide it): not tried again."""
+    for attempt in range(1, UPLOAD_TRIES + 1):
+        try:
+            return await upload(link, lists, with_fence)
+        except TransferFailed as err:
+            if attempt == UPLOAD_TRIES or err.refused is not None:
+                raise
+    raise AssertionError("unreachable: the last try returns or raises")
+
+
 @dataclass(frozen=True)
 class HeldMission:
     """What a vehicle holds, downloaded: the lists (home first, each item named by its seq on the vehicle), what
@@ -304,18 +317,10 @@ async def upload_to_guard(link: MissionLink, lists: qgc.VehicleLists) -> GuardUp
     resumes: a hand-back sets the current item, then the mission's mode, and ArduPilot resumes there only with
     MIS_RESTART 0 (ArduCopter/mode_auto.cpp start_or_resume: 1 calls mission.start(), item 1 again). PX4 resumes
     at its current item on re-entry (navigator/mission_base.cpp on_activation): nothing to read."""
-    for attempt in range(1, UPLOAD_TRIES + 1):
-        try:
-            line, warnings = await upload(link, lists, with_fence=True), []
-            break
-        except TransferFailed as err:
-            # a refusal is the vehicle's answer, the same each time (and a retry's answer to a transfer still
-            # closing can hide it); silence is tried again
-            if attempt == UPLOAD_TRIES or err.refused is not None:
-                raise
+    line = await upload_tried(link, lists, with_fence=True)
     speed = await mission_speed(link)
-    return GuardUpload(line, 1 if link.ardupilot else 0,
-                       warnings + await resume_warnings(link) + speed_warnings(link, speed), speed)
+    return GuardUpload(line, 1 if link.ardupilot else 0, await resume_warnings(link) + speed_warnings(link, speed),
+                       speed)
 
 
 async def resume_warnings(link: MissionLink) -> list[str]:

@@ -22,7 +22,7 @@ import asyncio
 import sys
 from pathlib import Path
 
-from companion.commands.mission_link import MissionLink, TransferFailed, download, session, upload
+from companion.commands.mission_link import MissionLink, TransferFailed, download, session, upload_tried
 from companion.exitcode import ExitCode
 from companion.link.mission_transfer import FENCE, MISSION, RALLY, RETRIES, TIMEOUT_S
 from companion.link.relay import LinkError
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _upload(lists: qgc.VehicleLists, with_fence: bool):  # noqa: ANN202 - the session's work
     async def work(link: MissionLink) -> int:
-        print(await upload(link, lists, with_fence))
+        print(await upload_tried(link, lists, with_fence))
         return ExitCode.OK
 
     return work
