@@ -289,6 +289,29 @@ def test_ardupilot_copter_guarded_mission_goes_round_the_box_and_reaches_every_i
     _check_guarded(report, log, said)
 
 
+def fast_guarded_doc(autopilot: str) -> dict:
+    """guarded_doc at ArduCopter's own default mission speed, WPNAV_SPEED 10 m/s, which the guard reads as it
+    uploads: its watch distance at 10 m/s is 41.8 m (braking 23.8 at 0.7 x 3 m/s^2, the lookahead 8, 1 s of
+    reaction), so the sensor reaches 50 m (its range + inflation must cover it) and the box is 78-82 m up the
+    leg, where the autopilot flies its own mission at full speed first."""
+    return guarded_doc(autopilot) | {
+        "waypoints": [[120, 0], [120, 20]], "sensor": {"range": 50.0},
+        "world": {"bounds": [[-10, -20], [135, 35]],
+                  "obstacles": [{"type": "box", "min": [78, -3], "max": [82, 3], "name": "box"}]}}
+
+
+def test_ardupilot_copter_guarded_at_its_own_mission_speed_takes_over_in_time(tmp_path):
+    doc = fast_guarded_doc("ardupilot")
+    assert leg_crosses_the_box(doc)  # AUTO alone flies through it
+    with ardupilot_copter(tmp_path, HOMES["ardupilot"]) as url:  # WPNAV_SPEED as it ships: 1000 cm/s
+        report, log, said = _fly(tmp_path, url, 600, "--guard", doc=doc)
+    assert report["autopilot"] == "ardupilot"
+    assert "the autopilot flies its mission at up to 10 m/s" in said  # WPNAV_SPEED read from the vehicle
+    assert "WARNING" not in said  # the 50 m sensor sees the box in time at 10 m/s
+    figures = _check_guarded(report, log, said)
+    assert figures["blocked_ahead_m"] > 30.0  # taken over at the watch distance for 10 m/s, not the max_speed's
+
+
 # The control: the same mission uploaded as `companion mission upload` sends it and started as a ground station
 # starts it (PX4: MISSION_START, which arms; ArduCopter: GUIDED, arm, AUTO, MISSION_START), with no companion
 # flying: the straight leg is flown through the box. Its truth is the least signed distance of the flown track
