@@ -144,17 +144,21 @@ async def test_an_ardupilot_that_restarts_its_mission_on_reentry_is_warned_of(tm
     assert options.machine.auto_speed_m_s == pytest.approx(10.0)  # its WPNAV_SPEED, cm/s: the guard watches for it
 
 
-async def test_the_guard_upload_reads_the_speed_px4_flies_its_mission_at():
+async def upload_long_wall_to_px4(params: dict | None = None) -> FlyOptions:
+    """`fly --guard`'s upload of long-wall.json to a PX4-flavour sim with `params`: the options the flight gets."""
     mission = anchored(load_mission(MISSIONS / "long-wall.json"), "px4")
     port = free_port()
-    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP,
-                               params={"MPC_XY_CRUISE": 8.0})
+    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP, params=params)
     try:
         url = f"udpin://127.0.0.1:{port}"
-        options = await guard_upload(str(MISSIONS / "long-wall.json"), mission, None, 15.0, quiet=True)(
+        return await guard_upload(str(MISSIONS / "long-wall.json"), mission, None, 15.0, quiet=True)(
             url, FlyOptions(url=url))
     finally:
         await sim.stop()
+
+
+async def test_the_guard_upload_reads_the_speed_px4_flies_its_mission_at():
+    options = await upload_long_wall_to_px4({"MPC_XY_CRUISE": 8.0})
     assert [s.seq for s in options.guarded] == [0, 1, 2] and options.machine.auto_speed_m_s == pytest.approx(8.0)
 
 
@@ -163,15 +167,7 @@ async def test_an_autopilot_that_does_not_say_its_mission_speed_is_warned_of(mon
     # mission's max_speed, and says it could not tell (the sim knows no such name, as an autopilot ignores it)
     monkeypatch.setattr(mission_link, "MISSION_SPEED", {False: ("NO_SUCH_SPEED", 1.0), True: ("NO_SUCH_SPEED", 1.0)})
     monkeypatch.setattr(mission_link, "PARAM_TRIES", 1)
-    mission = anchored(load_mission(MISSIONS / "long-wall.json"), "px4")
-    port = free_port()
-    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=SPEEDUP)
-    try:
-        url = f"udpin://127.0.0.1:{port}"
-        options = await guard_upload(str(MISSIONS / "long-wall.json"), mission, None, 15.0, quiet=True)(
-            url, FlyOptions(url=url))
-    finally:
-        await sim.stop()
+    options = await upload_long_wall_to_px4()
     assert options.machine.auto_speed_m_s is None and [s.seq for s in options.guarded] == [0, 1, 2]
     err = capsys.readouterr().err
     assert "did not say its NO_SUCH_SPEED: the guard watches ahead for the mission's max_speed" in err
