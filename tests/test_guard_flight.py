@@ -225,6 +225,7 @@ async def test_an_upload_refused_at_its_count_is_tried_again_and_a_refused_item_
         return answer
 
     monkeypatch.setattr(mission_link, "upload", upload)
+    monkeypatch.setattr(mission_link, "UPLOAD_RETRY_S", 0.01)
     assert await mission_link.upload_tried(None, None, True) == "uploaded" and answers == []
     answers[:] = [TransferFailed("item 3 refused: MAV_MISSION_UNSUPPORTED", refused=3), "uploaded"]
     with pytest.raises(TransferFailed, match="item 3 refused"):

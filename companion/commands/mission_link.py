@@ -191,15 +191,17 @@ async def upload(link: MissionLink, lists: qgc.VehicleLists, with_fence: bool) -
 
 
 async def upload_tried(link: MissionLink, lists: qgc.VehicleLists, with_fence: bool) -> str:
-    """`upload`, tried again (UPLOAD_TRIES in all) while the vehicle is silent or refuses the count: ArduCopter
-    answers MISSION_COUNT with NO_SPACE for a moment after boot (docs/sitl.md). An item refused is the vehicle's
-    answer, the same each time (and a retry's answer to a transfer still closing can hide it): not tried again."""
+    """`upload`, tried again (UPLOAD_TRIES in all, UPLOAD_RETRY_S apart) while the vehicle is silent or refuses the
+    count: ArduCopter answers MISSION_COUNT with NO_SPACE for a few seconds after boot (docs/sitl.md). An item
+    refused is the vehicle's answer, the same each time (and a retry's answer to a transfer still closing can
+    hide it): not tried again."""
     for attempt in range(1, UPLOAD_TRIES + 1):
         try:
             return await upload(link, lists, with_fence)
         except TransferFailed as err:
             if attempt == UPLOAD_TRIES or err.refused is not None:
                 raise
+        await asyncio.sleep(UPLOAD_RETRY_S)
     raise AssertionError("unreachable: the last try returns or raises")
 
 
@@ -255,7 +257,10 @@ RESUMES = "MIS_RESTART"  # ArduPilot's AUTO re-entered: 0 resumes at the current
 PARAM_TRIES = 3
 # a whole upload tried again: the built-in sim counts the protocol's timeouts in vehicle time (PX4's 5 s), which at
 # a high speedup on a busy machine is a fraction of a wall second between two items
-UPLOAD_TRIES = 3
+UPLOAD_TRIES = 4
+# wall seconds between two tries of a whole upload: ArduCopter SITL answers MISSION_COUNT with NO_SPACE at once,
+# and for longer than three tries back to back take (both guarded ArduCopter flights of one SITL run, docs/sitl.md)
+UPLOAD_RETRY_S = 2.0
 
 
 async def read_param(link: MissionLink, name: str) -> float | None:
