@@ -6,7 +6,6 @@ the autopilot, ArduPilot's "here" and "keep the altitude"), and anything the com
 in one line naming the item, its line and what to do instead.
 """
 
-import asyncio
 import json
 import math
 import warnings
@@ -16,13 +15,12 @@ import pytest
 from companion.commands.cli import main
 from companion.flight.machine import MachineOptions, Phase
 from companion.flight.navigator import ItemRunner
-from companion.flight.shell import Flight, FlyOptions
-from companion.sim.shell import SimShell
 from companion.world import geodesy
 from companion.world.load import load_mission
 from companion.world.mission import MissionError, mission_dict, parse_mission
 from companion.world.qgc import plan_lists
-from tests.conftest import MISSIONS, free_port
+from tests.conftest import MISSIONS
+from tests.lockstep import fly_against_the_sim
 from tests.test_flight import Vehicle, mission
 
 HOME = (-35.363261, 149.165230, 584.0)
@@ -312,17 +310,7 @@ def test_the_circle_example_goes_round_the_mast_twice_at_its_radius():
     pytest.param("ardupilot", ".waypoints", marks=pytest.mark.slow)])
 async def test_the_loiter_and_jump_example_flies_against_the_built_in_sim(tmp_path, flavour, suffix):
     mission = load(MISSIONS / f"loiter-jump{suffix}")
-    port = free_port()
-    sim = await SimShell.start(mission, flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=20.0, lockstep=True,
-                               arm_delay_s=1.0)
-    try:
-        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
-                             machine=MachineOptions(where="the built-in sim"), log=tmp_path / "items.tlog",
-                             mission_file=f"loiter-jump{suffix}")
-        flight = Flight(mission, options)
-        code = await asyncio.wait_for(flight.run(), 300)
-    finally:
-        await sim.stop()
+    code, flight, sim = await fly_against_the_sim(mission, flavour, tmp_path / "items.tlog", f"loiter-jump{suffix}")
     report = flight.report
     assert code == 0 and report.reached and sim.truth.collisions == [], report.reason
     airborne = [s for s in sim.truth.samples if s.phase == "offboard"]
@@ -438,17 +426,7 @@ def test_a_condition_delay_and_distance_hold_back_the_items_after_them_in_vehicl
 @pytest.mark.slow
 async def test_the_circle_example_flies_round_the_mast_against_the_built_in_sim(tmp_path):
     mission = load(MISSIONS / "circle.plan")
-    port = free_port()
-    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=20.0, lockstep=True,
-                               arm_delay_s=1.0)
-    try:
-        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
-                             machine=MachineOptions(where="the built-in sim"), log=tmp_path / "circle.tlog",
-                             mission_file="circle.plan")
-        flight = Flight(mission, options)
-        code = await asyncio.wait_for(flight.run(), 300)
-    finally:
-        await sim.stop()
+    code, flight, sim = await fly_against_the_sim(mission, "px4", tmp_path / "circle.tlog", "circle.plan")
     assert code == 0 and flight.report.reached and sim.truth.collisions == [], flight.report.reason
     airborne = [s for s in sim.truth.samples if s.phase == "offboard"]
     on = [k for k, s in enumerate(airborne) if abs(math.dist((s.x_m, s.y_m), (45, 0)) - 15) < 0.5]

@@ -3,17 +3,13 @@ altitude and flies on, as ArduCopter (MIS_OPTIONS bit 2) and PX4 fly it; the com
 LAND (which disarms on both), then arms and takes off again as at the start. One flavour flies in every run, the
 other with -m slow."""
 
-import asyncio
 import math
 import warnings
 
 import pytest
 
 from companion.commands.cli import main
-from companion.flight.machine import MachineOptions
-from companion.flight.shell import Flight, FlyOptions
-from companion.sim.shell import SimShell
-from tests.conftest import free_port
+from tests.lockstep import fly_against_the_sim
 from tests.test_items import LAND, TAKEOFF, WP, Z, load, same_route, wpl
 
 
@@ -37,17 +33,7 @@ def test_a_land_then_a_take_off_is_a_landing_at_the_waypoint_and_the_next_legs_s
 @pytest.mark.parametrize("flavour", ["ardupilot", pytest.param("px4", marks=pytest.mark.slow)])
 async def test_the_vehicle_lands_at_the_waypoint_takes_off_again_and_flies_on(tmp_path, flavour):
     mission = load(relaunch(tmp_path))
-    port = free_port()
-    sim = await SimShell.start(mission, flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=20.0, lockstep=True,
-                               arm_delay_s=1.0)
-    try:
-        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
-                             machine=MachineOptions(where="the built-in sim"), log=tmp_path / "relaunch.tlog",
-                             mission_file="m.waypoints")
-        flight = Flight(mission, options)
-        code = await asyncio.wait_for(flight.run(), 300)
-    finally:
-        await sim.stop()
+    code, flight, sim = await fly_against_the_sim(mission, flavour, tmp_path / "relaunch.tlog", "m.waypoints")
     report = flight.report
     assert code == 0 and report.reached and report.waypoints_reached == 2 and sim.truth.collisions == [], report.reason
     phases = [p for _, p in flight.machine.record.phases]

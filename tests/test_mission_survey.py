@@ -6,19 +6,16 @@ at its altitude. The same building 30 m tall is in their band and is flown round
 Offline (`run_offline`) and one flight against the built-in sim (ArduPilot: the one that proves the feature; PX4
 with -m slow)."""
 
-import asyncio
 import warnings
 
 import pytest
 
 from companion.commands.cli import main
-from companion.flight.machine import MachineOptions
-from companion.flight.shell import Flight, FlyOptions
 from companion.planner.offline import run_offline
-from companion.sim.shell import SimShell
 from companion.world.load import load_mission
 from companion.world.mission import mission_dict, parse_mission
-from tests.conftest import MISSIONS, free_port
+from tests.conftest import MISSIONS
+from tests.lockstep import fly_against_the_sim
 
 BUILDING = {"min": [30, 30], "max": [40, 42]}  # under the 25 m transects at east 36, 18 m from the 15 m ones
 TRANSECT_EAST_M = 36.0
@@ -60,21 +57,12 @@ def test_a_building_lower_than_a_legs_band_does_not_deflect_it_offline(height_m,
 @pytest.mark.parametrize("flavour", ["ardupilot", pytest.param("px4", marks=pytest.mark.slow)])
 async def test_the_survey_flies_each_transect_at_its_altitude_over_the_lower_building(tmp_path, flavour):
     mission = survey(20)
-    port = free_port()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plan = load_mission(MISSIONS / "survey-steps.plan")
     # the sim's world has the building; the companion's mission (the plan) does not: it is sensed, or not, in flight
-    sim = await SimShell.start(mission, flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=20.0, lockstep=True,
-                               arm_delay_s=1.0)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            plan = load_mission(MISSIONS / "survey-steps.plan")
-        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
-                             machine=MachineOptions(where="the built-in sim"), log=tmp_path / "survey.tlog",
-                             mission_file="survey-steps.plan")
-        flight = Flight(plan, options)
-        code = await asyncio.wait_for(flight.run(), 600)
-    finally:
-        await sim.stop()
+    code, flight, sim = await fly_against_the_sim(plan, flavour, tmp_path / "survey.tlog", "survey-steps.plan",
+                                                  sim_mission=mission, timeout_s=600.0)
     report = flight.report
     assert code == 0 and report.reached and sim.truth.collisions == [], report.reason
     assert len(report.altitude_errors_m) == 9 and all(abs(e) <= 0.5 for e in report.altitude_errors_m), \

@@ -6,7 +6,6 @@ waypoint (1 cm) or the fence (exactly), and flies in the built-in sim to its way
 the map even when the vehicle's home is elsewhere than the plan's.
 """
 
-import asyncio
 import copy
 import json
 import math
@@ -18,14 +17,13 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.commands.cli import main
-from companion.flight.shell import Flight, FlyOptions
-from companion.flight.vocabulary import Action, MachineOptions, Phase
+from companion.flight.vocabulary import Action, Phase
 from companion.sim.autopilot import Autopilot
-from companion.sim.shell import SimShell
 from companion.world import geodesy, qgc
 from companion.world.load import load_mission
 from companion.world.mission import MissionError, MissionWarning, parse_mission
-from tests.conftest import MISSIONS, free_port
+from tests.conftest import MISSIONS
+from tests.lockstep import fly_against_the_sim
 
 BOX = MISSIONS / "qgc-box.plan"
 FIELD = MISSIONS / "qgc-field.plan"
@@ -356,17 +354,8 @@ async def test_a_plan_flies_to_its_waypoints_where_they_are_on_the_map(tmp_path)
     ref = geodesy.Reference(47.397742, 8.545594)
     mission = load_mission(write_plan(tmp_path, small_plan(ref), "small.plan"))
     sim_home = (*ref.reproject(-6.0, 12.0), 493.0)
-    port = free_port()
-    sim = await SimShell.start(mission, "px4", out=[f"udpout:127.0.0.1:{port}"], speedup=10.0, lockstep=True,
-                               arm_delay_s=1.0, home=sim_home)
-    try:
-        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
-                             machine=MachineOptions(where="the built-in sim"), log=tmp_path / "global.tlog",
-                             mission_file="small.plan")
-        flight = Flight(mission, options)
-        code = await asyncio.wait_for(flight.run(), 300)
-    finally:
-        await sim.stop()
+    code, flight, sim = await fly_against_the_sim(mission, "px4", tmp_path / "global.tlog", "small.plan",
+                                                  speedup=10.0, home=sim_home)
     report = flight.report
     assert code == 0 and report.reached and sim.truth.collisions == [], report.reason
     assert any("placed on the map" in text for _, text in flight.machine.record.events)

@@ -164,15 +164,22 @@ async def test_a_10_s_blackout_is_noticed_after_the_link_timeout_in_vehicle_time
     await run.sim.sleep(3.0)
     t0 = run.sim.t_s + 0.05
     inject(run, blackouts=[FaultWindow(at=t0, duration=10.0)])
+    report = await ends_link_lost_within_the_timeout(run, t0)
+    timeout_s = MachineOptions().link_timeout_s
+    assert "no heartbeat or position" in report.reason and f"vehicle for {timeout_s:.0f}." in report.reason
+
+
+async def ends_link_lost_within_the_timeout(run, t0: float):
+    """The flight runs to its end: a lost link (exit 1), said within the link timeout of the silence that began at
+    t0, in the vehicle's time, not after the silence ended; its report."""
     code = await asyncio.wait_for(run.task, 120)
     ended_t_s = run.sim.t_s
     report = run.flight.report
     await run.sim.stop()
     timeout_s = MachineOptions().link_timeout_s
     assert code == 1 and report.ending == "link-lost", report.reason
-    assert "no heartbeat or position" in report.reason and f"vehicle for {timeout_s:.0f}." in report.reason
-    # the companion's verdict came within the link timeout of the blackout, in the vehicle's time, not after it
-    assert t0 + timeout_s <= ended_t_s <= t0 + timeout_s + 1.0
+    assert t0 + timeout_s <= ended_t_s <= t0 + timeout_s + 1.0, (t0, ended_t_s)
+    return report
 
 
 @pytest.mark.flight
@@ -185,13 +192,7 @@ async def test_an_injected_mavlink_signal_loss_in_lockstep_is_noticed_after_the_
     t0 = run.sim.t_s
     injected = run.sim.autopilot.faults.injected
     assert injected.inject(M.FAILURE_UNIT_SYSTEM_MAVLINK_SIGNAL, M.FAILURE_TYPE_OFF, t0) == M.MAV_RESULT_ACCEPTED
-    code = await asyncio.wait_for(run.task, 120)
-    ended_t_s = run.sim.t_s
-    report = run.flight.report
-    await run.sim.stop()
-    timeout_s = MachineOptions().link_timeout_s
-    assert code == 1 and report.ending == "link-lost", report.reason
-    assert t0 + timeout_s <= ended_t_s <= t0 + timeout_s + 1.0, (t0, ended_t_s)
+    await ends_link_lost_within_the_timeout(run, t0)
 
 
 # -- item 9: the small ones -----------------------------------------------------------------------------
