@@ -170,7 +170,8 @@ async def test_an_autopilot_that_does_not_say_its_mission_speed_is_warned_of(mon
     options = await upload_long_wall_to_px4()
     assert options.machine.auto_speed_m_s is None and [s.seq for s in options.guarded] == [0, 1, 2]
     err = capsys.readouterr().err
-    assert "did not say its NO_SUCH_SPEED: the guard watches ahead for the mission's max_speed" in err
+    assert "gave no usable NO_SUCH_SPEED (none, or not a positive speed): the guard watches ahead for the " \
+           "mission's max_speed" in err
 
 
 def test_the_uploaded_items_are_where_the_flight_has_its_points():
@@ -235,3 +236,23 @@ async def test_an_upload_refused_at_its_count_is_tried_again_and_a_refused_item_
     with pytest.raises(TransferFailed, match="no answer"):
         await mission_link.upload_tried(None, None, True)
     assert answers == ["uploaded"]  # UPLOAD_TRIES in all
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), 0.0, -500.0, None])
+async def test_a_mission_speed_that_is_not_a_speed_is_not_believed(monkeypatch, value):
+    # a hostile or broken vehicle's PARAM_VALUE (NaN, inf, zero, negative) or none at all: the guard keeps to
+    # the mission's max_speed and says it could not tell, rather than watching 0 m or infinitely far ahead
+    async def read_param(link, name):
+        return value
+
+    monkeypatch.setattr(mission_link, "read_param", read_param)
+
+    class Link:
+        ardupilot = True
+
+        def name(self):
+            return "system 1 (ArduPilot)"
+
+    speed = await mission_link.mission_speed(Link())
+    assert speed is None
+    assert "gave no usable WPNAV_SPEED" in mission_link.speed_warnings(Link(), speed)[0]

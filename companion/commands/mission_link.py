@@ -301,8 +301,9 @@ def speed_warnings(link: MissionLink, speed_m_s: float | None) -> list[str]:
     if speed_m_s is not None:
         return []
     name = MISSION_SPEED[link.ardupilot][0]
-    return [f"{link.name()} did not say its {name}: the guard watches ahead for the mission's max_speed; if the "
-            f"autopilot flies its mission faster, it may see an obstacle too late to take over"]
+    return [f"{link.name()} gave no usable {name} (none, or not a positive speed): the guard watches ahead for "
+            f"the mission's max_speed; if the autopilot flies its mission faster, it may see an obstacle too late "
+            f"to take over"]
 
 
 @dataclass(frozen=True)
