@@ -86,6 +86,14 @@ async def guarded(flavour: str, tmp_path, act, *extra: str) -> tuple[int, str, d
     return code, "".join(printed), json.loads(report.read_text()) if report.exists() else None, sim
 
 
+async def until_px4_offboard(link: MissionLink) -> None:
+    """Until the ground station hears a HEARTBEAT in PX4's OFFBOARD (custom main mode 6), 10 wall seconds at most."""
+    while True:
+        _, msg, _ = await asyncio.wait_for(link.relay.queue.get(), 10.0)
+        if hasattr(msg, "get_type") and msg.get_type() == "HEARTBEAT" and (msg.custom_mode >> 16) & 0xFF == 6:
+            return
+
+
 async def start_when_waiting(line: str, link: MissionLink, proc) -> bool:
     if WAITING in line:
         await start_mission(link)
@@ -121,6 +129,9 @@ async def test_a_pilot_mode_change_during_a_takeover_ends_the_guard_handed_over(
         if WAITING in line:
             await start_mission(link)
         elif TAKING_OVER in line:
+            # the pilot acts once the takeover's OFFBOARD has landed: a Hold sent before it crosses the
+            # companion's own mode switch, which then lands after it (left alone: docs/flying.md)
+            await until_px4_offboard(link)
             command(link, mav.MAV_CMD_DO_SET_MODE, 1, 4, 3)  # the pilot: PX4's Hold (AUTO.LOITER)
             return True
         return False
