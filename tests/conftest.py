@@ -1,15 +1,39 @@
+import itertools
 import json
+import os
+import random
 import socket
 from pathlib import Path
 
 import pytest
 
 
+def _worker_ports() -> itertools.cycle:
+    """The ports this test process hands out: a block of its own per pytest-xdist worker, below the system's
+    ephemeral range (32768-60999 on Linux), so no other worker's test and no socket bound to port 0 (the
+    relay's, MAVSDK's, the sims' udpout) can take one between free_port() and its bind."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    index = int(worker[2:]) if worker[2:].isdigit() else 0
+    workers = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+    size = 12000 // workers  # 20000-31999 shared out
+    first = 20000 + (index % workers) * size
+    start = random.randrange(size)  # two runs side by side on one machine start at different places
+    return itertools.cycle([first + (start + i) % size for i in range(size)])
+
+
+_PORTS = _worker_ports()
+
+
 def free_port() -> int:
-    """A UDP port on loopback that nothing holds now (each test gets its own: MAVSDK binds with reuse)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A UDP port on loopback that nothing holds now and this process has not handed out lately."""
+    for port in _PORTS:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise AssertionError("unreachable: the cycle does not end")
 
 
 def pytest_configure(config):

@@ -741,3 +741,62 @@ def test_a_mavsdk_call_that_never_returns_does_not_hold_the_exit():
     assert all(t.daemon for t in threading.enumerate() if t.name == "mavsdk-call")
     release.set()
     assert future.result(timeout=5) is True
+
+
+class TakenPorts:
+    """Loopback ports held by another process's socket (no SO_REUSEADDR): MAVSDK's bind on one fails."""
+
+    def __init__(self, count):
+        self.sockets = []
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            self.sockets.append(s)
+        self.ports = [s.getsockname()[1] for s in self.sockets]
+
+    def close(self):
+        for s in self.sockets:
+            s.close()
+
+
+def pick_taken_first(monkeypatch, taken):
+    """The relay's port picks return the taken ports first, as if another process bound each in between."""
+    from companion.link import relay
+
+    picks, real = iter(taken.ports), relay.Relay.pick_mavsdk_port
+
+    def pick(self):
+        real(self)
+        self._mavsdk_port = next(picks, self._mavsdk_port)
+
+    monkeypatch.setattr(relay.Relay, "pick_mavsdk_port", pick)
+
+
+@pytest.mark.flight
+async def test_a_mavsdk_port_taken_before_mavsdk_binds_it_is_picked_again(monkeypatch, tmp_path):
+    taken = TakenPorts(2)
+    pick_taken_first(monkeypatch, taken)
+    try:
+        run = await Run("paper-fig6", tmp_path).start()
+        report = await run.end()
+    finally:
+        taken.close()
+    assert report.exit_code == 0 and report.reached, report.reason
+    assert run.flight.relay.mavsdk_url.rsplit(":", 1)[1] not in map(str, taken.ports)
+
+
+@pytest.mark.flight
+def test_a_mavsdk_port_taken_every_time_ends_before_take_off_with_why(monkeypatch, tmp_path, capsys):
+    from companion.flight import shell
+
+    taken = TakenPorts(shell.MAVSDK_BIND_TRIES)
+    pick_taken_first(monkeypatch, taken)
+    try:
+        code = main(["fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "max", "--log", str(tmp_path / "f.tlog")])
+    finally:
+        taken.close()
+    out, err = capsys.readouterr()
+    assert code == 1
+    last = f"udpin://127.0.0.1:{taken.ports[-1]}"
+    assert f"companion: error: MAVSDK could not listen on {last}: Connection failed: BIND_ERROR" in err, err
+    assert "Traceback" not in out + err and "setpoints" not in out

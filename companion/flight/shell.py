@@ -74,6 +74,7 @@ TICK_S = 0.25  # vehicle seconds between ticks: the resolution of every timeout
 MAX_LATE_TICKS = 4
 PIPED_PROGRESS_S = 5.0  # vehicle seconds between progress lines when stdout is not a terminal
 MAVSDK_SETTLE_S = 10.0  # wall seconds a running MAVSDK action is given to end before the shell leaves
+MAVSDK_BIND_TRIES = 5  # picks of a loopback port for MAVSDK before a BIND_ERROR ends the flight
 # wall seconds an action may take before the shell answers TIMEOUT for it: MAVSDK's own is 2 s (4 sends
 # 0.5 s apart), so this only bounds an answer that never comes; the machine waits for the answer
 ACTION_WALL_TIMEOUT_S = 10.0
@@ -206,6 +207,9 @@ class Flight:
         sys.setswitchinterval(min(switch, 0.001))
         try:
             await self._fly()
+        except LinkError as err:  # before any command went to the vehicle: nothing was flown
+            self._error(str(err))
+            return ExitCode.FAILED
         finally:
             sys.setswitchinterval(switch)
             with contextlib.suppress(NotImplementedError, RuntimeError):
@@ -222,7 +226,7 @@ class Flight:
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         async with Mavsdk(cfg) as mav:
             self._mav = mav
-            await mav.add_any_connection(self.relay.mavsdk_url)
+            await self._connect_mavsdk(mav)
             self._tasks = [asyncio.create_task(self._pump(), name="pump"),
                            asyncio.create_task(self._keepalive(), name="keepalive"),
                            asyncio.create_task(self._ticker(), name="ticker")]
@@ -239,6 +243,20 @@ class Flight:
             for task in self._tasks:
                 task.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    async def _connect_mavsdk(self, mav) -> None:
+        """MAVSDK listens on the relay's loopback port. A port free when picked can be taken by another
+        process before MAVSDK binds it (seen with three test workers): pick another, a few times."""
+        from mavsdk.asyncio import MavsdkConnectionError  # noqa: PLC0415 - as in _fly
+
+        for attempt in range(MAVSDK_BIND_TRIES):
+            try:
+                await mav.add_any_connection(self.relay.mavsdk_url)
+                return
+            except MavsdkConnectionError as err:
+                if "BIND_ERROR" not in str(err) or attempt == MAVSDK_BIND_TRIES - 1:
+                    raise LinkError(f"MAVSDK could not listen on {self.relay.mavsdk_url}: {err}") from None
+                self.relay.pick_mavsdk_port()
 
     # -- inputs -------------------------------------------------------------------------------------
 

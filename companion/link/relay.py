@@ -174,13 +174,19 @@ class Relay:
     # -- the two sides -------------------------------------------------------------------------
 
     async def _open_mavsdk_side(self) -> None:
-        # MAVSDK listens (udpin) on a port we pick; we send to it from our own socket, and it answers there
-        with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as probe:
-            probe.bind(("127.0.0.1", 0))
-            self._mavsdk_port = probe.getsockname()[1]
+        # MAVSDK listens (udpin) on a port we pick; we send to it from our own socket, and it answers there.
+        # Our socket is bound first, so the pick cannot be its port.
         transport = await UdpEndpoint.open(("127.0.0.1", 0), self._on_mavsdk)
         self._mavsdk_transport = transport
         self._closers.append(transport.close)
+        self.pick_mavsdk_port()
+
+    def pick_mavsdk_port(self) -> None:
+        """A loopback port free now for MAVSDK to listen on. Another process can take it before MAVSDK binds
+        it (MAVSDK then fails with BIND_ERROR): the caller picks again and retries."""
+        with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as probe:
+            probe.bind(("127.0.0.1", 0))
+            self._mavsdk_port = probe.getsockname()[1]
 
     async def _open_vehicle_side(self) -> None:
         loop = asyncio.get_running_loop()
