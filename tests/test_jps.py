@@ -92,8 +92,16 @@ def test_the_compiled_kernel_runs_the_pure_ones_search(case, heuristic):
     occ, start, goal, window = case
     same_search(jps_py(occ, start, goal, window, use_heuristic=heuristic, scanned=True),
                 jps_compiled(occ, start, goal, window, use_heuristic=heuristic, scanned=True))
-    same_search(jps_py(occ, start, goal, window, use_heuristic=heuristic),
-                jps_compiled(occ, start, goal, window, use_heuristic=heuristic))
+    listed = jps_compiled(occ, start, goal, window, use_heuristic=heuristic)
+    same_search(jps_py(occ, start, goal, window, use_heuristic=heuristic), listed)
+    # the same search with the path as the kernel's array: the same cells, in (i, j) rows
+    rows = jps_compiled(occ, start, goal, window, use_heuristic=heuristic, path_as_array=True)
+    if listed.path is None:
+        assert rows.path is None
+    else:
+        assert isinstance(rows.path, np.ndarray) and rows.path.shape == (len(listed.path), 2)
+        same_search(listed, JPSResult([tuple(c) for c in rows.path.tolist()], rows.cost, rows.expanded,
+                                      rows.scanned, rows.window, rows.touched))
 
 
 def test_a_serpentine_maze_and_no_path():

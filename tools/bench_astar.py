@@ -90,6 +90,9 @@ def our_cost(path: list[tuple[int, int]], occ: np.ndarray) -> tuple[float, int]:
     return cost, cuts
 
 
+ARRAY = "JPS, compiled, path as array"
+
+
 def timed(fn: Callable[[], object]) -> tuple[float, float, object]:
     c, w = time.process_time(), time.perf_counter()
     out = fn()
@@ -193,6 +196,8 @@ def main() -> int:
             jps_compiled(occ, start, goal)
             kernels["ours, compiled"] = lambda o=occ, s=start, g=goal: astar_compiled(o, s, g)
             kernels["JPS, compiled"] = lambda o=occ, s=start, g=goal: jps_compiled(o, s, g)
+            # the path as the kernel's (n, 2) array, as pyastar2d returns its path
+            kernels[ARRAY] = lambda o=occ, s=start, g=goal: jps_compiled(o, s, g, path_as_array=True)
         kernels["ours, pure Python"] = lambda o=occ, s=start, g=goal: astar_py(o, s, g)
         kernels["JPS, pure Python"] = lambda o=occ, s=start, g=goal: jps_py(o, s, g)
         if pyastar2d is not None:
@@ -215,8 +220,11 @@ def main() -> int:
                 expanded = "n/a"
             else:
                 path, expanded = res.path, f"{res.expanded:,}"
+                if isinstance(path, np.ndarray):
+                    path = [tuple(p) for p in path.tolist()]
             touched = f"{res.touched:,}" if k.startswith("JPS") else "-"
-            listing = f"{path_list_s(path) * 1e3:.1f}" if k.endswith("compiled") and path else "-"
+            listing = ("none" if k == ARRAY else f"{path_list_s(path) * 1e3:.1f}" if k.endswith("compiled") and path
+                       else "-")
             cost, cuts = our_cost(path, occ) if path else (math.inf, 0)
             ratio = f"{cpu / ref:.2f}" if ref else "-"
             lines.append(f"| {name} | {k} | {cpu * 1e3:.1f} | {wall * 1e3:.1f} | {ratio} | {listing} | {expanded} | "

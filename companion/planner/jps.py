@@ -44,6 +44,7 @@ import heapq
 import math
 import os
 from dataclasses import dataclass
+from functools import partial
 from types import ModuleType
 
 import numpy as np
@@ -83,12 +84,18 @@ def jps_py(occupied: np.ndarray, start: Cell, goal: Cell, window: Window | None 
 
 
 def jps_compiled(occupied: np.ndarray, start: Cell, goal: Cell, window: Window | None = None,
-                 use_heuristic: bool = True, scanned: bool | np.ndarray = False) -> JPSResult:
-    """`jps` on the compiled kernel; RuntimeError when it is unavailable (no numba, or COMPANION_PURE_ASTAR=1)."""
+                 use_heuristic: bool = True, scanned: bool | np.ndarray = False,
+                 path_as_array: bool = False) -> JPSResult:
+    """`jps` on the compiled kernel; RuntimeError when it is unavailable (no numba, or COMPANION_PURE_ASTAR=1).
+
+    `path_as_array`: the path as the kernel makes it, an int64 array of (i, j) rows, not a list of tuples. On a
+    long path the list is a third of the call (80,061 cells on a 999^2 maze: 3.9 of 12.9 ms); a caller that
+    hands the path to numpy, or only draws it, need not pay for it."""
     kernel = compiled()
     if kernel is None:
         raise RuntimeError("the compiled JPS kernel is unavailable (numba missing or COMPANION_PURE_ASTAR=1)")
-    return _jps(kernel.search_compiled, occupied, start, goal, window, use_heuristic, scanned)
+    search = partial(kernel.search_compiled, as_array=True) if path_as_array else kernel.search_compiled
+    return _jps(search, occupied, start, goal, window, use_heuristic, scanned)
 
 
 def _jps(search, occupied: np.ndarray, start: Cell, goal: Cell, window: Window | None, use_heuristic: bool,
@@ -295,7 +302,8 @@ class _Compiled:
             self.gen = 1
 
     def search_compiled(self, occupied: np.ndarray, start: Cell, goal: Cell, win: Window, use_heuristic: bool,
-                        mask: np.ndarray | None, mask_origin: Cell) -> tuple[list[Cell] | None, float, int, int]:
+                        mask: np.ndarray | None, mask_origin: Cell,
+                        as_array: bool = False) -> tuple[list[Cell] | np.ndarray | None, float, int, int]:
         i0, j0, i1, j1 = win
         self._reserve((i1 - i0) * (j1 - j0))
         found, expanded, touched, a, b, heap = self.jit.search(
@@ -306,5 +314,5 @@ class _Compiled:
         if not found:
             return None, math.inf, int(expanded), int(touched)
         cells = self.jit.full_path(self.state, (goal[0] - i0) * (j1 - j0) + (goal[1] - j0), j1 - j0, i0, j0)
-        path = list(zip(cells[:, 0].tolist(), cells[:, 1].tolist(), strict=True))
+        path = cells if as_array else list(zip(cells[:, 0].tolist(), cells[:, 1].tolist(), strict=True))
         return path, a + b * SQRT2, int(expanded), int(touched)
