@@ -433,6 +433,24 @@ def test_a_mode_change_by_someone_else_during_a_takeover_ends_the_guard_at_once(
     assert v.out[n:] == []  # the companion sends nothing more
 
 
+@pytest.mark.parametrize("autopilot", [PX4, ARDUPILOT])
+@pytest.mark.parametrize("phase", [Phase.TAKING_OVER, Phase.HANDING_BACK])
+def test_a_pilot_mode_that_crosses_the_companions_own_switch_is_the_mode_the_vehicle_ends_in(autopilot, phase):
+    # the companion's switch (the takeover's offboard, the hand-back's mission) is sent; the pilot's mode lands
+    # first, then the companion's late switch: the vehicle must end in the pilot's mode, not in the companion's
+    v = GuardedVehicle(*box_mission(), autopilot)
+    v.to_guarding()
+    v.fly_until(lambda: v.phase is phase)
+    pilot = PX4_POSCTL if autopilot == PX4 else M.COPTER_MODE_LOITER
+    v.mode = pilot
+    v.heartbeat()
+    e = v.machine.ending
+    assert e.phase is Phase.HANDED_OVER and not v.machine.streaming, e
+    assert "asked again after the companion's own switch" in e.vehicle, e.vehicle
+    v.obey()  # the companion's own switch lands now, late, and then what it sent after it
+    assert v.mode == pilot
+
+
 def test_a_lost_link_ends_as_in_fly_saying_what_the_vehicle_was_last_seen_doing():
     v = GuardedVehicle(*box_mission())
     v.to_guarding()

@@ -129,8 +129,8 @@ async def test_a_pilot_mode_change_during_a_takeover_ends_the_guard_handed_over(
         if WAITING in line:
             await start_mission(link)
         elif TAKING_OVER in line:
-            # the pilot acts once the takeover's OFFBOARD has landed: a Hold sent before it crosses the
-            # companion's own mode switch, which then lands after it (left alone: docs/flying.md)
+            # the pilot acts once the takeover's OFFBOARD has landed; a Hold that crosses the switch, landing
+            # before it: tests/test_guard.py (here the switch lands first unless the machine is loaded)
             await until_px4_offboard(link)
             command(link, mav.MAV_CMD_DO_SET_MODE, 1, 4, 3)  # the pilot: PX4's Hold (AUTO.LOITER)
             return True

@@ -18,7 +18,14 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.flight.guard import AutoGuard, HandBack, TakeOver
-from companion.flight.offboard import ARDUPILOT_AUTO, ARDUPILOT_GUIDED, PX4_MISSION, PX4_OFFBOARD, is_mission_mode
+from companion.flight.offboard import (
+    ARDUPILOT_AUTO,
+    ARDUPILOT_GUIDED,
+    PX4_MISSION,
+    PX4_OFFBOARD,
+    is_mission_mode,
+    mode_params,
+)
 from companion.flight.requests import MODE_WAIT_S
 from companion.flight.vocabulary import Action, Phase, Run, Trigger
 
@@ -175,7 +182,7 @@ class GuardRules:
         elif v.offboard:
             self._go(T.OFFBOARD, t)
         elif not is_mission_mode(v.heartbeat):  # still in the mission until the switch takes; anything else is not ours
-            self._go(T.FOREIGN_MODE, t)
+            self._yield_to_pilot(t)
 
     def _heartbeat_handing_back(self, t: float, was_armed: bool) -> None:
         v = self.vehicle
@@ -184,7 +191,16 @@ class GuardRules:
         elif is_mission_mode(v.heartbeat):
             self._go(T.IN_MISSION, t)
         elif not v.offboard:
-            self._go(T.FOREIGN_MODE, t)
+            self._yield_to_pilot(t)
+
+    def _yield_to_pilot(self, t: float) -> None:
+        """A mode not ours while the companion's own mode switch (the takeover's offboard, the hand-back's mission)
+        may still be on its way: the two crossed, and the pilot's landed first. The pilot's mode is asked once
+        more, on the link the switch went out on, so it lands after the switch whatever the order was; in the
+        pilot's mode already it changes nothing. Without it the late switch wins: OFFBOARD with no setpoints,
+        or the mission flown on, against what the pilot chose."""
+        self._command(mavlink.MAV_CMD_DO_SET_MODE, *mode_params(self.vehicle.heartbeat))
+        self._go(T.FOREIGN_MODE, t)
 
     def _guard_disarmed(self, t: float) -> None:
         """Disarmed while the autopilot flew its mission: on the ground, its mission ended in a landing; never off

@@ -110,6 +110,15 @@ def is_mission_mode(heartbeat) -> bool:
     return heartbeat.custom_mode == mavlink.COPTER_MODE_AUTO
 
 
+def mode_params(heartbeat) -> tuple[float, float, float]:
+    """MAV_CMD_DO_SET_MODE's params 1-3 that ask for the mode this heartbeat shows: PX4's main and sub mode
+    (custom_mode's bytes 2 and 3), ArduPilot's mode number (custom_mode itself)."""
+    custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if heartbeat.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        return custom, (heartbeat.custom_mode >> 16) & 0xFF, (heartbeat.custom_mode >> 24) & 0xFF
+    return custom, heartbeat.custom_mode, 0
+
+
 def mode_name(heartbeat) -> str:
     return mavutil.mode_string_v10(heartbeat)
 

@@ -212,6 +212,16 @@ LAST_SEEN = {
     # the autopilot took the landing (LAND, RTL): no offboard stream to lose, it lands on by itself
     "landing": "unknown (silent); last seen landing in {mode}: if it is alive it lands on under the autopilot",
 }
+# the guard phases in which a mode switch of the companion's is on its way (guarding.GuardRules._yield_to_pilot)
+SWITCHED_TO = {Phase.TAKING_OVER: "the offboard mode", Phase.HANDING_BACK: "the mission's mode"}
+
+
+def _asked_again(phase: Phase) -> str:
+    to = SWITCHED_TO.get(phase)
+    return f"; {{mode}} asked again after the companion's own switch to {to}, which may still have been on its way" \
+        if to else ""
+
+
 ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
     (P.FINISHING, T.HOLD_OK): EndingText(None, "holding in {mode} (the autopilot's own hold)", ExitCode.OK),
     (P.LANDING, T.DISARMED): EndingText(None, "{landed}", ExitCode.OK),
@@ -256,7 +266,8 @@ ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
        for p in GUARDED},
     **{(p, T.FOREIGN_MODE): EndingText("the vehicle switched to {mode}, which the companion did not ask for, while "
                                        f"{p.value}", "in {mode} under the control of a pilot, a ground station or a "
-                                       "failsafe; the guard stopped (no setpoints, no takeover)") for p in GUARDED},
+                                       "failsafe; the guard stopped (no setpoints, no takeover)" + _asked_again(p))
+       for p in GUARDED},
     **{(p, T.FELL): EndingText(f"the vehicle disarmed in flight while {p.value} (a collision, a kill switch or a "
                                "failsafe)", DISARMED_UP) for p in GUARDED},
     (P.LANDING_MIDWAY, T.FELL): EndingText("the vehicle disarmed {altitude_m:.1f} m above the ground while landing "
