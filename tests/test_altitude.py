@@ -130,7 +130,7 @@ def test_a_sensed_return_is_kept_when_the_known_map_changes():
     memory = ObstacleMemory(((-10, -30), (170, 30)), 0.5, 1.5, [building])
     scan = geometry.cast_scan([geometry.Circle((30.0, 0.0), 1.0, "pole")], (20.0, 0.0), 0.0, 72, 15.0, 0.2)
     assert memory.add_scan((20.0, 0.0), 0.0, scan) > 0
-    version = memory.version
+    version = memory.watch_changes()
     assert memory.set_known([]) and memory.version == version + 1
     assert memory.is_free((80.0, 0.0)) and not memory.is_free((29.0, 0.0))  # the building gone, the pole kept
     changed = memory.changed_cells(version)

@@ -124,7 +124,7 @@ def test_a_window_with_no_way_through_grows_into_one_keeping_its_search():
 def test_the_memory_names_every_inflated_cell_a_scan_changed():
     m = ObstacleMemory(((0, 0), (40, 40)), 0.5, 1.5)
     box = geometry.Polygon(((20.0, 5.0), (22.0, 5.0), (22.0, 35.0), (20.0, 35.0)))
-    v0 = m.version
+    v0 = m.watch_changes()
     before = m.inflated.occupied.copy()
     m.add_scan((10.0, 20.0), 0.0, geometry.cast_scan([box], (10.0, 20.0), 0.0, 72, 15.0, 0.2))
     changed = m.changed_cells(v0)
@@ -132,6 +132,18 @@ def test_the_memory_names_every_inflated_cell_a_scan_changed():
     assert len(expected) > 0
     assert sorted(map(tuple, changed)) == sorted(map(tuple, expected))
     assert len(m.changed_cells(m.version)) == 0  # nothing since the latest version
+    assert len(m.changed_cells(v0)) == 0  # and what was read is not kept: a flight of hours keeps none of it
+
+
+def test_a_memory_no_one_watches_keeps_no_changes():
+    m = ObstacleMemory(((0, 0), (40, 40)), 0.5, 1.5)
+    box = geometry.Polygon(((20.0, 5.0), (22.0, 5.0), (22.0, 35.0), (20.0, 35.0)))
+    m.add_scan((10.0, 20.0), 0.0, geometry.cast_scan([box], (10.0, 20.0), 0.0, 72, 15.0, 0.2))
+    with pytest.raises(RuntimeError, match="before watch_changes"):
+        m.changed_cells(0)
+    v = m.watch_changes()  # from now on
+    m.add_scan((12.0, 20.0), 0.0, geometry.cast_scan([box], (12.0, 20.0), 0.0, 72, 15.0, 0.2))
+    assert m.version > v and len(m.changed_cells(v)) > 0
 
 
 def test_cells_the_memory_forgets_reopen_the_way_and_the_repaired_path_costs_what_a_fresh_a_star_finds():
@@ -154,7 +166,7 @@ def test_cells_the_memory_forgets_reopen_the_way_and_the_repaired_path_costs_wha
         return any(40 <= i < 42 and 36 <= j < 44 for i, j in path)
 
     assert blocked.found and not through_the_gap(blocked.path)
-    v = m.version
+    v = m.watch_changes()
     for _ in range(2):
         m.add_scan(pos, 0.0, real)
     freed = m.changed_cells(v)

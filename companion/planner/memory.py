@@ -82,7 +82,9 @@ class ObstacleMemory:
         self.forget = forget
         self.version = 0  # bumped whenever a cell becomes occupied or free: a cue to re-check a plan
         self.scans = 0  # scans added: a count of readings, for waiting on them to clear a cell
-        self._changes: list[tuple[int, np.ndarray]] = []  # (version, inflated cells it changed): changed_cells()
+        # (version, inflated cells it changed), kept only once a reader asked (watch_changes) and only until it
+        # has read them (changed_cells): a flight of hours without D* Lite keeps none
+        self._changes: list[tuple[int, np.ndarray]] | None = None
         self._known = ShapeIndex(known) if known else None
         self._known_shapes = list(known)  # what `set_known` compares a leg's known map with
         self.explained = 0  # returns not marked: the known map explains them (see the module docstring)
@@ -152,7 +154,7 @@ class ObstacleMemory:
         if not len(diff):
             return False
         self.version += 1
-        self._changes.append((self.version, diff))
+        self._note_change(diff)
         return True
 
     def add_scan(self, position: Sequence[float], yaw_rad: float, scan: RangeScan) -> int:
@@ -180,7 +182,7 @@ class ObstacleMemory:
             after = self._stamp_discs(w, before, new_points)
             self.version += 1
             diff = np.argwhere(before != after) + (w[0], w[1])
-            self._changes.append((self.version, diff))
+            self._note_change(diff)
         return len(new_points)
 
     def _stamp_discs(self, w: tuple[int, int, int, int], before: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -408,7 +410,7 @@ class ObstacleMemory:
                 self._marked_at.tiles.pop(key, None)
         self.version += 1
         diff = np.argwhere(before != self.inflated.window(w)) + (w[0], w[1])
-        self._changes.append((self.version, diff))
+        self._note_change(diff)
 
     def _unexplained(self, position: Sequence[float], yaw_rad: float, scan: RangeScan) -> np.ndarray | None:
         """A bool per sector: its return is not what the known shapes alone would give (None: all are not)."""
@@ -458,11 +460,25 @@ class ObstacleMemory:
         self.unconfirmed += len(unconfirmed)
         return keep
 
+    def watch_changes(self) -> int:
+        """Keep the cells each change touches from now on, for `changed_cells`; returns the version now."""
+        if self._changes is None:
+            self._changes = []
+        return self.version
+
     def changed_cells(self, since_version: int) -> np.ndarray:
-        """The cells of `inflated` that changed after `since_version` (shape (n, 2), i and j): what an
-        incremental planner (D* Lite) must be told about. Read each one's new state from the grid."""
-        parts = [cells for v, cells in self._changes if v > since_version]
+        """The cells of `inflated` that changed after `since_version` (shape (n, 2), i and j), since
+        `watch_changes`: what an incremental planner (D* Lite) must be told about. Read each one's new state from
+        the grid. The changes up to `since_version` are dropped: their one reader has had them."""
+        if self._changes is None:
+            raise RuntimeError("changed_cells before watch_changes: no change was kept")
+        self._changes = [(v, cells) for v, cells in self._changes if v > since_version]
+        parts = [cells for _, cells in self._changes]
         return np.concatenate(parts) if parts else np.zeros((0, 2), dtype=int)
+
+    def _note_change(self, cells: np.ndarray) -> None:
+        if self._changes is not None:
+            self._changes.append((self.version, cells))
 
     def obstacle_points(self, p: Sequence[float], radius_m: float) -> np.ndarray:
         """Centres of the hit cells within radius_m of p, shape (n, 2): the APF's obstacle points."""

@@ -111,7 +111,7 @@ class RepairedSearch:
     def __init__(self, memory: ObstacleMemory, margin_m: float):
         self.memory, self.margin_m = memory, margin_m
         self._search: DStarLite | None = None
-        self._version = 0  # the memory version the search has been told about
+        self._version = memory.watch_changes()  # the memory version the search has been told about
         self._cells: np.ndarray | None = None  # the cells of its last path, (n, 2)
 
     def run(self, start: Cell, goal: Cell, full: bool, stats: PlannerStats) -> DStarResult:
