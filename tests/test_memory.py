@@ -41,7 +41,7 @@ def test_a_return_seen_once_is_cleared_by_the_second_scan_that_sees_through_it()
     pos = (10.0, 10.0)
     m.add_scan(pos, 0.0, scan({0: 5.0, 1: 5.0}))  # sector 0 looks north: a return at (15, 10), and one beside it
     assert held(m, (15.0, 10.0)) and m.inflated.occupied.any()
-    v = m.version
+    v = m.watch_changes()
     before = m.inflated.occupied.copy()
     m.add_scan(pos, 0.0, scan())  # nothing in range now: the ray passes through (15, 10)
     assert held(m, (15.0, 10.0)) and m.version == v  # one miss: evidence 2 -> 1, nothing changed
@@ -139,7 +139,7 @@ def test_a_cleared_cell_leaves_the_inflation_of_what_remains_and_the_known_map_a
     m.add_scan(pos, 0.0, phantom)
     clean.add_scan(pos, 0.0, real)
     assert held(m, (18.0, 10.0)) and not np.array_equal(m.inflated.occupied.copy(), clean.inflated.occupied.copy())
-    v = m.version
+    v = m.watch_changes()
     before = m.inflated.occupied.copy()
     for _ in range(2):
         m.add_scan(pos, 0.0, real)
