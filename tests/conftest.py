@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 
-def _worker_ports() -> itertools.cycle:
+def _worker_ports() -> tuple[itertools.cycle, int]:
     """The ports this test process hands out: a block of its own per pytest-xdist worker, below the system's
     ephemeral range (32768-60999 on Linux), so no other worker's test and no socket bound to port 0 (the
     relay's, MAVSDK's, the sims' udpout) can take one between free_port() and its bind."""
@@ -18,22 +18,22 @@ def _worker_ports() -> itertools.cycle:
     size = 12000 // workers  # 20000-31999 shared out
     first = 20000 + (index % workers) * size
     start = random.randrange(size)  # two runs side by side on one machine start at different places
-    return itertools.cycle([first + (start + i) % size for i in range(size)])
+    return itertools.cycle([first + (start + i) % size for i in range(size)]), size
 
 
-_PORTS = _worker_ports()
+_PORTS, _BLOCK = _worker_ports()
 
 
 def free_port() -> int:
     """A UDP port on loopback that nothing holds now and this process has not handed out lately."""
-    for port in _PORTS:
+    for port in itertools.islice(_PORTS, _BLOCK):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:
                 continue
             return port
-    raise AssertionError("unreachable: the cycle does not end")
+    raise RuntimeError(f"every one of this worker's {_BLOCK} test ports is held by another process")
 
 
 def pytest_configure(config):

@@ -62,6 +62,9 @@ _ALL_MOVES = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -
 
 @dataclass
 class JPSResult(AStarResult):
+    """A*'s result; its `path` is an (n, 2) int64 array instead of a list when `jps_compiled(path_as_array=True)`
+    was asked."""
+
     touched: int = 0  # cells the jumps stepped onto, with repeats: the scanning work beside `expanded`
 
 
