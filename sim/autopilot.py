@@ -210,6 +210,10 @@ class Autopilot:
         self.silent_until_s = 0.0  # rebooting: nothing goes out, nothing is heard until then
         self._text_t_s: dict[str, float] = {}  # a refusal's text -> when it was last sent
         self._fence_breached = False
+        # the last full fence test that passed: (where, in the mission frame; how far from there no breach can
+        # be; the parameters' version then)
+        self._fence_clear: tuple[tuple[float, float], float, int] | None = None
+        self._limits_version = -1  # the parameters' version the vehicle's limits were last read at
         self._next_sample_t_s = 0.0
         self._last_heartbeat: tuple[int, int, int] | None = None
         self._out: list[Msg] = []
@@ -292,7 +296,8 @@ class Autopilot:
 
     def _physics_step(self) -> None:
         v = self.vehicle
-        v.limits = self.flavour.limits(self.params)  # a PARAM_SET takes effect at once
+        if self._limits_version != self.params.version:  # a PARAM_SET takes effect at once
+            v.limits, self._limits_version = self.flavour.limits(self.params), self.params.version
         v.step(self.dt_s, self._command())
         self.steps += 1
         t = self.t_s
@@ -525,13 +530,26 @@ class Autopilot:
             return f"altitude {-down_m:.6g} m is above the geofence ceiling {self.ceiling_m:g} m"
         return None
 
+    def _outside_fence_now(self, v: Vehicle) -> str | None:
+        """`outside_fence` for the vehicle where it is, asked at every physics step: within the slack of the last
+        full test (`Mission.geofence_slack_m`), with the same parameters, only the ceiling is tested again."""
+        point = self.world.to_world(v.north_m, v.east_m)
+        clear = self._fence_clear
+        if (clear is not None and clear[2] == self.params.version and math.dist(point, clear[0]) < clear[1]
+                and -v.down_m <= self.ceiling_m):
+            return None
+        why = self.outside_fence(v.north_m, v.east_m, v.down_m)
+        self._fence_clear = None if why is not None or not self.flavour.fence_enabled(self.params) else \
+            (point, self.mission.geofence_slack_m(point, self.params["SIM_FENCE_MARGIN"]), self.params.version)
+        return why
+
     def _fence(self, t: float) -> None:
         """A breach by momentum (or a velocity target): the flavour's fence action, once until back inside."""
         if self.phase not in (P.TAKEOFF, P.HOLD, P.OFFBOARD, P.AUTO) or self.crashed:
             self._fence_breached = False
             return
         v = self.vehicle
-        why = self.outside_fence(v.north_m, v.east_m, v.down_m)
+        why = self._outside_fence_now(v)
         if why is None:
             self._fence_breached = False
             return

@@ -44,6 +44,7 @@ class ParamTable:
         self.names = [d.name for d in defs]
         self.values = {d.name: float(d.default) for d in defs}
         self.bytewise = bytewise
+        self.version = 0  # counts the sets, so what is derived from the values is derived again only after one
 
     def __getitem__(self, name: str) -> float:
         return self.values[name]
@@ -59,6 +60,7 @@ class ParamTable:
         if not math.isfinite(value) or not d.min <= value <= d.max:
             raise ParamError(f"{name} = {value} is outside [{d.min}, {d.max}] {d.unit}".rstrip())
         self.values[name] = float(round(value)) if d.type in _INT_TYPES else float(value)
+        self.version += 1
         return self.values[name]
 
     def index(self, name: str) -> int:

@@ -211,6 +211,44 @@ DIAMOND = {"type": "polygon", "points": [[50, 0], [100, 50], [50, 100], [0, 50]]
 POND = {"type": "circle", "center": [50, 80], "radius": 10}
 
 
+def _fly_north_until_breach(ap, every_step: bool) -> float:
+    """The vehicle time of the fence breach of a velocity target north at 5 m/s; every_step: the fence tested in
+    full at each physics step (the reference), else as the sim does, skipped within the last test's slack."""
+    if every_step:
+        ap._outside_fence_now = lambda v: ap.outside_fence(v.north_m, v.east_m, v.down_m)
+    offboard(ap, 0.0, 0.0, -10.0)
+    for _ in range(300):
+        ap.handle(src(M.MAVLink_set_position_target_local_ned_message(
+            int(ap.t_s * 1000), 1, 1, M.MAV_FRAME_LOCAL_NED, 3527, 0, 0, 0, 5.0, 1.0, 0, 0, 0, 0, 0, 0), MAVSDK))
+        ap.step(ap.t_s + 0.1)
+        if ap.truth.dropped["fence_breach"]:
+            return ap.truth.mode_changes[-1].t_s
+    raise AssertionError("no breach")
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+@pytest.mark.parametrize("world", [{}, {"fence": DIAMOND, "exclusions": [POND]}], ids=["bounds", "diamond and pond"])
+def test_the_fence_tested_within_its_slack_breaches_at_the_same_step_as_tested_every_step(flavour, world) -> None:
+    skipped, every = flying(flavour, world=world), flying(flavour, world=world)
+    assert _fly_north_until_breach(skipped, False) == _fly_north_until_breach(every, True)
+    assert skipped.vehicle.position == every.vehicle.position
+
+
+@pytest.mark.parametrize(("flavour", "action"), [("px4", "hold"), ("ardupilot", "rtl")])
+def test_a_smaller_fence_margin_breaches_at_the_next_physics_step(flavour, action) -> None:
+    """The slack of the last test is the parameters' of then: a vehicle standing 2 m beyond the bounds, inside
+    the margin's 5 m, breaches at once when the margin becomes 0, though it has not moved."""
+    ap = flying(flavour)  # the spawn is at x=50 of [0, 100]: the bounds end 50 m north, the fence 55 m
+    offboard(ap, 52.0, 0.0, -10.0)
+    for _ in range(250):
+        setpoint(ap, 52.0, 0.0, -10.0)
+        ap.step(ap.t_s + 0.1)
+    assert ap.truth.dropped["fence_breach"] == 0 and abs(ap.vehicle.north_m - 52.0) < 0.2
+    ap.params.set("SIM_FENCE_MARGIN", 0.0)
+    ap.step(ap.t_s + 0.01)
+    assert ap.truth.dropped["fence_breach"] == 1 and ap.phase == action
+
+
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_the_geofence_is_the_missions_inclusion_polygon_and_its_exclusion_zones(flavour) -> None:
     """Not the fence's bounding box: a target in the box's corner, outside the diamond, is refused; one inside

@@ -592,18 +592,43 @@ class Mission(_Strict):
         every inclusion and outside every exclusion (PX4:src/modules/navigator/geofence.cpp:
         checkPointAgainstPolygonCircle)."""
         x, y = float(point[0]), float(point[1])
+        inclusion, what, exclusions = self._geofence
+        if (d := inclusion.distance((x, y))) > margin_m:
+            return f"x={x:.6g} y={y:.6g} is {d:.2f} m outside the geofence ({what})"
+        for k, (zone, shape) in enumerate(zip(self.world.exclusions, exclusions, strict=True)):
+            if (d := shape.distance((x, y))) < -margin_m:
+                return f"x={x:.6g} y={y:.6g} is {-d:.2f} m inside exclusion zone {k} ({zone.type})"
+        return None
+
+    def geofence_slack_m(self, point: tuple[float, float], margin_m: float = 0.0) -> float:
+        """How far a point of the mission frame can move, any way, before it breaches the geofence by more than
+        margin_m (negative: it does now). Distances to shapes change no faster than the point moves, so a
+        test at 400 Hz can skip the tests within this distance of the last one and miss no breach."""
+        inclusion, _, exclusions = self._geofence
+        slack = margin_m - inclusion.distance(point)
+        for shape in exclusions:
+            slack = min(slack, shape.distance(point) + margin_m)
+        return slack
+
+    @property
+    def _geofence(self) -> tuple[geometry.Shape, str, list[geometry.Shape]]:
+        """The inclusion fence's shape and name, and the exclusion zones' shapes, built once for this world: the
+        sim tests its vehicle against them at every physics step (400 Hz), and a polygon costs ~25 us to build,
+        five times its distance test (paper-fig6 at --speedup max flew at 16x with them built per test, 21x
+        before fences). Kept beside the world they were built from, so a copy with another world (model_copy
+        copies the instance's dict) builds its own."""
+        cached = self.__dict__.get("_geofence_of")
+        if cached is not None and cached[0] is self.world:
+            return cached[1]
         if self.world.fence is not None:
             inclusion, what = fence_shape(self.world.fence), f"the fence {self.world.fence.type}"
         else:
             (x0, y0), (x1, y1) = self.world.bounds
             inclusion, what = geometry.Polygon(((x0, y0), (x1, y0), (x1, y1), (x0, y1)), "the bounds"), \
                 f"the world bounds {[[x0, y0], [x1, y1]]}"
-        if (d := inclusion.distance((x, y))) > margin_m:
-            return f"x={x:.6g} y={y:.6g} is {d:.2f} m outside the geofence ({what})"
-        for k, zone in enumerate(self.world.exclusions):
-            if (d := fence_shape(zone).distance((x, y))) < -margin_m:
-                return f"x={x:.6g} y={y:.6g} is {-d:.2f} m inside exclusion zone {k} ({zone.type})"
-        return None
+        built = inclusion, what, [fence_shape(zone) for zone in self.world.exclusions]
+        self.__dict__["_geofence_of"] = (self.world, built)  # as functools.cached_property keeps its value
+        return built
 
     def nearest_rally(self, point: tuple[float, float], limit_m: float = math.inf,
                       home_too: bool = True) -> RallyPoint | None:
