@@ -211,8 +211,8 @@ class Autopilot:
         self._text_t_s: dict[str, float] = {}  # a refusal's text -> when it was last sent
         self._fence_breached = False
         # the last full fence test that passed: (where, in the mission frame; how far from there no breach can
-        # be; the parameters' version then)
-        self._fence_clear: tuple[tuple[float, float], float, int] | None = None
+        # be; the parameters' version then; the ceiling then)
+        self._fence_clear: tuple[tuple[float, float], float, int, float] | None = None
         self._limits_version = -1  # the parameters' version the vehicle's limits were last read at
         self._next_sample_t_s = 0.0
         self._last_heartbeat: tuple[int, int, int] | None = None
@@ -536,11 +536,12 @@ class Autopilot:
         point = self.world.to_world(v.north_m, v.east_m)
         clear = self._fence_clear
         if (clear is not None and clear[2] == self.params.version and math.dist(point, clear[0]) < clear[1]
-                and -v.down_m <= self.ceiling_m):
+                and -v.down_m <= clear[3]):
             return None
         why = self.outside_fence(v.north_m, v.east_m, v.down_m)
         self._fence_clear = None if why is not None or not self.flavour.fence_enabled(self.params) else \
-            (point, self.mission.geofence_slack_m(point, self.params["SIM_FENCE_MARGIN"]), self.params.version)
+            (point, self.mission.geofence_slack_m(point, self.params["SIM_FENCE_MARGIN"]), self.params.version,
+             self.ceiling_m)
         return why
 
     def _fence(self, t: float) -> None:

@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING
 from companion.world import geometry
 from companion.world.mission import Mission
 
+COLLISION_SKIP_M = 1.0  # the most the 400 Hz collision test is skipped for after a clear one (see TrueWorld.collision)
+
 if TYPE_CHECKING:
     from .faults import SensorFaults
 
@@ -46,6 +48,7 @@ class TrueWorld:
         # the shapes near the vehicle, so a kilometre world costs what is near, not how many there are; the few
         # moving ones are asked where they are.
         self.scene = mission.scene(any_height=True, fences=False)
+        self._clear: tuple[tuple[float, float], float] | None = None  # see `collision`: (where, slack m)
 
     def to_world(self, north_m: float, east_m: float) -> tuple[float, float]:
         if self._to_world is not None:
@@ -58,10 +61,21 @@ class TrueWorld:
         top (`geometry.distance_3d`). Flying over one clears it by more than the radius; a descent onto its roof
         touches."""
         p = self.to_world(north_m, east_m)
+        clear = self._clear
+        if clear is not None and math.dist(p, clear[0]) < clear[1]:
+            return None  # no standing obstacle can be reached from the last test's point within its slack
         for shape in self.scene.near(p, self.radius_m, t_s):  # boxes within the radius: a cheap test first
             d = geometry.distance_3d(shape, p, altitude_m)
             if d <= self.radius_m:
+                self._clear = None
                 return Contact(shape.name, p, shape.distance(p))
+        if not self.scene.moving:
+            # the slack: how far the vehicle can go, any way and at any altitude, and touch nothing. The
+            # horizontal signed distance is never more than distance_3d, and a distance changes no faster
+            # than the point moves: the 400 Hz test is skipped within it, and no contact is missed
+            near = self.scene.near(p, self.radius_m + COLLISION_SKIP_M, t_s)
+            slack = min((shape.distance(p) for shape in near), default=math.inf) - self.radius_m
+            self._clear = (p, min(slack, COLLISION_SKIP_M)) if slack > 0.0 else None
         return None
 
     def scan(self, north_m: float, east_m: float, altitude_m: float, yaw_rad: float,

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import struct
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
@@ -622,3 +623,33 @@ def test_a_moving_obstacle_that_runs_into_a_hovering_vehicle_is_a_collision() ->
     (hit,) = ap.truth.collisions
     assert hit.obstacle == "cart" and 18.9 <= hit.t_s <= 19.1 and hit.speed_m_s < 0.1  # hovering, not flying into it
     assert abs(hit.x_m - 50.0) < 0.05 and abs(hit.y_m - 50.0) < 0.05
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_collision_test_skipped_within_its_slack_finds_every_contact_the_full_test_finds(seed) -> None:
+    """The 400 Hz collision test is skipped within the slack of the last clear one (sim/sensor.py): along a
+    random walk past, into and over obstacles with tops, at changing altitudes, it answers as the full test."""
+    from companion.sim.sensor import TrueWorld  # noqa: PLC0415
+
+    world = mission([{"type": "box", "min": [60, 45], "max": [64, 60], "height": 12.0},
+                     {"type": "circle", "center": [40, 40], "radius": 3.0, "height": 6.0},
+                     {"type": "polygon", "points": [[50, 62], [58, 70], [46, 72]]}])
+    skipping, full = TrueWorld(world), TrueWorld(world)
+    rng = np.random.default_rng(seed)
+    north, east, alt, heading, climb = 0.0, 0.0, 8.0, 0.3, 0.0
+    contacts = 0
+    for _ in range(20_000):  # 1/400 s steps at 6 m/s, turning every so often
+        if rng.random() < 0.01:  # a turn toward one of the obstacles (local north, east of its middle) or anywhere
+            to = [(12.0, 2.0), (-10.0, -10.0), (1.0, 18.0)][rng.integers(3)]
+            heading = (math.atan2(to[1] - east, to[0] - north) if rng.random() < 0.6
+                       else rng.uniform(0.0, 2.0 * math.pi))
+            climb = rng.uniform(-1.5, 1.5)
+        north, east = north + 0.015 * math.cos(heading), east + 0.015 * math.sin(heading)
+        alt = min(max(alt + climb / 400.0, 0.5), 15.0)
+        if not (-45.0 < north < 45.0 and -45.0 < east < 45.0):
+            heading += math.pi
+        full._clear = None  # the reference: the full test at every step
+        got, want = skipping.collision(north, east, alt, 0.0), full.collision(north, east, alt, 0.0)
+        assert got == want, (north, east, alt)
+        contacts += want is not None
+    assert contacts > 0  # the walk did touch something: the comparison covered contacts too
