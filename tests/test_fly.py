@@ -8,6 +8,7 @@ is. Each flight that writes a log is re-checked with `companion replay --check`,
 
 import asyncio
 import dataclasses
+import errno
 import json
 import math
 import re
@@ -783,6 +784,35 @@ async def test_a_mavsdk_port_taken_before_mavsdk_binds_it_is_picked_again(monkey
         taken.close()
     assert report.exit_code == 0 and report.reached, report.reason
     assert run.flight.relay.mavsdk_url.rsplit(":", 1)[1] not in map(str, taken.ports)
+
+
+@pytest.mark.flight
+def test_the_built_in_sims_port_cannot_be_taken_before_the_flight_binds_it(monkeypatch, tmp_path):
+    """Another socket that tries the port the flight will listen on, once the sim sends there and before the
+    flight's link binds it, finds it taken (the pick and the bind were apart: it could have had it, and the flight
+    would have ended at once, exit 2, 'cannot open udpin://...: Address already in use')."""
+    start, tried = SimShell.start, []
+
+    async def start_and_try_its_port(*args, **kwargs):
+        port = int(kwargs["out"][0].rsplit(":", 1)[1])
+        other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            other.bind(("127.0.0.1", port))
+            tried.append(other)  # taken: held for the whole flight, as another process would
+        except OSError as err:
+            other.close()
+            tried.append(err.errno)
+        return await start(*args, **kwargs)
+
+    monkeypatch.setattr(SimShell, "start", start_and_try_its_port)
+    try:
+        code = main(["fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "max", "-q",
+                     "--log", str(tmp_path / "f.tlog")])
+    finally:
+        for s in tried:
+            if isinstance(s, socket.socket):
+                s.close()
+    assert tried == [errno.EADDRINUSE] and code == 0
 
 
 @pytest.mark.flight

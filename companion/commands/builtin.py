@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import contextlib
 import math
-import socket
 from collections.abc import Awaitable, Callable
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
+from companion.link import udp
 from companion.sim.faults import FaultPlan
 from companion.world import geodesy
 from companion.world.mission import Faults, Home, Mission
@@ -39,10 +39,18 @@ async def fly_builtin(mission: Mission, options: FlyOptions, autopilot: str, spe
     faults: what the sim injects (default: the mission's own faults block); the sim gets the flight's signing key.
     prepare: run on the sim's link (MAVSDK syntax) before the flight opens it, returns the options to fly with
     (`fly --guard` uploads the mission there, on a session of its own)."""
+    port = udp.reserve("127.0.0.1")  # held bound until the flight's link takes it: nothing else can bind it first
+    try:
+        return await _fly_on(port, mission, options, autopilot, speedup, quiet, lockstep, faults, prepare, **sim)
+    finally:
+        udp.release("127.0.0.1", port)  # a flight that never opened its link (the guard's upload refused)
+
+
+async def _fly_on(port: int, mission: Mission, options: FlyOptions, autopilot: str, speedup: float, quiet: bool,
+                  lockstep: bool, faults: Faults | None, prepare: Prepare | None, **sim: Any) -> Flight:
     from companion.flight.shell import Flight  # noqa: PLC0415 - the asyncio shells: when a flight starts (cli.py)
     from companion.sim.shell import SimShell  # noqa: PLC0415 - as Flight
 
-    port = free_udp_port()
     shell = await SimShell.start(mission, autopilot, out=[f"udpout:127.0.0.1:{port}"], speedup=speedup,
                                  lockstep=lockstep, faults=FaultPlan(faults if faults is not None else mission.faults),
                                  signing_key=options.signing_key, **sim)
@@ -76,13 +84,6 @@ def vehicle_link(shell: SimShell) -> dict[str, Any]:
             "vehicle_setpoint_gaps_over_0_5_s": arrivals.gaps_over_0_5_s,
             "sim": {"rejected": stats["rejected"], "invalid": stats["invalid"], "lost_in": stats["lost_in"],
                     "setpoints_in": stats["setpoints"], "faults": stats["faults"]}}
-
-
-def free_udp_port() -> int:
-    """A UDP port of 127.0.0.1 free now (the system's pick), for the built-in sim's link."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def anchored(mission: Mission, autopilot: str) -> Mission:

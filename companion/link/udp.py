@@ -19,6 +19,28 @@ from collections.abc import Callable
 MAX_PER_TURN = 1024  # datagrams read per readiness at most: the other callbacks get their turn too
 RECEIVE_BUFFER_BYTES = 4 << 20
 
+# Ports picked for a link this process will open later, each held by a bound socket until `UdpEndpoint.open`
+# takes it (or `release` lets it go). A port picked and closed at once (the system's pick of a free one) can be
+# bound by any other socket before the link binds it: the built-in sim's, a test's next flight, another process.
+_reserved: dict[tuple[str, int], socket.socket] = {}
+
+
+def reserve(host: str) -> int:
+    """A UDP port of `host` free now, held bound for this process until a `UdpEndpoint.open` of (host, port) takes
+    the socket or `release` closes it."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((host, 0))
+    port = sock.getsockname()[1]
+    _reserved[host, port] = sock
+    return port
+
+
+def release(host: str, port: int) -> None:
+    """Let a reserved port go, if no link took it."""
+    sock = _reserved.pop((host, port), None)
+    if sock is not None:
+        sock.close()
+
 
 class UdpEndpoint:
     def __init__(self, sock: socket.socket, on_datagram: Callable[[bytes, tuple], None]):
@@ -29,13 +51,17 @@ class UdpEndpoint:
 
     @classmethod
     async def open(cls, local_addr: tuple[str, int], on_datagram: Callable[[bytes, tuple], None]) -> UdpEndpoint:
-        """Bind a UDP socket to local_addr (OSError if it cannot be) and read it on the running loop."""
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        """Bind a UDP socket to local_addr (OSError if it cannot be), or take the one `reserve` holds bound there,
+        and read it on the running loop."""
+        sock = _reserved.pop((local_addr[0], local_addr[1]), None)
+        bound = sock is not None
+        sock = sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
             sock.setblocking(False)
-            sock.bind(local_addr)
+            if not bound:
+                sock.bind(local_addr)
         except OSError:
             sock.close()
             raise
