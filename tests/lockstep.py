@@ -22,8 +22,9 @@ async def fly_against_the_sim(mission: Mission, flavour: str, log: Path, mission
     sim = await SimShell.start(sim_mission or mission, flavour, out=[f"udpout:127.0.0.1:{port}"], speedup=speedup,
                                lockstep=True, arm_delay_s=1.0, **sim_core)
     try:
-        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, echo=False,
-                             machine=MachineOptions(where="the built-in sim"), log=log, mission_file=mission_file)
+        options = FlyOptions(url=f"udpin://127.0.0.1:{port}", speedup=None, lockstep=True, inline_machine=True,
+                             echo=False, machine=MachineOptions(where="the built-in sim"), log=log,
+                             mission_file=mission_file)  # as fly_builtin flies the built-in sim
         flight = Flight(mission, options)
         code = await asyncio.wait_for(flight.run(), timeout_s)
     finally:

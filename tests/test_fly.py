@@ -44,7 +44,7 @@ class Run:
         self.log = tmp_path / f"{name}.tlog" if tmp_path else None
         self.lockstep = lockstep
         self.options = FlyOptions(url=f"udpin://127.0.0.1:{self.port}", speedup=None if lockstep else SPEEDUP,
-                                  lockstep=lockstep, echo=False,
+                                  lockstep=lockstep, inline_machine=lockstep, echo=False,  # as fly_builtin
                                   machine=MachineOptions(where="the built-in sim", **machine), log=self.log,
                                   mission_file=str(MISSIONS / f"{name}.json"))
         self.sim = self.flight = self.task = None

@@ -62,7 +62,7 @@ async def _fly_on(port: int, mission: Mission, options: FlyOptions, autopilot: s
     failure: Exception | None = None
     try:
         fly = replace(options, url=f"udpin://127.0.0.1:{port}", speedup=None if lockstep else speedup,
-                      lockstep=lockstep, vehicle_link=lambda: vehicle_link(shell))
+                      lockstep=lockstep, inline_machine=lockstep, vehicle_link=lambda: vehicle_link(shell))
         if prepare is not None:
             fly = await prepare(fly.url, fly)
         flight = Flight(mission, fly)

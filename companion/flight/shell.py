@@ -92,6 +92,11 @@ class FlyOptions:
     # the vehicle steps on only once we answered its last position (the built-in sim in lockstep): its clock runs
     # on at 1x between frames, the pace of its wall-clock guard, and the report gives the speed measured
     lockstep: bool = False
+    # the machine's batches on the event loop's own thread instead of a thread of its own: only for the built-in
+    # sim in lockstep, which runs on this loop and waits for the answer anyway. The thread keeps the loop free to
+    # stream setpoints while a long plan runs (a real vehicle, an external sim); here it is a hand-off each way a
+    # batch, ~12 % of a paper-fig6 flight's wall time at --speedup max
+    inline_machine: bool = False
     mission_file: str | None = None
     log: Path | None = None
     report: Path | None = None
@@ -103,8 +108,8 @@ class FlyOptions:
     signing_key: bytes | None = field(default=None, repr=False)  # MAVLink 2 signing (link.py); never printed
     # what the vehicle saw of the link (the built-in sim's record: setpoint arrivals, frames refused), for the report
     vehicle_link: Callable[[], dict[str, Any]] | None = field(default=None, repr=False)
-    # called with the machine after each batch of inputs, on the machine's thread (the live view, companion/view/);
-    # it must return at once and never raise
+    # called with the machine after each batch of inputs, on the thread that drives it (the machine's, or the
+    # loop's with inline_machine; the live view, companion/view/); it must return at once and never raise
     observer: Callable[[FlightMachine], None] | None = None
     # --guard: the mission the vehicle holds, as the guard reads it (guard.py's steps); the autopilot flies it
     guarded: list[MissionStep] | None = None
@@ -277,7 +282,8 @@ class Flight:
             while not queue.empty():
                 batch.append(queue.get_nowait())
             try:
-                actions = await loop.run_in_executor(self._executor, self._feed, batch)
+                actions = (self._feed(batch) if self.options.inline_machine
+                           else await loop.run_in_executor(self._executor, self._feed, batch))
             except Exception as err:  # a bug in the logic: never leave a zombie setpoint stream behind
                 await self._logic_died(err)
                 return
@@ -288,7 +294,11 @@ class Flight:
         """On the machine's thread: every frame and input in order (each frame's vehicle time was taken on
         arrival, by the relay: `VehicleClock.observe` then `.now` at its wall time, as replay does)."""
         t0 = time.perf_counter()
-        out = self.drive.feed_batch(batch, lambda sp: self._loop.call_soon_threadsafe(self._send_answer, sp))
+        # each answer goes out as it is computed, before the batch's actions (a mode switch to OFFBOARD needs the
+        # setpoints that come before it): from the machine's thread through the loop, inline at once
+        answer = self._send_answer if self.options.inline_machine else \
+            lambda sp: self._loop.call_soon_threadsafe(self._send_answer, sp)
+        out = self.drive.feed_batch(batch, answer)
         self.planning_s += time.perf_counter() - t0
         if self.options.observer is not None:
             self.options.observer(self.machine)
