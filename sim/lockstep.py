@@ -19,6 +19,10 @@ Rules, in vehicle time unless said:
   does the gate wait on answers. Before that (discovery, arming and take-off are MAVSDK commands, which
   answer no position) and after it (landing, RTL, a failsafe's hold) nothing paces the sim but the wall
   clock, at `free_speedup` (a finite pace: MAVSDK's commands and retries run on the wall clock).
+- The autopilot's own take-off and landing (TAKEOFF; LAND, then landed until it disarms) run as fast as the
+  machine allows (capped by `speedup`): nothing waits on the wall clock there. The command was answered when the
+  autopilot entered the phase, and the companion waits for the altitude, the touchdown and the disarm in vehicle
+  time. At the free pace they were half the wall time of a paper-fig6 flight at --speedup max.
 - On the ground and armed the pace is 1x: PX4 disarms 10 s after an arming without a take-off, and the
   take-off is a MAVSDK call on the wall clock (a parameter set, then a command, each with ~0.5 s
   timeouts and retries); at 1x a stall of the companion's machine costs no flight. It lasts one
@@ -107,15 +111,21 @@ class Lockstep:
         return self.in_control(t_s, offboard) and not self.answered
 
     def target(self, t_s: float, wall_s: float, offboard: bool, armed_on_ground: bool = False,
-               slow: bool = False) -> float:
+               slow: bool = False, manoeuvre: bool = False) -> float:
         """The vehicle time the sim may advance to at wall_s (t_s: where it is now). slow: the wall's pace (1x)
-        whatever else (the companion hears nothing of the vehicle: its clock runs on at 1x, as for a real one)."""
+        whatever else (the companion hears nothing of the vehicle: its clock runs on at 1x, as for a real one).
+        manoeuvre: the autopilot takes off or lands by itself (see the module docstring)."""
         if slow and not self.waiting(t_s, offboard):
             self._tripped = False
             return self._paced(t_s, wall_s, 1.0)
         if not self.waiting(t_s, offboard):
             self._tripped = False
             if not self.in_control(t_s, offboard):
+                if manoeuvre and not armed_on_ground:
+                    if math.isinf(self.speedup):
+                        self._anchor = None
+                        return math.inf
+                    return self._paced(t_s, wall_s, self.speedup)
                 return self._paced(t_s, wall_s, 1.0 if armed_on_ground else min(self.speedup, self.free_speedup))
             if math.isinf(self.speedup):
                 self._anchor = None

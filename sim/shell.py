@@ -60,6 +60,8 @@ log = logging.getLogger("sim")
 MAVSDK_RESEND_S = 0.05  # MAVSDK's offboard resend period, wall clock
 MAX_STEP_S = 0.25  # simulated seconds per tick at most (or 5 ticks' worth); beyond that the clock slips
 DEAF_S = 0.2  # lockstep, link faults on: no position delivered for this long (vehicle s) and the sim runs at 1x
+# lockstep: the autopilot's own take-off and landing, run as fast as the machine allows (sim/lockstep.py)
+OWN_MANOEUVRES = (AutopilotState.TAKEOFF, AutopilotState.LAND, AutopilotState.LANDED)
 
 
 DATAGRAM_BYTES = 1200  # frames joined into one datagram up to this size (below any MTU: no IP fragments)
@@ -449,7 +451,7 @@ class SimShell:
         silenced = ap.faults.link_active or ap.faults.injected.mavlink_signal_off
         deaf = silenced and ap.t_s - self._delivered_t_s > DEAF_S
         target = gate.target(ap.t_s, wall_s, offboard, armed_on_ground=ap.phase is AutopilotState.ARMED,
-                             slow=ap.rebooting or deaf)
+                             slow=ap.rebooting or deaf, manoeuvre=ap.phase in OWN_MANOEUVRES)
         # never hold the loop for long (the sockets wait), and stop at the step that sends the next position:
         # in control, that position must be answered before the sim steps on; and at the next late datagram
         end = min(target, ap.t_s + MAX_STEP_S)

@@ -8,6 +8,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from companion.link.codec import codec, encode
 from companion.sim.autopilot import Autopilot
+from companion.sim.flavour import AutopilotState
 from companion.sim.lockstep import Lockstep
 from companion.sim.shell import SimShell
 from companion.world.mission import parse_mission
@@ -105,6 +106,35 @@ def test_a_numeric_speedup_caps_the_free_pace_too():
     gate = Lockstep(speedup=5.0, free_speedup=20.0)
     gate.target(0.0, 0.0, offboard=False)
     assert gate.target(0.0, 0.01, offboard=False) == pytest.approx(0.05)
+
+
+def test_the_autopilots_own_take_off_and_landing_run_as_fast_as_the_machine_allows_within_a_cap():
+    gate = Lockstep(speedup=math.inf, free_speedup=20.0)
+    assert gate.target(3.0, 10.0, offboard=False, manoeuvre=True) == math.inf  # the shell steps on at once
+    capped = Lockstep(speedup=5.0, free_speedup=20.0)
+    capped.target(3.0, 10.0, offboard=False, manoeuvre=True)
+    assert capped.target(3.0, 10.04, offboard=False, manoeuvre=True) == pytest.approx(3.2)
+    # armed on the ground (a take-off asked, not begun) and the wall's pace (a blackout) still win
+    assert gate.target(3.0, 10.0, offboard=False, armed_on_ground=True, manoeuvre=True) == pytest.approx(3.0)
+    assert gate.target(3.0, 10.1, offboard=False, slow=True, manoeuvre=True) == pytest.approx(3.1)
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+async def test_the_sim_asks_the_gate_for_the_unbounded_pace_in_take_off_and_landing_only(flavour):
+    """The shell's wiring, socket-free: the gate hears manoeuvre in TAKEOFF, LAND and LANDED, and in no other
+    phase, and the shell then steps its whole step cap in one go."""
+    mission = parse_mission({"name": "t", "start": [50, 50], "waypoints": [[90, 50]], "altitude": 5.0,
+                             "world": {"bounds": [[0, 0], [100, 100]], "obstacles": []}})
+    shell = SimShell(Autopilot(mission, flavour, arm_delay_s=0.0), speedup=math.inf, lockstep=True)
+    asked, real = [], shell.lockstep.target
+    shell.lockstep.target = lambda *a, **kw: asked.append(kw["manoeuvre"]) or real(*a, **kw)
+    for phase in AutopilotState:
+        shell.autopilot.phase, before = phase, shell.autopilot.t_s
+        target = shell._advance(0.0)
+        own = phase in (AutopilotState.TAKEOFF, AutopilotState.LAND, AutopilotState.LANDED)
+        assert asked[-1] is own, phase
+        if own:
+            assert target == math.inf and shell.autopilot.t_s == pytest.approx(before + 0.25), phase
 
 
 def test_offboard_without_setpoints_is_not_control():
