@@ -16,13 +16,17 @@ and asks it how far the sim may advance now.
 
 Rules, in vehicle time unless said:
 - In control: the autopilot is in OFFBOARD (GUIDED) and setpoints came within STREAMING_S. Only then
-  does the gate wait on answers. Before that (discovery, arming and take-off are MAVSDK commands, which
-  answer no position) and after it (landing, RTL, a failsafe's hold) nothing paces the sim but the wall
-  clock, at `free_speedup` (a finite pace: MAVSDK's commands and retries run on the wall clock).
+  does the gate wait on answers. Before that (discovery, arming and the take-off's command are MAVSDK calls,
+  which answer no position) and after it (RTL, a failsafe's hold) nothing paces the sim but the wall clock, at
+  `free_speedup` (a finite pace: MAVSDK's commands and retries run on the wall clock).
 - The autopilot's own take-off and landing (TAKEOFF; LAND, then landed until it disarms) run as fast as the
   machine allows (capped by `speedup`): nothing waits on the wall clock there. The command was answered when the
   autopilot entered the phase, and the companion waits for the altitude, the touchdown and the disarm in vehicle
-  time. At the free pace they were half the wall time of a paper-fig6 flight at --speedup max.
+  time. Each ends by itself in vehicle time (the altitude reached, the disarm), so a command whose answer was
+  lost, sent again by MAVSDK on the wall clock, finds the vehicle holding at the free pace, as before. (PX4 with
+  COM_DISARM_LAND -1 stays landed and armed: the companion's wait for the disarm then times out in vehicle time
+  as before, sooner on the wall clock.) At the free pace the two were half the wall time of a paper-fig6 flight
+  at --speedup max.
 - On the ground and armed the pace is 1x: PX4 disarms 10 s after an arming without a take-off, and the
   take-off is a MAVSDK call on the wall clock (a parameter set, then a command, each with ~0.5 s
   timeouts and retries); at 1x a stall of the companion's machine costs no flight. It lasts one
