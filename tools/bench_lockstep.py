@@ -12,8 +12,9 @@ its log, as `companion fly` does by default, and the figures come from its repor
 - in control: the same over the stretch the companion streams setpoints (first to last setpoint sent, vehicle
   time from their tags): the lockstep proper, where the sim waits for each answer;
 - free: the rest (discovery, arming, take-off, landing): the sim paces itself there (sim/lockstep.py's
-  FREE_SPEEDUP, 1x while armed on the ground), so it bounds the whole flight's speedup whatever the lockstep
-  does: "ceiling" is the speedup the flight would reach if the stretch in control took no wall time at all;
+  FREE_SPEEDUP for discovery and arming, 1x while armed on the ground, unpaced for the autopilot's own take-off
+  and landing), so it bounds the whole flight's speedup whatever the lockstep does: "ceiling" is the speedup the
+  flight would reach if the stretch in control took no wall time at all;
 - wall ms a step: the stretch in control's wall time over the setpoints sent in it (one a position answered);
 - CPU: user + system seconds of the flight's process (the companion and the sim inside it; mavsdk_server too
   when it is reaped), start-up included; CPU / wall: of one core, over the process's whole life.
