@@ -291,8 +291,9 @@ class Flight:
         self._done.set()
 
     def _feed(self, batch: list) -> list[Out]:
-        """On the machine's thread: every frame and input in order (each frame's vehicle time was taken on
-        arrival, by the relay: `VehicleClock.observe` then `.now` at its wall time, as replay does)."""
+        """On the machine's thread (the loop's with inline_machine): every frame and input in order (each frame's
+        vehicle time was taken on arrival, by the relay: `VehicleClock.observe` then `.now` at its wall time, as
+        replay does)."""
         t0 = time.perf_counter()
         # each answer goes out as it is computed, before the batch's actions (a mode switch to OFFBOARD needs the
         # setpoints that come before it): from the machine's thread through the loop, inline at once
