@@ -283,6 +283,16 @@ def fenced(**extra):
         "exclusions": [{"type": "circle", "center": [50, 80], "radius": 10}]}})
 
 
+def test_a_copy_with_another_world_is_tested_against_its_own_fence_and_equals_a_fresh_mission():
+    """The fence's shapes are kept with the world they were built from (Mission._geofence): a copy with other
+    exclusions is tested against them, not the first mission's, and keeping them changes no comparison."""
+    m = fenced()
+    assert m.geofence_breach((50, 75)) is not None  # the shapes are built and kept now
+    dry = m.model_copy(update={"world": m.world.model_copy(update={"exclusions": []})})
+    assert dry.geofence_breach((50, 75)) is None and m.geofence_breach((50, 75)) is not None
+    assert m == fenced() and m.geofence_slack_m((50, 50)) == pytest.approx(20.0)  # 30 m to the pond's edge
+
+
 def test_the_geofence_is_the_inclusion_polygon_and_the_exclusion_zones_as_the_autopilots_test_them():
     m = fenced()
     assert m.world.bounds == ((0, 0), (100, 100))
