@@ -14,3 +14,4 @@ class ExitCode(enum.IntEnum):
     BAD_INPUT = 2  # the command line or an input file is wrong; nothing was flown
     SIM_FAILED = 3  # the built-in sim could not start or failed under the flight
     INTERRUPTED = 130  # Ctrl-C (128 + SIGINT), as shells report it
+    TERMINATED = 143  # SIGTERM (128 + 15): `kill`, systemd's or docker's stop; the flight ends as after Ctrl-C

@@ -1,6 +1,7 @@
 """The flight machine without sockets: every phase, every ending, fed events by a scripted vehicle."""
 
 import math
+import signal
 
 import pytest
 from pymavlink import mavutil
@@ -768,6 +769,34 @@ def test_ctrl_c_in_flight_then_landed_is_interrupted_and_landed():
     assert (e.phase, e.exit_code, e.vehicle) == (Phase.INTERRUPTED, ExitCode.INTERRUPTED, "landed and disarmed")
 
 
+def test_sigterm_in_flight_lands_as_ctrl_c_does_and_ends_143_naming_it():
+    v = Vehicle()
+    v.offboard()
+    v.fly_step()
+    v.event(Interrupt, 0.0, signal.SIGTERM)
+    assert v.phase is Phase.LANDING and v.runs()[-1] is Action.LAND
+    v.done(Action.LAND)
+    v.land()
+    e = v.machine.ending
+    assert (e.phase, e.exit_code, e.vehicle) == (Phase.INTERRUPTED, ExitCode.TERMINATED, "landed and disarmed")
+    assert e.reason == "interrupted (SIGTERM)"
+
+
+def test_sigterm_on_the_ground_and_a_second_stop_while_landing_name_the_newest_signal():
+    v = Vehicle()
+    v.connect()
+    v.event(Interrupt, 0.0, signal.SIGTERM)
+    e = v.machine.ending
+    assert (e.exit_code, e.reason) == (ExitCode.TERMINATED, "interrupted (SIGTERM) before take-off")
+    v = Vehicle()
+    v.offboard()
+    v.event(Interrupt)  # Ctrl-C, then SIGTERM (a service manager's stop) while landing
+    v.event(Interrupt, 0.1, signal.SIGTERM)
+    e = v.machine.ending
+    assert (e.exit_code, e.reason) == (ExitCode.TERMINATED, "interrupted (SIGTERM) again while landing")
+    assert e.vehicle == "still landing under the autopilot's control"
+
+
 def test_stdout_closed_changes_nothing_but_the_record():
     v = Vehicle()
     v.offboard()
@@ -808,7 +837,11 @@ def test_setpoints_sent_to_a_silent_vehicle_do_not_count_in_the_rate():
 
 
 def test_every_journal_item_round_trips_through_a_log_record():
-    for item in (Tick(1.25), Interrupt(2.5), OutputClosed(3.0), ActionDone(4.0, Action.LAND, Outcome.DENIED)):
+    for item in (Tick(1.25), Interrupt(2.5), Interrupt(2.75, signal.SIGTERM), OutputClosed(3.0),
+                 ActionDone(4.0, Action.LAND, Outcome.DENIED)):
         assert journal.decode(wire(journal.encode(item, item.t_s))) == item
+    # the logs of before SIGTERM was handled wrote 0 for Ctrl-C; a signal the shell never journals is no record
+    assert journal.decode(wire(M.MAVLink_named_value_int_message(2500, b"interrupt", 0))) == Interrupt(2.5)
+    assert journal.decode(wire(M.MAVLink_named_value_int_message(2500, b"interrupt", 9))) is None
     assert journal.decode(wire(journal.encode(Run(Action.ARM), 5.0))) == Run(Action.ARM)
     assert journal.decode(timed(5)) is None

@@ -11,7 +11,9 @@ import dataclasses
 import errno
 import json
 import math
+import os
 import re
+import select
 import signal
 import socket
 import subprocess
@@ -551,9 +553,56 @@ def test_ctrl_c_in_flight_holds_lands_and_exits_130(tmp_path):
     rest, err = proc.communicate(timeout=120)
     out = "".join(lines) + rest
     assert proc.returncode == 130, out + err
-    assert "interrupted: holding, then landing" in out and "INTERRUPTED - interrupted (Ctrl-C)" in out
+    assert "interrupted (Ctrl-C): holding, then landing" in out and "INTERRUPTED - interrupted (Ctrl-C)" in out
     assert "vehicle: landed and disarmed" in out and "Traceback" not in out + err
     assert main(["replay", str(tmp_path / "f.tlog"), "--check"]) == 0
+
+
+@pytest.mark.flight
+def test_sigterm_in_flight_lands_like_ctrl_c_writes_the_report_and_exits_143(tmp_path):
+    """`kill`, systemd's or docker's stop: the vehicle is landed, never left mid-air with its setpoints gone."""
+    proc = companion("fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "5", "--log", "f.tlog",
+                     "--report", "r.json", cwd=tmp_path)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if "offboard control in" in line:
+            proc.send_signal(signal.SIGTERM)
+            break
+    rest, err = proc.communicate(timeout=120)
+    out = "".join(lines) + rest
+    assert proc.returncode == 143, out + err
+    assert "interrupted (SIGTERM): holding, then landing" in out and "INTERRUPTED - interrupted (SIGTERM)" in out
+    assert "vehicle: landed and disarmed" in out and "Traceback" not in out + err
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert (report["ending"], report["exit_code"], report["reason"]) == ("interrupted", 143, "interrupted (SIGTERM)")
+    assert main(["replay", str(tmp_path / "f.tlog"), "--check"]) == 0  # the journal names the signal
+
+
+@pytest.mark.flight
+def test_a_terminal_that_hangs_up_leaves_the_flight_flying_to_its_end(tmp_path):
+    """SIGHUP (an ssh session dropped): the terminal is gone, not the pilot's intent. Its default would kill the
+    process mid-air; the flight goes on silently, lands as the mission says, and the report is written."""
+    import pty  # noqa: PLC0415 - POSIX only, as the test
+
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "companion.commands.cli", "fly", str(MISSIONS / "paper-fig6.json"),
+                             "--speedup", "5", "--no-log", "--report", "r.json"], cwd=tmp_path, stdin=slave,
+                            stdout=slave, stderr=slave, start_new_session=True)
+    os.close(slave)
+    seen = b""
+    try:
+        while b"offboard control in" not in seen:
+            ready, _, _ = select.select([master], [], [], 120)
+            assert ready, seen.decode(errors="replace")
+            seen += os.read(master, 4096)
+    finally:
+        os.close(master)  # the terminal is gone: a write to it now fails (EIO)
+    proc.send_signal(signal.SIGHUP)
+    assert proc.wait(timeout=300) == 0
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert (report["ending"], report["reached"], report["vehicle_state"]) == ("finished", True, "landed and disarmed")
+    assert report["output_closed"] is not None
 
 
 @pytest.mark.flight

@@ -5,6 +5,7 @@ Socket-free; time is the vehicle's (0.1 s steps, the sensor's 10 Hz)."""
 from __future__ import annotations
 
 import math
+import signal
 from types import SimpleNamespace
 
 import pytest
@@ -466,7 +467,7 @@ def test_a_lost_link_ends_as_in_fly_saying_what_the_vehicle_was_last_seen_doing(
     assert e.phase is Phase.LINK_LOST and "flying its mission" in e.vehicle and "unguarded" in e.vehicle
 
 
-def test_ctrl_c_while_guarding_leaves_the_mission_flying_and_during_a_takeover_holds_if_still_blocked():
+def test_ctrl_c_while_guarding_leaves_the_mission_flying_and_sigterm_during_a_takeover_holds_if_still_blocked():
     v = GuardedVehicle(*box_mission())
     v.to_guarding()
     v.step()
@@ -476,9 +477,10 @@ def test_ctrl_c_while_guarding_leaves_the_mission_flying_and_during_a_takeover_h
     w = GuardedVehicle(*box_mission())
     w.to_guarding()
     w.fly_until(lambda: w.phase is Phase.AVOIDING)
-    w.event(Interrupt)  # the box still blocks the mission's path: the autopilot's hold, not the mission
+    w.event(Interrupt, 0.0, signal.SIGTERM)  # the box still blocks the mission's path: the autopilot's hold
     e = w.machine.ending
     assert e.phase is Phase.INTERRUPTED and "blocks the mission's path" in e.vehicle and w.runs()[-1] is Action.HOLD
+    assert (e.exit_code, e.reason) == (ExitCode.TERMINATED, "interrupted (SIGTERM) while guarding")
     assert not [c for c in w.commands() if c.command == M.MAV_CMD_DO_SET_MISSION_CURRENT]
 
 

@@ -1,4 +1,5 @@
-"""`companion`: the command line. Exit codes: 0 success, 1 mission failed, 2 bad input, 130 Ctrl-C.
+"""`companion`: the command line. Exit codes: 0 success, 1 mission failed, 2 bad input, 130 Ctrl-C, 143 SIGTERM
+(a flight ends as after Ctrl-C).
 
 Only the dispatcher: each command is a module of commands/ with add_parser(sub) and run(args), listed in
 COMMANDS by name. Only the module of the command the line names is imported (each declares its own flags), so

@@ -7,7 +7,7 @@ link id 2 in the timestamp (0 is received, 3 is sent; 2 is the companion's own j
 
     name         value                          time_boot_ms
     tick         0                              the event's vehicle time, ms
-    interrupt    0
+    interrupt    the signal (2 Ctrl-C, 15 SIGTERM; 0 in older logs: Ctrl-C)
     out_closed   0
     run          Action                         (what the machine asked MAVSDK to do)
     done         Action * 16 + Outcome
@@ -17,6 +17,8 @@ time_boot_ms, so a replay hands the machine exactly the time the flight did.
 """
 
 from __future__ import annotations
+
+import signal
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -34,7 +36,7 @@ def encode(item: Event | Run, t_s: float) -> mavlink.MAVLink_named_value_int_mes
     if isinstance(item, Tick):
         name, value = "tick", 0
     elif isinstance(item, Interrupt):
-        name, value = "interrupt", 0
+        name, value = "interrupt", int(item.signum)
     elif isinstance(item, OutputClosed):
         name, value = "out_closed", 0
     elif isinstance(item, ActionDone):
@@ -57,7 +59,8 @@ def decode(msg) -> Event | Run | None:
         if name == "tick":
             return Tick(t_s)
         if name == "interrupt":
-            return Interrupt(t_s)
+            signum = msg.value or signal.SIGINT
+            return Interrupt(t_s, signum) if signum in (signal.SIGINT, signal.SIGTERM) else None
         if name == "out_closed":
             return OutputClosed(t_s)
         if name == "done":

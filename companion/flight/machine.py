@@ -167,6 +167,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         self._ready_setpoints = 0
         self._hold_at: tuple[float, float] | None = None
         self._landing_for: Landing | None = None
+        self._interrupt: Interrupt | None = None  # the newest stop asked (Ctrl-C, SIGTERM): its name and exit code
         self._hold_accepted = False
         self._position_t: float | None = None  # when the newest valid position arrived (our time line)
         self._position_lost = False
@@ -254,9 +255,12 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         v, cause = self.vehicle, self._landing_for.why if self._landing_for else None
         facts = {"mode": v.mode, "altitude_m": v.altitude_m, "landed": LANDED if v.flew else ON_GROUND,
                  "armed": "armed" if v.armed else "disarmed",
-                 "cause": cause, "then": f"{cause}; then " if cause else "", **facts}
+                 "cause": cause, "then": f"{cause}; then " if cause else "",
+                 "by": self._interrupt.by if self._interrupt else "Ctrl-C", **facts}
         reason = cause if text.cause_first and cause else text.reason and text.reason.format(**facts)
         vehicle, code, phase = text.vehicle.format(**facts), facts.get("code", text.code), self.phase
+        if code is ExitCode.INTERRUPTED and self._interrupt is not None:
+            code = self._interrupt.code  # 130 after Ctrl-C, 143 after SIGTERM
         if phase is P.FINISHED and code == ExitCode.OK and (short := self.record.shortfall(self.mission)) is not None:
             reason, code = short, ExitCode.FAILED
         self.ending = Ending(phase, reason, vehicle, code)
@@ -274,12 +278,14 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         self._go(T.FAULT, t)
 
     def _on_interrupt(self, e: Interrupt, t: float) -> None:
+        self._interrupt = e
         if self.phase in GUARDED:
             self._interrupt_guarding(t)
             return
         if TRANSITIONS.get((self.phase, T.INTERRUPT)) is P.LANDING:
-            self._land_for(Landing(T.LANDED_AFTER_INTERRUPT, "interrupted (Ctrl-C)"),
-                           "interrupted: holding, then landing (Ctrl-C again leaves the landing to the autopilot)")
+            self._land_for(Landing(T.LANDED_AFTER_INTERRUPT, f"interrupted ({e.by})"),
+                           f"interrupted ({e.by}): holding, then landing (Ctrl-C or SIGTERM again leaves the "
+                           "landing to the autopilot)")
         self._go(T.INTERRUPT, t)
 
     def _land_for(self, landing: Landing, say: str) -> None:

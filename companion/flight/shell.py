@@ -204,8 +204,9 @@ class Flight:
             return ExitCode.BAD_INPUT
         self._write_sidecar()
         loop = asyncio.get_running_loop()
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(signal.SIGINT, lambda: self._input(Interrupt))
+        for signum, handler in self._signal_handlers().items():
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(signum, handler)
         switch = sys.getswitchinterval()
         # A* runs on the machine's thread in pure Python: hand the GIL back to the event loop (which reads the
         # vehicle and streams the setpoints) every millisecond, not every 5 ms
@@ -217,8 +218,9 @@ class Flight:
             return ExitCode.FAILED
         finally:
             sys.setswitchinterval(switch)
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.remove_signal_handler(signal.SIGINT)
+            for signum in self._signal_handlers():
+                with contextlib.suppress(NotImplementedError, RuntimeError):
+                    loop.remove_signal_handler(signum)
             await self._shutdown(writer)
         return self._finish()
 
@@ -264,6 +266,28 @@ class Flight:
                 self.relay.pick_mavsdk_port()
 
     # -- inputs -------------------------------------------------------------------------------------
+
+    def _signal_handlers(self) -> dict[int, Callable[[], None]]:
+        """What each signal does in flight. Ctrl-C and SIGTERM (`kill`, systemd's or docker's stop) ask the flight
+        to stop: it holds and lands, or hands the guarded mission back, then ends (130, 143). SIGHUP (the terminal
+        hung up: an ssh session dropped) stops nothing: the terminal is gone, not the pilot's intent, so the flight
+        goes on silently to its end as with a closed stdout; output to a file or a pipe goes on."""
+        handlers = {signal.SIGINT: lambda: self._input(Interrupt),
+                    signal.SIGTERM: lambda: self._input(lambda t: Interrupt(t, signal.SIGTERM))}
+        if hasattr(signal, "SIGHUP"):
+            handlers[signal.SIGHUP] = self._hung_up
+        return handlers
+
+    def _hung_up(self) -> None:
+        """SIGHUP: writes to the gone terminal would fail (EIO) or block; they go to /dev/null from now on."""
+        with contextlib.suppress(OSError, ValueError):
+            if os.isatty(sys.stderr.fileno()):
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, sys.stderr.fileno())
+                os.close(devnull)
+        with contextlib.suppress(OSError, ValueError):
+            if not self._stdout_closed and os.isatty(sys.stdout.fileno()):
+                self._output_closed()
 
     def _input(self, make: Callable[[float], Event]) -> None:
         """A shell input for the machine, stamped with the vehicle's time now, logged and queued."""

@@ -26,7 +26,7 @@ and, guarding a mission someone else started (`companion guard`: the companion n
 and the endings, each with what the vehicle is doing then (`ENDING_TEXTS`, by phase and trigger):
 
     any phase, airborne: a fault (timeout, no progress, planner failed, refusal) --> LANDING, then FAILED
-    any phase: Ctrl-C --> INTERRUPTED (on the ground) or LANDING, then INTERRUPTED; a second Ctrl-C
+    any phase: Ctrl-C or SIGTERM --> INTERRUPTED (on the ground) or LANDING, then INTERRUPTED; a second one
                while landing --> INTERRUPTED, the autopilot landing on its own
     FLYING / HOLDING: a mode the companion did not ask for --> HANDED_OVER
     GUARDING and a takeover: a mode the companion did not ask for --> HANDED_OVER (streaming stops at once)
@@ -43,6 +43,7 @@ and the endings, each with what the vehicle is doing then (`ENDING_TEXTS`, by ph
 from __future__ import annotations
 
 import enum
+import signal
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple
@@ -111,14 +112,14 @@ class Trigger(enum.Enum):
     HOLD_OK = "hold accepted"
     DISARMED = "disarmed"
     LANDED_AFTER_FAULT = "disarmed after the companion's own landing"
-    LANDED_AFTER_INTERRUPT = "disarmed after the landing Ctrl-C asked for"
+    LANDED_AFTER_INTERRUPT = "disarmed after the landing Ctrl-C or SIGTERM asked for"
     FAULT = "a fault: the companion lands the vehicle (on the ground, or while landing: the flight ends)"
     FOREIGN_MODE = "a mode the companion did not ask for"
     FAILSAFE = "the vehicle's failsafe took it after a silence of the link"
     FELL = "disarmed in the air"
     LINK_LOST = "nothing from the vehicle"
     REBOOTED = "the autopilot rebooted"
-    INTERRUPT = "Ctrl-C"
+    INTERRUPT = "Ctrl-C or SIGTERM"
     GUARD = "at the mission altitude, guarding the autopilot's mission"
     BLOCKED = "the mission's path is blocked ahead"
     REJOINED = "past the obstacle, the mission's path clear"
@@ -229,12 +230,12 @@ ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
     (P.LANDING, T.LANDED_AFTER_INTERRUPT): EndingText("{cause}", "{landed}", ExitCode.INTERRUPTED),
     (P.LANDING, T.FAULT): EndingText("{then}{why}", "under the autopilot's control (its own failsafe once the "
                                      "setpoints stop)"),
-    (P.LANDING, T.INTERRUPT): EndingText("interrupted (Ctrl-C) again while landing",
+    (P.LANDING, T.INTERRUPT): EndingText("interrupted ({by}) again while landing",
                                          "still landing under the autopilot's control", ExitCode.INTERRUPTED),
     (P.LANDING, T.FELL): EndingText("the vehicle disarmed {altitude_m:.1f} m above the ground (a collision, a kill "
                                     "switch or a failsafe)", DISARMED_UP, cause_first=True),
     **{(p, T.FAULT): EndingText("{why}", ON_GROUND) for p in GROUND},
-    **{(p, T.INTERRUPT): EndingText("interrupted (Ctrl-C) before take-off", ON_GROUND, ExitCode.INTERRUPTED)
+    **{(p, T.INTERRUPT): EndingText("interrupted ({by}) before take-off", ON_GROUND, ExitCode.INTERRUPTED)
        for p in GROUND},
     **{(p, T.FELL): EndingText("the vehicle disarmed in flight (a collision, a kill switch, a failsafe or an "
                                "autopilot reboot)", DISARMED_UP) for p in (P.STARTING_OFFBOARD, *IN_OFFBOARD)},
@@ -256,13 +257,13 @@ ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
     (P.GUARDING, T.MISSION_DONE): EndingText(None, "holding at its mission's last item in {mode} (the autopilot's "
                                              "own hold)", ExitCode.OK),
     (P.WAIT_MISSION, T.FAULT): EndingText("{why}", UNTOUCHED),
-    (P.WAIT_MISSION, T.INTERRUPT): EndingText("interrupted (Ctrl-C) before the vehicle flew its mission", UNTOUCHED,
+    (P.WAIT_MISSION, T.INTERRUPT): EndingText("interrupted ({by}) before the vehicle flew its mission", UNTOUCHED,
                                               ExitCode.INTERRUPTED),
     (P.AVOIDING, T.FAILSAFE): EndingText("the link was silent for {silent_s:.1f} s and the vehicle's failsafe took it "
                                          "during a takeover (now in {mode}); the companion stopped streaming and will "
                                          "not take it back", "in {mode} under its own failsafe; offboard setpoints "
                                          "stopped"),
-    **{(p, T.INTERRUPT): EndingText("interrupted (Ctrl-C) while guarding", "{left}", ExitCode.INTERRUPTED)
+    **{(p, T.INTERRUPT): EndingText("interrupted ({by}) while guarding", "{left}", ExitCode.INTERRUPTED)
        for p in GUARDED},
     **{(p, T.FOREIGN_MODE): EndingText("the vehicle switched to {mode}, which the companion did not ask for, while "
                                        f"{p.value}", "in {mode} under the control of a pilot, a ground station or a "
@@ -319,7 +320,20 @@ class ActionDone:
 
 @dataclass(frozen=True)
 class Interrupt:
+    """The user asked the flight to stop: Ctrl-C (SIGINT) or SIGTERM (`kill`, a service manager's stop)."""
+
     t_s: float
+    signum: int = signal.SIGINT
+
+    @property
+    def by(self) -> str:
+        """How the stop was asked, as the texts name it."""
+        return "Ctrl-C" if self.signum == signal.SIGINT else signal.Signals(self.signum).name
+
+    @property
+    def code(self) -> ExitCode:
+        """128 + the signal, as shells report a process the signal ended."""
+        return ExitCode.TERMINATED if self.signum == signal.SIGTERM else ExitCode.INTERRUPTED
 
 
 @dataclass(frozen=True)
