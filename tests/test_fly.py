@@ -18,6 +18,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 from pymavlink import mavutil
@@ -603,6 +604,33 @@ def test_a_terminal_that_hangs_up_leaves_the_flight_flying_to_its_end(tmp_path):
     report = json.loads((tmp_path / "r.json").read_text())
     assert (report["ending"], report["reached"], report["vehicle_state"]) == ("finished", True, "landed and disarmed")
     assert report["output_closed"] is not None
+
+
+@pytest.mark.flight
+def test_the_system_clock_stepping_in_flight_moves_neither_the_log_nor_the_report(tmp_path, monkeypatch):
+    """NTP's first sync on a companion with no real-time clock steps time.time() by hours, maybe in flight: the
+    flight's stamps run on from the monotonic clock. Here time.time() jumps an hour 0.5 s of wall time after the
+    link opened: in flight whatever the machine's speed (the sim arms at 1x, on the wall clock)."""
+    from companion.link import relay
+
+    monkeypatch.setattr(relay, "_wall_anchor", None)  # anchored afresh in this flight
+    opened, real_open, real_time = [], relay.Relay.open.__func__, time.time
+
+    async def open_and_note(cls, *args, **kwargs):
+        opened.append(time.monotonic())
+        return await real_open(cls, *args, **kwargs)
+
+    monkeypatch.setattr(relay.Relay, "open", classmethod(open_and_note))
+    monkeypatch.setattr(time, "time", lambda: real_time() + (3600.0 if opened and time.monotonic() - opened[0] > 0.5
+                                                              else 0.0))
+    log = tmp_path / "f.tlog"
+    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "max", "-q", "--log", str(log),
+                 "--report", str(tmp_path / "r.json")]) == 0
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["speedup"] > 1.0, report["speedup"]  # an hour more of wall time made it 0.018x
+    stamps = [m._timestamp for m in iter(mavutil.mavlink_connection(str(log)).recv_msg, None)]
+    assert len(stamps) > 1000 and max(b - a for a, b in zip(stamps, stamps[1:], strict=False)) < 5.0
+    assert main(["replay", str(log), "--check"]) == 0
 
 
 @pytest.mark.flight

@@ -64,7 +64,7 @@ from companion.flight.vocabulary import (
 )
 from companion.link.clock import VehicleClock
 from companion.link.ids import AUTOPILOT_COMPONENT
-from companion.link.relay import LinkError, Relay, stamp
+from companion.link.relay import LinkError, Relay, stamp, steady_time
 from companion.link.tlog import TlogError, TlogWriter
 from companion.outputs import Verbosity, clearance_text, verbosity_of
 from companion.world.mission import Mission, mission_dict
@@ -293,7 +293,7 @@ class Flight:
         """A shell input for the machine, stamped with the vehicle's time now, logged and queued."""
         if self.relay is None or self._done.is_set():
             return
-        t_us = stamp(time.time(), journal.LINK_JOURNAL)
+        t_us = stamp(steady_time(), journal.LINK_JOURNAL)
         event = make(journal.quantize(self.clock.now(t_us * 1e-6)))
         self.relay.note(event, t_us, journal.encode(event, event.t_s))
 
@@ -341,7 +341,7 @@ class Flight:
                 self.relay.send(codec.command_long_encode(self.machine.sysid or 1, AUTOPILOT_COMPONENT, a.command,
                                                           a.confirmation, *a.params))
             elif isinstance(a, Run):
-                t_us = stamp(time.time(), journal.LINK_JOURNAL)
+                t_us = stamp(steady_time(), journal.LINK_JOURNAL)
                 self.relay.journal(journal.encode(a, self.clock.now(t_us * 1e-6)), t_us)
                 self._tasks.append(asyncio.create_task(self._run_action(a), name=f"mavsdk-{a.action.name}"))
             elif isinstance(a, Say):
@@ -479,7 +479,7 @@ class Flight:
             self._output_closed()
 
     def _vehicle_s(self) -> float:
-        return self.clock.now(time.time())
+        return self.clock.now(steady_time())
 
     def _output_closed(self) -> None:
         """stdout is gone (`| head`, a closed terminal): go on flying, silently; the log and report remain."""

@@ -58,6 +58,22 @@ from companion.link.tlog import TlogWriter
 from companion.link.udp import UdpEndpoint
 from companion.link.url import MavlinkUrl
 
+_wall_anchor: tuple[float, float] | None = None  # (time.time(), time.monotonic()) at the first steady_time()
+
+
+def steady_time() -> float:
+    """Seconds since the epoch that never step: the wall clock read once, then run on by the monotonic clock.
+
+    Every stamp of a flight (its log, the wall times the vehicle clock is handed, the shell's own inputs) is one.
+    time.time() steps when NTP first syncs a companion with no real-time clock (a Raspberry Pi that booted with
+    a stale date: often once the network comes up, which may be in flight) or under `date -s`; a stamp that
+    stepped an hour put the hour in the log and the report's speedup (0.018x) and in any vehicle time computed
+    between two frames."""
+    global _wall_anchor
+    if _wall_anchor is None:
+        _wall_anchor = (time.time(), time.monotonic())
+    return _wall_anchor[0] + (time.monotonic() - _wall_anchor[1])
+
 
 def stamp(t_s: float, link: int) -> int:
     """Microseconds since the epoch with the link id in the low 2 bits (the value logged AND used)."""
@@ -132,7 +148,7 @@ def _autopilot_in(data: bytes, signing=None) -> int | None:
 class Relay:
     """See the module docstring. `await Relay.open(url, log)`; MAVSDK connects to `mavsdk_url`."""
 
-    def __init__(self, url: MavlinkUrl, log: TlogWriter | None, clock: Callable[[], float] = time.time,
+    def __init__(self, url: MavlinkUrl, log: TlogWriter | None, clock: Callable[[], float] = steady_time,
                  vehicle_clock: VehicleClock | None = None, signing_key: bytes | None = None):
         self.url, self.log, self.clock = url, log, clock
         self.vehicle_clock = vehicle_clock or VehicleClock()
