@@ -32,6 +32,7 @@ from companion.sim.shell import SimShell
 from companion.world import geometry
 from companion.world.load import load_mission
 from tests.conftest import MISSIONS, free_port
+from tests.test_tlog import FillingDisk
 
 SPEEDUP = 10.0  # a cap: in lockstep the sim runs no faster than this, and no faster than the companion answers
 
@@ -631,6 +632,30 @@ def test_the_system_clock_stepping_in_flight_moves_neither_the_log_nor_the_repor
     stamps = [m._timestamp for m in iter(mavutil.mavlink_connection(str(log)).recv_msg, None)]
     assert len(stamps) > 1000 and max(b - a for a, b in zip(stamps, stamps[1:], strict=False)) < 5.0
     assert main(["replay", str(log), "--check"]) == 0
+
+
+@pytest.mark.flight
+def test_a_disk_that_fills_in_flight_stops_the_log_not_the_flight_and_the_report_says_where(tmp_path, monkeypatch,
+                                                                                            capsys):
+    """An SD card that fills mid-flight: every frame's log write raised in the link's callback (tracebacks, the
+    vehicle's frames lost). Now the log stops at a whole record, the flight flies on, and both ends say so."""
+    from companion.link import tlog
+
+    monkeypatch.setattr(tlog, "os", FillingDisk(room=100_000))  # ~12 s of the flight
+    log = tmp_path / "f.tlog"
+    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "max", "--log", str(log),
+                 "--report", str(tmp_path / "r.json")]) == 0
+    monkeypatch.undo()
+    out, err = capsys.readouterr()
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["reached"] and report["vehicle_state"] == "landed and disarmed"
+    assert report["log_error"].endswith("then: No space left on device"), report["log_error"]
+    assert f"log: {log} (incomplete: written up to " in out and "the flight goes on without it" in out
+    assert "Traceback" not in out + err
+    reader = tlog.read_tlog(log)
+    assert sum(1 for _ in reader) > 1000 and reader.clean  # whole records up to where the disk filled
+    assert main(["replay", str(log), "--check"]) == 0  # what the log holds agrees; the ending is not compared
+    assert "the log is incomplete, as the flight's report says (written up to" in capsys.readouterr().out
 
 
 @pytest.mark.flight

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import random
 import signal
@@ -215,6 +216,38 @@ def test_a_writer_killed_with_sigkill_leaves_every_written_record_readable(tmp_p
     assert len(records) > 1000
     assert [r.msg.time_usec for r in records] == list(range(len(records)))
     assert path.stat().st_size == sum(8 + len(r.frame) for r in records)
+
+
+class FillingDisk:
+    """`os` for the writer, whose write(2) takes `room` bytes more and then refuses (ENOSPC), a short write first."""
+
+    def __init__(self, room: int):
+        self.room = room
+
+    def __getattr__(self, name):
+        return getattr(os, name)
+
+    def write(self, fd: int, data: bytes) -> int:
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        n = os.write(fd, bytes(data[: self.room]))
+        self.room -= n
+        return n
+
+
+def test_a_disk_that_fills_stops_the_log_at_a_whole_record_and_never_raises(tmp_path, monkeypatch):
+    from companion.link import tlog
+
+    frames = make_frames(40)
+    path, said = tmp_path / "full.tlog", []
+    with TlogWriter(path, on_error=said.append) as w:
+        monkeypatch.setattr(tlog, "os", FillingDisk(room=sum(8 + len(f) for f in frames[:25]) + 7))
+        for k, frame in enumerate(frames):  # record 26 gets 7 bytes, then the disk is full
+            w.write(frame, T0_US + k)
+    monkeypatch.undo()
+    assert said == ["No space left on device"] and w.error == said[0] and w.records == 25
+    reader = read_tlog(path)
+    assert [r.frame for r in reader] == frames[:25] and reader.clean, reader.summary()  # the 7 bytes are gone
 
 
 # ------------------------------------------------------------------------------------------- damage

@@ -247,12 +247,14 @@ class FlightReport(BaseModel):
     known_map: bool
     virtual_sensor: bool
     log: str | None = None
+    log_error: str | None = None  # the log stops before the flight's end: where and why (a full disk)
     guard: GuardReport | None = None
 
 
 def build_report(machine: FlightMachine, sends: SendStats, *, connect: str, speedup: float,
                  mission_file: str | None = None, planning_time_s: float | None = None, foreign_datagrams: int = 0,
-                 log: str | None = None, link: LinkReport | None = None) -> FlightReport:
+                 log: str | None = None, log_error: str | None = None,
+                 link: LinkReport | None = None) -> FlightReport:
     """The report of one flight: `sends` are the setpoints sent while in offboard (the drive loop's count)."""
     rec, m, e = machine.record, machine.mission, machine.ending
     track = [(x, y) for _, x, y, _ in rec.track]
@@ -290,7 +292,7 @@ def build_report(machine: FlightMachine, sends: SendStats, *, connect: str, spee
         link=None if link is None else link.model_copy(update={"dropped_telemetry": sum(rec.dropped.values())}),
         output_closed=rec.output_closed_t is not None, on_finish=machine.options.on_finish,
         known_map=machine.options.known_map, virtual_sensor=machine.options.virtual_sensor, log=log,
-        guard=_guard_report(machine, end_t))
+        log_error=log_error, guard=_guard_report(machine, end_t))
 
 
 def _guard_report(machine: FlightMachine, end_t: float | None) -> GuardReport | None:

@@ -174,6 +174,8 @@ class Flight:
         self._tasks: list[asyncio.Task] = []
         self._last_send_wall = 0.0
         self._stdout_closed = False
+        self._log: TlogWriter | None = None
+        self._log_error: str | None = None  # why the flight log stopped before the flight's end (disk full)
         self._plot_written: Path | None = None
         self._tty = options.echo and sys.stdout.isatty()
         self._progress_shown = False
@@ -192,17 +194,19 @@ class Flight:
                 if self.log_path.exists():
                     self.log_path.unlink()  # a new flight, a new log: never two flights in one file
                 self.log_path.parent.mkdir(parents=True, exist_ok=True)
-                writer = TlogWriter(self.log_path)
+                writer = TlogWriter(self.log_path, on_error=self._log_stopped)
+                self._write_sidecar()  # a disk too full for it is found before anything flies
             except (TlogError, OSError) as err:
                 self._error(f"cannot write the flight log {self.log_path}: {err}; use --log FILE or --no-log")
+                self._discard_log(writer)
                 return ExitCode.BAD_INPUT
+        self._log = writer
         try:
             self.relay = await Relay.open(self.options.url, writer, self.clock, signing_key=self.options.signing_key)
         except LinkError as err:
             self._error(str(err))
             self._discard_log(writer)
             return ExitCode.BAD_INPUT
-        self._write_sidecar()
         loop = asyncio.get_running_loop()
         for signum, handler in self._signal_handlers().items():
             with contextlib.suppress(NotImplementedError, RuntimeError):
@@ -266,6 +270,13 @@ class Flight:
                 self.relay.pick_mavsdk_port()
 
     # -- inputs -------------------------------------------------------------------------------------
+
+    def _log_stopped(self, why: str) -> None:
+        """The disk refused the flight log (full, failing): the flight goes on without it, and says so once."""
+        records = self._log.records if self._log is not None else 0
+        self._log_error = f"written up to {self._vehicle_s():.1f} s of the flight ({records} records), then: {why}"
+        self.say(f"warning: the flight log {self.log_path} could not be written on ({why}); the flight goes on "
+                 "without it", Verbosity.NORMAL)
 
     def _signal_handlers(self) -> dict[int, Callable[[], None]]:
         """What each signal does in flight. Ctrl-C and SIGTERM (`kill`, systemd's or docker's stop) ask the flight
@@ -550,7 +561,7 @@ class Flight:
             m, self.drive.sends, connect=self.options.machine.where,
             speedup=report_speedup(self.clock, self.options.lockstep), mission_file=self.options.mission_file,
             planning_time_s=self.planning_s, foreign_datagrams=self.relay.foreign_datagrams if self.relay else 0,
-            log=str(self.log_path) if self.log_path else None, link=self._link_report())
+            log=str(self.log_path) if self.log_path else None, log_error=self._log_error, link=self._link_report())
         self._write_outputs()
         self._summary()
         return self.report.exit_code
@@ -591,6 +602,9 @@ class Flight:
     def _write_outputs(self) -> None:
         try:
             self._write_sidecar()
+        except OSError as err:  # beside a log the disk stopped taking: the report and the plot are elsewhere
+            self._error(f"could not write an output: {err}")
+        try:
             if self.options.report is not None:
                 path = self.options.report
                 path.parent.mkdir(parents=True, exist_ok=True)
@@ -611,7 +625,7 @@ class Flight:
             if self.options.echo:  # (bench and tests read the report)
                 self._error(f"{r.mission} not flown: {r.reason or r.ending}; vehicle: {r.vehicle_state}")
             if r.log:
-                say(f"  log: {r.log}")
+                say(f"  log: {r.log}" + (f" (incomplete: {r.log_error})" if r.log_error else ""))
             return
         verdict = "REACHED" if r.reached else r.ending.upper()
         say(f"{r.mission} [{r.autopilot}, {r.speedup:.3g}x]: {verdict}"
@@ -636,7 +650,7 @@ class Flight:
             say(f"  dropped: {dropped} invalid frame(s) {dict(r.dropped)}, {r.foreign_datagrams} datagram(s) "
                 "from other senders")
         if r.log:
-            say(f"  log: {r.log}")
+            say(f"  log: {r.log}" + (f" (incomplete: {r.log_error})" if r.log_error else ""))
         if self.options.report is not None:
             say(f"  report: {self.options.report}")
         if self._plot_written is not None:

@@ -15,10 +15,11 @@ either reader sees the same messages. MAVProxy logs the frames it sends with lin
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -86,11 +87,18 @@ class TlogWriter:
     """Appends records to a .tlog, each with one unbuffered write so a SIGKILL loses no written record.
 
     The caller supplies the time: this class reads no clock. Opening an existing log appends to it.
+
+    A write the disk refuses (full, a failing SD card) never raises into the flight: the half record is cut off
+    (the log stays whole records), `error` says why, `on_error` is called once with it, and every later write is
+    dropped. A flight outlives its log; the report says where the log stops.
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], on_error: Callable[[str], None] | None = None) -> None:
         self.path = Path(path)
         self.records = 0
+        self.error: str | None = None  # why writing stopped, after `records` whole records
+        self.on_error = on_error
+        self._size = 0  # bytes of whole records this writer wrote (after what the file held when opened)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC | getattr(os, "O_BINARY", 0)
@@ -107,6 +115,8 @@ class TlogWriter:
         """
         if self._fd is None:
             raise ValueError(f"{self.path}: write to a closed TlogWriter")
+        if self.error is not None:
+            return
         size = _frame_size(frame, 0)
         if size <= 0 or size != len(frame):
             raise ValueError(f"not one MAVLink frame ({len(frame)} bytes, header says {size})")
@@ -117,19 +127,37 @@ class TlogWriter:
         if not 0 <= t_us < 1 << 64:
             raise ValueError(f"t_us out of uint64 range: {t_us}")
         record = _TS.pack(t_us) + bytes(frame)
-        written = os.write(self._fd, record)
-        # A regular file only writes short when the disk is full; finish the record rather than leave half.
-        while written < len(record):
-            written += os.write(self._fd, record[written:])
+        written = 0
+        try:
+            # A regular file only writes short when the disk is full; finish the record rather than leave half.
+            while written < len(record):
+                written += os.write(self._fd, record[written:])
+        except OSError as e:
+            self._fail(e, cut=written)
+            return
+        self._size += len(record)
         self.records += 1
+
+    def _fail(self, e: OSError, cut: int) -> None:
+        """Stop writing for good; a record cut short is taken off the end (O_APPEND: it is the file's end)."""
+        if cut:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, os.fstat(self._fd).st_size - cut)
+        self.error = e.strerror or str(e)
+        if self.on_error is not None:
+            self.on_error(self.error)
 
     def close(self) -> None:
         """Close the file (idempotent); fsync so the log also survives a power cut after the flight."""
         if self._fd is not None:
-            fd, self._fd = self._fd, None
+            fd = self._fd
             try:
                 os.fsync(fd)
+            except OSError as e:  # what the disk did not take: the log may end sooner than its records say
+                if self.error is None:
+                    self._fail(e, cut=0)
             finally:
+                self._fd = None
                 os.close(fd)
 
     @property

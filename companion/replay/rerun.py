@@ -212,7 +212,7 @@ def rerun(log: LoadedLog, setup: Setup, observe: Callable[[FlightMachine, float]
     if r.drive is not None:
         # the flight's shell ended without the machine (its report says so): as its _finish puts it; without a
         # report the log just stops (a killed companion, a copy taken mid-flight), and so does the re-run
-        if r.end_index is None and not log.cut_short and setup.report is not None:
+        if r.end_index is None and not _stops_early(log, setup) and setup.report is not None:
             r.drive.finish()
         check.tail(log)
     return r
@@ -309,7 +309,7 @@ class _Check:
         m, report = r.machine, r.setup.report
         # a flight that ended (its report is there) in a whole log shows every command and action; a log that is
         # cut, or stops without a report (a killed companion), may have lost the last ones
-        if report is not None and not log.cut_short:
+        if report is not None and not _stops_early(log, r.setup):
             if len(self.commands) > self.sent_commands:
                 out, index, inp = self.commands[self.sent_commands]
                 self.diverge("command", index + 1, inp[1] if inp else 0.0, inp, None,
@@ -322,7 +322,8 @@ class _Check:
             return
         e = r.ending
         if e is None:
-            r.ending_note = (f"the log is cut short: the re-run stops in phase {m.phase.value}, the ending is not in "
+            cut = f"incomplete, as the flight's report says ({report.log_error})" if report.log_error else "cut short"
+            r.ending_note = (f"the log is {cut}: the re-run stops in phase {m.phase.value}, the ending is not in "
                              "the log")
             return
         if (e.phase.value, e.exit_code) != (report.ending, report.exit_code):
@@ -330,6 +331,12 @@ class _Check:
             self.diverge("ending", n, t_end, {"event": "the end of the flight", "t_s": t_end, "record": r.end_index},
                          {"ending": report.ending, "exit_code": report.exit_code, "reason": report.reason},
                          {"ending": e.phase.value, "exit_code": e.exit_code, "reason": e.reason})
+
+
+def _stops_early(log: LoadedLog, setup: Setup) -> bool:
+    """The log ends before its flight did: cut inside a record, or the flight's report says the disk stopped taking
+    it (a full disk: whole records, then nothing)."""
+    return log.cut_short or (setup.report is not None and setup.report.log_error is not None)
 
 
 def _same_command(out: SendCommand, command: int, params: tuple[float, ...]) -> bool:

@@ -32,7 +32,7 @@ from companion.link.ids import (
 )
 from companion.link.statustext import StatusTextReader
 from companion.outputs import Verbosity, clearance_text, describe_faults, without_stamp
-from companion.replay.load import LoadedLog
+from companion.replay.load import LoadedLog, Setup
 from companion.replay.rerun import TOLERANCE_M, Rerun
 
 MODE_WINDOW_S = 3.0  # vehicle seconds from a request to the heartbeat that shows the new mode
@@ -49,6 +49,11 @@ def _enum_name(enum: str, value: int, prefix: str) -> str:
     return entry.name.removeprefix(prefix) if entry is not None else f"{enum} {value}"
 
 
+def _log_stopped(s: Setup) -> list[str]:
+    """The flight's own word that its log stops early (the disk refused it), as one more line of damage."""
+    return [f"incomplete, as the flight's report says: {s.report.log_error}"] if s.report and s.report.log_error else []
+
+
 def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     """The replay as one JSON-able dict (None where a figure needs the re-run and there is none)."""
     s, m = r.setup, r.machine
@@ -58,7 +63,7 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
     duration = t_last - t_first
     wall = (log.records[-1].t_us - log.records[0].t_us) * 1e-6 if log.records else 0.0
     out: dict[str, Any] = {
-        "log": str(log.path), "records": len(log.records), "bytes": log.size, "damage": log.damage(),
+        "log": str(log.path), "records": len(log.records), "bytes": log.size, "damage": log.damage() + _log_stopped(s),
         "notes": list(s.notes), "mission": s.mission.name if s.mission else None, "mission_from": s.mission_from,
         "speedup": round(r.speedup, 3), "clock": s.speedup_from, "journal_records": r.journal_records,
         "rerun": m is not None, "rerun_note": r.why_not,
