@@ -207,6 +207,7 @@ class Flight:
             self._error(str(err))
             self._discard_log(writer)
             return ExitCode.BAD_INPUT
+        self.relay.on_notice = lambda text: self.say(f"warning: {text}", Verbosity.NORMAL)
         loop = asyncio.get_running_loop()
         for signum, handler in self._signal_handlers().items():
             with contextlib.suppress(NotImplementedError, RuntimeError):

@@ -35,7 +35,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import socket
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -54,6 +53,7 @@ from companion.link.codec import (
     split,
 )
 from companion.link.ids import COMPANION_COMPONENT, LINK_RECEIVED, LINK_SENT, is_autopilot_heartbeat
+from companion.link.serial_link import SerialLink
 from companion.link.tlog import TlogWriter
 from companion.link.udp import UdpEndpoint
 from companion.link.url import MavlinkUrl
@@ -159,6 +159,8 @@ class Relay:
         self._mavsdk_addr: tuple | None = None
         self._vehicle_tx: Callable[[bytes], None] | None = None
         self._closers: list[Callable[[], None]] = []
+        self.serial: SerialLink | None = None
+        self.on_notice: Callable[[str], None] | None = None  # what the link has to say (a serial device gone, back)
         self.frames_in = self.frames_out = 0
         self.foreign_datagrams = 0
         self.locked: tuple[tuple, int] | None = None  # udpin: (address, system id) of the vehicle
@@ -248,22 +250,26 @@ class Relay:
             import serial  # noqa: PLC0415 - pyserial: only needed on a real companion computer
         except ImportError:
             raise LinkError("serial links need pyserial: pip install pyserial") from None
-        try:
-            port = serial.Serial(device, baud, timeout=0.05)
-        except serial.SerialException as err:
-            raise LinkError(f"cannot open serial port {device}: {err}") from None
         loop = asyncio.get_running_loop()
-        stop = threading.Event()
 
-        def read_loop() -> None:  # pyserial blocks: read in a thread, hand the bytes to the loop
-            while not stop.is_set():
-                data = port.read(4096)
-                if data:
-                    loop.call_soon_threadsafe(self._on_vehicle_bytes, data)
+        def on_loop(call: Callable[..., None]) -> Callable[..., None]:  # from the reader thread to the loop
+            def hand_over(*args) -> None:
+                with contextlib.suppress(RuntimeError):  # the loop closed as the link did
+                    loop.call_soon_threadsafe(call, *args)
+            return hand_over
 
-        threading.Thread(target=read_loop, name="serial-reader", daemon=True).start()
-        self._vehicle_tx = port.write
-        self._closers += [stop.set, port.close]
+        try:
+            link = SerialLink(lambda: serial.Serial(device, baud, timeout=0.05), on_loop(self._on_vehicle_bytes),
+                              on_loop(self._notice))
+        except OSError as err:  # pyserial's SerialException is one
+            raise LinkError(f"cannot open serial port {device}: {err}") from None
+        self.serial = link
+        self._vehicle_tx = link.write
+        self._closers.append(link.close)
+
+    def _notice(self, text: str) -> None:
+        if self.on_notice is not None:
+            self.on_notice(text)
 
     # -- traffic -------------------------------------------------------------------------------
 
