@@ -36,7 +36,7 @@ import asyncio
 import contextlib
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -84,6 +84,7 @@ class LinkError(Exception):
     """A vehicle URL that cannot be parsed or opened."""
 
 
+RECONNECT_S = 0.2  # between two tries to connect a tcpout link again
 SIGNING_LINK_ID = 1  # the companion's link id in its signatures (the sim's is 0)
 MAX_STREAMS = 64  # (sysid, compid) pairs whose sequence is followed; any more are counted together
 
@@ -160,6 +161,9 @@ class Relay:
         self._vehicle_tx: Callable[[bytes], None] | None = None
         self._closers: list[Callable[[], None]] = []
         self.serial: SerialLink | None = None
+        self._stream: asyncio.StreamWriter | None = None  # a TCP link's connection now (None: between two)
+        self._stream_task: asyncio.Future | None = None
+        self.dropped_writes = 0  # frames not sent: a TCP link between two connections
         self.on_notice: Callable[[str], None] | None = None  # what the link has to say (a serial device gone, back)
         self.frames_in = self.frames_out = 0
         self.foreign_datagrams = 0
@@ -207,7 +211,6 @@ class Relay:
             self._mavsdk_port = probe.getsockname()[1]
 
     async def _open_vehicle_side(self) -> None:
-        loop = asyncio.get_running_loop()
         u = self.url
         try:
             if u.kind in ("udpin", "udpout"):
@@ -219,31 +222,65 @@ class Relay:
                 self._closers.append(transport.close)
             elif u.kind == "tcpout":
                 reader, writer = await asyncio.open_connection(u.host, u.port)
-                self._use_stream(reader, writer)
+                self._use_stream(reader, writer, again=lambda: self._connect_again(u.host, u.port))
             elif u.kind == "tcpin":
-                connected: asyncio.Future = loop.create_future()
-                server = await asyncio.start_server(
-                    lambda r, w: connected.done() or connected.set_result((r, w)), u.host, u.port)
+                incoming: asyncio.Queue = asyncio.Queue()
+                server = await asyncio.start_server(lambda r, w: incoming.put_nowait((r, w)), u.host, u.port)
                 self._closers.append(server.close)
-                self._accept_task = asyncio.ensure_future(self._accept(connected))
+                self._stream_task = asyncio.ensure_future(self._accept(incoming))
             else:
                 self._open_serial(u.host, u.port)
         except OSError as err:
             raise LinkError(f"cannot open {u.kind}://{u.host}:{u.port}: {err.strerror or err}") from None
+        self._closers.append(self._close_stream)
 
-    async def _accept(self, connected: asyncio.Future) -> None:
-        reader, writer = await connected
-        self._use_stream(reader, writer)
+    async def _accept(self, incoming: asyncio.Queue) -> None:
+        reader, writer = await incoming.get()
+        self._use_stream(reader, writer, again=incoming.get)
 
-    def _use_stream(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self._vehicle_tx = writer.write
+    async def _connect_again(self, host: str, port: int) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+        while True:
+            try:
+                return await asyncio.open_connection(host, port)
+            except OSError:
+                await asyncio.sleep(RECONNECT_S)
+
+    def _use_stream(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                    again: Callable[[], Awaitable[tuple[asyncio.StreamReader, asyncio.StreamWriter]]]) -> None:
+        """A TCP link that outlives its connection (SITL restarted, a network bridge dropped): on its end the
+        relay says so, drops what it would send (`dropped_writes`) and connects again (tcpout) or takes the next
+        connection (tcpin); the flight's link timeout decides meanwhile, as for any silence."""
+        self._stream = writer
+
+        def write(data: bytes) -> None:
+            if self._stream is None or self._stream.is_closing():
+                self.dropped_writes += 1
+            else:
+                self._stream.write(data)
 
         async def pump() -> None:
-            while data := await reader.read(4096):
-                self._on_vehicle_bytes(data)
+            why = "closed by the other end"
+            try:
+                while data := await reader.read(4096):
+                    self._on_vehicle_bytes(data)
+            except OSError as err:
+                why = err.strerror or str(err)
+            writer.close()
+            self._stream = None
+            self._notice(f"tcp link lost ({why}): connecting again every {RECONNECT_S:g} s" if self.url.kind ==
+                         "tcpout" else f"tcp link lost ({why}): waiting for the vehicle to connect again")
+            new_reader, new_writer = await again()
+            self._notice(f"tcp link back after {self.dropped_writes} dropped frame(s) so far")
+            self._use_stream(new_reader, new_writer, again)
 
-        task = asyncio.ensure_future(pump())
-        self._closers += [task.cancel, writer.close]
+        self._vehicle_tx = write
+        self._stream_task = asyncio.ensure_future(pump())
+
+    def _close_stream(self) -> None:
+        if self._stream_task is not None:
+            self._stream_task.cancel()
+        if self._stream is not None:
+            self._stream.close()
 
     def _open_serial(self, device: str, baud: int) -> None:
         try:

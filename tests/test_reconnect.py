@@ -1,15 +1,19 @@
-"""SerialLink (companion/link/serial_link.py): a serial device that goes away and comes back. Socket-free: fake
-ports, then a real pty under pyserial (Linux), its far end closed as a cable pulled and opened again."""
+"""Links that outlive their connection: a serial device that goes away and comes back (SerialLink: fake ports,
+then a real pty under pyserial, its far end closed as a cable pulled and opened again), and a TCP link whose
+connection drops (the relay connects again; loopback)."""
 
 from __future__ import annotations
 
+import asyncio
 import os
 import sys
 import threading
 import time
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.link.relay import Relay
 from companion.link.serial_link import SerialLink
 
 
@@ -121,3 +125,43 @@ def test_a_real_serial_device_pulled_and_plugged_back_under_the_same_name_is_rea
         link.close()
         os.close(master)
         os.close(slave)
+
+
+async def test_a_tcp_link_whose_connection_drops_connects_again_and_hears_the_vehicle_on_it():
+    """ArduPilot SITL restarted, a network bridge dropped: before, the relay read nothing more after the first
+    connection's end and every write went to a closed socket (asyncio's "socket.send() raised exception")."""
+    vehicle = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    connections: asyncio.Queue = asyncio.Queue()
+    server = await asyncio.start_server(lambda r, w: connections.put_nowait((r, w)), "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    relay = await Relay.open(f"tcpout://127.0.0.1:{port}", None)
+    notices = []
+    relay.on_notice = notices.append
+    try:
+        _, first = await asyncio.wait_for(connections.get(), 20)
+        first.write(vehicle.heartbeat_encode(2, 12, 0, 0, 4).pack(vehicle))
+        t_us, msg, _ = await asyncio.wait_for(relay.queue.get(), 20)
+        assert msg.get_type() == "HEARTBEAT"
+        server.close()  # no new connection until the vehicle is back
+        await server.wait_closed()
+        first.close()  # the connection drops
+        async def lost() -> None:
+            while not notices:
+                await asyncio.sleep(0.01)
+
+        await asyncio.wait_for(lost(), 20)
+        relay.send(mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3))  # between two connections: dropped
+        assert relay.dropped_writes == 1
+        server = await asyncio.start_server(lambda r, w: connections.put_nowait((r, w)), "127.0.0.1", port)
+        reader, second = await asyncio.wait_for(connections.get(), 20)  # the relay connected again
+        second.write(vehicle.attitude_encode(5, 0.1, 0.2, 0.3, 0, 0, 0).pack(vehicle))
+        t_us, msg, _ = await asyncio.wait_for(relay.queue.get(), 20)
+        assert msg.get_type() == "ATTITUDE"
+        relay.send(mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3))
+        assert (await asyncio.wait_for(reader.read(64), 20))[0] == mavlink.PROTOCOL_MARKER_V2  # it reaches the vehicle
+        assert notices == ["tcp link lost (closed by the other end): connecting again every 0.2 s",
+                           "tcp link back after 1 dropped frame(s) so far"]
+        second.close()
+    finally:
+        relay.close()
+        server.close()
