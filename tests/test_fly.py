@@ -9,6 +9,7 @@ is. Each flight that writes a log is re-checked with `companion replay --check`,
 import asyncio
 import dataclasses
 import errno
+import gc
 import json
 import math
 import os
@@ -656,6 +657,27 @@ def test_a_disk_that_fills_in_flight_stops_the_log_not_the_flight_and_the_report
     assert sum(1 for _ in reader) > 1000 and reader.clean  # whole records up to where the disk filled
     assert main(["replay", str(log), "--check"]) == 0  # what the log holds agrees; the ending is not compared
     assert "the log is incomplete, as the flight's report says (written up to" in capsys.readouterr().out
+
+
+@pytest.mark.flight
+def test_the_start_up_is_frozen_out_of_the_collector_before_the_flight(monkeypatch):
+    """~140,000 objects of numba, pydantic, MAVSDK and the sim live as long as the process; each full collection
+    in flight traversed them all (50-100 ms with the event loop and the setpoint stream stopped; the figures are
+    in docs/bench-flights.md)."""
+    frozen = []
+    real_fly = Flight._fly
+
+    async def fly_and_look(self):
+        task = asyncio.ensure_future(real_fly(self))
+        while not task.done() and self.machine.phase.value != "flying":
+            await asyncio.sleep(0.01)
+        frozen.append(gc.get_freeze_count())
+        await task
+
+    monkeypatch.setattr(Flight, "_fly", fly_and_look)
+    gc.unfreeze()
+    assert main(["fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "max", "-q", "--no-log"]) == 0
+    assert frozen and frozen[0] > 50_000, frozen  # in flight, the start-up's objects are frozen
 
 
 @pytest.mark.flight

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import math
 import os
@@ -238,6 +239,11 @@ class Flight:
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         async with Mavsdk(cfg) as mav:
             self._mav = mav
+            # what the start-up built (numba, pydantic, MAVSDK, the mission, the sim: ~140,000 objects) lives as
+            # long as the process: out of the collector's way, a full collection in flight takes a few ms, not
+            # the 50-100 ms that stalled the event loop (the setpoint stream) at each one
+            gc.collect()
+            gc.freeze()
             await self._connect_mavsdk(mav)
             self._tasks = [asyncio.create_task(self._pump(), name="pump"),
                            asyncio.create_task(self._keepalive(), name="keepalive"),
