@@ -14,6 +14,7 @@ create it (`Path(path).parent.mkdir(parents=True, exist_ok=True)`, as `companion
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
@@ -52,6 +53,26 @@ _PLANNER_STAMP = re.compile(r"^t=\d+(\.\d+)?s ")  # the planner's own time stamp
 # the planner's arrival: "waypoint 2/2 reached at (x, y)"; at the mission's last waypoint the flight machine says
 # "last waypoint reached at ..." too, and with --on-finish return the planner counts the start as one more
 _PLANNER_ARRIVAL = re.compile(r"^waypoint (\d+)/\d+ reached at ")
+
+
+def write_text_whole(path: Path, text: str) -> None:
+    """Write `path` so that a reader, or a kill at any moment, finds the old file or the new one, never half of
+    one: a sibling temporary file, flushed, then renamed over it (rename is atomic within a folder). What is not
+    a regular file (/dev/stdout, a pipe) is written as it is: nothing may be renamed over it."""
+    if path.exists() and not path.is_file() or path.is_symlink():
+        path.write_text(text, encoding="utf-8")
+        return
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def clearance_text(clearance_m: float | None) -> str:

@@ -9,9 +9,10 @@ import os
 
 import pytest
 
+from companion import outputs
 from companion.commands import bench, cli
 from companion.commands import sim as sim_command
-from companion.outputs import PLOT_SUFFIXES, check_writable
+from companion.outputs import PLOT_SUFFIXES, check_writable, write_text_whole
 from companion.planner import offline
 from tests.conftest import MISSIONS
 
@@ -229,3 +230,26 @@ def test_an_out_of_range_fault_flag_is_named_with_its_unit(monkeypatch, capsys, 
         assert cli.main([*command, *args]) == cli.ExitCode.BAD_INPUT
         err = capsys.readouterr().err
         assert err == f"companion: error: {problem}\n", command
+
+
+def test_a_report_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    """A SIGTERM storm at a flight's end (500 a second) left an empty report 1 time in 4 (the write cut by the
+    process's death); now the old file, or the new one, never half of one."""
+    path = tmp_path / "r.json"
+    write_text_whole(path, '{"old": 1}\n')
+    def full_disk(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(outputs.os, "replace", full_disk)
+    with pytest.raises(OSError):
+        write_text_whole(path, '{"new": 2}\n')
+    monkeypatch.undo()
+    assert path.read_text() == '{"old": 1}\n' and [p.name for p in tmp_path.iterdir()] == ["r.json"]
+    write_text_whole(path, '{"new": 2}\n')
+    assert path.read_text() == '{"new": 2}\n'
+    fifo = tmp_path / "pipe"  # what is not a regular file is written in place, never renamed over
+    os.mkfifo(fifo)
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    write_text_whole(fifo, "through\n")
+    assert os.read(reader, 64) == b"through\n" and fifo.is_fifo()
+    os.close(reader)

@@ -67,7 +67,7 @@ from companion.link.clock import VehicleClock
 from companion.link.ids import AUTOPILOT_COMPONENT
 from companion.link.relay import LinkError, Relay, stamp, steady_time
 from companion.link.tlog import TlogError, TlogWriter
-from companion.outputs import Verbosity, clearance_text, verbosity_of
+from companion.outputs import Verbosity, clearance_text, verbosity_of, write_text_whole
 from companion.world.mission import Mission, mission_dict
 
 SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well above
@@ -218,17 +218,22 @@ class Flight:
         # vehicle and streams the setpoints) every millisecond, not every 5 ms
         sys.setswitchinterval(min(switch, 0.001))
         try:
-            await self._fly()
-        except LinkError as err:  # before any command went to the vehicle: nothing was flown
-            self._error(str(err))
-            return ExitCode.FAILED
+            try:
+                await self._fly()
+            except LinkError as err:  # before any command went to the vehicle: nothing was flown
+                self._error(str(err))
+                return ExitCode.FAILED
+            finally:
+                self._done.set()  # whatever ended the flight: no more inputs (a signal now changes nothing)
+                sys.setswitchinterval(switch)
+                await self._shutdown(writer)
+            return self._finish()
         finally:
-            sys.setswitchinterval(switch)
+            # held until the report is written: a SIGTERM while it is (the flight has ended: `_input` takes no more)
+            # must not kill the process before it says how the flight ended
             for signum in self._signal_handlers():
                 with contextlib.suppress(NotImplementedError, RuntimeError):
                     loop.remove_signal_handler(signum)
-            await self._shutdown(writer)
-        return self._finish()
 
     async def _fly(self) -> None:
         import mavsdk.logging  # noqa: PLC0415 - MAVSDK (and its gRPC) load when a flight starts, not with FlyOptions
@@ -599,7 +604,7 @@ class Flight:
                 # `--log F.tlog --report F.json`: one file is both the report (its keys at the top) and the
                 # sidecar replay needs ("flight", "report"); neither overwrites the other
                 doc = {**doc["report"], **doc}
-            self.log_path.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")
+            write_text_whole(self.log_path.with_suffix(".json"), json.dumps(doc, indent=1) + "\n")
 
     def _report_is_sidecar(self) -> bool:
         path = self.options.report
@@ -616,7 +621,7 @@ class Flight:
                 path = self.options.report
                 path.parent.mkdir(parents=True, exist_ok=True)
                 if not self._report_is_sidecar():
-                    path.write_text(self.report.model_dump_json(indent=1) + "\n")
+                    write_text_whole(path, self.report.model_dump_json(indent=1) + "\n")
             if self.options.plot is not None and self.machine.record.track:
                 from companion.plot import plot_flight  # noqa: PLC0415 - matplotlib: only when a figure is drawn
 
