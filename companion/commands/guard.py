@@ -7,7 +7,7 @@ ArduPilot reads MIS_RESTART as `fly --guard` does. Then it flies the same shell 
 (`flight.shell.Flight` with the vehicle's items as the guard's steps), told to watch only
 (`MachineOptions.watch_only`): once positioned it waits for the vehicle to be armed and in AUTO / Mission mode
 (or finds it so), then guards it exactly as `fly --guard` does after its start, until the mission ends (landed
-and disarmed, or holding at its last item), the pilot changes mode, the link is lost, or Ctrl-C.
+and disarmed, or holding at its last item), the pilot changes mode, the link is lost, or Ctrl-C (or SIGTERM).
 
 There is no built-in sim to guard: a mission file flown guarded against the built-in sim is `fly MISSION --guard`.
 """
