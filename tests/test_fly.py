@@ -545,40 +545,25 @@ def companion(*args, cwd):
 
 
 @pytest.mark.flight
-def test_ctrl_c_in_flight_holds_lands_and_exits_130(tmp_path):
-    proc = companion("fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "5", "--log", "f.tlog", cwd=tmp_path)
-    lines = []
-    for line in proc.stdout:
-        lines.append(line)
-        if "offboard control in" in line:
-            proc.send_signal(signal.SIGINT)
-            break
-    rest, err = proc.communicate(timeout=120)
-    out = "".join(lines) + rest
-    assert proc.returncode == 130, out + err
-    assert "interrupted (Ctrl-C): holding, then landing" in out and "INTERRUPTED - interrupted (Ctrl-C)" in out
-    assert "vehicle: landed and disarmed" in out and "Traceback" not in out + err
-    assert main(["replay", str(tmp_path / "f.tlog"), "--check"]) == 0
-
-
-@pytest.mark.flight
-def test_sigterm_in_flight_lands_like_ctrl_c_writes_the_report_and_exits_143(tmp_path):
-    """`kill`, systemd's or docker's stop: the vehicle is landed, never left mid-air with its setpoints gone."""
+@pytest.mark.parametrize(("signum", "by", "code"), [(signal.SIGINT, "Ctrl-C", 130), (signal.SIGTERM, "SIGTERM", 143)])
+def test_ctrl_c_or_sigterm_in_flight_holds_lands_writes_the_report_and_exits_128_plus_the_signal(tmp_path, signum,
+                                                                                                 by, code):
+    """SIGTERM is `kill`, systemd's or docker's stop: the vehicle is landed, never left with its setpoints gone."""
     proc = companion("fly", str(MISSIONS / "paper-fig6.json"), "--speedup", "5", "--log", "f.tlog",
                      "--report", "r.json", cwd=tmp_path)
     lines = []
     for line in proc.stdout:
         lines.append(line)
         if "offboard control in" in line:
-            proc.send_signal(signal.SIGTERM)
+            proc.send_signal(signum)
             break
     rest, err = proc.communicate(timeout=120)
     out = "".join(lines) + rest
-    assert proc.returncode == 143, out + err
-    assert "interrupted (SIGTERM): holding, then landing" in out and "INTERRUPTED - interrupted (SIGTERM)" in out
+    assert proc.returncode == code, out + err
+    assert f"interrupted ({by}): holding, then landing" in out and f"INTERRUPTED - interrupted ({by})" in out
     assert "vehicle: landed and disarmed" in out and "Traceback" not in out + err
     report = json.loads((tmp_path / "r.json").read_text())
-    assert (report["ending"], report["exit_code"], report["reason"]) == ("interrupted", 143, "interrupted (SIGTERM)")
+    assert (report["ending"], report["exit_code"], report["reason"]) == ("interrupted", code, f"interrupted ({by})")
     assert main(["replay", str(tmp_path / "f.tlog"), "--check"]) == 0  # the journal names the signal
 
 
