@@ -17,7 +17,7 @@ PACKAGE = ROOT / "companion"
 # the command line wires everything; replay re-flies the flight machine and shows it in the view; the flight
 # drives the planner over the link; the planner reads the world. world/ and link/ import nothing of ours.
 RANK = {"commands": 6, "api": 6, "replay": 5, "view": 4, "flight": 3, "bench": 3, "plot": 2, "planner": 2,
-        "outputs": 1.5, "world": 1, "link": 1, "exitcode": 0}
+        "outputs": 1.5, "world": 1, "link": 1, "exitcode": 0, "collector": 0}
 # the sans-I/O core: every module of these folders takes time and input as arguments, and reads no clock and
 # opens no socket (flight/shell.py is the asyncio shell that pumps the flight machine)
 PURE_FOLDERS = ("planner", "world", "flight")

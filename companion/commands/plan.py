@@ -6,12 +6,10 @@ Exit codes: 0 the mission's last waypoint was reached, 1 it was not, 2 bad input
 from __future__ import annotations
 
 import argparse
-import contextlib
-import gc
 import json
 import time
-from collections.abc import Callable, Iterator
 
+from companion.collector import start_up_spared
 from companion.commands.options import add_verbosity_arguments, bad_input, say, warm_up_astar
 from companion.exitcode import ExitCode
 from companion.outputs import PLOT_SUFFIXES, Verbosity, check_writable, clearance_text, plot_help
@@ -60,37 +58,3 @@ def run(args: argparse.Namespace) -> int:
         if args.plot:
             print(f"  plot: {args.plot}")
     return ExitCode.OK if result.reached else ExitCode.FAILED
-
-
-@contextlib.contextmanager
-def start_up_spared() -> Iterator[Callable[[], None]]:
-    """Inside: no cyclic collection until `loaded()` is called (numba imported, the kernels loaded), then every
-    object made so far frozen (`gc.freeze`: out of every collection's walk) until the block ends; after it,
-    the collector as it was (unfrozen, enabled).
-
-    The start-up's objects (the imports', numba's typing registries, LLVM's bindings: ~140,000 when the run
-    starts) live as long as the process. Made with the collector on, they cost two full collections and some
-    twenty of the middle generation while they are made, and each full collection of the run walks them
-    again: 0.25-0.43 s of collections in a 2.9-4.5 s `companion plan` of the 2 km world on a loaded 2-core
-    machine, 0.04-0.09 s with this (gc.callbacks, 2026-12-24; docs/bench-worlds.md). A caller that set its
-    collector up itself (disabled, or objects frozen) is left alone; one that plans in process (main(argv))
-    gets its own collector back as it was."""
-    if not gc.isenabled() or gc.get_freeze_count():
-        yield lambda: None
-        return
-    frozen = False
-
-    def loaded() -> None:
-        nonlocal frozen
-        if not frozen:
-            frozen = True
-            gc.freeze()
-            gc.enable()
-
-    gc.disable()
-    try:
-        yield loaded
-    finally:
-        if frozen:
-            gc.unfreeze()
-        gc.enable()

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
 import json
 import math
 import os
@@ -32,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from companion.collector import start_up_spared
 from companion.exitcode import ExitCode
 from companion.flight import journal
 from companion.flight.drive import Drive, report_speedup
@@ -176,6 +176,7 @@ class Flight:
         self._last_send_wall = 0.0
         self._stdout_closed = False
         self._log: TlogWriter | None = None
+        self._start_up_loaded: Callable[[], None] = lambda: None  # `run` sets it: the collector's start-up freeze
         self._log_error: str | None = None  # why the flight log stopped before the flight's end (disk full)
         self._plot_written: Path | None = None
         self._tty = options.echo and sys.stdout.isatty()
@@ -185,7 +186,9 @@ class Flight:
 
     async def run(self) -> int:
         """Fly; returns the exit code (also in `exit_code`; the report, once there was a flight, in `report`)."""
-        self.exit_code = await self._run()
+        with start_up_spared() as loaded:
+            self._start_up_loaded = loaded
+            self.exit_code = await self._run()
         return self.exit_code
 
     async def _run(self) -> int:
@@ -244,11 +247,9 @@ class Flight:
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         async with Mavsdk(cfg) as mav:
             self._mav = mav
-            # what the start-up built (numba, pydantic, MAVSDK, the mission, the sim: ~140,000 objects) lives as
-            # long as the process: out of the collector's way, a full collection in flight takes a few ms, not
-            # the 50-100 ms that stalled the event loop (the setpoint stream) at each one
-            gc.collect()
-            gc.freeze()
+            # the start-up (numba, pydantic, MAVSDK, the mission, the sim) is made: frozen out of the collector's
+            # way, a full collection in flight takes a few ms, not the 100 ms that stopped the setpoint stream
+            self._start_up_loaded()
             await self._connect_mavsdk(mav)
             self._tasks = [asyncio.create_task(self._pump(), name="pump"),
                            asyncio.create_task(self._keepalive(), name="keepalive"),
