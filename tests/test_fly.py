@@ -645,6 +645,19 @@ def test_a_disk_that_fills_in_flight_stops_the_log_not_the_flight_and_the_report
 
 
 @pytest.mark.flight
+async def test_a_companion_that_does_not_run_for_a_second_says_so():
+    """A suspended laptop, a Pi starved of CPU: the vehicle's failsafe may take it, and without this the flight
+    would read as the vehicle's doing. Against a sim that is not in lockstep (a real vehicle does not wait)."""
+    run = await Run("paper-fig6", lockstep=False).start()
+    await run.wait_phase(Phase.FLYING)
+    time.sleep(1.0)  # the whole process stops: the loop, the companion, the in-process sim
+    await wait_for(lambda: run.flight.stalls_s or run.task.done(), 60.0)
+    assert run.flight.stalls_s and run.flight.stalls_s[0] >= 0.9
+    report = await run.end()
+    assert report.ending in ("finished", "handed-over", "link-lost"), report.reason  # what took it is named
+
+
+@pytest.mark.flight
 def test_the_start_up_is_frozen_out_of_the_collector_before_the_flight(monkeypatch):
     """~140,000 objects of numba, pydantic, MAVSDK and the sim live as long as the process; each full collection
     in flight traversed them all (50-100 ms with the event loop and the setpoint stream stopped; the figures are

@@ -74,6 +74,10 @@ SETPOINT_HZ = 20.0  # in the vehicle's time; PX4 needs > 2 Hz, we keep well abov
 TICK_S = 0.25  # vehicle seconds between ticks: the resolution of every timeout
 MAX_LATE_TICKS = 4
 PIPED_PROGRESS_S = 5.0  # vehicle seconds between progress lines when stdout is not a terminal
+# wall seconds the event loop may not run (suspended, starved of CPU, a long computation on its thread) before the
+# flight says so: nothing is read or sent meanwhile, and an autopilot's offboard-loss failsafe (PX4's 1 s) may take
+# the vehicle, which would otherwise read as its own doing
+STALL_S, STALL_POLL_S = 0.5, 0.1
 MAVSDK_SETTLE_S = 10.0  # wall seconds a running MAVSDK action is given to end before the shell leaves
 MAVSDK_BIND_TRIES = 5  # picks of a loopback port for MAVSDK before a BIND_ERROR ends the flight
 # wall seconds an action may take before the shell answers TIMEOUT for it: MAVSDK's own is 2 s (4 sends
@@ -178,6 +182,7 @@ class Flight:
         self._log: TlogWriter | None = None
         self._start_up_loaded: Callable[[], None] = lambda: None  # `run` sets it: the collector's start-up freeze
         self._log_error: str | None = None  # why the flight log stopped before the flight's end (disk full)
+        self.stalls_s: list[float] = []  # wall seconds this process did not run, each over STALL_S (not in lockstep)
         self._plot_written: Path | None = None
         self._tty = options.echo and sys.stdout.isatty()
         self._progress_shown = False
@@ -256,6 +261,8 @@ class Flight:
                            asyncio.create_task(self._ticker(), name="ticker")]
             if self.options.echo:
                 self._tasks.append(asyncio.create_task(self._progress(), name="progress"))
+            if not self.options.lockstep:
+                self._tasks.append(asyncio.create_task(self._watch_stalls(), name="stalls"))
             self._execute(self.drive.start())
             await self._done.wait()
             # A MAVSDK call still running (a take-off asked for just before a fault) runs on in a thread of its
@@ -399,6 +406,20 @@ class Flight:
                 # nothing new from the machine (positions late or lost): the last target again, but never its
                 # velocity feed-forward, which would carry the vehicle on along a path nobody is checking
                 self._send_setpoint(m.setpoint.held())
+
+    async def _watch_stalls(self) -> None:
+        """Say when this process itself did not run for STALL_S of wall time (kept in `stalls_s`). Not in
+        lockstep: the sim then waits for the companion, so a stall costs only time."""
+        last = time.monotonic()
+        while True:
+            await asyncio.sleep(STALL_POLL_S)
+            now = time.monotonic()
+            if (gap := now - last - STALL_POLL_S) > STALL_S:
+                self.stalls_s.append(round(gap, 3))
+                self.say(f"warning: the companion did not run for {gap:.1f} s of wall time (suspended, starved of "
+                         "CPU, or a long computation): no frame was read and no setpoint sent meanwhile",
+                         Verbosity.NORMAL)
+            last = now
 
     async def _ticker(self) -> None:
         """Time passing, for the machine's timeouts. A tick that comes late means this process was stalled
@@ -662,6 +683,9 @@ class Flight:
         if dropped or r.foreign_datagrams:
             say(f"  dropped: {dropped} invalid frame(s) {dict(r.dropped)}, {r.foreign_datagrams} datagram(s) "
                 "from other senders")
+        if self.stalls_s:
+            say(f"  the companion stalled {len(self.stalls_s)} time(s), the longest {max(self.stalls_s):.1f} s of wall "
+                "time: nothing read or sent meanwhile")
         if r.log:
             say(f"  log: {r.log}" + (f" (incomplete: {r.log_error})" if r.log_error else ""))
         if self.options.report is not None:
