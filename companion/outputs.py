@@ -59,7 +59,7 @@ def write_text_whole(path: Path, text: str) -> None:
     """Write `path` so that a reader, or a kill at any moment, finds the old file or the new one, never half of
     one: a sibling temporary file, flushed, then renamed over it (rename is atomic within a folder). What is not
     a regular file (/dev/stdout, a pipe) is written as it is: nothing may be renamed over it."""
-    if path.exists() and not path.is_file() or path.is_symlink():
+    if path.is_symlink() or (path.exists() and not path.is_file()):
         path.write_text(text, encoding="utf-8")
         return
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

@@ -159,6 +159,13 @@ def _silence_mavsdk_log(logging_module) -> None:
         logging_module.log_subscribe(lambda *args: True)
 
 
+def _to_devnull(stream) -> None:
+    """Point a standard stream's file descriptor at /dev/null: what was its terminal or pipe is gone."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, stream.fileno())
+    os.close(devnull)
+
+
 class Flight:
     def __init__(self, mission: Mission, options: FlyOptions):
         self.mission, self.options = mission, options
@@ -313,9 +320,7 @@ class Flight:
         """SIGHUP: writes to the gone terminal would fail (EIO) or block; they go to /dev/null from now on."""
         with contextlib.suppress(OSError, ValueError):
             if os.isatty(sys.stderr.fileno()):
-                devnull = os.open(os.devnull, os.O_WRONLY)
-                os.dup2(devnull, sys.stderr.fileno())
-                os.close(devnull)
+                _to_devnull(sys.stderr)
         with contextlib.suppress(OSError, ValueError):
             if not self._stdout_closed and os.isatty(sys.stdout.fileno()):
                 self._output_closed()
@@ -530,9 +535,7 @@ class Flight:
         """stdout is gone (`| head`, a closed terminal): go on flying, silently; the log and report remain."""
         self._stdout_closed = True
         with contextlib.suppress(OSError):
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, sys.stdout.fileno())  # Python's final flush must not fail either
-            os.close(devnull)
+            _to_devnull(sys.stdout)  # Python's final flush must not fail either
         self._input(OutputClosed)
 
     def _error(self, text: str) -> None:

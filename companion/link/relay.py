@@ -160,7 +160,6 @@ class Relay:
         self._mavsdk_addr: tuple | None = None
         self._vehicle_tx: Callable[[bytes], None] | None = None
         self._closers: list[Callable[[], None]] = []
-        self.serial: SerialLink | None = None
         self._stream: asyncio.StreamWriter | None = None  # a TCP link's connection now (None: between two)
         self._stream_task: asyncio.Future | None = None
         self.dropped_writes = 0  # frames not sent: a TCP link between two connections
@@ -300,7 +299,6 @@ class Relay:
                               on_loop(self._notice))
         except OSError as err:  # pyserial's SerialException is one
             raise LinkError(f"cannot open serial port {device}: {err}") from None
-        self.serial = link
         self._vehicle_tx = link.write
         self._closers.append(link.close)
 

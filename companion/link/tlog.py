@@ -98,7 +98,6 @@ class TlogWriter:
         self.records = 0
         self.error: str | None = None  # why writing stopped, after `records` whole records
         self.on_error = on_error
-        self._size = 0  # bytes of whole records this writer wrote (after what the file held when opened)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC | getattr(os, "O_BINARY", 0)
@@ -135,7 +134,6 @@ class TlogWriter:
         except OSError as e:
             self._fail(e, cut=written)
             return
-        self._size += len(record)
         self.records += 1
 
     def _fail(self, e: OSError, cut: int) -> None:
