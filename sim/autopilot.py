@@ -73,6 +73,9 @@ CRASH_SPEED_M_S = 3.0  # meeting the ground faster than this is a crash (PX4 lan
 # 1.5 ms: 667 Hz, less when update_rate_mult scales the streams to the link's data rate). At those a single peer
 # raised the sim's output from ~130 to ~4,000 frames per second (issue 23.6), each costing the companion a parse.
 MAX_STREAM_HZ = 50.0
+# a stream's frame goes out at the first step at or past its time, within this share of a step: a frame due exactly at
+# a step (10 Hz is every 40th) goes out at that step whatever the float rounding of where the stream started
+DUE_SLACK_STEPS = 1e-6
 TEXT_REPEAT_S = 1.0  # the same refusal's STATUSTEXT at most this often (the ACK still answers every command)
 PREARM_BIT = M.MAV_SYS_STATUS_PREARM_CHECK  # MAVSDK's "armable" follows this health bit
 SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
@@ -250,7 +253,8 @@ class Autopilot:
         interval = self.intervals.get(msg_id, 0.0)
         if not interval > 0.0:
             return None
-        k = max(math.ceil(self.due[msg_id] / self.dt_s - 1e-6), self.steps + 1)  # sent at the first step at or past due
+        # sent at the first step at or past due
+        k = max(math.ceil(self.due[msg_id] / self.dt_s - DUE_SLACK_STEPS), self.steps + 1)
         return k * self.dt_s
 
     def _flush(self) -> list[Msg]:
@@ -317,7 +321,7 @@ class Autopilot:
         if t >= self._next_sample_t_s:
             self._sample(t)
         for mid, interval in self.intervals.items():
-            if interval > 0.0 and t >= self.due[mid]:
+            if interval > 0.0 and t >= self.due[mid] - DUE_SLACK_STEPS * self.dt_s:
                 self.due[mid] = max(self.due[mid] + interval, t)  # no burst after a pause
                 self._emit(self.build(mid))
 
@@ -441,6 +445,13 @@ class Autopilot:
             self.crashed = False
         elif self.phase == P.TAKEOFF:
             self.hold_ned = (v.north_m, v.east_m, -self.takeoff_alt_m)
+            if prev in (P.ARMED, P.LANDED):
+                # every stream and the position controller's cycle start again with the climb: its frames then
+                # sample the same climb, and the controller updates at the same steps of it, whenever the wall clock
+                # let the take-off (a MAVSDK call) and the stream requests arrive; so a flight in lockstep is the
+                # same flight each time it is flown (sim/lockstep.py)
+                self.due = dict.fromkeys(self.intervals, self.t_s)
+                v.restart_control()
         elif self.phase in (P.HOLD, P.OFFBOARD, P.LAND, P.RTL):
             # Hold where the take-off was heading, or where the vehicle is now.
             self.hold_ned = self.hold_ned if prev == P.TAKEOFF else v.position

@@ -15,10 +15,15 @@ and asks it how far the sim may advance now.
     gate.waiting                                  # a position waits for its answer: step no further
 
 Rules, in vehicle time unless said:
-- In control: the autopilot is in OFFBOARD (GUIDED) and setpoints came within STREAMING_S. Only then
-  does the gate wait on answers. Before that (discovery, arming and the take-off's command are MAVSDK calls,
-  which answer no position) and after it (RTL, a failsafe's hold) nothing paces the sim but the wall clock, at
-  `free_speedup` (a finite pace: MAVSDK's commands and retries run on the wall clock).
+- In control: the autopilot is in OFFBOARD (GUIDED), or takes off (TAKEOFF), and setpoints came within
+  STREAMING_S. Only then does the gate wait on answers. The companion in lockstep answers each position of the
+  take-off (it asks for the take-off once it has answered one), so the sim waits for it from the climb's first
+  position, and the companion's switch to OFFBOARD (sent ahead of the answer to the position it is for) lands at
+  the same position of the same climb each time: the whole flight is then the same each time it is flown, however
+  loaded the machine (the sim restarts its streams and its controller's cycle with the climb: autopilot.py).
+  Before that (discovery and arming are MAVSDK calls, which answer no position) and after it (RTL, a failsafe's
+  hold) nothing paces the sim but the wall clock, at `free_speedup` (a finite pace: MAVSDK's commands and retries
+  run on the wall clock); none of it changes where the vehicle is when the climb begins.
 - The autopilot's own take-off and landing (TAKEOFF; LAND, then landed until it disarms) run as fast as the
   machine allows (capped by `speedup`): nothing waits on the wall clock there. The command was answered when the
   autopilot entered the phase, and the companion waits for the altitude, the touchdown and the disarm in vehicle

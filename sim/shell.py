@@ -18,8 +18,8 @@ Clock: simulated time = wall time x speedup, stepped every few milliseconds of w
 core's fixed 400 Hz steps. If the machine cannot keep up, simulated time slips (it never bursts
 to catch up), and `stats()` reports the speedup reached.
 
-Lockstep (`lockstep=True`, sim/lockstep.py): while a client flies the vehicle in OFFBOARD (GUIDED),
-the sim takes no step past a LOCAL_POSITION_NED until a SET_POSITION_TARGET_LOCAL_NED tagged with
+Lockstep (`lockstep=True`, sim/lockstep.py): while a client flies the vehicle in OFFBOARD (GUIDED), or
+streams while the vehicle takes off, the sim takes no step past a LOCAL_POSITION_NED until a SET_POSITION_TARGET_LOCAL_NED tagged with
 its time_boot_ms (or a later one) arrives, with a wall-clock guard for a client that died; speedup is
 then a cap, and math.inf means as fast as the slower side allows. `companion fly` uses it with the
 sim it starts; any client that tags its setpoints so can.
@@ -62,6 +62,10 @@ MAX_STEP_S = 0.25  # simulated seconds per tick at most (or 5 ticks' worth); bey
 DEAF_S = 0.2  # lockstep, link faults on: no position delivered for this long (vehicle s) and the sim runs at 1x
 # lockstep: the autopilot's own take-off and landing, run as fast as the machine allows (sim/lockstep.py)
 OWN_MANOEUVRES = (AutopilotState.TAKEOFF, AutopilotState.LAND, AutopilotState.LANDED)
+# lockstep: where a client that streams setpoints is waited for at each position: in OFFBOARD (GUIDED), and in the
+# take-off too, so that the handover to OFFBOARD (the companion's setpoints, then its mode switch) falls at the same
+# position each time, not where the sim had got to when the wall clock delivered them
+ANSWERED_PHASES = (AutopilotState.OFFBOARD, AutopilotState.TAKEOFF)
 
 
 DATAGRAM_BYTES = 1200  # frames joined into one datagram up to this size (below any MTU: no IP fragments)
@@ -431,7 +435,7 @@ class SimShell:
         """After a client's bytes were handled: if the sim was waiting for them, take its next steps now (the
         autopilot has applied the answer by then), and let the clock task know."""
         if self._waiting and not self._stopped and self.lockstep is not None and not self.lockstep.waiting(
-                self.autopilot.t_s, self.autopilot.phase is AutopilotState.OFFBOARD):
+                self.autopilot.t_s, self.autopilot.phase in ANSWERED_PHASES):
             wall = asyncio.get_running_loop().time()
             self.waited_wall_s += wall - self._wait_began
             self._waiting = False
@@ -443,7 +447,7 @@ class SimShell:
         """Step up to where the gate allows, but never past the next position while the companion is in control,
         and send what the steps produced. Returns the gate's target."""
         gate, ap = self.lockstep, self.autopilot
-        offboard = ap.phase is AutopilotState.OFFBOARD
+        offboard = ap.phase in ANSWERED_PHASES
         # a reboot, or positions lost on the way for a while (a blackout): the companion hears nothing, and its clock
         # runs on at 1x, as it would for a real vehicle; so does the sim then, in any mode (after PX4's offboard-loss
         # Hold too: at the free pace a 10 s blackout passed in the companion's 0.5 s, noticed only when it ended)
@@ -463,7 +467,7 @@ class SimShell:
         tags = [m.time_boot_ms if m.get_type() == LOCAL_POSITION_NED else None for m in msgs]
         self._send(self.protocol.encode(msgs), tags)
         self._release()
-        waiting = gate.waiting(ap.t_s, ap.phase is AutopilotState.OFFBOARD)
+        waiting = gate.waiting(ap.t_s, offboard)
         if waiting and not self._waiting:
             self._wait_began = wall_s
         self._waiting = waiting

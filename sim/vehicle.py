@@ -111,6 +111,13 @@ class Vehicle:
         """Zero the velocity at once (a collision is physical: the vehicle stops where it hit)."""
         self.vn = self.ve = self.vd = self.an = self.ae = 0.0
 
+    def restart_control(self) -> None:
+        """The horizontal controller from scratch, its first update at the next step (then at CONTROL_HZ): its
+        updates keep the same phase to whatever starts now (a take-off), however long the vehicle stood before."""
+        if self.controller is not None:
+            self.controller.reset(self)
+        self._control, self._since_control_s = None, 0.0
+
     def step(self, dt_s: float, cmd: Command) -> None:
         lim = self.limits
         yaw_rate = None

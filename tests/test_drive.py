@@ -15,7 +15,7 @@ from companion.exitcode import ExitCode
 from companion.flight.drive import NO_OUTCOME, Drive
 from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint
-from companion.flight.vocabulary import Ending, Frame, Phase, Say, SendSetpoint, Tick
+from companion.flight.vocabulary import Ending, Frame, Phase, Say, SendCommand, SendSetpoint, Tick
 from companion.replay.load import load_log, make_setup
 from companion.replay.rerun import check_result, rerun
 
@@ -127,3 +127,31 @@ def test_replay_of_a_flight_whose_logic_raised_ends_it_there_as_the_flight_did(m
     assert r.crashed == r.ending.reason and r.end_index is not None
     check = check_result(r)
     assert not check["ok"] and check["ending"]["rerun"] == {"ending": "failed", "exit_code": 1}
+
+
+@dataclass
+class SwitchingMachine(ScriptedMachine):
+    """Puts a command ahead of its answer to each position, as the switch to OFFBOARD does in lockstep."""
+
+    options: SimpleNamespace = field(default_factory=lambda: SimpleNamespace(lockstep=True))
+
+    def handle(self, event) -> list:
+        self.handled.append(event)
+        if isinstance(event, Frame) and isinstance(event.msg, Position):
+            answer = SendSetpoint(Setpoint(1.0, 2.0, -3.0, event.msg.time_boot_ms, "READY"))
+            return [SendCommand(176, (1.0,) * 7), answer]
+        return []
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_in_lockstep_a_command_put_ahead_of_a_positions_answer_leaves_just_before_it(lockstep):
+    """A sim in lockstep steps on once the answer is in: a command sent after it would land wherever the sim had got
+    to by then (at a --speedup cap: anywhere between two positions). Without lockstep the batch's commands go last."""
+    machine = SwitchingMachine(options=SimpleNamespace(lockstep=lockstep))
+    sent = []
+    out = Drive(machine).feed_batch([(1_000, Position(100), 0.1)], lambda sp: sent.append(("answer", sp.tag_ms)),
+                                    lambda c: sent.append(("command", c.command)))
+    if lockstep:
+        assert sent == [("command", 176), ("answer", 100)] and out == []
+    else:
+        assert sent == [("answer", 100)] and out == [SendCommand(176, (1.0,) * 7)]

@@ -296,6 +296,30 @@ async def test_in_lockstep_at_full_speed_the_paper_mission_is_reached_with_a_set
 
 
 @pytest.mark.flight
+async def test_in_lockstep_the_same_flight_is_flown_each_time():
+    """Lockstep makes a flight a function of its mission, not of the machine or its load: the take-off and the switch
+    to OFFBOARD (MAVSDK's and the companion's calls, on the wall clock) land at the same point of the same climb, and
+    from there every setpoint answers the position it was computed for. So two flights at --speedup max are the same,
+    position for position (the times to the millisecond of the position tags). (Before, paper-fig6 flew 40.8 to
+    42.5 s from one run to the next on a loaded machine, forest 59 to 75 s.)"""
+    tracks = []
+    for speedup in (math.inf, math.inf):
+        run = Run("paper-fig6")
+        run.sim = await SimShell.start(run.mission, "px4", out=[f"udpout:127.0.0.1:{run.port}"], speedup=speedup,
+                                       arm_delay_s=1.0, lockstep=True)
+        run.flight = Flight(run.mission, run.options)
+        run.task = asyncio.create_task(run.flight.run())
+        report = await run.end()
+        assert report.exit_code == 0 and report.reached, report.reason
+        track = run.flight.machine.record.track
+        tracks.append([(t - track[0][0], x, y, mode) for t, x, y, mode in track])
+    first, second = tracks
+    assert len(first) == len(second) > 500
+    assert [p[1:] for p in first] == [p[1:] for p in second]
+    assert max(abs(a[0] - b[0]) for a, b in zip(first, second, strict=True)) <= 0.0015
+
+
+@pytest.mark.flight
 async def test_in_lockstep_a_companion_that_stops_answering_trips_the_offboard_loss_failsafe(tmp_path):
     run = await Run("paper-fig6", tmp_path).start()
     await run.wait_phase(Phase.FLYING)

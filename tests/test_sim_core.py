@@ -375,7 +375,7 @@ def test_ardupilot_streams_nothing_but_heartbeat_until_asked() -> None:
     kinds = [m.get_type() for m in ap.step(6.0)]
     assert 9 <= kinds.count("LOCAL_POSITION_NED") <= 11 and "GLOBAL_POSITION_INT" in kinds
     assert ack(cmd(ap, M.MAV_CMD_SET_MESSAGE_INTERVAL, 330, 200_000)) == M.MAV_RESULT_ACCEPTED
-    assert [m.get_type() for m in ap.step(7.0)].count("OBSTACLE_DISTANCE") == 5
+    assert [m.get_type() for m in ap.step(6.99)].count("OBSTACLE_DISTANCE") == 5  # (7.0 is the sixth's step)
 
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
@@ -653,3 +653,40 @@ def test_the_collision_test_skipped_within_its_slack_finds_every_contact_the_ful
         assert got == want, (north, east, alt)
         contacts += want is not None
     assert contacts > 0  # the walk did touch something: the comparison covered contacts too
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_the_streams_start_again_with_the_take_off_so_its_frames_sample_the_same_climb_whenever_it_came(flavour):
+    """A take-off is a MAVSDK call: it reaches the sim wherever the wall clock had it. The frames of the climb (when
+    each goes out after the take-off began, and what it says) are the same whenever it came, to the physics step, and
+    so is the flight from a setpoint at the same step of it (the 100 Hz controller's cycle starts with the climb): so
+    the companion, answering them, switches to OFFBOARD at the same point of the same climb, and flies on the same."""
+    STREAMED = ("LOCAL_POSITION_NED", "OBSTACLE_DISTANCE")
+
+    def climb(on_ground_s: float) -> list:
+        ap = Autopilot(mission(), flavour, arm_delay_s=0.0)
+        ap.step(0.1)
+        for msg_id, hz in ((M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0), (M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 10.0)):
+            ap.step(ap.t_s + on_ground_s / 7.0)  # each request whenever it came (MAVSDK's and the companion's)
+            assert ack(cmd(ap, M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)) == M.MAV_RESULT_ACCEPTED
+        if flavour == "ardupilot":
+            assert ack(cmd(ap, M.MAV_CMD_DO_SET_MODE, 1, 4)) == M.MAV_RESULT_ACCEPTED
+        assert ack(cmd(ap, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)) == M.MAV_RESULT_ACCEPTED
+        ap.step(ap.t_s + on_ground_s)
+        if flavour == "px4":
+            ap.params.set("MIS_TAKEOFF_ALT", 10.0)
+        takeoff = [NAN] * 7 if flavour == "px4" else [0, 0, 0, 0, 0, 0, 10.0]
+        assert ack(cmd(ap, M.MAV_CMD_NAV_TAKEOFF, *takeoff)) == M.MAV_RESULT_ACCEPTED
+        start, frames = ap.steps, []
+        while ap.steps - start < 3200:  # 7 s of the climb and hold, then 1 s flown sideways (the controller)
+            if ap.steps - start == 2800:
+                offboard(ap, 5.0, 3.0, -10.0)
+            frames += [(ap.steps - start, m.get_type(), getattr(m, "x", None), getattr(m, "z", None))
+                       for m in ap.step(ap.t_s + ap.dt_s) if m.get_type() in STREAMED]
+        return frames
+
+    first = climb(0.5)
+    assert {kind for _, kind, _, _ in first} == {"LOCAL_POSITION_NED", "OBSTACLE_DISTANCE"}
+    assert max(x for _, kind, x, _ in first if kind == "LOCAL_POSITION_NED") > 0.1  # it flew sideways
+    for later in (0.5025, 0.5333, 1.2371):  # an odd step later, a third of a frame, anywhere
+        assert climb(later) == first, later

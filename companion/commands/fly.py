@@ -9,10 +9,10 @@ mission, geofence and rally points first (as `companion mission download` does, 
 closed before the flight's opens), and world/load.py's `held_mission` reads them as the plan they make; a vehicle
 that holds none is refused in one line before anything is armed.
 
-The built-in sim runs in lockstep with the companion by default (sim/lockstep.py): in offboard it
-steps on only once the companion has answered its last position, so `--speedup` is a cap, `--speedup
-max` runs as fast as the slower side allows, and a flight's outcome does not depend on how busy the
-machine is. `--no-lockstep` runs it free on the wall clock, as before. A real vehicle (--connect) is
+The built-in sim runs in lockstep with the companion by default (sim/lockstep.py): from the take-off
+on it steps on only once the companion has answered its last position, so `--speedup` is a cap, `--speedup
+max` runs as fast as the slower side allows, and a flight is the same flight however busy the machine
+is (at a cap, unless the process stalls for over 50 ms: the keepalive then resends a hold). `--no-lockstep` runs it free on the wall clock, as before. A real vehicle (--connect) is
 never lockstepped.
 """
 

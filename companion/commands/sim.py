@@ -13,7 +13,7 @@ a flag, a link URL), 3 the sim itself failed: it says why in one line and still 
 ground truth (--truth). What the sim refused or dropped (bad frames, refused commands and targets, datagrams
 beyond its peer limit) is counted in the truth file's "dropped" and in the line printed when it stops.
 
---lockstep: in OFFBOARD (GUIDED) the sim steps on only once a SET_POSITION_TARGET_LOCAL_NED tagged
+--lockstep: in OFFBOARD (GUIDED), and in a take-off while the client streams, the sim steps on only once a SET_POSITION_TARGET_LOCAL_NED tagged
 with the time_boot_ms of its last LOCAL_POSITION_NED (or a later one) has arrived, as PX4 SITL waits
 for its simulator; a client that stops answering for 0.5 s of wall time gets the sim at 1x. --speedup
 is then a cap, and `max` means as fast as the slower side allows. (`companion fly` runs its own

@@ -28,7 +28,17 @@ from companion.exitcode import ExitCode
 from companion.flight.machine import FlightMachine
 from companion.flight.offboard import Setpoint
 from companion.flight.report import SendStats
-from companion.flight.vocabulary import IN_OFFBOARD, TAKEN_OVER, Ending, Event, Frame, Out, Phase, SendSetpoint
+from companion.flight.vocabulary import (
+    IN_OFFBOARD,
+    TAKEN_OVER,
+    Ending,
+    Event,
+    Frame,
+    Out,
+    Phase,
+    SendCommand,
+    SendSetpoint,
+)
 from companion.link.clock import VehicleClock
 
 CRASH_VEHICLE = "landing under the autopilot's control"  # what the shell does once the machine raised
@@ -121,16 +131,25 @@ class Drive:
                 del self._arrivals[next(iter(self._arrivals))]
         return self.machine.handle(Frame(t_s, item))
 
-    def feed_batch(self, batch: Iterable[tuple[int, Any, float]], answer: Callable[[Setpoint], None]) -> list[Out]:
+    def feed_batch(self, batch: Iterable[tuple[int, Any, float]], answer: Callable[[Setpoint], None],
+                   command: Callable[[SendCommand], None] | None = None) -> list[Out]:
         """A batch of `(t_us, item, t_s)` in order, up to the machine's end. The answer to a position goes to
-        `answer` at once, not after the rest of the batch; everything else is returned, in order."""
+        `answer` at once, not after the rest of the batch; everything else is returned, in order. In lockstep a
+        command the machine put before the answer goes to `command` just before it: the sim, waiting for the
+        answer, has it then, and applies it at that position whatever its pace (frames.py, the switch to
+        OFFBOARD)."""
         out: list[Out] = []
         for t_us, item, t_s in batch:
             got = self.feed(item, t_s, t_us)
-            answers = [a.setpoint for a in got if isinstance(a, SendSetpoint)]
+            answers = [a for a in got if isinstance(a, SendSetpoint)]
             if answers and not isinstance(item, Event) and is_position(item):
-                answer(answers[-1])
-                got = [a for a in got if not isinstance(a, SendSetpoint)]
+                first = got.index(answers[0])
+                ahead = [a for a in got[:first] if isinstance(a, SendCommand)] \
+                    if command is not None and self.machine.options.lockstep else []
+                for a in ahead:
+                    command(a)
+                answer(answers[-1].setpoint)
+                got = [a for a in got if not isinstance(a, SendSetpoint) and not any(a is c for c in ahead)]
             out += got
             if self.machine.done:
                 break

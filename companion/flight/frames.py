@@ -222,6 +222,12 @@ class FrameRules:
     def _position_taking_off(self, pos: tuple[float, float], tag: int, t: float) -> None:
         if self._check_climbing(t):
             self._position_climbing(pos, tag, t)
+            return
+        self._answer_in_lockstep(pos, tag)
+        if not self._takeoff_asked:
+            # in lockstep the take-off is asked after this answer: the sim has heard us streaming by the time the
+            # take-off reaches it, and waits for our answer from the climb's first position on
+            self._ask_takeoff()
 
     def _position_climbing(self, pos: tuple[float, float], tag: int, t: float) -> None:
         alt = self.takeoff_altitude_m  # the mission's, or a take-off's after a landing at a waypoint
@@ -230,20 +236,40 @@ class FrameRules:
         elif self.vehicle.altitude_m >= 0.9 * alt:
             self._go(T.AT_ALTITUDE, t)
             self._position_starting_offboard(pos, tag, t)
+        else:
+            self._answer_in_lockstep(pos, tag)
+
+    def _answer_in_lockstep(self, pos: tuple[float, float], tag: int) -> None:
+        """A sim in lockstep with us gets an answer to each position of the take-off too (READY: here, at the
+        mission's altitude, which no autopilot flies before OFFBOARD): it then waits for us through the climb, so the
+        switch to OFFBOARD reaches it at the same position of the same climb every time, and a flight in lockstep is
+        the same flight each time it is flown, however slow this machine (sim/lockstep.py)."""
+        if self.options.lockstep:
+            self.streaming = True
+            self._emit(pos, tag, "READY")
 
     def _position_starting_offboard(self, pos: tuple[float, float], tag: int, t: float) -> None:
-        v = self.vehicle
+        v, asked = self.vehicle, self._asked
+        # the switch with the third READY (PX4 refuses OFFBOARD without setpoints before it); in lockstep ahead of
+        # its answer, so that the sim, waiting for the answer, applies it at this position whatever its pace (at a
+        # --speedup cap it would step on after the answer and take the switch wherever the wall clock had it)
+        switch = (not v.offboard and self._ready_setpoints >= 2 and (asked.retry_t is None or t >= asked.retry_t)
+                  and asked.tries < OFFBOARD_TRIES)
+        if switch and self.options.lockstep:
+            self._switch_to_offboard(t)
         self._emit(pos, tag, "READY")
         self._ready_setpoints += 1
-        asked = self._asked
         if v.offboard:
             self._go(T.OFFBOARD, t)
-        elif self._ready_setpoints >= 3 and (asked.retry_t is None or t >= asked.retry_t) \
-                and asked.tries < OFFBOARD_TRIES:
-            mode = ARDUPILOT_GUIDED if v.flavour == "ardupilot" else PX4_OFFBOARD
-            self._command(mavlink.MAV_CMD_DO_SET_MODE, *mode)
-            asked.tries += 1
-            asked.retry_t = t + OFFBOARD_RETRY_S
+        elif switch and not self.options.lockstep:
+            self._switch_to_offboard(t)
+
+    def _switch_to_offboard(self, t: float) -> None:
+        asked = self._asked
+        self._command(mavlink.MAV_CMD_DO_SET_MODE, *(ARDUPILOT_GUIDED if self.vehicle.flavour == "ardupilot"
+                                                     else PX4_OFFBOARD))
+        asked.tries += 1
+        asked.retry_t = t + OFFBOARD_RETRY_S
 
     def _position_held(self, pos: tuple[float, float], tag: int, t: float) -> None:
         if self._hold_at is not None and self.streaming:

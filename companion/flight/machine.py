@@ -165,6 +165,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         self._t = 0.0
         self._asked = Asked()
         self._ready_setpoints = 0
+        self._takeoff_asked = False  # TAKING_OFF: the take-off is asked (in lockstep only once a position is answered)
         self._hold_at: tuple[float, float] | None = None
         self._landing_for: Landing | None = None
         self._interrupt: Interrupt | None = None  # the newest stop asked (Ctrl-C, SIGTERM): its name and exit code
@@ -382,10 +383,15 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         return float(self.mission.altitude) if again is None else float(again)
 
     def _enter_taking_off(self, t: float) -> None:
-        alt = self.takeoff_altitude_m
-        self._say(f"taking off to {alt:g} m ...")
-        self._out.append(Run(Action.TAKEOFF, alt))
+        self._say(f"taking off to {self.takeoff_altitude_m:g} m ...")
+        self._takeoff_asked = False
+        if not self.options.lockstep:  # in lockstep after the first answer (frames.py, _position_taking_off)
+            self._ask_takeoff()
         self._wait(t, 30.0, "the take-off to be accepted")
+
+    def _ask_takeoff(self) -> None:
+        self._takeoff_asked = True
+        self._out.append(Run(Action.TAKEOFF, self.takeoff_altitude_m))
 
     def _enter_climbing(self, t: float) -> None:
         alt = self.takeoff_altitude_m

@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -169,7 +169,8 @@ def _to_devnull(stream) -> None:
 class Flight:
     def __init__(self, mission: Mission, options: FlyOptions):
         self.mission, self.options = mission, options
-        self.machine = FlightMachine(mission, options.machine, guarded=options.guarded)
+        self.machine = FlightMachine(mission, replace(options.machine, lockstep=options.lockstep),
+                                     guarded=options.guarded)
         # the cells A* expanded: the plot's grey area and the live view's scan
         self.machine.planner.keep_scanned = options.plot is not None or options.observer is not None
         self.drive = Drive(self.machine)
@@ -357,9 +358,10 @@ class Flight:
         t0 = time.perf_counter()
         # each answer goes out as it is computed, before the batch's actions (a mode switch to OFFBOARD needs the
         # setpoints that come before it): from the machine's thread through the loop, inline at once
-        answer = self._send_answer if self.options.inline_machine else \
-            lambda sp: self._loop.call_soon_threadsafe(self._send_answer, sp)
-        out = self.drive.feed_batch(batch, answer)
+        answer, command = (self._send_answer, self._send_command) if self.options.inline_machine else (
+            lambda sp: self._loop.call_soon_threadsafe(self._send_answer, sp),
+            lambda c: self._loop.call_soon_threadsafe(self._send_command, c))
+        out = self.drive.feed_batch(batch, answer, command)
         self.planning_s += time.perf_counter() - t0
         if self.options.observer is not None:
             self.options.observer(self.machine)
@@ -373,9 +375,7 @@ class Flight:
             if isinstance(a, SendSetpoint):
                 last = a.setpoint  # only the newest of a batch goes out: the others are superseded
             elif isinstance(a, SendCommand):
-                codec = self.relay.codec
-                self.relay.send(codec.command_long_encode(self.machine.sysid or 1, AUTOPILOT_COMPONENT, a.command,
-                                                          a.confirmation, *a.params))
+                self._send_command(a)
             elif isinstance(a, Run):
                 t_us = stamp(steady_time(), journal.LINK_JOURNAL)
                 self.relay.journal(journal.encode(a, self.clock.now(t_us * 1e-6)), t_us)
@@ -386,6 +386,10 @@ class Flight:
             self._send_setpoint(last)
         if self.machine.done:
             self._done.set()
+
+    def _send_command(self, a: SendCommand) -> None:
+        self.relay.send(self.relay.codec.command_long_encode(self.machine.sysid or 1, AUTOPILOT_COMPONENT, a.command,
+                                                             a.confirmation, *a.params))
 
     def _send_answer(self, sp: Setpoint) -> None:
         """On the event loop: a setpoint the machine just computed for a position (see _feed)."""
@@ -618,7 +622,7 @@ class Flight:
     def _setup(self) -> FlightSetup:
         return FlightSetup(mission=mission_dict(self.mission), mission_file=self.options.mission_file,
                            rate=self.clock.given_speedup, lockstep=self.options.lockstep,
-                           options=self.options.machine.to_json(),
+                           options=self.machine.options.to_json(),
                            guarded=None if self.options.guarded is None else
                            [(s.seq, s.command, s.point) for s in self.options.guarded])
 
