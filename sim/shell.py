@@ -18,11 +18,11 @@ Clock: simulated time = wall time x speedup, stepped every few milliseconds of w
 core's fixed 400 Hz steps. If the machine cannot keep up, simulated time slips (it never bursts
 to catch up), and `stats()` reports the speedup reached.
 
-Lockstep (`lockstep=True`, sim/lockstep.py): while a client flies the vehicle in OFFBOARD (GUIDED), or
-streams while the vehicle takes off, the sim takes no step past a LOCAL_POSITION_NED until a SET_POSITION_TARGET_LOCAL_NED tagged with
-its time_boot_ms (or a later one) arrives, with a wall-clock guard for a client that died; speedup is
-then a cap, and math.inf means as fast as the slower side allows. `companion fly` uses it with the
-sim it starts; any client that tags its setpoints so can.
+Lockstep (`lockstep=True`, sim/lockstep.py): while a client flies the vehicle in OFFBOARD (GUIDED), or streams while
+the vehicle takes off, the sim takes no step past a LOCAL_POSITION_NED until a SET_POSITION_TARGET_LOCAL_NED tagged
+with its time_boot_ms (or a later one) arrives, with a wall-clock guard for a client that died; speedup is then a
+cap, and math.inf means as fast as the slower side allows. `companion fly` uses it with the sim it starts; any
+client that tags its setpoints so can.
 
 The MAVSDK pitfall: MAVSDK resends an offboard setpoint every 50 ms of *wall* time. At speedup N
 that is every 50 N ms of simulated time, against PX4's COM_OF_LOSS_T of 1 s: at N = 20 the

@@ -12,8 +12,8 @@ that holds none is refused in one line before anything is armed.
 The built-in sim runs in lockstep with the companion by default (sim/lockstep.py): from the take-off
 on it steps on only once the companion has answered its last position, so `--speedup` is a cap, `--speedup
 max` runs as fast as the slower side allows, and a flight is the same flight however busy the machine
-is (at a cap, unless the process stalls for over 50 ms: the keepalive then resends a hold). `--no-lockstep` runs it free on the wall clock, as before. A real vehicle (--connect) is
-never lockstepped.
+is (at a cap, unless the process stalls for over 50 ms: the keepalive then resends a hold).
+`--no-lockstep` runs it free on the wall clock, as before. A real vehicle (--connect) is never lockstepped.
 """
 
 from __future__ import annotations

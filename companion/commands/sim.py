@@ -13,15 +13,13 @@ a flag, a link URL), 3 the sim itself failed: it says why in one line and still 
 ground truth (--truth). What the sim refused or dropped (bad frames, refused commands and targets, datagrams
 beyond its peer limit) is counted in the truth file's "dropped" and in the line printed when it stops.
 
---lockstep: in OFFBOARD (GUIDED), and in a take-off while the client streams, the sim steps on only once a SET_POSITION_TARGET_LOCAL_NED tagged
-with the time_boot_ms of its last LOCAL_POSITION_NED (or a later one) has arrived, as PX4 SITL waits
-for its simulator; a client that stops answering for 0.5 s of wall time gets the sim at 1x. --speedup
-is then a cap, and `max` means as fast as the slower side allows. (`companion fly` runs its own
-built-in sim in lockstep. With --connect it measures the vehicle's rate and runs its clock on at it
-between frames, so a lockstepped sim waiting for its answer looks silent to it: at a high measured
-rate a slow answer could end its flight LINK_LOST. Lockstep is for the built-in case and clients
-of your own.)
-"""
+--lockstep: in OFFBOARD (GUIDED), and in a take-off while the client streams, the sim steps on only once a
+SET_POSITION_TARGET_LOCAL_NED tagged with the time_boot_ms of its last LOCAL_POSITION_NED (or a later one) has
+arrived, as PX4 SITL waits for its simulator; a client that stops answering for 0.5 s of wall time gets the sim at
+1x. --speedup is then a cap, and `max` means as fast as the slower side allows. (`companion fly` runs its own
+built-in sim in lockstep. With --connect it measures the vehicle's rate and runs its clock on at it between frames,
+so a lockstepped sim waiting for its answer looks silent to it: at a high measured rate a slow answer could end its
+flight LINK_LOST. Lockstep is for the built-in case and clients of your own.) """
 
 from __future__ import annotations
 
