@@ -44,6 +44,7 @@ REASONING_PREFIXES = (
     "A* run ",  # "A* run 7: path blocked by a new reading, from ... to ..."
     "D* Lite run ",
     "A* to local goal ",  # follows "obstacle within one step ahead at ...", which says the same
+    "A* from ",  # "A* from 3 m back along the path, at ...: turning there": the same switch, where it turns
     "a new reading blocks the path ahead: cut back to ",
     "no path from the reference ",  # "...: planning from the vehicle" (the next run says where to)
     "waypoint reached: APF again",  # stamped t=0.00s; the arrival line precedes it

@@ -434,3 +434,38 @@ def test_the_compiled_shortcut_keeps_the_points_the_python_one_keeps_on_a_window
     monkeypatch.setattr(strategy, "shortcut", both)
     run_offline(load_mission(MISSIONS / "survey-tour.json").with_algorithm("astar"))
     assert calls and differ == []
+
+
+def test_in_flight_the_a_star_leg_starts_back_along_the_path_with_room_to_turn_and_offline_the_paper_stops():
+    """Where APF meets an obstacle ahead with the vehicle still far behind (in flight the reference walks a braking
+    distance ahead of it), the A* leg starts switch_room_m back along the committed path and there is no stop: the
+    vehicle turns onto it with its speed, and what it carries on through the turn stays short of the obstacle. The
+    ideal vehicle offline is at the reference: there the paper's stop one step before the obstacle is kept."""
+    m = parse_mission({"name": "wall", "start": [0, 0], "waypoints": [[40, 0]], "sensor": {"range": 15.0},
+                       "world": {"bounds": [[-10, -20], [50, 20]],
+                                 "obstacles": [{"type": "box", "min": [10, -4], "max": [11, 4]}]}})
+    room = Planner(m).tuning.switch_room_m
+    assert room == 3.0
+    p = Planner(m, lookahead_m=8.0)
+    scan = geometry.cast_scan(m.shapes(), (0.0, 0.0), 0.0, 72, 15.0)
+    texts, out = [], None
+    for k in range(8):  # the vehicle held at the start, seeing the wall, while the reference walks up to it
+        out = p.step(0.1 * k, (0.0, 0.0), 0.0, scan)
+        texts += [text for _, text in out.events]
+    assert any("obstacle within one step ahead" in t for t in texts), texts
+    assert any(f"A* from {room:g} m back along the path" in t for t in texts), texts
+    assert p.mode is PlannerMode.ASTAR and out.stops == ()
+    inflated_face = 10.0 - m.inflation_m
+    junction = max(x for x, y in out.path if abs(y) < 1e-9)  # where the committed path leaves the line y = 0
+    assert junction <= inflated_face - room + 1e-6
+    assert all(p.memory.segment_free(a, b) for a, b in zip(out.path, out.path[1:], strict=False))
+    # offline: one step a call, the vehicle at the reference
+    q, pos, stopped = Planner(m), (0.0, 0.0), False
+    for k in range(200):
+        got = q.step(0.1 * k, pos, 0.0, geometry.cast_scan(m.shapes(), pos, 0.0, 72, 15.0))
+        assert not any("back along the path" in text for _, text in got.events)
+        stopped |= bool(q.walk.stops)
+        pos = got.target
+        if q.mode is PlannerMode.ASTAR:
+            break
+    assert q.mode is PlannerMode.ASTAR and stopped

@@ -20,6 +20,11 @@ class Tuning:
     max_advances: int = 8  # reference steps one call may walk (offline, one a call: 1)
     horizon_steps: int = 2  # in flight the committed path reaches this many steps past the braking distance
     replan_steps: int = 3  # an A* path is checked for new blocks this many steps past the committed horizon
+    # in flight, where APF meets an obstacle ahead and the vehicle is still further back than this (plus a step), the
+    # A* leg starts this far back along the committed path, and the vehicle turns onto it without a stop: the room
+    # covers what an autopilot carries on through the turn (PX4's 1.0 s tracking lag at the 2-2.5 m/s of a corner).
+    # Measured on every shipped mission, both flavours, lockstep (docs/bench-flights.md): 2, 3 and 5 m
+    switch_room_m: float = 3.0
     # the trap detector (apf.TrapDetector): an oscillation is trap_window steps that moved less than
     # trap_progress_ratio of their length and got no nearer; a stall a resultant under trap_stall_ratio of
     # the attraction

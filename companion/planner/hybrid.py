@@ -2,7 +2,10 @@
 
 1. Fly by APF, one fixed step along the resultant force.
 2. When an obstacle is sensed within one step ahead (or APF is trapped: stall, oscillation),
-   stop there, one step before it.
+   stop there, one step before it. (Ours in flight: where the vehicle is still more than
+   `Tuning.switch_room_m` behind that point, the A* leg starts that far back instead, and the
+   vehicle turns onto it without stopping: an autopilot carries its speed on through a turn, and
+   that room is where it carries it. Offline the ideal vehicle is at the reference: the paper's stop.)
 3. Run A* from that point to a local goal just past the obstacle: the first free point beyond
    it on the line toward the goal (fig. 7's fix: A* never runs on to a far goal).
 4. Follow the A* path; once at the local goal, APF takes over again.
@@ -82,14 +85,26 @@ class Hybrid(Strategy):
 
         The vehicle stops here, as the paper has it (`PlannerOutput.stops`): the A* path turns sharply away
         from the obstacle ahead, and an autopilot carries its speed past a turn (ArduPilot by ~1 m at 1 m/s),
-        toward the obstacle. From rest the turn costs about a second.
+        toward the obstacle. From rest the turn costs about a second. In flight, with the vehicle still more
+        than `switch_room_m` behind (and no waypoint flown through on the way), the A* leg starts that far back
+        along the committed path instead, and the turn onto it is a corner of the path, no stop: what the
+        autopilot carries on through it stays short of where the stop was (docs/bench-flights.md: the flights
+        got faster and their least clearance larger on every shipped mission with obstacles).
         """
         p = self.planner
         p.say(t_s, f"{why} at {fmt_point(p.ref)}")
+        room = p.tuning.switch_room_m
+        backed = (room > 0.0 and p.vehicle is not None and not p.passing
+                  and p.walk.back_off(p.vehicle, room, p.cfg.step))
+        if backed:
+            p.say(t_s, f"A* from {room:g} m back along the path, at {fmt_point(p.ref)}: turning there")
         if not self.plan(t_s, why):
             return False
-        p.walk.stop_here()
+        if not backed:
+            p.walk.stop_here()
         p.set_mode(PlannerMode.ASTAR, t_s, f"A* to local goal {fmt_point(self.local_goal)}")
+        if backed:
+            p.trace()  # the trace walks back with it: the A* leg starts here (the APF steps beyond are dropped)
         return False
 
     def plan(self, t_s: float, why: str) -> bool:

@@ -6,7 +6,8 @@ ahead of it; the points it walked that the vehicle has not yet flown past are th
 ever walked in free space of the obstacle memory; when a new reading blocks it, it is cut back to the last
 free point before the block (the vehicle brakes for that end). At a waypoint the reference waits for the
 vehicle (or, at one flown through, walks on: planner.py). Where APF met an obstacle ahead and A* took over,
-the committed path has a stop.
+the committed path has a stop, unless the vehicle was far enough behind for the A* leg to start further back
+(`back_off`: then the vehicle turns onto it without one).
 """
 
 from __future__ import annotations
@@ -71,6 +72,28 @@ class ReferenceWalk:
 
     def stop_here(self) -> None:
         self.stops.append(self.ref)
+
+    def back_off(self, pos: Vec, room_m: float, min_ahead_m: float) -> bool:
+        """Cut the committed path back by room_m, the reference there, if more than room_m + min_ahead_m of it lies
+        ahead of the vehicle at pos (False, nothing changed, if not)."""
+        ahead = list(self.ahead(pos))
+        keep = path_length(ahead) - room_m
+        if len(ahead) < 2 or keep <= min_ahead_m:
+            return False
+        i, _ = project(self.committed, pos)
+        kept, walked = [ahead[0]], 0.0
+        for a, b in zip(ahead, ahead[1:], strict=False):
+            d = math.dist(a, b)
+            if d > 0.0 and walked + d >= keep:
+                u = (keep - walked) / d
+                kept.append((a[0] + (b[0] - a[0]) * u, a[1] + (b[1] - a[1]) * u))
+                break
+            walked += d
+            kept.append(b)
+        self.committed = [*self.committed[:i + 1], *kept]
+        self.stops = [p for p in self.stops if p in self.committed[1:]]
+        self.ref = kept[-1]
+        return True
 
     def cut_back_if_blocked(self, memory: ObstacleMemory, pos: Vec) -> Vec | None:
         """A new reading blocks the committed path: cut it back to the last free point before the block, the

@@ -132,7 +132,7 @@ class Planner:
         walk.paused = False
         if walk.ref is None:
             walk.restart(pos)
-            self._trace()
+            self.trace()
         self._pass_waypoints(t_s, pos)  # before the trim, which forgets the points flown past
         walk.trim(pos)
         self.vehicle = pos  # where a replan can start if the reference's pocket closes (see Strategy.plan_to)
@@ -179,7 +179,7 @@ class Planner:
         """One step of the reference, the algorithm's; False when it cannot move now or the plan is over."""
         if self.done or not self.strategy.advance(t_s):
             return False
-        self._trace()
+        self.trace()
         return True
 
     # -- open space: many steps at once (the offline runner's ideal vehicle) ----------------------
@@ -344,7 +344,7 @@ class Planner:
             self.replan_why = "the path ahead is blocked by a new reading"
         self.traps.reset()
         self.say(t_s, f"a new reading blocks the path ahead: cut back to {fmt_point(a)}")
-        self._trace()
+        self.trace()
 
     def _reach_waypoint(self, t_s: float) -> None:
         self.say(t_s, f"waypoint {self.wp + 1}/{len(self.waypoints)} reached at {fmt_point(self.ref)}")
@@ -370,5 +370,6 @@ class Planner:
             band = f"{lo:g} m" if lo == hi else f"{lo:g}-{hi:g} m"
             self.say(t_s, f"the leg to waypoint {self.wp + 1} flies at {band}: its known map changes")
 
-    def _trace(self) -> None:
+    def trace(self) -> None:
+        """The reference, where it is now and in its mode, into the trace (the planned path a plot draws)."""
         self.stats.trace.append((self.ref[0], self.ref[1], self.mode.value))

@@ -17,8 +17,10 @@ from typing import Any
 from pydantic import ValidationError
 
 from companion.flight.guard import MissionStep
+from companion.flight.offboard import mavlink
 from companion.flight.report import FlightReport, Sidecar
 from companion.flight.vocabulary import MachineOptions
+from companion.link.ids import COMPANION_COMPONENT, LINK_SENT
 from companion.link.tlog import Skip, TlogRecord, read_tlog
 from companion.world.mission import Mission, MissionError, parse_mission
 
@@ -169,7 +171,7 @@ def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: st
         report = sidecar.report
         mission_file = sidecar.flight.mission_file
     else:
-        options, report, mission_file = MachineOptions(), None, None
+        options, report, mission_file = MachineOptions(lockstep=_answered_the_take_off(log.records)), None, None
         speedup, speedup_from = _estimate_speedup(log.records)
         if mission is not None:
             notes.append("no usable sidecar: the machine's options are the defaults and the clock's rate is "
@@ -182,6 +184,19 @@ def make_setup(log: LoadedLog, mission_arg: Mission | None, mission_arg_from: st
     return Setup(mission, mission_from, options, speedup, speedup_from, mission_file=mission_file, report=report,
                  sidecar=sidecar is not None, lockstep=sidecar is not None and sidecar.flight.lockstep, notes=notes,
                  guarded=sidecar.flight.guarded_steps() if sidecar is not None else None)
+
+
+def _answered_the_take_off(records: list[TlogRecord]) -> bool:
+    """Without a sidecar: was the flight in lockstep? Only then did the companion answer a position before it asked
+    for the take-off (frames.py: it asks once it has answered one), so a setpoint it sent precedes the TAKEOFF."""
+    for r in records:
+        if r.link != LINK_SENT:
+            continue
+        if r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and r.msg.get_srcComponent() == COMPANION_COMPONENT:
+            return True
+        if r.msg.get_type() == "COMMAND_LONG" and r.msg.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            return False
+    return False
 
 
 def _estimate_speedup(records: list[TlogRecord]) -> tuple[float | None, str]:
