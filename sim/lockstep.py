@@ -113,6 +113,8 @@ class Lockstep:
         return self.pending_ms is None or self.answered_ms >= self.pending_ms
 
     def in_control(self, t_s: float, offboard: bool) -> bool:
+        """offboard: the autopilot flies a client's setpoints (OFFBOARD, GUIDED) or takes off while one streams
+        (the shell's ANSWERED_PHASES)."""
         return offboard and t_s - self.last_setpoint_t_s <= self.streaming_s
 
     def waiting(self, t_s: float, offboard: bool) -> bool:

@@ -447,19 +447,19 @@ class SimShell:
         """Step up to where the gate allows, but never past the next position while the companion is in control,
         and send what the steps produced. Returns the gate's target."""
         gate, ap = self.lockstep, self.autopilot
-        offboard = ap.phase in ANSWERED_PHASES
+        answered = ap.phase in ANSWERED_PHASES  # the gate's `offboard`: OFFBOARD, or a take-off a client streams in
         # a reboot, or positions lost on the way for a while (a blackout): the companion hears nothing, and its clock
         # runs on at 1x, as it would for a real vehicle; so does the sim then, in any mode (after PX4's offboard-loss
         # Hold too: at the free pace a 10 s blackout passed in the companion's 0.5 s, noticed only when it ended)
         # (an injected MAVLink signal loss, INJECT_FAILURE mavlink_signal OFF, silences the link as a blackout does)
         silenced = ap.faults.link_active or ap.faults.injected.mavlink_signal_off
         deaf = silenced and ap.t_s - self._delivered_t_s > DEAF_S
-        target = gate.target(ap.t_s, wall_s, offboard, armed_on_ground=ap.phase is AutopilotState.ARMED,
+        target = gate.target(ap.t_s, wall_s, answered, armed_on_ground=ap.phase is AutopilotState.ARMED,
                              slow=ap.rebooting or deaf, manoeuvre=ap.phase in OWN_MANOEUVRES)
         # never hold the loop for long (the sockets wait), and stop at the step that sends the next position:
         # in control, that position must be answered before the sim steps on; and at the next late datagram
         end = min(target, ap.t_s + MAX_STEP_S)
-        if gate.in_control(ap.t_s, offboard) and (due := ap.next_due_s(_POSITION_ID)) is not None:
+        if gate.in_control(ap.t_s, answered) and (due := ap.next_due_s(_POSITION_ID)) is not None:
             end = min(end, due)
         if (late := self._next_release_s()) is not None:
             end = min(end, max(late, ap.t_s))
@@ -467,7 +467,7 @@ class SimShell:
         tags = [m.time_boot_ms if m.get_type() == LOCAL_POSITION_NED else None for m in msgs]
         self._send(self.protocol.encode(msgs), tags)
         self._release()
-        waiting = gate.waiting(ap.t_s, offboard)
+        waiting = gate.waiting(ap.t_s, answered)
         if waiting and not self._waiting:
             self._wait_began = wall_s
         self._waiting = waiting

@@ -250,19 +250,16 @@ class FrameRules:
 
     def _position_starting_offboard(self, pos: tuple[float, float], tag: int, t: float) -> None:
         v, asked = self.vehicle, self._asked
-        # the switch with the third READY (PX4 refuses OFFBOARD without setpoints before it); in lockstep ahead of
-        # its answer, so that the sim, waiting for the answer, applies it at this position whatever its pace (at a
-        # --speedup cap it would step on after the answer and take the switch wherever the wall clock had it)
-        switch = (not v.offboard and self._ready_setpoints >= 2 and (asked.retry_t is None or t >= asked.retry_t)
-                  and asked.tries < OFFBOARD_TRIES)
-        if switch and self.options.lockstep:
+        # the switch with the third READY (PX4 refuses OFFBOARD without setpoints before it), put ahead of its
+        # answer: in lockstep the drive sends it just before (drive.py), so that the sim, waiting for the answer,
+        # applies it at this position whatever its pace; otherwise it goes after the batch's answers, as ever
+        if not v.offboard and self._ready_setpoints >= 2 and (asked.retry_t is None or t >= asked.retry_t) \
+                and asked.tries < OFFBOARD_TRIES:
             self._switch_to_offboard(t)
         self._emit(pos, tag, "READY")
         self._ready_setpoints += 1
         if v.offboard:
             self._go(T.OFFBOARD, t)
-        elif switch and not self.options.lockstep:
-            self._switch_to_offboard(t)
 
     def _switch_to_offboard(self, t: float) -> None:
         asked = self._asked

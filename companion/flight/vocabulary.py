@@ -485,9 +485,10 @@ class MachineOptions:
     # guard watches as far ahead as the faster of it and vehicle.max_speed brakes in (None: not said)
     auto_speed_m_s: float | None = None
     where: str = "the vehicle"  # for messages: the URL or "the built-in sim"
-    # the vehicle is a sim in lockstep with us (the built-in one, or `companion sim --lockstep`): each position is
-    # answered from the arming on, so that the sim waits for us through the take-off too and hands over to offboard
-    # at the same position every time (False in logs recorded before: they replay as they flew)
+    # the vehicle is a sim in lockstep with us (the built-in one, or `companion sim --lockstep`): each position of the
+    # take-off is answered too (and the take-off asked after the first answer), so that the sim waits for us through
+    # the climb and hands over to offboard at the same position every time (False in logs recorded before: they
+    # replay as they flew)
     lockstep: bool = False
 
     def to_json(self) -> dict[str, Any]:
