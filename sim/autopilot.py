@@ -44,7 +44,7 @@ from dataclasses import dataclass, replace
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.world import geodesy
+from companion.world import geodesy, geometry
 from companion.world.mission import Mission
 
 from .ardupilot import ArduPilot
@@ -305,6 +305,7 @@ class Autopilot:
         v.step(self.dt_s, self._command())
         self.steps += 1
         t = self.t_s
+        self.world.clock.observe(t, v.altitude_m)
         if not all(map(math.isfinite, (v.north_m, v.east_m, v.down_m, v.vn, v.ve, v.vd, v.yaw_rad))):
             raise SimFailure(f"the vehicle's state is not finite at t={t:.3f} s: {v.position}, {v.velocity}")
         if not self.crashed and (self.phase != P.DISARMED or v.altitude_m > 0.0 or v.impact_m_s > 0.0):
@@ -443,6 +444,8 @@ class Autopilot:
                 self.missions.current_seq, self.missions.mission_state = self.auto.shown_seq(), None
         if self.phase == P.ARMED:
             self.crashed = False
+            if prev == P.DISARMED:  # a new flight: its moving obstacles count from its own lift-off
+                self.world.clock = geometry.ObstacleClock()
         elif self.phase == P.TAKEOFF:
             self.hold_ned = (v.north_m, v.east_m, -self.takeoff_alt_m)
             if prev in (P.ARMED, P.LANDED):

@@ -4,7 +4,9 @@ Both use companion.world.geometry (the planner's module), so the sensor model an
 shapes exist once. Frames: the world is the mission frame (x north, y east, metres); the
 vehicle flies in local NED relative to its spawn point, so world = spawn + (north, east).
 Every query takes t_s, the sim's clock (simulated seconds since it started): a moving obstacle
-is where its motion puts it then (geometry.Scene; the standing ones stay in one index).
+is where its motion puts it at the flight's obstacle time then (geometry.ObstacleClock: 0 until the vehicle
+lifts off, which the autopilot tells `clock` each physics step; geometry.Scene; the standing ones stay in one
+index).
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ class TrueWorld:
         # moving ones are asked where they are.
         self.scene = mission.scene(any_height=True, fences=False)
         self._clear: tuple[tuple[float, float], float] | None = None  # see `collision`: (where, slack m)
+        self.clock = geometry.ObstacleClock()  # the moving obstacles' time (a new one at each arming: Autopilot)
 
     def to_world(self, north_m: float, east_m: float) -> tuple[float, float]:
         if self._to_world is not None:
@@ -64,6 +67,7 @@ class TrueWorld:
         clear = self._clear
         if clear is not None and math.dist(p, clear[0]) < clear[1]:
             return None  # no standing obstacle can be reached from the last test's point within its slack
+        t_s = self.clock.time(t_s)
         for shape in self.scene.near(p, self.radius_m, t_s):  # boxes within the radius: a cheap test first
             d = geometry.distance_3d(shape, p, altitude_m)
             if d <= self.radius_m:
@@ -82,7 +86,7 @@ class TrueWorld:
              t_s: float) -> geometry.RangeScan:
         """What the range sensor sees at t_s: obstacles lower than the vehicle are not seen."""
         p = self.to_world(north_m, east_m)
-        standing = geometry.standing_at(self.scene.near(p, self.range_m, t_s), altitude_m)
+        standing = geometry.standing_at(self.scene.near(p, self.range_m, self.clock.time(t_s)), altitude_m)
         return geometry.cast_scan(standing, p, yaw_rad, self.sectors, self.range_m, self.min_range_m)
 
     def sensed(self, t_s: float, north_m: float, east_m: float, altitude_m: float, yaw_rad: float,
@@ -93,6 +97,6 @@ class TrueWorld:
 
     def clearance_m(self, north_m: float, east_m: float, altitude_m: float, t_s: float) -> float:
         """Distance from the vehicle's disc to the nearest obstacle reaching its altitude at t_s (inf without any)."""
-        d, _ = self.scene.nearest(self.to_world(north_m, east_m), t_s,
+        d, _ = self.scene.nearest(self.to_world(north_m, east_m), self.clock.time(t_s),
                                   where=lambda s: bool(geometry.standing_at([s], altitude_m)))
         return d - self.radius_m if math.isfinite(d) else math.inf

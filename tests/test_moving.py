@@ -1,8 +1,9 @@
 """Moving obstacles (issue 10, item 5): the motion itself, the world at a time, and the hybrid flying past one.
 
 A mission obstacle may carry `motion`: a constant velocity, or back and forth along a path at a speed. Its time
-origin is the sim's start (offline: the vehicle at the start, step n at n * step / max_speed). The sim, the
-offline runner and the companion's own contact check all ask `geometry.Scene` where it is at the time.
+origin is the lift-off (`geometry.ObstacleClock`; offline: the vehicle at the start, step n at n * step /
+max_speed). The sim, the offline runner and the companion's own contact check all ask `geometry.Scene` where it
+is at the time.
 """
 
 import math
@@ -123,6 +124,7 @@ def test_the_sims_world_senses_collides_with_and_measures_the_obstacle_where_it_
 
     m = load_mission(CROSSING)
     world = TrueWorld(m)  # spawn at the start (0, 0): local north, east = mission x, y
+    world.clock.observe(0.0, 10.0)  # in the air from the sim's t = 0: the obstacles' time is the sim's
     for t in (0.0, 2.0, CROSSES, 5.5, 8.0, 12.0, 13.0, 100.0):
         y = triangle(t, -HALF, HALF, SPEED)
         there = [geometry.Circle((30.0, y), RADIUS, "crossing circle")]
@@ -134,6 +136,46 @@ def test_the_sims_world_senses_collides_with_and_measures_the_obstacle_where_it_
         assert (contact is not None) == (abs(y) <= RADIUS + world.radius_m), t
     assert world.scan(25.0, 0.0, 10.0, 0.0, CROSSES).ranges_m[0] == pytest.approx(5.0 - RADIUS)  # dead ahead
     assert world.collision(30.0, 0.0, 10.0, CROSSES).obstacle == "crossing circle"
+
+
+# -- the obstacles' clock: t = 0 is the lift-off --------------------------------------------------------
+
+def test_the_obstacles_clock_stands_still_until_the_lift_off_and_then_counts_from_it():
+    clock = geometry.ObstacleClock()
+    for t, altitude in ((0.0, 0.0), (40.0, 0.0), (41.0, 0.1), (41.1, 0.3)):  # on the ground: no time passes
+        clock.observe(t, altitude)
+        assert clock.time(t) == 0.0
+    clock.observe(41.2, 0.7)  # LIFT_OFF_M (0.5 m) crossed between 0.3 and 0.7 m: half way, at 41.15 s
+    assert clock.origin_s == pytest.approx(41.15)
+    assert clock.time(51.15) == pytest.approx(10.0) and clock.time(41.0) == 0.0
+    clock.observe(60.0, 0.0)  # a landing does not restart it (a new arming does: the sim makes a new one)
+    assert clock.origin_s == pytest.approx(41.15)
+    joined = geometry.ObstacleClock()  # a companion that first hears the vehicle in the air counts from there
+    joined.observe(7.0, 12.0)
+    assert joined.origin_s == 7.0
+
+
+def test_in_the_sim_the_circle_waits_for_the_lift_off_however_long_the_vehicle_sat_on_the_ground():
+    from companion.sim.autopilot import Autopilot
+
+    m = load_mission(CROSSING)
+    ap = Autopilot(m, "px4", arm_delay_s=0.0)
+    ap.step(37.3)  # discovery and arming took 37.3 s of sim time (at 20x, under 2 s of wall): no matter
+    world = ap.world
+    assert world.clock.origin_s is None
+    assert world.collision(30.0, -2.5, 10.0, ap.t_s).obstacle == "crossing circle"  # still where it is declared
+    ap.fire("arm", "test")
+    ap.takeoff_alt_m = 10.0
+    ap.fire("takeoff", "test")
+    ap.step(60.0)
+    lift_off = world.clock.origin_s
+    assert lift_off is not None and 37.3 < lift_off < 39.0
+    k = next(i for i, s in enumerate(ap.truth.samples) if s.t_s >= lift_off)  # the first sample off the ground
+    before, after = ap.truth.samples[k - 1], ap.truth.samples[k]
+    assert -before.down_m < geometry.LIFT_OFF_M <= -after.down_m
+    t = lift_off + CROSSES  # the circle crosses the line CROSSES s after the lift-off, not after the boot
+    assert world.collision(30.0, 0.0, 10.0, t).obstacle == "crossing circle"
+    assert world.collision(30.0, 0.0, 10.0, t + HALF / SPEED) is None  # at the far end of its ride then
 
 
 # -- offline: the hybrid steps round it where it is --------------------------------------------------
@@ -182,4 +224,9 @@ async def test_the_hybrid_flies_past_the_crossing_circle_without_a_collision(fla
     # the companion's own clearance counts the circle where it was at the vehicle's time, as the sim's truth does
     assert report.min_clearance_m == pytest.approx(run.sim.truth.min_clearance_m + m.vehicle.radius, abs=0.3)
     assert run.sim.truth.min_clearance_m > 0.0
+    # both count the circle's time from the lift-off (the companion from its positions, the sim from its physics
+    # steps): the same instant, in the autopilot's boot time, to within a step of the sim's physics
+    lift_off = run.sim.autopilot.world.clock.origin_s
+    machine = run.flight.machine
+    assert machine.obstacle_clock.origin_s + machine.vehicle.epoch_s == pytest.approx(lift_off, abs=0.003)
     run.replay_check()

@@ -614,14 +614,17 @@ def test_the_peer_table_is_bounded_refuses_newcomers_when_full_and_forgets_the_s
 
 def test_a_moving_obstacle_that_runs_into_a_hovering_vehicle_is_a_collision() -> None:
     # a 1 m post 30 m west of the spawn point (50, 50), coming east at 1.5 m/s: it reaches the vehicle's disc
-    # (1 m + 0.5 m) at t = (30 - 1.5) / 1.5 = 19 s, while the vehicle holds where it took off
+    # (1 m + 0.5 m) (30 - 1.5) / 1.5 = 19 s after the lift-off (its time's origin), while the vehicle holds where it
+    # took off
     ap = flying("px4", obstacles=[{"type": "circle", "center": [50, 20], "radius": 1.0, "name": "cart",
                                    "motion": {"velocity": [0, 1.5]}}])
-    assert ap.t_s < 18.0 and ap.truth.collisions == []
-    while ap.t_s < 25.0 and not ap.truth.collisions:
+    lift_off = ap.world.clock.origin_s
+    assert lift_off is not None and ap.t_s < lift_off + 18.0 and ap.truth.collisions == []
+    while ap.t_s < lift_off + 25.0 and not ap.truth.collisions:
         ap.step(ap.t_s + 0.1)
     (hit,) = ap.truth.collisions
-    assert hit.obstacle == "cart" and 18.9 <= hit.t_s <= 19.1 and hit.speed_m_s < 0.1  # hovering, not flying into it
+    assert hit.obstacle == "cart" and 18.9 <= hit.t_s - lift_off <= 19.1
+    assert hit.speed_m_s < 0.1  # hovering, not flying into it
     assert abs(hit.x_m - 50.0) < 0.05 and abs(hit.y_m - 50.0) < 0.05
 
 

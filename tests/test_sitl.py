@@ -172,9 +172,8 @@ def test_ardupilot_copter_flies_a_second_mission_without_a_restart(tmp_path):
     assert second["path_length_m"] > 28.0, second
 
 
-# The circle's motion counts from the autopilot's boot (its time_boot_ms at the first position), seconds
-# before the companion connects: the virtual sensor, the collision check, the report's clearance and
-# replay --check must all put it where the autopilot's clock says it is.
+# The circle's motion counts from the lift-off, as the companion's positions show it (geometry.ObstacleClock):
+# the virtual sensor, the collision check, the report's clearance and replay --check must all put it there.
 
 def test_px4_sih_passes_the_moving_crossing_circle_with_the_virtual_sensor(tmp_path):
     with px4_sih(tmp_path) as url:

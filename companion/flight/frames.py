@@ -26,6 +26,7 @@ if TYPE_CHECKING:
     from companion.flight.truth import TrueObstacles
     from companion.flight.vehicle import VehicleState
     from companion.flight.vocabulary import FlightRecord, Landing, MachineOptions
+    from companion.world.geometry import ObstacleClock
     from companion.world.mission import Mission
 
 P, T = Phase, Trigger
@@ -41,6 +42,7 @@ class FrameRules:
     vehicle: VehicleState
     nav: Navigator
     obstacles: TrueObstacles
+    obstacle_clock: ObstacleClock
     record: FlightRecord
     streaming: bool
     guard: AutoGuard | None  # guarding the autopilot's own mission (guarding.py's phases)
@@ -95,6 +97,7 @@ class FrameRules:
             for note in v.anchor_here():
                 self._event(t, note)
         v.place(int(msg.time_boot_ms))
+        self.obstacle_clock.observe(t, v.altitude_m)
         if jump is not None and v.armed and self.phase in JUMP_WATCHED:
             # the estimate moved where the vehicle cannot have flown: everything the companion knows (its map, the
             # path) is anchored to the old one. Hold here, in the new estimate's frame (a target where the vehicle

@@ -151,6 +151,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         self.timeout_s = math.inf if o.timeout_s is None else o.timeout_s
         self.obstacles = TrueObstacles(self.mission)
         self.truth = self.obstacles.scene  # the true obstacles, a moving one where it is at obstacle_time
+        self.obstacle_clock = geometry.ObstacleClock()  # fed each position's altitude (frames.py)
         self.vehicle = VehicleState(self.mission, readings=not o.virtual_sensor)
         self.nav = Navigator(self.mission, o, self.obstacles)
         self.guard = AutoGuard(self.mission, guarded, o.auto_speed_m_s) if guarded else None
@@ -193,10 +194,9 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
         return self.vehicle.to_mission(north_m, east_m)
 
     def obstacle_time(self, t: float) -> float:
-        """The time a moving obstacle's motion counts in (the mission's t = 0 is the sim's start) for a time t of
-        our time line: the autopilot's boot time, as its first position told it (our time line runs on from
-        there without a jump)."""
-        return t + (self.vehicle.epoch_s or 0.0)
+        """The time a moving obstacle's motion counts in for a time t of our time line: seconds since the lift-off
+        as the positions showed it (geometry.ObstacleClock; the built-in sim keeps the same clock)."""
+        return self.obstacle_clock.time(t)
 
     # -- the entry points ---------------------------------------------------------------------------
 

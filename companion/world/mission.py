@@ -87,9 +87,9 @@ class _Strict(BaseModel):
 
 
 MAX_OBSTACLE_SPEED_M_S = 30.0  # a moving obstacle no faster than the fastest vehicle the model allows
-MOTION_TIME = ("time t = 0 is the sim's start (its vehicle clock, simulated seconds); offline (companion plan) the "
-               "vehicle stands at the start at t = 0 and step n is at n x step / max_speed; a companion flying "
-               "another vehicle counts from the autopilot's boot time as it first hears it")
+MOTION_TIME = ("time t = 0 is the lift-off, when the vehicle first rises 0.5 m above its take-off point (vehicle "
+               "time, simulated seconds; it stands where declared until then); offline (companion plan) the vehicle "
+               "stands at the start at t = 0 and step n is at n x step / max_speed")
 
 
 class ObstacleMotion(_Strict):

@@ -11,14 +11,14 @@ One module per part, each using only the ones above it; this package names them 
 
 - shapes: Circle, Polygon (signed distances, rays), standing_at, distance_3d, path_length, min_clearance
 - index: ShapeIndex, a bucket grid answering which shapes are near a point; nearest
-- moving: Motion, MovingShape, and Scene, the world's obstacles at any time
+- moving: Motion, MovingShape, Scene (the world's obstacles at any time) and ObstacleClock (which time: since lift-off)
 - scan: RangeScan (OBSTACLE_DISTANCE's sector layout) and cast_scan, the range sensor model
 - grid: OccupancyGrid, sparse and tiled
 """
 
 from companion.world.geometry.grid import TILE, OccupancyGrid, Window
 from companion.world.geometry.index import ShapeIndex, nearest
-from companion.world.geometry.moving import Motion, MovingShape, Scene
+from companion.world.geometry.moving import LIFT_OFF_M, Motion, MovingShape, ObstacleClock, Scene
 from companion.world.geometry.scan import UINT16_UNKNOWN, RangeScan, cast_scan
 from companion.world.geometry.shapes import (
                                              Circle,
@@ -32,6 +32,7 @@ from companion.world.geometry.shapes import (
                                              standing_at,
 )
 
-__all__ = ["TILE", "UINT16_UNKNOWN", "Circle", "Motion", "MovingShape", "OccupancyGrid", "Polygon", "RangeScan",
+__all__ = ["LIFT_OFF_M", "TILE", "UINT16_UNKNOWN", "Circle", "Motion", "MovingShape", "ObstacleClock", "OccupancyGrid",
+           "Polygon", "RangeScan",
            "Scene", "Shape", "ShapeIndex", "Vec", "Window", "cast_scan", "distance_3d", "min_clearance", "nearest",
            "path_length", "polygon_area", "standing_at"]

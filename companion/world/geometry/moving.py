@@ -1,4 +1,4 @@
-"""Moving obstacles: a shape, where it stands at t = 0, and a motion that translates it."""
+"""Moving obstacles: a shape, where it stands at t = 0, a motion that translates it, and the clock they count in."""
 
 from __future__ import annotations
 
@@ -20,7 +20,8 @@ class Motion:
     Either a constant velocity (m/s), or back and forth along a polyline at a constant speed: the obstacle's
     reference point starts at path[0] at t = 0, rides to the path's end, turns round at once and rides back to
     path[0], and again (a period of 2 x length / speed). Only a translation: a moving shape never turns. The
-    time origin is the caller's (the sim's start, the first step offline); t < 0 runs the motion backwards.
+    time origin is the caller's (the lift-off in flight: ObstacleClock; the first step offline); t < 0 runs the
+    motion backwards.
     """
 
     velocity: Vec | None = None
@@ -70,6 +71,43 @@ class Motion:
         s = np.where(s > length, 2.0 * length - s, s)
         pts = np.asarray(self.path, dtype=float)
         return np.interp(s, self._along, pts[:, 0]) - pts[0, 0], np.interp(s, self._along, pts[:, 1]) - pts[0, 1]
+
+
+LIFT_OFF_M = 0.5  # metres above the take-off point: the vehicle has left the ground (ObstacleClock)
+
+
+@dataclass
+class ObstacleClock:
+    """The time a flight's moving obstacles count in: t = 0 is the lift-off, when the vehicle first rises
+    LIFT_OFF_M above its take-off point; until then they stand where the mission declares them.
+
+    Why the lift-off and not the autopilot's boot: the time between a sim's start (or a SITL's boot) and the
+    take-off is discovery and arming, which run on the wall clock, so an encounter counted from the boot would
+    meet the vehicle at a different point of its motion on every run (and on every machine); counted from the
+    lift-off it is the same encounter each time, and the one the mission's author drew. The sim and the
+    companion each keep one, fed with the altitudes they see (the sim's physics steps, the companion's
+    positions); the crossing is interpolated between two samples, so they agree to well under a millisecond.
+    A companion that joins a vehicle already in the air counts from its first position.
+    """
+
+    lift_off_m: float = LIFT_OFF_M
+    origin_s: float | None = None  # the lift-off, in the feeder's time line
+    _below: tuple[float, float] | None = field(default=None, repr=False)  # the newest (t, altitude) under it
+
+    def observe(self, t_s: float, altitude_m: float) -> None:
+        if self.origin_s is not None:
+            return
+        if altitude_m < self.lift_off_m:
+            self._below = (t_s, altitude_m)
+        elif self._below is None:
+            self.origin_s = t_s
+        else:
+            t0, a0 = self._below
+            self.origin_s = t0 + (t_s - t0) * (self.lift_off_m - a0) / (altitude_m - a0)
+
+    def time(self, t_s: float) -> float:
+        """The obstacles' time at t_s of the feeder's time line (0 before the lift-off)."""
+        return 0.0 if self.origin_s is None else max(0.0, t_s - self.origin_s)
 
 
 @dataclass(frozen=True)
