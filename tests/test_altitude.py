@@ -324,6 +324,13 @@ async def test_a_mission_with_altitude_steps_is_flown_at_each_waypoints_altitude
     assert min(-s.down_m for s in over) > 39.0
     assert report.min_clearance_m == pytest.approx(10.0, abs=0.6)
     assert max(-s.down_m for s in samples) < 40.8  # no overshoot past the top step worth the name
+    # the yardstick counts the climb and the descent at the vertical limits (20 m up at 2 m/s: 10 s; 20 m down at
+    # 1.5 m/s: 13.3 s), not the 40 m legs flown level (~8.8 s each); the 80 m leg between at 5 m/s is ~16 s (a
+    # waypoint counts as reached a little short of it)
+    z = flight.machine.mission.vertical_limits(autopilot)
+    assert len(flight.machine.record.leg_ends_t) == 3
+    assert report.min_time_s >= 20.0 / z.up_m_s + 15.0 + 20.0 / z.down_m_s
+    assert report.time_ratio == pytest.approx(report.flight_time_s / report.min_time_s, abs=1e-3)
     if autopilot == "px4":  # the vertical setpoints replay exactly as they were sent
         assert main(["replay", str(tmp_path / "steps.tlog"), "--check"]) == 0
 

@@ -82,6 +82,20 @@ def test_min_time_of_a_straight_leg_is_accelerate_cruise_brake():
     assert min_time_s([(0.0, 0.0), (100.0, 0.0)], LIMITS) == pytest.approx(100 / 5 + 5 / 3, rel=1e-3)
 
 
+def test_a_leg_takes_at_least_its_climb_at_the_vertical_speed_limit():
+    path = [(0.0, 0.0), (40.0, 0.0), (120.0, 0.0), (160.0, 0.0)]
+    level = min_time_s(path, LIMITS)
+    assert min_time_s(path, LIMITS, legs=[(1, 0.0), (2, 0.0), (3, 0.0)]) == pytest.approx(level)
+    # the legs' horizontal times (one profile, no stop at the waypoints: cruising through them)
+    first = min_time_s(path, LIMITS, legs=[(1, 0.0), (3, 1000.0)]) - 1000.0
+    assert first == pytest.approx(40 / 5 + 5 / 6, rel=1e-2)  # accelerate from rest, then cruise to x = 40
+    # a 20 m descent at 1.5 m/s (13.3 s) on the last leg, longer than its 8.8 s flown level: that leg takes 13.3 s
+    last = min_time_s(path, LIMITS, legs=[(2, 0.0), (3, 0.0)]) - min_time_s(path, LIMITS, legs=[(2, 0.0), (3, 13.3)])
+    assert last == pytest.approx(40 / 5 + 5 / 6 - 13.3, rel=1e-2)
+    # climbs quicker than their legs are flown level change nothing (the second leg here runs 40 -> 160 m)
+    assert min_time_s(path, LIMITS, legs=[(1, 1.0), (3, 20 / 1.5)]) == pytest.approx(level)
+
+
 WALL_BESIDE = {"name": "wall-beside", "start": [0, 0], "waypoints": [[80, 0]],
                "world": {"bounds": [[-10, -20], [90, 20]],
                          "obstacles": [{"type": "box", "min": [5, 2.6], "max": [75, 3.6], "known": True}]}}

@@ -64,6 +64,8 @@ class FlyingRules:
         for t_s, text in out.events:
             self._event(t_s, text)
         self.record.waypoints_reached = min(out.waypoint_index, len(self.mission.waypoints))
+        ends = self.record.leg_ends_t
+        ends.extend([t] * (self.record.waypoints_reached - len(ends)))
         if fault is not None:
             self._fault(t, fault)
         return out if self.phase is P.FLYING else None

@@ -266,7 +266,8 @@ def build_report(machine: FlightMachine, sends: SendStats, *, connect: str, spee
     # the same (x, y) tuples as `track`, not new ones (after an hour both lists are TRACK_KEPT long)
     flown = [xy for xy, sample in zip(track, rec.track, strict=True) if end_t is None or sample[0] <= end_t]
     length = geometry.path_length(flown)
-    fastest = min_time_s(flown, Limits(m.vehicle.max_speed, m.vehicle.max_acceleration)) if len(flown) > 1 else None
+    fastest = min_time_s(flown, Limits(m.vehicle.max_speed, m.vehicle.max_acceleration),
+                         legs=_climbs(machine, rec.track)) if len(flown) > 1 else None
     return FlightReport(
         mission=m.name, mission_file=mission_file, autopilot=machine.flavour if machine.autopilot else "unknown",
         connect=connect, speedup=round(speedup, 3),
@@ -342,6 +343,23 @@ def setpoints_text(r: FlightReport) -> str:
         return "setpoints: none (the autopilot flew the whole mission itself)"
     return (f"setpoints {r.setpoint_rate_hz:.1f} Hz over the {r.guard.under_companion_s:.1f} s under the companion "
             f"(its takeovers; max gap {r.max_setpoint_gap_s:.3f} s)")
+
+
+def _climbs(machine: FlightMachine, track: Sequence[tuple[float, float, float, str]]) -> list[tuple[int, float]] | None:
+    """Each leg flown to a waypoint at another altitude: where on the track it ends and the least time its climb
+    or descent takes at the autopilot's vertical speed limit (`min_time_s`'s legs); None: one altitude."""
+    m, ends = machine.mission, machine.record.leg_ends_t
+    if machine.nav.one_altitude or not ends or not track:
+        return None
+    z = m.vertical_limits(machine.flavour or "px4")
+    legs, j = [], 0
+    for k, t in enumerate(ends):
+        while j < len(track) - 1 and track[j][0] < t:
+            j += 1
+        low, high = m.leg_band(k)
+        climbs = m.altitude_of(k) >= high
+        legs.append((j, (high - low) / (z.up_m_s if climbs else z.down_m_s)))
+    return legs
 
 
 def _max_speed(track: Sequence[tuple[float, float, float, str]], window_s: float = 0.5) -> float:

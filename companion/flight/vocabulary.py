@@ -446,6 +446,7 @@ class FlightRecord:
     statustexts: list[tuple[float, int, str]] = field(default_factory=list)
     dropped: Counter = field(default_factory=Counter)  # invalid frames by type
     waypoints_reached: int = 0
+    leg_ends_t: list[float] = field(default_factory=list)  # t_s each waypoint was reached at (flying the waypoints)
     device_commands: list = field(default_factory=list)  # requests.py's DeviceRequest: each device command reached
     # --guard: each takeover's (t_s it began, t_s the vehicle was back in its mission or None, cells A* expanded)
     takeovers: list[list] = field(default_factory=list)

@@ -282,30 +282,47 @@ def reference(path: Sequence[Vec], position: Sequence[float], velocity: Sequence
     return SpeedProfile(path, limits).reference(position, velocity, feed_forward, last_speed_m_s)
 
 
-def min_time_s(path: Sequence[Vec], limits: Limits, spacing_m: float = 0.5) -> float:
+def min_time_s(path: Sequence[Vec], limits: Limits, spacing_m: float = 0.5,
+               legs: Sequence[tuple[int, float]] | None = None) -> float:
     """The least time a point vehicle needs for `path` from rest to rest at `limits`: the profile's
-    curvature and braking limits with the acceleration limit from the start (the bench's yardstick)."""
+    curvature and braking limits with the acceleration limit from the start (the bench's yardstick).
+
+    legs: where a mission's legs end on `path` (an index of it) and the least time each needs for its climb or
+    descent at the vertical speed limit; a leg then takes at least that long, whatever its horizontal time
+    (a vehicle can spread its climb over the whole leg, corners included: the larger of the two is the bound)."""
+    src: list[int] = []  # each resampled point's place on `path`: the index of the last point at or before it
+
     def resampled() -> Iterator[Vec]:  # points about spacing_m apart: fewer where the track is dense, more on long legs
         last = tuple(path[0])
+        src.append(0)
         yield last
-        for p in path[1:]:
+        for i, p in enumerate(path[1:], start=1):
             d = math.dist(p, last)
             if d >= spacing_m:
                 n = int(d // spacing_m)
                 x0, y0 = last
                 for k in range(1, n + 1):
                     last = (x0 + (p[0] - x0) * k / n, y0 + (p[1] - y0) * k / n)
+                    src.append(i if k == n else i - 1)
                     yield last
         if math.dist(last, path[-1]) > 1e-9:
+            src.append(len(path) - 1)
             yield tuple(path[-1])
 
     # the points go straight into the profile's own list (an hour's flight is ~30,000 of them: one list, not two)
     prof = SpeedProfile(resampled(), limits, corner_cut_m=None, accel_share=1.0)
     v, a, t = prof.v, limits.max_accel_m_s2, 0.0  # (the profile is this function's own: its speeds are changed)
     v[0] = 0.0
+    ends = iter(legs or ())
+    end, vertical_s = next(ends, (None, 0.0))
+    leg_t = total = 0.0  # the horizontal time of the leg so far; the legs' times before it
     for k in range(len(prof.path) - 1):
         ds = prof.s[k + 1] - prof.s[k]
         v[k + 1] = min(v[k + 1], math.sqrt(v[k] ** 2 + 2.0 * a * ds))
         if ds > 0:
-            t += 2.0 * ds / max(v[k] + v[k + 1], 1e-9)
+            leg_t += 2.0 * ds / max(v[k] + v[k + 1], 1e-9)
+        while end is not None and src[k + 1] >= end:  # the leg ends at this point
+            total, leg_t = total + max(leg_t, vertical_s), 0.0
+            end, vertical_s = next(ends, (None, 0.0))
+    t = total + max(leg_t, vertical_s)
     return t
