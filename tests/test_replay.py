@@ -45,7 +45,7 @@ TRAP = DATA / "concave-trap-ardupilot.tlog"
 SHIPPED = [PAPER, TRAP]
 COMPANION = 196
 REPORT_EXACT = ("waypoints_reached", "min_clearance_m", "path_length_m", "flight_time_s", "astar_runs",
-                "cells_expanded", "mode_switches", "holds", "ending", "exit_code")
+                "cells_expanded", "mode_switches", "holds", "ending", "exit_code", "min_time_s", "time_ratio")
 
 
 def run_json(*args) -> tuple[int, dict]:
