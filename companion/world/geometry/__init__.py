@@ -33,6 +33,5 @@ from companion.world.geometry.shapes import (
 )
 
 __all__ = ["LIFT_OFF_M", "TILE", "UINT16_UNKNOWN", "Circle", "Motion", "MovingShape", "ObstacleClock", "OccupancyGrid",
-           "Polygon", "RangeScan",
-           "Scene", "Shape", "ShapeIndex", "Vec", "Window", "cast_scan", "distance_3d", "min_clearance", "nearest",
-           "path_length", "polygon_area", "standing_at"]
+           "Polygon", "RangeScan", "Scene", "Shape", "ShapeIndex", "Vec", "Window", "cast_scan", "distance_3d",
+           "min_clearance", "nearest", "path_length", "polygon_area", "standing_at"]
