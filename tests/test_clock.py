@@ -55,3 +55,18 @@ def test_the_clock_times_the_system_of_the_first_autopilot_heartbeat():
     c.observe(10.8, heartbeat(sysid=2))  # a second vehicle's heartbeat changes nothing
     c.observe(10.9, attitude(20_200, sysid=3))
     assert c.sysid == 3 and c.now(10.9) == pytest.approx(0.9)
+
+
+def test_a_flight_in_lockstep_under_a_second_of_wall_time_reports_the_speed_it_reached():
+    """paper-fig6 at 60x is 63 s of vehicle time in ~1 s of wall: a faster run's frames span less than the
+    clock's MIN_SPAN_S, and its report said 1x (1 flight in 8 here)."""
+    c = VehicleClock(1.0)  # in lockstep the clock runs on at 1x between frames
+    c.observe(50.0, heartbeat())
+    for k in range(631):  # 63 s of vehicle time, a frame every 0.1 s, in 0.9 s of wall time
+        c.observe(50.0 + 0.9 * k / 630, attitude(100 * k))
+    assert c.speedup == 1.0  # the live clock's: not measured yet
+    assert c.measured_speedup == pytest.approx(70.0)
+    lone = VehicleClock(1.0)
+    lone.observe(1.0, heartbeat())
+    lone.observe(1.0, attitude(5_000))
+    assert lone.measured_speedup is None  # one frame measures nothing

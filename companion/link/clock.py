@@ -67,8 +67,10 @@ class VehicleClock:
     @property
     def measured_speedup(self) -> float | None:
         """Vehicle seconds per wall second from the frames alone, whatever rate the clock runs on with: what a
-        vehicle in lockstep with us reached (None before MIN_SPAN_S of frames)."""
-        if self._first is None or self._last is None or self._last[0] - self._first[0] < MIN_SPAN_S:
+        vehicle in lockstep with us reached (None before two timed frames at two wall times). Unlike `speedup` it
+        waits for no MIN_SPAN_S: a whole flight in lockstep now takes about a second of wall time (paper-fig6 at
+        60x), and one that took less was reported at the 1x the clock runs on until then."""
+        if self._first is None or self._last is None or self._last[0] <= self._first[0]:
             return None
         return (self._last[1] - self._first[1]) / (self._last[0] - self._first[0])
 
