@@ -76,12 +76,18 @@ def write_text_whole(path: Path, text: str) -> None:
         raise
 
 
-def clearance_text(clearance_m: float | None) -> str:
+def clearance_text(clearance_m: float | None, keep_m: float | None = None) -> str:
     """The least clearance as a summary line says it: none known, no obstacle ever in range (an infinite
-    clearance), or metres."""
+    clearance), or metres; with keep_m (the centre-to-obstacle distance the planner keeps: the vehicle's radius
+    and the safety margin, Mission.inflation_m) a clearance under it says so, for a near miss is not a success
+    to read past."""
     if clearance_m is None:
         return "n/a"
-    return f"{clearance_m:.2f} m" if math.isfinite(clearance_m) else "none (no obstacle on the way)"
+    if not math.isfinite(clearance_m):
+        return "none (no obstacle on the way)"
+    if keep_m is not None and clearance_m < keep_m:
+        return f"{clearance_m:.2f} m (inside the {keep_m:.2f} m the planner keeps: radius and safety margin)"
+    return f"{clearance_m:.2f} m"
 
 
 def without_stamp(text: str) -> str:

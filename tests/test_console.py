@@ -105,6 +105,9 @@ def test_a_flight_past_no_obstacle_says_so_instead_of_an_infinite_clearance(caps
     summary = capsys.readouterr().out
     assert "min clearance none (no obstacle on the way)" in summary and "inf" not in summary
     assert [clearance_text(None), clearance_text(1.234)] == ["n/a", "1.23 m"]
+    # a near miss says so: under the radius and margin the planner keeps (0.5 + 1.0 m by default)
+    assert clearance_text(0.531, 1.5) == "0.53 m (inside the 1.50 m the planner keeps: radius and safety margin)"
+    assert clearance_text(1.79, 1.5) == "1.79 m" and clearance_text(float("inf"), 1.5).startswith("none")
 
 # -- waiting is never silent --------------------------------------------------------------------
 

@@ -51,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
             say(args, text, Verbosity.VERBOSE)
         verdict = "reached" if result.reached else f"NOT reached: {result.failure}"
         print(f"{mission.name} [{result.algorithm}{', known map' if args.known_map else ''}]: {verdict}")
+        clearance = clearance_text(result.min_clearance_m, mission.inflation_m)
         print(f"  waypoints {result.waypoints_reached}/{result.waypoints}, path {result.path_length_m:.1f} m, "
-              f"min clearance {clearance_text(result.min_clearance_m)}, collided: {'yes' if result.collided else 'no'}")
+              f"min clearance {clearance}, collided: {'yes' if result.collided else 'no'}")
         print(f"  A* runs {result.astar_runs}, cells expanded {result.cells_expanded}, "
               f"mode switches {result.mode_switches}, planning time {result.planning_time_s * 1e3:.1f} ms")
         if args.plot:

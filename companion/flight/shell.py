@@ -671,7 +671,7 @@ class Flight:
         verdict = "REACHED" if r.reached else r.ending.upper()
         say(f"{r.mission} [{r.autopilot}, {r.speedup:.3g}x]: {verdict}"
             + (f" - {r.reason}" if r.reason else "") + f"; vehicle: {r.vehicle_state}")
-        clearance = clearance_text(r.min_clearance_m)
+        clearance = clearance_text(r.min_clearance_m, self.mission.inflation_m)
         collided = "yes" if r.collided else "no"
         say(f"  waypoints {r.waypoints_reached}/{r.waypoints}, path {r.path_length_m:.1f} m, "
             f"flight {r.flight_time_s:.1f} s, min clearance {clearance}, collided: {collided}")
