@@ -286,6 +286,11 @@ def test_the_plain_summary_and_the_plot(shipped, capsys) -> None:
         assert text in out, text
     assert Path(shipped[PAPER]["plot"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert b"<svg" in Path(shipped[TRAP]["plot"]).read_bytes()[:500]
+    # the flight kept its 1.79 m; had it come within the 1.5 m the planner keeps (radius + margin), the line says so
+    assert shipped[PAPER]["flight"]["keeps_m"] == 1.5 and "the planner keeps" not in out
+    near = {**shipped[PAPER], "flight": {**shipped[PAPER]["flight"], "min_clearance_m": 0.53}}
+    print_summary(near)
+    assert "min clearance 0.53 m (inside the 1.50 m the planner keeps" in capsys.readouterr().out
 
 
 def test_a_report_that_differs_is_named() -> None:

@@ -101,6 +101,7 @@ def summary(log: LoadedLog, r: Rerun) -> dict[str, Any]:
         "path_length_m": report.path_length_m, "flight_time_s": report.flight_time_s,
         "waypoints_reached": report.waypoints_reached, "waypoints": report.waypoints,
         "min_clearance_m": report.min_clearance_m, "collided": report.collided,
+        "keeps_m": m.mission.inflation_m,  # what the planner keeps from an obstacle: radius + safety margin
         "collisions": [{"t_s": round(c.t_s, 3), "obstacle": c.obstacle, "x": round(c.x_m, 3), "y": round(c.y_m, 3),
                         "phase": c.phase} for c in rec.collisions],
         "holds": [{"t_s": round(t, 3), "x": round(x, 3), "y": round(y, 3)} for t, x, y in rec.holds],
@@ -291,7 +292,7 @@ def print_summary(s: dict[str, Any], verbosity: Verbosity = Verbosity.NORMAL) ->
             p(f"    {mc['t_s']:7.2f} s  {mc['from']} -> {mc['to']}: by {mc['by']}")
     f = s["flight"]
     if "waypoints" in f:
-        clearance = clearance_text(f["min_clearance_m"])
+        clearance = clearance_text(f["min_clearance_m"], f.get("keeps_m"))
         p(f"  flown: path {f['path_length_m']:.1f} m in {f['flight_time_s']:.1f} s, waypoints "
           f"{f['waypoints_reached']}/{f['waypoints']}, min clearance {clearance}")
         for c in f["collisions"]:
