@@ -305,9 +305,9 @@ class Autopilot:
         v.step(self.dt_s, self._command())
         self.steps += 1
         t = self.t_s
-        self.world.clock.observe(t, v.altitude_m)
         if not all(map(math.isfinite, (v.north_m, v.east_m, v.down_m, v.vn, v.ve, v.vd, v.yaw_rad))):
             raise SimFailure(f"the vehicle's state is not finite at t={t:.3f} s: {v.position}, {v.velocity}")
+        self.world.clock.observe(t, v.altitude_m)
         if not self.crashed and (self.phase != P.DISARMED or v.altitude_m > 0.0 or v.impact_m_s > 0.0):
             # a vehicle falling with its motors off hits obstacles and the ground too
             contact = self.world.collision(v.north_m, v.east_m, v.altitude_m, t)

@@ -150,6 +150,13 @@ def test_the_obstacles_clock_stands_still_until_the_lift_off_and_then_counts_fro
     assert clock.time(51.15) == pytest.approx(10.0) and clock.time(41.0) == 0.0
     clock.observe(60.0, 0.0)  # a landing does not restart it (a new arming does: the sim makes a new one)
     assert clock.origin_s == pytest.approx(41.15)
+    blind = geometry.ObstacleClock()  # no altitude to go by: not a lift-off
+    blind.observe(3.0, math.nan)
+    blind.observe(3.1, math.inf)
+    assert blind.origin_s is None
+    blind.observe(3.2, 0.0)
+    blind.observe(3.3, 1.0)
+    assert blind.origin_s == pytest.approx(3.25)
     joined = geometry.ObstacleClock()  # a companion that first hears the vehicle in the air counts from there
     joined.observe(7.0, 12.0)
     assert joined.origin_s == 7.0

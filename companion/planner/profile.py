@@ -311,7 +311,7 @@ def min_time_s(path: Sequence[Vec], limits: Limits, spacing_m: float = 0.5,
 
     # the points go straight into the profile's own list (an hour's flight is ~30,000 of them: one list, not two)
     prof = SpeedProfile(resampled(), limits, corner_cut_m=None, accel_share=1.0)
-    v, a, t = prof.v, limits.max_accel_m_s2, 0.0  # (the profile is this function's own: its speeds are changed)
+    v, a = prof.v, limits.max_accel_m_s2  # (the profile is this function's own: its speeds are changed)
     v[0] = 0.0
     ends = iter(legs or ())
     end, vertical_s = next(ends, (None, 0.0))
@@ -324,5 +324,4 @@ def min_time_s(path: Sequence[Vec], limits: Limits, spacing_m: float = 0.5,
         while end is not None and src[k + 1] >= end:  # the leg ends at this point
             total, leg_t = total + max(leg_t, vertical_s), 0.0
             end, vertical_s = next(ends, (None, 0.0))
-    t = total + max(leg_t, vertical_s)
-    return t
+    return total + max(leg_t, vertical_s)

@@ -95,8 +95,8 @@ class ObstacleClock:
     _below: tuple[float, float] | None = field(default=None, repr=False)  # the newest (t, altitude) under it
 
     def observe(self, t_s: float, altitude_m: float) -> None:
-        if self.origin_s is not None:
-            return
+        if self.origin_s is not None or not math.isfinite(altitude_m):
+            return  # counting already; or no altitude to go by (a NaN must not start the clock)
         if altitude_m < self.lift_off_m:
             self._below = (t_s, altitude_m)
         elif self._below is None:
