@@ -845,3 +845,18 @@ def test_every_journal_item_round_trips_through_a_log_record():
     assert journal.decode(wire(M.MAVLink_named_value_int_message(2500, b"interrupt", 9))) is None
     assert journal.decode(wire(journal.encode(Run(Action.ARM), 5.0))) == Run(Action.ARM)
     assert journal.decode(timed(5)) is None
+
+
+def test_a_landing_for_an_interrupt_that_ends_disarmed_in_the_air_says_both():
+    """SIGTERM in flight: hold, then land; a moving obstacle runs into the landing vehicle (moving-crossing at 5x
+    did). The reason said only "interrupted (SIGTERM)", hiding the disarm in the air; it now says both."""
+    from companion.flight.vocabulary import Landing  # noqa: PLC0415
+
+    m = FlightMachine(mission())
+    m.phase = Phase.LANDING
+    m._landing_for = Landing(Trigger.LANDED_AFTER_INTERRUPT, "interrupted (SIGTERM)")
+    m.vehicle.altitude_m = 9.2
+    m._go(Trigger.FELL, 20.0)
+    assert m.ending.phase is Phase.FAILED and m.ending.exit_code == ExitCode.FAILED
+    assert m.ending.reason.startswith("interrupted (SIGTERM); then the vehicle disarmed 9.2 m above the ground")
+    assert m.ending.vehicle == "disarmed 9.2 m up"

@@ -258,7 +258,7 @@ class FlightMachine(FrameRules, FlyingRules, GuardRules, RequestRules):
                  "armed": "armed" if v.armed else "disarmed",
                  "cause": cause, "then": f"{cause}; then " if cause else "",
                  "by": self._interrupt.by if self._interrupt else "Ctrl-C", **facts}
-        reason = cause if text.cause_first and cause else text.reason and text.reason.format(**facts)
+        reason = text.reason and text.reason.format(**facts)
         vehicle, code, phase = text.vehicle.format(**facts), facts.get("code", text.code), self.phase
         if code is ExitCode.INTERRUPTED and self._interrupt is not None:
             code = self._interrupt.code  # 130 after Ctrl-C, 143 after SIGTERM

@@ -185,13 +185,11 @@ TRANSITIONS: dict[tuple[Phase, Trigger], Phase] = {
 @dataclass(frozen=True)
 class EndingText:
     """How an ending reads: why (None: as asked) and what the vehicle is doing then, templates over the facts the
-    machine hands in, and the exit code. `cause_first`: a landing begun for a cause (a fault, Ctrl-C) that ends
-    this way ends with that cause as its reason."""
+    machine hands in, and the exit code."""
 
     reason: str | None
     vehicle: str
     code: ExitCode = ExitCode.FAILED
-    cause_first: bool = False
 
 
 ON_GROUND = "on the ground, disarmed"
@@ -232,8 +230,9 @@ ENDING_TEXTS: dict[tuple[Phase, Trigger], EndingText] = {
                                      "setpoints stop)"),
     (P.LANDING, T.INTERRUPT): EndingText("interrupted ({by}) again while landing",
                                          "still landing under the autopilot's control", ExitCode.INTERRUPTED),
-    (P.LANDING, T.FELL): EndingText("the vehicle disarmed {altitude_m:.1f} m above the ground (a collision, a kill "
-                                    "switch or a failsafe)", DISARMED_UP, cause_first=True),
+    # a landing begun for a cause (a fault, Ctrl-C) says both: "interrupted (SIGTERM); then the vehicle disarmed ..."
+    (P.LANDING, T.FELL): EndingText("{then}the vehicle disarmed {altitude_m:.1f} m above the ground (a collision, a "
+                                    "kill switch or a failsafe)", DISARMED_UP),
     **{(p, T.FAULT): EndingText("{why}", ON_GROUND) for p in GROUND},
     **{(p, T.INTERRUPT): EndingText("interrupted ({by}) before take-off", ON_GROUND, ExitCode.INTERRUPTED)
        for p in GROUND},
